@@ -1,14 +1,15 @@
 # Two commands do all the set-up on a fresh machine:
 #   make demo   - the main job: the controller drives the emulated robot (two ODrive axes + plant) over the
 #                 built-in virtual CAN bus, the paper's figure-eight, and prints a summary
-#   make test   - lint, type-check and the test suite
+#   make test   - lint, type-check and the test suite; then the SocketCAN tests inside a VM whose kernel has CAN
+#                 (User-Mode Linux, else QEMU/TCG; set up once by tools.canvm, cached in ~/.cache/wmr-rt/vm)
 # Also: make paper (the section-4 simulation, single vs ten models, with CSV and figures in out/), make bench.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo paper test lint bench clean
+.PHONY: demo paper test test-socketcan lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +30,11 @@ lint: $(STAMP)
 
 test: lint
 	$(BIN)/python -m pytest
+	$(MAKE) --no-print-directory test-socketcan
+
+# The tests marked socketcan, in a kernel with CAN and vcan0/vcan1 up; there a missing AF_CAN fails, never skips.
+test-socketcan: $(STAMP)
+	$(BIN)/python -m tools.canvm -- $(BIN)/python -m pytest -m socketcan -p no:cacheprovider
 
 bench: $(STAMP)
 	$(BIN)/python -m tools.bench_sim

@@ -2,10 +2,14 @@
 
     python -m hil.emulator_main --scenario paper-multi --slcan-pty [--summary FILE]
     python -m hil.emulator_main --scenario paper-multi --socketcan vcan0
+    python -m hil.emulator_main --scenario paper-multi --socketcan vcan0 --lockstep vcan1 [--truth FILE.npy]
 
 With ``--slcan-pty`` it prints ``SLCAN_PTY /dev/pts/N`` (the adapter a controller opens with python-can's
 ``slcan`` interface) and runs until SIGTERM or SIGINT; then it writes a JSON summary (true pose of Pa, axis
-states and errors, frame counts) to ``--summary`` or stdout.
+states and errors, frame counts) to ``--summary`` or stdout. With ``--lockstep SYNC_CHANNEL`` its time is the
+controller's (see :mod:`hil.lockstep_sync`; the controller side is :func:`hil.hil_run.run_lockstep_remote`): it
+prints ``LOCKSTEP vcan0 vcan1``, serves until the controller's FINISH, and can save the true pose of Pa at every
+period as an (n, 4) array [t, x, y, phi] with ``--truth``.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import time
 from types import FrameType
 
 from hil.emulator import DriveEmulator, PythonCanPort, RealtimeEmulator
-from hil.scenario import load_scenario
+from hil.scenario import Scenario, load_scenario
 from hil.slcan_server import SlcanPty
 from wmr_rt.odrive_can import Version
 
@@ -32,6 +36,8 @@ def main() -> int:
     where = ap.add_mutually_exclusive_group(required=True)
     where.add_argument("--slcan-pty", action="store_true", help="present an slcan adapter on a pseudo-terminal")
     where.add_argument("--socketcan", metavar="CHANNEL", help="join a SocketCAN interface (vcan0)")
+    ap.add_argument("--lockstep", metavar="SYNC_CHANNEL", help="lockstep: time from the controller on this channel")
+    ap.add_argument("--truth", default=None, help="lockstep: save the true pose at every period here (.npy)")
     ap.add_argument("--summary", default=None, help="write the JSON summary here at exit")
     ap.add_argument("--watchdog", type=float, default=0.1, help="axis watchdog timeout [s] (0: off)")
     ap.add_argument(
@@ -53,6 +59,10 @@ def main() -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     version = Version(args.protocol)
+    if args.lockstep:
+        if not args.socketcan:
+            ap.error("--lockstep needs --socketcan CHANNEL (the control channel)")
+        return _lockstep(args, sc, version)
     if args.slcan_pty:
         pty = SlcanPty()
         enc = 0.005 if args.encoder_period is None else args.encoder_period
@@ -85,6 +95,11 @@ def main() -> int:
         stop.wait(0.05)
     rt.stop()
     time.sleep(0.01)
+    _write_summary(args.summary, emu, counts())
+    return 0
+
+
+def _write_summary(path: str | None, emu: DriveEmulator, counts: dict[str, object]) -> None:
     p = emu.plant
     summary = {
         "true_pose": [p.x, p.y, p.phi],
@@ -92,15 +107,43 @@ def main() -> int:
         "axes": [
             {"node_id": a.node_id, "state": a.state.name, "error": a.error, "frames_in": a.frames_in} for a in emu.axes
         ],
-        **counts(),
+        **counts,
     }
     text = json.dumps(summary)
-    if args.summary:
-        with open(args.summary, "w") as fh:
+    if path:
+        with open(path, "w") as fh:
             fh.write(text)
     else:
         print(text, flush=True)
-    return 0
+
+
+def _lockstep(args: argparse.Namespace, sc: Scenario, version: Version) -> int:
+    import can
+    import numpy as np
+
+    from hil.lockstep_sync import LockstepError, serve
+
+    control = can.Bus(interface="socketcan", channel=args.socketcan)
+    sync = can.Bus(interface="socketcan", channel=args.lockstep)
+    try:
+        port = PythonCanPort(control)
+        emu = DriveEmulator(
+            sc, port.emit, version=version, watchdog_timeout=args.watchdog, encoder_period=args.encoder_period
+        )
+        port.emulator = emu
+        print(f"LOCKSTEP {args.socketcan} {args.lockstep}", flush=True)
+        try:
+            res = serve(emu, port, sync)
+        except LockstepError as exc:
+            print(f"emulator: lockstep failed: {exc}", file=sys.stderr, flush=True)
+            return 1
+        if args.truth:
+            np.save(args.truth, np.array(res.truth, dtype=float).reshape(-1, 4))
+        _write_summary(args.summary, emu, {"frames_in": port.frames_in, "frames_out": port.frames_out})
+        return 0
+    finally:
+        control.shutdown()
+        sync.shutdown()
 
 
 if __name__ == "__main__":

@@ -14,11 +14,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from hil.emulator import DriveEmulator, PythonCanPort, RealtimeEmulator
+from hil.lockstep_sync import CountingBus, LockstepClient
 from hil.scenario import Scenario, resolve
 from hil.simulator import COLUMNS, SimResult, fill_row
 from wmr_rt import status
@@ -50,6 +51,7 @@ class HilResult:
     frames_from_drives: int
     axis_states: list[str] = field(default_factory=list)
     loop_summary: Any = None
+    t0: float = 0.0  # lockstep: the emulator's time [s] at the first tick (bring-up ran before it)
 
 
 def virtual_buses(channel: str | None = None) -> tuple[Any, Any]:
@@ -64,6 +66,32 @@ def _record_buffer(n: int) -> tuple[np.ndarray, list[float]]:
     return np.zeros((n, len(COLUMNS))), [0.0] * len(COLUMNS)
 
 
+class _LocalEmulator:
+    """The emulator in this process: ``advance_to`` and ``pump`` are direct calls."""
+
+    def __init__(self, port: PythonCanPort, emu: DriveEmulator) -> None:
+        self.port = port
+        self.emu = emu
+        self.plant = emu.plant
+
+    def advance_to(self, t: float) -> None:
+        self.emu.advance_to(t)
+
+    def pump(self) -> None:
+        self.port.pump()
+
+    def finish(self) -> None:
+        self.port.pump()
+
+
+class _EmulatorSide(Protocol):
+    plant: Any
+
+    def advance_to(self, t: float) -> None: ...
+    def pump(self) -> None: ...
+    def finish(self) -> None: ...
+
+
 def run_lockstep(
     sc: Scenario,
     duration: float | None = None,
@@ -76,19 +104,61 @@ def run_lockstep(
 ) -> HilResult:
     """The scenario in lockstep over a python-can bus (the built-in virtual bus unless ``buses`` are given)."""
     bus_robot, bus_emu = buses or virtual_buses()
-    h = sc.controller.period
-    T = sc.sim.duration if duration is None else duration
-    n = round(T / h) + 1
     port, emu = _emulator(sc, bus_emu, emulator_version or version, 0.1)
     if setup is not None:
         setup(emu)  # fault injection before bring-up (a silent node, a stuck error)
+    hook = None if on_tick is None else (lambda t, loop: on_tick(t, emu, loop))
+    try:
+        res = _lockstep(sc, duration, version, bus_robot, _LocalEmulator(port, emu), hook, log_path)
+    finally:
+        bus_emu.shutdown()
+    res.frames_to_drives = sum(a.frames_in for a in emu.axes)
+    res.frames_from_drives = port.frames_out
+    res.axis_states = [f"node {a.node_id}: {a.state.name}, error {a.error:#x}" for a in emu.axes]
+    return res
+
+
+def run_lockstep_remote(
+    sc: Scenario,
+    control_bus: Any,
+    sync_bus: Any,
+    duration: float | None = None,
+    version: Version = Version.V0_6,
+    log_path: str | Path | None = None,
+) -> HilResult:
+    """The scenario in lockstep against an emulator in another process (``hil.emulator_main --lockstep``):
+    ODrive frames on ``control_bus``, the clock on ``sync_bus`` (see :mod:`hil.lockstep_sync`). The true plant
+    is the emulator's to record; this side's record has NaN there."""
+    counted = CountingBus(control_bus)
+    side = LockstepClient(sync_bus, counted)
+    try:
+        res = _lockstep(sc, duration, version, counted, side, None, log_path)
+    finally:
+        sync_bus.shutdown()
+    res.frames_to_drives = side.frames_in
+    res.frames_from_drives = side.frames_out
+    return res
+
+
+def _lockstep(
+    sc: Scenario,
+    duration: float | None,
+    version: Version,
+    bus_robot: Any,
+    side: _EmulatorSide,
+    on_tick: Callable[[float, ControlLoop], None] | None,
+    log_path: str | Path | None,
+) -> HilResult:
+    h = sc.controller.period
+    T = sc.sim.duration if duration is None else duration
+    n = round(T / h) + 1
     io, drive, ctrl, loop = _robot(sc, bus_robot, 5)
     clock = SimulatedClock()
 
     def sim_sleep(dt: float) -> None:  # bring-up waits in simulated time: the emulator runs meanwhile
         clock.sleep(dt)
-        emu.advance_to(clock.now)
-        port.pump()
+        side.advance_to(clock.now)
+        side.pump()
 
     bus = Bus(io, profile(version), drive, clock=clock.monotonic, sleep=sim_sleep, timeouts=Timeouts())
     recorder = _recorder(log_path, sc, loop, "virtual")
@@ -98,34 +168,31 @@ def run_lockstep(
     bringup_log: list[str] = []
     written = 0
     wall = 0.0
+    plant = side.plant
+    t_first = [0.0]
     try:
         bringup_log = list(bring_up(bus))
         init = sc.initial
         loop.activate(init.x, init.y, init.heading)
         sched = FixedRateScheduler(h, clock=clock.monotonic, sleep=clock.sleep)
-        t_first = [0.0]
         idx = iter(range(n))
 
         def tick(t: float) -> int:
             nonlocal written
             if t == 0.0:
                 t_first[0] = clock.now
-                emu_t0 = clock.now
-                emu.advance_to(emu_t0)
-            else:
-                emu.advance_to(t_first[0] + t)
+            side.advance_to(t_first[0] + t)
             st = ControlLoop.tick(loop, t)
-            port.pump()
+            side.pump()
             if on_tick is not None:
-                on_tick(t, emu, loop)
+                on_tick(t, loop)
             if recorder is not None:
-                p = emu.plant
-                recorder.truth(t, p.x, p.y, p.phi)
+                recorder.truth(t, plant.x, plant.y, plant.phi)
                 recorder.wait_for_space()  # lockstep outruns real time: let the writer keep up
             i = next(idx, -1)
             if i < 0:
                 return _END
-            fill_row(row, t, emu.plant, ctrl, st)
+            fill_row(row, t, plant, ctrl, st)
             data[i] = row
             written = i + 1
             return st if written < n else _END
@@ -137,9 +204,9 @@ def run_lockstep(
         result = _result(code, sched)
     finally:
         drive.zero()
-        port.pump()
+        side.pump()
         shutdown_log = shut_down(bus)
-        states = [f"node {a.node_id}: {a.state.name}, error {a.error:#x}" for a in emu.axes]
+        side.finish()
         if recorder is not None:
             for line in bringup_log:
                 recorder.event("bring-up", line, 0.0)
@@ -149,15 +216,14 @@ def run_lockstep(
             recorder.close()
         io.close()
         bus_robot.shutdown()
-        bus_emu.shutdown()
     return HilResult(
         sim=_sim_result(sc, data[:written], ctrl, wall),
         result=result,
         bringup_log=bringup_log,
         shutdown_log=shutdown_log,
-        frames_to_drives=sum(a.frames_in for a in emu.axes),
-        frames_from_drives=port.frames_out,
-        axis_states=states,
+        frames_to_drives=0,
+        frames_from_drives=0,
+        t0=t_first[0] if written else 0.0,
     )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -29,3 +30,38 @@ def paper_runs() -> dict[str, Any]:
     from hil.simulator import simulate
 
     return {name: simulate(load_scenario(name)) for name in ("paper-single", "paper-multi")}
+
+
+# --- SocketCAN --------------------------------------------------------------------------------------------------
+# Tests marked ``socketcan`` need AF_CAN with vcan0 and vcan1 up. Outside a kernel with CAN they skip ("no AF_CAN");
+# ``make test`` runs them inside a VM (tools.canvm), which sets WMR_RT_REQUIRE_SOCKETCAN=1: there a missing vcan is
+# a failure, never a skip.
+SOCKETCAN_CHANNELS = ("vcan0", "vcan1")
+
+
+def socketcan_problem() -> str | None:
+    """Why SocketCAN tests cannot run here (None when AF_CAN sockets bind to vcan0 and vcan1)."""
+    import socket
+
+    af_can = getattr(socket, "AF_CAN", None)
+    if af_can is None:
+        return "no AF_CAN: this Python was built without it"
+    for channel in SOCKETCAN_CHANNELS:
+        try:
+            with socket.socket(af_can, socket.SOCK_RAW, socket.CAN_RAW) as s:
+                s.bind((channel,))
+        except OSError as exc:
+            return f"no AF_CAN with {channel} here ({exc})"
+    return None
+
+
+@pytest.fixture(autouse=True)
+def _socketcan_gate(request: pytest.FixtureRequest) -> None:
+    if request.node.get_closest_marker("socketcan") is None:
+        return
+    problem = socketcan_problem()
+    if problem is None:
+        return
+    if os.environ.get("WMR_RT_REQUIRE_SOCKETCAN") == "1":
+        pytest.fail(f"SocketCAN required here (WMR_RT_REQUIRE_SOCKETCAN=1) but unusable: {problem}")
+    pytest.skip(problem)

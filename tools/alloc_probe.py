@@ -45,13 +45,17 @@ def build_counter(out_dir: Path) -> Path:
     return lib
 
 
-def run_probe(steps: int = 4000, lib: Path | None = None, timeout: float = 300.0) -> dict[str, Any]:
-    """Run the probe in a child process under the counter and return its figures."""
+def run_probe(
+    steps: int = 4000, lib: Path | None = None, timeout: float = 300.0, vcan: str | None = None
+) -> dict[str, Any]:
+    """Run the probe in a child process under the counter and return its figures. With ``vcan`` (a SocketCAN
+    channel such as vcan0) only the raw-socket probe runs, over two AF_CAN sockets on that channel."""
     with tempfile.TemporaryDirectory() as tmp:
         so = lib or build_counter(Path(tmp))
         env = dict(os.environ, PYTHONMALLOC="malloc", LD_PRELOAD=str(so), PYTHONHASHSEED="0")
         proc = subprocess.run(
-            [sys.executable, "-m", "tools.alloc_probe", "--child", "--steps", str(steps)],
+            [sys.executable, "-m", "tools.alloc_probe", "--child", "--steps", str(steps)]
+            + (["--vcan", vcan] if vcan else []),
             capture_output=True,
             text=True,
             env=env,
@@ -171,15 +175,18 @@ def _probe_scheduler(get: Callable[[], int], models: int, steps: int) -> int:
     return _per_window(get, window, steps)
 
 
-def _probe_raw_socket(get: Callable[[], int], frames: int) -> int:
-    """RawCanIO over a datagram socket pair: one send and one delivered receive per frame."""
+def _probe_raw_socket(get: Callable[[], int], frames: int, vcan: str | None = None) -> int:
+    """RawCanIO over a datagram socket pair, or two AF_CAN sockets on ``vcan``: one send and one delivered
+    receive per frame."""
     import time
 
     from wmr_rt.frame_io import RawCanIO
 
-    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
-    io_a = RawCanIO(a)
-    io_b = RawCanIO(b)
+    if vcan:
+        io_a, io_b = RawCanIO.open(vcan), RawCanIO.open(vcan)
+    else:
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        io_a, io_b = RawCanIO(a), RawCanIO(b)
     slot = io_a.tx_slot(0x009, 8)
     seen = [0]
 
@@ -267,9 +274,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--vcan", default=None, help="only the raw AF_CAN probe, on this SocketCAN channel (vcan0)")
     args = ap.parse_args()
     if args.child:
-        print(json.dumps(child(args.steps)))
+        if args.vcan:
+            get = _counter()
+            print(json.dumps({"raw_vcan_per_frame": _probe_raw_socket(get, 2000, args.vcan) / 2000}))
+        else:
+            print(json.dumps(child(args.steps)))
+        return
+    if args.vcan:
+        res = run_probe(args.steps, vcan=args.vcan)
+        print(f"raw AF_CAN send+recv on {args.vcan}: {res['raw_vcan_per_frame']:.2f} allocations per frame")
         return
     res = run_probe(args.steps)
     print(f"heap allocations (malloc/calloc/realloc calls) per {res['steps']} steps, after warm-up:")

@@ -1,0 +1,98 @@
+"""The CAN VM runner's host side: the job script and its exit status, the mirror lookup, route selection.
+
+The guest itself is exercised by ``make test-socketcan`` (the SocketCAN tests run inside it)."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from tools.canvm import __main__ as canvm_main
+from tools.canvm import route, uml
+from tools.canvm.common import REQUIRE_ENV, VM_ENV, Job, VmSetupError, guest_env, system_mirror
+
+
+def test_job_script_runs_the_command_in_its_folder_and_records_the_status(tmp_path: Path) -> None:
+    job = Job.create(tmp_path / "jobs")
+    work = tmp_path / "a folder"
+    work.mkdir()
+    env = {"GREETING": 'it\'s "quoted" $HOME'}
+    job.write_script(["sh", "-c", 'printf %s "$GREETING" > out.txt; pwd >> out.txt; exit 7'], work, env)
+    assert job.status() is None  # nothing ran yet: no status, never a success
+    subprocess.run(["sh", str(job.script)], check=True, env={"PATH": "/usr/bin:/bin"})
+    assert job.status() == 7
+    text = (work / "out.txt").read_text()
+    assert text == f'it\'s "quoted" $HOME{work}\n'
+    job.remove()
+    assert not job.path.exists()
+
+
+def test_job_script_reports_a_missing_folder(tmp_path: Path) -> None:
+    job = Job.create(tmp_path)
+    job.write_script(["true"], tmp_path / "missing", {})
+    done = subprocess.run(["sh", str(job.script)], capture_output=True, text=True, check=False)
+    assert "no such folder in the guest" in done.stdout
+    assert job.status() == 126
+
+
+def test_guest_env_marks_the_vm_and_requires_socketcan(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PATH", "/x/bin:/usr/bin")
+    monkeypatch.setenv("SECRET_TOKEN", "not passed")
+    env = guest_env({"EXTRA": "1"}, "uml")
+    assert env["PATH"] == "/x/bin:/usr/bin" and env["EXTRA"] == "1"
+    assert env[REQUIRE_ENV] == "1" and env[VM_ENV] == "uml"
+    assert "SECRET_TOKEN" not in env
+
+
+def test_mirror_comes_from_the_systems_own_sources(tmp_path: Path) -> None:
+    parts = tmp_path / "sources.list.d"
+    parts.mkdir()
+    (parts / "debian.sources").write_text(
+        "Types: deb\nURIs: http://mirror.example/debian-security\nSuites: bookworm-security\n\n"
+        "Types: deb\nURIs: http://mirror.example/debian/\nSuites: bookworm\n"
+    )
+    assert system_mirror(tmp_path) == "http://mirror.example/debian"
+    (parts / "debian.sources").unlink()
+    (tmp_path / "sources.list").write_text("# comment\ndeb [arch=amd64] http://other.example/debian bookworm main\n")
+    assert system_mirror(tmp_path) == "http://other.example/debian"
+    (tmp_path / "sources.list").unlink()
+    with pytest.raises(VmSetupError, match="no Debian mirror"):
+        system_mirror(tmp_path)
+
+
+def test_auto_route_falls_back_and_names_both_failures(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from tools.canvm import qemu
+
+    def no_uml(cache: Path, log: object) -> object:
+        raise VmSetupError("user-mode-linux 6.12um1 is older than 6.13")
+
+    def no_qemu(cache: Path, log: object) -> object:
+        raise VmSetupError("qemu-system-x86_64 not installable")
+
+    monkeypatch.setattr(uml, "prepare", no_uml)
+    monkeypatch.setattr(qemu, "prepare", no_qemu)
+    said: list[str] = []
+    with pytest.raises(VmSetupError, match=r"uml: user-mode-linux 6\.12um1.*qemu-tcg: qemu-system-x86_64") as exc:
+        route.prepare("auto", tmp_path, said.append)
+    assert "no VM with CAN" in str(exc.value)
+    assert any("falling back to QEMU/TCG" in s for s in said)
+    with pytest.raises(VmSetupError, match="unknown VM route 'kvm'"):
+        route.prepare("kvm", tmp_path, said.append)
+
+
+def test_setup_failure_is_a_failing_exit_status(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    def broken(name: str, cache: Path, log: object) -> object:
+        raise VmSetupError("apt-get update failed (100): no network")
+
+    monkeypatch.setattr(canvm_main, "prepare", broken)
+    assert canvm_main.main(["--", "true"]) == canvm_main.SETUP_FAILED != 0
+    assert "FAILED to set up a VM with CAN: apt-get update failed (100): no network" in capsys.readouterr().err
+
+
+def test_uml_version_gate() -> None:
+    assert uml._version_tuple("7.2um1") == (7, 2) >= uml.MIN_VERSION
+    assert uml._version_tuple("6.12um1+b22") == (6, 12) < uml.MIN_VERSION

@@ -1,0 +1,253 @@
+"""SocketCAN: python-can's ``socketcan`` interface and wmr-rt's raw AF_CAN path on vcan0/vcan1.
+
+These need a kernel with CAN. ``make test`` runs them inside a VM that has one (``python -m tools.canvm``, User-Mode
+Linux or QEMU/TCG), with vcan0 and vcan1 up; elsewhere they skip with "no AF_CAN". Timing means nothing in the VM
+(its sleep tails are tens of milliseconds): these are functional tests, with real-time margins set for that.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hil.hil_run import robot_config_for, run_lockstep, run_lockstep_remote
+from hil.scenario import load_scenario
+from wmr_rt.frame_io import RawCanIO
+from wmr_rt.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
+from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig
+from wmr_rt.run import run_robot
+from wmr_rt.status import BUS_ERROR
+
+pytestmark = pytest.mark.socketcan
+ROOT = Path(__file__).resolve().parents[1]
+CAN_ERR_FLAG = 0x20000000
+
+
+def _bus(channel: str = "vcan0", **kw: Any) -> Any:
+    import can
+
+    return can.Bus(interface="socketcan", channel=channel, **kw)
+
+
+@contextlib.contextmanager
+def _emulator(*args: str, ready: str) -> Iterator[subprocess.Popen[str]]:
+    """``python -m hil.emulator_main ARGS`` until it prints ``ready``; SIGTERM and reaped at exit."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil.emulator_main", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline().strip()
+        assert line.startswith(ready), (line, proc.stderr.read() if proc.stderr else "")
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+        proc.communicate(timeout=30)
+
+
+def test_python_can_socketcan_back_to_back() -> None:
+    import can
+
+    a, b = _bus(), _bus()
+    try:
+        sent = [
+            can.Message(arbitration_id=0x009, data=bytes(range(8)), is_extended_id=False),
+            can.Message(arbitration_id=0x00C, data=b"", is_extended_id=False),
+            can.Message(arbitration_id=0x1ABCDE, data=b"\x01\x02\x03", is_extended_id=True),
+            can.Message(arbitration_id=0x029, is_remote_frame=True, dlc=8, is_extended_id=False),
+        ]
+        for msg in sent:
+            a.send(msg)
+        got = [b.recv(2.0) for _ in sent]
+        assert all(m is not None for m in got)
+        for tx, rx in zip(sent, got, strict=True):
+            assert rx is not None
+            assert (rx.arbitration_id, rx.is_extended_id, rx.is_remote_frame, rx.dlc) == (
+                tx.arbitration_id,
+                tx.is_extended_id,
+                tx.is_remote_frame,
+                tx.dlc,
+            )
+            if not tx.is_remote_frame:
+                assert bytes(rx.data) == bytes(tx.data)
+            assert rx.channel == "vcan0"
+        assert a.recv(0.05) is None  # no echo of its own frames (receive_own_messages is off)
+        assert got[0] is not None and got[-1] is not None and got[0].timestamp <= got[-1].timestamp
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_raw_can_io_exchanges_odrive_frames_with_python_can() -> None:
+    import can
+
+    io = RawCanIO.open("vcan0")
+    peer = _bus()
+    try:
+        slot = io.tx_slot(arbitration_id(1, Cmd.SET_INPUT_TORQUE), INPUT_TORQUE.size)
+        INPUT_TORQUE.pack_into(slot.data, 0, 0.125)
+        assert io.send(slot) == 0
+        msg = peer.recv(2.0)
+        assert msg is not None and msg.arbitration_id == 0x02E and not msg.is_extended_id  # node 1, cmd 0x0E
+        assert INPUT_TORQUE.unpack(bytes(msg.data)) == (0.125,)
+
+        seen: list[tuple[int, int, bytes, int]] = []
+
+        def handler(node: int, cmd: int, data: Any, dlc: int) -> int:
+            seen.append((node, cmd, bytes(data[:dlc]), dlc))
+            return 0
+
+        enc = ENCODER_ESTIMATES.pack(1.5, -2.25)
+        peer.send(
+            can.Message(arbitration_id=arbitration_id(0, Cmd.GET_ENCODER_ESTIMATES), data=enc, is_extended_id=False)
+        )
+        peer.send(can.Message(arbitration_id=0x1234567, data=b"\x00", is_extended_id=True))  # not ODrive: ignored
+        peer.send(can.Message(arbitration_id=0x001, is_remote_frame=True, dlc=8, is_extended_id=False))  # RTR: ignored
+        deadline = time.monotonic() + 2.0
+        while (len(seen) < 1 or io.ignored < 2) and time.monotonic() < deadline:
+            io.poll(handler)
+            time.sleep(0.001)
+        assert seen == [(0, int(Cmd.GET_ENCODER_ESTIMATES), enc, 8)]
+        assert io.ignored == 2
+    finally:
+        io.close()
+        peer.shutdown()
+
+
+def test_raw_can_io_on_vcan_allocates_nothing() -> None:
+    from tools.alloc_probe import run_probe
+
+    res = run_probe(vcan="vcan0")
+    assert res["raw_vcan_per_frame"] == 0
+
+
+def test_lockstep_two_processes_on_vcan0_agree_with_the_virtual_bus(tmp_path: Path) -> None:
+    """The emulator in its own process on vcan0, its clock driven over vcan1: the run of the virtual bus."""
+    sc = load_scenario("paper-multi")
+    duration = 20.0
+    truth_file, summary_file = tmp_path / "truth.npy", tmp_path / "summary.json"
+    args = ["--scenario", "paper-multi", "--socketcan", "vcan0", "--lockstep", "vcan1"]
+    with _emulator(*args, "--truth", str(truth_file), "--summary", str(summary_file), ready="LOCKSTEP") as emu:
+        remote = run_lockstep_remote(sc, _bus("vcan0"), _bus("vcan1"), duration=duration)
+        emu.wait(timeout=30)
+    assert emu.returncode == 0
+    local = run_lockstep(sc, duration=duration)
+    assert remote.result == local.result == "completed"
+    assert remote.bringup_log == local.bringup_log and remote.shutdown_log == local.shutdown_log
+    # The controller's side: the same torques, odometry and switching, bit for bit up to the order of frames.
+    cols = ["tau_right", "tau_left", "x_odo", "y_odo", "phi_odo", "active_model", "J_active"]
+    for c in cols:
+        np.testing.assert_allclose(remote.sim.col(c), local.sim.col(c), rtol=0, atol=1e-9, err_msg=c)
+    assert remote.sim.switches == local.sim.switches
+    # The emulator's side: its true pose at every period is the virtual-bus run's.
+    truth = np.load(truth_file)  # [t, x, y, phi] at every ADVANCE: bring-up's waits, the ticks, shutdown's
+    assert remote.t0 == local.t0 > 0.0  # the same bring-up, in simulated time
+    t_ticks = local.t0 + local.sim.col("t")
+    ticks = truth[(truth[:, 0] > t_ticks[0] - 1e-9) & (truth[:, 0] < t_ticks[-1] + 1e-9)]
+    assert len(ticks) == len(t_ticks) and np.allclose(ticks[:, 0], t_ticks, rtol=0, atol=1e-9)
+    assert np.max(np.abs(ticks[:, 1] - local.sim.col("x"))) < 1e-9
+    assert np.max(np.abs(ticks[:, 2] - local.sim.col("y"))) < 1e-9
+    assert np.max(np.abs(ticks[:, 3] - local.sim.col("phi"))) < 1e-9
+    summary = json.loads(summary_file.read_text())
+    assert [a["state"] for a in summary["axes"]] == ["IDLE", "IDLE"]
+    assert summary["frames_in"] == remote.frames_to_drives == local.frames_to_drives
+    assert remote.frames_to_drives > 2 * 20000
+
+
+@pytest.mark.parametrize("interface", ["socketcan", "raw"])
+def test_run_robot_in_real_time_against_the_emulator_process(interface: str, tmp_path: Path) -> None:
+    """Bring-up, the loop and shutdown of the deployed program (run_robot) on vcan0, the emulator in real time."""
+    summary_file = tmp_path / "emulator.json"
+    args = ["--scenario", "paper-multi", "--socketcan", "vcan0", "--watchdog", "0.5", "--summary", str(summary_file)]
+    with _emulator(*args, ready="SOCKETCAN"):
+        cfg = robot_config_for(
+            load_scenario("paper-multi"),
+            bus=BusConfig(interface=interface, channel="vcan0"),
+            loop=LoopConfig(duration=3.0),
+            drive=DriveConfig(stale_periods=250),
+        )
+        rep = run_robot(cfg, log=lambda m: None, log_path=tmp_path / "run.mcap")
+    assert rep.result == "completed", rep.result
+    assert sum("CLOSED_LOOP_CONTROL" in line for line in rep.bringup) == 2, rep.bringup
+    summary = json.loads(summary_file.read_text())
+    assert [a["state"] for a in summary["axes"]] == ["IDLE", "IDLE"]
+    assert all(a["frames_in"] > 1000 for a in summary["axes"])  # about 3000 torque commands each
+    from tools.flight_log import load
+
+    log = load(tmp_path / "run.mcap")
+    assert log.finished and len(log.frames) > 6000
+
+
+@pytest.mark.parametrize("interface", ["socketcan", "raw"])
+def test_interface_down_is_a_bus_error_and_a_safe_stop(interface: str, tmp_path: Path) -> None:
+    """vcan1 taken down mid-run: the send fails with the kernel's own message, the loop stops with BUS_ERROR."""
+    args = ["--scenario", "paper-multi", "--socketcan", "vcan1", "--watchdog", "0.5"]
+    cfg = robot_config_for(
+        load_scenario("paper-multi"),
+        bus=BusConfig(interface=interface, channel="vcan1"),
+        loop=LoopConfig(duration=20.0),
+        drive=DriveConfig(stale_periods=250),
+    )
+    messages: list[str] = []
+    try:
+        with _emulator(*args, ready="SOCKETCAN"):
+            import threading
+
+            timer = threading.Timer(1.5, lambda: subprocess.run(["ip", "link", "set", "vcan1", "down"], check=True))
+            timer.start()
+            try:
+                rep = run_robot(cfg, log=messages.append, log_path=tmp_path / "down.mcap")
+            finally:
+                timer.join()
+    finally:
+        subprocess.run(["ip", "link", "set", "vcan1", "up"], check=True)
+    assert rep.status == BUS_ERROR, (rep.result, messages)
+    assert rep.final_time < 15.0
+    text = "\n".join(messages)
+    assert "Network is down" in text, text  # the interface's own message (ENETDOWN)
+    from tools.flight_log import load
+
+    log = load(tmp_path / "down.mcap")
+    assert log.finished
+
+
+def test_error_frames_are_counted_and_ignored() -> None:
+    """An error frame (CAN_ERR_FLAG) from the bus reaches neither the drive decoder nor the controller."""
+    import socket
+
+    io = RawCanIO.open("vcan0")
+    err_filter = getattr(socket, "CAN_RAW_ERR_FILTER", 2)  # linux/can/raw.h
+    io.sock.setsockopt(socket.SOL_CAN_RAW, err_filter, struct.pack("=I", 0x1FFFFFFF))  # deliver every error class
+    tx = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    try:
+        tx.bind(("vcan0",))
+        tx.send(struct.pack("=IB3x8s", CAN_ERR_FLAG | 0x040, 8, bytes(8)))  # CAN_ERR_BUSOFF
+        calls: list[int] = []
+
+        def handler(node: int, cmd: int, data: Any, dlc: int) -> int:
+            calls.append(node)
+            return 0
+
+        deadline = time.monotonic() + 2.0
+        while io.ignored < 1 and time.monotonic() < deadline:
+            io.poll(handler)
+            time.sleep(0.001)
+        assert io.ignored == 1 and calls == []
+    finally:
+        tx.close()
+        io.close()
