@@ -190,6 +190,12 @@ class ODriveAxis:
                 self._send(Cmd.GET_TORQUES, ADC_VOLTAGE_05.pack(0.0) + bytes(4))
         return True
 
+    def inject_error(self, bits: int) -> None:
+        """Fault injection: the axis detects a fault (``bits``, e.g. motor over-temperature) and disarms to IDLE,
+        as the firmware does; the bits stay set, and Clear_Errors cannot clear them."""
+        self.stuck_error |= bits
+        self._disarm(bits)
+
     def send_heartbeat(self) -> None:
         """Send one Heartbeat now."""
         hb = Heartbeat(

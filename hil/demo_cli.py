@@ -13,6 +13,7 @@ import sys
 from typing import Any
 
 from hil import metrics
+from hil.faults import KINDS, parse_fault
 from hil.hil_run import HilResult, run_lockstep, run_realtime
 from hil.scenario import load_scenario
 from wmr_rt.odrive_can import Version
@@ -26,6 +27,14 @@ def register(subparsers: Any) -> None:
     p.add_argument("--protocol", choices=("0.5", "0.6"), default="0.6", help="CAN Simple version (default 0.6)")
     p.add_argument("--realtime", action="store_true", help="pace by the wall clock instead of lockstep")
     p.add_argument("--log", default="out/demo.mcap", help="the MCAP flight log (default out/demo.mcap; '' for none)")
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND[:key=value,...]",
+        help="inject a fault (repeatable; added to the scenario's [[faults]]), e.g. silent:node=1,start=5 or "
+        "loss:rate=0.05; kinds: " + ", ".join(KINDS),
+    )
     p.set_defaults(func=run)
 
 
@@ -40,6 +49,16 @@ def print_report(res: HilResult, mode: str) -> None:
         print(res.loop_summary.format())
     if len(res.sim.data) > 1:
         print(metrics.format_table([metrics.compute(res.sim)]))
+    if res.injector is not None:
+        for t, what in res.injector.events:
+            print(f"t = {t:8.3f} s  {what}")
+        counts = res.injector.counts()
+        if counts:
+            print("fault injector: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    if res.stop_reason:
+        print(f"t = {res.stop_time:8.3f} s  safe stop: {res.stop_reason}")
+    if res.counters:
+        print("loop counters: " + ", ".join(f"{k} {v:.0f}" for k, v in res.counters.items() if v))
     for line in res.shutdown_log:
         print(f"shutdown: {line}")
     for line in res.axis_states:
@@ -49,15 +68,17 @@ def print_report(res: HilResult, mode: str) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the demo and print its summary."""
     sc = load_scenario(args.scenario)
+    faults = (*sc.faults, *(parse_fault(text) for text in args.fault))
     version = Version(args.protocol)
+    log = args.log or None
     if args.realtime:
-        res = run_realtime(sc, duration=args.duration or 20.0, version=version)
+        res = run_realtime(sc, duration=args.duration or 20.0, version=version, faults=faults, log_path=log)
         mode = "real time over the virtual bus"
     else:
-        res = run_lockstep(sc, duration=args.duration, version=version, log_path=args.log or None)
+        res = run_lockstep(sc, duration=args.duration, version=version, log_path=log, faults=faults)
         mode = "lockstep over the virtual bus"
     print_report(res, mode)
-    if args.log and not args.realtime:
+    if args.log:
         print(f"flight log: {args.log} (inspect with: wmr-rt log info {args.log})")
     if res.result != "completed":
         print(f"wmr-rt: demo ended early: {res.result}", file=sys.stderr)

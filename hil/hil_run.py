@@ -10,8 +10,9 @@ on a python-can bus, so the two agree up to the f32 encoding of the frames.
 from __future__ import annotations
 
 import itertools
+import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -19,6 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from hil.emulator import DriveEmulator, PythonCanPort, RealtimeEmulator
+from hil.faults import FaultInjector, FaultSpec, FaultyBus
 from hil.lockstep_sync import CountingBus, LockstepClient
 from hil.scenario import Scenario, resolve
 from hil.simulator import COLUMNS, SimResult, fill_row
@@ -52,6 +54,10 @@ class HilResult:
     axis_states: list[str] = field(default_factory=list)
     loop_summary: Any = None
     t0: float = 0.0  # lockstep: the emulator's time [s] at the first tick (bring-up ran before it)
+    stop_reason: str = ""  # the loop's own description of its safe stop ("" when it ran to the end)
+    stop_time: float = math.nan  # loop time [s] of the safe stop
+    counters: dict[str, float] = field(default_factory=dict)  # the loop's fault counters at the end
+    injector: FaultInjector | None = None  # the faults injected, their events and the drives' torques
 
 
 def virtual_buses(channel: str | None = None) -> tuple[Any, Any]:
@@ -69,7 +75,7 @@ def _record_buffer(n: int) -> tuple[np.ndarray, list[float]]:
 class _LocalEmulator:
     """The emulator in this process: ``advance_to`` and ``pump`` are direct calls."""
 
-    def __init__(self, port: PythonCanPort, emu: DriveEmulator) -> None:
+    def __init__(self, port: PythonCanPort, emu: DriveEmulator | FaultInjector) -> None:
         self.port = port
         self.emu = emu
         self.plant = emu.plant
@@ -101,15 +107,22 @@ def run_lockstep(
     setup: Callable[[DriveEmulator], None] | None = None,
     on_tick: Callable[[float, DriveEmulator, ControlLoop], None] | None = None,
     log_path: str | Path | None = None,
+    faults: Sequence[FaultSpec] | None = None,
+    stale_periods: int = 5,
 ) -> HilResult:
-    """The scenario in lockstep over a python-can bus (the built-in virtual bus unless ``buses`` are given)."""
+    """The scenario in lockstep over a python-can bus (the built-in virtual bus unless ``buses`` are given),
+    with ``faults`` injected (:mod:`hil.faults`; loop time 0 is the first tick; default: the scenario's)."""
+    faults = sc.faults if faults is None else faults
     bus_robot, bus_emu = buses or virtual_buses()
-    port, emu = _emulator(sc, bus_emu, emulator_version or version, 0.1)
+    port, emu, inj = _emulator(sc, bus_emu, emulator_version or version, 0.1, faults)
     if setup is not None:
         setup(emu)  # fault injection before bring-up (a silent node, a stuck error)
     hook = None if on_tick is None else (lambda t, loop: on_tick(t, emu, loop))
+    if inj is not None and any(f.kind == "bus_off" for f in faults):
+        bus_robot = inj.robot_bus = FaultyBus(bus_robot)
     try:
-        res = _lockstep(sc, duration, version, bus_robot, _LocalEmulator(port, emu), hook, log_path)
+        side = _LocalEmulator(port, inj or emu)
+        res = _lockstep(sc, duration, version, bus_robot, side, hook, log_path, inj, stale_periods)
     finally:
         bus_emu.shutdown()
     res.frames_to_drives = sum(a.frames_in for a in emu.axes)
@@ -132,7 +145,7 @@ def run_lockstep_remote(
     counted = CountingBus(control_bus)
     side = LockstepClient(sync_bus, counted)
     try:
-        res = _lockstep(sc, duration, version, counted, side, None, log_path)
+        res = _lockstep(sc, duration, version, counted, side, None, log_path, None, 5)
     finally:
         sync_bus.shutdown()
     res.frames_to_drives = side.frames_in
@@ -148,11 +161,13 @@ def _lockstep(
     side: _EmulatorSide,
     on_tick: Callable[[float, ControlLoop], None] | None,
     log_path: str | Path | None,
+    inj: FaultInjector | None,
+    stale_periods: int,
 ) -> HilResult:
     h = sc.controller.period
     T = sc.sim.duration if duration is None else duration
     n = round(T / h) + 1
-    io, drive, ctrl, loop = _robot(sc, bus_robot, 5)
+    io, drive, ctrl, loop = _robot(sc, bus_robot, stale_periods)
     clock = SimulatedClock()
 
     def sim_sleep(dt: float) -> None:  # bring-up waits in simulated time: the emulator runs meanwhile
@@ -170,6 +185,7 @@ def _lockstep(
     wall = 0.0
     plant = side.plant
     t_first = [0.0]
+    stop: dict[str, Any] = {}
     try:
         bringup_log = list(bring_up(bus))
         init = sc.initial
@@ -181,6 +197,10 @@ def _lockstep(
             nonlocal written
             if t == 0.0:
                 t_first[0] = clock.now
+                if inj is not None:
+                    inj.arm(t_first[0])
+            if inj is not None:
+                inj.on_robot_tick(t, drive)
             side.advance_to(t_first[0] + t)
             st = ControlLoop.tick(loop, t)
             side.pump()
@@ -202,18 +222,14 @@ def _lockstep(
         code = loop.run(sched)
         wall = time.perf_counter() - wall0
         result = _result(code, sched)
+        stop = _stop_fields(loop)  # before shutdown's frames touch the counters
     finally:
         drive.zero()
         side.pump()
         shutdown_log = shut_down(bus)
         side.finish()
         if recorder is not None:
-            for line in bringup_log:
-                recorder.event("bring-up", line, 0.0)
-            recorder.event("end", result, written * h)
-            for line in shutdown_log:
-                recorder.event("shutdown", line, written * h)
-            recorder.close()
+            _log_events(recorder, bringup_log, result, shutdown_log, loop, inj, written * h, stop.get("counters", {}))
         io.close()
         bus_robot.shutdown()
     return HilResult(
@@ -224,7 +240,45 @@ def _lockstep(
         frames_to_drives=0,
         frames_from_drives=0,
         t0=t_first[0] if written else 0.0,
+        **stop,
+        injector=inj,
     )
+
+
+def _stop_fields(loop: ControlLoop) -> dict[str, Any]:
+    stopped = loop.status not in (status.OK, status.NOT_ACTIVE)
+    return {
+        "stop_reason": loop.describe_stop() if stopped else "",
+        "stop_time": loop.stop_time if stopped else math.nan,
+        "counters": loop.counters(),
+    }
+
+
+def _log_events(
+    recorder: FlightRecorder,
+    bringup_log: list[str],
+    result: str,
+    shutdown_log: list[str],
+    loop: ControlLoop,
+    inj: FaultInjector | None,
+    t_end: float,
+    counters: dict[str, float],
+) -> None:
+    """The run's events into the flight log (after the loop: nothing of this is on the hot path), then close."""
+    try:
+        for line in bringup_log:
+            recorder.event("bring-up", line, 0.0)
+        if inj is not None:
+            for t, what in inj.events:
+                recorder.event("fault-injection", what, t)
+        if loop.status not in (status.OK, status.NOT_ACTIVE):
+            recorder.event("fault", f"safe stop at t = {loop.stop_time:.3f} s: {loop.describe_stop()}", loop.stop_time)
+        recorder.event("counters", ", ".join(f"{k} {v:.0f}" for k, v in counters.items()), t_end)
+        recorder.event("end", result, t_end)
+        for line in shutdown_log:
+            recorder.event("shutdown", line, t_end)
+    finally:
+        recorder.close()
 
 
 def run_realtime(
@@ -234,21 +288,33 @@ def run_realtime(
     buses: tuple[Any, Any] | None = None,
     stale_periods: int = 5,
     watchdog_timeout: float = 0.1,
+    faults: Sequence[FaultSpec] | None = None,
+    log_path: str | Path | None = None,
+    on_tick: Callable[[float, ControlLoop], None] | None = None,
+    linger: float = 0.05,
 ) -> HilResult:
-    """The scenario in real time: the emulator on its own thread and clock, the robot on its scheduler."""
+    """The scenario in real time: the emulator on its own thread and clock, the robot on its scheduler, with
+    ``faults`` injected (loop time 0 is the robot's first tick) and an optional flight log. The emulator runs
+    on for ``linger`` seconds after the shutdown (to see what the drives do on their own, e.g. a watchdog)."""
+    faults = sc.faults if faults is None else faults
     bus_robot, bus_emu = buses or virtual_buses()
     h = sc.controller.period
     n = round(duration / h) + 1
-    port, emu = _emulator(sc, bus_emu, version, watchdog_timeout)
-    rt_emu = RealtimeEmulator(emu, port.pump)
+    port, emu, inj = _emulator(sc, bus_emu, version, watchdog_timeout, faults)
+    if inj is not None and any(f.kind == "bus_off" for f in faults):
+        bus_robot = inj.robot_bus = FaultyBus(bus_robot)
+    rt_emu = RealtimeEmulator(inj or emu, port.pump)  # type: ignore[arg-type]
     io, drive, ctrl, loop = _robot(sc, bus_robot, stale_periods)
     bus = Bus(io, profile(version), drive)
+    recorder = _recorder(log_path, sc, loop, "virtual")
     data, row = _record_buffer(n)
     written = 0
     result = "not started"
     rt_emu.start()
     sched = FixedRateScheduler(h, max_consecutive_overruns=50)
     bringup_log: list[str] = []
+    shutdown_log: list[str] = []
+    stop: dict[str, Any] = {}
     try:
         bringup_log = list(bring_up(bus))
         init = sc.initial
@@ -257,7 +323,16 @@ def run_realtime(
 
         def tick(t: float) -> int:
             nonlocal written
+            if inj is not None:
+                if t == 0.0:
+                    inj.arm(emu.now)
+                inj.on_robot_tick(t, drive)
             st = ControlLoop.tick(loop, t)
+            if on_tick is not None:
+                on_tick(t, loop)
+            if recorder is not None:
+                p = emu.plant
+                recorder.truth(t, p.x, p.y, p.phi)
             i = next(idx, -1)
             if i < 0:
                 return _END
@@ -269,12 +344,15 @@ def run_realtime(
         loop.tick = tick  # type: ignore[method-assign]
         code = loop.run(sched)
         result = _result(code, sched)
+        stop = _stop_fields(loop)
     finally:
         drive.zero()
         shutdown_log = shut_down(bus)
-        time.sleep(0.05)
+        time.sleep(linger)
         rt_emu.stop()
         states = [f"node {a.node_id}: {a.state.name}, error {a.error:#x}" for a in emu.axes]
+        if recorder is not None:
+            _log_events(recorder, bringup_log, result, shutdown_log, loop, inj, written * h, stop.get("counters", {}))
         io.close()
         bus_robot.shutdown()
         bus_emu.shutdown()
@@ -287,6 +365,8 @@ def run_realtime(
         frames_from_drives=port.frames_out,
         axis_states=states,
         loop_summary=sched.stats.summary(),
+        **stop,
+        injector=inj,
     )
 
 
@@ -299,12 +379,20 @@ def _recorder(log_path: str | Path | None, sc: Scenario, loop: ControlLoop, chan
     return FlightRecorder(log_path, source, channel=channel, metadata=run_metadata(files))
 
 
-def _emulator(sc: Scenario, bus: Any, version: Version, watchdog: float) -> tuple[PythonCanPort, DriveEmulator]:
-    """The emulated drives and plant on ``bus``."""
+def _emulator(
+    sc: Scenario, bus: Any, version: Version, watchdog: float, faults: Sequence[FaultSpec] = ()
+) -> tuple[PythonCanPort, DriveEmulator, FaultInjector | None]:
+    """The emulated drives and plant on ``bus``; with ``faults``, behind a :class:`~hil.faults.FaultInjector`."""
     port = PythonCanPort(bus)
-    emu = DriveEmulator(sc, port.emit, version=version, watchdog_timeout=watchdog)
-    port.emulator = emu
-    return port, emu
+    if not faults:
+        emu = DriveEmulator(sc, port.emit, version=version, watchdog_timeout=watchdog)
+        port.emulator = emu
+        return port, emu, None
+    inj = FaultInjector(faults, port.emit)
+    emu = DriveEmulator(sc, inj.to_robot, version=version, watchdog_timeout=watchdog)
+    inj.attach(emu)
+    port.emulator = inj  # type: ignore[assignment]
+    return port, emu, inj
 
 
 def _robot(sc: Scenario, bus: Any, stale_periods: int) -> tuple[PythonCanIO, DriveIO, Controller, ControlLoop]:

@@ -11,6 +11,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from hil.faults import FaultSpec, faults_from_list
 from wmr_rt.config import (
     ControllerConfig,
     InitialPose,
@@ -25,7 +26,18 @@ from wmr_rt.config import (
 from wmr_rt.config_loader import ConfigError, build, read_toml
 from wmr_rt.dynamics import PhysicalParams, theta_from_physical
 
-_TOP_LEVEL = ("name", "description", "robot", "plant", "controller", "trajectory", "initial", "sim", "wheels")
+_TOP_LEVEL = (
+    "name",
+    "description",
+    "robot",
+    "plant",
+    "controller",
+    "trajectory",
+    "initial",
+    "sim",
+    "wheels",
+    "faults",
+)
 
 
 @dataclass(frozen=True)
@@ -54,6 +66,7 @@ class Scenario:
     initial: InitialPose
     sim: SimParams
     wheels: WheelsConfig = field(default_factory=WheelsConfig)
+    faults: tuple[FaultSpec, ...] = ()  # injected in HIL runs (hil.faults); the offline simulator has no bus
 
     @property
     def theta_true(self) -> tuple[float, float, float]:
@@ -121,6 +134,7 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
         initial=initial,
         sim=sim,
         wheels=wheels,
+        faults=faults_from_list(data.get("faults", []), source),
     )
 
 

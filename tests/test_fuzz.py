@@ -24,7 +24,7 @@ from tests.conftest import scenario_dict
 from tools.flight_log import LogError, load
 from wmr_rt.config import WheelConfig
 from wmr_rt.config_loader import ConfigError, read_toml
-from wmr_rt.drive import FRAME_BAD_DLC, FRAME_NONFINITE, FRAME_OTHER, FRAME_USED, DriveIO
+from wmr_rt.drive import FRAME_BAD_DLC, FRAME_NONFINITE, FRAME_OTHER, FRAME_OUT_OF_RANGE, FRAME_USED, DriveIO
 from wmr_rt.odrive_can import profile
 
 settings.register_profile("ci", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -38,9 +38,10 @@ DRIVE = DriveIO(LoopbackIO(), WheelConfig(node_id=0), WheelConfig(node_id=1, dir
 def test_drive_decoder_returns_a_code(node: int, cmd: int, data: bytes, dlc: int) -> None:
     payload = data.ljust(8, b"\0")
     r = DRIVE.on_frame(node, cmd, payload, min(dlc, 8) if dlc <= 8 else dlc)
-    assert r in (FRAME_USED, FRAME_OTHER, FRAME_BAD_DLC, FRAME_NONFINITE)
+    assert r in (FRAME_USED, FRAME_OTHER, FRAME_BAD_DLC, FRAME_NONFINITE, FRAME_OUT_OF_RANGE)
     for w in (DRIVE.right, DRIVE.left):
         assert math.isfinite(w.angle) and math.isfinite(w.speed)
+        assert abs(w.speed) <= w.speed_limit * abs(w.to_wheel)  # implausible speeds never reach the step
 
 
 @given(st.sampled_from(["0.5", "0.6"]), st.binary(max_size=12))

@@ -99,10 +99,17 @@ def cmd_info(args: argparse.Namespace) -> int:
         th = active_theta(log)
         if th.size:
             print(f"final theta_hat (model {int(tel['active_model'][-1])}): [{', '.join(f'{v:.4f}' for v in th[-1])}]")
-    faults = [e for e in log.events if e[1] == "status" or (e[1] == "end" and e[2] != "completed")]
+    faults = [
+        e
+        for e in log.events
+        if e[1] in ("status", "fault", "fault-injection") or (e[1] == "end" and e[2] != "completed")
+    ]
     print(f"faults: {len(faults)}")
-    for e in faults:
+    for e in sorted(faults, key=lambda e: e[0]):
         print(f"  t={e[0]:.3f} s {e[1]}: {e[2]}")
+    for e in log.events:
+        if e[1] == "counters":
+            print(f"loop counters: {e[2]}")
     return 0
 
 

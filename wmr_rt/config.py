@@ -184,6 +184,8 @@ class WheelConfig:
     direction: int = 1  # +1, or -1 for the mirrored motor: wheel forward = direction * motor positive
     gear_ratio: float = field(default=1.0, metadata=_pos("motor turns per wheel turn"))
     torque_limit: float = field(default=10.0, metadata=_pos("N m at the motor"))
+    # Encoder estimates beyond this speed are implausible (a corrupted frame): counted and ignored.
+    speed_limit: float = field(default=200.0, metadata=_pos("motor turns/s"))
 
     def validate(self, where: str) -> None:
         if not 0 <= self.node_id <= 63:

@@ -37,6 +37,15 @@ class ControlLoop:
         self.stale_ticks = float(stale_ticks)  # feedback older than this many periods is stale
         self.other_frames = 0.0  # frames for other nodes or commands (counted, left alone)
         self.frames_in = 0.0
+        self.missed_feedback = 0.0  # wheel-ticks without a new encoder estimate (not yet stale)
+        self.saturated_ticks = 0.0  # ticks with either command clamped to its drive's torque limit
+        self.ticks = 0.0
+        self.stop_time = 0.0  # loop time [s] of the safe stop
+        # The wheels as the stop found them (shutdown's frames change them afterwards): for describe_stop().
+        self.stop_age_right = self.stop_age_left = 0.0
+        self.stop_fault_right = self.stop_fault_left = False
+        self.stop_error_right = self.stop_error_left = False
+        self.stop_state_right = self.stop_state_left = 0
         self._on_frame: FrameHandler = self.on_frame  # bound once: no method object per tick
         self.status = status.NOT_ACTIVE
         self.telemetry: TelemetrySource | None = None  # set to record every step and frame (flight recorder)
@@ -60,6 +69,15 @@ class ControlLoop:
         """Start the controller from the pose of Pa and the wheels' current feedback."""
         d = self.drive
         self.controller.activate(x_a, y_a, phi, d.right.angle, d.left.angle)
+        d.reset_counters()  # what bring-up's frames did is not the loop's
+        d.right.age = d.left.age = 0.0
+        d.right.received = float(0)
+        d.left.received = float(0)
+        # float(0), not the literal: each counter owns its float, so its first += frees the old object (the
+        # shared 0.0 constant would stay alive and the new float could cost a malloc mid-run).
+        self.missed_feedback = float(0)
+        self.saturated_ticks = float(0)
+        self.ticks = float(0)
         self.status = status.OK
 
     def tick(self, t: float) -> int:
@@ -69,17 +87,24 @@ class ControlLoop:
         self._t = t
         drive.age_tick()
         self.frames_in += self.io.poll(self._on_frame)
+        self.ticks += 1.0
         right = drive.right
         left = drive.left
         stale = self.stale_ticks
         if right.age > stale or left.age > stale:
             return self._stop(status.STALE_FEEDBACK)
+        if right.age > 0.0:
+            self.missed_feedback += 1.0
+        if left.age > 0.0:
+            self.missed_feedback += 1.0
         if right.fault or left.fault:
             return self._stop(status.NODE_ERROR)
         st = ctrl.step(t, right.angle, left.angle, right.speed, left.speed)
         if st != status.OK:
             return self._stop(st)
         drive.encode(ctrl.tau_right, ctrl.tau_left)
+        if right.saturated or left.saturated:
+            self.saturated_ticks += 1.0
         ctrl.set_applied(right.applied, left.applied)
         if drive.send() != 0:
             return self._stop(status.BUS_ERROR)
@@ -118,11 +143,76 @@ class ControlLoop:
         """Safe stop from outside the tick (a signal, the scheduler's overrun limit, a supervisor)."""
         return self._stop(code)
 
+    def counters(self) -> dict[str, float]:
+        """The loop's fault counters (read after the run, or from another thread between ticks)."""
+        d = self.drive
+        return {
+            "ticks": self.ticks,
+            "feedback_frames": d.right.received + d.left.received,  # 2 per tick when nothing is lost
+            "missed_feedback": self.missed_feedback,
+            "extra_feedback": d.extra_feedback,
+            "bad_dlc": d.bad_dlc,
+            "nonfinite": d.nonfinite,
+            "out_of_range": d.out_of_range,
+            "saturated_ticks": self.saturated_ticks,
+            "other_frames": self.other_frames,
+            "send_errors": self.io.send_errors,
+            "rx_errors": self.io.rx_errors,
+            "rx_dropped": self.io.dropped,
+        }
+
+    def describe_stop(self) -> str:
+        """Why the loop stopped, in words (for the report and the log's events; not for the hot path)."""
+        code = self.status
+        d = self.drive
+        name = status.name(code)
+        wheels = (
+            (
+                d.right,
+                "right",
+                self.stop_age_right,
+                self.stop_fault_right,
+                self.stop_error_right,
+                self.stop_state_right,
+            ),
+            (d.left, "left", self.stop_age_left, self.stop_fault_left, self.stop_error_left, self.stop_state_left),
+        )
+        if code == status.STALE_FEEDBACK:
+            parts = [
+                f"node {w.node_id} ({side} wheel): no encoder estimate for {age:.0f} periods"
+                for w, side, age, _, _, _ in wheels
+                if age > self.stale_ticks
+            ]
+            bus = self.io.last_error
+            return f"{name}: {'; '.join(parts)} (limit {self.stale_ticks:.0f})" + (f"; bus: {bus}" if bus else "")
+        if code == status.NODE_ERROR:
+            parts = [
+                f"node {w.node_id} ({side} wheel): {'error reported' if err else 'left closed loop'}, axis state {st}"
+                for w, side, _, fault, err, st in wheels
+                if fault
+            ]
+            return f"{name}: {'; '.join(parts)}"
+        if code == status.BUS_ERROR:
+            return f"{name}: {self.io.last_error or 'send failed'}"
+        return name
+
     def _stop(self, code: int) -> int:
         """Zero torque to both drives and latch ``code``."""
         self.controller.safe_stop(code)
         self.drive.zero()
-        self.status = code
+        if self.status in (status.OK, status.NOT_ACTIVE):
+            self.stop_time = self._t
+            r = self.drive.right
+            lw = self.drive.left
+            self.stop_age_right = r.age
+            self.stop_age_left = lw.age
+            self.stop_fault_right = r.fault
+            self.stop_fault_left = lw.fault
+            self.stop_error_right = r.axis_error
+            self.stop_error_left = lw.axis_error
+            self.stop_state_right = r.axis_state
+            self.stop_state_left = lw.axis_state
+            self.status = code  # latched: a later stop (the overrun limit, a signal) keeps the first cause
         tele = self.telemetry
         if tele is not None:
             self._record(tele, self._t, code)

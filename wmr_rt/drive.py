@@ -29,6 +29,10 @@ FRAME_USED = 0
 FRAME_OTHER = 1  # not a frame this module consumes (another node or command): left to the caller
 FRAME_BAD_DLC = 2
 FRAME_NONFINITE = 3
+FRAME_OUT_OF_RANGE = 4
+
+# |position| above this many motor turns is implausible too: f32 has no resolution left there (2^23 turns).
+POSITION_LIMIT = 8388608.0
 
 _ENC = int(Cmd.GET_ENCODER_ESTIMATES)
 _HB = int(Cmd.HEARTBEAT)
@@ -47,6 +51,7 @@ class Wheel:
         self.to_wheel = cfg.direction * 2.0 * math.pi / cfg.gear_ratio  # motor turns -> wheel rad
         self.to_motor_torque = cfg.direction / cfg.gear_ratio  # wheel N m -> motor N m (ideal gearbox)
         self.limit = cfg.torque_limit  # [N m at the motor]
+        self.speed_limit = cfg.speed_limit  # [motor turns/s]
         self.slot = slot
         self.reset()
 
@@ -78,8 +83,15 @@ class DriveIO:
         self.io = io
         self.right = Wheel(right, io.tx_slot(arbitration_id(right.node_id, Cmd.SET_INPUT_TORQUE), INPUT_TORQUE.size))
         self.left = Wheel(left, io.tx_slot(arbitration_id(left.node_id, Cmd.SET_INPUT_TORQUE), INPUT_TORQUE.size))
-        self.bad_dlc = 0.0
-        self.nonfinite = 0.0
+        self.reset_counters()
+
+    def reset_counters(self) -> None:
+        """Zero the fault counters (floats: counting allocates nothing; float(0) gives each counter its own
+        object, so that even the first increment allocates nothing, see ControlLoop.activate)."""
+        self.bad_dlc = float(0)  # frames of ours with the wrong length
+        self.nonfinite = float(0)  # encoder estimates with NaN or Inf
+        self.out_of_range = float(0)  # encoder estimates beyond the speed or position limit
+        self.extra_feedback = float(0)  # a second encoder estimate for a wheel within one tick (duplicate, burst)
 
     def on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
         """Consume either wheel's encoder estimates and heartbeats; anything else is ``FRAME_OTHER``."""
@@ -107,6 +119,11 @@ class DriveIO:
         if not (_isfinite(pos) and _isfinite(vel)):
             self.nonfinite += 1.0
             return FRAME_NONFINITE
+        if abs(vel) > w.speed_limit or abs(pos) > POSITION_LIMIT:
+            self.out_of_range += 1.0
+            return FRAME_OUT_OF_RANGE
+        if w.age == 0.0:
+            self.extra_feedback += 1.0  # the newest one wins
         k = w.to_wheel
         w.angle = k * pos
         w.speed = k * vel

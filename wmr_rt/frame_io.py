@@ -88,8 +88,9 @@ class FrameIO(ABC):
 class PythonCanIO(FrameIO):
     """A python-can bus. ``bus`` is any ``can.BusABC``; this object does not own it unless ``own=True``."""
 
-    def __init__(self, bus: Any, own: bool = False, pending: Callable[[], bool] | None = None) -> None:
+    def __init__(self, bus: Any, own: bool = False, pending: Callable[[], bool] | None = None, name: str = "") -> None:
         super().__init__()
+        self.name = name  # how errors name the interface ("slcan:/dev/ttyACM0"); default: python-can's channel_info
         import can  # imported here so that the raw path needs no python-can
 
         self._can = can
@@ -130,16 +131,17 @@ class PythonCanIO(FrameIO):
 
     @property
     def description(self) -> str:
-        return f"{getattr(self.bus, 'channel_info', type(self.bus).__name__)}"
+        return self.name or f"{getattr(self.bus, 'channel_info', type(self.bus).__name__)}"
 
     def poll(self, handler: FrameHandler) -> int:
         n = 0
         recv = self.bus.recv
         pending = self.pending
         while True:
-            if pending is not None and not pending():
-                return n
             try:
+                # pending() asks the serial port too: a vanished adapter (EIO on a closed pty) fails right there.
+                if pending is not None and not pending():
+                    return n
                 msg = recv(0.0)
             except (self._can.CanError, ValueError, OSError) as exc:
                 # A malformed or failed read (e.g. an slcan line python-can cannot parse): counted, reported,

@@ -11,7 +11,7 @@ import contextlib
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -47,6 +47,10 @@ class RunReport:
     tracking_error: float  # |h_d - h| at the end, from odometry [m]
     rt_applied: list[str]
     rt_warnings: list[str]
+    stop_reason: str = ""  # the loop's description of its safe stop ("" if none)
+    stop_time: float = float("nan")  # loop time [s] of the safe stop
+    loop_start: float = float("nan")  # time.monotonic() at the first tick
+    counters: dict[str, float] = field(default_factory=dict)  # the loop's fault counters when it ended
 
 
 def open_bus(cfg: BusConfig) -> FrameIO:
@@ -67,7 +71,8 @@ def open_bus(cfg: BusConfig) -> FrameIO:
         bus = can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError) as exc:
         raise BringupError(f"bus {cfg.interface}:{cfg.channel}: {exc}") from exc
-    return PythonCanIO(bus, own=True, pending=slcan_pending(bus) if cfg.interface == "slcan" else None)
+    pending = slcan_pending(bus) if cfg.interface == "slcan" else None
+    return PythonCanIO(bus, own=True, pending=pending, name=f"{cfg.interface}:{cfg.channel}")
 
 
 def run_robot(
@@ -112,6 +117,9 @@ def run_robot(
             raise SystemExit(128 + signum)
 
     result = "starting"
+    stop_reason = ""
+    counters: dict[str, float] = {}
+    loop_start = float("nan")
     rt_report = None
     shutdown_log: list[str] = []
     t_end = 0.0
@@ -143,15 +151,19 @@ def run_robot(
         init = cfg.initial
         loop.activate(init.x, init.y, init.heading)
         in_loop[0] = True
-        t0 = time.monotonic()
+        t0 = loop_start = time.monotonic()
         try:
             code = loop.run(sched, max_ticks)
         finally:
             in_loop[0] = False
             t_end = time.monotonic() - t0
         result = RESULT_NAMES[code]
+        counters = loop.counters()  # before shutdown's frames
         if loop.status not in (status.OK, status.NOT_ACTIVE):
             result = f"safe stop: {status.name(loop.status)}"
+            stop_reason = loop.describe_stop()
+            out(f"safe stop at t = {loop.stop_time:.3f} s: {stop_reason}", "fault")
+        out("counters: " + ", ".join(f"{k} {v:.0f}" for k, v in counters.items()), "counters")
     except KeyboardInterrupt:
         result = "interrupted"
         loop.stop(status.SAFE_STOP)
@@ -205,4 +217,8 @@ def run_robot(
         tracking_error=err,
         rt_applied=rt_report.applied if rt_report else [],
         rt_warnings=rt_report.warnings if rt_report else [],
+        stop_reason=stop_reason,
+        stop_time=loop.stop_time if stop_reason else float("nan"),
+        loop_start=loop_start,
+        counters=counters,
     )

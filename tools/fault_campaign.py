@@ -1,0 +1,381 @@
+"""The fault campaign: every injected fault, in lockstep and in real time, and what the controller did about it.
+
+    python -m tools.fault_campaign [--mode lockstep|realtime|both] [--quick] [--out out/faults]
+
+For each case the table gives: whether the fault was detected and how long that took (from the injection), the
+time to zero torque at the drives after the detection (in control periods; "sent" when no drive is left to
+apply it), the peak tracking error |h~| of the true robot from the injection on, the controller's final state,
+and whether the run's MCAP flight log is complete and readable. Goals: every fault detected; zero torque within
+3 periods of detecting stale feedback; no crash, no traceback, no lost or unreadable log.
+
+Detection means the controller saw it: a safe stop with its reason (stale feedback, a node's error, the bus's
+own error text), or one of the loop's fault counters moving (:meth:`wmr_rt.control_loop.ControlLoop.counters`),
+or, for a payload change, the model bank switching to another model. Real-time runs use ``stale_periods = 50``
+(this VM stalls for tens of milliseconds) and skip the faults whose only trace is timing irregularity (latency,
+reordering): against the real-time loop's own jitter they are invisible to a controller without timestamps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from hil.faults import FaultSpec
+from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
+from hil.scenario import Scenario, load_scenario
+from tools.flight_log import LogError, load
+from wmr_rt.control_loop import ControlLoop
+from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig
+from wmr_rt.run import run_robot
+
+LOCKSTEP_STALE = 5
+REALTIME_STALE = 50
+REALTIME_WATCHDOG = 0.5  # [s] the drives' watchdog in real time (0.1 s trips on this VM's 100+ ms stalls)
+START = 10.0  # [s] loop time of the injections (past the initial transient: |h~| < 0.3 mm there)
+QUICK_START = 2.0  # [s] the same in the quick campaign (CI)
+PERIODS_GOAL = 3  # zero torque within this many periods of detecting stale feedback
+
+
+@dataclass(frozen=True)
+class Case:
+    """One row of the campaign."""
+
+    name: str
+    fault: FaultSpec | None
+    detect: str  # "stop", a counter name, "deficit", "surplus", "switch", or "" (the baseline)
+    expect_stop: bool
+    modes: tuple[str, ...] = ("lockstep", "realtime")
+    duration: float = 13.0
+    process_kill: bool = False  # the emulator process is SIGKILLed (real time, slcan on a pty)
+
+
+def cases(quick: bool = False) -> list[Case]:
+    """The campaign's cases (``quick``, for CI: injections at 2 s, runs of 3 s, the payload step at 8 s)."""
+    s = QUICK_START if quick else START
+    payload_at, payload_len = (8.0, 6.0) if quick else (30.0, 40.0)
+    out = [
+        Case("baseline", None, "", False),
+        Case("loss 5 %", FaultSpec("loss", start=s, rate=0.05), "deficit", False),
+        Case("loss burst 100 ms", FaultSpec("loss", start=s, duration=0.1), "stop", True),
+        # Longer than the drives' watchdog (0.1 s lockstep, 0.5 s real time): they disarm, their heartbeat says so.
+        Case("commands lost 700 ms", FaultSpec("loss", start=s, duration=0.7, direction="to_drives"), "stop", True),
+        Case(
+            "latency 2+2 ms",
+            FaultSpec("latency", start=s, delay=0.002, jitter=0.002),
+            "missed_feedback",
+            False,
+            modes=("lockstep",),
+        ),
+        Case("reorder 10 %", FaultSpec("reorder", start=s, rate=0.1), "missed_feedback", False, modes=("lockstep",)),
+        Case("duplicate 10 %", FaultSpec("duplicate", start=s, rate=0.1), "surplus", False),
+        Case("wrong DLC 5 %", FaultSpec("corrupt", start=s, rate=0.05, mode="dlc"), "bad_dlc", False),
+        Case("NaN 5 %", FaultSpec("corrupt", start=s, rate=0.05, mode="nan"), "nonfinite", False),
+        Case("Inf 5 %", FaultSpec("corrupt", start=s, rate=0.05, mode="inf"), "nonfinite", False),
+        Case("out of range 5 %", FaultSpec("corrupt", start=s, rate=0.05, mode="range"), "out_of_range", False),
+        Case("NaN every frame", FaultSpec("corrupt", start=s, mode="nan"), "stop", True),
+        Case("node 1 silent", FaultSpec("silent", start=s, node=1), "stop", True),
+        Case("node 0 error", FaultSpec("node_error", start=s, node=0), "stop", True),
+        Case("bus-off", FaultSpec("bus_off", start=s), "stop", True),
+        Case("emulator dies", FaultSpec("emulator_death", start=s), "stop", True),
+        Case("emulator killed", None, "stop", True, modes=("realtime",), process_kill=True),
+        Case(
+            "payload +50 %", FaultSpec("payload", start=payload_at), "switch", False, duration=payload_at + payload_len
+        ),
+        # From the first tick: the initial transient asks for ~60 N m, the drives give 20 (peak |h~| = the offset).
+        Case("saturation 20 N m", FaultSpec("saturation", start=0.0, limit=20.0), "saturated_ticks", False),
+    ]
+    if quick:
+        out = [replace(c, duration=s + 1.0) if not c.name.startswith("payload") else c for c in out]
+    return out
+
+
+@dataclass
+class Row:
+    """What one case did."""
+
+    case: str
+    mode: str
+    detected: bool = False
+    t_detect: float = math.nan  # [s] after the injection
+    zero_periods: float = math.nan  # periods from detection to zero torque at the drives
+    zero_note: str = ""
+    peak_error: float = math.nan  # [m] true |h~| from the injection on
+    final: str = ""
+    log_ok: bool = False
+    log_note: str = ""
+    crashed: str = ""
+    stop_reason: str = ""
+    counters: dict[str, float] = field(default_factory=dict)
+
+    def goals_met(self, case: Case) -> bool:
+        """Detected (when a fault was injected), no crash, a readable log, and the zero-torque goal."""
+        ok = not self.crashed and self.log_ok
+        if case.detect:
+            ok = ok and self.detected
+        if self.zero_note == "never":
+            ok = False
+        if case.expect_stop and case.detect == "stop" and "stale" in self.stop_reason:
+            ok = ok and (self.zero_note == "sent" or self.zero_periods <= PERIODS_GOAL)
+        if not case.expect_stop:
+            ok = ok and self.final.startswith("completed")
+        return ok
+
+
+class _Monitor:
+    """Called after every tick (in the harness, not the controller): when did the detector first fire."""
+
+    def __init__(self, detect: str, start: float, threshold: float) -> None:
+        self.detect = detect
+        self.start = start
+        self.threshold = threshold
+        self.base: float | None = None
+        self.t_first = math.nan
+
+    def _value(self, loop: ControlLoop) -> float:
+        d = loop.drive
+        frames = d.right.received + d.left.received
+        if self.detect == "deficit":
+            return 2.0 * loop.ticks - frames
+        if self.detect == "surplus":
+            return frames - 2.0 * loop.ticks
+        if self.detect == "switch":
+            return float(loop.controller.bank.active)
+        return float(loop.counters()[self.detect])
+
+    def __call__(self, t: float, loop: ControlLoop) -> None:
+        if self.detect in ("", "stop") or not math.isnan(self.t_first) or t < self.start - 1e-9:
+            return
+        v = self._value(loop)
+        if self.base is None:
+            self.base = v
+            return
+        changed = v != self.base if self.detect == "switch" else v - self.base > self.threshold
+        if changed:
+            self.t_first = t
+
+
+def _peak_error(res: HilResult, start: float) -> float:
+    sim = res.sim
+    t = sim.col("t")
+    keep = t >= start - 1e-9
+    if not keep.any():
+        return math.nan
+    err = np.hypot(sim.col("x_d") - sim.col("x"), sim.col("y_d") - sim.col("y"))
+    return float(np.nanmax(err[keep]))
+
+
+def _check_log(path: Path, expect_fault: bool) -> tuple[bool, str]:
+    try:
+        log = load(path)
+    except LogError as exc:
+        return False, f"unreadable: {exc}"
+    if not log.finished:
+        return False, f"unfinished: {log.problem}"
+    kinds = {kind for _, kind, _ in log.events}
+    if expect_fault and "fault" not in kinds:
+        return False, f"no fault event (events: {sorted(kinds)})"
+    if "counters" not in kinds or len(log.telemetry.get("t", ())) == 0:
+        return False, "no counters event or no telemetry"
+    return True, f"{len(log.frames)} frames, {len(log.telemetry['t'])} steps"
+
+
+def run_case(case: Case, mode: str, out_dir: Path, sc: Scenario, start_default: float = START) -> Row:
+    """Run one case in one timing mode; never raises (a crash is a row)."""
+    row = Row(case.name, mode)
+    log_path = out_dir / f"{mode}-{case.name.replace(' ', '_').replace('%', 'pct').replace('+', '')}.mcap"
+    log_path.unlink(missing_ok=True)
+    try:
+        if case.process_kill:
+            return _run_process_kill(case, row, log_path, sc, start_default)
+        f = case.fault
+        start = f.start if f is not None else start_default
+        realtime = mode == "realtime"
+        threshold = 20.0 if realtime and case.detect in ("deficit", "surplus") else 0.0
+        mon = _Monitor(case.detect, start, threshold)
+        faults = [] if f is None else [f]
+        if realtime:
+            res = run_realtime(
+                sc,
+                case.duration,
+                faults=faults,
+                stale_periods=REALTIME_STALE,
+                watchdog_timeout=REALTIME_WATCHDOG,
+                log_path=log_path,
+                on_tick=mon,
+                linger=REALTIME_WATCHDOG + 0.1,
+            )
+        else:
+            res = run_lockstep(
+                sc,
+                duration=case.duration,
+                faults=faults,
+                stale_periods=LOCKSTEP_STALE,
+                log_path=log_path,
+                on_tick=lambda t, emu, loop: mon(t, loop),
+            )
+        h = sc.controller.period
+        row.final = res.result + " | " + ", ".join(s.split(": ", 1)[1] for s in res.axis_states)
+        row.stop_reason = res.stop_reason
+        row.counters = res.counters
+        if case.detect == "stop":
+            row.detected = not math.isnan(res.stop_time)
+            t_det = res.stop_time
+        else:
+            row.detected = not math.isnan(mon.t_first)
+            t_det = mon.t_first
+        row.t_detect = t_det - start
+        if row.detected and row.t_detect < -1e-9:  # it stopped before the fault: that detected nothing
+            row.detected = False
+            row.final = f"stopped before the injection ({res.stop_reason}) | " + row.final
+        if row.detected and not math.isnan(res.stop_time) and res.injector is not None:
+            # From the injection: a drive that disarmed itself before the controller noticed counts as 0 periods.
+            z = max(res.injector.zero_torque_time(start), res.stop_time)
+            if math.isnan(z):
+                # No drive left to apply it (the emulator died), or the drives never stopped (a failure).
+                row.zero_note = "sent" if res.injector.dead else "never"
+            else:
+                row.zero_periods = round((z - res.stop_time) / h)
+                if row.zero_periods > PERIODS_GOAL:
+                    row.zero_note = "drive watchdog"
+        row.peak_error = _peak_error(res, start)
+        row.log_ok, row.log_note = _check_log(log_path, case.expect_stop)
+    except Exception as exc:  # a crash is a result here: it is what the campaign looks for
+        row.crashed = f"{type(exc).__name__}: {exc}"
+        row.log_ok, row.log_note = _check_log(log_path, case.expect_stop) if log_path.exists() else (False, "none")
+        traceback.print_exc()
+    return row
+
+
+def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start: float) -> Row:
+    """``wmr-rt run``'s code over slcan against the emulator process, which is SIGKILLed at loop time ``start``."""
+    emu = subprocess.Popen(
+        [sys.executable, "-m", "hil.emulator_main", "--scenario", sc.name, "--slcan-pty", "--watchdog", "0.5"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        start_new_session=True,
+    )
+    killed_at = [math.nan]
+    try:
+        assert emu.stdout is not None
+        line = emu.stdout.readline().strip()
+        if not line.startswith("SLCAN_PTY "):
+            raise RuntimeError(f"emulator did not start: {line!r}")
+        cfg = robot_config_for(
+            sc,
+            bus=BusConfig(interface="slcan", channel=line.split()[1], bitrate=1_000_000, sleep_after_open=0.0),
+            loop=LoopConfig(duration=case.duration),
+            drive=DriveConfig(stale_periods=REALTIME_STALE),
+        )
+        closed = [0]
+
+        def kill() -> None:
+            killed_at[0] = time.monotonic()
+            os.killpg(emu.pid, signal.SIGKILL)
+
+        def on_log(msg: str) -> None:
+            if "CLOSED_LOOP_CONTROL" in msg:
+                closed[0] += 1
+                if closed[0] == 2:  # bring-up done: the loop starts now
+                    threading.Timer(start, kill).start()
+
+        rep = run_robot(cfg, log=on_log, log_path=log_path)
+    finally:
+        if emu.poll() is None:
+            os.killpg(emu.pid, signal.SIGKILL)
+        emu.wait(timeout=10)
+    row.final = rep.result
+    row.stop_reason = rep.stop_reason
+    row.counters = rep.counters
+    row.detected = bool(rep.stop_reason)
+    t_kill = killed_at[0] - rep.loop_start
+    # stop_time is the tick's scheduled time, the kill's a wall-clock reading: +-1 period, never below 0.
+    row.t_detect = max(0.0, rep.stop_time - t_kill)
+    row.zero_note = "sent"  # the drives died with the process
+    row.log_ok, row.log_note = _check_log(log_path, True)
+    return row
+
+
+def run_campaign(
+    modes: tuple[str, ...], quick: bool, out_dir: Path, progress: Callable[[str], None] | None = None
+) -> list[tuple[Case, Row]]:
+    """Every case in every mode it supports."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sc = load_scenario("paper-multi")
+    rows: list[tuple[Case, Row]] = []
+    for case in cases(quick):
+        for mode in modes:
+            if mode not in case.modes:
+                continue
+            if progress is not None:
+                progress(f"{mode:9} {case.name}")
+            rows.append((case, run_case(case, mode, out_dir, sc, QUICK_START if quick else START)))
+    return rows
+
+
+def _fmt(x: float, scale: float = 1.0, spec: str = ".1f") -> str:
+    return "-" if math.isnan(x) else format(x * scale, spec)
+
+
+def format_table(rows: list[tuple[Case, Row]]) -> str:
+    """The campaign table."""
+    head = (
+        f"{'fault':22} {'mode':9} {'detected':8} {'t_detect':>9} {'zero tau':>9} {'peak |h~|':>10}  "
+        f"{'log':4} {'goals':5}  final state / how it was detected"
+    )
+    lines = [head, "-" * len(head)]
+    for case, r in rows:
+        det = "yes" if r.detected else ("-" if not case.detect else "NO")
+        zero = r.zero_note if r.zero_note == "sent" else _fmt(r.zero_periods, 1.0, ".0f")
+        if r.zero_note == "drive watchdog":
+            zero = f"{zero} wdog"
+        how = r.stop_reason or (
+            f"{case.detect} {r.counters.get(case.detect, 0):.0f}" if case.detect in r.counters else case.detect
+        )
+        if r.crashed:
+            how = f"CRASH {r.crashed}"
+        lines.append(
+            f"{case.name:22} {r.mode:9} {det:8} {_fmt(r.t_detect, 1e3, '.1f') + ' ms':>9} "
+            f"{zero:>9} {_fmt(r.peak_error, 1.0, '.2e') + ' m':>10}  "
+            f"{'ok' if r.log_ok else 'BAD':4} {'met' if r.goals_met(case) else 'NO':5}  {r.final} / {how}"
+        )
+    return "\n".join(lines)
+
+
+def main() -> int:
+    """Command line."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--mode", choices=("lockstep", "realtime", "both"), default="both")
+    ap.add_argument("--quick", action="store_true", help="the payload step at 8 s instead of 30 s")
+    ap.add_argument("--out", type=Path, default=Path("out/faults"), help="folder of the flight logs")
+    args = ap.parse_args()
+    modes = ("lockstep", "realtime") if args.mode == "both" else (args.mode,)
+    t0 = time.monotonic()
+    rows = run_campaign(modes, args.quick, args.out, lambda s: print(f"  running {s}", file=sys.stderr, flush=True))
+    print(format_table(rows))
+    failed = [f"{c.name} ({r.mode})" for c, r in rows if not r.goals_met(c)]
+    start = QUICK_START if args.quick else START
+    print(
+        f"\n{len(rows)} runs in {time.monotonic() - t0:.0f} s; logs in {args.out}/; stale after {LOCKSTEP_STALE} "
+        f"periods (lockstep), {REALTIME_STALE} (real time); injections at t = {start:g} s (payload later, saturation "
+        "from 0).\nt_detect: from the injection; zero tau: control periods from the detection to zero torque at both "
+        "drives ('sent': no drive left to apply it; 'wdog': the drives' own watchdog, the bus being down)."
+    )
+    print("goals met in every run" if not failed else f"goals NOT met: {', '.join(failed)}")
+    return 0 if not failed else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
