@@ -216,11 +216,6 @@ class _Pipe:
             _, _, can_id, data = heapq.heappop(q)
             self._deliver((can_id >> 5) & 0x3F, can_id, data)
 
-    def flush_held(self) -> None:
-        for can_id, data in list(self.held.values()):
-            self.sink(can_id, data)
-        self.held.clear()
-
 
 def _corrupt(data: bytes, mode: str) -> bytes:
     if mode == "dlc":
@@ -295,7 +290,7 @@ class FaultInjector:
             return
         t = self.loop_time()
         active = [f for f in self._active(t, FRAME_KINDS) if f.direction in ("to_robot", "both")]
-        if not active:
+        if not active and not self.up.held:  # (a frame held for reordering goes out after the next one)
             self._emit(can_id, data)
             return
         self.up.push(self.emulator.now, can_id, data, active)
@@ -310,7 +305,7 @@ class FaultInjector:
         t = self.loop_time()
         active = [f for f in self._active(t, FRAME_KINDS) if f.direction in ("to_drives", "both")]
         active = [f for f in active if f.kind != "corrupt"]  # corrupt models the drives' encoder frames
-        if not active:
+        if not active and not self.down.held:
             self.emulator.on_frame(can_id, data, False)
             return
         self.down.push(self.emulator.now, can_id, data, active)

@@ -1,0 +1,361 @@
+"""Faults and bad input: the injection layer, the controller's reactions, and the reduced fault campaign.
+
+The campaign asserts the issue's goals on every case: detected, zero torque at the drives within 3 periods of
+detecting stale feedback, no crash, a complete and readable MCAP log (``python -m tools.fault_campaign`` prints
+the full table).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hil.faults import FaultInjector, FaultSpec, FaultyBus, parse_fault
+from hil.hil_run import run_lockstep
+from hil.loopback_io import LoopbackIO
+from hil.scenario import load_scenario, scenario_from_dict
+from tests.conftest import scenario_dict
+from tools.fault_campaign import PERIODS_GOAL, cases, format_table, run_campaign
+from wmr_rt import status
+from wmr_rt.config import WheelConfig
+from wmr_rt.config_loader import ConfigError
+from wmr_rt.drive import FRAME_OUT_OF_RANGE, FRAME_USED, DriveIO
+from wmr_rt.odrive_can import ENCODER_ESTIMATES, Cmd, ODriveError06, arbitration_id
+
+ENC0 = arbitration_id(0, Cmd.GET_ENCODER_ESTIMATES)
+ENC1 = arbitration_id(1, Cmd.GET_ENCODER_ESTIMATES)
+
+
+# --- specs: command line and scenario files ---------------------------------------------------------------
+
+
+def test_cli_fault_specs_parse_with_their_types() -> None:
+    f = parse_fault("corrupt:mode=nan,rate=0.25,start=3,node=1")
+    assert (f.kind, f.mode, f.rate, f.start, f.node) == ("corrupt", "nan", 0.25, 3.0, 1)
+    assert parse_fault("node_error:error=0x2000").error == int(ODriveError06.MOTOR_OVER_TEMP)
+    assert parse_fault("silent").label() == "silent"
+    assert parse_fault("loss:rate=0.1,start=2").label() == "loss(start=2, rate=0.1)"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("meteor", r"kind: unknown fault 'meteor'"),
+        ("loss:rat=0.1", r"unknown key 'rat'"),
+        ("loss:rate=1.5", r"rate: a probability must be <= 1"),
+        ("loss:rate", r"expected key=value, got 'rate'"),
+        ("loss:direction=sideways", r"direction: expected one of to_robot, to_drives, both"),
+        ("corrupt:mode=shuffle", r"mode: expected one of dlc, nan, inf, range"),
+        ("silent:node=99", r"node: a node id 0..63 or -1"),
+        ("latency:delay=-1", r"delay: must be >= 0"),
+    ],
+)
+def test_bad_cli_fault_specs_name_the_problem(text: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        parse_fault(text)
+
+
+def test_scenario_faults_table_loads_and_drives_the_run() -> None:
+    data = scenario_dict("paper-multi")
+    data["faults"] = [{"kind": "silent", "node": 1, "start": 0.5}]
+    sc = scenario_from_dict(data, "with-faults.toml")
+    assert sc.faults == (FaultSpec("silent", node=1, start=0.5),)
+    res = run_lockstep(sc, duration=2.0)  # the scenario's faults are the default
+    assert res.result == "stopped: stale_feedback"
+    assert res.stop_time == pytest.approx(0.505)
+    assert "node 1 (left wheel)" in res.stop_reason
+
+
+@pytest.mark.parametrize(
+    ("faults", "message"),
+    [
+        ({"kind": "loss", "rat": 0.1}, r"with-faults\.toml: \[faults\[0\]\] unknown key 'rat'"),
+        ({"rate": 0.1}, r"with-faults\.toml: \[faults\[0\]\] missing key 'kind'"),
+        ("loss", r"with-faults\.toml: \[\[faults\]\] entry 0 must be a table"),
+    ],
+)
+def test_bad_scenario_faults_name_the_file_entry_and_key(faults: Any, message: str) -> None:
+    data = scenario_dict("paper-multi")
+    data["faults"] = [faults]
+    with pytest.raises(ConfigError, match=message):
+        scenario_from_dict(data, "with-faults.toml")
+
+
+# --- the injection layer, frame by frame ------------------------------------------------------------------
+
+
+class _FakeAxis:
+    def __init__(self, node_id: int) -> None:
+        self.node_id = node_id
+        self.torque = 1.0
+        self.silent = False
+        self.errors = 0
+
+        class Cfg:
+            torque_limit = 200.0
+
+        self.cfg = Cfg()
+
+    def inject_error(self, bits: int) -> None:
+        self.errors |= bits
+        self.torque = 0.0
+
+
+class _FakeEmulator:
+    """Just enough of a DriveEmulator: time, two axes, a plant with theta, a frame sink."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+        self.h = 0.001
+        self.axes = [_FakeAxis(0), _FakeAxis(1)]
+        self.received: list[tuple[int, bytes]] = []
+
+        class Plant:
+            theta = (38.0, 20.0, 10.8)
+
+            def set_theta(self, theta: tuple[float, ...]) -> None:
+                self.theta = theta  # type: ignore[assignment]
+
+        self.plant = Plant()
+
+    def advance_to(self, t: float) -> None:
+        self.now = t
+
+    def on_frame(self, can_id: int, data: bytes, is_remote: bool = False) -> None:
+        self.received.append((can_id, data))
+
+
+def _injector(*faults: FaultSpec) -> tuple[FaultInjector, list[tuple[int, bytes]], _FakeEmulator]:
+    sent: list[tuple[int, bytes]] = []
+    inj = FaultInjector(faults, lambda i, d: sent.append((i, d)))
+    emu = _FakeEmulator()
+    inj.attach(emu)
+    inj.arm(0.0)
+    return inj, sent, emu
+
+
+def _enc(pos: float) -> bytes:
+    return ENCODER_ESTIMATES.pack(pos, 0.5)
+
+
+def _periods(inj: FaultInjector, n: int, node_ids: tuple[int, ...] = (0,)) -> None:
+    for k in range(n):
+        inj.advance_to(k * 0.001)
+        for node in node_ids:
+            inj.to_robot(arbitration_id(node, Cmd.GET_ENCODER_ESTIMATES), _enc(float(k)))
+
+
+def test_loss_rate_is_the_probability_and_a_seed_repeats_it() -> None:
+    inj, sent, _ = _injector(FaultSpec("loss", rate=0.1, seed=7))
+    _periods(inj, 5000)
+    assert inj.up.dropped == 5000 - len(sent)
+    assert 0.08 < inj.up.dropped / 5000 < 0.12
+    again, sent2, _ = _injector(FaultSpec("loss", rate=0.1, seed=7))
+    _periods(again, 5000)
+    assert sent2 == sent
+
+
+def test_a_burst_drops_everything_in_its_window_only() -> None:
+    inj, sent, _ = _injector(FaultSpec("loss", start=0.010, duration=0.005))
+    _periods(inj, 30)
+    positions = [struct.unpack("<ff", d)[0] for _, d in sent]
+    assert positions == [float(k) for k in range(30) if not 10 <= k < 15]
+
+
+def test_latency_delays_by_whole_periods_in_lockstep_and_jitter_reorders() -> None:
+    inj, sent, _ = _injector(FaultSpec("latency", delay=0.002))
+    _periods(inj, 10)
+    # Frame k goes out at the advance of period k + 2.
+    assert [struct.unpack("<ff", d)[0] for _, d in sent] == [float(k) for k in range(8)]
+    inj, sent, _ = _injector(FaultSpec("latency", delay=0.0, jitter=0.005, seed=1))
+    _periods(inj, 400)
+    positions = [struct.unpack("<ff", d)[0] for _, d in sent]
+    assert sorted(positions) != positions  # some overtook others
+    assert sorted(positions) == [float(k) for k in range(len(positions))]  # none lost
+
+
+def test_reorder_sends_the_held_frame_after_the_next_and_duplicate_twice() -> None:
+    inj, sent, _ = _injector(FaultSpec("reorder", rate=1.0, start=0.002, duration=0.001))
+    _periods(inj, 5)
+    assert [struct.unpack("<ff", d)[0] for _, d in sent] == [0.0, 1.0, 3.0, 2.0, 4.0]
+    inj, sent, _ = _injector(FaultSpec("duplicate", rate=1.0, node=1))
+    _periods(inj, 3, node_ids=(0, 1))
+    assert [i for i, _ in sent] == [ENC0, ENC1, ENC1] * 3
+
+
+@pytest.mark.parametrize(
+    ("mode", "check"),
+    [
+        ("dlc", lambda d: len(d) == 6),
+        ("nan", lambda d: math.isnan(struct.unpack("<ff", d)[0])),
+        ("inf", lambda d: math.isinf(struct.unpack("<ff", d)[1])),
+        ("range", lambda d: struct.unpack("<ff", d)[1] == 1e9),
+    ],
+)
+def test_corrupt_modes(mode: str, check: Any) -> None:
+    inj, sent, _ = _injector(FaultSpec("corrupt", mode=mode))
+    inj.to_robot(ENC0, _enc(1.0))
+    inj.to_robot(arbitration_id(0, Cmd.HEARTBEAT), bytes(8))  # only encoder estimates are corrupted
+    assert check(sent[0][1]) and sent[1][1] == bytes(8)
+
+
+def test_state_faults_switch_on_and_back_off_at_their_window() -> None:
+    inj, _, emu = _injector(
+        FaultSpec("silent", node=1, start=0.002, duration=0.003),
+        FaultSpec("payload", start=0.001, factor=1.5),
+        FaultSpec("saturation", start=0.001, limit=20.0, node=0),
+    )
+    def silent() -> list[bool]:
+        return [a.silent for a in emu.axes]
+
+    inj.advance_to(0.0)
+    assert silent() == [False, False] and emu.plant.theta == (38.0, 20.0, 10.8)
+    inj.advance_to(0.002)
+    assert silent() == [False, True]
+    assert emu.plant.theta == pytest.approx((57.0, 30.0, 16.2))
+    assert (emu.axes[0].cfg.torque_limit, emu.axes[1].cfg.torque_limit) == (20.0, 200.0)
+    inj.advance_to(0.006)
+    assert silent() == [False, False]
+    assert [what for _, what in inj.events][-1] == "ended: silent(start=0.002, duration=0.003, node=1)"
+
+
+def test_emulator_death_ends_all_traffic_and_the_torque_record() -> None:
+    inj, sent, emu = _injector(FaultSpec("emulator_death", start=0.003))
+    _periods(inj, 6)
+    assert len(sent) == 3 and inj.dead
+    inj.on_frame(arbitration_id(0, Cmd.SET_INPUT_TORQUE), bytes(4))
+    assert emu.received == []
+    assert math.isnan(inj.zero_torque_time(0.0))  # nobody to apply anything
+
+
+def test_zero_torque_time_is_from_when_the_drives_stay_at_zero() -> None:
+    inj, _, emu = _injector(FaultSpec("node_error", start=0.004, node=0))
+    for k in range(10):
+        if k == 7:
+            emu.axes[1].torque = 0.0
+        inj.advance_to(k * 0.001)
+    assert emu.axes[0].errors == int(ODriveError06.MOTOR_OVER_TEMP)
+    # The torque set before the advance to 0.007 acts over [0.006, 0.007]: the emulator's zero-order hold.
+    assert inj.zero_torque_time(0.0) == pytest.approx(0.006)
+    assert inj.zero_torque_time(0.008) == pytest.approx(0.008)
+
+
+def test_faulty_bus_fails_sends_with_the_kernels_text_and_receives_nothing() -> None:
+    import can
+
+    a = can.Bus(interface="virtual", channel="faulty-bus-test")
+    b = can.Bus(interface="virtual", channel="faulty-bus-test")
+    bus = FaultyBus(a)
+    try:
+        b.send(can.Message(arbitration_id=1, data=b"x", is_extended_id=False))
+        bus.down = True
+        assert bus.recv(0.01) is None
+        with pytest.raises(can.CanOperationError, match="Network is down"):
+            bus.send(can.Message(arbitration_id=2, data=b"y", is_extended_id=False))
+        bus.down = False
+        assert bus.recv(0.5) is not None  # the frame queued while down was not lost by the wrapper
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+# --- the controller's reactions ---------------------------------------------------------------------------
+
+
+def test_implausible_encoder_estimates_are_counted_and_ignored() -> None:
+    drive = DriveIO(LoopbackIO(), WheelConfig(node_id=0, speed_limit=50.0), WheelConfig(node_id=1, direction=-1))
+    good = bytearray(ENCODER_ESTIMATES.pack(2.0, 49.0))
+    drive.age_tick()  # a tick, as the loop does before it reads the frames
+    assert drive.on_frame(0, Cmd.GET_ENCODER_ESTIMATES, good, 8) == FRAME_USED
+    for pos, vel in ((2.0, 51.0), (2.0, -1e9), (1e7, 0.0)):
+        frame = bytearray(ENCODER_ESTIMATES.pack(pos, vel))
+        assert drive.on_frame(0, Cmd.GET_ENCODER_ESTIMATES, frame, 8) == FRAME_OUT_OF_RANGE
+    assert drive.out_of_range == 3
+    assert drive.right.speed == pytest.approx(49.0 * 2 * math.pi)  # the last plausible value stays
+    assert drive.on_frame(0, Cmd.GET_ENCODER_ESTIMATES, good, 8) == FRAME_USED
+    assert drive.extra_feedback == 1  # a second estimate without a tick in between
+
+
+def test_speed_limit_is_a_validated_config_key() -> None:
+    data = scenario_dict("paper-multi")
+    data["wheels"] = {"right": {"node_id": 0, "speed_limit": -1.0}}
+    with pytest.raises(ConfigError, match=r"\[wheels\.right\] speed_limit: must be > 0"):
+        scenario_from_dict(data, "bad-wheels.toml")
+
+
+def test_the_first_cause_of_a_stop_is_latched() -> None:
+    res = run_lockstep(load_scenario("paper-single"), duration=2.0, faults=[parse_fault("silent:node=0,start=1")])
+    assert res.result == "stopped: stale_feedback"
+    sim = res.sim
+    assert int(sim.col("status")[-1]) == status.STALE_FEEDBACK
+    # Zero torque from the stopping tick on, in the record of that tick.
+    assert (float(sim.col("tau_right")[-1]), float(sim.col("tau_left")[-1])) == (0.0, 0.0)
+    assert res.counters["missed_feedback"] == 5  # periods 1 to 5 without node 0's estimate, then stale
+    assert np.all(sim.col("status")[:-1] == status.OK)
+
+
+# --- the reduced campaign (CI) ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory: pytest.TempPathFactory) -> list[Any]:
+    out = Path(tmp_path_factory.mktemp("faults"))
+    return run_campaign(("lockstep",), quick=True, out_dir=out)
+
+
+def test_campaign_covers_every_fault_kind() -> None:
+    from hil.faults import KINDS
+
+    kinds = {c.fault.kind for c in cases(quick=True) if c.fault is not None}
+    assert kinds == set(KINDS)
+    assert any(c.process_kill for c in cases(quick=True))
+
+
+def test_reduced_campaign_in_lockstep_meets_every_goal(campaign: list[Any]) -> None:
+    table = format_table(campaign)
+    failed = [f"{c.name}: {r}" for c, r in campaign if not r.goals_met(c)]
+    assert not failed, table
+    for case, row in campaign:
+        assert not row.crashed and row.log_ok, (case.name, row.log_note)
+        if case.detect:
+            assert row.detected, case.name
+        if "stale" in row.stop_reason and row.zero_note != "sent":  # "sent": the drives died with the emulator
+            assert row.zero_periods <= PERIODS_GOAL, (case.name, row.zero_periods)
+
+
+def test_campaign_stops_and_counters_are_the_expected_ones(campaign: list[Any]) -> None:
+    rows = {c.name: r for c, r in campaign}
+    assert rows["baseline"].final.startswith("completed")
+    assert rows["node 1 silent"].stop_reason.startswith("stale_feedback: node 1 (left wheel)")
+    assert rows["node 0 error"].stop_reason.startswith("node_error: node 0 (right wheel): error reported")
+    assert "Network is down" in rows["bus-off"].stop_reason
+    assert rows["bus-off"].zero_note == "drive watchdog"  # nothing can be sent: the drives' watchdog stops them
+    assert rows["emulator dies"].zero_note == "sent"
+    assert rows["wrong DLC 5 %"].counters["bad_dlc"] > 0
+    assert rows["NaN 5 %"].counters["nonfinite"] > 0
+    assert rows["out of range 5 %"].counters["out_of_range"] > 0
+    assert rows["saturation 20 N m"].counters["saturated_ticks"] > 0
+    # Detection within a handful of periods where the controller sees it directly.
+    for name in ("loss burst 100 ms", "node 1 silent", "NaN every frame"):
+        assert rows[name].t_detect == pytest.approx(0.005, abs=1e-6)  # stale after 5 periods
+
+
+REALTIME_SUBSET = ("node 1 silent", "node 0 error", "bus-off", "emulator dies", "emulator killed")
+
+
+def test_reduced_campaign_in_real_time(tmp_path: Path) -> None:
+    from tools.fault_campaign import run_case
+
+    sc = load_scenario("paper-multi")
+    chosen = [c for c in cases(quick=True) if c.name in REALTIME_SUBSET]
+    rows = [(c, run_case(c, "realtime", tmp_path, sc, start_default=2.0)) for c in chosen]
+    table = format_table(rows)
+    assert len(rows) == len(REALTIME_SUBSET)
+    for case, row in rows:
+        assert row.goals_met(case), table
+        assert row.detected and not row.crashed and row.log_ok, table
