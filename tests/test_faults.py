@@ -210,6 +210,7 @@ def test_state_faults_switch_on_and_back_off_at_their_window() -> None:
         FaultSpec("payload", start=0.001, factor=1.5),
         FaultSpec("saturation", start=0.001, limit=20.0, node=0),
     )
+
     def silent() -> list[bool]:
         return [a.silent for a in emu.axes]
 
