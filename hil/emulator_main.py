@@ -22,7 +22,8 @@ import threading
 import time
 from types import FrameType
 
-from hil.emulator import DriveEmulator, PythonCanPort, RealtimeEmulator
+from hil.emulator import DriveEmulator, Emit, PythonCanPort, RealtimeEmulator
+from hil.faults import FaultInjector, FaultSpec, parse_fault
 from hil.scenario import Scenario, load_scenario
 from hil.slcan_server import SlcanPty
 from wmr_rt.odrive_can import Version
@@ -37,6 +38,13 @@ def main() -> int:
     where.add_argument("--slcan-pty", action="store_true", help="present an slcan adapter on a pseudo-terminal")
     where.add_argument("--socketcan", metavar="CHANNEL", help="join a SocketCAN interface (vcan0)")
     ap.add_argument("--lockstep", metavar="SYNC_CHANNEL", help="lockstep: time from the controller on this channel")
+    ap.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND[:key=value,...]",
+        help="inject a fault (repeatable, see hil.faults), e.g. silent:node=1,start=5; added to the scenario's",
+    )
     ap.add_argument("--truth", default=None, help="lockstep: save the true pose at every period here (.npy)")
     ap.add_argument("--summary", default=None, help="write the JSON summary here at exit")
     ap.add_argument("--watchdog", type=float, default=0.1, help="axis watchdog timeout [s] (0: off)")
@@ -63,11 +71,13 @@ def main() -> int:
         if not args.socketcan:
             ap.error("--lockstep needs --socketcan CHANNEL (the control channel)")
         return _lockstep(args, sc, version)
+    faults = (*sc.faults, *(parse_fault(text) for text in args.fault))
     if args.slcan_pty:
         pty = SlcanPty()
         enc = 0.005 if args.encoder_period is None else args.encoder_period
-        emu = DriveEmulator(sc, pty.emit, version=version, watchdog_timeout=args.watchdog, encoder_period=enc)
-        pty.sink = emu.on_frame
+        emit, inj = _faulty(faults, pty.emit)
+        emu = DriveEmulator(sc, emit, version=version, watchdog_timeout=args.watchdog, encoder_period=enc)
+        pty.sink = _attach(inj, emu).on_frame
         pump = pty.pump
         print(f"SLCAN_PTY {pty.path}", flush=True)
 
@@ -79,17 +89,18 @@ def main() -> int:
 
         bus = can.Bus(interface="socketcan", channel=args.socketcan)
         port = PythonCanPort(bus)
+        emit, inj = _faulty(faults, port.emit)
         emu = DriveEmulator(
-            sc, port.emit, version=version, watchdog_timeout=args.watchdog, encoder_period=args.encoder_period
+            sc, emit, version=version, watchdog_timeout=args.watchdog, encoder_period=args.encoder_period
         )
-        port.emulator = emu
+        port.emulator = _attach(inj, emu)  # type: ignore[assignment]
         pump = port.pump
         print(f"SOCKETCAN {args.socketcan}", flush=True)
 
         def counts() -> dict[str, object]:
             return {"frames_in": port.frames_in, "frames_out": port.frames_out}
 
-    rt = RealtimeEmulator(emu, pump)
+    rt = RealtimeEmulator(_attach(inj, emu), pump)  # type: ignore[arg-type]
     rt.start()
     while not stop.is_set() and rt.thread.is_alive():
         stop.wait(0.05)
@@ -97,6 +108,23 @@ def main() -> int:
     time.sleep(0.01)
     _write_summary(args.summary, emu, counts())
     return 0
+
+
+def _faulty(faults: tuple[FaultSpec, ...], emit: Emit) -> tuple[Emit, FaultInjector | None]:
+    """The axes' emit, through a fault injector when there are faults (loop time 0: the first torque command
+    to armed drives, since this process cannot see the controller's clock)."""
+    if not faults:
+        return emit, None
+    inj = FaultInjector(faults, emit, auto_arm=True)
+    return inj.to_robot, inj
+
+
+def _attach(inj: FaultInjector | None, emu: DriveEmulator) -> DriveEmulator | FaultInjector:
+    if inj is None:
+        return emu
+    if inj.emulator is None:
+        inj.attach(emu)
+    return inj
 
 
 def _write_summary(path: str | None, emu: DriveEmulator, counts: dict[str, object]) -> None:
@@ -127,13 +155,15 @@ def _lockstep(args: argparse.Namespace, sc: Scenario, version: Version) -> int:
     sync = can.Bus(interface="socketcan", channel=args.lockstep)
     try:
         port = PythonCanPort(control)
+        emit, inj = _faulty((*sc.faults, *(parse_fault(text) for text in args.fault)), port.emit)
         emu = DriveEmulator(
-            sc, port.emit, version=version, watchdog_timeout=args.watchdog, encoder_period=args.encoder_period
+            sc, emit, version=version, watchdog_timeout=args.watchdog, encoder_period=args.encoder_period
         )
-        port.emulator = emu
+        target = _attach(inj, emu)
+        port.emulator = target  # type: ignore[assignment]
         print(f"LOCKSTEP {args.socketcan} {args.lockstep}", flush=True)
         try:
-            res = serve(emu, port, sync)
+            res = serve(target, port, sync)  # type: ignore[arg-type]
         except LockstepError as exc:
             print(f"emulator: lockstep failed: {exc}", file=sys.stderr, flush=True)
             return 1

@@ -63,6 +63,7 @@ CORRUPT_MODES = ("dlc", "nan", "inf", "range")
 FRAME_KINDS = ("loss", "latency", "reorder", "duplicate", "corrupt")
 
 _ENC = int(Cmd.GET_ENCODER_ESTIMATES)
+_TORQUE = int(Cmd.SET_INPUT_TORQUE)
 _ENC_STRUCT = struct.Struct("<ff")
 
 
@@ -233,8 +234,11 @@ class FaultInjector:
     :meth:`to_robot` as its ``emit``, then :meth:`attach` it; give the port this object as its ``emulator`` and
     call :meth:`advance_to` instead of the emulator's. Faults act only once :meth:`arm` has set loop time 0."""
 
-    def __init__(self, faults: Iterable[FaultSpec], emit: Callable[[int, bytes], None], seed: int = 0) -> None:
+    def __init__(
+        self, faults: Iterable[FaultSpec], emit: Callable[[int, bytes], None], seed: int = 0, auto_arm: bool = False
+    ) -> None:
         self.faults = tuple(faults)
+        self.auto_arm = auto_arm  # arm at the first torque command to armed drives (an emulator in its own process)
         seeds = [f.seed for f in self.faults] or [0]
         rng = np.random.default_rng([seed, *seeds])
         self._emit = emit
@@ -302,6 +306,8 @@ class FaultInjector:
         if is_remote:
             self.emulator.on_frame(can_id, data, True)
             return
+        if self.t0 is None and self.auto_arm and (can_id & 0x1F) == _TORQUE and all(a.armed for a in self.axes):
+            self.arm()
         t = self.loop_time()
         active = [f for f in self._active(t, FRAME_KINDS) if f.direction in ("to_drives", "both")]
         active = [f for f in active if f.kind != "corrupt"]  # corrupt models the drives' encoder frames

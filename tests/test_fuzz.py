@@ -106,6 +106,33 @@ def test_config_values_get_config_errors(data: st.DataObject) -> None:
         assert str(exc).startswith("fuzz.toml")
 
 
+FAULT_KEYS = ["kind", "start", "duration", "node", "direction", "rate", "delay", "jitter", "mode", "error", "factor"]
+
+
+@given(st.text(max_size=60))
+def test_fault_spec_parser_on_random_text(text: str) -> None:
+    from hil.faults import FaultSpec, parse_fault
+
+    try:
+        f = parse_fault(text)
+    except ConfigError as exc:
+        assert str(exc).startswith("--fault")
+    else:
+        assert isinstance(f, FaultSpec)
+
+
+@given(st.dictionaries(st.sampled_from(FAULT_KEYS), LEAVES, max_size=5))
+def test_scenario_faults_tables_get_config_errors(entry: dict[str, Any]) -> None:
+    d = scenario_dict("paper-multi")
+    d["faults"] = [entry]
+    try:
+        sc = scenario_from_dict(d, "fuzz.toml")
+    except ConfigError as exc:
+        assert str(exc).startswith("fuzz.toml")
+    else:
+        assert len(sc.faults) == 1
+
+
 @pytest.fixture(scope="module")
 def small_log(tmp_path_factory: pytest.TempPathFactory) -> bytes:
     from hil.scenario import load_scenario
