@@ -15,11 +15,15 @@ period as an (n, 4) array [t, x, y, phi] with ``--truth``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
+import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from pathlib import Path
 from types import FrameType
 
 from hil.emulator import DriveEmulator, Emit, PythonCanPort, RealtimeEmulator
@@ -27,6 +31,37 @@ from hil.faults import FaultInjector, FaultSpec, parse_fault
 from hil.scenario import Scenario, load_scenario
 from hil.slcan_server import SlcanPty
 from wmr_rt.odrive_can import Version
+
+
+@contextlib.contextmanager
+def spawned(*args: str, ready: str, new_session: bool = False) -> Iterator[tuple[subprocess.Popen[str], str]]:
+    """``python -m hil.emulator_main ARGS`` as a child process, once it has printed its ready line (``SLCAN_PTY
+    /dev/pts/N``, ``SOCKETCAN vcan0``, ``LOCKSTEP ...``): yields the process and that line; at exit it is sent
+    SIGTERM (SIGKILL after 10 s) and reaped. ``new_session``: its own process group (to kill it as a whole)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil.emulator_main", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=new_session,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline().strip()
+        if not line.startswith(ready):
+            proc.kill()
+            err = proc.communicate(timeout=10)[1]
+            raise RuntimeError(f"the emulator process did not start (said {line!r}): {err.strip()[-500:]}")
+        yield proc, line
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+        try:
+            proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate(timeout=10)
 
 
 def main() -> int:

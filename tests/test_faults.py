@@ -364,32 +364,13 @@ def test_reduced_campaign_in_real_time(tmp_path: Path) -> None:
 
 def test_emulator_process_takes_faults_from_its_command_line(tmp_path: Path) -> None:
     """``hil.emulator_main --fault``: loop time 0 is the first torque command to the armed drives."""
-    import subprocess
-    import sys
-
+    from hil.emulator_main import spawned
     from hil.hil_run import robot_config_for
     from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig
     from wmr_rt.run import run_robot
 
-    emu = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "hil.emulator_main",
-            "--slcan-pty",
-            "--watchdog",
-            "0.5",
-            "--fault",
-            "silent:node=1,start=1",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert emu.stdout is not None
-        line = emu.stdout.readline().strip()
-        assert line.startswith("SLCAN_PTY "), line
+    args = ("--slcan-pty", "--watchdog", "0.5", "--fault", "silent:node=1,start=1")
+    with spawned(*args, ready="SLCAN_PTY ") as (_, line):
         cfg = robot_config_for(
             load_scenario("paper-multi"),
             bus=BusConfig(interface="slcan", channel=line.split()[1], bitrate=1_000_000, sleep_after_open=0.0),
@@ -397,9 +378,6 @@ def test_emulator_process_takes_faults_from_its_command_line(tmp_path: Path) -> 
             drive=DriveConfig(stale_periods=250),  # this VM's stalls: see test_hil
         )
         rep = run_robot(cfg, log=lambda m: None, log_path=tmp_path / "silent.mcap")
-    finally:
-        emu.terminate()
-        emu.communicate(timeout=20)
     assert rep.result == "safe stop: stale_feedback", rep.result
     assert "node 1 (left wheel): no encoder estimate" in rep.stop_reason, rep.stop_reason
     assert 1.0 < rep.stop_time < 2.5  # 1 s after the first command, then 250 periods without node 1

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from hil.emulator import DriveEmulator
+from hil.emulator_main import spawned
 from hil.hil_run import robot_config_for, run_lockstep, run_realtime
 from hil.scenario import load_scenario
 from hil.simulator import SimResult, simulate
@@ -221,39 +222,15 @@ def test_sigkill_of_the_controller_still_leaves_a_readable_log(tmp_path: Path) -
 
 def test_two_processes_over_slcan_on_a_pty(tmp_path: Path) -> None:
     summary_file = tmp_path / "emulator.json"
-    emu = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "hil.emulator_main",
-            "--scenario",
-            "paper-multi",
-            "--slcan-pty",
-            "--watchdog",
-            "0.5",
-            "--summary",
-            str(summary_file),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=ROOT,
-    )
-    try:
-        assert emu.stdout is not None
-        line = emu.stdout.readline().strip()
-        assert line.startswith("SLCAN_PTY "), line
-        path = line.split()[1]
+    args = ("--scenario", "paper-multi", "--slcan-pty", "--watchdog", "0.5", "--summary", str(summary_file))
+    with spawned(*args, ready="SLCAN_PTY ") as (_, line):
         cfg = robot_config_for(
             load_scenario("paper-multi"),
-            bus=BusConfig(interface="slcan", channel=path, bitrate=1_000_000, sleep_after_open=0.0),
+            bus=BusConfig(interface="slcan", channel=line.split()[1], bitrate=1_000_000, sleep_after_open=0.0),
             loop=LoopConfig(duration=10.0),
             drive=DriveConfig(stale_periods=250),
         )
         rep = run_robot(cfg, log=lambda m: None)
-    finally:
-        emu.send_signal(signal.SIGTERM)
-        emu.communicate(timeout=20)
     assert rep.result == "completed", rep.result
     # Feedback every 5 ms over slcan (see hil.emulator_main) and this VM's stalls: centimetre tracking, from 1.1 m.
     assert rep.tracking_error < 0.03, rep.tracking_error

@@ -7,20 +7,18 @@ Linux or QEMU/TCG), with vcan0 and vcan1 up; elsewhere they skip with "no AF_CAN
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import struct
 import subprocess
-import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from hil.emulator_main import spawned
 from hil.hil_run import robot_config_for, run_lockstep, run_lockstep_remote
 from hil.scenario import load_scenario
 from wmr_rt.frame_io import RawCanIO
@@ -43,27 +41,6 @@ def _bus(channel: str = "vcan0", **kw: Any) -> Any:
     import can
 
     return can.Bus(interface="socketcan", channel=channel, **kw)
-
-
-@contextlib.contextmanager
-def _emulator(*args: str, ready: str) -> Iterator[subprocess.Popen[str]]:
-    """``python -m hil.emulator_main ARGS`` until it prints ``ready``; SIGTERM and reaped at exit."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.emulator_main", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=ROOT,
-    )
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline().strip()
-        assert line.startswith(ready), (line, proc.stderr.read() if proc.stderr else "")
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-        proc.communicate(timeout=30)
 
 
 def test_python_can_socketcan_back_to_back() -> None:
@@ -148,7 +125,7 @@ def test_lockstep_two_processes_on_vcan0_agree_with_the_virtual_bus(tmp_path: Pa
     duration = 20.0
     truth_file, summary_file = tmp_path / "truth.npy", tmp_path / "summary.json"
     args = ["--scenario", "paper-multi", "--socketcan", "vcan0", "--lockstep", "vcan1"]
-    with _emulator(*args, "--truth", str(truth_file), "--summary", str(summary_file), ready="LOCKSTEP") as emu:
+    with spawned(*args, "--truth", str(truth_file), "--summary", str(summary_file), ready="LOCKSTEP") as (emu, _):
         remote = run_lockstep_remote(sc, _bus("vcan0"), _bus("vcan1"), duration=duration)
         emu.wait(timeout=30)
     assert emu.returncode == 0
@@ -180,7 +157,7 @@ def test_run_robot_in_real_time_against_the_emulator_process(interface: str, tmp
     """Bring-up, the loop and shutdown of the deployed program (run_robot) on vcan0, the emulator in real time."""
     summary_file = tmp_path / "emulator.json"
     args = ["--scenario", "paper-multi", "--socketcan", "vcan0", "--watchdog", "0.5", "--summary", str(summary_file)]
-    with _emulator(*args, ready="SOCKETCAN"):
+    with spawned(*args, ready="SOCKETCAN"):
         cfg = robot_config_for(
             load_scenario("paper-multi"),
             bus=BusConfig(interface=interface, channel="vcan0"),
@@ -211,7 +188,7 @@ def test_interface_down_is_a_bus_error_and_a_safe_stop(interface: str, tmp_path:
     )
     messages: list[str] = []
     try:
-        with _emulator(*args, ready="SOCKETCAN"):
+        with spawned(*args, ready="SOCKETCAN"):
             import threading
 
             timer = threading.Timer(1.5, lambda: subprocess.run(["ip", "link", "set", "vcan1", "down"], check=True))

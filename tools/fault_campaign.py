@@ -21,7 +21,6 @@ import argparse
 import math
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -32,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.emulator_main import spawned
 from hil.faults import FaultSpec
 from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import Scenario, load_scenario
@@ -260,19 +260,9 @@ def run_case(case: Case, mode: str, out_dir: Path, sc: Scenario, start_default: 
 
 def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start: float) -> Row:
     """``wmr-rt run``'s code over slcan against the emulator process, which is SIGKILLed at loop time ``start``."""
-    emu = subprocess.Popen(
-        [sys.executable, "-m", "hil.emulator_main", "--scenario", sc.name, "--slcan-pty", "--watchdog", "0.5"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        start_new_session=True,
-    )
     killed_at = [math.nan]
-    try:
-        assert emu.stdout is not None
-        line = emu.stdout.readline().strip()
-        if not line.startswith("SLCAN_PTY "):
-            raise RuntimeError(f"emulator did not start: {line!r}")
+    args = ("--scenario", sc.name, "--slcan-pty", "--watchdog", "0.5")
+    with spawned(*args, ready="SLCAN_PTY ", new_session=True) as (emu, line):
         cfg = robot_config_for(
             sc,
             bus=BusConfig(interface="slcan", channel=line.split()[1], bitrate=1_000_000, sleep_after_open=0.0),
@@ -292,10 +282,6 @@ def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start:
                     threading.Timer(start, kill).start()
 
         rep = run_robot(cfg, log=on_log, log_path=log_path)
-    finally:
-        if emu.poll() is None:
-            os.killpg(emu.pid, signal.SIGKILL)
-        emu.wait(timeout=10)
     row.final = rep.result
     row.stop_reason = rep.stop_reason
     row.counters = rep.counters
