@@ -29,11 +29,14 @@ from wmr_rt.status import BUS_ERROR
 
 pytestmark = pytest.mark.socketcan
 ROOT = Path(__file__).resolve().parents[1]
-# Under QEMU without KVM (the fallback VM route) Python runs ~10x slower: the 1 kHz loop cannot keep its
-# deadlines there, so the real-time tests only ask it to keep running (skipped deadlines are counted, not fatal).
+# Under QEMU without KVM (the fallback VM route) Python runs ~10x slower and the controller and the emulator
+# share one CPU: neither keeps 1 kHz there. The real-time tests then check only the functions (bring-up, loop,
+# shutdown, the bus error): skipped deadlines, late feedback and a late drive watchdog are not failures there.
 SLOW_VM = os.environ.get("WMR_RT_VM") == "qemu-tcg"
 RT_OVERRUNS = 1_000_000 if SLOW_VM else LoopConfig(duration=1.0).max_consecutive_overruns
-RT_STALE = 2000 if SLOW_VM else 250
+RT_STALE = 1_000_000 if SLOW_VM else 250
+RT_WATCHDOG = "30" if SLOW_VM else "0.5"  # the emulated drives' watchdog [s]
+RT_SECONDS = 1.0 if SLOW_VM else 3.0
 CAN_ERR_FLAG = 0x20000000
 
 
@@ -156,12 +159,21 @@ def test_lockstep_two_processes_on_vcan0_agree_with_the_virtual_bus(tmp_path: Pa
 def test_run_robot_in_real_time_against_the_emulator_process(interface: str, tmp_path: Path) -> None:
     """Bring-up, the loop and shutdown of the deployed program (run_robot) on vcan0, the emulator in real time."""
     summary_file = tmp_path / "emulator.json"
-    args = ["--scenario", "paper-multi", "--socketcan", "vcan0", "--watchdog", "0.5", "--summary", str(summary_file)]
+    args = [
+        "--scenario",
+        "paper-multi",
+        "--socketcan",
+        "vcan0",
+        "--watchdog",
+        RT_WATCHDOG,
+        "--summary",
+        str(summary_file),
+    ]
     with spawned(*args, ready="SOCKETCAN"):
         cfg = robot_config_for(
             load_scenario("paper-multi"),
             bus=BusConfig(interface=interface, channel="vcan0"),
-            loop=LoopConfig(duration=3.0, max_consecutive_overruns=RT_OVERRUNS),
+            loop=LoopConfig(duration=RT_SECONDS, max_consecutive_overruns=RT_OVERRUNS),
             drive=DriveConfig(stale_periods=RT_STALE),
         )
         rep = run_robot(cfg, log=lambda m: None, log_path=tmp_path / "run.mcap")
@@ -169,17 +181,20 @@ def test_run_robot_in_real_time_against_the_emulator_process(interface: str, tmp
     assert sum("CLOSED_LOOP_CONTROL" in line for line in rep.bringup) == 2, rep.bringup
     summary = json.loads(summary_file.read_text())
     assert [a["state"] for a in summary["axes"]] == ["IDLE", "IDLE"]
-    assert all(a["frames_in"] > 1000 for a in summary["axes"])  # about 3000 torque commands each
+    n = round(RT_SECONDS / 0.001)  # ticks; each sends one torque command per axis
+    assert all(a["frames_in"] > n // 3 for a in summary["axes"])
     from tools.flight_log import load
 
     log = load(tmp_path / "run.mcap")
-    assert log.finished and len(log.frames) > 6000
+    assert log.finished and len(log.frames) > 2 * n
 
 
 @pytest.mark.parametrize("interface", ["socketcan", "raw"])
 def test_interface_down_is_a_bus_error_and_a_safe_stop(interface: str, tmp_path: Path) -> None:
     """vcan1 taken down mid-run: the send fails with the kernel's own message, the loop stops with BUS_ERROR."""
-    args = ["--scenario", "paper-multi", "--socketcan", "vcan1", "--watchdog", "0.5"]
+    import threading
+
+    args = ["--scenario", "paper-multi", "--socketcan", "vcan1", "--watchdog", RT_WATCHDOG]
     cfg = robot_config_for(
         load_scenario("paper-multi"),
         bus=BusConfig(interface=interface, channel="vcan1"),
@@ -187,16 +202,21 @@ def test_interface_down_is_a_bus_error_and_a_safe_stop(interface: str, tmp_path:
         drive=DriveConfig(stale_periods=RT_STALE),
     )
     messages: list[str] = []
+    timers: list[threading.Timer] = []
+
+    def on_log(msg: str) -> None:
+        messages.append(msg)
+        if sum("CLOSED_LOOP_CONTROL" in m for m in messages) == 2 and not timers:  # bring-up done: the loop runs
+            timers.append(threading.Timer(0.5, subprocess.run, (["ip", "link", "set", "vcan1", "down"],)))
+            timers[0].start()
+
     try:
         with spawned(*args, ready="SOCKETCAN"):
-            import threading
-
-            timer = threading.Timer(1.5, lambda: subprocess.run(["ip", "link", "set", "vcan1", "down"], check=True))
-            timer.start()
             try:
-                rep = run_robot(cfg, log=messages.append, log_path=tmp_path / "down.mcap")
+                rep = run_robot(cfg, log=on_log, log_path=tmp_path / "down.mcap")
             finally:
-                timer.join()
+                for timer in timers:
+                    timer.join()
     finally:
         subprocess.run(["ip", "link", "set", "vcan1", "up"], check=True)
     assert rep.status == BUS_ERROR, (rep.result, messages)
