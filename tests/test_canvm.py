@@ -96,3 +96,36 @@ def test_setup_failure_is_a_failing_exit_status(
 def test_uml_version_gate() -> None:
     assert uml._version_tuple("7.2um1") == (7, 2) >= uml.MIN_VERSION
     assert uml._version_tuple("6.12um1+b22") == (6, 12) < uml.MIN_VERSION
+
+
+def test_apt_steps_retry_a_network_hiccup_then_name_the_failure(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tools.canvm import common
+
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    count = tmp_path / "count"
+    fake = bin_dir / "apt-get"
+    # Fails (exit 100, apt's network error) until it has been called ``$OK_AFTER`` times.
+    fake.write_text(
+        "#!/bin/sh\n"
+        f"n=$(cat {count} 2>/dev/null || echo 0); n=$((n + 1)); echo $n > {count}\n"
+        'if [ "$n" -lt "$OK_AFTER" ]; then\n'
+        '  echo "E: Failed to fetch http://mirror/x  Temporary failure" >&2; exit 100\n'
+        "fi\n"
+        'echo "fetched $*"\n'
+    )
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}:/usr/bin:/bin")
+    monkeypatch.setattr(common.time, "sleep", lambda s: None)
+    said: list[str] = []
+    apt = common.AptDownloads(tmp_path / "apt", ("bookworm",), said.append)
+    (tmp_path / "apt" / "debs").mkdir(parents=True)
+    monkeypatch.setenv("OK_AFTER", "3")
+    assert apt._apt("update").strip() == "fetched update"
+    assert len(said) == 2 and "Temporary failure" in said[0]
+    count.unlink()
+    monkeypatch.setenv("OK_AFTER", "99")
+    with pytest.raises(VmSetupError, match=r"apt-get update failed \(100\) 3 times: E: Failed to fetch"):
+        apt._apt("update")

@@ -13,6 +13,7 @@ import shlex
 import shutil
 import subprocess
 import tempfile
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -155,18 +156,23 @@ class AptDownloads:
             'APT::Sandbox::User "root";\n'
         )
 
-    def _apt(self, *args: str) -> str:
+    def _apt(self, *args: str, attempts: int = 3) -> str:
+        """``apt-get ARGS`` with the private configuration; a network hiccup gets two more tries."""
         env = dict(os.environ, APT_CONFIG=str(self.conf))
-        try:
-            done = subprocess.run(
-                ["apt-get", *args], check=False, env=env, capture_output=True, text=True, cwd=self.root / "debs"
-            )
-        except FileNotFoundError as exc:
-            raise VmSetupError("apt-get not found: the VM packages come from Debian's archive") from exc
-        if done.returncode != 0:
-            tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
-            raise VmSetupError(f"apt-get {' '.join(args)} failed ({done.returncode}): {' | '.join(tail)}")
-        return done.stdout
+        for attempt in range(1, attempts + 1):
+            try:
+                done = subprocess.run(
+                    ["apt-get", *args], check=False, env=env, capture_output=True, text=True, cwd=self.root / "debs"
+                )
+            except FileNotFoundError as exc:
+                raise VmSetupError("apt-get not found: the VM packages come from Debian's archive") from exc
+            if done.returncode == 0:
+                return done.stdout
+            tail = " | ".join((done.stderr or done.stdout).strip().splitlines()[-3:])
+            if attempt < attempts:
+                self.log(f"apt-get {args[0]} failed ({done.returncode}: {tail}); retrying in {2 * attempt} s")
+                time.sleep(2 * attempt)
+        raise VmSetupError(f"apt-get {' '.join(args)} failed ({done.returncode}) {attempts} times: {tail}")
 
     def fetch(self, packages: Sequence[str]) -> list[Path]:
         """Download ``packages`` (``name/suite`` or ``name=version``) as .deb files; return their paths."""
