@@ -61,6 +61,7 @@ class AxisConfig:
     torque_limit: float = 200.0  # [N m] at the motor; Set_Input_Torque is clamped to it
     heartbeat_period: float = 0.1  # [s]; 0 disables
     encoder_period: float = 0.001  # [s]; 0 disables
+    torques_period: float = 0.0  # [s] cyclic Get_Torques (0.6: torques_msg_rate_ms); 0 disables
     watchdog_timeout: float = 0.0  # [s]; 0 disables
     firmware: tuple[int, int, int] = (0, 6, 10)  # reported by Get_Version (0.6)
     bus_voltage: float = 24.0  # [V]
@@ -105,6 +106,7 @@ class ODriveAxis:
         self.last_fed = 0.0
         self.next_heartbeat = 0.0
         self.next_encoder = 0.0
+        self.next_torques = 0.0
         self.frames_in = 0
         self.silent = False  # fault injection: stop talking (a dead node)
         self.stuck_error = 0  # fault injection: error bits Clear_Errors cannot clear (a hardware fault)
@@ -139,6 +141,9 @@ class ODriveAxis:
         if cfg.encoder_period > 0.0 and now >= self.next_encoder - 1e-9:
             self.next_encoder = _next_due(self.next_encoder, cfg.encoder_period, now)
             self._send_encoder()
+        if cfg.torques_period > 0.0 and self.profile.version is Version.V0_6 and now >= self.next_torques - 1e-9:
+            self.next_torques = _next_due(self.next_torques, cfg.torques_period, now)
+            self._send(Cmd.GET_TORQUES, GET_TORQUES_06.pack(self.input_torque, self.torque))
         if cfg.heartbeat_period > 0.0 and now >= self.next_heartbeat - 1e-9:
             self.next_heartbeat = _next_due(self.next_heartbeat, cfg.heartbeat_period, now)
             self.send_heartbeat()

@@ -42,6 +42,7 @@ class DriveEmulator:
         encoder_period: float | None = None,
         heartbeat_period: float = 0.1,
         watchdog_timeout: float = 0.1,
+        torques_period: float = 0.01,
     ) -> None:
         self.scenario = sc
         robot = sc.robot
@@ -60,6 +61,7 @@ class DriveEmulator:
                     torque_limit=w.torque_limit,
                     heartbeat_period=heartbeat_period,
                     encoder_period=enc,
+                    torques_period=torques_period,  # 0.6 only: the torque setpoint the drive applies
                     watchdog_timeout=watchdog_timeout,
                 ),
                 emit,

@@ -22,8 +22,8 @@ Kinds (parameters besides start/duration):
 ``emulator_death`` the emulator stops: no more frames, no more plant (a crashed process; in
                    :mod:`tools.fault_campaign` also a real SIGKILL of the emulator process)
 ``payload``        the plant's mass, inertia and m_c d are multiplied by ``factor`` (default 1.5: +50 % payload)
-``saturation``     the drives' torque limit drops to ``limit`` N m at the motor (a derating the drive reports; the
-                   controller's clamp is set to the same limit, see :meth:`FaultInjector.on_robot_tick`)
+``saturation``     the drives' torque limit drops to ``limit`` N m at the motor, below the configured one the controller
+                   clamps to (a derating): the drive clamps silently; its Get_Torques setpoint shows it
 =================  ===================================================================================================
 
 ``direction`` is ``to_robot`` (feedback; the default), ``to_drives`` (commands) or ``both``; ``node`` is a node id
@@ -238,7 +238,8 @@ class FaultInjector:
         self, faults: Iterable[FaultSpec], emit: Callable[[int, bytes], None], seed: int = 0, auto_arm: bool = False
     ) -> None:
         self.faults = tuple(faults)
-        self.auto_arm = auto_arm  # arm at the first torque command to armed drives (an emulator in its own process)
+        self.auto_arm = auto_arm  # arm when the loop's commands start (an emulator in its own process)
+        self._last_torque: dict[int, float] = {}
         seeds = [f.seed for f in self.faults] or [0]
         rng = np.random.default_rng([seed, *seeds])
         self._emit = emit
@@ -248,7 +249,6 @@ class FaultInjector:
         self.t0: float | None = None  # emulator time of loop time 0
         self.dead = False
         self.robot_bus: FaultyBus | None = None
-        self.robot_drive: Any = None  # the robot's DriveIO, for the saturation fault's clamp
         self._state_on: set[int] = set()  # indices of state faults applied
         self.events: list[tuple[float, str]] = []  # (loop time, what happened), for the log and the campaign
         self.torques: list[tuple[float, float, float]] = []  # (loop time, right, left motor torque) per advance
@@ -307,7 +307,14 @@ class FaultInjector:
             self.emulator.on_frame(can_id, data, True)
             return
         if self.t0 is None and self.auto_arm and (can_id & 0x1F) == _TORQUE and all(a.armed for a in self.axes):
-            self.arm()
+            # Bring-up feeds zero torque every 10 ms while it waits for closed loop; the loop sends every period.
+            # Loop time 0: the first torque command less than 5 ms after the previous one to the same node.
+            node = (can_id >> 5) & 0x3F
+            last = self._last_torque.get(node)
+            now = self.emulator.now
+            self._last_torque[node] = now
+            if last is not None and now - last < 0.005 - 1e-9:
+                self.arm(last)
         t = self.loop_time()
         active = [f for f in self._active(t, FRAME_KINDS) if f.direction in ("to_drives", "both")]
         active = [f for f in active if f.kind != "corrupt"]  # corrupt models the drives' encoder frames
@@ -329,8 +336,9 @@ class FaultInjector:
         self.down.release(t_emulator)
         emu = self.emulator
         if self.t0 is not None:
-            # The motor torques the plant integrates from here on, at the loop time they start.
-            self.torques.append((emu.now - self.t0, emu.axes[0].torque, emu.axes[1].torque))
+            # The motor torques the drives hold now, stamped with this advance's time: a command that arrived
+            # since the last advance counts from now (conservative; the plant applies it from the last advance).
+            self.torques.append((t_emulator - self.t0, emu.axes[0].torque, emu.axes[1].torque))
         emu.advance_to(t_emulator)
 
     def _apply_states(self, t: float) -> bool:
@@ -370,16 +378,12 @@ class FaultInjector:
                     a.cfg.torque_limit = f.limit if on else lim0
 
     def on_robot_tick(self, t: float, drive: Any) -> None:
-        """The robot side of the faults, at loop time ``t``: its interface (bus-off) and its clamp (saturation)."""
+        """The robot side of the faults, at loop time ``t``: its own interface going down (bus-off)."""
         for f in self.faults:
             on = f.start <= t + 1e-9 < f.end
             if f.kind == "bus_off" and self.robot_bus is not None and self.robot_bus.down != on:
                 self.robot_bus.down = on
                 self.events.append((t, f"{'injected' if on else 'ended'}: {f.label()}"))
-            elif f.kind == "saturation" and on:
-                for w in (drive.right, drive.left):
-                    if f.node in (-1, w.node_id) and w.limit != f.limit:
-                        w.limit = f.limit
 
     def zero_torque_time(self, after: float) -> float:
         """The loop time (>= ``after``) from which both drives applied zero torque to the end of the record;

@@ -167,7 +167,7 @@ def _lockstep(
     h = sc.controller.period
     T = sc.sim.duration if duration is None else duration
     n = round(T / h) + 1
-    io, drive, ctrl, loop = _robot(sc, bus_robot, stale_periods)
+    io, drive, ctrl, loop = _robot(sc, bus_robot, stale_periods, version)
     clock = SimulatedClock()
 
     def sim_sleep(dt: float) -> None:  # bring-up waits in simulated time: the emulator runs meanwhile
@@ -224,14 +224,21 @@ def _lockstep(
         result = _result(code, sched)
         stop = _stop_fields(loop)  # before shutdown's frames touch the counters
     finally:
-        drive.zero()
-        side.pump()
-        shutdown_log = shut_down(bus)
-        side.finish()
-        if recorder is not None:
-            _log_events(recorder, bringup_log, result, shutdown_log, loop, inj, written * h, stop.get("counters", {}))
-        io.close()
-        bus_robot.shutdown()
+        # Each step runs whatever the one before it raised (an emulator that stopped answering, say): the log is
+        # finished and the bus closed in every case.
+        try:
+            drive.zero()
+            side.pump()
+            shutdown_log = shut_down(bus)
+            side.finish()
+        finally:
+            try:
+                if recorder is not None:
+                    counters = stop.get("counters", {})
+                    _log_events(recorder, bringup_log, result, shutdown_log, loop, inj, written * h, counters)
+            finally:
+                io.close()
+                bus_robot.shutdown()
     return HilResult(
         sim=_sim_result(sc, data[:written], ctrl, wall),
         result=result,
@@ -304,7 +311,7 @@ def run_realtime(
     if inj is not None and any(f.kind == "bus_off" for f in faults):
         bus_robot = inj.robot_bus = FaultyBus(bus_robot)
     rt_emu = RealtimeEmulator(inj or emu, port.pump)  # type: ignore[arg-type]
-    io, drive, ctrl, loop = _robot(sc, bus_robot, stale_periods)
+    io, drive, ctrl, loop = _robot(sc, bus_robot, stale_periods, version)
     bus = Bus(io, profile(version), drive)
     recorder = _recorder(log_path, sc, loop, "virtual")
     data, row = _record_buffer(n)
@@ -346,16 +353,21 @@ def run_realtime(
         result = _result(code, sched)
         stop = _stop_fields(loop)
     finally:
-        drive.zero()
-        shutdown_log = shut_down(bus)
-        time.sleep(linger)
-        rt_emu.stop()
-        states = [f"node {a.node_id}: {a.state.name}, error {a.error:#x}" for a in emu.axes]
-        if recorder is not None:
-            _log_events(recorder, bringup_log, result, shutdown_log, loop, inj, written * h, stop.get("counters", {}))
-        io.close()
-        bus_robot.shutdown()
-        bus_emu.shutdown()
+        try:
+            drive.zero()
+            shutdown_log = shut_down(bus)
+            time.sleep(linger)
+            rt_emu.stop()  # re-raises what the emulator thread died of, after this finally has run
+        finally:
+            states = [f"node {a.node_id}: {a.state.name}, error {a.error:#x}" for a in emu.axes]
+            try:
+                if recorder is not None:
+                    counters = stop.get("counters", {})
+                    _log_events(recorder, bringup_log, result, shutdown_log, loop, inj, written * h, counters)
+            finally:
+                io.close()
+                bus_robot.shutdown()
+                bus_emu.shutdown()
     return HilResult(
         sim=_sim_result(sc, data[:written], ctrl),
         result=result,
@@ -395,10 +407,12 @@ def _emulator(
     return port, emu, inj
 
 
-def _robot(sc: Scenario, bus: Any, stale_periods: int) -> tuple[PythonCanIO, DriveIO, Controller, ControlLoop]:
+def _robot(
+    sc: Scenario, bus: Any, stale_periods: int, version: Version
+) -> tuple[PythonCanIO, DriveIO, Controller, ControlLoop]:
     """The robot's side on ``bus``: frame I/O, drives, controller, control loop."""
     io = PythonCanIO(bus)
-    drive = DriveIO(io, sc.wheels.right, sc.wheels.left)
+    drive = DriveIO(io, sc.wheels.right, sc.wheels.left, torque_reports=version is Version.V0_6)
     ctrl = Controller(sc.robot, sc.controller, make_trajectory(sc.trajectory))
     return io, drive, ctrl, ControlLoop(ctrl, drive, stale_ticks=stale_periods)
 

@@ -15,8 +15,8 @@ ACK        0x7E3   u32 in, u32 out       the emulator's frame counts on the cont
 
 ``n`` counts the frames the controller has *sent* on the control channel (a :class:`CountingBus` wraps its bus),
 so delivery is exact whatever the kernel's scheduling: the emulator waits for frame n and takes no frame beyond
-it, as ``port.pump()`` in one process would have seen. The emulator's frames go out before its ACK, on the same
-host, and the controller reads its control socket only after the ACK.
+it, as ``port.pump()`` in one process would have seen. The other way, the ACK carries how many frames the
+emulator has sent, and the controller's side reads that many off its socket before it ticks.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import struct
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -43,15 +44,38 @@ class LockstepError(RuntimeError):
 
 
 class CountingBus:
-    """A python-can bus that counts the frames sent through it (everything else is the wrapped bus's)."""
+    """A python-can bus that counts the frames sent and received through it, and can read ahead: after the
+    emulator's ACK, :meth:`fill_until` takes its frames off the socket into a queue that :meth:`recv` serves first,
+    so that the controller's next poll sees all of them whatever the kernel's delivery order across channels.
+    Everything else is the wrapped bus's."""
 
     def __init__(self, bus: Any) -> None:
         self._bus = bus
         self.sent = 0
+        self.received = 0
+        self._queue: deque[Any] = deque()
 
     def send(self, msg: Any, timeout: float | None = None) -> None:
         self._bus.send(msg, timeout)
         self.sent += 1
+
+    def recv(self, timeout: float | None = None) -> Any:
+        if self._queue:
+            return self._queue.popleft()
+        msg = self._bus.recv(timeout)
+        if msg is not None:
+            self.received += 1
+        return msg
+
+    def fill_until(self, n: int, timeout: float) -> None:
+        """Read until ``n`` frames have arrived in all (LockstepError if they do not within ``timeout`` s)."""
+        deadline = time.monotonic() + timeout
+        while self.received < n:
+            msg = self._bus.recv(max(deadline - time.monotonic(), 0.0))
+            if msg is None:
+                raise LockstepError(f"control channel: frame {self.received + 1} of {n} from the emulator never came")
+            self._queue.append(msg)
+            self.received += 1
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._bus, name)
@@ -81,6 +105,7 @@ class LockstepClient:
         self._drained = 0  # frames it was told to take
         self.frames_in = 0  # the emulator's last reported counts
         self.frames_out = 0
+        self.dead = False  # set by the first failure: later requests return at once (shutdown must not hang)
 
     def _send(self, can_id: int, data: bytes) -> None:
         self.sync.send(self._can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
@@ -91,6 +116,13 @@ class LockstepClient:
             self._drained = self._pumped
 
     def _ack(self) -> None:
+        try:
+            self._wait_ack()
+        except LockstepError:
+            self.dead = True
+            raise
+
+    def _wait_ack(self) -> None:
         deadline = time.monotonic() + self.timeout
         while True:
             left = deadline - time.monotonic()
@@ -104,6 +136,7 @@ class LockstepClient:
                 self.frames_in, self.frames_out = _ACK.unpack(bytes(msg.data))
                 if self.frames_in != self._drained:
                     raise LockstepError(f"emulator took {self.frames_in} frames, {self._drained} were sent")
+                self.control.fill_until(self.frames_out, self.timeout)
                 return
 
     def pump(self) -> None:
@@ -112,12 +145,16 @@ class LockstepClient:
 
     def advance_to(self, t: float) -> None:
         """The emulator integrates to ``t`` [s]; returns once its frames for ``t`` are on the control channel."""
+        if self.dead:
+            return
         self._flush_drain()
         self._send(ADVANCE_ID, _F64.pack(t))
         self._ack()
 
     def finish(self) -> None:
         """Deliver the last frames and end the emulator's run."""
+        if self.dead:
+            return
         self._flush_drain()
         self._send(FINISH_ID, b"")
         self._ack()

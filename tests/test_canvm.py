@@ -11,7 +11,7 @@ import pytest
 
 from tools.canvm import __main__ as canvm_main
 from tools.canvm import route, uml
-from tools.canvm.common import REQUIRE_ENV, VM_ENV, Job, VmSetupError, guest_env, system_mirror
+from tools.canvm.common import NO_STATUS, REQUIRE_ENV, VM_ENV, Job, VmSetupError, guest_env, system_mirror
 
 
 def test_job_script_runs_the_command_in_its_folder_and_records_the_status(tmp_path: Path) -> None:
@@ -118,7 +118,7 @@ def test_apt_steps_retry_a_network_hiccup_then_name_the_failure(
     )
     fake.chmod(0o755)
     monkeypatch.setenv("PATH", f"{bin_dir}:/usr/bin:/bin")
-    monkeypatch.setattr(common.time, "sleep", lambda s: None)
+    monkeypatch.setattr("tools.canvm.common.time.sleep", lambda s: None)
     said: list[str] = []
     apt = common.AptDownloads(tmp_path / "apt", ("bookworm",), said.append)
     (tmp_path / "apt" / "debs").mkdir(parents=True)
@@ -129,3 +129,31 @@ def test_apt_steps_retry_a_network_hiccup_then_name_the_failure(
     monkeypatch.setenv("OK_AFTER", "99")
     with pytest.raises(VmSetupError, match=r"apt-get update failed \(100\) 3 times: E: Failed to fetch"):
         apt._apt("update")
+
+
+def test_a_guest_that_hangs_is_killed_with_its_whole_process_group(tmp_path: Path) -> None:
+    """The timeout path: a stand-in kernel that never powers off (and has a helper process, as UML has)."""
+    root = tmp_path / "uml"
+    (root / "tree" / "usr" / "lib" / "uml" / "modules" / "7.2.7" / "kernel").mkdir(parents=True)
+    kernel = root / "linux.uml"
+    marker = "31.4159"
+    kernel.write_text(f"#!/bin/sh\nsleep {marker} &\nsleep {marker}\n")
+    kernel.chmod(0o755)
+    said: list[str] = []
+    status = uml.UmlBackend(root).run(["true"], tmp_path, {}, 1.0, said.append)
+    assert status == NO_STATUS
+    assert any("timed out after 1 s" in s for s in said)
+    left = subprocess.run(["pgrep", "-f", f"sleep {marker}"], capture_output=True, text=True, check=False)
+    assert left.stdout == "", f"left running: {left.stdout}"
+    assert not list((root.parent / "jobs").glob("job-*"))  # the job folder is removed too
+
+
+def test_a_guest_that_writes_no_status_is_a_failure(tmp_path: Path) -> None:
+    root = tmp_path / "uml"
+    (root / "tree" / "usr" / "lib" / "uml" / "modules" / "7.2.7" / "kernel").mkdir(parents=True)
+    kernel = root / "linux.uml"
+    kernel.write_text("#!/bin/sh\necho 'Kernel panic - not syncing'\nexit 0\n")  # "powers off" without running
+    kernel.chmod(0o755)
+    said: list[str] = []
+    assert uml.UmlBackend(root).run(["true"], tmp_path, {}, 10.0, said.append) == NO_STATUS
+    assert any("wrote no exit status" in s for s in said)

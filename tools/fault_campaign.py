@@ -10,9 +10,11 @@ and whether the run's MCAP flight log is complete and readable. Goals: every fau
 
 Detection means the controller saw it: a safe stop with its reason (stale feedback, a node's error, the bus's
 own error text), or one of the loop's fault counters moving (:meth:`wmr_rt.control_loop.ControlLoop.counters`),
-or, for a payload change, the model bank switching to another model. Real-time runs use ``stale_periods = 50``
-(this VM stalls for tens of milliseconds) and skip the faults whose only trace is timing irregularity (latency,
-reordering): against the real-time loop's own jitter they are invisible to a controller without timestamps.
+or, for a payload change, the active model's identification cost J (55) doubling; a detector that fires in the
+same mode's fault-free baseline run after the same injection time counts as a false alarm, not a detection.
+Real-time runs use ``stale_periods = 50`` (this VM stalls for tens of milliseconds) and skip the faults whose only
+trace is timing irregularity (latency, reordering): against the real-time loop's own jitter they are invisible to
+a controller without timestamps.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ from wmr_rt.run import run_robot
 
 LOCKSTEP_STALE = 5
 REALTIME_STALE = 50
+SLCAN_STALE = 250  # the emulator process over slcan: feedback every 5 ms
+CLOCK_SKEW = 0.005  # [s] between the robot's and the emulator's loop time in real time (their t0s differ)
 REALTIME_WATCHDOG = 0.5  # [s] the drives' watchdog in real time (0.1 s trips on this VM's 100+ ms stalls)
 START = 10.0  # [s] loop time of the injections (past the initial transient: |h~| < 0.3 mm there)
 QUICK_START = 2.0  # [s] the same in the quick campaign (CI)
@@ -54,7 +58,7 @@ class Case:
 
     name: str
     fault: FaultSpec | None
-    detect: str  # "stop", a counter name, "deficit", "surplus", "switch", or "" (the baseline)
+    detect: str  # "stop", or one of DETECTORS, or "" (the baseline)
     expect_stop: bool
     modes: tuple[str, ...] = ("lockstep", "realtime")
     duration: float = 13.0
@@ -65,6 +69,7 @@ def cases(quick: bool = False) -> list[Case]:
     """The campaign's cases (``quick``, for CI: injections at 2 s, runs of 3 s, the payload step at 8 s)."""
     s = QUICK_START if quick else START
     payload_at, payload_len = (8.0, 6.0) if quick else (30.0, 40.0)
+    payload = FaultSpec("payload", start=payload_at)
     out = [
         Case("baseline", None, "", False),
         Case("loss 5 %", FaultSpec("loss", start=s, rate=0.05), "deficit", False),
@@ -90,11 +95,10 @@ def cases(quick: bool = False) -> list[Case]:
         Case("bus-off", FaultSpec("bus_off", start=s), "stop", True),
         Case("emulator dies", FaultSpec("emulator_death", start=s), "stop", True),
         Case("emulator killed", None, "stop", True, modes=("realtime",), process_kill=True),
-        Case(
-            "payload +50 %", FaultSpec("payload", start=payload_at), "switch", False, duration=payload_at + payload_len
-        ),
-        # From the first tick: the initial transient asks for ~60 N m, the drives give 20 (peak |h~| = the offset).
-        Case("saturation 20 N m", FaultSpec("saturation", start=0.0, limit=20.0), "saturated_ticks", False),
+        Case("payload +50 %", payload, "cost_rise", False, duration=payload_at + payload_len),
+        # The drives derate to 0.05 N m, under what tracking asks (~0.1 N m at 10 s, ~2 N m at 2 s); their
+        # Get_Torques setpoints show the clamp.
+        Case("drive clamps 0.05 N m", FaultSpec("saturation", start=s, limit=0.05), "drive_clamped", False),
     ]
     if quick:
         out = [replace(c, duration=s + 1.0) if not c.name.startswith("payload") else c for c in out]
@@ -118,6 +122,8 @@ class Row:
     crashed: str = ""
     stop_reason: str = ""
     counters: dict[str, float] = field(default_factory=dict)
+    monitor: _Monitor | None = None  # the detectors' values over the run
+    false_alarm: bool = False  # the detector fired in the baseline run too
 
     def goals_met(self, case: Case) -> bool:
         """Detected (when a fault was injected), no crash, a readable log, and the zero-torque goal."""
@@ -133,37 +139,72 @@ class Row:
         return ok
 
 
+# Detectors the harness watches after every tick (the controller's own observables; "stop" is its safe stop).
+DETECTORS = (
+    "deficit",
+    "surplus",
+    "missed_feedback",
+    "bad_dlc",
+    "nonfinite",
+    "out_of_range",
+    "drive_clamped",
+    "cost_rise",
+)
+# Real time: frames in flight and the VM's stalls move the frame balance by up to ~70 (3 baseline runs); a loss
+# of 5 % (100 frames/s) or duplicates of 10 % (200 frames/s) pass 150 within about 1.5 s.
+REALTIME_THRESHOLDS = {"deficit": 150.0, "surplus": 150.0}
+# The active model's identification cost J (55) doubles: its prediction no longer fits the plant. (Its theta_hat
+# barely moves within a minute: the figure-eight excites mass little; the bank switches to the heaviest model.)
+COST_RISE = 2.0
+
+
 class _Monitor:
-    """Called after every tick (in the harness, not the controller): when did the detector first fire."""
+    """Called after every tick (in the harness, not the controller): records each detector's value, so that
+    when it first fired after any injection time can be asked afterwards (of a case's run and of the baseline)."""
 
-    def __init__(self, detect: str, start: float, threshold: float) -> None:
-        self.detect = detect
-        self.start = start
-        self.threshold = threshold
-        self.base: float | None = None
-        self.t_first = math.nan
+    def __init__(self, detectors: tuple[str, ...], realtime: bool) -> None:
+        self.detectors = detectors
+        self.realtime = realtime
+        self.times: list[float] = []
+        self.values: dict[str, list[float]] = {d: [] for d in detectors}
 
-    def _value(self, loop: ControlLoop) -> float:
+    @staticmethod
+    def _value(detect: str, loop: ControlLoop) -> float:
         d = loop.drive
         frames = d.right.received + d.left.received
-        if self.detect == "deficit":
+        if detect == "deficit":
             return 2.0 * loop.ticks - frames
-        if self.detect == "surplus":
+        if detect == "surplus":
             return frames - 2.0 * loop.ticks
-        if self.detect == "switch":
-            return float(loop.controller.bank.active)
-        return float(loop.counters()[self.detect])
+        if detect == "cost_rise":
+            bank = loop.controller.bank
+            return float(bank.J[bank.active])
+        return float(loop.counters()[detect])
 
     def __call__(self, t: float, loop: ControlLoop) -> None:
-        if self.detect in ("", "stop") or not math.isnan(self.t_first) or t < self.start - 1e-9:
-            return
-        v = self._value(loop)
-        if self.base is None:
-            self.base = v
-            return
-        changed = v != self.base if self.detect == "switch" else v - self.base > self.threshold
-        if changed:
-            self.t_first = t
+        self.times.append(t)
+        for detect in self.detectors:
+            self.values[detect].append(self._value(detect, loop))
+
+    def first_fired(self, detect: str, start: float) -> float:
+        """Loop time at which ``detect`` first fired after ``start``, against its value at the last tick before
+        ``start`` (NaN: never)."""
+        if detect not in self.values:
+            return math.nan
+        t = np.asarray(self.times)
+        v = np.asarray(self.values[detect])
+        before = np.flatnonzero(t < start - 1e-9)
+        if before.size == 0 or before[-1] + 1 >= t.size:
+            return math.nan
+        base = v[before[-1]]
+        after = slice(before[-1] + 1, None)
+        if detect == "cost_rise":
+            fired = v[after] > base * COST_RISE
+        else:
+            threshold = REALTIME_THRESHOLDS.get(detect, 0.0) if self.realtime else 0.0
+            fired = v[after] - base > threshold
+        hits = np.flatnonzero(fired)
+        return float(t[after][hits[0]]) if hits.size else math.nan
 
 
 def _peak_error(res: HilResult, start: float) -> float:
@@ -191,8 +232,16 @@ def _check_log(path: Path, expect_fault: bool) -> tuple[bool, str]:
     return True, f"{len(log.frames)} frames, {len(log.telemetry['t'])} steps"
 
 
-def run_case(case: Case, mode: str, out_dir: Path, sc: Scenario, start_default: float = START) -> Row:
-    """Run one case in one timing mode; never raises (a crash is a row)."""
+def run_case(
+    case: Case,
+    mode: str,
+    out_dir: Path,
+    sc: Scenario,
+    start_default: float = START,
+    baseline: _Monitor | None = None,
+) -> Row:
+    """Run one case in one timing mode; never raises (a crash is a row). A detector that fires in the same mode's
+    ``baseline`` run after the case's injection time is a false alarm there and detects nothing."""
     row = Row(case.name, mode)
     log_path = out_dir / f"{mode}-{case.name.replace(' ', '_').replace('%', 'pct').replace('+', '')}.mcap"
     log_path.unlink(missing_ok=True)
@@ -202,8 +251,9 @@ def run_case(case: Case, mode: str, out_dir: Path, sc: Scenario, start_default: 
         f = case.fault
         start = f.start if f is not None else start_default
         realtime = mode == "realtime"
-        threshold = 20.0 if realtime and case.detect in ("deficit", "surplus") else 0.0
-        mon = _Monitor(case.detect, start, threshold)
+        watched = DETECTORS if case.fault is None else tuple(d for d in (case.detect,) if d in DETECTORS)
+        mon = _Monitor(watched, realtime)
+        row.monitor = mon
         faults = [] if f is None else [f]
         if realtime:
             res = run_realtime(
@@ -230,24 +280,29 @@ def run_case(case: Case, mode: str, out_dir: Path, sc: Scenario, start_default: 
         row.stop_reason = res.stop_reason
         row.counters = res.counters
         if case.detect == "stop":
-            row.detected = not math.isnan(res.stop_time)
             t_det = res.stop_time
         else:
-            row.detected = not math.isnan(mon.t_first)
-            t_det = mon.t_first
+            t_det = mon.first_fired(case.detect, start)
+            if baseline is not None and not math.isnan(baseline.first_fired(case.detect, start)):
+                row.false_alarm = True
+                t_det = math.nan  # the baseline fires it too: not a detection
+        row.detected = not math.isnan(t_det)
         row.t_detect = t_det - start
-        if row.detected and row.t_detect < -1e-9:  # it stopped before the fault: that detected nothing
+        # It stopped before the fault: that detected nothing. (Real time: the robot's and the emulator's loop times
+        # come from two threads, a few periods apart.)
+        if row.detected and row.t_detect < -(CLOCK_SKEW if realtime else 1e-9):
             row.detected = False
             row.final = f"stopped before the injection ({res.stop_reason}) | " + row.final
         if row.detected and not math.isnan(res.stop_time) and res.injector is not None:
-            # From the injection: a drive that disarmed itself before the controller noticed counts as 0 periods.
-            z = max(res.injector.zero_torque_time(start), res.stop_time)
+            # Zero from the first period both drives applied zero torque to the end (>= the injection): negative
+            # when a drive disarmed itself before the controller noticed.
+            z = res.injector.zero_torque_time(start)
             if math.isnan(z):
                 # No drive left to apply it (the emulator died), or the drives never stopped (a failure).
                 row.zero_note = "sent" if res.injector.dead else "never"
             else:
                 row.zero_periods = round((z - res.stop_time) / h)
-                if row.zero_periods > PERIODS_GOAL:
+                if row.zero_periods > PERIODS_GOAL and "bus_error" in res.stop_reason:
                     row.zero_note = "drive watchdog"
         row.peak_error = _peak_error(res, start)
         row.log_ok, row.log_note = _check_log(log_path, case.expect_stop)
@@ -261,34 +316,43 @@ def run_case(case: Case, mode: str, out_dir: Path, sc: Scenario, start_default: 
 def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start: float) -> Row:
     """``wmr-rt run``'s code over slcan against the emulator process, which is SIGKILLed at loop time ``start``."""
     killed_at = [math.nan]
+    timers: list[threading.Timer] = []
     args = ("--scenario", sc.name, "--slcan-pty", "--watchdog", "0.5")
-    with spawned(*args, ready="SLCAN_PTY ", new_session=True) as (emu, line):
-        cfg = robot_config_for(
-            sc,
-            bus=BusConfig(interface="slcan", channel=line.split()[1], bitrate=1_000_000, sleep_after_open=0.0),
-            loop=LoopConfig(duration=case.duration),
-            drive=DriveConfig(stale_periods=REALTIME_STALE),
-        )
-        closed = [0]
+    try:
+        with spawned(*args, ready="SLCAN_PTY ", new_session=True) as (emu, line):
+            cfg = robot_config_for(
+                sc,
+                bus=BusConfig(interface="slcan", channel=line.split()[1], bitrate=1_000_000, sleep_after_open=0.0),
+                loop=LoopConfig(duration=case.duration),
+                # slcan carries feedback every 5 ms (hil.emulator_main) and this VM stalls: as in tests/test_hil.py.
+                drive=DriveConfig(stale_periods=SLCAN_STALE),
+            )
+            closed = [0]
 
-        def kill() -> None:
-            killed_at[0] = time.monotonic()
-            os.killpg(emu.pid, signal.SIGKILL)
+            def kill() -> None:
+                killed_at[0] = time.monotonic()
+                os.killpg(emu.pid, signal.SIGKILL)
 
-        def on_log(msg: str) -> None:
-            if "CLOSED_LOOP_CONTROL" in msg:
-                closed[0] += 1
-                if closed[0] == 2:  # bring-up done: the loop starts now
-                    threading.Timer(start, kill).start()
+            def on_log(msg: str) -> None:
+                if "CLOSED_LOOP_CONTROL" in msg:
+                    closed[0] += 1
+                    if closed[0] == 2:  # bring-up done: the loop starts now
+                        timers.append(threading.Timer(start, kill))
+                        timers[0].start()
 
-        rep = run_robot(cfg, log=on_log, log_path=log_path)
+            rep = run_robot(cfg, log=on_log, log_path=log_path)
+    finally:
+        for timer in timers:
+            timer.cancel()  # a run that ended early must not kill a later process with a reused pid
     row.final = rep.result
     row.stop_reason = rep.stop_reason
     row.counters = rep.counters
-    row.detected = bool(rep.stop_reason)
-    t_kill = killed_at[0] - rep.loop_start
-    # stop_time is the tick's scheduled time, the kill's a wall-clock reading: +-1 period, never below 0.
-    row.t_detect = max(0.0, rep.stop_time - t_kill)
+    h = sc.controller.period
+    t_kill = killed_at[0] - rep.loop_start  # NaN: the kill never happened
+    # A stop counts only after the kill (stop_time is the tick's scheduled time, the kill a wall-clock reading:
+    # one period of slack between the two clocks).
+    row.detected = bool(rep.stop_reason) and not math.isnan(t_kill) and rep.stop_time >= t_kill - h
+    row.t_detect = rep.stop_time - t_kill if row.detected else math.nan
     row.zero_note = "sent"  # the drives died with the process
     row.log_ok, row.log_note = _check_log(log_path, True)
     return row
@@ -297,17 +361,30 @@ def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start:
 def run_campaign(
     modes: tuple[str, ...], quick: bool, out_dir: Path, progress: Callable[[str], None] | None = None
 ) -> list[tuple[Case, Row]]:
-    """Every case in every mode it supports."""
+    """Every case in every mode it supports; each mode's baseline first, whose fired detectors are false alarms
+    (kept in its row's ``fired``) and detect nothing in that mode's other cases."""
     out_dir.mkdir(parents=True, exist_ok=True)
     sc = load_scenario("paper-multi")
+    start = QUICK_START if quick else START
     rows: list[tuple[Case, Row]] = []
-    for case in cases(quick):
+    all_cases = cases(quick)
+    baseline = next(c for c in all_cases if c.fault is None and not c.process_kill)
+    monitors: dict[str, _Monitor | None] = {}
+    for mode in modes:
+        if progress is not None:
+            progress(f"{mode:9} {baseline.name}")
+        row = run_case(baseline, mode, out_dir, sc, start)
+        monitors[mode] = row.monitor
+        rows.append((baseline, row))
+    for case in all_cases:
+        if case is baseline:
+            continue
         for mode in modes:
             if mode not in case.modes:
                 continue
             if progress is not None:
                 progress(f"{mode:9} {case.name}")
-            rows.append((case, run_case(case, mode, out_dir, sc, QUICK_START if quick else START)))
+            rows.append((case, run_case(case, mode, out_dir, sc, start, monitors[mode])))
     return rows
 
 
@@ -332,6 +409,8 @@ def format_table(rows: list[tuple[Case, Row]]) -> str:
         )
         if r.crashed:
             how = f"CRASH {r.crashed}"
+        elif r.false_alarm:
+            how = f"{case.detect} fires in the baseline too"
         lines.append(
             f"{case.name:22} {r.mode:9} {det:8} {_fmt(r.t_detect, 1e3, '.1f') + ' ms':>9} "
             f"{zero:>9} {_fmt(r.peak_error, 1.0, '.2e') + ' m':>10}  "
@@ -351,12 +430,14 @@ def main() -> int:
     t0 = time.monotonic()
     rows = run_campaign(modes, args.quick, args.out, lambda s: print(f"  running {s}", file=sys.stderr, flush=True))
     print(format_table(rows))
+    alarms = [f"{c.name} ({r.mode})" for c, r in rows if r.false_alarm]
+    print(f"false alarms (the case's detector fires in the same mode's baseline too): {', '.join(alarms) or 'none'}")
     failed = [f"{c.name} ({r.mode})" for c, r in rows if not r.goals_met(c)]
     start = QUICK_START if args.quick else START
     print(
         f"\n{len(rows)} runs in {time.monotonic() - t0:.0f} s; logs in {args.out}/; stale after {LOCKSTEP_STALE} "
-        f"periods (lockstep), {REALTIME_STALE} (real time); injections at t = {start:g} s (payload later, saturation "
-        "from 0).\nt_detect: from the injection; zero tau: control periods from the detection to zero torque at both "
+        f"periods (lockstep), {REALTIME_STALE} (real time); injections at t = {start:g} s (payload later); "
+        "\nt_detect: from the injection; zero tau: control periods from the detection to zero torque at both "
         "drives ('sent': no drive left to apply it; 'wdog': the drives' own watchdog, the bus being down)."
     )
     print("goals met in every run" if not failed else f"goals NOT met: {', '.join(failed)}")

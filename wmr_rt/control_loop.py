@@ -155,6 +155,7 @@ class ControlLoop:
             "nonfinite": d.nonfinite,
             "out_of_range": d.out_of_range,
             "saturated_ticks": self.saturated_ticks,
+            "drive_clamped": d.drive_clamped,
             "other_frames": self.other_frames,
             "send_errors": self.io.send_errors,
             "rx_errors": self.io.rx_errors,

@@ -63,7 +63,8 @@ class Controller:
         self._zero_outputs()
         self.bank.tau_v_applied = 0.0
         self.bank.tau_w_applied = 0.0
-        self.status = code
+        if self.status in (status.OK, status.NOT_ACTIVE):
+            self.status = code  # latched: a later stop keeps the first cause
 
     def set_applied(self, tau_right: float, tau_left: float) -> None:
         """The wheel torques [N m] the drives will really apply over the coming period (after their limits and

@@ -17,7 +17,7 @@ from typing import Any
 
 from wmr_rt.config import WheelConfig
 from wmr_rt.frame_io import FrameIO, TxSlot
-from wmr_rt.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, AxisState, Cmd, arbitration_id
+from wmr_rt.odrive_can import ENCODER_ESTIMATES, GET_TORQUES_06, INPUT_TORQUE, AxisState, Cmd, arbitration_id
 
 _isfinite = math.isfinite
 _unpack_enc = ENCODER_ESTIMATES.unpack_from
@@ -35,6 +35,8 @@ FRAME_OUT_OF_RANGE = 4
 POSITION_LIMIT = 8388608.0
 
 _ENC = int(Cmd.GET_ENCODER_ESTIMATES)
+_TORQUES = int(Cmd.GET_TORQUES)
+_unpack_torques = GET_TORQUES_06.unpack_from
 _HB = int(Cmd.HEARTBEAT)
 _CLOSED_LOOP = int(AxisState.CLOSED_LOOP_CONTROL)
 # The first five Heartbeat bytes (error word, axis state) mean the same in 0.5 and 0.6. Unpacked byte by byte:
@@ -62,6 +64,8 @@ class Wheel:
         self.age = 0.0  # ticks since the last feedback frame (float: allocation-free counting)
         self.received = 0.0
         self.motor_torque = 0.0  # the command in the frame [N m at the motor]
+        self.prev_motor_torque = 0.0  # the command before it
+        self.torque_target = 0.0  # the drive's own setpoint from its last Get_Torques [N m at the motor]
         self.applied = 0.0  # that command mapped back to the wheel [N m]
         self.saturated = False
         self.axis_state = 0  # from the last Heartbeat
@@ -77,10 +81,12 @@ class Wheel:
 class DriveIO:
     """Both wheels over one :class:`~wmr_rt.frame_io.FrameIO`."""
 
-    def __init__(self, io: FrameIO, right: WheelConfig, left: WheelConfig) -> None:
+    def __init__(self, io: FrameIO, right: WheelConfig, left: WheelConfig, torque_reports: bool = False) -> None:
+        """``torque_reports``: decode Get_Torques (0.6 only: in 0.5 the same id is Get_ADC_Voltage)."""
         if right.node_id == left.node_id:
             raise ValueError(f"right and left wheels share node id {right.node_id}")
         self.io = io
+        self.torque_reports = torque_reports
         self.right = Wheel(right, io.tx_slot(arbitration_id(right.node_id, Cmd.SET_INPUT_TORQUE), INPUT_TORQUE.size))
         self.left = Wheel(left, io.tx_slot(arbitration_id(left.node_id, Cmd.SET_INPUT_TORQUE), INPUT_TORQUE.size))
         self.reset_counters()
@@ -92,6 +98,7 @@ class DriveIO:
         self.nonfinite = float(0)  # encoder estimates with NaN or Inf
         self.out_of_range = float(0)  # encoder estimates beyond the speed or position limit
         self.extra_feedback = float(0)  # a second encoder estimate for a wheel within one tick (duplicate, burst)
+        self.drive_clamped = float(0)  # Get_Torques setpoints below both recent commands: the drive clamps
 
     def on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
         """Consume either wheel's encoder estimates and heartbeats; anything else is ``FRAME_OTHER``."""
@@ -110,6 +117,21 @@ class DriveIO:
             w.axis_state = state
             w.heartbeats += 1.0
             return FRAME_USED
+        if cmd_id == _TORQUES and self.torque_reports:
+            if dlc != 8:
+                self.bad_dlc += 1.0
+                return FRAME_BAD_DLC
+            target, _estimate = _unpack_torques(data)
+            if not _isfinite(target):
+                self.nonfinite += 1.0
+                return FRAME_NONFINITE
+            w.torque_target = target
+            # A drive clamping below what it is sent: its setpoint under both of the last two commands (the
+            # report may lag one command), by more than 1 % + 1 mN m (f32 rounding and that lag's slack).
+            a = abs(target) * 1.01 + 1e-3
+            if a < abs(w.motor_torque) and a < abs(w.prev_motor_torque):
+                self.drive_clamped += 1.0
+            return FRAME_USED
         if cmd_id != _ENC:
             return FRAME_OTHER
         if dlc != 8:
@@ -123,7 +145,8 @@ class DriveIO:
             self.out_of_range += 1.0
             return FRAME_OUT_OF_RANGE
         if w.age == 0.0:
-            self.extra_feedback += 1.0  # the newest one wins
+            # The last to arrive wins: with reordering that can be the older one (CAN Simple has no timestamps).
+            self.extra_feedback += 1.0
         k = w.to_wheel
         w.angle = k * pos
         w.speed = k * vel
@@ -162,6 +185,7 @@ class DriveIO:
         data = w.slot.data
         _pack_torque(data, 0, m)
         m32 = _unpack_torque(data)[0]  # what the drive will decode
+        w.prev_motor_torque = w.motor_torque
         w.motor_torque = m32
         w.applied = m32 / w.to_motor_torque
 

@@ -25,7 +25,7 @@ from wmr_rt.drive import DriveIO
 from wmr_rt.flight_recorder import FlightRecorder, run_metadata
 from wmr_rt.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
 from wmr_rt.loop_stats import LoopSummary
-from wmr_rt.odrive_can import profile
+from wmr_rt.odrive_can import Version, profile
 from wmr_rt.robot_config import BusConfig, RobotConfig
 from wmr_rt.rt_setup import RtRequest, apply, restore
 from wmr_rt.scheduler import RESULT_NAMES, FixedRateScheduler
@@ -94,7 +94,7 @@ def run_robot(
         if own_io:
             io.close()
         raise ConfigError(f"{cfg.source}: [loop] spin: must be shorter than the control period, got {lp.spin}")
-    drive = DriveIO(io, cfg.wheels.right, cfg.wheels.left)
+    drive = DriveIO(io, cfg.wheels.right, cfg.wheels.left, torque_reports=cfg.drive.version is Version.V0_6)
     ctrl = Controller(cfg.robot, cfg.controller, make_trajectory(cfg.trajectory))
     loop = ControlLoop(ctrl, drive, stale_ticks=cfg.drive.stale_periods)
     d = cfg.drive

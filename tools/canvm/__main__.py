@@ -8,6 +8,7 @@ Exit status: the command's; 125 when the guest gave none; 124 when no VM could b
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 from pathlib import Path
@@ -33,6 +34,8 @@ def main(argv: list[str] | None = None) -> int:
     command = args.command[1:] if args.command[:1] == ["--"] else args.command
     if not command and not args.prepare:
         parser.error("no command given (python -m tools.canvm -- COMMAND ...)")
+    # SIGTERM (a cancelled CI job) unwinds like Ctrl-C: the guest's process group is killed on the way out.
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     started = time.monotonic()
     try:
         backend = prepare(args.route, args.cache or cache_dir(), _log)

@@ -8,16 +8,19 @@ on the host, the guest mounts that folder read-write at the same path, runs ``jo
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import shlex
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 Log = Callable[[str], None]
 
@@ -160,12 +163,7 @@ class AptDownloads:
         """``apt-get ARGS`` with the private configuration; a network hiccup gets two more tries."""
         env = dict(os.environ, APT_CONFIG=str(self.conf))
         for attempt in range(1, attempts + 1):
-            try:
-                done = subprocess.run(
-                    ["apt-get", *args], check=False, env=env, capture_output=True, text=True, cwd=self.root / "debs"
-                )
-            except FileNotFoundError as exc:
-                raise VmSetupError("apt-get not found: the VM packages come from Debian's archive") from exc
+            done = run_step(["apt-get", *args], f"apt-get {args[0]}", env=env, cwd=self.root / "debs")
             if done.returncode == 0:
                 return done.stdout
             tail = " | ".join((done.stderr or done.stdout).strip().splitlines()[-3:])
@@ -193,6 +191,76 @@ class AptDownloads:
 def extract_deb(deb: Path, into: Path) -> None:
     """Unpack a .deb's files (``dpkg-deb -x``), no maintainer scripts run."""
     into.mkdir(parents=True, exist_ok=True)
-    done = subprocess.run(["dpkg-deb", "-x", str(deb), str(into)], check=False, capture_output=True, text=True)
+    done = run_step(["dpkg-deb", "-x", str(deb), str(into)], f"dpkg-deb -x {deb.name}", timeout=300.0)
     if done.returncode != 0:
         raise VmSetupError(f"dpkg-deb -x {deb.name} failed: {done.stderr.strip()}")
+
+
+# --- the guest process -------------------------------------------------------------------------------------------
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """The VM gets SIGKILL if the runner dies (a cancelled CI job must not leave a guest running)."""
+    import ctypes
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def spawn_guest(cmd: Sequence[str], **kwargs: Any) -> subprocess.Popen[bytes]:
+    """Start the VM in its own process group, killed with the runner if the runner dies. (preexec_fn is safe
+    here: the runner starts the VM from its only thread; the console pump thread starts afterwards.)"""
+    return subprocess.Popen(
+        list(cmd),
+        stdin=subprocess.DEVNULL,
+        start_new_session=True,
+        preexec_fn=_die_with_parent,  # noqa: PLW1509
+        **kwargs,
+    )
+
+
+def wait_guest(proc: subprocess.Popen[bytes], timeout: float) -> tuple[int, bool]:
+    """Wait up to ``timeout`` s for the VM, then kill its whole process group (its helper processes too) and reap
+    it. The group is killed while the leader is an unreaped zombie, so its id cannot have been reused. Returns the
+    exit code and whether it timed out; any exception on the way (KeyboardInterrupt, SystemExit from SIGTERM)
+    still kills the group."""
+    deadline = time.monotonic() + timeout
+    timed_out = False
+    try:
+        while True:
+            info = os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT)
+            if info is not None:
+                break
+            if time.monotonic() >= deadline:
+                timed_out = True
+                break
+            time.sleep(0.02)
+    finally:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        code = proc.wait()
+    return code, timed_out
+
+
+@contextlib.contextmanager
+def locked(path: Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``path`` so that two runners never set up the same cache at once."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def run_step(cmd: Sequence[str], what: str, timeout: float = 600.0, **kwargs: Any) -> subprocess.CompletedProcess[str]:
+    """A set-up command with a time limit: a hung download or unpack is a VmSetupError naming the step."""
+    try:
+        return subprocess.run(list(cmd), check=False, capture_output=True, text=True, timeout=timeout, **kwargs)
+    except subprocess.TimeoutExpired as exc:
+        raise VmSetupError(f"{what} did not finish within {timeout:.0f} s") from exc
+    except FileNotFoundError as exc:
+        raise VmSetupError(f"{what}: {cmd[0]} not found") from exc

@@ -20,14 +20,12 @@ vcan1 up, then ``chroot`` and ``job.sh``; the guest console (ttyS0) is streamed 
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import gzip
 import hashlib
 import json
 import lzma
 import os
 import shutil
-import signal
 import struct
 import subprocess
 import sys
@@ -35,11 +33,23 @@ import tempfile
 import threading
 import time
 import zlib
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import IO
 
-from tools.canvm.common import NO_STATUS, AptDownloads, Job, Log, VmSetupError, extract_deb, guest_env
+from tools.canvm.common import (
+    NO_STATUS,
+    AptDownloads,
+    Job,
+    Log,
+    VmSetupError,
+    extract_deb,
+    guest_env,
+    locked,
+    run_step,
+    spawn_guest,
+    wait_guest,
+)
 
 SUITE = "bookworm"
 QEMU_BINARY = "qemu-system-x86_64"
@@ -183,24 +193,18 @@ class QemuBackend:
         (job.path / JOB_PATH_FILE).write_text(str(job.path.resolve()))
         cmd = self.command(job)
         try:
-            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, start_new_session=True)
+            proc = spawn_guest(cmd, stdout=subprocess.PIPE)
         except OSError as exc:
             log(f"qemu-tcg: cannot start {cmd[0]}: {exc}")
             return NO_STATUS
         assert proc.stdout is not None
         pump = threading.Thread(target=_pump_console, args=(proc.stdout, console), daemon=True)
         pump.start()
-        try:
-            code = proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            log(f"qemu-tcg: timed out after {timeout:g} s; killing the guest")
-            _kill_group(proc)
-            pump.join(timeout=5)
-            return NO_STATUS
-        finally:
-            if proc.poll() is None:  # KeyboardInterrupt or another error while waiting
-                _kill_group(proc)
+        code, timed_out = wait_guest(proc, timeout)  # kills the group on the way out, whatever happens
         pump.join(timeout=5)
+        if timed_out:
+            log(f"qemu-tcg: timed out after {timeout:g} s; the guest was killed")
+            return NO_STATUS
         proc.stdout.close()
         status = job.status()
         if status is None:
@@ -212,14 +216,6 @@ class QemuBackend:
 def _qemu_escape(value: str) -> str:
     """A value inside a QEMU ``key=value,...`` option: commas are doubled."""
     return value.replace(",", ",,")
-
-
-def _kill_group(proc: subprocess.Popen[bytes]) -> None:
-    """Kill qemu's whole process group (it was started in its own session) and reap it."""
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(proc.pid, signal.SIGKILL)
-    with contextlib.suppress(subprocess.TimeoutExpired):
-        proc.wait(timeout=10)
 
 
 def _stdout_writer() -> Callable[[bytes], None]:
@@ -258,18 +254,6 @@ def _pump_console(stream: IO[bytes], write: Callable[[bytes], None]) -> None:
 # --- set-up -----------------------------------------------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def _locked(path: Path) -> Iterator[None]:
-    """Hold an exclusive lock on ``path`` so that two runners never unpack into the same cache at once."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-
-
 def _find_qemu(log: Log) -> Path:
     """``qemu-system-x86_64`` from PATH, else installed from the system's own apt sources."""
     found = shutil.which(QEMU_BINARY)
@@ -282,12 +266,12 @@ def _find_qemu(log: Log) -> Path:
     log(f"qemu-tcg: {QEMU_BINARY} not on PATH; installing {QEMU_PACKAGE} with the system's apt")
     env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
     install = ["apt-get", "install", "-y", "--no-install-recommends", QEMU_PACKAGE]
-    done = subprocess.run(install, check=False, env=env, capture_output=True, text=True, stdin=subprocess.DEVNULL)
+    done = run_step(install, "apt-get install qemu", env=env, stdin=subprocess.DEVNULL)
     if done.returncode != 0:
         # Usually stale or missing package lists: refresh them once and retry.
         log("qemu-tcg: apt-get install failed; running apt-get update and retrying")
-        subprocess.run(["apt-get", "update"], check=False, env=env, capture_output=True, stdin=subprocess.DEVNULL)
-        done = subprocess.run(install, check=False, env=env, capture_output=True, text=True, stdin=subprocess.DEVNULL)
+        run_step(["apt-get", "update"], "apt-get update", env=env, stdin=subprocess.DEVNULL)
+        done = run_step(install, "apt-get install qemu", env=env, stdin=subprocess.DEVNULL)
     if done.returncode != 0:
         tail = " | ".join((done.stderr or done.stdout).strip().splitlines()[-3:])
         raise VmSetupError(f"installing {QEMU_PACKAGE} (apt-get install) failed ({done.returncode}): {tail}")
@@ -298,7 +282,7 @@ def _find_qemu(log: Log) -> Path:
 
 
 def _deb_field(deb: Path, field: str) -> str:
-    done = subprocess.run(["dpkg-deb", "-f", str(deb), field], check=False, capture_output=True, text=True)
+    done = run_step(["dpkg-deb", "-f", str(deb), field], f"dpkg-deb -f {deb.name}", timeout=60.0)
     if done.returncode != 0:
         raise VmSetupError(f"dpkg-deb -f {deb.name} {field} failed: {done.stderr.strip()}")
     return done.stdout.strip()
@@ -480,7 +464,7 @@ def _smoke(backend: QemuBackend, log: Log) -> str | None:
 def prepare(cache: Path, log: Log) -> QemuBackend:
     """Set up (or reuse) the QEMU/TCG guest under ``cache/"qemu"``; raise VmSetupError naming the failed step."""
     root = cache / "qemu"
-    with _locked(root / ".lock"):
+    with locked(root / ".lock"):
         qemu = _find_qemu(log)
         stamp = root / "ready.json"
         info: dict[str, str] = {}

@@ -14,19 +14,28 @@ vcan0/vcan1 up, then ``chroot`` and ``job.sh``. Pinned to one CPU and booted wit
 
 from __future__ import annotations
 
-import contextlib
 import os
 import re
 import shlex
 import shutil
-import signal
-import subprocess
 import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from tools.canvm.common import NO_STATUS, AptDownloads, Job, Log, VmSetupError, extract_deb, guest_env
+from tools.canvm.common import (
+    NO_STATUS,
+    AptDownloads,
+    Job,
+    Log,
+    VmSetupError,
+    extract_deb,
+    guest_env,
+    locked,
+    run_step,
+    spawn_guest,
+    wait_guest,
+)
 
 PACKAGES = ("user-mode-linux/sid", "libc6/trixie", "busybox-static/bookworm", "patchelf/bookworm")
 SUITES = ("sid", "trixie", "bookworm")
@@ -111,22 +120,15 @@ class UmlBackend:
                 cmd = ["taskset", "-c", str(min(os.sched_getaffinity(0))), *cmd]
             sys.stdout.flush()
             started = time.monotonic()
-            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, start_new_session=True)
-            try:
-                proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+            proc = spawn_guest(cmd)
+            code, timed_out = wait_guest(proc, timeout)
+            if timed_out:
                 log(f"timed out after {timeout:.0f} s: UML killed")
                 return NO_STATUS
-            finally:
-                # UML's helper processes share its process group; none may outlive the run.
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
             status = job.status()
             log(f"guest ran {time.monotonic() - started:.1f} s (boot, command, power-off)")
             if status is None:
-                log(f"the guest wrote no exit status (UML exited {proc.returncode}): reported as a failure")
+                log(f"the guest wrote no exit status (UML exited {code}): reported as a failure")
                 return NO_STATUS
             return status
         finally:
@@ -142,7 +144,11 @@ def _stamp_ok(root: Path) -> bool:
 
 def prepare(cache: Path, log: Log) -> UmlBackend:
     """Download, unpack and patch the UML kernel once (cached under ``cache/uml``); check AF_CAN in a smoke boot."""
-    root = cache / "uml"
+    with locked(cache / "uml.lock"):  # two first-time set-ups must not unpack over each other
+        return _prepare(cache / "uml", log)
+
+
+def _prepare(root: Path, log: Log) -> UmlBackend:
     if _stamp_ok(root):
         return UmlBackend(root)
     if os.uname().machine != "x86_64":
@@ -167,11 +173,8 @@ def prepare(cache: Path, log: Log) -> UmlBackend:
     kernel = root / "linux.uml"
     shutil.copy2(tree / "usr" / "bin" / "linux.uml", kernel)
     patchelf = tree / "usr" / "bin" / "patchelf"
-    done = subprocess.run(
-        [str(patchelf), "--set-interpreter", str(loader), "--set-rpath", str(libdir), str(kernel)],
-        check=False,
-        capture_output=True,
-        text=True,
+    done = run_step(
+        [str(patchelf), "--set-interpreter", str(loader), "--set-rpath", str(libdir), str(kernel)], "patchelf", 60.0
     )
     if done.returncode != 0:
         raise VmSetupError(f"patchelf linux.uml failed: {done.stderr.strip()}")
