@@ -50,6 +50,12 @@ def test_scheduler_loop_allocates_nothing(probe: dict[str, Any], models: int) ->
     assert probe[f"scheduler_N{models}"] == 0
 
 
+def test_tick_with_faulty_input_allocates_nothing(probe: dict[str, Any]) -> None:
+    # Missed, doubled, NaN, out-of-range and wrong-DLC estimates and a clamping drive's Get_Torques: the fault
+    # paths count and ignore without allocating (the probe checks each path's counter moved).
+    assert probe["tick_faulty_input_N10"] == 0
+
+
 def test_raw_socket_path_allocates_nothing(probe: dict[str, Any]) -> None:
     # RawCanIO send of a preallocated can_frame and recv_into preallocated slots (a datagram socket pair here).
     assert probe["raw_socket_per_frame"] == 0

@@ -157,6 +157,61 @@ def _probe_rig(get: Callable[[], int], models: int, steps: int, telemetry: bool 
     return _per_window(get, window, steps)
 
 
+def _probe_rig_faults(get: Callable[[], int], steps: int) -> int:
+    """The tick while its input is faulty: missed, doubled, NaN, out-of-range and wrong-DLC encoder estimates and
+    clamping drives' Get_Torques reports, in a repeating pattern that never lets feedback go stale."""
+    from hil.rig import LoopbackRig
+    from wmr_rt.odrive_can import ENCODER_ESTIMATES, GET_TORQUES_06, Cmd
+
+    rig = LoopbackRig(_scenario(10))
+    rig.drive.torque_reports = True
+    io = rig.io
+    plant = rig.plant
+    right, left = rig.right, rig.left
+    enc, torques = int(Cmd.GET_ENCODER_ESTIMATES), int(Cmd.GET_TORQUES)
+    pack_enc, pack_torques = ENCODER_ESTIMATES.pack_into, GET_TORQUES_06.pack_into
+    nan, huge = float("nan"), 1e9
+    # 0 clean, 1 right missing, 2 left doubled, 3 right NaN, 4 right out of range, 5 right wrong DLC,
+    # 6 right's drive reports a clamped setpoint.
+    pattern = [0, 1, 0, 2, 3, 0, 4, 0, 5, 6, 0, 1, 2, 0, 6, 3]
+    h = rig.h
+    t = [0.0]
+
+    def window(n: int) -> None:
+        tt = t[0]
+        for action in itertools.islice(itertools.cycle(pattern), n):
+            rig.advance_plant(tt)
+            if action == 1:
+                left.publish(plant.theta_left, plant.w_left)
+            elif action == 3:
+                pack_enc(io.inject(right.node_id, enc, 8), 0, nan, 0.0)
+                left.publish(plant.theta_left, plant.w_left)
+            elif action == 4:
+                pack_enc(io.inject(right.node_id, enc, 8), 0, 0.0, huge)
+                left.publish(plant.theta_left, plant.w_left)
+            elif action == 5:
+                io.inject(right.node_id, enc, 6)
+                left.publish(plant.theta_left, plant.w_left)
+            else:
+                rig.publish_feedback()
+                if action == 2:
+                    left.publish(plant.theta_left, plant.w_left)
+                elif action == 6:
+                    pack_torques(io.inject(right.node_id, torques, 8), 0, 0.0, 0.0)
+            rig.loop.tick(tt)
+            tt += h
+        t[0] = tt
+
+    window(3000)
+    result = _per_window(get, window, steps)
+    c = rig.loop.counters()
+    if rig.loop.status != 0 or not all(c[k] > 0 for k in ("missed_feedback", "extra_feedback", "nonfinite")):
+        raise RuntimeError(f"the faulty-input probe did not exercise the fault paths: {rig.loop.status}, {c}")
+    if not all(c[k] > 0 for k in ("out_of_range", "bad_dlc", "drive_clamped")):
+        raise RuntimeError(f"the faulty-input probe did not exercise the fault paths: {c}")
+    return result
+
+
 def _probe_scheduler(get: Callable[[], int], models: int, steps: int) -> int:
     """The fixed-rate scheduler (simulated clock) running the rig: loop, accounting and tick together."""
     from hil.rig import LoopbackRig
@@ -263,6 +318,7 @@ def child(steps: int) -> dict[str, Any]:
         out[f"tick_N{models}"] = _probe_rig(get, models, steps)
         out[f"tick_telemetry_N{models}"] = _probe_rig(get, models, steps, telemetry=True)
         out[f"scheduler_N{models}"] = _probe_scheduler(get, models, steps)
+    out["tick_faulty_input_N10"] = _probe_rig_faults(get, steps)
     out["raw_socket_per_frame"] = _probe_raw_socket(get, 2000) / 2000
     out["python_can_virtual_per_frame"] = _probe_python_can(get, 2000)
     out["gc_collections"] = [s["collections"] - b for s, b in zip(gc.get_stats(), gc_before, strict=True)]
@@ -298,6 +354,7 @@ def main() -> None:
         "tick_telemetry_N10",
         "scheduler_N1",
         "scheduler_N10",
+        "tick_faulty_input_N10",
     ):
         print(f"  {key:<16}{res[key]:>6}")
     print(f"  raw socket send+recv per frame      {res['raw_socket_per_frame']:.2f}")
