@@ -377,7 +377,7 @@ def test_campaign_stops_and_counters_are_the_expected_ones(campaign: list[Any]) 
     assert rows["out of range 5 %"].counters["out_of_range"] > 0
     assert rows["drive clamps 0.05 N m"].counters["drive_clamped"] > 0
     # Detection within a handful of periods where the controller sees it directly.
-    for name in ("loss burst 100 ms", "node 1 silent", "NaN every frame"):
+    for name in ("loss burst 500 ms", "node 1 silent", "NaN every frame"):
         assert rows[name].t_detect == pytest.approx(0.005, abs=1e-6)  # stale after 5 periods
 
 

@@ -43,8 +43,10 @@ from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig
 from wmr_rt.run import run_robot
 
 LOCKSTEP_STALE = 5
-REALTIME_STALE = 50
-SLCAN_STALE = 250  # the emulator process over slcan: feedback every 5 ms
+# Real time: stale after 250 periods, as the real-time tests use: at 50 this VM's stalls (tens of ms, both
+# threads of one process) stopped a fault-free run now and then (seen once in 35 runs).
+REALTIME_STALE = 250
+SLCAN_STALE = 250  # the emulator process over slcan (feedback every 5 ms) too
 CLOCK_SKEW = 0.005  # [s] between the robot's and the emulator's loop time in real time (their t0s differ)
 REALTIME_WATCHDOG = 0.5  # [s] the drives' watchdog in real time (0.1 s trips on this VM's 100+ ms stalls)
 START = 10.0  # [s] loop time of the injections (past the initial transient: |h~| < 0.3 mm there)
@@ -73,7 +75,7 @@ def cases(quick: bool = False) -> list[Case]:
     out = [
         Case("baseline", None, "", False),
         Case("loss 5 %", FaultSpec("loss", start=s, rate=0.05), "deficit", False),
-        Case("loss burst 100 ms", FaultSpec("loss", start=s, duration=0.1), "stop", True),
+        Case("loss burst 500 ms", FaultSpec("loss", start=s, duration=0.5), "stop", True),
         # Longer than the drives' watchdog (0.1 s lockstep, 0.5 s real time): they disarm, their heartbeat says so.
         Case("commands lost 700 ms", FaultSpec("loss", start=s, duration=0.7, direction="to_drives"), "stop", True),
         Case(
@@ -316,6 +318,7 @@ def run_case(
 def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start: float) -> Row:
     """``wmr-rt run``'s code over slcan against the emulator process, which is SIGKILLed at loop time ``start``."""
     killed_at = [math.nan]
+    stopped_at = [math.nan]
     timers: list[threading.Timer] = []
     args = ("--scenario", sc.name, "--slcan-pty", "--watchdog", "0.5")
     try:
@@ -334,6 +337,8 @@ def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start:
                 os.killpg(emu.pid, signal.SIGKILL)
 
             def on_log(msg: str) -> None:
+                if msg.startswith("safe stop at"):
+                    stopped_at[0] = time.monotonic()  # logged as the loop ends: after the stop, on the wall clock
                 if "CLOSED_LOOP_CONTROL" in msg:
                     closed[0] += 1
                     if closed[0] == 2:  # bring-up done: the loop starts now
@@ -347,12 +352,10 @@ def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start:
     row.final = rep.result
     row.stop_reason = rep.stop_reason
     row.counters = rep.counters
-    h = sc.controller.period
-    t_kill = killed_at[0] - rep.loop_start  # NaN: the kill never happened
-    # A stop counts only after the kill (stop_time is the tick's scheduled time, the kill a wall-clock reading:
-    # one period of slack between the two clocks).
-    row.detected = bool(rep.stop_reason) and not math.isnan(t_kill) and rep.stop_time >= t_kill - h
-    row.t_detect = rep.stop_time - t_kill if row.detected else math.nan
+    # A stop counts only if it came after the kill, both read on the wall clock (NaN: the kill never happened).
+    # t_detect: from the kill to the stop's log line, an upper bound (it includes the loop's exit).
+    row.detected = bool(rep.stop_reason) and stopped_at[0] >= killed_at[0]
+    row.t_detect = stopped_at[0] - killed_at[0] if row.detected else math.nan
     row.zero_note = "sent"  # the drives died with the process
     row.log_ok, row.log_note = _check_log(log_path, True)
     return row
