@@ -441,7 +441,8 @@ def main() -> int:
         f"\n{len(rows)} runs in {time.monotonic() - t0:.0f} s; logs in {args.out}/; stale after {LOCKSTEP_STALE} "
         f"periods (lockstep), {REALTIME_STALE} (real time); injections at t = {start:g} s (payload later); "
         "\nt_detect: from the injection; zero tau: control periods from the detection to zero torque at both "
-        "drives ('sent': no drive left to apply it; 'wdog': the drives' own watchdog, the bus being down)."
+        "drives ('sent': no drive left to apply it; 'wdog': the drives' own watchdog, the bus being down; "
+        "negative: the drives' own command watchdog had zeroed the torque before the controller stopped)."
     )
     print("goals met in every run" if not failed else f"goals NOT met: {', '.join(failed)}")
     return 0 if not failed else 1
