@@ -28,9 +28,15 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-test: lint
-	$(BIN)/python -m pytest
-	$(MAKE) --no-print-directory test-socketcan
+# Every stage runs whatever the one before it did, and each is reported: the exit status fails if any failed.
+test: $(STAMP)
+	@lint=0; host=0; vm=0; \
+	$(MAKE) --no-print-directory lint || lint=$$?; \
+	$(BIN)/python -m pytest || host=$$?; \
+	$(MAKE) --no-print-directory test-socketcan || vm=$$?; \
+	word() { if [ "$$1" = 0 ]; then echo passed; else echo "FAILED (exit $$1)"; fi; }; \
+	echo "make test: lint (ruff, mypy) $$(word $$lint); pytest $$(word $$host); SocketCAN in the CAN VM $$(word $$vm)"; \
+	[ $$lint = 0 ] && [ $$host = 0 ] && [ $$vm = 0 ]
 
 # The tests marked socketcan, in a kernel with CAN and vcan0/vcan1 up; there a missing AF_CAN fails, never skips.
 test-socketcan: $(STAMP)

@@ -186,6 +186,11 @@ class RealtimeEmulator:
         """Start the emulator thread."""
         self.thread.start()
 
+    @property
+    def max_gap(self) -> float:
+        """The longest time [s] between two of the emulator's ticks so far: its worst stall plus a period."""
+        return self.scheduler.stats.max_gap
+
     def stop(self) -> None:
         """Stop the thread and re-raise anything it died of."""
         self.scheduler.request_stop()

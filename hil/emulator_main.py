@@ -141,7 +141,7 @@ def main() -> int:
         stop.wait(0.05)
     rt.stop()
     time.sleep(0.01)
-    _write_summary(args.summary, emu, counts())
+    _write_summary(args.summary, emu, {**counts(), "max_gap": rt.max_gap})
     return 0
 
 

@@ -58,6 +58,8 @@ class HilResult:
     stop_time: float = math.nan  # loop time [s] of the safe stop
     counters: dict[str, float] = field(default_factory=dict)  # the loop's fault counters at the end
     injector: FaultInjector | None = None  # the faults injected, their events and the drives' torques
+    status: int = status.NOT_ACTIVE  # the loop's latched status at the end (a wmr_rt.status code)
+    emulator_gap: float = math.nan  # real time: the emulator thread's longest gap between its ticks [s]
 
 
 def virtual_buses(channel: str | None = None) -> tuple[Any, Any]:
@@ -258,6 +260,7 @@ def _stop_fields(loop: ControlLoop) -> dict[str, Any]:
         "stop_reason": loop.describe_stop() if stopped else "",
         "stop_time": loop.stop_time if stopped else math.nan,
         "counters": loop.counters(),
+        "status": loop.status,
     }
 
 
@@ -299,10 +302,13 @@ def run_realtime(
     log_path: str | Path | None = None,
     on_tick: Callable[[float, ControlLoop], None] | None = None,
     linger: float = 0.05,
+    max_consecutive_overruns: int = 50,
+    timeouts: Timeouts | None = None,
 ) -> HilResult:
     """The scenario in real time: the emulator on its own thread and clock, the robot on its scheduler, with
     ``faults`` injected (loop time 0 is the robot's first tick) and an optional flight log. The emulator runs
-    on for ``linger`` seconds after the shutdown (to see what the drives do on their own, e.g. a watchdog)."""
+    on for ``linger`` seconds after the shutdown (to see what the drives do on their own, e.g. a watchdog).
+    ``timeouts``: bring-up's waits (default :class:`~wmr_rt.bringup.Timeouts`)."""
     faults = sc.faults if faults is None else faults
     bus_robot, bus_emu = buses or virtual_buses()
     h = sc.controller.period
@@ -312,13 +318,13 @@ def run_realtime(
         bus_robot = inj.robot_bus = FaultyBus(bus_robot)
     rt_emu = RealtimeEmulator(inj or emu, port.pump)  # type: ignore[arg-type]
     io, drive, ctrl, loop = _robot(sc, bus_robot, stale_periods, version)
-    bus = Bus(io, profile(version), drive)
+    bus = Bus(io, profile(version), drive, timeouts=timeouts or Timeouts())
     recorder = _recorder(log_path, sc, loop, "virtual")
     data, row = _record_buffer(n)
     written = 0
     result = "not started"
     rt_emu.start()
-    sched = FixedRateScheduler(h, max_consecutive_overruns=50)
+    sched = FixedRateScheduler(h, max_consecutive_overruns=max_consecutive_overruns)
     bringup_log: list[str] = []
     shutdown_log: list[str] = []
     stop: dict[str, Any] = {}
@@ -379,6 +385,7 @@ def run_realtime(
         loop_summary=sched.stats.summary(),
         **stop,
         injector=inj,
+        emulator_gap=rt_emu.max_gap,
     )
 
 

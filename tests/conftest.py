@@ -65,3 +65,19 @@ def _socketcan_gate(request: pytest.FixtureRequest) -> None:
     if os.environ.get("WMR_RT_REQUIRE_SOCKETCAN") == "1":
         pytest.fail(f"SocketCAN required here (WMR_RT_REQUIRE_SOCKETCAN=1) but unusable: {problem}")
     pytest.skip(problem)
+
+
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    """Say which limits the real-time tests used, and the stalls they were derived from (tests/rt_limits.py)."""
+    from tests import rt_limits
+
+    used = rt_limits.used()
+    if used:
+        terminalreporter.write_sep("-", "real-time test limits (tests/rt_limits.py)")
+        for line in used:
+            terminalreporter.write_line(line)
+        ends = rt_limits.outcomes()
+        stops = [e for e in ends if e != rt_limits.COMPLETED]
+        terminalreporter.write_line(f"judged runs: {len(ends) - len(stops)} completed, {len(stops)} stopped by a stall")
+        for line in stops:
+            terminalreporter.write_line(f"  {line}")

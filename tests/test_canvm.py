@@ -4,6 +4,7 @@ The guest itself is exercised by ``make test-socketcan`` (the SocketCAN tests ru
 
 from __future__ import annotations
 
+import os
 import subprocess
 from pathlib import Path
 
@@ -157,3 +158,22 @@ def test_a_guest_that_writes_no_status_is_a_failure(tmp_path: Path) -> None:
     said: list[str] = []
     assert uml.UmlBackend(root).run(["true"], tmp_path, {}, 10.0, said.append) == NO_STATUS
     assert any("wrote no exit status" in s for s in said)
+
+
+def test_two_uml_guests_share_no_file(tmp_path: Path) -> None:
+    """Everything a guest opens for writing on the host is in its own job folder: the block device UML flocks
+    (a shared /dev/null made the second of two concurrent guests panic) and its uml_dir (pid, mconsole socket)."""
+    from tools.canvm.common import Job
+    from tools.canvm.uml import UmlBackend, pick_cpu
+
+    (tmp_path / "uml" / "tree" / "usr" / "lib" / "uml" / "modules" / "7.2.7" / "kernel").mkdir(parents=True)
+    backend = UmlBackend(tmp_path / "uml")
+    jobs = [Job.create(tmp_path / "jobs") for _ in range(2)]
+    cmds = [backend.command(job, job.path / "init.sh") for job in jobs]
+    for job, cmd in zip(jobs, cmds, strict=True):
+        host_paths = [arg.split("=", 1)[1] for arg in cmd if arg.startswith(("ubd", "uml_dir="))]
+        assert len(host_paths) == 2, cmd
+        assert all(Path(p).is_relative_to(job.path) for p in host_paths), cmd
+        assert "/dev/null" not in " ".join(cmd)
+    assert not set(cmds[0]) & {a for a in cmds[1] if a.startswith(("ubd", "uml_dir="))}
+    assert pick_cpu(0.01) in os.sched_getaffinity(0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -102,8 +103,13 @@ def test_bad_duration() -> None:
 def test_sim_realtime_prints_loop_summary(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["sim", "paper-multi", "--realtime", "--duration", "1.0", "--no-progress"]) == 0
     out = capsys.readouterr().out
-    assert "paper-multi: real time, completed" in out
     assert "wake lateness [us]" in out and "step duration [us]" in out
+    if "paper-multi: real time, overrun limit" in out:
+        # 50 overruns in a row (50 ms): the machine's doing if the step itself is fast (tests/rt_limits.py).
+        median_us = float(re.search(r"step duration \[us\]\s+median\s+([0-9.]+)", out).group(1))  # type: ignore[union-attr]
+        assert median_us < 500.0, out
+    else:
+        assert "paper-multi: real time, completed" in out
     assert "switches" in out
 
 

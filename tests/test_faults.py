@@ -385,16 +385,36 @@ REALTIME_SUBSET = ("node 1 silent", "node 0 error", "bus-off", "emulator dies", 
 
 
 def test_reduced_campaign_in_real_time(tmp_path: Path) -> None:
-    from tools.fault_campaign import run_case
+    """Five faults in real time, with limits from this machine's stalls (tests/rt_limits.py). Functions only:
+    detection, its reason, the log, a controlled end. How many periods the zero torque took is a timing figure in
+    real time (two threads' clocks, the machine's stalls): the campaign prints it. A run that a stall stopped before
+    its injection detected nothing; it passes only if a stall the run measured explains that stop."""
+    from tests.rt_limits import judge, limits
+    from tools.fault_campaign import RealtimeLimits, run_case
 
+    lim = limits("tracking")
+    h = 0.001
+    rt = RealtimeLimits(
+        stale_periods=lim.periods(h), watchdog=lim.watchdog, overruns=lim.periods(h), waits=lim.heartbeat
+    )
     sc = load_scenario("paper-multi")
     chosen = [c for c in cases(quick=True) if c.name in REALTIME_SUBSET]
-    rows = [(c, run_case(c, "realtime", tmp_path, sc, start_default=2.0)) for c in chosen]
-    table = format_table(rows)
+    rows = [(c, run_case(c, "realtime", tmp_path, sc, start_default=2.0, rt=rt)) for c in chosen]
+    table = format_table(rows) + "\n" + lim.describe()
     assert len(rows) == len(REALTIME_SUBSET)
     for _case, row in rows:
-        # Functions only: detection, its reason, the log, a controlled end. How many periods the zero torque
-        # took is a timing figure in real time (the two threads' clocks, this VM's stalls): the campaign prints it.
-        assert row.detected and not row.crashed and row.log_ok, table
-        assert row.zero_note != "never", table
+        assert not row.crashed and row.log_ok, table
         assert row.stop_reason, table
+        assert row.zero_note != "never", table
+        if not row.detected and row.final.startswith("stopped before the injection"):
+            judge(
+                lim,
+                code=row.status,
+                reason=row.stop_reason,
+                period=h,
+                loop_gap=row.loop_gap,
+                peer_gap=row.emulator_gap,
+                step_median=row.step_median,
+            )
+            continue
+        assert row.detected, table

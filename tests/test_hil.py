@@ -11,20 +11,22 @@ import sys
 import textwrap
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from hil.emulator import DriveEmulator
 from hil.emulator_main import spawned
-from hil.hil_run import robot_config_for, run_lockstep, run_realtime
+from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import load_scenario
 from hil.simulator import SimResult, simulate
+from tests.rt_limits import COMPLETED, STALL_STOP, Limits, judge, limits
 from tools.flight_log import LogError, load
 from wmr_rt.bringup import BringupError
 from wmr_rt.control_loop import ControlLoop
 from wmr_rt.odrive_can import ODriveError06, Version
-from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig
+from wmr_rt.robot_config import BusConfig
 from wmr_rt.run import run_robot
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -114,23 +116,53 @@ def test_normal_end_leaves_every_axis_idle() -> None:
     assert [a.input_torque for a in seen[0].axes] == [0.0, 0.0]
 
 
+def judge_hil(lim: Limits, res: HilResult) -> str:
+    """How a real-time HIL run ended (:func:`tests.rt_limits.judge`)."""
+    ls = res.loop_summary
+    return judge(
+        lim,
+        code=res.status,
+        reason=res.stop_reason,
+        period=ls.period,
+        loop_gap=ls.gap_max,
+        peer_gap=res.emulator_gap,
+        step_median=ls.duration_median,
+    )
+
+
 def test_realtime_hil_tracks_the_figure_eight() -> None:
-    # This VM stalls for tens of milliseconds now and then (cyclictest's max here is ~100 ms): the freshness
-    # limit and the drives' watchdog are set wide enough that a stall is not mistaken for a dead bus.
-    res = run_realtime(load_scenario("paper-multi"), duration=10.0, stale_periods=250, watchdog_timeout=0.5)
-    assert res.result == "completed", res.result
+    """10 s of the figure-eight in real time. What must hold whatever the scheduler does: the drives end IDLE,
+    every tick's two commands reached them; tracking as below over a run that completed, and the initial error
+    coming down over a run that a measured stall stopped (tests/rt_limits.py)."""
+    lim = limits("tracking")
+    h = 0.001
+    res = run_realtime(
+        load_scenario("paper-multi"),
+        duration=10.0,
+        stale_periods=lim.periods(h),
+        watchdog_timeout=lim.watchdog,
+        max_consecutive_overruns=lim.periods(h),
+        timeouts=lim.timeouts(),
+    )
+    ended = judge_hil(lim, res)
+    note = f"{res.result}; {lim.describe()}"
+    assert all("IDLE" in s for s in res.axis_states), (res.axis_states, note)
     t = res.sim.col("t")
-    assert t[-1] > 9.9
-    # The record's true pose is the emulator thread's latest, up to a period (or a stall) away from t, and a stall
-    # of the VM lets the held torque act for tens of milliseconds: the checks use the RMS after the transient and
-    # the median of the controller's own (odometry) error over the last second.
+    assert res.frames_to_drives >= 2 * len(t), note  # both torque commands of every recorded tick arrived
     err = _tracking_error(res.sim)
+    if ended == STALL_STOP:
+        if t[-1] > 3.0:  # what ran before the stop tracked: the 1.1 m start error came down
+            assert err[t < 3.0].min() < 0.05 < err[0], note
+        return
+    assert t[-1] > 9.9, note
+    # The record's true pose is the emulator thread's latest, up to a period (or a stall) away from t, and a stall
+    # lets the held torque act for its length: the checks use the RMS after the transient and the median of the
+    # controller's own (odometry) error over the last second.
     rms = float(np.sqrt(np.mean(err[t > 5.0] ** 2)))
-    assert rms < 0.03, rms
+    assert rms < 0.03, (rms, note)
     s = res.sim
     odo = np.hypot(s.col("x_d") - s.col("x_odo"), s.col("y_d") - s.col("y_odo"))
-    assert float(np.median(odo[t > t[-1] - 1.0])) < 0.01, odo[t > t[-1] - 1.0]
-    assert all("IDLE" in s for s in res.axis_states)
+    assert float(np.median(odo[t > t[-1] - 1.0])) < 0.01, (odo[t > t[-1] - 1.0], note)
 
 
 SIGTERM_SCRIPT = textwrap.dedent(
@@ -143,29 +175,38 @@ SIGTERM_SCRIPT = textwrap.dedent(
     from wmr_rt.robot_config import DriveConfig, LoopConfig
     from wmr_rt.run import run_robot
 
+    log_path, stale, overruns = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    watchdog, waits = float(sys.argv[4]), float(sys.argv[5])
     sc = load_scenario("paper-multi")
     robot_bus, emu_bus = virtual_buses()
     port = PythonCanPort(emu_bus)
-    emu = DriveEmulator(sc, port.emit, watchdog_timeout=0.5)
+    emu = DriveEmulator(sc, port.emit, watchdog_timeout=watchdog)
     port.emulator = emu
     rt = RealtimeEmulator(emu, port.pump)
     rt.start()
-    cfg = robot_config_for(sc, loop=LoopConfig(duration=0.0), drive=DriveConfig(stale_periods=250))
+    drive = DriveConfig(stale_periods=stale, heartbeat_timeout=waits, version_timeout=waits, closed_loop_timeout=waits)
+    cfg = robot_config_for(sc, loop=LoopConfig(duration=0.0, max_consecutive_overruns=overruns), drive=drive)
     print("READY", flush=True)
-    rep = run_robot(cfg, io=PythonCanIO(robot_bus), log=lambda m: print(m, flush=True), log_path=sys.argv[1])
+    rep = run_robot(cfg, io=PythonCanIO(robot_bus), log=lambda m: print(m, flush=True), log_path=log_path)
     rt.stop()
-    print(json.dumps({"result": rep.result, "axes": [a.state.name for a in emu.axes],
-                      "torques": [a.input_torque for a in emu.axes]}), flush=True)
+    ls = rep.loop
+    print(json.dumps({"result": rep.result, "status": rep.status, "stop_reason": rep.stop_reason,
+                      "axes": [a.state.name for a in emu.axes], "torques": [a.input_torque for a in emu.axes],
+                      "loop_gap": ls.gap_max if ls else 0.0, "step_median": ls.duration_median if ls else 0.0,
+                      "emulator_gap": rt.max_gap}), flush=True)
     """
 )
 
 
-def _start_run(tmp_path: Path, new_session: bool = False) -> tuple[subprocess.Popen[str], Path]:
+def _start_run(tmp_path: Path, lim: Limits, new_session: bool = False) -> tuple[subprocess.Popen[str], Path]:
+    """The deployed program (run_robot, no duration) in a child process against an in-process real-time emulator,
+    with ``lim``'s limits; returns once bring-up has put both drives in closed loop."""
     script = tmp_path / "run.py"
     script.write_text(SIGTERM_SCRIPT)
     log = tmp_path / "run.mcap"
+    n = str(lim.periods(0.001))
     proc = subprocess.Popen(
-        [sys.executable, str(script), str(log)],
+        [sys.executable, str(script), str(log), n, n, str(lim.watchdog), str(lim.heartbeat)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -179,31 +220,55 @@ def _start_run(tmp_path: Path, new_session: bool = False) -> tuple[subprocess.Po
     return proc, log
 
 
+def _judge_child(lim: Limits, summary: dict[str, Any]) -> str:
+    return judge(
+        lim,
+        code=summary["status"],
+        reason=summary["stop_reason"],
+        period=0.001,
+        loop_gap=summary["loop_gap"],
+        peer_gap=summary["emulator_gap"],
+        step_median=summary["step_median"],
+    )
+
+
 def test_sigterm_ends_the_run_with_the_shutdown_sequence(tmp_path: Path) -> None:
-    proc, log_path = _start_run(tmp_path)
-    time.sleep(1.0)  # the loop is running
+    """SIGTERM 0.5 s into the loop: the loop ends, zero torque and IDLE go out, the log is finished with them.
+    The limits (stale feedback, overruns: at least 1 s) leave a stall no way to stop the run before the signal;
+    should one still do it, the stop must be one a measured stall explains, and the shutdown must be as complete."""
+    lim = limits("functional")
+    proc, log_path = _start_run(tmp_path, lim)
+    time.sleep(0.5)  # the loop is running
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=30)
+    out, err = proc.communicate(timeout=60)
     summary = json.loads(out.strip().splitlines()[-1])
+    note = f"{summary}; {lim.describe()}"
     assert proc.returncode == 0, err
-    assert summary["result"] == "stopped"
-    assert summary["axes"] == ["IDLE", "IDLE"] and summary["torques"] == [0.0, 0.0]
+    ended = _judge_child(lim, summary)
+    assert summary["axes"] == ["IDLE", "IDLE"] and summary["torques"] == [0.0, 0.0], note
     # The flight log was finished properly, with the end of the run and the shutdown in it.
     log = load(log_path)
     assert log.finished
     texts = [text for _, _, text in log.events]
-    assert "end: stopped" in texts
-    assert any(tx.startswith("shutdown: node 1 (left wheel): IDLE") for tx in texts)
-    assert log.telemetry["t"][-1] > 0.5
+    assert f"end: {summary['result']}" in texts, note
+    assert any(tx.startswith("shutdown: node 1 (left wheel): IDLE") for tx in texts), texts
+    if ended == COMPLETED:
+        assert summary["result"] == "stopped", note  # by the signal
+        assert log.telemetry["t"][-1] > 0.25, note
 
 
 def test_sigkill_of_the_controller_still_leaves_a_readable_log(tmp_path: Path) -> None:
-    proc, log_path = _start_run(tmp_path)
+    lim = limits("functional")
+    proc, log_path = _start_run(tmp_path, lim)
     t_start = time.monotonic()
     time.sleep(3.0)
     proc.kill()
     ran = time.monotonic() - t_start
-    proc.communicate(timeout=30)
+    out, _ = proc.communicate(timeout=30)
+    if proc.returncode == 0:  # it ended before the kill: only a stall-explained stop may do that
+        _judge_child(lim, json.loads(out.strip().splitlines()[-1]))
+        assert load(log_path).finished
+        return
     # The writer process outlives the controller, sees its parent gone, and finishes the file; had it been
     # killed too, chunks closed every second would bound the loss (tests/test_flight_log.py reads cut files).
     deadline = time.monotonic() + 20.0
@@ -217,26 +282,47 @@ def test_sigkill_of_the_controller_still_leaves_a_readable_log(tmp_path: Path) -
     log = load(log_path)
     assert log.finished
     logged = float(log.telemetry["t"][-1])
-    assert logged > ran - 1.0, (logged, ran)
+    # Loop time follows the wall clock (deadlines skip over a stall): the log runs to the kill, less the writer's
+    # polling lag and a stall of the writer process.
+    assert logged > ran - 1.0 - lim.tolerance, (logged, ran, lim.describe())
 
 
 def test_two_processes_over_slcan_on_a_pty(tmp_path: Path) -> None:
+    """``wmr-rt run``'s code over slcan against the emulator process, 10 s in real time. Always: the adapter was
+    opened as a CANable is, the drives end IDLE, the commands of the ticks that ran reached them; over a completed
+    run, centimetre tracking; a stop only as a measured stall explains it (tests/rt_limits.py)."""
+    lim = limits("tracking")
     summary_file = tmp_path / "emulator.json"
-    args = ("--scenario", "paper-multi", "--slcan-pty", "--watchdog", "0.5", "--summary", str(summary_file))
+    args = ("--scenario", "paper-multi", "--slcan-pty", "--watchdog", str(lim.watchdog), "--summary", str(summary_file))
     with spawned(*args, ready="SLCAN_PTY ") as (_, line):
         cfg = robot_config_for(
             load_scenario("paper-multi"),
             bus=BusConfig(interface="slcan", channel=line.split()[1], bitrate=1_000_000, sleep_after_open=0.0),
-            loop=LoopConfig(duration=10.0),
-            drive=DriveConfig(stale_periods=250),
+            loop=lim.loop_config(10.0),
+            drive=lim.drive_config(),
         )
         rep = run_robot(cfg, log=lambda m: None)
-    assert rep.result == "completed", rep.result
-    # Feedback every 5 ms over slcan (see hil.emulator_main) and this VM's stalls: centimetre tracking, from 1.1 m.
-    assert rep.tracking_error < 0.03, rep.tracking_error
     summary = json.loads(summary_file.read_text())
-    assert [a["state"] for a in summary["axes"]] == ["IDLE", "IDLE"]
+    assert rep.loop is not None
+    note = f"{rep.result}; {lim.describe()}"
+    ended = judge(
+        lim,
+        code=rep.status,
+        reason=rep.stop_reason,
+        period=0.001,
+        loop_gap=rep.loop.gap_max,
+        peer_gap=summary["max_gap"],
+        step_median=rep.loop.duration_median,
+    )
+    assert [a["state"] for a in summary["axes"]] == ["IDLE", "IDLE"], note
     assert summary["commands"][:3] == ["C", "S8", "O"]
+    ticks = rep.counters["ticks"]
+    assert all(a["frames_in"] >= ticks for a in summary["axes"]), (summary["axes"], ticks, note)
+    if ended == STALL_STOP:
+        return
+    # Feedback every 5 ms over slcan (see hil.emulator_main) and this machine's stalls: centimetre tracking, from
+    # 1.1 m.
+    assert rep.tracking_error < 0.03, (rep.tracking_error, note)
     # The true robot is on the figure-eight (it coasts a little after the zero-torque shutdown: no friction).
     tx, ty, _ = summary["true_pose"]
     s = np.linspace(0.0, 2 * np.pi / 0.04, 20000)
@@ -245,26 +331,31 @@ def test_two_processes_over_slcan_on_a_pty(tmp_path: Path) -> None:
 
 
 def test_sigkill_of_controller_and_writer_loses_about_a_second_at_most(tmp_path: Path) -> None:
-    proc, log_path = _start_run(tmp_path, new_session=True)
+    lim = limits("functional")
+    proc, log_path = _start_run(tmp_path, lim, new_session=True)
     t_start = time.monotonic()
     time.sleep(4.0)
     os.killpg(proc.pid, signal.SIGKILL)  # the controller and its writer process together
     ran = time.monotonic() - t_start
-    proc.communicate(timeout=30)
+    out, _ = proc.communicate(timeout=30)
+    if proc.returncode == 0:  # it ended before the kill: only a stall-explained stop may do that
+        _judge_child(lim, json.loads(out.strip().splitlines()[-1]))
+        return
     log = load(log_path)
     assert not log.finished
     logged = float(log.telemetry["t"][-1])
-    # Chunks close every second: the loss is the chunk in progress plus the writer's polling lag.
-    assert ran - logged < 2.0, (ran, logged)  # measured 0.43-0.98 s; the bound leaves room for VM stalls
+    # Chunks close every second: the loss is the chunk in progress plus the writer's polling lag (measured
+    # 0.43-0.98 s), and a stall of the writer process on top.
+    assert ran - logged < 1.0 + 1.0 + lim.tolerance, (ran, logged, lim.describe())
 
 
-def _in_process(sc: object, setup: object = None) -> tuple[object, DriveEmulator, object]:
+def _in_process(sc: object, setup: object = None, watchdog: float = 0.5) -> tuple[object, DriveEmulator, object]:
     from hil.emulator import PythonCanPort, RealtimeEmulator
     from hil.hil_run import virtual_buses
 
     robot_bus, emu_bus = virtual_buses()
     port = PythonCanPort(emu_bus)
-    emu = DriveEmulator(sc, port.emit, watchdog_timeout=0.5)  # type: ignore[arg-type]
+    emu = DriveEmulator(sc, port.emit, watchdog_timeout=watchdog)  # type: ignore[arg-type]
     port.emulator = emu
     if setup is not None:
         setup(emu)  # type: ignore[operator]
@@ -273,18 +364,21 @@ def _in_process(sc: object, setup: object = None) -> tuple[object, DriveEmulator
     return robot_bus, emu, rt
 
 
-def test_run_robot_failure_paths_shut_down_and_finish_the_log(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_run_robot_failure_paths_shut_down_and_finish_the_log(tmp_path: Path) -> None:
+    """A node missing at bring-up, then an exception in the loop at its 200th tick: both shut the drives down and
+    finish the log. The limits (at least 1 s of stale feedback and of overruns, a 2 s watchdog) leave no stall a way
+    to end the loop before its 200th tick; bring-up waits 2 s or more, so only the silent node can miss it."""
     from wmr_rt.frame_io import PythonCanIO
 
+    lim = limits("functional")
+    assert lim.periods(0.001) > 200
     sc = load_scenario("paper-single")
-    cfg = robot_config_for(
-        sc, loop=LoopConfig(duration=5.0), drive=DriveConfig(stale_periods=250, heartbeat_timeout=0.3)
-    )
+    cfg = robot_config_for(sc, loop=lim.loop_config(5.0), drive=lim.drive_config())
 
     def silent_left(emu: DriveEmulator) -> None:
         emu.left.silent = True
 
-    bus, emu, rt = _in_process(sc, silent_left)
+    bus, emu, rt = _in_process(sc, silent_left, lim.watchdog)
     with pytest.raises(BringupError, match="node 1"):
         run_robot(cfg, io=PythonCanIO(bus), log=lambda m: None, log_path=tmp_path / "bringup.mcap")
     rt.stop()  # type: ignore[attr-defined]
@@ -292,19 +386,13 @@ def test_run_robot_failure_paths_shut_down_and_finish_the_log(tmp_path: Path, mo
     log = load(tmp_path / "bringup.mcap")
     assert log.finished and any(k == "fault" and "node 1" in text for _, k, text in log.events)
 
-    calls = [0]
-    original = ControlLoop.tick
-
-    def failing_tick(self: ControlLoop, t: float) -> int:
-        calls[0] += 1
-        if calls[0] > 200:
+    def failing(t: float, loop: ControlLoop) -> None:
+        if loop.ticks >= 200:
             raise RuntimeError("injected failure in the loop")
-        return original(self, t)
 
-    monkeypatch.setattr(ControlLoop, "tick", failing_tick)
-    bus, emu, rt = _in_process(sc)
+    bus, emu, rt = _in_process(sc, None, lim.watchdog)
     with pytest.raises(RuntimeError, match="injected failure"):
-        run_robot(cfg, io=PythonCanIO(bus), log=lambda m: None, log_path=tmp_path / "loop.mcap")
+        run_robot(cfg, io=PythonCanIO(bus), log=lambda m: None, log_path=tmp_path / "loop.mcap", on_tick=failing)
     time.sleep(0.1)
     rt.stop()  # type: ignore[attr-defined]
     assert [a.state.name for a in emu.axes] == ["IDLE", "IDLE"]

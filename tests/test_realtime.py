@@ -6,15 +6,26 @@ import numpy as np
 
 from hil.realtime import simulate_realtime
 from hil.scenario import load_scenario
+from tests.rt_limits import STALL_STOP, judge, limits
 from wmr_rt.rt_setup import RtRequest
 
 
 def test_realtime_run_tracks_and_accounts() -> None:
-    rr = simulate_realtime(load_scenario("paper-multi"), duration=2.0)
-    assert rr.result == "completed"
+    """2 s paced by the wall clock. The accounting holds whatever the scheduler does; the run may end early only by
+    the overrun limit (stated in time: tests/rt_limits.py) with a step that is itself fast."""
+    lim = limits("tracking")
+    rr = simulate_realtime(load_scenario("paper-multi"), duration=2.0, max_consecutive_overruns=lim.periods(1e-3))
     res = rr.sim
+    ended = judge(
+        lim,
+        code=res.final_status,
+        reason=rr.result,
+        period=1e-3,
+        loop_gap=rr.loop.gap_max,
+        peer_gap=0.0,  # the plant runs in the loop's own tick: no other side can stall
+        step_median=rr.loop.duration_median,
+    )
     t = res.col("t")
-    assert t[-1] >= 2.0 - 1e-9
     # Every recorded tick is at a deadline k * h; missed deadlines leave gaps but never duplicates.
     k = np.round(t / 1e-3)
     np.testing.assert_allclose(t, k * 1e-3, atol=1e-12)
@@ -22,13 +33,17 @@ def test_realtime_run_tracks_and_accounts() -> None:
     assert rr.loop.ticks == len(t) + 1  # the final tick only ends the run
     # Deadlines skipped between recorded ticks are all counted (the final, unrecorded tick may add more).
     assert int(np.sum(np.diff(k) - 1)) <= rr.loop.missed
+    if ended == STALL_STOP:
+        return
+    assert rr.result == "completed" and t[-1] >= 2.0 - 1e-9
     # Tracking: the initial 1.1 m error has come down (no timing assertion on this shared machine).
     err = np.hypot(res.col("x_d") - res.col("x"), res.col("y_d") - res.col("y"))
     assert err[-1] < 0.05 < err[0]
-    assert res.final_status == 0
 
 
 def test_realtime_with_rt_request_does_not_crash() -> None:
-    rr = simulate_realtime(load_scenario("line"), duration=0.3, rt=RtRequest(realtime=True, cpu=100000))
-    assert rr.result == "completed"
+    rr = simulate_realtime(
+        load_scenario("line"), duration=0.3, rt=RtRequest(realtime=True, cpu=100000), max_consecutive_overruns=1 << 30
+    )
+    assert rr.result == "completed"  # no overrun limit: the point is the RT set-up's warnings, not the timing
     assert any("CPU affinity" in w for w in rr.rt.warnings)

@@ -176,9 +176,12 @@ def test_ring_wraps_and_keeps_the_latest() -> None:
 
 
 def test_real_clock_runs() -> None:
-    s = FixedRateScheduler(P, spin=0.0001)
+    # On the real clock, with no overrun limit to trip: the point is that it runs its ticks, not their timing.
+    s = FixedRateScheduler(P, spin=0.0001, max_consecutive_overruns=1 << 30)
     assert s.run(lambda t: 0, 200) == COMPLETED
-    assert s.stats.summary().ticks == 200
+    summary = s.stats.summary()
+    assert summary.ticks == 200
+    assert summary.gap_max >= P - 1e-4  # ticks start a period apart at least (the spin lets one start early)
 
 
 def test_bad_parameters() -> None:

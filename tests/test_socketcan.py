@@ -21,11 +21,12 @@ import pytest
 from hil.emulator_main import spawned
 from hil.hil_run import robot_config_for, run_lockstep, run_lockstep_remote
 from hil.scenario import load_scenario
+from tests.rt_limits import judge, limits
 from wmr_rt.frame_io import RawCanIO
 from wmr_rt.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
-from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig
+from wmr_rt.robot_config import BusConfig
 from wmr_rt.run import run_robot
-from wmr_rt.status import BUS_ERROR
+from wmr_rt.status import BUS_ERROR, NONFINITE_OUTPUT
 
 pytestmark = pytest.mark.socketcan
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,9 +34,6 @@ ROOT = Path(__file__).resolve().parents[1]
 # share one CPU: neither keeps 1 kHz there. The real-time tests then check only the functions (bring-up, loop,
 # shutdown, the bus error): skipped deadlines, late feedback and a late drive watchdog are not failures there.
 SLOW_VM = os.environ.get("WMR_RT_VM") == "qemu-tcg"
-RT_OVERRUNS = 1_000_000 if SLOW_VM else LoopConfig(duration=1.0).max_consecutive_overruns
-RT_STALE = 1_000_000 if SLOW_VM else 250
-RT_WATCHDOG = "30" if SLOW_VM else "0.5"  # the emulated drives' watchdog [s]
 RT_SECONDS = 1.0 if SLOW_VM else 3.0
 CAN_ERR_FLAG = 0x20000000
 
@@ -157,74 +155,81 @@ def test_lockstep_two_processes_on_vcan0_agree_with_the_virtual_bus(tmp_path: Pa
 
 @pytest.mark.parametrize("interface", ["socketcan", "raw"])
 def test_run_robot_in_real_time_against_the_emulator_process(interface: str, tmp_path: Path) -> None:
-    """Bring-up, the loop and shutdown of the deployed program (run_robot) on vcan0, the emulator in real time."""
+    """Bring-up, the loop and shutdown of the deployed program (run_robot) on vcan0, the emulator process in real
+    time. The guest's one CPU runs both processes, so a stall may legitimately stop the loop: what holds whatever
+    the scheduler does is that bring-up put both drives in closed loop, every tick's commands reached them, they
+    end IDLE, the log holds the loop's frames, and a stop is one a measured stall explains (tests/rt_limits.py)."""
+    lim = limits("tracking")
     summary_file = tmp_path / "emulator.json"
-    args = [
-        "--scenario",
-        "paper-multi",
-        "--socketcan",
-        "vcan0",
-        "--watchdog",
-        RT_WATCHDOG,
-        "--summary",
-        str(summary_file),
-    ]
-    with spawned(*args, ready="SOCKETCAN"):
+    watchdog = 30.0 if SLOW_VM else lim.watchdog  # QEMU/TCG: ~10x slower, a functional run only
+    args = ["--scenario", "paper-multi", "--socketcan", "vcan0", "--watchdog", str(watchdog)]
+    with spawned(*args, "--summary", str(summary_file), ready="SOCKETCAN"):
         cfg = robot_config_for(
             load_scenario("paper-multi"),
             bus=BusConfig(interface=interface, channel="vcan0"),
-            loop=LoopConfig(duration=RT_SECONDS, max_consecutive_overruns=RT_OVERRUNS),
-            drive=DriveConfig(stale_periods=RT_STALE),
+            loop=lim.loop_config(RT_SECONDS),
+            drive=lim.drive_config(),
         )
         rep = run_robot(cfg, log=lambda m: None, log_path=tmp_path / "run.mcap")
-    if SLOW_VM:
-        # A loop ~10x late runs a different closed loop: it may diverge, and then the NaN/Inf check stops it
-        # (seen under QEMU/TCG: nonfinite_output). Either end is a controlled one.
-        assert rep.result == "completed" or rep.result.startswith("safe stop: "), rep.result
-    else:
-        assert rep.result == "completed", rep.result
-    assert sum("CLOSED_LOOP_CONTROL" in line for line in rep.bringup) == 2, rep.bringup
     summary = json.loads(summary_file.read_text())
-    assert [a["state"] for a in summary["axes"]] == ["IDLE", "IDLE"]
-    n = round(RT_SECONDS / 0.001)  # ticks; each sends one torque command per axis
-    assert all(a["frames_in"] > n // 3 for a in summary["axes"])
+    assert rep.loop is not None
+    note = f"{rep.result}; {lim.describe()}"
+    if SLOW_VM and rep.status == NONFINITE_OUTPUT:
+        # A loop ~10x late runs a different closed loop: it may diverge, and then the NaN/Inf check stops it
+        # (seen under QEMU/TCG). That is a controlled end too.
+        pass
+    else:
+        judge(
+            lim,
+            code=rep.status,
+            reason=rep.stop_reason,
+            period=0.001,
+            loop_gap=rep.loop.gap_max,
+            peer_gap=summary["max_gap"],
+            step_median=0.0 if SLOW_VM else rep.loop.duration_median,
+        )
+    assert sum("CLOSED_LOOP_CONTROL" in line for line in rep.bringup) == 2, rep.bringup
+    assert [a["state"] for a in summary["axes"]] == ["IDLE", "IDLE"], note
+    ticks = rep.counters["ticks"]
+    assert ticks > 0, note
+    assert all(a["frames_in"] >= ticks for a in summary["axes"]), (summary["axes"], ticks, note)
     from tools.flight_log import load
 
     log = load(tmp_path / "run.mcap")
-    assert log.finished and len(log.frames) > 2 * n
+    assert log.finished and len(log.frames) >= 2 * ticks, note
 
 
 @pytest.mark.parametrize("interface", ["socketcan", "raw"])
 def test_interface_down_is_a_bus_error_and_a_safe_stop(interface: str, tmp_path: Path) -> None:
-    """vcan1 taken down mid-run: the send fails with the kernel's own message, the loop stops with BUS_ERROR."""
-    import threading
-
-    args = ["--scenario", "paper-multi", "--socketcan", "vcan1", "--watchdog", RT_WATCHDOG]
+    """vcan1 taken down at the loop's 200th tick (from the loop's own hook, so no stall can move it): the next send
+    fails with the kernel's own message, the loop stops with BUS_ERROR. The limits (at least 1 s of stale feedback
+    and of overruns, a 2 s drive watchdog) leave no stall a way to stop the loop before that tick."""
+    lim = limits("functional")
+    assert lim.periods(0.001) > 200
+    watchdog = 30.0 if SLOW_VM else lim.watchdog
+    args = ["--scenario", "paper-multi", "--socketcan", "vcan1", "--watchdog", str(watchdog)]
     cfg = robot_config_for(
         load_scenario("paper-multi"),
         bus=BusConfig(interface=interface, channel="vcan1"),
-        loop=LoopConfig(duration=20.0, max_consecutive_overruns=RT_OVERRUNS),
-        drive=DriveConfig(stale_periods=RT_STALE),
+        loop=lim.loop_config(20.0),
+        drive=lim.drive_config(),
     )
     messages: list[str] = []
-    timers: list[threading.Timer] = []
+    downed: list[float] = []
 
-    def on_log(msg: str) -> None:
-        messages.append(msg)
-        if sum("CLOSED_LOOP_CONTROL" in m for m in messages) == 2 and not timers:  # bring-up done: the loop runs
-            timers.append(threading.Timer(0.5, subprocess.run, (["ip", "link", "set", "vcan1", "down"],)))
-            timers[0].start()
+    def take_down(t: float, loop: Any) -> None:
+        if loop.ticks >= 200 and not downed:
+            subprocess.run(["ip", "link", "set", "vcan1", "down"], check=True)
+            downed.append(t)
 
     try:
         with spawned(*args, ready="SOCKETCAN"):
-            try:
-                rep = run_robot(cfg, log=on_log, log_path=tmp_path / "down.mcap")
-            finally:
-                for timer in timers:
-                    timer.join()
+            rep = run_robot(cfg, log=messages.append, log_path=tmp_path / "down.mcap", on_tick=take_down)
     finally:
         subprocess.run(["ip", "link", "set", "vcan1", "up"], check=True)
-    assert rep.status == BUS_ERROR, (rep.result, messages)
+    assert downed, (rep.result, messages, lim.describe())
+    assert rep.status == BUS_ERROR, (rep.result, messages, lim.describe())
+    assert rep.counters["ticks"] == 201  # the tick after the link went down
     text = "\n".join(messages)
     assert "Network is down" in text, text  # the interface's own message (ENETDOWN)
     from tools.flight_log import load

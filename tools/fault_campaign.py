@@ -20,6 +20,8 @@ a controller without timestamps.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import math
 import os
 import signal
@@ -38,6 +40,7 @@ from hil.faults import FaultSpec
 from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import Scenario, load_scenario
 from tools.flight_log import LogError, load
+from wmr_rt.bringup import Timeouts
 from wmr_rt.control_loop import ControlLoop
 from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig
 from wmr_rt.run import run_robot
@@ -107,6 +110,16 @@ def cases(quick: bool = False) -> list[Case]:
     return out
 
 
+@dataclass(frozen=True)
+class RealtimeLimits:
+    """The real-time runs' limits (the tests derive theirs from the machine's measured stalls: tests/rt_limits.py)."""
+
+    stale_periods: int = REALTIME_STALE
+    watchdog: float = REALTIME_WATCHDOG  # [s] the emulated drives'
+    overruns: int = 50  # consecutive overruns that stop the loop
+    waits: float = 1.0  # [s] bring-up's waits for heartbeats, Get_Version, closed loop
+
+
 @dataclass
 class Row:
     """What one case did."""
@@ -126,6 +139,11 @@ class Row:
     counters: dict[str, float] = field(default_factory=dict)
     monitor: _Monitor | None = None  # the detectors' values over the run
     false_alarm: bool = False  # the detector fired in the baseline run too
+    # How the loop ended and the stalls the run measured (real time: to tell a stall's stop from the fault's).
+    status: int = 0
+    loop_gap: float = math.nan  # [s] the controller loop's longest gap between ticks
+    emulator_gap: float = math.nan  # [s] the emulator's
+    step_median: float = math.nan  # [s] the controller's median step duration
 
     def goals_met(self, case: Case) -> bool:
         """Detected (when a fault was injected), no crash, a readable log, and the zero-torque goal."""
@@ -241,6 +259,7 @@ def run_case(
     sc: Scenario,
     start_default: float = START,
     baseline: _Monitor | None = None,
+    rt: RealtimeLimits = RealtimeLimits(),
 ) -> Row:
     """Run one case in one timing mode; never raises (a crash is a row). A detector that fires in the same mode's
     ``baseline`` run after the case's injection time is a false alarm there and detects nothing."""
@@ -249,7 +268,7 @@ def run_case(
     log_path.unlink(missing_ok=True)
     try:
         if case.process_kill:
-            return _run_process_kill(case, row, log_path, sc, start_default)
+            return _run_process_kill(case, row, log_path, sc, start_default, rt)
         f = case.fault
         start = f.start if f is not None else start_default
         realtime = mode == "realtime"
@@ -262,12 +281,16 @@ def run_case(
                 sc,
                 case.duration,
                 faults=faults,
-                stale_periods=REALTIME_STALE,
-                watchdog_timeout=REALTIME_WATCHDOG,
+                stale_periods=rt.stale_periods,
+                watchdog_timeout=rt.watchdog,
                 log_path=log_path,
                 on_tick=mon,
-                linger=REALTIME_WATCHDOG + 0.1,
+                linger=rt.watchdog + 0.1,
+                max_consecutive_overruns=rt.overruns,
+                timeouts=Timeouts(heartbeat=rt.waits, version=rt.waits, closed_loop=rt.waits),
             )
+            ls = res.loop_summary
+            row.loop_gap, row.step_median, row.emulator_gap = ls.gap_max, ls.duration_median, res.emulator_gap
         else:
             res = run_lockstep(
                 sc,
@@ -281,6 +304,7 @@ def run_case(
         row.final = res.result + " | " + ", ".join(s.split(": ", 1)[1] for s in res.axis_states)
         row.stop_reason = res.stop_reason
         row.counters = res.counters
+        row.status = res.status
         if case.detect == "stop":
             t_det = res.stop_time
         else:
@@ -315,20 +339,27 @@ def run_case(
     return row
 
 
-def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start: float) -> Row:
+def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start: float, rt: RealtimeLimits) -> Row:
     """``wmr-rt run``'s code over slcan against the emulator process, which is SIGKILLed at loop time ``start``."""
     killed_at = [math.nan]
     stopped_at = [math.nan]
     timers: list[threading.Timer] = []
-    args = ("--scenario", sc.name, "--slcan-pty", "--watchdog", "0.5")
+    summary = log_path.with_suffix(".emulator.json")
+    summary.unlink(missing_ok=True)
+    args = ("--scenario", sc.name, "--slcan-pty", "--watchdog", str(rt.watchdog), "--summary", str(summary))
     try:
         with spawned(*args, ready="SLCAN_PTY ", new_session=True) as (emu, line):
             cfg = robot_config_for(
                 sc,
                 bus=BusConfig(interface="slcan", channel=line.split()[1], bitrate=1_000_000, sleep_after_open=0.0),
-                loop=LoopConfig(duration=case.duration),
+                loop=LoopConfig(duration=case.duration, max_consecutive_overruns=rt.overruns),
                 # slcan carries feedback every 5 ms (hil.emulator_main) and this VM stalls: as in tests/test_hil.py.
-                drive=DriveConfig(stale_periods=SLCAN_STALE),
+                drive=DriveConfig(
+                    stale_periods=rt.stale_periods,
+                    heartbeat_timeout=rt.waits,
+                    version_timeout=rt.waits,
+                    closed_loop_timeout=rt.waits,
+                ),
             )
             closed = [0]
 
@@ -352,10 +383,17 @@ def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start:
     row.final = rep.result
     row.stop_reason = rep.stop_reason
     row.counters = rep.counters
+    row.status = rep.status
+    if rep.loop is not None:
+        row.loop_gap, row.step_median = rep.loop.gap_max, rep.loop.duration_median
+    with contextlib.suppress(OSError, ValueError, KeyError):  # no summary: the process was killed
+        row.emulator_gap = float(json.loads(summary.read_text())["max_gap"])
     # A stop counts only if it came after the kill, both read on the wall clock (NaN: the kill never happened).
     # t_detect: from the kill to the stop's log line, an upper bound (it includes the loop's exit).
     row.detected = bool(rep.stop_reason) and stopped_at[0] >= killed_at[0]
     row.t_detect = stopped_at[0] - killed_at[0] if row.detected else math.nan
+    if rep.stop_reason and not row.detected:
+        row.final = f"stopped before the injection ({rep.stop_reason}) | {row.final}"
     row.zero_note = "sent"  # the drives died with the process
     row.log_ok, row.log_note = _check_log(log_path, True)
     return row

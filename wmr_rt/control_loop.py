@@ -11,6 +11,7 @@ latches the controller's safe stop and returns its status, which ends the schedu
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from wmr_rt import status
@@ -124,15 +125,30 @@ class ControlLoop:
         tele.record_frame(t, TX, n_r, _TORQUE, s_r.data, 4)
         tele.record_frame(t, TX, n_l, _TORQUE, s_l.data, 4)
 
-    def run(self, scheduler: FixedRateScheduler, max_ticks: float = float("inf")) -> int:
-        """Tick under ``scheduler`` until it ends; an overrun limit takes the safe-stop path.
+    def run(
+        self,
+        scheduler: FixedRateScheduler,
+        max_ticks: float = float("inf"),
+        on_tick: Callable[[float, ControlLoop], None] | None = None,
+    ) -> int:
+        """Tick under ``scheduler`` until it ends; an overrun limit takes the safe-stop path. ``on_tick(t, loop)``,
+        if given, is called after every tick (a harness's hook: an emulator to advance, a fault to inject).
 
         Returns the scheduler's result (:data:`wmr_rt.scheduler.COMPLETED`, ...). Whatever ends the loop,
         both drives are sent zero torque before this returns.
         """
         self.stats = scheduler.stats
+        tick = self.tick
+        if on_tick is not None:
+            inner = tick
+
+            def tick(t: float) -> int:
+                st = inner(t)
+                on_tick(t, self)
+                return st
+
         try:
-            result = scheduler.run(self.tick, max_ticks)
+            result = scheduler.run(tick, max_ticks)
         finally:
             self.drive.zero()
         if result == OVERRUN_LIMIT:

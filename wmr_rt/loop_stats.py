@@ -46,12 +46,13 @@ class LoopStats:
         self.over_period = 0.0
         self.max_lateness = 0.0
         self.max_duration = 0.0
+        self.max_gap = 0.0  # the longest time between the starts of two consecutive ticks
         self.last_lateness = 0.0
         self.last_duration = 0.0
         self.last_missed = 0.0
 
-    def record(self, lateness: float, duration: float, missed: float, overrun: bool) -> None:
-        """Account one tick (hot path: no allocation)."""
+    def record(self, lateness: float, duration: float, missed: float, overrun: bool, gap: float = 0.0) -> None:
+        """Account one tick (hot path: no allocation); ``gap`` is the time since the previous tick started."""
         it = self._it
         i = next(it)
         if i is self._last:
@@ -77,6 +78,8 @@ class LoopStats:
             self.max_lateness = lateness
         if duration > self.max_duration:  # noqa: PLR1730
             self.max_duration = duration
+        if gap > self.max_gap:  # noqa: PLR1730
+            self.max_gap = gap
 
     def recorded(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(lateness, duration, missed) of the ticks still in the rings, oldest first."""
@@ -122,6 +125,7 @@ class LoopStats:
             over_500us=int(self.over_500us),
             over_period=int(self.over_period),
             histogram=hist,
+            gap_max=self.max_gap,
         )
 
 
@@ -145,6 +149,7 @@ class LoopSummary:
     over_500us: int
     over_period: int
     histogram: tuple[tuple[float, int], ...]
+    gap_max: float = 0.0  # the longest time between two consecutive ticks' starts: the loop's worst stall + 1 period
 
     def format(self) -> str:
         """A few human-readable lines."""
@@ -159,7 +164,8 @@ class LoopSummary:
             f"p99.9 {us(self.lateness_p999)}  max {us(self.lateness_max)}",
             f"  step duration [us]  median {us(self.duration_median)}  p99 {us(self.duration_p99)}  "
             f"p99.9 {us(self.duration_p999)}  max {us(self.duration_max)}",
-            f"  late ticks: > 100 us {self.over_100us}, > 500 us {self.over_500us}, > 1 period {self.over_period}",
+            f"  late ticks: > 100 us {self.over_100us}, > 500 us {self.over_500us}, > 1 period {self.over_period}"
+            f"; longest gap between ticks {self.gap_max * 1e3:.1f} ms",
         ]
         if self.histogram:
             cells = [f"{edge * 1e6:g}+: {count}" for edge, count in self.histogram if count]

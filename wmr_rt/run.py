@@ -11,6 +11,7 @@ import contextlib
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -76,9 +77,14 @@ def open_bus(cfg: BusConfig) -> FrameIO:
 
 
 def run_robot(
-    cfg: RobotConfig, io: FrameIO | None = None, log: Any = None, log_path: str | Path | None = None
+    cfg: RobotConfig,
+    io: FrameIO | None = None,
+    log: Any = None,
+    log_path: str | Path | None = None,
+    on_tick: Callable[[float, ControlLoop], None] | None = None,
 ) -> RunReport:
-    """Run the robot; ``io`` overrides the configured bus (tests, the demo); ``log_path`` is the MCAP flight log."""
+    """Run the robot; ``io`` overrides the configured bus (tests, the demo); ``log_path`` is the MCAP flight log;
+    ``on_tick(t, loop)`` is called after every control tick (a harness's hook, e.g. to inject an event)."""
     echo = log or (lambda msg: print(msg, file=sys.stderr))
     recorder: FlightRecorder | None = None
 
@@ -153,7 +159,7 @@ def run_robot(
         in_loop[0] = True
         t0 = loop_start = time.monotonic()
         try:
-            code = loop.run(sched, max_ticks)
+            code = loop.run(sched, max_ticks, on_tick)
         finally:
             in_loop[0] = False
             t_end = time.monotonic() - t0

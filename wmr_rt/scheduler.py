@@ -100,6 +100,7 @@ class FixedRateScheduler:
         k = 0.0  # index of the next deadline (float: exact, and allocation-free)
         ticks = 0.0
         consecutive = 0.0
+        started = t0 - period  # start of the previous tick (the first tick's gap is one period + its lateness)
         while ticks < max_ticks:
             if self._stop:
                 return STOPPED
@@ -125,7 +126,8 @@ class FixedRateScheduler:
                 consecutive += 1.0
             else:
                 consecutive = 0.0
-            record(now - deadline, end - now, missed, overrun)
+            record(now - deadline, end - now, missed, overrun, now - started)
+            started = now
             if status != 0:
                 self.last_status = status
                 return TICK_STATUS

@@ -106,6 +106,17 @@ class UmlBackend:
             "$BB poweroff -f\n"
         )
 
+    def command(self, job: Job, init: Path) -> list[str]:
+        """The UML command line for ``job``. Everything a guest writes on the host lives in its own job folder: its
+        block device (UML flocks the file behind ``ubd0``: a shared ``/dev/null`` made the second of two concurrent
+        guests panic) and its ``uml_dir`` (pid file and mconsole socket), so guests run side by side."""
+        ubd = job.path / "ubd0.img"
+        ubd.touch()
+        cmd = [str(self.kernel), f"mem={MEMORY}", "root=/dev/root", "rootfstype=hostfs", "rootflags=/", "ro"]
+        cmd += [f"init={init}", "con0=null,fd:1", "con=null", "seccomp=on", "quiet", f"ubd0={ubd}"]
+        cmd += [f"uml_dir={job.path}", "umid=guest"]
+        return cmd
+
     def run(self, argv: Sequence[str], cwd: Path, env: Mapping[str, str], timeout: float, log: Log) -> int:
         """Boot, run ``argv`` in ``cwd``, stream the console to our stdout, return the command's exit status."""
         job = Job.create(self.root.parent / "jobs")
@@ -114,10 +125,9 @@ class UmlBackend:
             init = job.path / "init.sh"
             init.write_text(self._init_script(job))
             init.chmod(0o755)
-            cmd = [str(self.kernel), f"mem={MEMORY}", "root=/dev/root", "rootfstype=hostfs", "rootflags=/", "ro"]
-            cmd += [f"init={init}", "con0=null,fd:1", "con=null", "seccomp=on", "quiet", "ubd0=/dev/null"]
+            cmd = self.command(job, init)
             if shutil.which("taskset"):
-                cmd = ["taskset", "-c", str(min(os.sched_getaffinity(0))), *cmd]
+                cmd = ["taskset", "-c", str(pick_cpu()), *cmd]
             sys.stdout.flush()
             started = time.monotonic()
             proc = spawn_guest(cmd)
@@ -142,8 +152,40 @@ def _stamp_ok(root: Path) -> bool:
         return False
 
 
+def pick_cpu(sample: float = 0.2) -> int:
+    """The CPU of this process's affinity set that was idlest over ``sample`` seconds (ties broken by the pid,
+    so two runners started together tend to take different CPUs). The guest is pinned there: unpinned, UML's
+    host threads migrate and run 5-7x slower."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) == 1:
+        return cpus[0]
+    first = _idle_ticks()
+    time.sleep(sample)
+    second = _idle_ticks()
+    idle = {c: second.get(c, 0) - first.get(c, 0) for c in cpus}
+    best = max(idle.values())
+    near = [c for c in cpus if idle[c] >= 0.8 * best] or cpus
+    return near[os.getpid() % len(near)]
+
+
+def _idle_ticks() -> dict[int, int]:
+    """Idle + iowait ticks per CPU from /proc/stat ({} where it cannot be read)."""
+    out: dict[int, int] = {}
+    try:
+        lines = Path("/proc/stat").read_text().splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        name, *fields = line.split()
+        if name.startswith("cpu") and name[3:].isdigit() and len(fields) >= 5:
+            out[int(name[3:])] = int(fields[3]) + int(fields[4])
+    return out
+
+
 def prepare(cache: Path, log: Log) -> UmlBackend:
     """Download, unpack and patch the UML kernel once (cached under ``cache/uml``); check AF_CAN in a smoke boot."""
+    if _stamp_ok(cache / "uml"):
+        return UmlBackend(cache / "uml")  # set up: nothing shared to lock, guests run side by side
     with locked(cache / "uml.lock"):  # two first-time set-ups must not unpack over each other
         return _prepare(cache / "uml", log)
 

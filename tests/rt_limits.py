@@ -1,0 +1,216 @@
+"""Limits for the real-time tests, stated in time and derived from the stalls measured on the machine they run on.
+
+A real-time test runs on a shared machine (CI's two cores, a CPU hog beside it) or in the CAN VM, whose single
+guest CPU is a share of one host CPU running the controller and the emulator process together. Neither side is
+scheduled on time there: a thread can lose the CPU for tens or hundreds of milliseconds. So a real-time test
+
+- takes its limits (feedback freshness, the overrun limit, the emulated drives' watchdog, bring-up's waits) as
+  times: a tolerance derived from this machine's stalls, measured once per session (:func:`machine_stalls`, in
+  the guest's own clock inside the VM), never below a floor that suits the test's purpose;
+- accepts a run that ended in a safe stop only when a stall that the run itself measured explains it
+  (:func:`judge`), so a stop caused by the code still fails the test; and
+- asserts what holds whatever the scheduler does: zero torque and IDLE at the drives, the frames exchanged, the
+  log, the tracking over the part of the run that happened.
+
+The limits in force are printed in the terminal summary and named in every assertion message.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass
+
+from wmr_rt import status
+from wmr_rt.bringup import Timeouts
+from wmr_rt.robot_config import DriveConfig, LoopConfig
+
+# A stall of the measured size can recur at any time during a test: the tolerance is this many times the worst
+# one seen by the probe (5: a probe of a second saw a 20 ms stall; a 10 s test may well see 80 ms).
+FACTOR = 5.0
+# Floors by purpose. Tracking tests want the loop to be strict enough to be a real-time test (250 ms of missing
+# feedback is already far beyond a robot's tolerance); functional tests (signals, bus errors, logs) only need
+# the run to reach the event they test.
+TRACKING_FLOOR = 0.25
+FUNCTIONAL_FLOOR = 1.0
+CEILING = 5.0  # no limit in a test is looser than this, however bad the machine
+
+
+@dataclass(frozen=True)
+class Stalls:
+    """What the probe measured [s]: the worst oversleep of 1 ms sleeps and the worst gap in a busy loop."""
+
+    sleep_max: float
+    spin_max: float
+    seconds: float
+    where: str
+
+    @property
+    def worst(self) -> float:
+        return max(self.sleep_max, self.spin_max)
+
+    def describe(self) -> str:
+        return (
+            f"{self.where}: worst stall {self.worst * 1e3:.1f} ms over a {self.seconds:.1f} s probe "
+            f"(1 ms sleeps {self.sleep_max * 1e3:.1f} ms late at worst, busy loop gap {self.spin_max * 1e3:.1f} ms)"
+        )
+
+
+def measure(seconds: float = 1.0) -> Stalls:
+    """Probe the machine for ``seconds``: half sleeping 1 ms at a time (wake lateness), half spinning on the clock
+    (the longest the CPU was taken away)."""
+    clock = time.monotonic
+    sleep_max = 0.0
+    end = clock() + seconds / 2
+    while clock() < end:
+        t = clock()
+        time.sleep(0.001)
+        sleep_max = max(sleep_max, clock() - t - 0.001)
+    spin_max = 0.0
+    last = clock()
+    end = last + seconds / 2
+    while last < end:
+        now = clock()
+        spin_max = max(spin_max, now - last)
+        last = now
+    where = os.environ.get("WMR_RT_VM") or "host"
+    return Stalls(sleep_max=max(sleep_max, 0.0), spin_max=spin_max, seconds=seconds, where=where)
+
+
+_measured: list[Stalls] = []
+
+
+def machine_stalls() -> Stalls:
+    """This machine's stalls, measured on first use and kept for the session."""
+    if not _measured:
+        _measured.append(measure())
+    return _measured[0]
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The limits of one real-time test, all derived from ``tolerance`` [s], the stall the run must ride through."""
+
+    tolerance: float
+    stalls: Stalls
+    purpose: str
+
+    def periods(self, period: float) -> int:
+        """The tolerance in control periods (for the limits the loop counts in periods)."""
+        return max(1, math.ceil(self.tolerance / period))
+
+    @property
+    def watchdog(self) -> float:
+        """The emulated drives' watchdog [s]: beyond the controller's own stale limit, so the controller notices
+        missing feedback before the drives notice missing commands."""
+        return 2.0 * self.tolerance
+
+    @property
+    def heartbeat(self) -> float:
+        """Bring-up's wait for heartbeats and state changes [s] (it returns as soon as they come)."""
+        return max(2.0, 2.0 * self.tolerance)
+
+    def timeouts(self) -> Timeouts:
+        """Bring-up's waits (heartbeats, Get_Version, closed loop, IDLE at shutdown)."""
+        hb = self.heartbeat
+        return Timeouts(heartbeat=hb, version=hb, closed_loop=hb, shutdown=hb)
+
+    def drive_config(self, period: float = 0.001, protocol: str = "0.6") -> DriveConfig:
+        """``[drive]`` with these limits: stale feedback after the tolerance, bring-up's waits."""
+        hb = self.heartbeat
+        return DriveConfig(
+            protocol=protocol,
+            stale_periods=self.periods(period),
+            heartbeat_timeout=hb,
+            version_timeout=hb,
+            closed_loop_timeout=hb,
+        )
+
+    def loop_config(self, duration: float, period: float = 0.001) -> LoopConfig:
+        """``[loop]`` with these limits: the overrun limit is the tolerance."""
+        return LoopConfig(duration=duration, max_consecutive_overruns=self.periods(period))
+
+    def describe(self) -> str:
+        return (
+            f"{self.purpose} limits: stall tolerance {self.tolerance * 1e3:.0f} ms (stale feedback and overrun "
+            f"limits), drive watchdog {self.watchdog * 1e3:.0f} ms, bring-up waits {self.heartbeat:.1f} s; "
+            f"from {self.stalls.describe()}"
+        )
+
+
+def limits(purpose: str = "tracking") -> Limits:
+    """The limits for a test whose point is ``purpose``: ``tracking`` (floor 250 ms) or ``functional`` (1 s)."""
+    floor = {"tracking": TRACKING_FLOOR, "functional": FUNCTIONAL_FLOOR}[purpose]
+    st = machine_stalls()
+    tolerance = min(CEILING, max(floor, FACTOR * st.worst))
+    lim = Limits(tolerance=tolerance, stalls=st, purpose=purpose)
+    _used.add(lim.describe())
+    return lim
+
+
+_used: set[str] = set()
+
+
+def used() -> list[str]:
+    """Every set of limits the session's tests used (for the terminal summary)."""
+    return sorted(_used)
+
+
+# --- judging how a real-time run ended ---------------------------------------------------------------------------
+
+COMPLETED = "completed"
+STALL_STOP = "stall stop"
+
+
+def judge(
+    lim: Limits,
+    *,
+    code: int,
+    reason: str,
+    period: float,
+    loop_gap: float,
+    peer_gap: float,
+    step_median: float,
+) -> str:
+    """:data:`COMPLETED` when the run ended without a safe stop (``code`` OK or NOT_ACTIVE); :data:`STALL_STOP`
+    when it ended in a stop that a stall measured in the run explains; otherwise an AssertionError naming the stop,
+    the stalls measured and the limits.
+
+    ``loop_gap``: the controller loop's longest gap between ticks [s]; ``peer_gap``: the emulator's (its thread or
+    process); ``step_median``: the controller's median step duration [s].
+
+    - ``overrun_limit``: the loop measured its consecutive overruns itself; the machine explains them only if the
+      step itself is fast (median under half a period), else the step is too slow for its period: a defect.
+    - ``stale_feedback``: the emulator did not run for about the stale limit (its gap reaches the limit less two
+      periods); the controller's own stalls skip ticks and cannot age feedback.
+    - ``node_error`` (an emulated drive's watchdog): either side stalled for about the watchdog.
+    """
+    if code in (status.OK, status.NOT_ACTIVE):
+        _outcomes.append(COMPLETED)
+        return COMPLETED
+    name = status.name(code)
+    seen = (
+        f"loop gap {loop_gap * 1e3:.1f} ms, emulator gap {peer_gap * 1e3:.1f} ms, "
+        f"step median {step_median * 1e6:.0f} us"
+    )
+    why = f"safe stop {reason or name!r} not explained by a measured stall ({seen}; {lim.describe()})"
+    stale_limit = lim.periods(period) * period
+    if code == status.OVERRUN_LIMIT:
+        assert step_median < 0.5 * period, why
+    elif code == status.STALE_FEEDBACK:
+        assert peer_gap >= stale_limit - 2 * period, why
+    elif code == status.NODE_ERROR:
+        assert max(loop_gap, peer_gap) >= lim.watchdog - 2 * period, why
+    else:
+        raise AssertionError(why)
+    _outcomes.append(f"{STALL_STOP} ({reason or name}; {seen})")
+    return STALL_STOP
+
+
+_outcomes: list[str] = []
+
+
+def outcomes() -> list[str]:
+    """How each judged run of the session ended."""
+    return list(_outcomes)

@@ -1,0 +1,73 @@
+"""The real-time tests' judge: a stop passes only when a stall the run measured explains it."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.rt_limits import COMPLETED, STALL_STOP, Limits, Stalls, judge, measure
+from wmr_rt import status
+
+H = 0.001
+LIM = Limits(tolerance=0.25, stalls=Stalls(0.002, 0.001, 1.0, "host"), purpose="tracking")
+
+
+def _judge(code: int, loop_gap: float = 0.002, peer_gap: float = 0.002, step: float = 100e-6) -> str:
+    return judge(LIM, code=code, reason="", period=H, loop_gap=loop_gap, peer_gap=peer_gap, step_median=step)
+
+
+def test_limits_are_times_and_counts_derived_from_them() -> None:
+    assert LIM.periods(H) == 250 and LIM.periods(0.01) == 25
+    assert LIM.watchdog == 0.5  # beyond the stale limit: the controller sees missing feedback first
+    assert LIM.drive_config(H).stale_periods == 250 and LIM.loop_config(1.0, H).max_consecutive_overruns == 250
+    assert LIM.timeouts().heartbeat == LIM.heartbeat >= 2.0
+    assert "250 ms" in LIM.describe() and "host" in LIM.describe()
+
+
+def test_a_run_without_a_stop_is_completed() -> None:
+    assert _judge(status.OK) == COMPLETED
+    assert _judge(status.NOT_ACTIVE) == COMPLETED
+
+
+def test_stale_feedback_passes_only_with_an_emulator_stall_of_the_limit() -> None:
+    assert _judge(status.STALE_FEEDBACK, peer_gap=0.249) == STALL_STOP
+    with pytest.raises(AssertionError, match="not explained by a measured stall"):
+        _judge(status.STALE_FEEDBACK, peer_gap=0.1)
+    with pytest.raises(AssertionError):  # the controller's own stall skips ticks: it cannot age the feedback
+        _judge(status.STALE_FEEDBACK, loop_gap=1.0, peer_gap=0.01)
+
+
+def test_a_watchdog_trip_needs_a_stall_of_the_watchdog_on_either_side() -> None:
+    assert _judge(status.NODE_ERROR, loop_gap=0.6) == STALL_STOP
+    assert _judge(status.NODE_ERROR, peer_gap=0.6) == STALL_STOP
+    with pytest.raises(AssertionError):
+        _judge(status.NODE_ERROR, loop_gap=0.3, peer_gap=0.3)
+
+
+def test_the_overrun_limit_passes_only_with_a_fast_step() -> None:
+    assert _judge(status.OVERRUN_LIMIT, step=200e-6) == STALL_STOP
+    with pytest.raises(AssertionError):  # a step slower than half its period: the code, not the machine
+        _judge(status.OVERRUN_LIMIT, step=800e-6)
+
+
+@pytest.mark.parametrize("code", [status.BUS_ERROR, status.NONFINITE_INPUT, status.NONFINITE_OUTPUT, status.SAFE_STOP])
+def test_other_stops_are_never_a_stall(code: int) -> None:
+    with pytest.raises(AssertionError):
+        _judge(code, loop_gap=10.0, peer_gap=10.0)
+
+
+def test_the_probe_measures_a_stall_it_is_shown() -> None:
+    import threading
+    import time
+
+    def hog() -> None:  # holds the GIL for 30 ms at a time: the probe's busy loop cannot run meanwhile
+        end = time.monotonic() + 0.4
+        while time.monotonic() < end:
+            sum(range(300_000))
+
+    t = threading.Thread(target=hog)
+    t.start()
+    try:
+        st = measure(0.4)
+    finally:
+        t.join()
+    assert st.worst >= 0.001, st.describe()
