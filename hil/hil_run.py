@@ -1,10 +1,12 @@
 """Hardware-in-the-loop runs: the robot's controller (bring-up, ControlLoop, shutdown) against the emulator on a
 CAN bus, in lockstep (simulated time) or in real time.
 
-Lockstep, per control period k: the emulator integrates the plant to t_k with the torques it was sent and its
-axes publish encoder estimates (and heartbeats when due); the ControlLoop ticks (reads them, steps, sends the two
-Set_Input_Torque frames); the emulator takes those frames. This is the offline simulator's order, over real frames
-on a python-can bus, so the two agree up to the f32 encoding of the frames.
+Both run the robot's own :class:`~wmr_rt.session.RobotSession`; a harness here only passes in the bus, the clock
+and the hooks. Lockstep, per control period k: the emulator takes the frames the robot sent, integrates the plant
+to t_k with those torques and its axes publish encoder estimates (and heartbeats when due) — all in the session's
+sleep on a simulated clock —, then the ControlLoop ticks (reads them, steps, sends the two Set_Input_Torque
+frames). This is the offline simulator's order, over real frames on a python-can bus, so the two agree up to the
+f32 encoding of the frames.
 """
 
 from __future__ import annotations
@@ -25,20 +27,16 @@ from hil.lockstep_sync import CountingBus, LockstepClient
 from hil.scenario import Scenario, resolve
 from hil.simulator import COLUMNS, SimResult, fill_row
 from wmr_rt import status
-from wmr_rt.bringup import Bus, Timeouts, bring_up, shut_down
+from wmr_rt.bringup import Timeouts
 from wmr_rt.control_loop import ControlLoop
 from wmr_rt.controller import Controller
-from wmr_rt.drive import DriveIO
-from wmr_rt.flight_recorder import FlightRecorder, run_metadata
-from wmr_rt.frame_io import PythonCanIO
-from wmr_rt.odrive_can import Version, profile
+from wmr_rt.frame_io import FrameIO, PythonCanIO
+from wmr_rt.odrive_can import Version
 from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig, RobotConfig
-from wmr_rt.scheduler import RESULT_NAMES, TICK_STATUS, FixedRateScheduler, SimulatedClock
-from wmr_rt.telemetry import TelemetrySource
-from wmr_rt.trajectory import make_trajectory
+from wmr_rt.scheduler import SimulatedClock
+from wmr_rt.session import SIMULATED_EPOCH_NS, Harness, RobotSession, RunReport
 
 _channel_counter = itertools.count()
-_END = -1
 
 
 @dataclass
@@ -60,6 +58,7 @@ class HilResult:
     injector: FaultInjector | None = None  # the faults injected, their events and the drives' torques
     status: int = status.NOT_ACTIVE  # the loop's latched status at the end (a wmr_rt.status code)
     emulator_gap: float = math.nan  # real time: the emulator thread's longest gap between its ticks [s]
+    report: RunReport | None = None  # the robot session's own report
 
 
 def virtual_buses(channel: str | None = None) -> tuple[Any, Any]:
@@ -100,6 +99,136 @@ class _EmulatorSide(Protocol):
     def finish(self) -> None: ...
 
 
+def _config(
+    sc: Scenario,
+    duration: float,
+    version: Version,
+    stale_periods: int,
+    overruns: int = 10,
+    bus: BusConfig | None = None,
+) -> RobotConfig:
+    return robot_config_for(
+        sc,
+        bus=bus,
+        loop=LoopConfig(duration=duration, max_consecutive_overruns=overruns),
+        drive=DriveConfig(protocol=version.value, stale_periods=stale_periods),
+    )
+
+
+class _Recorder:
+    """The harness's side of a run: the record of every tick (as the offline simulator's, with the true plant),
+    the truth channel and the injector's events in the flight log."""
+
+    def __init__(self, n: int, plant: Any, inj: FaultInjector | None) -> None:
+        self.data, self.row = _record_buffer(n)
+        self.n = n
+        self.written = 0
+        self.plant = plant
+        self.inj = inj
+        self.logged_events = 0
+        self.session: RobotSession | None = None
+
+    def tick(self, t: float, loop: ControlLoop) -> None:
+        i = self.written
+        if i < self.n:
+            fill_row(self.row, t, self.plant, loop.controller, loop.status)
+            self.data[i] = self.row
+            self.written = i + 1
+        session = self.session
+        if session is not None and session.recorder is not None:
+            p = self.plant
+            session.recorder.truth(session.now(), p.x, p.y, p.phi)
+            inj = self.inj
+            if inj is not None and len(inj.events) > self.logged_events:
+                for t_loop, what in inj.events[self.logged_events :]:
+                    session.recorder.event("fault-injection", what, session.loop_start + t_loop)
+                self.logged_events = len(inj.events)
+
+
+def _hil_result(
+    session: RobotSession, rec: _Recorder, sc: Scenario, wall: float, t0: float = 0.0, **kw: Any
+) -> HilResult:
+    rep = session.report
+    assert rep is not None
+    loop = session.loop
+    return HilResult(
+        sim=_sim_result(sc, rec.data[: rec.written], loop.controller, wall),
+        result="completed" if rep.result == "completed" else rep.result,
+        bringup_log=rep.bringup,
+        shutdown_log=rep.shutdown,
+        loop_summary=rep.loop,
+        t0=t0,
+        stop_reason=rep.stop_reason,
+        stop_time=rep.stop_time,
+        counters=rep.counters,
+        status=rep.status,
+        report=rep,
+        **kw,
+    )
+
+
+def _run_lockstep_session(
+    sc: Scenario,
+    duration: float | None,
+    version: Version,
+    io: FrameIO,
+    side: _EmulatorSide,
+    on_tick: Callable[[float, ControlLoop], None] | None,
+    log_path: str | Path | None,
+    inj: FaultInjector | None,
+    stale_periods: int,
+    channel: str,
+) -> tuple[RobotSession, _Recorder, float, float]:
+    """The robot session in simulated time against ``side``: the emulator advances in the session's sleep (the
+    robot's frames delivered, then the plant integrated to the new time and the axes' frames published), so the
+    scheduler's wait for each deadline is the plant's period. The order is the offline simulator's."""
+    h = sc.controller.period
+    T = sc.sim.duration if duration is None else duration
+    clock = SimulatedClock()
+
+    def sim_sleep(dt: float) -> None:
+        side.pump()
+        clock.sleep(dt)
+        side.advance_to(clock.now)
+
+    rec = _Recorder(round(T / h) + 1, side.plant, inj)
+    t_first = [0.0]
+
+    def before(t: float, loop: ControlLoop) -> None:
+        if t == 0.0:
+            t_first[0] = clock.now
+            if inj is not None:
+                inj.arm(clock.now)
+        if inj is not None:
+            inj.on_robot_tick(t, loop.drive)
+
+    def after(t: float, loop: ControlLoop) -> None:
+        rec.tick(t, loop)
+        if on_tick is not None:
+            on_tick(t, loop)
+
+    harness = Harness(
+        io=io,
+        clock=clock.monotonic,
+        sleep=sim_sleep,
+        epoch_ns=SIMULATED_EPOCH_NS,
+        before_tick=before,
+        on_tick=after,
+        simulated=True,
+        timeouts=Timeouts(),
+        channel=channel,
+        metadata_files=_scenario_files(sc),
+    )
+    session = RobotSession(_config(sc, T, version, stale_periods), harness, log=lambda m: None, log_path=log_path)
+    rec.session = session
+    wall0 = time.perf_counter()
+    try:
+        session.execute()
+    finally:
+        side.finish()
+    return session, rec, time.perf_counter() - wall0, t_first[0]
+
+
 def run_lockstep(
     sc: Scenario,
     duration: float | None = None,
@@ -124,13 +253,27 @@ def run_lockstep(
         bus_robot = inj.robot_bus = FaultyBus(bus_robot)
     try:
         side = _LocalEmulator(port, inj or emu)
-        res = _lockstep(sc, duration, version, bus_robot, side, hook, log_path, inj, stale_periods)
+        io = PythonCanIO(bus_robot)
+        try:
+            session, rec, wall, t0 = _run_lockstep_session(
+                sc, duration, version, io, side, hook, log_path, inj, stale_periods, "virtual"
+            )
+        finally:
+            io.close()
+            bus_robot.shutdown()
     finally:
         bus_emu.shutdown()
-    res.frames_to_drives = sum(a.frames_in for a in emu.axes)
-    res.frames_from_drives = port.frames_out
-    res.axis_states = [f"node {a.node_id}: {a.state.name}, error {a.error:#x}" for a in emu.axes]
-    return res
+    return _hil_result(
+        session,
+        rec,
+        sc,
+        wall,
+        t0,
+        frames_to_drives=sum(a.frames_in for a in emu.axes),
+        frames_from_drives=port.frames_out,
+        axis_states=[f"node {a.node_id}: {a.state.name}, error {a.error:#x}" for a in emu.axes],
+        injector=inj,
+    )
 
 
 def run_lockstep_remote(
@@ -146,149 +289,16 @@ def run_lockstep_remote(
     is the emulator's to record; this side's record has NaN there."""
     counted = CountingBus(control_bus)
     side = LockstepClient(sync_bus, counted)
+    io = PythonCanIO(counted)
     try:
-        res = _lockstep(sc, duration, version, counted, side, None, log_path, None, 5)
+        session, rec, wall, t0 = _run_lockstep_session(
+            sc, duration, version, io, side, None, log_path, None, 5, "socketcan"
+        )
     finally:
+        io.close()
+        counted.shutdown()
         sync_bus.shutdown()
-    res.frames_to_drives = side.frames_in
-    res.frames_from_drives = side.frames_out
-    return res
-
-
-def _lockstep(
-    sc: Scenario,
-    duration: float | None,
-    version: Version,
-    bus_robot: Any,
-    side: _EmulatorSide,
-    on_tick: Callable[[float, ControlLoop], None] | None,
-    log_path: str | Path | None,
-    inj: FaultInjector | None,
-    stale_periods: int,
-) -> HilResult:
-    h = sc.controller.period
-    T = sc.sim.duration if duration is None else duration
-    n = round(T / h) + 1
-    io, drive, ctrl, loop = _robot(sc, bus_robot, stale_periods, version)
-    clock = SimulatedClock()
-
-    def sim_sleep(dt: float) -> None:  # bring-up waits in simulated time: the emulator runs meanwhile
-        clock.sleep(dt)
-        side.advance_to(clock.now)
-        side.pump()
-
-    bus = Bus(io, profile(version), drive, clock=clock.monotonic, sleep=sim_sleep, timeouts=Timeouts())
-    recorder = _recorder(log_path, sc, loop, "virtual")
-    data, row = _record_buffer(n)
-    result = "not started"
-    shutdown_log: list[str] = []
-    bringup_log: list[str] = []
-    written = 0
-    wall = 0.0
-    plant = side.plant
-    t_first = [0.0]
-    stop: dict[str, Any] = {}
-    try:
-        bringup_log = list(bring_up(bus))
-        init = sc.initial
-        loop.activate(init.x, init.y, init.heading)
-        sched = FixedRateScheduler(h, clock=clock.monotonic, sleep=clock.sleep)
-        idx = iter(range(n))
-
-        def tick(t: float) -> int:
-            nonlocal written
-            if t == 0.0:
-                t_first[0] = clock.now
-                if inj is not None:
-                    inj.arm(t_first[0])
-            if inj is not None:
-                inj.on_robot_tick(t, drive)
-            side.advance_to(t_first[0] + t)
-            st = ControlLoop.tick(loop, t)
-            side.pump()
-            if on_tick is not None:
-                on_tick(t, loop)
-            if recorder is not None:
-                recorder.truth(t, plant.x, plant.y, plant.phi)
-                recorder.wait_for_space()  # lockstep outruns real time: let the writer keep up
-            i = next(idx, -1)
-            if i < 0:
-                return _END
-            fill_row(row, t, plant, ctrl, st)
-            data[i] = row
-            written = i + 1
-            return st if written < n else _END
-
-        loop.tick = tick  # type: ignore[method-assign]
-        wall0 = time.perf_counter()
-        code = loop.run(sched)
-        wall = time.perf_counter() - wall0
-        result = _result(code, sched)
-        stop = _stop_fields(loop)  # before shutdown's frames touch the counters
-    finally:
-        # Each step runs whatever the one before it raised (an emulator that stopped answering, say): the log is
-        # finished and the bus closed in every case.
-        try:
-            drive.zero()
-            side.pump()
-            shutdown_log = shut_down(bus)
-            side.finish()
-        finally:
-            try:
-                if recorder is not None:
-                    counters = stop.get("counters", {})
-                    _log_events(recorder, bringup_log, result, shutdown_log, loop, inj, written * h, counters)
-            finally:
-                io.close()
-                bus_robot.shutdown()
-    return HilResult(
-        sim=_sim_result(sc, data[:written], ctrl, wall),
-        result=result,
-        bringup_log=bringup_log,
-        shutdown_log=shutdown_log,
-        frames_to_drives=0,
-        frames_from_drives=0,
-        t0=t_first[0] if written else 0.0,
-        **stop,
-        injector=inj,
-    )
-
-
-def _stop_fields(loop: ControlLoop) -> dict[str, Any]:
-    stopped = loop.status not in (status.OK, status.NOT_ACTIVE)
-    return {
-        "stop_reason": loop.describe_stop() if stopped else "",
-        "stop_time": loop.stop_time if stopped else math.nan,
-        "counters": loop.counters(),
-        "status": loop.status,
-    }
-
-
-def _log_events(
-    recorder: FlightRecorder,
-    bringup_log: list[str],
-    result: str,
-    shutdown_log: list[str],
-    loop: ControlLoop,
-    inj: FaultInjector | None,
-    t_end: float,
-    counters: dict[str, float],
-) -> None:
-    """The run's events into the flight log (after the loop: nothing of this is on the hot path), then close."""
-    try:
-        for line in bringup_log:
-            recorder.event("bring-up", line, 0.0)
-        if inj is not None:
-            for t, what in inj.events:
-                recorder.event("fault-injection", what, t)
-        if loop.status not in (status.OK, status.NOT_ACTIVE):
-            recorder.event("fault", f"safe stop at t = {loop.stop_time:.3f} s: {loop.describe_stop()}", loop.stop_time)
-        recorder.event("counters", ", ".join(f"{k} {v:.0f}" for k, v in counters.items()), t_end)
-        recorder.event("end", result, t_end)
-        for line in shutdown_log:
-            recorder.event("shutdown", line, t_end)
-    finally:
-        recorder.close()
+    return _hil_result(session, rec, sc, wall, t0, frames_to_drives=side.frames_in, frames_from_drives=side.frames_out)
 
 
 def run_realtime(
@@ -305,97 +315,68 @@ def run_realtime(
     max_consecutive_overruns: int = 50,
     timeouts: Timeouts | None = None,
 ) -> HilResult:
-    """The scenario in real time: the emulator on its own thread and clock, the robot on its scheduler, with
-    ``faults`` injected (loop time 0 is the robot's first tick) and an optional flight log. The emulator runs
-    on for ``linger`` seconds after the shutdown (to see what the drives do on their own, e.g. a watchdog).
-    ``timeouts``: bring-up's waits (default :class:`~wmr_rt.bringup.Timeouts`)."""
+    """The scenario in real time: the emulator on its own thread and clock, the robot session on the system's
+    clock, with ``faults`` injected (loop time 0 is the robot's first tick) and an optional flight log. The
+    emulator runs on for ``linger`` seconds after the shutdown (to see what the drives do on their own, e.g. a
+    watchdog). ``timeouts``: bring-up's waits (default :class:`~wmr_rt.bringup.Timeouts`)."""
     faults = sc.faults if faults is None else faults
     bus_robot, bus_emu = buses or virtual_buses()
-    h = sc.controller.period
-    n = round(duration / h) + 1
     port, emu, inj = _emulator(sc, bus_emu, version, watchdog_timeout, faults)
     if inj is not None and any(f.kind == "bus_off" for f in faults):
         bus_robot = inj.robot_bus = FaultyBus(bus_robot)
     rt_emu = RealtimeEmulator(inj or emu, port.pump)  # type: ignore[arg-type]
-    io, drive, ctrl, loop = _robot(sc, bus_robot, stale_periods, version)
-    bus = Bus(io, profile(version), drive, timeouts=timeouts or Timeouts())
-    recorder = _recorder(log_path, sc, loop, "virtual")
-    data, row = _record_buffer(n)
-    written = 0
-    result = "not started"
+    rec = _Recorder(round(duration / sc.controller.period) + 1, emu.plant, inj)
+
+    def before(t: float, loop: ControlLoop) -> None:
+        if inj is not None:
+            if t == 0.0:
+                inj.arm(emu.now)
+            inj.on_robot_tick(t, loop.drive)
+
+    def after(t: float, loop: ControlLoop) -> None:
+        rec.tick(t, loop)  # the plant as the emulator thread last left it
+        if on_tick is not None:
+            on_tick(t, loop)
+
+    io = PythonCanIO(bus_robot)
+    harness = Harness(
+        io=io,
+        before_tick=before,
+        on_tick=after,
+        timeouts=timeouts or Timeouts(),
+        channel="virtual",
+        metadata_files=_scenario_files(sc),
+    )
+    cfg = _config(sc, duration, version, stale_periods, max_consecutive_overruns)
+    session = RobotSession(cfg, harness, log=lambda m: None, log_path=log_path)
+    rec.session = session
     rt_emu.start()
-    sched = FixedRateScheduler(h, max_consecutive_overruns=max_consecutive_overruns)
-    bringup_log: list[str] = []
-    shutdown_log: list[str] = []
-    stop: dict[str, Any] = {}
+    wall0 = time.perf_counter()
     try:
-        bringup_log = list(bring_up(bus))
-        init = sc.initial
-        loop.activate(init.x, init.y, init.heading)
-        idx = iter(range(n))
-
-        def tick(t: float) -> int:
-            nonlocal written
-            if inj is not None:
-                if t == 0.0:
-                    inj.arm(emu.now)
-                inj.on_robot_tick(t, drive)
-            st = ControlLoop.tick(loop, t)
-            if on_tick is not None:
-                on_tick(t, loop)
-            if recorder is not None:
-                p = emu.plant
-                recorder.truth(t, p.x, p.y, p.phi)
-            i = next(idx, -1)
-            if i < 0:
-                return _END
-            fill_row(row, t, emu.plant, ctrl, st)  # the plant as the emulator thread last left it
-            data[i] = row
-            written = i + 1
-            return st
-
-        loop.tick = tick  # type: ignore[method-assign]
-        code = loop.run(sched)
-        result = _result(code, sched)
-        stop = _stop_fields(loop)
-    finally:
         try:
-            drive.zero()
-            shutdown_log = shut_down(bus)
-            time.sleep(linger)
-            rt_emu.stop()  # re-raises what the emulator thread died of, after this finally has run
+            session.execute()
         finally:
-            states = [f"node {a.node_id}: {a.state.name}, error {a.error:#x}" for a in emu.axes]
-            try:
-                if recorder is not None:
-                    counters = stop.get("counters", {})
-                    _log_events(recorder, bringup_log, result, shutdown_log, loop, inj, written * h, counters)
-            finally:
-                io.close()
-                bus_robot.shutdown()
-                bus_emu.shutdown()
-    return HilResult(
-        sim=_sim_result(sc, data[:written], ctrl),
-        result=result,
-        bringup_log=bringup_log,
-        shutdown_log=shutdown_log,
+            time.sleep(linger)
+            rt_emu.stop()  # re-raises what the emulator thread died of, after the session's shutdown
+    finally:
+        io.close()
+        bus_robot.shutdown()
+        bus_emu.shutdown()
+    return _hil_result(
+        session,
+        rec,
+        sc,
+        time.perf_counter() - wall0,
         frames_to_drives=sum(a.frames_in for a in emu.axes),
         frames_from_drives=port.frames_out,
-        axis_states=states,
-        loop_summary=sched.stats.summary(),
-        **stop,
+        axis_states=[f"node {a.node_id}: {a.state.name}, error {a.error:#x}" for a in emu.axes],
         injector=inj,
         emulator_gap=rt_emu.max_gap,
     )
 
 
-def _recorder(log_path: str | Path | None, sc: Scenario, loop: ControlLoop, channel: str) -> FlightRecorder | None:
-    if log_path is None:
-        return None
-    source = TelemetrySource(loop.controller)
-    loop.telemetry = source
-    files: list[str | Path] = [sc.source] if Path(sc.source).is_file() else [resolve(sc.name)]
-    return FlightRecorder(log_path, source, channel=channel, metadata=run_metadata(files))
+def _scenario_files(sc: Scenario) -> list[str | Path]:
+    return [sc.source] if Path(sc.source).is_file() else [resolve(sc.name)]
 
 
 def _emulator(
@@ -412,22 +393,6 @@ def _emulator(
     inj.attach(emu)
     port.emulator = inj  # type: ignore[assignment]
     return port, emu, inj
-
-
-def _robot(
-    sc: Scenario, bus: Any, stale_periods: int, version: Version
-) -> tuple[PythonCanIO, DriveIO, Controller, ControlLoop]:
-    """The robot's side on ``bus``: frame I/O, drives, controller, control loop."""
-    io = PythonCanIO(bus)
-    drive = DriveIO(io, sc.wheels.right, sc.wheels.left, torque_reports=version is Version.V0_6)
-    ctrl = Controller(sc.robot, sc.controller, make_trajectory(sc.trajectory))
-    return io, drive, ctrl, ControlLoop(ctrl, drive, stale_ticks=stale_periods)
-
-
-def _result(code: int, sched: FixedRateScheduler) -> str:
-    if code == TICK_STATUS:
-        return "completed" if sched.last_status == _END else f"stopped: {status.name(sched.last_status)}"
-    return RESULT_NAMES[code]
 
 
 def _sim_result(sc: Scenario, data: np.ndarray, ctrl: Controller, wall: float = 0.0) -> SimResult:

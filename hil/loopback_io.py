@@ -35,7 +35,7 @@ class LoopbackIO(FrameIO):
         self.slots[can_id] = slot
         return slot
 
-    def send(self, slot: TxSlot) -> int:
+    def _send(self, slot: TxSlot) -> int:
         if self.fail_sends:
             self.send_errors += 1.0
             self.last_error = "loopback: sends disabled"
@@ -43,7 +43,7 @@ class LoopbackIO(FrameIO):
         slot.native.count += 1.0
         return 0
 
-    def send_frame(self, can_id: int, data: bytes = b"", remote: bool = False, dlc: int | None = None) -> int:
+    def _send_frame(self, can_id: int, data: bytes, remote: bool, dlc: int | None) -> int:
         if self.fail_sends:
             self.send_errors += 1.0
             self.last_error = "loopback: sends disabled"
@@ -63,7 +63,7 @@ class LoopbackIO(FrameIO):
         self.rx_count = i + 1
         return self.rx_data[i]
 
-    def poll(self, handler: FrameHandler) -> int:
+    def _poll(self, handler: FrameHandler) -> int:
         n = self.rx_count
         i = 0
         while i < n:

@@ -142,14 +142,19 @@ def simulate(
     substeps = sc.sim.plant_substeps
     recorder = None
     tele = None
+    sim_t = [0.0]
     if log_path is not None:
         from hil.scenario import resolve
         from wmr_rt.flight_recorder import FlightRecorder, run_metadata
+        from wmr_rt.session import SIMULATED_EPOCH_NS
         from wmr_rt.telemetry import TelemetrySource
 
         tele = TelemetrySource(ctrl)
+        tele.set_clock(lambda: sim_t[0], 0.0)  # simulated time: the log's times are the epoch + t
         src_file = Path(sc.source) if Path(sc.source).is_file() else resolve(sc.name)
-        recorder = FlightRecorder(log_path, tele, channel="offline", metadata=run_metadata([src_file]))
+        recorder = FlightRecorder(
+            log_path, tele, channel="offline", metadata=run_metadata([src_file]), epoch_ns=SIMULATED_EPOCH_NS
+        )
 
     data = np.empty((n, len(COLUMNS)))
     row = [0.0] * len(COLUMNS)
@@ -169,6 +174,7 @@ def simulate(
         if on_step is not None:
             on_step(k, ctrl, plant)
         if recorder is not None and tele is not None:
+            sim_t[0] = t
             tele.record_step(t, st, 0.0, 0.0)
             recorder.truth(t, plant.x, plant.y, plant.phi)
             recorder.wait_for_space()

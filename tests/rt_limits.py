@@ -172,6 +172,7 @@ def judge(
     loop_gap: float,
     peer_gap: float,
     step_median: float,
+    record: bool = True,
 ) -> str:
     """:data:`COMPLETED` when the run ended without a safe stop (``code`` OK or NOT_ACTIVE); :data:`STALL_STOP`
     when it ended in a stop that a stall measured in the run explains; otherwise an AssertionError naming the stop,
@@ -187,7 +188,8 @@ def judge(
     - ``node_error`` (an emulated drive's watchdog): either side stalled for about the watchdog.
     """
     if code in (status.OK, status.NOT_ACTIVE):
-        _outcomes.append(COMPLETED)
+        if record:
+            _outcomes.append(COMPLETED)
         return COMPLETED
     name = status.name(code)
     seen = (
@@ -204,7 +206,8 @@ def judge(
         assert max(loop_gap, peer_gap) >= lim.watchdog - 2 * period, why
     else:
         raise AssertionError(why)
-    _outcomes.append(f"{STALL_STOP} ({reason or name}; {seen})")
+    if record:  # the session's summary lists the real runs' stops (not the judge's own unit tests)
+        _outcomes.append(f"{STALL_STOP} ({reason or name}; {seen})")
     return STALL_STOP
 
 

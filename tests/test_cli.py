@@ -121,7 +121,8 @@ def test_run_reports_an_unopenable_bus_in_one_line(tmp_path: Path) -> None:
         [sys.executable, "-m", "wmr_rt.cli", "run", "--config", str(p)], capture_output=True, text=True, check=False
     )
     assert proc.returncode == 2
-    assert proc.stderr.startswith("wmr-rt: bring-up failed: bus slcan:/nonexistent/tty:")
+    assert proc.stderr.startswith("wmr-rt: cannot open the bus slcan:/nonexistent/tty:")
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert "Traceback" not in proc.stderr
 
 

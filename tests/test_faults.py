@@ -66,7 +66,7 @@ def test_scenario_faults_table_loads_and_drives_the_run() -> None:
     sc = scenario_from_dict(data, "with-faults.toml")
     assert sc.faults == (FaultSpec("silent", node=1, start=0.5),)
     res = run_lockstep(sc, duration=2.0)  # the scenario's faults are the default
-    assert res.result == "stopped: stale_feedback"
+    assert res.result == "safe stop: stale_feedback"
     assert res.stop_time == pytest.approx(0.505)
     assert "node 1 (left wheel)" in res.stop_reason
 
@@ -291,7 +291,7 @@ def test_speed_limit_is_a_validated_config_key() -> None:
 
 def test_the_first_cause_of_a_stop_is_latched() -> None:
     res = run_lockstep(load_scenario("paper-single"), duration=2.0, faults=[parse_fault("silent:node=0,start=1")])
-    assert res.result == "stopped: stale_feedback"
+    assert res.result == "safe stop: stale_feedback"
     sim = res.sim
     assert int(sim.col("status")[-1]) == status.STALE_FEEDBACK
     # Zero torque from the stopping tick on, in the record of that tick.

@@ -9,16 +9,28 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.hil_run import run_lockstep
+from hil.hil_run import run_lockstep, virtual_buses
 from hil.scenario import load_scenario
 from tools.flight_log import LogError, load
 from wmr_rt.cli import main
 
+TAPPED: dict[tuple[int, bool], int] = {}  # (id, RTR) -> frames an independent tap on the bus saw
+
 
 @pytest.fixture(scope="module")
 def demo_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
+    import can
+
     path = tmp_path_factory.mktemp("log") / "run.mcap"
-    res = run_lockstep(load_scenario("paper-multi"), duration=3.0, log_path=path)
+    channel = "wmr-rt-flight-log-tap"
+    tap = can.Bus(interface="virtual", channel=channel)  # a third node on the bus: sees both sides' frames
+    try:
+        res = run_lockstep(load_scenario("paper-multi"), duration=3.0, log_path=path, buses=virtual_buses(channel))
+        while (msg := tap.recv(0.0)) is not None:
+            key = (msg.arbitration_id, msg.is_remote_frame)
+            TAPPED[key] = TAPPED.get(key, 0) + 1
+    finally:
+        tap.shutdown()
     return path, res
 
 
@@ -34,12 +46,25 @@ def test_log_holds_every_step_and_frame(demo_log: tuple[Path, object]) -> None:
     np.testing.assert_array_equal(tel["x"], sim.col("x_odo"))
     np.testing.assert_array_equal(log.truth["x"], sim.col("x"))
     assert log.n_models == 10 and log.cost.shape == (3001, 10) and log.theta_hat.shape == (3001, 30)
-    # Frames: two torque commands per step sent, two encoder estimates per step plus heartbeats received.
+    # Frames: every frame of the session, from bring-up's first to shutdown's last: per id (and RTR flag), the log
+    # holds exactly what an independent tap on the bus saw.
+    logged: dict[tuple[int, bool], int] = {}
+    for f in log.frames:
+        logged[(f.can_id, f.rtr)] = logged.get((f.can_id, f.rtr), 0) + 1
+    assert logged == TAPPED
     tx = [f for f in log.frames if f.tx]
     rx = [f for f in log.frames if not f.tx]
-    assert len(tx) == 2 * 3001
-    assert {f.can_id for f in tx} == {0x00E, 0x02E} and all(f.dlc == 4 for f in tx)
+    torques = [f for f in tx if f.can_id & 0x1F == 0x0E]
+    assert all(f.dlc == 4 for f in torques)
+    assert len(torques) > 2 * 3001  # each step's two, and bring-up's and shutdown's zero torques
     assert sum(1 for f in rx if f.can_id & 0x1F == 0x09) >= 2 * 3000
+    # Bring-up's first frame is a Get_Version request (after the heartbeats it waits for), shutdown's last an IDLE
+    # request (Set_Axis_State, 0x07) or a zero torque; they lie before the first and after the last step.
+    first_tx, last_tx = tx[0], tx[-1]
+    assert first_tx.rtr and first_tx.can_id & 0x1F == 0x00
+    assert last_tx.can_id & 0x1F in (0x07, 0x0E)
+    stamps = log.telemetry["stamp"]
+    assert first_tx.t < 1735689600.0 + stamps[0] < 1735689600.0 + stamps[-1] <= last_tx.t + 1e-6
     kinds = {k for _, k, _ in log.events}
     assert {"bring-up", "switch", "end", "shutdown"} <= kinds
     assert log.metadata["wmr_rt.dropped"] == {"telemetry": "0", "frames": "0"}
@@ -150,7 +175,8 @@ def test_standard_readers_decode_the_can_channel(demo_log: tuple[Path, object]) 
         schemas = {s.name for s in summary.schemas.values()}
         assert "can_msgs/msg/Frame" in schemas and "wmr_rt/msg/Telemetry" in schemas
         ids = [dec.id for _, _, _, dec in reader.iter_decoded_messages(topics=["/can/tx"])]
-    assert len(ids) == 2 * 3001 and set(ids) == {0x00E, 0x02E}
+    assert ids.count(0x00E) > 3001 and ids.count(0x02E) > 3001  # the loop's commands, bring-up's and shutdown's
+    assert {0x007, 0x027, 0x018, 0x038} <= set(ids)  # Set_Axis_State and Clear_Errors of both nodes
 
 
 def test_info_counts(demo_log: tuple[Path, object], capsys: pytest.CaptureFixture[str]) -> None:
@@ -159,7 +185,11 @@ def test_info_counts(demo_log: tuple[Path, object], capsys: pytest.CaptureFixtur
     assert main(["log", "info", str(path)]) == 0
     out = capsys.readouterr().out
     assert "duration: 3.000 s of control (3001 steps)" in out
-    for topic, n in (("/wmr_rt/telemetry", 3001), ("/can/tx", 6002), ("/can/rx", log.counts["/can/rx"])):
+    for topic, n in (
+        ("/wmr_rt/telemetry", 3001),
+        ("/can/tx", log.counts["/can/tx"]),
+        ("/can/rx", log.counts["/can/rx"]),
+    ):
         assert f"{topic:<20} {n:8d} messages" in out
     assert f"switching events: {sum(1 for e in log.events if e[1] == 'switch')}" in out
 

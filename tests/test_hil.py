@@ -253,7 +253,7 @@ def test_sigterm_ends_the_run_with_the_shutdown_sequence(tmp_path: Path) -> None
     assert f"end: {summary['result']}" in texts, note
     assert any(tx.startswith("shutdown: node 1 (left wheel): IDLE") for tx in texts), texts
     if ended == COMPLETED:
-        assert summary["result"] == "stopped", note  # by the signal
+        assert summary["result"] == "stopped by SIGTERM", note
         assert log.telemetry["t"][-1] > 0.25, note
 
 
@@ -330,23 +330,41 @@ def test_two_processes_over_slcan_on_a_pty(tmp_path: Path) -> None:
     assert np.hypot(curve_x - tx, curve_y - ty).min() < 0.3
 
 
-def test_sigkill_of_controller_and_writer_loses_about_a_second_at_most(tmp_path: Path) -> None:
+def test_sigkill_of_the_whole_group_leaves_a_finished_log_and_nothing_in_dev_shm(tmp_path: Path) -> None:
+    """SIGKILL of the controller's whole process group: the writer runs in its own session, so it outlives the
+    group, sees its parent gone and finishes the file with everything the controller lived to hand it; the shared
+    rings are an anonymous memfd, so nothing is left in /dev/shm."""
+    shm_before = set(os.listdir("/dev/shm"))
     lim = limits("functional")
     proc, log_path = _start_run(tmp_path, lim, new_session=True)
     t_start = time.monotonic()
-    time.sleep(4.0)
-    os.killpg(proc.pid, signal.SIGKILL)  # the controller and its writer process together
+    time.sleep(3.0)
+    os.killpg(proc.pid, signal.SIGKILL)  # the controller's group
     ran = time.monotonic() - t_start
     out, _ = proc.communicate(timeout=30)
     if proc.returncode == 0:  # it ended before the kill: only a stall-explained stop may do that
         _judge_child(lim, json.loads(out.strip().splitlines()[-1]))
-        return
-    log = load(log_path)
-    assert not log.finished
-    logged = float(log.telemetry["t"][-1])
-    # Chunks close every second: the loss is the chunk in progress plus the writer's polling lag (measured
-    # 0.43-0.98 s), and a stall of the writer process on top.
-    assert ran - logged < 1.0 + 1.0 + lim.tolerance, (ran, logged, lim.describe())
+    log = _wait_finished(log_path)
+    if proc.returncode != 0:
+        logged = float(log.telemetry["t"][-1])
+        assert logged > ran - 1.0 - lim.tolerance, (logged, ran, lim.describe())
+    assert set(os.listdir("/dev/shm")) <= shm_before
+
+
+def _wait_finished(path: Path, seconds: float = 20.0) -> Any:
+    """The log once its writer has finished it (the writer outlives a killed controller by its polling lag)."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            log = load(path)
+            if log.finished:
+                return log
+        except LogError:
+            pass
+        time.sleep(0.2)
+    log = load(path)
+    assert log.finished, log.problem
+    return log
 
 
 def _in_process(sc: object, setup: object = None, watchdog: float = 0.5) -> tuple[object, DriveEmulator, object]:

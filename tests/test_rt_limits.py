@@ -12,7 +12,9 @@ LIM = Limits(tolerance=0.25, stalls=Stalls(0.002, 0.001, 1.0, "host"), purpose="
 
 
 def _judge(code: int, loop_gap: float = 0.002, peer_gap: float = 0.002, step: float = 100e-6) -> str:
-    return judge(LIM, code=code, reason="", period=H, loop_gap=loop_gap, peer_gap=peer_gap, step_median=step)
+    return judge(
+        LIM, code=code, reason="", period=H, loop_gap=loop_gap, peer_gap=peer_gap, step_median=step, record=False
+    )
 
 
 def test_limits_are_times_and_counts_derived_from_them() -> None:

@@ -54,18 +54,18 @@ def encode_costs() -> dict[str, float]:
 
 
 def loop_run(seconds: float, record: str) -> dict[str, float]:
-    """Lateness and step percentiles [us] of the 1 kHz rig, with or without the recorder thread."""
+    """Lateness and step percentiles [us] of the 1 kHz rig, with or without the recorder (its writer process)."""
     rig = LoopbackRig(load_scenario("paper-multi"))
     n = round(seconds * 1000)
     sched = FixedRateScheduler(0.001, max_consecutive_overruns=1 << 30, stats_capacity=n + 10)
     recorder = None
     tmp = tempfile.TemporaryDirectory()
     if record:
-        src = TelemetrySource(rig.controller, shared=record == "process")
+        src = TelemetrySource(rig.controller)
         rig.loop.telemetry = src
+        rig.io.tap = src.tap
         rig.loop.stats = sched.stats
-        recorder = FlightRecorder(Path(tmp.name) / "bench.mcap", src, process=record == "process")
-        time.sleep(1.0)  # let a writer process start up
+        recorder = FlightRecorder(Path(tmp.name) / "bench.mcap", src)  # returns once the writer writes
     try:
         sched.run(rig.tick, float(n))
     finally:
@@ -124,7 +124,7 @@ def main() -> None:
     if args.switch_interval:
         sys.setswitchinterval(args.switch_interval)
     print(f"  (sys.getswitchinterval() = {sys.getswitchinterval() * 1e6:.0f} us)")
-    for record in ("", "thread", "process"):
+    for record in ("", "process"):
         r = loop_run(args.seconds, record)
         print(
             f"  {('writer ' + record) if record else 'none':<14}{r['lat50']:9.1f}{r['lat99']:9.1f}{r['lat999']:10.1f}"

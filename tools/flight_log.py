@@ -33,12 +33,13 @@ class LogError(ValueError):
 class Frame:
     """One logged CAN frame."""
 
-    t: float
+    t: float  # log time [s since the Unix epoch]
     tx: bool
     can_id: int
     dlc: int
     data: bytes
     channel: str
+    rtr: bool = False
 
 
 @dataclass
@@ -157,7 +158,8 @@ def _collect(
         theta.append(list(dec.theta_hat))
     elif topic in (TOPIC_RX, TOPIC_TX):
         t = dec.header.stamp.sec + dec.header.stamp.nanosec * 1e-9
-        frames.append(Frame(t, topic == TOPIC_TX, dec.id, dec.dlc, bytes(dec.data[: dec.dlc]), dec.header.frame_id))
+        data = b"" if dec.is_rtr else bytes(dec.data[: dec.dlc])
+        frames.append(Frame(t, topic == TOPIC_TX, dec.id, dec.dlc, data, dec.header.frame_id, bool(dec.is_rtr)))
     elif topic == TOPIC_EVENTS:
         events.append((dec.t, dec.kind, dec.text))
     elif topic == TOPIC_TRUTH:

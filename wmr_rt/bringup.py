@@ -79,8 +79,10 @@ class Bus:
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
         timeouts: Timeouts | None = None,
+        on_line: Callable[[str], None] | None = None,
     ) -> None:
         self.io = io
+        self.on_line = on_line  # told each bring-up line as it happens (the session prints and logs them)
         self.profile = profile
         self.drive = drive
         self.clock = clock
@@ -91,6 +93,12 @@ class Bus:
             drive.left.node_id: NodeView(drive.left.node_id, "left wheel"),
         }
         self.log: list[str] = []
+
+    def say(self, line: str) -> None:
+        """A line of bring-up's log."""
+        self.log.append(line)
+        if self.on_line is not None:
+            self.on_line(line)
 
     def _on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
         self.drive.on_frame(node_id, cmd_id, data, dlc)  # keeps the wheels' feedback current
@@ -176,7 +184,7 @@ def bring_up(bus: Bus) -> list[str]:
                     f"node {view.node_id} ({view.name}) answers Get_Version (firmware {fw}): it runs CAN Simple "
                     f"0.6, but the config asks for 0.5 (set [drive] protocol = '0.6')"
                 )
-            bus.log.append(f"node {view.node_id} ({view.name}): heartbeat ok, protocol {p.version.value}")
+            bus.say(f"node {view.node_id} ({view.name}): heartbeat ok, protocol {p.version.value}")
         bus.pump()  # heartbeats already queued predate the requests below
         start = bus.clock()
         for view in bus.nodes.values():
@@ -206,7 +214,7 @@ def bring_up(bus: Bus) -> list[str]:
                 )
             if view.encoders == 0:
                 raise BringupError(f"node {view.node_id} ({view.name}): no Get_Encoder_Estimates received")
-            bus.log.append(f"node {view.node_id} ({view.name}): CLOSED_LOOP_CONTROL, torque mode, no errors")
+            bus.say(f"node {view.node_id} ({view.name}): CLOSED_LOOP_CONTROL, torque mode, no errors")
     except BaseException:
         shut_down(bus)
         raise

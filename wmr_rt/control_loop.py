@@ -19,11 +19,10 @@ from wmr_rt.controller import Controller
 from wmr_rt.drive import FRAME_OTHER, DriveIO
 from wmr_rt.frame_io import FrameHandler
 from wmr_rt.loop_stats import LoopStats
-from wmr_rt.odrive_can import Cmd
 from wmr_rt.scheduler import OVERRUN_LIMIT, FixedRateScheduler
-from wmr_rt.telemetry import RX, TX, TelemetrySource
+from wmr_rt.telemetry import TelemetrySource
 
-_TORQUE = int(Cmd.SET_INPUT_TORQUE)
+Hook = Callable[[float, "ControlLoop"], None]
 
 
 class ControlLoop:
@@ -49,21 +48,18 @@ class ControlLoop:
         self.stop_state_right = self.stop_state_left = 0
         self._on_frame: FrameHandler = self.on_frame  # bound once: no method object per tick
         self.status = status.NOT_ACTIVE
-        self.telemetry: TelemetrySource | None = None  # set to record every step and frame (flight recorder)
+        self.telemetry: TelemetrySource | None = None  # set to record every step (flight recorder)
+        # What a recorder failure does: stop (a safe stop, RECORDER_FAILED) or drive on without a log.
+        self.stop_on_recorder_failure = True
+        self.recorder_failed_at = float("nan")  # loop time [s] the loop first saw the recorder's failure
         self.stats: LoopStats | None = None  # the scheduler's accounting, for the telemetry
         self._t = 0.0
-        r = drive.right
-        l_ = drive.left
-        self._tx = ((r.node_id, r.slot), (l_.node_id, l_.slot))
 
     def on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
         """Frame handler given to the I/O layer."""
         r = self.drive.on_frame(node_id, cmd_id, data, dlc)
         if r == FRAME_OTHER:
             self.other_frames += 1.0
-        tele = self.telemetry
-        if tele is not None:
-            tele.record_frame(self._t, RX, node_id, cmd_id, data, dlc)
         return r
 
     def activate(self, x_a: float, y_a: float, phi: float) -> None:
@@ -100,6 +96,11 @@ class ControlLoop:
             self.missed_feedback += 1.0
         if right.fault or left.fault:
             return self._stop(status.NODE_ERROR)
+        tele = self.telemetry
+        if tele is not None and tele.failed and self.recorder_failed_at != self.recorder_failed_at:  # NaN: first
+            self.recorder_failed_at = t
+            if self.stop_on_recorder_failure:
+                return self._stop(status.RECORDER_FAILED)
         st = ctrl.step(t, right.angle, left.angle, right.speed, left.speed)
         if st != status.OK:
             return self._stop(st)
@@ -109,7 +110,6 @@ class ControlLoop:
         ctrl.set_applied(right.applied, left.applied)
         if drive.send() != 0:
             return self._stop(status.BUS_ERROR)
-        tele = self.telemetry
         if tele is not None:
             self._record(tele, t, status.OK)
         return status.OK
@@ -120,40 +120,47 @@ class ControlLoop:
             tele.record_step(t, code, stats.last_duration, stats.last_lateness)
         else:
             tele.record_step(t, code, 0.0, 0.0)
-        # Unrolled: a for loop over the pair would build an iterator object every tick.
-        (n_r, s_r), (n_l, s_l) = self._tx
-        tele.record_frame(t, TX, n_r, _TORQUE, s_r.data, 4)
-        tele.record_frame(t, TX, n_l, _TORQUE, s_l.data, 4)
 
     def run(
         self,
         scheduler: FixedRateScheduler,
         max_ticks: float = float("inf"),
-        on_tick: Callable[[float, ControlLoop], None] | None = None,
+        on_tick: Hook | None = None,
+        before_tick: Hook | None = None,
+        until: float = float("inf"),
     ) -> int:
-        """Tick under ``scheduler`` until it ends; an overrun limit takes the safe-stop path. ``on_tick(t, loop)``,
-        if given, is called after every tick (a harness's hook: an emulator to advance, a fault to inject).
+        """Tick under ``scheduler`` until it ends; an overrun limit takes the safe-stop path. A harness's hooks:
+        ``before_tick(t, loop)`` runs before every tick (inject a fault), ``on_tick(t, loop)`` after it (advance an
+        emulator, record the plant).
 
         Returns the scheduler's result (:data:`wmr_rt.scheduler.COMPLETED`, ...). Whatever ends the loop,
         both drives are sent zero torque before this returns.
         """
         self.stats = scheduler.stats
         tick = self.tick
-        if on_tick is not None:
+        if on_tick is not None or before_tick is not None:
             inner = tick
 
             def tick(t: float) -> int:
+                if before_tick is not None:
+                    before_tick(t, self)
                 st = inner(t)
-                on_tick(t, self)
+                if on_tick is not None:
+                    on_tick(t, self)
                 return st
 
         try:
-            result = scheduler.run(tick, max_ticks)
+            result = scheduler.run(tick, max_ticks, until)
         finally:
             self.drive.zero()
         if result == OVERRUN_LIMIT:
             self._stop(status.OVERRUN_LIMIT)
         return result
+
+    @property
+    def last_t(self) -> float:
+        """Loop time [s] of the last tick."""
+        return self._t
 
     def stop(self, code: int = status.SAFE_STOP) -> int:
         """Safe stop from outside the tick (a signal, the scheduler's overrun limit, a supervisor)."""

@@ -27,7 +27,8 @@ from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic
 
 from wmr_rt import status
-from wmr_rt.telemetry import N_SCALARS, SCALARS, Ring, TelemetrySource
+from wmr_rt.frame_io import REMOTE
+from wmr_rt.telemetry import FAILED_FLAG, N_SCALARS, SCALARS, STOP_FLAG, Ring, TelemetrySource
 
 FRAME_SCHEMA = """std_msgs/Header header
 uint32 id
@@ -76,7 +77,9 @@ class _Sink:
         metadata: Mapping[str, Mapping[str, str]],
         events: Any,
         truth: Any,
+        epoch_ns: int = 0,
     ) -> None:
+        self.epoch_ns = epoch_ns  # log time of session time 0
         self.ring = ring
         self.frames = frames
         self.n = n_models
@@ -104,6 +107,7 @@ class _Sink:
             self._w.add_metadata(name, dict(data))
         self._w.add_metadata("wmr_rt.models", {"n_models": str(n_models)})
         self._w.flush()  # type: ignore[no-untyped-call]  # header, schemas, channels, metadata on disk now
+        self._fh.flush()  # and written to the OS: a full disk or /dev/full fails here, before the run starts
         self._last_status = 0
         self._last_active = 0
 
@@ -115,12 +119,17 @@ class _Sink:
             now = time.monotonic()
             if now >= next_flush:
                 self._w.flush()  # type: ignore[no-untyped-call]  # a SIGKILL loses at most ~chunk_seconds
+                self._fh.flush()
                 next_flush = now + chunk_seconds
             time.sleep(poll_seconds)
         self.drain()
 
-    def _write(self, topic: str, t: float, msg: dict[str, Any]) -> None:
-        ns = max(0, round(t * 1e9))
+    def _ns(self, t: float) -> int:
+        """Log time [ns] of session time ``t`` [s]."""
+        return max(0, self.epoch_ns + round(t * 1e9))
+
+    def _write(self, topic: str, t: float, msg: dict[str, Any], ns: int | None = None) -> None:
+        ns = self._ns(t) if ns is None else ns
         self._w.add_message(self._ch[topic], log_time=ns, publish_time=ns, data=self._enc[topic](msg), sequence=0)
 
     def drain(self) -> None:
@@ -139,7 +148,7 @@ class _Sink:
             msg["status"] = int(msg["status"])
             msg["cost"] = vals[N_SCALARS : N_SCALARS + n]
             msg["theta_hat"] = vals[N_SCALARS + n :]
-            t = msg["t"]
+            t = msg["stamp"]
             self._write(TOPIC_TELEMETRY, t, msg)
             self.written["telemetry"] += 1
             if self._last_active and msg["active_model"] != self._last_active:
@@ -152,17 +161,21 @@ class _Sink:
         while (row := frames.take()) is not None:
             t, direction, node, cmd, dlc, *payload = row.tolist()
             frames.release()
-            sec = int(t)
+            ns = self._ns(t)
+            remote = direction >= REMOTE
             frame = {
-                "header": {"stamp": {"sec": sec, "nanosec": int((t - sec) * 1e9)}, "frame_id": self.channel},
+                "header": {
+                    "stamp": {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000},
+                    "frame_id": self.channel,
+                },
                 "id": (int(node) << 5) | int(cmd),
-                "is_rtr": False,
+                "is_rtr": remote,
                 "is_extended": False,
                 "is_error": False,
                 "dlc": int(dlc),
-                "data": [int(b) for b in payload],
+                "data": [0] * 8 if remote else [int(b) for b in payload],
             }
-            self._write(TOPIC_TX if direction else TOPIC_RX, t, frame)
+            self._write(TOPIC_TX if direction % REMOTE else TOPIC_RX, t, frame, ns)
             self.written["frames"] += 1
         while True:
             try:
@@ -190,8 +203,23 @@ class _Sink:
         self._fh.close()
 
 
+class RecorderError(RuntimeError):
+    """The flight log cannot be written; the message names the path and the operating system's error."""
+
+
 class FlightRecorder:
-    """Owns the MCAP file and the writer (a thread, or a process that keeps the GIL away from the loop)."""
+    """Owns the flight log through its writer process (``python -m wmr_rt.flight_writer``).
+
+    The writer runs in its own session (a Ctrl-C or a SIGKILL of the controller's process group does not reach
+    it), maps the source's anonymous shared buffer, and says ``ready`` once the file's header, schemas and
+    metadata are on disk: the constructor returns only then, or raises :class:`RecorderError` with the writer's
+    one-line reason (a read-only folder, ``/dev/full``...), so a session can refuse to start before any frame
+    reaches a drive. A watcher thread reads what the writer says afterwards: a write error mid-run, or the writer
+    dying, sets the failed flag in the shared buffer, which the control loop reads every tick (its reaction is
+    configured: a safe stop, or driving on). When the controller dies, the writer finishes the file by itself.
+
+    Log times: ``epoch_ns`` + the records' session stamps (see :mod:`wmr_rt.telemetry`).
+    """
 
     def __init__(
         self,
@@ -201,68 +229,94 @@ class FlightRecorder:
         metadata: Mapping[str, Mapping[str, str]] | None = None,
         chunk_seconds: float = 1.0,
         poll_seconds: float = 0.01,
-        process: bool = False,
+        epoch_ns: int | None = None,
+        start_timeout: float = 60.0,
     ) -> None:
+        import json
+        import os
+        import subprocess
+        import sys
+
         self.path = Path(path)
         self.source = source
-        self.process = process
-        self.error: BaseException | None = None
+        self.failure = ""  # what went wrong with the writer ("" while it writes)
+        self.written: dict[str, int] = {}
+        if source.fd < 0:
+            raise ValueError("the flight recorder needs a TelemetrySource(shared=True)")
+        self.epoch_ns = time.time_ns() if epoch_ns is None else epoch_ns
         meta = {k: dict(v) for k, v in (metadata or {}).items()}
-        if process:
-            if source.shm is None:
-                raise ValueError("a writer process needs a TelemetrySource(shared=True)")
-            import json
-            import os
-            import subprocess
-            import sys
-
-            cmd = [
-                sys.executable,
-                "-m",
-                "wmr_rt.flight_writer",
-                "--shm",
-                source.shm.name,
-                "--models",
-                str(source.n_models),
-                "--capacity",
-                str(source.capacity),
-                "--path",
-                str(self.path),
-                "--channel",
-                channel,
-                "--chunk",
-                str(chunk_seconds),
-                "--poll",
-                str(poll_seconds),
-                "--parent",
-                str(os.getpid()),
-            ]
-            self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, text=True)
-            assert self._proc.stdin is not None
-            self._pipe = self._proc.stdin
+        cmd = [
+            sys.executable,
+            "-m",
+            "wmr_rt.flight_writer",
+            "--fd",
+            str(source.fd),
+            "--size",
+            str(source.size),
+            "--models",
+            str(source.n_models),
+            "--capacity",
+            str(source.capacity),
+            "--path",
+            str(self.path),
+            "--channel",
+            channel,
+            "--chunk",
+            str(chunk_seconds),
+            "--poll",
+            str(poll_seconds),
+            "--epoch-ns",
+            str(self.epoch_ns),
+            "--parent",
+            str(os.getpid()),
+        ]
+        self._json = json
+        self._plock = threading.Lock()
+        self._closing = False
+        self._proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            pass_fds=(source.fd,),
+            start_new_session=True,
+        )
+        assert self._proc.stdin is not None and self._proc.stdout is not None
+        self._pipe = self._proc.stdin
+        self._out = self._proc.stdout
+        try:
             self._pipe.write(json.dumps(meta) + "\n")
             self._pipe.flush()
-            self._json = json
-            self._plock = threading.Lock()
-            self.written: dict[str, int] = {}
-        else:
-            self._events: queue.SimpleQueue[tuple[float, str, str]] = queue.SimpleQueue()
-            self._truth: queue.SimpleQueue[tuple[float, float, float, float]] = queue.SimpleQueue()
-            self._stop = threading.Event()
-            self._sink = _Sink(
-                self.path, source.ring, source.frames, source.n_models, channel, meta, self._events, self._truth
-            )
-            self.written = self._sink.written
-            self._thread = threading.Thread(
-                target=self._run_thread, args=(chunk_seconds, poll_seconds), name="wmr-rt-recorder", daemon=True
-            )
-            self._thread.start()
+        except OSError:
+            pass  # the writer is gone already: its first line says why
+        first = _read_line(self._out, start_timeout)
+        if first != "ready":
+            self._proc.kill()
+            self._proc.wait()
+            source.release_shared()
+            why = first[len("error: ") :] if first.startswith("error: ") else f"the writer did not start ({first!r})"
+            raise RecorderError(f"cannot write the flight log {self.path}: {why}")
+        self._watcher = threading.Thread(target=self._watch, name="wmr-rt-recorder-watch", daemon=True)
+        self._watcher.start()
 
-    def _run_thread(self, chunk_seconds: float, poll_seconds: float) -> None:
-        try:
-            self._sink.run(self._stop.is_set, chunk_seconds, poll_seconds)
-        except BaseException as exc:  # reported by close(); the control loop never sees it
-            self.error = exc
+    def _watch(self) -> None:
+        """What the writer says after ``ready``; a failure, or the writer's end before close(), flags the loop."""
+        for line in self._out:
+            text = line.strip()
+            if text.startswith("error: "):
+                self._fail(text[len("error: ") :])
+            elif text.startswith("written "):
+                with contextlib.suppress(ValueError):
+                    self.written = self._json.loads(text[len("written ") :])
+        code = self._proc.wait()
+        if not self._closing and not self.failure:
+            self._fail(f"the writer process ended (exit status {code})")
+
+    def _fail(self, why: str) -> None:
+        self.failure = f"{self.path}: {why}"
+        with contextlib.suppress(ValueError, TypeError, IndexError):
+            ctl = self.source.control
+            ctl[len(ctl) + FAILED_FLAG] = 1.0
 
     # --- any thread, not the control step ---------------------------------------------------------------
 
@@ -272,23 +326,22 @@ class FlightRecorder:
             self._pipe.flush()
 
     def event(self, kind: str, text: str, t: float | None = None) -> None:
-        """Log an event (bring-up, fault, shutdown...). Allocates: not for the control step."""
-        rec = (time.monotonic() if t is None else t, kind, text)
-        if self.process:
-            self._send({"e": rec})
-        else:
-            self._events.put(rec)
+        """Log an event (bring-up, fault, shutdown...) at session time ``t`` (default: now). Allocates: not for
+        the control step."""
+        self._send({"e": (self.source.now() if t is None else t, kind, text)})
 
     def truth(self, t: float, x: float, y: float, phi: float) -> None:
-        """Log the plant's true pose (simulations only)."""
-        if self.process:
-            self._send({"tr": (t, x, y, phi)})
-        else:
-            self._truth.put((t, x, y, phi))
+        """Log the plant's true pose at session time ``t`` (simulations only)."""
+        self._send({"tr": (t, x, y, phi)})
+
+    @property
+    def failed(self) -> bool:
+        """The writer reported a failure or ended on its own."""
+        return bool(self.failure)
 
     def alive(self) -> bool:
-        """Whether the writer still runs."""
-        return self._proc.poll() is None if self.process else self._thread.is_alive()
+        """Whether the writer still runs (and has not failed)."""
+        return not self.failure and self._proc.poll() is None
 
     def wait_for_space(self, fraction: float = 0.5) -> None:
         """Block until the rings are at most ``fraction`` full. For simulations faster than real time only: the
@@ -298,31 +351,36 @@ class FlightRecorder:
             src.ring.written - src.ring.read > fraction * src.ring.capacity
             or src.frames.written - src.frames.read > fraction * src.frames.capacity
         ) and self.alive():
-            time.sleep(0.001)
+            time.sleep(0.0005)
 
     def close(self) -> None:
-        """Drain everything, write the drop counts, the summary and the indexes, close the file."""
-        if self.process:
-            d = self.source.shm.buf.cast("d")
-            d[len(d) - 1] = 1.0  # the stop flag (the last double of the segment)
-            del d
-            with contextlib.suppress(OSError):
-                self._pipe.close()
-            try:
-                code = self._proc.wait(timeout=60.0)
-            except Exception:
-                self._proc.kill()
-                code = -9
-            if code != 0:
-                self.error = RuntimeError(f"writer process exited with {code}")
-            self.source.release_shared()
-        else:
-            self._stop.set()
-            self._thread.join(timeout=60.0)
-            if self.error is None:
-                self._sink.finish()
-        if self.error is not None:
-            raise RuntimeError(f"{self.path}: the recorder failed: {self.error!r}") from self.error
+        """Let the writer drain everything and write the drop counts, the summary and the indexes; then unmap the
+        shared buffer. A writer that failed leaves the file as far as it got (readable, unfinished)."""
+        self._closing = True
+        with contextlib.suppress(ValueError, TypeError, IndexError):
+            ctl = self.source.control
+            ctl[len(ctl) + STOP_FLAG] = 1.0
+        with contextlib.suppress(OSError):
+            self._pipe.close()
+        try:
+            code = self._proc.wait(timeout=120.0)
+        except Exception:
+            self._proc.kill()
+            code = self._proc.wait()
+        self._watcher.join(timeout=10.0)
+        if code != 0 and not self.failure:
+            self.failure = f"{self.path}: the writer process exited with status {code}"
+        self.source.release_shared()
+
+
+def _read_line(stream: Any, timeout: float) -> str:
+    """The first line of ``stream`` within ``timeout`` s ("" at its end, "timeout" if none came)."""
+    import select
+
+    ready, _, _ = select.select([stream], [], [], timeout)
+    if not ready:
+        return "timeout"
+    return str(stream.readline()).strip()
 
 
 def run_metadata(config_files: list[str | Path] | None = None) -> dict[str, dict[str, str]]:

@@ -1,41 +1,58 @@
 """The flight recorder's writer process: ``python -m wmr_rt.flight_writer`` (started by FlightRecorder).
 
-It attaches the shared-memory rings, reads run metadata, events and truth records as JSON lines on stdin, and
-writes the MCAP file until the parent sets the stop flag, closes stdin, or dies (then it finishes the file all the
-same). A plain module run by the interpreter, not multiprocessing: nothing of the parent's ``__main__`` is re-run.
+It maps the controller's anonymous shared buffer (a memfd passed as ``--fd``), reads run metadata, events and
+truth records as JSON lines on stdin, and writes the MCAP file until the parent sets the stop flag, closes stdin,
+or dies (then it finishes the file all the same). It prints ``ready`` once the file's header is on disk, or
+``error: REASON`` (the path's OS error) and exits 1; a write error later is reported the same way, with the failed
+flag set in the shared buffer, and the file is left as far as it got. A plain module run by the interpreter, not
+multiprocessing: nothing of the parent's ``__main__`` is re-run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import mmap
 import os
 import queue
 import signal
 import sys
 import threading
-from multiprocessing import resource_tracker, shared_memory
 from pathlib import Path
 
 from wmr_rt.flight_recorder import _Sink
-from wmr_rt.telemetry import rings_over
+from wmr_rt.telemetry import FAILED_FLAG, STOP_FLAG, rings_over
+
+
+def _say(line: str) -> None:
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
+def _reason(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"[Errno {exc.errno}] {exc.strerror}"
+    return f"{type(exc).__name__}: {exc}"
 
 
 def main() -> int:
     """Run the writer."""
     ap = argparse.ArgumentParser()
-    ap.add_argument("--shm", required=True)
+    ap.add_argument("--fd", type=int, required=True)
+    ap.add_argument("--size", type=int, required=True)
     ap.add_argument("--models", type=int, required=True)
     ap.add_argument("--capacity", type=int, required=True)
     ap.add_argument("--path", required=True)
     ap.add_argument("--channel", default="can")
     ap.add_argument("--chunk", type=float, default=1.0)
     ap.add_argument("--poll", type=float, default=0.01)
+    ap.add_argument("--epoch-ns", type=int, default=0)
     ap.add_argument("--parent", type=int, required=True)
     args = ap.parse_args()
-    # Ctrl-C and SIGTERM reach the whole process group: the parent decides when the log ends.
+    # The parent decides when the log ends; a file-size limit must be an error to report, not a kill.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     metadata = json.loads(sys.stdin.readline() or "{}")
     events: queue.SimpleQueue[tuple[float, str, str]] = queue.SimpleQueue()
     truth: queue.SimpleQueue[tuple[float, float, float, float]] = queue.SimpleQueue()
@@ -50,29 +67,35 @@ def main() -> int:
                 truth.put(tuple(rec["tr"]))
         eof.set()
 
-    threading.Thread(target=read_stdin, daemon=True).start()
-    shm = shared_memory.SharedMemory(name=args.shm)  # the parent owns and unlinks it
-    # Attaching registered the segment with this interpreter's own resource tracker, which would unlink it at
-    # exit (and warn): it is the parent's to remove.
-    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
-    buf = shm.buf
-    assert buf is not None
+    mm = mmap.mmap(args.fd, args.size)
+    os.close(args.fd)
+    buf = memoryview(mm)
     ring, frames = rings_over(buf, args.models, args.capacity)
-    flag = [buf.cast("d")]
-    sink = _Sink(Path(args.path), ring, frames, args.models, args.channel, metadata, events, truth)
+    ctl = buf.cast("d")
+    path = Path(args.path)
+    try:
+        sink = _Sink(path, ring, frames, args.models, args.channel, metadata, events, truth, args.epoch_ns)
+    except Exception as exc:
+        _say(f"error: {_reason(exc)}")
+        return 1
+    _say("ready")
+    threading.Thread(target=read_stdin, daemon=True).start()
 
     def stop() -> bool:
-        d = flag[0]
-        return d[len(d) - 1] != 0.0 or eof.is_set() or os.getppid() != args.parent
+        return ctl[len(ctl) + STOP_FLAG] != 0.0 or eof.is_set() or os.getppid() != args.parent
 
-    sink.run(stop, args.chunk, args.poll)
-    sink.finish()
-    flag.clear()
-    del ring, frames, buf, sink
+    try:
+        sink.run(stop, args.chunk, args.poll)
+        sink.finish()
+    except Exception as exc:
+        ctl[len(ctl) + FAILED_FLAG] = 1.0
+        _say(f"error: {_reason(exc)}")
+        return 1
+    _say("written " + json.dumps(sink.written))
     return 0
 
 
 if __name__ == "__main__":
     code = main()
     sys.stdout.flush()
-    os._exit(code)  # skip the shared-memory finalizers: the parent unlinks the segment
+    os._exit(code)  # the views of the shared buffer need no tidying: the mapping goes with the process

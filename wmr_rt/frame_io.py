@@ -28,6 +28,12 @@ from typing import Any
 
 #: ``handler(node_id, cmd_id, data, dlc) -> int``; the return value is ignored by the I/O layer.
 FrameHandler = Callable[[int, int, Any, int], int]
+#: ``tap(direction, node_id, cmd_id, data, dlc)``: sees every frame sent and every frame delivered (the flight log).
+FrameTap = Callable[[float, int, int, Any, int], None]
+#: Tap directions (floats: they go straight into the recorder's rows). A remote (RTR) frame adds :data:`REMOTE`.
+RX = 0.0
+TX = 1.0
+REMOTE = 2.0
 
 SEND_OK = 0
 SEND_FAILED = 1
@@ -45,12 +51,21 @@ class TxSlot:
 
     def __init__(self, can_id: int, data: Any, native: Any) -> None:
         self.can_id = can_id
+        self.node_id = can_id >> 5  # the CAN Simple split, once (small ints: the tap allocates nothing)
+        self.cmd_id = can_id & 0x1F
         self.data = data  # writable buffer of exactly dlc bytes
+        self.dlc = len(data)
         self.native = native  # the backend's object (a can.Message, or the whole can_frame bytearray)
 
 
 class FrameIO(ABC):
-    """A CAN bus as the control loop sees it."""
+    """A CAN bus as the control loop sees it.
+
+    Template methods: :meth:`send`, :meth:`send_frame` and :meth:`poll` are the public calls; a backend implements
+    ``_send``, ``_send_frame`` and ``_poll``. The public calls hand every frame sent and every frame delivered to
+    ``tap`` when one is set (the flight recorder's: the log holds every frame of the session, bring-up and shutdown
+    included), allocation-free on the hot path.
+    """
 
     def __init__(self) -> None:
         self.last_error = ""  # the interface's own message for the last failure (set only on failure)
@@ -58,23 +73,57 @@ class FrameIO(ABC):
         self.ignored = 0.0  # extended-id, remote and error frames not delivered
         self.dropped = 0.0  # frames lost because a receive buffer was full
         self.rx_errors = 0.0  # receive calls that failed (malformed input, interface errors)
+        self.tap: FrameTap | None = None
+        self._handler: FrameHandler | None = None
+        self._tapped: FrameHandler = self._deliver_tapped  # bound once: no method object per poll
 
     @abstractmethod
     def tx_slot(self, can_id: int, dlc: int) -> TxSlot:
         """Preallocate the transmit buffer for an 11-bit id (configure time)."""
 
-    @abstractmethod
     def send(self, slot: TxSlot) -> int:
         """Transmit a slot's current payload: :data:`SEND_OK`, or :data:`SEND_FAILED` with ``last_error`` set."""
+        r = self._send(slot)
+        tap = self.tap
+        if r == SEND_OK and tap is not None:
+            tap(TX, slot.node_id, slot.cmd_id, slot.data, slot.dlc)
+        return r
 
-    @abstractmethod
     def poll(self, handler: FrameHandler) -> int:
         """Deliver every frame received since the last call; returns how many were delivered."""
+        if self.tap is None:
+            return self._poll(handler)
+        self._handler = handler
+        return self._poll(self._tapped)
 
-    @abstractmethod
+    def _deliver_tapped(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
+        tap = self.tap
+        if tap is not None:
+            tap(RX, node_id, cmd_id, data, dlc)
+        handler = self._handler
+        return handler(node_id, cmd_id, data, dlc) if handler is not None else 0
+
     def send_frame(self, can_id: int, data: bytes = b"", remote: bool = False, dlc: int | None = None) -> int:
         """Send a one-off frame (bring-up, shutdown, requests; may allocate). ``remote`` sends an RTR frame
         of ``dlc`` (default 8). Returns :data:`SEND_OK` or :data:`SEND_FAILED` with ``last_error`` set."""
+        r = self._send_frame(can_id, data, remote, dlc)
+        tap = self.tap
+        if r == SEND_OK and tap is not None:
+            n = (8 if dlc is None else dlc) if remote else len(data)
+            tap(TX + REMOTE if remote else TX, can_id >> 5, can_id & 0x1F, b"" if remote else data, n)
+        return r
+
+    @abstractmethod
+    def _send(self, slot: TxSlot) -> int:
+        """Backend: transmit a slot."""
+
+    @abstractmethod
+    def _poll(self, handler: FrameHandler) -> int:
+        """Backend: deliver the frames received since the last call."""
+
+    @abstractmethod
+    def _send_frame(self, can_id: int, data: bytes, remote: bool, dlc: int | None) -> int:
+        """Backend: send a one-off frame."""
 
     @property
     def description(self) -> str:
@@ -105,7 +154,7 @@ class PythonCanIO(FrameIO):
         msg = self._can.Message(arbitration_id=can_id, data=bytearray(dlc), is_extended_id=False)
         return TxSlot(can_id, msg.data, msg)
 
-    def send(self, slot: TxSlot) -> int:
+    def _send(self, slot: TxSlot) -> int:
         try:
             self.bus.send(slot.native)
         except self._can.CanError as exc:
@@ -114,7 +163,7 @@ class PythonCanIO(FrameIO):
             return SEND_FAILED
         return SEND_OK
 
-    def send_frame(self, can_id: int, data: bytes = b"", remote: bool = False, dlc: int | None = None) -> int:
+    def _send_frame(self, can_id: int, data: bytes, remote: bool, dlc: int | None) -> int:
         if remote:
             msg = self._can.Message(
                 arbitration_id=can_id, is_remote_frame=True, dlc=8 if dlc is None else dlc, is_extended_id=False
@@ -133,7 +182,7 @@ class PythonCanIO(FrameIO):
     def description(self) -> str:
         return self.name or f"{getattr(self.bus, 'channel_info', type(self.bus).__name__)}"
 
-    def poll(self, handler: FrameHandler) -> int:
+    def _poll(self, handler: FrameHandler) -> int:
         n = 0
         recv = self.bus.recv
         pending = self.pending
@@ -244,7 +293,7 @@ class RawCanIO(FrameIO):
         frame = bytearray(_CAN_FRAME.pack(can_id, dlc, bytes(8)))
         return TxSlot(can_id, memoryview(frame)[8 : 8 + dlc], frame)
 
-    def send(self, slot: TxSlot) -> int:
+    def _send(self, slot: TxSlot) -> int:
         try:
             self.sock.send(slot.native)
         except OSError as exc:
@@ -253,7 +302,7 @@ class RawCanIO(FrameIO):
             return SEND_FAILED
         return SEND_OK
 
-    def send_frame(self, can_id: int, data: bytes = b"", remote: bool = False, dlc: int | None = None) -> int:
+    def _send_frame(self, can_id: int, data: bytes, remote: bool, dlc: int | None) -> int:
         length = (8 if dlc is None else dlc) if remote else len(data)
         flags = CAN_RTR_FLAG if remote else 0
         frame = _CAN_FRAME.pack(can_id | flags, length, b"" if remote else bytes(data))
@@ -265,7 +314,7 @@ class RawCanIO(FrameIO):
             return SEND_FAILED
         return SEND_OK
 
-    def poll(self, handler: FrameHandler) -> int:
+    def _poll(self, handler: FrameHandler) -> int:
         n = 0
         slots = self._slots
         payloads = self._payloads

@@ -26,7 +26,7 @@ from wmr_rt.config import (
 from wmr_rt.config_loader import ConfigError, build, read_toml
 from wmr_rt.odrive_can import Version
 
-_TABLES = ("robot", "controller", "trajectory", "initial", "wheels", "drive", "bus", "loop")
+_TABLES = ("robot", "controller", "trajectory", "initial", "wheels", "drive", "bus", "loop", "log")
 INTERFACES = ("virtual", "socketcan", "slcan", "raw")
 
 
@@ -87,6 +87,19 @@ class LoopConfig:
 
 
 @dataclass(frozen=True)
+class LogConfig:
+    """The flight log (its path is the command line's: ``wmr-rt run --log``)."""
+
+    # What a flight log that cannot be written mid-run does: "stop" (a safe stop, cause recorder_failed) or
+    # "continue" (drive on without a log; the report and the console say so).
+    on_failure: str = "stop"
+
+    def validate(self, where: str) -> None:
+        if self.on_failure not in ("stop", "continue"):
+            raise ConfigError(f'{where} on_failure: must be "stop" or "continue", got {self.on_failure!r}')
+
+
+@dataclass(frozen=True)
 class RobotConfig:
     """A validated robot configuration."""
 
@@ -99,6 +112,7 @@ class RobotConfig:
     drive: DriveConfig
     bus: BusConfig
     loop: LoopConfig
+    log: LogConfig = LogConfig()
 
 
 def robot_config_from_dict(data: dict[str, Any], source: str) -> RobotConfig:
@@ -126,6 +140,7 @@ def robot_config_from_dict(data: dict[str, Any], source: str) -> RobotConfig:
         drive=build(DriveConfig, table("drive"), source, "drive"),
         bus=build(BusConfig, table("bus"), source, "bus"),
         loop=build(LoopConfig, table("loop"), source, "loop"),
+        log=build(LogConfig, table("log"), source, "log"),
     )
 
 

@@ -12,6 +12,7 @@ from typing import Any
 from wmr_rt.bringup import BringupError
 from wmr_rt.robot_config import load_robot_config
 from wmr_rt.run import run_robot
+from wmr_rt.session import EXIT_BRINGUP, EXIT_REFUSED, SessionError
 
 
 def register(subparsers: Any) -> None:
@@ -33,7 +34,9 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Load, run, print the summary; exit 0 after a normal end, 1 after a safe stop, 2 on bring-up failure."""
+    """Load, run, print the summary. Exit status: 0 completed, 3 safe stop, 2 bad input or a refused start (a
+    flight log that cannot be written, a bus that cannot be opened), 4 bring-up refused a drive, 128 + N stopped by
+    signal N (130 Ctrl-C, 143 SIGTERM), 1 an exception (:data:`wmr_rt.session.EXIT_CODES`)."""
     cfg = load_robot_config(args.config)
     if args.duration is not None:
         cfg = replace(cfg, loop=replace(cfg.loop, duration=args.duration))
@@ -46,7 +49,10 @@ def run(args: argparse.Namespace) -> int:
         rep = run_robot(cfg, log_path=None if log_path == "none" else log_path)
     except BringupError as exc:
         print(f"wmr-rt: bring-up failed: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BRINGUP
+    except SessionError as exc:
+        print(f"wmr-rt: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
     summary = {
         "result": rep.result,
         "status": rep.status,
@@ -66,4 +72,6 @@ def run(args: argparse.Namespace) -> int:
         x, y, phi = rep.odometry
         print(f"pose of Pa (odometry): x {x:.4f} m, y {y:.4f} m, phi {phi:.4f} rad")
         print(f"tracking error (reference - odometry) at the end: {rep.tracking_error:.4e} m")
-    return 0 if rep.status == 0 else 1
+        if rep.recorder_failure:
+            print(f"flight log: {rep.recorder_failure}")
+    return rep.exit_code

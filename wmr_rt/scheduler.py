@@ -83,11 +83,14 @@ class FixedRateScheduler:
         """Ask the loop to end after the current tick (safe from a signal handler or another thread)."""
         self._stop = True
 
-    def run(self, tick: TickFn, max_ticks: float = float("inf")) -> int:
-        """Run ticks until ``max_ticks`` ticks ran, a stop request, a non-zero tick status or the overrun limit.
+    def run(self, tick: TickFn, max_ticks: float = float("inf"), until: float = float("inf")) -> int:
+        """Run ticks until ``max_ticks`` ticks ran, the last deadline at or before ``until`` [s, from the first
+        tick] has passed, a stop request, a non-zero tick status or the overrun limit. ``until`` is time: deadlines
+        skipped after a stall count, so a duration of 5 s is 5 s of the clock however many ticks ran.
 
         Returns one of :data:`COMPLETED`, :data:`STOPPED`, :data:`TICK_STATUS`, :data:`OVERRUN_LIMIT`.
         """
+        last = until + 0.5 * self.period  # the deadline k * period = until is the last one (float rounding)
         clock = self.clock
         sleep = self.sleep
         period = self.period
@@ -104,6 +107,8 @@ class FixedRateScheduler:
         while ticks < max_ticks:
             if self._stop:
                 return STOPPED
+            if k * period > last:
+                return COMPLETED
             deadline = t0 + k * period
             remaining = deadline - clock() - spin
             if remaining > 0.0:

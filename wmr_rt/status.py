@@ -15,6 +15,7 @@ STALE_FEEDBACK = 19  # a wheel's feedback is older than the configured number of
 BUS_ERROR = 20  # a command frame could not be sent
 OVERRUN_LIMIT = 21  # too many consecutive deadline overruns
 NODE_ERROR = 22  # a drive's heartbeat reports an error or that it left closed loop
+RECORDER_FAILED = 23  # the flight recorder could not write (or died) and the configuration says stop
 
 NAMES: dict[int, str] = {
     OK: "ok",
@@ -26,6 +27,7 @@ NAMES: dict[int, str] = {
     BUS_ERROR: "bus_error",
     OVERRUN_LIMIT: "overrun_limit",
     NODE_ERROR: "node_error",
+    RECORDER_FAILED: "recorder_failed",
 }
 
 

@@ -1,14 +1,23 @@
 """Telemetry and frame records handed from the control thread to the log writer through preallocated rings.
 
-The control thread only copies floats into preallocated ``array('d')`` rows (no allocation); a writer thread
-(:mod:`wmr_rt.flight_recorder`) drains the rings. A full ring never blocks the producer: the record is dropped and
-counted. One producer and one consumer per ring; under the GIL a float counter store is atomic, which is all the
-hand-over needs (the row is written before ``written`` is incremented, and read before ``read`` is).
+The control thread only copies floats into preallocated rows (no allocation); the writer process
+(:mod:`wmr_rt.flight_writer`) drains the rings from an anonymous shared-memory file (``memfd``: it has no name, so
+nothing can be left behind in ``/dev/shm`` however the processes end). A full ring never blocks the producer: the
+record is dropped and counted. One producer and one consumer per ring (the row is written before ``written`` is
+incremented, and read before ``read`` is).
+
+Every record carries the session's time ``stamp`` [s] (its clock less the clock at the session's start): the
+writer turns it into the log time by adding the session's epoch, so frames, telemetry, events and truth share one
+clock. The step's own loop time ``t`` (from the first control tick) stays in the telemetry.
 """
 
 from __future__ import annotations
 
+import mmap
+import os
+import time
 from array import array
+from collections.abc import Callable
 from typing import Any
 
 from wmr_rt.controller import Controller
@@ -39,13 +48,13 @@ SCALARS: tuple[str, ...] = (
     "step_duration",
     "wake_lateness",
     "status",
+    "stamp",
 )
 N_SCALARS = len(SCALARS)
 
-#: Frame record layout: t, direction (0 rx, 1 tx), node id, command id, dlc, then the 8 payload bytes.
+#: Frame record layout: t, direction (:data:`~wmr_rt.frame_io.RX` 0, ``TX`` 1, + ``REMOTE`` 2 for an RTR frame),
+#: node id, command id, dlc, then the 8 payload bytes.
 FRAME_WIDTH = 13
-RX = 0.0
-TX = 1.0
 
 
 class Ring:
@@ -127,46 +136,84 @@ def rings_over(buf: memoryview, n_models: int, capacity: int) -> tuple[Ring, Rin
     return Ring(width, cap_t, tel_rows, d[0:3]), Ring(FRAME_WIDTH, cap_f, fr_rows, d[3:6])
 
 
+#: The last doubles of the shared buffer (indexes from its end): set by the recorder, read by both sides.
+STOP_FLAG = -1  # the parent asks the writer to finish
+FAILED_FLAG = -2  # the writer failed or died (set by the writer, or by the parent's watcher)
+_CONTROL = 2
+
+
 def shared_size(n_models: int, capacity: int) -> int:
-    """Bytes of the shared buffer for :func:`rings_over`."""
+    """Bytes of the shared buffer for :func:`rings_over` (+ the control doubles at its end)."""
     width, cap_t, cap_f = ring_layout(n_models, capacity)
-    return 8 * (6 + cap_t * width + cap_f * FRAME_WIDTH + 1)  # + the writer's stop flag (the last double)
+    return 8 * (6 + cap_t * width + cap_f * FRAME_WIDTH + _CONTROL)
 
 
 class TelemetrySource:
     """Writes one row per control step from the controller's state (hot path: float stores only)."""
 
-    def __init__(self, ctrl: Controller, capacity: int = 8192, shared: bool = False) -> None:
+    def __init__(
+        self,
+        ctrl: Controller,
+        capacity: int = 8192,
+        shared: bool = True,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.ctrl = ctrl
         self.n_models = ctrl.bank.n
         self.capacity = capacity
         self.width = N_SCALARS + 4 * self.n_models  # + J_j (N) + theta_hat_j (3N)
-        self.shm: Any = None
+        self.clock = clock
+        self.t0 = clock()  # the session's start: stamps are clock() - t0
+        self.fd = -1  # the memfd of the shared buffer (-1: rings in this process only)
+        self.size = shared_size(self.n_models, capacity)
+        self._mm: Any = None
         if shared:
-            from multiprocessing import shared_memory
-
-            self.shm = shared_memory.SharedMemory(create=True, size=shared_size(self.n_models, capacity))
-            self.ring, self.frames = rings_over(self.shm.buf, self.n_models, capacity)
+            self.fd = os.memfd_create("wmr-rt-telemetry", os.MFD_CLOEXEC)
+            os.ftruncate(self.fd, self.size)
+            self._mm = mmap.mmap(self.fd, self.size)
+            self._buf = memoryview(self._mm)
+            self.ring, self.frames = rings_over(self._buf, self.n_models, capacity)
+            self.control: Any = self._buf.cast("d")
         else:
             self.ring = Ring(self.width, capacity)
             self.frames = Ring(FRAME_WIDTH, 4 * capacity)
+            self.control = array("d", bytes(8 * _CONTROL))
+        self._failed = len(self.control) + FAILED_FLAG  # index of the failed flag
+
+    def set_clock(self, clock: Callable[[], float], t0: float) -> None:
+        """Stamp records with ``clock() - t0`` (the session's clock and start)."""
+        self.clock = clock
+        self.t0 = t0
+
+    def now(self) -> float:
+        """The session time [s] a record made now gets."""
+        return self.clock() - self.t0
+
+    @property
+    def failed(self) -> bool:
+        """The writer failed or died (its flag in the shared buffer)."""
+        return bool(self.control[self._failed] != 0.0)
 
     def release_shared(self) -> None:
-        """Drop the views and free the shared segment (after the consumer has finished)."""
-        if self.shm is not None:
+        """Drop the views and unmap the shared buffer (after the consumer has finished)."""
+        if self._mm is not None:
             self.ring.rows = []
             self.frames.rows = []
             self.ring.c = array("d", [self.ring.written, self.ring.read, self.ring.dropped])
             self.frames.c = array("d", [self.frames.written, self.frames.read, self.frames.dropped])
+            self.control = array("d", self.control.tolist())
             import gc
 
             gc.collect()
             try:
-                self.shm.close()
-                self.shm.unlink()
-            except (BufferError, FileNotFoundError):
-                pass
-            self.shm = None
+                self._buf.release()
+                self._mm.close()
+            except BufferError:
+                pass  # a view is still alive somewhere: the mapping goes with the process
+            self._mm = None
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
 
     def record_step(self, t: float, status: int, step_duration: float, wake_lateness: float) -> None:
         """One control step's telemetry."""
@@ -202,6 +249,7 @@ class TelemetrySource:
         row[21] = step_duration
         row[22] = wake_lateness
         row[23] = status
+        row[24] = self.clock() - self.t0
         n = self.n_models
         J = bank.J
         th1 = bank.th1
@@ -222,8 +270,12 @@ class TelemetrySource:
             k += 3
         self.ring.publish()
 
+    def tap(self, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:
+        """A frame the session's bus sent (``TX``) or received (``RX``), stamped now: the FrameIO's tap."""
+        self.record_frame(self.clock() - self.t0, direction, node_id, cmd_id, data, dlc)
+
     def record_frame(self, t: float, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:
-        """One CAN frame (received or sent)."""
+        """One CAN frame (received or sent) at session time ``t``."""
         row = self.frames.claim()
         if row is None:
             return
@@ -233,6 +285,9 @@ class TelemetrySource:
         row[3] = cmd_id
         row[4] = dlc
         n = dlc if dlc <= 8 else 8  # a CAN FD frame from another node: only the first 8 bytes fit the record
+        m = len(data)
+        if m < n:  # noqa: PLR1730 - a remote frame: a length, no payload (min() would cost an argument tuple)
+            n = m
         i = 0
         while i < n:
             row[5 + i] = data[i]

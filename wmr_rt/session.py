@@ -1,0 +1,461 @@
+"""One robot session from bring-up to shutdown: the one place where a run is wired together.
+
+``wmr-rt run``, the demo (lockstep and real time), ``wmr-rt sim --realtime``, the two-process HIL and the fault
+campaign all run a :class:`RobotSession`. A harness differs only in what it passes in (:class:`Harness`): the bus,
+the clock and its sleep (simulated time in lockstep), and hooks that run before and after each tick (advance an
+emulator, inject a fault, record the plant). Nothing replaces a method at run time.
+
+The lifecycle, after ros2_control's:
+
+1. :meth:`RobotSession.configure`: the flight recorder first (its writer process confirmed writing, or the start
+   is refused with one line naming the path and the OS error: no frame has reached a drive), then the bus, the
+   drives, the controller, the loop, the scheduler. Nothing is sent.
+2. :meth:`RobotSession.activate`: real-time set-up, bring-up (every frame logged), the controller activated.
+3. :meth:`RobotSession.run`: the fixed-rate loop until its duration (time, not ticks), a signal, or a safe stop.
+4. :meth:`RobotSession.deactivate`: zero torque and IDLE to every drive (however the run ended), the run's events,
+   the report, the log finished.
+
+:meth:`RobotSession.execute` runs all four with the one cooperative stop path for SIGINT and SIGTERM: during the
+loop a signal asks the scheduler to stop after its tick; during bring-up it ends bring-up; during shutdown it is
+noted and ignored. The report's ``exit_code`` tells how the run ended (:data:`EXIT_CODES`, signals after the shell's
+convention 128 + N).
+
+Every record of the log (frames, telemetry, events, truth) is stamped on the session's clock: the system's real
+time for a real-time run (``epoch_ns`` = the wall clock at the session's start), a start epoch plus robot time in
+lockstep. The loop's own time (from the first tick) stays in the telemetry.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from wmr_rt import status
+from wmr_rt.bringup import BringupError, Bus, Timeouts, bring_up, shut_down
+from wmr_rt.config_loader import ConfigError
+from wmr_rt.control_loop import ControlLoop, Hook
+from wmr_rt.controller import Controller
+from wmr_rt.drive import DriveIO
+from wmr_rt.flight_recorder import FlightRecorder, RecorderError, run_metadata
+from wmr_rt.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
+from wmr_rt.loop_stats import LoopSummary
+from wmr_rt.odrive_can import Version, profile
+from wmr_rt.robot_config import BusConfig, RobotConfig
+from wmr_rt.rt_setup import RtReport, RtRequest, apply, restore
+from wmr_rt.scheduler import OVERRUN_LIMIT, RESULT_NAMES, STOPPED, FixedRateScheduler
+from wmr_rt.telemetry import TelemetrySource
+from wmr_rt.trajectory import make_trajectory
+
+#: How a session ended, as a process exit status (a signal: 128 + its number, as a shell reports it).
+EXIT_COMPLETED = 0
+EXIT_ERROR = 1  # an exception in the session (a defect, or an emulator that died under a harness)
+EXIT_REFUSED = 2  # bad input: the configuration, an output that cannot be written, a bus that cannot be opened
+EXIT_SAFE_STOP = 3  # the loop latched a safe stop (its cause in the report)
+EXIT_BRINGUP = 4  # bring-up refused a drive (missing, in error, on the other protocol version)
+#: Log time of session time 0 in simulated time (lockstep, offline): a fixed epoch, 2025-01-01T00:00:00Z, so
+#: that the logs of the same simulated run carry the same times. In real time: the wall clock at the start.
+SIMULATED_EPOCH_NS = 1_735_689_600_000_000_000
+
+EXIT_CODES = {
+    EXIT_COMPLETED: "completed",
+    EXIT_ERROR: "failed with an exception",
+    EXIT_REFUSED: "refused to start",
+    EXIT_SAFE_STOP: "safe stop",
+    EXIT_BRINGUP: "bring-up failed",
+}
+
+
+class SessionError(RuntimeError):
+    """The session refused to start (before any frame was sent); the message is one line naming the problem."""
+
+
+class _Signalled(BaseException):
+    """Raised from the signal handler outside the loop (bring-up): unwinds to the session's shutdown."""
+
+
+@dataclass
+class Harness:
+    """What a harness passes in. A robot passes nothing: the configured bus, the system's clock."""
+
+    io: FrameIO | None = None  # the bus (default: the configured one, opened and owned by the session)
+    clock: Callable[[], float] = time.monotonic  # [s] the session's clock (a SimulatedClock's in lockstep)
+    sleep: Callable[[float], None] = time.sleep  # its sleep (in lockstep: advances the emulator too)
+    epoch_ns: int | None = None  # log time of the session's start (default: the wall clock at the start)
+    before_tick: Hook | None = None  # before every tick (a fault injector)
+    on_tick: Hook | None = None  # after every tick (advance an emulator, record the plant)
+    simulated: bool = False  # simulated time: no RT set-up, the recorder is waited for (the loop outruns it)
+    timeouts: Timeouts | None = None  # bring-up's waits (default: the config's [drive] timeouts)
+    channel: str | None = None  # the log's name of the bus (default: interface:channel of the config)
+    metadata_files: list[str | Path] = field(default_factory=list)  # recorded into the log (default: the config)
+    signals: bool = True  # handle SIGINT and SIGTERM (only where this is the main thread)
+
+
+@dataclass
+class RunReport:
+    """What happened."""
+
+    result: str
+    status: int
+    exit_code: int
+    bringup: list[str]
+    shutdown: list[str]
+    loop: LoopSummary | None
+    final_time: float  # [s] of loop time run
+    odometry: tuple[float, float, float]
+    tracking_error: float  # |h_d - h| at the end, from odometry [m]
+    rt_applied: list[str]
+    rt_warnings: list[str]
+    stop_reason: str = ""  # the loop's description of its safe stop ("" if none)
+    stop_time: float = float("nan")  # loop time [s] of the safe stop
+    loop_start: float = float("nan")  # the session clock at the first tick
+    counters: dict[str, float] = field(default_factory=dict)  # the loop's fault counters when it ended
+    signal: int = 0  # the signal that stopped the run (0: none)
+    recorder_failure: str = ""  # what went wrong with the flight log ("" if nothing)
+    log_path: str = ""
+
+
+def open_bus(cfg: BusConfig) -> FrameIO:
+    """The configured interface as a FrameIO; a failure is a :class:`SessionError` naming the interface and
+    channel (nothing was sent)."""
+    if cfg.interface == "raw":
+        try:
+            return RawCanIO.open(cfg.channel)
+        except OSError as exc:
+            raise SessionError(f"cannot open the bus raw:{cfg.channel}: {exc}") from None
+    import can
+
+    kwargs: dict[str, Any] = {"interface": cfg.interface, "channel": cfg.channel}
+    if cfg.interface == "slcan":
+        kwargs.update(bitrate=cfg.bitrate, sleep_after_open=cfg.sleep_after_open)
+    try:
+        bus = can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError) as exc:
+        raise SessionError(f"cannot open the bus {cfg.interface}:{cfg.channel}: {exc}") from None
+    pending = slcan_pending(bus) if cfg.interface == "slcan" else None
+    return PythonCanIO(bus, own=True, pending=pending, name=f"{cfg.interface}:{cfg.channel}")
+
+
+class RobotSession:
+    """A robot run: configure -> activate -> run -> deactivate (see the module's docstring)."""
+
+    def __init__(
+        self,
+        cfg: RobotConfig,
+        harness: Harness | None = None,
+        log: Callable[[str], None] | None = None,
+        log_path: str | Path | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.harness = harness or Harness()
+        self.echo = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        self.log_path = None if log_path is None else Path(log_path)
+        self.recorder: FlightRecorder | None = None
+        self.source: TelemetrySource | None = None
+        self.io: FrameIO | None = None
+        self._own_io = False
+        self.rt_report: RtReport | None = None
+        self.phase = "new"
+        self.result = "not started"
+        self.signal = 0
+        self.bringup_log: list[str] = []
+        self.shutdown_log: list[str] = []
+        self.counters: dict[str, float] = {}
+        self.loop_start = float("nan")
+        self.final_time = 0.0
+        self.stop_reason = ""
+        self.exit_code = EXIT_ERROR
+        self.report: RunReport | None = None
+        h = self.harness
+        self.t0 = h.clock()  # session time 0
+        self.epoch_ns = time.time_ns() if h.epoch_ns is None else h.epoch_ns
+
+    # --- the lifecycle --------------------------------------------------------------------------------------
+
+    def now(self) -> float:
+        """Session time [s]."""
+        return self.harness.clock() - self.t0
+
+    def say(self, msg: str, kind: str = "info") -> None:
+        """A line for the user and an event in the log (not for the control step)."""
+        self.echo(msg)
+        self.note(msg, kind)
+
+    def note(self, msg: str, kind: str) -> None:
+        """An event in the log only (what the caller reports itself, e.g. the error it exits with)."""
+        if self.recorder is not None:
+            self.recorder.event(kind, msg, self.now())
+
+    def configure(self) -> None:
+        """Build everything; open the flight log (refusing the start if it cannot be written) and the bus."""
+        cfg = self.cfg
+        h = self.harness
+        if not cfg.loop.spin < cfg.controller.period:
+            raise ConfigError(
+                f"{cfg.source}: [loop] spin: must be shorter than the control period, got {cfg.loop.spin}"
+            )
+        self.controller = Controller(cfg.robot, cfg.controller, make_trajectory(cfg.trajectory))
+        if self.log_path is not None:
+            source = TelemetrySource(self.controller, shared=True, clock=h.clock)
+            source.set_clock(h.clock, self.t0)
+            files = h.metadata_files or ([cfg.source] if Path(cfg.source).is_file() else [])
+            try:
+                self.recorder = FlightRecorder(
+                    self.log_path,
+                    source,
+                    channel=h.channel or f"{cfg.bus.interface}:{cfg.bus.channel}",
+                    metadata=run_metadata(files),
+                    epoch_ns=self.epoch_ns,
+                )
+            except RecorderError as exc:
+                raise SessionError(str(exc)) from None
+            self.source = source
+        if h.io is None:
+            self.io = open_bus(cfg.bus)
+            self._own_io = True
+        else:
+            self.io = h.io
+        io = self.io
+        if self.source is not None:
+            io.tap = self.source.tap  # every frame of the session, from bring-up's first to shutdown's last
+        self.drive = DriveIO(io, cfg.wheels.right, cfg.wheels.left, torque_reports=cfg.drive.version is Version.V0_6)
+        self.loop = ControlLoop(self.controller, self.drive, stale_ticks=cfg.drive.stale_periods)
+        self.loop.telemetry = self.source
+        self.loop.stop_on_recorder_failure = cfg.log.on_failure == "stop"
+        d = cfg.drive
+        timeouts = h.timeouts or Timeouts(
+            heartbeat=d.heartbeat_timeout, version=d.version_timeout, closed_loop=d.closed_loop_timeout
+        )
+        self.bus = Bus(
+            io,
+            profile(d.version),
+            self.drive,
+            clock=h.clock,
+            sleep=h.sleep,
+            timeouts=timeouts,
+            on_line=lambda line: self.say(f"bring-up: {line}", "bring-up"),
+        )
+        lp = cfg.loop
+        self.scheduler = FixedRateScheduler(
+            cfg.controller.period,
+            spin=lp.spin,
+            max_consecutive_overruns=lp.max_consecutive_overruns,
+            clock=h.clock,
+            sleep=h.sleep,
+        )
+        self.phase = "configured"
+
+    def activate(self) -> None:
+        """Real-time set-up, then bring-up (raises BringupError naming the node), then the controller."""
+        lp = self.cfg.loop
+        if not self.harness.simulated:
+            # RT set-up first: it may take a while (gc, mlockall), and once the drives are armed their watchdogs
+            # need the loop's commands promptly.
+            self.rt_report = apply(
+                RtRequest(realtime=lp.realtime, priority=lp.priority, cpu=None if lp.cpu < 0 else lp.cpu)
+            )
+            for w in self.rt_report.warnings:
+                self.say(f"warning: {w}", "warning")
+        self.phase = "bring-up"
+        self.result = "bring-up failed"
+        bring_up(self.bus)
+        self.bringup_log = list(self.bus.log)
+        init = self.cfg.initial
+        self.loop.activate(init.x, init.y, init.heading)
+        self.phase = "active"
+
+    def run(self) -> int:
+        """The loop until its duration, a stop request, or a safe stop. Returns the scheduler's result."""
+        h = self.harness
+        lp = self.cfg.loop
+        on_tick = h.on_tick
+        recorder = self.recorder
+        if h.simulated and recorder is not None:  # simulated time outruns the writer: let it keep up
+            inner = on_tick
+
+            def paced(t: float, loop: ControlLoop) -> None:
+                if inner is not None:
+                    inner(t, loop)
+                recorder.wait_for_space()
+
+            on_tick = paced
+        self.result = "running"
+        self.phase = "loop"
+        until = lp.duration if lp.duration > 0 else float("inf")
+        self.loop_start = self.now()
+        try:
+            code = self.loop.run(self.scheduler, on_tick=on_tick, before_tick=h.before_tick, until=until)
+        finally:
+            self.phase = "stopping"
+            self.final_time = self.loop.last_t
+        self.counters = self.loop.counters()  # before shutdown's frames
+        if self.signal and code == STOPPED:
+            self.result = f"stopped by {signal.Signals(self.signal).name}"
+        else:
+            self.result = RESULT_NAMES[code]
+        loop = self.loop
+        if loop.status not in (status.OK, status.NOT_ACTIVE):
+            self.stop_reason = self._describe_stop()
+            self.result = f"safe stop: {status.name(loop.status)}"
+            self.say(f"safe stop at t = {loop.stop_time:.3f} s: {self.stop_reason}", "fault")
+        elif code == OVERRUN_LIMIT:  # pragma: no cover - ControlLoop.run latches it above
+            self.result = "safe stop: overrun_limit"
+        if not math.isnan(loop.recorder_failed_at) and recorder is not None:
+            self.say(
+                f"flight log failed at t = {loop.recorder_failed_at:.3f} s: {recorder.failure}"
+                + ("" if loop.stop_on_recorder_failure else "; drove on without a log ([log] on_failure = continue)"),
+                "fault",
+            )
+        self.say("counters: " + ", ".join(f"{k} {v:.0f}" for k, v in self.counters.items()), "counters")
+        return code
+
+    def _describe_stop(self) -> str:
+        loop = self.loop
+        if loop.status == status.RECORDER_FAILED and self.recorder is not None:
+            return f"recorder_failed: {self.recorder.failure}"
+        return loop.describe_stop()
+
+    def deactivate(self, quiet: bool = False) -> RunReport:
+        """Zero torque and IDLE to every drive, however the run ended; the events; the log finished. ``quiet``:
+        the events go to the log only (the caller reports the failure that ended the session in one line)."""
+        tell = self.note if quiet else self.say
+        self.phase = "shutdown"
+        io = self.io
+        try:
+            if io is not None and hasattr(self, "drive"):
+                with contextlib.suppress(Exception):
+                    self.drive.zero()
+                if self.phase_reached_bus():
+                    try:
+                        self.shutdown_log = shut_down(self.bus)
+                    except Exception as exc:
+                        self.shutdown_log = [f"shutdown failed: {exc}"]
+            with contextlib.suppress(Exception):
+                tell(f"end: {self.result}", "end")
+                for line in self.shutdown_log:
+                    tell(f"shutdown: {line}", "shutdown")
+            if self.rt_report is not None:
+                with contextlib.suppress(Exception):
+                    restore(self.rt_report)
+            if self._own_io and io is not None:
+                with contextlib.suppress(Exception):
+                    io.close()
+        finally:
+            if io is not None:
+                io.tap = None
+            if self.recorder is not None:
+                self.recorder.close()  # summary and indexes: signals and faults leave a finished file
+        self.phase = "done"
+        self.report = self._report()
+        return self.report
+
+    def phase_reached_bus(self) -> bool:
+        """Whether frames may have gone out (then shutdown must send zero torque and IDLE)."""
+        return hasattr(self, "bus")
+
+    def _report(self) -> RunReport:
+        ctrl = self.controller if hasattr(self, "controller") else None
+        loop = self.loop if hasattr(self, "loop") else None
+        odo = (ctrl.odometry.x, ctrl.odometry.y, ctrl.odometry.phi) if ctrl is not None else (0.0, 0.0, 0.0)
+        err = ((ctrl.ref[0] - odo[0]) ** 2 + (ctrl.ref[1] - odo[1]) ** 2) ** 0.5 if ctrl is not None else 0.0
+        code = loop.status if loop is not None else status.NOT_ACTIVE
+        stats = self.scheduler.stats if hasattr(self, "scheduler") else None
+        return RunReport(
+            result=self.result,
+            status=code,
+            exit_code=self.exit_code,
+            bringup=list(self.bus.log) if hasattr(self, "bus") else [],
+            shutdown=self.shutdown_log,
+            loop=stats.summary() if stats is not None and stats.ticks else None,
+            final_time=self.final_time,
+            odometry=odo,
+            tracking_error=err,
+            rt_applied=self.rt_report.applied if self.rt_report else [],
+            rt_warnings=self.rt_report.warnings if self.rt_report else [],
+            stop_reason=self.stop_reason,
+            stop_time=loop.stop_time if loop is not None and self.stop_reason else float("nan"),
+            loop_start=self.loop_start,
+            counters=self.counters,
+            signal=self.signal,
+            recorder_failure=self.recorder.failure if self.recorder is not None else "",
+            log_path=str(self.log_path) if self.log_path is not None else "",
+        )
+
+    # --- the whole session ----------------------------------------------------------------------------------
+
+    def execute(self) -> RunReport:
+        """configure, activate, run and deactivate, with the one stop path for SIGINT and SIGTERM. Returns the
+        report; re-raises a bring-up failure or an exception after the shutdown (the report is ``self.report``)."""
+        with self._signals():
+            try:
+                self.configure()
+                if self.signal:
+                    raise _Signalled
+                self.activate()
+                if self.signal:
+                    raise _Signalled
+                code = self.run()
+                self.exit_code = self._exit_code(code)
+            except _Signalled:
+                self.result = f"stopped by {signal.Signals(self.signal).name} during {self.phase}"
+                self.exit_code = 128 + self.signal
+            except (SessionError, ConfigError) as exc:
+                self.result = f"refused: {exc}"
+                self.exit_code = EXIT_REFUSED
+                self._deactivate_quietly()
+                raise
+            except BringupError as exc:
+                self.exit_code = EXIT_BRINGUP
+                self.note(f"bring-up failed: {exc}", "fault")
+                self._deactivate_quietly()
+                raise
+            except BaseException as exc:
+                self.result = f"{self.result}, then {type(exc).__name__}: {exc}"
+                self.exit_code = EXIT_ERROR
+                self.note(f"fault: {self.result}", "fault")
+                self._deactivate_quietly()
+                raise
+            return self.deactivate()
+
+    def _deactivate_quietly(self) -> None:
+        """Shutdown on the way out of an exception; its own failure must not hide the first one."""
+        with contextlib.suppress(Exception):
+            self.deactivate(quiet=True)
+
+    def _exit_code(self, code: int) -> int:
+        if self.signal:
+            return 128 + self.signal
+        if self.loop.status not in (status.OK, status.NOT_ACTIVE):
+            return EXIT_SAFE_STOP
+        return EXIT_COMPLETED
+
+    @contextlib.contextmanager
+    def _signals(self) -> Iterator[None]:
+        """SIGINT and SIGTERM: stop the loop after its tick; end bring-up; noted and ignored during shutdown."""
+        if not self.harness.signals or threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def handler(signum: int, frame: FrameType | None) -> None:
+            if self.signal == 0:
+                self.signal = signum
+            if self.phase == "loop":
+                self.scheduler.request_stop()
+            elif self.phase in ("configured", "bring-up"):
+                raise _Signalled
+            # configuring, stopping, shutdown: noted; the session goes on to its end and shutdown as it is
+
+        previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
