@@ -15,7 +15,7 @@ import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -32,7 +32,7 @@ from wmr_rt.control_loop import ControlLoop
 from wmr_rt.controller import Controller
 from wmr_rt.frame_io import FrameIO, PythonCanIO
 from wmr_rt.odrive_can import Version
-from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig, RobotConfig
+from wmr_rt.robot_config import BusConfig, DriveConfig, LogConfig, LoopConfig, RobotConfig
 from wmr_rt.scheduler import SimulatedClock
 from wmr_rt.session import SIMULATED_EPOCH_NS, Harness, RobotSession, RunReport
 
@@ -105,14 +105,14 @@ def _config(
     version: Version,
     stale_periods: int,
     overruns: int = 10,
-    bus: BusConfig | None = None,
+    on_recorder_failure: str = "stop",
 ) -> RobotConfig:
-    return robot_config_for(
+    cfg = robot_config_for(
         sc,
-        bus=bus,
         loop=LoopConfig(duration=duration, max_consecutive_overruns=overruns),
         drive=DriveConfig(protocol=version.value, stale_periods=stale_periods),
     )
+    return replace(cfg, log=LogConfig(on_failure=on_recorder_failure))
 
 
 class _Recorder:
@@ -178,6 +178,7 @@ def _run_lockstep_session(
     inj: FaultInjector | None,
     stale_periods: int,
     channel: str,
+    on_recorder_failure: str = "stop",
 ) -> tuple[RobotSession, _Recorder, float, float]:
     """The robot session in simulated time against ``side``: the emulator advances in the session's sleep (the
     robot's frames delivered, then the plant integrated to the new time and the axes' frames published), so the
@@ -219,7 +220,8 @@ def _run_lockstep_session(
         channel=channel,
         metadata_files=_scenario_files(sc),
     )
-    session = RobotSession(_config(sc, T, version, stale_periods), harness, log=lambda m: None, log_path=log_path)
+    cfg = _config(sc, T, version, stale_periods, on_recorder_failure=on_recorder_failure)
+    session = RobotSession(cfg, harness, log=lambda m: None, log_path=log_path)
     rec.session = session
     wall0 = time.perf_counter()
     try:
@@ -240,9 +242,11 @@ def run_lockstep(
     log_path: str | Path | None = None,
     faults: Sequence[FaultSpec] | None = None,
     stale_periods: int = 5,
+    on_recorder_failure: str = "stop",
 ) -> HilResult:
     """The scenario in lockstep over a python-can bus (the built-in virtual bus unless ``buses`` are given),
-    with ``faults`` injected (:mod:`hil.faults`; loop time 0 is the first tick; default: the scenario's)."""
+    with ``faults`` injected (:mod:`hil.faults`; loop time 0 is the first tick; default: the scenario's).
+    ``on_recorder_failure``: the robot config's ``[log] on_failure``."""
     faults = sc.faults if faults is None else faults
     bus_robot, bus_emu = buses or virtual_buses()
     port, emu, inj = _emulator(sc, bus_emu, emulator_version or version, 0.1, faults)
@@ -256,7 +260,7 @@ def run_lockstep(
         io = PythonCanIO(bus_robot)
         try:
             session, rec, wall, t0 = _run_lockstep_session(
-                sc, duration, version, io, side, hook, log_path, inj, stale_periods, "virtual"
+                sc, duration, version, io, side, hook, log_path, inj, stale_periods, "virtual", on_recorder_failure
             )
         finally:
             io.close()

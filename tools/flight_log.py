@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap_ros2.decoder import DecoderFactory
 
 from wmr_rt.flight_recorder import TOPIC_EVENTS, TOPIC_RX, TOPIC_TELEMETRY, TOPIC_TRUTH, TOPIC_TX
@@ -57,6 +57,8 @@ class FlightLog:
     metadata: dict[str, dict[str, str]]
     counts: dict[str, int] = field(default_factory=dict)
     problem: str = ""  # why reading stopped early, for an unfinished file
+    # Chunks whose CRC (or decompression) failed: (first, last log time [s] they covered, why); skipped.
+    damaged: list[tuple[float, float, str]] = field(default_factory=list)
 
     @property
     def n_models(self) -> int:
@@ -95,9 +97,23 @@ def load(path: str | Path) -> FlightLog:
     channels: dict[int, Any] = {}
     decoders: dict[int, Any] = {}
     factory = DecoderFactory()
+    damaged: list[tuple[float, float, str]] = []
+
+    def records() -> Any:
+        """Every record, chunk by chunk, up to where a file was cut; a chunk whose CRC fails is noted, skipped."""
+        for rec in StreamReader(io.BytesIO(raw), skip_magic=False, emit_chunks=True).records:
+            if isinstance(rec, Chunk):
+                try:
+                    inner = breakup_chunk(rec, validate_crc=True)
+                except Exception as exc:
+                    damaged.append((rec.message_start_time * 1e-9, rec.message_end_time * 1e-9, str(exc)))
+                    continue
+                yield from inner
+            else:
+                yield rec
+
     try:
-        # The stream reader yields every record it can, chunk by chunk, up to where a file was cut.
-        for rec in StreamReader(io.BytesIO(raw), skip_magic=False).records:
+        for rec in records():
             if isinstance(rec, Schema):
                 schemas[rec.id] = rec
             elif isinstance(rec, Channel):
@@ -137,6 +153,7 @@ def load(path: str | Path) -> FlightLog:
         metadata=metadata,
         counts=counts,
         problem=problem,
+        damaged=damaged,
     )
 
 

@@ -49,12 +49,34 @@ def register(subparsers: Any) -> None:
     ex.set_defaults(func=cmd_export)
 
 
+#: Exit status of a ``wmr-rt log`` command whose file had damaged chunks (reported, skipped; the rest was read).
+EXIT_DAMAGED = 3
+
+
 def _load(path: str) -> FlightLog:
     log = load(path)
     if not log.finished:
         reason = f" ({log.problem})" if log.problem else ""
         print(f"note: {path} was never finished (a crashed or killed run); read what it holds{reason}", file=sys.stderr)
+    for start, end, why in log.damaged:
+        print(
+            f"damaged: {path}: the chunk with the messages logged from {_when(start)} to {_when(end)} failed its "
+            f"check ({why}) and was skipped",
+            file=sys.stderr,
+        )
     return log
+
+
+def _when(t: float) -> str:
+    """A log time [s since the epoch] as UTC with milliseconds."""
+    import datetime
+
+    stamp = datetime.datetime.fromtimestamp(t, tz=datetime.UTC)
+    return stamp.strftime("%Y-%m-%d %H:%M:%S.") + f"{stamp.microsecond // 1000:03d} UTC"
+
+
+def _status(log: FlightLog) -> int:
+    return EXIT_DAMAGED if log.damaged else 0
 
 
 def _frame_bits(dlc: int) -> int:
@@ -102,7 +124,8 @@ def cmd_info(args: argparse.Namespace) -> int:
     faults = [
         e
         for e in log.events
-        if e[1] in ("status", "fault", "fault-injection") or (e[1] == "end" and e[2] != "completed")
+        if e[1] in ("status", "fault", "fault-injection")
+        or (e[1] == "end" and e[2] not in ("completed", "end: completed"))
     ]
     print(f"faults: {len(faults)}")
     for e in sorted(faults, key=lambda e: e[0]):
@@ -110,7 +133,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     for e in log.events:
         if e[1] == "counters":
             print(f"loop counters: {e[2]}")
-    return 0
+    return _status(log)
 
 
 def describe(can_id: int, data: bytes, proto: str) -> str:
@@ -175,13 +198,14 @@ def cmd_frames(args: argparse.Namespace) -> int:
         shown += 1
         if args.limit and shown >= args.limit:
             break
-    return 0
+    return _status(log)
 
 
 class LogRun:
     """A flight log seen through the simulator's record interface (for the figures and the CSV)."""
 
     def __init__(self, log: FlightLog) -> None:
+        self.log = log
         tel = log.telemetry
         x, y, _ = position(log)
         th = active_theta(log)
@@ -239,7 +263,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     paths = write_figures(runs, args.out)  # type: ignore[arg-type]
     print(f"wrote {len(paths)} figures to {args.out}/")
-    return 0
+    return EXIT_DAMAGED if any(r.log.damaged for r in runs) else 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -262,7 +286,7 @@ def cmd_export(args: argparse.Namespace) -> int:
                 ]
             )
     print(f"wrote {len(cols[0])} rows to {args.csv}")
-    return 0
+    return _status(run.log)
 
 
 __all__ = ["Frame", "register"]

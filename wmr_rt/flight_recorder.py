@@ -334,6 +334,13 @@ class FlightRecorder:
         """Log the plant's true pose at session time ``t`` (simulations only)."""
         self._send({"tr": (t, x, y, phi)})
 
+    def failure_text(self, timeout: float = 2.0) -> str:
+        """Why the writer failed, waiting up to ``timeout`` s for its message (its flag can come first)."""
+        end = time.monotonic() + timeout
+        while not self.failure and time.monotonic() < end:
+            time.sleep(0.005)
+        return self.failure or f"{self.path}: the writer failed"
+
     @property
     def failed(self) -> bool:
         """The writer reported a failure or ended on its own."""

@@ -266,6 +266,8 @@ class RobotSession:
                 self.say(f"warning: {w}", "warning")
         self.phase = "bring-up"
         self.result = "bring-up failed"
+        nodes = ", ".join(f"{v.node_id} ({v.name})" for v in self.bus.nodes.values())
+        self.say(f"bring-up: waiting for the heartbeats of nodes {nodes} on {self.bus.io.description}", "bring-up")
         bring_up(self.bus)
         self.bringup_log = list(self.bus.log)
         init = self.cfg.initial
@@ -310,7 +312,7 @@ class RobotSession:
             self.result = "safe stop: overrun_limit"
         if not math.isnan(loop.recorder_failed_at) and recorder is not None:
             self.say(
-                f"flight log failed at t = {loop.recorder_failed_at:.3f} s: {recorder.failure}"
+                f"flight log failed at t = {loop.recorder_failed_at:.3f} s: {recorder.failure_text()}"
                 + ("" if loop.stop_on_recorder_failure else "; drove on without a log ([log] on_failure = continue)"),
                 "fault",
             )
@@ -320,7 +322,7 @@ class RobotSession:
     def _describe_stop(self) -> str:
         loop = self.loop
         if loop.status == status.RECORDER_FAILED and self.recorder is not None:
-            return f"recorder_failed: {self.recorder.failure}"
+            return f"recorder_failed: {self.recorder.failure_text()}"
         return loop.describe_stop()
 
     def deactivate(self, quiet: bool = False) -> RunReport:
