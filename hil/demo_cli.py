@@ -17,6 +17,7 @@ from hil.faults import KINDS, parse_fault
 from hil.hil_run import HilResult, run_lockstep, run_realtime
 from hil.scenario import load_scenario
 from wmr_rt.odrive_can import Version
+from wmr_rt.session import EXIT_REFUSED, SessionError
 
 
 def register(subparsers: Any) -> None:
@@ -70,17 +71,21 @@ def run(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario)
     faults = (*sc.faults, *(parse_fault(text) for text in args.fault))
     version = Version(args.protocol)
-    log = args.log or None
-    if args.realtime:
-        res = run_realtime(sc, duration=args.duration or 20.0, version=version, faults=faults, log_path=log)
-        mode = "real time over the virtual bus"
-    else:
-        res = run_lockstep(sc, duration=args.duration, version=version, log_path=log, faults=faults)
-        mode = "lockstep over the virtual bus"
+    log = None if args.log in ("", "none") else args.log  # as wmr-rt run: 'none' is no log
+    try:
+        if args.realtime:
+            res = run_realtime(sc, duration=args.duration or 20.0, version=version, faults=faults, log_path=log)
+            mode = "real time over the virtual bus"
+        else:
+            res = run_lockstep(sc, duration=args.duration, version=version, log_path=log, faults=faults)
+            mode = "lockstep over the virtual bus"
+    except SessionError as exc:
+        print(f"wmr-rt: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
     print_report(res, mode)
-    if args.log:
-        print(f"flight log: {args.log} (inspect with: wmr-rt log info {args.log})")
+    if log:
+        print(f"flight log: {log} (inspect with: wmr-rt log info {log})")
     if res.result != "completed":
         print(f"wmr-rt: demo ended early: {res.result}", file=sys.stderr)
-        return 1
-    return 0
+    # The robot session's own exit status: 0 completed, 3 safe stop, 128 + N a signal (wmr_rt.session.EXIT_CODES).
+    return res.report.exit_code if res.report is not None else 1

@@ -269,3 +269,24 @@ def test_nothing_named_is_left_in_dev_shm(tmp_path: Path) -> None:
     run_lockstep(load_scenario("line"), duration=0.5, log_path=tmp_path / "a.mcap")
     assert set(os.listdir("/dev/shm")) <= before
     assert EXIT_SAFE_STOP == 3
+
+
+def test_sigterm_to_the_real_time_demo_finishes_its_log(tmp_path: Path) -> None:
+    """The demo runs the robot's session too: SIGTERM mid-run ends it cooperatively (exit 143), the log finished."""
+    log_path = tmp_path / "demo.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "wmr_rt.cli", "demo", "--realtime", "--duration", "30", "--log", str(log_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (log_path.exists() and log_path.stat().st_size > 50_000):
+        time.sleep(0.1)  # the loop runs once the log grows (header and metadata alone are ~20 kB)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM, (out, err)
+    log = load(log_path)
+    assert log.finished
+    assert any(text == "end: stopped by SIGTERM" for _, _, text in log.events)
