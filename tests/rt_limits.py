@@ -21,6 +21,7 @@ import math
 import os
 import time
 from dataclasses import dataclass
+from typing import Any
 
 from wmr_rt import status
 from wmr_rt.bringup import Timeouts
@@ -217,3 +218,17 @@ _outcomes: list[str] = []
 def outcomes() -> list[str]:
     """How each judged run of the session ended."""
     return list(_outcomes)
+
+
+def judge_report(lim: Limits, rep: Any, peer_gap: float, step_median: float | None = None) -> str:
+    """:func:`judge` of a robot session's :class:`~wmr_rt.session.RunReport` (``peer_gap``: the emulator's)."""
+    assert rep.loop is not None, rep.result
+    return judge(
+        lim,
+        code=rep.status,
+        reason=rep.stop_reason,
+        period=rep.loop.period,
+        loop_gap=rep.loop.gap_max,
+        peer_gap=peer_gap,
+        step_median=rep.loop.duration_median if step_median is None else step_median,
+    )

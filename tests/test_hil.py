@@ -21,7 +21,7 @@ from hil.emulator_main import spawned
 from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import load_scenario
 from hil.simulator import SimResult, simulate
-from tests.rt_limits import COMPLETED, STALL_STOP, Limits, judge, limits
+from tests.rt_limits import COMPLETED, STALL_STOP, Limits, judge, judge_report, limits
 from tools.flight_log import LogError, load
 from wmr_rt.bringup import BringupError
 from wmr_rt.control_loop import ControlLoop
@@ -305,15 +305,7 @@ def test_two_processes_over_slcan_on_a_pty(tmp_path: Path) -> None:
     summary = json.loads(summary_file.read_text())
     assert rep.loop is not None
     note = f"{rep.result}; {lim.describe()}"
-    ended = judge(
-        lim,
-        code=rep.status,
-        reason=rep.stop_reason,
-        period=0.001,
-        loop_gap=rep.loop.gap_max,
-        peer_gap=summary["max_gap"],
-        step_median=rep.loop.duration_median,
-    )
+    ended = judge_report(lim, rep, summary["max_gap"])
     assert [a["state"] for a in summary["axes"]] == ["IDLE", "IDLE"], note
     assert summary["commands"][:3] == ["C", "S8", "O"]
     ticks = rep.counters["ticks"]

@@ -21,7 +21,7 @@ import pytest
 from hil.emulator_main import spawned
 from hil.hil_run import robot_config_for, run_lockstep, run_lockstep_remote
 from hil.scenario import load_scenario
-from tests.rt_limits import judge, limits
+from tests.rt_limits import judge_report, limits
 from wmr_rt.frame_io import RawCanIO
 from wmr_rt.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
 from wmr_rt.robot_config import BusConfig
@@ -179,15 +179,7 @@ def test_run_robot_in_real_time_against_the_emulator_process(interface: str, tmp
         # (seen under QEMU/TCG). That is a controlled end too.
         pass
     else:
-        judge(
-            lim,
-            code=rep.status,
-            reason=rep.stop_reason,
-            period=0.001,
-            loop_gap=rep.loop.gap_max,
-            peer_gap=summary["max_gap"],
-            step_median=0.0 if SLOW_VM else rep.loop.duration_median,
-        )
+        judge_report(lim, rep, summary["max_gap"], step_median=0.0 if SLOW_VM else None)
     assert sum("CLOSED_LOOP_CONTROL" in line for line in rep.bringup) == 2, rep.bringup
     assert [a["state"] for a in summary["axes"]] == ["IDLE", "IDLE"], note
     ticks = rep.counters["ticks"]
