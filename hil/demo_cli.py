@@ -4,6 +4,11 @@ Two emulated ODrive axes and the plant sit on a python-can ``virtual`` bus; the 
 runs on a real robot (bring-up, the fixed-rate ControlLoop over CAN Simple frames, shutdown). Lockstep by
 default (simulated time, deterministic, the 160 s figure-eight in seconds); ``--realtime`` paces it by the wall
 clock with the emulator on its own thread.
+
+The real-time demo runs on a desktop, beside whatever else the desktop does, with the emulator as a thread of the
+same process: it uses a demo profile whose limits are stated in time and wide enough for a busy desktop's stalls
+(:data:`DEMO_STALE`, :data:`DEMO_WATCHDOG`, :data:`DEMO_OVERRUN`), printed with the report. A robot's own
+defaults (``[drive] stale_periods`` 5 ms, the drives' own watchdog) stay strict.
 """
 
 from __future__ import annotations
@@ -16,8 +21,16 @@ from hil import metrics
 from hil.faults import KINDS, parse_fault
 from hil.hil_run import HilResult, run_lockstep, run_realtime
 from hil.scenario import load_scenario
+from wmr_rt.bringup import Timeouts
 from wmr_rt.odrive_can import Version
 from wmr_rt.session import EXIT_REFUSED, SessionError
+
+#: The real-time demo's profile [s]: missing feedback stops it after DEMO_STALE, consecutive overruns after
+#: DEMO_OVERRUN; the emulated drives' watchdog; bring-up's waits for heartbeats and closed loop.
+DEMO_STALE = 0.25
+DEMO_OVERRUN = 0.25
+DEMO_WATCHDOG = 0.5
+DEMO_WAITS = 2.0
 
 
 def register(subparsers: Any) -> None:
@@ -48,6 +61,8 @@ def print_report(res: HilResult, mode: str) -> None:
     )
     if res.loop_summary is not None:
         print(res.loop_summary.format())
+    if res.emulator_gap == res.emulator_gap:  # real time: the emulator thread's worst stall, beside the loop's
+        print(f"emulator thread: longest gap between its ticks {res.emulator_gap * 1e3:.1f} ms")
     if len(res.sim.data) > 1:
         print(metrics.format_table([metrics.compute(res.sim)]))
     if res.injector is not None:
@@ -74,7 +89,23 @@ def run(args: argparse.Namespace) -> int:
     log = None if args.log in ("", "none") else args.log  # as wmr-rt run: 'none' is no log
     try:
         if args.realtime:
-            res = run_realtime(sc, duration=args.duration or 20.0, version=version, faults=faults, log_path=log)
+            h = sc.controller.period
+            print(
+                f"demo profile (real time on a desktop): stale feedback after {DEMO_STALE * 1e3:.0f} ms, overrun "
+                f"limit {DEMO_OVERRUN * 1e3:.0f} ms, drive watchdog {DEMO_WATCHDOG * 1e3:.0f} ms",
+                flush=True,
+            )
+            res = run_realtime(
+                sc,
+                duration=args.duration or 20.0,
+                version=version,
+                faults=faults,
+                log_path=log,
+                stale_periods=max(1, round(DEMO_STALE / h)),
+                watchdog_timeout=DEMO_WATCHDOG,
+                max_consecutive_overruns=max(1, round(DEMO_OVERRUN / h)),
+                timeouts=Timeouts(heartbeat=DEMO_WAITS, closed_loop=DEMO_WAITS),
+            )
             mode = "real time over the virtual bus"
         else:
             res = run_lockstep(sc, duration=args.duration, version=version, log_path=log, faults=faults)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -18,6 +19,7 @@ from hil.emulator import DriveEmulator
 from hil.hil_run import run_lockstep
 from hil.scenario import load_scenario
 from tools.flight_log import load
+from wmr_rt import status
 from wmr_rt.cli import main
 from wmr_rt.session import EXIT_SAFE_STOP, SessionError
 
@@ -286,7 +288,17 @@ def test_sigterm_to_the_real_time_demo_finishes_its_log(tmp_path: Path) -> None:
         time.sleep(0.1)  # the loop runs once the log grows (header and metadata alone are ~20 kB)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 128 + signal.SIGTERM, (out, err)
     log = load(log_path)
     assert log.finished
+    if proc.returncode == EXIT_SAFE_STOP:  # a stall stopped it before the signal: judged on what the demo printed
+        from tests.rt_limits import judge, limits
+
+        lim = limits("tracking")  # the demo profile's 250 ms is the tracking floor
+        loop_gap = float(re.search(r"longest gap between ticks ([0-9.]+) ms", out).group(1)) * 1e-3  # type: ignore[union-attr]
+        emu_gap = float(re.search(r"emulator thread: longest gap between its ticks ([0-9.]+) ms", out).group(1)) * 1e-3  # type: ignore[union-attr]
+        code = next(c for c, n in status.NAMES.items() if f"safe stop: {n}" in err)
+        step = float(re.search(r"step duration \[us\]\s+median\s+([0-9.]+)", out).group(1)) * 1e-6  # type: ignore[union-attr]
+        judge(lim, code=code, reason=err.strip(), period=0.001, loop_gap=loop_gap, peer_gap=emu_gap, step_median=step)
+        return
+    assert proc.returncode == 128 + signal.SIGTERM, (out, err)
     assert any(text == "end: stopped by SIGTERM" for _, _, text in log.events)

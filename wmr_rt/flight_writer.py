@@ -59,13 +59,15 @@ def main() -> int:
     eof = threading.Event()
 
     def read_stdin() -> None:
-        for line in sys.stdin:
-            rec = json.loads(line)
-            if "e" in rec:
-                events.put(tuple(rec["e"]))
-            elif "tr" in rec:
-                truth.put(tuple(rec["tr"]))
-        eof.set()
+        try:
+            for line in sys.stdin:
+                rec = json.loads(line)
+                if "e" in rec:
+                    events.put(tuple(rec["e"]))
+                elif "tr" in rec:
+                    truth.put(tuple(rec["tr"]))
+        finally:
+            eof.set()
 
     mm = mmap.mmap(args.fd, args.size)
     os.close(args.fd)
@@ -86,6 +88,11 @@ def main() -> int:
 
     try:
         sink.run(stop, args.chunk, args.poll)
+        # The parent sets the stop flag and then closes stdin: the events it wrote just before (the run's end, its
+        # shutdown) may still be in the pipe. Wait for the end of stdin (not for a parent that is gone), then drain.
+        if os.getppid() == args.parent:
+            eof.wait(10.0)
+        sink.drain()
         sink.finish()
     except Exception as exc:
         ctl[len(ctl) + FAILED_FLAG] = 1.0
