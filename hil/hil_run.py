@@ -33,6 +33,7 @@ from wmr_rt.controller import Controller
 from wmr_rt.frame_io import FrameIO, PythonCanIO
 from wmr_rt.odrive_can import Version
 from wmr_rt.robot_config import BusConfig, DriveConfig, LogConfig, LoopConfig, RobotConfig
+from wmr_rt.rt_setup import RtRequest
 from wmr_rt.scheduler import SimulatedClock
 from wmr_rt.session import SIMULATED_EPOCH_NS, Harness, RobotSession, RunReport
 
@@ -318,11 +319,14 @@ def run_realtime(
     linger: float = 0.05,
     max_consecutive_overruns: int = 50,
     timeouts: Timeouts | None = None,
+    rt: RtRequest | None = None,
+    spin: float = 0.0,
 ) -> HilResult:
     """The scenario in real time: the emulator on its own thread and clock, the robot session on the system's
     clock, with ``faults`` injected (loop time 0 is the robot's first tick) and an optional flight log. The
     emulator runs on for ``linger`` seconds after the shutdown (to see what the drives do on their own, e.g. a
-    watchdog). ``timeouts``: bring-up's waits (default :class:`~wmr_rt.bringup.Timeouts`)."""
+    watchdog). ``timeouts``: bring-up's waits (default :class:`~wmr_rt.bringup.Timeouts`); ``rt``: the loop's
+    real-time set-up (SCHED_FIFO, affinity, mlockall), ``spin``: its busy-wait before each deadline [s]."""
     faults = sc.faults if faults is None else faults
     bus_robot, bus_emu = buses or virtual_buses()
     port, emu, inj = _emulator(sc, bus_emu, version, watchdog_timeout, faults)
@@ -352,6 +356,10 @@ def run_realtime(
         metadata_files=_scenario_files(sc),
     )
     cfg = _config(sc, duration, version, stale_periods, max_consecutive_overruns)
+    if rt is not None or spin:
+        req = rt or RtRequest()
+        loop = replace(cfg.loop, realtime=req.realtime, priority=req.priority, spin=spin)
+        cfg = replace(cfg, loop=replace(loop, cpu=-1 if req.cpu is None else req.cpu))
     session = RobotSession(cfg, harness, log=lambda m: None, log_path=log_path)
     rec.session = session
     rt_emu.start()

@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 from typing import Any
 
 from hil import metrics
 from hil.progress import ProgressBar
-from hil.realtime import simulate_realtime
 from hil.scenario import Scenario, list_scenarios, load_scenario
-from hil.simulator import COLUMNS, SimResult, simulate
+from hil.simulator import SimResult, simulate
+from wmr_rt import step_record
 from wmr_rt.rt_setup import RtRequest
 
 
@@ -60,25 +59,38 @@ def csv_path(base: Path, name: str, several: bool) -> Path:
 
 def write_csv(res: SimResult, path: Path) -> None:
     """Write the per-step record with a header row."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(COLUMNS)
-        ints = {COLUMNS.index("active_model"), COLUMNS.index("status")}
-        for row in res.data:
-            w.writerow([int(x) if i in ints else repr(float(x)) for i, x in enumerate(row)])
+    step_record.write_csv(path, res.data)
 
 
-def _run_realtime(sc: Scenario, args: argparse.Namespace, bar: ProgressBar | None) -> SimResult:
-    req = RtRequest(realtime=args.rt, priority=args.priority, cpu=args.cpu)
-    rr = simulate_realtime(sc, duration=args.duration, spin=args.spin, rt=req, progress=bar)
-    if bar is not None:
-        bar.close()
-    for w in rr.rt.warnings:
+def _run_realtime(sc: Scenario, args: argparse.Namespace) -> SimResult:
+    """The scenario in real time through the robot's own session (bring-up, the loop, shutdown over CAN Simple
+    frames on the built-in virtual bus, the emulator on its own thread), with the demo's desktop profile."""
+    from hil.demo_cli import DEMO_OVERRUN, DEMO_STALE, DEMO_WAITS, DEMO_WATCHDOG
+    from hil.hil_run import run_realtime
+    from wmr_rt.bringup import Timeouts
+
+    h = sc.controller.period
+    res = run_realtime(
+        sc,
+        duration=sc.sim.duration if args.duration is None else args.duration,
+        stale_periods=max(1, round(DEMO_STALE / h)),
+        watchdog_timeout=DEMO_WATCHDOG,
+        max_consecutive_overruns=max(1, round(DEMO_OVERRUN / h)),
+        timeouts=Timeouts(heartbeat=DEMO_WAITS, closed_loop=DEMO_WAITS),
+        rt=RtRequest(realtime=args.rt, priority=args.priority, cpu=args.cpu),
+        spin=args.spin,
+    )
+    rep = res.report
+    assert rep is not None
+    for w in rep.rt_warnings:
         print(f"wmr-rt: warning: {w}", file=sys.stderr)
-    print(f"{sc.name}: real time, {rr.result}; applied: {', '.join(rr.rt.applied) or 'nothing'}")
-    print(rr.loop.format())
-    return rr.sim
+    print(f"{sc.name}: real time, {res.result}; applied: {', '.join(rep.rt_applied) or 'nothing'}")
+    if res.stop_reason:
+        print(f"safe stop at t = {res.stop_time:.3f} s: {res.stop_reason}")
+    if res.loop_summary is not None:
+        print(res.loop_summary.format())
+    print(f"emulator thread: longest gap between its ticks {res.emulator_gap * 1e3:.1f} ms")
+    return res.sim
 
 
 def run(args: argparse.Namespace) -> int:
@@ -92,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
         bar = ProgressBar(f"{sc.name:>14}") if not args.no_progress else None
         try:
             if args.realtime:
-                res = _run_realtime(sc, args, bar)
+                res = _run_realtime(sc, args)
             else:
                 log = csv_path(args.log, sc.name, len(scenarios) > 1) if args.log is not None else None
                 res = simulate(sc, duration=args.duration, progress=bar, log_path=log)

@@ -17,43 +17,16 @@ from numpy.typing import NDArray
 
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
+from wmr_rt import step_record
 from wmr_rt.controller import Controller
 from wmr_rt.trajectory import make_trajectory
 
 #: Columns of the per-step record (and of ``--csv``). x, y: the TRUE position of Pa; active_model from 1;
 #: theta_hat_*: the active model's estimate after the step's update; x_odo...: the controller's odometry.
-COLUMNS: tuple[str, ...] = (
-    "t",
-    "x",
-    "y",
-    "phi",
-    "x_d",
-    "y_d",
-    "v",
-    "omega",
-    "v_d",
-    "omega_d",
-    "e_v",
-    "e_omega",
-    "active_model",
-    "theta_hat_1",
-    "theta_hat_2",
-    "theta_hat_3",
-    "tau_v",
-    "tau_omega",
-    "tau_right",
-    "tau_left",
-    "x_odo",
-    "y_odo",
-    "phi_odo",
-    "int_e_v",
-    "int_e_omega",
-    "s_v",
-    "s_omega",
-    "J_active",
-    "status",
-)
-COL = {name: i for i, name in enumerate(COLUMNS)}
+COLUMNS = step_record.COLUMNS  # the step record (wmr_rt.step_record): plant truth + the controller's state
+COL = step_record.index(COLUMNS)
+_CONTROLLER = step_record.ControllerFields(COLUMNS)
+_X, _Y, _PHI = COL["x"], COL["y"], COL["phi"]
 
 ProgressFn = Callable[[float], None]
 
@@ -80,41 +53,12 @@ class SimResult:
 
 
 def fill_row(row: list[float], t: float, plant: DiffDrivePlant, ctrl: Controller, st: int) -> None:
-    """Write one step's record (the :data:`COLUMNS`) into ``row`` (list stores only: no allocation)."""
-    kin = ctrl.kinematic
-    bank = ctrl.bank
-    odo = ctrl.odometry
-    ref = ctrl.ref
-    a = bank.active
-    row[0] = t
-    row[1] = plant.x
-    row[2] = plant.y
-    row[3] = plant.phi
-    row[4] = ref[0]
-    row[5] = ref[1]
-    row[6] = ctrl.v
-    row[7] = ctrl.w
-    row[8] = kin.v_d
-    row[9] = kin.w_d
-    row[10] = bank.e_v
-    row[11] = bank.e_w
-    row[12] = a + 1
-    row[13] = bank.th1[a]
-    row[14] = bank.th2[a]
-    row[15] = bank.th3[a]
-    row[16] = ctrl.tau_v
-    row[17] = ctrl.tau_w
-    row[18] = ctrl.tau_right
-    row[19] = ctrl.tau_left
-    row[20] = odo.x
-    row[21] = odo.y
-    row[22] = odo.phi
-    row[23] = bank.int_e_v
-    row[24] = bank.int_e_w
-    row[25] = bank.s_v
-    row[26] = bank.s_w
-    row[27] = bank.J[a]
-    row[28] = st
+    """Write one step's record (the :data:`COLUMNS`) into ``row``: the plant's true pose and the controller's fields
+    (stores only: no allocation)."""
+    _CONTROLLER.write(row, t, ctrl, st)
+    row[_X] = plant.x
+    row[_Y] = plant.y
+    row[_PHI] = plant.phi
 
 
 def simulate(
@@ -145,9 +89,9 @@ def simulate(
     sim_t = [0.0]
     if log_path is not None:
         from hil.scenario import resolve
-        from wmr_rt.flight_recorder import FlightRecorder, run_metadata
+        from wmr_rt.flightlog.recorder import FlightRecorder, run_metadata
+        from wmr_rt.flightlog.telemetry import TelemetrySource
         from wmr_rt.session import SIMULATED_EPOCH_NS
-        from wmr_rt.telemetry import TelemetrySource
 
         tele = TelemetrySource(ctrl)
         tele.set_clock(lambda: sim_t[0], 0.0)  # simulated time: the log's times are the epoch + t

@@ -232,3 +232,25 @@ def judge_report(lim: Limits, rep: Any, peer_gap: float, step_median: float | No
         peer_gap=peer_gap,
         step_median=rep.loop.duration_median if step_median is None else step_median,
     )
+
+
+def judge_printed(lim: Limits, out: str, stop_text: str) -> str:
+    """:func:`judge` of a run known only by what a command printed: ``out`` holds the loop summary
+    (``LoopSummary.format``) and the emulator thread's gap; ``stop_text`` names the stop (``safe stop: NAME``)."""
+    import re
+
+    def number(pattern: str) -> float:
+        found = re.search(pattern, out)
+        assert found is not None, (pattern, out)
+        return float(found.group(1))
+
+    code = next((c for c, n in status.NAMES.items() if f"safe stop: {n}" in stop_text), status.OK)
+    return judge(
+        lim,
+        code=code,
+        reason=stop_text.strip(),
+        period=0.001,
+        loop_gap=number(r"longest gap between ticks ([0-9.]+) ms") * 1e-3,
+        peer_gap=number(r"emulator thread: longest gap between its ticks ([0-9.]+) ms") * 1e-3,
+        step_median=number(r"step duration \[us\]\s+median\s+([0-9.]+)") * 1e-6,
+    )

@@ -11,8 +11,8 @@ import pytest
 
 from hil.hil_run import run_lockstep, virtual_buses
 from hil.scenario import load_scenario
-from tools.flight_log import LogError, load
 from wmr_rt.cli import main
+from wmr_rt.flightlog.reader import LogError, load
 
 TAPPED: dict[tuple[int, bool], int] = {}  # (id, RTR) -> frames an independent tap on the bus saw
 
@@ -43,7 +43,7 @@ def test_log_holds_every_step_and_frame(demo_log: tuple[Path, object]) -> None:
     assert tel["t"].size == len(sim.data) == 3001
     np.testing.assert_array_equal(tel["e_v"], sim.col("e_v"))
     np.testing.assert_array_equal(tel["tau_right"], sim.col("tau_right"))
-    np.testing.assert_array_equal(tel["x"], sim.col("x_odo"))
+    np.testing.assert_array_equal(tel["x_odo"], sim.col("x_odo"))
     np.testing.assert_array_equal(log.truth["x"], sim.col("x"))
     assert log.n_models == 10 and log.cost.shape == (3001, 10) and log.theta_hat.shape == (3001, 30)
     # Frames: every frame of the session, from bring-up's first to shutdown's last: per id (and RTR flag), the log
@@ -83,7 +83,7 @@ def test_log_cli(demo_log: tuple[Path, object], tmp_path: Path, capsys: pytest.C
     out_csv = tmp_path / "t.csv"
     assert main(["log", "export", str(path), "--csv", str(out_csv)]) == 0
     header = out_csv.read_text().splitlines()[0].split(",")
-    assert header[:3] == ["t", "x", "y"] and header[-1] == "tau_left"
+    assert header[:3] == ["t", "x", "y"] and header[-1] == "status" and "j_active" in header
     assert len(out_csv.read_text().splitlines()) == 3002
 
 
@@ -204,6 +204,5 @@ def test_csv_export_equals_the_simulator_csv(tmp_path: Path) -> None:
     write_csv(res, sim_csv)
     log_csv = tmp_path / "log.csv"
     assert main(["log", "export", str(mcap_path), "--csv", str(log_csv)]) == 0
-    sim_rows = [line.split(",")[:20] for line in sim_csv.read_text().splitlines()]
-    log_rows = [line.split(",") for line in log_csv.read_text().splitlines()]
-    assert sim_rows == log_rows
+    # One step record (wmr_rt.step_record): the log reproduces every column of the simulator's CSV, byte for byte.
+    assert log_csv.read_text() == sim_csv.read_text()

@@ -21,10 +21,10 @@ from hil.loopback_io import LoopbackIO
 from hil.scenario import scenario_from_dict
 from hil.slcan_server import SlcanPty
 from tests.conftest import scenario_dict
-from tools.flight_log import LogError, load
 from wmr_rt.config import WheelConfig
 from wmr_rt.config_loader import ConfigError, read_toml
 from wmr_rt.drive import FRAME_BAD_DLC, FRAME_NONFINITE, FRAME_OTHER, FRAME_OUT_OF_RANGE, FRAME_USED, DriveIO
+from wmr_rt.flightlog.reader import LogError, load
 from wmr_rt.odrive_can import profile
 
 settings.register_profile("ci", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -22,9 +22,9 @@ from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import load_scenario
 from hil.simulator import SimResult, simulate
 from tests.rt_limits import COMPLETED, STALL_STOP, Limits, judge, judge_report, limits
-from tools.flight_log import LogError, load
 from wmr_rt.bringup import BringupError
 from wmr_rt.control_loop import ControlLoop
+from wmr_rt.flightlog.reader import LogError, load
 from wmr_rt.odrive_can import ODriveError06, Version
 from wmr_rt.robot_config import BusConfig
 from wmr_rt.run import run_robot
@@ -154,7 +154,7 @@ def test_realtime_hil_tracks_the_figure_eight() -> None:
         if t[-1] > 3.0:  # what ran before the stop tracked: the 1.1 m start error came down
             assert err[t < 3.0].min() < 0.05 < err[0], note
         return
-    assert t[-1] > 9.9, note
+    assert t[-1] >= 10.0 - res.loop_summary.gap_max - 1e-9, note  # a stall may skip the last deadlines
     # The record's true pose is the emulator thread's latest, up to a period (or a stall) away from t, and a stall
     # lets the held torque act for its length: the checks use the RMS after the transient and the median of the
     # controller's own (odometry) error over the last second.

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hil.realtime import simulate_realtime
 from hil.scenario import load_scenario
+from tests.paced_rig import simulate_realtime
 from tests.rt_limits import STALL_STOP, judge, limits
 from wmr_rt.rt_setup import RtRequest
 
@@ -35,7 +35,8 @@ def test_realtime_run_tracks_and_accounts() -> None:
     assert int(np.sum(np.diff(k) - 1)) <= rr.loop.missed
     if ended == STALL_STOP:
         return
-    assert rr.result == "completed" and t[-1] >= 2.0 - 1e-9
+    # The run ends at the first deadline past 2 s: a stall can skip the deadlines just before it (not recorded).
+    assert rr.result == "completed" and t[-1] >= 2.0 - rr.loop.gap_max - 1e-9
     # Tracking: the initial 1.1 m error has come down (no timing assertion on this shared machine).
     err = np.hypot(res.col("x_d") - res.col("x"), res.col("y_d") - res.col("y"))
     assert err[-1] < 0.05 < err[0]

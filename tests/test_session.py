@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -18,9 +17,8 @@ import pytest
 from hil.emulator import DriveEmulator
 from hil.hil_run import run_lockstep
 from hil.scenario import load_scenario
-from tools.flight_log import load
-from wmr_rt import status
 from wmr_rt.cli import main
+from wmr_rt.flightlog.reader import load
 from wmr_rt.session import EXIT_SAFE_STOP, SessionError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,7 +74,7 @@ FSIZE_SCRIPT = textwrap.dedent(
                     cmdline = (stat.parent / "cmdline").read_bytes()
                 except (OSError, ValueError):
                     continue
-                if ppid == os.getpid() and b"flight_writer" in cmdline:
+                if ppid == os.getpid() and b"wmr_rt.flightlog.writer" in cmdline:
                     size = int(sys.argv[3])
                     resource.prlimit(pid, resource.RLIMIT_FSIZE, (size, size))
 
@@ -172,6 +170,14 @@ SIGNAL_SCRIPT = textwrap.dedent(
 )
 
 
+def _wait_for_the_loop(log_path: Path) -> None:
+    """Until the log holds the loop's telemetry (it grows past its header, ~20 kB, at its first chunk): the loop
+    runs then, however late the machine scheduled it."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (log_path.exists() and log_path.stat().st_size > 50_000):
+        time.sleep(0.05)
+
+
 def _signalled_run(tmp_path: Path, phase: str, signum: int) -> tuple[dict[str, object], Path, str]:
     script = tmp_path / "run.py"
     script.write_text(SIGNAL_SCRIPT)
@@ -191,9 +197,12 @@ def _signalled_run(tmp_path: Path, phase: str, signum: int) -> tuple[dict[str, o
         if wait_for in line and (phase != "loop" or sum("CLOSED_LOOP_CONTROL" in x for x in lines) == 2):
             break
         if phase == "shutdown" and "CLOSED_LOOP_CONTROL" in line and sum("CLOSED_LOOP" in x for x in lines) == 2:
-            time.sleep(0.3)
+            _wait_for_the_loop(log_path)
             proc.send_signal(signal.SIGTERM)  # ends the loop: shutdown starts, and waits for IDLE
-    time.sleep(0.3)
+    if phase == "loop":
+        _wait_for_the_loop(log_path)
+    else:
+        time.sleep(0.3)
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=60)
     report = next(json.loads(x[len("REPORT ") :]) for x in (lines + out.splitlines()) if x.startswith("REPORT "))
@@ -283,22 +292,62 @@ def test_sigterm_to_the_real_time_demo_finishes_its_log(tmp_path: Path) -> None:
         text=True,
         cwd=ROOT,
     )
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (log_path.exists() and log_path.stat().st_size > 50_000):
-        time.sleep(0.1)  # the loop runs once the log grows (header and metadata alone are ~20 kB)
+    _wait_for_the_loop(log_path)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=60)
     log = load(log_path)
     assert log.finished
     if proc.returncode == EXIT_SAFE_STOP:  # a stall stopped it before the signal: judged on what the demo printed
-        from tests.rt_limits import judge, limits
+        from tests.rt_limits import judge_printed, limits
 
-        lim = limits("tracking")  # the demo profile's 250 ms is the tracking floor
-        loop_gap = float(re.search(r"longest gap between ticks ([0-9.]+) ms", out).group(1)) * 1e-3  # type: ignore[union-attr]
-        emu_gap = float(re.search(r"emulator thread: longest gap between its ticks ([0-9.]+) ms", out).group(1)) * 1e-3  # type: ignore[union-attr]
-        code = next(c for c, n in status.NAMES.items() if f"safe stop: {n}" in err)
-        step = float(re.search(r"step duration \[us\]\s+median\s+([0-9.]+)", out).group(1)) * 1e-6  # type: ignore[union-attr]
-        judge(lim, code=code, reason=err.strip(), period=0.001, loop_gap=loop_gap, peer_gap=emu_gap, step_median=step)
+        judge_printed(limits("tracking"), out, err)  # the demo profile's 250 ms is the tracking floor
         return
     assert proc.returncode == 128 + signal.SIGTERM, (out, err)
     assert any(text == "end: stopped by SIGTERM" for _, _, text in log.events)
+
+
+LOCKSTEP_SIGNAL_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    from hil.hil_run import run_lockstep
+    from hil.scenario import load_scenario
+
+    def started(t, emu, loop):
+        if t == 0.0:
+            print("LOOP", flush=True)
+
+    res = run_lockstep(load_scenario("paper-multi"), duration=600.0, log_path=sys.argv[1], on_tick=started)
+    print("REPORT " + json.dumps({"result": res.result, "exit": res.report.exit_code,
+                                  "axes": res.axis_states}), flush=True)
+    """
+)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_a_lockstep_session_too(tmp_path: Path, signum: int) -> None:
+    """The HIL in simulated time runs the same session: a signal mid-run ends it the same way (shutdown, log)."""
+    script = tmp_path / "lockstep.py"
+    script.write_text(LOCKSTEP_SIGNAL_SCRIPT)
+    log_path = tmp_path / "lockstep.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(log_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    assert proc.stdout is not None
+    assert proc.stdout.readline().strip() == "LOOP"
+    time.sleep(1.0)
+    proc.send_signal(signum)
+    out, err = proc.communicate(timeout=120)
+    report = json.loads(next(x for x in out.splitlines() if x.startswith("REPORT "))[len("REPORT ") :])
+    name = signal.Signals(signum).name
+    assert report["result"] == f"stopped by {name}" and report["exit"] == 128 + signum, (report, err)
+    assert all("IDLE" in a for a in report["axes"]), report
+    log = load(log_path)
+    assert log.finished
+    assert f"end: stopped by {name}" in [text for _, _, text in log.events]
+    sent = [f for f in log.frames if f.tx]
+    assert sent[-1].can_id & 0x1F in (0x07, 0x0E)  # shutdown's frames are the log's last
+    assert 0.0 < log.telemetry["t"][-1] < 600.0

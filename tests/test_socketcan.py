@@ -134,7 +134,7 @@ def test_lockstep_two_processes_on_vcan0_agree_with_the_virtual_bus(tmp_path: Pa
     assert remote.result == local.result == "completed"
     assert remote.bringup_log == local.bringup_log and remote.shutdown_log == local.shutdown_log
     # The controller's side: the same torques, odometry and switching, bit for bit up to the order of frames.
-    cols = ["tau_right", "tau_left", "x_odo", "y_odo", "phi_odo", "active_model", "J_active"]
+    cols = ["tau_right", "tau_left", "x_odo", "y_odo", "phi_odo", "active_model", "j_active"]
     for c in cols:
         np.testing.assert_allclose(remote.sim.col(c), local.sim.col(c), rtol=0, atol=1e-9, err_msg=c)
     assert remote.sim.switches == local.sim.switches
@@ -185,7 +185,7 @@ def test_run_robot_in_real_time_against_the_emulator_process(interface: str, tmp
     ticks = rep.counters["ticks"]
     assert ticks > 0, note
     assert all(a["frames_in"] >= ticks for a in summary["axes"]), (summary["axes"], ticks, note)
-    from tools.flight_log import load
+    from wmr_rt.flightlog.reader import load
 
     log = load(tmp_path / "run.mcap")
     assert log.finished and len(log.frames) >= 2 * ticks, note
@@ -224,7 +224,7 @@ def test_interface_down_is_a_bus_error_and_a_safe_stop(interface: str, tmp_path:
     assert rep.counters["ticks"] == 201  # the tick after the link went down
     text = "\n".join(messages)
     assert "Network is down" in text, text  # the interface's own message (ENETDOWN)
-    from tools.flight_log import load
+    from wmr_rt.flightlog.reader import load
 
     log = load(tmp_path / "down.mcap")
     assert log.finished

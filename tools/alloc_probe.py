@@ -137,7 +137,7 @@ def _probe_rig(get: Callable[[], int], models: int, steps: int, telemetry: bool 
     """The whole tick over frames: feedback decode, step, torque encode, plus the plant and drive emulation; with
     ``telemetry``, also every step's record and frames copied into the flight recorder's rings."""
     from hil.rig import LoopbackRig
-    from wmr_rt.telemetry import TelemetrySource
+    from wmr_rt.flightlog.telemetry import TelemetrySource
 
     rig = LoopbackRig(_scenario(models))
     if telemetry:

@@ -24,9 +24,9 @@ from mcap_ros2._dynamic import serialize_dynamic
 
 from hil.rig import LoopbackRig
 from hil.scenario import load_scenario
-from wmr_rt.flight_recorder import FRAME_SCHEMA, TELEMETRY_SCHEMA, FlightRecorder
+from wmr_rt.flightlog.recorder import FRAME_SCHEMA, TELEMETRY_SCHEMA, FlightRecorder
+from wmr_rt.flightlog.telemetry import SCALARS, TelemetrySource
 from wmr_rt.scheduler import FixedRateScheduler
-from wmr_rt.telemetry import SCALARS, TelemetrySource
 
 
 def encode_costs() -> dict[str, float]:
@@ -99,7 +99,7 @@ def throughput(steps: int = 20000) -> float:
         t0 = time.perf_counter()
         run_lockstep(load_scenario("paper-multi"), duration=steps / 1000.0, log_path=path)
         wall = time.perf_counter() - t0
-        from tools.flight_log import load
+        from wmr_rt.flightlog.reader import load
 
         n = sum(load(path).counts.values())
     return n / wall

@@ -39,9 +39,9 @@ from hil.emulator_main import spawned
 from hil.faults import FaultSpec
 from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import Scenario, load_scenario
-from tools.flight_log import LogError, load
 from wmr_rt.bringup import Timeouts
 from wmr_rt.control_loop import ControlLoop
+from wmr_rt.flightlog.reader import LogError, load
 from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig
 from wmr_rt.run import run_robot
 

@@ -17,10 +17,10 @@ from typing import Any
 from wmr_rt import status
 from wmr_rt.controller import Controller
 from wmr_rt.drive import FRAME_OTHER, DriveIO
+from wmr_rt.flightlog.telemetry import TelemetrySource
 from wmr_rt.frame_io import FrameHandler
 from wmr_rt.loop_stats import LoopStats
 from wmr_rt.scheduler import OVERRUN_LIMIT, FixedRateScheduler
-from wmr_rt.telemetry import TelemetrySource
 
 Hook = Callable[[float, "ControlLoop"], None]
 

@@ -45,14 +45,14 @@ from wmr_rt.config_loader import ConfigError
 from wmr_rt.control_loop import ControlLoop, Hook
 from wmr_rt.controller import Controller
 from wmr_rt.drive import DriveIO
-from wmr_rt.flight_recorder import FlightRecorder, RecorderError, run_metadata
+from wmr_rt.flightlog.recorder import FlightRecorder, RecorderError, run_metadata
+from wmr_rt.flightlog.telemetry import TelemetrySource
 from wmr_rt.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
 from wmr_rt.loop_stats import LoopSummary
 from wmr_rt.odrive_can import Version, profile
 from wmr_rt.robot_config import BusConfig, RobotConfig
 from wmr_rt.rt_setup import RtReport, RtRequest, apply, restore
 from wmr_rt.scheduler import OVERRUN_LIMIT, RESULT_NAMES, STOPPED, FixedRateScheduler
-from wmr_rt.telemetry import TelemetrySource
 from wmr_rt.trajectory import make_trajectory
 
 #: How a session ended, as a process exit status (a signal: 128 + its number, as a shell reports it).

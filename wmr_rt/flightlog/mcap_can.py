@@ -22,7 +22,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
-from wmr_rt.flight_recorder import FRAME_SCHEMA, TOPIC_RX, TOPIC_TX
+from wmr_rt.flightlog.recorder import FRAME_SCHEMA, TOPIC_RX, TOPIC_TX
 
 _FRAME = "can_msgs/msg/Frame"
 

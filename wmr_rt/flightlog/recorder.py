@@ -27,8 +27,9 @@ from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic
 
 from wmr_rt import status
+from wmr_rt.flightlog.telemetry import FAILED_FLAG, N_SCALARS, SCALARS, STOP_FLAG, Ring, TelemetrySource
 from wmr_rt.frame_io import REMOTE
-from wmr_rt.telemetry import FAILED_FLAG, N_SCALARS, SCALARS, STOP_FLAG, Ring, TelemetrySource
+from wmr_rt.step_record import BY_NAME, INTEGER_FIELDS
 
 FRAME_SCHEMA = """std_msgs/Header header
 uint32 id
@@ -47,12 +48,13 @@ int32 sec
 uint32 nanosec
 """
 
-_TELEMETRY_TYPES = {"active_model": "uint8", "status": "int32"}
 TELEMETRY_SCHEMA = (
-    "# One control step of wmr-rt. SI units; x, y: the controller's pose of Pa (odometry); "
-    "cost: J_j of (55); theta_hat: [m, I, m_c d] of each model, flattened.\n"
-    + "\n".join(f"{_TELEMETRY_TYPES.get(name, 'float64')} {name}" for name in SCALARS)
-    + "\nfloat64[] cost\nfloat64[] theta_hat\n"
+    "# One control step of wmr-rt: the step record (wmr_rt.step_record). SI units; cost: J_j of (55); theta_hat:\n"
+    "# [m, I, m_c d] of each model, flattened; stamp: session time (the log time less the run's epoch).\n"
+    + "".join(
+        f"# {BY_NAME[name].doc} [{BY_NAME[name].unit or '-'}]\n{BY_NAME[name].ros_type} {name}\n" for name in SCALARS
+    )
+    + "float64[] cost\nfloat64[] theta_hat\n"
 )
 EVENT_SCHEMA = "float64 t\nstring kind\nstring text\n"
 
@@ -144,8 +146,8 @@ class _Sink:
             if batch % 32 == 0:
                 time.sleep(0)  # thread mode: let the control thread have the GIL between small batches
             msg: dict[str, Any] = dict(zip(SCALARS, vals[:N_SCALARS], strict=True))
-            msg["active_model"] = int(msg["active_model"])
-            msg["status"] = int(msg["status"])
+            for name in INTEGER_FIELDS:
+                msg[name] = int(msg[name])
             msg["cost"] = vals[N_SCALARS : N_SCALARS + n]
             msg["theta_hat"] = vals[N_SCALARS + n :]
             t = msg["stamp"]
@@ -208,7 +210,7 @@ class RecorderError(RuntimeError):
 
 
 class FlightRecorder:
-    """Owns the flight log through its writer process (``python -m wmr_rt.flight_writer``).
+    """Owns the flight log through its writer process (``python -m wmr_rt.flightlog.writer``).
 
     The writer runs in its own session (a Ctrl-C or a SIGKILL of the controller's process group does not reach
     it), maps the source's anonymous shared buffer, and says ``ready`` once the file's header, schemas and
@@ -218,7 +220,7 @@ class FlightRecorder:
     dying, sets the failed flag in the shared buffer, which the control loop reads every tick (its reaction is
     configured: a safe stop, or driving on). When the controller dies, the writer finishes the file by itself.
 
-    Log times: ``epoch_ns`` + the records' session stamps (see :mod:`wmr_rt.telemetry`).
+    Log times: ``epoch_ns`` + the records' session stamps (see :mod:`wmr_rt.flightlog.telemetry`).
     """
 
     def __init__(
@@ -248,7 +250,7 @@ class FlightRecorder:
         cmd = [
             sys.executable,
             "-m",
-            "wmr_rt.flight_writer",
+            "wmr_rt.flightlog.writer",
             "--fd",
             str(source.fd),
             "--size",

@@ -1,7 +1,7 @@
 """Telemetry and frame records handed from the control thread to the log writer through preallocated rings.
 
 The control thread only copies floats into preallocated rows (no allocation); the writer process
-(:mod:`wmr_rt.flight_writer`) drains the rings from an anonymous shared-memory file (``memfd``: it has no name, so
+(:mod:`wmr_rt.flightlog.writer`) drains the rings from an anonymous shared-memory file (``memfd``: it has no name, so
 nothing can be left behind in ``/dev/shm`` however the processes end). A full ring never blocks the producer: the
 record is dropped and counted. One producer and one consumer per ring (the row is written before ``written`` is
 incremented, and read before ``read`` is).
@@ -20,36 +20,14 @@ from array import array
 from collections.abc import Callable
 from typing import Any
 
+from wmr_rt import step_record
 from wmr_rt.controller import Controller
 
-#: Scalar telemetry fields, in row order (units: SI; see the ros2msg schema in flight_recorder).
-SCALARS: tuple[str, ...] = (
-    "t",
-    "x",
-    "y",
-    "phi",
-    "x_d",
-    "y_d",
-    "v",
-    "omega",
-    "v_d",
-    "omega_d",
-    "e_v",
-    "e_omega",
-    "int_e_v",
-    "int_e_omega",
-    "s_v",
-    "s_omega",
-    "tau_v",
-    "tau_omega",
-    "tau_right",
-    "tau_left",
-    "active_model",
-    "step_duration",
-    "wake_lateness",
-    "status",
-    "stamp",
-)
+#: Scalar telemetry fields, in row order: the step record's controller and loop fields (:mod:`wmr_rt.step_record`).
+SCALARS: tuple[str, ...] = step_record.TELEMETRY
+_CONTROLLER = step_record.ControllerFields(SCALARS)
+_I = step_record.index(SCALARS)
+_DURATION, _LATENESS, _STAMP = _I["step_duration"], _I["wake_lateness"], _I["stamp"]
 N_SCALARS = len(SCALARS)
 
 #: Frame record layout: t, direction (:data:`~wmr_rt.frame_io.RX` 0, ``TX`` 1, + ``REMOTE`` 2 for an RTR frame),
@@ -221,35 +199,11 @@ class TelemetrySource:
         if row is None:
             return
         c = self.ctrl
-        kin = c.kinematic
         bank = c.bank
-        odo = c.odometry
-        ref = c.ref
-        row[0] = t
-        row[1] = odo.x
-        row[2] = odo.y
-        row[3] = odo.phi
-        row[4] = ref[0]
-        row[5] = ref[1]
-        row[6] = c.v
-        row[7] = c.w
-        row[8] = kin.v_d
-        row[9] = kin.w_d
-        row[10] = bank.e_v
-        row[11] = bank.e_w
-        row[12] = bank.int_e_v
-        row[13] = bank.int_e_w
-        row[14] = bank.s_v
-        row[15] = bank.s_w
-        row[16] = c.tau_v
-        row[17] = c.tau_w
-        row[18] = c.tau_right
-        row[19] = c.tau_left
-        row[20] = bank.active + 1
-        row[21] = step_duration
-        row[22] = wake_lateness
-        row[23] = status
-        row[24] = self.clock() - self.t0
+        _CONTROLLER.write(row, t, c, status)
+        row[_DURATION] = step_duration
+        row[_LATENESS] = wake_lateness
+        row[_STAMP] = self.clock() - self.t0
         n = self.n_models
         J = bank.J
         th1 = bank.th1

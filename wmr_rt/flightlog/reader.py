@@ -19,8 +19,8 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap_ros2.decoder import DecoderFactory
 
-from wmr_rt.flight_recorder import TOPIC_EVENTS, TOPIC_RX, TOPIC_TELEMETRY, TOPIC_TRUTH, TOPIC_TX
-from wmr_rt.telemetry import SCALARS
+from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_RX, TOPIC_TELEMETRY, TOPIC_TRUTH, TOPIC_TX
+from wmr_rt.flightlog.telemetry import SCALARS
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -199,4 +199,4 @@ def position(log: FlightLog) -> tuple[np.ndarray, np.ndarray, str]:
     t = log.telemetry["t"]
     if log.truth["t"].size == t.size and t.size:
         return log.truth["x"], log.truth["y"], "true pose"
-    return log.telemetry["x"], log.telemetry["y"], "odometry"
+    return log.telemetry["x_odo"], log.telemetry["y_odo"], "odometry"

@@ -1,4 +1,6 @@
-"""The closed loop paced by the real fixed-rate scheduler in wall-clock time (``wmr-rt sim --realtime``).
+"""The controller alone, paced by the real fixed-rate scheduler in wall-clock time (a test helper: the loop's
+timing is the controller's own, with no bus and no emulator thread; ``wmr-rt sim --realtime`` runs the robot's
+session instead).
 
 Each tick runs the rig of :mod:`hil.rig` (plant -> encoder frames -> ControlLoop -> torque frames) at the
 scheduler's deadline. When deadlines are missed the plant catches up by whole periods, so plant time stays wall

@@ -7,7 +7,6 @@ or non-MCAP file gets a one-line error naming it (exit 2), never a traceback.
 from __future__ import annotations
 
 import argparse
-import csv
 import struct
 import sys
 from pathlib import Path
@@ -15,14 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from tools.flight_log import FlightLog, Frame, LogError, active_theta, load, position
+from wmr_rt.flightlog.reader import FlightLog, Frame, LogError, active_theta, load, position
 from wmr_rt.odrive_can import AxisState, Cmd, ControlMode, InputMode, profile, split_id
-
-#: The simulator's CSV columns (hil.simulator.COLUMNS starts with these).
-CSV_COLUMNS = (
-    *("t", "x", "y", "phi", "x_d", "y_d", "v", "omega", "v_d", "omega_d", "e_v", "e_omega", "active_model"),
-    *("theta_hat_1", "theta_hat_2", "theta_hat_3", "tau_v", "tau_omega", "tau_right", "tau_left"),
-)
+from wmr_rt.step_record import COLUMNS, write_csv
 
 
 def register(subparsers: Any) -> None:
@@ -39,21 +33,27 @@ def register(subparsers: Any) -> None:
     fr.add_argument("--protocol", choices=("0.5", "0.6"), default="0.6")
     fr.add_argument("--limit", type=int, default=0, help="at most this many lines (0: all)")
     fr.set_defaults(func=cmd_frames)
-    pl = sub.add_parser("plot", help="the paper's figures from one or more logs, as PNG")
-    pl.add_argument("files", nargs="+")
-    pl.add_argument("--out", type=Path, default=Path("out/log-plots"))
-    pl.set_defaults(func=cmd_plot)
     ex = sub.add_parser("export", help="the step telemetry as CSV (the simulator's columns)")
     ex.add_argument("file")
     ex.add_argument("--csv", type=Path, required=True, metavar="OUT")
     ex.set_defaults(func=cmd_export)
+    # Subcommands that live outside the controller package (``plot``: the paper's figures, in hil) register through
+    # this entry-point group, so that wmr_rt imports nothing of theirs.
+    from importlib.metadata import entry_points
+
+    for ep in sorted(entry_points(group=LOG_COMMANDS), key=lambda e: e.name):
+        ep.load()(sub)
+
+
+LOG_COMMANDS = "wmr_rt.log_commands"
 
 
 #: Exit status of a ``wmr-rt log`` command whose file had damaged chunks (reported, skipped; the rest was read).
 EXIT_DAMAGED = 3
 
 
-def _load(path: str) -> FlightLog:
+def load_for_cli(path: str) -> FlightLog:
+    """Read a log for a command: notes on stderr for an unfinished file and for each damaged chunk."""
     log = load(path)
     if not log.finished:
         reason = f" ({log.problem})" if log.problem else ""
@@ -86,7 +86,7 @@ def _frame_bits(dlc: int) -> int:
 def cmd_info(args: argparse.Namespace) -> int:
     """Print the run's summary."""
     try:
-        log = _load(args.file)
+        log = load_for_cli(args.file)
     except LogError as exc:
         print(f"wmr-rt: error: {exc}", file=sys.stderr)
         return 2
@@ -179,7 +179,7 @@ def _filters(specs: list[str]) -> list[tuple[int, int]]:
 def cmd_frames(args: argparse.Namespace) -> int:
     """candump-like listing."""
     try:
-        log = _load(args.file)
+        log = load_for_cli(args.file)
         flt = _filters(args.filter)
     except LogError as exc:
         print(f"wmr-rt: error: {exc}", file=sys.stderr)
@@ -207,32 +207,15 @@ class LogRun:
     def __init__(self, log: FlightLog) -> None:
         self.log = log
         tel = log.telemetry
-        x, y, _ = position(log)
-        th = active_theta(log)
-        self._cols: dict[str, np.ndarray] = {
-            "t": tel["t"],
-            "x": x,
-            "y": y,
-            "phi": log.truth["phi"] if log.truth["t"].size == tel["t"].size and tel["t"].size else tel["phi"],
-            "x_d": tel["x_d"],
-            "y_d": tel["y_d"],
-            "v": tel["v"],
-            "omega": tel["omega"],
-            "v_d": tel["v_d"],
-            "omega_d": tel["omega_d"],
-            "e_v": tel["e_v"],
-            "e_omega": tel["e_omega"],
-            "active_model": tel["active_model"],
-            "theta_hat_1": th[:, 0] if th.size else np.zeros(0),
-            "theta_hat_2": th[:, 1] if th.size else np.zeros(0),
-            "theta_hat_3": th[:, 2] if th.size else np.zeros(0),
-            "tau_v": tel["tau_v"],
-            "tau_omega": tel["tau_omega"],
-            "tau_right": tel["tau_right"],
-            "tau_left": tel["tau_left"],
-            "int_e_v": tel["int_e_v"],
-            "int_e_omega": tel["int_e_omega"],
-        }
+        truth = log.truth["t"].size == tel["t"].size and tel["t"].size > 0
+        # The step record's columns (wmr_rt.step_record): the controller's from the telemetry, the plant's true pose
+        # from the truth channel of a simulation's log, else the odometry (a robot has no truth).
+        self._cols: dict[str, np.ndarray] = {}
+        for name in COLUMNS:
+            if name in ("x", "y", "phi"):
+                self._cols[name] = log.truth[name] if truth else tel[f"{name}_odo"]
+            else:
+                self._cols[name] = tel[name]
         n = log.n_models
 
         class _Bank:
@@ -252,40 +235,16 @@ class LogRun:
         return self._cols[name]
 
 
-def cmd_plot(args: argparse.Namespace) -> int:
-    """The paper's figures from logs."""
-    try:
-        runs = [LogRun(_load(f)) for f in args.files]
-    except LogError as exc:
-        print(f"wmr-rt: error: {exc}", file=sys.stderr)
-        return 2
-    from hil.plots import write_figures
-
-    paths = write_figures(runs, args.out)  # type: ignore[arg-type]
-    print(f"wrote {len(paths)} figures to {args.out}/")
-    return EXIT_DAMAGED if any(r.log.damaged for r in runs) else 0
-
-
 def cmd_export(args: argparse.Namespace) -> int:
     """CSV with the simulator's columns."""
     try:
-        run = LogRun(_load(args.file))
+        run = LogRun(load_for_cli(args.file))
     except LogError as exc:
         print(f"wmr-rt: error: {exc}", file=sys.stderr)
         return 2
-    args.csv.parent.mkdir(parents=True, exist_ok=True)
-    cols = [run.col(c) for c in CSV_COLUMNS]
-    with args.csv.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(CSV_COLUMNS)
-        for i in range(len(cols[0])):
-            w.writerow(
-                [
-                    int(c[i]) if name == "active_model" else repr(float(c[i]))
-                    for name, c in zip(CSV_COLUMNS, cols, strict=True)
-                ]
-            )
-    print(f"wrote {len(cols[0])} rows to {args.csv}")
+    cols = [run.col(c) for c in COLUMNS]
+    n = write_csv(args.csv, zip(*cols, strict=True))
+    print(f"wrote {n} rows to {args.csv}")
     return _status(run.log)
 
 

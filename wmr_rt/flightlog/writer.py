@@ -1,4 +1,4 @@
-"""The flight recorder's writer process: ``python -m wmr_rt.flight_writer`` (started by FlightRecorder).
+"""The flight recorder's writer process: ``python -m wmr_rt.flightlog.writer`` (started by FlightRecorder).
 
 It maps the controller's anonymous shared buffer (a memfd passed as ``--fd``), reads run metadata, events and
 truth records as JSON lines on stdin, and writes the MCAP file until the parent sets the stop flag, closes stdin,
@@ -20,8 +20,8 @@ import sys
 import threading
 from pathlib import Path
 
-from wmr_rt.flight_recorder import _Sink
-from wmr_rt.telemetry import FAILED_FLAG, STOP_FLAG, rings_over
+from wmr_rt.flightlog.recorder import _Sink
+from wmr_rt.flightlog.telemetry import FAILED_FLAG, STOP_FLAG, rings_over
 
 
 def _say(line: str) -> None:
