@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -206,3 +207,60 @@ def test_csv_export_equals_the_simulator_csv(tmp_path: Path) -> None:
     assert main(["log", "export", str(mcap_path), "--csv", str(log_csv)]) == 0
     # One step record (wmr_rt.step_record): the log reproduces every column of the simulator's CSV, byte for byte.
     assert log_csv.read_text() == sim_csv.read_text()
+
+
+@pytest.mark.parametrize("channel", ["frame", "telemetry N=1", "telemetry N=10", "event", "truth"])
+def test_the_cdr_encoder_writes_the_reference_serializers_bytes(channel: str) -> None:
+    """Every channel's compiled encoder (wmr_rt.flightlog.cdr) against mcap-ros2-support's own writer (its public
+    API), on 200 random messages each: byte for byte."""
+    import io
+    import random
+
+    from mcap.reader import make_reader
+    from mcap_ros2.writer import Writer
+
+    from wmr_rt.flightlog.cdr import encoder
+    from wmr_rt.flightlog.recorder import EVENT_SCHEMA, FRAME_SCHEMA, TELEMETRY_SCHEMA, TRUTH_SCHEMA
+    from wmr_rt.flightlog.telemetry import SCALARS
+    from wmr_rt.step_record import INTEGER_FIELDS
+
+    rng = random.Random(channel)
+
+    def frame() -> dict[str, Any]:
+        stamp = {"sec": rng.randrange(2**31), "nanosec": rng.randrange(10**9)}
+        return {
+            "header": {"stamp": stamp, "frame_id": rng.choice(["virtual", "can0", "", "slcan:/dev/pts/3"])},
+            "id": rng.randrange(2048),
+            "is_rtr": rng.random() < 0.5,
+            "is_extended": False,
+            "is_error": False,
+            "dlc": rng.randrange(9),
+            "data": [rng.randrange(256) for _ in range(8)],
+        }
+
+    def telemetry(n: int) -> dict[str, Any]:
+        msg: dict[str, Any] = {k: rng.uniform(-1e3, 1e3) for k in SCALARS}
+        msg.update({k: rng.randrange(1, 11) for k in INTEGER_FIELDS})
+        msg["cost"] = [rng.random() for _ in range(n)]
+        msg["theta_hat"] = [rng.random() for _ in range(3 * n)]
+        return msg
+
+    cases: dict[str, tuple[str, str, Any]] = {
+        "frame": ("can_msgs/msg/Frame", FRAME_SCHEMA, frame),
+        "telemetry N=1": ("wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA, lambda: telemetry(1)),
+        "telemetry N=10": ("wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA, lambda: telemetry(10)),
+        "event": ("wmr_rt/msg/Event", EVENT_SCHEMA, lambda: {"t": rng.random(), "kind": "end", "text": "é" * 3}),
+        "truth": ("wmr_rt/msg/Pose", TRUTH_SCHEMA, lambda: {k: rng.random() for k in ("t", "x", "y", "phi")}),
+    }
+    name, text, make = cases[channel]
+    msgs = [make() for _ in range(200)]
+    buf = io.BytesIO()
+    w = Writer(buf)
+    schema = w.register_msgdef(name, text)
+    for i, m in enumerate(msgs):
+        w.write_message("/t", schema, m, log_time=i, publish_time=i)
+    w.finish()  # type: ignore[no-untyped-call]
+    buf.seek(0)
+    reference = [m.data for _, _, m in make_reader(buf).iter_messages()]
+    enc = encoder(name, text)
+    assert [enc(m) for m in msgs] == reference

@@ -20,10 +20,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap_ros2._dynamic import serialize_dynamic
 
 from hil.rig import LoopbackRig
 from hil.scenario import load_scenario
+from wmr_rt.flightlog.cdr import encoder
 from wmr_rt.flightlog.recorder import FRAME_SCHEMA, TELEMETRY_SCHEMA, FlightRecorder
 from wmr_rt.flightlog.telemetry import SCALARS, TelemetrySource
 from wmr_rt.scheduler import FixedRateScheduler
@@ -31,8 +31,8 @@ from wmr_rt.scheduler import FixedRateScheduler
 
 def encode_costs() -> dict[str, float]:
     """Microseconds per encoded message."""
-    tel = serialize_dynamic("wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA)["wmr_rt/msg/Telemetry"]
-    fr = serialize_dynamic("can_msgs/msg/Frame", FRAME_SCHEMA)["can_msgs/msg/Frame"]
+    tel = encoder("wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA)
+    fr = encoder("can_msgs/msg/Frame", FRAME_SCHEMA)
     msg: dict[str, Any] = dict.fromkeys(SCALARS, 0.5)
     msg.update(active_model=3, status=0, cost=[0.1] * 10, theta_hat=[1.0] * 30)
     frame = {

@@ -19,9 +19,9 @@ from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
-from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
+from wmr_rt.flightlog.cdr import encoder
 from wmr_rt.flightlog.recorder import FRAME_SCHEMA, TOPIC_RX, TOPIC_TX
 
 _FRAME = "can_msgs/msg/Frame"
@@ -37,7 +37,7 @@ class McapWriterPlugin(MessageWriter):
         self._w.start(profile="ros2", library="wmr-rt python-can plugin")
         schema = self._w.register_schema(_FRAME, "ros2msg", FRAME_SCHEMA.encode())
         self._ch = {topic: self._w.register_channel(topic, "cdr", schema) for topic in (TOPIC_RX, TOPIC_TX)}
-        self._enc = serialize_dynamic(_FRAME, FRAME_SCHEMA)[_FRAME]
+        self._enc = encoder(_FRAME, FRAME_SCHEMA)
         self._count = 0
 
     def on_message_received(self, msg: can.Message) -> None:

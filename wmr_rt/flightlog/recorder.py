@@ -24,9 +24,9 @@ from typing import Any
 
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
-from mcap_ros2._dynamic import serialize_dynamic
 
 from wmr_rt import status
+from wmr_rt.flightlog import cdr
 from wmr_rt.flightlog.telemetry import FAILED_FLAG, N_SCALARS, SCALARS, STOP_FLAG, Ring, TelemetrySource
 from wmr_rt.frame_io import REMOTE
 from wmr_rt.step_record import BY_NAME, INTEGER_FIELDS
@@ -104,7 +104,7 @@ class _Sink:
         ):
             schema_id = self._w.register_schema(name, "ros2msg", text.encode())
             self._ch[topic] = self._w.register_channel(topic, "cdr", schema_id)
-            self._enc[topic] = serialize_dynamic(name, text)[name]
+            self._enc[topic] = cdr.encoder(name, text)
         for name, data in metadata.items():
             self._w.add_metadata(name, dict(data))
         self._w.add_metadata("wmr_rt.models", {"n_models": str(n_models)})
