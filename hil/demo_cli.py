@@ -21,8 +21,12 @@ from hil import metrics
 from hil.faults import KINDS, parse_fault
 from hil.hil_run import HilResult, run_lockstep, run_realtime
 from hil.scenario import load_scenario
+from hil.simulator import check_record_size
 from wmr_rt.bringup import Timeouts
+from wmr_rt.cli_args import duration_arg, log_choice
+from wmr_rt.config_loader import ConfigError
 from wmr_rt.odrive_can import Version
+from wmr_rt.outputs import check_writable
 from wmr_rt.session import EXIT_REFUSED, SessionError
 
 #: The real-time demo's profile [s]: missing feedback stops it after DEMO_STALE, consecutive overruns after
@@ -31,16 +35,25 @@ DEMO_STALE = 0.25
 DEMO_OVERRUN = 0.25
 DEMO_WATCHDOG = 0.5
 DEMO_WAITS = 2.0
+DEMO_REALTIME_DURATION = 20.0  # [s] of wall-clock time, when --realtime has no --duration
 
 
 def register(subparsers: Any) -> None:
     """Add the ``demo`` subcommand."""
     p: argparse.ArgumentParser = subparsers.add_parser("demo", help="track the figure-eight over a virtual CAN bus")
     p.add_argument("scenario", nargs="?", default="paper-multi", help="a shipped scenario or a file (paper-multi)")
-    p.add_argument("--duration", type=float, default=None, help="robot time [s] (default: the scenario's)")
+    p.add_argument(
+        "--duration",
+        type=duration_arg,
+        default=None,
+        help="robot time [s] in lockstep, wall-clock time with --realtime (> 0, finite; default: the scenario's, "
+        f"{DEMO_REALTIME_DURATION:g} s with --realtime)",
+    )
     p.add_argument("--protocol", choices=("0.5", "0.6"), default="0.6", help="CAN Simple version (default 0.6)")
     p.add_argument("--realtime", action="store_true", help="pace by the wall clock instead of lockstep")
-    p.add_argument("--log", default="out/demo.mcap", help="the MCAP flight log (default out/demo.mcap; '' for none)")
+    p.add_argument(
+        "--log", default="out/demo.mcap", help="the MCAP flight log (default out/demo.mcap; 'none' or '' for none)"
+    )
     p.add_argument(
         "--fault",
         action="append",
@@ -86,7 +99,13 @@ def run(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario)
     faults = (*sc.faults, *(parse_fault(text) for text in args.fault))
     version = Version(args.protocol)
-    log = None if args.log in ("", "none") else args.log  # as wmr-rt run: 'none' is no log
+    log = log_choice(args.log, None)  # as wmr-rt run: 'none' or '' is no log
+    if log is not None:
+        check_writable(log, "flight log")
+    duration = args.duration
+    if args.realtime and duration is None:
+        duration = DEMO_REALTIME_DURATION
+    check_record_size(sc, duration)
     try:
         if args.realtime:
             h = sc.controller.period
@@ -97,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
             )
             res = run_realtime(
                 sc,
-                duration=args.duration or 20.0,
+                duration=duration,
                 version=version,
                 faults=faults,
                 log_path=log,
@@ -108,11 +127,18 @@ def run(args: argparse.Namespace) -> int:
             )
             mode = "real time over the virtual bus"
         else:
-            res = run_lockstep(sc, duration=args.duration, version=version, log_path=log, faults=faults)
+            res = run_lockstep(sc, duration=duration, version=version, log_path=log, faults=faults)
             mode = "lockstep over the virtual bus"
     except SessionError as exc:
         print(f"wmr-rt: {exc}", file=sys.stderr)
         return EXIT_REFUSED
+    except (ArithmeticError, ValueError) as exc:  # the scenario's values overflow the plant or the controller
+        if isinstance(exc, ValueError) and str(exc) != "math domain error":  # (cos of an infinite heading)
+            raise
+        raise ConfigError(
+            f"{sc.source}: the run blew up numerically ({exc}): the scenario's values (gains, plant, trajectory, "
+            "robot) are outside what the closed loop can integrate"
+        ) from None
     print_report(res, mode)
     if log:
         print(f"flight log: {log} (inspect with: wmr-rt log info {log})")

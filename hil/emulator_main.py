@@ -22,15 +22,20 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
 from hil.emulator import DriveEmulator, Emit, PythonCanPort, RealtimeEmulator
-from hil.faults import FaultInjector, FaultSpec, parse_fault
+from hil.faults import KINDS, FaultInjector, FaultSpec, parse_fault
 from hil.scenario import Scenario, load_scenario
 from hil.slcan_server import SlcanPty
+from wmr_rt.cli_args import duration_arg, nonnegative_seconds_arg
+from wmr_rt.config_loader import ConfigError
 from wmr_rt.odrive_can import Version
+from wmr_rt.outputs import OutputError, check_writable
 
 
 @contextlib.contextmanager
@@ -64,10 +69,23 @@ def spawned(*args: str, ready: str, new_session: bool = False) -> Iterator[tuple
             proc.communicate(timeout=10)
 
 
-def main() -> int:
-    """Run the emulator until told to stop."""
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario", default="paper-multi")
+PROG = "python -m hil.emulator_main"
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """The validated command line: everything a run needs, checked before a bus or a terminal is opened."""
+
+    args: argparse.Namespace
+    scenario: Scenario
+    faults: tuple[FaultSpec, ...]
+    version: Version
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The emulator's argument parser."""
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", default="paper-multi", help="a shipped scenario or a TOML file (paper-multi)")
     ap.add_argument("--protocol", choices=("0.5", "0.6"), default="0.6")
     where = ap.add_mutually_exclusive_group(required=True)
     where.add_argument("--slcan-pty", action="store_true", help="present an slcan adapter on a pseudo-terminal")
@@ -78,22 +96,64 @@ def main() -> int:
         action="append",
         default=[],
         metavar="KIND[:key=value,...]",
-        help="inject a fault (repeatable, see hil.faults), e.g. silent:node=1,start=5; added to the scenario's",
+        help="inject a fault (repeatable, see hil.faults), e.g. silent:node=1,start=5; added to the scenario's; "
+        "kinds: " + ", ".join(KINDS),
     )
     ap.add_argument("--truth", default=None, help="lockstep: save the true pose at every period here (.npy)")
     ap.add_argument("--summary", default=None, help="write the JSON summary here at exit")
-    ap.add_argument("--watchdog", type=float, default=0.1, help="axis watchdog timeout [s] (0: off)")
+    ap.add_argument("--watchdog", type=nonnegative_seconds_arg, default=0.1, help="axis watchdog timeout [s] (0: off)")
     ap.add_argument(
         "--encoder-period",
-        type=float,
+        type=duration_arg,
         default=None,
         help="Get_Encoder_Estimates period [s] (default: the control period; 5 ms with --slcan-pty: "
         "python-can's slcan parses byte by byte through pyserial, ~70 us per frame here, so 400 frames/s keep "
-        "its receive cost near 3 % of a 1 ms period)",
+        "its receive cost near 3 %% of a 1 ms period)",
     )
-    args = ap.parse_args()
+    ap.add_argument(
+        "--check", action="store_true", help="validate the arguments, the scenario and the faults, then exit"
+    )
+    return ap
 
+
+def prepare(argv: Sequence[str] | None = None) -> Prepared:
+    """Parse and validate the command line (argparse errors exit 2; a bad scenario, fault or output path raises
+    :class:`~wmr_rt.config_loader.ConfigError` / :class:`~wmr_rt.outputs.OutputError`)."""
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.lockstep and not args.socketcan:
+        ap.error("--lockstep needs --socketcan CHANNEL (the control channel)")
+    if args.truth and not args.lockstep:
+        ap.error("--truth needs --lockstep (the true pose is saved at every lockstep period)")
     sc = load_scenario(args.scenario)
+    faults = (*sc.faults, *(parse_fault(text) for text in args.fault))
+    if args.truth:
+        # np.save appends .npy to a name without it.
+        check_writable(args.truth if args.truth.endswith(".npy") else f"{args.truth}.npy", "--truth file")
+    if args.summary:
+        check_writable(args.summary, "--summary file")
+    return Prepared(args, sc, faults, Version(args.protocol))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the emulator until told to stop. Bad input (an option, the scenario, a fault, an output path, a bus that
+    cannot be opened) is one line ``python -m hil.emulator_main: error: ...`` and exit status 2."""
+    try:
+        prep = prepare(argv)
+        if prep.args.check:
+            return 0
+        return _run(prep)
+    except (ConfigError, OutputError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+
+
+def _open_error(what: str, exc: Exception) -> OutputError:
+    return OutputError(f"cannot open {what}: {exc}")
+
+
+def _run(prep: Prepared) -> int:
+    args, sc, faults, version = prep.args, prep.scenario, prep.faults, prep.version
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -101,14 +161,13 @@ def main() -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    version = Version(args.protocol)
     if args.lockstep:
-        if not args.socketcan:
-            ap.error("--lockstep needs --socketcan CHANNEL (the control channel)")
-        return _lockstep(args, sc, version)
-    faults = (*sc.faults, *(parse_fault(text) for text in args.fault))
+        return _lockstep(args, sc, version, faults)
     if args.slcan_pty:
-        pty = SlcanPty()
+        try:
+            pty = SlcanPty()
+        except OSError as exc:
+            raise _open_error("a pseudo-terminal", exc) from None
         enc = 0.005 if args.encoder_period is None else args.encoder_period
         emit, inj = _faulty(faults, pty.emit)
         emu = DriveEmulator(sc, emit, version=version, watchdog_timeout=args.watchdog, encoder_period=enc)
@@ -120,9 +179,7 @@ def main() -> int:
             return {"frames_in": pty.frames_in, "frames_out": pty.frames_out, "commands": pty.commands}
 
     else:
-        import can
-
-        bus = can.Bus(interface="socketcan", channel=args.socketcan)
+        bus = _socketcan(args.socketcan)
         port = PythonCanPort(bus)
         emit, inj = _faulty(faults, port.emit)
         emu = DriveEmulator(
@@ -143,6 +200,16 @@ def main() -> int:
     time.sleep(0.01)
     _write_summary(args.summary, emu, {**counts(), "max_gap": rt.max_gap})
     return 0
+
+
+def _socketcan(channel: str) -> Any:
+    """A python-can SocketCAN bus; an interface that does not exist is an :class:`OutputError` (one line)."""
+    import can
+
+    try:
+        return can.Bus(interface="socketcan", channel=channel)
+    except (OSError, can.CanError) as exc:
+        raise _open_error(f"SocketCAN channel {channel!r}", exc) from None
 
 
 def _faulty(faults: tuple[FaultSpec, ...], emit: Emit) -> tuple[Emit, FaultInjector | None]:
@@ -174,23 +241,29 @@ def _write_summary(path: str | None, emu: DriveEmulator, counts: dict[str, objec
     }
     text = json.dumps(summary)
     if path:
-        with open(path, "w") as fh:
-            fh.write(text)
+        try:
+            with open(path, "w") as fh:
+                fh.write(text)
+        except OSError as exc:
+            raise OutputError(f"--summary file {path}: cannot be written ({exc.strerror or exc})") from None
     else:
         print(text, flush=True)
 
 
-def _lockstep(args: argparse.Namespace, sc: Scenario, version: Version) -> int:
-    import can
+def _lockstep(args: argparse.Namespace, sc: Scenario, version: Version, faults: tuple[FaultSpec, ...]) -> int:
     import numpy as np
 
     from hil.lockstep_sync import LockstepError, serve
 
-    control = can.Bus(interface="socketcan", channel=args.socketcan)
-    sync = can.Bus(interface="socketcan", channel=args.lockstep)
+    control = _socketcan(args.socketcan)
+    try:
+        sync = _socketcan(args.lockstep)
+    except OutputError:
+        control.shutdown()
+        raise
     try:
         port = PythonCanPort(control)
-        emit, inj = _faulty((*sc.faults, *(parse_fault(text) for text in args.fault)), port.emit)
+        emit, inj = _faulty(faults, port.emit)
         emu = DriveEmulator(
             sc, emit, version=version, watchdog_timeout=args.watchdog, encoder_period=args.encoder_period
         )
@@ -203,7 +276,10 @@ def _lockstep(args: argparse.Namespace, sc: Scenario, version: Version) -> int:
             print(f"emulator: lockstep failed: {exc}", file=sys.stderr, flush=True)
             return 1
         if args.truth:
-            np.save(args.truth, np.array(res.truth, dtype=float).reshape(-1, 4))
+            try:
+                np.save(args.truth, np.array(res.truth, dtype=float).reshape(-1, 4))
+            except OSError as exc:
+                raise OutputError(f"--truth file {args.truth}: cannot be written ({exc.strerror or exc})") from None
         _write_summary(args.summary, emu, {"frames_in": port.frames_in, "frames_out": port.frames_out})
         return 0
     finally:

@@ -17,17 +17,21 @@ Kinds (parameters besides start/duration):
 ``corrupt``        encoder frames with probability ``rate``: ``mode`` = ``dlc`` (6 bytes), ``nan``, ``inf``, ``range``
                    (a velocity of 1e9 turns/s)
 ``silent``         the node (``node``, or both) stops sending
-``node_error``     the node disarms with error bits ``error`` (0.6 ODriveError; default MOTOR_OVER_TEMP)
+``node_error``     the node disarms with error bits ``error`` (a nonzero uint32, 0.6 ODriveError; default
+                   MOTOR_OVER_TEMP)
 ``bus_off``        the robot's interface goes down: its sends fail ("Network is down"), it receives nothing
 ``emulator_death`` the emulator stops: no more frames, no more plant (a crashed process; in
                    :mod:`tools.fault_campaign` also a real SIGKILL of the emulator process)
-``payload``        the plant's mass, inertia and m_c d are multiplied by ``factor`` (default 1.5: +50 % payload)
+``payload``        the plant's mass, inertia and m_c d are multiplied by ``factor`` in [0.1, 10] (default 1.5: +50 %
+                   payload)
 ``saturation``     the drives' torque limit drops to ``limit`` N m at the motor, below the configured one the controller
                    clamps to (a derating): the drive clamps silently; its Get_Torques setpoint shows it
 =================  ===================================================================================================
 
 ``direction`` is ``to_robot`` (feedback; the default), ``to_drives`` (commands) or ``both``; ``node`` is a node id
-or -1 for both drives. Random draws come from one generator seeded with ``seed``: a lockstep run is repeatable.
+or -1 for both drives. Random draws come from one generator seeded with ``seed`` (0 .. 2**64 - 1): a lockstep run
+is repeatable. ``start``, ``duration`` and ``seed`` apply to every kind; a key the kind does not use (``silent`` with a
+``rate``) is refused, as is a key given twice on the command line: a spec is validated whole before a run starts.
 """
 
 from __future__ import annotations
@@ -59,6 +63,24 @@ KINDS = (
 )
 DIRECTIONS = ("to_robot", "to_drives", "both")
 CORRUPT_MODES = ("dlc", "nan", "inf", "range")
+#: The keys each kind uses besides ``kind``, ``start``, ``duration`` and ``seed``.
+KIND_KEYS: dict[str, tuple[str, ...]] = {
+    "loss": ("node", "direction", "rate"),
+    "latency": ("node", "direction", "delay", "jitter"),
+    "reorder": ("node", "direction", "rate"),
+    "duplicate": ("node", "direction", "rate"),
+    "corrupt": ("node", "rate", "mode"),
+    "silent": ("node",),
+    "node_error": ("node", "error"),
+    "bus_off": (),
+    "emulator_death": (),
+    "payload": ("factor",),
+    "saturation": ("node", "limit"),
+}
+_COMMON_KEYS = ("kind", "start", "duration", "seed")
+ERROR_MAX = 0xFFFFFFFF  # the error bits travel as a uint32 (Heartbeat, Get_Error)
+SEED_MAX = 2**64 - 1
+FACTOR_RANGE = (0.1, 10.0)  # payload: a tenth to ten times the plant's mass and inertia
 # Kinds that act on frames as they pass (the others change a state at start, and back at the end).
 FRAME_KINDS = ("loss", "latency", "reorder", "duplicate", "corrupt")
 
@@ -96,6 +118,15 @@ class FaultSpec:
             raise ConfigError(f"{where} rate: a probability must be <= 1, got {self.rate!r}")
         if not -1 <= self.node <= 0x3F:
             raise ConfigError(f"{where} node: a node id 0..63 or -1 (both), got {self.node!r}")
+        if not 1 <= self.error <= ERROR_MAX:
+            raise ConfigError(f"{where} error: error bits 0x1..0x{ERROR_MAX:X} (a uint32, not 0), got {self.error!r}")
+        if not 0 <= self.seed <= SEED_MAX:
+            raise ConfigError(f"{where} seed: must be in 0 .. 2**64 - 1, got {self.seed!r}")
+        lo, hi = FACTOR_RANGE
+        if not lo <= self.factor <= hi:
+            raise ConfigError(
+                f"{where} factor: must be in [{lo:g}, {hi:g}] (times the plant's mass), got {self.factor!r}"
+            )
 
     @property
     def end(self) -> float:
@@ -121,7 +152,21 @@ def fault_from_table(table: Any, source: str, index: int) -> FaultSpec:
         raise ConfigError(f"{source}: [[faults]] entry {index} must be a table")
     if "kind" not in table:
         raise ConfigError(f"{source}: [{name}] missing key 'kind' (one of: {', '.join(KINDS)})")
+    _check_keys(table, f"{source}: [{name}]")
     return build(FaultSpec, table, source, name)
+
+
+def _check_keys(table: dict[str, Any], where: str) -> None:
+    """Refuse an unknown kind and the keys its kind does not use (they would be silently ignored)."""
+    kind = table.get("kind")
+    if not isinstance(kind, str) or kind not in KINDS:
+        raise ConfigError(f"{where} kind: unknown fault {kind!r} (expected one of: {', '.join(KINDS)})")
+    allowed = (*_COMMON_KEYS, *KIND_KEYS[kind])
+    for key in table:
+        if key not in allowed and key in _FIELD_TYPES:
+            raise ConfigError(
+                f"{where} {key}: not a parameter of {kind!r} (its keys: {', '.join(k for k in allowed if k != 'kind')})"
+            )
 
 
 def faults_from_list(items: Any, source: str) -> tuple[FaultSpec, ...]:
@@ -134,29 +179,45 @@ def faults_from_list(items: Any, source: str) -> tuple[FaultSpec, ...]:
 def parse_fault(text: str) -> FaultSpec:
     """``KIND[:key=value,...]`` from the command line, e.g. ``loss:rate=0.05`` or ``silent:node=1,start=2``."""
     kind, _, rest = text.partition(":")
-    table: dict[str, Any] = {"kind": kind.strip()}
+    kind = kind.strip()
+    table: dict[str, Any] = {"kind": kind}
+    where = f"--fault {text!r}:"
     for item in filter(None, (p.strip() for p in rest.split(","))):
         key, eq, value = item.partition("=")
         if not eq:
-            raise ConfigError(f"--fault {text!r}: expected key=value, got {item!r}")
+            raise ConfigError(f"{where} expected key=value, got {item!r}")
         key = key.strip()
-        table[key] = value.strip() if _FIELD_TYPES.get(key) == "str" else _cli_value(value.strip())
-    return build(FaultSpec, table, "--fault", f"fault {kind}")
+        if key == "kind":
+            raise ConfigError(f"{where} the kind is the text before ':', not a key")
+        if key in table:
+            raise ConfigError(f"{where} {key}: given twice")
+        table[key] = _cli_value(value.strip(), _FIELD_TYPES.get(key))
+    _check_keys(table, where)
+    return build(FaultSpec, table, f"--fault {text!r}", "")
 
 
 _FIELD_TYPES = {f.name: str(f.type) for f in fields(FaultSpec)}
 
 
-def _cli_value(value: str) -> Any:
-    """An int (``0x2000`` too), else a float, else the text."""
-    try:
-        return int(value, 0)
-    except ValueError:
-        pass
-    try:
-        return float(value)
-    except ValueError:
+def _cli_value(value: str, field_type: str | None) -> Any:
+    """The text as the field's type: a str field keeps it; a float field takes a number (an int in any base, ``0x10``,
+    or a float; beyond the float range it is infinite, refused by the loader); else an int (``0x2000`` too), else a
+    float, else the text (the loader names the type it expected)."""
+    if field_type == "str":
         return value
+    try:
+        number: int | float = int(value, 0)
+    except ValueError:
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    if field_type == "float":
+        try:
+            return float(number)
+        except OverflowError:
+            return math.inf if number > 0 else -math.inf
+    return number
 
 
 class _Pipe:

@@ -92,6 +92,10 @@ class _LocalEmulator:
         self.port.pump()
 
 
+#: The emulated drives' watchdog timeout [s] unless a harness sets its own (hil.emulator's default).
+EMULATOR_WATCHDOG = 0.1
+
+
 class _EmulatorSide(Protocol):
     plant: Any
 
@@ -107,11 +111,16 @@ def _config(
     stale_periods: int,
     overruns: int = 10,
     on_recorder_failure: str = "stop",
+    watchdog: float = EMULATOR_WATCHDOG,
+    command_gap: float | None = None,
 ) -> RobotConfig:
+    """The session's configuration against emulated drives whose watchdog is ``watchdog`` [s]; the loop's command
+    gap limit is ``command_gap`` [s] (default: half the watchdog)."""
+    gap = 0.5 * watchdog if command_gap is None else command_gap
     cfg = robot_config_for(
         sc,
-        loop=LoopConfig(duration=duration, max_consecutive_overruns=overruns),
-        drive=DriveConfig(protocol=version.value, stale_periods=stale_periods),
+        loop=LoopConfig(duration=duration, max_consecutive_overruns=overruns, command_gap=gap),
+        drive=DriveConfig(watchdog_timeout=watchdog, protocol=version.value, stale_periods=stale_periods),
     )
     return replace(cfg, log=LogConfig(on_failure=on_recorder_failure))
 
@@ -312,7 +321,7 @@ def run_realtime(
     version: Version = Version.V0_6,
     buses: tuple[Any, Any] | None = None,
     stale_periods: int = 5,
-    watchdog_timeout: float = 0.1,
+    watchdog_timeout: float = EMULATOR_WATCHDOG,
     faults: Sequence[FaultSpec] | None = None,
     log_path: str | Path | None = None,
     on_tick: Callable[[float, ControlLoop], None] | None = None,
@@ -321,12 +330,14 @@ def run_realtime(
     timeouts: Timeouts | None = None,
     rt: RtRequest | None = None,
     spin: float = 0.0,
+    command_gap: float | None = None,
 ) -> HilResult:
     """The scenario in real time: the emulator on its own thread and clock, the robot session on the system's
     clock, with ``faults`` injected (loop time 0 is the robot's first tick) and an optional flight log. The
     emulator runs on for ``linger`` seconds after the shutdown (to see what the drives do on their own, e.g. a
     watchdog). ``timeouts``: bring-up's waits (default :class:`~wmr_rt.bringup.Timeouts`); ``rt``: the loop's
-    real-time set-up (SCHED_FIFO, affinity, mlockall), ``spin``: its busy-wait before each deadline [s]."""
+    real-time set-up (SCHED_FIFO, affinity, mlockall), ``spin``: its busy-wait before each deadline [s];
+    ``command_gap``: the loop's limit on the time between two torque commands [s] (default: half the watchdog)."""
     faults = sc.faults if faults is None else faults
     bus_robot, bus_emu = buses or virtual_buses()
     port, emu, inj = _emulator(sc, bus_emu, version, watchdog_timeout, faults)
@@ -355,7 +366,15 @@ def run_realtime(
         channel="virtual",
         metadata_files=_scenario_files(sc),
     )
-    cfg = _config(sc, duration, version, stale_periods, max_consecutive_overruns)
+    cfg = _config(
+        sc,
+        duration,
+        version,
+        stale_periods,
+        max_consecutive_overruns,
+        watchdog=watchdog_timeout,
+        command_gap=command_gap,
+    )
     if rt is not None or spin:
         req = rt or RtRequest()
         loop = replace(cfg.loop, realtime=req.realtime, priority=req.priority, spin=spin)
@@ -426,7 +445,8 @@ def robot_config_for(
     loop: LoopConfig | None = None,
     drive: DriveConfig | None = None,
 ) -> RobotConfig:
-    """The robot configuration a scenario implies (its robot, controller, trajectory, start pose and wheels)."""
+    """The robot configuration a scenario implies (its robot, controller, trajectory, start pose and wheels);
+    ``drive`` defaults to the emulated drives' (their watchdog :data:`EMULATOR_WATCHDOG`)."""
     return RobotConfig(
         source=sc.source,
         robot=sc.robot,
@@ -434,7 +454,7 @@ def robot_config_for(
         trajectory=sc.trajectory,
         initial=sc.initial,
         wheels=sc.wheels,
-        drive=drive or DriveConfig(),
+        drive=drive or DriveConfig(watchdog_timeout=EMULATOR_WATCHDOG),
         bus=bus or BusConfig(interface="virtual", channel="wmr-rt"),
         loop=loop or LoopConfig(duration=sc.sim.duration),
     )

@@ -9,6 +9,7 @@ from typing import Any
 
 from wmr_rt.flightlog.cli import EXIT_DAMAGED, LogRun, load_for_cli
 from wmr_rt.flightlog.reader import LogError
+from wmr_rt.outputs import OutputError, check_writable_dir
 
 
 def register(sub: Any) -> None:
@@ -21,6 +22,7 @@ def register(sub: Any) -> None:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     """The paper's figures from logs."""
+    check_writable_dir(args.out, "figure folder")  # before reading: a bad output is refused at once (exit 2)
     try:
         runs = [LogRun(load_for_cli(f)) for f in args.files]
     except LogError as exc:
@@ -28,6 +30,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
         return 2
     from hil.plots import write_figures
 
-    paths = write_figures(runs, args.out)  # type: ignore[arg-type]
+    try:
+        paths = write_figures(runs, args.out)  # type: ignore[arg-type]
+    except OSError as exc:  # a full disk, a quota
+        raise OutputError(f"figure folder {args.out}: {exc.strerror or exc}") from None
     print(f"wrote {len(paths)} figures to {args.out}/")
     return EXIT_DAMAGED if any(r.log.damaged for r in runs) else 0

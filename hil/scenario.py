@@ -13,6 +13,7 @@ from typing import Any
 
 from hil.faults import FaultSpec, faults_from_list
 from wmr_rt.config import (
+    EMULATED_WHEELS,
     ControllerConfig,
     InitialPose,
     RobotGeometry,
@@ -23,7 +24,7 @@ from wmr_rt.config import (
     robot_geometry_from_table,
     trajectory_from_table,
 )
-from wmr_rt.config_loader import ConfigError, build, read_toml
+from wmr_rt.config_loader import ConfigError, build, quantity, read_toml
 from wmr_rt.dynamics import PhysicalParams, theta_from_physical
 
 _TOP_LEVEL = (
@@ -44,12 +45,9 @@ _TOP_LEVEL = (
 class SimParams:
     """How the offline simulator runs the closed loop."""
 
-    duration: float = field(metadata={"check": "positive", "unit": "s"})
-    plant_substeps: int = 1  # RK4 steps per control period (the sub-step never exceeds the period)
-
-    def validate(self, where: str) -> None:
-        if self.plant_substeps < 1:
-            raise ConfigError(f"{where} plant_substeps: must be >= 1, got {self.plant_substeps}")
+    duration: float = field(metadata=quantity("s", 0.0, 1e5, lo_open=True))
+    # RK4 steps per control period (the sub-step never exceeds the period).
+    plant_substeps: int = field(default=1, metadata=quantity("", 1, 1000))
 
 
 @dataclass(frozen=True)
@@ -65,7 +63,7 @@ class Scenario:
     trajectory: TrajectoryConfig
     initial: InitialPose
     sim: SimParams
-    wheels: WheelsConfig = field(default_factory=WheelsConfig)
+    wheels: WheelsConfig = EMULATED_WHEELS  # the emulated drives
     faults: tuple[FaultSpec, ...] = ()  # injected in HIL runs (hil.faults); the offline simulator has no bus
 
     @property
@@ -116,10 +114,11 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
     trajectory = trajectory_from_table(data["trajectory"], source)
     initial = initial_pose_from_table(data["initial"], source)
     sim = build(SimParams, data["sim"], source, "sim")
-    wheels_table = data.get("wheels", {})
-    if not isinstance(wheels_table, dict):
+    wheels_table = data.get("wheels")
+    if wheels_table is not None and not isinstance(wheels_table, dict):
         raise ConfigError(f"{source}: [wheels] must be a table")
-    wheels = build(WheelsConfig, wheels_table, source, "wheels")
+    # A scenario drives emulated drives: EMULATED_WHEELS unless it names its own (then in full, as a robot's).
+    wheels = EMULATED_WHEELS if wheels_table is None else build(WheelsConfig, wheels_table, source, "wheels")
     theta = theta_from_physical(plant, robot.b)
     if not (theta[0] > 0.0 and theta[1] > 0.0):
         raise ConfigError(f"{source}: [plant] gives a non-positive mass or inertia: theta = {theta}")

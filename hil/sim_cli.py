@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -10,9 +11,16 @@ from typing import Any
 from hil import metrics
 from hil.progress import ProgressBar
 from hil.scenario import Scenario, list_scenarios, load_scenario
-from hil.simulator import SimResult, simulate
+from hil.simulator import SimResult, SimulationError, check_record_size, simulate
 from wmr_rt import step_record
+from wmr_rt.cli_args import duration_arg, int_range_arg, nonnegative_seconds_arg
+from wmr_rt.config_loader import ConfigError
+from wmr_rt.outputs import OutputError, check_writable, check_writable_dir
 from wmr_rt.rt_setup import RtRequest
+
+
+def _cpus() -> int:
+    return os.cpu_count() or 1
 
 
 def register(subparsers: Any) -> None:
@@ -24,7 +32,9 @@ def register(subparsers: Any) -> None:
         + ", ".join(list_scenarios()),
     )
     p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="a shipped scenario name or a TOML file")
-    p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
+    p.add_argument(
+        "--duration", type=duration_arg, default=None, help="override the scenario's duration [s] (> 0, finite)"
+    )
     p.add_argument(
         "--csv",
         type=Path,
@@ -44,10 +54,20 @@ def register(subparsers: Any) -> None:
     rt = p.add_argument_group("real time", "pace the closed loop by the fixed-rate scheduler on the wall clock")
     rt.add_argument("--realtime", action="store_true", help="run in wall-clock time and print the loop summary")
     rt.add_argument("--rt", action="store_true", help="with --realtime: SCHED_FIFO, mlockall, frozen gc")
-    rt.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority with --rt (default 80)")
-    rt.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU with --rt")
     rt.add_argument(
-        "--spin", type=float, default=0.0, help="busy-wait the last SPIN seconds before each deadline (default 0)"
+        "--priority",
+        type=int_range_arg(1, 99, "SCHED_FIFO priority"),
+        default=80,
+        help="SCHED_FIFO priority with --rt, 1..99 (default 80)",
+    )
+    rt.add_argument(
+        "--cpu", type=int_range_arg(0, _cpus() - 1, "CPU"), default=None, help="pin the loop to this CPU with --rt"
+    )
+    rt.add_argument(
+        "--spin",
+        type=nonnegative_seconds_arg,
+        default=0.0,
+        help="busy-wait the last SPIN seconds before each deadline (default 0)",
     )
     p.set_defaults(func=run)
 
@@ -58,11 +78,14 @@ def csv_path(base: Path, name: str, several: bool) -> Path:
 
 
 def write_csv(res: SimResult, path: Path) -> None:
-    """Write the per-step record with a header row."""
-    step_record.write_csv(path, res.data)
+    """Write the per-step record with a header row; a write that fails (a full disk) is an :class:`OutputError`."""
+    try:
+        step_record.write_csv(path, res.data)
+    except OSError as exc:
+        raise OutputError(f"CSV file {path}: cannot be written ({exc.strerror or exc})") from None
 
 
-def _run_realtime(sc: Scenario, args: argparse.Namespace) -> SimResult:
+def _run_realtime(sc: Scenario, args: argparse.Namespace, log: Path | None) -> SimResult:
     """The scenario in real time through the robot's own session (bring-up, the loop, shutdown over CAN Simple
     frames on the built-in virtual bus, the emulator on its own thread), with the demo's desktop profile."""
     from hil.demo_cli import DEMO_OVERRUN, DEMO_STALE, DEMO_WAITS, DEMO_WATCHDOG
@@ -73,6 +96,7 @@ def _run_realtime(sc: Scenario, args: argparse.Namespace) -> SimResult:
     res = run_realtime(
         sc,
         duration=sc.sim.duration if args.duration is None else args.duration,
+        log_path=log,
         stale_periods=max(1, round(DEMO_STALE / h)),
         watchdog_timeout=DEMO_WATCHDOG,
         max_consecutive_overruns=max(1, round(DEMO_OVERRUN / h)),
@@ -94,32 +118,52 @@ def _run_realtime(sc: Scenario, args: argparse.Namespace) -> SimResult:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run every scenario, print the metrics table, write the requested outputs."""
-    if args.duration is not None and not args.duration > 0:
-        print(f"wmr-rt: error: --duration must be > 0, got {args.duration}", file=sys.stderr)
-        return 2
+    """Run every scenario, print the metrics table, write the requested outputs. Every input and every output path
+    is checked before the first scenario runs; errors are one line (``wmr-rt: error: ...``, exit 2)."""
     scenarios = [load_scenario(s) for s in args.scenarios]  # validate all before running any
-    results: list[SimResult] = []
+    several = len(scenarios) > 1
     for sc in scenarios:
+        check_record_size(sc, args.duration)
+    csvs = [csv_path(args.csv, sc.name, several) if args.csv is not None else None for sc in scenarios]
+    logs = [csv_path(args.log, sc.name, several) if args.log is not None else None for sc in scenarios]
+    for path in csvs:
+        if path is not None:
+            check_writable(path, "CSV file")
+    for path in logs:
+        if path is not None:
+            check_writable(path, "flight log")
+    if args.plots is not None:
+        check_writable_dir(args.plots, "--plots folder")
+    results: list[SimResult] = []
+    for sc, csv, log in zip(scenarios, csvs, logs, strict=True):
         bar = ProgressBar(f"{sc.name:>14}") if not args.no_progress else None
         try:
             if args.realtime:
-                res = _run_realtime(sc, args)
+                res = _run_realtime(sc, args, log)
             else:
-                log = csv_path(args.log, sc.name, len(scenarios) > 1) if args.log is not None else None
                 res = simulate(sc, duration=args.duration, progress=bar, log_path=log)
+        except SimulationError as exc:
+            raise ConfigError(str(exc)) from None
+        except RuntimeError as exc:  # the flight recorder could not write (a full disk: /dev/full)
+            from wmr_rt.flightlog.recorder import RecorderError
+
+            if not isinstance(exc, RecorderError):
+                raise
+            raise OutputError(str(exc)) from None
         finally:
             if bar is not None:
                 bar.close()
         results.append(res)
-        if args.csv is not None:
-            path = csv_path(args.csv, sc.name, len(scenarios) > 1)
-            write_csv(res, path)
-            print(f"wrote {path}", file=sys.stderr)
+        if csv is not None:
+            write_csv(res, csv)
+            print(f"wrote {csv}", file=sys.stderr)
     print(metrics.format_table([metrics.compute(r) for r in results]))
     if args.plots is not None:
         from hil.plots import write_figures
 
-        paths = write_figures(results, args.plots)
+        try:
+            paths = write_figures(results, args.plots)
+        except OSError as exc:
+            raise OutputError(f"--plots folder {args.plots}: cannot be written ({exc.strerror or exc})") from None
         print(f"wrote {len(paths)} figures to {args.plots}/", file=sys.stderr)
     return 0

@@ -7,6 +7,7 @@ pose comes from its odometry; the true pose of Pa is recorded beside it for eval
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,6 +19,7 @@ from numpy.typing import NDArray
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
 from wmr_rt import step_record
+from wmr_rt.config_loader import ConfigError
 from wmr_rt.controller import Controller
 from wmr_rt.trajectory import make_trajectory
 
@@ -29,6 +31,45 @@ _CONTROLLER = step_record.ControllerFields(COLUMNS)
 _X, _Y, _PHI = COL["x"], COL["y"], COL["phi"]
 
 ProgressFn = Callable[[float], None]
+
+
+class SimulationError(RuntimeError):
+    """The closed loop blew up numerically (the plant's state overflowed or left the functions' domain): the
+    scenario validated, but its values make the run meaningless. The message names the scenario and the time."""
+
+
+def record_steps(scenario: Scenario, duration: float | None = None) -> int:
+    """The rows of a run's record (one per control period, both ends included)."""
+    T = scenario.sim.duration if duration is None else duration
+    return round(T / scenario.controller.period) + 1
+
+
+def check_record_size(scenario: Scenario, duration: float | None = None, what: str = "") -> int:
+    """Refuse (:class:`~wmr_rt.config_loader.ConfigError`, one line) a run whose preallocated record (the offline
+    simulator's, or the HIL harness's of the same columns) would not fit in half this machine's memory: it would
+    fail to allocate, or be killed by the kernel later. Returns the number of steps."""
+    T = scenario.sim.duration if duration is None else duration
+    n = record_steps(scenario, T)
+    need = n * len(COLUMNS) * 8
+    try:
+        have = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):  # pragma: no cover - not a POSIX system
+        have = 1 << 34
+    if need > have // 2:
+        label = what or scenario.source
+        raise ConfigError(
+            f"{label}: {T:g} s at a period of {scenario.controller.period:g} s is {n:.3g} steps, a record of "
+            f"{_size(need)}, more than half this machine's memory ({_size(have)}): shorten the duration"
+        )
+    return n
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024.0 or unit == "PiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024.0
+    return f"{n:.3g} PiB"  # pragma: no cover
 
 
 @dataclass
@@ -71,7 +112,8 @@ def simulate(
     """Run the closed loop for ``duration`` [s] (default: the scenario's) and return the record.
 
     ``progress(fraction)`` is called about every 1000 steps; ``on_step(k, controller, plant)`` (for tests)
-    after every controller step, before the plant advances.
+    after every controller step, before the plant advances. A numerical blow-up (the plant's state overflows or
+    leaves the domain of its functions) raises :class:`SimulationError` naming the scenario and the time.
     """
     sc = scenario
     h = sc.controller.period
@@ -107,24 +149,35 @@ def simulate(
     r_over = 1.0 / robot.r
     b = robot.b
     t0 = time.perf_counter()
-    for k in range(n):
-        t = k * h
-        # Encoders: wheel angles and speeds from the plant's state.
-        v_p = plant.v
-        w_p = plant.omega
-        st = step(t, plant.theta_right, plant.theta_left, (v_p + b * w_p) * r_over, (v_p - b * w_p) * r_over)
-        fill_row(row, t, plant, ctrl, st)
-        data[k] = row
-        if on_step is not None:
-            on_step(k, ctrl, plant)
-        if recorder is not None and tele is not None:
-            sim_t[0] = t
-            tele.record_step(t, st, 0.0, 0.0)
-            recorder.truth(t, plant.x, plant.y, plant.phi)
-            recorder.wait_for_space()
-        if progress is not None and k % 1000 == 0:
-            progress(k / n)
-        plant_step(ctrl.tau_right, ctrl.tau_left, h, substeps)
+    k = 0
+    try:
+        for k in range(n):
+            t = k * h
+            # Encoders: wheel angles and speeds from the plant's state.
+            v_p = plant.v
+            w_p = plant.omega
+            st = step(t, plant.theta_right, plant.theta_left, (v_p + b * w_p) * r_over, (v_p - b * w_p) * r_over)
+            fill_row(row, t, plant, ctrl, st)
+            data[k] = row
+            if on_step is not None:
+                on_step(k, ctrl, plant)
+            if recorder is not None and tele is not None:
+                sim_t[0] = t
+                tele.record_step(t, st, 0.0, 0.0)
+                recorder.truth(t, plant.x, plant.y, plant.phi)
+                recorder.wait_for_space()
+            if progress is not None and k % 1000 == 0:
+                progress(k / n)
+            plant_step(ctrl.tau_right, ctrl.tau_left, h, substeps)
+    except (ArithmeticError, ValueError) as exc:  # OverflowError, a math domain error (cos of inf)
+        t_fail = k * h
+        if recorder is not None:
+            recorder.event("error", f"offline run of {sc.name} blew up at t = {t_fail:g} s: {exc}", t_fail)
+            recorder.close()
+        raise SimulationError(
+            f"{sc.source}: the simulation blew up numerically at t = {t_fail:.6g} s ({exc}): the scenario's "
+            "values (gains, plant, trajectory, robot) are outside what the closed loop can integrate"
+        ) from exc
     wall = time.perf_counter() - t0
     if recorder is not None:
         recorder.event("end", f"offline run of {sc.name}: {T:g} s", T)

@@ -121,6 +121,7 @@ class Limits:
         """``[drive]`` with these limits: stale feedback after the tolerance, bring-up's waits."""
         hb = self.heartbeat
         return DriveConfig(
+            watchdog_timeout=self.watchdog,
             protocol=protocol,
             stale_periods=self.periods(period),
             heartbeat_timeout=hb,
@@ -129,8 +130,8 @@ class Limits:
         )
 
     def loop_config(self, duration: float, period: float = 0.001) -> LoopConfig:
-        """``[loop]`` with these limits: the overrun limit is the tolerance."""
-        return LoopConfig(duration=duration, max_consecutive_overruns=self.periods(period))
+        """``[loop]`` with these limits: the overrun limit and the command gap are the tolerance."""
+        return LoopConfig(duration=duration, max_consecutive_overruns=self.periods(period), command_gap=self.tolerance)
 
     def describe(self) -> str:
         return (
@@ -187,6 +188,8 @@ def judge(
     - ``stale_feedback``: the emulator did not run for about the stale limit (its gap reaches the limit less two
       periods); the controller's own stalls skip ticks and cannot age feedback.
     - ``node_error`` (an emulated drive's watchdog): either side stalled for about the watchdog.
+    - ``command_gap``: the loop itself stalled for about the tolerance (its own gap between ticks shows it) while
+      its step is fast (median under half a period).
     """
     if code in (status.OK, status.NOT_ACTIVE):
         if record:
@@ -205,6 +208,8 @@ def judge(
         assert peer_gap >= stale_limit - 2 * period, why
     elif code == status.NODE_ERROR:
         assert max(loop_gap, peer_gap) >= lim.watchdog - 2 * period, why
+    elif code == status.COMMAND_GAP:
+        assert loop_gap >= lim.tolerance - 2 * period and step_median < 0.5 * period, why
     else:
         raise AssertionError(why)
     if record:  # the session's summary lists the real runs' stops (not the judge's own unit tests)

@@ -86,7 +86,7 @@ def test_bad_scenario_is_one_line_error(tmp_path: Path) -> None:
     )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
-        f"wmr-rt: error: {bad}: [controller.kinematic] k_x: must be > 0, got -1.0"
+        f"wmr-rt: error: {bad}: [controller.kinematic] k_x: must be in (0, 1000] 1/s, got -1.0"
     ]
     assert "Traceback" not in proc.stderr
     proc = subprocess.run(
@@ -95,8 +95,15 @@ def test_bad_scenario_is_one_line_error(tmp_path: Path) -> None:
     assert proc.returncode == 2 and "nope: no such scenario" in proc.stderr
 
 
-def test_bad_duration() -> None:
-    assert main(["sim", "line", "--duration", "-1"]) == 2
+@pytest.mark.parametrize("value", ["-1", "0", "nan", "inf", "-inf", "1e400", "soon"])
+def test_bad_duration(value: str, capsys: pytest.CaptureFixture[str]) -> None:
+    # argparse refuses it (usage + one error line, exit 2) before any scenario is loaded.
+    with pytest.raises(SystemExit) as exc:
+        main(["sim", "line", "--duration", value])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("wmr-rt sim: error: argument --duration: ")
 
 
 def test_sim_realtime_prints_loop_summary(capsys: pytest.CaptureFixture[str]) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -10,7 +11,7 @@ import pytest
 from hil.scenario import list_scenarios, load_scenario, scenario_from_dict
 from tests.conftest import scenario_dict
 from wmr_rt.config import load_controller_config
-from wmr_rt.config_loader import ConfigError
+from wmr_rt.config_loader import ConfigError, read_toml
 
 
 def _error(edit: Any) -> str:
@@ -45,18 +46,30 @@ def _del(path: str) -> Any:
     ("edit", "expected"),
     [
         (_set("controller.dynamic.Kv", [1.0, 1.0]), "bad.toml: [controller.dynamic] unknown key 'Kv'"),
-        (_set("controller.dynamic.K_v", [10.0, -1.0]), "bad.toml: [controller.dynamic] K_v: must be > 0, got -1.0"),
+        (
+            _set("controller.dynamic.K_v", [10.0, -1.0]),
+            "bad.toml: [controller.dynamic] K_v: must be in (0, 10000], got -1.0",
+        ),
         (_set("controller.dynamic.K_v", [10.0]), "bad.toml: [controller.dynamic] K_v: expected 2 entries, got 1"),
         (_set("controller.dynamic.alpha", "fast"), "bad.toml: [controller.dynamic] alpha: expected a number"),
         (_set("controller.dynamic.alpha", True), "bad.toml: [controller.dynamic] alpha: expected a number"),
-        (_set("controller.kinematic.k_x", 0.0), "bad.toml: [controller.kinematic] k_x: must be > 0, got 0.0"),
-        (_set("controller.period", -0.001), "bad.toml: [controller] period: must be > 0"),
+        (
+            _set("controller.kinematic.k_x", 0.0),
+            "bad.toml: [controller.kinematic] k_x: must be in (0, 1000] 1/s, got 0.0",
+        ),
+        (
+            _set("controller.period", -0.001),
+            "bad.toml: [controller] period: must be in [0.0001, 0.1] s (10 kHz to 10 Hz), got -0.001",
+        ),
         (_set("controller.period", 0.003), "bad.toml: [controller] switching.T_min: must be a whole multiple"),
-        (_set("robot.r", 0.0), "bad.toml: [robot] r: must be > 0, got 0.0"),
-        (_set("robot.b", -0.75), "bad.toml: [robot] b: must be > 0"),
-        (_set("plant.m_c", -36.0), "bad.toml: [plant] m_c: must be > 0, got -36.0"),
-        (_set("plant.I_c", 0), "bad.toml: [plant] I_c: must be > 0, got 0.0"),
-        (_set("controller.switching.forgetting", -1.0), "bad.toml: [controller.switching] forgetting: must be >= 0"),
+        (_set("robot.r", 0.0), "bad.toml: [robot] r: must be in [0.01, 2] m, got 0.0"),
+        (_set("robot.b", -0.75), "bad.toml: [robot] b: must be in [0.01, 5] m"),
+        (_set("plant.m_c", -36.0), "bad.toml: [plant] m_c: must be in [0.01, 10000] kg, got -36.0"),
+        (_set("plant.I_c", 0), "bad.toml: [plant] I_c: must be in [0.0001, 10000] kg m^2, got 0.0"),
+        (
+            _set("controller.switching.forgetting", -1.0),
+            "bad.toml: [controller.switching] forgetting: must be in [0, 1000] 1/s",
+        ),
         (_set("controller.switching.G1", [[1.0, 2.0], [2.0, 1.0]]), "G1: must be positive semi-definite"),
         (_set("controller.switching.G2", [[1.0, 0.5], [0.0, 1.0]]), "G2: must be symmetric"),
         (_set("controller.bank.models", [[1.0, 2.0]]), "bad.toml: [controller.bank] models[0]: expected 3 entries"),
@@ -69,11 +82,28 @@ def _del(path: str) -> Any:
         (_del("plant"), "bad.toml: missing table [plant]"),
         (_set("extra", 1), "bad.toml: unknown key 'extra'"),
         (_set("trajectory.kind", "spiral"), "bad.toml: [trajectory] kind: expected one of figure_eight"),
-        (_set("trajectory.R", -7.5), "bad.toml: [trajectory] R: must be > 0"),
+        (_set("trajectory.R", -7.5), "bad.toml: [trajectory] R: must be in (0, 10000] m"),
         (_set("initial.phi", 0.1), "bad.toml: [initial] give exactly one of 'phi'"),
-        (_set("sim.duration", 0.0), "bad.toml: [sim] duration: must be > 0"),
-        (_set("sim.plant_substeps", 0), "bad.toml: [sim] plant_substeps: must be >= 1"),
+        (_set("sim.duration", 0.0), "bad.toml: [sim] duration: must be in (0, 100000] s"),
+        (_set("sim.plant_substeps", 0), "bad.toml: [sim] plant_substeps: must be in [1, 1000]"),
         (_set("controller.dynamic.Gamma", [2.0, float("nan"), 2.0]), "Gamma[1]: must be finite"),
+        # Values that moved motors or switched off protections before the ranges (issue 13).
+        (
+            _set("controller.period", 10.0),
+            "[controller] period: must be in [0.0001, 0.1] s (10 kHz to 10 Hz), got 10.0",
+        ),
+        (
+            _set("controller.period", 1e-6),
+            "[controller] period: must be in [0.0001, 0.1] s (10 kHz to 10 Hz), got 1e-06",
+        ),
+        (_set("controller.bank.models", [[-29.0, 11.0, 5.0]]), "models: model 1 entry 0 (m): must be in (0, 10000] kg"),
+        (
+            _set("controller.bank.models", [[29.0, -1.0, 5.0]]),
+            "models: model 1 entry 1 (I): must be in (0, 10000] kg m^2",
+        ),
+        (_set("controller.kinematic.l_x", 1e30), "[controller.kinematic] l_x: must be in (0, 10] m/s, got 1e+30"),
+        (_set("controller.dynamic.K_v", [10**400, 1.0]), "[controller.dynamic] K_v[0]: too large for a number"),
+        (_set("trajectory.omega_r", 1.0), "[trajectory] R: the reference speed of Pa reaches 16.77 m/s, above 10 m/s"),
     ],
 )
 def test_config_errors_name_file_table_and_key(edit: Any, expected: str) -> None:
@@ -164,3 +194,158 @@ def test_robot_config_errors(tmp_path: Path) -> None:
     bad.write_text(text.replace("node_id = 1", "node_id = 0"))
     with pytest.raises(ConfigError, match=r"bad.toml: \[wheels\] left.node_id: both wheels use node id 0"):
         load_robot_config(bad)
+
+
+def _robot_toml() -> str:
+    return (Path(__file__).parent.parent / "configs" / "robot.toml").read_text()
+
+
+def _robot_error(tmp_path: Path, text: str) -> str:
+    from wmr_rt.robot_config import load_robot_config
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_robot_config(bad)
+    msg = str(err.value)
+    assert "\n" not in msg and msg.startswith(f"{bad}: ")
+    return msg[len(str(bad)) + 2 :]
+
+
+def _replace_key(text: str, table: str, key: str, value: str | None) -> str:
+    """``text`` with ``key`` of ``[table]`` set to ``value`` (None: the line removed); the key must be there."""
+    lines = text.splitlines()
+    start = (
+        lines.index(f"[{table}]")
+        if f"[{table}]" in lines
+        else next(i for i, line in enumerate(lines) if line.startswith(f"[{table}]"))
+    )
+    for i in range(start + 1, len(lines)):
+        if lines[i].startswith("["):
+            break
+        if lines[i].split("=")[0].strip() == key:
+            if value is None:
+                del lines[i]
+            else:
+                lines[i] = f"{key} = {value}"
+            return "\n".join(lines) + "\n"
+    raise AssertionError(f"no {key} in [{table}]")
+
+
+@pytest.mark.parametrize(
+    ("table", "key", "value", "expected"),
+    [
+        # The values issue 13 found accepted: each moved a motor or switched off a protection.
+        ("controller", "period", "10.0", "[controller] period: must be in [0.0001, 0.1] s (10 kHz to 10 Hz), got 10.0"),
+        (
+            "controller",
+            "period",
+            "1e-6",
+            "[controller] period: must be in [0.0001, 0.1] s (10 kHz to 10 Hz), got 1e-06",
+        ),
+        ("wheels.right", "torque_limit", "1e30", "[wheels.right] torque_limit: must be in (0, 100] N m at the motor"),
+        ("wheels.left", "speed_limit", "1e30", "[wheels.left] speed_limit: must be in (0, 500] motor turns/s"),
+        ("drive", "stale_periods", "1000000000", "[drive] stale_periods: must be in [1, 10000] control periods"),
+        ("drive", "heartbeat_timeout", "1e9", "[drive] heartbeat_timeout: must be in (0, 60] s, got 1000000000.0"),
+        ("drive", "closed_loop_timeout", "0", "[drive] closed_loop_timeout: must be in (0, 60] s, got 0.0"),
+        ("loop", "max_consecutive_overruns", "1000000000", "[loop] max_consecutive_overruns: must be in [1, 100000]"),
+        ("loop", "duration", "-1", "[loop] duration: must be in [0, 1e+07] s, got -1.0"),
+        ("loop", "duration", "nan", "[loop] duration: must be finite, got nan"),
+        ("loop", "command_gap", "0", "[loop] command_gap: must be in (0, 10] s, got 0.0"),
+        ("loop", "priority", "100", "[loop] priority: must be in [1, 99] SCHED_FIFO priority, got 100"),
+        ("bus", "bitrate", "5000000", "[bus] bitrate: must be in [10000, 1e+06] bit/s (classic CAN), got 5000000"),
+        ("wheels.right", "node_id", "64", "[wheels.right] node_id: must be in [0, 63], got 64"),
+        ("wheels.right", "gear_ratio", "0", "[wheels.right] gear_ratio: must be in [0.01, 1000] motor turns per wheel"),
+        # Nothing that moves a motor has a default.
+        ("wheels.right", "torque_limit", None, "[wheels.right] missing key 'torque_limit'"),
+        ("wheels.left", "direction", None, "[wheels.left] missing key 'direction'"),
+        ("wheels.left", "node_id", None, "[wheels.left] missing key 'node_id'"),
+        ("drive", "watchdog_timeout", None, "[drive] missing key 'watchdog_timeout'"),
+        # Limits that must agree: the loop notices before the drives' watchdog does.
+        (
+            "drive",
+            "stale_periods",
+            "100",
+            "[drive] stale_periods: 100 periods of 0.001 s = 0.1 s must be under the drives'",
+        ),
+        ("loop", "command_gap", "0.1", "[loop] command_gap: 0.1 s must be under [drive] watchdog_timeout 0.1 s"),
+        (
+            "loop",
+            "command_gap",
+            "0.0015",
+            "[loop] command_gap: 0.0015 s must be at least two control periods (0.002 s)",
+        ),
+        ("loop", "spin", "0.002", "[loop] spin: must be shorter than the control period 0.001 s, got 0.002"),
+    ],
+)
+def test_robot_config_ranges_and_required_keys(
+    tmp_path: Path, table: str, key: str, value: str | None, expected: str
+) -> None:
+    assert expected in _robot_error(tmp_path, _replace_key(_robot_toml(), table, key, value))
+
+
+@pytest.mark.parametrize("table", ["wheels", "drive"])
+def test_a_robot_config_must_name_its_wheels_and_drives(tmp_path: Path, table: str) -> None:
+    text = _robot_toml()
+    lines = [line for line in text.splitlines()]
+    kept: list[str] = []
+    skipping = False
+    for line in lines:
+        if line.startswith("["):
+            skipping = line.startswith(f"[{table}")
+        if not skipping:
+            kept.append(line)
+    assert f"missing table [{table}]" in _robot_error(tmp_path, "\n".join(kept) + "\n")
+
+
+def test_an_override_in_code_is_checked_as_a_file_is() -> None:
+    """``dataclasses.replace`` (a command line's --duration, a harness) bypasses the loader: the session checks the
+    whole configuration again before it opens anything."""
+    from dataclasses import replace
+
+    from wmr_rt.robot_config import check_robot_config, load_robot_config
+
+    cfg = load_robot_config(Path(__file__).parent.parent / "configs" / "robot.toml")
+    check_robot_config(cfg)
+    for bad, expected in [
+        (replace(cfg, loop=replace(cfg.loop, duration=float("nan"))), "[loop] duration: must be finite, got nan"),
+        (replace(cfg, loop=replace(cfg.loop, duration=-1.0)), "[loop] duration: must be in [0, 1e+07] s, got -1.0"),
+        (
+            replace(cfg, drive=replace(cfg.drive, heartbeat_timeout=1e9)),
+            "[drive] heartbeat_timeout: must be in (0, 60] s",
+        ),
+        (
+            replace(cfg, wheels=replace(cfg.wheels, right=replace(cfg.wheels.right, torque_limit=1e30))),
+            "[wheels.right] torque_limit: must be in (0, 100] N m at the motor",
+        ),
+    ]:
+        with pytest.raises(ConfigError, match=re.escape(expected)):
+            check_robot_config(bad)
+
+
+def test_numbers_at_the_extremes_are_one_line(tmp_path: Path) -> None:
+    text = _robot_toml()
+    assert "too large for a number" in _robot_error(tmp_path, _replace_key(text, "robot", "r", "1" + "0" * 400))
+    assert "must be in [1, 99]" in _robot_error(tmp_path, _replace_key(text, "loop", "priority", str(10**30)))
+    assert "nested too deeply" in _robot_error(tmp_path, "x = " + "[" * 100_000 + "]" * 100_000 + "\n")
+
+
+def test_the_config_reference_is_generated_from_the_code() -> None:
+    from wmr_rt.config_doc import render
+
+    doc = (Path(__file__).parent.parent / "docs" / "config.md").read_text()
+    assert doc == render(), "docs/config.md is stale: python -m wmr_rt.config_doc > docs/config.md"
+
+
+@pytest.mark.parametrize("device", ["/dev/zero", "/dev/full"])
+def test_a_device_is_never_read_as_a_config(device: str) -> None:
+    """Reading /dev/zero as TOML would never end (and fill memory): a file that is not regular is refused."""
+    with pytest.raises(ConfigError, match=f"^{device}: not a regular file$"):
+        read_toml(device)
+
+
+def test_a_huge_file_is_not_a_config(tmp_path: Path) -> None:
+    big = tmp_path / "big.toml"
+    big.write_bytes(b"# " + b"x" * (2 << 20) + b"\n")
+    with pytest.raises(ConfigError, match="too large for a configuration"):
+        read_toml(big)

@@ -28,7 +28,11 @@ def test_ids() -> None:
 
 def test_drive_decodes_turns_with_direction_and_gear() -> None:
     io = LoopbackIO()
-    drive = DriveIO(io, WheelConfig(node_id=0, direction=1, gear_ratio=2.0), WheelConfig(node_id=1, direction=-1))
+    drive = DriveIO(
+        io,
+        WheelConfig(node_id=0, direction=1, torque_limit=10.0, gear_ratio=2.0),
+        WheelConfig(node_id=1, direction=-1, torque_limit=10.0),
+    )
     payload = struct.pack("<ff", 3.0, -1.5)
     assert drive.on_frame(0, Cmd.GET_ENCODER_ESTIMATES, payload, 8) == FRAME_USED
     assert drive.right.angle == pytest.approx(3.0 * 2 * math.pi / 2.0)
@@ -55,7 +59,9 @@ def test_drive_decodes_turns_with_direction_and_gear() -> None:
 def test_drive_encodes_clamped_f32_torque() -> None:
     io = LoopbackIO()
     drive = DriveIO(
-        io, WheelConfig(node_id=0, direction=1, gear_ratio=4.0, torque_limit=2.0), WheelConfig(node_id=1, direction=-1)
+        io,
+        WheelConfig(node_id=0, direction=1, gear_ratio=4.0, torque_limit=2.0),
+        WheelConfig(node_id=1, direction=-1, torque_limit=10.0),
     )
     drive.encode(6.0, 3.3)
     right = io.sent(arbitration_id(0, Cmd.SET_INPUT_TORQUE)).data
@@ -165,3 +171,41 @@ def test_normal_end_sends_zero_torque() -> None:
     rig.loop.tick = tick  # type: ignore[method-assign]
     assert rig.loop.run(sched, 50) == COMPLETED
     assert rig.right.wheel_torque() == 0.0 and rig.left.wheel_torque() == 0.0
+
+
+@pytest.mark.parametrize(("stall", "stops"), [(0.040, False), (0.060, True)])
+def test_a_gap_in_the_loops_own_commands_is_a_safe_stop(stall: float, stops: bool) -> None:
+    """A stall inside one tick (simulated: the clock jumps by ``stall`` after its command went out): the next tick
+    finds the gap since the last torque command above the 50 ms limit, commands zero torque and stops with the
+    gap's length; a 40 ms stall stays under the limit and the loop runs on."""
+    from wmr_rt.scheduler import COMPLETED, TICK_STATUS, FixedRateScheduler, SimulatedClock
+
+    rig = LoopbackRig(load_scenario("paper-single"))
+    clock = SimulatedClock()
+    sched = FixedRateScheduler(rig.h, clock=clock.monotonic, sleep=clock.sleep, max_consecutive_overruns=1000)
+    loop = rig.loop
+    loop.command_gap = 0.05  # [s] as [loop] command_gap sets it
+    n = [0]
+
+    def tick(t: float) -> int:
+        n[0] += 1
+        rig.advance_plant(t)
+        rig.publish_feedback()
+        st = ControlLoop.tick(loop, t)
+        if n[0] == 100:
+            clock.advance(stall)  # the process was not scheduled for `stall` seconds after this tick's send
+        return st
+
+    loop.tick = tick  # type: ignore[method-assign]
+    result = loop.run(sched, 200)
+    if not stops:
+        assert result == COMPLETED and loop.status == status.OK
+        assert stall - 1e-9 <= loop.max_command_gap <= stall + rig.h + 1e-9
+        return
+    assert result == TICK_STATUS and n[0] == 101  # the tick after the stall
+    assert loop.status == status.COMMAND_GAP == rig.controller.status
+    assert stall - 1e-9 <= loop.stop_gap <= stall + rig.h + 1e-9  # the stall, plus at most the period's wait
+    assert rig.right.wheel_torque() == 0.0 and rig.left.wheel_torque() == 0.0
+    assert loop.describe_stop() == (
+        f"command_gap: {loop.stop_gap * 1e3:.1f} ms since the last torque command (limit 50.0 ms): the loop stalled"
+    )

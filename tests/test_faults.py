@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.faults import FaultInjector, FaultSpec, FaultyBus, parse_fault
+from hil.faults import KIND_KEYS, KINDS, FaultInjector, FaultSpec, FaultyBus, parse_fault
 from hil.hil_run import run_lockstep
 from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario, scenario_from_dict
@@ -53,11 +53,48 @@ def test_cli_fault_specs_parse_with_their_types() -> None:
         ("corrupt:mode=shuffle", r"mode: expected one of dlc, nan, inf, range"),
         ("silent:node=99", r"node: a node id 0..63 or -1"),
         ("latency:delay=-1", r"delay: must be >= 0"),
+        ("node_error:error=0x1ffffffff", r"'node_error:error=0x1ffffffff': error: error bits 0x1\.\.0xFFFFFFFF"),
+        ("node_error:error=-1", r"error: error bits"),
+        ("node_error:error=0", r"error: error bits"),
+        ("loss:seed=-1", r"seed: must be in 0 \.\. 2\*\*64 - 1"),
+        ("payload:factor=1e-300", r"factor: must be in \[0\.1, 10\]"),
+        ("loss:rate=0.5,rate=0.7", r"rate: given twice"),
+        ("loss:kind=silent", r"the kind is the text before ':'"),
+        ("silent:rate=0.5", r"rate: not a parameter of 'silent'"),
+        ("bus_off:node=1", r"node: not a parameter of 'bus_off'"),
+        ("corrupt:direction=both", r"direction: not a parameter of 'corrupt'"),
+        ("loss:start=1" + "0" * 400, r"start: must be finite"),
     ],
 )
 def test_bad_cli_fault_specs_name_the_problem(text: str, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         parse_fault(text)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_every_kind_takes_its_keys_and_refuses_the_others(kind: str) -> None:
+    valid = {
+        "node": "1",
+        "direction": "both",
+        "rate": "0.5",
+        "delay": "0.01",
+        "jitter": "0.01",
+        "mode": "dlc",
+        "error": "0x2000",
+        "factor": "2",
+        "limit": "0.5",
+    }
+    for key in ("start", "duration", "seed", *KIND_KEYS[kind]):
+        value = valid.get(key, "1")
+        assert parse_fault(f"{kind}:{key}={value}").kind == kind
+    for key in set(valid) - set(KIND_KEYS[kind]):
+        with pytest.raises(ConfigError, match=f"{key}: not a parameter of '{kind}'"):
+            parse_fault(f"{kind}:{key}={valid[key]}")
+    data = scenario_dict("paper-multi")
+    for key in set(valid) - set(KIND_KEYS[kind]):  # a scenario's [[faults]] the same way
+        data["faults"] = [{"kind": kind, key: 1}]
+        with pytest.raises(ConfigError, match=rf"with-faults\.toml: \[faults\[0\]\] {key}: not a parameter"):
+            scenario_from_dict(data, "with-faults.toml")
 
 
 def test_scenario_faults_table_loads_and_drives_the_run() -> None:
@@ -269,7 +306,8 @@ def test_faulty_bus_fails_sends_with_the_kernels_text_and_receives_nothing() -> 
 
 
 def test_implausible_encoder_estimates_are_counted_and_ignored() -> None:
-    drive = DriveIO(LoopbackIO(), WheelConfig(node_id=0, speed_limit=50.0), WheelConfig(node_id=1, direction=-1))
+    right = WheelConfig(node_id=0, direction=1, torque_limit=10.0, speed_limit=50.0)
+    drive = DriveIO(LoopbackIO(), right, WheelConfig(node_id=1, direction=-1, torque_limit=10.0))
     good = bytearray(ENCODER_ESTIMATES.pack(2.0, 49.0))
     drive.age_tick()  # a tick, as the loop does before it reads the frames
     assert drive.on_frame(0, Cmd.GET_ENCODER_ESTIMATES, good, 8) == FRAME_USED
@@ -284,8 +322,8 @@ def test_implausible_encoder_estimates_are_counted_and_ignored() -> None:
 
 def test_speed_limit_is_a_validated_config_key() -> None:
     data = scenario_dict("paper-multi")
-    data["wheels"] = {"right": {"node_id": 0, "speed_limit": -1.0}}
-    with pytest.raises(ConfigError, match=r"\[wheels\.right\] speed_limit: must be > 0"):
+    data["wheels"] = {"right": {"node_id": 0, "direction": 1, "torque_limit": 10.0, "speed_limit": -1.0}}
+    with pytest.raises(ConfigError, match=r"\[wheels\.right\] speed_limit: must be in \(0, 500\] motor turns/s"):
         scenario_from_dict(data, "bad-wheels.toml")
 
 

@@ -31,7 +31,11 @@ settings.register_profile("ci", max_examples=300, deadline=None, suppress_health
 settings.register_profile("long", max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck))
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
-DRIVE = DriveIO(LoopbackIO(), WheelConfig(node_id=0), WheelConfig(node_id=1, direction=-1))
+DRIVE = DriveIO(
+    LoopbackIO(),
+    WheelConfig(node_id=0, direction=1, torque_limit=10.0),
+    WheelConfig(node_id=1, direction=-1, torque_limit=10.0),
+)
 
 
 @given(st.integers(0, 63), st.integers(0, 31), st.binary(max_size=8), st.integers(0, 15))
@@ -163,3 +167,54 @@ def test_log_reader_on_cut_and_corrupted_files(tmp_path: Path, small_log: bytes,
     t = log.telemetry["t"]
     if not corrupt:  # a cut file reads back as a clean prefix of the run (a flipped bit may change a value)
         assert t.size == 0 or bool(np.all(np.diff(t) > 0))
+
+
+EXTREMES = st.one_of(
+    st.sampled_from([0, -1, 1, 63, 64, 99, 100, 10**9, -(10**9), 2**63, 10**400]),
+    st.sampled_from([0.0, -0.0, 1e-300, 5e-324, 1e-6, 1e30, -1e30, 1.7976931348623157e308, math.nan, math.inf]),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.integers(),
+    LEAVES,
+    st.lists(st.lists(st.floats(allow_nan=True), max_size=4), max_size=3),
+)
+
+
+def _robot_dict() -> dict[str, Any]:
+    return read_toml(Path(__file__).parent.parent / "configs" / "robot.toml")
+
+
+def _leaves(d: dict[str, Any], prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    out: list[tuple[str, ...]] = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.extend(_leaves(v, (*prefix, k)))
+        else:
+            out.append((*prefix, k))
+    return out
+
+
+ROBOT_KEYS = sorted(_leaves(_robot_dict()))
+
+
+@given(st.lists(st.tuples(st.sampled_from(ROBOT_KEYS), EXTREMES), min_size=1, max_size=3))
+def test_robot_config_at_the_extremes(edits: list[tuple[tuple[str, ...], Any]]) -> None:
+    """Up to three keys of the robot file set to extreme numbers (or the wrong type): either a one-line ConfigError
+    naming the file, or a configuration inside every range (check_robot_config passes on what the loader let in)."""
+    from wmr_rt.robot_config import check_robot_config, robot_config_from_dict
+
+    d = _robot_dict()
+    for path, value in edits:
+        t = d
+        for k in path[:-1]:
+            t = t[k]
+        t[path[-1]] = value
+    try:
+        cfg = robot_config_from_dict(d, "fuzz.toml")
+    except ConfigError as exc:
+        msg = str(exc)
+        assert msg.startswith("fuzz.toml") and "\n" not in msg
+        return
+    check_robot_config(cfg)
+    assert 0.0 < cfg.wheels.right.torque_limit <= 100.0 and 0.0 < cfg.wheels.left.torque_limit <= 100.0
+    assert cfg.drive.stale_periods * cfg.controller.period < cfg.drive.watchdog_timeout <= 10.0
+    assert 1e-4 <= cfg.controller.period <= 0.1 and cfg.loop.command_gap < cfg.drive.watchdog_timeout

@@ -4,6 +4,7 @@ a real-time run, and a two-process run over slcan on a pseudo-terminal."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -130,6 +131,48 @@ def judge_hil(lim: Limits, res: HilResult) -> str:
     )
 
 
+def test_a_stalled_loop_stops_on_its_command_gap_before_the_drives_watchdog(tmp_path: Path) -> None:
+    """In real time, one tick stalls (it sleeps 1.5x the command-gap limit, under the drives' watchdog): the next
+    tick finds the gap since its last torque command, sends zero torque and stops with ``command_gap`` and the
+    gap's length, in the report and in the flight log; the drives were still armed (no watchdog trip) and end
+    IDLE."""
+    from wmr_rt import status
+
+    lim = limits("tracking")
+    h = 0.001
+    stall = 1.5 * lim.tolerance  # the command-gap limit is the tolerance; the watchdog twice it
+    stalled = [math.nan]
+
+    def on_tick(t: float, loop: ControlLoop) -> None:
+        if t >= 0.5 and stalled[0] != stalled[0]:
+            stalled[0] = t
+            time.sleep(stall)
+
+    log_path = tmp_path / "gap.mcap"
+    res = run_realtime(
+        load_scenario("line"),
+        duration=3.0,
+        stale_periods=lim.periods(h),
+        watchdog_timeout=lim.watchdog,
+        max_consecutive_overruns=lim.periods(h),
+        timeouts=lim.timeouts(),
+        on_tick=on_tick,
+        command_gap=lim.tolerance,
+        log_path=log_path,
+    )
+    note = f"{res.result}: {res.stop_reason}; {lim.describe()}"
+    assert res.status == status.COMMAND_GAP, note
+    assert res.stop_time > stalled[0], note  # the tick after the stall
+    rep = res.report
+    assert rep is not None
+    gap_ms = float(rep.stop_reason.split(": ")[1].split(" ms")[0])
+    assert stall * 1e3 <= gap_ms < (stall + lim.tolerance) * 1e3, note
+    assert rep.stop_reason.endswith(f"(limit {lim.tolerance * 1e3:.1f} ms): the loop stalled"), note
+    assert all("IDLE" in s and "error 0x0" in s for s in res.axis_states), (res.axis_states, note)
+    events = [text for _, _, text in load(log_path).events]
+    assert any(e.startswith("safe stop at t = ") and f"command_gap: {gap_ms:.1f} ms" in e for e in events), events
+
+
 def test_realtime_hil_tracks_the_figure_eight() -> None:
     """10 s of the figure-eight in real time. What must hold whatever the scheduler does: the drives end IDLE,
     every tick's two commands reached them; tracking as below over a run that completed, and the initial error
@@ -184,8 +227,10 @@ SIGTERM_SCRIPT = textwrap.dedent(
     port.emulator = emu
     rt = RealtimeEmulator(emu, port.pump)
     rt.start()
-    drive = DriveConfig(stale_periods=stale, heartbeat_timeout=waits, version_timeout=waits, closed_loop_timeout=waits)
-    cfg = robot_config_for(sc, loop=LoopConfig(duration=0.0, max_consecutive_overruns=overruns), drive=drive)
+    drive = DriveConfig(watchdog_timeout=watchdog, stale_periods=stale, heartbeat_timeout=waits,
+                        version_timeout=waits, closed_loop_timeout=waits)
+    loop = LoopConfig(duration=0.0, max_consecutive_overruns=overruns, command_gap=0.5 * watchdog)
+    cfg = robot_config_for(sc, loop=loop, drive=drive)
     print("READY", flush=True)
     rep = run_robot(cfg, io=PythonCanIO(robot_bus), log=lambda m: print(m, flush=True), log_path=log_path)
     rt.stop()

@@ -21,6 +21,7 @@ def test_limits_are_times_and_counts_derived_from_them() -> None:
     assert LIM.periods(H) == 250 and LIM.periods(0.01) == 25
     assert LIM.watchdog == 0.5  # beyond the stale limit: the controller sees missing feedback first
     assert LIM.drive_config(H).stale_periods == 250 and LIM.loop_config(1.0, H).max_consecutive_overruns == 250
+    assert LIM.loop_config(1.0, H).command_gap == 0.25 < LIM.drive_config(H).watchdog_timeout == 0.5
     assert LIM.timeouts().heartbeat == LIM.heartbeat >= 2.0
     assert "250 ms" in LIM.describe() and "host" in LIM.describe()
 
@@ -49,6 +50,14 @@ def test_the_overrun_limit_passes_only_with_a_fast_step() -> None:
     assert _judge(status.OVERRUN_LIMIT, step=200e-6) == STALL_STOP
     with pytest.raises(AssertionError):  # a step slower than half its period: the code, not the machine
         _judge(status.OVERRUN_LIMIT, step=800e-6)
+
+
+def test_a_command_gap_needs_the_loops_own_stall_of_the_tolerance_and_a_fast_step() -> None:
+    assert _judge(status.COMMAND_GAP, loop_gap=0.3) == STALL_STOP
+    with pytest.raises(AssertionError):  # the emulator's stall cannot delay the loop's commands
+        _judge(status.COMMAND_GAP, loop_gap=0.01, peer_gap=1.0)
+    with pytest.raises(AssertionError):  # a slow step: the code, not the machine
+        _judge(status.COMMAND_GAP, loop_gap=0.3, step=800e-6)
 
 
 @pytest.mark.parametrize("code", [status.BUS_ERROR, status.NONFINITE_INPUT, status.NONFINITE_OUTPUT, status.SAFE_STOP])

@@ -142,8 +142,9 @@ SIGNAL_SCRIPT = textwrap.dedent(
         emu.left.silent = True  # bring-up waits for its heartbeat: the signal comes meanwhile
     rt = RealtimeEmulator(emu, port.pump)
     rt.start()
-    drive = DriveConfig(stale_periods=2000, heartbeat_timeout=30.0, closed_loop_timeout=30.0)
-    cfg = robot_config_for(sc, loop=LoopConfig(duration=0.0, max_consecutive_overruns=2000), drive=drive)
+    drive = DriveConfig(watchdog_timeout=5.0, stale_periods=2000, heartbeat_timeout=30.0, closed_loop_timeout=30.0)
+    loop = LoopConfig(duration=0.0, max_consecutive_overruns=2000, command_gap=2.0)
+    cfg = robot_config_for(sc, loop=loop, drive=drive)
     timeouts = Timeouts(heartbeat=30.0, closed_loop=30.0, shutdown=3.0 if phase == "shutdown" else 0.3)
 
     def echo(msg):

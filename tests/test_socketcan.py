@@ -224,6 +224,8 @@ def test_interface_down_is_a_bus_error_and_a_safe_stop(interface: str, tmp_path:
     assert rep.counters["ticks"] == 201  # the tick after the link went down
     text = "\n".join(messages)
     assert "Network is down" in text, text  # the interface's own message (ENETDOWN)
+    if interface == "raw":  # the receiver saw the link go down too, and the stop says so (with the count)
+        assert "receive error: [Errno 100] Network is down (1 receive error" in rep.stop_reason, rep.stop_reason
     from wmr_rt.flightlog.reader import load
 
     log = load(tmp_path / "down.mcap")
@@ -254,4 +256,87 @@ def test_error_frames_are_counted_and_ignored() -> None:
         assert io.ignored == 1 and calls == []
     finally:
         tx.close()
+        io.close()
+
+
+def _receiver(io: RawCanIO) -> Any:
+    return io._thread
+
+
+def test_raw_can_io_close_is_bounded_on_vcan() -> None:
+    """A raw CAN socket has no shutdown(): close() must still end the receiver blocked in recv, promptly."""
+    io = RawCanIO.open("vcan0")
+    io.poll(lambda *f: 0)  # the receiver runs, blocked on a silent bus
+    rx = _receiver(io)
+    assert rx is not None and rx.is_alive()
+    time.sleep(0.05)
+    t0 = time.monotonic()
+    io.close()
+    took = time.monotonic() - t0
+    assert not rx.is_alive(), "the receiver thread outlived close()"
+    assert took < 0.5, f"close() took {took:.3f} s"
+
+
+def test_raw_receiver_survives_the_interface_going_down() -> None:
+    """vcan1 down (ENETDOWN on the receiver) and up again: the error is counted and named, feedback resumes."""
+    import can
+
+    io = RawCanIO.open("vcan1")
+    peer = _bus("vcan1")
+    got: list[bytes] = []
+
+    def handler(node: int, cmd: int, data: Any, dlc: int) -> int:
+        got.append(bytes(data[:dlc]))
+        return 0
+
+    def exchange(payload: bytes) -> bool:
+        peer.send(can.Message(arbitration_id=0x009, data=payload, is_extended_id=False))
+        deadline = time.monotonic() + 2.0
+        while payload not in got and time.monotonic() < deadline:
+            io.poll(handler)
+            time.sleep(0.001)
+        return payload in got
+
+    try:
+        assert exchange(b"\x01" * 8)
+        subprocess.run(["ip", "link", "set", "vcan1", "down"], check=True)
+        deadline = time.monotonic() + 2.0
+        while io.rx_errors < 1 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert io.rx_errors == 1, io.last_error
+        assert io.last_error == "receive error: [Errno 100] Network is down (1 receive error, none received since)"
+        subprocess.run(["ip", "link", "set", "vcan1", "up"], check=True)
+        peer.shutdown()  # its socket holds the ENETDOWN too (its next send would fail with it): a fresh one
+        peer = _bus("vcan1")
+        assert exchange(b"\x02" * 8), (io.rx_errors, io.last_error)
+        assert io.last_error.endswith("(1 receive error, 1 frames received since)")
+        rx = _receiver(io)
+        assert rx is not None and rx.is_alive()
+    finally:
+        subprocess.run(["ip", "link", "set", "vcan1", "up"], check=True)
+        io.close()
+        peer.shutdown()
+
+
+def test_raw_receiver_gets_the_real_time_policy() -> None:
+    """As root in the VM the policy really applies: SCHED_FIFO one above the loop, the loop's CPU."""
+    from wmr_rt import rt_setup
+
+    io = RawCanIO.open("vcan0")
+    req = rt_setup.RtRequest(realtime=True, priority=10, cpu=0, mlock=False, dma_latency=False, freeze_gc=False)
+    try:
+        threads = io.own_threads()
+        ((name, tid),) = threads
+        rep = rt_setup.apply(req, threads)
+        try:
+            assert f"{name} (thread {tid}): SCHED_FIFO priority 11" in rep.applied, (rep.applied, rep.warnings)
+            assert os.sched_getscheduler(tid) == os.SCHED_FIFO
+            assert os.sched_getparam(tid).sched_priority == 11
+            assert os.sched_getaffinity(tid) == {0}
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO  # the calling (control) thread, at 10
+        finally:
+            rt_setup.restore(rep)
+        assert os.sched_getscheduler(tid) == os.SCHED_OTHER
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    finally:
         io.close()

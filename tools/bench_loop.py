@@ -54,16 +54,14 @@ def ours(rate: float, seconds: float, realtime: bool, spin: float) -> dict[str, 
         sched.run(rig.tick, float(n))
     finally:
         rt_setup.restore(report)
-    lat, dur, _ = sched.stats.recorded()
-    s = sched.stats.summary()
-    q = np.percentile(lat, [50, 99, 99.9]) * 1e6
+    s = sched.stats.summary()  # percentiles over every tick, from the loop's fixed-memory histograms
     return {
-        "p50": float(q[0]),
-        "p99": float(q[1]),
-        "p999": float(q[2]),
-        "max": float(lat.max() * 1e6),
+        "p50": s.lateness_median * 1e6,
+        "p99": s.lateness_p99 * 1e6,
+        "p999": s.lateness_p999 * 1e6,
+        "max": s.lateness_max * 1e6,
         "missed": float(s.missed),
-        "step_p50": float(np.median(dur) * 1e6),
+        "step_p50": s.duration_median * 1e6,
     }
 
 

@@ -19,8 +19,6 @@ import timeit
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from hil.rig import LoopbackRig
 from hil.scenario import load_scenario
 from wmr_rt.flightlog.cdr import encoder
@@ -72,15 +70,13 @@ def loop_run(seconds: float, record: str) -> dict[str, float]:
         if recorder is not None:
             recorder.close()
     size = (Path(tmp.name) / "bench.mcap").stat().st_size if record else 0
-    lat, dur, _ = sched.stats.recorded()
-    q = np.percentile(lat, [50, 99, 99.9]) * 1e6
-    d = np.percentile(dur, [50, 99]) * 1e6
+    s = sched.stats.summary()  # percentiles over every tick, from the loop's fixed-memory histograms
     out = {
-        "lat50": q[0],
-        "lat99": q[1],
-        "lat999": q[2],
-        "step50": d[0],
-        "step99": d[1],
+        "lat50": s.lateness_median * 1e6,
+        "lat99": s.lateness_p99 * 1e6,
+        "lat999": s.lateness_p999 * 1e6,
+        "step50": s.duration_median * 1e6,
+        "step99": s.duration_p99 * 1e6,
         "missed": sched.stats.missed_total,
     }
     if recorder is not None:

@@ -29,7 +29,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -42,6 +42,7 @@ from hil.scenario import Scenario, load_scenario
 from wmr_rt.bringup import Timeouts
 from wmr_rt.control_loop import ControlLoop
 from wmr_rt.flightlog.reader import LogError, load
+from wmr_rt.outputs import OutputError, check_writable_dir
 from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig
 from wmr_rt.run import run_robot
 
@@ -352,9 +353,12 @@ def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start:
             cfg = robot_config_for(
                 sc,
                 bus=BusConfig(interface="slcan", channel=line.split()[1], bitrate=1_000_000, sleep_after_open=0.0),
-                loop=LoopConfig(duration=case.duration, max_consecutive_overruns=rt.overruns),
+                loop=LoopConfig(
+                    duration=case.duration, max_consecutive_overruns=rt.overruns, command_gap=0.5 * rt.watchdog
+                ),
                 # slcan carries feedback every 5 ms (hil.emulator_main) and this VM stalls: as in tests/test_hil.py.
                 drive=DriveConfig(
+                    watchdog_timeout=rt.watchdog,
                     stale_periods=rt.stale_periods,
                     heartbeat_timeout=rt.waits,
                     version_timeout=rt.waits,
@@ -460,13 +464,18 @@ def format_table(rows: list[tuple[Case, Row]]) -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
-    """Command line."""
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line (an output folder that cannot be written: one line, exit status 2, before any run)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--mode", choices=("lockstep", "realtime", "both"), default="both")
     ap.add_argument("--quick", action="store_true", help="the payload step at 8 s instead of 30 s")
     ap.add_argument("--out", type=Path, default=Path("out/faults"), help="folder of the flight logs")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    try:
+        check_writable_dir(args.out, "--out folder")
+    except OutputError as exc:
+        print(f"fault_campaign: error: {exc}", file=sys.stderr)
+        return 2
     modes = ("lockstep", "realtime") if args.mode == "both" else (args.mode,)
     t0 = time.monotonic()
     rows = run_campaign(modes, args.quick, args.out, lambda s: print(f"  running {s}", file=sys.stderr, flush=True))

@@ -16,14 +16,16 @@ from collections.abc import Sequence
 from importlib.metadata import entry_points
 
 from wmr_rt import __version__
+from wmr_rt.cli_args import OneLineParser
 from wmr_rt.config_loader import ConfigError
+from wmr_rt.outputs import OutputError
 
 ENTRY_POINT_GROUP = "wmr_rt.commands"
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every registered subcommand."""
-    parser = argparse.ArgumentParser(prog="wmr-rt", description="Trajectory-tracking controller for wheeled robots")
+    parser = OneLineParser(prog="wmr-rt", description="Trajectory-tracking controller for wheeled robots")
     parser.add_argument("--version", action="version", version=f"wmr-rt {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
@@ -46,7 +48,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         code: int = func(args)
-    except ConfigError as exc:
+    except (ConfigError, OutputError) as exc:
         print(f"wmr-rt: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

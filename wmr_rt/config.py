@@ -14,9 +14,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from wmr_rt.config_loader import ConfigError, build, read_toml
+from wmr_rt.config_loader import ConfigError, build, in_range, quantity, range_text, read_toml
 
 __all__ = [
+    "EMULATED_WHEELS",
     "CircleConfig",
     "ConfigError",
     "ControllerConfig",
@@ -40,50 +41,75 @@ __all__ = [
 ]
 
 
-def _pos(unit: str) -> dict[str, Any]:
-    """Field metadata: a positive quantity in ``unit``."""
-    return {"check": "positive", "unit": unit}
+#: Physical ceilings of what this controller may command (the ranges are in docs/config.md).
+MAX_MOTOR_TORQUE = 100.0  # [N m] at the motor: above any motor an ODrive drives (ODrive Pro: 120 A peak)
+MAX_MOTOR_SPEED = 500.0  # [turns/s] at the motor (30 000 rpm)
+MAX_REFERENCE_SPEED = 10.0  # [m/s] of the reference point Pa
+MAX_MODELS = 64  # identification models in the bank
+#: theta = [m, I, m_c d] of every model: (unit, name), low end, high end, low end open.
+THETA_RANGES = (
+    (("kg", "m"), 0.0, 1e4, True),
+    (("kg m^2", "I"), 0.0, 1e4, True),
+    (("kg m", "m_c d"), -1e4, 1e4, False),
+)
+_POSITION = quantity("m", -1e6, 1e6)
+
+
+def _check_speed(where: str, key: str, speed: float) -> None:
+    if not speed <= MAX_REFERENCE_SPEED:
+        raise ConfigError(
+            f"{where} {key}: the reference speed of Pa reaches {speed:.4g} m/s, above {MAX_REFERENCE_SPEED:g} m/s"
+        )
 
 
 @dataclass(frozen=True)
 class RobotGeometry:
     """Geometry the controller knows (Table 1)."""
 
-    r: float = field(metadata=_pos("m"))  # driving wheel radius
-    b: float = field(metadata=_pos("m"))  # half of the distance between the two wheels (2b = track width)
-    # Distance from P0 (axle midpoint) to the tracked point Pa; a > 0 makes T of (14) invertible.
-    a: float = field(metadata=_pos("m"))
+    r: float = field(metadata=quantity("m", 0.01, 2.0))  # driving wheel radius
+    # Half of the distance between the two wheels (2b = track width).
+    b: float = field(metadata=quantity("m", 0.01, 5.0))
+    # Distance from P0 (axle midpoint) to the tracked point Pa; a > 0 makes T of (14) invertible, and its inverse
+    # (1/a in the heading row) multiplies every velocity error: 1 cm at least.
+    a: float = field(metadata=quantity("m", 0.01, 5.0))
 
 
 @dataclass(frozen=True)
 class KinematicGains:
     """Gains of the kinematic controller (17)."""
 
-    k_x: float = field(metadata=_pos("1/s"))
-    k_y: float = field(metadata=_pos("1/s"))
-    l_x: float = field(metadata=_pos("m/s"))  # saturation constants; the paper prints I_x, I_y (decision D4)
-    l_y: float = field(metadata=_pos("m/s"))
+    k_x: float = field(metadata=quantity("1/s", 0.0, 1e3, lo_open=True))
+    k_y: float = field(metadata=quantity("1/s", 0.0, 1e3, lo_open=True))
+    # Saturation constants (the paper prints I_x, I_y, decision D4): they bound the correction (17) adds to the
+    # reference velocity of Pa, so they move the motors.
+    l_x: float = field(metadata=quantity("m/s", 0.0, 10.0, lo_open=True))
+    l_y: float = field(metadata=quantity("m/s", 0.0, 10.0, lo_open=True))
 
 
 @dataclass(frozen=True)
 class DynamicGains:
     """Gains of the adaptive dynamic controller (18)-(28). Diagonal matrices are given by their diagonal."""
 
-    K_v: tuple[float, ...] = field(metadata={"check": "positive", "length": 2})  # K_v of (26), diag
-    lam: tuple[float, ...] = field(metadata={"check": "positive", "length": 2, "unit": "1/s"})  # lambda of (18)
+    K_v: tuple[float, ...] = field(metadata={**quantity("", 0.0, 1e4, lo_open=True), "length": 2})  # (26), diag
+    lam: tuple[float, ...] = field(metadata={**quantity("1/s", 0.0, 1e4, lo_open=True), "length": 2})  # (18)
     # Gamma of (28), diag. Zero is allowed: it freezes the estimate (used to test the non-adaptive law).
-    Gamma: tuple[float, ...] = field(metadata={"check": "nonnegative", "length": 3})
-    alpha: float = field(metadata=_pos("1/s"))  # identification filter alpha/(s+alpha)
+    Gamma: tuple[float, ...] = field(metadata={**quantity("", 0.0, 1e4), "length": 3})
+    alpha: float = field(metadata=quantity("1/s", 0.0, 1e4, lo_open=True))  # identification filter alpha/(s+alpha)
 
 
 @dataclass(frozen=True)
 class SwitchingParams:
     """Cost (55) and the permissible switching sequence (42)-(43)."""
 
-    T_min: float = field(metadata=_pos("s"))  # dwell time; checks happen only at t = k*T_min (decision D9)
-    G1: tuple[tuple[float, ...], ...] = field(default=((1.0, 0.0), (0.0, 1.0)), metadata={"length": (2, 2)})
-    G2: tuple[tuple[float, ...], ...] = field(default=((1.0, 0.0), (0.0, 1.0)), metadata={"length": (2, 2)})
-    forgetting: float = field(default=1.0, metadata={"check": "nonnegative", "unit": "1/s"})  # lambda of (55)
+    # Dwell time; checks happen only at t = k*T_min (decision D9).
+    T_min: float = field(metadata=quantity("s", 0.0, 60.0, lo_open=True))
+    G1: tuple[tuple[float, ...], ...] = field(
+        default=((1.0, 0.0), (0.0, 1.0)), metadata={**quantity("", -1e6, 1e6), "length": (2, 2)}
+    )
+    G2: tuple[tuple[float, ...], ...] = field(
+        default=((1.0, 0.0), (0.0, 1.0)), metadata={**quantity("", -1e6, 1e6), "length": (2, 2)}
+    )
+    forgetting: float = field(default=1.0, metadata=quantity("1/s", 0.0, 1e3))  # lambda of (55)
 
     def validate(self, where: str) -> None:
         for name in ("G1", "G2"):
@@ -105,6 +131,17 @@ class ModelBankConfig:
     def validate(self, where: str) -> None:
         if len(self.models) == 0:
             raise ConfigError(f"{where} models: needs at least one model")
+        if len(self.models) > MAX_MODELS:
+            raise ConfigError(f"{where} models: at most {MAX_MODELS} models, got {len(self.models)}")
+        for j, th in enumerate(self.models, start=1):
+            # A model is a robot: positive mass and inertia whether or not the projection is on (a negative
+            # estimate inverts the torque the law asks for).
+            for i, (what, lo, hi, lo_open) in enumerate(THETA_RANGES):
+                meta = quantity(what[0], lo, hi, lo_open=lo_open)
+                if not in_range(th[i], meta):
+                    raise ConfigError(
+                        f"{where} models: model {j} entry {i} ({what[1]}): must be in {range_text(meta)}, got {th[i]!r}"
+                    )
         if not 1 <= self.initial_active <= len(self.models):
             raise ConfigError(
                 f"{where} initial_active: must be between 1 and {len(self.models)}, got {self.initial_active}"
@@ -116,8 +153,8 @@ class ProjectionConfig:
     """Optional box projection of every theta_hat_j onto the compact parameter set."""
 
     enabled: bool = False
-    theta_min: tuple[float, ...] = field(default=(), metadata={"length": None})
-    theta_max: tuple[float, ...] = field(default=(), metadata={"length": None})
+    theta_min: tuple[float, ...] = field(default=(), metadata={**quantity("", -1e4, 1e4), "length": None})
+    theta_max: tuple[float, ...] = field(default=(), metadata={**quantity("", -1e4, 1e4), "length": None})
 
     def validate(self, where: str) -> None:
         if not self.enabled:
@@ -137,7 +174,7 @@ class ProjectionConfig:
 class ControllerConfig:
     """The ``[controller]`` table: the fixed control period h, gains, model bank, switching, projection."""
 
-    period: float = field(metadata=_pos("s"))
+    period: float = field(metadata=quantity("s", 1e-4, 0.1, why="10 kHz to 10 Hz"))
     kinematic: KinematicGains
     dynamic: DynamicGains
     switching: SwitchingParams
@@ -180,31 +217,40 @@ def controller_config_from_table(table: Any, source: str, name: str = "controlle
 class WheelConfig:
     """One driven wheel's motor controller: CAN node, mounting and limits."""
 
-    node_id: int  # ODrive axis node id, 0..63
-    direction: int = 1  # +1, or -1 for the mirrored motor: wheel forward = direction * motor positive
-    gear_ratio: float = field(default=1.0, metadata=_pos("motor turns per wheel turn"))
-    torque_limit: float = field(default=10.0, metadata=_pos("N m at the motor"))
+    node_id: int = field(metadata=quantity("", 0, 63))  # ODrive axis node id (CAN Simple: 6 bits)
+    # +1, or -1 for the mirrored motor: wheel forward = direction * motor positive. No default: a wrong sign
+    # drives the robot in circles.
+    direction: int
+    # The largest torque ever commanded to this motor. No default: it is the robot's.
+    torque_limit: float = field(metadata=quantity("N m at the motor", 0.0, MAX_MOTOR_TORQUE, lo_open=True))
+    gear_ratio: float = field(default=1.0, metadata=quantity("motor turns per wheel turn", 0.01, 1000.0))
     # Encoder estimates beyond this speed are implausible (a corrupted frame): counted and ignored.
-    speed_limit: float = field(default=200.0, metadata=_pos("motor turns/s"))
+    speed_limit: float = field(default=200.0, metadata=quantity("motor turns/s", 0.0, MAX_MOTOR_SPEED, lo_open=True))
 
     def validate(self, where: str) -> None:
-        if not 0 <= self.node_id <= 63:
-            raise ConfigError(f"{where} node_id: must be in 0..63, got {self.node_id}")
         if self.direction not in (1, -1):
             raise ConfigError(f"{where} direction: must be 1 or -1, got {self.direction}")
 
 
 @dataclass(frozen=True)
 class WheelsConfig:
-    """The two drives. Defaults: right node 0, left node 1 mounted mirrored, direct drive, a limit the paper's
-    robot never reaches (its initial transient asks for about 60 N m)."""
+    """The two drives, each named in full (``[wheels.right]``, ``[wheels.left]``): no defaults for what moves a
+    motor. (:data:`EMULATED_WHEELS` is the pair the shipped scenarios drive in emulation.)"""
 
-    right: WheelConfig = field(default_factory=lambda: WheelConfig(node_id=0, direction=1, torque_limit=200.0))
-    left: WheelConfig = field(default_factory=lambda: WheelConfig(node_id=1, direction=-1, torque_limit=200.0))
+    right: WheelConfig
+    left: WheelConfig
 
     def validate(self, where: str) -> None:
         if self.right.node_id == self.left.node_id:
             raise ConfigError(f"{where} left.node_id: both wheels use node id {self.left.node_id}")
+
+
+#: The pair the shipped scenarios drive in emulation (hil): right node 0, left node 1 mounted mirrored, direct
+#: drive, a limit the paper's robot never reaches (its initial transient asks for about 60 N m).
+EMULATED_WHEELS = WheelsConfig(
+    right=WheelConfig(node_id=0, direction=1, torque_limit=MAX_MOTOR_TORQUE),
+    left=WheelConfig(node_id=1, direction=-1, torque_limit=MAX_MOTOR_TORQUE),
+)
 
 
 # --- trajectories -----------------------------------------------------------------------------------------
@@ -215,10 +261,14 @@ class FigureEightConfig:
     """The figure-eight of (56): x_r = x_g + R sin(2 omega_r t), y_r = y_g + R sin(omega_r t)."""
 
     kind: str
-    x_g: float = field(metadata={"unit": "m"})
-    y_g: float = field(metadata={"unit": "m"})
-    omega_r: float = field(metadata=_pos("rad/s"))
-    R: float = field(metadata=_pos("m"))
+    x_g: float = field(metadata=_POSITION)
+    y_g: float = field(metadata=_POSITION)
+    omega_r: float = field(metadata=quantity("rad/s", 0.0, 10.0, lo_open=True))
+    R: float = field(metadata=quantity("m", 0.0, 1e4, lo_open=True))
+
+    def validate(self, where: str) -> None:
+        # |h_d'| peaks at R omega_r sqrt(4 + 1) (at t = 0); the reference speed moves the motors.
+        _check_speed(where, "R", self.R * self.omega_r * math.sqrt(5.0))
 
 
 @dataclass(frozen=True)
@@ -226,15 +276,16 @@ class CircleConfig:
     """x = x_c + radius cos(omega t + phase), y = y_c + radius sin(omega t + phase); omega < 0 turns clockwise."""
 
     kind: str
-    x_c: float = field(metadata={"unit": "m"})
-    y_c: float = field(metadata={"unit": "m"})
-    radius: float = field(metadata=_pos("m"))
-    omega: float = field(metadata={"unit": "rad/s"})
-    phase: float = field(default=0.0, metadata={"unit": "rad"})
+    x_c: float = field(metadata=_POSITION)
+    y_c: float = field(metadata=_POSITION)
+    radius: float = field(metadata=quantity("m", 0.0, 1e4, lo_open=True))
+    omega: float = field(metadata=quantity("rad/s", -10.0, 10.0))
+    phase: float = field(default=0.0, metadata=quantity("rad", -1e3, 1e3))
 
     def validate(self, where: str) -> None:
         if self.omega == 0.0:
             raise ConfigError(f"{where} omega: must be non-zero")
+        _check_speed(where, "radius", self.radius * abs(self.omega))
 
 
 @dataclass(frozen=True)
@@ -242,10 +293,10 @@ class LineConfig:
     """A straight line at constant speed: (x0, y0) + speed * t * (cos heading, sin heading)."""
 
     kind: str
-    x0: float = field(metadata={"unit": "m"})
-    y0: float = field(metadata={"unit": "m"})
-    heading: float = field(metadata={"unit": "rad"})
-    speed: float = field(metadata=_pos("m/s"))
+    x0: float = field(metadata=_POSITION)
+    y0: float = field(metadata=_POSITION)
+    heading: float = field(metadata=quantity("rad", -1e3, 1e3))
+    speed: float = field(metadata=quantity("m/s", 0.0, MAX_REFERENCE_SPEED, lo_open=True))
 
 
 TrajectoryConfig = FigureEightConfig | CircleConfig | LineConfig
@@ -271,12 +322,12 @@ def trajectory_from_table(table: Any, source: str, name: str = "trajectory") -> 
 class InitialPose:
     """Initial pose: (x, y) is the point Pa (decision D2), phi the heading; given as phi [rad] or phi_deg."""
 
-    x: float = field(metadata={"unit": "m"})
-    y: float = field(metadata={"unit": "m"})
+    x: float = field(metadata=_POSITION)
+    y: float = field(metadata=_POSITION)
     phi: float | None = None
     phi_deg: float | None = None
-    v: float = field(default=0.0, metadata={"unit": "m/s"})
-    omega: float = field(default=0.0, metadata={"unit": "rad/s"})
+    v: float = field(default=0.0, metadata=quantity("m/s", -MAX_REFERENCE_SPEED, MAX_REFERENCE_SPEED))
+    omega: float = field(default=0.0, metadata=quantity("rad/s", -10.0, 10.0))
 
     @property
     def heading(self) -> float:
@@ -300,6 +351,8 @@ def initial_pose_from_table(table: Any, source: str, name: str = "initial") -> I
     heading = table[heading_key]
     if isinstance(heading, bool) or not isinstance(heading, int | float) or not math.isfinite(heading):
         raise ConfigError(f"{source}: [{name}] {heading_key}: expected a finite number, got {heading!r}")
+    if not abs(heading) <= 1e4:
+        raise ConfigError(f"{source}: [{name}] {heading_key}: must be in [-10000, 10000], got {heading!r}")
     return InitialPose(
         x=base.x,
         y=base.y,
@@ -311,10 +364,10 @@ def initial_pose_from_table(table: Any, source: str, name: str = "initial") -> I
 
 @dataclass(frozen=True)
 class _PoseNumbers:
-    x: float
-    y: float
-    v: float = 0.0
-    omega: float = 0.0
+    x: float = field(metadata=_POSITION)
+    y: float = field(metadata=_POSITION)
+    v: float = field(default=0.0, metadata=quantity("m/s", -MAX_REFERENCE_SPEED, MAX_REFERENCE_SPEED))
+    omega: float = field(default=0.0, metadata=quantity("rad/s", -10.0, 10.0))
 
 
 def load_controller_config(path: str | Path) -> tuple[RobotGeometry, ControllerConfig]:

@@ -6,6 +6,9 @@ Every error is a :class:`ConfigError` whose message names the file, the table an
 A dataclass field is described by its type annotation and by ``metadata``:
 
 - ``check``: ``"positive"`` (> 0), ``"nonnegative"`` (>= 0) or absent;
+- ``range``: ``(lo, hi)``, the physical range a value must lie in (both ends included unless ``lo_open`` /
+  ``hi_open``), for every key that can move a motor or switch off a protection (:func:`quantity` builds it; the
+  range, with its unit, is in the error message and in ``docs/config.md``);
 - ``length``: the exact length of a tuple field (vectors), or ``(rows, cols)`` for a matrix;
 - ``unit``: documentation only.
 
@@ -31,10 +34,41 @@ class ConfigError(ValueError):
     """A configuration file or table is invalid. The message names the file and the key."""
 
 
+def quantity(
+    unit: str, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False, why: str = ""
+) -> dict[str, Any]:
+    """Field metadata of a bounded quantity: ``lo <= x <= hi`` in ``unit`` (``lo_open``: ``lo < x``)."""
+    return {"range": (lo, hi), "lo_open": lo_open, "hi_open": hi_open, "unit": unit, "why": why}
+
+
+def range_text(meta: Mapping[str, Any]) -> str:
+    """The range of ``meta`` as written in messages and docs, e.g. ``(0, 100] N m``."""
+    lo, hi = meta["range"]
+    left = "(" if meta.get("lo_open") else "["
+    right = ")" if meta.get("hi_open") else "]"
+    unit = meta.get("unit", "")
+    return f"{left}{lo:g}, {hi:g}{right}" + (f" {unit}" if unit else "")
+
+
+def in_range(x: float, meta: Mapping[str, Any]) -> bool:
+    """Whether ``x`` lies in the range of ``meta`` (NaN never does)."""
+    lo, hi = meta["range"]
+    above = bool(x > lo if meta.get("lo_open") else x >= lo)
+    below = bool(x < hi if meta.get("hi_open") else x <= hi)
+    return above and below
+
+
+MAX_TOML_BYTES = 1 << 20  # a configuration is a few kB; a larger file is not one
+
+
 def read_toml(path: str | Path) -> dict[str, Any]:
     """Read a TOML file; a missing file or a syntax error becomes a :class:`ConfigError` naming it."""
     p = Path(path)
     try:
+        if p.exists() and not p.is_dir() and not p.is_file():  # a device or a pipe: never read to its end
+            raise ConfigError(f"{p}: not a regular file")
+        if p.is_file() and p.stat().st_size > MAX_TOML_BYTES:
+            raise ConfigError(f"{p}: {p.stat().st_size} bytes, too large for a configuration (at most 1 MiB)")
         with p.open("rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
@@ -45,6 +79,10 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{p}: not UTF-8 text ({exc.reason})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: invalid TOML: arrays or tables nested too deeply") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot be read ({exc.strerror or exc})") from None
 
 
 def _where(source: str, table: str) -> str:
@@ -58,7 +96,10 @@ def _is_dataclass_type(tp: Any) -> bool:
 def _as_float(value: Any, loc: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(f"{loc}: expected a number, got {type(value).__name__} {value!r}")
-    f = float(value)
+    try:
+        f = float(value)
+    except OverflowError:
+        raise ConfigError(f"{loc}: too large for a number, got {_shown(value)}") from None
     if not math.isfinite(f):
         raise ConfigError(f"{loc}: must be finite, got {f!r}")
     return f
@@ -102,26 +143,58 @@ def _convert(tp: Any, value: Any, loc: str, meta: Mapping[str, Any], source: str
     raise TypeError(f"unsupported config field type {tp!r}")  # a programming error, not a user error
 
 
-def _flat_numbers(value: Any) -> list[float]:
+def _flat_numbers(value: Any) -> list[float | int]:
     if isinstance(value, tuple):
-        out: list[float] = []
+        out: list[float | int] = []
         for item in value:
             out.extend(_flat_numbers(item))
         return out
-    if isinstance(value, float | int) and not isinstance(value, bool):
-        return [float(value)]
+    if isinstance(value, int) and not isinstance(value, bool):
+        return [value]  # an int stays one: TOML integers have no size limit, a float has
+    if isinstance(value, float):
+        return [value]
     return []
+
+
+def _shown(x: float | int) -> str:
+    text = repr(x)
+    return text if len(text) <= 24 else f"{text[:12]}... ({len(text)} digits)"
 
 
 def _check(value: Any, meta: Mapping[str, Any], loc: str) -> None:
     check = meta.get("check")
+    if "range" in meta:
+        for x in _flat_numbers(value):
+            if not in_range(x, meta):
+                why = f" ({meta['why']})" if meta.get("why") else ""
+                raise ConfigError(f"{loc}: must be in {range_text(meta)}{why}, got {_shown(x)}")
     if check is None:
         return
     for x in _flat_numbers(value):
         if check == "positive" and not x > 0.0:
-            raise ConfigError(f"{loc}: must be > 0, got {x!r}")
+            raise ConfigError(f"{loc}: must be > 0, got {_shown(x)}")
         if check == "nonnegative" and not x >= 0.0:
-            raise ConfigError(f"{loc}: must be >= 0, got {x!r}")
+            raise ConfigError(f"{loc}: must be >= 0, got {_shown(x)}")
+
+
+def check_values(obj: Any, source: str, name: str) -> None:
+    """Check an already built dataclass (one made in code, or changed with ``dataclasses.replace``) as
+    :func:`build` checks a file's: every field's type class, range and check, nested tables, then ``validate``.
+    Raises :class:`ConfigError` naming ``source``, the table and the key."""
+    where = _where(source, name)
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        loc = f"{where} {f.name}"
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            check_values(value, source, f"{name}.{f.name}" if name else f.name)
+            continue
+        for x in _flat_numbers(value):
+            if isinstance(x, float) and not math.isfinite(x):
+                raise ConfigError(f"{loc}: must be finite, got {x!r}")
+        _check(value, f.metadata, loc)
+    validate = getattr(obj, "validate", None)
+    if callable(validate):
+        validate(where)
 
 
 def _required_fields(cls: type) -> list[str]:

@@ -1,7 +1,8 @@
 """One control tick over the bus: feedback frames -> control step -> torque frames.
 
 ``ControlLoop.tick(t)`` is the function the :class:`~wmr_rt.scheduler.FixedRateScheduler` calls every period.
-Per tick it (1) ages the feedback, (2) delivers every frame received since the last tick to the drive
+Per tick it (0) checks the time since its last torque command (a stalled loop: zero torque and a safe stop
+``command_gap``), (1) ages the feedback, (2) delivers every frame received since the last tick to the drive
 decoder, (3) checks that both wheels' feedback is fresh, (4) runs :meth:`Controller.step`, (5) encodes the
 wheel torques into the preallocated command frames, hands the drive-applied torques back to the identification
 filter, and sends the frames. It raises nothing for expected faults and allocates nothing in steady state
@@ -28,13 +29,24 @@ Hook = Callable[[float, "ControlLoop"], None]
 class ControlLoop:
     """The controller and its two drives, driven one tick at a time."""
 
-    def __init__(self, controller: Controller, drive: DriveIO, stale_ticks: int = 5) -> None:
+    def __init__(
+        self, controller: Controller, drive: DriveIO, stale_ticks: int = 5, command_gap: float = float("inf")
+    ) -> None:
         if stale_ticks < 1:
             raise ValueError(f"stale_ticks must be >= 1, got {stale_ticks}")
+        if not command_gap > 0.0:
+            raise ValueError(f"command_gap must be > 0 s, got {command_gap}")
         self.controller = controller
         self.drive = drive
         self.io = drive.io
         self.stale_ticks = float(stale_ticks)  # feedback older than this many periods is stale
+        # [s] on the scheduler's clock: the longest time allowed since the last torque command sent; the time is
+        # read only under a scheduler (run()), so a tick called by hand does not check it.
+        self.command_gap = float(command_gap)
+        self._clock: Callable[[], float] | None = None
+        self._last_command = 0.0  # the clock when the last torque command was sent
+        self.max_command_gap = 0.0  # [s] the longest time between two torque commands seen this run
+        self.stop_gap = 0.0  # [s] the gap that stopped the loop (command_gap)
         self.other_frames = 0.0  # frames for other nodes or commands (counted, left alone)
         self.frames_in = 0.0
         self.missed_feedback = 0.0  # wheel-ticks without a new encoder estimate (not yet stale)
@@ -82,6 +94,14 @@ class ControlLoop:
         drive = self.drive
         ctrl = self.controller
         self._t = t
+        clock = self._clock
+        if clock is not None:
+            gap = clock() - self._last_command
+            if gap > self.max_command_gap:  # noqa: PLR1730 - no max(): it allocates nothing new
+                self.max_command_gap = gap
+            if gap > self.command_gap:  # the loop stalled: the drives have had no command for too long
+                self.stop_gap = gap
+                return self._stop(status.COMMAND_GAP)
         drive.age_tick()
         self.frames_in += self.io.poll(self._on_frame)
         self.ticks += 1.0
@@ -110,6 +130,8 @@ class ControlLoop:
         ctrl.set_applied(right.applied, left.applied)
         if drive.send() != 0:
             return self._stop(status.BUS_ERROR)
+        if clock is not None:
+            self._last_command = clock()
         if tele is not None:
             self._record(tele, t, status.OK)
         return status.OK
@@ -137,6 +159,10 @@ class ControlLoop:
         both drives are sent zero torque before this returns.
         """
         self.stats = scheduler.stats
+        self._clock = scheduler.clock
+        self.max_command_gap = 0.0
+        # The first tick comes one start delay after this: bring-up's zero torque was the last command until then.
+        self._last_command = scheduler.clock()
         tick = self.tick
         if on_tick is not None or before_tick is not None:
             inner = tick
@@ -152,6 +178,7 @@ class ControlLoop:
         try:
             result = scheduler.run(tick, max_ticks, until)
         finally:
+            self._clock = None
             self.drive.zero()
         if result == OVERRUN_LIMIT:
             self._stop(status.OVERRUN_LIMIT)
@@ -179,10 +206,12 @@ class ControlLoop:
             "out_of_range": d.out_of_range,
             "saturated_ticks": self.saturated_ticks,
             "drive_clamped": d.drive_clamped,
+            "nonfinite_commands": d.right.nonfinite_commands + d.left.nonfinite_commands,
             "other_frames": self.other_frames,
             "send_errors": self.io.send_errors,
             "rx_errors": self.io.rx_errors,
             "rx_dropped": self.io.dropped,
+            "max_command_gap_ms": 1e3 * self.max_command_gap,
         }
 
     def describe_stop(self) -> str:
@@ -218,6 +247,11 @@ class ControlLoop:
             return f"{name}: {'; '.join(parts)}"
         if code == status.BUS_ERROR:
             return f"{name}: {self.io.last_error or 'send failed'}"
+        if code == status.COMMAND_GAP:
+            return (
+                f"{name}: {self.stop_gap * 1e3:.1f} ms since the last torque command"
+                f" (limit {self.command_gap * 1e3:.1f} ms): the loop stalled"
+            )
         return name
 
     def _stop(self, code: int) -> int:

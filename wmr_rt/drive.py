@@ -2,8 +2,9 @@
 
 Feedback (Get_Encoder_Estimates, motor turns and turns/s) becomes wheel angle [rad] and speed [rad/s]:
 ``wheel = direction * 2 pi * motor / gear_ratio``. A wheel torque [N m] becomes the motor torque
-``direction * tau / gear_ratio`` (ideal gearbox), clamped to the drive's limit and packed as f32 into the
-preallocated Set_Input_Torque payload. What the drive will actually apply (clamped, rounded to f32, mapped back
+``direction * tau / gear_ratio`` (ideal gearbox), clamped to the drive's limit (a NaN or infinite torque becomes
+0 N m: the encoder is the last step before the wire) and packed as f32 into the preallocated Set_Input_Torque
+payload. What the drive will actually apply (clamped, rounded to f32, mapped back
 to the wheel) is kept for the identification filter (decision D14).
 
 Everything here is per tick and allocation-free: floats, small-int ids, ``struct.unpack_from``/``pack_into``.
@@ -68,6 +69,7 @@ class Wheel:
         self.torque_target = 0.0  # the drive's own setpoint from its last Get_Torques [N m at the motor]
         self.applied = 0.0  # that command mapped back to the wheel [N m]
         self.saturated = False
+        self.nonfinite_commands = float(0)  # NaN or infinite torques the encoder replaced by 0 N m
         self.axis_state = 0  # from the last Heartbeat
         self.axis_error = False  # the last Heartbeat's error word was non-zero
         self.heartbeats = 0.0
@@ -167,21 +169,27 @@ class DriveIO:
         self.left.age += 1.0
 
     def encode(self, tau_right: float, tau_left: float) -> None:
-        """Pack the wheel torques [N m] into the two command payloads (clamped to each drive's limit)."""
+        """Pack the wheel torques [N m] into the two command payloads (clamped to each drive's limit; a NaN or
+        infinite torque is sent as 0 N m, see :meth:`_encode`)."""
         self._encode(self.right, tau_right)
         self._encode(self.left, tau_left)
 
     @staticmethod
     def _encode(w: Wheel, tau: float) -> None:
+        """The last step before the wire: a finite torque beyond the drive's limit is clamped to it (``saturated``);
+        a non-finite one (NaN, +-inf) becomes 0 N m and is counted in ``nonfinite_commands``. A NaN would pass
+        any min/max clamp (every comparison with it is false) and reach the drive; an infinity is no torque
+        anyone asked for either, so it stops the wheel rather than driving it at its limit (decision D44)."""
         m = tau * w.to_motor_torque
         lim = w.limit
         w.saturated = False
-        if m > lim:
-            m = lim
-            w.saturated = True
-        elif m < -lim:
-            m = -lim
-            w.saturated = True
+        if not -lim <= m <= lim:  # beyond the limit, or NaN (false whatever it is compared with)
+            if _isfinite(m):
+                m = lim if m > 0.0 else -lim
+                w.saturated = True
+            else:
+                m = 0.0
+                w.nonfinite_commands += 1.0
         data = w.slot.data
         _pack_torque(data, 0, m)
         m32 = _unpack_torque(data)[0]  # what the drive will decode

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from wmr_rt.config_loader import quantity
+
 FloatArray = NDArray[np.float64]
 
 
@@ -36,12 +38,12 @@ FloatArray = NDArray[np.float64]
 class PhysicalParams:
     """Table 1's physical parameters of the robot (the plant's truth; unknown to the controller)."""
 
-    m_c: float = field(metadata={"check": "positive", "unit": "kg"})  # platform without wheels and rotors
-    m_w: float = field(metadata={"check": "nonnegative", "unit": "kg"})  # each wheel plus its rotor
-    I_c: float = field(metadata={"check": "positive", "unit": "kg m^2"})  # platform about the vertical axis at Pc
-    I_w: float = field(metadata={"check": "nonnegative", "unit": "kg m^2"})  # wheel about its axle (unused by (9))
-    I_m: float = field(metadata={"check": "nonnegative", "unit": "kg m^2"})  # wheel about a diameter
-    d: float = field(metadata={"unit": "m"})  # distance P0 -> Pc (centre of mass of the platform)
+    m_c: float = field(metadata=quantity("kg", 0.01, 1e4))  # platform without wheels and rotors
+    m_w: float = field(metadata=quantity("kg", 0.0, 1e3))  # each wheel plus its rotor
+    I_c: float = field(metadata=quantity("kg m^2", 1e-4, 1e4))  # platform about the vertical axis at Pc
+    I_w: float = field(metadata=quantity("kg m^2", 0.0, 1e3))  # wheel about its axle (unused by (9))
+    I_m: float = field(metadata=quantity("kg m^2", 0.0, 1e3))  # wheel about a diameter
+    d: float = field(metadata=quantity("m", -10.0, 10.0))  # distance P0 -> Pc (centre of mass of the platform)
 
 
 def theta_from_physical(p: PhysicalParams, b: float) -> tuple[float, float, float]:

@@ -8,7 +8,8 @@
   ``struct can_frame`` and ``recv_into`` preallocated slots, filled by a receiver thread blocked in
   ``recv_into`` (a non-blocking read would raise, and so allocate, whenever the queue is empty). It allocates
   nothing per frame. It also runs on any datagram socket carrying 16-byte frames, which is how it is tested
-  where the kernel has no CAN.
+  where the kernel has no CAN. Its receiver survives receive errors (counted, the last one's text kept, a short
+  back-off, then it reads again) and stops within a bounded time on :meth:`RawCanIO.close`.
 
 Received frames reach a handler as ``handler(node_id, cmd_id, data, dlc)``: the CAN Simple split of an
 11-bit id (``node_id = id >> 5``, ``cmd_id = id & 0x1F``). Both halves are small ints, which CPython caches,
@@ -68,14 +69,47 @@ class FrameIO(ABC):
     """
 
     def __init__(self) -> None:
-        self.last_error = ""  # the interface's own message for the last failure (set only on failure)
+        self._last_error = ""  # the interface's own message for the last send failure (see last_error)
         self.send_errors = 0.0  # float counters: no allocation on the hot path
         self.ignored = 0.0  # extended-id, remote and error frames not delivered
         self.dropped = 0.0  # frames lost because a receive buffer was full
         self.rx_errors = 0.0  # receive calls that failed (malformed input, interface errors)
+        self.rx_error = ""  # the interface's own message for the last failed receive (set only on failure)
+        self.rx_since_error = 0.0  # frames received after the last failed receive
         self.tap: FrameTap | None = None
         self._handler: FrameHandler | None = None
         self._tapped: FrameHandler = self._deliver_tapped  # bound once: no method object per poll
+
+    @property
+    def last_error(self) -> str:
+        """What went wrong last, for messages (a safe stop's reason): the last failed send's message, then the
+        last failed receive's with the count, e.g. ``receive error: [Errno 100] Network is down (3 receive errors,
+        none received since)``; "" if nothing failed. Not for the hot path (it builds a string)."""
+        send = self._last_error
+        rx = self.rx_error
+        if not rx:
+            return send
+        n = self.rx_errors
+        since = self.rx_since_error
+        text = f"receive error: {rx} ({n:.0f} receive error{'' if n == 1.0 else 's'}, " + (
+            "none received since)" if since == 0.0 else f"{since:.0f} frames received since)"
+        )
+        return f"{send}; {text}" if send else text
+
+    @last_error.setter
+    def last_error(self, text: str) -> None:
+        self._last_error = text
+
+    def _receive_failed(self, text: str) -> None:
+        """Account one failed receive (``text``: the interface's message)."""
+        self.rx_errors += 1.0
+        self.rx_error = text
+        self.rx_since_error = 0.0
+
+    def own_threads(self) -> list[tuple[str, int]]:
+        """Start the backend's own threads if it has any (and they are not started yet) and return the name and
+        native thread id of each: the session gives them the real-time policy after its set-up. Default: none."""
+        return []
 
     @abstractmethod
     def tx_slot(self, can_id: int, dlc: int) -> TxSlot:
@@ -195,8 +229,7 @@ class PythonCanIO(FrameIO):
             except (self._can.CanError, ValueError, OSError) as exc:
                 # A malformed or failed read (e.g. an slcan line python-can cannot parse): counted, reported,
                 # and the tick goes on with what it has; stale feedback is caught by the freshness check.
-                self.rx_errors += 1.0
-                self.last_error = f"{self.description}: receive: {exc}"
+                self._receive_failed(f"{self.description}: {exc}")
                 return n
             if msg is None:
                 if pending is None:
@@ -206,6 +239,7 @@ class PythonCanIO(FrameIO):
                 self.ignored += 1.0
                 continue
             can_id = msg.arbitration_id
+            self.rx_since_error += 1.0
             handler(can_id >> 5, can_id & 0x1F, msg.data, msg.dlc)
             n += 1
 
@@ -226,14 +260,35 @@ def slcan_pending(bus: Any) -> Callable[[], bool]:
 
 
 class RawCanIO(FrameIO):
-    """A raw CAN socket (``AF_CAN``, ``CAN_RAW``), or any datagram socket carrying ``struct can_frame``."""
+    """A raw CAN socket (``AF_CAN``, ``CAN_RAW``), or any datagram socket carrying ``struct can_frame``.
+
+    The receiver thread starts at the first :meth:`poll` (or :meth:`own_threads`), so that it is created after the
+    session's real-time set-up, which then gives it the loop's policy (:func:`wmr_rt.rt_setup.apply`); an opened
+    socket queues what arrives meanwhile. It blocks in ``recv_into`` with a receive timeout (``SO_RCVTIMEO``,
+    :attr:`RX_TIMEOUT`) and looks at its stop flag whenever the timeout expires: a raw CAN socket has no
+    ``shutdown()`` (Linux answers EOPNOTSUPP), so the timeout is what bounds :meth:`close` (by about
+    :attr:`RX_TIMEOUT`). The timeout only expires on a bus silent for that long (the drives' feedback arrives
+    every period while the loop runs); each expiry costs the receiver thread one exception object, never the
+    control thread. A failed receive (ENETDOWN when the interface goes down, ENOBUFS, ...) is counted in
+    ``rx_errors`` with its text in ``rx_error``; the thread backs off (:attr:`BACKOFF_MIN` doubling up to
+    :attr:`BACKOFF_MAX`) and reads again, so feedback resumes when the interface does, and a stop caused by the
+    missing feedback names the error (:attr:`FrameIO.last_error`).
+    """
 
     RING = 256  # receive slots; a power of two not above 256, so that every slot index is a cached int
+    RX_TIMEOUT = 0.1  # [s] receive timeout: the longest a blocked receive ignores close()
+    BACKOFF_MIN = 0.001  # [s] the first wait after a failed receive
+    BACKOFF_MAX = 0.1  # [s] the longest (a persistent failure costs at most ~10 attempts a second)
+    STACK_SIZE = 256 * 1024  # [bytes] the receiver thread's stack: mlockall locks a thread's whole stack
 
     def __init__(self, sock: socket.socket) -> None:
         super().__init__()
         self.sock = sock
         sock.setblocking(True)
+        sec = int(self.RX_TIMEOUT)
+        sock.setsockopt(
+            socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("@ll", sec, round((self.RX_TIMEOUT - sec) * 1e6))
+        )
         self._slots = [bytearray(CAN_FRAME_SIZE) for _ in range(self.RING)]
         self._payloads = [memoryview(b)[8:16] for b in self._slots]  # preallocated views of data[8]
         # Bound once: reading ``Struct.unpack_from`` as an attribute builds a new method object each time.
@@ -241,9 +296,9 @@ class RawCanIO(FrameIO):
         self._write = 0  # next slot the receiver fills (written by the receiver thread only)
         self._read = 0  # next slot poll() reads (written by the control thread only)
         self._closing = False
-        self.rx_error = ""
-        self._thread = threading.Thread(target=self._receive, name="wmr-rt-can-rx", daemon=True)
-        self._thread.start()
+        self._wake = threading.Event()  # set by close(): ends a back-off wait at once
+        self._thread: threading.Thread | None = None
+        self._start_lock = threading.Lock()
 
     @classmethod
     def open(cls, channel: str) -> RawCanIO:
@@ -259,31 +314,60 @@ class RawCanIO(FrameIO):
             raise
         return cls(sock)
 
+    @property
+    def receiver(self) -> threading.Thread | None:
+        """The receiver thread (None before it is started)."""
+        return self._thread
+
+    def start(self) -> threading.Thread:
+        """Start the receiver thread if it is not running yet (the first poll() does it too)."""
+        with self._start_lock:
+            t = self._thread
+            if t is None:
+                t = threading.Thread(target=self._receive, name="wmr-rt-can-rx", daemon=True)
+                previous = threading.stack_size(self.STACK_SIZE)
+                try:
+                    t.start()
+                finally:
+                    threading.stack_size(previous)
+                self._thread = t
+            return t
+
+    def own_threads(self) -> list[tuple[str, int]]:
+        t = self.start()
+        return [] if t.native_id is None else [(f"CAN receiver {t.name}", t.native_id)]
+
     def _receive(self) -> None:
         slots = self._slots
         mask = self.RING - 1
         recv_into = self.sock.recv_into
+        backoff = self.BACKOFF_MIN
         while not self._closing:
             w = self._write
             # Slot w is not visible to poll() until published, so it can always be received into.
             try:
                 n = recv_into(slots[w], CAN_FRAME_SIZE)
-            except OSError as exc:
-                self._stop_with(exc)
-                return
-            if n == 0:  # shut down
-                return
-            if n != CAN_FRAME_SIZE:
+            except BlockingIOError:  # the receive timeout: nothing for RX_TIMEOUT, look at the stop flag
                 continue
+            except OSError as exc:
+                if self._wake.is_set():  # closing (set with _closing)
+                    return
+                self._receive_failed(str(exc))
+                self._wake.wait(backoff)
+                backoff = min(2.0 * backoff, self.BACKOFF_MAX)
+                continue
+            if n != CAN_FRAME_SIZE:
+                if n == 0 and not self._wake.is_set():  # a socket shut down under us: never spin on it
+                    self._receive_failed("the socket was shut down")
+                    self._wake.wait(self.BACKOFF_MAX)
+                continue
+            backoff = self.BACKOFF_MIN
+            self.rx_since_error += 1.0
             nxt = (w + 1) & mask
             if nxt == self._read:  # full: this frame is lost (its slot is reused for the next one)
                 self.dropped += 1.0
                 continue
             self._write = nxt  # publish (one attribute store: atomic under the GIL)
-
-    def _stop_with(self, exc: OSError) -> None:
-        if not self._closing:
-            self.rx_error = f"receive: {exc}"
 
     def tx_slot(self, can_id: int, dlc: int) -> TxSlot:
         if not 0 <= can_id <= 0x7FF:
@@ -315,6 +399,8 @@ class RawCanIO(FrameIO):
         return SEND_OK
 
     def _poll(self, handler: FrameHandler) -> int:
+        if self._thread is None:
+            self.start()
         n = 0
         slots = self._slots
         payloads = self._payloads
@@ -333,8 +419,15 @@ class RawCanIO(FrameIO):
         return n
 
     def close(self) -> None:
+        """Stop the receiver (within about :attr:`RX_TIMEOUT`) and close the socket."""
         self._closing = True
+        self._wake.set()
+        # Wakes a blocked receive at once on a socket pair; a raw CAN socket has no shutdown (EOPNOTSUPP), and
+        # there the receive timeout ends the wait.
         with contextlib.suppress(OSError):
             self.sock.shutdown(socket.SHUT_RDWR)
-        self._thread.join(timeout=1.0)
+        with self._start_lock:
+            t = self._thread
+        if t is not None:
+            t.join(timeout=self.RX_TIMEOUT + 2.0)  # bounded even if the thread is starved
         self.sock.close()

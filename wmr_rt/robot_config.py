@@ -23,7 +23,7 @@ from wmr_rt.config import (
     robot_geometry_from_table,
     trajectory_from_table,
 )
-from wmr_rt.config_loader import ConfigError, build, read_toml
+from wmr_rt.config_loader import ConfigError, build, check_values, quantity, read_toml
 from wmr_rt.odrive_can import Version
 
 _TABLES = ("robot", "controller", "trajectory", "initial", "wheels", "drive", "bus", "loop", "log")
@@ -34,11 +34,16 @@ INTERFACES = ("virtual", "socketcan", "slcan", "raw")
 class DriveConfig:
     """How the drives are talked to."""
 
+    # The axis watchdog the drives are configured with (ODrive: ``axis.config.watchdog_timeout``, set with
+    # odrivetool; CAN Simple cannot set it). No default: the loop's own limits are checked against it.
+    watchdog_timeout: float = field(metadata=quantity("s", 0.0, 10.0, lo_open=True))
     protocol: str = "0.6"  # CAN Simple version: "0.6" (ODrive Pro / S1) or "0.5" (ODrive v3.6)
-    stale_periods: int = 5  # feedback older than this many control periods stops the robot
-    heartbeat_timeout: float = field(default=1.0, metadata={"check": "positive", "unit": "s"})
-    version_timeout: float = field(default=0.3, metadata={"check": "positive", "unit": "s"})
-    closed_loop_timeout: float = field(default=1.0, metadata={"check": "positive", "unit": "s"})
+    # Feedback older than this many control periods stops the robot (its time must be under the watchdog's).
+    stale_periods: int = field(default=5, metadata=quantity("control periods", 1, 10_000))
+    # Bring-up's waits: bounded, so a missing drive ends bring-up instead of waiting for ever.
+    heartbeat_timeout: float = field(default=1.0, metadata=quantity("s", 0.0, 60.0, lo_open=True))
+    version_timeout: float = field(default=0.3, metadata=quantity("s", 0.0, 60.0, lo_open=True))
+    closed_loop_timeout: float = field(default=1.0, metadata=quantity("s", 0.0, 60.0, lo_open=True))
 
     @property
     def version(self) -> Version:
@@ -48,8 +53,6 @@ class DriveConfig:
     def validate(self, where: str) -> None:
         if self.protocol not in ("0.5", "0.6"):
             raise ConfigError(f'{where} protocol: must be "0.5" or "0.6", got {self.protocol!r}')
-        if self.stale_periods < 1:
-            raise ConfigError(f"{where} stale_periods: must be >= 1, got {self.stale_periods}")
 
 
 @dataclass(frozen=True)
@@ -58,32 +61,28 @@ class BusConfig:
 
     interface: str = "socketcan"
     channel: str = "can0"
-    bitrate: int = 1_000_000
-    sleep_after_open: float = field(default=2.0, metadata={"check": "nonnegative", "unit": "s"})  # slcan only
+    bitrate: int = field(default=1_000_000, metadata=quantity("bit/s", 10_000, 1_000_000, why="classic CAN"))
+    sleep_after_open: float = field(default=2.0, metadata=quantity("s", 0.0, 10.0))  # slcan only
 
     def validate(self, where: str) -> None:
         if self.interface not in INTERFACES:
             raise ConfigError(f"{where} interface: must be one of {', '.join(INTERFACES)}, got {self.interface!r}")
-        if self.bitrate <= 0:
-            raise ConfigError(f"{where} bitrate: must be > 0, got {self.bitrate}")
 
 
 @dataclass(frozen=True)
 class LoopConfig:
     """How long and how the loop runs."""
 
-    duration: float = field(default=0.0, metadata={"check": "nonnegative", "unit": "s"})  # 0: until stopped
+    # Time, on the wall clock (robot time in lockstep); 0: until stopped.
+    duration: float = field(default=0.0, metadata=quantity("s", 0.0, 1e7))
     realtime: bool = False  # SCHED_FIFO, mlockall, frozen gc, cpu_dma_latency 0 (where permitted)
-    priority: int = 80
-    cpu: int = -1  # -1: no pinning
-    spin: float = field(default=0.0, metadata={"check": "nonnegative", "unit": "s"})
-    max_consecutive_overruns: int = 10
-
-    def validate(self, where: str) -> None:
-        if not 1 <= self.priority <= 99:
-            raise ConfigError(f"{where} priority: must be in 1..99, got {self.priority}")
-        if self.max_consecutive_overruns < 1:
-            raise ConfigError(f"{where} max_consecutive_overruns: must be >= 1, got {self.max_consecutive_overruns}")
+    priority: int = field(default=80, metadata=quantity("SCHED_FIFO priority", 1, 99))
+    cpu: int = field(default=-1, metadata=quantity("CPU number; -1: no pinning", -1, 4095))
+    spin: float = field(default=0.0, metadata=quantity("s", 0.0, 0.1, why="and shorter than the period"))
+    max_consecutive_overruns: int = field(default=10, metadata=quantity("ticks", 1, 100_000))
+    # The longest time allowed between two torque commands: a stalled loop finds the gap at its next tick,
+    # commands zero torque and stops (command_gap). Well under the drives' watchdog (checked).
+    command_gap: float = field(default=0.05, metadata=quantity("s", 0.0, 10.0, lo_open=True))
 
 
 @dataclass(frozen=True)
@@ -114,15 +113,52 @@ class RobotConfig:
     loop: LoopConfig
     log: LogConfig = LogConfig()
 
+    def validate(self, where: str = "") -> None:
+        """The limits that must agree with each other (``where`` is the file's name)."""
+        src = where or self.source
+        h = self.controller.period
+        watchdog = self.drive.watchdog_timeout
+        stale = self.drive.stale_periods * h
+        if not stale < watchdog:
+            raise ConfigError(
+                f"{src}: [drive] stale_periods: {self.drive.stale_periods} periods of {h:g} s = {stale:g} s must be"
+                f" under the drives' watchdog_timeout {watchdog:g} s (the loop must notice before the drive does)"
+            )
+        gap = self.loop.command_gap
+        if not gap < watchdog:
+            raise ConfigError(
+                f"{src}: [loop] command_gap: {gap:g} s must be under [drive] watchdog_timeout {watchdog:g} s"
+            )
+        if not gap >= 2.0 * h:
+            raise ConfigError(
+                f"{src}: [loop] command_gap: {gap:g} s must be at least two control periods ({2 * h:g} s)"
+            )
+        if not self.loop.spin < h:
+            raise ConfigError(
+                f"{src}: [loop] spin: must be shorter than the control period {h:g} s, got {self.loop.spin}"
+            )
+
+
+def check_robot_config(cfg: RobotConfig) -> None:
+    """Check a configuration however it was made (a file, code, an override with ``dataclasses.replace``):
+    every range of every table and the limits that must agree. Raises :class:`ConfigError` naming the key."""
+    for name in ("robot", "controller", "trajectory", "initial", "wheels", "drive", "bus", "loop", "log"):
+        check_values(getattr(cfg, name), cfg.source, name)
+    cfg.validate()
+
 
 def robot_config_from_dict(data: dict[str, Any], source: str) -> RobotConfig:
     """Validate parsed tables."""
     unknown = [k for k in data if k not in _TABLES]
     if unknown:
         raise ConfigError(f"{source}: unknown table [{unknown[0]}] (expected: {', '.join(_TABLES)})")
-    for key in ("robot", "controller", "trajectory", "initial"):
+    for key in ("robot", "controller", "trajectory", "initial", "wheels", "drive"):
         if key not in data:
-            raise ConfigError(f"{source}: missing table [{key}]")
+            why = {
+                "wheels": " (each wheel's node_id, direction and torque_limit: what moves a motor has no default)",
+                "drive": " (at least watchdog_timeout, the drives' axis watchdog)",
+            }.get(key, "")
+            raise ConfigError(f"{source}: missing table [{key}]{why}")
 
     def table(name: str) -> dict[str, Any]:
         t = data.get(name, {})
@@ -130,7 +166,7 @@ def robot_config_from_dict(data: dict[str, Any], source: str) -> RobotConfig:
             raise ConfigError(f"{source}: [{name}] must be a table")
         return t
 
-    return RobotConfig(
+    cfg = RobotConfig(
         source=source,
         robot=robot_geometry_from_table(data["robot"], source),
         controller=controller_config_from_table(data["controller"], source),
@@ -142,6 +178,8 @@ def robot_config_from_dict(data: dict[str, Any], source: str) -> RobotConfig:
         loop=build(LoopConfig, table("loop"), source, "loop"),
         log=build(LogConfig, table("log"), source, "log"),
     )
+    cfg.validate()
+    return cfg
 
 
 def load_robot_config(path: str | Path) -> RobotConfig:

@@ -3,6 +3,11 @@
 
 Each item is applied when the system permits it; when it does not, the report carries one clear warning naming
 what was not applied and why (never an exception). :func:`restore` undoes what can be undone when the loop ends.
+
+The I/O threads the loop depends on (the raw CAN socket's receiver, :meth:`wmr_rt.frame_io.FrameIO.own_threads`)
+get the real-time policy too, by native thread id: SCHED_FIFO one priority above the control thread
+(:func:`io_priority`, capped at 99) and the control thread's CPU, each with its own line in the report (decision
+D42). Memory locking is per process, so ``mlockall`` covers them as it is.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ import ctypes
 import ctypes.util
 import gc
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 PR_SET_TIMERSLACK = 29
@@ -42,6 +48,15 @@ class RtReport:
     previous_policy: tuple[int, int] | None = None
     previous_affinity: set[int] | None = None
     dma_latency_fd: int | None = None
+    #: (native thread id, previous (policy, priority) or None, previous affinity or None) of each I/O thread
+    thread_previous: list[tuple[int, tuple[int, int] | None, set[int] | None]] = field(default_factory=list)
+
+
+def io_priority(priority: int) -> int:
+    """The SCHED_FIFO priority of the loop's I/O threads: one above the control thread's (at most 99), so that a
+    frame arriving while the loop runs is taken off the socket at once (its work per frame is a few
+    microseconds, bounded by the bus's frame rate) and the loop finds it at its next tick."""
+    return min(priority + 1, 99)
 
 
 def _libc() -> ctypes.CDLL | None:
@@ -52,8 +67,9 @@ def _libc() -> ctypes.CDLL | None:
         return None
 
 
-def apply(req: RtRequest) -> RtReport:
-    """Apply ``req`` to the calling thread and process."""
+def apply(req: RtRequest, threads: Sequence[tuple[str, int]] = ()) -> RtReport:
+    """Apply ``req`` to the calling thread and process, and its scheduling and CPU to ``threads`` ((name,
+    native thread id) of the loop's I/O threads, at :func:`io_priority`)."""
     rep = RtReport()
     libc = _libc()
     if libc is None:
@@ -79,6 +95,8 @@ def apply(req: RtRequest) -> RtReport:
         except (OSError, ValueError) as exc:
             rep.previous_affinity = None
             rep.warnings.append(f"CPU affinity {{{req.cpu}}}: not applied ({exc})")
+    for name, tid in threads:
+        _apply_to_thread(req, name, tid, rep)
     if req.mlock:
         if libc is not None and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
             rep.applied.append("mlockall(MCL_CURRENT | MCL_FUTURE)")
@@ -102,8 +120,41 @@ def apply(req: RtRequest) -> RtReport:
     return rep
 
 
+def _apply_to_thread(req: RtRequest, name: str, tid: int, rep: RtReport) -> None:
+    """SCHED_FIFO at :func:`io_priority` and the control thread's CPU for the thread ``tid``."""
+    prio = io_priority(req.priority)
+    previous_policy: tuple[int, int] | None = None
+    previous_affinity: set[int] | None = None
+    try:
+        policy = os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+        previous_policy = policy
+        rep.applied.append(f"{name} (thread {tid}): SCHED_FIFO priority {prio}")
+    except (OSError, ValueError) as exc:
+        rep.warnings.append(
+            f"{name} (thread {tid}): SCHED_FIFO priority {prio}: not applied ({exc}); needs CAP_SYS_NICE or rtprio"
+        )
+    if req.cpu is not None:
+        try:
+            affinity = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, {req.cpu})
+            previous_affinity = affinity
+            rep.applied.append(f"{name} (thread {tid}): CPU affinity {{{req.cpu}}}")
+        except (OSError, ValueError) as exc:
+            rep.warnings.append(f"{name} (thread {tid}): CPU affinity {{{req.cpu}}}: not applied ({exc})")
+    rep.thread_previous.append((tid, previous_policy, previous_affinity))
+
+
 def restore(rep: RtReport) -> None:
     """Undo the scheduling, affinity and GC changes of :func:`apply` (memory stays locked)."""
+    for tid, thread_policy, thread_affinity in rep.thread_previous:
+        if thread_policy is not None:
+            with contextlib.suppress(OSError):  # ESRCH: the thread has ended
+                os.sched_setscheduler(tid, thread_policy[0], os.sched_param(thread_policy[1]))
+        if thread_affinity is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(tid, thread_affinity)
+    rep.thread_previous = []
     if rep.previous_policy is not None:
         policy, prio = rep.previous_policy
         with contextlib.suppress(OSError):

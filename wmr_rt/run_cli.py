@@ -10,6 +10,7 @@ from dataclasses import replace
 from typing import Any
 
 from wmr_rt.bringup import BringupError
+from wmr_rt.cli_args import log_choice, nonnegative_seconds_arg
 from wmr_rt.robot_config import load_robot_config
 from wmr_rt.run import run_robot
 from wmr_rt.session import EXIT_BRINGUP, EXIT_REFUSED, SessionError
@@ -21,14 +22,19 @@ def register(subparsers: Any) -> None:
         "run", help="drive the robot over its configured CAN bus", description=__doc__
     )
     p.add_argument("--config", required=True, help="the robot's TOML configuration")
-    p.add_argument("--duration", type=float, default=None, help="override [loop] duration [s] (0: until stopped)")
+    p.add_argument(
+        "--duration",
+        type=nonnegative_seconds_arg,
+        default=None,
+        help="override [loop] duration: seconds of the wall clock (0: until stopped)",
+    )
     p.add_argument("--channel", default=None, help="override [bus] channel")
     p.add_argument("--rt", action="store_true", help="override [loop] realtime = true")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     p.add_argument(
         "--log",
         default=None,
-        help="the MCAP flight log (default logs/wmr-rt-YYYYMMDD-HHMMSS.mcap; 'none' for no log)",
+        help="the MCAP flight log (default logs/wmr-rt-YYYYMMDD-HHMMSS.mcap; 'none' or '' for no log)",
     )
     p.set_defaults(func=run)
 
@@ -44,9 +50,9 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, bus=replace(cfg.bus, channel=args.channel))
     if args.rt:
         cfg = replace(cfg, loop=replace(cfg.loop, realtime=True))
-    log_path = args.log or time.strftime("logs/wmr-rt-%Y%m%d-%H%M%S.mcap")
+    log_path = log_choice(args.log, time.strftime("logs/wmr-rt-%Y%m%d-%H%M%S.mcap"))
     try:
-        rep = run_robot(cfg, log_path=None if log_path == "none" else log_path)
+        rep = run_robot(cfg, log_path=log_path)
     except BringupError as exc:
         print(f"wmr-rt: bring-up failed: {exc}", file=sys.stderr)
         return EXIT_BRINGUP
@@ -61,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         "tracking_error_odometry": rep.tracking_error,
         "ticks": rep.loop.ticks if rep.loop else 0,
         "missed": rep.loop.missed if rep.loop else 0,
-        "log": None if log_path == "none" else log_path,
+        "log": log_path,
     }
     if args.json:
         print(json.dumps(summary))

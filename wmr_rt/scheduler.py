@@ -16,7 +16,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from wmr_rt.loop_stats import LoopStats
+from wmr_rt.loop_stats import RECENT_MAX, LoopStats
 
 #: ``FixedRateScheduler.run`` results.
 COMPLETED = 0  # the requested number of ticks ran
@@ -60,7 +60,7 @@ class FixedRateScheduler:
         max_consecutive_overruns: int = 10,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
-        stats_capacity: int = 1 << 20,
+        stats_capacity: int = RECENT_MAX,
         start_delay: float | None = None,
     ) -> None:
         if not period > 0.0:

@@ -50,7 +50,7 @@ from wmr_rt.flightlog.telemetry import TelemetrySource
 from wmr_rt.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
 from wmr_rt.loop_stats import LoopSummary
 from wmr_rt.odrive_can import Version, profile
-from wmr_rt.robot_config import BusConfig, RobotConfig
+from wmr_rt.robot_config import BusConfig, RobotConfig, check_robot_config
 from wmr_rt.rt_setup import RtReport, RtRequest, apply, restore
 from wmr_rt.scheduler import OVERRUN_LIMIT, RESULT_NAMES, STOPPED, FixedRateScheduler
 from wmr_rt.trajectory import make_trajectory
@@ -198,10 +198,7 @@ class RobotSession:
         """Build everything; open the flight log (refusing the start if it cannot be written) and the bus."""
         cfg = self.cfg
         h = self.harness
-        if not cfg.loop.spin < cfg.controller.period:
-            raise ConfigError(
-                f"{cfg.source}: [loop] spin: must be shorter than the control period, got {cfg.loop.spin}"
-            )
+        check_robot_config(cfg)  # however it was made: a file, code, a command line's override
         self.controller = Controller(cfg.robot, cfg.controller, make_trajectory(cfg.trajectory))
         if self.log_path is not None:
             source = TelemetrySource(self.controller, shared=True, clock=h.clock)
@@ -227,7 +224,9 @@ class RobotSession:
         if self.source is not None:
             io.tap = self.source.tap  # every frame of the session, from bring-up's first to shutdown's last
         self.drive = DriveIO(io, cfg.wheels.right, cfg.wheels.left, torque_reports=cfg.drive.version is Version.V0_6)
-        self.loop = ControlLoop(self.controller, self.drive, stale_ticks=cfg.drive.stale_periods)
+        self.loop = ControlLoop(
+            self.controller, self.drive, stale_ticks=cfg.drive.stale_periods, command_gap=cfg.loop.command_gap
+        )
         self.loop.telemetry = self.source
         self.loop.stop_on_recorder_failure = cfg.log.on_failure == "stop"
         d = cfg.drive
@@ -258,9 +257,11 @@ class RobotSession:
         lp = self.cfg.loop
         if not self.harness.simulated:
             # RT set-up first: it may take a while (gc, mlockall), and once the drives are armed their watchdogs
-            # need the loop's commands promptly.
+            # need the loop's commands promptly. The bus's own threads (the raw socket's receiver) start here and
+            # get the policy as well (D42).
+            threads = self.io.own_threads() if self.io is not None else []
             self.rt_report = apply(
-                RtRequest(realtime=lp.realtime, priority=lp.priority, cpu=None if lp.cpu < 0 else lp.cpu)
+                RtRequest(realtime=lp.realtime, priority=lp.priority, cpu=None if lp.cpu < 0 else lp.cpu), threads
             )
             for w in self.rt_report.warnings:
                 self.say(f"warning: {w}", "warning")
@@ -367,7 +368,7 @@ class RobotSession:
         ctrl = self.controller if hasattr(self, "controller") else None
         loop = self.loop if hasattr(self, "loop") else None
         odo = (ctrl.odometry.x, ctrl.odometry.y, ctrl.odometry.phi) if ctrl is not None else (0.0, 0.0, 0.0)
-        err = ((ctrl.ref[0] - odo[0]) ** 2 + (ctrl.ref[1] - odo[1]) ** 2) ** 0.5 if ctrl is not None else 0.0
+        err = math.hypot(ctrl.ref[0] - odo[0], ctrl.ref[1] - odo[1]) if ctrl is not None else 0.0
         code = loop.status if loop is not None else status.NOT_ACTIVE
         stats = self.scheduler.stats if hasattr(self, "scheduler") else None
         return RunReport(

@@ -16,6 +16,7 @@ BUS_ERROR = 20  # a command frame could not be sent
 OVERRUN_LIMIT = 21  # too many consecutive deadline overruns
 NODE_ERROR = 22  # a drive's heartbeat reports an error or that it left closed loop
 RECORDER_FAILED = 23  # the flight recorder could not write (or died) and the configuration says stop
+COMMAND_GAP = 24  # the time since the last torque command sent exceeded the configured limit (a stalled loop)
 
 NAMES: dict[int, str] = {
     OK: "ok",
@@ -28,6 +29,7 @@ NAMES: dict[int, str] = {
     OVERRUN_LIMIT: "overrun_limit",
     NODE_ERROR: "node_error",
     RECORDER_FAILED: "recorder_failed",
+    COMMAND_GAP: "command_gap",
 }
 
 

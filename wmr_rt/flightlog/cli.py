@@ -1,12 +1,14 @@
 """``wmr-rt log info|frames|plot|export FILE``: answer the usual questions about a run from its MCAP log.
 
-All subcommands read unfinished files (a crashed or killed run) as far as they go and say so; an empty, truncated
-or non-MCAP file gets a one-line error naming it (exit 2), never a traceback.
+All subcommands read unfinished files (a crashed or killed run) as far as they go and say so; a missing, empty,
+truncated or non-MCAP file, an MCAP file that is not a flight log, and an output that cannot be written get a
+one-line error naming it (exit 2), never a traceback; damaged chunks are listed and skipped (exit 3).
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import struct
 import sys
 from pathlib import Path
@@ -16,6 +18,7 @@ import numpy as np
 
 from wmr_rt.flightlog.reader import FlightLog, Frame, LogError, active_theta, load, position
 from wmr_rt.odrive_can import AxisState, Cmd, ControlMode, InputMode, profile, split_id
+from wmr_rt.outputs import OutputError, check_writable
 from wmr_rt.step_record import COLUMNS, write_csv
 
 
@@ -71,7 +74,10 @@ def _when(t: float) -> str:
     """A log time [s since the epoch] as UTC with milliseconds."""
     import datetime
 
-    stamp = datetime.datetime.fromtimestamp(t, tz=datetime.UTC)
+    try:
+        stamp = datetime.datetime.fromtimestamp(t, tz=datetime.UTC)
+    except (OverflowError, OSError, ValueError):  # a chunk header's damaged time
+        return f"{t:.3f} s"
     return stamp.strftime("%Y-%m-%d %H:%M:%S.") + f"{stamp.microsecond // 1000:03d} UTC"
 
 
@@ -103,8 +109,8 @@ def cmd_info(args: argparse.Namespace) -> int:
     if log.frames and duration > 0:
         bits = sum(_frame_bits(f.dlc) for f in log.frames)
         print(f"bus load (logged frames, 1 Mbit/s, no stuffing): {100.0 * bits / (duration * 1e6):.1f} %")
-    if t.size > 1:
-        period = float(np.median(np.diff(t)))
+    period = float(np.median(np.diff(t))) if t.size > 1 and bool(np.all(np.isfinite(t))) else 0.0
+    if period > 0:
         gaps = np.round(np.diff(t) / period) - 1
         late = tel["wake_lateness"]
         step_us = float(np.median(tel["step_duration"])) * 1e6
@@ -121,12 +127,7 @@ def cmd_info(args: argparse.Namespace) -> int:
         th = active_theta(log)
         if th.size:
             print(f"final theta_hat (model {int(tel['active_model'][-1])}): [{', '.join(f'{v:.4f}' for v in th[-1])}]")
-    faults = [
-        e
-        for e in log.events
-        if e[1] in ("status", "fault", "fault-injection")
-        or (e[1] == "end" and e[2] not in ("completed", "end: completed"))
-    ]
+    faults = [e for e in log.events if is_fault(e[1], e[2])]
     print(f"faults: {len(faults)}")
     for e in sorted(faults, key=lambda e: e[0]):
         print(f"  t={e[0]:.3f} s {e[1]}: {e[2]}")
@@ -134,6 +135,21 @@ def cmd_info(args: argparse.Namespace) -> int:
         if e[1] == "counters":
             print(f"loop counters: {e[2]}")
     return _status(log)
+
+
+#: The texts of a run's ``end`` event that say it completed: the session's, and the offline simulator's (which
+#: runs its whole duration; hil/simulator.py).
+COMPLETED_END = re.compile(r"(end: )?completed|offline run of .*")
+
+
+def is_fault(kind: str, text: str) -> bool:
+    """Whether an event of the log is a fault: a safe stop, an injected fault, an error (a simulation that blew up),
+    a status other than ok, or an end other than a completed run."""
+    if kind in ("fault", "fault-injection", "error"):
+        return True
+    if kind == "status":
+        return text != "status ok"
+    return kind == "end" and COMPLETED_END.fullmatch(text) is None
 
 
 def describe(can_id: int, data: bytes, proto: str) -> str:
@@ -179,8 +195,8 @@ def _filters(specs: list[str]) -> list[tuple[int, int]]:
 def cmd_frames(args: argparse.Namespace) -> int:
     """candump-like listing."""
     try:
+        flt = _filters(args.filter)  # before reading: a bad filter is the only line
         log = load_for_cli(args.file)
-        flt = _filters(args.filter)
     except LogError as exc:
         print(f"wmr-rt: error: {exc}", file=sys.stderr)
         return 2
@@ -237,13 +253,17 @@ class LogRun:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """CSV with the simulator's columns."""
+    check_writable(args.csv, "CSV")  # before reading: a bad output is refused at once (OutputError: exit 2)
     try:
         run = LogRun(load_for_cli(args.file))
     except LogError as exc:
         print(f"wmr-rt: error: {exc}", file=sys.stderr)
         return 2
     cols = [run.col(c) for c in COLUMNS]
-    n = write_csv(args.csv, zip(*cols, strict=True))
+    try:
+        n = write_csv(args.csv, zip(*cols, strict=True))
+    except OSError as exc:  # a full disk, /dev/full, a quota
+        raise OutputError(f"CSV {args.csv}: {exc.strerror or exc}") from None
     print(f"wrote {n} rows to {args.csv}")
     return _status(run.log)
 

@@ -2,8 +2,8 @@
 
 :func:`load` returns the decoded telemetry as arrays, the frames, the events, the truth (simulations) and the
 metadata. A file that was never finished (a crashed or killed run: no summary, maybe a cut last chunk) is read as
-far as it goes and says so; an empty, truncated-at-the-header or non-MCAP file raises :class:`LogError` with one
-line naming it.
+far as it goes and says so; an empty, truncated-at-the-header or non-MCAP file, and an MCAP file without the
+flight log's channels (or with other schemas on them), raise :class:`LogError` with one line naming it.
 """
 
 from __future__ import annotations
@@ -23,6 +23,15 @@ from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_RX, TOPIC_TELEMETRY, T
 from wmr_rt.flightlog.telemetry import SCALARS
 
 MAGIC = b"\x89MCAP0\r\n"
+
+#: The flight log's channels and their schemas (ros2msg, messages in cdr); other channels of a file are skipped.
+SCHEMAS = {
+    TOPIC_RX: "can_msgs/msg/Frame",
+    TOPIC_TX: "can_msgs/msg/Frame",
+    TOPIC_TELEMETRY: "wmr_rt/msg/Telemetry",
+    TOPIC_EVENTS: "wmr_rt/msg/Event",
+    TOPIC_TRUTH: "wmr_rt/msg/Pose",
+}
 
 
 class LogError(ValueError):
@@ -70,13 +79,17 @@ def load(path: str | Path) -> FlightLog:
     """Read a flight log."""
     p = Path(path)
     try:
-        raw = p.read_bytes()
+        with p.open("rb") as fh:
+            raw = fh.read(len(MAGIC))  # the magic first: a device or a pipe of something else is never read whole
+            if len(raw) == 0:
+                raise LogError(f"{p}: empty file, not an MCAP log")
+            if MAGIC.startswith(raw) and len(raw) < len(MAGIC):
+                raise LogError(f"{p}: truncated MCAP file, no readable messages")
+            if raw != MAGIC:
+                raise LogError(f"{p}: not an MCAP file (bad magic)")
+            raw += fh.read()
     except OSError as exc:
         raise LogError(f"{p}: {exc.strerror or exc}") from None
-    if len(raw) == 0:
-        raise LogError(f"{p}: empty file, not an MCAP log")
-    if not raw.startswith(MAGIC):
-        raise LogError(f"{p}: not an MCAP file (bad magic)")
     finished = False
     summary = None
     try:
@@ -93,20 +106,30 @@ def load(path: str | Path) -> FlightLog:
     counts: dict[str, int] = {}
     metadata: dict[str, dict[str, str]] = {}
     problem = ""
-    schemas: dict[int, Any] = {}
-    channels: dict[int, Any] = {}
-    decoders: dict[int, Any] = {}
+    # A finished file repeats every schema and channel in its summary: messages after a damaged chunk that held
+    # their definitions still decode.
+    schemas: dict[int, Any] = dict(summary.schemas) if finished and summary is not None else {}
+    channels: dict[int, Any] = dict(summary.channels) if finished and summary is not None else {}
+    decoders: dict[int, Any] = {}  # None: a channel of another topic, skipped
     factory = DecoderFactory()
     damaged: list[tuple[float, float, str]] = []
+    buf = io.BytesIO(raw)
+    at = 0  # where the record being read starts
 
     def records() -> Any:
         """Every record, chunk by chunk, up to where a file was cut; a chunk whose CRC fails is noted, skipped."""
-        for rec in StreamReader(io.BytesIO(raw), skip_magic=False, emit_chunks=True).records:
+        nonlocal at
+        stream = StreamReader(buf, skip_magic=False, emit_chunks=True).records
+        while True:
+            at = buf.tell()
+            rec = next(stream, None)
+            if rec is None:
+                return
             if isinstance(rec, Chunk):
                 try:
                     inner = breakup_chunk(rec, validate_crc=True)
                 except Exception as exc:
-                    damaged.append((rec.message_start_time * 1e-9, rec.message_end_time * 1e-9, str(exc)))
+                    damaged.append((rec.message_start_time * 1e-9, rec.message_end_time * 1e-9, _why(exc)))
                     continue
                 yield from inner
             else:
@@ -118,35 +141,57 @@ def load(path: str | Path) -> FlightLog:
                 schemas[rec.id] = rec
             elif isinstance(rec, Channel):
                 channels[rec.id] = rec
+                decoders.pop(rec.id, None)
             elif isinstance(rec, Metadata):
                 metadata[rec.name] = dict(rec.metadata)
             elif isinstance(rec, Message):
-                channel = channels[rec.channel_id]
-                dec_fn = decoders.get(rec.channel_id)
-                if dec_fn is None:
-                    dec_fn = factory.decoder_for(channel.message_encoding, schemas[channel.schema_id])
-                    if dec_fn is None:
-                        raise LogError(f"{p}: channel {channel.topic}: no decoder for {channel.message_encoding}")
-                    decoders[rec.channel_id] = dec_fn
-                dec = dec_fn(rec.data)
-                _collect(channel.topic, dec, counts, tele_rows, cost, theta, frames, events, truth)
+                if rec.channel_id not in decoders:
+                    channel = channels.get(rec.channel_id)
+                    if channel is None:
+                        if damaged:  # defined in a damaged chunk: lost with it
+                            continue
+                        raise ValueError(f"a message on channel {rec.channel_id}, which the file never defines")
+                    decoders[rec.channel_id] = _decoder(p, channel, schemas, factory)
+                dec_fn = decoders[rec.channel_id]
+                if dec_fn is not None:
+                    topic = channels[rec.channel_id].topic
+                    try:
+                        dec = dec_fn(rec.data)
+                        _collect(topic, dec, counts, tele_rows, cost, theta, frames, events, truth)
+                    except Exception as exc:  # in a chunk whose CRC held: written by something else
+                        raise LogError(
+                            f"{p}: a {SCHEMAS[topic]} message on {topic} does not decode as wmr-rt writes it "
+                            f"({_why(exc)}): not a wmr-rt flight log"
+                        ) from None
     except LogError:
         raise
     except Exception as exc:
-        if finished:
-            raise LogError(f"{p}: corrupt MCAP file ({type(exc).__name__} {exc})") from None
-        problem = f"{type(exc).__name__} {exc}".strip()
-    if not counts and not finished:
+        if finished:  # it has its summary and end magic: the damage lies inside
+            raise LogError(f"{p}: corrupt MCAP file (unreadable record at byte {at}: {_why(exc)})") from None
+        if buf.tell() < len(raw):
+            problem = f"unreadable record at byte {at}: {_why(exc)}"
+        else:  # the record at ``at`` runs past the end: a cut (a killed run, a copy in progress)
+            problem = f"cut at byte {len(raw)}" + (f", inside the record at byte {at}" if at < len(raw) else "")
+    ours = sorted({c.topic for c in channels.values() if c.topic in SCHEMAS})
+    if not ours and not damaged and (channels or finished):
+        others = ", ".join(sorted({c.topic for c in channels.values()})) or "none"
+        raise LogError(f"{p}: not a wmr-rt flight log (an MCAP file without its channels; channels here: {others})")
+    if not counts and not finished and not damaged:
         raise LogError(f"{p}: truncated MCAP file, no readable messages")
-    arr = np.array(tele_rows) if tele_rows else np.zeros((0, len(SCALARS)))
+    try:
+        arr = np.array(tele_rows) if tele_rows else np.zeros((0, len(SCALARS)))
+        cost_arr = np.array(cost, dtype=float) if cost else np.zeros((0, 0))
+        theta_arr = np.array(theta, dtype=float) if theta else np.zeros((0, 0))
+    except ValueError:  # rows of different lengths: banks of different sizes in one file
+        raise LogError(f"{p}: telemetry of different model banks in one file: not one run") from None
     tele = {name: arr[:, i] for i, name in enumerate(SCALARS)}
     tr = np.array(truth) if truth else np.zeros((0, 4))
     return FlightLog(
         path=p,
         finished=finished,
         telemetry=tele,
-        cost=np.array(cost) if cost else np.zeros((0, 0)),
-        theta_hat=np.array(theta) if theta else np.zeros((0, 0)),
+        cost=cost_arr,
+        theta_hat=theta_arr,
         frames=frames,
         events=events,
         truth={"t": tr[:, 0], "x": tr[:, 1], "y": tr[:, 2], "phi": tr[:, 3]},
@@ -155,6 +200,33 @@ def load(path: str | Path) -> FlightLog:
         problem=problem,
         damaged=damaged,
     )
+
+
+def _decoder(p: Path, channel: Any, schemas: dict[int, Any], factory: DecoderFactory) -> Any:
+    """The decoder of one of the flight log's channels; None for another topic; LogError for a foreign schema."""
+    expected = SCHEMAS.get(channel.topic)
+    if expected is None:
+        return None
+    schema = schemas.get(channel.schema_id)
+    if schema is None or schema.name != expected or schema.encoding != "ros2msg" or channel.message_encoding != "cdr":
+        what = f"{schema.name} ({schema.encoding or 'no schema encoding'})" if schema is not None else "no schema"
+        raise LogError(
+            f"{p}: channel {channel.topic} holds {what} in {channel.message_encoding or 'no encoding'}, not "
+            f"{expected} (ros2msg) in cdr: not a wmr-rt flight log"
+        )
+    try:
+        dec = factory.decoder_for(channel.message_encoding, schema)
+    except Exception as exc:  # mcap_ros2 raises its own errors and ValueError for a definition it cannot parse
+        raise LogError(f"{p}: channel {channel.topic}: its {expected} schema does not parse ({_why(exc)})") from None
+    if dec is None:  # pragma: no cover - the checks above are the factory's own conditions
+        raise LogError(f"{p}: channel {channel.topic}: no decoder for {channel.message_encoding}")
+    return dec
+
+
+def _why(exc: BaseException) -> str:
+    """An exception as one short line."""
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text[:200]}" if text else type(exc).__name__
 
 
 def _collect(
@@ -189,6 +261,8 @@ def active_theta(log: FlightLog) -> np.ndarray:
     if n == 0:
         return np.zeros((0, 3))
     idx = log.telemetry["active_model"].astype(int) - 1
+    if log.theta_hat.shape != (len(idx), 3 * n) or (idx.size and (idx.min() < 0 or idx.max() >= n)):
+        return np.zeros((0, 3))  # not one bank's estimates per step (a foreign file)
     th = log.theta_hat.reshape(len(idx), n, 3)
     out: np.ndarray = th[np.arange(len(idx)), idx]
     return out

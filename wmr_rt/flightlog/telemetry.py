@@ -2,9 +2,9 @@
 
 The control thread only copies floats into preallocated rows (no allocation); the writer process
 (:mod:`wmr_rt.flightlog.writer`) drains the rings from an anonymous shared-memory file (``memfd``: it has no name, so
-nothing can be left behind in ``/dev/shm`` however the processes end). A full ring never blocks the producer: the
-record is dropped and counted. One producer and one consumer per ring (the row is written before ``written`` is
-incremented, and read before ``read`` is).
+nothing can be left behind in ``/dev/shm`` however the processes end). A full ring never blocks the producer: it
+overwrites the oldest unread row, so the newest rows (the safe stop's, after a writer stall) are the ones kept, and
+the consumer counts what it lost (:class:`Ring`). One producer and one consumer per ring.
 
 Every record carries the session's time ``stamp`` [s] (its clock less the clock at the session's start): the
 writer turns it into the log time by adding the session's epoch, so frames, telemetry, events and truth share one
@@ -35,22 +35,42 @@ N_SCALARS = len(SCALARS)
 FRAME_WIDTH = 13
 
 
-class Ring:
-    """``capacity`` float rows of ``width``; single producer, single consumer.
+#: Counters per ring: written, read, dropped, claimed.
+N_COUNTERS = 4
 
-    ``rows`` and ``counters`` (written, read, dropped) are preallocated ``array('d')`` objects by default, or views
-    of a shared-memory segment (:meth:`TelemetrySource.shared`) when the consumer is another process.
+
+class Ring:
+    """``capacity`` float rows of ``width``; single producer, single consumer; a full ring keeps the newest rows.
+
+    ``rows`` and ``counters`` (written, read, dropped, claimed) are preallocated ``array('d')`` objects by
+    default, or views of a shared-memory segment (:meth:`TelemetrySource.shared`) when the consumer is another
+    process.
+
+    Row ``s`` (the s-th claimed, from 0) lives in slot ``s % capacity``. The producer writes ``claimed`` and
+    ``written`` only, and never waits: :meth:`claim` counts the row claimed, then the row is filled (overwriting
+    row ``s - capacity`` if the consumer has not read it yet), then :meth:`publish` counts it written. The consumer
+    writes ``read`` and ``dropped`` only. :meth:`take` skips the rows already overwritten, copies the oldest
+    remaining published row into its own buffer and then reads ``claimed`` again, seqlock-style: row ``s``'s slot
+    is overwritten only after row ``s + capacity`` has been claimed, so a copy after which ``claimed`` is still at
+    most ``s + capacity`` is intact; otherwise the copy is discarded and the row counted lost. Every row is thus
+    either delivered exactly once or counted in ``dropped`` exactly once. This relies on the producer's stores
+    becoming visible in program order and the consumer's loads not being reordered (x86-64's TSO); CPython has
+    no memory barriers to offer on weaker architectures (the published-count handshake relies on it as well).
+    Decision D43.
     """
 
     def __init__(self, width: int, capacity: int, rows: list[Any] | None = None, counters: Any = None) -> None:
+        if capacity < 2:
+            raise ValueError(f"capacity must be >= 2, got {capacity}")
         self.width = width
         self.capacity = capacity
         self.rows = rows if rows is not None else [array("d", bytes(8 * width)) for _ in range(capacity)]
-        self.c = counters if counters is not None else array("d", [0.0, 0.0, 0.0])
+        self.c = counters if counters is not None else array("d", bytes(8 * N_COUNTERS))
         self._slots = list(range(capacity))
         self._last = self._slots[-1]
         self._wit: Any = iter(self._slots)
-        self._rit: Any = iter(self._slots)
+        self._copy = array("d", bytes(8 * width))  # the consumer's copy of the row it takes
+        self._copy_view = memoryview(self._copy)
 
     @property
     def written(self) -> float:
@@ -59,20 +79,20 @@ class Ring:
 
     @property
     def read(self) -> float:
-        """Rows consumed."""
+        """Rows the consumer has passed (delivered or counted lost)."""
         return float(self.c[1])
 
     @property
     def dropped(self) -> float:
-        """Rows lost because the ring was full."""
-        return float(self.c[2])
+        """Rows lost because the ring was full: those the consumer found overwritten, plus those overwritten that
+        it has not reached yet (so the figure is right from the producer's side too, even with no consumer)."""
+        c = self.c
+        behind = c[3] - self.capacity - c[1]
+        return float(c[2] + behind) if behind > 0.0 else float(c[2])
 
     def claim(self) -> Any:
-        """The next free row to fill, or None (and one more drop) if the ring is full. Producer side."""
-        c = self.c
-        if c[0] - c[1] >= self.capacity:
-            c[2] += 1.0
-            return None
+        """The next row to fill (a full ring gives the slot of its oldest unread row); never None. Producer side."""
+        self.c[3] += 1.0
         it = self._wit
         i = next(it)
         if i is self._last:
@@ -84,18 +104,28 @@ class Ring:
         self.c[0] += 1.0
 
     def take(self) -> Any:
-        """The oldest unread row (copy what you need, then :meth:`release`), or None. Consumer side."""
+        """A copy of the oldest unread row still intact (valid until the next take), or None. Consumer side: call
+        :meth:`release` after each row taken."""
         c = self.c
-        if c[1] >= c[0]:
-            return None
-        it = self._rit
-        i = next(it)
-        if i is self._last:
-            it.__setstate__(0)
-        return self.rows[i]
+        cap = self.capacity
+        copy = self._copy_view
+        while True:
+            s = c[1]
+            if s >= c[0]:
+                return None
+            lost = c[3] - cap - s
+            if lost > 0.0:  # rows s .. claimed - capacity - 1 were overwritten (or are being)
+                c[2] += lost
+                s += lost
+                c[1] = s
+            copy[:] = self.rows[int(s % cap)]
+            if c[3] - s <= cap:  # row s + capacity not claimed yet: the copy is intact
+                return self._copy
+            c[2] += 1.0  # overwritten while it was copied: lost
+            c[1] = s + 1.0
 
     def release(self) -> None:
-        """Give the row back."""
+        """Done with the row taken."""
         self.c[1] += 1.0
 
 
@@ -105,13 +135,17 @@ def ring_layout(n_models: int, capacity: int) -> tuple[int, int, int]:
 
 
 def rings_over(buf: memoryview, n_models: int, capacity: int) -> tuple[Ring, Ring]:
-    """The two rings laid over a shared buffer: 6 counters, then the telemetry rows, then the frame rows."""
+    """The two rings laid over a shared buffer: 2 x 4 counters, then the telemetry rows, then the frame rows."""
     width, cap_t, cap_f = ring_layout(n_models, capacity)
     d = buf.cast("d")
-    tel_rows = [d[6 + i * width : 6 + (i + 1) * width] for i in range(cap_t)]
-    base = 6 + cap_t * width
+    n = 2 * N_COUNTERS
+    tel_rows = [d[n + i * width : n + (i + 1) * width] for i in range(cap_t)]
+    base = n + cap_t * width
     fr_rows = [d[base + i * FRAME_WIDTH : base + (i + 1) * FRAME_WIDTH] for i in range(cap_f)]
-    return Ring(width, cap_t, tel_rows, d[0:3]), Ring(FRAME_WIDTH, cap_f, fr_rows, d[3:6])
+    return (
+        Ring(width, cap_t, tel_rows, d[0:N_COUNTERS]),
+        Ring(FRAME_WIDTH, cap_f, fr_rows, d[N_COUNTERS:n]),
+    )
 
 
 #: The last doubles of the shared buffer (indexes from its end): set by the recorder, read by both sides.
@@ -123,7 +157,7 @@ _CONTROL = 2
 def shared_size(n_models: int, capacity: int) -> int:
     """Bytes of the shared buffer for :func:`rings_over` (+ the control doubles at its end)."""
     width, cap_t, cap_f = ring_layout(n_models, capacity)
-    return 8 * (6 + cap_t * width + cap_f * FRAME_WIDTH + _CONTROL)
+    return 8 * (2 * N_COUNTERS + cap_t * width + cap_f * FRAME_WIDTH + _CONTROL)
 
 
 class TelemetrySource:
@@ -177,8 +211,8 @@ class TelemetrySource:
         if self._mm is not None:
             self.ring.rows = []
             self.frames.rows = []
-            self.ring.c = array("d", [self.ring.written, self.ring.read, self.ring.dropped])
-            self.frames.c = array("d", [self.frames.written, self.frames.read, self.frames.dropped])
+            self.ring.c = array("d", self.ring.c.tolist())  # the raw counters (dropped is derived from them)
+            self.frames.c = array("d", self.frames.c.tolist())
             self.control = array("d", self.control.tolist())
             import gc
 
@@ -196,8 +230,6 @@ class TelemetrySource:
     def record_step(self, t: float, status: int, step_duration: float, wake_lateness: float) -> None:
         """One control step's telemetry."""
         row = self.ring.claim()
-        if row is None:
-            return
         c = self.ctrl
         bank = c.bank
         _CONTROLLER.write(row, t, c, status)
@@ -231,8 +263,6 @@ class TelemetrySource:
     def record_frame(self, t: float, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:
         """One CAN frame (received or sent) at session time ``t``."""
         row = self.frames.claim()
-        if row is None:
-            return
         row[0] = t
         row[1] = direction
         row[2] = node_id
