@@ -219,7 +219,7 @@ def test_the_cdr_encoder_writes_the_reference_serializers_bytes(channel: str) ->
     from mcap.reader import make_reader
     from mcap_ros2.writer import Writer
 
-    from wmr_rt.flightlog.cdr import encoder
+    from wmr_rt.flightlog.cdr import FixedLayout, encoder
     from wmr_rt.flightlog.recorder import EVENT_SCHEMA, FRAME_SCHEMA, TELEMETRY_SCHEMA, TRUTH_SCHEMA
     from wmr_rt.flightlog.telemetry import SCALARS
     from wmr_rt.step_record import INTEGER_FIELDS
@@ -264,3 +264,35 @@ def test_the_cdr_encoder_writes_the_reference_serializers_bytes(channel: str) ->
     reference = [m.data for _, _, m in make_reader(buf).iter_messages()]
     enc = encoder(name, text)
     assert [enc(m) for m in msgs] == reference
+    if channel == "event":
+        return  # variable-length strings: no fixed layout
+    # The block encoder of the fixed-size channels (what the writer process uses): the same bytes, 200 at once
+    # (frames: per frame_id, as a channel's frame_id is fixed).
+    by_id: dict[str, list[int]] = {}
+    for i, m in enumerate(msgs):
+        by_id.setdefault(m["header"]["frame_id"] if channel == "frame" else "", []).append(i)
+    for frame_id, idx in by_id.items():
+        n = len(msgs[0]["cost"]) if channel.startswith("telemetry") else 0
+        lay = FixedLayout(
+            name,
+            text,
+            lengths={"cost": n, "theta_hat": 3 * n} if n else None,
+            strings={"header.frame_id": frame_id} if channel == "frame" else None,
+        )
+        rec = lay.empty(len(idx))
+        for f in lay.fields:
+            if f == "header.frame_id":
+                continue  # a constant of the layout
+            path = f.split(".")
+            values = []
+            for i in idx:
+                v: Any = msgs[i]
+                for p in path:
+                    v = v[p]
+                values.append(v)
+            rec[f] = values
+        data = rec.tobytes()
+        assert [data[j * lay.size : (j + 1) * lay.size] for j in range(len(idx))] == [reference[i] for i in idx]
+        assert lay.decode(data)["id" if channel == "frame" else "t"].tolist() == [
+            (msgs[i]["id"] if channel == "frame" else msgs[i]["t"]) for i in idx
+        ]

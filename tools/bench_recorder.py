@@ -1,12 +1,14 @@
-"""Benchmark: what the flight recorder costs the control loop, and what its encodings cost.
+"""Benchmark: what the flight recorder costs the control loop, and how much headroom its writer has.
 
     python -m tools.bench_recorder [--seconds 20]
 
-1. Encode cost per message, ros2msg+cdr (mcap-ros2-support) beside json, for the telemetry (10 models) and a CAN
-   frame: the figures behind the choice of encoding.
-2. The 1 kHz loop (the paper-multi rig: frames, 10-model step, plant) for ``--seconds`` without a recorder, with
-   the writer as a thread (competing for the GIL) and with the writer as a process (rings in shared memory):
-   wake lateness and step duration percentiles side by side, and the records dropped.
+1. Encode cost per message: the per-message CDR encoder (a dict per message) and the block encoder the writer
+   uses (``cdr.FixedLayout``: a block of ring rows at once), for the telemetry (10 models) and a CAN frame.
+2. Writer capacity: the real writer process (``FlightRecorder``) fed flat out from the rings with the message mix
+   of a 1 kHz run; messages per second of the writer's own CPU time, and per second of wall time.
+3. The 1 kHz loop (the paper-multi rig: frames, 10-model step, plant) for ``--seconds`` without a recorder and
+   with the writer process: wake lateness and step duration percentiles side by side, the records dropped, the
+   run's message rate, the writer's CPU share, and the headroom = writer capacity / the run's message rate.
 """
 
 from __future__ import annotations
@@ -43,7 +45,25 @@ def encode_costs() -> dict[str, float]:
         "data": [1, 2, 3, 4, 0, 0, 0, 0],
     }
     n = 5000
+    import numpy as np
+
+    from wmr_rt.flightlog.cdr import FixedLayout
+
+    lay = FixedLayout("wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA, lengths={"cost": 10, "theta_hat": 30})
+    rows = np.random.default_rng(0).random((4096, len(SCALARS) + 40))
+
+    def block() -> bytes:
+        rec = lay.empty(len(rows))
+        for i, name in enumerate(SCALARS):
+            rec[name] = rows[:, i]
+        rec["cost"] = rows[:, len(SCALARS) : len(SCALARS) + 10]
+        rec["theta_hat"] = rows[:, len(SCALARS) + 10 :]
+        return bytes(rec.tobytes())
+
+    blocks = 20
+    block_us = timeit.timeit(block, number=blocks) / (blocks * len(rows)) * 1e6
     return {
+        "telemetry block": block_us,
         "telemetry cdr": timeit.timeit(lambda: tel(msg), number=n) / n * 1e6,
         "telemetry json": timeit.timeit(lambda: json.dumps(msg).encode(), number=n) / n * 1e6,
         "frame cdr": timeit.timeit(lambda: fr(frame), number=n) / n * 1e6,
@@ -64,11 +84,15 @@ def loop_run(seconds: float, record: str) -> dict[str, float]:
         rig.io.tap = src.tap
         rig.loop.stats = sched.stats
         recorder = FlightRecorder(Path(tmp.name) / "bench.mcap", src)  # returns once the writer writes
+    cpu0 = _children_cpu()
+    wall0 = time.perf_counter()
     try:
         sched.run(rig.tick, float(n))
     finally:
+        wall = time.perf_counter() - wall0
         if recorder is not None:
             recorder.close()
+    writer_cpu = _children_cpu() - cpu0  # the writer process, reaped by close()
     size = (Path(tmp.name) / "bench.mcap").stat().st_size if record else 0
     s = sched.stats.summary()  # percentiles over every tick, from the loop's fixed-memory histograms
     out = {
@@ -82,23 +106,55 @@ def loop_run(seconds: float, record: str) -> dict[str, float]:
     if recorder is not None:
         out["dropped"] = recorder.source.ring.dropped + recorder.source.frames.dropped
         out["mb_per_min"] = size / 1e6 * 60.0 / seconds
+        messages = recorder.source.ring.written + recorder.source.frames.written
+        out["rate"] = messages / wall
+        out["writer_cpu_share"] = writer_cpu / wall
     tmp.cleanup()
     return {k: float(v) for k, v in out.items()}
 
 
-def throughput(steps: int = 20000) -> float:
-    """Messages per second the writer sustains: a lockstep run logging as fast as the writer takes it."""
-    from hil.hil_run import run_lockstep
+def _children_cpu() -> float:
+    import resource
 
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def writer_capacity(ticks: int = 40000, frames_per_tick: float = 4.35) -> dict[str, float]:
+    """The writer process fed flat out: ``ticks`` telemetry rows (10 models) and ``frames_per_tick`` CAN frames per
+    row (the mix of a 1 kHz run over the paper's rig: 2 commands, ~2.35 feedback frames), produced as fast as the
+    rings take them. Messages per second of the writer's CPU time (what an SBC several times slower must do per
+    second) and of wall time (with the producer on the other core)."""
+    rig = LoopbackRig(load_scenario("paper-multi"))
+    src = TelemetrySource(rig.controller)
+    payload = bytes(range(8))
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "t.mcap"
+        recorder = FlightRecorder(Path(tmp) / "cap.mcap", src)
+        cpu0 = _children_cpu()
         t0 = time.perf_counter()
-        run_lockstep(load_scenario("paper-multi"), duration=steps / 1000.0, log_path=path)
+        acc = 0.0
+        for k in range(ticks):
+            t = k * 0.001
+            src.record_step(t, 0, 20e-6, 10e-6)
+            acc += frames_per_tick
+            while acc >= 1.0:
+                acc -= 1.0
+                src.record_frame(t, float(k & 1), k & 1, 9 if k & 1 else 14, payload, 8)
+            if k % 256 == 0:
+                recorder.wait_for_space(0.5)  # never drop: the producer waits for the writer here
+        recorder.close()
         wall = time.perf_counter() - t0
-        from wmr_rt.flightlog.reader import load
-
-        n = sum(load(path).counts.values())
-    return n / wall
+        cpu = _children_cpu() - cpu0
+        messages = src.ring.written + src.frames.written
+        dropped = src.ring.dropped + src.frames.dropped
+    return {
+        "messages": messages,
+        "cpu": cpu,
+        "wall": wall,
+        "per_cpu_s": messages / cpu,
+        "per_wall_s": messages / wall,
+        "dropped": dropped,
+    }
 
 
 def main() -> None:
@@ -110,7 +166,12 @@ def main() -> None:
     print("encode cost per message [us]:")
     for k, v in encode_costs().items():
         print(f"  {k:<16}{v:8.2f}")
-    print(f"writer throughput (lockstep run, writer as the bottleneck): {throughput():,.0f} messages/s")
+    cap = writer_capacity()
+    print(
+        f"writer capacity (the writer process fed flat out, {cap['messages']:,.0f} messages, 1 kHz mix): "
+        f"{cap['per_cpu_s']:,.0f} messages per CPU second of the writer, {cap['per_wall_s']:,.0f} per wall second"
+        f" ({cap['dropped']:.0f} dropped)"
+    )
     print(f"1 kHz loop for {args.seconds:g} s [us]:")
     print(
         f"  {'recorder':<14}{'lat p50':>9}{'p99':>9}{'p99.9':>10}{'step p50':>10}{'p99':>8}{'missed':>8}{'dropped':>9}"
@@ -120,13 +181,21 @@ def main() -> None:
     if args.switch_interval:
         sys.setswitchinterval(args.switch_interval)
     print(f"  (sys.getswitchinterval() = {sys.getswitchinterval() * 1e6:.0f} us)")
+    runs = {}
     for record in ("", "process"):
-        r = loop_run(args.seconds, record)
+        r = runs[record] = loop_run(args.seconds, record)
         print(
             f"  {('writer ' + record) if record else 'none':<14}{r['lat50']:9.1f}{r['lat99']:9.1f}{r['lat999']:10.1f}"
             f"{r['step50']:10.1f}{r['step99']:8.1f}{r['missed']:8.0f}{r.get('dropped', 0.0):9.0f}"
             + (f"   {r['mb_per_min']:.1f} MB per minute" if record else "")
         )
+    w = runs["process"]
+    print(
+        f"1 kHz run with its log: {w['rate']:,.0f} messages/s; writer CPU share {100 * w['writer_cpu_share']:.1f} %"
+        f" of one core; headroom {cap['per_cpu_s'] / w['rate']:.1f}x (writer capacity per CPU second / the rate),"
+        f" {cap['per_wall_s'] / w['rate']:.1f}x per wall second; wake lateness p99 with the log / without"
+        f" {w['lat99'] / runs['']['lat99']:.2f}x"
+    )
 
 
 if __name__ == "__main__":

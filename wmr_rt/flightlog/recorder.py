@@ -22,14 +22,15 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
 from wmr_rt import status
 from wmr_rt.flightlog import cdr
-from wmr_rt.flightlog.telemetry import FAILED_FLAG, N_SCALARS, SCALARS, STOP_FLAG, Ring, TelemetrySource
+from wmr_rt.flightlog.telemetry import FAILED_FLAG, N_SCALARS, SCALARS, STOP_FLAG, BatchTaker, TelemetrySource
 from wmr_rt.frame_io import REMOTE
-from wmr_rt.step_record import BY_NAME, INTEGER_FIELDS
+from wmr_rt.step_record import BY_NAME
 
 FRAME_SCHEMA = """std_msgs/Header header
 uint32 id
@@ -72,8 +73,8 @@ class _Sink:
     def __init__(
         self,
         path: Path,
-        ring: Ring,
-        frames: Ring,
+        ring: BatchTaker,
+        frames: BatchTaker,
         n_models: int,
         channel: str,
         metadata: Mapping[str, Mapping[str, str]],
@@ -105,6 +106,14 @@ class _Sink:
             schema_id = self._w.register_schema(name, "ros2msg", text.encode())
             self._ch[topic] = self._w.register_channel(topic, "cdr", schema_id)
             self._enc[topic] = cdr.encoder(name, text)
+        # The fixed-size channels, encoded a block of rows at a time (the events stay one message at a time).
+        self._tel_layout = cdr.FixedLayout(
+            "wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA, lengths={"cost": n_models, "theta_hat": 3 * n_models}
+        )
+        self._tel_columns = [(name, i) for i, name in enumerate(SCALARS)]
+        self._i_stamp = SCALARS.index("stamp")
+        self._frame_layout = cdr.FixedLayout("can_msgs/msg/Frame", FRAME_SCHEMA, strings={"header.frame_id": channel})
+        self._truth_layout = cdr.FixedLayout("wmr_rt/msg/Pose", TRUTH_SCHEMA)
         for name, data in metadata.items():
             self._w.add_metadata(name, dict(data))
         self._w.add_metadata("wmr_rt.models", {"n_models": str(n_models)})
@@ -135,62 +144,112 @@ class _Sink:
         self._w.add_message(self._ch[topic], log_time=ns, publish_time=ns, data=self._enc[topic](msg), sequence=0)
 
     def drain(self) -> None:
-        """Everything available now."""
-        ring = self.ring
-        n = self.n
-        batch = 0
-        while (row := ring.take()) is not None:
-            vals = row.tolist()
-            ring.release()
-            batch += 1
-            if batch % 32 == 0:
-                time.sleep(0)  # thread mode: let the control thread have the GIL between small batches
-            msg: dict[str, Any] = dict(zip(SCALARS, vals[:N_SCALARS], strict=True))
-            for name in INTEGER_FIELDS:
-                msg[name] = int(msg[name])
-            msg["cost"] = vals[N_SCALARS : N_SCALARS + n]
-            msg["theta_hat"] = vals[N_SCALARS + n :]
-            t = msg["stamp"]
-            self._write(TOPIC_TELEMETRY, t, msg)
-            self.written["telemetry"] += 1
-            if self._last_active and msg["active_model"] != self._last_active:
-                self._event(t, "switch", f"model {self._last_active} -> {msg['active_model']}")
-            if msg["status"] != self._last_status:
-                self._event(t, "status", f"status {status.name(msg['status'])}")
-            self._last_active = msg["active_model"]
-            self._last_status = msg["status"]
-        frames = self.frames
-        while (row := frames.take()) is not None:
-            t, direction, node, cmd, dlc, *payload = row.tolist()
-            frames.release()
-            ns = self._ns(t)
-            remote = direction >= REMOTE
-            frame = {
-                "header": {
-                    "stamp": {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000},
-                    "frame_id": self.channel,
-                },
-                "id": (int(node) << 5) | int(cmd),
-                "is_rtr": remote,
-                "is_extended": False,
-                "is_error": False,
-                "dlc": int(dlc),
-                "data": [0] * 8 if remote else [int(b) for b in payload],
-            }
-            self._write(TOPIC_TX if direction % REMOTE else TOPIC_RX, t, frame, ns)
-            self.written["frames"] += 1
+        """Everything available now, a block of rows at a time: each block encoded at once into its messages' CDR
+        bytes (:class:`~wmr_rt.flightlog.cdr.FixedLayout`), then one ``add_message`` per message."""
+        while self._telemetry_block():
+            pass
+        while self._frame_block():
+            pass
         while True:
             try:
                 t, kind, text = self.events.get_nowait()
             except queue.Empty:
                 break
             self._event(t, kind, text)
+        poses = []
         while True:
             try:
-                t, x, y, phi = self.truth.get_nowait()
+                poses.append(self.truth.get_nowait())
             except queue.Empty:
                 break
-            self._write(TOPIC_TRUTH, t, {"t": t, "x": x, "y": y, "phi": phi})
+        if poses:
+            self._truth_block(np.asarray(poses, dtype=np.float64).reshape(-1, 4))
+
+    def _truth_block(self, poses: Any) -> None:
+        rec = self._truth_layout.empty(len(poses))
+        for i, name in enumerate(("t", "x", "y", "phi")):
+            rec[name] = poses[:, i]
+        data = rec.tobytes()
+        size = self._truth_layout.size
+        ch = self._ch[TOPIC_TRUTH]
+        add = self._w.add_message
+        for i, ns in enumerate(self._log_times(poses[:, 0])):
+            add(ch, log_time=ns, publish_time=ns, data=data[i * size : (i + 1) * size], sequence=0)
+
+    def _log_times(self, t: Any) -> list[int]:
+        """Log times [ns] of session times ``t`` [s], as :meth:`_ns` (round half to even, then the epoch)."""
+        ns = np.rint(t * 1e9).astype(np.int64) + np.int64(self.epoch_ns)
+        return np.maximum(ns, 0).tolist()  # type: ignore[no-any-return]
+
+    def _telemetry_block(self) -> int:
+        rows = self.ring.take()
+        k = len(rows)
+        if k == 0:
+            return 0
+        lay = self._tel_layout
+        rec = lay.empty(k)
+        for name, col in self._tel_columns:
+            rec[name] = rows[:, col]
+        n = self.n
+        rec["cost"] = rows[:, N_SCALARS : N_SCALARS + n]
+        rec["theta_hat"] = rows[:, N_SCALARS + n : N_SCALARS + 4 * n]
+        data = rec.tobytes()
+        size = lay.size
+        stamps = rows[:, self._i_stamp]
+        times = self._log_times(stamps)
+        add = self._w.add_message
+        ch = self._ch[TOPIC_TELEMETRY]
+        for i, ns in enumerate(times):
+            add(ch, log_time=ns, publish_time=ns, data=data[i * size : (i + 1) * size], sequence=0)
+        self.written["telemetry"] += k
+        self._telemetry_events(rec, stamps)
+        return k
+
+    def _telemetry_events(self, rec: Any, stamps: Any) -> None:
+        """Model switches and status changes within a block (and against the block before it)."""
+        active = rec["active_model"].astype(np.int64)
+        st = rec["status"].astype(np.int64)
+        prev_active = np.concatenate(([self._last_active], active[:-1]))
+        prev_status = np.concatenate(([self._last_status], st[:-1]))
+        changed = np.flatnonzero(((prev_active != 0) & (active != prev_active)) | (st != prev_status))
+        for i in changed.tolist():
+            t = float(stamps[i])
+            a, pa, code, pc = int(active[i]), int(prev_active[i]), int(st[i]), int(prev_status[i])
+            if pa and a != pa:
+                self._event(t, "switch", f"model {pa} -> {a}")
+            if code != pc:
+                self._event(t, "status", f"status {status.name(code)}")
+        self._last_active = int(active[-1])
+        self._last_status = int(st[-1])
+
+    def _frame_block(self) -> int:
+        rows = self.frames.take()
+        k = len(rows)
+        if k == 0:
+            return 0
+        lay = self._frame_layout
+        rec = lay.empty(k)
+        times = self._log_times(rows[:, 0])
+        ns = np.asarray(times, dtype=np.int64)
+        direction = rows[:, 1].astype(np.int64)
+        remote = direction >= REMOTE
+        rec["header.stamp.sec"] = ns // 1_000_000_000
+        rec["header.stamp.nanosec"] = ns % 1_000_000_000
+        rec["id"] = (rows[:, 2].astype(np.int64) << 5) | rows[:, 3].astype(np.int64)
+        rec["is_rtr"] = remote
+        rec["is_extended"] = False
+        rec["is_error"] = False
+        rec["dlc"] = rows[:, 4]
+        rec["data"] = np.where(remote[:, None], 0, rows[:, 5:13]).astype(np.uint8)
+        data = rec.tobytes()
+        size = lay.size
+        tx = self._ch[TOPIC_TX]
+        rx = self._ch[TOPIC_RX]
+        add = self._w.add_message
+        for i, (t_ns, is_tx) in enumerate(zip(times, (direction % REMOTE).tolist(), strict=True)):
+            add(tx if is_tx else rx, log_time=t_ns, publish_time=t_ns, data=data[i * size : (i + 1) * size], sequence=0)
+        self.written["frames"] += k
+        return k
 
     def _event(self, t: float, kind: str, text: str) -> None:
         self._write(TOPIC_EVENTS, t, {"t": t, "kind": kind, "text": text})

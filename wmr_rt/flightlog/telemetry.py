@@ -129,6 +129,67 @@ class Ring:
         self.c[1] += 1.0
 
 
+class BatchTaker:
+    """The consumer side of a :class:`Ring` whose rows lie contiguous in ``rows`` (a ``(capacity, width)`` numpy view
+    of the shared buffer), many rows at a time: the writer process's reader. The same protocol as
+    :meth:`Ring.take`: rows already overwritten are skipped and counted; the block is copied, then ``claimed`` is read
+    again and the rows of the copy that may have been overwritten meanwhile are discarded and counted lost."""
+
+    def __init__(self, ring: Ring, rows: Any, max_rows: int = 4096) -> None:
+        import numpy as np
+
+        self.c = ring.c
+        self.cap = ring.capacity
+        self.rows = rows
+        self.out = np.empty((max_rows, ring.width))
+        self._ring = ring
+
+    @property
+    def dropped(self) -> float:
+        """Rows lost because the ring was full (:attr:`Ring.dropped`)."""
+        return self._ring.dropped
+
+    def take(self) -> Any:
+        """A view of the next intact rows in order (at most ``max_rows``; empty when none); each is read once."""
+        c = self.c
+        cap = self.cap
+        out = self.out
+        s = c[1]
+        if s >= c[0]:
+            return out[:0]
+        lost = c[3] - cap - s
+        if lost > 0.0:  # rows s .. claimed - capacity - 1 were overwritten (or are being)
+            c[2] += lost
+            s += lost
+            c[1] = s
+        k = int(min(c[0] - s, len(out)))
+        if k <= 0:
+            return out[:0]
+        i0 = int(s % cap)
+        first = min(k, cap - i0)
+        out[:first] = self.rows[i0 : i0 + first]
+        if k > first:
+            out[first:k] = self.rows[: k - first]
+        bad = int(min(k, max(0.0, c[3] - cap - s)))  # row r's slot is reused once row r + capacity is claimed
+        c[2] += bad
+        c[1] = s + k
+        return out[bad:k]
+
+
+def blocks_over(buf: memoryview, n_models: int, capacity: int) -> tuple[BatchTaker, BatchTaker]:
+    """Batch consumers of the two rings of :func:`rings_over` (the writer process's side)."""
+    import numpy as np
+
+    width, cap_t, cap_f = ring_layout(n_models, capacity)
+    ring, frames = rings_over(buf, n_models, capacity)
+    d = np.frombuffer(buf, dtype=np.float64)
+    n = 2 * N_COUNTERS
+    tel = d[n : n + cap_t * width].reshape(cap_t, width)
+    base = n + cap_t * width
+    fr = d[base : base + cap_f * FRAME_WIDTH].reshape(cap_f, FRAME_WIDTH)
+    return BatchTaker(ring, tel), BatchTaker(frames, fr, max_rows=4 * 4096)
+
+
 def ring_layout(n_models: int, capacity: int) -> tuple[int, int, int]:
     """(telemetry width, telemetry capacity, frame capacity) of a source."""
     return N_SCALARS + 4 * n_models, capacity, 4 * capacity

@@ -21,7 +21,7 @@ import threading
 from pathlib import Path
 
 from wmr_rt.flightlog.recorder import _Sink
-from wmr_rt.flightlog.telemetry import FAILED_FLAG, STOP_FLAG, rings_over
+from wmr_rt.flightlog.telemetry import FAILED_FLAG, STOP_FLAG, blocks_over
 
 
 def _say(line: str) -> None:
@@ -72,7 +72,7 @@ def main() -> int:
     mm = mmap.mmap(args.fd, args.size)
     os.close(args.fd)
     buf = memoryview(mm)
-    ring, frames = rings_over(buf, args.models, args.capacity)
+    ring, frames = blocks_over(buf, args.models, args.capacity)
     ctl = buf.cast("d")
     path = Path(args.path)
     try:
