@@ -24,7 +24,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     """The paper's figures from logs."""
     check_writable_dir(args.out, "figure folder")  # before reading: a bad output is refused at once (exit 2)
     try:
-        runs = [LogRun(load_for_cli(f)) for f in args.files]
+        runs = [LogRun(load_for_cli(f, frames=False)) for f in args.files]  # the figures need no frames
     except LogError as exc:
         print(f"wmr-rt: error: {exc}", file=sys.stderr)
         return 2

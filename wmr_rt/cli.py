@@ -23,12 +23,16 @@ from wmr_rt.outputs import OutputError
 ENTRY_POINT_GROUP = "wmr_rt.commands"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every registered subcommand."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser with every registered subcommand (``only``: just that one, when it is registered: a
+    command's start-up then imports nothing of the others, e.g. ``wmr-rt log`` nothing of the simulator)."""
     parser = OneLineParser(prog="wmr-rt", description="Trajectory-tracking controller for wheeled robots")
     parser.add_argument("--version", action="version", version=f"wmr-rt {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
+    eps = sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name)
+    if only is not None and any(ep.name == only for ep in eps):
+        eps = [ep for ep in eps if ep.name == only]
+    for ep in eps:
         try:
             register = ep.load()
         except ImportError as exc:  # a plugin whose package is not installed on this machine
@@ -40,8 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``wmr-rt`` console script."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    words = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(words[0] if words and not words[0].startswith("-") else None)
+    args = parser.parse_args(words)
     func = getattr(args, "func", None)
     if func is None:
         parser.print_help()

@@ -1,5 +1,11 @@
 """``wmr-rt log info|frames|plot|export FILE``: answer the usual questions about a run from its MCAP log.
 
+``info`` answers from the summary (counts, duration, metadata, drops) and the message indexes (the events, the
+first and last steps), with every chunk's CRC checked (by the data section's own CRC when the file has one) and
+nothing decoded beyond those messages; ``info --full`` reads every message for the whole-run statistics (bus load,
+deadline misses, step duration, tracking error). ``frames`` and ``export`` stream chunk by chunk: memory stays
+bounded whatever the file's size, and ``frames --limit N`` stops after N frames.
+
 All subcommands read unfinished files (a crashed or killed run) as far as they go and say so; a missing, empty,
 truncated or non-MCAP file, an MCAP file that is not a flight log, and an output that cannot be written get a
 one-line error naming it (exit 2), never a traceback; damaged chunks are listed and skipped (exit 3).
@@ -11,12 +17,26 @@ import argparse
 import re
 import struct
 import sys
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from wmr_rt.flightlog.reader import FlightLog, Frame, LogError, active_theta, load, position
+from wmr_rt.flightlog.reader import (
+    FRAME_TOPICS,
+    FlightLog,
+    Frame,
+    LogError,
+    LogFile,
+    Telemetry,
+    check_readable,
+    load,
+    theta_of_active,
+)
+from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_TELEMETRY, TOPIC_TRUTH
+from wmr_rt.flightlog.telemetry import SCALARS
 from wmr_rt.odrive_can import AxisState, Cmd, ControlMode, InputMode, profile, split_id
 from wmr_rt.outputs import OutputError, check_writable
 from wmr_rt.step_record import COLUMNS, write_csv
@@ -28,6 +48,12 @@ def register(subparsers: Any) -> None:
     sub = p.add_subparsers(dest="log_command", metavar="SUBCOMMAND", required=True)
     info = sub.add_parser("info", help="duration, channels, rates, drops, bus load, misses, switches, errors")
     info.add_argument("file")
+    info.add_argument(
+        "--full", action="store_true", help="read every message: also bus load, deadline misses, tracking error"
+    )
+    info.add_argument(
+        "--no-verify", action="store_true", help="trust the file: skip the CRC check of the chunks not read"
+    )
     info.set_defaults(func=cmd_info)
     fr = sub.add_parser("frames", help="a candump-like listing, decoded by the ODrive profile")
     fr.add_argument("file")
@@ -55,19 +81,35 @@ LOG_COMMANDS = "wmr_rt.log_commands"
 EXIT_DAMAGED = 3
 
 
-def load_for_cli(path: str) -> FlightLog:
-    """Read a log for a command: notes on stderr for an unfinished file and for each damaged chunk."""
-    log = load(path)
-    if not log.finished:
-        reason = f" ({log.problem})" if log.problem else ""
+def load_for_cli(path: str, frames: bool = True) -> FlightLog:
+    """Read a whole log into memory for a command (``frames=False``: without its CAN frames): notes on stderr for an
+    unfinished file and for each damaged chunk."""
+    log = load(path, frames=frames)
+    _notes(path, log.finished, log.problem, log.damaged, log.damage_notes)
+    return log
+
+
+def _notes(
+    path: str | Path, finished: bool, problem: str, damaged: list[tuple[float, float, str]], others: list[str]
+) -> int:
+    """The notes of a read on stderr: the file was never finished, chunks and records that were damaged; the exit
+    status they make (:data:`EXIT_DAMAGED` or 0)."""
+    if not finished:
+        reason = f" ({problem})" if problem else ""
         print(f"note: {path} was never finished (a crashed or killed run); read what it holds{reason}", file=sys.stderr)
-    for start, end, why in log.damaged:
+    for start, end, why in damaged:
         print(
             f"damaged: {path}: the chunk with the messages logged from {_when(start)} to {_when(end)} failed its "
             f"check ({why}) and was skipped",
             file=sys.stderr,
         )
-    return log
+    for note in others:
+        print(f"damaged: {path}: {note}", file=sys.stderr)
+    return EXIT_DAMAGED if damaged or others else 0
+
+
+def _done(log: LogFile) -> int:
+    return _notes(log.path, log.finished, log.problem, log.damaged, log.damage_notes)
 
 
 def _when(t: float) -> str:
@@ -82,59 +124,211 @@ def _when(t: float) -> str:
 
 
 def _status(log: FlightLog) -> int:
-    return EXIT_DAMAGED if log.damaged else 0
+    return EXIT_DAMAGED if log.damaged or log.damage_notes else 0
 
 
 def _frame_bits(dlc: int) -> int:
     return 47 + 8 * dlc
 
 
+@dataclass
+class _Info:
+    """What ``log info`` prints, gathered from the summary or from a walk of every chunk."""
+
+    counts: dict[str, int]
+    steps: int = 0
+    t_first: float = 0.0
+    t_last: float = 0.0
+    last_active: int = 0
+    last_theta: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    n_models: int = 0
+    events: list[tuple[float, str, str]] = field(default_factory=list)
+    checked: str = ""
+    full: _Full | None = None
+
+    def add_telemetry(self, tel: Telemetry) -> None:
+        if not len(tel):
+            return
+        t = tel.col("t")
+        if not self.steps:
+            self.t_first = float(t[0])
+        self.steps += len(tel)
+        self.t_last = float(t[-1])
+        self.last_active = int(tel.col("active_model")[-1])
+        self.last_theta = tel.theta_hat[-1]
+        self.n_models = int(tel.cost.shape[1])
+
+
+@dataclass
+class _Full:
+    """Whole-run statistics of ``info --full``: accumulated batch by batch (the step times, durations and
+    latenesses are kept, 24 bytes a step, for their medians)."""
+
+    bits: int = 0
+    frames: int = 0
+    t: list[np.ndarray] = field(default_factory=list)
+    lateness: list[np.ndarray] = field(default_factory=list)
+    duration: list[np.ndarray] = field(default_factory=list)
+    odo: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # sum of squares, peak, n
+    true: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    _ref: list[np.ndarray] = field(default_factory=list)  # x_d, y_d of steps not yet paired with a true pose
+    _pose: list[np.ndarray] = field(default_factory=list)  # true x, y not yet paired with a step
+    truth_rows: int = 0
+
+    def add(self, tel: Telemetry | None, truth: np.ndarray | None, frames: Any) -> None:
+        if frames is not None and len(frames):
+            self.frames += len(frames)
+            self.bits += int(47 * len(frames) + 8 * frames.dlc.astype(np.int64).sum())
+        if tel is not None and len(tel):
+            self.t.append(tel.col("t").copy())
+            self.lateness.append(tel.col("wake_lateness").copy())
+            self.duration.append(tel.col("step_duration").copy())
+            ref = np.stack([tel.col("x_d"), tel.col("y_d")], axis=1)
+            _accumulate(self.odo, np.hypot(ref[:, 0] - tel.col("x_odo"), ref[:, 1] - tel.col("y_odo")))
+            self._ref.append(ref)
+        if truth is not None and len(truth):
+            self.truth_rows += len(truth)
+            self._pose.append(truth[:, 1:3])
+        ref = np.concatenate(self._ref) if self._ref else np.zeros((0, 2))
+        pose = np.concatenate(self._pose) if self._pose else np.zeros((0, 2))
+        n = min(len(ref), len(pose))
+        if n:
+            _accumulate(self.true, np.hypot(ref[:n, 0] - pose[:n, 0], ref[:n, 1] - pose[:n, 1]))
+        self._ref = [ref[n:]]
+        self._pose = [pose[n:]]
+
+
+def _accumulate(acc: list[float], err: np.ndarray) -> None:
+    if err.size:
+        acc[0] += float(np.sum(err**2))
+        acc[1] = max(acc[1], float(err.max()))
+        acc[2] += err.size
+
+
+def _info_from_summary(log: LogFile, verify: bool) -> _Info | None:
+    """``info`` from a finished file's summary and indexes (None: it cannot be answered so, or the file turned
+    out damaged: then every chunk is walked)."""
+    counts = log.summary_counts()
+    cis = log.chunk_indexes()
+    if counts is None or any(not ci.message_index_offsets for ci in cis):
+        return None  # no statistics, or chunks without message indexes: only a walk can tell
+    log.check_foreign()
+    per_channel = log.channel_counts()
+    ours = {cid: ch for cid, ch in log.channels.items() if ch.topic in counts and per_channel.get(cid)}
+    needs: dict[int, dict[int, str]] = {}
+    firsts: set[int] = set()
+    for ci in cis:  # every channel's first message (it must decode), every event, the last step
+        for cid in ci.message_index_offsets:
+            if cid not in ours:
+                continue
+            if ours[cid].topic == TOPIC_EVENTS:
+                needs.setdefault(ci.chunk_start_offset, {})[cid] = "all"
+            elif cid not in firsts:
+                firsts.add(cid)
+                needs.setdefault(ci.chunk_start_offset, {})[cid] = "first"
+    for cid, ch in ours.items():
+        if ch.topic == TOPIC_TELEMETRY:
+            last = [ci for ci in cis if cid in ci.message_index_offsets][-1]
+            need = needs.setdefault(last.chunk_start_offset, {})
+            need[cid] = "all" if need.get(cid) in ("first", "all") else "last"
+    info = _Info(counts=counts)
+    for batch in log.indexed(needs, set(counts), check=verify):
+        if batch.telemetry is not None and len(batch.telemetry):
+            tel = batch.telemetry
+            if not info.steps:
+                info.t_first = float(tel.col("t")[0])
+            info.steps = 1
+            info.t_last = float(tel.col("t")[-1])
+            info.last_active = int(tel.col("active_model")[-1])
+            info.last_theta = tel.theta_hat[-1]
+            info.n_models = int(tel.cost.shape[1])
+        info.events.extend(batch.events)
+    if log.damaged or log.damage_notes:
+        return None
+    info.steps = counts.get(TOPIC_TELEMETRY, 0)
+    if not verify:
+        info.checked = "from the summary and indexes; the chunks' CRCs not checked (--no-verify)"
+    elif log.has_data_crc:
+        info.checked = "from the summary and indexes; checked: the summary's and the data section's CRCs"
+    else:
+        info.checked = f"from the summary and indexes; checked: the summary's CRC and every chunk's ({len(cis)})"
+    return info
+
+
+def _info_from_walk(log: LogFile, full: bool) -> _Info:
+    """``info`` (and ``info --full``) from every chunk."""
+    info = _Info(counts={}, full=_Full() if full else None)
+    topics = {TOPIC_TELEMETRY, TOPIC_EVENTS} | ({TOPIC_TRUTH, *FRAME_TOPICS} if full else set())
+    for batch in log.batches(topics):
+        for k, v in batch.counts.items():
+            info.counts[k] = info.counts.get(k, 0) + v
+        if batch.telemetry is not None:
+            info.add_telemetry(batch.telemetry)
+        info.events.extend(batch.events)
+        if info.full is not None:
+            info.full.add(batch.telemetry, batch.truth, batch.frames)
+    check_readable(log, info.counts)
+    info.checked = "" if full else "every chunk read; --full adds bus load, deadline misses, tracking error"
+    return info
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     """Print the run's summary."""
     try:
-        log = load_for_cli(args.file)
+        with LogFile(args.file) as log:
+            info = None if args.full or log.summary is None else _info_from_summary(log, not args.no_verify)
+        if info is None:
+            with LogFile(args.file) as log:
+                info = _info_from_walk(log, args.full)
     except LogError as exc:
         print(f"wmr-rt: error: {exc}", file=sys.stderr)
         return 2
-    tel = log.telemetry
-    t = tel["t"]
-    duration = float(t[-1] - t[0]) if t.size > 1 else 0.0
+    duration = info.t_last - info.t_first if info.steps > 1 else 0.0
     print(f"file: {log.path} ({'finished' if log.finished else 'NOT finished'})")
-    print(f"duration: {duration:.3f} s of control ({t.size} steps)")
-    for topic, n in sorted(log.counts.items()):
+    print(f"duration: {duration:.3f} s of control ({info.steps} steps)")
+    for topic, n in sorted(info.counts.items()):
         rate = f"{n / duration:9.1f} /s" if duration > 0 else ""
         print(f"  {topic:<20} {n:8d} messages {rate}")
     dropped = log.metadata.get("wmr_rt.dropped", {})
     print(f"dropped records: telemetry {dropped.get('telemetry', '?')}, frames {dropped.get('frames', '?')}")
-    if log.frames and duration > 0:
-        bits = sum(_frame_bits(f.dlc) for f in log.frames)
-        print(f"bus load (logged frames, 1 Mbit/s, no stuffing): {100.0 * bits / (duration * 1e6):.1f} %")
+    full = info.full
+    if full is not None:
+        _print_full(full, duration)
+    switches = [e for e in info.events if e[1] == "switch"]
+    print(f"switching events: {len(switches)}")
+    if full is not None and full.t:
+        acc, which = (full.true, "true pose") if full.truth_rows == info.steps else (full.odo, "odometry")
+        if acc[2]:
+            print(f"tracking error |h~| ({which}): RMS {np.sqrt(acc[0] / acc[2]):.4e} m, peak {acc[1]:.4e} m")
+    if info.steps and info.n_models:
+        th = theta_of_active(np.array([info.last_active]), info.last_theta[None, :], info.n_models)
+        if th.size:
+            print(f"final theta_hat (model {info.last_active}): [{', '.join(f'{v:.4f}' for v in th[-1])}]")
+    faults = [e for e in info.events if is_fault(e[1], e[2])]
+    print(f"faults: {len(faults)}")
+    for e in sorted(faults, key=lambda e: e[0]):
+        print(f"  t={e[0]:.3f} s {e[1]}: {e[2]}")
+    for e in info.events:
+        if e[1] == "counters":
+            print(f"loop counters: {e[2]}")
+    if info.checked:
+        print(f"({info.checked})")
+    return _done(log)
+
+
+def _print_full(full: _Full, duration: float) -> None:
+    if full.frames and duration > 0:
+        print(f"bus load (logged frames, 1 Mbit/s, no stuffing): {100.0 * full.bits / (duration * 1e6):.1f} %")
+    t = np.concatenate(full.t) if full.t else np.zeros(0)
     period = float(np.median(np.diff(t))) if t.size > 1 and bool(np.all(np.isfinite(t))) else 0.0
     if period > 0:
         gaps = np.round(np.diff(t) / period) - 1
-        late = tel["wake_lateness"]
-        step_us = float(np.median(tel["step_duration"])) * 1e6
+        late = np.concatenate(full.lateness)
+        step_us = float(np.median(np.concatenate(full.duration))) * 1e6
         print(
             f"deadline misses: {int(gaps[gaps > 0].sum())} skipped periods; wake lateness > 1 period "
             f"{int(np.count_nonzero(late > period))}; step duration median {step_us:.1f} us"
         )
-    switches = [e for e in log.events if e[1] == "switch"]
-    print(f"switching events: {len(switches)}")
-    if t.size:
-        x, y, which = position(log)
-        err = np.hypot(tel["x_d"] - x, tel["y_d"] - y)
-        print(f"tracking error |h~| ({which}): RMS {np.sqrt(np.mean(err**2)):.4e} m, peak {err.max():.4e} m")
-        th = active_theta(log)
-        if th.size:
-            print(f"final theta_hat (model {int(tel['active_model'][-1])}): [{', '.join(f'{v:.4f}' for v in th[-1])}]")
-    faults = [e for e in log.events if is_fault(e[1], e[2])]
-    print(f"faults: {len(faults)}")
-    for e in sorted(faults, key=lambda e: e[0]):
-        print(f"  t={e[0]:.3f} s {e[1]}: {e[2]}")
-    for e in log.events:
-        if e[1] == "counters":
-            print(f"loop counters: {e[2]}")
-    return _status(log)
 
 
 #: The texts of a run's ``end`` event that say it completed: the session's, and the offline simulator's (which
@@ -193,28 +387,50 @@ def _filters(specs: list[str]) -> list[tuple[int, int]]:
 
 
 def cmd_frames(args: argparse.Namespace) -> int:
-    """candump-like listing."""
+    """candump-like listing, streamed chunk by chunk."""
     try:
         flt = _filters(args.filter)  # before reading: a bad filter is the only line
-        log = load_for_cli(args.file)
+        log = LogFile(args.file)
     except LogError as exc:
         print(f"wmr-rt: error: {exc}", file=sys.stderr)
         return 2
-    prev = None
-    shown = 0
-    for f in log.frames:
-        if flt and not any((f.can_id & m) == (i & m) for i, m in flt):
-            continue
-        ts = f.t - prev if (args.delta and prev is not None) else (0.0 if args.delta else f.t)
-        prev = f.t
-        hexdata = " ".join(f"{b:02X}" for b in f.data)
-        arrow = "TX" if f.tx else "RX"
-        text = describe(f.can_id, f.data, args.protocol)
-        print(f"({ts:12.6f}) {f.channel} {arrow} {f.can_id:03X} [{f.dlc}] {hexdata:<23}  {text}")
-        shown += 1
-        if args.limit and shown >= args.limit:
-            break
-    return _status(log)
+    with log:
+        try:
+            log.check_foreign()
+            counts: dict[str, int] = {}
+            prev: float | None = None
+            shown = 0
+            for batch in log.batches(FRAME_TOPICS):
+                for k, v in batch.counts.items():
+                    counts[k] = counts.get(k, 0) + v
+                fr = batch.frames
+                if fr is None or not len(fr):
+                    continue
+                if flt:
+                    keep = np.zeros(len(fr), bool)
+                    for i, m in flt:
+                        keep |= (fr.can_id & m) == (i & m)
+                    fr = fr.take(keep)
+                if args.limit:
+                    fr = fr.take(slice(0, args.limit - shown))
+                lines = []
+                for f in fr.rows():
+                    ts = f.t - prev if (args.delta and prev is not None) else (0.0 if args.delta else f.t)
+                    prev = f.t
+                    hexdata = " ".join(f"{b:02X}" for b in f.data)
+                    arrow = "TX" if f.tx else "RX"
+                    text = describe(f.can_id, f.data, args.protocol)
+                    lines.append(f"({ts:12.6f}) {f.channel} {arrow} {f.can_id:03X} [{f.dlc}] {hexdata:<23}  {text}\n")
+                sys.stdout.write("".join(lines))
+                shown += len(fr)
+                if args.limit and shown >= args.limit:
+                    counts = counts or {"": 1}  # stopped early: what was read had frames
+                    break
+            check_readable(log, counts)
+        except LogError as exc:
+            print(f"wmr-rt: error: {exc}", file=sys.stderr)
+            return 2
+        return _done(log)
 
 
 class LogRun:
@@ -251,21 +467,83 @@ class LogRun:
         return self._cols[name]
 
 
+#: Telemetry rows written to the CSV at a time (the rows of a chunk, at most).
+EXPORT_ROWS = 4096
+_SCALAR = {name: i for i, name in enumerate(SCALARS)}
+
+
 def cmd_export(args: argparse.Namespace) -> int:
-    """CSV with the simulator's columns."""
+    """CSV with the simulator's columns, streamed chunk by chunk."""
     check_writable(args.csv, "CSV")  # before reading: a bad output is refused at once (OutputError: exit 2)
     try:
-        run = LogRun(load_for_cli(args.file))
+        log = LogFile(args.file)
     except LogError as exc:
         print(f"wmr-rt: error: {exc}", file=sys.stderr)
         return 2
-    cols = [run.col(c) for c in COLUMNS]
-    try:
-        n = write_csv(args.csv, zip(*cols, strict=True))
-    except OSError as exc:  # a full disk, /dev/full, a quota
-        raise OutputError(f"CSV {args.csv}: {exc.strerror or exc}") from None
-    print(f"wrote {n} rows to {args.csv}")
-    return _status(run.log)
+    with log:
+        written = False
+        try:
+            log.check_foreign()
+            # The true pose of a simulation's log, when it has one per step, else the odometry (a robot has no
+            # truth): decided from the counts before the first row (the summary's, if the file checks out at
+            # once; else a walk that counts the messages of every chunk).
+            counts = log.summary_counts() if log.verified_at_once() else None
+            if counts is None:
+                counts = {}
+                for batch in log.batches(()):
+                    for k, v in batch.counts.items():
+                        counts[k] = counts.get(k, 0) + v
+            check_readable(log, counts)
+            steps = counts.get(TOPIC_TELEMETRY, 0)
+            use_truth = steps > 0 and counts.get(TOPIC_TRUTH, 0) == steps
+            written = True
+            n = write_csv(args.csv, _rows(log, use_truth))
+        except LogError as exc:
+            if written and args.csv.is_file():
+                args.csv.unlink()  # no half CSV of a file that turned out not to be a flight log
+            print(f"wmr-rt: error: {exc}", file=sys.stderr)
+            return 2
+        except OSError as exc:  # a full disk, /dev/full, a quota
+            raise OutputError(f"CSV {args.csv}: {exc.strerror or exc}") from None
+        print(f"wrote {n} rows to {args.csv}")
+        return _done(log)
+
+
+def _rows(log: LogFile, use_truth: bool) -> Iterator[tuple[Any, ...]]:
+    """The step records (:data:`COLUMNS` order) of every chunk, block by block; each step paired with the true pose
+    of the same index (the truth channel lags the telemetry by a few messages at most)."""
+    topics = {TOPIC_TELEMETRY, TOPIC_TRUTH} if use_truth else {TOPIC_TELEMETRY}
+    tel_parts: list[np.ndarray] = []
+    pose_parts: list[np.ndarray] = []
+    names = [("truth", ("x", "y", "phi").index(c) + 1) if use_truth and c in ("x", "y", "phi") else c for c in COLUMNS]
+    tel_cols = [c if c not in ("x", "y", "phi") else f"{c}_odo" for c in COLUMNS]
+    for batch in log.batches(topics):
+        if batch.telemetry is not None and len(batch.telemetry):
+            tel_parts.append(batch.telemetry.scalars)
+        if use_truth and batch.truth is not None and len(batch.truth):
+            pose_parts.append(batch.truth)
+        tel = np.concatenate(tel_parts) if len(tel_parts) > 1 else (tel_parts[0] if tel_parts else None)
+        if tel is None:
+            continue
+        pose = (
+            (np.concatenate(pose_parts) if len(pose_parts) > 1 else (pose_parts[0] if pose_parts else None))
+            if (use_truth)
+            else None
+        )
+        n = len(tel) if not use_truth else min(len(tel), len(pose) if pose is not None else 0)
+        for lo in range(0, n, EXPORT_ROWS):
+            hi = min(n, lo + EXPORT_ROWS)
+            cols = []
+            for name, tname in zip(names, tel_cols, strict=True):
+                if isinstance(name, tuple):
+                    assert pose is not None
+                    cols.append(pose[lo:hi, name[1]].tolist())
+                else:
+                    cols.append(tel[lo:hi, _SCALAR[tname]].tolist())
+            yield from zip(*cols, strict=True)
+        tel_parts = [tel[n:]] if n < len(tel) else []
+        if pose is not None:
+            pose_parts = [pose[n:]] if n < len(pose) else []
 
 
 __all__ = ["Frame", "register"]

@@ -42,7 +42,8 @@ class McapWriterPlugin(MessageWriter):
     def __init__(self, file: Any, **kwargs: Any) -> None:
         self._fh = open(file, "wb") if isinstance(file, str | Path) else file  # noqa: SIM115 - closed in stop()
         self._own = isinstance(file, str | Path)
-        self._w = McapWriter(self._fh, compression=CompressionType.ZSTD)
+        # The data-section CRC lets a reader verify every chunk in one pass over the bytes (D36).
+        self._w = McapWriter(self._fh, compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._w.start(profile="ros2", library="wmr-rt python-can plugin")
         schema = self._w.register_schema(_FRAME, "ros2msg", FRAME_SCHEMA.encode())
         self._ch = {topic: self._w.register_channel(topic, "cdr", schema) for topic in (TOPIC_RX, TOPIC_TX)}

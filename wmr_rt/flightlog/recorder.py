@@ -92,7 +92,8 @@ class _Sink:
         self.written = {"telemetry": 0, "frames": 0, "events": 0}
         path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = path.open("wb")
-        self._w = McapWriter(self._fh, compression=CompressionType.ZSTD)
+        # The data-section CRC lets a reader verify every chunk in one pass over the bytes (D36).
+        self._w = McapWriter(self._fh, compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._w.start(profile="ros2", library="wmr-rt flight recorder")
         self._enc: dict[str, Any] = {}
         self._ch: dict[str, int] = {}
