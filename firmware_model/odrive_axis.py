@@ -51,6 +51,17 @@ Emit = Callable[[int, bytes], None]
 PROCEDURE_SUCCESS = 0
 PROCEDURE_INVALID_STATE = 13
 
+# The hot paths (every control period: the torque command in, the encoder estimates out) compare plain ints and
+# call bound pack functions: no enum attribute lookups or method objects per frame.
+_SET_INPUT_TORQUE = int(Cmd.SET_INPUT_TORQUE)
+_CLOSED_LOOP = AxisState.CLOSED_LOOP_CONTROL
+_TORQUE_CONTROL = ControlMode.TORQUE_CONTROL
+_V0_6 = Version.V0_6
+_pack_encoder = ENCODER_ESTIMATES.pack
+_pack_torques = GET_TORQUES_06.pack
+_unpack_torque = INPUT_TORQUE.unpack_from
+_isfinite = math.isfinite
+
 
 @dataclass
 class AxisConfig:
@@ -87,6 +98,8 @@ class ODriveAxis:
         self.profile: Profile = profile(cfg.version)
         self.emit = emit
         self.ids = {cmd: arbitration_id(cfg.node_id, cmd) for cmd in Cmd}
+        self._id_encoder = self.ids[Cmd.GET_ENCODER_ESTIMATES]
+        self._id_torques = self.ids[Cmd.GET_TORQUES]
         self.reset()
 
     def reset(self) -> None:
@@ -116,12 +129,12 @@ class ODriveAxis:
     @property
     def armed(self) -> bool:
         """In closed loop, so the torque input reaches the motor."""
-        return self.state == AxisState.CLOSED_LOOP_CONTROL
+        return self.state == _CLOSED_LOOP
 
     @property
     def torque(self) -> float:
         """The motor torque being applied [N m]."""
-        return self.input_torque if self.armed and self.control_mode == ControlMode.TORQUE_CONTROL else 0.0
+        return self.input_torque if self.state == _CLOSED_LOOP and self.control_mode == _TORQUE_CONTROL else 0.0
 
     def set_feedback(self, pos_rev: float, vel_rev_s: float) -> None:
         """The motor's position [rev] and velocity [rev/s], from the plant."""
@@ -134,16 +147,20 @@ class ODriveAxis:
         """Move the axis's clock to ``now`` [s]: watchdog, then cyclic messages that are due."""
         self.now = now
         cfg = self.cfg
-        if cfg.watchdog_timeout > 0.0 and self.armed and now - self.last_fed > cfg.watchdog_timeout + 1e-12:
+        wd = cfg.watchdog_timeout
+        if wd > 0.0 and self.state == _CLOSED_LOOP and now - self.last_fed > wd + 1e-12:
             self._disarm(self.profile.WATCHDOG_TIMER_EXPIRED)
         if self.silent:
             return
-        if cfg.encoder_period > 0.0 and now >= self.next_encoder - 1e-9:
-            self.next_encoder = _next_due(self.next_encoder, cfg.encoder_period, now)
-            self._send_encoder()
-        if cfg.torques_period > 0.0 and self.profile.version is Version.V0_6 and now >= self.next_torques - 1e-9:
-            self.next_torques = _next_due(self.next_torques, cfg.torques_period, now)
-            self._send(Cmd.GET_TORQUES, GET_TORQUES_06.pack(self.input_torque, self.torque))
+        period = cfg.encoder_period
+        if period > 0.0 and now >= self.next_encoder - 1e-9:
+            due = self.next_encoder + period  # _next_due's common case (the next slot is ahead), inlined
+            self.next_encoder = due if due > now + 1e-9 else _next_due(self.next_encoder, period, now)
+            self.emit(self._id_encoder, _pack_encoder(self.pos, self.vel))  # _send_encoder, inlined
+        period = cfg.torques_period
+        if period > 0.0 and now >= self.next_torques - 1e-9 and self.profile.version is _V0_6:
+            self.next_torques = _next_due(self.next_torques, period, now)
+            self.emit(self._id_torques, _pack_torques(self.input_torque, self.torque))
         if cfg.heartbeat_period > 0.0 and now >= self.next_heartbeat - 1e-9:
             self.next_heartbeat = _next_due(self.next_heartbeat, cfg.heartbeat_period, now)
             self.send_heartbeat()
@@ -152,11 +169,17 @@ class ODriveAxis:
 
     def on_frame(self, can_id: int, data: bytes, is_remote: bool = False) -> bool:
         """Handle a frame from the bus; returns whether it was addressed to this axis."""
-        node, cmd = (can_id >> 5) & 0x3F, can_id & 0x1F
-        if node != self.node_id:
+        if (can_id >> 5) & 0x3F != self.node_id:
             return False
+        cmd = can_id & 0x1F
         self.frames_in += 1
         self.last_fed = self.now  # every frame to the axis feeds the watchdog
+        if cmd == _SET_INPUT_TORQUE:  # the hot path, first (every branch tests a different command)
+            if len(data) >= 4:
+                (tau,) = _unpack_torque(data)
+                lim = self.cfg.torque_limit
+                self.input_torque = max(-lim, min(lim, tau)) if _isfinite(tau) else self.input_torque
+            return True
         request = is_remote or len(data) == 0
         if cmd == Cmd.GET_VERSION:
             if self.profile.has_get_version and request:
@@ -175,10 +198,6 @@ class ODriveAxis:
                 self._send_encoder()
         elif cmd == Cmd.SET_CONTROLLER_MODE and len(data) >= 8:
             self.control_mode, self.input_mode = SET_CONTROLLER_MODE.unpack_from(data)
-        elif cmd == Cmd.SET_INPUT_TORQUE and len(data) >= 4:
-            (tau,) = INPUT_TORQUE.unpack_from(data)
-            lim = self.cfg.torque_limit
-            self.input_torque = max(-lim, min(lim, tau)) if math.isfinite(tau) else self.input_torque
         elif cmd == Cmd.SET_LIMITS and len(data) >= 8:
             self.vel_limit, self.current_limit = SET_LIMITS.unpack_from(data)
         elif cmd == Cmd.GET_BUS_VOLTAGE_CURRENT:

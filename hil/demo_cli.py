@@ -20,6 +20,7 @@ from typing import Any
 from hil import metrics
 from hil.faults import KINDS, parse_fault
 from hil.hil_run import HilResult, run_lockstep, run_realtime
+from hil.progress import ProgressBar
 from hil.scenario import load_scenario
 from hil.simulator import check_record_size
 from wmr_rt.bringup import Timeouts
@@ -50,6 +51,7 @@ def register(subparsers: Any) -> None:
         f"{DEMO_REALTIME_DURATION:g} s with --realtime)",
     )
     p.add_argument("--protocol", choices=("0.5", "0.6"), default="0.6", help="CAN Simple version (default 0.6)")
+    p.add_argument("--no-progress", action="store_true", help="never draw the progress line (drawn on a terminal)")
     p.add_argument("--realtime", action="store_true", help="pace by the wall clock instead of lockstep")
     p.add_argument(
         "--log", default="out/demo.mcap", help="the MCAP flight log (default out/demo.mcap; 'none' or '' for none)"
@@ -65,9 +67,15 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def print_report(res: HilResult, mode: str) -> None:
-    """Bring-up, frames, metrics, shutdown."""
-    for line in res.bringup_log:
+def _say(line: str) -> None:
+    """The session's lines as they happen (bring-up, a safe stop, shutdown)."""
+    if line.startswith(("bring-up: ", "shutdown: ", "safe stop", "warning: ", "flight log failed")):
+        print(line, flush=True)
+
+
+def print_report(res: HilResult, mode: str, live: bool = True) -> None:
+    """Frames, metrics, counters (bring-up and shutdown were printed as they happened, unless not ``live``)."""
+    for line in [] if live else res.bringup_log:
         print(f"bring-up: {line}")
     print(
         f"{mode}: {res.result}; frames to the drives {res.frames_to_drives}, from the drives {res.frames_from_drives}"
@@ -84,11 +92,11 @@ def print_report(res: HilResult, mode: str) -> None:
         counts = res.injector.counts()
         if counts:
             print("fault injector: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
-    if res.stop_reason:
+    if res.stop_reason and not live:
         print(f"t = {res.stop_time:8.3f} s  safe stop: {res.stop_reason}")
     if res.counters:
         print("loop counters: " + ", ".join(f"{k} {v:.0f}" for k, v in res.counters.items() if v))
-    for line in res.shutdown_log:
+    for line in [] if live else res.shutdown_log:
         print(f"shutdown: {line}")
     for line in res.axis_states:
         print(f"emulated axis {line}")
@@ -124,11 +132,30 @@ def run(args: argparse.Namespace) -> int:
                 watchdog_timeout=DEMO_WATCHDOG,
                 max_consecutive_overruns=max(1, round(DEMO_OVERRUN / h)),
                 timeouts=Timeouts(heartbeat=DEMO_WAITS, closed_loop=DEMO_WAITS),
+                log=_say,
             )
             mode = "real time over the virtual bus"
         else:
-            res = run_lockstep(sc, duration=duration, version=version, log_path=log, faults=faults)
-            mode = "lockstep over the virtual bus"
+            T = sc.sim.duration if duration is None else duration
+            bar = ProgressBar("lockstep") if not args.no_progress else None
+
+            def progress(t: float, emu: object, loop: object) -> None:
+                if bar is not None and int(t * 1000.0) % 1000 == 0:  # once a second of robot time
+                    bar(min(1.0, t / T))
+
+            def say(line: str) -> None:
+                if bar is not None:
+                    bar.close()  # end the progress line before a line of the session's
+                _say(line)
+
+            try:
+                res = run_lockstep(
+                    sc, duration=duration, version=version, log_path=log, faults=faults, log=say, on_tick=progress
+                )
+            finally:
+                if bar is not None:
+                    bar.close()
+            mode = "lockstep over the in-process bus"
     except SessionError as exc:
         print(f"wmr-rt: {exc}", file=sys.stderr)
         return EXIT_REFUSED

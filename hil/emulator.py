@@ -8,7 +8,8 @@ nodes. Its time moves only through :meth:`DriveEmulator.advance_to`, so the same
 - in **real time** (:class:`RealtimeEmulator`: its own thread and fixed-rate scheduler on the wall clock, as
   hardware runs).
 
-Transports: :class:`PythonCanPort` (any python-can bus: the built-in ``virtual`` one, ``socketcan``) and, in
+Transports: :class:`PythonCanPort` (any python-can bus: the in-process one of :mod:`hil.inprocess_bus`, the
+built-in ``virtual`` one, ``socketcan``) and, in
 :mod:`hil.slcan_server`, an slcan (Lawicel) adapter presented on a pseudo-terminal.
 """
 
@@ -68,8 +69,13 @@ class DriveEmulator:
             )
             for w in self.wheels
         ]
+        # wheel rad -> motor turns, per wheel (what publish_feedback multiplies by)
+        self._to_turns = tuple(w.direction * w.gear_ratio / _TWO_PI for w in self.wheels)
         self.now = 0.0
         self._lock = threading.Lock()  # real-time mode: bus thread and emulator thread
+        # Bound once: ``with lock`` builds two method objects per use (an allocation each, every frame).
+        self._acquire = self._lock.acquire
+        self._release = self._lock.release
         self.publish_feedback()
 
     @property
@@ -85,12 +91,14 @@ class DriveEmulator:
     def publish_feedback(self) -> None:
         """Tell each axis its motor position and velocity from the plant's wheels."""
         p = self.plant
-        for axis, w, angle, speed in (
-            (self.axes[0], self.wheels[0], p.theta_right, p.w_right),
-            (self.axes[1], self.wheels[1], p.theta_left, p.w_left),
-        ):
-            k = w.direction * w.gear_ratio / _TWO_PI  # wheel rad -> motor turns
-            axis.set_feedback(k * angle, k * speed)
+        k_right, k_left = self._to_turns
+        v = p.v
+        bw = p.b * p.omega
+        r = p.r
+        right, left = self.axes
+        # The plant's w_right and w_left, inlined (the same expressions, so the same floats).
+        right.set_feedback(k_right * p.theta_right, k_right * ((v + bw) / r))
+        left.set_feedback(k_left * p.theta_left, k_left * ((v - bw) / r))
 
     def wheel_torques(self) -> tuple[float, float]:
         """The wheel torques the two motors apply now [N m]."""
@@ -103,26 +111,43 @@ class DriveEmulator:
     def advance_to(self, t: float) -> None:
         """Integrate the plant in control periods up to ``t`` [s] with the torques being applied, then let the
         axes run their watchdogs and cyclic messages at ``t``."""
-        with self._lock:
+        self._acquire()
+        try:
             h = self.h
-            tau_r, tau_l = self.wheel_torques()
-            while self.now < t - 0.5 * h:
-                self.plant.step(tau_r, tau_l, h, self.substeps)
-                self.now += h
+            limit = t - 0.5 * h
+            if self.now < limit:
+                tau_r, tau_l = self.wheel_torques()
+                step = self.plant.step
+                substeps = self.substeps
+                now = self.now
+                while now < limit:
+                    step(tau_r, tau_l, h, substeps)
+                    now += h
+                    self.now = now
             self.publish_feedback()
-            for axis in self.axes:
-                axis.advance(t)
+            right, left = self.axes
+            right.advance(t)
+            left.advance(t)
+        finally:
+            self._release()
 
     def on_frame(self, can_id: int, data: bytes, is_remote: bool = False) -> None:
         """A frame from the bus, for whichever axis it addresses."""
-        with self._lock:
-            for axis in self.axes:
-                if axis.on_frame(can_id, data, is_remote):
-                    break
+        self._acquire()
+        try:
+            right, left = self.axes
+            # The first axis the frame addresses takes it (ODriveAxis.on_frame answers False for another node).
+            if (can_id >> 5) & 0x3F == right.node_id:
+                right.on_frame(can_id, data, is_remote)
+            else:
+                left.on_frame(can_id, data, is_remote)
+        finally:
+            self._release()
 
 
 class PythonCanPort:
-    """Connects a :class:`DriveEmulator` to a python-can bus."""
+    """Connects a :class:`DriveEmulator` to a python-can bus. On an :class:`~hil.inprocess_bus.InProcessBus`,
+    the axes' frames go out through its ``send_data`` (the same frame, without a Message in between)."""
 
     def __init__(self, bus: Any) -> None:
         import can
@@ -133,6 +158,15 @@ class PythonCanPort:
         self.frames_out = 0
         self.frames_in = 0
         self._messages: dict[int, Any] = {}
+        send_data = getattr(bus, "send_data", None)
+        if send_data is not None:
+            self._send_data = send_data
+            self.emit = self._emit_data  # type: ignore[method-assign]
+        self._drain: Callable[[Callable[[int, bytes, bool], object]], int] | None = getattr(bus, "drain_frames", None)
+
+    def _emit_data(self, can_id: int, data: bytes) -> None:
+        self._send_data(can_id, data)
+        self.frames_out += 1
 
     def emit(self, can_id: int, data: bytes) -> None:
         """Send an axis's frame (one reused Message per id: python-can copies it on send anyway)."""
@@ -147,14 +181,22 @@ class PythonCanPort:
 
     def pump(self, timeout: float = 0.0) -> int:
         """Deliver every received frame to the emulator; waits up to ``timeout`` for the first one."""
-        assert self.emulator is not None
+        emulator = self.emulator
+        assert emulator is not None
+        on_frame = emulator.on_frame
+        drain = self._drain
+        if drain is not None and timeout == 0.0:  # an in-process bus: the same frames, without the Messages
+            n = drain(on_frame)
+            self.frames_in += n
+            return n
+        recv = self.bus.recv
         n = 0
-        msg = self.bus.recv(timeout)
+        msg = recv(timeout)
         while msg is not None:
             if not (msg.is_extended_id or msg.is_error_frame):
-                self.emulator.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_remote_frame)
+                on_frame(msg.arbitration_id, bytes(msg.data), msg.is_remote_frame)
                 n += 1
-            msg = self.bus.recv(0.0)
+            msg = recv(0.0)
         self.frames_in += n
         return n
 

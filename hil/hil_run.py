@@ -23,6 +23,7 @@ import numpy as np
 
 from hil.emulator import DriveEmulator, PythonCanPort, RealtimeEmulator
 from hil.faults import FaultInjector, FaultSpec, FaultyBus
+from hil.inprocess_bus import inprocess_buses
 from hil.lockstep_sync import CountingBus, LockstepClient
 from hil.scenario import Scenario, resolve
 from hil.simulator import COLUMNS, SimResult, fill_row
@@ -63,7 +64,8 @@ class HilResult:
 
 
 def virtual_buses(channel: str | None = None) -> tuple[Any, Any]:
-    """Two python-can virtual buses on one (fresh) channel: the robot's and the emulator's."""
+    """Two python-can virtual buses on one (fresh) channel: the robot's and the emulator's (the real-time
+    harness's default; lockstep's is :func:`hil.inprocess_bus.inprocess_buses`)."""
     import can
 
     ch = channel or f"wmr-rt-hil-{next(_channel_counter)}"
@@ -81,12 +83,9 @@ class _LocalEmulator:
         self.port = port
         self.emu = emu
         self.plant = emu.plant
-
-    def advance_to(self, t: float) -> None:
-        self.emu.advance_to(t)
-
-    def pump(self) -> None:
-        self.port.pump()
+        # The emulator's own bound methods: no call through this object every period.
+        self.advance_to: Callable[[float], None] = emu.advance_to
+        self.pump: Callable[[], object] = port.pump
 
     def finish(self) -> None:
         self.port.pump()
@@ -100,7 +99,7 @@ class _EmulatorSide(Protocol):
     plant: Any
 
     def advance_to(self, t: float) -> None: ...
-    def pump(self) -> None: ...
+    def pump(self) -> object: ...
     def finish(self) -> None: ...
 
 
@@ -189,6 +188,7 @@ def _run_lockstep_session(
     stale_periods: int,
     channel: str,
     on_recorder_failure: str = "stop",
+    log: Callable[[str], None] | None = None,
 ) -> tuple[RobotSession, _Recorder, float, float]:
     """The robot session in simulated time against ``side``: the emulator advances in the session's sleep (the
     robot's frames delivered, then the plant integrated to the new time and the axes' frames published), so the
@@ -196,25 +196,30 @@ def _run_lockstep_session(
     h = sc.controller.period
     T = sc.sim.duration if duration is None else duration
     clock = SimulatedClock()
+    pump = side.pump
+    advance_to = side.advance_to
+    clock_sleep = clock.sleep
 
     def sim_sleep(dt: float) -> None:
-        side.pump()
-        clock.sleep(dt)
-        side.advance_to(clock.now)
+        pump()
+        clock_sleep(dt)
+        advance_to(clock.now)
 
     rec = _Recorder(round(T / h) + 1, side.plant, inj)
     t_first = [0.0]
 
-    def before(t: float, loop: ControlLoop) -> None:
+    def before(t: float, loop: ControlLoop) -> None:  # with a fault injector only
+        assert inj is not None
         if t == 0.0:
-            t_first[0] = clock.now
-            if inj is not None:
-                inj.arm(clock.now)
-        if inj is not None:
-            inj.on_robot_tick(t, loop.drive)
+            inj.arm(clock.now)
+        inj.on_robot_tick(t, loop.drive)
+
+    rec_tick = rec.tick
 
     def after(t: float, loop: ControlLoop) -> None:
-        rec.tick(t, loop)
+        if t == 0.0:
+            t_first[0] = clock.now  # the tick does not move the simulated clock: the time it started at
+        rec_tick(t, loop)
         if on_tick is not None:
             on_tick(t, loop)
 
@@ -223,7 +228,7 @@ def _run_lockstep_session(
         clock=clock.monotonic,
         sleep=sim_sleep,
         epoch_ns=SIMULATED_EPOCH_NS,
-        before_tick=before,
+        before_tick=None if inj is None else before,
         on_tick=after,
         simulated=True,
         timeouts=Timeouts(),
@@ -231,7 +236,7 @@ def _run_lockstep_session(
         metadata_files=_scenario_files(sc),
     )
     cfg = _config(sc, T, version, stale_periods, on_recorder_failure=on_recorder_failure)
-    session = RobotSession(cfg, harness, log=lambda m: None, log_path=log_path)
+    session = RobotSession(cfg, harness, log=log or (lambda m: None), log_path=log_path)
     rec.session = session
     wall0 = time.perf_counter()
     try:
@@ -253,12 +258,14 @@ def run_lockstep(
     faults: Sequence[FaultSpec] | None = None,
     stale_periods: int = 5,
     on_recorder_failure: str = "stop",
+    log: Callable[[str], None] | None = None,
 ) -> HilResult:
-    """The scenario in lockstep over a python-can bus (the built-in virtual bus unless ``buses`` are given),
-    with ``faults`` injected (:mod:`hil.faults`; loop time 0 is the first tick; default: the scenario's).
-    ``on_recorder_failure``: the robot config's ``[log] on_failure``."""
+    """The scenario in lockstep over a python-can bus (an in-process pair, :mod:`hil.inprocess_bus`, unless
+    ``buses`` are given: python-can's ``virtual`` ones, socketcan, ...), with ``faults`` injected (:mod:`hil.faults`;
+    loop time 0 is the first tick; default: the scenario's). ``on_recorder_failure``: the robot config's
+    ``[log] on_failure``; ``log``: the session's lines as they happen (bring-up, the stop, shutdown)."""
     faults = sc.faults if faults is None else faults
-    bus_robot, bus_emu = buses or virtual_buses()
+    bus_robot, bus_emu = buses or inprocess_buses()
     port, emu, inj = _emulator(sc, bus_emu, emulator_version or version, 0.1, faults)
     if setup is not None:
         setup(emu)  # fault injection before bring-up (a silent node, a stuck error)
@@ -270,7 +277,7 @@ def run_lockstep(
         io = PythonCanIO(bus_robot)
         try:
             session, rec, wall, t0 = _run_lockstep_session(
-                sc, duration, version, io, side, hook, log_path, inj, stale_periods, "virtual", on_recorder_failure
+                sc, duration, version, io, side, hook, log_path, inj, stale_periods, "virtual", on_recorder_failure, log
             )
         finally:
             io.close()
@@ -331,6 +338,7 @@ def run_realtime(
     rt: RtRequest | None = None,
     spin: float = 0.0,
     command_gap: float | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> HilResult:
     """The scenario in real time: the emulator on its own thread and clock, the robot session on the system's
     clock, with ``faults`` injected (loop time 0 is the robot's first tick) and an optional flight log. The
@@ -379,7 +387,7 @@ def run_realtime(
         req = rt or RtRequest()
         loop = replace(cfg.loop, realtime=req.realtime, priority=req.priority, spin=spin)
         cfg = replace(cfg, loop=replace(loop, cpu=-1 if req.cpu is None else req.cpu))
-    session = RobotSession(cfg, harness, log=lambda m: None, log_path=log_path)
+    session = RobotSession(cfg, harness, log=log or (lambda m: None), log_path=log_path)
     rec.session = session
     rt_emu.start()
     wall0 = time.perf_counter()

@@ -138,5 +138,46 @@ def test_demo_runs_over_the_virtual_bus(capsys: pytest.CaptureFixture[str], tmp_
     assert log.stat().st_size > 0
     out = capsys.readouterr().out
     assert "bring-up: node 0 (right wheel): CLOSED_LOOP_CONTROL, torque mode, no errors" in out
-    assert "lockstep over the virtual bus: completed" in out
+    assert "lockstep over the in-process bus: completed" in out
     assert "emulated axis node 0: IDLE, error 0x0" in out and "emulated axis node 1: IDLE, error 0x0" in out
+
+
+def test_the_demo_shows_bring_up_as_it_happens_and_a_progress_line(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Bring-up's lines come as they happen (before the loop: before the progress line's first draw), then the
+    progress line on a terminal (a fake one here), ended before shutdown's lines."""
+    import io
+
+    import hil.demo_cli
+    from hil.progress import ProgressBar
+
+    term = io.StringIO()
+    order: list[str] = []
+
+    class Terminal(ProgressBar):
+        def __init__(self, label: str) -> None:
+            super().__init__(label, stream=term, delay=0.0)
+            self.enabled = True
+
+        def __call__(self, fraction: float) -> None:
+            if not order or order[-1] != "progress":
+                order.append("progress")
+            super().__call__(fraction)
+
+    def say(line: str) -> None:
+        order.append(line.split(":", 1)[0])
+
+    monkeypatch.setattr(hil.demo_cli, "ProgressBar", Terminal)
+    real_say = hil.demo_cli._say
+
+    def both(line: str) -> None:
+        say(line)
+        real_say(line)
+
+    monkeypatch.setattr(hil.demo_cli, "_say", both)
+    assert main(["demo", "--duration", "3", "--log", ""]) == 0
+    assert "lockstep [" in term.getvalue() and "100%" in term.getvalue() and term.getvalue().endswith("\n")
+    assert order[0] == "bring-up" and "progress" in order and order[-1] == "shutdown"
+    assert order.index("progress") > max(i for i, w in enumerate(order) if w == "bring-up")
+    assert "shutdown: node 0 (right wheel): IDLE" in capsys.readouterr().out

@@ -2,6 +2,7 @@
 lockstep HIL's speed.
 
     python -m tools.bench_bus [--frames 20000] [--hil-seconds 160]
+    python -m tools.bench_bus --demo-ratio    # only: the CLI's demo against its simulator, and the buses' allocations
 
 - virtual: python-can ``virtual`` bus, one send and one receive per frame (``PythonCanIO`` both ends);
 - slcan: python-can's ``slcan`` interface on a pseudo-terminal against :class:`hil.slcan_server.SlcanPty`, each
@@ -9,19 +10,35 @@ lockstep HIL's speed.
 - bus load: the frames a lockstep run of ``paper-multi`` actually put on the bus in 10 s, in bits at 1 Mbit/s,
   nominal and worst case with bit stuffing (11-bit frame with n data bytes: 47 + 8n bits, plus up to
   floor((34 + 8n - 1) / 4) stuff bits);
-- lockstep HIL: ``paper-multi`` over the virtual bus (bring-up, ControlLoop, emulator, shutdown) as a real-time
-  factor, beside the in-memory :class:`hil.rig.LoopbackRig` and the offline simulator.
+- lockstep HIL: ``paper-multi`` over the in-process bus (:mod:`hil.inprocess_bus`, the lockstep default) and over
+  python-can's virtual bus (bring-up, ControlLoop, emulator, shutdown) as real-time factors, beside the in-memory
+  :class:`hil.rig.LoopbackRig` and the offline simulator;
+- demo ratio (``--demo-ratio``, also part of the full run): the wall times of ``wmr-rt sim paper-multi`` and
+  ``wmr-rt demo --log ''`` (lockstep, the scenario's 160 s), each a fresh process, run one after the other, and
+  their ratio (sim / demo; issue 14 asks for at least 0.5); and the heap allocations per frame (send + receive
+  through :class:`~wmr_rt.frame_io.PythonCanIO`) of the in-process bus and of python-can's virtual bus, counted at
+  the allocator as :mod:`tools.alloc_probe` counts them (needs a C compiler).
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import itertools
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
 from collections import Counter
+from pathlib import Path
+from typing import Any
 
 import can
 
 from hil.hil_run import run_lockstep, virtual_buses
+from hil.inprocess_bus import inprocess_buses
 from hil.rig import LoopbackRig
 from hil.scenario import load_scenario
 from hil.simulator import simulate
@@ -35,9 +52,9 @@ def frame_bits(dlc: int) -> tuple[int, int]:
     return nominal, nominal + (34 + 8 * dlc - 1) // 4
 
 
-def bench_virtual(frames: int) -> float:
-    """Frames per second, send + receive, over python-can's virtual bus."""
-    a, b = virtual_buses()
+def bench_virtual(frames: int, make: Any = virtual_buses) -> float:
+    """Frames per second, send + receive, over python-can's virtual bus (or the pair ``make()`` gives)."""
+    a, b = make()
     tx, rx = PythonCanIO(a), PythonCanIO(b)
     slot = tx.tx_slot(0x009, 8)
     got = [0]
@@ -117,13 +134,126 @@ def bus_load() -> tuple[float, float, Counter[tuple[str, int]]]:
     return 100.0 * nominal / (seconds * 1e6), 100.0 * worst / (seconds * 1e6), counts
 
 
+def cli_wall(argv: list[str]) -> float:
+    """Wall time [s] of ``wmr-rt ARGV`` in a fresh process (its start-up included, as a user sees it)."""
+    t0 = time.perf_counter()
+    subprocess.run(
+        [sys.executable, "-m", "wmr_rt.cli", *argv],
+        check=True,
+        stdout=subprocess.DEVNULL,
+        cwd=Path(__file__).parent.parent,
+    )
+    return time.perf_counter() - t0
+
+
+def demo_ratio(repeat: int = 1) -> tuple[float, float]:
+    """(sim, demo) wall times [s] of ``wmr-rt sim paper-multi`` and ``wmr-rt demo --log ''`` (the best of
+    ``repeat`` alternating runs of each: the machine is shared, and the least disturbed run is the fairest)."""
+    sims: list[float] = []
+    demos: list[float] = []
+    for _ in range(repeat):
+        sims.append(cli_wall(["sim", "paper-multi", "--no-progress"]))
+        demos.append(cli_wall(["demo", "--log", ""]))
+    return min(sims), min(demos)
+
+
+def _alloc_child(frames: int) -> dict[str, float]:
+    """Under the allocation counter: allocations per frame sent and received, on the Bus API (``send`` of one
+    reused Message, ``recv(0)``) and through PythonCanIO (``send`` of a slot, one ``poll`` per frame)."""
+    lib = ctypes.CDLL(None)
+    get = lib.alloc_counter_get
+    get.restype = ctypes.c_uint64
+
+    def handler(node: int, cmd: int, data: object, dlc: int) -> int:
+        return 0
+
+    out: dict[str, float] = {}
+    for name, make in (("inprocess", inprocess_buses), ("virtual", virtual_buses)):
+        a, b = make()
+        tx, rx = PythonCanIO(a), PythonCanIO(b)
+        slot = tx.tx_slot(0x009, 8)
+        send, recv, msg = a.send, b.recv, slot.native
+
+        def io_window(n: int, tx: PythonCanIO = tx, rx: PythonCanIO = rx, slot: Any = slot) -> None:
+            for _ in itertools.repeat(None, n):
+                tx.send(slot)
+                rx.poll(handler)
+
+        def bus_window(n: int, send: Any = send, recv: Any = recv, msg: Any = msg) -> None:
+            for _ in itertools.repeat(None, n):
+                send(msg)
+                recv(0.0)
+
+        for key, window in ((f"{name}_bus", bus_window), (f"{name}_io", io_window)):
+            window(3 * 4096)  # past the in-process ring's first pass (its slots are made on first use)
+            n2 = 2 * frames  # made before counting: an int above 256 is itself an allocation
+            a0 = get()
+            window(frames)
+            one = get() - a0
+            a0 = get()
+            window(n2)
+            two = get() - a0
+            out[key] = (two - one) / frames
+        a.shutdown()
+        b.shutdown()
+    return out
+
+
+def bus_allocations(frames: int = 5000) -> dict[str, float]:
+    """Heap allocations per frame (one send and one receive through PythonCanIO) of the in-process bus and of
+    python-can's virtual bus, counted by tools/alloc_counter in a child process."""
+    from tools.alloc_probe import build_counter
+
+    with tempfile.TemporaryDirectory() as tmp:
+        lib = build_counter(Path(tmp))
+        env = dict(os.environ, PYTHONMALLOC="malloc", LD_PRELOAD=str(lib), PYTHONHASHSEED="0")
+        proc = subprocess.run(
+            [sys.executable, "-m", "tools.bench_bus", "--alloc-child", str(frames)],
+            capture_output=True,
+            text=True,
+            env=env,
+            check=False,
+            cwd=Path(__file__).parent.parent,
+        )
+    if proc.returncode != 0:
+        raise RuntimeError(f"allocation count failed ({proc.returncode}):\n{proc.stderr}")
+    result: dict[str, float] = json.loads(proc.stdout.strip().splitlines()[-1])
+    return result
+
+
+def print_demo_ratio(repeat: int) -> None:
+    """The demo against the simulator, and the buses' allocations per frame."""
+    sim, demo = demo_ratio(repeat)
+    print(f"wmr-rt sim paper-multi:   {sim:6.2f} s wall (160 s of robot time, offline)")
+    print(f"wmr-rt demo --log '':     {demo:6.2f} s wall (160 s, lockstep HIL over the in-process bus)")
+    print(f"ratio sim / demo:         {sim / demo:6.3f} (the demo runs at {sim / demo:.2f}x the simulator's speed)")
+    try:
+        allocs = bus_allocations()
+    except RuntimeError as exc:
+        print(f"allocations per frame: not counted ({exc})")
+        return
+    print("heap allocations per frame, send + receive:  Bus.send + Bus.recv   PythonCanIO send + poll")
+    for name, label in (("inprocess", "in-process bus"), ("virtual", "python-can virtual bus")):
+        print(f"  {label:<24}{allocs[name + '_bus']:18.2f}{allocs[name + '_io']:24.2f}")
+
+
 def main() -> None:
     """Print every figure."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=20000)
     ap.add_argument("--hil-seconds", type=float, default=160.0)
+    ap.add_argument("--demo-ratio", action="store_true", help="only the demo/simulator ratio and the allocations")
+    ap.add_argument("--repeat", type=int, default=1, help="--demo-ratio: runs of each (the best counts)")
+    ap.add_argument("--alloc-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.alloc_child:
+        print(json.dumps(_alloc_child(args.alloc_child)))
+        return
+    if args.demo_ratio:
+        print_demo_ratio(args.repeat)
+        return
     print(f"virtual bus: {bench_virtual(args.frames):,.0f} frames/s (send + receive)")
+    print(f"in-process bus: {bench_virtual(args.frames, inprocess_buses):,.0f} frames/s (send + receive)")
     down, up = bench_slcan(min(args.frames, 5000))
     print(f"slcan over a pty: adapter -> python-can {down:,.0f} frames/s, python-can -> adapter {up:,.0f} frames/s")
     nominal, worst, counts = bus_load()
@@ -135,6 +265,9 @@ def main() -> None:
     t0 = time.perf_counter()
     res = run_lockstep(sc, duration=args.hil_seconds)
     hil_wall = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    run_lockstep(sc, duration=args.hil_seconds, buses=virtual_buses())
+    virtual_wall = time.perf_counter() - t0
     rig = LoopbackRig(sc)
     n = round(args.hil_seconds / sc.controller.period) + 1
     t0 = time.perf_counter()
@@ -143,10 +276,13 @@ def main() -> None:
     rig_wall = time.perf_counter() - t0
     off = simulate(sc, duration=args.hil_seconds)
     print(f"paper-multi, {args.hil_seconds:g} s of robot time ({res.result}):")
-    print(f"  lockstep HIL over the virtual bus: {hil_wall:6.2f} s wall, {args.hil_seconds / hil_wall:6.1f}x real time")
+    print(f"  lockstep HIL, in-process bus:      {hil_wall:6.2f} s wall, {args.hil_seconds / hil_wall:6.1f}x real time")
+    rtf = args.hil_seconds / virtual_wall
+    print(f"  lockstep HIL, python-can virtual:  {virtual_wall:6.2f} s wall, {rtf:6.1f}x real time")
     print(f"  in-memory frames (LoopbackRig):    {rig_wall:6.2f} s wall, {args.hil_seconds / rig_wall:6.1f}x real time")
     rtf = args.hil_seconds / off.wall_time
     print(f"  offline simulator:                 {off.wall_time:6.2f} s wall, {rtf:6.1f}x real time")
+    print_demo_ratio(1)
 
 
 if __name__ == "__main__":

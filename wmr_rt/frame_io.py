@@ -178,6 +178,7 @@ class PythonCanIO(FrameIO):
 
         self._can = can
         self.bus = bus
+        self._recv = bus.recv  # bound once: a bound method per poll is an allocation
         self.own = own
         # ``pending()`` says whether input is waiting. Given, poll() reads while it is true instead of until the
         # first empty answer: python-can's slcan answers None both for an adapter's acknowledgement line and
@@ -218,7 +219,7 @@ class PythonCanIO(FrameIO):
 
     def _poll(self, handler: FrameHandler) -> int:
         n = 0
-        recv = self.bus.recv
+        recv = self._recv
         pending = self.pending
         while True:
             try:
