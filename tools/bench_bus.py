@@ -146,15 +146,20 @@ def cli_wall(argv: list[str]) -> float:
     return time.perf_counter() - t0
 
 
-def demo_ratio(repeat: int = 1) -> tuple[float, float]:
-    """(sim, demo) wall times [s] of ``wmr-rt sim paper-multi`` and ``wmr-rt demo --log ''`` (the best of
-    ``repeat`` alternating runs of each: the machine is shared, and the least disturbed run is the fairest)."""
+def demo_ratio(repeat: int = 1) -> tuple[float, float, float]:
+    """(sim, demo, demo with its log) wall times [s] of ``wmr-rt sim paper-multi``, ``wmr-rt demo --log ''`` and
+    ``wmr-rt demo`` (``make demo``: with its flight log), the median of ``repeat`` alternating runs of each."""
+    import statistics
+
     sims: list[float] = []
     demos: list[float] = []
-    for _ in range(repeat):
-        sims.append(cli_wall(["sim", "paper-multi", "--no-progress"]))
-        demos.append(cli_wall(["demo", "--log", ""]))
-    return min(sims), min(demos)
+    logged: list[float] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(repeat):
+            sims.append(cli_wall(["sim", "paper-multi", "--no-progress"]))
+            demos.append(cli_wall(["demo", "--log", "", "--no-progress"]))
+            logged.append(cli_wall(["demo", "--log", str(Path(tmp) / "demo.mcap"), "--no-progress"]))
+    return statistics.median(sims), statistics.median(demos), statistics.median(logged)
 
 
 def _alloc_child(frames: int) -> dict[str, float]:
@@ -223,10 +228,13 @@ def bus_allocations(frames: int = 5000) -> dict[str, float]:
 
 def print_demo_ratio(repeat: int) -> None:
     """The demo against the simulator, and the buses' allocations per frame."""
-    sim, demo = demo_ratio(repeat)
+    sim, demo, logged = demo_ratio(repeat)
+    print(f"medians of {repeat} alternating runs of each:")
     print(f"wmr-rt sim paper-multi:   {sim:6.2f} s wall (160 s of robot time, offline)")
     print(f"wmr-rt demo --log '':     {demo:6.2f} s wall (160 s, lockstep HIL over the in-process bus)")
+    print(f"wmr-rt demo (its log):    {logged:6.2f} s wall (make demo: the same with out/demo.mcap)")
     print(f"ratio sim / demo:         {sim / demo:6.3f} (the demo runs at {sim / demo:.2f}x the simulator's speed)")
+    print(f"ratio demo with log / without: {logged / demo:6.3f}")
     try:
         allocs = bus_allocations()
     except RuntimeError as exc:
@@ -243,7 +251,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=20000)
     ap.add_argument("--hil-seconds", type=float, default=160.0)
     ap.add_argument("--demo-ratio", action="store_true", help="only the demo/simulator ratio and the allocations")
-    ap.add_argument("--repeat", type=int, default=1, help="--demo-ratio: runs of each (the best counts)")
+    ap.add_argument("--repeat", type=int, default=1, help="--demo-ratio: runs of each (the median counts)")
     ap.add_argument("--alloc-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.alloc_child:

@@ -64,6 +64,7 @@ TOPIC_TX = "/can/tx"
 TOPIC_TELEMETRY = "/wmr_rt/telemetry"
 TOPIC_EVENTS = "/wmr_rt/events"
 TOPIC_TRUTH = "/hil/truth"  # written by simulations only: the plant's true pose of Pa
+TRUTH_BATCH = 500  # true poses per line to the writer
 TRUTH_SCHEMA = "float64 t\nfloat64 x\nfloat64 y\nfloat64 phi\n"
 
 
@@ -334,6 +335,7 @@ class FlightRecorder:
         ]
         self._json = json
         self._plock = threading.Lock()
+        self._truth: list[tuple[float, float, float, float]] = []  # poses not yet sent (truth())
         self._closing = False
         self._proc = subprocess.Popen(
             cmd,
@@ -384,8 +386,15 @@ class FlightRecorder:
 
     def _send(self, rec: dict[str, Any]) -> None:
         with self._plock, contextlib.suppress(OSError, ValueError):
+            self._write_truth()  # what came before it, first
             self._pipe.write(self._json.dumps(rec) + "\n")
             self._pipe.flush()
+
+    def _write_truth(self) -> None:
+        if self._truth:
+            self._pipe.write(self._json.dumps({"trs": self._truth}) + "\n")
+            self._pipe.flush()
+            self._truth = []
 
     def event(self, kind: str, text: str, t: float | None = None) -> None:
         """Log an event (bring-up, fault, shutdown...) at session time ``t`` (default: now). Allocates: not for
@@ -393,8 +402,13 @@ class FlightRecorder:
         self._send({"e": (self.source.now() if t is None else t, kind, text)})
 
     def truth(self, t: float, x: float, y: float, phi: float) -> None:
-        """Log the plant's true pose at session time ``t`` (simulations only)."""
-        self._send({"tr": (t, x, y, phi)})
+        """Log the plant's true pose at session time ``t`` (simulations only). Sent to the writer in batches
+        (one pipe write per :data:`TRUTH_BATCH` poses, and before any event and at the end)."""
+        with self._plock:
+            self._truth.append((t, x, y, phi))
+            if len(self._truth) >= TRUTH_BATCH:
+                with contextlib.suppress(OSError, ValueError):
+                    self._write_truth()
 
     def failure_text(self, timeout: float = 2.0) -> str:
         """Why the writer failed, waiting up to ``timeout`` s for its message (its flag can come first)."""
@@ -426,6 +440,8 @@ class FlightRecorder:
         """Let the writer drain everything and write the drop counts, the summary and the indexes; then unmap the
         shared buffer. A writer that failed leaves the file as far as it got (readable, unfinished)."""
         self._closing = True
+        with self._plock, contextlib.suppress(OSError, ValueError):
+            self._write_truth()
         with contextlib.suppress(ValueError, TypeError, IndexError):
             ctl = self.source.control
             ctl[len(ctl) + STOP_FLAG] = 1.0

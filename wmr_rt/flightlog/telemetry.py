@@ -329,6 +329,17 @@ class TelemetrySource:
         row[2] = node_id
         row[3] = cmd_id
         row[4] = dlc
+        if dlc == 8 and len(data) >= 8:  # the usual frame, unrolled (a CAN Simple payload is 8 bytes)
+            row[5] = data[0]
+            row[6] = data[1]
+            row[7] = data[2]
+            row[8] = data[3]
+            row[9] = data[4]
+            row[10] = data[5]
+            row[11] = data[6]
+            row[12] = data[7]
+            self.frames.publish()
+            return
         n = dlc if dlc <= 8 else 8  # a CAN FD frame from another node: only the first 8 bytes fit the record
         m = len(data)
         if m < n:  # noqa: PLR1730 - a remote frame: a length, no payload (min() would cost an argument tuple)

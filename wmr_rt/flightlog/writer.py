@@ -64,8 +64,9 @@ def main() -> int:
                 rec = json.loads(line)
                 if "e" in rec:
                     events.put(tuple(rec["e"]))
-                elif "tr" in rec:
-                    truth.put(tuple(rec["tr"]))
+                elif "trs" in rec:
+                    for pose in rec["trs"]:
+                        truth.put(tuple(pose))
         finally:
             eof.set()
 
