@@ -296,3 +296,30 @@ def test_the_cdr_encoder_writes_the_reference_serializers_bytes(channel: str) ->
         assert lay.decode(data)["id" if channel == "frame" else "t"].tolist() == [
             (msgs[i]["id"] if channel == "frame" else msgs[i]["t"]) for i in idx
         ]
+
+
+def test_the_writer_never_keeps_the_loops_cpu_or_policy(tmp_path: Path) -> None:
+    """A writer started by a process that is already pinned (after the real-time set-up) inherits the pinning and,
+    with --rt, SCHED_FIFO; then it takes the loop's CPU whenever it drains (measured: p99.9 lateness 5.9 ms, 146
+    missed periods in 20 s). It goes back to SCHED_OTHER on every CPU."""
+    import os
+
+    from hil.rig import LoopbackRig
+    from wmr_rt.flightlog.recorder import FlightRecorder
+    from wmr_rt.flightlog.telemetry import TelemetrySource
+
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("one CPU: nothing to leave")
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {0})
+    try:
+        src = TelemetrySource(LoopbackRig(load_scenario("line")).controller)
+        rec = FlightRecorder(tmp_path / "w.mcap", src)  # returns once the writer runs
+        try:
+            writer = rec._proc.pid
+            assert os.sched_getaffinity(writer) == set(range(os.cpu_count() or 1))
+            assert os.sched_getscheduler(writer) == os.SCHED_OTHER
+        finally:
+            rec.close()
+    finally:
+        os.sched_setaffinity(0, before)

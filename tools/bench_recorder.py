@@ -161,6 +161,8 @@ def main() -> None:
     """Print the figures."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--rt", action="store_true", help="the loop under SCHED_FIFO 80 and mlockall (where permitted)")
+    ap.add_argument("--cpu", type=int, default=None, help="with --rt: pin the loop to this CPU")
     ap.add_argument("--switch-interval", type=float, default=0.0, help="sys.setswitchinterval for the run (0: keep)")
     args = ap.parse_args()
     print("encode cost per message [us]:")
@@ -183,7 +185,18 @@ def main() -> None:
     print(f"  (sys.getswitchinterval() = {sys.getswitchinterval() * 1e6:.0f} us)")
     runs = {}
     for record in ("", "process"):
-        r = runs[record] = loop_run(args.seconds, record)
+        if args.rt:
+            from wmr_rt import rt_setup
+
+            report = rt_setup.apply(rt_setup.RtRequest(realtime=True, priority=80, cpu=args.cpu))
+            for w in report.warnings:
+                print(f"  warning: {w}")
+            try:
+                r = runs[record] = loop_run(args.seconds, record)
+            finally:
+                rt_setup.restore(report)
+        else:
+            r = runs[record] = loop_run(args.seconds, record)
         print(
             f"  {('writer ' + record) if record else 'none':<14}{r['lat50']:9.1f}{r['lat99']:9.1f}{r['lat999']:10.1f}"
             f"{r['step50']:10.1f}{r['step99']:8.1f}{r['missed']:8.0f}{r.get('dropped', 0.0):9.0f}"

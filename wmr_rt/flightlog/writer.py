@@ -11,6 +11,7 @@ multiprocessing: nothing of the parent's ``__main__`` is re-run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import mmap
 import os
@@ -35,6 +36,16 @@ def _reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
+def _leave_the_loops_policy() -> None:
+    """Never run at the control loop's real-time priority or on its CPU: a writer started after the real-time
+    set-up (or by a process that has it) inherits SCHED_FIFO and the pinning, and would then take the loop's CPU
+    from it whenever it drains. Back to SCHED_OTHER on every CPU."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+
+
 def main() -> int:
     """Run the writer."""
     ap = argparse.ArgumentParser()
@@ -53,6 +64,7 @@ def main() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    _leave_the_loops_policy()
     metadata = json.loads(sys.stdin.readline() or "{}")
     events: queue.SimpleQueue[tuple[float, str, str]] = queue.SimpleQueue()
     truth: queue.SimpleQueue[tuple[float, float, float, float]] = queue.SimpleQueue()
