@@ -189,8 +189,8 @@ def main() -> None:
             from wmr_rt import rt_setup
 
             report = rt_setup.apply(rt_setup.RtRequest(realtime=True, priority=80, cpu=args.cpu))
-            for w in report.warnings:
-                print(f"  warning: {w}")
+            for warning in report.warnings:
+                print(f"  warning: {warning}")
             try:
                 r = runs[record] = loop_run(args.seconds, record)
             finally:
