@@ -29,7 +29,9 @@ FULL_ONLY = ("bus load", "deadline misses", "tracking error")
 
 
 def rewrite(raw: bytes, chunk_size: int, data_crc: bool = False) -> bytes:
-    """The same log (definitions, metadata, every message in file order) with chunks of ``chunk_size`` bytes."""
+    """The same log (definitions, metadata, every message) with chunks of ``chunk_size`` bytes, the messages in
+    (log time, topic) order, each channel's in its own order: the chunk layout is then the same however the writer
+    process interleaved its blocks (which depends on the machine's load)."""
     reader = make_reader(io.BytesIO(raw))
     summary = reader.get_summary()
     assert summary is not None
@@ -40,8 +42,10 @@ def rewrite(raw: bytes, chunk_size: int, data_crc: bool = False) -> bytes:
     cid = {c.id: w.register_channel(c.topic, c.message_encoding, sid[c.schema_id]) for c in summary.channels.values()}
     for m in reader.iter_metadata():
         w.add_metadata(m.name, dict(m.metadata))
-    for _, ch, msg in reader.iter_messages(log_time_order=False):
-        w.add_message(cid[ch.id], log_time=msg.log_time, publish_time=msg.publish_time, data=msg.data)
+    messages = [(msg.log_time, ch.topic, ch.id, msg) for _, ch, msg in reader.iter_messages(log_time_order=False)]
+    messages.sort(key=lambda m: (m[0], m[1]))  # stable: a channel's messages keep their order
+    for _, _, ch_id, msg in messages:
+        w.add_message(cid[ch_id], log_time=msg.log_time, publish_time=msg.publish_time, data=msg.data)
     w.finish()  # type: ignore[no-untyped-call]
     return out.getvalue()
 
