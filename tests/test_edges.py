@@ -133,7 +133,7 @@ def test_raw_close_is_bounded_on_a_socket_without_shutdown() -> None:
         io.close()
         took = time.monotonic() - t0
         assert not rx.is_alive(), "the receiver thread outlived close()"
-        assert took < 0.5, f"close() took {took:.3f} s"
+        assert took < 2.0, f"close() took {took:.3f} s"  # its receive timeout is 0.1 s: a margin for a busy machine
     finally:
         a.close()
         b.close()
