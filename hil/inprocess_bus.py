@@ -101,51 +101,36 @@ class _Ring:
 
     def put(self, msg: can.Message, timestamp: float) -> bool:
         """Copy ``msg`` into the next slot and publish it; False if the ring is full."""
-        self.acquire()
-        try:
-            if self.written - self.taken >= self.limit:
-                return False
-            b = self.wb
-            o = self.wo
-            block = self.slots[b]
-            m = block[o]
-            if m is None:
-                m = block[o] = can.Message(is_rx=True, channel=self.channel)
-            src = msg.data
-            n = len(src)
-            buf = m.data
-            if len(buf) != n:
-                buf = self._buffer(b, o, n)
-                m.data = buf
-            buf[:] = src
-            m.arbitration_id = msg.arbitration_id
-            m.is_extended_id = msg.is_extended_id
-            m.is_remote_frame = msg.is_remote_frame
-            m.is_error_frame = msg.is_error_frame
-            m.dlc = msg.dlc
-            m.is_fd = msg.is_fd
-            m.bitrate_switch = msg.bitrate_switch
-            m.error_state_indicator = msg.error_state_indicator
-            m.timestamp = timestamp
-            o += 1
-            if o == _BLOCK:
-                o = 0
-                b += 1
-                if b == self.nblocks:
-                    b = 0
-                self.wb = b
-            self.wo = o
-            self.written += 1.0  # publish: the reader sees the slot from here on
-            waiting = self.waiting
-        finally:
-            self.release()
-        if waiting:
-            with self.cond:
-                self.cond.notify()
-        return True
+        return self._put(
+            msg.arbitration_id,
+            msg.data,
+            timestamp,
+            msg.is_extended_id,
+            msg.is_remote_frame,
+            msg.is_error_frame,
+            msg.dlc,
+            msg.is_fd,
+            msg.bitrate_switch,
+            msg.error_state_indicator,
+        )
 
     def put_data(self, can_id: int, data: Any, timestamp: float) -> bool:
         """:meth:`put` of an 11-bit data frame given as its id and payload; False if the ring is full."""
+        return self._put(can_id, data, timestamp, False, False, False, len(data), False, False, False)
+
+    def _put(
+        self,
+        can_id: int,
+        data: Any,
+        timestamp: float,
+        extended: bool,
+        remote: bool,
+        error: bool,
+        dlc: int,
+        fd: bool,
+        brs: bool,
+        esi: bool,
+    ) -> bool:
         self.acquire()
         try:
             if self.written - self.taken >= self.limit:
@@ -163,13 +148,13 @@ class _Ring:
                 m.data = buf
             buf[:] = data
             m.arbitration_id = can_id
-            m.is_extended_id = False
-            m.is_remote_frame = False
-            m.is_error_frame = False
-            m.dlc = n
-            m.is_fd = False
-            m.bitrate_switch = False
-            m.error_state_indicator = False
+            m.is_extended_id = extended
+            m.is_remote_frame = remote
+            m.is_error_frame = error
+            m.dlc = dlc
+            m.is_fd = fd
+            m.bitrate_switch = brs
+            m.error_state_indicator = esi
             m.timestamp = timestamp
             o += 1
             if o == _BLOCK:
@@ -179,7 +164,7 @@ class _Ring:
                     b = 0
                 self.wb = b
             self.wo = o
-            self.written += 1.0
+            self.written += 1.0  # publish: the reader sees the slot from here on
             waiting = self.waiting
         finally:
             self.release()

@@ -50,12 +50,18 @@ def run_probe(
 ) -> dict[str, Any]:
     """Run the probe in a child process under the counter and return its figures. With ``vcan`` (a SocketCAN
     channel such as vcan0) only the raw-socket probe runs, over two AF_CAN sockets on that channel."""
+    args = ["--child", "--steps", str(steps)] + (["--vcan", vcan] if vcan else [])
+    return counted_child("tools.alloc_probe", args, lib=lib, timeout=timeout)
+
+
+def counted_child(module: str, args: list[str], lib: Path | None = None, timeout: float = 300.0) -> dict[str, Any]:
+    """Run ``python -m MODULE ARGS`` under the allocation counter (LD_PRELOAD, the plain malloc allocator) and return
+    the JSON of its last line of output."""
     with tempfile.TemporaryDirectory() as tmp:
         so = lib or build_counter(Path(tmp))
         env = dict(os.environ, PYTHONMALLOC="malloc", LD_PRELOAD=str(so), PYTHONHASHSEED="0")
         proc = subprocess.run(
-            [sys.executable, "-m", "tools.alloc_probe", "--child", "--steps", str(steps)]
-            + (["--vcan", vcan] if vcan else []),
+            [sys.executable, "-m", module, *args],
             capture_output=True,
             text=True,
             env=env,
@@ -64,7 +70,7 @@ def run_probe(
             cwd=Path(__file__).parent.parent,
         )
     if proc.returncode != 0:
-        raise RuntimeError(f"allocation probe failed ({proc.returncode}):\n{proc.stderr}")
+        raise RuntimeError(f"allocation count of {module} failed ({proc.returncode}):\n{proc.stderr}")
     result: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
     return result
 

@@ -26,7 +26,6 @@ import argparse
 import ctypes
 import itertools
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -207,23 +206,9 @@ def _alloc_child(frames: int) -> dict[str, float]:
 def bus_allocations(frames: int = 5000) -> dict[str, float]:
     """Heap allocations per frame (one send and one receive through PythonCanIO) of the in-process bus and of
     python-can's virtual bus, counted by tools/alloc_counter in a child process."""
-    from tools.alloc_probe import build_counter
+    from tools.alloc_probe import counted_child
 
-    with tempfile.TemporaryDirectory() as tmp:
-        lib = build_counter(Path(tmp))
-        env = dict(os.environ, PYTHONMALLOC="malloc", LD_PRELOAD=str(lib), PYTHONHASHSEED="0")
-        proc = subprocess.run(
-            [sys.executable, "-m", "tools.bench_bus", "--alloc-child", str(frames)],
-            capture_output=True,
-            text=True,
-            env=env,
-            check=False,
-            cwd=Path(__file__).parent.parent,
-        )
-    if proc.returncode != 0:
-        raise RuntimeError(f"allocation count failed ({proc.returncode}):\n{proc.stderr}")
-    result: dict[str, float] = json.loads(proc.stdout.strip().splitlines()[-1])
-    return result
+    return counted_child("tools.bench_bus", ["--alloc-child", str(frames)])
 
 
 def print_demo_ratio(repeat: int) -> None:
