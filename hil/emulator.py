@@ -179,6 +179,24 @@ class PythonCanPort:
         self.bus.send(msg)
         self.frames_out += 1
 
+    def direct(self) -> bool:
+        """On an :class:`~hil.inprocess_bus.InProcessBus`, take each frame for the emulator at its send, in the
+        sender's thread (:meth:`~hil.inprocess_bus.InProcessBus.deliver_to`): for lockstep, where :meth:`pump` would
+        hand over the same frames in the same order right after; returns whether the bus could."""
+        deliver_to = getattr(self.bus, "deliver_to", None)
+        if deliver_to is None:
+            return False
+        emulator = self.emulator
+        assert emulator is not None
+        on_frame = emulator.on_frame
+
+        def deliver(can_id: int, data: bytes, is_remote: bool) -> None:
+            self.frames_in += 1
+            on_frame(can_id, data, is_remote)
+
+        deliver_to(deliver)
+        return True
+
     def pump(self, timeout: float = 0.0) -> int:
         """Deliver every received frame to the emulator; waits up to ``timeout`` for the first one."""
         emulator = self.emulator

@@ -267,6 +267,7 @@ def run_lockstep(
     faults = sc.faults if faults is None else faults
     bus_robot, bus_emu = buses or inprocess_buses()
     port, emu, inj = _emulator(sc, bus_emu, emulator_version or version, 0.1, faults)
+    port.direct()  # on the in-process pair: the robot's frames reach the emulator at their send (the same order)
     if setup is not None:
         setup(emu)  # fault injection before bring-up (a silent node, a stuck error)
     hook = None if on_tick is None else (lambda t, loop: on_tick(t, emu, loop))

@@ -23,6 +23,8 @@ The contract:
   channel's name;
 - several threads may send on one channel (each receive ring has a lock for its writers); each bus has one
   reader at a time, as python-can's buses do;
+- :meth:`deliver_to` (the lockstep harness's emulator, which runs in the sender's thread anyway): the bus's frames
+  go straight to a handler at each send, as :meth:`drain_frames` would hand them over, instead of its ring;
 - after :meth:`shutdown`, ``send`` and ``recv`` on the bus raise ``can.CanOperationError``, the other buses stop
   sending to it, and a receiver blocked in ``recv`` wakes up.
 """
@@ -70,6 +72,7 @@ class _Ring:
         "rb",
         "release",
         "ro",
+        "sink",
         "slots",
         "taken",
         "waiting",
@@ -98,9 +101,16 @@ class _Ring:
         self.cond = threading.Condition(threading.Lock())
         self.waiting = False
         self.channel = channel
+        # A direct receiver (InProcessBus.deliver_to): its frames go to sink(can_id, bytes, is_remote) instead.
+        self.sink: Any = None
 
     def put(self, msg: can.Message, timestamp: float) -> bool:
         """Copy ``msg`` into the next slot and publish it; False if the ring is full."""
+        sink = self.sink
+        if sink is not None:  # _put's direct delivery, without unpacking the Message's every field first
+            if not (msg.is_extended_id or msg.is_error_frame):
+                sink(msg.arbitration_id, bytes(msg.data), msg.is_remote_frame)
+            return True
         return self._put(
             msg.arbitration_id,
             msg.data,
@@ -131,6 +141,11 @@ class _Ring:
         brs: bool,
         esi: bool,
     ) -> bool:
+        sink = self.sink
+        if sink is not None:  # delivered at once, in the sender's thread (lockstep: one thread does everything)
+            if not (extended or error):
+                sink(can_id, bytes(data), remote)
+            return True
         self.acquire()
         try:
             if self.written - self.taken >= self.limit:
@@ -334,6 +349,17 @@ class InProcessBus(can.BusABC):
                 handler(m.arbitration_id, bytes(m.data), m.is_remote_frame)
                 n += 1
         return n
+
+    def deliver_to(self, handler: Any) -> None:
+        """From now on, each frame another bus sends to this one is handed at once, in the sender's thread, to
+        ``handler(arbitration_id, payload, is_remote_frame)`` (11-bit data and remote frames; 29-bit and error frames
+        dropped, as :meth:`drain_frames` drops them; ``payload`` a ``bytes`` copy) instead of waiting in the ring for a
+        ``recv``. For a receiver that would drain the ring right after each send in the same thread (the lockstep
+        emulator): the same frames in the same order, without a ring write and read per frame. A bus with filters
+        refuses (they would be skipped); ``None`` goes back to the ring."""
+        if handler is not None and self._filters is not None:
+            raise ValueError(f"{self.channel_info}: deliver_to bypasses the bus's filters; set no filters")
+        self._rx.sink = handler
 
     @property
     def pending(self) -> int:

@@ -218,6 +218,56 @@ def test_drain_frames_hands_over_kept_copies_and_skips_extended_and_error_frames
         a.send_data(0x001, bytes(9))
 
 
+def test_deliver_to_hands_each_frame_over_at_its_send_as_drain_frames_would(
+    pair: tuple[InProcessBus, InProcessBus],
+) -> None:
+    a, b = pair
+    frames = [
+        (0x00E, b"\x00\x00\x80\x3f", False, False, False),
+        (0x1FFFFFFF, b"e", True, False, False),  # 29-bit: dropped
+        (0x001, b"", False, False, True),  # error frame: dropped
+        (0x001, b"", False, True, False),  # remote frame: handed over
+    ]
+
+    def send_all(bus: InProcessBus) -> None:
+        for can_id, data, ext, rtr, err in frames:
+            bus.send(
+                can.Message(
+                    arbitration_id=can_id,
+                    data=data,
+                    is_extended_id=ext,
+                    is_remote_frame=rtr,
+                    is_error_frame=err,
+                    dlc=8 if rtr else len(data),
+                )
+            )
+        bus.send_data(0x009, bytes(range(8)))
+
+    drained: list[tuple[int, bytes, bool]] = []
+    send_all(a)
+    b.drain_frames(lambda i, d, r: drained.append((i, d, r)))
+    seen: list[tuple[int, bytes, bool]] = []
+    b.deliver_to(lambda i, d, r: seen.append((i, d, r)))
+    msg = can.Message(arbitration_id=0x02E, data=bytes(4), is_extended_id=False)
+    a.send(msg)
+    assert seen == [(0x02E, bytes(4), False)]  # at the send, before any receive
+    msg.data[:] = b"\x01\x02\x03\x04"  # the sender reuses its Message: the handed-over copy stays
+    assert seen[0][1] == bytes(4) and type(seen[0][1]) is bytes
+    seen.clear()
+    send_all(a)
+    assert seen == drained and len(seen) == 3
+    assert b.pending == 0 and b.recv(0.0) is None  # nothing went through the ring
+    b.deliver_to(None)
+    a.send(msg)
+    assert b.pending == 1 and len(seen) == 3
+    filtered = InProcessBus(a.channel, can_filters=[{"can_id": 0x009, "can_mask": 0x7FF}])
+    try:
+        with pytest.raises(ValueError, match="filters"):
+            filtered.deliver_to(seen.append)
+    finally:
+        filtered.shutdown()
+
+
 def test_python_can_io_over_the_pair(pair: tuple[InProcessBus, InProcessBus]) -> None:
     a, b = pair
     tx, rx = PythonCanIO(a), PythonCanIO(b)
