@@ -11,10 +11,12 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo paper test test-socketcan lint bench clean
 
-$(STAMP): pyproject.toml
+# The controller (wmr-rt, the robot's distribution) and the harness (harness/: hil, firmware_model, tools, the
+# development tools; editable only), both editable from this checkout.
+$(STAMP): pyproject.toml harness/pyproject.toml harness/hatch_build.py
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,plot]'
+	$(BIN)/python -m pip install --quiet -e . -e './harness[dev]'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -7,19 +7,32 @@ What it does, after the real firmware (0.5 and 0.6, selected by the profile):
   or procedure result INVALID_STATE (0.6);
 - errors with the real bits; Estop disarms with ESTOP_REQUESTED; Clear_Errors clears them (the axis stays IDLE);
 - Set_Controller_Mode; Set_Input_Torque clamped to the configured torque limit; Set_Limits (velocity, current);
+- velocity control (VELOCITY_CONTROL with PASSTHROUGH input): Set_Input_Vel (velocity and torque feedforward),
+  Set_Vel_Gains, and the firmware's velocity PI (``Controller::update`` of 0.5.6, see :meth:`ODriveAxis.control_update`)
+  run at the drive's own loop rate (``AxisConfig.loop_rate``, 8 kHz on ODrive 3.x) by whoever integrates the plant
+  (:meth:`hil.emulator.DriveEmulator.advance_to`), with the overspeed check that disarms the axis;
 - a watchdog: with ``watchdog_timeout`` > 0, no frame addressed to the axis within the timeout disarms it to IDLE
   with WATCHDOG_TIMER_EXPIRED (every frame to the axis feeds it, as 0.5 does);
 - cyclic Heartbeat and Get_Encoder_Estimates at configurable rates, answers to RTR (or empty) requests for the
   Get_* messages, and Get_Version in 0.6 only (0.5 ignores command 0x00).
 
+- optionally (``AxisConfig.encoder_cpr`` > 0) an incremental encoder of that many counts per motor turn and the
+  firmware's PLL estimator on it (``Encoder::update`` of 0.5.6, see :meth:`ODriveAxis.encoder_update`), run at the
+  loop rate: the velocity PI and the overspeed check then use the PLL's ``vel_estimate``, and Get_Encoder_Estimates
+  carries its ``pos_estimate`` and ``vel_estimate``, as on a real ODrive.
+
 It takes no wall clock: :meth:`ODriveAxis.advance` moves its time, so it runs in lockstep or in real time alike.
-The plant tells it the motor position and velocity (:meth:`set_feedback`); it tells the plant the motor torque
-(:attr:`torque`, zero unless armed).
+The plant tells it the motor's true position and velocity (:meth:`set_feedback`); it tells the plant the motor
+torque (:attr:`torque`, zero unless armed): the torque input in TORQUE_CONTROL, the velocity PI's output in
+VELOCITY_CONTROL. The axis's estimates (:attr:`ODriveAxis.pos`, :attr:`ODriveAxis.vel`: what the PI uses and the
+encoder frames carry) are, with ``encoder_cpr = 0`` (the default, the ideal encoder), the plant's exact values of
+the last :meth:`set_feedback`; with an encoder model, the PLL's of the last :meth:`ODriveAxis.encoder_update`.
 """
 
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -30,9 +43,11 @@ from wmr_rt.odrive_can import (
     GET_TORQUES_06,
     GET_VERSION_06,
     INPUT_TORQUE,
+    INPUT_VEL,
     SET_AXIS_STATE,
     SET_CONTROLLER_MODE,
     SET_LIMITS,
+    VEL_GAINS,
     AxisState,
     Cmd,
     ControlMode,
@@ -54,13 +69,29 @@ PROCEDURE_INVALID_STATE = 13
 # The hot paths (every control period: the torque command in, the encoder estimates out) compare plain ints and
 # call bound pack functions: no enum attribute lookups or method objects per frame.
 _SET_INPUT_TORQUE = int(Cmd.SET_INPUT_TORQUE)
+_SET_INPUT_VEL = int(Cmd.SET_INPUT_VEL)
 _CLOSED_LOOP = AxisState.CLOSED_LOOP_CONTROL
 _TORQUE_CONTROL = ControlMode.TORQUE_CONTROL
+_VELOCITY_CONTROL = ControlMode.VELOCITY_CONTROL
 _V0_6 = Version.V0_6
 _pack_encoder = ENCODER_ESTIMATES.pack
 _pack_torques = GET_TORQUES_06.pack
 _unpack_torque = INPUT_TORQUE.unpack_from
+_unpack_vel = INPUT_VEL.unpack_from
 _isfinite = math.isfinite
+
+#: The controller's update rate of ODrive 3.x [Hz]: 168 MHz / (2 * 3500 * (2 + 1)) (board v3 main.h, board.h).
+ODRIVE3_LOOP_RATE = 8000.0
+
+#: ODrive's default incremental encoder resolution [counts/turn] (encoder.config.cpr: CUI AMT102, 2048 PPR x 4).
+ODRIVE_DEFAULT_CPR = 8192
+
+#: ODrive's default encoder PLL bandwidth [rad/s] (encoder.config.bandwidth, 0.5.6 encoder.hpp).
+DEFAULT_PLL_BANDWIDTH = 1000.0
+
+#: The firmware's anti-windup: while the PI's torque is clamped, ``vel_integrator_torque_ *= 0.99f`` every cycle
+#: (controller.cpp, 0.5.6); 0.99 rounded to f32, as the firmware multiplies by it.
+ANTI_WINDUP_DECAY: float = struct.unpack("<f", struct.pack("<f", 0.99))[0]
 
 
 @dataclass
@@ -76,6 +107,18 @@ class AxisConfig:
     watchdog_timeout: float = 0.0  # [s]; 0 disables
     firmware: tuple[int, int, int] = (0, 6, 10)  # reported by Get_Version (0.6)
     bus_voltage: float = 24.0  # [V]
+    # Velocity control (the firmware's controller.config; Set_Vel_Gains and Set_Limits change them at run time).
+    vel_gain: float = 1.0 / 6.0  # [N m/(rev/s)]; the 0.5 firmware's default
+    vel_integrator_gain: float = 2.0 / 6.0  # [N m/rev]; the 0.5 firmware's default
+    # [rev/s] the velocity setpoint's clamp (the firmware's default is 2; here none, as torque mode emulates none)
+    vel_limit: float = math.inf
+    vel_limit_tolerance: float = 1.2  # overspeed error beyond this times vel_limit (inf disables)
+    vel_integrator_limit: float = math.inf  # [N m] the integrator's clamp (the firmware's default: none)
+    loop_rate: float = ODRIVE3_LOOP_RATE  # [Hz] the controller's update rate (current_meas_hz)
+    # The encoder model (ODriveAxis.encoder_update): counts per motor turn, 0 for the ideal encoder (the plant's
+    # exact position and velocity are the estimates); ODrive's default encoder.config.cpr is 8192 (CUI AMT102).
+    encoder_cpr: int = 0
+    pll_bandwidth: float = DEFAULT_PLL_BANDWIDTH  # [rad/s] encoder.config.bandwidth (the PLL's)
 
 
 def _next_due(due: float, period: float, now: float) -> float:
@@ -100,6 +143,22 @@ class ODriveAxis:
         self.ids = {cmd: arbitration_id(cfg.node_id, cmd) for cmd in Cmd}
         self._id_encoder = self.ids[Cmd.GET_ENCODER_ESTIMATES]
         self._id_torques = self.ids[Cmd.GET_TORQUES]
+        cpr = cfg.encoder_cpr
+        if isinstance(cpr, bool) or not isinstance(cpr, int) or cpr < 0:
+            raise ValueError(f"encoder_cpr must be a whole number of counts >= 0 (0: ideal), got {cpr!r}")
+        #: counts per motor turn of the encoder model; 0: the ideal encoder (no model)
+        self.cpr: int = cpr
+        # Encoder::update_pll_gains (0.5.6): pll_kp = 2 bandwidth, pll_ki = 0.25 pll_kp^2 (critically damped).
+        self.pll_kp = 2.0 * cfg.pll_bandwidth
+        self.pll_ki = 0.25 * self.pll_kp * self.pll_kp
+        if cpr and not (self.pll_kp / cfg.loop_rate < 1.0 and cfg.pll_bandwidth > 0.0):
+            # The firmware refuses it too (ERROR_UNSTABLE_GAIN: current_meas_period * pll_kp must be < 1).
+            raise ValueError(
+                f"pll_bandwidth {cfg.pll_bandwidth:g} rad/s is unstable at the loop rate {cfg.loop_rate:g} Hz: "
+                f"it must be in (0, {0.5 * cfg.loop_rate:g}) (the firmware's ERROR_UNSTABLE_GAIN)"
+            )
+        # |vel_estimate_counts| below this snaps to 0 (the firmware's "align delta-sigma on zero")
+        self._pll_snap = 0.5 * self.pll_ki / cfg.loop_rate
         self.reset()
 
     def reset(self) -> None:
@@ -111,11 +170,24 @@ class ODriveAxis:
         self.procedure_result = PROCEDURE_SUCCESS
         self.control_mode: int | None = None
         self.input_mode: int | None = None
-        self.input_torque = 0.0  # last Set_Input_Torque, clamped [N m]
-        self.vel_limit = math.inf
+        self.input_torque = 0.0  # last Set_Input_Torque (or Set_Input_Vel's feedforward), clamped [N m]
+        self.input_vel = 0.0  # last Set_Input_Vel [rev/s]
+        cfg = self.cfg
+        self.vel_gain = cfg.vel_gain  # [N m/(rev/s)]
+        self.vel_integrator_gain = cfg.vel_integrator_gain  # [N m/rev]
+        self.vel_limit = cfg.vel_limit
         self.current_limit = math.inf
-        self.pos = 0.0  # motor position [rev]
-        self.vel = 0.0  # motor velocity [rev/s]
+        self.period = 1.0 / cfg.loop_rate  # current_meas_period [s]
+        self.vel_setpoint: float = 0.0  # the velocity PI's state (_reset_controller)
+        self.vel_integrator_torque: float = 0.0
+        self.torque_output: float = 0.0
+        self.pos = 0.0  # the axis's motor position estimate [rev] (the plant's exact one without an encoder model)
+        self.vel = 0.0  # the axis's motor velocity estimate [rev/s] (likewise)
+        self.motor_pos = 0.0  # the motor's true position [rev] (set_feedback)
+        self.motor_vel = 0.0  # the motor's true velocity [rev/s]
+        self.shadow_count = 0  # the encoder model's count (floor of the true position in counts)
+        self.pos_estimate_counts = 0.0  # the PLL's state [counts], [counts/s]
+        self.vel_estimate_counts = 0.0
         self.last_fed = 0.0
         self.next_heartbeat = 0.0
         self.next_encoder = 0.0
@@ -133,13 +205,141 @@ class ODriveAxis:
 
     @property
     def torque(self) -> float:
-        """The motor torque being applied [N m]."""
-        return self.input_torque if self.state == _CLOSED_LOOP and self.control_mode == _TORQUE_CONTROL else 0.0
+        """The motor torque being applied [N m]: the torque input in TORQUE_CONTROL, the velocity PI's output in
+        VELOCITY_CONTROL, zero unless armed."""
+        if self.state != _CLOSED_LOOP:
+            return 0.0
+        mode = self.control_mode
+        if mode == _TORQUE_CONTROL:
+            return self.input_torque
+        return self.torque_output if mode == _VELOCITY_CONTROL else 0.0
+
+    @property
+    def velocity_mode(self) -> bool:
+        """Armed in VELOCITY_CONTROL: the torque follows the velocity feedback, cycle by cycle (control_update)."""
+        return self.state == _CLOSED_LOOP and self.control_mode == _VELOCITY_CONTROL
+
+    @property
+    def torque_target(self) -> float:
+        """The torque setpoint the controller hands the motor [N m] (0.6 Get_Torques' Torque_Target): the PI's output
+        in VELOCITY_CONTROL, the torque input otherwise."""
+        return self.torque_output if self.control_mode == _VELOCITY_CONTROL else self.input_torque
+
+    def control_update(self) -> None:
+        """One cycle of the firmware's controller in VELOCITY_CONTROL with PASSTHROUGH input (``Controller::update``,
+        ODrive firmware 0.5.6 controller.cpp), from the axis's velocity estimate (:attr:`vel`: the last
+        :meth:`set_feedback`'s exact one, or with an encoder model the PLL's of the last :meth:`encoder_update`):
+
+        - ``vel_setpoint = input_vel`` clamped to +-vel_limit (``enable_vel_limit``);
+        - overspeed: ``|vel_estimate| > vel_limit_tolerance * vel_limit`` disarms the axis (0.5 CONTROLLER_FAILED,
+          0.6 VELOCITY_LIMIT_VIOLATION);
+        - ``torque = torque_ff + vel_gain * v_err + vel_integrator_torque``, ``v_err = vel_setpoint - vel_estimate``,
+          clamped to +-torque_limit;
+        - then the integrator: clamped torque: ``*= 0.99f`` (:data:`ANTI_WINDUP_DECAY`), else ``+= vel_integrator_gain
+          * current_meas_period * v_err``; then clamped to +-vel_integrator_limit.
+
+        The output (:attr:`torque_output`) is what :attr:`torque` applies until the next cycle. Arithmetic is in
+        double precision (the firmware's is f32). Does nothing unless armed in VELOCITY_CONTROL."""
+        if self.state != _CLOSED_LOOP or self.control_mode != _VELOCITY_CONTROL:
+            return
+        lim = self.vel_limit
+        vel_sp = self.input_vel  # PASSTHROUGH
+        if vel_sp > lim:
+            vel_sp = lim
+        elif vel_sp < -lim:
+            vel_sp = -lim
+        vel = self.vel
+        cfg = self.cfg
+        if abs(vel) > cfg.vel_limit_tolerance * lim:
+            self._disarm(self.profile.OVERSPEED)
+            return
+        v_err = vel_sp - vel
+        torque = self.input_torque + self.vel_gain * v_err + self.vel_integrator_torque
+        tlim = cfg.torque_limit
+        limited = False
+        if torque > tlim:
+            limited = True
+            torque = tlim
+        if torque < -tlim:
+            limited = True
+            torque = -tlim
+        integ = self.vel_integrator_torque
+        if limited:
+            integ *= ANTI_WINDUP_DECAY
+        else:
+            integ += self.vel_integrator_gain * self.period * v_err
+        ilim = cfg.vel_integrator_limit
+        if integ > ilim:
+            integ = ilim
+        elif integ < -ilim:
+            integ = -ilim
+        self.vel_integrator_torque = integ
+        self.vel_setpoint = vel_sp
+        self.torque_output = torque
 
     def set_feedback(self, pos_rev: float, vel_rev_s: float) -> None:
-        """The motor's position [rev] and velocity [rev/s], from the plant."""
-        self.pos = pos_rev
-        self.vel = vel_rev_s
+        """The motor's true position [rev] and velocity [rev/s], from the plant. Without an encoder model they are
+        the axis's estimates at once; with one, the estimates change only in :meth:`encoder_update`."""
+        self.motor_pos = pos_rev
+        self.motor_vel = vel_rev_s
+        if not self.cpr:
+            self.pos = pos_rev
+            self.vel = vel_rev_s
+
+    @property
+    def encoder_pos(self) -> float:
+        """The encoder model's measured position [rev]: its count over the CPR (a multiple of 1 / cpr); the true
+        position without an encoder model."""
+        return self.shadow_count / self.cpr if self.cpr else self.motor_pos
+
+    def init_encoder(self) -> None:
+        """Start the encoder model on the motor of the last :meth:`set_feedback`, as if the PLL had been tracking it:
+        the count is the position's (``Encoder::set_linear_count``: ``pos_estimate_counts_`` = the count), the
+        velocity estimate the true velocity. Nothing without an encoder model."""
+        cpr = self.cpr
+        if not cpr:
+            return
+        count = math.floor(self.motor_pos * cpr)
+        self.shadow_count = count
+        self.pos_estimate_counts = float(count)
+        self.vel_estimate_counts = self.motor_vel * cpr
+        self.pos = self.pos_estimate_counts / cpr
+        self.vel = self.vel_estimate_counts / cpr
+
+    def encoder_update(self) -> None:
+        """One cycle of the firmware's encoder on the motor of the last :meth:`set_feedback` (``Encoder::update``,
+        ODrive firmware 0.5.6 encoder.cpp, incremental mode), every ``current_meas_period`` = 1 / loop_rate:
+
+        - the count: ``shadow_count = floor(pos * cpr)`` (an incremental encoder's edges; the position quantised);
+        - the PLL, in counts: ``pos_estimate += dt * vel_estimate``; ``delta = shadow_count -
+          floor(pos_estimate)`` (the discrete phase detector: the estimate through the same encoder model);
+          ``pos_estimate += dt * pll_kp * delta``; ``vel_estimate += dt * pll_ki * delta``; then ``|vel_estimate| <
+          0.5 * dt * pll_ki`` snaps it to 0 (the firmware's anti-jitter at standstill); ``pll_kp = 2 bandwidth``,
+          ``pll_ki = 0.25 pll_kp^2``;
+        - the outputs ``pos_estimate`` and ``vel_estimate`` [rev, rev/s] = the counts over cpr (:attr:`pos`,
+          :attr:`vel`): what the velocity PI uses and Get_Encoder_Estimates carries.
+
+        The firmware feeds the velocity integrator with the circular pair's phase detector (``count_in_cpr_`` against
+        ``pos_cpr_counts_``): the same number as the linear one's here (both pairs advance alike, and no wrap is
+        crossed within a cycle). Arithmetic is in double precision (the firmware's is f32, whose ``pos_estimate``
+        loses resolution as the count grows). Nothing without an encoder model."""
+        cpr = self.cpr
+        if not cpr:
+            return
+        count = math.floor(self.motor_pos * cpr)
+        self.shadow_count = count
+        dt = self.period
+        vel = self.vel_estimate_counts
+        pos = self.pos_estimate_counts + dt * vel
+        delta = count - math.floor(pos)
+        pos += dt * self.pll_kp * delta
+        vel += dt * self.pll_ki * delta
+        if abs(vel) < self._pll_snap:
+            vel = 0.0
+        self.pos_estimate_counts = pos
+        self.vel_estimate_counts = vel
+        self.pos = pos / cpr
+        self.vel = vel / cpr
 
     # --- time ---------------------------------------------------------------------------------------------
 
@@ -160,7 +360,7 @@ class ODriveAxis:
         period = cfg.torques_period
         if period > 0.0 and now >= self.next_torques - 1e-9 and self.profile.version is _V0_6:
             self.next_torques = _next_due(self.next_torques, period, now)
-            self.emit(self._id_torques, _pack_torques(self.input_torque, self.torque))
+            self.emit(self._id_torques, _pack_torques(self.torque_target, self.torque))
         if cfg.heartbeat_period > 0.0 and now >= self.next_heartbeat - 1e-9:
             self.next_heartbeat = _next_due(self.next_heartbeat, cfg.heartbeat_period, now)
             self.send_heartbeat()
@@ -180,6 +380,15 @@ class ODriveAxis:
                 lim = self.cfg.torque_limit
                 self.input_torque = max(-lim, min(lim, tau)) if _isfinite(tau) else self.input_torque
             return True
+        if cmd == _SET_INPUT_VEL:  # velocity mode's hot path: input_vel and the torque feedforward (input_torque)
+            if len(data) >= 8:
+                vel, ff = _unpack_vel(data)
+                if _isfinite(vel):
+                    self.input_vel = vel
+                if _isfinite(ff):
+                    lim = self.cfg.torque_limit
+                    self.input_torque = max(-lim, min(lim, ff))
+            return True
         request = is_remote or len(data) == 0
         if cmd == Cmd.GET_VERSION:
             if self.profile.has_get_version and request:
@@ -198,6 +407,10 @@ class ODriveAxis:
                 self._send_encoder()
         elif cmd == Cmd.SET_CONTROLLER_MODE and len(data) >= 8:
             self.control_mode, self.input_mode = SET_CONTROLLER_MODE.unpack_from(data)
+            if self.control_mode != _VELOCITY_CONTROL:
+                self.vel_integrator_torque = 0.0  # the firmware resets it every cycle below velocity control
+        elif cmd == Cmd.SET_VEL_GAINS and len(data) >= 8:
+            self.vel_gain, self.vel_integrator_gain = VEL_GAINS.unpack_from(data)
         elif cmd == Cmd.SET_LIMITS and len(data) >= 8:
             self.vel_limit, self.current_limit = SET_LIMITS.unpack_from(data)
         elif cmd == Cmd.GET_BUS_VOLTAGE_CURRENT:
@@ -209,7 +422,7 @@ class ODriveAxis:
             self.procedure_result = PROCEDURE_SUCCESS
         elif cmd == Cmd.GET_TORQUES and request:
             if self.profile.version is Version.V0_6:
-                self._send(Cmd.GET_TORQUES, GET_TORQUES_06.pack(self.input_torque, self.torque))
+                self._send(Cmd.GET_TORQUES, GET_TORQUES_06.pack(self.torque_target, self.torque))
             else:
                 self._send(Cmd.GET_TORQUES, ADC_VOLTAGE_05.pack(0.0) + bytes(4))
         return True
@@ -239,6 +452,8 @@ class ODriveAxis:
             return
         ready = self.error == 0 and self.control_mode is not None and self.input_mode == InputMode.PASSTHROUGH
         if requested == AxisState.CLOSED_LOOP_CONTROL and ready:
+            if self.state != AxisState.CLOSED_LOOP_CONTROL:
+                self._reset_controller()  # Motor::arm resets the controller's setpoints and integrator
             self.state = AxisState.CLOSED_LOOP_CONTROL
             self.procedure_result = PROCEDURE_SUCCESS
             self.last_fed = self.now  # entering closed loop feeds the watchdog
@@ -247,6 +462,12 @@ class ODriveAxis:
         self.error |= self.profile.INVALID_STATE
         self.procedure_result = PROCEDURE_INVALID_STATE
         self.state = AxisState.IDLE
+
+    def _reset_controller(self) -> None:
+        """``Controller::reset`` (called when the motor arms): setpoints and integrator zero; the inputs stay."""
+        self.vel_setpoint = 0.0  # [rev/s] the clamped setpoint of the last cycle
+        self.vel_integrator_torque = 0.0  # [N m]
+        self.torque_output = 0.0  # [N m] the velocity PI's output of the last cycle
 
     def _disarm(self, bits: int) -> None:
         self.error |= bits

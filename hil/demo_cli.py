@@ -24,7 +24,7 @@ from hil.progress import ProgressBar
 from hil.scenario import load_scenario
 from hil.simulator import check_record_size
 from wmr_rt.bringup import Timeouts
-from wmr_rt.cli_args import duration_arg, log_choice
+from wmr_rt.cli_args import LIVE_HELP, duration_arg, live_arg, log_choice
 from wmr_rt.config_loader import ConfigError
 from wmr_rt.odrive_can import Version
 from wmr_rt.outputs import check_writable
@@ -56,6 +56,7 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--log", default="out/demo.mcap", help="the MCAP flight log (default out/demo.mcap; 'none' or '' for none)"
     )
+    p.add_argument("--live", type=live_arg, default="", metavar="[HOST:]PORT", help=LIVE_HELP)
     p.add_argument(
         "--fault",
         action="append",
@@ -69,7 +70,7 @@ def register(subparsers: Any) -> None:
 
 def _say(line: str) -> None:
     """The session's lines as they happen (bring-up, a safe stop, shutdown)."""
-    if line.startswith(("bring-up: ", "shutdown: ", "safe stop", "warning: ", "flight log failed")):
+    if line.startswith(("bring-up: ", "shutdown: ", "safe stop", "warning: ", "flight log failed", "live view: ")):
         print(line, flush=True)
 
 
@@ -133,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
                 max_consecutive_overruns=max(1, round(DEMO_OVERRUN / h)),
                 timeouts=Timeouts(heartbeat=DEMO_WAITS, closed_loop=DEMO_WAITS),
                 log=_say,
+                live=args.live,
             )
             mode = "real time over the virtual bus"
         else:
@@ -150,7 +152,14 @@ def run(args: argparse.Namespace) -> int:
 
             try:
                 res = run_lockstep(
-                    sc, duration=duration, version=version, log_path=log, faults=faults, log=say, on_tick=progress
+                    sc,
+                    duration=duration,
+                    version=version,
+                    log_path=log,
+                    faults=faults,
+                    log=say,
+                    on_tick=progress,
+                    live=args.live,
                 )
             finally:
                 if bar is not None:

@@ -8,6 +8,17 @@ nodes. Its time moves only through :meth:`DriveEmulator.advance_to`, so the same
 - in **real time** (:class:`RealtimeEmulator`: its own thread and fixed-rate scheduler on the wall clock, as
   hardware runs).
 
+Torque mode integrates the plant one control period at a time with the drives' torques held (they change only
+with a frame). In velocity mode an axis's torque follows the wheel's velocity at the drive's own loop rate (8 kHz),
+so :meth:`DriveEmulator.advance_to` interleaves the axes' velocity PI (:meth:`ODriveAxis.control_update`) with plant
+steps of one drive cycle each: feedback to the axes, their PI, one cycle of the plant with those torques.
+
+With the scenario's encoder model (``[emulator] encoder_cpr`` > 0) every drive cycle runs, in either mode and armed
+or not (the firmware's encoder runs in every state): the axes' PI (velocity mode only), one cycle of the plant, the
+true motor positions to the axes and their encoder PLL (:meth:`ODriveAxis.encoder_update`), so the estimates the PI
+uses and the encoder frames carry are the PLL's at the drive's rate. Without it (``encoder_cpr = 0``, the default)
+the two loops above run exactly as before.
+
 Transports: :class:`PythonCanPort` (any python-can bus: the in-process one of :mod:`hil.inprocess_bus`, the
 built-in ``virtual`` one, ``socketcan``) and, in
 :mod:`hil.slcan_server`, an slcan (Lawicel) adapter presented on a pseudo-terminal.
@@ -20,7 +31,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from firmware_model.odrive_axis import AxisConfig, ODriveAxis
+from firmware_model.odrive_axis import ODRIVE3_LOOP_RATE, AxisConfig, ODriveAxis
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
 from wmr_rt.config import WheelConfig
@@ -44,11 +55,30 @@ class DriveEmulator:
         heartbeat_period: float = 0.1,
         watchdog_timeout: float = 0.1,
         torques_period: float = 0.01,
+        loop_rate: float = ODRIVE3_LOOP_RATE,
     ) -> None:
+        """``loop_rate`` [Hz]: the drives' controller rate (a whole multiple of the control rate). With ``[controller]
+        kind = "velocity"`` the axes are configured with its ``vel_limit``, as odrivetool would configure the
+        robot's drives; their gains come over the bus (bring-up's Set_Vel_Gains)."""
         self.scenario = sc
         robot = sc.robot
         self.h = sc.controller.period
         self.substeps = sc.sim.plant_substeps
+        cycles = self.h * loop_rate
+        if not (round(cycles) >= 1 and abs(cycles - round(cycles)) <= 1e-6 * cycles):
+            raise ValueError(
+                f"the drives' loop rate {loop_rate:g} Hz must be a whole multiple of the control rate {1 / self.h:g} Hz"
+            )
+        self.cycles = round(cycles)  # drive cycles per control period
+        self.cycle = self.h / self.cycles  # [s]
+        # RK4 steps per drive cycle (velocity mode, the encoder model): at least the torque mode's per period, spread
+        # over the cycles.
+        self.cycle_substeps = max(1, -(-self.substeps // self.cycles))
+        ctrl = sc.controller
+        vel_limit = ctrl.velocity.vel_limit if ctrl.kind == "velocity" else math.inf
+        em = sc.emulator
+        #: the axes run the encoder model (``[emulator] encoder_cpr`` > 0): every drive cycle is emulated
+        self.encoder_model = em.encoder_cpr > 0
         self.plant = DiffDrivePlant(sc.theta_true, robot.r, robot.b, robot.a)
         init = sc.initial
         self.plant.reset(init.x, init.y, init.heading, init.v, init.omega)
@@ -64,6 +94,10 @@ class DriveEmulator:
                     encoder_period=enc,
                     torques_period=torques_period,  # 0.6 only: the torque setpoint the drive applies
                     watchdog_timeout=watchdog_timeout,
+                    vel_limit=vel_limit,
+                    loop_rate=loop_rate,
+                    encoder_cpr=em.encoder_cpr,
+                    pll_bandwidth=em.pll_bandwidth,
                 ),
                 emit,
             )
@@ -77,6 +111,8 @@ class DriveEmulator:
         self._acquire = self._lock.acquire
         self._release = self._lock.release
         self.publish_feedback()
+        for axis in self.axes:
+            axis.init_encoder()  # the encoder model, if any, starts on the plant's initial state
 
     @property
     def right(self) -> ODriveAxis:
@@ -89,7 +125,7 @@ class DriveEmulator:
         return self.axes[1]
 
     def publish_feedback(self) -> None:
-        """Tell each axis its motor position and velocity from the plant's wheels."""
+        """Tell each axis its motor's true position and velocity from the plant's wheels."""
         p = self.plant
         k_right, k_left = self._to_turns
         v = p.v
@@ -110,26 +146,96 @@ class DriveEmulator:
 
     def advance_to(self, t: float) -> None:
         """Integrate the plant in control periods up to ``t`` [s] with the torques being applied, then let the
-        axes run their watchdogs and cyclic messages at ``t``."""
+        axes run their watchdogs and cyclic messages at ``t``. With an axis armed in velocity mode, each period is
+        :attr:`cycles` drive cycles (:meth:`_advance_velocity`); with the encoder model, always
+        (:meth:`_advance_encoder`)."""
         self._acquire()
         try:
             h = self.h
             limit = t - 0.5 * h
             if self.now < limit:
-                tau_r, tau_l = self.wheel_torques()
-                step = self.plant.step
-                substeps = self.substeps
-                now = self.now
-                while now < limit:
-                    step(tau_r, tau_l, h, substeps)
-                    now += h
-                    self.now = now
+                right, left = self.axes
+                if self.encoder_model:
+                    self._advance_encoder(limit)
+                elif right.velocity_mode or left.velocity_mode:
+                    self._advance_velocity(limit)
+                else:
+                    tau_r, tau_l = self.wheel_torques()
+                    step = self.plant.step
+                    substeps = self.substeps
+                    now = self.now
+                    while now < limit:
+                        step(tau_r, tau_l, h, substeps)
+                        now += h
+                        self.now = now
             self.publish_feedback()
             right, left = self.axes
             right.advance(t)
             left.advance(t)
         finally:
             self._release()
+
+    def _advance_velocity(self, limit: float) -> None:
+        """Control periods until ``limit`` [s], each of :attr:`cycles` drive cycles: the plant's wheels to the axes
+        (:meth:`publish_feedback`), each axis's velocity PI (:meth:`ODriveAxis.control_update`: nothing for an axis
+        in torque mode or disarmed), then one cycle of the plant with the torques the axes apply."""
+        right, left = self.axes
+        k_right = self.wheels[0].direction * self.wheels[0].gear_ratio  # motor N m -> wheel N m
+        k_left = self.wheels[1].direction * self.wheels[1].gear_ratio
+        step = self.plant.step
+        publish = self.publish_feedback
+        update_right = right.control_update
+        update_left = left.control_update
+        cycles = self.cycles
+        dt = self.cycle
+        sub = self.cycle_substeps
+        h = self.h
+        now = self.now
+        while now < limit:
+            k = 0
+            while k < cycles:
+                publish()
+                update_right()
+                update_left()
+                step(right.torque * k_right, left.torque * k_left, dt, sub)
+                k += 1
+            now += h
+            self.now = now
+
+    def _advance_encoder(self, limit: float) -> None:
+        """With the encoder model: control periods until ``limit`` [s], each of :attr:`cycles` drive cycles, each as
+        the firmware's control cycle at its start instant: each axis's velocity PI on its PLL estimate of that instant
+        (nothing in torque mode or disarmed), one cycle of the plant with the torques the axes apply (torque mode:
+        the held torque inputs), then the plant's motors to the axes and their encoder PLL at the cycle's end instant
+        (the next cycle's start). So the estimates at a period's end, which the encoder frames carry, are the PLL's
+        of that instant, and the next period's first PI cycle sees the robot's new command, as the ideal velocity
+        loop does."""
+        right, left = self.axes
+        k_right = self.wheels[0].direction * self.wheels[0].gear_ratio  # motor N m -> wheel N m
+        k_left = self.wheels[1].direction * self.wheels[1].gear_ratio
+        step = self.plant.step
+        publish = self.publish_feedback
+        update_right = right.control_update
+        update_left = left.control_update
+        encoder_right = right.encoder_update
+        encoder_left = left.encoder_update
+        cycles = self.cycles
+        dt = self.cycle
+        sub = self.cycle_substeps
+        h = self.h
+        now = self.now
+        while now < limit:
+            k = 0
+            while k < cycles:
+                update_right()
+                update_left()
+                step(right.torque * k_right, left.torque * k_left, dt, sub)
+                publish()
+                encoder_right()
+                encoder_left()
+                k += 1
+            now += h
+            self.now = now
 
     def on_frame(self, can_id: int, data: bytes, is_remote: bool = False) -> None:
         """A frame from the bus, for whichever axis it addresses."""

@@ -189,6 +189,7 @@ def _run_lockstep_session(
     channel: str,
     on_recorder_failure: str = "stop",
     log: Callable[[str], None] | None = None,
+    live: str = "",
 ) -> tuple[RobotSession, _Recorder, float, float]:
     """The robot session in simulated time against ``side``: the emulator advances in the session's sleep (the
     robot's frames delivered, then the plant integrated to the new time and the axes' frames published), so the
@@ -236,7 +237,7 @@ def _run_lockstep_session(
         metadata_files=_scenario_files(sc),
     )
     cfg = _config(sc, T, version, stale_periods, on_recorder_failure=on_recorder_failure)
-    session = RobotSession(cfg, harness, log=log or (lambda m: None), log_path=log_path)
+    session = RobotSession(cfg, harness, log=log or (lambda m: None), log_path=log_path, live=live)
     rec.session = session
     wall0 = time.perf_counter()
     try:
@@ -259,6 +260,7 @@ def run_lockstep(
     stale_periods: int = 5,
     on_recorder_failure: str = "stop",
     log: Callable[[str], None] | None = None,
+    live: str = "",
 ) -> HilResult:
     """The scenario in lockstep over a python-can bus (an in-process pair, :mod:`hil.inprocess_bus`, unless
     ``buses`` are given: python-can's ``virtual`` ones, socketcan, ...), with ``faults`` injected (:mod:`hil.faults`;
@@ -278,7 +280,19 @@ def run_lockstep(
         io = PythonCanIO(bus_robot)
         try:
             session, rec, wall, t0 = _run_lockstep_session(
-                sc, duration, version, io, side, hook, log_path, inj, stale_periods, "virtual", on_recorder_failure, log
+                sc,
+                duration,
+                version,
+                io,
+                side,
+                hook,
+                log_path,
+                inj,
+                stale_periods,
+                "virtual",
+                on_recorder_failure,
+                log,
+                live,
             )
         finally:
             io.close()
@@ -340,6 +354,7 @@ def run_realtime(
     spin: float = 0.0,
     command_gap: float | None = None,
     log: Callable[[str], None] | None = None,
+    live: str = "",
 ) -> HilResult:
     """The scenario in real time: the emulator on its own thread and clock, the robot session on the system's
     clock, with ``faults`` injected (loop time 0 is the robot's first tick) and an optional flight log. The
@@ -388,7 +403,7 @@ def run_realtime(
         req = rt or RtRequest()
         loop = replace(cfg.loop, realtime=req.realtime, priority=req.priority, spin=spin)
         cfg = replace(cfg, loop=replace(loop, cpu=-1 if req.cpu is None else req.cpu))
-    session = RobotSession(cfg, harness, log=log or (lambda m: None), log_path=log_path)
+    session = RobotSession(cfg, harness, log=log or (lambda m: None), log_path=log_path, live=live)
     rec.session = session
     rt_emu.start()
     wall0 = time.perf_counter()

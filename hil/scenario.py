@@ -38,6 +38,7 @@ _TOP_LEVEL = (
     "sim",
     "wheels",
     "faults",
+    "emulator",
 )
 
 
@@ -48,6 +49,29 @@ class SimParams:
     duration: float = field(metadata=quantity("s", 0.0, 1e5, lo_open=True))
     # RK4 steps per control period (the sub-step never exceeds the period).
     plant_substeps: int = field(default=1, metadata=quantity("", 1, 1000))
+
+
+#: The encoder model's largest resolution [counts/turn]: 2^24 (beyond ODrive's absolute encoders' 2^14-2^20).
+MAX_ENCODER_CPR = 1 << 24
+
+#: The PLL bandwidth's bound [rad/s]: the firmware's stability check at ODrive 3.x's 8 kHz (pll_kp = 2 bandwidth must
+#: stay under the loop rate: ERROR_UNSTABLE_GAIN).
+MAX_PLL_BANDWIDTH = 4000.0
+
+
+@dataclass(frozen=True)
+class EmulatorParams:
+    """How the emulated drives measure their motors (:mod:`hil.emulator`, :mod:`firmware_model.odrive_axis`): the
+    ``[emulator]`` table. The offline simulator and the loopback rig have no drives and ignore it."""
+
+    # Counts per motor turn of the incremental encoder model (ODrive's default 8192); 0: the ideal encoder, the
+    # plant's exact motor position and velocity are the drives' estimates.
+    encoder_cpr: int = field(default=0, metadata=quantity("counts/turn", 0, MAX_ENCODER_CPR))
+    # The drives' encoder PLL bandwidth (encoder.config.bandwidth; ODrive's default 1000); used with encoder_cpr > 0.
+    pll_bandwidth: float = field(
+        default=1000.0,
+        metadata=quantity("rad/s", 0.0, MAX_PLL_BANDWIDTH, lo_open=True, hi_open=True, why="stable at 8 kHz"),
+    )
 
 
 @dataclass(frozen=True)
@@ -65,6 +89,7 @@ class Scenario:
     sim: SimParams
     wheels: WheelsConfig = EMULATED_WHEELS  # the emulated drives
     faults: tuple[FaultSpec, ...] = ()  # injected in HIL runs (hil.faults); the offline simulator has no bus
+    emulator: EmulatorParams = EmulatorParams()  # the emulated drives' encoder model (HIL runs only)
 
     @property
     def theta_true(self) -> tuple[float, float, float]:
@@ -93,8 +118,9 @@ def resolve(name_or_path: str) -> Path:
     raise ConfigError(f"{name_or_path}: no such scenario (shipped: {', '.join(list_scenarios())}) and no such file")
 
 
-def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
-    """Validate a parsed scenario table."""
+def scenario_from_dict(data: dict[str, Any], source: str, base_dir: str | Path | None = None) -> Scenario:
+    """Validate a parsed scenario table. A relative ``[trajectory] path`` (``kind = "file"``) is relative to
+    ``base_dir``, by default the folder of ``source``."""
     unknown = [k for k in data if k not in _TOP_LEVEL]
     if unknown:
         raise ConfigError(f"{source}: unknown key {unknown[0]!r} (expected one of: {', '.join(_TOP_LEVEL)})")
@@ -111,7 +137,7 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
     robot = robot_geometry_from_table(data["robot"], source)
     plant = build(PhysicalParams, data["plant"], source, "plant")
     controller = controller_config_from_table(data["controller"], source)
-    trajectory = trajectory_from_table(data["trajectory"], source)
+    trajectory = trajectory_from_table(data["trajectory"], source, base_dir=base_dir)
     initial = initial_pose_from_table(data["initial"], source)
     sim = build(SimParams, data["sim"], source, "sim")
     wheels_table = data.get("wheels")
@@ -119,6 +145,10 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
         raise ConfigError(f"{source}: [wheels] must be a table")
     # A scenario drives emulated drives: EMULATED_WHEELS unless it names its own (then in full, as a robot's).
     wheels = EMULATED_WHEELS if wheels_table is None else build(WheelsConfig, wheels_table, source, "wheels")
+    emulator_table = data.get("emulator", {})
+    if not isinstance(emulator_table, dict):
+        raise ConfigError(f"{source}: [emulator] must be a table")
+    emulator = build(EmulatorParams, emulator_table, source, "emulator")
     theta = theta_from_physical(plant, robot.b)
     if not (theta[0] > 0.0 and theta[1] > 0.0):
         raise ConfigError(f"{source}: [plant] gives a non-positive mass or inertia: theta = {theta}")
@@ -134,17 +164,28 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
         sim=sim,
         wheels=wheels,
         faults=faults_from_list(data.get("faults", []), source),
+        emulator=emulator,
     )
+
+
+def _absolute_trajectory_path(data: dict[str, Any], base_dir: Path) -> dict[str, Any]:
+    """``data`` with a relative ``[trajectory] path`` made absolute (relative to the scenario file's folder), so
+    that the tables still name the file wherever they are validated from."""
+    table = data.get("trajectory")
+    if isinstance(table, dict) and table.get("kind") == "file" and isinstance(table.get("path"), str):
+        table["path"] = str((base_dir / table["path"]).absolute())
+    return data
 
 
 def load_scenario_data(name_or_path: str) -> dict[str, Any]:
     """The parsed, not yet validated tables of a scenario (a fresh copy, to modify and pass to
-    :func:`scenario_from_dict`)."""
-    return read_toml(resolve(name_or_path))
+    :func:`scenario_from_dict`); a waypoint file's path in it is absolute."""
+    path = resolve(name_or_path)
+    return _absolute_trajectory_path(read_toml(path), path.parent)
 
 
 def load_scenario(name_or_path: str) -> Scenario:
     """Load and validate a scenario by shipped name or path."""
     path = resolve(name_or_path)
     shown = path.name if path.parent == scenario_dir() else str(path)
-    return scenario_from_dict(read_toml(path), shown)
+    return scenario_from_dict(read_toml(path), shown, base_dir=path.parent)

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
 from wmr_rt import step_record
+from wmr_rt.config import LiveTrajectoryConfig
 from wmr_rt.config_loader import ConfigError
 from wmr_rt.controller import Controller
 from wmr_rt.trajectory import make_trajectory
@@ -116,6 +117,16 @@ def simulate(
     leaves the domain of its functions) raises :class:`SimulationError` naming the scenario and the time.
     """
     sc = scenario
+    if isinstance(sc.trajectory, LiveTrajectoryConfig):
+        raise ConfigError(
+            f'{sc.source}: [trajectory] kind = "live" streams from another process to a robot session: '
+            "use wmr-rt demo or wmr-rt run (the offline simulator has no stream)"
+        )
+    if sc.controller.kind == "velocity":
+        raise ConfigError(
+            f'{sc.source}: [controller] kind = "velocity" drives the wheels through the drives\' own velocity loops:'
+            " use wmr-rt demo (the offline simulator has no drives)"
+        )
     h = sc.controller.period
     T = sc.sim.duration if duration is None else duration
     n = round(T / h) + 1

@@ -56,6 +56,13 @@ def test_tick_with_faulty_input_allocates_nothing(probe: dict[str, Any]) -> None
     assert probe["tick_faulty_input_N10"] == 0
 
 
+@pytest.mark.parametrize("key", ["tick_velocity", "tick_velocity_telemetry"])
+def test_velocity_mode_tick_allocates_nothing(probe: dict[str, Any], key: str) -> None:
+    # [controller] kind = "velocity" (paper-velocity): the wheel speed setpoints encoded as Set_Input_Vel, the drives'
+    # Get_Torques decoded into the step's torques, and (telemetry) every step's row with the setpoints.
+    assert probe[key] == 0
+
+
 def test_raw_socket_path_allocates_nothing(probe: dict[str, Any]) -> None:
     # RawCanIO send of a preallocated can_frame and recv_into preallocated slots (a datagram socket pair here).
     assert probe["raw_socket_per_frame"] == 0
@@ -65,3 +72,10 @@ def test_python_can_virtual_bus_cost_is_reported(probe: dict[str, Any]) -> None:
     # python-can allocates per frame (deep copy on the virtual bus, a new Message per recv): reported, not hidden.
     pc = probe["python_can_virtual_per_frame"]
     assert pc["send"] > 0 and pc["recv"] > 0
+
+
+@pytest.mark.parametrize("key", ["step_file_trajectory", "tick_file_trajectory", "eval_file_trajectory"])
+def test_waypoint_file_trajectory_allocates_nothing(probe: dict[str, Any], key: str) -> None:
+    # [trajectory] kind = "file" (the rounded-rectangle scenario): the segment cursor crosses knots, past segment 256,
+    # with preallocated successors; Horner on the coefficients' Python floats.
+    assert probe[key] == 0

@@ -101,19 +101,24 @@ def _per_window(get: Callable[[], int], window: Callable[[int], None], n: int) -
     return two - one
 
 
-def _scenario(models: int) -> Any:
+#: The shipped scenario whose reference is a waypoint file ([trajectory] kind = "file", ten models).
+FILE_SCENARIO = "rounded-rectangle"
+
+
+def _scenario(models: int, name: str | None = None) -> Any:
     from hil.scenario import load_scenario
 
-    return load_scenario("paper-single" if models == 1 else "paper-multi")
+    return load_scenario(name or ("paper-single" if models == 1 else "paper-multi"))
 
 
-def _probe_step(get: Callable[[], int], models: int, steps: int) -> int:
-    """Controller.step alone, replaying feedback recorded from a closed-loop run."""
+def _probe_step(get: Callable[[], int], models: int, steps: int, name: str | None = None) -> int:
+    """Controller.step alone, replaying feedback recorded from a closed-loop run (of scenario ``name``, by default
+    the paper's with ``models`` models)."""
     from hil.plant import DiffDrivePlant
     from wmr_rt.controller import Controller
     from wmr_rt.trajectory import make_trajectory
 
-    sc = _scenario(models)
+    sc = _scenario(models, name)
     r, init, h = sc.robot, sc.initial, sc.controller.period
     plant = DiffDrivePlant(sc.theta_true, r.r, r.b, r.a)
     plant.reset(init.x, init.y, init.heading)
@@ -139,13 +144,39 @@ def _probe_step(get: Callable[[], int], models: int, steps: int) -> int:
     return _per_window(get, window, steps)
 
 
-def _probe_rig(get: Callable[[], int], models: int, steps: int, telemetry: bool = False) -> int:
+def _probe_trajectory_file(get: Callable[[], int], steps: int, start: float = 20.0) -> int:
+    """The waypoint file's ``eval_into`` alone at the control rate from ``start`` [s] on: crossing its knots (the
+    segment cursor, past segment 256 where a computed int would be allocated) and into the hold after its end."""
+    from wmr_rt.trajectory import make_trajectory
+
+    sc = _scenario(10, FILE_SCENARIO)
+    traj = make_trajectory(sc.trajectory)
+    h = sc.controller.period
+    ev = traj.eval_into
+    out = [0.0] * 6
+    t = [start]
+    ev(start, out)  # the jump to start (a bisection) happens before counting
+
+    def window(n: int) -> None:
+        tt = t[0]
+        for _ in itertools.repeat(None, n):
+            ev(tt, out)
+            tt += h
+        t[0] = tt
+
+    window(3000)
+    return _per_window(get, window, steps)
+
+
+def _probe_rig(
+    get: Callable[[], int], models: int, steps: int, telemetry: bool = False, name: str | None = None
+) -> int:
     """The whole tick over frames: feedback decode, step, torque encode, plus the plant and drive emulation; with
     ``telemetry``, also every step's record and frames copied into the flight recorder's rings."""
     from hil.rig import LoopbackRig
     from wmr_rt.flightlog.telemetry import TelemetrySource
 
-    rig = LoopbackRig(_scenario(models))
+    rig = LoopbackRig(_scenario(models, name))
     if telemetry:
         rig.loop.telemetry = TelemetrySource(rig.controller, capacity=8 * (3000 + 4 * steps))
     h = rig.h
@@ -215,6 +246,90 @@ def _probe_rig_faults(get: Callable[[], int], steps: int) -> int:
         raise RuntimeError(f"the faulty-input probe did not exercise the fault paths: {rig.loop.status}, {c}")
     if not all(c[k] > 0 for k in ("out_of_range", "bad_dlc", "drive_clamped")):
         raise RuntimeError(f"the faulty-input probe did not exercise the fault paths: {c}")
+    return result
+
+
+#: The shipped scenario of the velocity-mode baseline ([controller] kind = "velocity").
+VELOCITY_SCENARIO = "paper-velocity"
+
+
+class _IdealVelocityDrive:
+    """A drive in velocity mode for the probe: reports its motor (encoder estimates and a Get_Torques), and turns the
+    last Set_Input_Vel into a motor torque (a P law at the control period). Allocation-free, as the rig's drives."""
+
+    def __init__(self, cfg: Any, io: Any, gain: float) -> None:
+        import math
+
+        from wmr_rt.odrive_can import ENCODER_ESTIMATES, GET_TORQUES_06, INPUT_VEL, Cmd, arbitration_id
+
+        self._unpack_vel = INPUT_VEL.unpack_from  # bound once: no import or attribute chain per tick
+        self._pack_enc = ENCODER_ESTIMATES.pack_into
+        self._pack_torques = GET_TORQUES_06.pack_into
+        self._enc = int(Cmd.GET_ENCODER_ESTIMATES)
+        self._torques = int(Cmd.GET_TORQUES)
+        self.node_id = cfg.node_id
+        self.to_motor_turns = cfg.direction * cfg.gear_ratio / (2.0 * math.pi)  # wheel rad -> motor turns
+        self.to_wheel_torque = cfg.direction * cfg.gear_ratio  # motor N m -> wheel N m
+        self.cmd_slot = io.sent(arbitration_id(cfg.node_id, Cmd.SET_INPUT_VEL))
+        self.io = io
+        self.gain = gain  # [N m per motor turn/s]
+        self.torque = 0.0  # [N m at the motor]
+
+    def publish(self, wheel_angle: float, wheel_speed: float) -> None:
+        k = self.to_motor_turns
+        speed = k * wheel_speed
+        torque = self.gain * (self._unpack_vel(self.cmd_slot.data)[0] - speed)
+        self.torque = torque
+        io = self.io
+        self._pack_enc(io.inject(self.node_id, self._enc, 8), 0, k * wheel_angle, speed)
+        self._pack_torques(io.inject(self.node_id, self._torques, 8), 0, torque, torque)
+
+
+def _probe_rig_velocity(get: Callable[[], int], steps: int, telemetry: bool = False) -> int:
+    """Velocity mode (``[controller] kind = "velocity"``, the paper-velocity scenario): the tick over frames with the
+    step's wheel speed setpoints encoded as Set_Input_Vel and the drives' Get_Torques decoded into the step's torques,
+    plus the plant under an ideal velocity drive; with ``telemetry``, every step's record into the recorder's rings."""
+    from hil.loopback_io import LoopbackIO
+    from hil.plant import DiffDrivePlant
+    from wmr_rt.control_loop import ControlLoop
+    from wmr_rt.controller import Controller
+    from wmr_rt.drive import DriveIO
+    from wmr_rt.flightlog.telemetry import TelemetrySource
+    from wmr_rt.trajectory import make_trajectory
+
+    sc = _scenario(1, VELOCITY_SCENARIO)
+    robot, init, h = sc.robot, sc.initial, sc.controller.period
+    plant = DiffDrivePlant(sc.theta_true, robot.r, robot.b, robot.a)
+    plant.reset(init.x, init.y, init.heading)
+    io = LoopbackIO()
+    ctrl = Controller(robot, sc.controller, make_trajectory(sc.trajectory))
+    drive = DriveIO(io, sc.wheels.right, sc.wheels.left, torque_reports=True, velocity=sc.controller.velocity)
+    loop = ControlLoop(ctrl, drive)
+    if telemetry:
+        loop.telemetry = TelemetrySource(ctrl, capacity=8 * (3000 + 4 * steps))
+    right = _IdealVelocityDrive(sc.wheels.right, io, 50.0)
+    left = _IdealVelocityDrive(sc.wheels.left, io, 50.0)
+    right.publish(plant.theta_right, plant.w_right)
+    left.publish(plant.theta_left, plant.w_left)
+    io.poll(loop.on_frame)
+    loop.activate(init.x, init.y, init.heading)
+    substeps = sc.sim.plant_substeps
+    t = [0.0]
+
+    def window(n: int) -> None:
+        tt = t[0]
+        for _ in itertools.repeat(None, n):
+            plant.step(right.torque * right.to_wheel_torque, left.torque * left.to_wheel_torque, h, substeps)
+            right.publish(plant.theta_right, plant.w_right)
+            left.publish(plant.theta_left, plant.w_left)
+            loop.tick(tt)
+            tt += h
+        t[0] = tt
+
+    window(3000)
+    result = _per_window(get, window, steps)
+    if loop.status != 0 or ctrl.tau_right == 0.0 or drive.right.motor_vel == 0.0:
+        raise RuntimeError(f"the velocity-mode probe did not run its paths: status {loop.status}, {loop.counters()}")
     return result
 
 
@@ -325,6 +440,11 @@ def child(steps: int) -> dict[str, Any]:
         out[f"tick_telemetry_N{models}"] = _probe_rig(get, models, steps, telemetry=True)
         out[f"scheduler_N{models}"] = _probe_scheduler(get, models, steps)
     out["tick_faulty_input_N10"] = _probe_rig_faults(get, steps)
+    out["tick_velocity"] = _probe_rig_velocity(get, steps)
+    out["tick_velocity_telemetry"] = _probe_rig_velocity(get, steps, telemetry=True)
+    out["step_file_trajectory"] = _probe_step(get, 10, steps, FILE_SCENARIO)
+    out["tick_file_trajectory"] = _probe_rig(get, 10, steps, name=FILE_SCENARIO)
+    out["eval_file_trajectory"] = _probe_trajectory_file(get, steps)
     out["raw_socket_per_frame"] = _probe_raw_socket(get, 2000) / 2000
     out["python_can_virtual_per_frame"] = _probe_python_can(get, 2000)
     out["gc_collections"] = [s["collections"] - b for s, b in zip(gc.get_stats(), gc_before, strict=True)]
@@ -361,6 +481,11 @@ def main() -> None:
         "scheduler_N1",
         "scheduler_N10",
         "tick_faulty_input_N10",
+        "tick_velocity",
+        "tick_velocity_telemetry",
+        "step_file_trajectory",
+        "tick_file_trajectory",
+        "eval_file_trajectory",
     ):
         print(f"  {key:<16}{res[key]:>6}")
     print(f"  raw socket send+recv per frame      {res['raw_socket_per_frame']:.2f}")

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import tempfile
 import time
 import timeit
@@ -72,7 +74,9 @@ def encode_costs() -> dict[str, float]:
 
 
 def loop_run(seconds: float, record: str) -> dict[str, float]:
-    """Lateness and step percentiles [us] of the 1 kHz rig, with or without the recorder (its writer process)."""
+    """Lateness and step percentiles [us] of the 1 kHz rig, with or without the recorder (its writer process);
+    ``record`` "live": the recorder with its live view, and a viewer (:mod:`tools.live_client`, another process)
+    subscribed to every channel throughout."""
     rig = LoopbackRig(load_scenario("paper-multi"))
     n = round(seconds * 1000)
     sched = FixedRateScheduler(0.001, max_consecutive_overruns=1 << 30, stats_capacity=n + 10)
@@ -83,7 +87,16 @@ def loop_run(seconds: float, record: str) -> dict[str, float]:
         rig.loop.telemetry = src
         rig.io.tap = src.tap
         rig.loop.stats = sched.stats
-        recorder = FlightRecorder(Path(tmp.name) / "bench.mcap", src)  # returns once the writer writes
+        live = "127.0.0.1:0" if record == "live" else ""
+        recorder = FlightRecorder(Path(tmp.name) / "bench.mcap", src, live=live)  # returns once the writer writes
+    viewer = None
+    if recorder is not None and recorder.live_address:
+        viewer = subprocess.Popen(
+            [sys.executable, "-m", "tools.live_client", f"ws://{recorder.live_address}", "--seconds", str(seconds + 3)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        time.sleep(1.0)  # connected and subscribed before the loop starts
     cpu0 = _children_cpu()
     wall0 = time.perf_counter()
     try:
@@ -92,6 +105,10 @@ def loop_run(seconds: float, record: str) -> dict[str, float]:
         wall = time.perf_counter() - wall0
         if recorder is not None:
             recorder.close()
+    viewed = 0.0
+    if viewer is not None:
+        said, _ = viewer.communicate(timeout=seconds + 30)
+        viewed = float(sum(c["messages"] for c in json.loads(said).values()))
     writer_cpu = _children_cpu() - cpu0  # the writer process, reaped by close()
     size = (Path(tmp.name) / "bench.mcap").stat().st_size if record else 0
     s = sched.stats.summary()  # percentiles over every tick, from the loop's fixed-memory histograms
@@ -109,6 +126,7 @@ def loop_run(seconds: float, record: str) -> dict[str, float]:
         messages = recorder.source.ring.written + recorder.source.frames.written
         out["rate"] = messages / wall
         out["writer_cpu_share"] = writer_cpu / wall
+        out["viewed"] = viewed
     tmp.cleanup()
     return {k: float(v) for k, v in out.items()}
 
@@ -163,6 +181,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rt", action="store_true", help="the loop under SCHED_FIFO 80 and mlockall (where permitted)")
     ap.add_argument("--cpu", type=int, default=None, help="with --rt: pin the loop to this CPU")
+    ap.add_argument("--live", action="store_true", help="also: the log with its live view and a viewer subscribed")
     ap.add_argument("--switch-interval", type=float, default=0.0, help="sys.setswitchinterval for the run (0: keep)")
     args = ap.parse_args()
     print("encode cost per message [us]:")
@@ -178,13 +197,11 @@ def main() -> None:
     print(
         f"  {'recorder':<14}{'lat p50':>9}{'p99':>9}{'p99.9':>10}{'step p50':>10}{'p99':>8}{'missed':>8}{'dropped':>9}"
     )
-    import sys
-
     if args.switch_interval:
         sys.setswitchinterval(args.switch_interval)
     print(f"  (sys.getswitchinterval() = {sys.getswitchinterval() * 1e6:.0f} us)")
     runs = {}
-    for record in ("", "process"):
+    for record in ("", "process", *(("live",) if args.live else ())):
         if args.rt:
             from wmr_rt import rt_setup
 
@@ -201,6 +218,7 @@ def main() -> None:
             f"  {('writer ' + record) if record else 'none':<14}{r['lat50']:9.1f}{r['lat99']:9.1f}{r['lat999']:10.1f}"
             f"{r['step50']:10.1f}{r['step99']:8.1f}{r['missed']:8.0f}{r.get('dropped', 0.0):9.0f}"
             + (f"   {r['mb_per_min']:.1f} MB per minute" if record else "")
+            + (f"; the viewer received {r['viewed']:,.0f} messages" if record == "live" else "")
         )
     w = runs["process"]
     print(
@@ -209,6 +227,13 @@ def main() -> None:
         f" {cap['per_wall_s'] / w['rate']:.1f}x per wall second; wake lateness p99 with the log / without"
         f" {w['lat99'] / runs['']['lat99']:.2f}x"
     )
+    if args.live:
+        lv = runs["live"]
+        print(
+            f"live view with a viewer subscribed to every channel: wake lateness p99 {lv['lat99'] / w['lat99']:.2f}x"
+            f" the log's without a view, {lv['lat99'] / runs['']['lat99']:.2f}x no log's; writer CPU share"
+            f" {100 * lv['writer_cpu_share']:.1f} % (without the view {100 * w['writer_cpu_share']:.1f} %)"
+        )
 
 
 if __name__ == "__main__":

@@ -5,14 +5,21 @@ Bring-up, for every wheel's node:
   2. ask Get_Version (RTR): 0.6 answers, 0.5 ignores command 0x00; a node on the other version than the
      configured profile stops here;
   3. Clear_Errors, Set_Controller_Mode (TORQUE_CONTROL, PASSTHROUGH), Set_Input_Torque 0,
-     Set_Axis_State CLOSED_LOOP_CONTROL;
+     Set_Axis_State CLOSED_LOOP_CONTROL; in velocity mode (``[controller] kind = "velocity"``): Clear_Errors,
+     Set_Vel_Gains (the configured vel_gain, vel_integrator_gain), Set_Controller_Mode (VELOCITY_CONTROL,
+     PASSTHROUGH), Set_Input_Vel 0 (and zero torque feedforward), Set_Axis_State CLOSED_LOOP_CONTROL;
   4. confirm with a Heartbeat sent after the request that the node is in CLOSED_LOOP_CONTROL with no error,
      and that encoder estimates arrive.
-The watchdog is kept fed by the loop's torque commands (CAN Simple cannot configure it; that is the drive's own
+The watchdog is kept fed by the loop's commands (CAN Simple cannot configure it; that is the drive's own
 configuration). Any failure raises :class:`BringupError` with a message naming the node, after putting every
 node back to IDLE with zero torque: the motors are never left enabled.
 
-Shutdown (:func:`shut_down`): zero torque and IDLE to every node, confirmed by heartbeat where possible.
+Shutdown (:func:`shut_down`): zero torque (velocity mode: zero velocity) and IDLE to every node, confirmed by
+heartbeat where possible.
+
+Velocity mode's gains are written on every bring-up (in the drive's RAM, not saved to its flash); its vel_limit is
+the drive's own configuration (Set_Limits would overwrite the current limit as well): it must be at least the
+configuration's ``[controller.velocity] vel_limit``, which the loop clamps its commands to.
 
 Time is injected (``clock``, ``sleep``) so lockstep simulation can run these sequences in simulated time.
 """
@@ -29,8 +36,10 @@ from wmr_rt.frame_io import FrameIO
 from wmr_rt.odrive_can import (
     GET_VERSION_06,
     INPUT_TORQUE,
+    INPUT_VEL,
     SET_AXIS_STATE,
     SET_CONTROLLER_MODE,
+    VEL_GAINS,
     AxisState,
     Cmd,
     ControlMode,
@@ -54,7 +63,7 @@ class Timeouts:
     closed_loop: float = 1.0  # for the heartbeat that confirms closed loop
     shutdown: float = 0.3  # for the heartbeat that confirms IDLE (best effort)
     poll_interval: float = 0.001
-    feed_interval: float = 0.01  # zero-torque frames while waiting for closed loop
+    feed_interval: float = 0.01  # zero-torque (zero-velocity) frames while waiting for closed loop
 
 
 @dataclass
@@ -135,10 +144,23 @@ class Bus:
                 next_feed = now + self.timeouts.feed_interval
             self.sleep(self.timeouts.poll_interval)
 
+    @property
+    def velocity_mode(self) -> bool:
+        """The drives run their velocity loops (``[controller] kind = "velocity"``): commands are Set_Input_Vel."""
+        return self.drive.velocity_mode
+
+    def zero_command(self) -> tuple[Cmd, bytes]:
+        """The frame that commands nothing: Set_Input_Torque 0, or in velocity mode Set_Input_Vel 0 with zero
+        torque feedforward."""
+        if self.velocity_mode:
+            return Cmd.SET_INPUT_VEL, INPUT_VEL.pack(0.0, 0.0)
+        return Cmd.SET_INPUT_TORQUE, INPUT_TORQUE.pack(0.0)
+
     def feed(self) -> None:
-        """Zero torque to every node (feeds the watchdogs)."""
+        """Zero torque (velocity mode: zero velocity) to every node (feeds the watchdogs)."""
+        cmd, data = self.zero_command()
         for node_id in self.nodes:
-            self.io.send_frame(arbitration_id(node_id, Cmd.SET_INPUT_TORQUE), INPUT_TORQUE.pack(0.0))
+            self.io.send_frame(arbitration_id(node_id, cmd), data)
 
     def send(self, node_id: int, cmd: Cmd, data: bytes = b"", remote: bool = False) -> None:
         """Send one frame; a failed send is a :class:`BringupError` with the interface's own message."""
@@ -159,9 +181,17 @@ def _has_heartbeat(view: NodeView) -> Callable[[], bool]:
 
 
 def bring_up(bus: Bus) -> list[str]:
-    """Bring every node to closed loop in torque mode. Returns a log; raises :class:`BringupError`."""
+    """Bring every node to closed loop in torque mode (velocity mode with a velocity-mode drive). Returns a log;
+    raises :class:`BringupError`."""
     p = bus.profile
     t = bus.timeouts
+    vel = bus.drive.velocity
+    if vel is not None:
+        mode = ControlMode.VELOCITY_CONTROL
+        mode_name = f"velocity mode (vel_gain {vel.vel_gain:g}, vel_integrator_gain {vel.vel_integrator_gain:g})"
+    else:
+        mode, mode_name = ControlMode.TORQUE_CONTROL, "torque mode"
+    zero_cmd, zero_data = bus.zero_command()
     try:
         for view in bus.nodes.values():
             if not bus.wait(t.heartbeat, _has_heartbeat(view)):
@@ -189,19 +219,17 @@ def bring_up(bus: Bus) -> list[str]:
         start = bus.clock()
         for view in bus.nodes.values():
             bus.send(view.node_id, Cmd.CLEAR_ERRORS, p.clear_errors_payload())
-            bus.send(
-                view.node_id,
-                Cmd.SET_CONTROLLER_MODE,
-                SET_CONTROLLER_MODE.pack(ControlMode.TORQUE_CONTROL, InputMode.PASSTHROUGH),
-            )
-            bus.send(view.node_id, Cmd.SET_INPUT_TORQUE, INPUT_TORQUE.pack(0.0))
+            if vel is not None:  # the gains before the mode: the loop never runs with the previous ones
+                bus.send(view.node_id, Cmd.SET_VEL_GAINS, VEL_GAINS.pack(vel.vel_gain, vel.vel_integrator_gain))
+            bus.send(view.node_id, Cmd.SET_CONTROLLER_MODE, SET_CONTROLLER_MODE.pack(mode, InputMode.PASSTHROUGH))
+            bus.send(view.node_id, zero_cmd, zero_data)
             bus.send(view.node_id, Cmd.SET_AXIS_STATE, SET_AXIS_STATE.pack(AxisState.CLOSED_LOOP_CONTROL))
 
         def confirmed(v: NodeView) -> bool:
             after = [hb for ts, hb in v.heartbeats if ts > start]
             return bool(after) and (after[-1].axis_state == AxisState.CLOSED_LOOP_CONTROL or after[-1].axis_error != 0)
 
-        # Keep the drives' watchdogs fed with zero torque while waiting (and until the loop's first command).
+        # Keep the drives' watchdogs fed with zero commands while waiting (and until the loop's first command).
         bus.wait(t.closed_loop, lambda: all(confirmed(v) for v in bus.nodes.values()), feed=True)
         for view in bus.nodes.values():
             after = [hb for ts, hb in view.heartbeats if ts > start]
@@ -214,7 +242,7 @@ def bring_up(bus: Bus) -> list[str]:
                 )
             if view.encoders == 0:
                 raise BringupError(f"node {view.node_id} ({view.name}): no Get_Encoder_Estimates received")
-            bus.say(f"node {view.node_id} ({view.name}): CLOSED_LOOP_CONTROL, torque mode, no errors")
+            bus.say(f"node {view.node_id} ({view.name}): CLOSED_LOOP_CONTROL, {mode_name}, no errors")
     except BaseException:
         shut_down(bus)
         raise
@@ -223,14 +251,13 @@ def bring_up(bus: Bus) -> list[str]:
 
 
 def shut_down(bus: Bus) -> list[str]:
-    """Zero torque and IDLE to every node; confirm by heartbeat where possible. Never raises for the bus."""
+    """Zero torque (velocity mode: zero velocity and feedforward) and IDLE to every node; confirm by heartbeat where
+    possible. Never raises for the bus."""
     out: list[str] = []
     start = bus.clock()
+    zero = bus.zero_command()
     for view in bus.nodes.values():
-        for cmd, data in (
-            (Cmd.SET_INPUT_TORQUE, INPUT_TORQUE.pack(0.0)),
-            (Cmd.SET_AXIS_STATE, SET_AXIS_STATE.pack(AxisState.IDLE)),
-        ):
+        for cmd, data in (zero, (Cmd.SET_AXIS_STATE, SET_AXIS_STATE.pack(AxisState.IDLE))):
             if bus.io.send_frame(arbitration_id(view.node_id, cmd), data) != 0:
                 out.append(f"node {view.node_id}: sending {cmd.name} failed: {bus.io.last_error}")
 

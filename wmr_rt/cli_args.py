@@ -69,3 +69,22 @@ def int_range_arg(lo: int, hi: int, what: str) -> Callable[[str], int]:
 
     parse.__name__ = what
     return parse
+
+
+LIVE_HELP = (
+    "serve the flight log's channels live to Foxglove (ws://HOST:PORT; HOST defaults to 127.0.0.1, port 0 picks a "
+    "free one; needs the log and the foxglove-sdk package: pip install 'wmr-rt[live]')"
+)
+
+
+def live_arg(text: str) -> str:
+    """``--live [HOST:]PORT``, checked here so that a typo is one line before anything starts."""
+    from wmr_rt.flightlog.live import parse_address
+
+    if not text:  # the default (argparse converts a string default too): no live view
+        return ""
+    try:
+        host, port = parse_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix(f"--live {text!r}: ")) from None
+    return f"{host}:{port}"

@@ -17,6 +17,7 @@ from typing import Any
 from wmr_rt.config_loader import ConfigError, build, in_range, quantity, range_text, read_toml
 
 __all__ = [
+    "CONTROLLER_KINDS",
     "EMULATED_WHEELS",
     "CircleConfig",
     "ConfigError",
@@ -31,6 +32,7 @@ __all__ = [
     "RobotGeometry",
     "SwitchingParams",
     "TrajectoryConfig",
+    "VelocityLoopConfig",
     "WheelConfig",
     "WheelsConfig",
     "controller_config_from_table",
@@ -170,9 +172,33 @@ class ProjectionConfig:
                 raise ConfigError(f"{where} theta_max: entry {i} must exceed theta_min, got {lo[i]} >= {hi[i]}")
 
 
+#: ``[controller] kind``: the paper's law; the same law without adaptation; law (17) in front of the drives' own
+#: velocity loops (the baseline of ros2_control's diff_drive_controller with odrive_ros2_control).
+CONTROLLER_KINDS = ("adaptive", "fixed", "velocity")
+
+
+@dataclass(frozen=True)
+class VelocityLoopConfig:
+    """``[controller.velocity]``, for ``kind = "velocity"`` only: the drives' velocity PI (ODrive's
+    ``controller.config``), which bring-up writes with Set_Vel_Gains (0x1B), and the clamp of the wheel commands.
+    0 means not set: ``kind = "velocity"`` refuses a zero ``vel_gain`` or ``vel_limit`` (nothing that moves a motor
+    has a default)."""
+
+    # torque = vel_gain * (vel_setpoint - vel_estimate) + integrator, at the motor.
+    # The range reaches the 8 kHz loop's own stability limit on a heavy direct-drive robot (2 pi J / dt: about 3e4
+    # for the paper's robot, docs/odrive-can.md "Velocity control").
+    vel_gain: float = field(default=0.0, metadata=quantity("N m/(turn/s) at the motor", 0.0, 1e5))
+    # integrator += vel_integrator_gain * v_err * dt at the drive's loop rate; 0: P only.
+    vel_integrator_gain: float = field(default=0.0, metadata=quantity("N m/turn at the motor", 0.0, 1e8))
+    # Every Set_Input_Vel is clamped to it. The drives' own controller.config.vel_limit (set with odrivetool:
+    # CAN Simple's Set_Limits would overwrite the current limit too) must not be lower: 1.2 times it trips them.
+    vel_limit: float = field(default=0.0, metadata=quantity("motor turns/s", 0.0, MAX_MOTOR_SPEED))
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
-    """The ``[controller]`` table: the fixed control period h, gains, model bank, switching, projection."""
+    """The ``[controller]`` table: the fixed control period h, gains, model bank, switching, projection, and which
+    law drives the wheels (``kind``)."""
 
     period: float = field(metadata=quantity("s", 1e-4, 0.1, why="10 kHz to 10 Hz"))
     kinematic: KinematicGains
@@ -180,6 +206,11 @@ class ControllerConfig:
     switching: SwitchingParams
     bank: ModelBankConfig
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
+    # "adaptive": (17) and the adaptive multi-model law (18)-(43), torques to the drives. "fixed": the same law
+    # without adaptation (checked: Gamma = 0 and one model, its theta_hat fixed). "velocity": (17), its (v_d, omega_d)
+    # as wheel speeds to the drives' velocity loops ([controller.velocity]; the dynamic tables are then unused).
+    kind: str = field(default="adaptive", metadata={"unit": '"adaptive", "fixed" or "velocity"'})
+    velocity: VelocityLoopConfig = field(default_factory=VelocityLoopConfig)
 
     @property
     def switch_every(self) -> int:
@@ -187,6 +218,21 @@ class ControllerConfig:
         return round(self.switching.T_min / self.period)
 
     def validate(self, where: str) -> None:
+        if self.kind not in CONTROLLER_KINDS:
+            raise ConfigError(f"{where} kind: must be one of {', '.join(CONTROLLER_KINDS)}, got {self.kind!r}")
+        if self.kind == "fixed" and (any(g != 0.0 for g in self.dynamic.Gamma) or len(self.bank.models) != 1):
+            raise ConfigError(
+                f'{where} kind: "fixed" is the law without adaptation: it needs [controller.dynamic] Gamma = [0, 0, 0]'
+                f" and a single model in [controller.bank], got Gamma = {list(self.dynamic.Gamma)} and"
+                f" {len(self.bank.models)} models"
+            )
+        if self.kind == "velocity":
+            for key in ("vel_gain", "vel_limit"):
+                if not getattr(self.velocity, key) > 0.0:
+                    raise ConfigError(
+                        f'{where} velocity.{key}: kind = "velocity" needs it > 0 (the drives\' velocity loop), got'
+                        f" {getattr(self.velocity, key)!r}"
+                    )
         ratio = self.switching.T_min / self.period
         if abs(ratio - round(ratio)) > 1e-6 * ratio or round(ratio) < 1:
             raise ConfigError(
@@ -299,21 +345,72 @@ class LineConfig:
     speed: float = field(metadata=quantity("m/s", 0.0, MAX_REFERENCE_SPEED, lo_open=True))
 
 
-TrajectoryConfig = FigureEightConfig | CircleConfig | LineConfig
+MAX_REFERENCE_ACCEL = 100.0  # [m/s^2] of the reference point Pa (about 10 g)
+
+
+@dataclass(frozen=True)
+class FileTrajectoryConfig:
+    """Waypoints from a CSV file (:mod:`wmr_rt.trajectory_file`): header ``t,x,y`` (timed, s and m) or ``x,y``
+    (untimed, m; time-parametrised within the limits). The curve is a C2 cubic spline from rest to rest; a timed file
+    whose spline exceeds a limit is refused. The file is read and fitted when the configuration is loaded."""
+
+    kind: str
+    path: str = field(metadata={"unit": "CSV file, relative to the configuration file"})
+    # The largest |h_d'| and |h_d''| of the reference: an untimed path is timed within them, a timed one checked.
+    max_speed: float = field(metadata=quantity("m/s", 0.0, MAX_REFERENCE_SPEED, lo_open=True))
+    max_accel: float = field(metadata=quantity("m/s^2", 0.0, MAX_REFERENCE_ACCEL, lo_open=True))
+
+    def validate(self, where: str) -> None:
+        from wmr_rt.trajectory_file import fit_config
+
+        fit_config(self, where)
+
+
+@dataclass(frozen=True)
+class LiveTrajectoryConfig:
+    """The reference streamed by another process on the robot over UDP (:mod:`wmr_rt.live_reference`, the packet
+    in docs/live.md): poses of Pa with their derivatives, or velocity commands (v, omega) driving a reference
+    unicycle from where the robot starts. A stale or refused stream brings the reference to rest at ``max_accel``."""
+
+    kind: str
+    port: int = field(metadata=quantity("UDP port (0: any free one, printed)", 0, 65535))
+    mode: str = field(default="velocity", metadata={"unit": '"velocity" or "pose"'})
+    host: str = field(default="127.0.0.1", metadata={"unit": "address to listen on"})
+    timeout: float = field(default=0.2, metadata=quantity("s of loop time", 0.0, 10.0, lo_open=True))
+    max_speed: float = field(default=0.5, metadata=quantity("m/s", 0.0, MAX_REFERENCE_SPEED, lo_open=True))
+    max_accel: float = field(default=0.5, metadata=quantity("m/s^2", 0.0, MAX_REFERENCE_ACCEL, lo_open=True))
+    max_angular_speed: float = field(default=1.5, metadata=quantity("rad/s", 0.0, 20.0, lo_open=True))
+    max_angular_accel: float = field(default=3.0, metadata=quantity("rad/s^2", 0.0, 200.0, lo_open=True))
+    max_jump: float = field(default=0.05, metadata=quantity("m", 0.0, 10.0))
+
+    def validate(self, where: str) -> None:
+        if self.mode not in ("velocity", "pose"):
+            raise ConfigError(f'{where} mode: must be "velocity" or "pose", got {self.mode!r}')
+
+
+TrajectoryConfig = FigureEightConfig | CircleConfig | LineConfig | FileTrajectoryConfig | LiveTrajectoryConfig
 _TRAJECTORY_KINDS: dict[str, type[Any]] = {
     "figure_eight": FigureEightConfig,
     "circle": CircleConfig,
     "line": LineConfig,
+    "file": FileTrajectoryConfig,
+    "live": LiveTrajectoryConfig,
 }
 
 
-def trajectory_from_table(table: Any, source: str, name: str = "trajectory") -> TrajectoryConfig:
-    """Build the trajectory named by ``kind`` in the ``[trajectory]`` table."""
+def trajectory_from_table(
+    table: Any, source: str, name: str = "trajectory", base_dir: str | Path | None = None
+) -> TrajectoryConfig:
+    """Build the trajectory named by ``kind`` in the ``[trajectory]`` table. A file trajectory's relative ``path`` is
+    relative to ``base_dir`` (default: the folder of ``source``, the configuration file) and is stored absolute."""
     if not isinstance(table, dict):
         raise ConfigError(f"{source}: [{name}] must be a table")
     kind = table.get("kind")
     if not isinstance(kind, str) or kind not in _TRAJECTORY_KINDS:
         raise ConfigError(f"{source}: [{name}] kind: expected one of {', '.join(_TRAJECTORY_KINDS)}, got {kind!r}")
+    if kind == "file" and isinstance(table.get("path"), str):
+        base = Path(source).parent if base_dir is None else Path(base_dir)
+        table = {**table, "path": str((base / table["path"]).absolute())}
     cfg: TrajectoryConfig = build(_TRAJECTORY_KINDS[kind], table, source, name)
     return cfg
 

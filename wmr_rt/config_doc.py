@@ -16,8 +16,10 @@ from wmr_rt.config import (
     CircleConfig,
     ControllerConfig,
     FigureEightConfig,
+    FileTrajectoryConfig,
     InitialPose,
     LineConfig,
+    LiveTrajectoryConfig,
     RobotGeometry,
     WheelConfig,
 )
@@ -109,6 +111,8 @@ def render() -> str:
         ('trajectory (kind = "figure_eight")', FigureEightConfig),
         ('trajectory (kind = "circle")', CircleConfig),
         ('trajectory (kind = "line")', LineConfig),
+        ('trajectory (kind = "file")', FileTrajectoryConfig),
+        ('trajectory (kind = "live")', LiveTrajectoryConfig),
         ("initial", InitialPose),
         ("wheels.right, wheels.left", WheelConfig),
         ("drive", DriveConfig),
@@ -128,6 +132,14 @@ def render() -> str:
             parts.append(f"\nEach model `[m, I, m_c d]`: {ranges}; 1 to {MAX_MODELS} models.")
         if cls is InitialPose:
             parts.append("\nGive exactly one of `phi` [rad] and `phi_deg` [deg].")
+        if cls is FileTrajectoryConfig:
+            parts.append(
+                "\nThe CSV file's header is `t,x,y` (timed waypoints [s, m], time strictly increasing from t >= 0: "
+                "refused where the fitted spline exceeds `max_speed` or `max_accel`) or `x,y` (untimed [m], "
+                "consecutive points distinct: timed within the limits); at least 2 rows, at most 1 MiB; `#` lines "
+                "are comments. The reference is a C2 cubic spline that starts and ends at rest and holds its last "
+                "point afterwards (`wmr_rt/trajectory_file.py`)."
+            )
     return "\n".join(parts) + "\n"
 
 

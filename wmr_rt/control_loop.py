@@ -8,6 +8,11 @@ wheel torques into the preallocated command frames, hands the drive-applied torq
 filter, and sends the frames. It raises nothing for expected faults and allocates nothing in steady state
 (test: ``tests/test_allocation.py``). A fault (stale feedback, a failed send, a NaN) commands zero torque,
 latches the controller's safe stop and returns its status, which ends the scheduler's loop.
+
+With ``[controller] kind = "velocity"`` (a :class:`~wmr_rt.drive.DriveIO` in velocity mode) step (5) encodes the
+controller's wheel speed setpoints into Set_Input_Vel frames instead, and records the torques the drives report;
+every stop path then commands zero velocity (zero torque feedforward) where it commanded zero torque, and the
+session's shutdown follows with IDLE as in torque mode.
 """
 
 from __future__ import annotations
@@ -36,8 +41,15 @@ class ControlLoop:
             raise ValueError(f"stale_ticks must be >= 1, got {stale_ticks}")
         if not command_gap > 0.0:
             raise ValueError(f"command_gap must be > 0 s, got {command_gap}")
+        if controller.velocity_kind != drive.velocity_mode:
+            raise ValueError(
+                f"the controller's kind {controller.cfg.kind!r} needs drives in "
+                f"{'velocity' if controller.velocity_kind else 'torque'} mode, got "
+                f"{'velocity' if drive.velocity_mode else 'torque'} mode"
+            )
         self.controller = controller
         self.drive = drive
+        self.velocity = drive.velocity_mode  # Set_Input_Vel commands instead of Set_Input_Torque
         self.io = drive.io
         self.stale_ticks = float(stale_ticks)  # feedback older than this many periods is stale
         # [s] on the scheduler's clock: the longest time allowed since the last torque command sent; the time is
@@ -124,10 +136,19 @@ class ControlLoop:
         st = ctrl.step(t, right.angle, left.angle, right.speed, left.speed)
         if st != status.OK:
             return self._stop(st)
-        drive.encode(ctrl.tau_right, ctrl.tau_left)
-        if right.saturated or left.saturated:
-            self.saturated_ticks += 1.0
-        ctrl.set_applied(right.applied, left.applied)
+        if self.velocity:
+            drive.encode_velocity(ctrl.w_right_d, ctrl.w_left_d)
+            if right.saturated or left.saturated:
+                self.saturated_ticks += 1.0
+            # What the drives' velocity loops last reported applying (0.6 Get_Torques), as the wheel's N m.
+            ctrl.set_drive_torques(
+                right.torque_target / right.to_motor_torque, left.torque_target / left.to_motor_torque
+            )
+        else:
+            drive.encode(ctrl.tau_right, ctrl.tau_left)
+            if right.saturated or left.saturated:
+                self.saturated_ticks += 1.0
+            ctrl.set_applied(right.applied, left.applied)
         if drive.send() != 0:
             return self._stop(status.BUS_ERROR)
         if clock is not None:
@@ -156,7 +177,7 @@ class ControlLoop:
         emulator, record the plant).
 
         Returns the scheduler's result (:data:`wmr_rt.scheduler.COMPLETED`, ...). Whatever ends the loop,
-        both drives are sent zero torque before this returns.
+        both drives are sent zero torque (velocity mode: zero velocity) before this returns.
         """
         self.stats = scheduler.stats
         self._clock = scheduler.clock
@@ -255,7 +276,7 @@ class ControlLoop:
         return name
 
     def _stop(self, code: int) -> int:
-        """Zero torque to both drives and latch ``code``."""
+        """Zero torque (velocity mode: zero velocity) to both drives and latch ``code``."""
         self.controller.safe_stop(code)
         self.drive.zero()
         if self.status in (status.OK, status.NOT_ACTIVE):

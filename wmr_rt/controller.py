@@ -1,6 +1,12 @@
 """The complete control law of Fig. 2: odometry -> kinematic controller (17) -> adaptive multi-model
 dynamic controller (18)-(43) -> wheel torques through B_bar^{-1}.
 
+``[controller] kind`` selects what drives the wheels: ``"adaptive"`` (the above), ``"fixed"`` (the same law with
+Gamma = 0 and one model: configuration only, checked by the config), ``"velocity"`` (the baseline of ros2_control's
+diff_drive_controller with odrive_ros2_control: the same kinematic law (17), its (v_d, omega_d) turned into wheel
+speed setpoints w_R = (v_d + b omega_d) / r, w_L = (v_d - b omega_d) / r for the drives' own velocity loops; no
+dynamic law runs, and the torques recorded are the ones the drives report, :meth:`Controller.set_drive_torques`).
+
 Lifecycle (after ros2_control's controllers): construct (configure: every buffer allocated once),
 :meth:`Controller.activate` (initial pose and encoder reading), then :meth:`Controller.step` once per
 fixed period. ``step`` raises nothing for expected faults: it returns a :mod:`wmr_rt.status` code, and on a
@@ -39,9 +45,13 @@ class Controller:
         self.odometry = Odometry(robot)
         self.kinematic = KinematicController(cfg.kinematic, robot.a)
         self.bank = ModelBank(cfg)
+        self.velocity_kind = cfg.kind == "velocity"  # wheel speed setpoints for the drives, no dynamic law
         self.ref = [0.0] * 6  # h_d, h_d_dot, h_d_ddot at the current step
         self.status = status.NOT_ACTIVE
         self._zero_outputs()
+        # Velocity errors (19) [m/s], [rad/s]: v_d - v, omega_d - omega of the last step (a stop keeps them).
+        self.e_v = 0.0
+        self.e_w = 0.0
 
     def _zero_outputs(self) -> None:
         self.v = 0.0  # measured body velocities [m/s], [rad/s]
@@ -50,12 +60,16 @@ class Controller:
         self.tau_left = 0.0
         self.tau_v = 0.0  # applied tau_bar [N], [N m]
         self.tau_w = 0.0
+        self.w_right_d = 0.0  # wheel speed setpoints from (17)'s v_d, omega_d [rad/s] (sent with kind = "velocity")
+        self.w_left_d = 0.0
 
     def activate(self, x_a: float, y_a: float, phi: float, theta_right: float, theta_left: float) -> None:
         """Reset all state: pose of Pa [m, m, rad] and the current wheel angles [rad]."""
         self.odometry.reset(x_a, y_a, phi, theta_right, theta_left)
         self.bank.reset()
         self._zero_outputs()
+        self.e_v = 0.0
+        self.e_w = 0.0
         self.status = status.OK
 
     def safe_stop(self, code: int = status.SAFE_STOP) -> None:
@@ -77,10 +91,20 @@ class Controller:
         bank.tau_v_applied = tau_v
         bank.tau_w_applied = tau_w
 
+    def set_drive_torques(self, tau_right: float, tau_left: float) -> None:
+        """``kind = "velocity"``: the wheel torques [N m] the drives' velocity loops report applying (0.6
+        Get_Torques' Torque_Target mapped to the wheel; 0 when the drives report none): recorded as the step's
+        torques, as the torque kinds record their commands."""
+        self.tau_right = tau_right
+        self.tau_left = tau_left
+        self.tau_v = self.inv_r * (tau_right + tau_left)
+        self.tau_w = self.b_over_r * (tau_right - tau_left)
+
     def step(self, t: float, theta_right: float, theta_left: float, w_right: float, w_left: float) -> int:
         """One control period at time t [s] from wheel angles [rad] and wheel speeds [rad/s].
 
-        Writes ``tau_right``/``tau_left`` [N m] (held by the caller until the next step) and returns a status.
+        Writes ``tau_right``/``tau_left`` [N m] (held by the caller until the next step), or with ``kind =
+        "velocity"`` only ``w_right_d``/``w_left_d`` [rad/s], and returns a status.
         """
         if self.status != status.OK:
             return self.status
@@ -97,8 +121,25 @@ class Controller:
         self.trajectory.eval_into(t, ref)
         kin = self.kinematic
         kin.compute(odo.x, odo.y, odo.phi, v, w, ref)
+        v_d = kin.v_d
+        w_d = kin.w_d
+        # The wheel speeds (v_d, omega_d) ask for: B^{-1} of the kinematics, w = (v +- b omega) / r.
+        bw_d = self.b * w_d
+        w_right_d = (v_d + bw_d) * self.inv_r
+        w_left_d = (v_d - bw_d) * self.inv_r
+        self.w_right_d = w_right_d
+        self.w_left_d = w_left_d
+        if self.velocity_kind:
+            self.e_v = v_d - v
+            self.e_w = w_d - w
+            if not (_isfinite(w_right_d) and _isfinite(w_left_d)):
+                self.safe_stop(status.NONFINITE_OUTPUT)
+                return self.status
+            return status.OK
         bank = self.bank
-        bank.step(kin.v_d, kin.w_d, kin.v_d_dot, kin.w_d_dot, v, w)
+        bank.step(v_d, w_d, kin.v_d_dot, kin.w_d_dot, v, w)
+        self.e_v = bank.e_v
+        self.e_w = bank.e_w
         tau_v = bank.tau_v
         tau_w = bank.tau_w
         # B_bar^{-1}: tau_R = r/2 (tau_v + tau_omega / b), tau_L = r/2 (tau_v - tau_omega / b).

@@ -1,4 +1,4 @@
-"""The two wheel drives as the control step sees them: feedback decoding and torque command encoding.
+"""The two wheel drives as the control step sees them: feedback decoding and torque (or velocity) command encoding.
 
 Feedback (Get_Encoder_Estimates, motor turns and turns/s) becomes wheel angle [rad] and speed [rad/s]:
 ``wheel = direction * 2 pi * motor / gear_ratio``. A wheel torque [N m] becomes the motor torque
@@ -6,6 +6,11 @@ Feedback (Get_Encoder_Estimates, motor turns and turns/s) becomes wheel angle [r
 0 N m: the encoder is the last step before the wire) and packed as f32 into the preallocated Set_Input_Torque
 payload. What the drive will actually apply (clamped, rounded to f32, mapped back
 to the wheel) is kept for the identification filter (decision D14).
+
+With ``[controller] kind = "velocity"`` (:class:`DriveIO` built with a ``velocity`` configuration) the commands are
+Set_Input_Vel instead: a wheel speed [rad/s] becomes the motor speed ``direction * gear_ratio * w / (2 pi)``
+[turns/s], clamped to ``[controller.velocity] vel_limit`` (non-finite: 0), with zero torque feedforward, as
+odrive_ros2_control sends a velocity-only joint command.
 
 Everything here is per tick and allocation-free: floats, small-int ids, ``struct.unpack_from``/``pack_into``.
 """
@@ -16,14 +21,24 @@ import math
 import struct
 from typing import Any
 
-from wmr_rt.config import WheelConfig
+from wmr_rt.config import VelocityLoopConfig, WheelConfig
 from wmr_rt.frame_io import FrameIO, TxSlot
-from wmr_rt.odrive_can import ENCODER_ESTIMATES, GET_TORQUES_06, INPUT_TORQUE, AxisState, Cmd, arbitration_id
+from wmr_rt.odrive_can import (
+    ENCODER_ESTIMATES,
+    GET_TORQUES_06,
+    INPUT_TORQUE,
+    INPUT_VEL,
+    AxisState,
+    Cmd,
+    arbitration_id,
+)
 
 _isfinite = math.isfinite
 _unpack_enc = ENCODER_ESTIMATES.unpack_from
 _pack_torque = INPUT_TORQUE.pack_into
 _unpack_torque = INPUT_TORQUE.unpack_from
+_pack_vel = INPUT_VEL.pack_into
+_unpack_vel = INPUT_VEL.unpack_from
 
 # on_frame results
 FRAME_USED = 0
@@ -48,12 +63,15 @@ _unpack_hb = struct.Struct("<BBBBB").unpack_from
 class Wheel:
     """One wheel's drive: latest feedback in wheel units and the command buffer."""
 
-    def __init__(self, cfg: WheelConfig, slot: TxSlot) -> None:
+    def __init__(self, cfg: WheelConfig, slot: TxSlot, vel_limit: float = 0.0) -> None:
+        """``vel_limit`` [motor turns/s]: the clamp of velocity commands (velocity mode only)."""
         self.cfg = cfg
         self.node_id = cfg.node_id
         self.to_wheel = cfg.direction * 2.0 * math.pi / cfg.gear_ratio  # motor turns -> wheel rad
+        self.to_motor_vel = 1.0 / self.to_wheel  # wheel rad/s -> motor turns/s
         self.to_motor_torque = cfg.direction / cfg.gear_ratio  # wheel N m -> motor N m (ideal gearbox)
         self.limit = cfg.torque_limit  # [N m at the motor]
+        self.vel_limit = vel_limit  # [motor turns/s]
         self.speed_limit = cfg.speed_limit  # [motor turns/s]
         self.slot = slot
         self.reset()
@@ -68,6 +86,8 @@ class Wheel:
         self.prev_motor_torque = 0.0  # the command before it
         self.torque_target = 0.0  # the drive's own setpoint from its last Get_Torques [N m at the motor]
         self.applied = 0.0  # that command mapped back to the wheel [N m]
+        self.motor_vel = 0.0  # velocity mode: the command in the frame [motor turns/s]
+        self.applied_vel = 0.0  # that command mapped back to the wheel [rad/s]
         self.saturated = False
         self.nonfinite_commands = float(0)  # NaN or infinite torques the encoder replaced by 0 N m
         self.axis_state = 0  # from the last Heartbeat
@@ -83,14 +103,29 @@ class Wheel:
 class DriveIO:
     """Both wheels over one :class:`~wmr_rt.frame_io.FrameIO`."""
 
-    def __init__(self, io: FrameIO, right: WheelConfig, left: WheelConfig, torque_reports: bool = False) -> None:
-        """``torque_reports``: decode Get_Torques (0.6 only: in 0.5 the same id is Get_ADC_Voltage)."""
+    def __init__(
+        self,
+        io: FrameIO,
+        right: WheelConfig,
+        left: WheelConfig,
+        torque_reports: bool = False,
+        velocity: VelocityLoopConfig | None = None,
+    ) -> None:
+        """``torque_reports``: decode Get_Torques (0.6 only: in 0.5 the same id is Get_ADC_Voltage). ``velocity``:
+        velocity mode (``[controller] kind = "velocity"``): the command frames are Set_Input_Vel, clamped to its
+        ``vel_limit``; bring-up writes its gains."""
         if right.node_id == left.node_id:
             raise ValueError(f"right and left wheels share node id {right.node_id}")
         self.io = io
         self.torque_reports = torque_reports
-        self.right = Wheel(right, io.tx_slot(arbitration_id(right.node_id, Cmd.SET_INPUT_TORQUE), INPUT_TORQUE.size))
-        self.left = Wheel(left, io.tx_slot(arbitration_id(left.node_id, Cmd.SET_INPUT_TORQUE), INPUT_TORQUE.size))
+        self.velocity = velocity
+        self.velocity_mode = velocity is not None
+        if velocity is not None:
+            cmd, size, lim = Cmd.SET_INPUT_VEL, INPUT_VEL.size, velocity.vel_limit
+        else:
+            cmd, size, lim = Cmd.SET_INPUT_TORQUE, INPUT_TORQUE.size, 0.0
+        self.right = Wheel(right, io.tx_slot(arbitration_id(right.node_id, cmd), size), lim)
+        self.left = Wheel(left, io.tx_slot(arbitration_id(left.node_id, cmd), size), lim)
         self.reset_counters()
 
     def reset_counters(self) -> None:
@@ -197,12 +232,41 @@ class DriveIO:
         w.motor_torque = m32
         w.applied = m32 / w.to_motor_torque
 
+    def encode_velocity(self, w_right: float, w_left: float) -> None:
+        """Velocity mode: pack the wheel speeds [rad/s] into the two Set_Input_Vel payloads (motor turns/s, clamped
+        to ``vel_limit``; non-finite: 0; torque feedforward 0)."""
+        self._encode_velocity(self.right, w_right)
+        self._encode_velocity(self.left, w_left)
+
+    @staticmethod
+    def _encode_velocity(w: Wheel, speed: float) -> None:
+        """As :meth:`_encode` for a speed: beyond ``vel_limit``, clamped (``saturated``); NaN or infinite, 0 turns/s
+        (counted in ``nonfinite_commands``)."""
+        m = speed * w.to_motor_vel
+        lim = w.vel_limit
+        w.saturated = False
+        if not -lim <= m <= lim:
+            if _isfinite(m):
+                m = lim if m > 0.0 else -lim
+                w.saturated = True
+            else:
+                m = 0.0
+                w.nonfinite_commands += 1.0
+        data = w.slot.data
+        _pack_vel(data, 0, m, 0.0)
+        m32 = _unpack_vel(data)[0]  # what the drive will decode
+        w.motor_vel = m32
+        w.applied_vel = m32 * w.to_wheel
+
     def send(self) -> int:
         """Transmit both commands; returns the number of failed sends (0 normally)."""
         io = self.io
         return io.send(self.right.slot) + io.send(self.left.slot)
 
     def zero(self) -> int:
-        """Encode and send zero torque to both wheels."""
-        self.encode(0.0, 0.0)
+        """Encode and send zero torque (velocity mode: zero velocity, zero feedforward) to both wheels."""
+        if self.velocity_mode:
+            self.encode_velocity(0.0, 0.0)
+        else:
+            self.encode(0.0, 0.0)
         return self.send()

@@ -2,7 +2,9 @@
 
 11-bit id = node_id << 5 | cmd_id; little-endian payloads; floats are IEEE f32. The codecs are precompiled
 :class:`struct.Struct` objects: ``pack_into``/``unpack_from`` on preallocated buffers on the hot path
-(Get_Encoder_Estimates, Set_Input_Torque), plain ``pack``/``unpack`` elsewhere (bring-up, the emulator).
+(Get_Encoder_Estimates, Set_Input_Torque, Set_Input_Vel), plain ``pack``/``unpack`` elsewhere (bring-up, the
+emulator). Set_Input_Vel (0x0D) and Set_Vel_Gains (0x1B) serve the velocity-mode baseline (``[controller] kind =
+"velocity"``); their layouts are the same in 0.5 and 0.6.
 
 Versions (:class:`Version`): 0.6 (ODrive Pro / S1) is the default, 0.5 (ODrive v3.6) is selectable. They differ in
 Heartbeat 0x01, 0x03 (0.5 Get_Motor_Error u64 / 0.6 Get_Error active errors + disarm reason), Clear_Errors 0x18
@@ -38,10 +40,12 @@ class Cmd(IntEnum):
     SET_AXIS_STATE = 0x07
     GET_ENCODER_ESTIMATES = 0x09
     SET_CONTROLLER_MODE = 0x0B
+    SET_INPUT_VEL = 0x0D
     SET_INPUT_TORQUE = 0x0E
     SET_LIMITS = 0x0F
     GET_BUS_VOLTAGE_CURRENT = 0x17
     CLEAR_ERRORS = 0x18
+    SET_VEL_GAINS = 0x1B
     GET_TORQUES = 0x1C  # 0.5: Get_ADC_Voltage
 
 
@@ -151,12 +155,17 @@ SET_AXIS_STATE = struct.Struct("<I")
 ENCODER_ESTIMATES = struct.Struct("<ff")
 #: Set_Controller_Mode (0x0B): Control_Mode u32, Input_Mode u32.
 SET_CONTROLLER_MODE = struct.Struct("<II")
+#: Set_Input_Vel (0x0D): Input_Vel f32 [rev/s], Input_Torque_FF f32 [Nm] (the 0.5.6 DBC mislabels their units
+#: "rev" and "rev/s").
+INPUT_VEL = struct.Struct("<ff")
 #: Set_Input_Torque (0x0E): Input_Torque f32 [Nm].
 INPUT_TORQUE = struct.Struct("<f")
 #: Set_Limits (0x0F): Velocity_Limit f32 [rev/s], Current_Limit f32 [A].
 SET_LIMITS = struct.Struct("<ff")
 #: Get_Bus_Voltage_Current (0x17): Bus_Voltage f32 [V], Bus_Current f32 [A].
 BUS_VOLTAGE_CURRENT = struct.Struct("<ff")
+#: Set_Vel_Gains (0x1B): Vel_Gain f32 [Nm/(rev/s)], Vel_Integrator_Gain f32 [Nm/rev = (Nm/(rev/s))/s].
+VEL_GAINS = struct.Struct("<ff")
 
 # --- version-specific layouts --------------------------------------------------------------------------------
 #: 0.5 Heartbeat: Axis_Error u32, Axis_State u8, Motor_Error_Flag u8, Encoder_Error_Flag u8,
@@ -212,6 +221,9 @@ class Profile:
             ODriveError06.WATCHDOG_TIMER_EXPIRED if v06 else AxisError05.WATCHDOG_TIMER_EXPIRED
         )
         self.ESTOP_REQUESTED = int(ODriveError06.ESTOP_REQUESTED if v06 else AxisError05.ESTOP_REQUESTED)
+        # The velocity estimate beyond vel_limit_tolerance * vel_limit: 0.5 sets the controller's OVERSPEED error,
+        # which the axis reports as CONTROLLER_FAILED; 0.6 reports VELOCITY_LIMIT_VIOLATION.
+        self.OVERSPEED = int(ODriveError06.VELOCITY_LIMIT_VIOLATION if v06 else AxisError05.CONTROLLER_FAILED)
         # Asking for a state the axis cannot enter: 0.5 INVALID_STATE; 0.6 reports it through the procedure
         # result (INVALID_STATE = 13) and keeps the error word clear.
         self.INVALID_STATE = 0 if v06 else int(AxisError05.INVALID_STATE)

@@ -92,6 +92,15 @@ class LogConfig:
     # What a flight log that cannot be written mid-run does: "stop" (a safe stop, cause recorder_failed) or
     # "continue" (drive on without a log; the report and the console say so).
     on_failure: str = "stop"
+    # The disk the flight logs of ``wmr-rt run`` may take in their folder: before a run opens its log, the oldest
+    # default-named logs (wmr-rt-*.mcap) there are deleted until the rest fit, the newest always kept
+    # (wmr_rt.flightlog.retention). 0: no limit.
+    disk_budget_mb: float = field(default=0.0, metadata=quantity("MB (10^6 bytes); 0: no limit", 0.0, 1e9))
+
+    @property
+    def disk_budget_bytes(self) -> int:
+        """The budget in bytes (0: no limit)."""
+        return round(self.disk_budget_mb * 1e6)
 
     def validate(self, where: str) -> None:
         if self.on_failure not in ("stop", "continue"):

@@ -23,8 +23,16 @@ def run_robot(
     log: object = None,
     log_path: str | Path | None = None,
     on_tick: Hook | None = None,
+    live: str = "",
 ) -> RunReport:
     """Run the robot; ``io`` overrides the configured bus (tests); ``log_path`` is the MCAP flight log;
-    ``on_tick(t, loop)`` is called after every control tick (a harness's hook, e.g. to inject an event)."""
-    session = RobotSession(cfg, Harness(io=io, on_tick=on_tick), log=log, log_path=log_path)  # type: ignore[arg-type]
+    ``on_tick(t, loop)`` is called after every control tick (a harness's hook, e.g. to inject an event); ``live``:
+    ``HOST:PORT`` to serve the log's channels to Foxglove (:mod:`wmr_rt.flightlog.live`)."""
+    session = RobotSession(
+        cfg,
+        Harness(io=io, on_tick=on_tick),
+        log=log,  # type: ignore[arg-type]
+        log_path=log_path,
+        live=live,
+    )
     return session.execute()

@@ -7,11 +7,13 @@ import json
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 from wmr_rt.bringup import BringupError
-from wmr_rt.cli_args import log_choice, nonnegative_seconds_arg
-from wmr_rt.robot_config import load_robot_config
+from wmr_rt.cli_args import LIVE_HELP, live_arg, log_choice, nonnegative_seconds_arg
+from wmr_rt.flightlog.retention import prune
+from wmr_rt.robot_config import LogConfig, load_robot_config
 from wmr_rt.run import run_robot
 from wmr_rt.session import EXIT_BRINGUP, EXIT_REFUSED, SessionError
 
@@ -36,6 +38,7 @@ def register(subparsers: Any) -> None:
         default=None,
         help="the MCAP flight log (default logs/wmr-rt-YYYYMMDD-HHMMSS.mcap; 'none' or '' for no log)",
     )
+    p.add_argument("--live", type=live_arg, default="", metavar="[HOST:]PORT", help=LIVE_HELP)
     p.set_defaults(func=run)
 
 
@@ -51,8 +54,10 @@ def run(args: argparse.Namespace) -> int:
     if args.rt:
         cfg = replace(cfg, loop=replace(cfg.loop, realtime=True))
     log_path = log_choice(args.log, time.strftime("logs/wmr-rt-%Y%m%d-%H%M%S.mcap"))
+    if log_path is not None and cfg.log.disk_budget_mb > 0.0:
+        _keep_logs_within_budget(log_path, cfg.log)
     try:
-        rep = run_robot(cfg, log_path=log_path)
+        rep = run_robot(cfg, log_path=log_path, live=args.live)
     except BringupError as exc:
         print(f"wmr-rt: bring-up failed: {exc}", file=sys.stderr)
         return EXIT_BRINGUP
@@ -81,3 +86,19 @@ def run(args: argparse.Namespace) -> int:
         if rep.recorder_failure:
             print(f"flight log: {rep.recorder_failure}")
     return rep.exit_code
+
+
+def _keep_logs_within_budget(log_path: str, log: LogConfig) -> None:
+    """``[log] disk_budget_mb``: delete the oldest default-named logs in the new log's folder until the rest fit,
+    before the new one is opened; say so on stderr (the journal, under the service)."""
+    folder = Path(log_path).parent
+    rep = prune(folder, log.disk_budget_bytes, keep_newest=1)
+    if rep.removed:
+        names = ", ".join(rep.removed) if len(rep.removed) <= 5 else f"{rep.removed[0]} ... {rep.removed[-1]}"
+        print(
+            f"wmr-rt: flight logs: removed the {len(rep.removed)} oldest in {folder}/ ({rep.freed / 1e6:.1f} MB) to"
+            f" keep them within [log] disk_budget_mb = {log.disk_budget_mb:g}: {names}",
+            file=sys.stderr,
+        )
+    for name, why in rep.failed:
+        print(f"wmr-rt: warning: flight log {folder / name} over the budget, not removed: {why}", file=sys.stderr)

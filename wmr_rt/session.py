@@ -48,6 +48,7 @@ from wmr_rt.drive import DriveIO
 from wmr_rt.flightlog.recorder import FlightRecorder, RecorderError, run_metadata
 from wmr_rt.flightlog.telemetry import TelemetrySource
 from wmr_rt.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
+from wmr_rt.live_reference import LiveReference
 from wmr_rt.loop_stats import LoopSummary
 from wmr_rt.odrive_can import Version, profile
 from wmr_rt.robot_config import BusConfig, RobotConfig, check_robot_config
@@ -153,12 +154,17 @@ class RobotSession:
         harness: Harness | None = None,
         log: Callable[[str], None] | None = None,
         log_path: str | Path | None = None,
+        live: str = "",
     ) -> None:
+        """``live``: ``[HOST:]PORT`` to serve the flight log's channels to Foxglove from the writer process
+        (:mod:`wmr_rt.flightlog.live`; needs a ``log_path``)."""
         self.cfg = cfg
+        self.live = live
         self.harness = harness or Harness()
         self.echo = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self.log_path = None if log_path is None else Path(log_path)
         self.recorder: FlightRecorder | None = None
+        self.reference: LiveReference | None = None  # a [trajectory] kind = "live" (its receiver thread)
         self.source: TelemetrySource | None = None
         self.io: FrameIO | None = None
         self._own_io = False
@@ -200,6 +206,7 @@ class RobotSession:
         h = self.harness
         check_robot_config(cfg)  # however it was made: a file, code, a command line's override
         self.controller = Controller(cfg.robot, cfg.controller, make_trajectory(cfg.trajectory))
+        self.reference = self.controller.trajectory if isinstance(self.controller.trajectory, LiveReference) else None
         if self.log_path is not None:
             source = TelemetrySource(self.controller, shared=True, clock=h.clock)
             source.set_clock(h.clock, self.t0)
@@ -211,10 +218,22 @@ class RobotSession:
                     channel=h.channel or f"{cfg.bus.interface}:{cfg.bus.channel}",
                     metadata=run_metadata(files),
                     epoch_ns=self.epoch_ns,
+                    live=self.live,
                 )
             except RecorderError as exc:
                 raise SessionError(str(exc)) from None
             self.source = source
+            if self.recorder.live_address:
+                self.echo(f"live view: ws://{self.recorder.live_address} (Foxglove: Open connection)")
+        elif self.live:
+            raise SessionError("the live view serves the flight log's channels: it needs a flight log")
+        if self.reference is not None:  # before the bus: a port that cannot be bound refuses the start
+            tc: Any = cfg.trajectory
+            try:
+                port = self.reference.listen(tc.host, tc.port)
+            except OSError as exc:
+                raise SessionError(f"cannot listen for the live reference on udp {tc.host}:{tc.port}: {exc}") from None
+            self.say(f"live reference: listening on udp {tc.host}:{port} for {tc.mode} packets (docs/live.md)")
         if h.io is None:
             self.io = open_bus(cfg.bus)
             self._own_io = True
@@ -223,7 +242,13 @@ class RobotSession:
         io = self.io
         if self.source is not None:
             io.tap = self.source.tap  # every frame of the session, from bring-up's first to shutdown's last
-        self.drive = DriveIO(io, cfg.wheels.right, cfg.wheels.left, torque_reports=cfg.drive.version is Version.V0_6)
+        self.drive = DriveIO(
+            io,
+            cfg.wheels.right,
+            cfg.wheels.left,
+            torque_reports=cfg.drive.version is Version.V0_6,
+            velocity=cfg.controller.velocity if cfg.controller.kind == "velocity" else None,  # Set_Input_Vel
+        )
         self.loop = ControlLoop(
             self.controller, self.drive, stale_ticks=cfg.drive.stale_periods, command_gap=cfg.loop.command_gap
         )
@@ -260,6 +285,8 @@ class RobotSession:
             # need the loop's commands promptly. The bus's own threads (the raw socket's receiver) start here and
             # get the policy as well (D42).
             threads = self.io.own_threads() if self.io is not None else []
+            if self.reference is not None:
+                threads += self.reference.own_threads()
             self.rt_report = apply(
                 RtRequest(realtime=lp.realtime, priority=lp.priority, cpu=None if lp.cpu < 0 else lp.cpu), threads
             )
@@ -272,6 +299,8 @@ class RobotSession:
         bring_up(self.bus)
         self.bringup_log = list(self.bus.log)
         init = self.cfg.initial
+        if self.reference is not None:  # the live reference starts at rest where the robot's Pa is
+            self.reference.start(init.x, init.y, init.heading, self.cfg.robot.a)
         self.loop.activate(init.x, init.y, init.heading)
         self.phase = "active"
 
@@ -304,6 +333,8 @@ class RobotSession:
             self.phase = "stopping"
             self.final_time = self.loop.last_t
         self.counters = self.loop.counters()  # before shutdown's frames
+        if self.reference is not None:
+            self.counters.update(self.reference.counters())
         if self.signal and code == STOPPED:
             self.result = f"stopped by {signal.Signals(self.signal).name}"
         else:
@@ -358,6 +389,8 @@ class RobotSession:
         finally:
             if io is not None:
                 io.tap = None
+            if self.reference is not None:
+                self.reference.close()
             if self.recorder is not None:
                 self.recorder.close()  # summary and indexes: signals and faults leave a finished file
         self.phase = "done"

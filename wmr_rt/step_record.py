@@ -3,7 +3,8 @@
 Each field has a name (the paper's symbol where it has one), a unit, its ros2msg type and where it comes from:
 
 - ``controller``: the control step's own state (odometry of Pa, references, errors of (18)-(20), the PI-filtered
-  errors s of (21), the torques of (26)-(28), the active model and its theta_hat and J of (55), the status);
+  errors s of (21), the torques of (26)-(28), the wheel speed setpoints, the active model and its theta_hat and J of
+  (55), the status);
 - ``loop``: the fixed-rate loop's accounting and the session's time stamp (on the robot, in the flight log);
 - ``plant``: the true pose of Pa (simulations only: a robot has no truth).
 
@@ -11,6 +12,11 @@ Derived from it: :data:`COLUMNS`, the simulator's record and CSV (plant + contro
 :data:`TELEMETRY`, the scalar fields of the flight log's ``wmr_rt/msg/Telemetry`` (controller + loop; the per-model
 ``cost`` and ``theta_hat`` arrays follow them); and :data:`INDEX`, every field's position in its record, so
 writers store by constant index (no allocation per step).
+
+One schema serves every ``[controller] kind``: the torque kinds command ``tau_right``/``tau_left`` and record the
+wheel speeds (17) asks for in ``w_right_d``/``w_left_d``; ``kind = "velocity"`` commands ``w_right_d``/``w_left_d``
+(Set_Input_Vel) and records the torques its drives report in ``tau_*`` (0.6 Get_Torques; 0 in 0.5), while the
+dynamic law's own fields (``int_e_*``, ``s_*``, ``theta_hat_*``, ``j_active``) stay at their initial values.
 """
 
 from __future__ import annotations
@@ -55,8 +61,10 @@ FIELDS: tuple[Field, ...] = (
     Field("theta_hat_3", "kg m", "controller", "active model's theta_hat: m_c d"),
     Field("tau_v", "N", "controller", "force of the dynamic law (26)"),
     Field("tau_omega", "N m", "controller", "moment of the dynamic law (26)"),
-    Field("tau_right", "N m", "controller", "right wheel torque commanded"),
-    Field("tau_left", "N m", "controller", "left wheel torque commanded"),
+    Field("tau_right", "N m", "controller", "right wheel torque commanded (kind velocity: its drive's report)"),
+    Field("tau_left", "N m", "controller", "left wheel torque commanded (kind velocity: its drive's report)"),
+    Field("w_right_d", "rad/s", "controller", "right wheel speed setpoint (v_d + b omega_d) / r (sent: kind velocity)"),
+    Field("w_left_d", "rad/s", "controller", "left wheel speed setpoint (v_d - b omega_d) / r (sent: kind velocity)"),
     Field("x_odo", "m", "controller", "x of Pa from odometry"),
     Field("y_odo", "m", "controller", "y of Pa from odometry"),
     Field("phi_odo", "rad", "controller", "heading from odometry"),
@@ -122,6 +130,7 @@ class ControllerFields:
             at["tau_right"],
             at["tau_left"],
         )
+        self.w_r, self.w_l = at["w_right_d"], at["w_left_d"]
         self.x_odo, self.y_odo, self.phi_odo = at["x_odo"], at["y_odo"], at["phi_odo"]
         self.int_e_v, self.int_e_omega, self.s_v, self.s_omega = (
             at["int_e_v"],
@@ -145,8 +154,8 @@ class ControllerFields:
         row[self.omega] = ctrl.w
         row[self.v_d] = kin.v_d
         row[self.omega_d] = kin.w_d
-        row[self.e_v] = bank.e_v
-        row[self.e_omega] = bank.e_w
+        row[self.e_v] = ctrl.e_v
+        row[self.e_omega] = ctrl.e_w
         row[self.active] = a + 1
         row[self.th1] = bank.th1[a]
         row[self.th2] = bank.th2[a]
@@ -155,6 +164,8 @@ class ControllerFields:
         row[self.tau_omega] = ctrl.tau_w
         row[self.tau_r] = ctrl.tau_right
         row[self.tau_l] = ctrl.tau_left
+        row[self.w_r] = ctrl.w_right_d
+        row[self.w_l] = ctrl.w_left_d
         row[self.x_odo] = odo.x
         row[self.y_odo] = odo.y
         row[self.phi_odo] = odo.phi

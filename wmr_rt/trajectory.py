@@ -9,8 +9,17 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from bisect import bisect_right
 
-from wmr_rt.config import CircleConfig, FigureEightConfig, LineConfig, TrajectoryConfig
+from wmr_rt.config import (
+    CircleConfig,
+    FigureEightConfig,
+    FileTrajectoryConfig,
+    LineConfig,
+    LiveTrajectoryConfig,
+    TrajectoryConfig,
+)
+from wmr_rt.trajectory_file import PathSpline, spline_of
 
 X, Y, XD, YD, XDD, YDD = range(6)
 
@@ -81,6 +90,87 @@ class Line(Trajectory):
         out[5] = 0.0
 
 
+class FileTrajectory(Trajectory):
+    """A fitted waypoint file (:mod:`wmr_rt.trajectory_file`): a C2 piecewise cubic in t, holding its first point
+    before its first knot and its last point from its last knot on (zero derivatives there).
+
+    The coefficients become Python floats here, once; :meth:`eval_into` finds the segment with a cursor (t only
+    grows in the loop: the common case is the same segment or the next one, found without any allocation) and
+    falls back to a bisection when t jumps. Segment 0 is the hold before the start, segment S+1 the hold after the
+    end, 1..S the spline's.
+    """
+
+    def __init__(self, spline: PathSpline) -> None:
+        self.spline = spline
+        knots = [float(k) for k in spline.knots]
+        s = len(knots) - 1
+        inf = math.inf
+        # Segment p covers [lo[p], hi[p]); its polynomial is in tau = t - org[p].
+        self._lo_of = [-inf, *knots[:-1], knots[-1]]
+        self._hi_of = [knots[0], *knots[1:], inf]
+        self._org_of = [knots[0], *knots[:-1], knots[-1]]
+        self._next_of = [*range(1, s + 2), s + 1]  # preallocated successors: no int is made while stepping
+        cx = spline.coef_x.tolist()
+        cy = spline.coef_y.tolist()
+        x0, y0 = float(spline.waypoints[0, 0]), float(spline.waypoints[0, 1])
+        x1, y1 = float(spline.waypoints[-1, 0]), float(spline.waypoints[-1, 1])
+        # Per segment: a, b, c, d, 2c, 3d, 6d of x, then of y (the derivatives' Horner forms need no products with
+        # constants in the step).
+        zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self._coef_of = [
+            (x0, *zero, y0, *zero),
+            *(
+                (ax, bx, cx_, dx, 2.0 * cx_, 3.0 * dx, 6.0 * dx, ay, by, cy_, dy, 2.0 * cy_, 3.0 * dy, 6.0 * dy)
+                for (ax, bx, cx_, dx), (ay, by, cy_, dy) in zip(cx, cy, strict=True)
+            ),
+            (x1, *zero, y1, *zero),
+        ]
+        self._load(0)
+
+    def _load(self, p: int) -> None:
+        self._seg = p
+        self._lo = self._lo_of[p]
+        self._hi = self._hi_of[p]
+        self._org = self._org_of[p]
+        (
+            self._ax,
+            self._bx,
+            self._cx,
+            self._dx,
+            self._c2x,
+            self._d3x,
+            self._d6x,
+            self._ay,
+            self._by,
+            self._cy,
+            self._dy,
+            self._c2y,
+            self._d3y,
+            self._d6y,
+        ) = self._coef_of[p]
+
+    def _seek(self, t: float) -> None:
+        p = self._next_of[self._seg]
+        if self._lo_of[p] <= t < self._hi_of[p]:  # the next segment: the loop's usual crossing
+            self._load(p)
+            return
+        # t jumped (or is before the segment): bisect. This makes an int, the only allocation, and only on a jump.
+        self._load(min(max(bisect_right(self._lo_of, t) - 1, 0), len(self._lo_of) - 1))
+
+    def eval_into(self, t: float, out: list[float]) -> None:
+        if not self._lo <= t < self._hi:
+            self._seek(t)
+        dt = t - self._org
+        c2x = self._c2x
+        c2y = self._c2y
+        out[0] = self._ax + dt * (self._bx + dt * (self._cx + dt * self._dx))
+        out[1] = self._ay + dt * (self._by + dt * (self._cy + dt * self._dy))
+        out[2] = self._bx + dt * (c2x + dt * self._d3x)
+        out[3] = self._by + dt * (c2y + dt * self._d3y)
+        out[4] = c2x + dt * self._d6x
+        out[5] = c2y + dt * self._d6y
+
+
 def make_trajectory(cfg: TrajectoryConfig) -> Trajectory:
     """The trajectory object for a validated trajectory configuration."""
     if isinstance(cfg, FigureEightConfig):
@@ -89,4 +179,18 @@ def make_trajectory(cfg: TrajectoryConfig) -> Trajectory:
         return Circle(cfg.x_c, cfg.y_c, cfg.radius, cfg.omega, cfg.phase)
     if isinstance(cfg, LineConfig):
         return Line(cfg.x0, cfg.y0, cfg.heading, cfg.speed)
+    if isinstance(cfg, FileTrajectoryConfig):
+        return FileTrajectory(spline_of(cfg))
+    if isinstance(cfg, LiveTrajectoryConfig):
+        from wmr_rt.live_reference import LiveReference  # it subclasses Trajectory: imported here, not at the top
+
+        return LiveReference(
+            cfg.mode,
+            timeout=cfg.timeout,
+            max_speed=cfg.max_speed,
+            max_accel=cfg.max_accel,
+            max_angular_speed=cfg.max_angular_speed,
+            max_angular_accel=cfg.max_angular_accel,
+            max_jump=cfg.max_jump,
+        )
     raise TypeError(f"unknown trajectory configuration {cfg!r}")

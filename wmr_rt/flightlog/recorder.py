@@ -28,7 +28,15 @@ from mcap.writer import Writer as McapWriter
 
 from wmr_rt import status
 from wmr_rt.flightlog import cdr
-from wmr_rt.flightlog.telemetry import FAILED_FLAG, N_SCALARS, SCALARS, STOP_FLAG, BatchTaker, TelemetrySource
+from wmr_rt.flightlog.telemetry import (
+    FAILED_FLAG,
+    FRAME_PAYLOAD,
+    N_SCALARS,
+    SCALARS,
+    STOP_FLAG,
+    BatchTaker,
+    TelemetrySource,
+)
 from wmr_rt.frame_io import REMOTE
 from wmr_rt.step_record import BY_NAME
 
@@ -68,6 +76,17 @@ TRUTH_BATCH = 500  # true poses per line to the writer
 TRUTH_SCHEMA = "float64 t\nfloat64 x\nfloat64 y\nfloat64 phi\n"
 
 
+def log_topics() -> list[tuple[str, str, str]]:
+    """(topic, schema name, ``ros2msg`` text) of every channel of the log: what a live view serves."""
+    return [
+        (TOPIC_RX, "can_msgs/msg/Frame", FRAME_SCHEMA),
+        (TOPIC_TX, "can_msgs/msg/Frame", FRAME_SCHEMA),
+        (TOPIC_TELEMETRY, "wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA),
+        (TOPIC_EVENTS, "wmr_rt/msg/Event", EVENT_SCHEMA),
+        (TOPIC_TRUTH, "wmr_rt/msg/Pose", TRUTH_SCHEMA),
+    ]
+
+
 class _Sink:
     """The MCAP side: schemas, channels, encoders, and draining the rings and queues into the file."""
 
@@ -98,13 +117,7 @@ class _Sink:
         self._w.start(profile="ros2", library="wmr-rt flight recorder")
         self._enc: dict[str, Any] = {}
         self._ch: dict[str, int] = {}
-        for topic, name, text in (
-            (TOPIC_RX, "can_msgs/msg/Frame", FRAME_SCHEMA),
-            (TOPIC_TX, "can_msgs/msg/Frame", FRAME_SCHEMA),
-            (TOPIC_TELEMETRY, "wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA),
-            (TOPIC_EVENTS, "wmr_rt/msg/Event", EVENT_SCHEMA),
-            (TOPIC_TRUTH, "wmr_rt/msg/Pose", TRUTH_SCHEMA),
-        ):
+        for topic, name, text in log_topics():
             schema_id = self._w.register_schema(name, "ros2msg", text.encode())
             self._ch[topic] = self._w.register_channel(topic, "cdr", schema_id)
             self._enc[topic] = cdr.encoder(name, text)
@@ -123,6 +136,7 @@ class _Sink:
         self._fh.flush()  # and written to the OS: a full disk or /dev/full fails here, before the run starts
         self._last_status = 0
         self._last_active = 0
+        self.live: Any = None  # a LiveView (wmr_rt.flightlog.live): the same messages, served to Foxglove
 
     def run(self, stop: Callable[[], bool], chunk_seconds: float, poll_seconds: float) -> None:
         """Drain until ``stop()``; close a chunk at least every ``chunk_seconds``."""
@@ -143,7 +157,10 @@ class _Sink:
 
     def _write(self, topic: str, t: float, msg: dict[str, Any], ns: int | None = None) -> None:
         ns = self._ns(t) if ns is None else ns
-        self._w.add_message(self._ch[topic], log_time=ns, publish_time=ns, data=self._enc[topic](msg), sequence=0)
+        data = self._enc[topic](msg)
+        self._w.add_message(self._ch[topic], log_time=ns, publish_time=ns, data=data, sequence=0)
+        if self.live is not None:
+            self.live.log(topic, data, ns)
 
     def drain(self) -> None:
         """Everything available now, a block of rows at a time: each block encoded at once into its messages' CDR
@@ -175,8 +192,11 @@ class _Sink:
         size = self._truth_layout.size
         ch = self._ch[TOPIC_TRUTH]
         add = self._w.add_message
-        for i, ns in enumerate(self._log_times(poses[:, 0])):
+        times = self._log_times(poses[:, 0])
+        for i, ns in enumerate(times):
             add(ch, log_time=ns, publish_time=ns, data=data[i * size : (i + 1) * size], sequence=0)
+        if self.live is not None:
+            self.live.block(TOPIC_TRUTH, data, size, times)
 
     def _log_times(self, t: Any) -> list[int]:
         """Log times [ns] of session times ``t`` [s], as :meth:`_ns` (round half to even, then the epoch)."""
@@ -203,6 +223,8 @@ class _Sink:
         ch = self._ch[TOPIC_TELEMETRY]
         for i, ns in enumerate(times):
             add(ch, log_time=ns, publish_time=ns, data=data[i * size : (i + 1) * size], sequence=0)
+        if self.live is not None:
+            self.live.block(TOPIC_TELEMETRY, data, size, times)
         self.written["telemetry"] += k
         self._telemetry_events(rec, stamps)
         return k
@@ -242,14 +264,20 @@ class _Sink:
         rec["is_extended"] = False
         rec["is_error"] = False
         rec["dlc"] = rows[:, 4]
-        rec["data"] = np.where(remote[:, None], 0, rows[:, 5:13]).astype(np.uint8)
+        payload = np.ascontiguousarray(rows[:, FRAME_PAYLOAD]).view(np.uint8).reshape(k, 8)  # the bytes as stored
+        rec["data"] = np.where(remote[:, None], 0, payload)
         data = rec.tobytes()
         size = lay.size
         tx = self._ch[TOPIC_TX]
         rx = self._ch[TOPIC_RX]
         add = self._w.add_message
-        for i, (t_ns, is_tx) in enumerate(zip(times, (direction % REMOTE).tolist(), strict=True)):
+        sent = (direction % REMOTE).tolist()
+        for i, (t_ns, is_tx) in enumerate(zip(times, sent, strict=True)):
             add(tx if is_tx else rx, log_time=t_ns, publish_time=t_ns, data=data[i * size : (i + 1) * size], sequence=0)
+        live = self.live
+        if live is not None and (live.wants(TOPIC_TX) or live.wants(TOPIC_RX)):
+            for i, (t_ns, is_tx) in enumerate(zip(times, sent, strict=True)):
+                live.log(TOPIC_TX if is_tx else TOPIC_RX, data[i * size : (i + 1) * size], t_ns)
         self.written["frames"] += k
         return k
 
@@ -294,6 +322,7 @@ class FlightRecorder:
         poll_seconds: float = 0.01,
         epoch_ns: int | None = None,
         start_timeout: float = 60.0,
+        live: str = "",
     ) -> None:
         import json
         import os
@@ -332,7 +361,10 @@ class FlightRecorder:
             str(self.epoch_ns),
             "--parent",
             str(os.getpid()),
+            "--live",
+            live,
         ]
+        self.live_address = ""  # HOST:PORT of the live view, as bound ("" without one)
         self._json = json
         self._plock = threading.Lock()
         self._truth: list[tuple[float, float, float, float]] = []  # poses not yet sent (truth())
@@ -354,6 +386,9 @@ class FlightRecorder:
         except OSError:
             pass  # the writer is gone already: its first line says why
         first = _read_line(self._out, start_timeout)
+        if first.startswith("ready live="):
+            self.live_address = first[len("ready live=") :]
+            first = "ready"
         if first != "ready":
             self._proc.kill()
             self._proc.wait()

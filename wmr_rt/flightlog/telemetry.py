@@ -4,7 +4,9 @@ The control thread only copies floats into preallocated rows (no allocation); th
 (:mod:`wmr_rt.flightlog.writer`) drains the rings from an anonymous shared-memory file (``memfd``: it has no name, so
 nothing can be left behind in ``/dev/shm`` however the processes end). A full ring never blocks the producer: it
 overwrites the oldest unread row, so the newest rows (the safe stop's, after a writer stall) are the ones kept, and
-the consumer counts what it lost (:class:`Ring`). One producer and one consumer per ring.
+the consumer counts what it lost (:class:`Ring`). One producer and one consumer per ring. The hand-over holds on
+weakly ordered memory too (aarch64): the producer's step stays plain stores, and the consumer alone pays for the
+ordering, with membarrier(2) (:class:`Fence`).
 
 Every record carries the session's time ``stamp`` [s] (its clock less the clock at the session's start): the
 writer turns it into the log time by adding the session's epoch, so frames, telemetry, events and truth share one
@@ -13,12 +15,14 @@ clock. The step's own loop time ``t`` (from the first control tick) stays in the
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import mmap
 import os
 import time
 from array import array
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeAlias
 
 from wmr_rt import step_record
 from wmr_rt.controller import Controller
@@ -31,12 +35,156 @@ _DURATION, _LATENESS, _STAMP = _I["step_duration"], _I["wake_lateness"], _I["sta
 N_SCALARS = len(SCALARS)
 
 #: Frame record layout: t, direction (:data:`~wmr_rt.frame_io.RX` 0, ``TX`` 1, + ``REMOTE`` 2 for an RTR frame),
-#: node id, command id, dlc, then the 8 payload bytes.
-FRAME_WIDTH = 13
+#: node id, command id, dlc, then the 8 payload bytes as they are, in the last double's 8 bytes (one slice store
+#: instead of eight int-to-float stores: 3 to 7x cheaper per frame; zero-padded past the dlc).
+FRAME_WIDTH = 6
+FRAME_PAYLOAD = 5  # the double holding the payload bytes
+_ZEROS = tuple(bytes(n) for n in range(9))  # the padding after n payload bytes is _ZEROS[8 - n]
 
 
 #: Counters per ring: written, read, dropped, claimed.
 N_COUNTERS = 4
+
+# --- the consumer's barrier (decision D43, amended) ----------------------------------------------------------------
+
+#: Machines whose ordinary loads and stores are totally store ordered (x86 TSO): stores become visible in program
+#: order and loads are not reordered with loads, which is all the ring's protocol needs; no fence there.
+TSO_MACHINES = frozenset({"x86_64", "amd64", "i386", "i686"})
+
+#: membarrier(2)'s system call number per :func:`machine`; aarch64 and riscv64 use the generic table.
+_MEMBARRIER_NR = {
+    "x86_64": 324,
+    "amd64": 324,
+    "i386": 375,
+    "i686": 375,
+    "aarch64": 283,
+    "arm64": 283,
+    "riscv64": 283,
+    "armv6l": 389,
+    "armv7l": 389,
+    "armv8l": 389,
+    "ppc64le": 365,
+    "ppc64": 365,
+}
+#: membarrier(2) commands (linux/membarrier.h).
+MEMBARRIER_QUERY = 0
+MEMBARRIER_GLOBAL = 1 << 0  # every thread of every process; an RCU grace period (ms); no registration
+MEMBARRIER_GLOBAL_EXPEDITED = 1 << 1  # IPIs the CPUs running a registered process (us)
+MEMBARRIER_REGISTER_GLOBAL_EXPEDITED = 1 << 2
+
+#: What a ring's consumer is given to order its reads: ``"auto"`` (none on x86, membarrier elsewhere), ``"tso"``
+#: (none; refused off x86), ``"membarrier"`` (always, where the kernel has it), or a callable (the tests' hooks).
+FenceSpec: TypeAlias = str | Callable[[], None]
+FENCE_KINDS = ("auto", "tso", "membarrier")
+
+_syscall: Any = None
+_registered: dict[int, bool] = {}  # pid -> registered for expedited barriers (a forked child asks again)
+
+
+def machine() -> str:
+    """This process's machine as the system call table sees it: ``os.uname().machine``, or its 32-bit ABI for a
+    32-bit interpreter on a 64-bit kernel (whose calls go through the 32-bit table)."""
+    m = os.uname().machine
+    if ctypes.sizeof(ctypes.c_void_p) == 4:
+        m = {"aarch64": "armv8l", "arm64": "armv8l", "x86_64": "i686", "amd64": "i686"}.get(m, m)
+    return m
+
+
+def _membarrier(cmd: int) -> int:
+    """membarrier(cmd, 0): its result, or -errno; -ENOSYS where the machine's call number is not known."""
+    global _syscall  # noqa: PLW0603 - one libc handle per process, made on first use
+    nr = _MEMBARRIER_NR.get(machine())
+    if nr is None:
+        return -errno.ENOSYS
+    if _syscall is None:
+        fn = ctypes.CDLL(None, use_errno=True).syscall
+        fn.restype = ctypes.c_long
+        fn.argtypes = (ctypes.c_long, ctypes.c_int, ctypes.c_uint, ctypes.c_int)
+        _syscall = fn
+    r = int(_syscall(nr, cmd, 0, 0))
+    return r if r >= 0 else -ctypes.get_errno()
+
+
+def membarrier_commands() -> int:
+    """The membarrier(2) commands this kernel offers (a bit mask; 0 when there is no membarrier, or a seccomp
+    filter refuses it)."""
+    r = _membarrier(MEMBARRIER_QUERY)
+    return r if r > 0 else 0
+
+
+def register_producer() -> bool:
+    """Register this process for expedited global barriers (idempotent; once per process): a process that writes a
+    shared :class:`Ring` must be registered, or the consumer's ``MEMBARRIER_CMD_GLOBAL_EXPEDITED`` skips its CPU.
+    Every :class:`Ring` over shared buffers calls it where barriers are needed (off x86, or ``fence="membarrier"``),
+    so a producer is registered whenever the kernel allows it. Not on x86 otherwise: a registered process takes an
+    IPI whenever any process on the machine asks for an expedited barrier, which the loop's CPU is better without."""
+    pid = os.getpid()
+    ok = _registered.get(pid)
+    if ok is None:
+        ok = bool(membarrier_commands() & MEMBARRIER_REGISTER_GLOBAL_EXPEDITED)
+        ok = ok and _membarrier(MEMBARRIER_REGISTER_GLOBAL_EXPEDITED) == 0
+        _registered[pid] = ok
+    return ok
+
+
+class Fence:
+    """A full memory barrier across processes, issued by the consumer alone: ``membarrier(2)``.
+
+    The producer runs Python, which has no barrier instruction to offer; membarrier is the kernel's documented way
+    to pair a fast side that has only compiler ordering with a slow side that pays for both (membarrier(2): "replace,
+    for these matching barriers, the fast-side memory barriers by simple compiler barriers [...] and replace the
+    slow-side memory barriers by calls to membarrier()"). When the call
+    returns, every thread of a registered process (``GLOBAL_EXPEDITED``; of every process with ``GLOBAL``) has
+    executed a full barrier at some point of its program while the call ran (an IPI running ``smp_mb()`` on the
+    CPUs that ran one; a thread that was not running passed through a context switch, itself a full barrier), and
+    the caller has a full barrier at the call's entry and at its return. The producer's side of the pairing is
+    CPython's: each of its stores is made by a separate call through the interpreter (the array's or memoryview's
+    item assignment), which no compiler may move another store across.
+    """
+
+    def __init__(self, command: int) -> None:
+        if command not in (MEMBARRIER_GLOBAL, MEMBARRIER_GLOBAL_EXPEDITED):
+            raise ValueError(f"not a barrier command: {command}")
+        self.command = command
+        self.name = "membarrier-global-expedited" if command == MEMBARRIER_GLOBAL_EXPEDITED else "membarrier-global"
+
+    def __call__(self) -> None:
+        r = _membarrier(self.command)
+        if r != 0:
+            raise OSError(-r, f"{self.name}: {os.strerror(-r)}")
+
+    def __repr__(self) -> str:
+        return f"Fence({self.name})"
+
+
+def choose_fence(kind: str, arch: str, commands: int, registered: bool) -> Fence | None:
+    """The consumer's barrier for ``kind`` (:data:`FENCE_KINDS`) on machine ``arch`` with the membarrier
+    ``commands`` the kernel offers (its query leaves ``GLOBAL`` out under nohz_full, where that command fails) and
+    the producer's registration; None where none is needed (total store order). Raises
+    RuntimeError where the hand-over cannot be ordered (a weakly ordered machine without membarrier): the flight
+    recorder then fails at its start, a fault the loop sees, rather than logging rows it cannot show intact."""
+    if kind not in FENCE_KINDS:
+        raise ValueError(f"fence must be one of {FENCE_KINDS} or a callable, got {kind!r}")
+    tso = arch in TSO_MACHINES
+    if kind == "tso" or (kind == "auto" and tso):
+        if not tso:
+            raise RuntimeError(f"{arch} is not totally store ordered: the ring needs a barrier (membarrier)")
+        return None
+    if registered and commands & MEMBARRIER_GLOBAL_EXPEDITED:
+        return Fence(MEMBARRIER_GLOBAL_EXPEDITED)
+    if commands & MEMBARRIER_GLOBAL:
+        return Fence(MEMBARRIER_GLOBAL)  # no expedited one (before 4.16): an RCU grace period a call, no registration
+    raise RuntimeError(
+        f"no membarrier(2) on this {arch} kernel (commands {commands:#x}): the telemetry hand-over cannot be "
+        "ordered on weakly ordered memory"
+    )
+
+
+def handover_fence(kind: str = "auto") -> Fence | None:
+    """:func:`choose_fence` for this machine, kernel and process (registering it: the caller's registration stands
+    for the producer's, as the consumer runs the producer's kernel with the producer's seccomp filters or more)."""
+    registered = register_producer()
+    return choose_fence(kind, machine(), membarrier_commands(), registered)
 
 
 class Ring:
@@ -47,30 +195,77 @@ class Ring:
     process.
 
     Row ``s`` (the s-th claimed, from 0) lives in slot ``s % capacity``. The producer writes ``claimed`` and
-    ``written`` only, and never waits: :meth:`claim` counts the row claimed, then the row is filled (overwriting
-    row ``s - capacity`` if the consumer has not read it yet), then :meth:`publish` counts it written. The consumer
-    writes ``read`` and ``dropped`` only. :meth:`take` skips the rows already overwritten, copies the oldest
-    remaining published row into its own buffer and then reads ``claimed`` again, seqlock-style: row ``s``'s slot
-    is overwritten only after row ``s + capacity`` has been claimed, so a copy after which ``claimed`` is still at
-    most ``s + capacity`` is intact; otherwise the copy is discarded and the row counted lost. Every row is thus
-    either delivered exactly once or counted in ``dropped`` exactly once. This relies on the producer's stores
-    becoming visible in program order and the consumer's loads not being reordered (x86-64's TSO); CPython has
-    no memory barriers to offer on weaker architectures (the published-count handshake relies on it as well).
-    Decision D43.
+    ``written`` only, and never waits: :meth:`claim` counts the row claimed (P1), then the row is filled (P2,
+    overwriting row ``s - capacity`` if the consumer has not read it yet), then :meth:`publish` counts it written
+    (P3). The consumer writes ``read`` and ``dropped`` only. :meth:`take` reads ``written`` (C1), issues a full
+    barrier (F1), skips the rows already overwritten, copies the oldest remaining published row (C2), issues a
+    second barrier (F2) and reads ``claimed`` again (C3), seqlock-style: row ``s``'s slot is overwritten only
+    after row ``s + capacity`` has been claimed, so a copy after which ``claimed`` is still at most
+    ``s + capacity`` is intact; otherwise the copy is discarded and the row counted lost. Every row is thus either
+    delivered exactly once or counted in ``dropped`` exactly once.
+
+    Why no torn or half-written row gets through on weakly ordered memory (aarch64, where the producer's stores
+    may become visible in any order and the consumer's loads may be satisfied in any order). The producer issues
+    no barrier at all (Python has none): the consumer's barriers are :class:`Fence`, membarrier(2), which puts a
+    full barrier M into the producer's instruction stream somewhere during the call, with full barriers at the
+    call's entry and exit on the consumer's side. (1) The consumer read ``written`` = w at C1 before F1, so the
+    store of w (P3 of row w - 1) was visible before F1 began; a store that follows M in program order cannot be
+    visible before M runs, which is after F1 began, so that P3 precedes M, and so does everything before it in
+    program order: P2 of every row below w. M makes them visible before F1 returns, so C2 reads row s < w's
+    values or, by coherence, later ones. Rows at or above the ``written`` read at C1 are never copied before
+    another C1 and F1. (2) If a load of C2 read any store of row s + capacity or later (P2 of a later lap), that
+    store was visible before F2 began, so by the same argument it precedes F2's M, and so does that row's claim P1
+    (program order): C3, after F2, reads ``claimed`` >= s + capacity + 1 and discards the copy. So an accepted
+    copy holds exactly row s's values, whatever order the stores became visible in, with no probability involved
+    (no checksum to collide). On x86-64 (TSO) P1 < P2 < P3 and C1 < C2 < C3 hold in hardware, and the barriers
+    are left out (``fence="auto"``); rings in one process need none either (threads hand the GIL over with a mutex,
+    a release and an acquire). What this relies on: the kernel's membarrier semantics; aligned 8-byte loads and
+    stores being single-copy atomic (the counters are doubles; true for AArch64 and x86-64, not guaranteed for
+    32-bit ARM); CPython making each store through a separate opaque call (no compiler reordering); and, for the
+    expedited barrier, that the producer registered (:func:`register_producer`, which every ring over shared
+    buffers calls where barriers are needed). Decision D43 (amended).
     """
 
-    def __init__(self, width: int, capacity: int, rows: list[Any] | None = None, counters: Any = None) -> None:
+    def __init__(
+        self,
+        width: int,
+        capacity: int,
+        rows: list[Any] | None = None,
+        counters: Any = None,
+        fence: FenceSpec = "auto",
+    ) -> None:
         if capacity < 2:
             raise ValueError(f"capacity must be >= 2, got {capacity}")
+        if not callable(fence) and fence not in FENCE_KINDS:
+            raise ValueError(f"fence must be one of {FENCE_KINDS} or a callable, got {fence!r}")
         self.width = width
         self.capacity = capacity
         self.rows = rows if rows is not None else [array("d", bytes(8 * width)) for _ in range(capacity)]
+        self.at = 0  # the index of the row claim() gave last
         self.c = counters if counters is not None else array("d", bytes(8 * N_COUNTERS))
+        self.shared = counters is not None  # counters of a buffer another process may map
+        if self.shared and (fence == "membarrier" or machine() not in TSO_MACHINES):
+            register_producer()  # this process may be the producer: the consumer's expedited barrier must reach it
+        self._fence_spec = fence
+        self._fence: Callable[[], None] | None = None
+        self._fence_known = False
         self._slots = list(range(capacity))
         self._last = self._slots[-1]
         self._wit: Any = iter(self._slots)
         self._copy = array("d", bytes(8 * width))  # the consumer's copy of the row it takes
         self._copy_view = memoryview(self._copy)
+
+    def consumer_fence(self) -> Callable[[], None] | None:
+        """The barrier the consumer issues between its reads (None: none needed), chosen on first use: the producer
+        never asks. A ring in this process's own memory needs none (the GIL orders its threads)."""
+        if not self._fence_known:
+            spec = self._fence_spec
+            if callable(spec):
+                self._fence = spec
+            elif self.shared or spec != "auto":
+                self._fence = handover_fence(spec)
+            self._fence_known = True
+        return self._fence
 
     @property
     def written(self) -> float:
@@ -97,6 +292,7 @@ class Ring:
         i = next(it)
         if i is self._last:
             it.__setstate__(0)
+        self.at = i  # the claimed row's index (views laid over the same rows use it)
         return self.rows[i]
 
     def publish(self) -> None:
@@ -109,17 +305,25 @@ class Ring:
         c = self.c
         cap = self.capacity
         copy = self._copy_view
+        fence = self.consumer_fence()
         while True:
             s = c[1]
-            if s >= c[0]:
+            w = c[0]  # C1: rows below w are published
+            if s >= w:
                 return None
+            if fence is not None:
+                fence()  # F1: rows below w are visible
             lost = c[3] - cap - s
             if lost > 0.0:  # rows s .. claimed - capacity - 1 were overwritten (or are being)
                 c[2] += lost
                 s += lost
                 c[1] = s
-            copy[:] = self.rows[int(s % cap)]
-            if c[3] - s <= cap:  # row s + capacity not claimed yet: the copy is intact
+                if s >= w:  # the oldest intact row was published after C1: not covered by F1
+                    continue
+            copy[:] = self.rows[int(s % cap)]  # C2
+            if fence is not None:
+                fence()  # F2: a claim of a later lap whose stores the copy saw is visible
+            if c[3] - s <= cap:  # C3: row s + capacity not claimed yet: the copy is intact
                 return self._copy
             c[2] += 1.0  # overwritten while it was copied: lost
             c[1] = s + 1.0
@@ -132,8 +336,11 @@ class Ring:
 class BatchTaker:
     """The consumer side of a :class:`Ring` whose rows lie contiguous in ``rows`` (a ``(capacity, width)`` numpy view
     of the shared buffer), many rows at a time: the writer process's reader. The same protocol as
-    :meth:`Ring.take`: rows already overwritten are skipped and counted; the block is copied, then ``claimed`` is read
-    again and the rows of the copy that may have been overwritten meanwhile are discarded and counted lost."""
+    :meth:`Ring.take`, barriers included: ``written`` is read, then a barrier, then rows already overwritten are
+    skipped and counted and the block (of rows below that ``written``) is copied, then a barrier, then ``claimed``
+    is read again and the rows of the copy that may have been overwritten meanwhile are discarded and counted
+    lost. The barrier is the ring's (:meth:`Ring.consumer_fence`, chosen here: a machine where the hand-over
+    cannot be ordered raises RuntimeError now, before anything is logged)."""
 
     def __init__(self, ring: Ring, rows: Any, max_rows: int = 4096) -> None:
         import numpy as np
@@ -143,6 +350,7 @@ class BatchTaker:
         self.rows = rows
         self.out = np.empty((max_rows, ring.width))
         self._ring = ring
+        self.fence = ring.consumer_fence()
 
     @property
     def dropped(self) -> float:
@@ -155,33 +363,42 @@ class BatchTaker:
         cap = self.cap
         out = self.out
         s = c[1]
-        if s >= c[0]:
+        w = c[0]  # C1
+        if s >= w:
             return out[:0]
+        fence = self.fence
+        if fence is not None:
+            fence()  # F1: rows below w are visible
         lost = c[3] - cap - s
         if lost > 0.0:  # rows s .. claimed - capacity - 1 were overwritten (or are being)
             c[2] += lost
             s += lost
             c[1] = s
-        k = int(min(c[0] - s, len(out)))
+        k = int(min(w - s, len(out)))  # rows published after C1 wait for the next take
         if k <= 0:
             return out[:0]
         i0 = int(s % cap)
         first = min(k, cap - i0)
-        out[:first] = self.rows[i0 : i0 + first]
+        out[:first] = self.rows[i0 : i0 + first]  # C2
         if k > first:
             out[first:k] = self.rows[: k - first]
-        bad = int(min(k, max(0.0, c[3] - cap - s)))  # row r's slot is reused once row r + capacity is claimed
+        if fence is not None:
+            fence()  # F2
+        bad = int(min(k, max(0.0, c[3] - cap - s)))  # C3: row r's slot is reused once row r + capacity is claimed
         c[2] += bad
         c[1] = s + k
         return out[bad:k]
 
 
-def blocks_over(buf: memoryview, n_models: int, capacity: int) -> tuple[BatchTaker, BatchTaker]:
-    """Batch consumers of the two rings of :func:`rings_over` (the writer process's side)."""
+def blocks_over(
+    buf: memoryview, n_models: int, capacity: int, fence: FenceSpec = "auto"
+) -> tuple[BatchTaker, BatchTaker]:
+    """Batch consumers of the two rings of :func:`rings_over` (the writer process's side). Raises RuntimeError
+    where the hand-over cannot be ordered (:func:`choose_fence`)."""
     import numpy as np
 
     width, cap_t, cap_f = ring_layout(n_models, capacity)
-    ring, frames = rings_over(buf, n_models, capacity)
+    ring, frames = rings_over(buf, n_models, capacity, fence)
     d = np.frombuffer(buf, dtype=np.float64)
     n = 2 * N_COUNTERS
     tel = d[n : n + cap_t * width].reshape(cap_t, width)
@@ -195,7 +412,7 @@ def ring_layout(n_models: int, capacity: int) -> tuple[int, int, int]:
     return N_SCALARS + 4 * n_models, capacity, 4 * capacity
 
 
-def rings_over(buf: memoryview, n_models: int, capacity: int) -> tuple[Ring, Ring]:
+def rings_over(buf: memoryview, n_models: int, capacity: int, fence: FenceSpec = "auto") -> tuple[Ring, Ring]:
     """The two rings laid over a shared buffer: 2 x 4 counters, then the telemetry rows, then the frame rows."""
     width, cap_t, cap_f = ring_layout(n_models, capacity)
     d = buf.cast("d")
@@ -204,8 +421,8 @@ def rings_over(buf: memoryview, n_models: int, capacity: int) -> tuple[Ring, Rin
     base = n + cap_t * width
     fr_rows = [d[base + i * FRAME_WIDTH : base + (i + 1) * FRAME_WIDTH] for i in range(cap_f)]
     return (
-        Ring(width, cap_t, tel_rows, d[0:N_COUNTERS]),
-        Ring(FRAME_WIDTH, cap_f, fr_rows, d[N_COUNTERS:n]),
+        Ring(width, cap_t, tel_rows, d[0:N_COUNTERS], fence),
+        Ring(FRAME_WIDTH, cap_f, fr_rows, d[N_COUNTERS:n], fence),
     )
 
 
@@ -252,6 +469,9 @@ class TelemetrySource:
             self.frames = Ring(FRAME_WIDTH, 4 * capacity)
             self.control = array("d", bytes(8 * _CONTROL))
         self._failed = len(self.control) + FAILED_FLAG  # index of the failed flag
+        # Each frame row's payload double as its 8 bytes (record_frame stores a frame's payload in one slice).
+        off = 8 * FRAME_PAYLOAD
+        self._payload = [memoryview(r).cast("B")[off : off + 8] for r in self.frames.rows]
 
     def set_clock(self, clock: Callable[[], float], t0: float) -> None:
         """Stamp records with ``clock() - t0`` (the session's clock and start)."""
@@ -272,6 +492,7 @@ class TelemetrySource:
         if self._mm is not None:
             self.ring.rows = []
             self.frames.rows = []
+            self._payload = []
             self.ring.c = array("d", self.ring.c.tolist())  # the raw counters (dropped is derived from them)
             self.frames.c = array("d", self.frames.c.tolist())
             self.control = array("d", self.control.tolist())
@@ -329,26 +550,14 @@ class TelemetrySource:
         row[2] = node_id
         row[3] = cmd_id
         row[4] = dlc
-        if dlc == 8 and len(data) >= 8:  # the usual frame, unrolled (a CAN Simple payload is 8 bytes)
-            row[5] = data[0]
-            row[6] = data[1]
-            row[7] = data[2]
-            row[8] = data[3]
-            row[9] = data[4]
-            row[10] = data[5]
-            row[11] = data[6]
-            row[12] = data[7]
-            self.frames.publish()
-            return
-        n = dlc if dlc <= 8 else 8  # a CAN FD frame from another node: only the first 8 bytes fit the record
+        pay = self._payload[self.frames.at]
         m = len(data)
+        n = dlc if dlc <= 8 else 8  # the bytes recorded: the dlc's (a CAN FD frame from another node: its first 8)
         if m < n:  # noqa: PLR1730 - a remote frame: a length, no payload (min() would cost an argument tuple)
             n = m
-        i = 0
-        while i < n:
-            row[5 + i] = data[i]
-            i += 1
-        while i < 8:
-            row[5 + i] = 0.0
-            i += 1
+        if m <= 8:  # every CAN Simple frame: its buffer in one slice store, zeros from the dlc on
+            pay[0:m] = data
+            pay[n:8] = _ZEROS[8 - n]
+        else:  # CAN FD, more than 8 bytes: not a tick's frame (a view is an allocation)
+            pay[0:8] = memoryview(data)[0:8]
         self.frames.publish()

@@ -59,6 +59,7 @@ def main() -> int:
     ap.add_argument("--poll", type=float, default=0.01)
     ap.add_argument("--epoch-ns", type=int, default=0)
     ap.add_argument("--parent", type=int, required=True)
+    ap.add_argument("--live", default="", help="HOST:PORT: serve the log's channels to Foxglove too")
     args = ap.parse_args()
     # The parent decides when the log ends; a file-size limit must be an error to report, not a kill.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -85,15 +86,26 @@ def main() -> int:
     mm = mmap.mmap(args.fd, args.size)
     os.close(args.fd)
     buf = memoryview(mm)
-    ring, frames = blocks_over(buf, args.models, args.capacity)
     ctl = buf.cast("d")
     path = Path(args.path)
     try:
+        ring, frames = blocks_over(buf, args.models, args.capacity)  # raises where the hand-over cannot be ordered
         sink = _Sink(path, ring, frames, args.models, args.channel, metadata, events, truth, args.epoch_ns)
     except Exception as exc:
         _say(f"error: {_reason(exc)}")
         return 1
-    _say("ready")
+    live = None
+    if args.live:
+        from wmr_rt.flightlog.live import LiveError, LiveView, parse_address
+        from wmr_rt.flightlog.recorder import log_topics
+
+        try:
+            host, port = parse_address(args.live)
+            live = sink.live = LiveView(host, port, log_topics())
+        except (LiveError, ValueError) as exc:
+            _say(f"error: {exc}")
+            return 1
+    _say("ready" if live is None else f"ready live={live.address}")
     threading.Thread(target=read_stdin, daemon=True).start()
 
     def stop() -> bool:
@@ -107,6 +119,8 @@ def main() -> int:
             eof.wait(10.0)
         sink.drain()
         sink.finish()
+        if live is not None:
+            live.close()
     except Exception as exc:
         ctl[len(ctl) + FAILED_FLAG] = 1.0
         _say(f"error: {_reason(exc)}")

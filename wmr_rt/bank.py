@@ -1,0 +1,568 @@
+"""A bank of identification models from the robot's physical parameters and their uncertainty.
+
+The controller's bank (``[controller.bank] models``, eq. (36)) is N initial estimates theta_hat_j(0) of
+theta = [m, I, m_c d] (11). Here they come from what is known about the robot: Table 1's quantities as built
+(``[plant]``), ranges for the platform's own uncertain quantities (``[uncertainty]``: m_c, d, I_c) and a payload
+(``[payload]``: mass, offset of its centre of mass ahead of P0 along the heading, inertia about its own centre).
+
+The loaded robot is the platform with the payload rigidly added (parallel-axis theorem); its Table 1 quantities
+are :func:`loaded_platform`, and theta follows from (9), (11) (:func:`wmr_rt.dynamics.theta_from_physical`):
+
+    m_c' = m_c + p,   m_c' d' = m_c d + p d_p,   I_c' + m_c' d'^2 = I_c + m_c d^2 + I_p + p d_p^2
+
+    theta = [m_c' + 2 m_w,  I_c' + 2 I_m + m_c' d'^2 + 2 m_w b^2,  m_c' d']
+
+Every uncertain quantity spans [lo, hi]; the box of them is the uncertainty set, its image under the relations the
+set of true thetas. Spreads of N models over it (:data:`SPREADS`):
+
+- ``line``: the paper's (section 4): N models evenly spaced in theta between the all-low and the all-high corner;
+- ``grid``: a product grid over the uncertain quantities (counts per quantity chosen so that their product is at
+  most N, the finest where theta moves most), each node mapped through the relations;
+- ``cover``: greedy farthest-point selection (the 2-approximation of the k-centre problem) from a dense grid of
+  the box, starting at the all-low corner: it minimises the covering radius.
+
+Distances in theta are measured per component in units of that component's span over the set (the L-infinity
+norm of the normalised difference); the covering radius of a bank (:func:`coverage`) is the largest such distance
+from a robot of the set (a dense grid of the box) to its nearest model. Model 1, the one active at t = 0, is the
+all-low corner in every spread (the paper's bank starts at its model 1, its lightest).
+
+Pure: no simulation here (``wmr-rt bank --check`` in hil/bank_cli.py runs the closed loop).
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wmr_rt.config import MAX_MODELS, THETA_RANGES, RobotGeometry, robot_geometry_from_table
+from wmr_rt.config_loader import ConfigError, build, in_range, quantity, range_text, read_toml
+from wmr_rt.dynamics import PhysicalParams, theta_from_physical
+
+__all__ = [
+    "DEFAULT_SPREAD",
+    "QUANTITIES",
+    "SPREADS",
+    "Axis",
+    "BankSpec",
+    "PayloadRanges",
+    "PlatformRanges",
+    "RobotSpec",
+    "axes",
+    "bank_toml",
+    "check_points",
+    "coverage",
+    "grid_counts",
+    "load_robot_spec",
+    "loaded_platform",
+    "make_bank",
+    "robot_spec_from_dict",
+    "round_models",
+    "theta_at",
+    "theta_scale",
+    "uncertain_axes",
+]
+
+Theta = tuple[float, float, float]
+FloatArray = NDArray[np.float64]
+
+SPREADS = ("line", "grid", "cover")
+#: The spread ``wmr-rt bank`` writes unless told otherwise, chosen by the measured tracking errors of
+#: ``wmr-rt bank --check`` on two robots (/work/runs/decision-bank.md).
+DEFAULT_SPREAD = "line"
+#: Candidate robots of the dense grid (cover's candidates, coverage's test set): at most about this many.
+DENSE_POINTS = 4096
+
+_TOP_LEVEL = ("name", "description", "robot", "plant", "uncertainty", "payload", "bank")
+
+
+def _range_field(unit: str, lo: float, hi: float, default: tuple[float, ...] | None = None) -> Any:
+    meta = {**quantity(unit, lo, hi), "length": 2}
+    if default is None:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _check_order(obj: Any, where: str, names: Sequence[str]) -> None:
+    for name in names:
+        r = getattr(obj, name)
+        if r and not r[0] <= r[1]:
+            raise ConfigError(f"{where} {name}: the range [lo, hi] needs lo <= hi, got {list(r)}")
+
+
+@dataclass(frozen=True)
+class PlatformRanges:
+    """``[uncertainty]``: ranges [lo, hi] of the platform's own quantities (in place of ``[plant]``'s value; each
+    must contain it). An absent key is known exactly."""
+
+    m_c: tuple[float, ...] = _range_field("kg", 0.01, 1e4, ())
+    d: tuple[float, ...] = _range_field("m", -10.0, 10.0, ())
+    I_c: tuple[float, ...] = _range_field("kg m^2", 1e-4, 1e4, ())
+
+    def validate(self, where: str) -> None:
+        _check_order(self, where, ("m_c", "d", "I_c"))
+
+
+@dataclass(frozen=True)
+class PayloadRanges:
+    """``[payload]``: what the robot carries, unknown to the controller; each a number or a range [lo, hi]."""
+
+    mass: tuple[float, ...] = _range_field("kg", 0.0, 1e4)
+    # Its centre of mass ahead of P0 along the heading (negative: behind the axle) [m].
+    offset: tuple[float, ...] = _range_field("m", -10.0, 10.0, (0.0, 0.0))
+    # About its own centre of mass, vertical axis (0: a point mass) [kg m^2].
+    inertia: tuple[float, ...] = _range_field("kg m^2", 0.0, 1e4, (0.0, 0.0))
+
+    def validate(self, where: str) -> None:
+        _check_order(self, where, ("mass", "offset", "inertia"))
+
+
+@dataclass(frozen=True)
+class BankSpec:
+    """``[bank]``: how many models, and the single-model controller's initial estimate for the comparison."""
+
+    models: int = field(default=10, metadata=quantity("", 1, MAX_MODELS))
+    # theta_hat(0) of the single model [m, I, m_c d]; empty: the robot as built (``[plant]``).
+    single: tuple[float, ...] = ()
+
+    def validate(self, where: str) -> None:
+        if not self.single:
+            return
+        if len(self.single) != 3:
+            raise ConfigError(f"{where} single: expected 3 entries [m, I, m_c d], got {len(self.single)}")
+        _check_theta(self.single, f"{where} single")
+
+
+def _check_theta(th: Sequence[float], loc: str) -> None:
+    for i, (what, lo, hi, lo_open) in enumerate(THETA_RANGES):
+        meta = quantity(what[0], lo, hi, lo_open=lo_open)
+        if not in_range(th[i], meta):
+            raise ConfigError(f"{loc}: entry {i} ({what[1]}): must be in {range_text(meta)}, got {th[i]!r}")
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """A validated robot description for ``wmr-rt bank --robot``."""
+
+    name: str
+    description: str
+    source: str
+    robot: RobotGeometry
+    plant: PhysicalParams
+    uncertainty: PlatformRanges
+    payload: PayloadRanges | None
+    bank: BankSpec
+
+    @property
+    def theta_nominal(self) -> Theta:
+        """theta of the robot as built (``[plant]``, no payload)."""
+        return theta_from_physical(self.plant, self.robot.b)
+
+    @property
+    def single(self) -> Theta:
+        """The single-model controller's theta_hat(0): ``[bank] single``, else the robot as built."""
+        s = self.bank.single
+        return (s[0], s[1], s[2]) if s else self.theta_nominal
+
+
+class Axis:
+    """One quantity of the loaded robot: its table and key, its range [lo, hi] and unit."""
+
+    __slots__ = ("hi", "key", "lo", "table", "unit")
+
+    def __init__(self, table: str, key: str, lo: float, hi: float, unit: str) -> None:
+        self.table = table
+        self.key = key
+        self.lo = lo
+        self.hi = hi
+        self.unit = unit
+
+    @property
+    def label(self) -> str:
+        """``payload.mass``, ``uncertainty.d``."""
+        return f"{self.table}.{self.key}"
+
+    @property
+    def uncertain(self) -> bool:
+        """Whether the range is more than a point."""
+        return self.hi > self.lo
+
+    def at(self, s: float) -> float:
+        """The value at fraction ``s`` of the range (0: lo, 1: hi)."""
+        return self.lo if s <= 0.0 else self.hi if s >= 1.0 else self.lo + s * (self.hi - self.lo)
+
+
+#: The quantities of the loaded robot, in the order of :func:`axes`.
+QUANTITIES = (
+    ("uncertainty", "m_c", "kg"),
+    ("uncertainty", "d", "m"),
+    ("uncertainty", "I_c", "kg m^2"),
+    ("payload", "mass", "kg"),
+    ("payload", "offset", "m"),
+    ("payload", "inertia", "kg m^2"),
+)
+
+
+def axes(spec: RobotSpec) -> list[Axis]:
+    """Every quantity of :data:`QUANTITIES` with its range (a known one: lo = hi)."""
+    out = []
+    for table, key, unit in QUANTITIES:
+        if table == "uncertainty":
+            r = getattr(spec.uncertainty, key)
+            lo, hi = (r[0], r[1]) if r else (getattr(spec.plant, key),) * 2
+        else:
+            r = getattr(spec.payload, key) if spec.payload is not None else (0.0, 0.0)
+            lo, hi = r[0], r[1]
+        out.append(Axis(table, key, lo, hi, unit))
+    return out
+
+
+def uncertain_axes(spec: RobotSpec) -> list[Axis]:
+    """The quantities whose range is more than a point."""
+    return [a for a in axes(spec) if a.uncertain]
+
+
+def loaded_platform(spec: RobotSpec, values: Mapping[str, float]) -> PhysicalParams:
+    """Table 1's quantities of the loaded robot: the platform (``m_c``, ``d``, ``I_c``; absent keys: ``[plant]``'s)
+    with the payload (``mass``, ``offset``, ``inertia``; absent: none) rigidly added, by the parallel-axis theorem.
+    The wheels (m_w, I_w, I_m) are the robot's as built."""
+    p = spec.plant
+    m_c = values.get("m_c", p.m_c)
+    d = values.get("d", p.d)
+    I_c = values.get("I_c", p.I_c)
+    mass = values.get("mass", 0.0)
+    if mass == 0.0:
+        return PhysicalParams(m_c=m_c, m_w=p.m_w, I_c=I_c, I_w=p.I_w, I_m=p.I_m, d=d)
+    offset = values.get("offset", 0.0)
+    inertia = values.get("inertia", 0.0)
+    total = m_c + mass
+    d_new = (m_c * d + mass * offset) / total
+    # About the new centre of mass: each body's own inertia plus its mass times its squared distance from it.
+    I_new = I_c + m_c * (d - d_new) ** 2 + inertia + mass * (offset - d_new) ** 2
+    return PhysicalParams(m_c=total, m_w=p.m_w, I_c=I_new, I_w=p.I_w, I_m=p.I_m, d=d_new)
+
+
+def theta_at(spec: RobotSpec, values: Mapping[str, float]) -> Theta:
+    """theta = [m, I, m_c d] (11) of the loaded robot with these quantities (:func:`loaded_platform`)."""
+    return theta_from_physical(loaded_platform(spec, values), spec.robot.b)
+
+
+def _values(ax: Sequence[Axis], fractions: Sequence[float]) -> dict[str, float]:
+    return {a.key: a.at(s) for a, s in zip(ax, fractions, strict=True)}
+
+
+def _corner(spec: RobotSpec, s: float) -> Theta:
+    ax = axes(spec)
+    return theta_at(spec, _values(ax, [s] * len(ax)))
+
+
+@functools.lru_cache(maxsize=16)
+def _dense(spec: RobotSpec) -> FloatArray:
+    """theta of a dense product grid over the uncertain quantities (about :data:`DENSE_POINTS` robots), shape
+    (n, 3), read-only; the all-low corner first."""
+    ax = axes(spec)
+    unc = [i for i, a in enumerate(ax) if a.uncertain]
+    k = len(unc)
+    if k == 0:
+        one = np.array([_corner(spec, 0.0)])
+        one.setflags(write=False)
+        return one
+    per = max(2, min(65, math.floor(DENSE_POINTS ** (1.0 / k) + 1e-9)))
+    steps = np.linspace(0.0, 1.0, per)
+    rows = []
+    for combo in itertools.product(steps, repeat=k):
+        fr = [0.0] * len(ax)
+        for i, s in zip(unc, combo, strict=True):
+            fr[i] = float(s)
+        rows.append(theta_at(spec, _values(ax, fr)))
+    out = np.array(rows)
+    out.setflags(write=False)
+    return out
+
+
+def theta_scale(spec: RobotSpec) -> FloatArray:
+    """The span of each theta component over the set (1 where it does not vary): the unit of distance."""
+    th = _dense(spec)
+    span = th.max(axis=0) - th.min(axis=0)
+    return np.where(span > 1e-12 * np.maximum(1.0, np.abs(th).max(axis=0)), span, 1.0)
+
+
+def _distances(models: FloatArray, points: FloatArray, scale: FloatArray) -> FloatArray:
+    """Normalised L-infinity distance from each point to its nearest model, shape (points,)."""
+    out = np.empty(len(points))
+    block = max(1, 1_000_000 // max(1, len(models)))  # points per block: a few MB at a time
+    for i in range(0, len(points), block):
+        diff = np.abs(points[i : i + block, None, :] - models[None, :, :]) / scale
+        out[i : i + block] = diff.max(axis=2).min(axis=1)
+    return out
+
+
+def coverage(spec: RobotSpec, models: Sequence[Sequence[float]]) -> float:
+    """The covering radius of ``models`` over the set: the largest normalised distance from a robot of the set
+    (a dense grid of the box) to its nearest model. 0.1: every robot is within a tenth of the set's span of some
+    model, in every component of theta."""
+    return float(_distances(np.array(models, dtype=float), _dense(spec), theta_scale(spec)).max())
+
+
+def _line(spec: RobotSpec, n: int) -> list[Theta]:
+    lo = np.array(_corner(spec, 0.0))
+    hi = np.array(_corner(spec, 1.0))
+    if n == 1:
+        mid = 0.5 * (lo + hi)
+        return [(float(mid[0]), float(mid[1]), float(mid[2]))]
+    out = []
+    for j in range(n):
+        th = lo + (j / (n - 1)) * (hi - lo)
+        out.append((float(th[0]), float(th[1]), float(th[2])))
+    return out
+
+
+def _effect(spec: RobotSpec, axis_index: int) -> float:
+    """How far theta moves (normalised: the largest span of a component) as one quantity goes over its range, the
+    largest over the corners of the other uncertain quantities (a payload's offset moves theta most when it is
+    heaviest)."""
+    ax = axes(spec)
+    others = [i for i, a in enumerate(ax) if a.uncertain and i != axis_index]
+    scale = theta_scale(spec)
+    best = 0.0
+    for corner in itertools.product((0.0, 1.0), repeat=len(others)):
+        fr = [0.0] * len(ax)
+        for i, c in zip(others, corner, strict=True):
+            fr[i] = c
+        rows = []
+        for s in np.linspace(0.0, 1.0, 17):
+            fr[axis_index] = float(s)
+            rows.append(theta_at(spec, _values(ax, fr)))
+        th = np.array(rows)
+        best = max(best, float(((th.max(axis=0) - th.min(axis=0)) / scale).max()))
+    return best
+
+
+def grid_counts(spec: RobotSpec, n: int) -> list[int]:
+    """Nodes per uncertain quantity (in the order of :func:`uncertain_axes`) of the ``grid`` spread: one each (the
+    centre), then one more where the grid is coarsest in theta (a quantity's effect on theta over its range, divided
+    by twice its count: the farthest a robot can be from its nearest node along it), while the product stays at
+    most ``n``."""
+    ax = axes(spec)
+    unc = [i for i, a in enumerate(ax) if a.uncertain]
+    counts = [1] * len(unc)
+    effect = [_effect(spec, i) for i in unc]
+    while True:
+        order = sorted(range(len(unc)), key=lambda j: -effect[j] / (2 * counts[j]))
+        for j in order:
+            if math.prod(counts) // counts[j] * (counts[j] + 1) <= n:
+                counts[j] += 1
+                break
+        else:
+            return counts
+
+
+def _grid(spec: RobotSpec, n: int) -> list[Theta]:
+    """A cell-centred product grid (node i of c at (i + 1/2) / c of the range: every robot of the box within half a
+    cell of a node), the lowest node first."""
+    ax = axes(spec)
+    unc = [i for i, a in enumerate(ax) if a.uncertain]
+    counts = grid_counts(spec, n)
+    out = []
+    for combo in itertools.product(*(range(c) for c in counts)):
+        fr = [0.0] * len(ax)
+        for i, j, c in zip(unc, combo, counts, strict=True):
+            fr[i] = (j + 0.5) / c
+        out.append(theta_at(spec, _values(ax, fr)))
+    return out
+
+
+def _cover(spec: RobotSpec, n: int) -> list[Theta]:
+    """Greedy farthest-point selection from the dense grid, model 1 the all-low corner, then minimax refinement:
+    each other model moves to the member of its cell (the robots nearest to it) that is nearest to the cell's
+    farthest robot, until none moves. Neither step lengthens the covering radius."""
+    cand = _dense(spec)
+    scale = theta_scale(spec)
+    chosen = [0]  # the all-low corner
+    dist = (np.abs(cand - cand[0]) / scale).max(axis=1)
+    while len(chosen) < min(n, len(cand)):
+        j = int(np.argmax(dist))
+        if dist[j] <= 0.0:
+            break
+        chosen.append(j)
+        dist = np.minimum(dist, (np.abs(cand - cand[j]) / scale).max(axis=1))
+    for _ in range(100):
+        d = (np.abs(cand[:, None, :] - cand[None, chosen, :]) / scale).max(axis=2)
+        cell = d.argmin(axis=1)
+        moved = False
+        for m in range(1, len(chosen)):
+            members = np.flatnonzero(cell == m)
+            if members.size < 2:
+                continue
+            # The candidate centres: the cell's members, at most 128 of them evenly through it.
+            tries = members[:: max(1, members.size // 128)]
+            reach = (np.abs(cand[tries][:, None, :] - cand[members][None, :, :]) / scale).max(axis=2).max(axis=1)
+            best = int(tries[int(np.argmin(reach))])
+            if reach.min() < d[members, m].max() - 1e-12 and best not in chosen:
+                chosen[m] = best
+                moved = True
+        if not moved:
+            break
+    rest = sorted(chosen[1:], key=lambda j: (cand[j, 0], cand[j, 1], cand[j, 2]))
+    return [(float(cand[j, 0]), float(cand[j, 1]), float(cand[j, 2])) for j in [chosen[0], *rest]]
+
+
+def make_bank(spec: RobotSpec, spread: str, n: int | None = None, digits: int = 3) -> list[Theta]:
+    """The bank's models theta_hat_j(0) for ``spread`` (:data:`SPREADS`), ``n`` models (default ``[bank] models``),
+    rounded to ``digits`` decimals (``grid`` places the largest product grid of at most ``n``). Model 1 is the
+    all-low corner (``grid``: its lowest node). Raises :class:`ConfigError` when the set is a single robot."""
+    n = spec.bank.models if n is None else n
+    if not 1 <= n <= MAX_MODELS:
+        raise ConfigError(f"--models: must be in 1..{MAX_MODELS}, got {n}")
+    if not uncertain_axes(spec):
+        raise ConfigError(
+            f"{spec.source}: no uncertain quantity: give a range [lo, hi] in [uncertainty] (m_c, d, I_c) or "
+            "[payload] (mass, offset, inertia)"
+        )
+    if spread == "line":
+        models = _line(spec, n)
+    elif spread == "grid":
+        models = _grid(spec, n)
+    elif spread == "cover":
+        models = _cover(spec, n)
+    else:
+        raise ConfigError(f"--spread: expected one of {', '.join(SPREADS)}, got {spread!r}")
+    out = round_models(models, digits)
+    for j, th in enumerate(out, start=1):
+        _check_theta(th, f"{spec.source}: model {j} {list(th)}")
+    return out
+
+
+def round_models(models: Sequence[Sequence[float]], digits: int) -> list[Theta]:
+    """Each entry rounded to ``digits`` decimals (-0.0 written as 0.0)."""
+    return [(round(th[0], digits) + 0.0, round(th[1], digits) + 0.0, round(th[2], digits) + 0.0) for th in models]
+
+
+def check_points(spec: RobotSpec, n: int = 5, random: int = 0, seed: int = 1) -> list[tuple[str, dict[str, float]]]:
+    """Robots of the set to check a bank against, each (label, the uncertain quantities): the robot as built
+    (``nominal``, its [plant] with no payload); ``n`` along the diagonal from the all-low to the all-high corner
+    (``diag 0.25``: every quantity a quarter of its range up); with two or more uncertain quantities, ``n`` along
+    the crossed diagonal (the first uncertain quantity low to high, the others high to low: a heavy payload behind
+    the axle, a light one ahead); and ``random`` drawn uniformly from the box (``rand 03``; numpy's default
+    generator seeded with ``seed``: the same robots every run). Robots with the same theta appear once, under the
+    first label."""
+    ax = axes(spec)
+    unc = [i for i, a in enumerate(ax) if a.uncertain]
+    fractions = [j / (n - 1) for j in range(n)] if n > 1 else [0.5]
+    out: list[tuple[str, dict[str, float]]] = []
+    seen: list[Theta] = []
+
+    def add(label: str, vals: dict[str, float]) -> None:
+        th = theta_at(spec, vals)
+        if any(max(abs(a - b) for a, b in zip(th, s, strict=True)) < 1e-9 for s in seen):
+            return
+        seen.append(th)
+        out.append((label, vals))
+
+    def at(fr: Sequence[float]) -> dict[str, float]:
+        vals = _values(ax, fr)
+        return {a.key: vals[a.key] for a in ax if a.uncertain}
+
+    add("nominal", {})
+    for s in fractions:
+        add(f"diag {s:.2f}", at([s if a.uncertain else 0.0 for a in ax]))
+    if len(unc) >= 2:
+        for s in fractions:
+            fr = [0.0] * len(ax)
+            for i in unc:
+                fr[i] = s if i == unc[0] else 1.0 - s
+            add(f"cross {s:.2f}", at(fr))
+    rng = np.random.default_rng(seed)
+    for j in range(random):
+        u = rng.random(len(unc))
+        fr = [0.0] * len(ax)
+        for i, x in zip(unc, u, strict=True):
+            fr[i] = float(x)
+        add(f"rand {j + 1:02d}", at(fr))
+    return out
+
+
+def bank_toml(models: Sequence[Sequence[float]], initial_active: int = 1, comments: Sequence[str] = ()) -> str:
+    """The ``[controller.bank]`` table in the project's format (``configs/robot.toml``), with ``comments`` above."""
+    lines = [f"# {c}" if c else "#" for c in comments]
+    lines.append("[controller.bank]")
+    lines.append("models = [")
+    lines.extend(f"  [{_num(th[0])}, {_num(th[1])}, {_num(th[2])}]," for th in models)
+    lines.append("]")
+    lines.append(f"initial_active = {initial_active}")
+    return "\n".join(lines) + "\n"
+
+
+def _num(x: float) -> str:
+    return repr(float(x))
+
+
+def _as_range_table(table: Any, source: str, name: str) -> dict[str, Any]:
+    """A table whose numbers may be given as a number or [lo, hi]: numbers become [x, x]."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: [{name}] must be a table")
+    out: dict[str, Any] = {}
+    for k, v in table.items():
+        out[k] = [v, v] if isinstance(v, int | float) and not isinstance(v, bool) else v
+    return out
+
+
+def robot_spec_from_dict(data: dict[str, Any], source: str) -> RobotSpec:
+    """Validate a parsed robot description. Errors are :class:`ConfigError` naming the file, table and key."""
+    unknown = [k for k in data if k not in _TOP_LEVEL]
+    if unknown:
+        raise ConfigError(f"{source}: unknown key {unknown[0]!r} (expected one of: {', '.join(_TOP_LEVEL)})")
+    for key in ("robot", "plant"):
+        if key not in data:
+            raise ConfigError(f"{source}: missing table [{key}]")
+    for key in ("name", "description"):
+        if key in data and not isinstance(data[key], str):
+            raise ConfigError(f"{source}: {key}: expected a string, got {data[key]!r}")
+    if not isinstance(data["plant"], dict):
+        raise ConfigError(f"{source}: [plant] must be a table")
+    robot = robot_geometry_from_table(data["robot"], source)
+    plant = build(PhysicalParams, data["plant"], source, "plant")
+    unc = build(
+        PlatformRanges, _as_range_table(data.get("uncertainty", {}), source, "uncertainty"), source, "uncertainty"
+    )
+    for key in ("m_c", "d", "I_c"):
+        r = getattr(unc, key)
+        x = getattr(plant, key)
+        if r and not r[0] <= x <= r[1]:
+            raise ConfigError(
+                f"{source}: [uncertainty] {key}: the range {list(r)} must contain [plant] {key} = {x!r} "
+                "(the robot as built is one of the set)"
+            )
+    payload = None
+    if "payload" in data:
+        payload = build(PayloadRanges, _as_range_table(data["payload"], source, "payload"), source, "payload")
+    bank_table = data.get("bank", {})
+    if not isinstance(bank_table, dict):
+        raise ConfigError(f"{source}: [bank] must be a table")
+    bank = build(BankSpec, bank_table, source, "bank")
+    spec = RobotSpec(
+        name=str(data.get("name", Path(source).stem)),
+        description=str(data.get("description", "")),
+        source=source,
+        robot=robot,
+        plant=plant,
+        uncertainty=unc,
+        payload=payload,
+        bank=bank,
+    )
+    th = spec.theta_nominal
+    if not (th[0] > 0.0 and th[1] > 0.0):
+        raise ConfigError(f"{source}: [plant] gives a non-positive mass or inertia: theta = {th}")
+    return spec
+
+
+def load_robot_spec(path: str | Path) -> RobotSpec:
+    """Load and validate a robot description file."""
+    return robot_spec_from_dict(read_toml(path), str(path))

@@ -1,0 +1,353 @@
+"""A live reference: another process on the robot (a planner, a joystick node) streams the reference of P_a to the
+running controller over UDP; the control step reads the latest without allocating.
+
+The packet (UDP, one per datagram, 64 bytes, little-endian; :data:`PACKET`):
+
+====== ======= =====================================================================================
+offset type    field
+====== ======= =====================================================================================
+0      4 bytes magic ``b"WMRR"``
+4      u8      version (1)
+5      u8      kind: 1 pose (the reference of P_a with its derivatives), 2 velocity (v, ω of the robot)
+6      u16     reserved (0)
+8      u32     sequence number, increasing (a packet not newer than the last accepted one is refused)
+12     u32     reserved (0)
+16     6 f64   pose: x_d, y_d [m], ẋ_d, ẏ_d [m/s], ẍ_d, ÿ_d [m/s²] (h_d, ḣ_d, ḧ_d of the kinematic law (17));
+               velocity: v [m/s], ω [rad/s], then four zeros
+====== ======= =====================================================================================
+
+Pose packets are extrapolated between arrivals (h_d + ḣ_d τ + ½ ḧ_d τ², τ the loop time since the packet
+arrived). Velocity packets drive a reference unicycle whose point P_a (at the robot's ``a`` ahead of the axle)
+starts where the robot's P_a is at activation; v and ω move toward the command at most at the configured
+accelerations, so ḣ_d is continuous and ḧ_d bounded (the law's v̇_d needs ḧ_d).
+
+A packet that is malformed (size, magic, version, kind), not finite, beyond the limits (speed, acceleration, a pose
+more than ``max_jump`` from where the reference is now) or not newer than the last is refused and counted. A refused
+packet, or no valid packet for ``timeout`` seconds of loop time, brings the reference smoothly to rest: a
+controlled stop at ``max_accel`` (the controller keeps tracking it; the torques are not cut). Valid packets after
+that resume the stream (velocity: from rest, within the accelerations; pose: only within ``max_jump``).
+
+Threads: a receiver thread takes the datagrams (``recv_into`` a preallocated buffer), checks what a packet alone
+can show, and publishes it in a seqlock (an ``array('d')``: the sequence counter odd while it writes); the step
+copies the latest under the seqlock into its own preallocated state. Tests and the lockstep harness call
+:meth:`LiveReference.offer` with a packet's bytes, which is what the receiver does with each datagram.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import threading
+from array import array
+from typing import Any
+
+from wmr_rt.trajectory import Trajectory
+
+PACKET = struct.Struct("<4sBBHII6d")
+MAGIC = b"WMRR"
+VERSION = 1
+POSE = 1
+VELOCITY = 2
+
+# The published slot: [counter, kind, seq, f0 .. f5]; counter odd while the receiver writes.
+_N_SLOT = 9
+
+# What the reference is doing (``state``).
+WAITING = 0  # no valid packet yet: at rest where it started
+FOLLOWING = 1
+STOPPING = 2  # a controlled stop (stale or refused stream)
+AT_REST = 3  # stopped after a stale or refused stream; valid packets resume
+
+STATE_NAMES = {WAITING: "waiting", FOLLOWING: "following", STOPPING: "stopping", AT_REST: "at rest"}
+
+
+def pack(kind: int, seq: int, values: tuple[float, ...] | list[float]) -> bytes:
+    """One packet (for senders and tests): ``values`` the six floats of its kind (velocity: v, ω and zeros)."""
+    vals = list(values) + [0.0] * (6 - len(values))
+    return PACKET.pack(MAGIC, VERSION, kind, 0, seq, 0, *vals)
+
+
+class LiveReference(Trajectory):
+    """The reference of P_a from a stream of packets (see the module's docstring). ``mode``: the packets' kind this
+    controller accepts ("pose" or "velocity"); limits in SI units; ``timeout`` [s] of loop time."""
+
+    def __init__(
+        self,
+        mode: str = "velocity",
+        timeout: float = 0.2,
+        max_speed: float = 1.0,
+        max_accel: float = 1.0,
+        max_angular_speed: float = 2.0,
+        max_angular_accel: float = 4.0,
+        max_jump: float = 0.05,
+    ) -> None:
+        if mode not in ("pose", "velocity"):
+            raise ValueError(f"mode must be 'pose' or 'velocity', got {mode!r}")
+        self.kind = POSE if mode == "pose" else VELOCITY
+        self.timeout = timeout
+        self.max_speed = max_speed
+        self.max_accel = max_accel
+        self.max_angular_speed = max_angular_speed
+        self.max_angular_accel = max_angular_accel
+        self.max_jump = max_jump
+        self.a = 0.0  # distance of P_a ahead of the axle [m] (start())
+        # The receiver's side.
+        self._slot = array("d", bytes(8 * _N_SLOT))
+        self._rx = bytearray(PACKET.size + 1)  # one more: a longer datagram shows as too long
+        self._wlock = threading.Lock()  # offer() from the receiver thread and from a harness alike
+        self.last_seq = -1.0  # the newest sequence number published
+        self.bad_packets = 0.0  # refused by the receiver (size, magic, version, kind, not finite, not newer)
+        self.packets = 0.0  # published
+        # The step's side: its copy of the slot, and the reference's state.
+        self._copy = [0.0] * _N_SLOT
+        self._seen = 0.0  # the last slot counter the step took
+        self.refused = 0.0  # refused by the step (beyond a limit)
+        self.stale_stops = 0.0  # controlled stops for a stale stream
+        self.refused_stops = 0.0  # controlled stops for a refused packet
+        self.state = WAITING
+        self._t = 0.0  # loop time of the last eval
+        self._t_rx = 0.0  # loop time the current packet was taken
+        self._p = [0.0] * 6  # pose packet: h, ḣ, ḧ as received
+        self._h = [0.0] * 6  # the reference now: x, y, ẋ, ẏ, ẍ, ÿ
+        self.phi = 0.0  # velocity mode: heading of the reference unicycle [rad]
+        self.v = 0.0  # its v [m/s] and ω [rad/s] now
+        self.omega = 0.0
+        self.v_cmd = 0.0  # the command being followed
+        self.omega_cmd = 0.0
+        self._sock: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._closing = False
+
+    # --- set-up (not the step) -------------------------------------------------------------------------------
+
+    def start(self, x_a: float, y_a: float, phi: float, a: float) -> None:
+        """At activation: the reference starts at rest at the robot's P_a (x_a, y_a) [m], heading ``phi`` [rad]."""
+        self.a = a
+        h = self._h
+        h[0], h[1] = x_a, y_a
+        h[2] = h[3] = h[4] = h[5] = 0.0
+        self.phi = phi
+        self.v = self.omega = self.v_cmd = self.omega_cmd = 0.0
+        self.state = WAITING
+        self._t = 0.0
+
+    def listen(self, host: str = "127.0.0.1", port: int = 0) -> int:
+        """Bind the UDP socket and start the receiver thread; returns the port bound."""
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind((host, port))
+        sock.settimeout(0.1)  # the receiver looks at ``_closing`` this often
+        self._sock = sock
+        self._thread = threading.Thread(target=self._receive, name="wmr-rt-live-reference", daemon=True)
+        self._thread.start()
+        return int(sock.getsockname()[1])
+
+    def close(self) -> None:
+        """Stop the receiver thread and close the socket."""
+        self._closing = True
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self._sock is not None:
+            self._sock.close()
+
+    def own_threads(self) -> list[tuple[str, int]]:
+        """(name, native id) of the receiver thread, for the real-time set-up."""
+        t = self._thread
+        return [] if t is None or t.native_id is None else [(t.name, t.native_id)]
+
+    def _receive(self) -> None:
+        sock = self._sock
+        assert sock is not None
+        buf = self._rx
+        view = memoryview(buf)
+        while not self._closing:
+            try:
+                n = sock.recv_into(view)
+            except OSError:  # the receive timeout (TimeoutError), or the socket closed under it: look at _closing
+                continue
+            self.offer(view[:n])
+
+    # --- the receiver's check and publication ------------------------------------------------------------------
+
+    def offer(self, data: Any) -> bool:
+        """One datagram's bytes: checked (what a packet alone can show) and published for the step; returns whether
+        it was published."""
+        if len(data) != PACKET.size:
+            self.bad_packets += 1.0
+            return False
+        magic, version, kind, _, seq, _, f0, f1, f2, f3, f4, f5 = PACKET.unpack_from(data)
+        if magic != MAGIC or version != VERSION or kind != self.kind or seq <= self.last_seq:
+            self.bad_packets += 1.0
+            return False
+        if not all(math.isfinite(f) for f in (f0, f1, f2, f3, f4, f5)):
+            self.bad_packets += 1.0
+            return False
+        with self._wlock:
+            slot = self._slot
+            slot[0] += 1.0  # odd: being written
+            slot[1] = kind
+            slot[2] = seq
+            slot[3], slot[4], slot[5], slot[6], slot[7], slot[8] = f0, f1, f2, f3, f4, f5
+            slot[0] += 1.0  # even: complete
+            self.last_seq = float(seq)
+            self.packets += 1.0
+        return True
+
+    # --- the step (allocation-free) -----------------------------------------------------------------------------
+
+    def _take(self) -> bool:
+        """Copy a newly published slot; True if there was one (a torn read is retried at the next step)."""
+        slot = self._slot
+        c0 = slot[0]
+        if c0 == self._seen:
+            return False
+        copy = self._copy
+        i = 1
+        while i < _N_SLOT:
+            copy[i] = slot[i]
+            i += 1
+        if slot[0] != c0 or c0 % 2.0 != 0.0:
+            return False
+        self._seen = c0
+        return True
+
+    def eval_into(self, t: float, out: list[float]) -> None:
+        """h_d, ḣ_d, ḧ_d at loop time ``t`` [s] into ``out[0:6]`` (see the module's docstring)."""
+        dt = t - self._t
+        if dt < 0.0:  # noqa: PLR1730 - max() builds an argument tuple: an allocation per step
+            dt = 0.0
+        self._t = t
+        if self._take():
+            if self._accept(t):
+                self.state = FOLLOWING
+                self._t_rx = t
+            else:
+                self.refused += 1.0
+                if self.state == FOLLOWING:
+                    self.state = STOPPING
+                    self.refused_stops += 1.0
+        if self.state == FOLLOWING and t - self._t_rx > self.timeout:
+            self.state = STOPPING
+            self.stale_stops += 1.0
+        if self.kind == VELOCITY:
+            self._unicycle(dt)
+        elif self.state == FOLLOWING:
+            self._extrapolate(t - self._t_rx)
+        else:
+            self._brake(dt)
+        h = self._h
+        out[0] = h[0]
+        out[1] = h[1]
+        out[2] = h[2]
+        out[3] = h[3]
+        out[4] = h[4]
+        out[5] = h[5]
+
+    def _accept(self, t: float) -> bool:
+        """The new packet within the limits (speed, acceleration; a pose within ``max_jump`` of the reference)."""
+        c = self._copy
+        if self.kind == VELOCITY:
+            if abs(c[3]) > self.max_speed or abs(c[4]) > self.max_angular_speed:
+                return False
+            self.v_cmd = c[3]
+            self.omega_cmd = c[4]
+            return True
+        if math.hypot(c[5], c[6]) > self.max_speed or math.hypot(c[7], c[8]) > self.max_accel:
+            return False
+        h = self._h
+        if self.state != WAITING and math.hypot(c[3] - h[0], c[4] - h[1]) > self.max_jump:
+            return False
+        p = self._p
+        i = 0
+        while i < 6:
+            p[i] = c[3 + i]
+            i += 1
+        return True
+
+    def _extrapolate(self, tau: float) -> None:
+        """Pose mode, following: the packet's h_d carried forward by its ḣ_d and ḧ_d."""
+        p = self._p
+        h = self._h
+        h[0] = p[0] + p[2] * tau + 0.5 * p[4] * tau * tau
+        h[1] = p[1] + p[3] * tau + 0.5 * p[5] * tau * tau
+        h[2] = p[2] + p[4] * tau
+        h[3] = p[3] + p[5] * tau
+        h[4] = p[4]
+        h[5] = p[5]
+
+    def _brake(self, dt: float) -> None:
+        """Pose mode, a controlled stop: the reference's speed falls at ``max_accel`` along its direction."""
+        h = self._h
+        speed = math.hypot(h[2], h[3])
+        if speed <= 0.0:
+            h[2] = h[3] = h[4] = h[5] = 0.0
+            if self.state == STOPPING:
+                self.state = AT_REST
+            return
+        ux = h[2] / speed
+        uy = h[3] / speed
+        new = speed - self.max_accel * dt
+        if new <= 0.0:  # noqa: PLR1730 - as above
+            new = 0.0
+        mean = 0.5 * (speed + new)
+        h[0] += ux * mean * dt
+        h[1] += uy * mean * dt
+        h[2] = ux * new
+        h[3] = uy * new
+        decel = -self.max_accel if new > 0.0 else 0.0
+        h[4] = ux * decel
+        h[5] = uy * decel
+
+    def _unicycle(self, dt: float) -> None:
+        """Velocity mode: v, ω toward the command (or to 0 when stopping) within the accelerations, then P_a of the
+        reference unicycle: ḣ = [v cos φ - a ω sin φ, v sin φ + a ω cos φ], ḧ its derivative."""
+        following = self.state == FOLLOWING
+        v_target = self.v_cmd if following else 0.0
+        w_target = self.omega_cmd if following else 0.0
+        dv = _toward(self.v, v_target, self.max_accel * dt)
+        dw = _toward(self.omega, w_target, self.max_angular_accel * dt)
+        v_dot = dv / dt if dt > 0.0 else 0.0
+        w_dot = dw / dt if dt > 0.0 else 0.0
+        v = self.v + dv
+        w = self.omega + dw
+        a = self.a
+        h = self._h
+        # Integrate with the mean of the old and new velocities of P_a (second order in dt).
+        c0 = math.cos(self.phi)
+        s0 = math.sin(self.phi)
+        xd0 = self.v * c0 - a * self.omega * s0
+        yd0 = self.v * s0 + a * self.omega * c0
+        self.phi += 0.5 * (self.omega + w) * dt
+        c = math.cos(self.phi)
+        s = math.sin(self.phi)
+        xd = v * c - a * w * s
+        yd = v * s + a * w * c
+        h[0] += 0.5 * (xd0 + xd) * dt
+        h[1] += 0.5 * (yd0 + yd) * dt
+        h[2] = xd
+        h[3] = yd
+        h[4] = v_dot * c - v * w * s - a * w_dot * s - a * w * w * c
+        h[5] = v_dot * s + v * w * c + a * w_dot * c - a * w * w * s
+        self.v = v
+        self.omega = w
+        if self.state == STOPPING and v == 0.0 and w == 0.0:
+            self.state = AT_REST
+
+    def counters(self) -> dict[str, float]:
+        """The stream's counters, for the run's report and log."""
+        return {
+            "reference_packets": self.packets,
+            "reference_bad_packets": self.bad_packets + self.refused,
+            "reference_stale_stops": self.stale_stops,
+            "reference_refused_stops": self.refused_stops,
+        }
+
+
+def _toward(x: float, target: float, step: float) -> float:
+    """The change that moves ``x`` toward ``target`` by at most ``step``."""
+    d = target - x
+    if d > step:
+        return step
+    if d < -step:
+        return -step
+    return d
