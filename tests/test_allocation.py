@@ -79,3 +79,9 @@ def test_waypoint_file_trajectory_allocates_nothing(probe: dict[str, Any], key: 
     # [trajectory] kind = "file" (the rounded-rectangle scenario): the segment cursor crosses knots, past segment 256,
     # with preallocated successors; Horner on the coefficients' Python floats.
     assert probe[key] == 0
+
+
+@pytest.mark.parametrize("key", ["eval_live_reference_velocity", "eval_live_reference_pose"])
+def test_the_live_reference_allocates_nothing_in_the_step(probe: dict[str, Any], key: str) -> None:
+    # [trajectory] kind = "live": packets taken from the seqlock, followed, gone stale, the controlled stop, resumed.
+    assert probe[key] == 0

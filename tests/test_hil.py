@@ -149,17 +149,21 @@ def test_a_stalled_loop_stops_on_its_command_gap_before_the_drives_watchdog(tmp_
             time.sleep(stall)
 
     log_path = tmp_path / "gap.mcap"
-    res = run_realtime(
-        load_scenario("line"),
-        duration=3.0,
-        stale_periods=lim.periods(h),
-        watchdog_timeout=lim.watchdog,
-        max_consecutive_overruns=lim.periods(h),
-        timeouts=lim.timeouts(),
-        on_tick=on_tick,
-        command_gap=lim.tolerance,
-        log_path=log_path,
-    )
+    for _attempt in range(3):  # a stall of the machine's own before the injected one says nothing: run again
+        stalled[0] = math.nan
+        res = run_realtime(
+            load_scenario("line"),
+            duration=3.0,
+            stale_periods=lim.periods(h),
+            watchdog_timeout=lim.watchdog,
+            max_consecutive_overruns=lim.periods(h),
+            timeouts=lim.timeouts(),
+            on_tick=on_tick,
+            command_gap=lim.tolerance,
+            log_path=log_path,
+        )
+        if stalled[0] == stalled[0]:  # the injected stall happened: this run is the one to judge
+            break
     note = f"{res.result}: {res.stop_reason}; {lim.describe()}"
     assert res.status == status.COMMAND_GAP, note
     assert res.stop_time > stalled[0], note  # the tick after the stall

@@ -262,7 +262,8 @@ def test_realtime_follows_a_sender_process_and_stops_under_control_when_it_quits
     """In real time against a sender process over UDP (50 Hz for 2 s, a malformed datagram every tenth): the robot
     drives while the stream lasts, then the stale stream brings it to rest; the run itself goes on to its end."""
     from hil.hil_run import run_realtime
-    from tests.rt_limits import STALL_STOP, judge, limits
+    from tests.rt_limits import STALL_STOP, limits
+    from tests.test_hil import judge_hil
 
     lim = limits("tracking")
     h = 0.001
@@ -287,16 +288,7 @@ def test_realtime_follows_a_sender_process_and_stops_under_control_when_it_quits
     assert sender, "the session never said where it listens"
     out, _ = sender[0].communicate(timeout=60)
     sent = int(out)
-    ls = res.loop_summary
-    ended = judge(
-        lim,
-        code=res.status,
-        reason=res.stop_reason,
-        period=ls.period,
-        loop_gap=ls.gap_max,
-        peer_gap=res.emulator_gap,
-        step_median=ls.duration_median,
-    )
+    ended = judge_hil(lim, res)
     c = res.counters
     # Everything the sender sent before the loop ended was taken or counted (UDP on loopback loses nothing here).
     assert 0 < c["reference_packets"] <= sent and c["reference_bad_packets"] >= c["reference_packets"] // 10 - 1

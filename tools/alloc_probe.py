@@ -168,6 +168,37 @@ def _probe_trajectory_file(get: Callable[[], int], steps: int, start: float = 20
     return _per_window(get, window, steps)
 
 
+def _probe_live_reference(get: Callable[[], int], steps: int, mode: str = "velocity") -> int:
+    """The live reference's ``eval_into`` at the control rate while packets arrive (50 Hz) and stop (stale: the
+    controlled stop to rest), in turn. The receiver's side is not the step's: the probe publishes into the seqlock as
+    the receiver thread does, with floats that exist already."""
+    from wmr_rt.live_reference import LiveReference
+
+    ref = LiveReference(mode, timeout=0.2, max_accel=1.0)
+    ref.start(0.0, 0.0, 0.0, 0.3)
+    slot = ref._slot
+    values = (0.3, 0.5, 0.0, 0.0, 0.0, 0.0) if mode == "velocity" else (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    h = 0.001
+    out = [0.0] * 6
+    state = [0.0, 0.0]  # loop time, step count
+
+    def window(n: int) -> None:
+        t, k = state
+        for _ in itertools.repeat(None, n):
+            if k % 20.0 == 0.0 and k % 1500.0 < 1000.0:  # 1 s of a 50 Hz stream, then 0.5 s without
+                slot[0] += 1.0
+                slot[2] += 1.0
+                slot[3], slot[4], slot[5], slot[6], slot[7], slot[8] = values
+                slot[0] += 1.0
+            ref.eval_into(t, out)
+            t += h
+            k += 1.0
+        state[0], state[1] = t, k
+
+    window(3000)
+    return _per_window(get, window, steps)
+
+
 def _probe_rig(
     get: Callable[[], int], models: int, steps: int, telemetry: bool = False, name: str | None = None
 ) -> int:
@@ -445,6 +476,8 @@ def child(steps: int) -> dict[str, Any]:
     out["step_file_trajectory"] = _probe_step(get, 10, steps, FILE_SCENARIO)
     out["tick_file_trajectory"] = _probe_rig(get, 10, steps, name=FILE_SCENARIO)
     out["eval_file_trajectory"] = _probe_trajectory_file(get, steps)
+    out["eval_live_reference_velocity"] = _probe_live_reference(get, steps, "velocity")
+    out["eval_live_reference_pose"] = _probe_live_reference(get, steps, "pose")
     out["raw_socket_per_frame"] = _probe_raw_socket(get, 2000) / 2000
     out["python_can_virtual_per_frame"] = _probe_python_can(get, 2000)
     out["gc_collections"] = [s["collections"] - b for s, b in zip(gc.get_stats(), gc_before, strict=True)]

@@ -1,6 +1,7 @@
 """The fault campaign: every injected fault, in lockstep and in real time, and what the controller did about it.
 
     python -m tools.fault_campaign [--mode lockstep|realtime|both] [--quick] [--out out/faults]
+                                   [--workers N | --dask tcp://host:8786]
 
 For each case the table gives: whether the fault was detected and how long that took (from the injection), the
 time to zero torque at the drives after the detection (in control periods; "sent" when no drive is left to
@@ -12,6 +13,8 @@ Detection means the controller saw it: a safe stop with its reason (stale feedba
 own error text), or one of the loop's fault counters moving (:meth:`wmr_rt.control_loop.ControlLoop.counters`),
 or, for a payload change, the active model's identification cost J (55) doubling; a detector that fires in the
 same mode's fault-free baseline run after the same injection time counts as a false alarm, not a detection.
+The lockstep runs go to the campaign engine (:mod:`hil.campaign.engine`: a process pool of ``--workers``, one per
+CPU by default, or a Dask cluster); the real-time runs run after them, one at a time in this process.
 Real-time runs use ``stale_periods = 50`` (this VM stalls for tens of milliseconds) and skip the faults whose only
 trace is timing irregularity (latency, reordering): against the real-time loop's own jitter they are invisible to
 a controller without timestamps.
@@ -35,11 +38,13 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.campaign.engine import EngineError, Executor, SerialExecutor, make_executor
 from hil.emulator_main import spawned
 from hil.faults import FaultSpec
 from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import Scenario, load_scenario
 from wmr_rt.bringup import Timeouts
+from wmr_rt.cli_args import int_range_arg
 from wmr_rt.control_loop import ControlLoop
 from wmr_rt.flightlog.reader import LogError, load
 from wmr_rt.outputs import OutputError, check_writable_dir
@@ -145,6 +150,13 @@ class Row:
     loop_gap: float = math.nan  # [s] the controller loop's longest gap between ticks
     emulator_gap: float = math.nan  # [s] the emulator's
     step_median: float = math.nan  # [s] the controller's median step duration
+    # What the run measured, judged against the baseline afterwards (judge()): the stop's loop time, when the
+    # case's detector first fired after the injection, and the drives' zero torque from the injection on.
+    stop_time: float = math.nan
+    t_fired: float = math.nan
+    zero_at: float = math.nan
+    emulator_dead: bool = False
+    judged: bool = False  # judge() has turned the raw figures into detected / t_detect / zero torque
 
     def goals_met(self, case: Case) -> bool:
         """Detected (when a fault was injected), no crash, a readable log, and the zero-torque goal."""
@@ -264,6 +276,19 @@ def run_case(
 ) -> Row:
     """Run one case in one timing mode; never raises (a crash is a row). A detector that fires in the same mode's
     ``baseline`` run after the case's injection time is a false alarm there and detects nothing."""
+    return judge(case, execute_case(case, mode, out_dir, sc, start_default, rt), sc, start_default, baseline)
+
+
+def execute_case(
+    case: Case,
+    mode: str,
+    out_dir: Path,
+    sc: Scenario,
+    start_default: float = START,
+    rt: RealtimeLimits = RealtimeLimits(),
+) -> Row:
+    """The run of one case in one mode and what it measured, not yet judged against the baseline (:func:`judge`):
+    the part that runs on a campaign engine's worker. Never raises (a crash is a row)."""
     row = Row(case.name, mode)
     log_path = out_dir / f"{mode}-{case.name.replace(' ', '_').replace('%', 'pct').replace('+', '')}.mcap"
     log_path.unlink(missing_ok=True)
@@ -301,42 +326,56 @@ def run_case(
                 log_path=log_path,
                 on_tick=lambda t, emu, loop: mon(t, loop),
             )
-        h = sc.controller.period
         row.final = res.result + " | " + ", ".join(s.split(": ", 1)[1] for s in res.axis_states)
         row.stop_reason = res.stop_reason
         row.counters = res.counters
         row.status = res.status
-        if case.detect == "stop":
-            t_det = res.stop_time
-        else:
-            t_det = mon.first_fired(case.detect, start)
-            if baseline is not None and not math.isnan(baseline.first_fired(case.detect, start)):
-                row.false_alarm = True
-                t_det = math.nan  # the baseline fires it too: not a detection
-        row.detected = not math.isnan(t_det)
-        row.t_detect = t_det - start
-        # It stopped before the fault: that detected nothing. (Real time: the robot's and the emulator's loop times
-        # come from two threads, a few periods apart.)
-        if row.detected and row.t_detect < -(CLOCK_SKEW if realtime else 1e-9):
-            row.detected = False
-            row.final = f"stopped before the injection ({res.stop_reason}) | " + row.final
-        if row.detected and not math.isnan(res.stop_time) and res.injector is not None:
+        row.stop_time = res.stop_time
+        row.t_fired = res.stop_time if case.detect == "stop" else mon.first_fired(case.detect, start)
+        if res.injector is not None:
             # Zero from the first period both drives applied zero torque to the end (>= the injection): negative
-            # when a drive disarmed itself before the controller noticed.
-            z = res.injector.zero_torque_time(start)
-            if math.isnan(z):
-                # No drive left to apply it (the emulator died), or the drives never stopped (a failure).
-                row.zero_note = "sent" if res.injector.dead else "never"
-            else:
-                row.zero_periods = round((z - res.stop_time) / h)
-                if row.zero_periods > PERIODS_GOAL and "bus_error" in res.stop_reason:
-                    row.zero_note = "drive watchdog"
+            # when a drive disarmed itself before the controller noticed. NaN: no drive left to apply it (the
+            # emulator died), or the drives never stopped (a failure).
+            row.zero_at = res.injector.zero_torque_time(start)
+            row.emulator_dead = res.injector.dead
         row.peak_error = _peak_error(res, start)
         row.log_ok, row.log_note = _check_log(log_path, case.expect_stop)
     except Exception as exc:  # a crash is a result here: it is what the campaign looks for
         row.crashed = f"{type(exc).__name__}: {exc}"
         row.log_ok, row.log_note = _check_log(log_path, case.expect_stop) if log_path.exists() else (False, "none")
         traceback.print_exc()
+    return row
+
+
+def judge(case: Case, row: Row, sc: Scenario, start_default: float = START, baseline: _Monitor | None = None) -> Row:
+    """Turn a run's raw figures (:func:`execute_case`) into the row's verdict: detected or not and when, against
+    the same mode's ``baseline`` (a detector that fires there too after the case's injection time is a false alarm
+    and detects nothing), and the zero torque at the drives. Runs in the campaign's own process."""
+    if row.crashed or row.judged or case.process_kill:
+        return row
+    row.judged = True
+    f = case.fault
+    start = f.start if f is not None else start_default
+    realtime = row.mode == "realtime"
+    t_det = row.t_fired
+    if case.detect != "stop" and baseline is not None and not math.isnan(baseline.first_fired(case.detect, start)):
+        row.false_alarm = True
+        t_det = math.nan  # the baseline fires it too: not a detection
+    row.detected = not math.isnan(t_det)
+    row.t_detect = t_det - start
+    # It stopped before the fault: that detected nothing. (Real time: the robot's and the emulator's loop times
+    # come from two threads, a few periods apart.)
+    if row.detected and row.t_detect < -(CLOCK_SKEW if realtime else 1e-9):
+        row.detected = False
+        row.final = f"stopped before the injection ({row.stop_reason}) | " + row.final
+    if row.detected and not math.isnan(row.stop_time) and f is not None:
+        h = sc.controller.period
+        if math.isnan(row.zero_at):
+            row.zero_note = "sent" if row.emulator_dead else "never"
+        else:
+            row.zero_periods = round((row.zero_at - row.stop_time) / h)
+            if row.zero_periods > PERIODS_GOAL and "bus_error" in row.stop_reason:
+                row.zero_note = "drive watchdog"
     return row
 
 
@@ -403,34 +442,48 @@ def _run_process_kill(case: Case, row: Row, log_path: Path, sc: Scenario, start:
     return row
 
 
+def _execute_item(item: tuple[Case, str, Path, Scenario, float, RealtimeLimits]) -> Row:
+    """One run on a campaign engine's worker (a module-level function: it pickles by name)."""
+    return execute_case(*item)
+
+
 def run_campaign(
-    modes: tuple[str, ...], quick: bool, out_dir: Path, progress: Callable[[str], None] | None = None
+    modes: tuple[str, ...],
+    quick: bool,
+    out_dir: Path,
+    progress: Callable[[str], None] | None = None,
+    executor: Executor | None = None,
 ) -> list[tuple[Case, Row]]:
-    """Every case in every mode it supports; each mode's baseline first, whose fired detectors are false alarms
-    (kept in its row's ``fired``) and detect nothing in that mode's other cases."""
+    """Every case in every mode it supports, each mode's baseline first; the baseline's fired detectors are false
+    alarms and detect nothing in that mode's other cases (judged once every run is back).
+
+    The lockstep runs go to ``executor`` (:mod:`hil.campaign.engine`; default: serially in this process): each
+    writes its own flight log into ``out_dir`` (on a Dask cluster, a folder every worker writes to). The real-time
+    runs always run serially in this process, after the lockstep ones: their timing needs the machine to itself."""
     out_dir.mkdir(parents=True, exist_ok=True)
     sc = load_scenario("paper-multi")
     start = QUICK_START if quick else START
-    rows: list[tuple[Case, Row]] = []
     all_cases = cases(quick)
     baseline = next(c for c in all_cases if c.fault is None and not c.process_kill)
-    monitors: dict[str, _Monitor | None] = {}
-    for mode in modes:
-        if progress is not None:
-            progress(f"{mode:9} {baseline.name}")
-        row = run_case(baseline, mode, out_dir, sc, start)
-        monitors[mode] = row.monitor
-        rows.append((baseline, row))
-    for case in all_cases:
-        if case is baseline:
-            continue
-        for mode in modes:
-            if mode not in case.modes:
-                continue
+    order = [(baseline, mode) for mode in modes]
+    order += [(c, m) for c in all_cases if c is not baseline for m in modes if m in c.modes]
+    raw: dict[int, Row] = {}
+    rt = RealtimeLimits()
+    for mode, ex in (("lockstep", executor or SerialExecutor()), ("realtime", SerialExecutor())):
+        picked = [i for i, (_, m) in enumerate(order) if m == mode]
+        items = [(order[i][0], mode, out_dir, sc, start, rt) for i in picked]
+
+        def done(k: int, row: Row, picked: list[int] = picked) -> None:
+            raw[picked[k]] = row
             if progress is not None:
-                progress(f"{mode:9} {case.name}")
-            rows.append((case, run_case(case, mode, out_dir, sc, start, monitors[mode])))
-    return rows
+                progress(f"{row.mode:9} {row.case}")
+
+        ex.map(_execute_item, items, done)
+    monitors = {mode: raw[i].monitor for i, (c, mode) in enumerate(order) if c is baseline}
+    return [
+        (case, judge(case, raw[i], sc, start, None if case is baseline else monitors[mode]))
+        for i, (case, mode) in enumerate(order)
+    ]
 
 
 def _fmt(x: float, scale: float = 1.0, spec: str = ".1f") -> str:
@@ -470,6 +523,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--mode", choices=("lockstep", "realtime", "both"), default="both")
     ap.add_argument("--quick", action="store_true", help="the payload step at 8 s instead of 30 s")
     ap.add_argument("--out", type=Path, default=Path("out/faults"), help="folder of the flight logs")
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers",
+        type=int_range_arg(1, 1024, "workers"),
+        default=None,
+        help="processes for the lockstep runs (default: one per CPU; 1: serially); real time runs alone",
+    )
+    where.add_argument(
+        "--dask", metavar="ADDRESS", default=None, help="the lockstep runs on a Dask cluster (tcp://host:8786)"
+    )
     args = ap.parse_args(argv)
     try:
         check_writable_dir(args.out, "--out folder")
@@ -478,7 +541,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     modes = ("lockstep", "realtime") if args.mode == "both" else (args.mode,)
     t0 = time.monotonic()
-    rows = run_campaign(modes, args.quick, args.out, lambda s: print(f"  running {s}", file=sys.stderr, flush=True))
+    executor = make_executor(args.workers, args.dask)
+    try:
+        rows = run_campaign(
+            modes, args.quick, args.out, lambda s: print(f"  ran {s}", file=sys.stderr, flush=True), executor
+        )
+    except EngineError as exc:
+        print(f"fault_campaign: error: {exc}", file=sys.stderr)
+        return 1
     print(format_table(rows))
     alarms = [f"{c.name} ({r.mode})" for c, r in rows if r.false_alarm]
     print(f"false alarms (the case's detector fires in the same mode's baseline too): {', '.join(alarms) or 'none'}")

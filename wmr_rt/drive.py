@@ -215,16 +215,7 @@ class DriveIO:
         a non-finite one (NaN, +-inf) becomes 0 N m and is counted in ``nonfinite_commands``. A NaN would pass
         any min/max clamp (every comparison with it is false) and reach the drive; an infinity is no torque
         anyone asked for either, so it stops the wheel rather than driving it at its limit (decision D44)."""
-        m = tau * w.to_motor_torque
-        lim = w.limit
-        w.saturated = False
-        if not -lim <= m <= lim:  # beyond the limit, or NaN (false whatever it is compared with)
-            if _isfinite(m):
-                m = lim if m > 0.0 else -lim
-                w.saturated = True
-            else:
-                m = 0.0
-                w.nonfinite_commands += 1.0
+        m = _bounded(w, tau * w.to_motor_torque, w.limit)
         data = w.slot.data
         _pack_torque(data, 0, m)
         m32 = _unpack_torque(data)[0]  # what the drive will decode
@@ -242,16 +233,7 @@ class DriveIO:
     def _encode_velocity(w: Wheel, speed: float) -> None:
         """As :meth:`_encode` for a speed: beyond ``vel_limit``, clamped (``saturated``); NaN or infinite, 0 turns/s
         (counted in ``nonfinite_commands``)."""
-        m = speed * w.to_motor_vel
-        lim = w.vel_limit
-        w.saturated = False
-        if not -lim <= m <= lim:
-            if _isfinite(m):
-                m = lim if m > 0.0 else -lim
-                w.saturated = True
-            else:
-                m = 0.0
-                w.nonfinite_commands += 1.0
+        m = _bounded(w, speed * w.to_motor_vel, w.vel_limit)
         data = w.slot.data
         _pack_vel(data, 0, m, 0.0)
         m32 = _unpack_vel(data)[0]  # what the drive will decode
@@ -270,3 +252,16 @@ class DriveIO:
         else:
             self.encode(0.0, 0.0)
         return self.send()
+
+
+def _bounded(w: Wheel, m: float, lim: float) -> float:
+    """A command ``m`` at the motor within +-``lim``: beyond it, clamped (``w.saturated``); NaN or infinite, 0 (counted
+    in ``w.nonfinite_commands``). The one clamp of every command that leaves for a drive (decision D44)."""
+    w.saturated = False
+    if -lim <= m <= lim:  # false beyond the limit, and for NaN whatever it is compared with
+        return m
+    if _isfinite(m):
+        w.saturated = True
+        return lim if m > 0.0 else -lim
+    w.nonfinite_commands += 1.0
+    return 0.0
