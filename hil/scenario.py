@@ -1,4 +1,5 @@
-"""Scenario files: robot, true plant, controller, trajectory, initial pose, duration and rates, in one TOML.
+"""Scenario files: robot, true plant, controller, trajectory, initial pose, duration and rates, in one TOML (and,
+optionally, the emulated drives' encoder model: ``[emulator]``, :class:`EmulatorParams`).
 
 Scenarios shipped with the package live in ``hil/scenarios/`` and are addressed by name (``paper-multi``);
 any other argument is read as a path. Every table is validated; errors name the file, the table and the key.
@@ -51,8 +52,9 @@ class SimParams:
     plant_substeps: int = field(default=1, metadata=quantity("", 1, 1000))
 
 
-#: The encoder model's largest resolution [counts/turn]: 2^24 (beyond ODrive's absolute encoders' 2^14-2^20).
-MAX_ENCODER_CPR = 1 << 24
+#: The encoder model's largest resolution [counts/turn]: 2^18 (ODrive 3.x counts an incremental encoder with a 16-bit
+#: timer, so below 32768 counts per 8 kHz cycle: 1000 turns/s at 2^18).
+MAX_ENCODER_CPR = 1 << 18
 
 #: The PLL bandwidth's bound [rad/s]: the firmware's stability check at ODrive 3.x's 8 kHz (pll_kp = 2 bandwidth must
 #: stay under the loop rate: ERROR_UNSTABLE_GAIN).

@@ -173,7 +173,9 @@ def test_the_shipped_example_specs_plan() -> None:
     assert {p.stem for p in specs} >= {"paper-comparison", "payload-step", "random-payloads", "torque-limits"}
     for path in specs:
         runs = plan(load_spec(path))
-        assert runs and {r.controller for r in runs} >= {"paper-single", "paper-multi"}, path
+        # Each compares the paper's law with one and with ten models (the comparison: on the encoder-model drives).
+        controllers = {r.controller.removesuffix("-encoder") for r in runs}
+        assert runs and controllers >= {"paper-single", "paper-multi"}, path
 
 
 # --- seeding ----------------------------------------------------------------------------------------------------

@@ -1,6 +1,8 @@
 """Tune every controller that has gains by one procedure; print the step tests, the grid and the pick.
 
     python -m tools.tune_baseline [--kinds velocity,fixed,adaptive] [--duration 160] [--jobs 1]
+                                  [--scenario KIND=SCENARIO ...] [--reference SCENARIO ...]
+                                  [--step-scale 1] [--step-time 1]
 
 The three ``[controller] kind`` values of the paper scenario (the figure-eight of section 4, one model with the
 initial estimate [20, 7, 3]) are tuned the same way, each on its own pair of gains (P, I):
@@ -13,7 +15,7 @@ initial estimate [20, 7, 3]) are tuned the same way, each on its own pair of gai
 The procedure is ODrive's own tuning guidance (docs/control.rst "Tuning", firmware 0.5.6), on the emulated robot:
 
 1. I = 0; from the default (ODrive's vel_gain 1/6; the paper's K_v 10) raise P by 30 % per iteration until a small
-   step of the wheel-speed reference (forward 1 mm/s, then turning 10 mrad/s, from rest) makes the response vibrate:
+   step of the wheel-speed reference (forward 0.1 m/s, then turning 1 rad/s, from rest) makes the response vibrate:
    its error changes sign (three times, beyond 0.1 % of the step) at the loop's own rate (the drive's 8 kHz cycle;
    the control period for the dynamic law);
 2. back P off to 50 % of that vibrating value;
@@ -22,8 +24,16 @@ The procedure is ODrive's own tuning guidance (docs/control.rst "Tuning", firmwa
    ||h~|| from 20 s to the end of the nominal paper scenario in lockstep (the robot's session against the emulated
    drives over the in-process bus, as ``wmr-rt demo``). A run that does not complete scores infinity.
 
-Prints each kind's step tests, its grid (RMS ||h~|| 0-5 s and 20 s-end, the run's result) and its pick, then the
-three picks side by side.
+The emulated drives are the scenario's (its ``[emulator]`` table): with an encoder model (``encoder_cpr`` > 0) the
+step tests and the runs see the drives' PLL estimates, in both the drives' velocity loop and the robot's law;
+with ``encoder_cpr = 0`` the exact wheel speeds. ``--scenario KIND=SCENARIO`` tunes a kind on another scenario (a
+shipped name or a path; default: paper-velocity, paper-fixed, paper-adaptive); ``--reference SCENARIO`` adds
+lockstep runs of scenarios as they are (e.g. the paper's own gains: paper-single-encoder) to the final table.
+``--step-scale`` and ``--step-time`` change the step tests' size and length (a sensitivity check of steps 1-3; a step
+below the encoder's velocity resolution, 1 mm/s, dithers and never settles within 2 %, which gives I = 0).
+
+Prints each kind's emulator, step tests, its grid (RMS ||h~|| 0-5 s and 20 s-end, the run's result) and its pick,
+then the picks side by side, and the references.
 """
 
 from __future__ import annotations
@@ -31,7 +41,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 
@@ -42,6 +52,7 @@ from hil.hil_run import run_lockstep
 from hil.scenario import Scenario, load_scenario
 from wmr_rt.adaptive import ModelBank
 from wmr_rt.config import ControllerConfig, VelocityLoopConfig
+from wmr_rt.config_loader import ConfigError
 from wmr_rt.odrive_can import (
     ENCODER_ESTIMATES,
     INPUT_TORQUE,
@@ -65,9 +76,12 @@ RAISE = 1.3  # P per iteration of step 1
 BACK_OFF = 0.5  # step 2
 P_GRID = (0.25, 0.5, 1.0)
 I_GRID = (0.25, 1.0, 4.0)
-STEP_V = 1e-3  # [m/s] the forward step of the step tests
-STEP_W = 1e-2  # [rad/s] the turning step
-STEP_TIME = 0.2  # [s] of each step test
+# The test steps are sized to what the drives' encoder resolves: at 8192 counts a turn the PLL's speed moves in steps
+# of about 14 mm/s at the wheel, so a 1 mm/s step only dithers and never settles (the integrator came out 0 for
+# every controller). A tenth of the figure-eight's speed, and a second to settle in (decision D62).
+STEP_V = 0.1  # [m/s] the forward step of the step tests
+STEP_W = 1.0  # [rad/s] the turning step
+STEP_TIME = 1.0  # [s] of each step test
 SIGN_CHANGES = 3  # sign changes of the error that make a response "vibrate"
 NOISE = 1e-3  # of the step: smaller errors are not counted as sign changes
 SETTLE_BAND = 0.02  # of the step
@@ -109,10 +123,27 @@ class StepResponse:
         return (last + 2) * self.dt if last + 1 < len(self.error) else math.inf
 
 
+@dataclass(frozen=True)
+class Steps:
+    """The step tests' reference steps and length (the procedure's defaults: :data:`STEP_V`, :data:`STEP_W`,
+    :data:`STEP_TIME`; ``--step-scale`` and ``--step-time`` change them, for a sensitivity check)."""
+
+    v: float = STEP_V  # [m/s]
+    w: float = STEP_W  # [rad/s]
+    time: float = STEP_TIME  # [s]
+
+    def text(self) -> str:
+        """In words."""
+        return f"forward {self.v * 1e3:g} mm/s, turning {self.w * 1e3:g} mrad/s, {self.time:g} s"
+
+
+DEFAULT_STEPS = Steps()
+
+
 # --- step tests --------------------------------------------------------------------------------------------------
 
 
-def _velocity_step(sc: Scenario, p: float, i: float, forward: bool) -> StepResponse:
+def _velocity_step(sc: Scenario, p: float, i: float, forward: bool, steps: Steps = DEFAULT_STEPS) -> StepResponse:
     """The emulated drives (firmware model, 8 kHz PI) on the plant at rest: gains (p, i), then a step of the wheel
     speeds (forward or turning), sampled every drive cycle."""
     axis_rate = ODRIVE3_LOOP_RATE
@@ -127,8 +158,8 @@ def _velocity_step(sc: Scenario, p: float, i: float, forward: bool) -> StepRespo
         watchdog_timeout=0.0, torques_period=0.0, loop_rate=axis_rate,
     )  # fmt: skip
     robot = sc.robot
-    v = STEP_V if forward else 0.0
-    w = 0.0 if forward else STEP_W
+    v = steps.v if forward else 0.0
+    w = 0.0 if forward else steps.w
     speeds = ((v + robot.b * w) / robot.r, (v - robot.b * w) / robot.r)  # wheel rad/s, right and left
     for axis, wheel, speed in zip(emu.axes, emu.wheels, speeds, strict=True):
         node = axis.node_id
@@ -141,17 +172,17 @@ def _velocity_step(sc: Scenario, p: float, i: float, forward: bool) -> StepRespo
         motor = speed * wheel.direction * wheel.gear_ratio / (2.0 * math.pi)
         emu.on_frame(arbitration_id(node, Cmd.SET_INPUT_VEL), INPUT_VEL.pack(motor, 0.0))
     plant = emu.plant
-    n = round(STEP_TIME / ctrl.period)
+    n = round(steps.time / ctrl.period)
     err = []
     for k in range(1, n + 1):
         emu.advance_to(k * ctrl.period)
-        err.append((v - plant.v) / STEP_V if forward else (w - plant.omega) / STEP_W)
+        err.append((v - plant.v) / steps.v if forward else (w - plant.omega) / steps.w)
         if not math.isfinite(err[-1]) or abs(err[-1]) > 1e6:
             break
     return StepResponse(ctrl.period, tuple(err))
 
 
-def _dynamic_step(sc: Scenario, p: float, i: float, forward: bool) -> StepResponse:
+def _dynamic_step(sc: Scenario, p: float, i: float, forward: bool, steps: Steps = DEFAULT_STEPS) -> StepResponse:
     """The dynamic law (18)-(28) of the scenario's model bank at its control period, K_v = p, lambda = i / p, on the
     emulated drives in torque mode (the scenario's ``[emulator]``: with an encoder model the law sees the drives'
     PLL estimates) and the plant at rest, then a step of (v_d, omega_d), sampled every control period. The law reads
@@ -176,14 +207,14 @@ def _dynamic_step(sc: Scenario, p: float, i: float, forward: bool) -> StepRespon
     plant = emu.plant
     h = cfg.period
     emu.advance_to(0.0)  # the drives' first estimates
-    v_d = STEP_V if forward else 0.0
-    w_d = 0.0 if forward else STEP_W
+    v_d = steps.v if forward else 0.0
+    w_d = 0.0 if forward else steps.w
     wheels = emu.wheels
     to_wheel = [w.direction * 2.0 * math.pi / w.gear_ratio for w in wheels]  # motor turns -> wheel rad (drive.py)
     to_motor = [w.direction / w.gear_ratio for w in wheels]  # wheel N m -> motor N m
     nodes = [a.node_id for a in emu.axes]
     ids = [arbitration_id(node, Cmd.SET_INPUT_TORQUE) for node in nodes]
-    n = round(STEP_TIME / h)
+    n = round(steps.time / h)
     err = []
     for k in range(1, n + 1):
         w_r = to_wheel[0] * estimates[nodes[0]][1]
@@ -199,16 +230,18 @@ def _dynamic_step(sc: Scenario, p: float, i: float, forward: bool) -> StepRespon
         emu.on_frame(ids[0], INPUT_TORQUE.pack(to_motor[0] * tau_r))
         emu.on_frame(ids[1], INPUT_TORQUE.pack(to_motor[1] * tau_l))
         emu.advance_to(k * h)
-        err.append((v_d - plant.v) / STEP_V if forward else (w_d - plant.omega) / STEP_W)
+        err.append((v_d - plant.v) / steps.v if forward else (w_d - plant.omega) / steps.w)
         if not math.isfinite(err[-1]) or abs(err[-1]) > 1e6:
             break
     return StepResponse(h, tuple(err))
 
 
-def step_tests(kind: str, sc: Scenario, p: float, i: float = 0.0) -> tuple[StepResponse, StepResponse]:
+def step_tests(
+    kind: str, sc: Scenario, p: float, i: float = 0.0, steps: Steps = DEFAULT_STEPS
+) -> tuple[StepResponse, StepResponse]:
     """The forward and the turning step response of ``kind`` with gains (p, i)."""
     test = _velocity_step if kind == "velocity" else _dynamic_step
-    return test(sc, p, i, True), test(sc, p, i, False)
+    return test(sc, p, i, True, steps), test(sc, p, i, False, steps)
 
 
 @dataclass(frozen=True)
@@ -223,17 +256,17 @@ class Procedure:
     iterations: int
 
 
-def procedure(kind: str, sc: Scenario) -> Procedure:
+def procedure(kind: str, sc: Scenario, steps: Steps = DEFAULT_STEPS) -> Procedure:
     """ODrive's tuning guidance on ``kind``'s loop (steps 1-3 of the module's docstring)."""
     p = DEFAULT_GAINS[kind][0]
     it = 1
-    while not any(r.vibrates for r in step_tests(kind, sc, p)):
+    while not any(r.vibrates for r in step_tests(kind, sc, p, steps=steps)):
         if it >= MAX_ITERATIONS:
             raise RuntimeError(f"{kind}: no vibration up to P = {p:g}")
         p *= RAISE
         it += 1
     backed = BACK_OFF * p
-    settle = max(r.settling_time for r in step_tests(kind, sc, backed))
+    settle = max(r.settling_time for r in step_tests(kind, sc, backed, steps=steps))
     bw = 1.0 / settle
     return Procedure(p, backed, settle, bw, 0.5 * bw * backed, it)
 
@@ -269,15 +302,33 @@ class Score:
         return self.rms_20_end if ok else math.inf
 
 
-def score(kind: str, p: float, i: float, label: str, duration: float | None) -> Score:
-    """Run ``kind``'s scenario with gains (p, i) in lockstep and measure it."""
-    sc = with_gains(kind, load_scenario(SCENARIOS[kind]), p, i)
+def score(kind: str, p: float, i: float, label: str, duration: float | None, scenario: str | None = None) -> Score:
+    """Run ``kind``'s scenario (``scenario``, default :data:`SCENARIOS`'s) with gains (p, i) in lockstep and measure
+    it."""
+    sc = with_gains(kind, load_scenario(scenario or SCENARIOS[kind]), p, i)
+    return _measure(kind, p, i, label, sc, duration)
+
+
+def reference(name: str, duration: float | None) -> Score:
+    """Run scenario ``name`` as it is in lockstep and measure it (a reference row: its own gains)."""
+    return _measure("reference", math.nan, math.nan, name, load_scenario(name), duration)
+
+
+def _measure(kind: str, p: float, i: float, label: str, sc: Scenario, duration: float | None) -> Score:
     try:
         res = run_lockstep(sc, duration=duration)
     except Exception as exc:  # a refused configuration or a blown-up run: this point loses
         return Score(kind, p, i, label, math.nan, math.nan, f"{type(exc).__name__}: {exc}")
     m = metrics.compute(res.sim)
     return Score(kind, p, i, label, m.rms_h_0_5, m.rms_h_20_end, res.result)
+
+
+def emulator_text(sc: Scenario) -> str:
+    """The scenario's emulated encoder, in words."""
+    em = sc.emulator
+    if em.encoder_cpr == 0:
+        return "ideal encoder (encoder_cpr = 0: the exact wheel speeds)"
+    return f"encoder {em.encoder_cpr} CPR, PLL bandwidth {em.pll_bandwidth:g} rad/s"
 
 
 def grid(kind: str, proc: Procedure) -> list[tuple[float, float, str]]:
@@ -293,28 +344,41 @@ def _units(kind: str) -> tuple[str, str]:
     return "K_v [-]", "K_v lambda [1/s]"
 
 
+def _parallel(fn: Callable[..., Score], args: list[tuple[object, ...]], jobs: int) -> list[Score]:
+    if jobs > 1 and len(args) > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as ex:
+            return list(ex.map(fn, *zip(*args, strict=True)))
+    return [fn(*a) for a in args]
+
+
 def tune(
-    kinds: Sequence[str], duration: float | None, jobs: int, out: Callable[[str], None] = print
+    kinds: Sequence[str],
+    duration: float | None,
+    jobs: int,
+    out: Callable[[str], None] = print,
+    scenarios: Mapping[str, str] | None = None,
+    references: Sequence[str] = (),
+    steps: Steps = DEFAULT_STEPS,
 ) -> dict[str, Score]:
-    """Run the procedure and the grid for every kind; print as it goes; return the picks."""
+    """Run the procedure and the grid for every kind (on ``scenarios[kind]``, default :data:`SCENARIOS`'s), then
+    the ``references`` as they are; print as it goes; return the picks."""
     picks: dict[str, Score] = {}
+    names = {**SCENARIOS, **(scenarios or {})}
+    if steps != DEFAULT_STEPS:
+        out(f"step tests: {steps.text()} (the procedure's: {DEFAULT_STEPS.text()})\n")
     for kind in kinds:
-        sc = load_scenario(SCENARIOS[kind])
-        proc = procedure(kind, sc)
+        name = names[kind]
+        sc = load_scenario(name)
         pu, iu = _units(kind)
-        out(f"== {kind} ({SCENARIOS[kind]}): P = {pu}, I = {iu}")
+        out(f"== {kind} ({name}): P = {pu}, I = {iu}; emulator: {emulator_text(sc)}")
+        proc = procedure(kind, sc, steps)
         out(
             f"step 1: vibrates at P = {proc.vibrating_p:.6g} (iteration {proc.iterations}, x{RAISE:g} from "
             f"{DEFAULT_GAINS[kind][0]:.6g}); step 2: P = {proc.p:.6g}; step 3: settling {proc.settling_time * 1e3:.3f} "
             f"ms, bandwidth {proc.bandwidth:.4g} Hz, I = {proc.i:.6g}"
         )
         points = grid(kind, proc)
-        args = [(kind, p, i, label, duration) for p, i, label in points]
-        if jobs > 1:
-            with ProcessPoolExecutor(max_workers=jobs) as ex:
-                scores = list(ex.map(score, *zip(*args, strict=True)))
-        else:
-            scores = [score(*a) for a in args]
+        scores = _parallel(score, [(kind, p, i, label, duration, name) for p, i, label in points], jobs)
         out(f"{'point':>16} {'P':>12} {'I':>12} {'RMS 0-5 s [m]':>14} {'RMS 20 s-end [m]':>17}  result")
         for s in scores:
             out(f"{s.label:>16} {s.p:12.6g} {s.i:12.6g} {s.rms_0_5:14.4e} {s.rms_20_end:17.4e}  {s.result}")
@@ -327,6 +391,12 @@ def tune(
     out(f"{'kind':>10} {'P':>12} {'I':>12} {'RMS 0-5 s [m]':>14} {'RMS 20 s-end [m]':>17}")
     for kind, s in picks.items():
         out(f"{kind:>10} {s.p:12.6g} {s.i:12.6g} {s.rms_0_5:14.4e} {s.rms_20_end:17.4e}")
+    if references:
+        out("\nreferences (lockstep, the scenarios as they are):")
+        out(f"{'scenario':>24} {'emulator':>52} {'RMS 0-5 s [m]':>14} {'RMS 20 s-end [m]':>17}  result")
+        for ref in _parallel(reference, [(r, duration) for r in references], jobs):
+            emulator = emulator_text(load_scenario(ref.label))
+            out(f"{ref.label:>24} {emulator:>52} {ref.rms_0_5:14.4e} {ref.rms_20_end:17.4e}  {ref.result}")
     return picks
 
 
@@ -336,14 +406,49 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--kinds", default=",".join(KINDS), help=f"comma-separated, of {', '.join(KINDS)}")
     ap.add_argument("--duration", type=float, default=None, help="robot time [s] of each run (default: the scenario's)")
     ap.add_argument("--jobs", type=int, default=1, help="grid runs in parallel processes (default 1)")
+    ap.add_argument(
+        "--scenario",
+        action="append",
+        default=[],
+        metavar="KIND=SCENARIO",
+        help="tune KIND on SCENARIO (a shipped name or a path) instead of its default; repeatable",
+    )
+    ap.add_argument(
+        "--reference",
+        action="append",
+        default=[],
+        metavar="SCENARIO",
+        help="also run SCENARIO as it is (its own gains) and list it at the end; repeatable",
+    )
+    ap.add_argument(
+        "--step-scale",
+        type=float,
+        default=1.0,
+        help=f"scale both test steps (default 1: {DEFAULT_STEPS.text().rsplit(', ', 1)[0]}); a sensitivity check",
+    )
+    ap.add_argument("--step-time", type=float, default=STEP_TIME, help=f"[s] of each step test (default {STEP_TIME:g})")
     args = ap.parse_args(argv)
+    if not (0.0 < args.step_scale <= 1e4 and 0.0 < args.step_time <= 60.0):
+        ap.error("--step-scale must be in (0, 10000] and --step-time in (0, 60] s")
+    steps = Steps(STEP_V * args.step_scale, STEP_W * args.step_scale, args.step_time)
     kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
     bad = [k for k in kinds if k not in KINDS]
     if bad or not kinds:
         ap.error(f"--kinds: expected some of {', '.join(KINDS)}, got {args.kinds!r}")
     if args.duration is not None and not args.duration > 20.0:
         ap.error("--duration: the score is RMS ||h~|| after 20 s: give more than 20 s")
-    tune(kinds, args.duration, max(1, args.jobs))
+    scenarios: dict[str, str] = {}
+    for item in args.scenario:
+        kind, sep, name = item.partition("=")
+        if not sep or kind.strip() not in KINDS or not name.strip():
+            ap.error(f"--scenario: expected KIND=SCENARIO with KIND one of {', '.join(KINDS)}, got {item!r}")
+        scenarios[kind.strip()] = name.strip()
+    try:
+        for name in [*scenarios.values(), *args.reference]:
+            load_scenario(name)  # refused before any run, in one line
+    except ConfigError as exc:
+        ap.error(str(exc))
+    tune(kinds, args.duration, max(1, args.jobs), scenarios=scenarios, references=args.reference, steps=steps)
     return 0
 
 

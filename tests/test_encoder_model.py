@@ -1,0 +1,402 @@
+"""The encoder model: ODrive's incremental encoder (counts) and PLL velocity estimator (fw 0.5.6 ``Encoder::update``)
+in the firmware model, the emulator's drive cycles with it in both modes, the scenarios' ``[emulator]`` table, and
+the ideal encoder (``encoder_cpr = 0``, the default) left exactly as it was."""
+
+from __future__ import annotations
+
+import math
+import random
+import struct
+from typing import Any
+
+import numpy as np
+import pytest
+
+from firmware_model.odrive_axis import (
+    DEFAULT_PLL_BANDWIDTH,
+    ODRIVE3_LOOP_RATE,
+    ODRIVE_DEFAULT_CPR,
+    AxisConfig,
+    ODriveAxis,
+)
+from hil import metrics
+from hil.emulator import DriveEmulator
+from hil.hil_run import run_lockstep
+from hil.scenario import Scenario, load_scenario, load_scenario_data, scenario_from_dict
+from tools import tune_baseline
+from wmr_rt import status
+from wmr_rt.config_loader import ConfigError
+from wmr_rt.control_loop import ControlLoop
+from wmr_rt.odrive_can import (
+    ENCODER_ESTIMATES,
+    INPUT_TORQUE,
+    INPUT_VEL,
+    SET_AXIS_STATE,
+    SET_CONTROLLER_MODE,
+    AxisState,
+    Cmd,
+    ControlMode,
+    InputMode,
+    arbitration_id,
+)
+
+CPR = ODRIVE_DEFAULT_CPR  # 8192
+F32 = struct.Struct("<f")
+
+
+def f32(x: float) -> float:
+    """``x`` rounded to f32, as a frame carries it."""
+    return float(F32.unpack(F32.pack(x))[0])
+
+
+def _axis(cpr: int = CPR, bandwidth: float = DEFAULT_PLL_BANDWIDTH, **cfg: Any) -> tuple[ODriveAxis, list[Any]]:
+    sent: list[tuple[int, bytes]] = []
+    axis = ODriveAxis(
+        AxisConfig(node_id=3, heartbeat_period=0.0, encoder_period=0.0, encoder_cpr=cpr, pll_bandwidth=bandwidth,
+                   **cfg),
+        lambda i, d: sent.append((i, d)),
+    )  # fmt: skip
+    return axis, sent
+
+
+def _to(axis: ODriveAxis, cmd: Cmd, data: bytes) -> None:
+    assert axis.on_frame(arbitration_id(axis.node_id, cmd), data)
+
+
+def _arm(axis: ODriveAxis, mode: ControlMode) -> None:
+    _to(axis, Cmd.SET_CONTROLLER_MODE, SET_CONTROLLER_MODE.pack(mode, InputMode.PASSTHROUGH))
+    _to(axis, Cmd.SET_AXIS_STATE, SET_AXIS_STATE.pack(AxisState.CLOSED_LOOP_CONTROL))
+    assert axis.armed
+
+
+def _reference_pll(positions: list[float], cpr: int, bandwidth: float, rate: float) -> list[tuple[float, float]]:
+    """The firmware's encoder and PLL (Encoder::update, fw-v0.5.6 encoder.cpp, incremental mode), stepped by hand
+    from its source: the estimates (pos_estimate_, vel_estimate_) [turns, turns/s] after each sample of the motor's
+    position [turns], from the power-on state (count 0, estimates 0)."""
+    pll_kp = 2.0 * bandwidth  # update_pll_gains
+    pll_ki = 0.25 * (pll_kp * pll_kp)
+    dt = 1.0 / rate  # current_meas_period
+    pos_estimate_counts = 0.0
+    vel_estimate_counts = 0.0
+    out = []
+    for x in positions:
+        shadow_count = math.floor(x * cpr)  # the timer's count: one per edge
+        pos_estimate_counts += dt * vel_estimate_counts
+        delta_pos_counts = shadow_count - math.floor(pos_estimate_counts)  # encoder_model: floor
+        pos_estimate_counts += dt * pll_kp * delta_pos_counts
+        vel_estimate_counts += dt * pll_ki * delta_pos_counts
+        if abs(vel_estimate_counts) < 0.5 * dt * pll_ki:
+            vel_estimate_counts = 0.0
+        out.append((pos_estimate_counts / cpr, vel_estimate_counts / cpr))
+    return out
+
+
+# --- the encoder and its PLL in the firmware model ------------------------------------------------------------------
+
+
+def test_the_count_quantises_the_position() -> None:
+    axis, _ = _axis()
+    rng = random.Random(7)
+    for _ in range(2000):
+        pos = rng.uniform(-50.0, 50.0)
+        axis.set_feedback(pos, 0.0)
+        axis.encoder_update()
+        counts = axis.encoder_pos * CPR
+        assert counts == axis.shadow_count == math.floor(pos * CPR)  # a whole number of counts
+        assert 0.0 <= pos - axis.encoder_pos < 1.0 / CPR  # the edge at or below the position
+    # Below one count the encoder sees nothing move.
+    axis.set_feedback(0.0, 0.0)
+    axis.init_encoder()
+    axis.set_feedback(0.99 / CPR, 0.0)
+    axis.encoder_update()
+    assert axis.shadow_count == 0 and axis.pos == 0.0 and axis.vel == 0.0
+    # The ideal encoder (cpr = 0): the plant's values are the estimates, unquantised, and no PLL runs.
+    ideal, _ = _axis(cpr=0)
+    ideal.set_feedback(0.123456789, -1.5)
+    ideal.encoder_update()
+    assert (ideal.pos, ideal.vel, ideal.encoder_pos) == (0.123456789, -1.5, 0.123456789)
+
+
+def test_the_pll_matches_the_firmware_stepped_by_hand() -> None:
+    axis, _ = _axis()
+    assert (axis.pll_kp, axis.pll_ki) == (2000.0, 1e6)  # 2 * 1000 rad/s; 0.25 * pll_kp^2 (critically damped)
+    dt = 1.0 / ODRIVE3_LOOP_RATE
+    # A motor that speeds up, cruises, reverses through zero, creeps under the PLL's snap-to-zero speed, and stops.
+    positions = []
+    x = 0.0
+    for k in range(12000):
+        t = k * dt
+        v = 3.0 * math.sin(2.0 * math.pi * 0.8 * t) if t < 1.0 else (0.004 if t < 1.3 else 0.0)
+        x += v * dt
+        positions.append(x)
+    ref = _reference_pll(positions, CPR, DEFAULT_PLL_BANDWIDTH, ODRIVE3_LOOP_RATE)
+    got = []
+    for x in positions:
+        axis.set_feedback(x, math.nan)  # the true velocity is not the encoder's business
+        axis.encoder_update()
+        got.append((axis.pos, axis.vel))
+    assert got == ref
+    vels = [v for _, v in got]
+    assert any(v == 0.0 for v in vels[8000:10400]) and any(v != 0.0 for v in vels[8000:10400])  # creep: dither
+    assert all(v == 0.0 for v in vels[-100:])  # stopped: snapped to zero
+    assert abs(got[-1][0] - positions[-1]) < 1.0 / CPR  # and the position within a count
+
+
+@pytest.mark.parametrize("speed", [1.3, 0.05, -0.4])
+def test_a_constant_speed_ramp_converges_to_the_true_speed(speed: float) -> None:
+    axis, _ = _axis()
+    axis.set_feedback(0.2, 0.0)
+    axis.init_encoder()
+    dt = axis.period
+    quantum = dt * axis.pll_ki / CPR  # one count of phase error moves vel_estimate by this [turns/s]
+    vels = []
+    for k in range(1, 8001):  # 1 s
+        pos = 0.2 + speed * k * dt
+        axis.set_feedback(pos, speed)
+        axis.encoder_update()
+        # The estimate moves by whole quanta only: from rest it lies on their lattice.
+        assert axis.vel / quantum == pytest.approx(round(axis.vel / quantum), abs=1e-6)
+        if k > 4000:  # after 0.5 s = 500 / bandwidth
+            vels.append(axis.vel)
+            assert abs(axis.vel - speed) < 2.0 * quantum  # the lattice points next to the speed (the dither)
+            assert abs(axis.pos - pos) < 1.0 / CPR  # the position estimate within a count
+    assert sum(vels) / len(vels) == pytest.approx(speed, rel=1e-4)  # on average, the true speed
+
+
+@pytest.mark.parametrize("bandwidth", [1000.0, 500.0, 250.0])
+def test_the_step_response_has_the_time_constant_of_the_bandwidth(bandwidth: float) -> None:
+    # The PLL's velocity estimate to the true velocity is bandwidth^2 / (s + bandwidth)^2 (pll_ki = pll_kp^2 / 4, a
+    # critically damped pair at -bandwidth): a speed step from rest gives 1 - exp(-bw t) (1 + bw t), no overshoot.
+    axis, _ = _axis(bandwidth=bandwidth)
+    speed = 10.0  # [turns/s]: ten counts a cycle, so quantisation is small against the step
+    dt = axis.period
+    reached = math.nan
+    for k in range(1, round(10.0 / bandwidth / dt)):
+        t = k * dt
+        axis.set_feedback(speed * t, speed)
+        axis.encoder_update()
+        y = axis.vel / speed
+        assert y == pytest.approx(1.0 - math.exp(-bandwidth * t) * (1.0 + bandwidth * t), abs=0.05)
+        assert y < 1.0 + 2.0 * dt * axis.pll_ki / CPR / speed  # no overshoot beyond the dither
+        if math.isnan(reached) and y >= 1.0 - 2.0 / math.e:  # the continuous response's value at t = 1 / bw
+            reached = t
+    assert reached == pytest.approx(1.0 / bandwidth, abs=1.5 * dt)
+    # settled after 10 / bandwidth: the continuous response's 5e-4 short of it, plus the dither
+    assert abs(axis.vel - speed) < 1e-3 * speed + 2.0 * dt * axis.pll_ki / CPR
+
+
+def test_the_pi_and_the_encoder_frames_use_the_estimates() -> None:
+    axis, sent = _axis(vel_gain=2.0, vel_integrator_gain=0.0)
+    _arm(axis, ControlMode.VELOCITY_CONTROL)
+    _to(axis, Cmd.SET_INPUT_VEL, INPUT_VEL.pack(1.0, 0.0))
+    # The motor spins at 1 turn/s, but the PLL has not seen it yet: its estimate is 0, and the PI acts on that.
+    axis.set_feedback(0.0, 1.0)
+    axis.control_update()
+    assert axis.vel == 0.0 and axis.torque == 2.0 * (1.0 - 0.0)
+    for k in range(1, 400):
+        axis.set_feedback(k * axis.period, 1.0)
+        axis.encoder_update()
+    axis.control_update()
+    assert axis.vel != 1.0 and axis.torque == pytest.approx(2.0 * (1.0 - axis.vel))
+    # Get_Encoder_Estimates (on request and cyclic) carries the PLL's estimates, not the motor's true state.
+    axis.on_frame(arbitration_id(3, Cmd.GET_ENCODER_ESTIMATES), b"", is_remote=True)
+    axis.cfg.encoder_period = 0.001
+    axis.advance(0.05)
+    frames = [d for i, d in sent if i == arbitration_id(3, Cmd.GET_ENCODER_ESTIMATES)]
+    assert len(frames) == 2
+    for data in frames:
+        assert ENCODER_ESTIMATES.unpack(data) == (f32(axis.pos), f32(axis.vel))
+    assert axis.pos != axis.motor_pos
+
+
+def test_the_axis_refuses_an_unstable_pll_or_a_bad_cpr() -> None:
+    # The firmware's ERROR_UNSTABLE_GAIN: current_meas_period * pll_kp must stay below 1.
+    with pytest.raises(ValueError, match=r"pll_bandwidth 500 rad/s is unstable at the loop rate 1000 Hz"):
+        _axis(bandwidth=500.0, loop_rate=1000.0)
+    _axis(bandwidth=499.0, loop_rate=1000.0)
+    _axis(cpr=0, bandwidth=500.0, loop_rate=1000.0)  # no encoder model, no PLL to be unstable
+    with pytest.raises(ValueError, match="encoder_cpr must be a whole number"):
+        _axis(cpr=-1)
+
+
+# --- the scenarios' [emulator] table ---------------------------------------------------------------------------
+
+
+def _with_emulator(name: str, table: Any, label: str | None = None) -> Scenario:
+    data = load_scenario_data(name)
+    data["emulator"] = table
+    return scenario_from_dict(data, label or f"{name}.toml")
+
+
+def test_the_emulator_table_defaults_to_the_ideal_encoder() -> None:
+    assert load_scenario("paper-multi").emulator.encoder_cpr == 0
+    for name in ("paper-velocity", "paper-fixed", "paper-adaptive", "paper-single-encoder", "paper-multi-encoder"):
+        em = load_scenario(name).emulator
+        assert (em.encoder_cpr, em.pll_bandwidth) == (8192, 1000.0), name
+    # The encoder copies are the paper's scenarios with the encoder model, nothing else.
+    for name in ("paper-single", "paper-multi"):
+        plain, enc = load_scenario(name), load_scenario(f"{name}-encoder")
+        assert (plain.controller, plain.plant, plain.trajectory, plain.initial, plain.sim, plain.wheels) == (
+            enc.controller, enc.plant, enc.trajectory, enc.initial, enc.sim, enc.wheels
+        )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ({"encoder_cpr": -1}, r"\[emulator\] encoder_cpr: must be in \[0, 262144\] counts/turn, got -1"),
+        ({"encoder_cpr": 8192.0}, r"\[emulator\] encoder_cpr: expected an integer, got float 8192.0"),
+        ({"encoder_cpr": True}, r"\[emulator\] encoder_cpr: expected an integer, got bool True"),
+        ({"encoder_cpr": 1 << 19}, r"\[emulator\] encoder_cpr: must be in \[0, 262144\] counts/turn, got 524288"),
+        (
+            {"pll_bandwidth": 0.0},
+            r"\[emulator\] pll_bandwidth: must be in \(0, 4000\) rad/s \(stable at 8 kHz\), got 0.0",
+        ),
+        ({"pll_bandwidth": 4000.0}, r"\[emulator\] pll_bandwidth: must be in \(0, 4000\) rad/s .*, got 4000.0"),
+        ({"pll_bandwidth": -5}, r"\[emulator\] pll_bandwidth: must be in \(0, 4000\) rad/s .*, got -5"),
+        ({"pll_bandwidth": "fast"}, r"\[emulator\] pll_bandwidth: expected a number, got str 'fast'"),
+        ({"pll_bandwidth": math.nan}, r"\[emulator\] pll_bandwidth: must be finite, got nan"),
+        ({"encoder_cprs": 8192}, r"\[emulator\] unknown key 'encoder_cprs' \(expected one of: encoder_cpr, pll_band"),
+        (8192, r"\[emulator\] must be a table"),
+    ],
+)
+def test_bad_emulator_values_are_refused_in_one_line(table: Any, message: str) -> None:
+    with pytest.raises(ConfigError, match=message) as exc:
+        _with_emulator("paper-multi", table)
+    text = str(exc.value)
+    assert "\n" not in text and text.startswith("paper-multi.toml: ")
+
+
+# --- the ideal encoder left as it was ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["paper-multi", "paper-single"])
+def test_cpr_0_runs_bit_identical_to_no_emulator_table(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    plain = run_lockstep(load_scenario(name), duration=1.0)
+
+    def no_encoder(self: ODriveAxis) -> None:
+        raise AssertionError("the ideal encoder must not run the encoder model")
+
+    monkeypatch.setattr(ODriveAxis, "encoder_update", no_encoder)
+    explicit = run_lockstep(_with_emulator(name, {"encoder_cpr": 0, "pll_bandwidth": 250.0}), duration=1.0)
+    assert plain.result == explicit.result == "completed"
+    assert plain.sim.data.shape == explicit.sim.data.shape and plain.sim.data.shape[0] > 1000
+    assert np.array_equal(plain.sim.data, explicit.sim.data)  # every column of every tick, to the bit
+    assert (plain.frames_to_drives, plain.frames_from_drives) == (
+        explicit.frames_to_drives,
+        explicit.frames_from_drives,
+    )
+
+
+def test_cpr_0_velocity_mode_is_bit_identical_too() -> None:
+    data = load_scenario_data("paper-velocity")
+    data.pop("emulator")  # the shipped file has the encoder model: without the table, and with cpr = 0
+    plain = run_lockstep(scenario_from_dict(data, "paper-velocity.toml"), duration=1.0)
+    explicit = run_lockstep(_with_emulator("paper-velocity", {"encoder_cpr": 0}), duration=1.0)
+    assert plain.result == explicit.result == "completed"
+    assert np.array_equal(plain.sim.data, explicit.sim.data)
+    # and the encoder model changes the run (the same gains, the drives' estimates instead of the exact speeds)
+    encoder = run_lockstep(load_scenario("paper-velocity"), duration=1.0)
+    assert not np.array_equal(plain.sim.data, encoder.sim.data)
+
+
+# --- the emulator with the encoder model ------------------------------------------------------------------------
+
+
+def _arm_emulator(emu: DriveEmulator, mode: ControlMode) -> None:
+    for axis in emu.axes:
+        node = axis.node_id
+        emu.on_frame(
+            arbitration_id(node, Cmd.SET_CONTROLLER_MODE), SET_CONTROLLER_MODE.pack(mode, InputMode.PASSTHROUGH)
+        )
+        emu.on_frame(arbitration_id(node, Cmd.SET_AXIS_STATE), SET_AXIS_STATE.pack(AxisState.CLOSED_LOOP_CONTROL))
+
+
+def test_torque_mode_with_the_encoder_runs_every_drive_cycle() -> None:
+    sc = load_scenario("paper-single-encoder")
+    frames: list[tuple[int, bytes]] = []
+    emu = DriveEmulator(sc, lambda i, d: frames.append((i, d)), heartbeat_period=0.0, torques_period=0.0)
+    assert emu.encoder_model and emu.cycles == 8
+    calls = {"encoder": 0, "step": 0}
+    dts: set[float] = set()
+    for axis in emu.axes:
+        inner = axis.encoder_update
+
+        def counted(inner: Any = inner) -> None:
+            calls["encoder"] += 1
+            inner()
+
+        axis.encoder_update = counted  # type: ignore[method-assign]
+    step = emu.plant.step
+
+    def counted_step(tau_right: float, tau_left: float, dt: float, substeps: int = 1) -> None:
+        calls["step"] += 1
+        dts.add(dt)
+        step(tau_right, tau_left, dt, substeps)
+
+    emu.plant.step = counted_step  # type: ignore[method-assign]
+    # Disarmed, the encoder runs anyway (as the firmware's does in IDLE), and the plant is integrated cycle by cycle.
+    emu.advance_to(0.001)
+    assert calls == {"encoder": 16, "step": 8} and dts == {sc.controller.period / 8}
+    _arm_emulator(emu, ControlMode.TORQUE_CONTROL)
+    for axis, wheel in zip(emu.axes, emu.wheels, strict=True):
+        emu.on_frame(arbitration_id(axis.node_id, Cmd.SET_INPUT_TORQUE), INPUT_TORQUE.pack(20.0 * wheel.direction))
+    for k in range(2, 201):
+        emu.advance_to(k * 0.001)
+    assert calls == {"encoder": 200 * 16, "step": 200 * 8}
+    assert emu.plant.v > 0.1
+    # The encoder frames at each period carry the PLL's estimates of that instant: close to the motor, not exact.
+    right = emu.axes[0]
+    last = [d for i, d in frames if i == arbitration_id(right.node_id, Cmd.GET_ENCODER_ESTIMATES)][-1]
+    pos, vel = ENCODER_ESTIMATES.unpack(last)
+    assert (pos, vel) == (f32(right.pos), f32(right.vel))
+    assert vel != right.motor_vel and vel == pytest.approx(right.motor_vel, rel=0.05)
+    assert abs(right.pos - right.motor_pos) < 2.0 / CPR
+
+
+@pytest.fixture(scope="module")
+def velocity_encoder_run() -> tuple[Any, list[tuple[float, float, float]]]:
+    seen: list[tuple[float, float, float]] = []
+
+    def on_tick(t: float, emu: DriveEmulator, loop: ControlLoop) -> None:
+        right = emu.axes[0]
+        # what the robot read this tick, what the drive estimated, and the motor's true speed [turns/s]
+        seen.append((loop.drive.right.speed / loop.drive.right.to_wheel, right.vel, right.motor_vel))
+
+    res = run_lockstep(load_scenario("paper-velocity"), duration=30.0, on_tick=on_tick)
+    return res, seen
+
+
+def test_the_velocity_baseline_with_the_encoder_tracks_the_figure_eight(
+    velocity_encoder_run: tuple[Any, list[tuple[float, float, float]]],
+) -> None:
+    res, seen = velocity_encoder_run
+    assert res.result == "completed" and res.status == status.OK
+    assert res.sim.scenario.emulator.encoder_cpr == CPR and res.sim.scenario.controller.kind == "velocity"
+    m = metrics.compute(res.sim)
+    err = metrics.position_error(res.sim)
+    assert err[0] > 1.0  # it started 1.1 m off the reference
+    # Tracks the figure-eight to about a millimetre (the pick of tools.tune_baseline on this emulator: 0.6 mm RMS).
+    assert m.rms_h_20_end < 3e-3 and m.peak_h_20_end < 1e-2
+    # The robot read the drives' PLL estimates (as f32 frames), not the motor's true speed.
+    read = np.array([r for r, _, _ in seen[1:]])
+    est = np.array([e for _, e, _ in seen[1:]])
+    true = np.array([t for _, _, t in seen[1:]])
+    assert np.allclose(read, est, rtol=1e-6, atol=1e-6)
+    assert np.count_nonzero(est != true) > 0.99 * len(true)
+    late = slice(len(true) // 2, None)
+    assert np.max(np.abs(est[late] - true[late])) < 0.05  # close: within a few PLL quanta (0.015 turns/s)
+
+
+def test_the_tuning_step_tests_follow_the_scenarios_emulator() -> None:
+    # tools.tune_baseline's step tests run on the scenario's drives: with the encoder model the law and the PI see
+    # the PLL's estimates, so the same gains respond differently from the ideal encoder's.
+    for kind, name, p in (("velocity", "paper-velocity", 20.0), ("fixed", "paper-fixed", 300.0)):
+        encoder = load_scenario(name)
+        ideal = _with_emulator(name, {"encoder_cpr": 0})
+        for a, b in zip(
+            tune_baseline.step_tests(kind, encoder, p), tune_baseline.step_tests(kind, ideal, p), strict=True
+        ):
+            assert a.error != b.error
+        # the ideal steps settle from one side; the encoder's dither around the 1 mm/s step
+        assert not any(r.vibrates for r in tune_baseline.step_tests(kind, ideal, p))
