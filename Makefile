@@ -9,7 +9,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo paper test test-socketcan lint bench clean
+.PHONY: demo paper test test-socketcan test-aarch64 lint bench clean
 
 # The controller (wmr-rt, the robot's distribution) and the harness (harness/: hil, firmware_model, tools, the
 # development tools; editable only), both editable from this checkout.
@@ -32,17 +32,35 @@ lint: $(STAMP)
 
 # Every stage runs whatever the one before it did, and each is reported: the exit status fails if any failed.
 test: $(STAMP)
-	@lint=0; host=0; vm=0; \
+	@lint=0; host=0; vm=0; arm=0; \
 	$(MAKE) --no-print-directory lint || lint=$$?; \
 	$(BIN)/python -m pytest || host=$$?; \
 	$(MAKE) --no-print-directory test-socketcan || vm=$$?; \
+	$(MAKE) --no-print-directory test-aarch64 || arm=$$?; \
 	word() { if [ "$$1" = 0 ]; then echo passed; else echo "FAILED (exit $$1)"; fi; }; \
-	echo "make test: lint (ruff, mypy) $$(word $$lint); pytest $$(word $$host); SocketCAN in the CAN VM $$(word $$vm)"; \
-	[ $$lint = 0 ] && [ $$host = 0 ] && [ $$vm = 0 ]
+	echo "make test: lint (ruff, mypy) $$(word $$lint); pytest $$(word $$host); SocketCAN in the CAN VM $$(word $$vm);" \
+		"aarch64 (qemu-user) $$(word $$arm)"; \
+	[ $$lint = 0 ] && [ $$host = 0 ] && [ $$vm = 0 ] && [ $$arm = 0 ]
 
 # The tests marked socketcan, in a kernel with CAN and vcan0/vcan1 up; there a missing AF_CAN fails, never skips.
 test-socketcan: $(STAMP)
 	$(BIN)/python -m tools.canvm -- $(BIN)/python -m pytest -m socketcan -p no:cacheprovider
+
+# aarch64: the unit tests, a 5 s lockstep demo and the allocation probe under Debian bookworm's arm64 CPython in
+# qemu-user, set up without root by tools.arm64 (cached in ~/.cache/wmr-rt/aarch64; no network once cached).
+# Deselected, each group with its reason (tools/arm64/selection.py): SocketCAN, host tooling, slow, real time.
+# The demo's summary and the probe's counts must be the host's, line for line (less its wall time / gc counts).
+test-aarch64: $(STAMP)
+	@tests=0; demo=0; alloc=0; \
+	$(BIN)/python -m tools.arm64 --shards 2 -- python -m pytest -p tools.arm64.selection -p no:cacheprovider || tests=$$?; \
+	$(BIN)/python -m tools.arm64 --quiet --same-as-host --ignore '^wall time' \
+		-- python -m wmr_rt.cli demo --duration 5 --log '' || demo=$$?; \
+	$(BIN)/python -m tools.arm64 --quiet --same-as-host --ignore '^  gc collections' \
+		-- python -m tools.alloc_probe --steps 2000 || alloc=$$?; \
+	word() { if [ "$$1" = 0 ]; then echo passed; else echo "FAILED (exit $$1)"; fi; }; \
+	echo "make test-aarch64: pytest $$(word $$tests); demo as on the host $$(word $$demo);" \
+		"allocation counts as on the host $$(word $$alloc)"; \
+	[ $$tests = 0 ] && [ $$demo = 0 ] && [ $$alloc = 0 ]
 
 bench: $(STAMP)
 	$(BIN)/python -m tools.bench_sim
