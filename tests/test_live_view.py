@@ -51,6 +51,9 @@ def _frame_id(data: bytes) -> int:
 
 
 def test_a_viewer_receives_what_the_log_gets_while_the_robot_runs(tmp_path: Path) -> None:
+    from tests.rt_limits import limits  # a real-time run (the demo's --realtime): its limits name this machine's stalls
+
+    lim = limits("tracking")
     log = tmp_path / "live.mcap"
     cmd = [sys.executable, "-m", "wmr_rt.cli", "demo", "--realtime", "--duration", "4", "--no-progress"]
     cmd += ["--log", str(log), "--live", "127.0.0.1:0"]
@@ -67,7 +70,7 @@ def test_a_viewer_receives_what_the_log_gets_while_the_robot_runs(tmp_path: Path
     assert url, "".join(lines)
     channels, got = asyncio.run(collect(url, [TOPIC_TELEMETRY, TOPIC_TX], seconds=2.5, max_messages=1500))
     rest, _ = proc.communicate(timeout=120)
-    assert proc.returncode in (0, 3), "".join(lines) + rest  # completed, or a safe stop on a very busy machine
+    assert proc.returncode in (0, 3), "".join(lines) + rest + lim.describe()  # completed, or a stall's safe stop
     # The viewer was told every channel of the log, with the log's schemas.
     assert {t for t, _, _ in log_topics()} <= set(channels)
     assert channels[TOPIC_TELEMETRY]["schema"] == TELEMETRY_SCHEMA
