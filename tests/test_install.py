@@ -154,7 +154,9 @@ def test_the_fresh_venv_has_the_runtime_dependencies_only(installed: Installed) 
     done = _run([installed.bin("python"), "-I", "-c", probe], cwd=installed.work)
     assert done.returncode == 0, done.stderr
     seen = json.loads(done.stdout)
-    assert {"wmr-rt", "numpy", "python-can", "pyserial", "mcap", "mcap-ros2-support"} <= set(seen["dists"]), seen
+    assert {"wmr-rt", "numpy", "python-can", "pyserial", "mcap", "mcap-ros2-support", "zstandard"} <= set(
+        seen["dists"]
+    ), seen
     assert not set(DEV_ONLY) & set(seen["dists"]), seen["dists"]
     assert seen["found"] == [], f"the robot venv can import {seen['found']}"
     for pkg in HARNESS_PACKAGES:

@@ -18,16 +18,16 @@ import contextlib
 import queue
 import threading
 import time
+from array import array
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.writer import CompressionType
-from mcap.writer import Writer as McapWriter
 
 from wmr_rt import status
 from wmr_rt.flightlog import cdr
+from wmr_rt.flightlog.mcap_block import BlockWriter
 from wmr_rt.flightlog.telemetry import (
     FAILED_FLAG,
     FRAME_PAYLOAD,
@@ -112,8 +112,9 @@ class _Sink:
         self.written = {"telemetry": 0, "frames": 0, "events": 0}
         path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = path.open("wb")
-        # The data-section CRC lets a reader verify every chunk in one pass over the bytes (D36).
-        self._w = McapWriter(self._fh, compression=CompressionType.ZSTD, enable_data_crcs=True)
+        # zstd chunks, the data-section CRC (a reader verifies every chunk in one pass over the bytes, D36): the
+        # file mcap's Writer writes, a block of messages per call (D73).
+        self._w = BlockWriter(self._fh)
         self._w.start(profile="ros2", library="wmr-rt flight recorder")
         self._enc: dict[str, Any] = {}
         self._ch: dict[str, int] = {}
@@ -132,7 +133,7 @@ class _Sink:
         for name, data in metadata.items():
             self._w.add_metadata(name, dict(data))
         self._w.add_metadata("wmr_rt.models", {"n_models": str(n_models)})
-        self._w.flush()  # type: ignore[no-untyped-call]  # header, schemas, channels, metadata on disk now
+        self._w.flush()  # header, schemas, channels, metadata on disk now
         self._fh.flush()  # and written to the OS: a full disk or /dev/full fails here, before the run starts
         self._last_status = 0
         self._last_active = 0
@@ -142,10 +143,10 @@ class _Sink:
         """Drain until ``stop()``; close a chunk at least every ``chunk_seconds``."""
         next_flush = time.monotonic() + chunk_seconds
         while not stop():
-            self.drain()
+            self.drain(until_empty=False)
             now = time.monotonic()
             if now >= next_flush:
-                self._w.flush()  # type: ignore[no-untyped-call]  # a SIGKILL loses at most ~chunk_seconds
+                self._w.flush()  # a SIGKILL loses at most ~chunk_seconds
                 self._fh.flush()
                 next_flush = now + chunk_seconds
             time.sleep(poll_seconds)
@@ -162,12 +163,16 @@ class _Sink:
         if self.live is not None:
             self.live.log(topic, data, ns)
 
-    def drain(self) -> None:
-        """Everything available now, a block of rows at a time: each block encoded at once into its messages' CDR
-        bytes (:class:`~wmr_rt.flightlog.cdr.FixedLayout`), then one ``add_message`` per message."""
-        while self._telemetry_block():
+    def drain(self, until_empty: bool = True) -> None:
+        """What is available, a block of rows at a time: each block encoded at once into its messages' CDR bytes
+        (:class:`~wmr_rt.flightlog.cdr.FixedLayout`) and written as one block of MCAP records (D73). Between polls
+        (``until_empty`` false) a ring is read again only while it gave a full block: a producer faster than the
+        writer's poll would otherwise be followed a few rows per block, each block's fixed cost for a few messages."""
+        ring_full = len(self.ring.out)
+        frames_full = len(self.frames.out)
+        while self._telemetry_block() >= ring_full or (until_empty and self.ring.pending()):
             pass
-        while self._frame_block():
+        while self._frame_block() >= frames_full or (until_empty and self.frames.pending()):
             pass
         while True:
             try:
@@ -182,26 +187,23 @@ class _Sink:
             except queue.Empty:
                 break
         if poses:
-            self._truth_block(np.asarray(poses, dtype=np.float64).reshape(-1, 4))
+            self._truth_block(np.concatenate(poses) if len(poses) > 1 else poses[0])
 
     def _truth_block(self, poses: Any) -> None:
         rec = self._truth_layout.empty(len(poses))
         for i, name in enumerate(("t", "x", "y", "phi")):
             rec[name] = poses[:, i]
         data = rec.tobytes()
-        size = self._truth_layout.size
-        ch = self._ch[TOPIC_TRUTH]
-        add = self._w.add_message
         times = self._log_times(poses[:, 0])
-        for i, ns in enumerate(times):
-            add(ch, log_time=ns, publish_time=ns, data=data[i * size : (i + 1) * size], sequence=0)
+        self._w.add_messages(self._ch[TOPIC_TRUTH], times, data)
         if self.live is not None:
-            self.live.block(TOPIC_TRUTH, data, size, times)
+            self.live.block(TOPIC_TRUTH, data, self._truth_layout.size, times.tolist())
 
-    def _log_times(self, t: Any) -> list[int]:
+    def _log_times(self, t: Any) -> np.ndarray[Any, Any]:
         """Log times [ns] of session times ``t`` [s], as :meth:`_ns` (round half to even, then the epoch)."""
         ns = np.rint(t * 1e9).astype(np.int64) + np.int64(self.epoch_ns)
-        return np.maximum(ns, 0).tolist()  # type: ignore[no-any-return]
+        out: np.ndarray[Any, Any] = np.maximum(ns, 0)
+        return out
 
     def _telemetry_block(self) -> int:
         rows = self.ring.take()
@@ -216,15 +218,11 @@ class _Sink:
         rec["cost"] = rows[:, N_SCALARS : N_SCALARS + n]
         rec["theta_hat"] = rows[:, N_SCALARS + n : N_SCALARS + 4 * n]
         data = rec.tobytes()
-        size = lay.size
         stamps = rows[:, self._i_stamp]
         times = self._log_times(stamps)
-        add = self._w.add_message
-        ch = self._ch[TOPIC_TELEMETRY]
-        for i, ns in enumerate(times):
-            add(ch, log_time=ns, publish_time=ns, data=data[i * size : (i + 1) * size], sequence=0)
+        self._w.add_messages(self._ch[TOPIC_TELEMETRY], times, data)
         if self.live is not None:
-            self.live.block(TOPIC_TELEMETRY, data, size, times)
+            self.live.block(TOPIC_TELEMETRY, data, lay.size, times.tolist())
         self.written["telemetry"] += k
         self._telemetry_events(rec, stamps)
         return k
@@ -253,8 +251,7 @@ class _Sink:
             return 0
         lay = self._frame_layout
         rec = lay.empty(k)
-        times = self._log_times(rows[:, 0])
-        ns = np.asarray(times, dtype=np.int64)
+        ns = self._log_times(rows[:, 0])
         direction = rows[:, 1].astype(np.int64)
         remote = direction >= REMOTE
         rec["header.stamp.sec"] = ns // 1_000_000_000
@@ -268,15 +265,11 @@ class _Sink:
         rec["data"] = np.where(remote[:, None], 0, payload)
         data = rec.tobytes()
         size = lay.size
-        tx = self._ch[TOPIC_TX]
-        rx = self._ch[TOPIC_RX]
-        add = self._w.add_message
-        sent = (direction % REMOTE).tolist()
-        for i, (t_ns, is_tx) in enumerate(zip(times, sent, strict=True)):
-            add(tx if is_tx else rx, log_time=t_ns, publish_time=t_ns, data=data[i * size : (i + 1) * size], sequence=0)
+        sent = direction % REMOTE
+        self._w.add_messages(np.where(sent != 0, self._ch[TOPIC_TX], self._ch[TOPIC_RX]).astype(np.uint16), ns, data)
         live = self.live
         if live is not None and (live.wants(TOPIC_TX) or live.wants(TOPIC_RX)):
-            for i, (t_ns, is_tx) in enumerate(zip(times, sent, strict=True)):
+            for i, (t_ns, is_tx) in enumerate(zip(ns.tolist(), sent.tolist(), strict=True)):
                 live.log(TOPIC_TX if is_tx else TOPIC_RX, data[i * size : (i + 1) * size], t_ns)
         self.written["frames"] += k
         return k
@@ -290,7 +283,7 @@ class _Sink:
         self._w.add_metadata(
             "wmr_rt.dropped", {"telemetry": str(int(self.ring.dropped)), "frames": str(int(self.frames.dropped))}
         )
-        self._w.finish()  # type: ignore[no-untyped-call]
+        self._w.finish()
         self._fh.close()
 
 
@@ -367,7 +360,11 @@ class FlightRecorder:
         self.live_address = ""  # HOST:PORT of the live view, as bound ("" without one)
         self._json = json
         self._plock = threading.Lock()
-        self._truth: list[tuple[float, float, float, float]] = []  # poses not yet sent (truth())
+        # Poses not yet sent (truth()): t, x, y, phi of each, TRUTH_BATCH of them, sent as the array's bytes in hex.
+        self._truth = array("d", bytes(8 * 4 * TRUTH_BATCH))
+        self._truth_n = 0
+        self._acquire = self._plock.acquire  # bound once: truth() runs every simulated step
+        self._release = self._plock.release
         self._closing = False
         self._proc = subprocess.Popen(
             cmd,
@@ -426,10 +423,12 @@ class FlightRecorder:
             self._pipe.flush()
 
     def _write_truth(self) -> None:
-        if self._truth:
-            self._pipe.write(self._json.dumps({"trs": self._truth}) + "\n")
+        n = self._truth_n
+        if n:
+            self._truth_n = 0
+            # Native doubles in hex (no float formatting and parsing: a few microseconds per batch).
+            self._pipe.write('{"trb": "' + memoryview(self._truth)[: 4 * n].cast("B").hex() + '"}\n')
             self._pipe.flush()
-            self._truth = []
 
     def event(self, kind: str, text: str, t: float | None = None) -> None:
         """Log an event (bring-up, fault, shutdown...) at session time ``t`` (default: now). Allocates: not for
@@ -439,11 +438,20 @@ class FlightRecorder:
     def truth(self, t: float, x: float, y: float, phi: float) -> None:
         """Log the plant's true pose at session time ``t`` (simulations only). Sent to the writer in batches
         (one pipe write per :data:`TRUTH_BATCH` poses, and before any event and at the end)."""
-        with self._plock:
-            self._truth.append((t, x, y, phi))
-            if len(self._truth) >= TRUTH_BATCH:
+        self._acquire()
+        try:
+            buf = self._truth
+            i = 4 * self._truth_n
+            buf[i] = t
+            buf[i + 1] = x
+            buf[i + 2] = y
+            buf[i + 3] = phi
+            self._truth_n += 1
+            if self._truth_n >= TRUTH_BATCH:
                 with contextlib.suppress(OSError, ValueError):
                     self._write_truth()
+        finally:
+            self._release()
 
     def failure_text(self, timeout: float = 2.0) -> str:
         """Why the writer failed, waiting up to ``timeout`` s for its message (its flag can come first)."""

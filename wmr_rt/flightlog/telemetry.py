@@ -19,6 +19,7 @@ import ctypes
 import errno
 import mmap
 import os
+import struct
 import time
 from array import array
 from collections.abc import Callable
@@ -39,7 +40,9 @@ N_SCALARS = len(SCALARS)
 #: instead of eight int-to-float stores: 3 to 7x cheaper per frame; zero-padded past the dlc).
 FRAME_WIDTH = 6
 FRAME_PAYLOAD = 5  # the double holding the payload bytes
-_ZEROS = tuple(bytes(n) for n in range(9))  # the padding after n payload bytes is _ZEROS[8 - n]
+_ZEROS = tuple(bytes(n) for n in range(9))
+# A frame row as bytes: time, direction, node id, command id, dlc (doubles), the payload's 8 bytes (zero-padded).
+_FRAME_ROW = struct.Struct("=5d8s")  # the padding after n payload bytes is _ZEROS[8 - n]
 
 
 #: Counters per ring: written, read, dropped, claimed.
@@ -357,6 +360,10 @@ class BatchTaker:
         """Rows lost because the ring was full (:attr:`Ring.dropped`)."""
         return self._ring.dropped
 
+    def pending(self) -> bool:
+        """Whether rows are published that have not been taken."""
+        return bool(self.c[0] > self.c[1])
+
     def take(self) -> Any:
         """A view of the next intact rows in order (at most ``max_rows``; empty when none); each is read once."""
         c = self.c
@@ -471,7 +478,8 @@ class TelemetrySource:
         self._failed = len(self.control) + FAILED_FLAG  # index of the failed flag
         # Each frame row's payload double as its 8 bytes (record_frame stores a frame's payload in one slice).
         off = 8 * FRAME_PAYLOAD
-        self._payload = [memoryview(r).cast("B")[off : off + 8] for r in self.frames.rows]
+        self._row_bytes = [memoryview(r).cast("B") for r in self.frames.rows]
+        self._payload = [b[off : off + 8] for b in self._row_bytes]
 
     def set_clock(self, clock: Callable[[], float], t0: float) -> None:
         """Stamp records with ``clock() - t0`` (the session's clock and start)."""
@@ -493,6 +501,7 @@ class TelemetrySource:
             self.ring.rows = []
             self.frames.rows = []
             self._payload = []
+            self._row_bytes = []
             self.ring.c = array("d", self.ring.c.tolist())  # the raw counters (dropped is derived from them)
             self.frames.c = array("d", self.frames.c.tolist())
             self.control = array("d", self.control.tolist())
@@ -539,8 +548,24 @@ class TelemetrySource:
         self.ring.publish()
 
     def tap(self, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:
-        """A frame the session's bus sent (``TX``) or received (``RX``), stamped now: the FrameIO's tap."""
-        self.record_frame(self.clock() - self.t0, direction, node_id, cmd_id, data, dlc)
+        """A frame the session's bus sent (``TX``) or received (``RX``), stamped now: the FrameIO's tap. Every frame of
+        the session passes here, so the common case (a payload of ``dlc`` <= 8 bytes, a bytes or bytearray) is
+        :meth:`record_frame` inlined: the claim, one ``pack_into`` of the row (its five numbers and its payload,
+        zero-padded to 8 bytes), the publish: the ring's P1, P2, P3 in that order (:class:`Ring`)."""
+        kind = type(data)
+        if not ((kind is bytearray or kind is bytes) and len(data) == dlc and dlc <= 8):  # remote, CAN FD, a view
+            self.record_frame(self.clock() - self.t0, direction, node_id, cmd_id, data, dlc)
+            return
+        fr = self.frames
+        c = fr.c
+        c[3] += 1.0  # P1: claim
+        it = fr._wit
+        i = next(it)
+        if i is fr._last:
+            it.__setstate__(0)
+        fr.at = i
+        _FRAME_ROW.pack_into(self._row_bytes[i], 0, self.clock() - self.t0, direction, node_id, cmd_id, dlc, data)
+        c[0] += 1.0  # P3: publish
 
     def record_frame(self, t: float, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:
         """One CAN frame (received or sent) at session time ``t``."""

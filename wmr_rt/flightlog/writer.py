@@ -20,6 +20,9 @@ import signal
 import sys
 import threading
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from wmr_rt.flightlog.recorder import _Sink
 from wmr_rt.flightlog.telemetry import FAILED_FLAG, STOP_FLAG, blocks_over
@@ -68,7 +71,7 @@ def main() -> int:
     _leave_the_loops_policy()
     metadata = json.loads(sys.stdin.readline() or "{}")
     events: queue.SimpleQueue[tuple[float, str, str]] = queue.SimpleQueue()
-    truth: queue.SimpleQueue[tuple[float, float, float, float]] = queue.SimpleQueue()
+    truth: queue.SimpleQueue[np.ndarray[Any, Any]] = queue.SimpleQueue()
     eof = threading.Event()
 
     def read_stdin() -> None:
@@ -77,9 +80,8 @@ def main() -> int:
                 rec = json.loads(line)
                 if "e" in rec:
                     events.put(tuple(rec["e"]))
-                elif "trs" in rec:
-                    for pose in rec["trs"]:
-                        truth.put(tuple(pose))
+                elif "trb" in rec:  # true poses: native doubles t, x, y, phi of each, in hex (FlightRecorder.truth)
+                    truth.put(np.frombuffer(bytes.fromhex(rec["trb"]), dtype=np.float64).reshape(-1, 4))
         finally:
             eof.set()
 
