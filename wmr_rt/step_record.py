@@ -22,7 +22,8 @@ dynamic law's own fields (``int_e_*``, ``s_*``, ``theta_hat_*``, ``j_active``) s
 from __future__ import annotations
 
 import csv
-from collections.abc import Iterable, Sequence
+import struct
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -109,69 +110,98 @@ def write_csv(path: Path, rows: Iterable[Sequence[float]]) -> int:
     return n
 
 
+#: Where each controller field of a step is read from: an expression over the step's ``t`` [s], ``status`` and
+#: controller ``ctrl``, with ``kin``, ``bank``, ``odo``, ``ref`` and ``a`` (the active model's index) bound as in
+#: :data:`_PROLOGUE`. The one place the step record is read off the controller: :class:`ControllerFields` compiles
+#: its stores (and the flight log's packer) from it.
+READS: dict[str, str] = {
+    "t": "t",
+    "x_d": "ref[0]",
+    "y_d": "ref[1]",
+    "v": "ctrl.v",
+    "omega": "ctrl.w",
+    "v_d": "kin.v_d",
+    "omega_d": "kin.w_d",
+    "e_v": "ctrl.e_v",
+    "e_omega": "ctrl.e_w",
+    "active_model": "a + 1",
+    "theta_hat_1": "bank.th1[a]",
+    "theta_hat_2": "bank.th2[a]",
+    "theta_hat_3": "bank.th3[a]",
+    "tau_v": "ctrl.tau_v",
+    "tau_omega": "ctrl.tau_w",
+    "tau_right": "ctrl.tau_right",
+    "tau_left": "ctrl.tau_left",
+    "w_right_d": "ctrl.w_right_d",
+    "w_left_d": "ctrl.w_left_d",
+    "x_odo": "odo.x",
+    "y_odo": "odo.y",
+    "phi_odo": "odo.phi",
+    "int_e_v": "bank.int_e_v",
+    "int_e_omega": "bank.int_e_w",
+    "s_v": "bank.s_v",
+    "s_omega": "bank.s_w",
+    "j_active": "bank.J[a]",
+    "status": "status",
+}
+_PROLOGUE = (
+    "    kin = ctrl.kinematic\n    bank = ctrl.bank\n    odo = ctrl.odometry\n    ref = ctrl.ref\n    a = bank.active\n"
+)
+assert set(READS) == {f.name for f in FIELDS if f.source == "controller"}, "every controller field has one read"
+
+
+def _compile(name: str, source: str, namespace: dict[str, Any]) -> Any:
+    """The function ``name`` defined by ``source`` (generated here from :data:`READS`, never from input)."""
+    exec(compile(source, f"<wmr_rt.step_record {name}>", "exec"), namespace)
+    return namespace[name]
+
+
 class ControllerFields:
     """Stores the controller's fields of a step into a row laid out as ``names`` (the simulator's record, the
-    flight log's telemetry): the one place where the step record is read off the controller. Constant indexes,
-    stores only: no allocation per step."""
+    flight log's telemetry). Constant indexes, stores only: no allocation per step. :meth:`write` is compiled
+    once per layout from :data:`READS` (one store per field, as a hand-written function would do it)."""
 
     def __init__(self, names: Sequence[str]) -> None:
         at = index(tuple(names))
-        self.t, self.x_d, self.y_d, self.v, self.omega = at["t"], at["x_d"], at["y_d"], at["v"], at["omega"]
-        self.v_d, self.omega_d, self.e_v, self.e_omega = at["v_d"], at["omega_d"], at["e_v"], at["e_omega"]
-        self.active, self.th1, self.th2, self.th3 = (
-            at["active_model"],
-            at["theta_hat_1"],
-            at["theta_hat_2"],
-            at["theta_hat_3"],
+        missing = [n for n in READS if n not in at]
+        if missing:
+            raise ValueError(f"the layout has no place for the controller fields {missing}")
+        body = "".join(f"    row[{at[n]}] = {expr}\n" for n, expr in READS.items())
+        self.write: Callable[[Any, float, Controller, int], None] = _compile(
+            "write", "def write(row, t, ctrl, status):\n" + _PROLOGUE + body, {}
         )
-        self.tau_v, self.tau_omega, self.tau_r, self.tau_l = (
-            at["tau_v"],
-            at["tau_omega"],
-            at["tau_right"],
-            at["tau_left"],
-        )
-        self.w_r, self.w_l = at["w_right_d"], at["w_left_d"]
-        self.x_odo, self.y_odo, self.phi_odo = at["x_odo"], at["y_odo"], at["phi_odo"]
-        self.int_e_v, self.int_e_omega, self.s_v, self.s_omega = (
-            at["int_e_v"],
-            at["int_e_omega"],
-            at["s_v"],
-            at["s_omega"],
-        )
-        self.j_active, self.status = at["j_active"], at["status"]
+        self.write.__doc__ = "The step at loop time ``t`` [s] with status ``status`` into ``row``."
 
-    def write(self, row: Any, t: float, ctrl: Controller, status: int) -> None:
-        """The step at loop time ``t`` [s] with status ``status`` into ``row``."""
-        kin = ctrl.kinematic
-        bank = ctrl.bank
-        odo = ctrl.odometry
-        ref = ctrl.ref
-        a = bank.active
-        row[self.t] = t
-        row[self.x_d] = ref[0]
-        row[self.y_d] = ref[1]
-        row[self.v] = ctrl.v
-        row[self.omega] = ctrl.w
-        row[self.v_d] = kin.v_d
-        row[self.omega_d] = kin.w_d
-        row[self.e_v] = ctrl.e_v
-        row[self.e_omega] = ctrl.e_w
-        row[self.active] = a + 1
-        row[self.th1] = bank.th1[a]
-        row[self.th2] = bank.th2[a]
-        row[self.th3] = bank.th3[a]
-        row[self.tau_v] = ctrl.tau_v
-        row[self.tau_omega] = ctrl.tau_w
-        row[self.tau_r] = ctrl.tau_right
-        row[self.tau_l] = ctrl.tau_left
-        row[self.w_r] = ctrl.w_right_d
-        row[self.w_l] = ctrl.w_left_d
-        row[self.x_odo] = odo.x
-        row[self.y_odo] = odo.y
-        row[self.phi_odo] = odo.phi
-        row[self.int_e_v] = bank.int_e_v
-        row[self.int_e_omega] = bank.int_e_w
-        row[self.s_v] = bank.s_v
-        row[self.s_omega] = bank.s_w
-        row[self.j_active] = bank.J[a]
-        row[self.status] = status
+    @staticmethod
+    def packer(names: Sequence[str], args: Sequence[str], tail: Sequence[str]) -> Callable[..., None]:
+        """A function ``pack(buf, t, ctrl, status, *args)`` that writes one record of native doubles into the bytes
+        ``buf`` (from its start) with a few ``struct.pack_into`` calls instead of a store per value: the
+        fields ``names`` in order (each a controller field of :data:`READS` or one of ``args``), then the
+        expressions ``tail`` (over the same names, e.g. ``bank.J[0]``). The flight log's telemetry row.
+
+        At most :data:`PACK_CHUNK` values per call: CPython 3.11 calls a C function with more arguments than that
+        through heap-allocated storage (measured: 6 to 9 allocations per call from 30 arguments on, none at 25)."""
+        exprs = []
+        for n in names:
+            if n in args:
+                exprs.append(n)
+            elif n in READS:
+                exprs.append(READS[n])
+            else:
+                raise ValueError(f"{n!r} is neither a controller field nor an argument")
+        values = [*exprs, *tail]
+        namespace: dict[str, Any] = {}
+        calls = []
+        for start in range(0, len(values), PACK_CHUNK):
+            chunk = values[start : start + PACK_CHUNK]
+            name = f"_pack_{start}"
+            namespace[name] = struct.Struct(f"={len(chunk)}d").pack_into
+            # A constant offset: an int computed per call above 256 would be an allocation.
+            calls.append(f"    {name}(buf, {8 * start}, {', '.join(chunk)})\n")
+        params = ", ".join(["buf", "t", "ctrl", "status", *args])
+        fn: Callable[..., None] = _compile("pack", f"def pack({params}):\n{_PROLOGUE}{''.join(calls)}", namespace)
+        return fn
+
+
+#: Values per ``pack_into`` call of :meth:`ControllerFields.packer`.
+PACK_CHUNK = 24

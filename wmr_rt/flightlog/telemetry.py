@@ -23,16 +23,15 @@ import struct
 import time
 from array import array
 from collections.abc import Callable
-from typing import Any, TypeAlias
+from typing import TYPE_CHECKING, Any, TypeAlias
 
 from wmr_rt import step_record
-from wmr_rt.controller import Controller
+
+if TYPE_CHECKING:  # the writer process imports this module: not the controller
+    from wmr_rt.controller import Controller
 
 #: Scalar telemetry fields, in row order: the step record's controller and loop fields (:mod:`wmr_rt.step_record`).
 SCALARS: tuple[str, ...] = step_record.TELEMETRY
-_CONTROLLER = step_record.ControllerFields(SCALARS)
-_I = step_record.index(SCALARS)
-_DURATION, _LATENESS, _STAMP = _I["step_duration"], _I["wake_lateness"], _I["stamp"]
 N_SCALARS = len(SCALARS)
 
 #: Frame record layout: t, direction (:data:`~wmr_rt.frame_io.RX` 0, ``TX`` 1, + ``REMOTE`` 2 for an RTR frame),
@@ -480,6 +479,12 @@ class TelemetrySource:
         off = 8 * FRAME_PAYLOAD
         self._row_bytes = [memoryview(r).cast("B") for r in self.frames.rows]
         self._payload = [b[off : off + 8] for b in self._row_bytes]
+        self._step_bytes = [memoryview(r).cast("B") for r in self.ring.rows]
+        n = self.n_models
+        tail = [f"bank.J[{j}]" for j in range(n)] + [f"bank.th{k}[{j}]" for j in range(n) for k in (1, 2, 3)]
+        self._pack_step = step_record.ControllerFields.packer(
+            SCALARS, ("step_duration", "wake_lateness", "stamp"), tail
+        )
 
     def set_clock(self, clock: Callable[[], float], t0: float) -> None:
         """Stamp records with ``clock() - t0`` (the session's clock and start)."""
@@ -502,6 +507,7 @@ class TelemetrySource:
             self.frames.rows = []
             self._payload = []
             self._row_bytes = []
+            self._step_bytes = []
             self.ring.c = array("d", self.ring.c.tolist())  # the raw counters (dropped is derived from them)
             self.frames.c = array("d", self.frames.c.tolist())
             self.control = array("d", self.control.tolist())
@@ -519,33 +525,15 @@ class TelemetrySource:
             self.fd = -1
 
     def record_step(self, t: float, status: int, step_duration: float, wake_lateness: float) -> None:
-        """One control step's telemetry."""
-        row = self.ring.claim()
-        c = self.ctrl
-        bank = c.bank
-        _CONTROLLER.write(row, t, c, status)
-        row[_DURATION] = step_duration
-        row[_LATENESS] = wake_lateness
-        row[_STAMP] = self.clock() - self.t0
-        n = self.n_models
-        J = bank.J
-        th1 = bank.th1
-        th2 = bank.th2
-        th3 = bank.th3
-        j = 0
-        k = N_SCALARS
-        while j < n:
-            row[k] = J[j]
-            j += 1
-            k += 1
-        j = 0
-        while j < n:
-            row[k] = th1[j]
-            row[k + 1] = th2[j]
-            row[k + 2] = th3[j]
-            j += 1
-            k += 3
-        self.ring.publish()
+        """One control step's telemetry: the claim, the row in one ``pack_into`` (the scalars of
+        :data:`SCALARS`, then J_j of each model, then [m, I, m_c d] of each; compiled for this N from the step
+        record's reads, :meth:`~wmr_rt.step_record.ControllerFields.packer`), the publish."""
+        ring = self.ring
+        ring.claim()
+        self._pack_step(
+            self._step_bytes[ring.at], t, self.ctrl, status, step_duration, wake_lateness, self.clock() - self.t0
+        )
+        ring.publish()
 
     def tap(self, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:
         """A frame the session's bus sent (``TX``) or received (``RX``), stamped now: the FrameIO's tap. Every frame of
