@@ -527,13 +527,18 @@ class TelemetrySource:
     def record_step(self, t: float, status: int, step_duration: float, wake_lateness: float) -> None:
         """One control step's telemetry: the claim, the row in one ``pack_into`` (the scalars of
         :data:`SCALARS`, then J_j of each model, then [m, I, m_c d] of each; compiled for this N from the step
-        record's reads, :meth:`~wmr_rt.step_record.ControllerFields.packer`), the publish."""
+        record's reads, :meth:`~wmr_rt.step_record.ControllerFields.packer`), the publish: the ring's P1, P2, P3
+        (:class:`Ring`)."""
         ring = self.ring
-        ring.claim()
-        self._pack_step(
-            self._step_bytes[ring.at], t, self.ctrl, status, step_duration, wake_lateness, self.clock() - self.t0
-        )
-        ring.publish()
+        c = ring.c
+        c[3] += 1.0  # P1: claim (Ring.claim, inlined as in tap)
+        it = ring._wit
+        i = next(it)
+        if i is ring._last:
+            it.__setstate__(0)
+        ring.at = i
+        self._pack_step(self._step_bytes[i], t, self.ctrl, status, step_duration, wake_lateness, self.clock() - self.t0)
+        c[0] += 1.0  # P3: publish
 
     def tap(self, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:
         """A frame the session's bus sent (``TX``) or received (``RX``), stamped now: the FrameIO's tap. Every frame of
