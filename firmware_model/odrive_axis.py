@@ -367,7 +367,7 @@ class ODriveAxis:
 
     # --- bus side -----------------------------------------------------------------------------------------
 
-    def on_frame(self, can_id: int, data: bytes, is_remote: bool = False) -> bool:
+    def on_frame(self, can_id: int, data: bytes | bytearray, is_remote: bool = False) -> bool:
         """Handle a frame from the bus; returns whether it was addressed to this axis."""
         if (can_id >> 5) & 0x3F != self.node_id:
             return False
@@ -377,8 +377,12 @@ class ODriveAxis:
         if cmd == _SET_INPUT_TORQUE:  # the hot path, first (every branch tests a different command)
             if len(data) >= 4:
                 (tau,) = _unpack_torque(data)
-                lim = self.cfg.torque_limit
-                self.input_torque = max(-lim, min(lim, tau)) if _isfinite(tau) else self.input_torque
+                if _isfinite(tau):  # a non-finite torque is ignored
+                    lim = self.cfg.torque_limit
+                    # max(-lim, min(lim, tau)), as comparisons (no builtin calls; the same result)
+                    if not tau < lim:
+                        tau = lim
+                    self.input_torque = tau if tau > -lim else -lim
             return True
         if cmd == _SET_INPUT_VEL:  # velocity mode's hot path: input_vel and the torque feedforward (input_torque)
             if len(data) >= 8:

@@ -145,6 +145,10 @@ def run(args: argparse.Namespace) -> int:
                 if bar is not None and int(t * 1000.0) % 1000 == 0:  # once a second of robot time
                     bar(min(1.0, t / T))
 
+            # No hook at all when nothing is drawn (not a terminal, or --no-progress): the run's every tick is spared
+            # the calls.
+            draws = bar is not None and bar.enabled
+
             def say(line: str) -> None:
                 if bar is not None:
                     bar.close()  # end the progress line before a line of the session's
@@ -158,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
                     log_path=log,
                     faults=faults,
                     log=say,
-                    on_tick=progress,
+                    on_tick=progress if draws else None,
                     live=args.live,
                 )
             finally:

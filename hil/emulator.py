@@ -35,10 +35,13 @@ from firmware_model.odrive_axis import ODRIVE3_LOOP_RATE, AxisConfig, ODriveAxis
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
 from wmr_rt.config import WheelConfig
-from wmr_rt.odrive_can import Version
+from wmr_rt.odrive_can import AxisState, ControlMode, Version
 from wmr_rt.scheduler import FixedRateScheduler
 
 _TWO_PI = 2.0 * math.pi
+_CLOSED_LOOP = AxisState.CLOSED_LOOP_CONTROL
+_TORQUE_CONTROL = ControlMode.TORQUE_CONTROL
+_VELOCITY_CONTROL = ControlMode.VELOCITY_CONTROL
 
 Emit = Callable[[int, bytes], None]
 
@@ -105,6 +108,8 @@ class DriveEmulator:
         ]
         # wheel rad -> motor turns, per wheel (what publish_feedback multiplies by)
         self._to_turns = tuple(w.direction * w.gear_ratio / _TWO_PI for w in self.wheels)
+        # motor N m -> wheel N m: direction (+-1, so exact) times the gear ratio; tau * (d g) == tau * d * g bit for bit
+        self._to_wheel_torque = tuple(w.direction * w.gear_ratio for w in self.wheels)
         self.now = 0.0
         self._lock = threading.Lock()  # real-time mode: bus thread and emulator thread
         # Bound once: ``with lock`` builds two method objects per use (an allocation each, every frame).
@@ -125,7 +130,8 @@ class DriveEmulator:
         return self.axes[1]
 
     def publish_feedback(self) -> None:
-        """Tell each axis its motor's true position and velocity from the plant's wheels."""
+        """Tell each axis its motor's true position and velocity from the plant's wheels
+        (:meth:`ODriveAxis.set_feedback` of each, inlined: this runs every period, in velocity mode every cycle)."""
         p = self.plant
         k_right, k_left = self._to_turns
         v = p.v
@@ -133,8 +139,20 @@ class DriveEmulator:
         r = p.r
         right, left = self.axes
         # The plant's w_right and w_left, inlined (the same expressions, so the same floats).
-        right.set_feedback(k_right * p.theta_right, k_right * ((v + bw) / r))
-        left.set_feedback(k_left * p.theta_left, k_left * ((v - bw) / r))
+        pos = k_right * p.theta_right
+        vel = k_right * ((v + bw) / r)
+        right.motor_pos = pos
+        right.motor_vel = vel
+        if not right.cpr:  # no encoder model: the true values are the axis's estimates
+            right.pos = pos
+            right.vel = vel
+        pos = k_left * p.theta_left
+        vel = k_left * ((v - bw) / r)
+        left.motor_pos = pos
+        left.motor_vel = vel
+        if not left.cpr:
+            left.pos = pos
+            left.vel = vel
 
     def wheel_torques(self) -> tuple[float, float]:
         """The wheel torques the two motors apply now [N m]."""
@@ -155,12 +173,21 @@ class DriveEmulator:
             limit = t - 0.5 * h
             if self.now < limit:
                 right, left = self.axes
+                # ODriveAxis.velocity_mode and .torque of each axis, inlined (the lockstep's every period).
+                r_armed = right.state == _CLOSED_LOOP
+                l_armed = left.state == _CLOSED_LOOP
                 if self.encoder_model:
                     self._advance_encoder(limit)
-                elif right.velocity_mode or left.velocity_mode:
+                elif (r_armed and right.control_mode == _VELOCITY_CONTROL) or (
+                    l_armed and left.control_mode == _VELOCITY_CONTROL
+                ):
                     self._advance_velocity(limit)
                 else:
-                    tau_r, tau_l = self.wheel_torques()
+                    # Torque mode: an axis applies its torque input when armed in TORQUE_CONTROL, else nothing;
+                    # times the gearing (the same floats as wheel_torques()).
+                    k_right, k_left = self._to_wheel_torque
+                    tau_r = k_right * (right.input_torque if r_armed and right.control_mode == _TORQUE_CONTROL else 0.0)
+                    tau_l = k_left * (left.input_torque if l_armed and left.control_mode == _TORQUE_CONTROL else 0.0)
                     step = self.plant.step
                     substeps = self.substeps
                     now = self.now
@@ -237,8 +264,9 @@ class DriveEmulator:
             now += h
             self.now = now
 
-    def on_frame(self, can_id: int, data: bytes, is_remote: bool = False) -> None:
-        """A frame from the bus, for whichever axis it addresses."""
+    def on_frame(self, can_id: int, data: bytes | bytearray, is_remote: bool = False) -> None:
+        """A frame from the bus, for whichever axis it addresses (``data`` is read during the call only: it may be
+        the sender's own buffer, see :meth:`PythonCanPort.direct`)."""
         self._acquire()
         try:
             right, left = self.axes
@@ -253,7 +281,8 @@ class DriveEmulator:
 
 class PythonCanPort:
     """Connects a :class:`DriveEmulator` to a python-can bus. On an :class:`~hil.inprocess_bus.InProcessBus`,
-    the axes' frames go out through its ``send_data`` (the same frame, without a Message in between)."""
+    the axes' frames go out through its ``send_data`` (the same frame, without a Message in between): :attr:`emit`
+    is that method itself, and the bus counts them."""
 
     def __init__(self, bus: Any) -> None:
         import can
@@ -261,18 +290,29 @@ class PythonCanPort:
         self._can = can
         self.bus = bus
         self.emulator: DriveEmulator | None = None
-        self.frames_out = 0
-        self.frames_in = 0
+        self._frames_out = 0
+        self._frames_in = 0
+        self._delivered: Callable[[], int] | None = None  # direct(): the bus's count of the frames it handed over
         self._messages: dict[int, Any] = {}
         send_data = getattr(bus, "send_data", None)
+        self._bus_counts = send_data is not None
         if send_data is not None:
-            self._send_data = send_data
-            self.emit = self._emit_data  # type: ignore[method-assign]
+            self.emit = send_data  # type: ignore[method-assign]
         self._drain: Callable[[Callable[[int, bytes, bool], object]], int] | None = getattr(bus, "drain_frames", None)
 
-    def _emit_data(self, can_id: int, data: bytes) -> None:
-        self._send_data(can_id, data)
-        self.frames_out += 1
+    @property
+    def frames_in(self) -> int:
+        """Frames delivered to the emulator (:meth:`pump`; after :meth:`direct`, the bus counts them too)."""
+        return self._frames_in + (0 if self._delivered is None else self._delivered())
+
+    @frames_in.setter
+    def frames_in(self, n: int) -> None:
+        self._frames_in = n - (0 if self._delivered is None else self._delivered())
+
+    @property
+    def frames_out(self) -> int:
+        """Frames sent to the bus (:meth:`emit`, or the in-process bus's ``send_data`` counting them)."""
+        return self._frames_out + (int(self.bus.data_frames_sent) if self._bus_counts else 0)
 
     def emit(self, can_id: int, data: bytes) -> None:
         """Send an axis's frame (one reused Message per id: python-can copies it on send anyway)."""
@@ -283,7 +323,7 @@ class PythonCanPort:
         else:
             msg.data[:] = data
         self.bus.send(msg)
-        self.frames_out += 1
+        self._frames_out += 1
 
     def direct(self) -> bool:
         """On an :class:`~hil.inprocess_bus.InProcessBus`, take each frame for the emulator at its send, in the
@@ -294,13 +334,13 @@ class PythonCanPort:
             return False
         emulator = self.emulator
         assert emulator is not None
-        on_frame = emulator.on_frame
-
-        def deliver(can_id: int, data: bytes, is_remote: bool) -> None:
-            self.frames_in += 1
-            on_frame(can_id, data, is_remote)
-
-        deliver_to(deliver)
+        n = self.frames_in
+        bus = self.bus
+        self._delivered = lambda: bus.frames_delivered  # the bus counts the frames it hands over
+        self.frames_in = n
+        # The emulator's own handler, with no call in between. A DriveEmulator reads each payload during the call: it
+        # gets the sender's buffer, uncopied; a fault injector keeps frames (delays them): it gets copies.
+        deliver_to(emulator.on_frame, copy=not isinstance(emulator, DriveEmulator))
         return True
 
     def pump(self, timeout: float = 0.0) -> int:
@@ -311,7 +351,7 @@ class PythonCanPort:
         drain = self._drain
         if drain is not None and timeout == 0.0:  # an in-process bus: the same frames, without the Messages
             n = drain(on_frame)
-            self.frames_in += n
+            self._frames_in += n
             return n
         recv = self.bus.recv
         n = 0
@@ -321,7 +361,7 @@ class PythonCanPort:
                 on_frame(msg.arbitration_id, bytes(msg.data), msg.is_remote_frame)
                 n += 1
             msg = recv(0.0)
-        self.frames_in += n
+        self._frames_in += n
         return n
 
 

@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import itertools
 import math
+import operator
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 
@@ -26,7 +28,7 @@ from hil.faults import FaultInjector, FaultSpec, FaultyBus
 from hil.inprocess_bus import inprocess_buses
 from hil.lockstep_sync import CountingBus, LockstepClient
 from hil.scenario import Scenario, resolve
-from hil.simulator import COLUMNS, SimResult, fill_row
+from hil.simulator import COLUMNS, SimResult
 from wmr_rt import status
 from wmr_rt.bringup import Timeouts
 from wmr_rt.control_loop import ControlLoop
@@ -35,8 +37,8 @@ from wmr_rt.frame_io import FrameIO, PythonCanIO
 from wmr_rt.odrive_can import Version
 from wmr_rt.robot_config import BusConfig, DriveConfig, LogConfig, LoopConfig, RobotConfig
 from wmr_rt.rt_setup import RtRequest
-from wmr_rt.scheduler import SimulatedClock
 from wmr_rt.session import SIMULATED_EPOCH_NS, Harness, RobotSession, RunReport
+from wmr_rt.step_record import ControllerFields
 
 _channel_counter = itertools.count()
 
@@ -72,20 +74,24 @@ def virtual_buses(channel: str | None = None) -> tuple[Any, Any]:
     return (can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch))
 
 
-def _record_buffer(n: int) -> tuple[np.ndarray, list[float]]:
-    return np.zeros((n, len(COLUMNS))), [0.0] * len(COLUMNS)
+_NCOL = len(COLUMNS)
+_ROW_BYTES = 8 * _NCOL
+# pack(buf, t, ctrl, status, x, y, phi): one row of the record (COLUMNS) as native doubles, the plant's pose of Pa
+# in its place: numpy's float64 row, bit for bit.
+_pack_row = ControllerFields.packer(COLUMNS, ("x", "y", "phi"), ())
 
 
 class _LocalEmulator:
-    """The emulator in this process: ``advance_to`` and ``pump`` are direct calls."""
+    """The emulator in this process: ``advance_to`` and ``pump`` are direct calls; ``pump`` is None when the port
+    takes the robot's frames at their send (:meth:`~hil.emulator.PythonCanPort.direct`: nothing waits to be pumped)."""
 
-    def __init__(self, port: PythonCanPort, emu: DriveEmulator | FaultInjector) -> None:
+    def __init__(self, port: PythonCanPort, emu: DriveEmulator | FaultInjector, direct: bool = False) -> None:
         self.port = port
         self.emu = emu
         self.plant = emu.plant
         # The emulator's own bound methods: no call through this object every period.
         self.advance_to: Callable[[float], None] = emu.advance_to
-        self.pump: Callable[[], object] = port.pump
+        self.pump: Callable[[], object] | None = None if direct else port.pump
 
     def finish(self) -> None:
         self.port.pump()
@@ -94,12 +100,20 @@ class _LocalEmulator:
 #: The emulated drives' watchdog timeout [s] unless a harness sets its own (hil.emulator's default).
 EMULATOR_WATCHDOG = 0.1
 
+#: The lockstep in-process pair's receive rings, in blocks of 256 frames: 512 slots, so 256 frames may wait. In
+#: lockstep the robot takes its frames after every sleep (a few a period), and a small ring stays in the CPU's
+#: cache: its slots are rewritten every 0.2 s of robot time instead of every 1.8 s (16 blocks, the bus's default).
+LOCKSTEP_RING_BLOCKS = 2
+
 
 class _EmulatorSide(Protocol):
     plant: Any
 
+    @property
+    def pump(self) -> Callable[[], object] | None:
+        """Called before each advance (None: nothing to pump)."""
+
     def advance_to(self, t: float) -> None: ...
-    def pump(self) -> object: ...
     def finish(self) -> None: ...
 
 
@@ -128,21 +142,34 @@ class _Recorder:
     """The harness's side of a run: the record of every tick (as the offline simulator's, with the true plant),
     the truth channel and the injector's events in the flight log."""
 
-    def __init__(self, n: int, plant: Any, inj: FaultInjector | None) -> None:
-        self.data, self.row = _record_buffer(n)
+    def __init__(self, n: int, plant: Any, inj: FaultInjector | None, clock: Callable[[], float] | None = None) -> None:
+        self.data = np.zeros((n, _NCOL))
+        # Each tick's row is packed straight into ``data``'s memory (native doubles: what ``data[i] = row`` of the
+        # simulator's fill_row stores, without the row in between).
+        self._bytes = self.data.data.cast("B")
         self.n = n
         self.written = 0
         self.plant = plant
         self.inj = inj
         self.logged_events = 0
         self.session: RobotSession | None = None
+        self.clock = clock
+        self.t_first = 0.0  # the clock at the first tick (loop time 0); the tick does not move a simulated clock
 
-    def tick(self, t: float, loop: ControlLoop) -> None:
+    def record(self, t: float, loop: ControlLoop) -> None:
+        """The tick's row of the record: the simulator's :func:`~hil.simulator.fill_row`, packed in place."""
+        if t == 0.0 and self.clock is not None:
+            self.t_first = self.clock()
         i = self.written
         if i < self.n:
-            fill_row(self.row, t, self.plant, loop.controller, loop.status)
-            self.data[i] = self.row
+            p = self.plant
+            o = i * _ROW_BYTES
+            _pack_row(self._bytes[o : o + _ROW_BYTES], t, loop.controller, loop.status, p.x, p.y, p.phi)
             self.written = i + 1
+
+    def tick(self, t: float, loop: ControlLoop) -> None:
+        """:meth:`record`, then the truth and the injector's new events into the session's flight log (if any)."""
+        self.record(t, loop)
         session = self.session
         if session is not None and session.recorder is not None:
             p = self.plant
@@ -196,37 +223,44 @@ def _run_lockstep_session(
     scheduler's wait for each deadline is the plant's period. The order is the offline simulator's."""
     h = sc.controller.period
     T = sc.sim.duration if duration is None else duration
-    clock = SimulatedClock()
+    # The simulated clock: one cell, read by a C-level callable (the scheduler and the loop read the clock five
+    # times a tick; SimulatedClock's Python method is a frame each time), advanced by the sleep as
+    # SimulatedClock.sleep advances it.
+    now = [0.0]
+    clock = cast(Callable[[], float], partial(operator.getitem, now, 0))
     pump = side.pump
     advance_to = side.advance_to
-    clock_sleep = clock.sleep
 
     def sim_sleep(dt: float) -> None:
-        pump()
-        clock_sleep(dt)
-        advance_to(clock.now)
+        if pump is not None:
+            pump()
+        t = now[0]
+        if dt > 0.0:
+            t += dt
+            now[0] = t
+        advance_to(t)
 
-    rec = _Recorder(round(T / h) + 1, side.plant, inj)
-    t_first = [0.0]
+    rec = _Recorder(round(T / h) + 1, side.plant, inj, clock)
 
     def before(t: float, loop: ControlLoop) -> None:  # with a fault injector only
         assert inj is not None
         if t == 0.0:
-            inj.arm(clock.now)
+            inj.arm(now[0])
         inj.on_robot_tick(t, loop.drive)
 
-    rec_tick = rec.tick
+    # After each tick: the record (and with a flight log the truth channel and the injector's events), then the
+    # caller's hook; with neither of those, the record's own method is the hook (no closure in between).
+    rec_tick = rec.record if log_path is None else rec.tick
+    after: Callable[[float, ControlLoop], None] = rec_tick
+    if on_tick is not None:
 
-    def after(t: float, loop: ControlLoop) -> None:
-        if t == 0.0:
-            t_first[0] = clock.now  # the tick does not move the simulated clock: the time it started at
-        rec_tick(t, loop)
-        if on_tick is not None:
+        def after(t: float, loop: ControlLoop) -> None:
+            rec_tick(t, loop)
             on_tick(t, loop)
 
     harness = Harness(
         io=io,
-        clock=clock.monotonic,
+        clock=clock,
         sleep=sim_sleep,
         epoch_ns=SIMULATED_EPOCH_NS,
         before_tick=None if inj is None else before,
@@ -244,7 +278,7 @@ def _run_lockstep_session(
         session.execute()
     finally:
         side.finish()
-    return session, rec, time.perf_counter() - wall0, t_first[0]
+    return session, rec, time.perf_counter() - wall0, rec.t_first
 
 
 def run_lockstep(
@@ -267,16 +301,17 @@ def run_lockstep(
     loop time 0 is the first tick; default: the scenario's). ``on_recorder_failure``: the robot config's
     ``[log] on_failure``; ``log``: the session's lines as they happen (bring-up, the stop, shutdown)."""
     faults = sc.faults if faults is None else faults
-    bus_robot, bus_emu = buses or inprocess_buses()
+    bus_robot, bus_emu = buses or inprocess_buses(blocks=LOCKSTEP_RING_BLOCKS)
     port, emu, inj = _emulator(sc, bus_emu, emulator_version or version, 0.1, faults)
-    port.direct()  # on the in-process pair: the robot's frames reach the emulator at their send (the same order)
+    # On the in-process pair: the robot's frames reach the emulator at their send (the same order), nothing to pump.
+    direct = port.direct()
     if setup is not None:
         setup(emu)  # fault injection before bring-up (a silent node, a stuck error)
     hook = None if on_tick is None else (lambda t, loop: on_tick(t, emu, loop))
     if inj is not None and any(f.kind == "bus_off" for f in faults):
         bus_robot = inj.robot_bus = FaultyBus(bus_robot)
     try:
-        side = _LocalEmulator(port, inj or emu)
+        side = _LocalEmulator(port, inj or emu, direct)
         io = PythonCanIO(bus_robot)
         try:
             session, rec, wall, t0 = _run_lockstep_session(

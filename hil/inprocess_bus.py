@@ -24,7 +24,8 @@ The contract:
 - several threads may send on one channel (each receive ring has a lock for its writers); each bus has one
   reader at a time, as python-can's buses do;
 - :meth:`deliver_to` (the lockstep harness's emulator, which runs in the sender's thread anyway): the bus's frames
-  go straight to a handler at each send, as :meth:`drain_frames` would hand them over, instead of its ring;
+  go straight to a handler at each send, as :meth:`drain_frames` would hand them over, instead of its ring (with
+  ``copy=False`` the payload handed over is the sender's own buffer, for the duration of the call);
 - after :meth:`shutdown`, ``send`` and ``recv`` on the bus raise ``can.CanOperationError``, the other buses stop
   sending to it, and a receiver blocked in ``recv`` wakes up.
 """
@@ -66,6 +67,8 @@ class _Ring:
         "buffers",
         "channel",
         "cond",
+        "copy",
+        "delivered",
         "limit",
         "lock",
         "nblocks",
@@ -101,15 +104,19 @@ class _Ring:
         self.cond = threading.Condition(threading.Lock())
         self.waiting = False
         self.channel = channel
-        # A direct receiver (InProcessBus.deliver_to): its frames go to sink(can_id, bytes, is_remote) instead.
+        # A direct receiver (InProcessBus.deliver_to): its frames go to sink(can_id, payload, is_remote) instead,
+        # the payload a bytes copy, or with ``copy`` false the sender's own buffer (read during the call only).
         self.sink: Any = None
+        self.copy = True
+        self.delivered = 0.0  # frames handed to the sink (a float: counting allocates nothing)
 
     def put(self, msg: can.Message, timestamp: float) -> bool:
         """Copy ``msg`` into the next slot and publish it; False if the ring is full."""
         sink = self.sink
         if sink is not None:  # _put's direct delivery, without unpacking the Message's every field first
             if not (msg.is_extended_id or msg.is_error_frame):
-                sink(msg.arbitration_id, bytes(msg.data), msg.is_remote_frame)
+                self.delivered += 1.0
+                sink(msg.arbitration_id, bytes(msg.data) if self.copy else msg.data, msg.is_remote_frame)
             return True
         return self._put(
             msg.arbitration_id,
@@ -123,10 +130,6 @@ class _Ring:
             msg.bitrate_switch,
             msg.error_state_indicator,
         )
-
-    def put_data(self, can_id: int, data: Any, timestamp: float) -> bool:
-        """:meth:`put` of an 11-bit data frame given as its id and payload; False if the ring is full."""
-        return self._put(can_id, data, timestamp, False, False, False, len(data), False, False, False)
 
     def _put(
         self,
@@ -144,7 +147,8 @@ class _Ring:
         sink = self.sink
         if sink is not None:  # delivered at once, in the sender's thread (lockstep: one thread does everything)
             if not (extended or error):
-                sink(can_id, bytes(data), remote)
+                self.delivered += 1.0
+                sink(can_id, bytes(data) if self.copy else data, remote)
             return True
         self.acquire()
         try:
@@ -239,6 +243,7 @@ class InProcessBus(can.BusABC):
         self.max_queue = int(self._rx.limit)
         self._peers: tuple[_Ring, ...] = ()
         self._closed = False
+        self.data_frames_sent = 0.0  # frames send_data delivered (a float: counting allocates nothing)
         with _channels_lock:
             buses = _channels.setdefault(self.channel, [])
             for other in buses:
@@ -251,36 +256,86 @@ class InProcessBus(can.BusABC):
         """Deliver ``msg`` to every other bus on the channel (copying its fields; ``msg`` stays the caller's)."""
         if self._closed:
             raise can.CanOperationError("Cannot operate on a closed bus")
-        ts = time.time()
+        ts = -1.0  # the wall clock at the send, read at the first ring written (a direct receiver needs none)
         full = 0
         peers = self._peers
         i = 0
         n = len(peers)
         while i < n:  # not ``for``: a tuple iterator is an allocation per send
-            if not peers[i].put(msg, ts):
-                full += 1
+            ring = peers[i]
             i += 1
+            sink = ring.sink
+            if sink is not None:  # deliver_to: at once (_Ring.put's direct delivery, written here: one call less)
+                if not (msg.is_extended_id or msg.is_error_frame):
+                    ring.delivered += 1.0
+                    sink(msg.arbitration_id, bytes(msg.data) if ring.copy else msg.data, msg.is_remote_frame)
+                continue
+            if ts < 0.0:
+                ts = time.time()
+            if not ring.put(msg, ts):
+                full += 1
         if full:
             raise self._full(full)
 
     def send_data(self, can_id: int, data: Any) -> None:
         """``send`` of an 11-bit data frame (``can_id``, ``data``: up to 8 bytes) without building a Message: the
-        emulator's port sends this way (:class:`hil.emulator.PythonCanPort`)."""
+        emulator's port sends this way (:class:`hil.emulator.PythonCanPort`); :attr:`data_frames_sent` counts the
+        frames it delivered."""
         if self._closed:
             raise can.CanOperationError("Cannot operate on a closed bus")
-        if len(data) > 8 or not 0 <= can_id <= 0x7FF:
-            raise ValueError(f"an 11-bit data frame of at most 8 bytes expected, got id {can_id:#x}, {len(data)} bytes")
+        n = len(data)
+        if n > 8 or not 0 <= can_id <= 0x7FF:
+            raise ValueError(f"an 11-bit data frame of at most 8 bytes expected, got id {can_id:#x}, {n} bytes")
         ts = time.time()
         full = 0
         peers = self._peers
         i = 0
-        n = len(peers)
-        while i < n:
-            if not peers[i].put_data(can_id, data, ts):
-                full += 1
+        k = len(peers)
+        while i < k:
+            ring = peers[i]
             i += 1
+            # _Ring._put's common case, written here (the emulator's every frame: one call instead of two): a slot
+            # that exists with a payload buffer of this length, room in the ring, no direct receiver. Anything else
+            # (a slot's first use, another length, a full ring, a deliver_to handler) goes through _put.
+            if ring.sink is None:
+                ring.acquire()
+                b = ring.wb
+                o = ring.wo
+                m = ring.slots[b][o]
+                if m is not None and len(m.data) == n and ring.written - ring.taken < ring.limit:
+                    try:
+                        m.data[:] = data
+                        m.arbitration_id = can_id
+                        m.is_extended_id = False
+                        m.is_remote_frame = False
+                        m.is_error_frame = False
+                        m.dlc = n
+                        m.is_fd = False
+                        m.bitrate_switch = False
+                        m.error_state_indicator = False
+                        m.timestamp = ts
+                        o += 1
+                        if o == _BLOCK:
+                            o = 0
+                            b += 1
+                            if b == ring.nblocks:
+                                b = 0
+                            ring.wb = b
+                        ring.wo = o
+                        ring.written += 1.0  # publish: the reader sees the slot from here on
+                        waiting = ring.waiting
+                    finally:
+                        ring.release()
+                    if waiting:
+                        with ring.cond:
+                            ring.cond.notify()
+                    continue
+                ring.release()
+            if not ring._put(can_id, data, ts, False, False, False, n, False, False, False):
+                full += 1
         if full:
             raise self._full(full)
+        self.data_frames_sent += 1.0
 
     def _full(self, n: int) -> can.CanOperationError:
         return can.CanOperationError(
@@ -296,7 +351,19 @@ class InProcessBus(can.BusABC):
                 if timeout is not None and timeout <= 0.0:
                     return None  # what BusABC.recv answers after one empty _recv_internal
             elif self._filters is None:
-                msg = ring.take()
+                # ring.take(), inlined (the robot's every frame comes this way)
+                b = ring.rb
+                o = ring.ro
+                msg = ring.slots[b][o]
+                o += 1
+                if o == _BLOCK:
+                    o = 0
+                    b += 1
+                    if b == ring.nblocks:
+                        b = 0
+                    ring.rb = b
+                ring.ro = o
+                ring.taken += 1.0
                 if _log_cache_get(_RECV_LEVEL) is not False and _log_enabled():  # False: cached "not enabled"
                     _LOG.log(_RECV_LEVEL, "Received: %s", msg)
                 return msg
@@ -350,16 +417,25 @@ class InProcessBus(can.BusABC):
                 n += 1
         return n
 
-    def deliver_to(self, handler: Any) -> None:
+    def deliver_to(self, handler: Any, copy: bool = True) -> None:
         """From now on, each frame another bus sends to this one is handed at once, in the sender's thread, to
         ``handler(arbitration_id, payload, is_remote_frame)`` (11-bit data and remote frames; 29-bit and error frames
         dropped, as :meth:`drain_frames` drops them; ``payload`` a ``bytes`` copy) instead of waiting in the ring for a
         ``recv``. For a receiver that would drain the ring right after each send in the same thread (the lockstep
-        emulator): the same frames in the same order, without a ring write and read per frame. A bus with filters
-        refuses (they would be skipped); ``None`` goes back to the ring."""
+        emulator): the same frames in the same order, without a ring write and read per frame. With ``copy=False``
+        the payload is the sender's own buffer (a Message's bytearray, or what was given to :meth:`send_data`), for
+        a handler that reads it during the call and keeps none of it: no copy per frame. A bus with filters refuses
+        (they would be skipped); ``None`` goes back to the ring. :attr:`frames_delivered` counts the frames handed
+        over."""
         if handler is not None and self._filters is not None:
             raise ValueError(f"{self.channel_info}: deliver_to bypasses the bus's filters; set no filters")
+        self._rx.copy = copy
         self._rx.sink = handler
+
+    @property
+    def frames_delivered(self) -> int:
+        """Frames handed to a :meth:`deliver_to` handler so far."""
+        return int(self._rx.delivered)
 
     @property
     def pending(self) -> int:

@@ -268,6 +268,53 @@ def test_deliver_to_hands_each_frame_over_at_its_send_as_drain_frames_would(
         filtered.shutdown()
 
 
+def test_deliver_to_without_copies_hands_over_the_senders_buffer_and_counts(
+    pair: tuple[InProcessBus, InProcessBus],
+) -> None:
+    a, b = pair
+    seen: list[tuple[int, bytes, bool, bool]] = []
+    msg = can.Message(arbitration_id=0x02E, data=bytearray(b"\x01\x02\x03\x04"), is_extended_id=False)
+
+    def handler(can_id: int, data: bytes | bytearray, is_remote: bool) -> None:
+        seen.append((can_id, bytes(data), is_remote, data is msg.data))
+
+    b.deliver_to(handler, copy=False)
+    a.send(msg)
+    a.send(can.Message(arbitration_id=0x1FFFFFFF, data=b"e", is_extended_id=True))  # 29-bit: dropped, not counted
+    a.send_data(0x009, b"\x05\x06")
+    assert seen == [(0x02E, b"\x01\x02\x03\x04", False, True), (0x009, b"\x05\x06", False, False)]
+    assert b.frames_delivered == 2 and b.pending == 0
+    b.deliver_to(None)
+    a.send(msg)
+    assert b.pending == 1 and b.frames_delivered == 2
+
+
+def test_send_data_frames_arrive_with_their_fields_through_every_slot_and_a_full_ring_refuses() -> None:
+    a, b = inprocess_buses(blocks=1)
+    try:
+        b.send(can.Message(arbitration_id=0x1234567, data=bytes(8), is_extended_id=True))  # slot 0: flags set
+        m = a.recv(0.0)
+        assert m is not None and m.is_extended_id
+        for i in range(4 * 256):  # around the ring four times: each slot's first use, then its reuse
+            # Every slot keeps its length for two passes, then changes it (the general path), then keeps it again;
+            # slot 0's first reuse (i = 255, 8 bytes) is the 29-bit frame's slot: its flags must not survive.
+            payload = bytes([i & 0xFF] * (1 + (i // 512 + i) % 8))
+            b.send_data(0x009 + (i % 3), payload)
+            m = a.recv(0.0)
+            assert m is not None
+            assert _frame(m) == (0x009 + (i % 3), False, False, False, len(payload), payload), i
+            assert m.is_rx and not m.is_fd and not m.bitrate_switch and not m.error_state_indicator
+        assert b.data_frames_sent == 4 * 256
+        for _ in range(a.max_queue):
+            b.send_data(0x009, bytes(8))
+        with pytest.raises(can.CanOperationError, match="receive queue full"):
+            b.send_data(0x009, bytes(8))
+        assert a.pending == a.max_queue and b.data_frames_sent == 4 * 256 + a.max_queue  # the refused one: not counted
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 def test_python_can_io_over_the_pair(pair: tuple[InProcessBus, InProcessBus]) -> None:
     a, b = pair
     tx, rx = PythonCanIO(a), PythonCanIO(b)

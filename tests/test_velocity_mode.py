@@ -290,7 +290,11 @@ class _Wire:
             log = self.frames.setdefault(axis.node_id, [])
 
             def on_frame(
-                can_id: int, data: bytes, is_remote: bool = False, inner: Any = axis.on_frame, log: Any = log
+                can_id: int,
+                data: bytes | bytearray,
+                is_remote: bool = False,
+                inner: Any = axis.on_frame,
+                log: Any = log,
             ) -> bool:
                 mine = bool(inner(can_id, data, is_remote))
                 if mine:

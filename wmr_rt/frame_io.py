@@ -189,14 +189,28 @@ class PythonCanIO(FrameIO):
         msg = self._can.Message(arbitration_id=can_id, data=bytearray(dlc), is_extended_id=False)
         return TxSlot(can_id, msg.data, msg)
 
+    def send(self, slot: TxSlot) -> int:
+        """:meth:`FrameIO.send` with :meth:`_send` inlined: one call less per command frame, every tick."""
+        try:
+            self.bus.send(slot.native)
+        except self._can.CanError as exc:
+            return self._send_failed(exc)
+        tap = self.tap
+        if tap is not None:
+            tap(TX, slot.node_id, slot.cmd_id, slot.data, slot.dlc)
+        return SEND_OK
+
     def _send(self, slot: TxSlot) -> int:
         try:
             self.bus.send(slot.native)
         except self._can.CanError as exc:
-            self.send_errors += 1.0
-            self.last_error = f"{self.description}: {exc}"
-            return SEND_FAILED
+            return self._send_failed(exc)
         return SEND_OK
+
+    def _send_failed(self, exc: Exception) -> int:
+        self.send_errors += 1.0
+        self.last_error = f"{self.description}: {exc}"
+        return SEND_FAILED
 
     def _send_frame(self, can_id: int, data: bytes, remote: bool, dlc: int | None) -> int:
         if remote:
@@ -208,9 +222,7 @@ class PythonCanIO(FrameIO):
         try:
             self.bus.send(msg)
         except self._can.CanError as exc:
-            self.send_errors += 1.0
-            self.last_error = f"{self.description}: {exc}"
-            return SEND_FAILED
+            return self._send_failed(exc)
         return SEND_OK
 
     @property

@@ -15,7 +15,7 @@ Memory is fixed whatever the run's length: 0.29 MiB measured with tracemalloc (t
 bins of 8 bytes; the recent rings of 4096 ticks 96 KiB and their 4096 index objects the rest), where per-tick
 arrays sized for a long run (the scheduler's 2^20 ticks) took 65.5 MiB, every byte of it locked in RAM by
 ``mlockall`` (decision D45). Writes index preallocated arrays with small ints (or preallocated int objects) and
-floats only, so :meth:`LoopStats.record` allocates nothing (about 0.8 us a tick on this machine for both
+floats only, so :meth:`LoopStats.record` allocates nothing (about 0.4 to 0.6 us a tick on this machine for both
 histograms); :meth:`LoopStats.summary` computes the percentiles from the histograms off the hot path.
 """
 
@@ -45,6 +45,8 @@ _SCALE = [_SUB / _BASE] + [_SUB / (_BASE * 2.0 ** (r - 1)) for r in range(1, _RO
 _INV_BASE = 1.0 / _BASE
 _HIGH = _BASE * 2.0 ** (_ROWS - 1)  # [s] the top row's upper edge (134 s)
 _LAST_BIN = _SUB - 1
+_SCALE0 = _SCALE[0]  # row 0 (below 1 us; its lower edge is 0): bins per second
+_OVER_100US, _OVER_500US = THRESHOLDS  # module constants: no tuple subscript per tick
 
 
 class _Histogram:
@@ -171,9 +173,9 @@ class LoopStats:
         self.sum_duration += duration
         if overrun:
             self.overruns += 1.0
-        if lateness > THRESHOLDS[0]:
+        if lateness > _OVER_100US:
             self.over_100us += 1.0
-            if lateness > THRESHOLDS[1]:
+            if lateness > _OVER_500US:
                 self.over_500us += 1.0
                 if lateness > self.period:
                     self.over_period += 1.0
@@ -189,43 +191,41 @@ class LoopStats:
         if gap > self.max_gap:  # noqa: PLR1730
             self.max_gap = gap
         # Both histograms' bins, inline (a method call per value would double the cost of this function); the
-        # same computation as _Histogram.add.
+        # same bins as _Histogram.add. Row 0 starts at 0 s, so its bin is x * scale (0 for x <= 0, and NaN falls
+        # through both comparisons to the top row's last bin).
         x = lateness
         if x < _BASE:
-            r = 0
-            if x < 0.0:  # noqa: PLR1730
-                x = 0.0
+            j = int(x * _SCALE0) if x > 0.0 else 0
+            if j > _LAST_BIN:  # noqa: PLR1730
+                j = _LAST_BIN
+            self._lat_rows[0][j] += 1.0
         elif x < _HIGH:
-            r = int(_log2(x * _INV_BASE)) + 1
-        else:
-            r = -1
-        if r < 0:
-            self._lat_rows[_TOP][_LAST_BIN] += 1.0
-        else:
+            r = int(_log2(x * _INV_BASE)) + 1  # a small int (cached): 1 .. 28
             j = int((x - _LOW[r]) * _SCALE[r])
+            # log2 may round across an octave's edge: the bin index then falls just outside its row.
             if j > _LAST_BIN:
                 j = _LAST_BIN
             elif j < 0:
                 j = 0
             self._lat_rows[r][j] += 1.0
+        else:  # beyond the top row, infinite or NaN
+            self._lat_rows[_TOP][_LAST_BIN] += 1.0
         x = duration
         if x < _BASE:
-            r = 0
-            if x < 0.0:  # noqa: PLR1730
-                x = 0.0
+            j = int(x * _SCALE0) if x > 0.0 else 0
+            if j > _LAST_BIN:  # noqa: PLR1730
+                j = _LAST_BIN
+            self._dur_rows[0][j] += 1.0
         elif x < _HIGH:
             r = int(_log2(x * _INV_BASE)) + 1
-        else:
-            r = -1
-        if r < 0:
-            self._dur_rows[_TOP][_LAST_BIN] += 1.0
-        else:
             j = int((x - _LOW[r]) * _SCALE[r])
             if j > _LAST_BIN:
                 j = _LAST_BIN
             elif j < 0:
                 j = 0
             self._dur_rows[r][j] += 1.0
+        else:
+            self._dur_rows[_TOP][_LAST_BIN] += 1.0
         # The coarse histogram's bin, by comparisons from the bottom (a normal tick takes one to four).
         if lateness < 10e-6:
             b = 0

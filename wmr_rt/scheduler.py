@@ -107,16 +107,17 @@ class FixedRateScheduler:
         while ticks < max_ticks:
             if self._stop:
                 return STOPPED
-            if k * period > last:
+            t = k * period  # the tick's time from the first deadline
+            if t > last:
                 return COMPLETED
-            deadline = t0 + k * period
+            deadline = t0 + t
             remaining = deadline - clock() - spin
             if remaining > 0.0:
                 sleep(remaining)
             now = clock()
             while now < deadline:
                 now = clock()
-            status = tick(k * period)
+            status = tick(t)
             end = clock()
             ticks += 1.0
             k += 1.0
