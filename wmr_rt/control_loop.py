@@ -22,7 +22,7 @@ from typing import Any
 
 from wmr_rt import status
 from wmr_rt.controller import Controller
-from wmr_rt.drive import FRAME_OTHER, DriveIO
+from wmr_rt.drive import DriveIO
 from wmr_rt.flightlog.telemetry import TelemetrySource
 from wmr_rt.frame_io import FrameHandler
 from wmr_rt.loop_stats import LoopStats
@@ -59,7 +59,6 @@ class ControlLoop:
         self._last_command = 0.0  # the clock when the last torque command was sent
         self.max_command_gap = 0.0  # [s] the longest time between two torque commands seen this run
         self.stop_gap = 0.0  # [s] the gap that stopped the loop (command_gap)
-        self.other_frames = 0.0  # frames for other nodes or commands (counted, left alone)
         self.frames_in = 0.0
         self.missed_feedback = 0.0  # wheel-ticks without a new encoder estimate (not yet stale)
         self.saturated_ticks = 0.0  # ticks with either command clamped to its drive's torque limit
@@ -70,7 +69,7 @@ class ControlLoop:
         self.stop_fault_right = self.stop_fault_left = False
         self.stop_error_right = self.stop_error_left = False
         self.stop_state_right = self.stop_state_left = 0
-        self._on_frame: FrameHandler = self.on_frame  # bound once: no method object per tick
+        self._on_frame: FrameHandler = drive.on_frame  # bound once: no method object per tick
         self.status = status.NOT_ACTIVE
         self.telemetry: TelemetrySource | None = None  # set to record every step (flight recorder)
         # What a recorder failure does: stop (a safe stop, RECORDER_FAILED) or drive on without a log.
@@ -80,11 +79,13 @@ class ControlLoop:
         self._t = 0.0
 
     def on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
-        """Frame handler given to the I/O layer."""
-        r = self.drive.on_frame(node_id, cmd_id, data, dlc)
-        if r == FRAME_OTHER:
-            self.other_frames += 1.0
-        return r
+        """The frame handler the loop gives the I/O layer: the drives' decoder (:meth:`DriveIO.on_frame`)."""
+        return self.drive.on_frame(node_id, cmd_id, data, dlc)
+
+    @property
+    def other_frames(self) -> float:
+        """Frames for other nodes or commands since :meth:`activate` (counted, left alone)."""
+        return self.drive.other_frames
 
     def activate(self, x_a: float, y_a: float, phi: float) -> None:
         """Start the controller from the pose of Pa and the wheels' current feedback."""
@@ -228,7 +229,7 @@ class ControlLoop:
             "saturated_ticks": self.saturated_ticks,
             "drive_clamped": d.drive_clamped,
             "nonfinite_commands": d.right.nonfinite_commands + d.left.nonfinite_commands,
-            "other_frames": self.other_frames,
+            "other_frames": d.other_frames,
             "send_errors": self.io.send_errors,
             "rx_errors": self.io.rx_errors,
             "rx_dropped": self.io.dropped,

@@ -136,14 +136,17 @@ class DriveIO:
         self.out_of_range = float(0)  # encoder estimates beyond the speed or position limit
         self.extra_feedback = float(0)  # a second encoder estimate for a wheel within one tick (duplicate, burst)
         self.drive_clamped = float(0)  # Get_Torques setpoints below both recent commands: the drive clamps
+        self.other_frames = float(0)  # frames for other nodes or commands (counted, left alone)
 
     def on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
-        """Consume either wheel's encoder estimates and heartbeats; anything else is ``FRAME_OTHER``."""
+        """Consume either wheel's encoder estimates and heartbeats; anything else is ``FRAME_OTHER`` (counted in
+        ``other_frames``). The control loop's frame handler itself: no wrapper call per frame."""
         if node_id == self.right.node_id:
             w = self.right
         elif node_id == self.left.node_id:
             w = self.left
         else:
+            self.other_frames += 1.0
             return FRAME_OTHER
         if cmd_id == _HB:
             if dlc < 5:
@@ -170,6 +173,7 @@ class DriveIO:
                 self.drive_clamped += 1.0
             return FRAME_USED
         if cmd_id != _ENC:
+            self.other_frames += 1.0
             return FRAME_OTHER
         if dlc != 8:
             self.bad_dlc += 1.0

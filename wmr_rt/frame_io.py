@@ -229,7 +229,11 @@ class PythonCanIO(FrameIO):
     def description(self) -> str:
         return self.name or f"{getattr(self.bus, 'channel_info', type(self.bus).__name__)}"
 
-    def _poll(self, handler: FrameHandler) -> int:
+    def poll(self, handler: FrameHandler) -> int:
+        """:meth:`FrameIO.poll` with the tap called in the receive loop itself: no wrapper call per frame."""
+        return self._poll(handler, self.tap)
+
+    def _poll(self, handler: FrameHandler, tap: FrameTap | None = None) -> int:
         n = 0
         recv = self._recv
         pending = self.pending
@@ -253,7 +257,11 @@ class PythonCanIO(FrameIO):
                 continue
             can_id = msg.arbitration_id
             self.rx_since_error += 1.0
-            handler(can_id >> 5, can_id & 0x1F, msg.data, msg.dlc)
+            node_id = can_id >> 5
+            cmd_id = can_id & 0x1F
+            if tap is not None:
+                tap(RX, node_id, cmd_id, msg.data, msg.dlc)
+            handler(node_id, cmd_id, msg.data, msg.dlc)
             n += 1
 
     def close(self) -> None:

@@ -363,8 +363,6 @@ class FlightRecorder:
         # Poses not yet sent (truth()): t, x, y, phi of each, TRUTH_BATCH of them, sent as the array's bytes in hex.
         self._truth = array("d", bytes(8 * 4 * TRUTH_BATCH))
         self._truth_n = 0
-        self._acquire = self._plock.acquire  # bound once: truth() runs every simulated step
-        self._release = self._plock.release
         self._closing = False
         self._proc = subprocess.Popen(
             cmd,
@@ -418,11 +416,11 @@ class FlightRecorder:
 
     def _send(self, rec: dict[str, Any]) -> None:
         with self._plock, contextlib.suppress(OSError, ValueError):
-            self._write_truth()  # what came before it, first
             self._pipe.write(self._json.dumps(rec) + "\n")
             self._pipe.flush()
 
     def _write_truth(self) -> None:
+        """The poses not sent yet, as one line (the caller holds the pipe's lock)."""
         n = self._truth_n
         if n:
             self._truth_n = 0
@@ -436,22 +434,20 @@ class FlightRecorder:
         self._send({"e": (self.source.now() if t is None else t, kind, text)})
 
     def truth(self, t: float, x: float, y: float, phi: float) -> None:
-        """Log the plant's true pose at session time ``t`` (simulations only). Sent to the writer in batches
-        (one pipe write per :data:`TRUTH_BATCH` poses, and before any event and at the end)."""
-        self._acquire()
-        try:
-            buf = self._truth
-            i = 4 * self._truth_n
-            buf[i] = t
-            buf[i + 1] = x
-            buf[i + 2] = y
-            buf[i + 3] = phi
-            self._truth_n += 1
-            if self._truth_n >= TRUTH_BATCH:
-                with contextlib.suppress(OSError, ValueError):
-                    self._write_truth()
-        finally:
-            self._release()
+        """Log the plant's true pose at session time ``t`` (simulations only, from the thread that runs the
+        loop). Stored in a preallocated batch, sent to the writer every :data:`TRUTH_BATCH` poses and at
+        :meth:`close`; the writer orders every channel by log time, so the batch may follow later events."""
+        buf = self._truth
+        n = self._truth_n
+        i = 4 * n
+        buf[i] = t
+        buf[i + 1] = x
+        buf[i + 2] = y
+        buf[i + 3] = phi
+        self._truth_n = n + 1
+        if n + 1 >= TRUTH_BATCH:
+            with self._plock, contextlib.suppress(OSError, ValueError):
+                self._write_truth()
 
     def failure_text(self, timeout: float = 2.0) -> str:
         """Why the writer failed, waiting up to ``timeout`` s for its message (its flag can come first)."""
