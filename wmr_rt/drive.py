@@ -93,11 +93,9 @@ class Wheel:
         self.axis_state = 0  # from the last Heartbeat
         self.axis_error = False  # the last Heartbeat's error word was non-zero
         self.heartbeats = 0.0
-
-    @property
-    def fault(self) -> bool:
-        """The drive reports an error, or (after a Heartbeat) is not in closed loop."""
-        return self.axis_error or (self.heartbeats > 0.0 and self.axis_state != _CLOSED_LOOP)
+        # The drive reports an error, or (after a Heartbeat) is not in closed loop: kept by the Heartbeat's
+        # decoder (an attribute, not a property: the tick reads it for both wheels every period).
+        self.fault = False
 
 
 class DriveIO:
@@ -153,9 +151,10 @@ class DriveIO:
                 self.bad_dlc += 1.0
                 return FRAME_BAD_DLC
             e0, e1, e2, e3, state = _unpack_hb(data)
-            w.axis_error = (e0 | e1 | e2 | e3) != 0
+            w.axis_error = error = (e0 | e1 | e2 | e3) != 0
             w.axis_state = state
             w.heartbeats += 1.0
+            w.fault = error or state != _CLOSED_LOOP
             return FRAME_USED
         if cmd_id == _TORQUES and self.torque_reports:
             if dlc != 8:
@@ -201,6 +200,7 @@ class DriveIO:
             w.axis_state = 0
             w.axis_error = False
             w.heartbeats = 0.0
+            w.fault = False
 
     def age_tick(self) -> None:
         """One more tick since each wheel's last feedback."""
