@@ -173,7 +173,8 @@ class _Recorder:
         session = self.session
         if session is not None and session.recorder is not None:
             p = self.plant
-            session.recorder.truth(session.now(), p.x, p.y, p.phi)
+            # session.now(), without its call: the harness's clock less the session's start
+            session.recorder.truth(session.harness.clock() - session.t0, p.x, p.y, p.phi)
             inj = self.inj
             if inj is not None and len(inj.events) > self.logged_events:
                 for t_loop, what in inj.events[self.logged_events :]:

@@ -312,14 +312,15 @@ class RobotSession:
         recorder = self.recorder
         if h.simulated and recorder is not None:  # simulated time outruns the writer: let it keep up
             inner = on_tick
-            every = [0]
+            count = 0
 
             def paced(t: float, loop: ControlLoop) -> None:
+                nonlocal count
                 if inner is not None:
                     inner(t, loop)
-                every[0] += 1
-                if every[0] >= 64:  # 64 ticks fill at most 1/100 of the rings: checking each tick costs more
-                    every[0] = 0
+                count += 1
+                if count >= 64:  # 64 ticks fill at most 1/100 of the rings: checking each tick costs more
+                    count = 0
                     recorder.wait_for_space()
 
             on_tick = paced

@@ -484,6 +484,7 @@ class FlightRecorder:
         with contextlib.suppress(ValueError, TypeError, IndexError):
             ctl = self.source.control
             ctl[len(ctl) + STOP_FLAG] = 1.0
+            del ctl  # a view of the shared buffer: release_shared below can unmap it only with no view left
         with contextlib.suppress(OSError):
             self._pipe.close()
         try:

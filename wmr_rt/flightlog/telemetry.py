@@ -511,14 +511,18 @@ class TelemetrySource:
             self.ring.c = array("d", self.ring.c.tolist())  # the raw counters (dropped is derived from them)
             self.frames.c = array("d", self.frames.c.tolist())
             self.control = array("d", self.control.tolist())
-            import gc
-
-            gc.collect()
-            try:
+            try:  # the views are gone with their lists (no cycles hold them): no collection needed, as a rule
                 self._buf.release()
                 self._mm.close()
-            except BufferError:
-                pass  # a view is still alive somewhere: the mapping goes with the process
+            except BufferError:  # one is still referenced from a cycle: collect (tens of ms in a big heap), retry
+                import gc
+
+                gc.collect()
+                try:
+                    self._buf.release()
+                    self._mm.close()
+                except BufferError:
+                    pass  # a view is still alive somewhere: the mapping goes with the process
             self._mm = None
         if self.fd >= 0:
             os.close(self.fd)
@@ -536,7 +540,6 @@ class TelemetrySource:
         i = next(it)
         if i is ring._last:
             it.__setstate__(0)
-        ring.at = i
         self._pack_step(self._step_bytes[i], t, self.ctrl, status, step_duration, wake_lateness, self.clock() - self.t0)
         c[0] += 1.0  # P3: publish
 
@@ -556,7 +559,6 @@ class TelemetrySource:
         i = next(it)
         if i is fr._last:
             it.__setstate__(0)
-        fr.at = i
         _FRAME_ROW.pack_into(self._row_bytes[i], 0, self.clock() - self.t0, direction, node_id, cmd_id, dlc, data)
         c[0] += 1.0  # P3: publish
 
