@@ -154,8 +154,12 @@ class ControlLoop:
             return self._stop(status.BUS_ERROR)
         if clock is not None:
             self._last_command = clock()
-        if tele is not None:
-            self._record(tele, t, status.OK)
+        if tele is not None:  # _record, inlined: every tick of a logged run
+            stats = self.stats
+            if stats is not None:
+                tele.record_step(t, status.OK, stats.last_duration, stats.last_lateness)
+            else:
+                tele.record_step(t, status.OK, 0.0, 0.0)
         return status.OK
 
     def _record(self, tele: TelemetrySource, t: float, code: int) -> None:

@@ -216,7 +216,7 @@ class RobotSession:
                     self.log_path,
                     source,
                     channel=h.channel or f"{cfg.bus.interface}:{cfg.bus.channel}",
-                    metadata=run_metadata(files),
+                    metadata=lambda: run_metadata(files),  # computed while the writer starts
                     epoch_ns=self.epoch_ns,
                     live=self.live,
                 )

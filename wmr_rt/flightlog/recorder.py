@@ -310,7 +310,7 @@ class FlightRecorder:
         path: str | Path,
         source: TelemetrySource,
         channel: str = "can",
-        metadata: Mapping[str, Mapping[str, str]] | None = None,
+        metadata: Mapping[str, Mapping[str, str]] | Callable[[], Mapping[str, Mapping[str, str]]] | None = None,
         chunk_seconds: float = 1.0,
         poll_seconds: float = 0.01,
         epoch_ns: int | None = None,
@@ -329,7 +329,6 @@ class FlightRecorder:
         if source.fd < 0:
             raise ValueError("the flight recorder needs a TelemetrySource(shared=True)")
         self.epoch_ns = time.time_ns() if epoch_ns is None else epoch_ns
-        meta = {k: dict(v) for k, v in (metadata or {}).items()}
         cmd = [
             sys.executable,
             "-m",
@@ -375,6 +374,15 @@ class FlightRecorder:
         assert self._proc.stdin is not None and self._proc.stdout is not None
         self._pipe = self._proc.stdin
         self._out = self._proc.stdout
+        # The metadata after the start (a callable: e.g. run_metadata, whose git call then overlaps the writer's
+        # own start-up); the writer reads it as its first line.
+        try:
+            meta = {k: dict(v) for k, v in ((metadata() if callable(metadata) else metadata) or {}).items()}
+        except BaseException:
+            self._proc.kill()  # no writer left waiting for its first line
+            self._proc.wait()
+            source.release_shared()
+            raise
         try:
             self._pipe.write(json.dumps(meta) + "\n")
             self._pipe.flush()
