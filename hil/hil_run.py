@@ -28,11 +28,12 @@ from hil.faults import FaultInjector, FaultSpec, FaultyBus
 from hil.inprocess_bus import inprocess_buses
 from hil.lockstep_sync import CountingBus, LockstepClient
 from hil.scenario import Scenario, resolve
-from hil.simulator import COLUMNS, SimResult
+from hil.simulator import COLUMNS, POSE, SimResult
 from wmr_rt import status
 from wmr_rt.bringup import Timeouts
 from wmr_rt.control_loop import ControlLoop
 from wmr_rt.controller import Controller
+from wmr_rt.flightlog.recorder import TRUTH_BATCH
 from wmr_rt.frame_io import FrameIO, PythonCanIO
 from wmr_rt.odrive_can import Version
 from wmr_rt.robot_config import BusConfig, DriveConfig, LogConfig, LoopConfig, RobotConfig
@@ -155,6 +156,8 @@ class _Recorder:
         self.session: RobotSession | None = None
         self.clock = clock
         self.t_first = 0.0  # the clock at the first tick (loop time 0); the tick does not move a simulated clock
+        self.stamps = np.zeros(n)  # the session time [s] of each tick's row: the truth channel's stamps
+        self._feeding = False  # the session's recorder reads the truth from data and stamps (feed_truth)
 
     def record(self, t: float, loop: ControlLoop) -> None:
         """The tick's row of the record: the simulator's :func:`~hil.simulator.fill_row`, packed in place."""
@@ -167,14 +170,23 @@ class _Recorder:
             _pack_row(self._bytes[o : o + _ROW_BYTES], t, loop.controller, loop.status, p.x, p.y, p.phi)
             self.written = i + 1
 
+    def _count(self) -> int:
+        return self.written
+
     def tick(self, t: float, loop: ControlLoop) -> None:
         """:meth:`record`, then the truth and the injector's new events into the session's flight log (if any)."""
         self.record(t, loop)
         session = self.session
         if session is not None and session.recorder is not None:
-            p = self.plant
-            # session.now(), without its call: the harness's clock less the session's start
-            session.recorder.truth(session.harness.clock() - session.t0, p.x, p.y, p.phi)
+            recorder = session.recorder
+            if not self._feeding:  # the recorder exists from the session's configure on: the first tick
+                recorder.feed_truth(self.stamps, self.data[:, POSE], self._count)
+                self._feeding = True
+            i = self.written - 1
+            if i >= 0:  # session.now(), without its call; the pose is the row's x, y, phi
+                self.stamps[i] = session.harness.clock() - session.t0
+                if i % TRUTH_BATCH == TRUTH_BATCH - 1:
+                    recorder.send_truth()
             inj = self.inj
             if inj is not None and len(inj.events) > self.logged_events:
                 for t_loop, what in inj.events[self.logged_events :]:

@@ -29,6 +29,9 @@ from wmr_rt.trajectory import make_trajectory
 COLUMNS = step_record.COLUMNS  # the step record (wmr_rt.step_record): plant truth + the controller's state
 COL = step_record.index(COLUMNS)
 _CONTROLLER = step_record.ControllerFields(COLUMNS)
+#: The record's columns of the true pose of Pa (x, y, phi): what the flight log's truth channel takes from it.
+POSE = slice(COLUMNS.index("x"), COLUMNS.index("phi") + 1)
+assert COLUMNS[POSE] == ("x", "y", "phi")
 _X, _Y, _PHI = COL["x"], COL["y"], COL["phi"]
 
 ProgressFn = Callable[[float], None]
@@ -142,7 +145,7 @@ def simulate(
     sim_t = [0.0]
     if log_path is not None:
         from hil.scenario import resolve
-        from wmr_rt.flightlog.recorder import FlightRecorder, run_metadata
+        from wmr_rt.flightlog.recorder import TRUTH_BATCH, FlightRecorder, run_metadata
         from wmr_rt.flightlog.telemetry import TelemetrySource
         from wmr_rt.session import SIMULATED_EPOCH_NS
 
@@ -155,6 +158,9 @@ def simulate(
 
     data = np.empty((n, len(COLUMNS)))
     row = [0.0] * len(COLUMNS)
+    done = [0]  # rows of data filled
+    if recorder is not None:
+        recorder.feed_truth(data[:, COLUMNS.index("t")], data[:, POSE], lambda: done[0])
     step = ctrl.step
     plant_step = plant.step
     r_over = 1.0 / robot.r
@@ -175,7 +181,9 @@ def simulate(
             if recorder is not None and tele is not None:
                 sim_t[0] = t
                 tele.record_step(t, st, 0.0, 0.0)
-                recorder.truth(t, plant.x, plant.y, plant.phi)
+                done[0] = k + 1  # the true pose is the row's (feed_truth: t, then x, y, phi)
+                if k % TRUTH_BATCH == TRUTH_BATCH - 1:
+                    recorder.send_truth()
                 recorder.wait_for_space()
             if progress is not None and k % 1000 == 0:
                 progress(k / n)

@@ -18,7 +18,6 @@ import contextlib
 import queue
 import threading
 import time
-from array import array
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -72,7 +71,7 @@ TOPIC_TX = "/can/tx"
 TOPIC_TELEMETRY = "/wmr_rt/telemetry"
 TOPIC_EVENTS = "/wmr_rt/events"
 TOPIC_TRUTH = "/hil/truth"  # written by simulations only: the plant's true pose of Pa
-TRUTH_BATCH = 500  # true poses per line to the writer
+TRUTH_BATCH = 500  # true poses per line to the writer (at least: FlightRecorder.feed_truth)
 TRUTH_SCHEMA = "float64 t\nfloat64 x\nfloat64 y\nfloat64 phi\n"
 
 
@@ -360,8 +359,9 @@ class FlightRecorder:
         self._json = json
         self._plock = threading.Lock()
         # Poses not yet sent (truth()): t, x, y, phi of each, TRUTH_BATCH of them, sent as the array's bytes in hex.
-        self._truth = array("d", bytes(8 * 4 * TRUTH_BATCH))
-        self._truth_n = 0
+        # A simulation's true poses, pulled from its own record (feed_truth): stamps, poses, how many are filled.
+        self._feed: tuple[Any, Any, Callable[[], int]] | None = None
+        self._fed = 0  # rows of the feed sent
         self._closing = False
         self._proc = subprocess.Popen(
             cmd,
@@ -427,35 +427,42 @@ class FlightRecorder:
             self._pipe.write(self._json.dumps(rec) + "\n")
             self._pipe.flush()
 
-    def _write_truth(self) -> None:
-        """The poses not sent yet, as one line (the caller holds the pipe's lock)."""
-        n = self._truth_n
-        if n:
-            self._truth_n = 0
-            # Native doubles in hex (no float formatting and parsing: a few microseconds per batch).
-            self._pipe.write('{"trb": "' + memoryview(self._truth)[: 4 * n].cast("B").hex() + '"}\n')
+    def _write_truth(self, final: bool = False) -> None:
+        """The feed's rows not sent yet, as one line, once there are :data:`TRUTH_BATCH` of them (``final``: any);
+        the caller holds the pipe's lock."""
+        feed = self._feed
+        if feed is None:
+            return
+        stamps, poses, count = feed
+        n = count()
+        a = self._fed
+        if n - a >= TRUTH_BATCH or (final and n > a):
+            block = np.empty((n - a, 4))
+            block[:, 0] = stamps[a:n]
+            block[:, 1:] = poses[a:n]
+            # Native doubles t, x, y, phi of each pose, in hex (no float formatting and parsing).
+            self._pipe.write('{"trb": "' + block.tobytes().hex() + '"}\n')
             self._pipe.flush()
+            self._fed = n
 
     def event(self, kind: str, text: str, t: float | None = None) -> None:
         """Log an event (bring-up, fault, shutdown...) at session time ``t`` (default: now). Allocates: not for
         the control step."""
         self._send({"e": (self.source.now() if t is None else t, kind, text)})
 
-    def truth(self, t: float, x: float, y: float, phi: float) -> None:
-        """Log the plant's true pose at session time ``t`` (simulations only, from the thread that runs the
-        loop). Stored in a preallocated batch, sent to the writer every :data:`TRUTH_BATCH` poses and at
-        :meth:`close`; the writer orders every channel by log time, so the batch may follow later events."""
-        buf = self._truth
-        n = self._truth_n
-        i = 4 * n
-        buf[i] = t
-        buf[i + 1] = x
-        buf[i + 2] = y
-        buf[i + 3] = phi
-        self._truth_n = n + 1
-        if n + 1 >= TRUTH_BATCH:
-            with self._plock, contextlib.suppress(OSError, ValueError):
-                self._write_truth()
+    def feed_truth(self, stamps: Any, poses: Any, count: Callable[[], int]) -> None:
+        """A simulation's true poses (a robot has none), read from the simulation's own record rather than handed
+        over every step: row i < ``count()`` of ``stamps`` (session time [s]) and ``poses`` (x, y, phi of Pa
+        [m, m, rad]; arrays, or views of the record's columns) is filled. The simulation calls
+        :meth:`send_truth` every :data:`TRUTH_BATCH` rows or so; :meth:`close` sends the rest. The writer orders
+        every channel by log time, so the poses may follow later events."""
+        self._feed = (stamps, poses, count)
+        self._fed = 0
+
+    def send_truth(self) -> None:
+        """The fed poses not sent yet, if there are :data:`TRUTH_BATCH` of them (one pipe write)."""
+        with self._plock, contextlib.suppress(OSError, ValueError):
+            self._write_truth()
 
     def failure_text(self, timeout: float = 2.0) -> str:
         """Why the writer failed, waiting up to ``timeout`` s for its message (its flag can come first)."""
@@ -488,7 +495,7 @@ class FlightRecorder:
         shared buffer. A writer that failed leaves the file as far as it got (readable, unfinished)."""
         self._closing = True
         with self._plock, contextlib.suppress(OSError, ValueError):
-            self._write_truth()
+            self._write_truth(final=True)
         with contextlib.suppress(ValueError, TypeError, IndexError):
             ctl = self.source.control
             ctl[len(ctl) + STOP_FLAG] = 1.0

@@ -404,7 +404,11 @@ def blocks_over(
     import numpy as np
 
     width, cap_t, cap_f = ring_layout(n_models, capacity)
-    ring, frames = rings_over(buf, n_models, capacity, fence)
+    # The rings' counters only: the consumer reads the rows through numpy, not through a view per row (rings_over
+    # makes ~40,000 of them, 26 ms of the writer's start).
+    counters = buf.cast("d")
+    ring = Ring(width, cap_t, [], counters[0:N_COUNTERS], fence)
+    frames = Ring(FRAME_WIDTH, cap_f, [], counters[N_COUNTERS : 2 * N_COUNTERS], fence)
     d = np.frombuffer(buf, dtype=np.float64)
     n = 2 * N_COUNTERS
     tel = d[n : n + cap_t * width].reshape(cap_t, width)
@@ -477,9 +481,7 @@ class TelemetrySource:
         self._failed = len(self.control) + FAILED_FLAG  # index of the failed flag
         # Each frame row's payload double as its 8 bytes (record_frame stores a frame's payload in one slice).
         off = 8 * FRAME_PAYLOAD
-        self._row_bytes = [memoryview(r).cast("B") for r in self.frames.rows]
-        self._payload = [b[off : off + 8] for b in self._row_bytes]
-        self._step_bytes = [memoryview(r).cast("B") for r in self.ring.rows]
+        self._payload = [memoryview(r).cast("B")[off : off + 8] for r in self.frames.rows]
         n = self.n_models
         tail = [f"bank.J[{j}]" for j in range(n)] + [f"bank.th{k}[{j}]" for j in range(n) for k in (1, 2, 3)]
         self._pack_step = step_record.ControllerFields.packer(
@@ -506,8 +508,6 @@ class TelemetrySource:
             self.ring.rows = []
             self.frames.rows = []
             self._payload = []
-            self._row_bytes = []
-            self._step_bytes = []
             self.ring.c = array("d", self.ring.c.tolist())  # the raw counters (dropped is derived from them)
             self.frames.c = array("d", self.frames.c.tolist())
             self.control = array("d", self.control.tolist())
@@ -540,7 +540,7 @@ class TelemetrySource:
         i = next(it)
         if i is ring._last:
             it.__setstate__(0)
-        self._pack_step(self._step_bytes[i], t, self.ctrl, status, step_duration, wake_lateness, self.clock() - self.t0)
+        self._pack_step(ring.rows[i], t, self.ctrl, status, step_duration, wake_lateness, self.clock() - self.t0)
         c[0] += 1.0  # P3: publish
 
     def tap(self, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:
@@ -549,7 +549,7 @@ class TelemetrySource:
         :meth:`record_frame` inlined: the claim, one ``pack_into`` of the row (its five numbers and its payload,
         zero-padded to 8 bytes), the publish: the ring's P1, P2, P3 in that order (:class:`Ring`)."""
         kind = type(data)
-        if not ((kind is bytearray or kind is bytes) and len(data) == dlc and dlc <= 8):  # remote, CAN FD, a view
+        if not ((kind is bytearray or kind is bytes) and len(data) == dlc <= 8):  # remote, CAN FD, a view
             self.record_frame(self.clock() - self.t0, direction, node_id, cmd_id, data, dlc)
             return
         fr = self.frames
@@ -559,7 +559,8 @@ class TelemetrySource:
         i = next(it)
         if i is fr._last:
             it.__setstate__(0)
-        _FRAME_ROW.pack_into(self._row_bytes[i], 0, self.clock() - self.t0, direction, node_id, cmd_id, dlc, data)
+        # struct packs into the row's doubles view as into bytes (a writable buffer is all it needs)
+        _FRAME_ROW.pack_into(fr.rows[i], 0, self.clock() - self.t0, direction, node_id, cmd_id, dlc, data)
         c[0] += 1.0  # P3: publish
 
     def record_frame(self, t: float, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:
