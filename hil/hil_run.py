@@ -157,6 +157,7 @@ class _Recorder:
         self.clock = clock
         self.t_first = 0.0  # the clock at the first tick (loop time 0); the tick does not move a simulated clock
         self.stamps = np.zeros(n)  # the session time [s] of each tick's row: the truth channel's stamps
+        self._stamps: Any = self.stamps.data  # its memoryview: a store through it is cheaper than numpy's setitem
         self._feeding = False  # the session's recorder reads the truth from data and stamps (feed_truth)
 
     def record(self, t: float, loop: ControlLoop) -> None:
@@ -175,16 +176,22 @@ class _Recorder:
 
     def tick(self, t: float, loop: ControlLoop) -> None:
         """:meth:`record`, then the truth and the injector's new events into the session's flight log (if any)."""
-        self.record(t, loop)
+        if t == 0.0 and self.clock is not None:  # record(), inlined: every tick of a logged run
+            self.t_first = self.clock()
+        i = self.written
+        if i < self.n:
+            p = self.plant
+            o = i * _ROW_BYTES
+            _pack_row(self._bytes[o : o + _ROW_BYTES], t, loop.controller, loop.status, p.x, p.y, p.phi)
+            self.written = i + 1
         session = self.session
         if session is not None and session.recorder is not None:
             recorder = session.recorder
             if not self._feeding:  # the recorder exists from the session's configure on: the first tick
                 recorder.feed_truth(self.stamps, self.data[:, POSE], self._count)
                 self._feeding = True
-            i = self.written - 1
-            if i >= 0:  # session.now(), without its call; the pose is the row's x, y, phi
-                self.stamps[i] = session.harness.clock() - session.t0
+            if i < self.n:  # session.now(), without its call; the pose is the row's x, y, phi
+                self._stamps[i] = session.harness.clock() - session.t0
                 if i % TRUTH_BATCH == TRUTH_BATCH - 1:
                     recorder.send_truth()
             inj = self.inj
