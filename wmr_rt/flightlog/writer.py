@@ -49,6 +49,20 @@ def _leave_the_loops_policy() -> None:
         os.sched_setaffinity(0, range(os.cpu_count() or 1))
 
 
+def _keep_freed_memory() -> None:
+    """Large blocks from the heap, kept there when freed (glibc: ``M_MMAP_THRESHOLD``, ``M_TRIM_THRESHOLD``).
+    Each block of messages builds arrays of up to a few MiB; by default each is a fresh mmap, page-faulted in and
+    unmapped again, and an unmap interrupts every CPU the process's memory was active on (TLB shootdown), the
+    loop's included. Elsewhere (not glibc) nothing is changed."""
+    with contextlib.suppress(OSError, AttributeError, TypeError):
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
+        libc.mallopt(m_mmap_threshold, 64 << 20)
+        libc.mallopt(m_trim_threshold, 256 << 20)
+
+
 def main() -> int:
     """Run the writer."""
     ap = argparse.ArgumentParser()
@@ -69,6 +83,7 @@ def main() -> int:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     _leave_the_loops_policy()
+    _keep_freed_memory()
     metadata = json.loads(sys.stdin.readline() or "{}")
     events: queue.SimpleQueue[tuple[float, str, str]] = queue.SimpleQueue()
     truth: queue.SimpleQueue[np.ndarray[Any, Any]] = queue.SimpleQueue()
