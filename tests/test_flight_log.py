@@ -301,7 +301,8 @@ def test_the_cdr_encoder_writes_the_reference_serializers_bytes(channel: str) ->
 def test_the_writer_never_keeps_the_loops_cpu_or_policy(tmp_path: Path) -> None:
     """A writer started by a process that is already pinned (after the real-time set-up) inherits the pinning and,
     with --rt, SCHED_FIFO; then it takes the loop's CPU whenever it drains (measured: p99.9 lateness 5.9 ms, 146
-    missed periods in 20 s). It goes back to SCHED_OTHER on every CPU."""
+    missed periods in 20 s). It goes back to SCHED_OTHER, on every CPU but the ones it inherited; given the loop's
+    CPU (``avoid_cpu``: a recorder started before the loop pins itself), on every CPU but that one."""
     import os
 
     from hil.rig import LoopbackRig
@@ -317,9 +318,15 @@ def test_the_writer_never_keeps_the_loops_cpu_or_policy(tmp_path: Path) -> None:
         rec = FlightRecorder(tmp_path / "w.mcap", src)  # returns once the writer runs
         try:
             writer = rec._proc.pid
-            assert os.sched_getaffinity(writer) == set(range(os.cpu_count() or 1))
+            assert os.sched_getaffinity(writer) == set(range(os.cpu_count() or 1)) - {0}
             assert os.sched_getscheduler(writer) == os.SCHED_OTHER
         finally:
             rec.close()
     finally:
         os.sched_setaffinity(0, before)
+    src = TelemetrySource(LoopbackRig(load_scenario("line")).controller)
+    rec = FlightRecorder(tmp_path / "v.mcap", src, avoid_cpu=1)  # an unpinned parent whose loop will take CPU 1
+    try:
+        assert os.sched_getaffinity(rec._proc.pid) == set(range(os.cpu_count() or 1)) - {1}
+    finally:
+        rec.close()

@@ -219,6 +219,7 @@ class RobotSession:
                     metadata=lambda: run_metadata(files),  # computed while the writer starts
                     epoch_ns=self.epoch_ns,
                     live=self.live,
+                    avoid_cpu=cfg.loop.cpu,  # the CPU the loop pins itself to later (activate), if any
                 )
             except RecorderError as exc:
                 raise SessionError(str(exc)) from None

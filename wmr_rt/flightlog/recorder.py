@@ -315,6 +315,7 @@ class FlightRecorder:
         epoch_ns: int | None = None,
         start_timeout: float = 60.0,
         live: str = "",
+        avoid_cpu: int = -1,
     ) -> None:
         import json
         import os
@@ -354,6 +355,8 @@ class FlightRecorder:
             str(os.getpid()),
             "--live",
             live,
+            "--avoid-cpu",  # the loop's CPU (-1: none): the writer keeps off it
+            str(avoid_cpu),
         ]
         self.live_address = ""  # HOST:PORT of the live view, as bound ("" without one)
         self._json = json

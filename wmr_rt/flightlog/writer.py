@@ -39,14 +39,20 @@ def _reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-def _leave_the_loops_policy() -> None:
-    """Never run at the control loop's real-time priority or on its CPU: a writer started after the real-time
+def _leave_the_loops_policy(avoid_cpu: int) -> None:
+    """Never run at the control loop's real-time priority or on its CPU. A writer started after the real-time
     set-up (or by a process that has it) inherits SCHED_FIFO and the pinning, and would then take the loop's CPU
-    from it whenever it drains. Back to SCHED_OTHER on every CPU."""
+    from it whenever it drains: back to SCHED_OTHER. And off the loop's CPU: ``avoid_cpu`` (``[loop] cpu``, when
+    the recorder starts before the loop pins itself), else the CPUs it inherited when they are not all of them (a
+    pinned parent); with no other CPU, every CPU. On a kernel without full preemption a writer inside a long
+    system call (a chunk's write) on the loop's CPU would hold the loop's wake-up until the call returns."""
     with contextlib.suppress(OSError, AttributeError):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     with contextlib.suppress(OSError, AttributeError):
-        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+        cpus = set(range(os.cpu_count() or 1))
+        inherited = os.sched_getaffinity(0)
+        avoid = {avoid_cpu} if avoid_cpu >= 0 else (set(inherited) if inherited != cpus else set())
+        os.sched_setaffinity(0, (cpus - avoid) or cpus)
 
 
 def _keep_freed_memory() -> None:
@@ -77,12 +83,13 @@ def main() -> int:
     ap.add_argument("--epoch-ns", type=int, default=0)
     ap.add_argument("--parent", type=int, required=True)
     ap.add_argument("--live", default="", help="HOST:PORT: serve the log's channels to Foxglove too")
+    ap.add_argument("--avoid-cpu", type=int, default=-1, help="the control loop's CPU: the writer runs elsewhere")
     args = ap.parse_args()
     # The parent decides when the log ends; a file-size limit must be an error to report, not a kill.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    _leave_the_loops_policy()
+    _leave_the_loops_policy(args.avoid_cpu)
     _keep_freed_memory()
     metadata = json.loads(sys.stdin.readline() or "{}")
     events: queue.SimpleQueue[tuple[float, str, str]] = queue.SimpleQueue()
