@@ -35,13 +35,10 @@ from firmware_model.odrive_axis import ODRIVE3_LOOP_RATE, AxisConfig, ODriveAxis
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
 from wmr_rt.config import WheelConfig
-from wmr_rt.odrive_can import AxisState, ControlMode, Version
+from wmr_rt.odrive_can import Version
 from wmr_rt.scheduler import FixedRateScheduler
 
 _TWO_PI = 2.0 * math.pi
-_CLOSED_LOOP = AxisState.CLOSED_LOOP_CONTROL
-_TORQUE_CONTROL = ControlMode.TORQUE_CONTROL
-_VELOCITY_CONTROL = ControlMode.VELOCITY_CONTROL
 
 Emit = Callable[[int, bytes], None]
 
@@ -108,8 +105,6 @@ class DriveEmulator:
         ]
         # wheel rad -> motor turns, per wheel (what publish_feedback multiplies by)
         self._to_turns = tuple(w.direction * w.gear_ratio / _TWO_PI for w in self.wheels)
-        # motor N m -> wheel N m: direction (+-1, so exact) times the gear ratio; tau * (d g) == tau * d * g bit for bit
-        self._to_wheel_torque = tuple(w.direction * w.gear_ratio for w in self.wheels)
         self.now = 0.0
         self._lock = threading.Lock()  # real-time mode: bus thread and emulator thread
         # Bound once: ``with lock`` builds two method objects per use (an allocation each, every frame).
@@ -130,8 +125,7 @@ class DriveEmulator:
         return self.axes[1]
 
     def publish_feedback(self) -> None:
-        """Tell each axis its motor's true position and velocity from the plant's wheels
-        (:meth:`ODriveAxis.set_feedback` of each, inlined: this runs every period, in velocity mode every cycle)."""
+        """Tell each axis its motor's true position and velocity from the plant's wheels."""
         p = self.plant
         k_right, k_left = self._to_turns
         v = p.v
@@ -139,20 +133,8 @@ class DriveEmulator:
         r = p.r
         right, left = self.axes
         # The plant's w_right and w_left, inlined (the same expressions, so the same floats).
-        pos = k_right * p.theta_right
-        vel = k_right * ((v + bw) / r)
-        right.motor_pos = pos
-        right.motor_vel = vel
-        if not right.cpr:  # no encoder model: the true values are the axis's estimates
-            right.pos = pos
-            right.vel = vel
-        pos = k_left * p.theta_left
-        vel = k_left * ((v - bw) / r)
-        left.motor_pos = pos
-        left.motor_vel = vel
-        if not left.cpr:
-            left.pos = pos
-            left.vel = vel
+        right.set_feedback(k_right * p.theta_right, k_right * ((v + bw) / r))
+        left.set_feedback(k_left * p.theta_left, k_left * ((v - bw) / r))
 
     def wheel_torques(self) -> tuple[float, float]:
         """The wheel torques the two motors apply now [N m]."""
@@ -173,21 +155,12 @@ class DriveEmulator:
             limit = t - 0.5 * h
             if self.now < limit:
                 right, left = self.axes
-                # ODriveAxis.velocity_mode and .torque of each axis, inlined (the lockstep's every period).
-                r_armed = right.state == _CLOSED_LOOP
-                l_armed = left.state == _CLOSED_LOOP
                 if self.encoder_model:
                     self._advance_encoder(limit)
-                elif (r_armed and right.control_mode == _VELOCITY_CONTROL) or (
-                    l_armed and left.control_mode == _VELOCITY_CONTROL
-                ):
+                elif right.velocity_mode or left.velocity_mode:
                     self._advance_velocity(limit)
                 else:
-                    # Torque mode: an axis applies its torque input when armed in TORQUE_CONTROL, else nothing;
-                    # times the gearing (the same floats as wheel_torques()).
-                    k_right, k_left = self._to_wheel_torque
-                    tau_r = k_right * (right.input_torque if r_armed and right.control_mode == _TORQUE_CONTROL else 0.0)
-                    tau_l = k_left * (left.input_torque if l_armed and left.control_mode == _TORQUE_CONTROL else 0.0)
+                    tau_r, tau_l = self.wheel_torques()
                     step = self.plant.step
                     substeps = self.substeps
                     now = self.now

@@ -160,23 +160,13 @@ class _Recorder:
         self._stamps: Any = self.stamps.data  # its memoryview: a store through it is cheaper than numpy's setitem
         self._feeding = False  # the session's recorder reads the truth from data and stamps (feed_truth)
 
-    def record(self, t: float, loop: ControlLoop) -> None:
-        """The tick's row of the record: the simulator's :func:`~hil.simulator.fill_row`, packed in place."""
-        if t == 0.0 and self.clock is not None:
-            self.t_first = self.clock()
-        i = self.written
-        if i < self.n:
-            p = self.plant
-            o = i * _ROW_BYTES
-            _pack_row(self._bytes[o : o + _ROW_BYTES], t, loop.controller, loop.status, p.x, p.y, p.phi)
-            self.written = i + 1
-
     def _count(self) -> int:
         return self.written
 
     def tick(self, t: float, loop: ControlLoop) -> None:
-        """:meth:`record`, then the truth and the injector's new events into the session's flight log (if any)."""
-        if t == 0.0 and self.clock is not None:  # record(), inlined: every tick of a logged run
+        """The tick's row of the record (the simulator's :func:`~hil.simulator.fill_row`, packed in place), then the
+        truth and the injector's new events into the session's flight log (if any)."""
+        if t == 0.0 and self.clock is not None:
             self.t_first = self.clock()
         i = self.written
         if i < self.n:
@@ -269,8 +259,8 @@ def _run_lockstep_session(
         inj.on_robot_tick(t, loop.drive)
 
     # After each tick: the record (and with a flight log the truth channel and the injector's events), then the
-    # caller's hook; with neither of those, the record's own method is the hook (no closure in between).
-    rec_tick = rec.record if log_path is None else rec.tick
+    # caller's hook; without one, the record's own method is the hook (no closure in between).
+    rec_tick = rec.tick
     after: Callable[[float, ControlLoop], None] = rec_tick
     if on_tick is not None:
 
