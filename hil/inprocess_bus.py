@@ -256,24 +256,15 @@ class InProcessBus(can.BusABC):
         """Deliver ``msg`` to every other bus on the channel (copying its fields; ``msg`` stays the caller's)."""
         if self._closed:
             raise can.CanOperationError("Cannot operate on a closed bus")
-        ts = -1.0  # the wall clock at the send, read at the first ring written (a direct receiver needs none)
+        ts = time.time()
         full = 0
         peers = self._peers
         i = 0
         n = len(peers)
         while i < n:  # not ``for``: a tuple iterator is an allocation per send
-            ring = peers[i]
-            i += 1
-            sink = ring.sink
-            if sink is not None:  # deliver_to: at once (_Ring.put's direct delivery, written here: one call less)
-                if not (msg.is_extended_id or msg.is_error_frame):
-                    ring.delivered += 1.0
-                    sink(msg.arbitration_id, bytes(msg.data) if ring.copy else msg.data, msg.is_remote_frame)
-                continue
-            if ts < 0.0:
-                ts = time.time()
-            if not ring.put(msg, ts):
+            if not peers[i].put(msg, ts):
                 full += 1
+            i += 1
         if full:
             raise self._full(full)
 
@@ -294,43 +285,6 @@ class InProcessBus(can.BusABC):
         while i < k:
             ring = peers[i]
             i += 1
-            # _Ring._put's common case, written here (the emulator's every frame: one call instead of two): a slot
-            # that exists with a payload buffer of this length, room in the ring, no direct receiver. Anything else
-            # (a slot's first use, another length, a full ring, a deliver_to handler) goes through _put.
-            if ring.sink is None:
-                ring.acquire()
-                b = ring.wb
-                o = ring.wo
-                m = ring.slots[b][o]
-                if m is not None and len(m.data) == n and ring.written - ring.taken < ring.limit:
-                    try:
-                        m.data[:] = data
-                        m.arbitration_id = can_id
-                        m.is_extended_id = False
-                        m.is_remote_frame = False
-                        m.is_error_frame = False
-                        m.dlc = n
-                        m.is_fd = False
-                        m.bitrate_switch = False
-                        m.error_state_indicator = False
-                        m.timestamp = ts
-                        o += 1
-                        if o == _BLOCK:
-                            o = 0
-                            b += 1
-                            if b == ring.nblocks:
-                                b = 0
-                            ring.wb = b
-                        ring.wo = o
-                        ring.written += 1.0  # publish: the reader sees the slot from here on
-                        waiting = ring.waiting
-                    finally:
-                        ring.release()
-                    if waiting:
-                        with ring.cond:
-                            ring.cond.notify()
-                    continue
-                ring.release()
             if not ring._put(can_id, data, ts, False, False, False, n, False, False, False):
                 full += 1
         if full:
@@ -351,19 +305,7 @@ class InProcessBus(can.BusABC):
                 if timeout is not None and timeout <= 0.0:
                     return None  # what BusABC.recv answers after one empty _recv_internal
             elif self._filters is None:
-                # ring.take(), inlined (the robot's every frame comes this way)
-                b = ring.rb
-                o = ring.ro
-                msg = ring.slots[b][o]
-                o += 1
-                if o == _BLOCK:
-                    o = 0
-                    b += 1
-                    if b == ring.nblocks:
-                        b = 0
-                    ring.rb = b
-                ring.ro = o
-                ring.taken += 1.0
+                msg = ring.take()
                 if _log_cache_get(_RECV_LEVEL) is not False and _log_enabled():  # False: cached "not enabled"
                     _LOG.log(_RECV_LEVEL, "Received: %s", msg)
                 return msg
