@@ -3,6 +3,7 @@ lockstep HIL's speed.
 
     python -m tools.bench_bus [--frames 20000] [--hil-seconds 160]
     python -m tools.bench_bus --demo-ratio    # only: the CLI's demo against its simulator, and the buses' allocations
+    python -m tools.bench_bus --tick-breakdown [--hil-seconds 40]   # only: where a lockstep tick's time goes
 
 - virtual: python-can ``virtual`` bus, one send and one receive per frame (``PythonCanIO`` both ends);
 - slcan: python-can's ``slcan`` interface on a pseudo-terminal against :class:`hil.slcan_server.SlcanPty`, each
@@ -17,7 +18,13 @@ lockstep HIL's speed.
   ``wmr-rt demo --log ''`` (lockstep, the scenario's 160 s), each a fresh process, run one after the other, and
   their ratio (sim / demo; issue 14 asks for at least 0.5); and the heap allocations per frame (send + receive
   through :class:`~wmr_rt.frame_io.PythonCanIO`) of the in-process bus and of python-can's virtual bus, counted at
-  the allocator as :mod:`tools.alloc_probe` counts them (needs a C compiler).
+  the allocator as :mod:`tools.alloc_probe` counts them (needs a C compiler);
+- tick breakdown (``--tick-breakdown``): a lockstep tick and a simulator step in microseconds, each split into
+  its parts by timing wrappers around the control law, the emulator (its advance: plant, axes, feedback frames;
+  its frame handler), the harness's record and the plant (the wrappers' own cost, measured on an empty function,
+  is subtracted); the rest of the tick is the robot's loop and I/O path (ControlLoop, DriveIO, PythonCanIO, the
+  in-process bus, the scheduler, LoopStats). From the parts, the ratio the demo could reach if the harness's
+  side (emulator and record) cost nothing: the bound of what speeding up the harness alone can give.
 """
 
 from __future__ import annotations
@@ -161,6 +168,119 @@ def demo_ratio(repeat: int = 1) -> tuple[float, float, float]:
     return statistics.median(sims), statistics.median(demos), statistics.median(logged)
 
 
+def _timed(fn: Any, acc: list[float]) -> Any:
+    """``fn`` wrapped to add its inclusive time [s] to ``acc[0]`` and count its calls in ``acc[1]``."""
+    clock = time.perf_counter
+
+    def wrapper(*args: Any) -> Any:
+        t0 = clock()
+        r = fn(*args)
+        acc[0] += clock() - t0
+        acc[1] += 1.0
+        return r
+
+    return wrapper
+
+
+def tick_breakdown(seconds: float) -> dict[str, float]:
+    """Microseconds per tick (lockstep ``paper-multi``, ``seconds`` of robot time, no flight log) and per step
+    (the offline simulator): totals unwrapped, parts from timed wrappers less their own cost."""
+    from hil import hil_run
+    from hil.emulator import DriveEmulator
+    from hil.plant import DiffDrivePlant
+    from wmr_rt.controller import Controller
+
+    sc = load_scenario("paper-multi")
+    n = round(seconds / sc.controller.period)
+    run_lockstep(sc, duration=min(seconds, 2.0))  # warm-up: imports, caches
+    t0 = time.perf_counter()
+    run_lockstep(sc, duration=seconds)
+    tick = (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
+    simulate(sc, duration=seconds)
+    sim_step = (time.perf_counter() - t0) / n
+    # The wrappers' own cost per call: an empty function, wrapped, against the same unwrapped.
+    acc = [0.0, 0.0]
+
+    def empty(*args: Any) -> None:
+        return None
+
+    wrapped = _timed(empty, acc)
+    calls = 200_000
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        empty(1, 2)
+    bare = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        wrapped(1, 2)
+    overhead = (time.perf_counter() - t0 - bare) / calls  # what a wrapper adds to its caller
+    inner = acc[0] / calls  # what a wrapper's own clock reads for an empty call
+    parts = {
+        "law": (Controller, "step"),
+        "emulator advance": (DriveEmulator, "advance_to"),
+        "emulator frames": (DriveEmulator, "on_frame"),
+        "record": (hil_run._Recorder, "tick"),
+        "plant": (DiffDrivePlant, "step"),
+    }
+    accs = {k: [0.0, 0.0] for k in parts}
+    saved = {k: getattr(cls, name) for k, (cls, name) in parts.items()}
+
+    def measure(run: Any) -> dict[str, float]:
+        for a in accs.values():
+            a[0] = a[1] = 0.0
+        for k, (cls, name) in parts.items():
+            setattr(cls, name, _timed(saved[k], accs[k]))
+        try:
+            run()
+        finally:
+            for k, (cls, name) in parts.items():
+                setattr(cls, name, saved[k])
+        return {k: (a[0] - a[1] * inner) / n for k, a in accs.items()}
+
+    lock = measure(lambda: run_lockstep(sc, duration=seconds))
+    off = measure(lambda: simulate(sc, duration=seconds))
+    # The plant runs inside the emulator's advance: it is part of that, not beside it.
+    harness = lock["emulator advance"] + lock["emulator frames"] + lock["record"]
+    robot = tick - harness - lock["law"]
+    return {
+        "tick": tick,
+        "sim_step": sim_step,
+        "law": lock["law"],
+        "emulator_advance": lock["emulator advance"],
+        "plant": lock["plant"],
+        "emulator_frames": lock["emulator frames"],
+        "record": lock["record"],
+        "robot_path": robot,
+        "sim_law": off["law"],
+        "sim_plant": off["plant"],
+        "sim_rest": sim_step - off["law"] - off["plant"],
+        "wrapper_overhead": overhead,
+        "bound_ratio": sim_step / (tick - harness),
+    }
+
+
+def print_tick_breakdown(seconds: float) -> None:
+    """The lockstep tick and the simulator step, part by part."""
+    b = tick_breakdown(seconds)
+    us = 1e6
+    print(f"paper-multi, {seconds:g} s of robot time, no flight log; microseconds per period:")
+    print(f"  lockstep tick (demo --log ''):      {b['tick'] * us:6.2f}")
+    print(f"    control law (Controller.step):    {b['law'] * us:6.2f}")
+    print(f"    emulator advance (plant, axes, feedback frames): {b['emulator_advance'] * us:6.2f}")
+    print(f"      of which the plant:             {b['plant'] * us:6.2f}")
+    print(f"    emulator frame handler:           {b['emulator_frames'] * us:6.2f}")
+    print(f"    harness record (truth row):       {b['record'] * us:6.2f}")
+    print(f"    the robot's loop and I/O path:    {b['robot_path'] * us:6.2f}  (the rest)")
+    print(f"  simulator step (wmr-rt sim):        {b['sim_step'] * us:6.2f}")
+    print(f"    control law:                      {b['sim_law'] * us:6.2f}")
+    print(f"    plant:                            {b['sim_plant'] * us:6.2f}")
+    print(f"    the rest (record, loop):          {b['sim_rest'] * us:6.2f}")
+    print(f"  ratio sim / lockstep:               {b['sim_step'] / b['tick']:6.3f}")
+    print(f"  the same if the harness's side (emulator, record) cost nothing: {b['bound_ratio']:6.3f}")
+    print(f"  (timing wrappers add {b['wrapper_overhead'] * us:.2f} us a call to the totals' runs they are not in)")
+
+
 def _alloc_child(frames: int) -> dict[str, float]:
     """Under the allocation counter: allocations per frame sent and received, on the Bus API (``send`` of one
     reused Message, ``recv(0)``) and through PythonCanIO (``send`` of a slot, one ``poll`` per frame)."""
@@ -237,8 +357,12 @@ def main() -> None:
     ap.add_argument("--hil-seconds", type=float, default=160.0)
     ap.add_argument("--demo-ratio", action="store_true", help="only the demo/simulator ratio and the allocations")
     ap.add_argument("--repeat", type=int, default=1, help="--demo-ratio: runs of each (the median counts)")
+    ap.add_argument("--tick-breakdown", action="store_true", help="only where a lockstep tick's time goes")
     ap.add_argument("--alloc-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.tick_breakdown:
+        print_tick_breakdown(args.hil_seconds if args.hil_seconds != 160.0 else 40.0)
+        return
     if args.alloc_child:
         print(json.dumps(_alloc_child(args.alloc_child)))
         return
