@@ -86,6 +86,7 @@ FRAME_KINDS = ("loss", "latency", "reorder", "duplicate", "corrupt")
 
 _ENC = int(Cmd.GET_ENCODER_ESTIMATES)
 _TORQUE = int(Cmd.SET_INPUT_TORQUE)
+_VEL = int(Cmd.SET_INPUT_VEL)
 _ENC_STRUCT = struct.Struct("<ff")
 
 
@@ -300,7 +301,7 @@ class FaultInjector:
     ) -> None:
         self.faults = tuple(faults)
         self.auto_arm = auto_arm  # arm when the loop's commands start (an emulator in its own process)
-        self._last_torque: dict[int, float] = {}
+        self._last_command: dict[int, float] = {}
         seeds = [f.seed for f in self.faults] or [0]
         rng = np.random.default_rng([seed, *seeds])
         self._emit = emit
@@ -367,13 +368,15 @@ class FaultInjector:
         if is_remote:
             self.emulator.on_frame(can_id, data, True)
             return
-        if self.t0 is None and self.auto_arm and (can_id & 0x1F) == _TORQUE and all(a.armed for a in self.axes):
-            # Bring-up feeds zero torque every 10 ms while it waits for closed loop; the loop sends every period.
-            # Loop time 0: the first torque command less than 5 ms after the previous one to the same node.
+        cmd = can_id & 0x1F
+        if self.t0 is None and self.auto_arm and cmd in (_TORQUE, _VEL) and all(a.armed for a in self.axes):
+            # Bring-up feeds zero commands every 10 ms while it waits for closed loop (Set_Input_Torque, or in
+            # velocity mode Set_Input_Vel); the loop sends one every period. Loop time 0: the first command less
+            # than 5 ms after the previous one to the same node.
             node = (can_id >> 5) & 0x3F
-            last = self._last_torque.get(node)
+            last = self._last_command.get(node)
             now = self.emulator.now
-            self._last_torque[node] = now
+            self._last_command[node] = now
             if last is not None and now - last < 0.005 - 1e-9:
                 self.arm(last)
         t = self.loop_time()

@@ -131,6 +131,7 @@ class _FakeAxis:
         self.node_id = node_id
         self.torque = 1.0
         self.silent = False
+        self.armed = True
         self.errors = 0
 
         class Cfg:
@@ -185,6 +186,29 @@ def _periods(inj: FaultInjector, n: int, node_ids: tuple[int, ...] = (0,)) -> No
         inj.advance_to(k * 0.001)
         for node in node_ids:
             inj.to_robot(arbitration_id(node, Cmd.GET_ENCODER_ESTIMATES), _enc(float(k)))
+
+
+@pytest.mark.parametrize("cmd", [Cmd.SET_INPUT_TORQUE, Cmd.SET_INPUT_VEL])
+def test_auto_arm_starts_loop_time_at_the_loops_first_command(cmd: Cmd) -> None:
+    # An emulator in its own process: bring-up's zero commands every 10 ms, then the loop's every period. Loop
+    # time 0 is the loop's first command, in torque mode and in velocity mode alike; other frames do not arm.
+    inj = FaultInjector((FaultSpec("loss", start=0.5),), lambda i, d: None, auto_arm=True)
+    emu = _FakeEmulator()
+    inj.attach(emu)
+
+    def to_drives(t: float, c: Cmd) -> None:
+        emu.now = t
+        for node in (0, 1):
+            inj.on_frame(arbitration_id(node, c), bytes(8))
+
+    for k in range(6):  # bring-up
+        to_drives(0.01 * k, cmd)
+    for k in range(5):  # axis-state requests 1 ms apart are not the loop's commands
+        to_drives(0.0505 + 0.001 * k, Cmd.SET_AXIS_STATE)
+    assert inj.t0 is None
+    for k in range(3):  # the loop, from 0.06 s
+        to_drives(0.06 + 0.001 * k, cmd)
+    assert inj.t0 == pytest.approx(0.06)
 
 
 def test_loss_rate_is_the_probability_and_a_seed_repeats_it() -> None:

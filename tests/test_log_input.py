@@ -12,6 +12,7 @@ import json
 import logging
 import os
 import re
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -559,3 +560,19 @@ def test_a_device_is_refused_by_its_first_bytes() -> None:
         "/dev/zero: not an MCAP file (bad magic)\n",
         "wmr-rt: error: /dev/zero: not an MCAP file (bad magic)\n",
     )
+
+
+@pytest.mark.parametrize(
+    ("cmd", "data", "text"),
+    [
+        (0x0E, struct.pack("<f", -1.5), "node 1 Set_Input_Torque -1.500 Nm"),
+        (0x0D, struct.pack("<ff", 2.25, 0.125), "node 1 Set_Input_Vel 2.2500 rev/s ff 0.125 Nm"),
+        (0x0D, struct.pack("<f", 2.25), "node 1 Set_Input_Vel (malformed)"),
+        (0x09, struct.pack("<ff", 0.5, -3.0), "node 1 Get_Encoder_Estimates pos 0.5000 rev vel -3.0000 rev/s"),
+    ],
+)
+def test_frames_are_described_by_their_command(cmd: int, data: bytes, text: str) -> None:
+    # What `wmr-rt log frames` prints after the id: both command kinds the loop sends, decoded.
+    from wmr_rt.flightlog.cli import describe
+
+    assert describe((1 << 5) | cmd, data, "0.6") == text

@@ -358,6 +358,9 @@ def describe(can_id: int, data: bytes, proto: str) -> str:
     try:
         if c is Cmd.SET_INPUT_TORQUE:
             return f"node {node} Set_Input_Torque {struct.unpack_from('<f', data)[0]:.3f} Nm"
+        if c is Cmd.SET_INPUT_VEL:
+            vel, ff = struct.unpack_from("<ff", data)
+            return f"node {node} Set_Input_Vel {vel:.4f} rev/s ff {ff:.3f} Nm"
         if c is Cmd.GET_ENCODER_ESTIMATES:
             pos, vel = struct.unpack_from("<ff", data)
             return f"node {node} Get_Encoder_Estimates pos {pos:.4f} rev vel {vel:.4f} rev/s"
