@@ -36,7 +36,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from wmr_rt.odrive_can import (
+from wmr_rt.drive.odrive_can import (
     ADC_VOLTAGE_05,
     BUS_VOLTAGE_CURRENT,
     ENCODER_ESTIMATES,

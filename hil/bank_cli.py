@@ -2,7 +2,7 @@
 
 Reads the robot as built (Table 1's quantities) and what is uncertain about it (ranges of the platform's mass,
 centre of mass and inertia, a payload's mass, offset and inertia; ``configs/bank-*.toml``), spreads N models over
-the set of true thetas (wmr_rt/bank.py) and writes them as a complete file: the ``--base`` scenario or robot
+the set of true thetas (wmr_rt/law/bank.py) and writes them as a complete file: the ``--base`` scenario or robot
 configuration (default the shipped ``paper-multi``) with the robot's geometry, the robot as built as ``[plant]``
 (scenarios only) and the new ``[controller.bank]``. ``wmr-rt sim OUT.toml`` or ``wmr-rt run --config OUT.toml``
 takes it as it is. ``--fragment`` writes the ``[controller.bank]`` table alone.
@@ -37,7 +37,12 @@ import numpy as np
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario, resolve, scenario_from_dict
 from hil.simulator import SimulationError, simulate
-from wmr_rt.bank import (
+from wmr_rt.cli.args import duration_arg, int_range_arg
+from wmr_rt.cli.outputs import OutputError, check_writable
+from wmr_rt.config.controller import MAX_MODELS
+from wmr_rt.config.loader import ConfigError, read_toml
+from wmr_rt.config.robot import robot_config_from_dict
+from wmr_rt.law.bank import (
     DEFAULT_SPREAD,
     SPREADS,
     RobotSpec,
@@ -50,13 +55,8 @@ from wmr_rt.bank import (
     theta_at,
     uncertain_axes,
 )
-from wmr_rt.bank import bank_toml as bank_fragment
-from wmr_rt.cli_args import duration_arg, int_range_arg
-from wmr_rt.config import MAX_MODELS
-from wmr_rt.config_loader import ConfigError, read_toml
-from wmr_rt.controller import Controller
-from wmr_rt.outputs import OutputError, check_writable
-from wmr_rt.robot_config import robot_config_from_dict
+from wmr_rt.law.bank import bank_toml as bank_fragment
+from wmr_rt.law.controller import Controller
 
 
 def _cpus() -> int:

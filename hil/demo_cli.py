@@ -23,11 +23,11 @@ from hil.hil_run import HilResult, run_lockstep, run_realtime
 from hil.progress import ProgressBar
 from hil.scenario import load_scenario
 from hil.simulator import check_record_size
-from wmr_rt.bringup import Timeouts
-from wmr_rt.cli_args import LIVE_HELP, duration_arg, live_arg, log_choice
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.odrive_can import Version
-from wmr_rt.outputs import check_writable
+from wmr_rt.cli.args import LIVE_HELP, duration_arg, live_arg, log_choice
+from wmr_rt.cli.outputs import check_writable
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.drive.bringup import Timeouts
+from wmr_rt.drive.odrive_can import Version
 from wmr_rt.session import EXIT_REFUSED, SessionError
 
 #: The real-time demo's profile [s]: missing feedback stops it after DEMO_STALE, consecutive overruns after

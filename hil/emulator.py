@@ -34,9 +34,9 @@ from typing import Any
 from firmware_model.odrive_axis import ODRIVE3_LOOP_RATE, AxisConfig, ODriveAxis
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
-from wmr_rt.config import WheelConfig
-from wmr_rt.odrive_can import Version
-from wmr_rt.scheduler import FixedRateScheduler
+from wmr_rt.config.controller import WheelConfig
+from wmr_rt.drive.odrive_can import Version
+from wmr_rt.loop.scheduler import FixedRateScheduler
 
 _TWO_PI = 2.0 * math.pi
 

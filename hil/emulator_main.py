@@ -32,10 +32,10 @@ from hil.emulator import DriveEmulator, Emit, PythonCanPort, RealtimeEmulator
 from hil.faults import KINDS, FaultInjector, FaultSpec, parse_fault
 from hil.scenario import Scenario, load_scenario
 from hil.slcan_server import SlcanPty
-from wmr_rt.cli_args import duration_arg, nonnegative_seconds_arg
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.odrive_can import Version
-from wmr_rt.outputs import OutputError, check_writable
+from wmr_rt.cli.args import duration_arg, nonnegative_seconds_arg
+from wmr_rt.cli.outputs import OutputError, check_writable
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.drive.odrive_can import Version
 
 
 @contextlib.contextmanager
@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def prepare(argv: Sequence[str] | None = None) -> Prepared:
     """Parse and validate the command line (argparse errors exit 2; a bad scenario, fault or output path raises
-    :class:`~wmr_rt.config_loader.ConfigError` / :class:`~wmr_rt.outputs.OutputError`)."""
+    :class:`~wmr_rt.config.loader.ConfigError` / :class:`~wmr_rt.cli.outputs.OutputError`)."""
     ap = build_parser()
     args = ap.parse_args(argv)
     if args.lockstep and not args.socketcan:

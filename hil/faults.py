@@ -45,8 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from wmr_rt.config_loader import ConfigError, build
-from wmr_rt.odrive_can import Cmd, ODriveError06
+from wmr_rt.config.loader import ConfigError, build
+from wmr_rt.drive.odrive_can import Cmd, ODriveError06
 
 KINDS = (
     "loss",

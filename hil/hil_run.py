@@ -29,17 +29,17 @@ from hil.inprocess_bus import inprocess_buses
 from hil.lockstep_sync import CountingBus, LockstepClient
 from hil.scenario import Scenario, resolve
 from hil.simulator import COLUMNS, POSE, SimResult
-from wmr_rt import status
-from wmr_rt.bringup import Timeouts
-from wmr_rt.control_loop import ControlLoop
-from wmr_rt.controller import Controller
+from wmr_rt.config.robot import BusConfig, DriveConfig, LogConfig, LoopConfig, RobotConfig
+from wmr_rt.drive.bringup import Timeouts
+from wmr_rt.drive.frame_io import FrameIO, PythonCanIO
+from wmr_rt.drive.odrive_can import Version
 from wmr_rt.flightlog.recorder import TRUTH_BATCH
-from wmr_rt.frame_io import FrameIO, PythonCanIO
-from wmr_rt.odrive_can import Version
-from wmr_rt.robot_config import BusConfig, DriveConfig, LogConfig, LoopConfig, RobotConfig
-from wmr_rt.rt_setup import RtRequest
+from wmr_rt.flightlog.step_record import ControllerFields
+from wmr_rt.law.controller import Controller
+from wmr_rt.loop import status
+from wmr_rt.loop.control_loop import ControlLoop
+from wmr_rt.loop.rt_setup import RtRequest
 from wmr_rt.session import SIMULATED_EPOCH_NS, Harness, RobotSession, RunReport
-from wmr_rt.step_record import ControllerFields
 
 _channel_counter = itertools.count()
 
@@ -61,7 +61,7 @@ class HilResult:
     stop_time: float = math.nan  # loop time [s] of the safe stop
     counters: dict[str, float] = field(default_factory=dict)  # the loop's fault counters at the end
     injector: FaultInjector | None = None  # the faults injected, their events and the drives' torques
-    status: int = status.NOT_ACTIVE  # the loop's latched status at the end (a wmr_rt.status code)
+    status: int = status.NOT_ACTIVE  # the loop's latched status at the end (a wmr_rt.loop.status code)
     emulator_gap: float = math.nan  # real time: the emulator thread's longest gap between its ticks [s]
     report: RunReport | None = None  # the robot session's own report
 
@@ -404,7 +404,7 @@ def run_realtime(
     """The scenario in real time: the emulator on its own thread and clock, the robot session on the system's
     clock, with ``faults`` injected (loop time 0 is the robot's first tick) and an optional flight log. The
     emulator runs on for ``linger`` seconds after the shutdown (to see what the drives do on their own, e.g. a
-    watchdog). ``timeouts``: bring-up's waits (default :class:`~wmr_rt.bringup.Timeouts`); ``rt``: the loop's
+    watchdog). ``timeouts``: bring-up's waits (default :class:`~wmr_rt.drive.bringup.Timeouts`); ``rt``: the loop's
     real-time set-up (SCHED_FIFO, affinity, mlockall), ``spin``: its busy-wait before each deadline [s];
     ``command_gap``: the loop's limit on the time between two torque commands [s] (default: half the watchdog)."""
     faults = sc.faults if faults is None else faults

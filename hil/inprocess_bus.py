@@ -13,7 +13,7 @@ The contract:
 - a received ``Message`` belongs to the ring: it stays intact until the receiver has taken :attr:`max_queue`
   further frames from this bus (the slot is then reused). ``copy.deepcopy`` it to keep it longer (``copy.copy``
   shares the payload's bytearray); the
-  controller's :class:`~wmr_rt.frame_io.PythonCanIO` and the emulator's port consume each frame at once;
+  controller's :class:`~wmr_rt.drive.frame_io.PythonCanIO` and the emulator's port consume each frame at once;
 - at most :attr:`max_queue` frames wait for a receiver; a send finding a receiver's ring full raises
   ``can.CanOperationError`` after delivering to the others (python-can's ``virtual`` bus with an ``rx_queue_size``
   does the same);

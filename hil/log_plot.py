@@ -7,9 +7,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from wmr_rt.cli.outputs import OutputError, check_writable_dir
 from wmr_rt.flightlog.cli import EXIT_DAMAGED, LogRun, load_for_cli
 from wmr_rt.flightlog.reader import LogError
-from wmr_rt.outputs import OutputError, check_writable_dir
 
 
 def register(sub: Any) -> None:

@@ -1,4 +1,4 @@
-"""An in-process, allocation-free :class:`~wmr_rt.frame_io.FrameIO` for tests and benchmarks.
+"""An in-process, allocation-free :class:`~wmr_rt.drive.frame_io.FrameIO` for tests and benchmarks.
 
 The controller's sends stay in their slots (read them with :meth:`LoopbackIO.sent`); the test side injects
 frames into preallocated receive slots with :meth:`LoopbackIO.inject` and they are delivered at the next poll.
@@ -6,7 +6,7 @@ frames into preallocated receive slots with :meth:`LoopbackIO.inject` and they a
 
 from __future__ import annotations
 
-from wmr_rt.frame_io import FrameHandler, FrameIO, TxSlot
+from wmr_rt.drive.frame_io import FrameHandler, FrameIO, TxSlot
 
 
 class _Tx:

@@ -1,7 +1,7 @@
 """The closed loop over CAN frames in one process: plant + two emulated encoders/torque inputs + ControlLoop.
 
 Per control period: the plant's wheel state goes out as Get_Encoder_Estimates frames (motor turns and
-turns/s, f32), the robot's :class:`~wmr_rt.control_loop.ControlLoop` ticks, and the Set_Input_Torque frames it
+turns/s, f32), the robot's :class:`~wmr_rt.loop.control_loop.ControlLoop` ticks, and the Set_Input_Torque frames it
 sent drive the plant over the next period. Frames travel through an allocation-free
 :class:`~hil.loopback_io.LoopbackIO`, so the whole rig allocates nothing per period: it is what the allocation
 test and the real-time simulator run. (The full firmware emulation on a real bus comes with the CAN issue.)
@@ -14,12 +14,12 @@ import math
 from hil.loopback_io import LoopbackIO
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
-from wmr_rt.config import WheelConfig
-from wmr_rt.control_loop import ControlLoop
-from wmr_rt.controller import Controller
-from wmr_rt.drive import DriveIO
-from wmr_rt.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
-from wmr_rt.trajectory import make_trajectory
+from wmr_rt.config.controller import WheelConfig
+from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
+from wmr_rt.drive.wheels import DriveIO
+from wmr_rt.law.controller import Controller
+from wmr_rt.loop.control_loop import ControlLoop
+from wmr_rt.path.trajectory import make_trajectory
 
 _pack_enc = ENCODER_ESTIMATES.pack_into
 _unpack_torque = INPUT_TORQUE.unpack_from

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.faults import FaultSpec, faults_from_list
-from wmr_rt.config import (
+from wmr_rt.config.controller import (
     EMULATED_WHEELS,
     ControllerConfig,
     InitialPose,
@@ -25,8 +25,8 @@ from wmr_rt.config import (
     robot_geometry_from_table,
     trajectory_from_table,
 )
-from wmr_rt.config_loader import ConfigError, build, quantity, read_toml
-from wmr_rt.dynamics import PhysicalParams, theta_from_physical
+from wmr_rt.config.loader import ConfigError, build, quantity, read_toml
+from wmr_rt.law.dynamics import PhysicalParams, theta_from_physical
 
 _TOP_LEVEL = (
     "name",

@@ -12,11 +12,11 @@ from hil import metrics
 from hil.progress import ProgressBar
 from hil.scenario import Scenario, list_scenarios, load_scenario
 from hil.simulator import SimResult, SimulationError, check_record_size, simulate
-from wmr_rt import step_record
-from wmr_rt.cli_args import duration_arg, int_range_arg, nonnegative_seconds_arg
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.outputs import OutputError, check_writable, check_writable_dir
-from wmr_rt.rt_setup import RtRequest
+from wmr_rt.cli.args import duration_arg, int_range_arg, nonnegative_seconds_arg
+from wmr_rt.cli.outputs import OutputError, check_writable, check_writable_dir
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.flightlog import step_record
+from wmr_rt.loop.rt_setup import RtRequest
 
 
 def _cpus() -> int:
@@ -90,7 +90,7 @@ def _run_realtime(sc: Scenario, args: argparse.Namespace, log: Path | None) -> S
     frames on the built-in virtual bus, the emulator on its own thread), with the demo's desktop profile."""
     from hil.demo_cli import DEMO_OVERRUN, DEMO_STALE, DEMO_WAITS, DEMO_WATCHDOG
     from hil.hil_run import run_realtime
-    from wmr_rt.bringup import Timeouts
+    from wmr_rt.drive.bringup import Timeouts
 
     h = sc.controller.period
     res = run_realtime(

@@ -18,15 +18,15 @@ from numpy.typing import NDArray
 
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
-from wmr_rt import step_record
-from wmr_rt.config import LiveTrajectoryConfig
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.controller import Controller
-from wmr_rt.trajectory import make_trajectory
+from wmr_rt.config.controller import LiveTrajectoryConfig
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.flightlog import step_record
+from wmr_rt.law.controller import Controller
+from wmr_rt.path.trajectory import make_trajectory
 
 #: Columns of the per-step record (and of ``--csv``). x, y: the TRUE position of Pa; active_model from 1;
 #: theta_hat_*: the active model's estimate after the step's update; x_odo...: the controller's odometry.
-COLUMNS = step_record.COLUMNS  # the step record (wmr_rt.step_record): plant truth + the controller's state
+COLUMNS = step_record.COLUMNS  # the step record (wmr_rt.flightlog.step_record): plant truth + the controller's state
 COL = step_record.index(COLUMNS)
 _CONTROLLER = step_record.ControllerFields(COLUMNS)
 #: The record's columns of the true pose of Pa (x, y, phi): what the flight log's truth channel takes from it.
@@ -49,7 +49,7 @@ def record_steps(scenario: Scenario, duration: float | None = None) -> int:
 
 
 def check_record_size(scenario: Scenario, duration: float | None = None, what: str = "") -> int:
-    """Refuse (:class:`~wmr_rt.config_loader.ConfigError`, one line) a run whose preallocated record (the offline
+    """Refuse (:class:`~wmr_rt.config.loader.ConfigError`, one line) a run whose preallocated record (the offline
     simulator's, or the HIL harness's of the same columns) would not fit in half this machine's memory: it would
     fail to allocate, or be killed by the kernel later. Returns the number of steps."""
     T = scenario.sim.duration if duration is None else duration

@@ -20,9 +20,9 @@ from hil.progress import ProgressBar
 from hil.rig import LoopbackRig
 from hil.scenario import Scenario
 from hil.simulator import COLUMNS, SimResult, fill_row
-from wmr_rt import rt_setup, status
-from wmr_rt.loop_stats import LoopSummary
-from wmr_rt.scheduler import OVERRUN_LIMIT, RESULT_NAMES, TICK_STATUS, FixedRateScheduler
+from wmr_rt.loop import rt_setup, status
+from wmr_rt.loop.scheduler import OVERRUN_LIMIT, RESULT_NAMES, TICK_STATUS, FixedRateScheduler
+from wmr_rt.loop.stats import LoopSummary
 
 _END = -1  # tick result that ends the run at its duration
 

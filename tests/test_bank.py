@@ -14,11 +14,11 @@ from hil import metrics
 from hil.bank_cli import dumps_toml
 from hil.scenario import load_scenario, load_scenario_data
 from hil.simulator import simulate
-from wmr_rt import bank
-from wmr_rt.cli import main
-from wmr_rt.config import ModelBankConfig
-from wmr_rt.config_loader import ConfigError, build, read_toml
-from wmr_rt.robot_config import load_robot_config
+from wmr_rt.cli.main import main
+from wmr_rt.config.controller import ModelBankConfig
+from wmr_rt.config.loader import ConfigError, build, read_toml
+from wmr_rt.config.robot import load_robot_config
+from wmr_rt.law import bank
 
 ROOT = Path(__file__).parent.parent
 PAPER = ROOT / "configs" / "bank-paper.toml"

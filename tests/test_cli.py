@@ -12,7 +12,7 @@ import pytest
 
 from hil.scenario import load_scenario
 from hil.simulator import simulate
-from wmr_rt.cli import main
+from wmr_rt.cli.main import main
 
 REQUIRED = [
     "t",

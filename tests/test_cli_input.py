@@ -24,11 +24,11 @@ import hil.demo_cli
 import hil.hil_run
 import hil.sim_cli
 import hil.simulator
-import wmr_rt.run_cli
+import wmr_rt.cli.run
 from hil import emulator_main
 from hil.scenario import load_scenario
 from hil.simulator import SimulationError, simulate
-from wmr_rt.cli import main
+from wmr_rt.cli.main import main
 
 settings.register_profile("ci", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("long", max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck))
@@ -419,7 +419,7 @@ def run_argv(draw: Any, paths: dict[str, str]) -> list[str]:
 @given(data=st.data())
 def test_fuzz_run(paths: dict[str, str], data: st.DataObject) -> None:
     argv = data.draw(run_argv(paths), label="argv")
-    with _patched((wmr_rt.run_cli, "run_robot", _reached)), contextlib.suppress(RunStartedError):
+    with _patched((wmr_rt.cli.run, "run_robot", _reached)), contextlib.suppress(RunStartedError):
         _check(*call(main, argv))
 
 

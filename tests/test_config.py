@@ -10,8 +10,8 @@ import pytest
 
 from hil.scenario import list_scenarios, load_scenario, scenario_from_dict
 from tests.conftest import scenario_dict
-from wmr_rt.config import load_controller_config
-from wmr_rt.config_loader import ConfigError, read_toml
+from wmr_rt.config.controller import load_controller_config
+from wmr_rt.config.loader import ConfigError, read_toml
 
 
 def _error(edit: Any) -> str:
@@ -171,7 +171,7 @@ def test_paper_scenarios_are_section_4() -> None:
 
 
 def test_shipped_robot_config_loads() -> None:
-    from wmr_rt.robot_config import load_robot_config
+    from wmr_rt.config.robot import load_robot_config
 
     cfg = load_robot_config(Path(__file__).parent.parent / "configs" / "robot.toml")
     assert cfg.bus.interface == "socketcan" and cfg.bus.channel == "can0"
@@ -181,7 +181,7 @@ def test_shipped_robot_config_loads() -> None:
 
 
 def test_robot_config_errors(tmp_path: Path) -> None:
-    from wmr_rt.robot_config import load_robot_config
+    from wmr_rt.config.robot import load_robot_config
 
     text = (Path(__file__).parent.parent / "configs" / "robot.toml").read_text()
     bad = tmp_path / "bad.toml"
@@ -201,7 +201,7 @@ def _robot_toml() -> str:
 
 
 def _robot_error(tmp_path: Path, text: str) -> str:
-    from wmr_rt.robot_config import load_robot_config
+    from wmr_rt.config.robot import load_robot_config
 
     bad = tmp_path / "bad.toml"
     bad.write_text(text)
@@ -303,7 +303,7 @@ def test_an_override_in_code_is_checked_as_a_file_is() -> None:
     whole configuration again before it opens anything."""
     from dataclasses import replace
 
-    from wmr_rt.robot_config import check_robot_config, load_robot_config
+    from wmr_rt.config.robot import check_robot_config, load_robot_config
 
     cfg = load_robot_config(Path(__file__).parent.parent / "configs" / "robot.toml")
     check_robot_config(cfg)
@@ -331,10 +331,10 @@ def test_numbers_at_the_extremes_are_one_line(tmp_path: Path) -> None:
 
 
 def test_the_config_reference_is_generated_from_the_code() -> None:
-    from wmr_rt.config_doc import render
+    from wmr_rt.config.doc import render
 
     doc = (Path(__file__).parent.parent / "docs" / "config.md").read_text()
-    assert doc == render(), "docs/config.md is stale: python -m wmr_rt.config_doc > docs/config.md"
+    assert doc == render(), "docs/config.md is stale: python -m wmr_rt.config.doc > docs/config.md"
 
 
 @pytest.mark.parametrize("device", ["/dev/zero", "/dev/full"])

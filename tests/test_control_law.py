@@ -13,10 +13,10 @@ from hil.scenario import Scenario, load_scenario
 from hil.simulator import simulate
 from tests.conftest import variant
 from tools.numpy_reference import NumpyController
-from wmr_rt.config import KinematicGains
-from wmr_rt.controller import Controller
-from wmr_rt.kinematic import KinematicController
-from wmr_rt.trajectory import FigureEight, make_trajectory
+from wmr_rt.config.controller import KinematicGains
+from wmr_rt.law.controller import Controller
+from wmr_rt.law.kinematic import KinematicController
+from wmr_rt.path.trajectory import FigureEight, make_trajectory
 
 
 def test_kinematic_law_eq_17_by_hand() -> None:
@@ -297,7 +297,7 @@ def test_odometry_tracks_the_true_pose() -> None:
 
 
 def test_nonfinite_measurement_stops_with_zero_torque() -> None:
-    from wmr_rt import status
+    from wmr_rt.loop import status
 
     sc = load_scenario("paper-multi")
     ctrl = Controller(sc.robot, sc.controller, make_trajectory(sc.trajectory))

@@ -12,11 +12,11 @@ from hil.loopback_io import LoopbackIO
 from hil.rig import LoopbackRig
 from hil.scenario import load_scenario
 from hil.simulator import simulate
-from wmr_rt import status
-from wmr_rt.config import WheelConfig
-from wmr_rt.control_loop import ControlLoop
-from wmr_rt.drive import FRAME_BAD_DLC, FRAME_NONFINITE, FRAME_OTHER, FRAME_USED, DriveIO
-from wmr_rt.odrive_can import Cmd, arbitration_id, split_id
+from wmr_rt.config.controller import WheelConfig
+from wmr_rt.drive.odrive_can import Cmd, arbitration_id, split_id
+from wmr_rt.drive.wheels import FRAME_BAD_DLC, FRAME_NONFINITE, FRAME_OTHER, FRAME_USED, DriveIO
+from wmr_rt.loop import status
+from wmr_rt.loop.control_loop import ControlLoop
 
 
 def test_ids() -> None:
@@ -133,7 +133,7 @@ def test_other_frames_are_counted_and_ignored() -> None:
 
 
 def test_overrun_limit_takes_the_safe_stop_path() -> None:
-    from wmr_rt.scheduler import OVERRUN_LIMIT, FixedRateScheduler, SimulatedClock
+    from wmr_rt.loop.scheduler import OVERRUN_LIMIT, FixedRateScheduler, SimulatedClock
 
     rig = LoopbackRig(load_scenario("paper-single"))
     clock = SimulatedClock()
@@ -157,7 +157,7 @@ def test_overrun_limit_takes_the_safe_stop_path() -> None:
 
 
 def test_normal_end_sends_zero_torque() -> None:
-    from wmr_rt.scheduler import COMPLETED, FixedRateScheduler, SimulatedClock
+    from wmr_rt.loop.scheduler import COMPLETED, FixedRateScheduler, SimulatedClock
 
     rig = LoopbackRig(load_scenario("paper-single"))
     clock = SimulatedClock()
@@ -178,7 +178,7 @@ def test_a_gap_in_the_loops_own_commands_is_a_safe_stop(stall: float, stops: boo
     """A stall inside one tick (simulated: the clock jumps by ``stall`` after its command went out): the next tick
     finds the gap since the last torque command above the 50 ms limit, commands zero torque and stops with the
     gap's length; a 40 ms stall stays under the limit and the loop runs on."""
-    from wmr_rt.scheduler import COMPLETED, TICK_STATUS, FixedRateScheduler, SimulatedClock
+    from wmr_rt.loop.scheduler import COMPLETED, TICK_STATUS, FixedRateScheduler, SimulatedClock
 
     rig = LoopbackRig(load_scenario("paper-single"))
     clock = SimulatedClock()

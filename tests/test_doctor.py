@@ -20,7 +20,8 @@ from typing import Any
 import pytest
 
 from wmr_rt import doctor
-from wmr_rt.cli import main
+from wmr_rt.cli.main import main
+from wmr_rt.config.robot import LoopConfig, RobotConfig, robot_config_from_dict
 from wmr_rt.doctor.can import (
     BUS_LOAD_WARN,
     can_checks,
@@ -43,7 +44,6 @@ from wmr_rt.doctor.machine import (
     memlock_need,
     preemption_model,
 )
-from wmr_rt.robot_config import LoopConfig, RobotConfig, robot_config_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "configs" / "robot.toml"

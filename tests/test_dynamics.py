@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from hil.plant import DiffDrivePlant
-from wmr_rt.dynamics import (
+from wmr_rt.law.dynamics import (
     B_bar,
     C_bar,
     M_bar,

@@ -24,17 +24,17 @@ import pytest
 from hil.hil_run import robot_config_for
 from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario
-from wmr_rt import rt_setup, status
-from wmr_rt.config import WheelConfig
-from wmr_rt.control_loop import ControlLoop
-from wmr_rt.controller import Controller
-from wmr_rt.drive import DriveIO
+from wmr_rt.config.controller import WheelConfig
+from wmr_rt.config.robot import BusConfig
+from wmr_rt.drive.frame_io import CAN_FRAME_SIZE, RawCanIO
+from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
+from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.telemetry import SCALARS, Ring, TelemetrySource, rings_over
-from wmr_rt.frame_io import CAN_FRAME_SIZE, RawCanIO
-from wmr_rt.loop_stats import LoopStats
-from wmr_rt.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
-from wmr_rt.robot_config import BusConfig
-from wmr_rt.trajectory import make_trajectory
+from wmr_rt.law.controller import Controller
+from wmr_rt.loop import rt_setup, status
+from wmr_rt.loop.control_loop import ControlLoop
+from wmr_rt.loop.stats import LoopStats
+from wmr_rt.path.trajectory import make_trajectory
 
 _ENC_ID = arbitration_id(0, Cmd.GET_ENCODER_ESTIMATES)
 
@@ -198,7 +198,7 @@ def test_persistent_receive_error_is_named_by_the_stale_feedback_stop() -> None:
 def test_python_can_receive_error_is_in_last_error_with_its_count() -> None:
     import can
 
-    from wmr_rt.frame_io import PythonCanIO
+    from wmr_rt.drive.frame_io import PythonCanIO
 
     class Failing:
         channel_info = "fake"

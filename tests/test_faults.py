@@ -21,11 +21,11 @@ from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario, scenario_from_dict
 from tests.conftest import scenario_dict
 from tools.fault_campaign import PERIODS_GOAL, cases, format_table, run_campaign
-from wmr_rt import status
-from wmr_rt.config import WheelConfig
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.drive import FRAME_OUT_OF_RANGE, FRAME_USED, DriveIO
-from wmr_rt.odrive_can import ENCODER_ESTIMATES, Cmd, ODriveError06, arbitration_id
+from wmr_rt.config.controller import WheelConfig
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, Cmd, ODriveError06, arbitration_id
+from wmr_rt.drive.wheels import FRAME_OUT_OF_RANGE, FRAME_USED, DriveIO
+from wmr_rt.loop import status
 
 ENC0 = arbitration_id(0, Cmd.GET_ENCODER_ESTIMATES)
 ENC1 = arbitration_id(1, Cmd.GET_ENCODER_ESTIMATES)
@@ -363,9 +363,9 @@ def test_the_first_cause_of_a_stop_is_latched() -> None:
 
 
 def test_a_later_stop_keeps_the_first_cause() -> None:
-    from wmr_rt.control_loop import ControlLoop
-    from wmr_rt.controller import Controller
-    from wmr_rt.trajectory import make_trajectory
+    from wmr_rt.law.controller import Controller
+    from wmr_rt.loop.control_loop import ControlLoop
+    from wmr_rt.path.trajectory import make_trajectory
 
     sc = load_scenario("paper-single")
     drive = DriveIO(LoopbackIO(), sc.wheels.right, sc.wheels.left)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from firmware_model.odrive_axis import AxisConfig, ODriveAxis
-from wmr_rt.odrive_can import (
+from wmr_rt.drive.odrive_can import (
     ENCODER_ESTIMATES,
     INPUT_TORQUE,
     SET_AXIS_STATE,

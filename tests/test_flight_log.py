@@ -12,7 +12,7 @@ import pytest
 
 from hil.hil_run import run_lockstep, virtual_buses
 from hil.scenario import load_scenario
-from wmr_rt.cli import main
+from wmr_rt.cli.main import main
 from wmr_rt.flightlog.reader import LogError, load
 
 TAPPED: dict[tuple[int, bool], int] = {}  # (id, RTR) -> frames an independent tap on the bus saw
@@ -205,7 +205,8 @@ def test_csv_export_equals_the_simulator_csv(tmp_path: Path) -> None:
     write_csv(res, sim_csv)
     log_csv = tmp_path / "log.csv"
     assert main(["log", "export", str(mcap_path), "--csv", str(log_csv)]) == 0
-    # One step record (wmr_rt.step_record): the log reproduces every column of the simulator's CSV, byte for byte.
+    # One step record (wmr_rt.flightlog.step_record): the log reproduces every column of the simulator's CSV,
+    # byte for byte.
     assert log_csv.read_text() == sim_csv.read_text()
 
 
@@ -221,8 +222,8 @@ def test_the_cdr_encoder_writes_the_reference_serializers_bytes(channel: str) ->
 
     from wmr_rt.flightlog.cdr import FixedLayout, encoder
     from wmr_rt.flightlog.recorder import EVENT_SCHEMA, FRAME_SCHEMA, TELEMETRY_SCHEMA, TRUTH_SCHEMA
+    from wmr_rt.flightlog.step_record import INTEGER_FIELDS
     from wmr_rt.flightlog.telemetry import SCALARS
-    from wmr_rt.step_record import INTEGER_FIELDS
 
     rng = random.Random(channel)
 

@@ -21,11 +21,11 @@ from hil.loopback_io import LoopbackIO
 from hil.scenario import scenario_from_dict
 from hil.slcan_server import SlcanPty
 from tests.conftest import scenario_dict
-from wmr_rt.config import WheelConfig
-from wmr_rt.config_loader import ConfigError, read_toml
-from wmr_rt.drive import FRAME_BAD_DLC, FRAME_NONFINITE, FRAME_OTHER, FRAME_OUT_OF_RANGE, FRAME_USED, DriveIO
+from wmr_rt.config.controller import WheelConfig
+from wmr_rt.config.loader import ConfigError, read_toml
+from wmr_rt.drive.odrive_can import profile
+from wmr_rt.drive.wheels import FRAME_BAD_DLC, FRAME_NONFINITE, FRAME_OTHER, FRAME_OUT_OF_RANGE, FRAME_USED, DriveIO
 from wmr_rt.flightlog.reader import LogError, load
-from wmr_rt.odrive_can import profile
 
 settings.register_profile("ci", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("long", max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck))
@@ -200,7 +200,7 @@ ROBOT_KEYS = sorted(_leaves(_robot_dict()))
 def test_robot_config_at_the_extremes(edits: list[tuple[tuple[str, ...], Any]]) -> None:
     """Up to three keys of the robot file set to extreme numbers (or the wrong type): either a one-line ConfigError
     naming the file, or a configuration inside every range (check_robot_config passes on what the loader let in)."""
-    from wmr_rt.robot_config import check_robot_config, robot_config_from_dict
+    from wmr_rt.config.robot import check_robot_config, robot_config_from_dict
 
     d = _robot_dict()
     for path, value in edits:

@@ -23,12 +23,12 @@ from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import load_scenario
 from hil.simulator import SimResult, simulate
 from tests.rt_limits import COMPLETED, STALL_STOP, Limits, judge, judge_report, limits
-from wmr_rt.bringup import BringupError
-from wmr_rt.control_loop import ControlLoop
+from wmr_rt.config.robot import BusConfig
+from wmr_rt.drive.bringup import BringupError
+from wmr_rt.drive.odrive_can import ODriveError06, Version
 from wmr_rt.flightlog.reader import LogError, load
-from wmr_rt.odrive_can import ODriveError06, Version
-from wmr_rt.robot_config import BusConfig
-from wmr_rt.run import run_robot
+from wmr_rt.loop.control_loop import ControlLoop
+from wmr_rt.session import run_robot
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -136,7 +136,7 @@ def test_a_stalled_loop_stops_on_its_command_gap_before_the_drives_watchdog(tmp_
     tick finds the gap since its last torque command, sends zero torque and stops with ``command_gap`` and the
     gap's length, in the report and in the flight log; the drives were still armed (no watchdog trip) and end
     IDLE."""
-    from wmr_rt import status
+    from wmr_rt.loop import status
 
     lim = limits("tracking")
     h = 0.001
@@ -218,9 +218,9 @@ SIGTERM_SCRIPT = textwrap.dedent(
     from hil.emulator import DriveEmulator, PythonCanPort, RealtimeEmulator
     from hil.hil_run import robot_config_for, virtual_buses
     from hil.scenario import load_scenario
-    from wmr_rt.frame_io import PythonCanIO
-    from wmr_rt.robot_config import DriveConfig, LoopConfig
-    from wmr_rt.run import run_robot
+    from wmr_rt.drive.frame_io import PythonCanIO
+    from wmr_rt.config.robot import DriveConfig, LoopConfig
+    from wmr_rt.session import run_robot
 
     log_path, stale, overruns = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
     watchdog, waits = float(sys.argv[4]), float(sys.argv[5])
@@ -427,7 +427,7 @@ def test_run_robot_failure_paths_shut_down_and_finish_the_log(tmp_path: Path) ->
     """A node missing at bring-up, then an exception in the loop at its 200th tick: both shut the drives down and
     finish the log. The limits (at least 1 s of stale feedback and of overruns, a 2 s watchdog) leave no stall a way
     to end the loop before its 200th tick; bring-up waits 2 s or more, so only the silent node can miss it."""
-    from wmr_rt.frame_io import PythonCanIO
+    from wmr_rt.drive.frame_io import PythonCanIO
 
     lim = limits("functional")
     assert lim.periods(0.001) > 200

@@ -16,7 +16,7 @@ from hil.faults import parse_fault
 from hil.hil_run import run_lockstep, virtual_buses
 from hil.inprocess_bus import InProcessBus, inprocess_buses
 from hil.scenario import load_scenario
-from wmr_rt.frame_io import PythonCanIO
+from wmr_rt.drive.frame_io import PythonCanIO
 
 
 @pytest.fixture

@@ -128,13 +128,13 @@ def test_the_wheel_holds_wmr_rt_alone_and_names_only_its_modules(installed: Inst
     top = {n.split("/", 1)[0] for n in names}
     dist_info = {t for t in top if t.endswith(".dist-info")}
     assert top - dist_info == {"wmr_rt"}, sorted(top)
-    assert "wmr_rt/service.py" in names and "wmr_rt/flightlog/retention.py" in names
+    assert "wmr_rt/cli/service.py" in names and "wmr_rt/flightlog/retention.py" in names
     modules = {n[: -len(".py")].replace("/", ".").removesuffix(".__init__") for n in names if n.endswith(".py")}
     eps = configparser.ConfigParser(delimiters=("=",))
     eps.optionxform = str  # type: ignore[assignment,method-assign]
     eps.read_string(eps_text)
     targets = {(group, name): value for group in eps.sections() for name, value in eps[group].items()}
-    assert targets[("console_scripts", "wmr-rt")] == "wmr_rt.cli:main"
+    assert targets[("console_scripts", "wmr-rt")] == "wmr_rt.cli.main:main"
     assert {"run", "log", "service"} <= {name for group, name in targets if group == "wmr_rt.commands"}
     assert not any(group == "wmr_rt.log_commands" for group, _ in targets), targets  # log plot is the harness's
     for (group, name), value in targets.items():

@@ -32,3 +32,20 @@ def test_the_checker_sees_imports(tmp_path: Path) -> None:
     p = tmp_path / "m.py"
     p.write_text("import hil.plant\nfrom tools import x\nfrom . import y\n")
     assert _imports(p) == {"hil", "tools"}
+
+
+def test_wmr_rt_is_laid_out_by_unit() -> None:
+    # D75: one folder per unit; at the top only the package's own file and the session (the one wiring of a run).
+    top = sorted(p.name for p in (ROOT / "wmr_rt").glob("*.py"))
+    assert top == ["__init__.py", "session.py"]
+    units = sorted(p.parent.name for p in (ROOT / "wmr_rt").glob("*/__init__.py"))
+    assert units == ["cli", "config", "doctor", "drive", "flightlog", "law", "loop", "path"]
+
+
+def test_unit_folders_re_export_nothing() -> None:
+    # Every import names the module that defines what it imports: a unit's __init__ imports nothing (doctor's holds
+    # its command, and imports its own checks).
+    for init in sorted((ROOT / "wmr_rt").glob("*/__init__.py")):
+        if init.parent.name == "doctor":
+            continue
+        assert _imports(init) == set(), f"{init.relative_to(ROOT)} imports {sorted(_imports(init))}"

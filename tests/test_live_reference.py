@@ -1,4 +1,4 @@
-"""The live reference (wmr_rt/live_reference.py): packets, their checks, the reference they make (with the
+"""The live reference (wmr_rt/path/live_reference.py): packets, their checks, the reference they make (with the
 derivatives the kinematic law needs), and the controlled stop of a stale or refused stream."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wmr_rt.live_reference import (
+from wmr_rt.path.live_reference import (
     AT_REST,
     FOLLOWING,
     MAGIC,
@@ -167,7 +167,7 @@ def test_the_receiver_takes_datagrams_from_a_sender_process() -> None:
     try:
         sender = (
             "import socket, sys, time\n"
-            "from wmr_rt.live_reference import pack, VELOCITY\n"
+            "from wmr_rt.path.live_reference import pack, VELOCITY\n"
             "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
             "for k in range(1, 41):\n"
             f"    s.sendto(pack(VELOCITY, k, (0.2, 0.1)), ('127.0.0.1', {port}))\n"
@@ -203,7 +203,7 @@ def _live_scenario(**kw: object) -> object:
     from dataclasses import replace
 
     from hil.scenario import load_scenario
-    from wmr_rt.config import InitialPose, LiveTrajectoryConfig
+    from wmr_rt.config.controller import InitialPose, LiveTrajectoryConfig
 
     sc = load_scenario("paper-multi")
     traj = LiveTrajectoryConfig(kind="live", port=0, **kw)  # type: ignore[arg-type]
@@ -244,7 +244,7 @@ def test_lockstep_tracks_a_live_velocity_stream_and_stops_under_control_when_it_
 
 SENDER = """
 import socket, sys, time
-from wmr_rt.live_reference import VELOCITY, pack
+from wmr_rt.path.live_reference import VELOCITY, pack
 port, seconds = int(sys.argv[1]), float(sys.argv[2])
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 seq, end = 0, time.monotonic() + seconds
@@ -304,7 +304,7 @@ def test_realtime_follows_a_sender_process_and_stops_under_control_when_it_quits
 
 def test_a_live_reference_file_loads_and_the_offline_simulator_refuses_it(tmp_path: Path) -> None:
     from hil.scenario import load_scenario
-    from wmr_rt.config_loader import ConfigError
+    from wmr_rt.config.loader import ConfigError
 
     base = (Path(__file__).resolve().parent.parent / "hil" / "scenarios" / "paper-multi.toml").read_text()
     start = base.index("[trajectory]")

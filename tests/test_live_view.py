@@ -17,7 +17,7 @@ import pytest
 from mcap.reader import make_reader
 
 from tools.live_client import collect
-from wmr_rt.cli_args import live_arg
+from wmr_rt.cli.args import live_arg
 from wmr_rt.flightlog import cdr, layout
 from wmr_rt.flightlog.live import LiveError, LiveView, parse_address
 from wmr_rt.flightlog.recorder import TELEMETRY_SCHEMA, TOPIC_TELEMETRY, TOPIC_TX, log_topics

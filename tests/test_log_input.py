@@ -30,7 +30,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 
 from hil.hil_run import run_lockstep, virtual_buses
 from hil.scenario import load_scenario
-from wmr_rt.cli import main
+from wmr_rt.cli.main import main
 from wmr_rt.flightlog.reader import load
 from wmr_rt.flightlog.recorder import FRAME_SCHEMA, TOPIC_RX, TOPIC_TX
 
@@ -536,7 +536,7 @@ DEVICE_CHECK = """
 import resource, sys
 resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))  # a regression fails with MemoryError, not the machine
 import can
-from wmr_rt.cli import main
+from wmr_rt.cli.main import main
 from wmr_rt.flightlog.mcap_can import McapReaderPlugin
 code = main(["log", "info", "/dev/zero"])
 try:

@@ -18,12 +18,12 @@ from mcap_ros2.decoder import DecoderFactory
 
 from hil.hil_run import run_lockstep, virtual_buses
 from hil.scenario import load_scenario
-from wmr_rt.cli import main
+from wmr_rt.cli.main import main
 from wmr_rt.flightlog import reader as log_reader
 from wmr_rt.flightlog.cdr import FixedLayout, encoder
 from wmr_rt.flightlog.recorder import EVENT_SCHEMA, TELEMETRY_SCHEMA
+from wmr_rt.flightlog.step_record import COLUMNS, write_csv
 from wmr_rt.flightlog.telemetry import SCALARS
-from wmr_rt.step_record import COLUMNS, write_csv
 
 FULL_ONLY = ("bus load", "deadline misses", "tracking error")
 

@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 
-from wmr_rt.odrive_can import (
+from wmr_rt.drive.odrive_can import (
     BUS_VOLTAGE_CURRENT,
     ENCODER_ESTIMATES,
     GET_TORQUES_06,

@@ -7,7 +7,7 @@ import numpy as np
 from hil.scenario import load_scenario
 from tests.paced_rig import simulate_realtime
 from tests.rt_limits import STALL_STOP, judge, limits
-from wmr_rt.rt_setup import RtRequest
+from wmr_rt.loop.rt_setup import RtRequest
 
 
 def test_realtime_run_tracks_and_accounts() -> None:

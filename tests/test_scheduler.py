@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from wmr_rt import rt_setup
-from wmr_rt.scheduler import (
+from wmr_rt.loop import rt_setup
+from wmr_rt.loop.scheduler import (
     COMPLETED,
     OVERRUN_LIMIT,
     STOPPED,

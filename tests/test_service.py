@@ -18,12 +18,12 @@ from typing import Any
 
 import pytest
 
-from wmr_rt.cli import main
-from wmr_rt.config_loader import ConfigError
+from wmr_rt.cli.main import main
+from wmr_rt.cli.service import ServiceOptions, device_unit, link_commands, unit_text
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.config.robot import RobotConfig, load_robot_config, robot_config_from_dict
 from wmr_rt.flightlog.retention import LogFile, plan, prune
-from wmr_rt.robot_config import RobotConfig, load_robot_config, robot_config_from_dict
-from wmr_rt.rt_setup import io_priority
-from wmr_rt.service import ServiceOptions, device_unit, link_commands, unit_text
+from wmr_rt.loop.rt_setup import io_priority
 from wmr_rt.session import EXIT_BRINGUP, EXIT_REFUSED, EXIT_SAFE_STOP
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -88,7 +88,7 @@ def test_the_unit_for_a_robot_with_a_real_time_cpu(tmp_path: Path) -> None:
     ]
     assert _one(text, "Service", "ExecStart") == f"{WMR_RT} run --config {CONFIG}"
     assert _one(text, "Service", "User") == "robot"
-    # SCHED_FIFO 70 for the control thread, 71 for its I/O threads (wmr_rt.rt_setup), mlockall.
+    # SCHED_FIFO 70 for the control thread, 71 for its I/O threads (wmr_rt.loop.rt_setup), mlockall.
     assert _one(text, "Service", "LimitRTPRIO") == str(io_priority(70)) == "71"
     assert _one(text, "Service", "LimitMEMLOCK") == "infinity"
     assert _one(text, "Service", "CPUAffinity") == "2"

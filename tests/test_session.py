@@ -17,7 +17,7 @@ import pytest
 from hil.emulator import DriveEmulator
 from hil.hil_run import run_lockstep
 from hil.scenario import load_scenario
-from wmr_rt.cli import main
+from wmr_rt.cli.main import main
 from wmr_rt.flightlog.reader import load
 from wmr_rt.session import EXIT_SAFE_STOP, SessionError
 
@@ -127,9 +127,9 @@ SIGNAL_SCRIPT = textwrap.dedent(
     from hil.emulator import DriveEmulator, PythonCanPort, RealtimeEmulator
     from hil.hil_run import robot_config_for, virtual_buses
     from hil.scenario import load_scenario
-    from wmr_rt.bringup import Timeouts
-    from wmr_rt.frame_io import PythonCanIO
-    from wmr_rt.robot_config import DriveConfig, LoopConfig
+    from wmr_rt.drive.bringup import Timeouts
+    from wmr_rt.drive.frame_io import PythonCanIO
+    from wmr_rt.config.robot import DriveConfig, LoopConfig
     from wmr_rt.session import Harness, RobotSession
 
     log_path, phase = sys.argv[1], sys.argv[2]

@@ -22,11 +22,11 @@ from hil.emulator_main import spawned
 from hil.hil_run import robot_config_for, run_lockstep, run_lockstep_remote
 from hil.scenario import load_scenario
 from tests.rt_limits import judge_report, limits
-from wmr_rt.frame_io import RawCanIO
-from wmr_rt.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
-from wmr_rt.robot_config import BusConfig
-from wmr_rt.run import run_robot
-from wmr_rt.status import BUS_ERROR, NONFINITE_OUTPUT
+from wmr_rt.config.robot import BusConfig
+from wmr_rt.drive.frame_io import RawCanIO
+from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
+from wmr_rt.loop.status import BUS_ERROR, NONFINITE_OUTPUT
+from wmr_rt.session import run_robot
 
 pytestmark = pytest.mark.socketcan
 ROOT = Path(__file__).resolve().parents[1]
@@ -322,7 +322,7 @@ def test_raw_receiver_survives_the_interface_going_down() -> None:
 
 def test_raw_receiver_gets_the_real_time_policy() -> None:
     """As root in the VM the policy really applies: SCHED_FIFO one above the loop, the loop's CPU."""
-    from wmr_rt import rt_setup
+    from wmr_rt.loop import rt_setup
 
     io = RawCanIO.open("vcan0")
     req = rt_setup.RtRequest(realtime=True, priority=10, cpu=0, mlock=False, dma_latency=False, freeze_gc=False)

@@ -1,4 +1,5 @@
-"""``[trajectory] kind = "file"``: waypoint CSV files fitted by C2 rest-to-rest splines (wmr_rt.trajectory_file)."""
+"""``[trajectory] kind = "file"``: waypoint CSV files fitted by C2 rest-to-rest splines
+(wmr_rt.path.trajectory_file)."""
 
 from __future__ import annotations
 
@@ -15,12 +16,12 @@ from numpy.typing import NDArray
 from hil import metrics
 from hil.scenario import load_scenario, load_scenario_data, scenario_dir, scenario_from_dict
 from hil.simulator import simulate
-from wmr_rt.cli import main
-from wmr_rt.config import FileTrajectoryConfig, trajectory_from_table
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.robot_config import check_robot_config, load_robot_config
-from wmr_rt.trajectory import FileTrajectory, make_trajectory
-from wmr_rt.trajectory_file import MAX_CSV_BYTES, PathSpline, spline_of
+from wmr_rt.cli.main import main
+from wmr_rt.config.controller import FileTrajectoryConfig, trajectory_from_table
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.config.robot import check_robot_config, load_robot_config
+from wmr_rt.path.trajectory import FileTrajectory, make_trajectory
+from wmr_rt.path.trajectory_file import MAX_CSV_BYTES, PathSpline, spline_of
 
 ROOT = Path(__file__).parent.parent
 EXAMPLE = scenario_dir() / "rounded-rectangle.csv"

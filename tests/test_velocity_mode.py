@@ -19,13 +19,9 @@ from hil.faults import parse_fault
 from hil.hil_run import HilResult, run_lockstep
 from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario, load_scenario_data, scenario_from_dict
-from wmr_rt import status
-from wmr_rt.config import EMULATED_WHEELS, VelocityLoopConfig
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.control_loop import ControlLoop
-from wmr_rt.controller import Controller
-from wmr_rt.drive import DriveIO
-from wmr_rt.odrive_can import (
+from wmr_rt.config.controller import EMULATED_WHEELS, VelocityLoopConfig
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.drive.odrive_can import (
     INPUT_TORQUE,
     INPUT_VEL,
     SET_AXIS_STATE,
@@ -40,8 +36,12 @@ from wmr_rt.odrive_can import (
     Version,
     arbitration_id,
 )
-from wmr_rt.step_record import COLUMNS, TELEMETRY
-from wmr_rt.trajectory import make_trajectory
+from wmr_rt.drive.wheels import DriveIO
+from wmr_rt.flightlog.step_record import COLUMNS, TELEMETRY
+from wmr_rt.law.controller import Controller
+from wmr_rt.loop import status
+from wmr_rt.loop.control_loop import ControlLoop
+from wmr_rt.path.trajectory import make_trajectory
 
 DBC = Path(__file__).resolve().parents[2] / "shared" / "ref" / "odrive-cansimple-0.5.6.dbc"
 F32 = struct.Struct("<f")

@@ -115,8 +115,8 @@ def _probe_step(get: Callable[[], int], models: int, steps: int, name: str | Non
     """Controller.step alone, replaying feedback recorded from a closed-loop run (of scenario ``name``, by default
     the paper's with ``models`` models)."""
     from hil.plant import DiffDrivePlant
-    from wmr_rt.controller import Controller
-    from wmr_rt.trajectory import make_trajectory
+    from wmr_rt.law.controller import Controller
+    from wmr_rt.path.trajectory import make_trajectory
 
     sc = _scenario(models, name)
     r, init, h = sc.robot, sc.initial, sc.controller.period
@@ -147,7 +147,7 @@ def _probe_step(get: Callable[[], int], models: int, steps: int, name: str | Non
 def _probe_trajectory_file(get: Callable[[], int], steps: int, start: float = 20.0) -> int:
     """The waypoint file's ``eval_into`` alone at the control rate from ``start`` [s] on: crossing its knots (the
     segment cursor, past segment 256 where a computed int would be allocated) and into the hold after its end."""
-    from wmr_rt.trajectory import make_trajectory
+    from wmr_rt.path.trajectory import make_trajectory
 
     sc = _scenario(10, FILE_SCENARIO)
     traj = make_trajectory(sc.trajectory)
@@ -172,7 +172,7 @@ def _probe_live_reference(get: Callable[[], int], steps: int, mode: str = "veloc
     """The live reference's ``eval_into`` at the control rate while packets arrive (50 Hz) and stop (stale: the
     controlled stop to rest), in turn. The receiver's side is not the step's: the probe publishes into the seqlock as
     the receiver thread does, with floats that exist already."""
-    from wmr_rt.live_reference import LiveReference
+    from wmr_rt.path.live_reference import LiveReference
 
     ref = LiveReference(mode, timeout=0.2, max_accel=1.0)
     ref.start(0.0, 0.0, 0.0, 0.3)
@@ -229,7 +229,7 @@ def _probe_rig_faults(get: Callable[[], int], steps: int) -> int:
     """The tick while its input is faulty: missed, doubled, NaN, out-of-range and wrong-DLC encoder estimates and
     clamping drives' Get_Torques reports, in a repeating pattern that never lets feedback go stale."""
     from hil.rig import LoopbackRig
-    from wmr_rt.odrive_can import ENCODER_ESTIMATES, GET_TORQUES_06, Cmd
+    from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, GET_TORQUES_06, Cmd
 
     rig = LoopbackRig(_scenario(10))
     rig.drive.torque_reports = True
@@ -291,7 +291,7 @@ class _IdealVelocityDrive:
     def __init__(self, cfg: Any, io: Any, gain: float) -> None:
         import math
 
-        from wmr_rt.odrive_can import ENCODER_ESTIMATES, GET_TORQUES_06, INPUT_VEL, Cmd, arbitration_id
+        from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, GET_TORQUES_06, INPUT_VEL, Cmd, arbitration_id
 
         self._unpack_vel = INPUT_VEL.unpack_from  # bound once: no import or attribute chain per tick
         self._pack_enc = ENCODER_ESTIMATES.pack_into
@@ -322,11 +322,11 @@ def _probe_rig_velocity(get: Callable[[], int], steps: int, telemetry: bool = Fa
     plus the plant under an ideal velocity drive; with ``telemetry``, every step's record into the recorder's rings."""
     from hil.loopback_io import LoopbackIO
     from hil.plant import DiffDrivePlant
-    from wmr_rt.control_loop import ControlLoop
-    from wmr_rt.controller import Controller
-    from wmr_rt.drive import DriveIO
+    from wmr_rt.drive.wheels import DriveIO
     from wmr_rt.flightlog.telemetry import TelemetrySource
-    from wmr_rt.trajectory import make_trajectory
+    from wmr_rt.law.controller import Controller
+    from wmr_rt.loop.control_loop import ControlLoop
+    from wmr_rt.path.trajectory import make_trajectory
 
     sc = _scenario(1, VELOCITY_SCENARIO)
     robot, init, h = sc.robot, sc.initial, sc.controller.period
@@ -367,7 +367,7 @@ def _probe_rig_velocity(get: Callable[[], int], steps: int, telemetry: bool = Fa
 def _probe_scheduler(get: Callable[[], int], models: int, steps: int) -> int:
     """The fixed-rate scheduler (simulated clock) running the rig: loop, accounting and tick together."""
     from hil.rig import LoopbackRig
-    from wmr_rt.scheduler import FixedRateScheduler, SimulatedClock
+    from wmr_rt.loop.scheduler import FixedRateScheduler, SimulatedClock
 
     rig = LoopbackRig(_scenario(models))
     clock = SimulatedClock()
@@ -387,7 +387,7 @@ def _probe_raw_socket(get: Callable[[], int], frames: int, vcan: str | None = No
     receive per frame."""
     import time
 
-    from wmr_rt.frame_io import RawCanIO
+    from wmr_rt.drive.frame_io import RawCanIO
 
     if vcan:
         io_a, io_b = RawCanIO.open(vcan), RawCanIO.open(vcan)
@@ -418,7 +418,7 @@ def _probe_python_can(get: Callable[[], int], frames: int) -> dict[str, float]:
     """python-can's virtual bus: allocations per send and per receive of one frame."""
     import can
 
-    from wmr_rt.frame_io import PythonCanIO
+    from wmr_rt.drive.frame_io import PythonCanIO
 
     tx = can.Bus(interface="virtual", channel="alloc-probe", receive_own_messages=False)
     rx = can.Bus(interface="virtual", channel="alloc-probe")

@@ -17,7 +17,7 @@ lockstep HIL's speed.
 - demo ratio (``--demo-ratio``, also part of the full run): the wall times of ``wmr-rt sim paper-multi`` and
   ``wmr-rt demo --log ''`` (lockstep, the scenario's 160 s), each a fresh process, run one after the other, and
   their ratio (sim / demo; issue 14 asks for at least 0.5); and the heap allocations per frame (send + receive
-  through :class:`~wmr_rt.frame_io.PythonCanIO`) of the in-process bus and of python-can's virtual bus, counted at
+  through :class:`~wmr_rt.drive.frame_io.PythonCanIO`) of the in-process bus and of python-can's virtual bus, counted at
   the allocator as :mod:`tools.alloc_probe` counts them (needs a C compiler);
 - tick breakdown (``--tick-breakdown``): a lockstep tick and a simulator step in microseconds, each split into
   its parts by timing wrappers around the control law, the emulator (its advance: plant, axes, feedback frames;
@@ -49,7 +49,7 @@ from hil.rig import LoopbackRig
 from hil.scenario import load_scenario
 from hil.simulator import simulate
 from hil.slcan_server import SlcanPty
-from wmr_rt.frame_io import PythonCanIO, slcan_pending
+from wmr_rt.drive.frame_io import PythonCanIO, slcan_pending
 
 
 def frame_bits(dlc: int) -> tuple[int, int]:
@@ -188,7 +188,7 @@ def tick_breakdown(seconds: float) -> dict[str, float]:
     from hil import hil_run
     from hil.emulator import DriveEmulator
     from hil.plant import DiffDrivePlant
-    from wmr_rt.controller import Controller
+    from wmr_rt.law.controller import Controller
 
     sc = load_scenario("paper-multi")
     n = round(seconds / sc.controller.period)

@@ -28,8 +28,8 @@ import numpy as np
 
 from hil.rig import LoopbackRig
 from hil.scenario import load_scenario, load_scenario_data, scenario_from_dict
-from wmr_rt import rt_setup
-from wmr_rt.scheduler import FixedRateScheduler
+from wmr_rt.loop import rt_setup
+from wmr_rt.loop.scheduler import FixedRateScheduler
 
 
 def _rig(rate: float) -> LoopbackRig:

@@ -28,7 +28,7 @@ from hil.scenario import load_scenario
 from wmr_rt.flightlog.cdr import encoder
 from wmr_rt.flightlog.recorder import FRAME_SCHEMA, TELEMETRY_SCHEMA, FlightRecorder
 from wmr_rt.flightlog.telemetry import SCALARS, TelemetrySource
-from wmr_rt.scheduler import FixedRateScheduler
+from wmr_rt.loop.scheduler import FixedRateScheduler
 
 
 def encode_costs() -> dict[str, float]:
@@ -203,7 +203,7 @@ def main() -> None:
     runs = {}
     for record in ("", "process", *(("live",) if args.live else ())):
         if args.rt:
-            from wmr_rt import rt_setup
+            from wmr_rt.loop import rt_setup
 
             report = rt_setup.apply(rt_setup.RtRequest(realtime=True, priority=80, cpu=args.cpu))
             for warning in report.warnings:

@@ -10,7 +10,7 @@ and whether the run's MCAP flight log is complete and readable. Goals: every fau
 3 periods of detecting stale feedback; no crash, no traceback, no lost or unreadable log.
 
 Detection means the controller saw it: a safe stop with its reason (stale feedback, a node's error, the bus's
-own error text), or one of the loop's fault counters moving (:meth:`wmr_rt.control_loop.ControlLoop.counters`),
+own error text), or one of the loop's fault counters moving (:meth:`wmr_rt.loop.control_loop.ControlLoop.counters`),
 or, for a payload change, the active model's identification cost J (55) doubling; a detector that fires in the
 same mode's fault-free baseline run after the same injection time counts as a false alarm, not a detection.
 The lockstep runs go to the campaign engine (:mod:`hil.campaign.engine`: a process pool of ``--workers``, one per
@@ -43,13 +43,13 @@ from hil.emulator_main import spawned
 from hil.faults import FaultSpec
 from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import Scenario, load_scenario
-from wmr_rt.bringup import Timeouts
-from wmr_rt.cli_args import int_range_arg
-from wmr_rt.control_loop import ControlLoop
+from wmr_rt.cli.args import int_range_arg
+from wmr_rt.cli.outputs import OutputError, check_writable_dir
+from wmr_rt.config.robot import BusConfig, DriveConfig, LoopConfig
+from wmr_rt.drive.bringup import Timeouts
 from wmr_rt.flightlog.reader import LogError, load
-from wmr_rt.outputs import OutputError, check_writable_dir
-from wmr_rt.robot_config import BusConfig, DriveConfig, LoopConfig
-from wmr_rt.run import run_robot
+from wmr_rt.loop.control_loop import ControlLoop
+from wmr_rt.session import run_robot
 
 LOCKSTEP_STALE = 5
 # Real time: stale after 250 periods, as the real-time tests use: at 50 this VM's stalls (tens of ms, both

@@ -6,7 +6,7 @@ tracking figures.
 The stream is what a joystick node or a planner would send at 50 Hz (velocity: v = 0.3 m/s, ω = 0.4 rad/s,
 then a turn the other way; pose: a circle of P_a with its derivatives), with a malformed datagram and a NaN
 packet every tenth; it stops at 60 % of the run, so the stale stream's controlled stop is in the figures. The
-packets go through :meth:`~wmr_rt.live_reference.LiveReference.offer`, which is what the receiver thread does with
+packets go through :meth:`~wmr_rt.path.live_reference.LiveReference.offer`, which is what the receiver thread does with
 each datagram (the UDP path itself is tested in real time in tests/test_live_reference.py).
 """
 
@@ -20,8 +20,8 @@ import numpy as np
 
 from hil.hil_run import run_lockstep
 from hil.scenario import load_scenario
-from wmr_rt.config import InitialPose, LiveTrajectoryConfig
-from wmr_rt.live_reference import POSE, VELOCITY, pack
+from wmr_rt.config.controller import InitialPose, LiveTrajectoryConfig
+from wmr_rt.path.live_reference import POSE, VELOCITY, pack
 
 
 def main() -> None:

@@ -11,9 +11,9 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from wmr_rt.config import ControllerConfig, RobotGeometry
-from wmr_rt.dynamics import B_bar
-from wmr_rt.trajectory import Trajectory
+from wmr_rt.config.controller import ControllerConfig, RobotGeometry
+from wmr_rt.law.dynamics import B_bar
+from wmr_rt.path.trajectory import Trajectory
 
 F = NDArray[np.float64]
 
@@ -79,7 +79,7 @@ class NumpyController:
         return y
 
     def step(self, t: float, theta_right: float, theta_left: float, w_right: float, w_left: float) -> int:
-        """The same period as :meth:`wmr_rt.controller.Controller.step`, in matrix form."""
+        """The same period as :meth:`wmr_rt.law.controller.Controller.step`, in matrix form."""
         r, b, a, h = self.robot.r, self.robot.b, self.robot.a, self.h
         # Odometry (exact arc).
         wheels = np.array([theta_right, theta_left])

@@ -16,7 +16,7 @@ import numpy as np
 from hil.plant import DiffDrivePlant
 from hil.scenario import load_scenario
 from hil.simulator import SimResult, simulate
-from wmr_rt.controller import Controller
+from wmr_rt.law.controller import Controller
 
 
 def run(name: str, at: float, duration: float, factor: float = 1.5) -> SimResult:

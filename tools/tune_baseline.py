@@ -50,10 +50,9 @@ from hil import metrics
 from hil.emulator import DriveEmulator
 from hil.hil_run import run_lockstep
 from hil.scenario import Scenario, load_scenario
-from wmr_rt.adaptive import ModelBank
-from wmr_rt.config import ControllerConfig, VelocityLoopConfig
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.odrive_can import (
+from wmr_rt.config.controller import ControllerConfig, VelocityLoopConfig
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.drive.odrive_can import (
     ENCODER_ESTIMATES,
     INPUT_TORQUE,
     INPUT_VEL,
@@ -66,6 +65,7 @@ from wmr_rt.odrive_can import (
     InputMode,
     arbitration_id,
 )
+from wmr_rt.law.adaptive import ModelBank
 
 KINDS = ("velocity", "fixed", "adaptive")
 #: The scenario each kind is tuned on: the paper's figure-eight with one model (hil/scenarios/paper-*.toml).

@@ -39,22 +39,22 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from wmr_rt import status
-from wmr_rt.bringup import BringupError, Bus, Timeouts, bring_up, shut_down
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.control_loop import ControlLoop, Hook
-from wmr_rt.controller import Controller
-from wmr_rt.drive import DriveIO
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.config.robot import BusConfig, RobotConfig, check_robot_config
+from wmr_rt.drive.bringup import BringupError, Bus, Timeouts, bring_up, shut_down
+from wmr_rt.drive.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
+from wmr_rt.drive.odrive_can import Version, profile
+from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.recorder import FlightRecorder, RecorderError, run_metadata
 from wmr_rt.flightlog.telemetry import TelemetrySource
-from wmr_rt.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
-from wmr_rt.live_reference import LiveReference
-from wmr_rt.loop_stats import LoopSummary
-from wmr_rt.odrive_can import Version, profile
-from wmr_rt.robot_config import BusConfig, RobotConfig, check_robot_config
-from wmr_rt.rt_setup import RtReport, RtRequest, apply, restore
-from wmr_rt.scheduler import OVERRUN_LIMIT, RESULT_NAMES, STOPPED, FixedRateScheduler
-from wmr_rt.trajectory import make_trajectory
+from wmr_rt.law.controller import Controller
+from wmr_rt.loop import status
+from wmr_rt.loop.control_loop import ControlLoop, Hook
+from wmr_rt.loop.rt_setup import RtReport, RtRequest, apply, restore
+from wmr_rt.loop.scheduler import OVERRUN_LIMIT, RESULT_NAMES, STOPPED, FixedRateScheduler
+from wmr_rt.loop.stats import LoopSummary
+from wmr_rt.path.live_reference import LiveReference
+from wmr_rt.path.trajectory import make_trajectory
 
 #: How a session ended, as a process exit status (a signal: 128 + its number, as a shell reports it).
 EXIT_COMPLETED = 0
@@ -501,3 +501,25 @@ class RobotSession:
         finally:
             for s, h in previous.items():
                 signal.signal(s, h)
+
+
+def run_robot(
+    cfg: RobotConfig,
+    io: FrameIO | None = None,
+    log: object = None,
+    log_path: str | Path | None = None,
+    on_tick: Hook | None = None,
+    live: str = "",
+) -> RunReport:
+    """``wmr-rt run``: a session with nothing passed in (the configured bus, the system clock, the flight log).
+    ``io`` overrides the configured bus (tests); ``log_path`` is the MCAP flight log;
+    ``on_tick(t, loop)`` is called after every control tick (a harness's hook, e.g. to inject an event); ``live``:
+    ``HOST:PORT`` to serve the log's channels to Foxglove (:mod:`wmr_rt.flightlog.live`)."""
+    session = RobotSession(
+        cfg,
+        Harness(io=io, on_tick=on_tick),
+        log=log,  # type: ignore[arg-type]
+        log_path=log_path,
+        live=live,
+    )
+    return session.execute()

@@ -22,9 +22,9 @@ from hil.campaign.engine import EngineError, Executor, make_executor
 from hil.campaign.runner import execute
 from hil.campaign.spec import RUNNERS, CampaignSpec, RunSpec, load_spec, plan
 from hil.progress import ProgressBar
-from wmr_rt.cli_args import OneLineParser, duration_arg, int_range_arg
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.outputs import OutputError, check_writable, check_writable_dir
+from wmr_rt.cli.args import OneLineParser, duration_arg, int_range_arg
+from wmr_rt.cli.outputs import OutputError, check_writable, check_writable_dir
+from wmr_rt.config.loader import ConfigError
 
 
 def run_campaign(

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from hil.faults import FaultSpec
 from hil.simulator import COL
-from wmr_rt.config import WheelConfig
+from wmr_rt.config.controller import WheelConfig
 
 #: (key, label, unit) of every metric, in the CSV's order.
 METRICS: tuple[tuple[str, str, str], ...] = (

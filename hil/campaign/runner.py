@@ -20,8 +20,8 @@ from hil.faults import FaultSpec
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
 from hil.simulator import SimulationError, simulate
-from wmr_rt.config import WheelConfig
-from wmr_rt.controller import Controller
+from wmr_rt.config.controller import WheelConfig
+from wmr_rt.law.controller import Controller
 
 #: The CSV's columns: the run's coordinates and seed, its draws, its metrics, how it ended.
 COLUMNS: tuple[str, ...] = (

@@ -42,7 +42,7 @@ a key both set is refused. A ``[trajectory]`` override of another ``kind`` repla
 Seeding: every run of scenario S with seed index k draws from ``SeedSequence(seed, spawn_key=(crc32(S), k))``
 whatever the controller, so controllers meet the same payloads and start offsets (a paired comparison), and the
 same run draws the same numbers wherever it runs. Errors are one line naming the file and the key
-(:class:`~wmr_rt.config_loader.ConfigError`: exit status 2).
+(:class:`~wmr_rt.config.loader.ConfigError`: exit status 2).
 """
 
 from __future__ import annotations
@@ -60,8 +60,8 @@ import numpy as np
 from hil.faults import SEED_MAX, FaultSpec, fault_from_table
 from hil.scenario import Scenario, resolve, scenario_dir, scenario_from_dict
 from hil.simulator import check_record_size
-from wmr_rt.config import EMULATED_WHEELS, MAX_MOTOR_TORQUE
-from wmr_rt.config_loader import ConfigError, build, quantity, read_toml
+from wmr_rt.config.controller import EMULATED_WHEELS, MAX_MOTOR_TORQUE
+from wmr_rt.config.loader import ConfigError, build, quantity, read_toml
 
 RUNNERS = ("lockstep", "offline")
 #: The fault kinds the offline runner can emulate (the others act on the bus, which it does not have).

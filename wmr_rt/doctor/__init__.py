@@ -3,7 +3,7 @@
 Each check prints ``pass``, ``warn`` or ``fail`` with what it found and, under a warning or a failure, the command
 that fixes it. With a configuration: the CAN interface (present, up, bit rate, controller state and error
 counters, transmit queue against the loop's frame rate, bus load), the loop's CPU (isolated, its governor);
-always: permission for SCHED_FIFO and enough locked memory for ``mlockall`` (what :mod:`wmr_rt.rt_setup` does at
+always: permission for SCHED_FIFO and enough locked memory for ``mlockall`` (what :mod:`wmr_rt.loop.rt_setup` does at
 start), ``/dev/cpu_dma_latency``, the CPU governors, the kernel's preemption model and its clock source.
 
 Exit status: 1 when a check fails (the robot cannot run as configured), 0 otherwise (warnings allowed), 2 for bad
@@ -21,6 +21,7 @@ import importlib
 import json
 from typing import Any
 
+from wmr_rt.config.robot import RobotConfig, load_robot_config
 from wmr_rt.doctor.can import CONFIG_CHECKS, can_checks
 from wmr_rt.doctor.common import FAIL, PASS, WARN, Check, Env
 from wmr_rt.doctor.machine import (
@@ -32,7 +33,6 @@ from wmr_rt.doctor.machine import (
     check_preemption,
     check_rt_priority,
 )
-from wmr_rt.robot_config import RobotConfig, load_robot_config
 
 __all__ = ["CONFIG_CHECKS", "ENV", "FAIL", "PASS", "WARN", "Check", "Env", "format_text", "register", "run_checks"]
 

@@ -17,10 +17,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from wmr_rt.config.robot import BusConfig, RobotConfig
 from wmr_rt.doctor.common import FAIL, PASS, WARN, AccessCheck, Check, Env, IpError, IpRunner, read_text, under
-from wmr_rt.drive import DriveIO
-from wmr_rt.frame_io import SEND_OK, FrameHandler, FrameIO, TxSlot
-from wmr_rt.robot_config import BusConfig, RobotConfig
+from wmr_rt.drive.frame_io import SEND_OK, FrameHandler, FrameIO, TxSlot
+from wmr_rt.drive.wheels import DriveIO
 
 ARPHRD_CAN = 280  # /sys/class/net/IFACE/type of a CAN interface
 IFF_UP = 0x1

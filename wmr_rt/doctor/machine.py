@@ -1,4 +1,4 @@
-"""The machine's checks: what the real-time set-up (:mod:`wmr_rt.rt_setup`) needs from the kernel and the limits.
+"""The machine's checks: what the real-time set-up (:mod:`wmr_rt.loop.rt_setup`) needs from the kernel and the limits.
 
 - ``rt priority``: SCHED_FIFO at the loop's priority (and its CAN receiver's, one above, for the raw interface)
   needs CAP_SYS_NICE or RLIMIT_RTPRIO at least that high;
@@ -20,6 +20,7 @@ import resource
 import sys
 from pathlib import Path
 
+from wmr_rt.config.robot import LoopConfig, RobotConfig
 from wmr_rt.doctor.common import (
     FAIL,
     LIMITS_FILE,
@@ -38,10 +39,9 @@ from wmr_rt.doctor.common import (
     read_text,
     under,
 )
+from wmr_rt.drive.frame_io import RawCanIO
 from wmr_rt.flightlog.telemetry import TelemetrySource, shared_size
-from wmr_rt.frame_io import RawCanIO
-from wmr_rt.robot_config import LoopConfig, RobotConfig
-from wmr_rt.rt_setup import io_priority
+from wmr_rt.loop.rt_setup import io_priority
 
 CAP_IPC_LOCK = 14
 CAP_SYS_NICE = 23
@@ -75,7 +75,7 @@ def _who(uid: int | None, cap: str) -> str:
 
 def rt_priorities(loop: LoopConfig, interface: str | None) -> dict[str, int]:
     """The SCHED_FIFO priorities a run asks for: the loop's, and its CAN receiver thread's on the raw interface
-    (:func:`wmr_rt.rt_setup.io_priority`: the only bus with a thread of its own)."""
+    (:func:`wmr_rt.loop.rt_setup.io_priority`: the only bus with a thread of its own)."""
     need = {"loop": loop.priority}
     if interface == "raw":
         need["CAN receiver"] = io_priority(loop.priority)

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from wmr_rt.cli.outputs import OutputError, check_writable
+from wmr_rt.drive.odrive_can import AxisState, Cmd, ControlMode, InputMode, profile, split_id
 from wmr_rt.flightlog.reader import (
     FRAME_TOPICS,
     FlightLog,
@@ -36,10 +38,8 @@ from wmr_rt.flightlog.reader import (
     theta_of_active,
 )
 from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_TELEMETRY, TOPIC_TRUTH
+from wmr_rt.flightlog.step_record import COLUMNS, write_csv
 from wmr_rt.flightlog.telemetry import SCALARS
-from wmr_rt.odrive_can import AxisState, Cmd, ControlMode, InputMode, profile, split_id
-from wmr_rt.outputs import OutputError, check_writable
-from wmr_rt.step_record import COLUMNS, write_csv
 
 
 def register(subparsers: Any) -> None:
@@ -443,8 +443,8 @@ class LogRun:
         self.log = log
         tel = log.telemetry
         truth = log.truth["t"].size == tel["t"].size and tel["t"].size > 0
-        # The step record's columns (wmr_rt.step_record): the controller's from the telemetry, the plant's true pose
-        # from the truth channel of a simulation's log, else the odometry (a robot has no truth).
+        # The step record's columns (wmr_rt.flightlog.step_record): the controller's from the telemetry, the plant's
+        # true pose from the truth channel of a simulation's log, else the odometry (a robot has no truth).
         self._cols: dict[str, np.ndarray] = {}
         for name in COLUMNS:
             if name in ("x", "y", "phi"):

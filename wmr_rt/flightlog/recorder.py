@@ -24,9 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from wmr_rt import status
+from wmr_rt.drive.frame_io import REMOTE
 from wmr_rt.flightlog import cdr
 from wmr_rt.flightlog.mcap_block import BlockWriter
+from wmr_rt.flightlog.step_record import BY_NAME
 from wmr_rt.flightlog.telemetry import (
     FAILED_FLAG,
     FRAME_PAYLOAD,
@@ -36,8 +37,7 @@ from wmr_rt.flightlog.telemetry import (
     BatchTaker,
     TelemetrySource,
 )
-from wmr_rt.frame_io import REMOTE
-from wmr_rt.step_record import BY_NAME
+from wmr_rt.loop import status
 
 FRAME_SCHEMA = """std_msgs/Header header
 uint32 id
@@ -57,8 +57,8 @@ uint32 nanosec
 """
 
 TELEMETRY_SCHEMA = (
-    "# One control step of wmr-rt: the step record (wmr_rt.step_record). SI units; cost: J_j of (55); theta_hat:\n"
-    "# [m, I, m_c d] of each model, flattened; stamp: session time (the log time less the run's epoch).\n"
+    "# One control step of wmr-rt: the step record (wmr_rt.flightlog.step_record). SI units; cost: J_j of (55);\n"
+    "# theta_hat: [m, I, m_c d] of each model, flattened; stamp: session time (the log time less the run's epoch).\n"
     + "".join(
         f"# {BY_NAME[name].doc} [{BY_NAME[name].unit or '-'}]\n{BY_NAME[name].ros_type} {name}\n" for name in SCALARS
     )

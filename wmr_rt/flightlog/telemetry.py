@@ -25,16 +25,17 @@ from array import array
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeAlias
 
-from wmr_rt import step_record
+from wmr_rt.flightlog import step_record
 
 if TYPE_CHECKING:  # the writer process imports this module: not the controller
-    from wmr_rt.controller import Controller
+    from wmr_rt.law.controller import Controller
 
-#: Scalar telemetry fields, in row order: the step record's controller and loop fields (:mod:`wmr_rt.step_record`).
+#: Scalar telemetry fields, in row order: the step record's controller and loop fields
+#: (:mod:`wmr_rt.flightlog.step_record`).
 SCALARS: tuple[str, ...] = step_record.TELEMETRY
 N_SCALARS = len(SCALARS)
 
-#: Frame record layout: t, direction (:data:`~wmr_rt.frame_io.RX` 0, ``TX`` 1, + ``REMOTE`` 2 for an RTR frame),
+#: Frame record layout: t, direction (:data:`~wmr_rt.drive.frame_io.RX` 0, ``TX`` 1, + ``REMOTE`` 2 for an RTR frame),
 #: node id, command id, dlc, then the 8 payload bytes as they are, in the last double's 8 bytes (one slice store
 #: instead of eight int-to-float stores: 3 to 7x cheaper per frame; zero-padded past the dlc).
 FRAME_WIDTH = 6
@@ -531,8 +532,8 @@ class TelemetrySource:
     def record_step(self, t: float, status: int, step_duration: float, wake_lateness: float) -> None:
         """One control step's telemetry: the claim, the row in one ``pack_into`` (the scalars of
         :data:`SCALARS`, then J_j of each model, then [m, I, m_c d] of each; compiled for this N from the step
-        record's reads, :meth:`~wmr_rt.step_record.ControllerFields.packer`), the publish: the ring's P1, P2, P3
-        (:class:`Ring`)."""
+        record's reads, :meth:`~wmr_rt.flightlog.step_record.ControllerFields.packer`), the publish: the ring's P1,
+        P2, P3 (:class:`Ring`)."""
         ring = self.ring
         c = ring.c
         c[3] += 1.0  # P1: claim (Ring.claim, inlined as in tap)

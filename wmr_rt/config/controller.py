@@ -4,7 +4,7 @@ Symbols follow Onat & Ozkan (the spec); units are SI. A file holding a controlle
 tables ``[robot]`` (geometry known to the controller), ``[controller]`` (gains, model bank, switching) and
 optionally ``[trajectory]`` and ``[initial]``. Scenario files (``hil``) add plant and simulation tables.
 
-Validation errors are :class:`wmr_rt.config_loader.ConfigError` naming the file, table and key.
+Validation errors are :class:`wmr_rt.config.loader.ConfigError` naming the file, table and key.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from wmr_rt.config_loader import ConfigError, build, in_range, quantity, range_text, read_toml
+from wmr_rt.config.loader import ConfigError, build, in_range, quantity, range_text, read_toml
 
 __all__ = [
     "CONTROLLER_KINDS",
@@ -350,7 +350,7 @@ MAX_REFERENCE_ACCEL = 100.0  # [m/s^2] of the reference point Pa (about 10 g)
 
 @dataclass(frozen=True)
 class FileTrajectoryConfig:
-    """Waypoints from a CSV file (:mod:`wmr_rt.trajectory_file`): header ``t,x,y`` (timed, s and m) or ``x,y``
+    """Waypoints from a CSV file (:mod:`wmr_rt.path.trajectory_file`): header ``t,x,y`` (timed, s and m) or ``x,y``
     (untimed, m; time-parametrised within the limits). The curve is a C2 cubic spline from rest to rest; a timed file
     whose spline exceeds a limit is refused. The file is read and fitted when the configuration is loaded."""
 
@@ -361,14 +361,14 @@ class FileTrajectoryConfig:
     max_accel: float = field(metadata=quantity("m/s^2", 0.0, MAX_REFERENCE_ACCEL, lo_open=True))
 
     def validate(self, where: str) -> None:
-        from wmr_rt.trajectory_file import fit_config
+        from wmr_rt.path.trajectory_file import fit_config
 
         fit_config(self, where)
 
 
 @dataclass(frozen=True)
 class LiveTrajectoryConfig:
-    """The reference streamed by another process on the robot over UDP (:mod:`wmr_rt.live_reference`, the packet
+    """The reference streamed by another process on the robot over UDP (:mod:`wmr_rt.path.live_reference`, the packet
     in docs/live.md): poses of Pa with their derivatives, or velocity commands (v, omega) driving a reference
     unicycle from where the robot starts. A stale or refused stream brings the reference to rest at ``max_accel``."""
 

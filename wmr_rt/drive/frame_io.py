@@ -284,7 +284,7 @@ class RawCanIO(FrameIO):
     """A raw CAN socket (``AF_CAN``, ``CAN_RAW``), or any datagram socket carrying ``struct can_frame``.
 
     The receiver thread starts at the first :meth:`poll` (or :meth:`own_threads`), so that it is created after the
-    session's real-time set-up, which then gives it the loop's policy (:func:`wmr_rt.rt_setup.apply`); an opened
+    session's real-time set-up, which then gives it the loop's policy (:func:`wmr_rt.loop.rt_setup.apply`); an opened
     socket queues what arrives meanwhile. It blocks in ``recv_into`` with a receive timeout (``SO_RCVTIMEO``,
     :attr:`RX_TIMEOUT`) and looks at its stop flag whenever the timeout expires: a raw CAN socket has no
     ``shutdown()`` (Linux answers EOPNOTSUPP), so the timeout is what bounds :meth:`close` (by about

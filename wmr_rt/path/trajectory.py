@@ -11,7 +11,7 @@ import math
 from abc import ABC, abstractmethod
 from bisect import bisect_right
 
-from wmr_rt.config import (
+from wmr_rt.config.controller import (
     CircleConfig,
     FigureEightConfig,
     FileTrajectoryConfig,
@@ -19,7 +19,7 @@ from wmr_rt.config import (
     LiveTrajectoryConfig,
     TrajectoryConfig,
 )
-from wmr_rt.trajectory_file import PathSpline, spline_of
+from wmr_rt.path.trajectory_file import PathSpline, spline_of
 
 X, Y, XD, YD, XDD, YDD = range(6)
 
@@ -91,7 +91,7 @@ class Line(Trajectory):
 
 
 class FileTrajectory(Trajectory):
-    """A fitted waypoint file (:mod:`wmr_rt.trajectory_file`): a C2 piecewise cubic in t, holding its first point
+    """A fitted waypoint file (:mod:`wmr_rt.path.trajectory_file`): a C2 piecewise cubic in t, holding its first point
     before its first knot and its last point from its last knot on (zero derivatives there).
 
     The coefficients become Python floats here, once; :meth:`eval_into` finds the segment with a cursor (t only
@@ -182,7 +182,7 @@ def make_trajectory(cfg: TrajectoryConfig) -> Trajectory:
     if isinstance(cfg, FileTrajectoryConfig):
         return FileTrajectory(spline_of(cfg))
     if isinstance(cfg, LiveTrajectoryConfig):
-        from wmr_rt.live_reference import LiveReference  # it subclasses Trajectory: imported here, not at the top
+        from wmr_rt.path.live_reference import LiveReference  # it subclasses Trajectory: imported here, not at the top
 
         return LiveReference(
             cfg.mode,

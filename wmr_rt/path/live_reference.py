@@ -42,7 +42,7 @@ import threading
 from array import array
 from typing import Any
 
-from wmr_rt.trajectory import Trajectory
+from wmr_rt.path.trajectory import Trajectory
 
 PACKET = struct.Struct("<4sBBHII6d")
 MAGIC = b"WMRR"

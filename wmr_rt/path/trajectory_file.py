@@ -3,7 +3,7 @@
 Two kinds of file, told apart by their header row:
 
 - ``t,x,y`` (timed waypoints, s and m): the reference passes through every (x, y) at its t. The curve is the
-  rest-to-rest cubic spline of each coordinate in t (:func:`wmr_rt.spline.rest_to_rest_spline`): C2, zero velocity
+  rest-to-rest cubic spline of each coordinate in t (:func:`wmr_rt.path.spline.rest_to_rest_spline`): C2, zero velocity
   and acceleration at the first and the last row. A file whose spline exceeds ``max_speed`` (|h_d'|, sampled
   densely on each segment) or ``max_accel`` (|h_d''|, exact: it is linear on a segment) is refused, naming the row
   where the segment starts.
@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from wmr_rt.config import FileTrajectoryConfig
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.spline import (
+from wmr_rt.config.controller import FileTrajectoryConfig
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.path.spline import (
     natural_spline,
     peak_accel_per_segment,
     peak_speed_per_segment,

@@ -12,7 +12,7 @@ one tridiagonal solve (Thomas algorithm: every system here is diagonally dominan
   last interval, whose values are not prescribed (Biagiotti & Melchiorri, *Trajectory Planning for Automatic
   Machines and Robots*, section 4.4.4). With two points, the free knots sit at one and two thirds.
 
-The evaluation in the control step is elsewhere (:class:`wmr_rt.trajectory.FileTrajectory`): Horner on Python
+The evaluation in the control step is elsewhere (:class:`wmr_rt.path.trajectory.FileTrajectory`): Horner on Python
 floats taken from these arrays once.
 """
 

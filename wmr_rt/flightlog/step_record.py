@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from wmr_rt.controller import Controller
+    from wmr_rt.law.controller import Controller
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ FIELDS: tuple[Field, ...] = (
     Field("s_v", "m/s", "controller", "PI-filtered error s_v (21)"),
     Field("s_omega", "rad/s", "controller", "PI-filtered error s_omega (21)"),
     Field("j_active", "", "controller", "the active model's identification cost J (55)"),
-    Field("status", "", "controller", "the step's wmr_rt.status code", "int32"),
+    Field("status", "", "controller", "the step's wmr_rt.loop.status code", "int32"),
     Field("step_duration", "s", "loop", "time spent in the control tick"),
     Field("wake_lateness", "s", "loop", "wake time less the deadline"),
     Field("stamp", "s", "loop", "session time of the step (log time less the run's epoch)"),
@@ -152,7 +152,7 @@ assert set(READS) == {f.name for f in FIELDS if f.source == "controller"}, "ever
 
 def _compile(name: str, source: str, namespace: dict[str, Any]) -> Any:
     """The function ``name`` defined by ``source`` (generated here from :data:`READS`, never from input)."""
-    exec(compile(source, f"<wmr_rt.step_record {name}>", "exec"), namespace)
+    exec(compile(source, f"<wmr_rt.flightlog.step_record {name}>", "exec"), namespace)
     return namespace[name]
 
 

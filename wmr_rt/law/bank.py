@@ -6,7 +6,7 @@ theta = [m, I, m_c d] (11). Here they come from what is known about the robot: T
 (``[payload]``: mass, offset of its centre of mass ahead of P0 along the heading, inertia about its own centre).
 
 The loaded robot is the platform with the payload rigidly added (parallel-axis theorem); its Table 1 quantities
-are :func:`loaded_platform`, and theta follows from (9), (11) (:func:`wmr_rt.dynamics.theta_from_physical`):
+are :func:`loaded_platform`, and theta follows from (9), (11) (:func:`wmr_rt.law.dynamics.theta_from_physical`):
 
     m_c' = m_c + p,   m_c' d' = m_c d + p d_p,   I_c' + m_c' d'^2 = I_c + m_c d^2 + I_p + p d_p^2
 
@@ -42,9 +42,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from wmr_rt.config import MAX_MODELS, THETA_RANGES, RobotGeometry, robot_geometry_from_table
-from wmr_rt.config_loader import ConfigError, build, in_range, quantity, range_text, read_toml
-from wmr_rt.dynamics import PhysicalParams, theta_from_physical
+from wmr_rt.config.controller import MAX_MODELS, THETA_RANGES, RobotGeometry, robot_geometry_from_table
+from wmr_rt.config.loader import ConfigError, build, in_range, quantity, range_text, read_toml
+from wmr_rt.law.dynamics import PhysicalParams, theta_from_physical
 
 __all__ = [
     "DEFAULT_SPREAD",

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from wmr_rt.config_loader import quantity
+from wmr_rt.config.loader import quantity
 
 FloatArray = NDArray[np.float64]
 

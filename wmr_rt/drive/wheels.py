@@ -21,9 +21,9 @@ import math
 import struct
 from typing import Any
 
-from wmr_rt.config import VelocityLoopConfig, WheelConfig
-from wmr_rt.frame_io import FrameIO, TxSlot
-from wmr_rt.odrive_can import (
+from wmr_rt.config.controller import VelocityLoopConfig, WheelConfig
+from wmr_rt.drive.frame_io import FrameIO, TxSlot
+from wmr_rt.drive.odrive_can import (
     ENCODER_ESTIMATES,
     GET_TORQUES_06,
     INPUT_TORQUE,
@@ -99,7 +99,7 @@ class Wheel:
 
 
 class DriveIO:
-    """Both wheels over one :class:`~wmr_rt.frame_io.FrameIO`."""
+    """Both wheels over one :class:`~wmr_rt.drive.frame_io.FrameIO`."""
 
     def __init__(
         self,

@@ -1,6 +1,6 @@
 """One control tick over the bus: feedback frames -> control step -> torque frames.
 
-``ControlLoop.tick(t)`` is the function the :class:`~wmr_rt.scheduler.FixedRateScheduler` calls every period.
+``ControlLoop.tick(t)`` is the function the :class:`~wmr_rt.loop.scheduler.FixedRateScheduler` calls every period.
 Per tick it (0) checks the time since its last torque command (a stalled loop: zero torque and a safe stop
 ``command_gap``), (1) ages the feedback, (2) delivers every frame received since the last tick to the drive
 decoder, (3) checks that both wheels' feedback is fresh, (4) runs :meth:`Controller.step`, (5) encodes the
@@ -9,7 +9,7 @@ filter, and sends the frames. It raises nothing for expected faults and allocate
 (test: ``tests/test_allocation.py``). A fault (stale feedback, a failed send, a NaN) commands zero torque,
 latches the controller's safe stop and returns its status, which ends the scheduler's loop.
 
-With ``[controller] kind = "velocity"`` (a :class:`~wmr_rt.drive.DriveIO` in velocity mode) step (5) encodes the
+With ``[controller] kind = "velocity"`` (a :class:`~wmr_rt.drive.wheels.DriveIO` in velocity mode) step (5) encodes the
 controller's wheel speed setpoints into Set_Input_Vel frames instead, and records the torques the drives report;
 every stop path then commands zero velocity (zero torque feedforward) where it commanded zero torque, and the
 session's shutdown follows with IDLE as in torque mode.
@@ -20,13 +20,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from wmr_rt import status
-from wmr_rt.controller import Controller
-from wmr_rt.drive import DriveIO
+from wmr_rt.drive.frame_io import FrameHandler
+from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.telemetry import TelemetrySource
-from wmr_rt.frame_io import FrameHandler
-from wmr_rt.loop_stats import LoopStats
-from wmr_rt.scheduler import OVERRUN_LIMIT, FixedRateScheduler
+from wmr_rt.law.controller import Controller
+from wmr_rt.loop import status
+from wmr_rt.loop.scheduler import OVERRUN_LIMIT, FixedRateScheduler
+from wmr_rt.loop.stats import LoopStats
 
 Hook = Callable[[float, "ControlLoop"], None]
 
@@ -103,7 +103,7 @@ class ControlLoop:
         self.status = status.OK
 
     def tick(self, t: float) -> int:
-        """One period at time t [s]. Returns a :mod:`wmr_rt.status` code (non-zero: stop)."""
+        """One period at time t [s]. Returns a :mod:`wmr_rt.loop.status` code (non-zero: stop)."""
         drive = self.drive
         ctrl = self.controller
         self._t = t
@@ -181,7 +181,7 @@ class ControlLoop:
         ``before_tick(t, loop)`` runs before every tick (inject a fault), ``on_tick(t, loop)`` after it (advance an
         emulator, record the plant).
 
-        Returns the scheduler's result (:data:`wmr_rt.scheduler.COMPLETED`, ...). Whatever ends the loop,
+        Returns the scheduler's result (:data:`wmr_rt.loop.scheduler.COMPLETED`, ...). Whatever ends the loop,
         both drives are sent zero torque (velocity mode: zero velocity) before this returns.
         """
         self.stats = scheduler.stats

@@ -4,7 +4,7 @@
 Each item is applied when the system permits it; when it does not, the report carries one clear warning naming
 what was not applied and why (never an exception). :func:`restore` undoes what can be undone when the loop ends.
 
-The I/O threads the loop depends on (the raw CAN socket's receiver, :meth:`wmr_rt.frame_io.FrameIO.own_threads`)
+The I/O threads the loop depends on (the raw CAN socket's receiver, :meth:`wmr_rt.drive.frame_io.FrameIO.own_threads`)
 get the real-time policy too, by native thread id: SCHED_FIFO one priority above the control thread
 (:func:`io_priority`, capped at 99) and the control thread's CPU, each with its own line in the report (decision
 D42). Memory locking is per process, so ``mlockall`` covers them as it is.

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from wmr_rt.config import (
+from wmr_rt.config.controller import (
     ControllerConfig,
     InitialPose,
     RobotGeometry,
@@ -23,8 +23,8 @@ from wmr_rt.config import (
     robot_geometry_from_table,
     trajectory_from_table,
 )
-from wmr_rt.config_loader import ConfigError, build, check_values, quantity, read_toml
-from wmr_rt.odrive_can import Version
+from wmr_rt.config.loader import ConfigError, build, check_values, quantity, read_toml
+from wmr_rt.drive.odrive_can import Version
 
 _TABLES = ("robot", "controller", "trajectory", "initial", "wheels", "drive", "bus", "loop", "log")
 INTERFACES = ("virtual", "socketcan", "slcan", "raw")

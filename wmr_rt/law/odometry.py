@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 
-from wmr_rt.config import RobotGeometry
+from wmr_rt.config.controller import RobotGeometry
 
 
 class Odometry:

@@ -39,11 +39,11 @@ from pathlib import Path
 from typing import Any
 
 from wmr_rt import __version__
-from wmr_rt.cli_args import int_range_arg
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.outputs import OutputError, check_writable
-from wmr_rt.robot_config import RobotConfig, load_robot_config
-from wmr_rt.rt_setup import io_priority
+from wmr_rt.cli.args import int_range_arg
+from wmr_rt.cli.outputs import OutputError, check_writable
+from wmr_rt.config.loader import ConfigError
+from wmr_rt.config.robot import RobotConfig, load_robot_config
+from wmr_rt.loop.rt_setup import io_priority
 from wmr_rt.session import EXIT_BRINGUP, EXIT_REFUSED, EXIT_SAFE_STOP
 
 __all__ = ["RESTART_POLICIES", "ServiceOptions", "device_unit", "link_commands", "register", "unit_text"]

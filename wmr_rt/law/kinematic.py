@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 
-from wmr_rt.config import KinematicGains
+from wmr_rt.config.controller import KinematicGains
 
 
 class KinematicController:

@@ -10,12 +10,11 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from wmr_rt.bringup import BringupError
-from wmr_rt.cli_args import LIVE_HELP, live_arg, log_choice, nonnegative_seconds_arg
+from wmr_rt.cli.args import LIVE_HELP, live_arg, log_choice, nonnegative_seconds_arg
+from wmr_rt.config.robot import LogConfig, load_robot_config
+from wmr_rt.drive.bringup import BringupError
 from wmr_rt.flightlog.retention import prune
-from wmr_rt.robot_config import LogConfig, load_robot_config
-from wmr_rt.run import run_robot
-from wmr_rt.session import EXIT_BRINGUP, EXIT_REFUSED, SessionError
+from wmr_rt.session import EXIT_BRINGUP, EXIT_REFUSED, SessionError, run_robot
 
 
 def register(subparsers: Any) -> None:

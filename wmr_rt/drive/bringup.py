@@ -31,9 +31,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from wmr_rt.drive import DriveIO
-from wmr_rt.frame_io import FrameIO
-from wmr_rt.odrive_can import (
+from wmr_rt.drive.frame_io import FrameIO
+from wmr_rt.drive.odrive_can import (
     GET_VERSION_06,
     INPUT_TORQUE,
     INPUT_VEL,
@@ -48,6 +47,7 @@ from wmr_rt.odrive_can import (
     Profile,
     arbitration_id,
 )
+from wmr_rt.drive.wheels import DriveIO
 
 
 class BringupError(RuntimeError):

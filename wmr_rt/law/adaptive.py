@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 
-from wmr_rt.config import ControllerConfig
+from wmr_rt.config.controller import ControllerConfig
 
 
 class IdentificationFilter:

@@ -8,7 +8,7 @@ safe-stop path.
 
 The clock and the sleep are injected: ``time.monotonic``/``time.sleep`` on the robot, a :class:`SimulatedClock`
 in tests and in lockstep simulation, where the same loop then runs in simulated time. The loop itself allocates
-nothing per tick (floats only, preallocated accounting in :class:`~wmr_rt.loop_stats.LoopStats`).
+nothing per tick (floats only, preallocated accounting in :class:`~wmr_rt.loop.stats.LoopStats`).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from wmr_rt.loop_stats import RECENT_MAX, LoopStats
+from wmr_rt.loop.stats import RECENT_MAX, LoopStats
 
 #: ``FixedRateScheduler.run`` results.
 COMPLETED = 0  # the requested number of ticks ran

@@ -16,9 +16,9 @@ from collections.abc import Sequence
 from importlib.metadata import entry_points
 
 from wmr_rt import __version__
-from wmr_rt.cli_args import OneLineParser
-from wmr_rt.config_loader import ConfigError
-from wmr_rt.outputs import OutputError
+from wmr_rt.cli.args import OneLineParser
+from wmr_rt.cli.outputs import OutputError
+from wmr_rt.config.loader import ConfigError
 
 ENTRY_POINT_GROUP = "wmr_rt.commands"
 
