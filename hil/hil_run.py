@@ -29,6 +29,7 @@ from hil.inprocess_bus import inprocess_buses
 from hil.lockstep_sync import CountingBus, LockstepClient
 from hil.scenario import Scenario, resolve
 from hil.simulator import COLUMNS, POSE, SimResult
+from wmr_rt import status
 from wmr_rt.config.robot import BusConfig, DriveConfig, LogConfig, LoopConfig, RobotConfig
 from wmr_rt.drive.bringup import Timeouts
 from wmr_rt.drive.frame_io import FrameIO, PythonCanIO
@@ -36,7 +37,6 @@ from wmr_rt.drive.odrive_can import Version
 from wmr_rt.flightlog.recorder import TRUTH_BATCH
 from wmr_rt.flightlog.step_record import ControllerFields
 from wmr_rt.law.controller import Controller
-from wmr_rt.loop import status
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.loop.rt_setup import RtRequest
 from wmr_rt.session import SIMULATED_EPOCH_NS, Harness, RobotSession, RunReport
@@ -61,7 +61,7 @@ class HilResult:
     stop_time: float = math.nan  # loop time [s] of the safe stop
     counters: dict[str, float] = field(default_factory=dict)  # the loop's fault counters at the end
     injector: FaultInjector | None = None  # the faults injected, their events and the drives' torques
-    status: int = status.NOT_ACTIVE  # the loop's latched status at the end (a wmr_rt.loop.status code)
+    status: int = status.NOT_ACTIVE  # the loop's latched status at the end (a wmr_rt.status code)
     emulator_gap: float = math.nan  # real time: the emulator thread's longest gap between its ticks [s]
     report: RunReport | None = None  # the robot session's own report
 

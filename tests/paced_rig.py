@@ -20,7 +20,8 @@ from hil.progress import ProgressBar
 from hil.rig import LoopbackRig
 from hil.scenario import Scenario
 from hil.simulator import COLUMNS, SimResult, fill_row
-from wmr_rt.loop import rt_setup, status
+from wmr_rt import status
+from wmr_rt.loop import rt_setup
 from wmr_rt.loop.scheduler import OVERRUN_LIMIT, RESULT_NAMES, TICK_STATUS, FixedRateScheduler
 from wmr_rt.loop.stats import LoopSummary
 

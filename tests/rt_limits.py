@@ -23,9 +23,9 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from wmr_rt import status
 from wmr_rt.config.robot import DriveConfig, LoopConfig
 from wmr_rt.drive.bringup import Timeouts
-from wmr_rt.loop import status
 
 # A stall of the measured size can recur at any time during a test: the tolerance is this many times the worst
 # one seen by the probe (5: a probe of a second saw a 20 ms stall; a 10 s test may well see 80 ms).

@@ -297,7 +297,7 @@ def test_odometry_tracks_the_true_pose() -> None:
 
 
 def test_nonfinite_measurement_stops_with_zero_torque() -> None:
-    from wmr_rt.loop import status
+    from wmr_rt import status
 
     sc = load_scenario("paper-multi")
     ctrl = Controller(sc.robot, sc.controller, make_trajectory(sc.trajectory))

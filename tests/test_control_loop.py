@@ -12,10 +12,10 @@ from hil.loopback_io import LoopbackIO
 from hil.rig import LoopbackRig
 from hil.scenario import load_scenario
 from hil.simulator import simulate
+from wmr_rt import status
 from wmr_rt.config.controller import WheelConfig
 from wmr_rt.drive.odrive_can import Cmd, arbitration_id, split_id
 from wmr_rt.drive.wheels import FRAME_BAD_DLC, FRAME_NONFINITE, FRAME_OTHER, FRAME_USED, DriveIO
-from wmr_rt.loop import status
 from wmr_rt.loop.control_loop import ControlLoop
 
 

@@ -24,6 +24,7 @@ import pytest
 from hil.hil_run import robot_config_for
 from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario
+from wmr_rt import status
 from wmr_rt.config.controller import WheelConfig
 from wmr_rt.config.robot import BusConfig
 from wmr_rt.drive.frame_io import CAN_FRAME_SIZE, RawCanIO
@@ -31,7 +32,7 @@ from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitr
 from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.telemetry import SCALARS, Ring, TelemetrySource, rings_over
 from wmr_rt.law.controller import Controller
-from wmr_rt.loop import rt_setup, status
+from wmr_rt.loop import rt_setup
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.loop.stats import LoopStats
 from wmr_rt.path.trajectory import make_trajectory

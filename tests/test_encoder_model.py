@@ -24,6 +24,7 @@ from hil.emulator import DriveEmulator
 from hil.hil_run import run_lockstep
 from hil.scenario import Scenario, load_scenario, load_scenario_data, scenario_from_dict
 from tools import tune_baseline
+from wmr_rt import status
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive.odrive_can import (
     ENCODER_ESTIMATES,
@@ -37,7 +38,6 @@ from wmr_rt.drive.odrive_can import (
     InputMode,
     arbitration_id,
 )
-from wmr_rt.loop import status
 from wmr_rt.loop.control_loop import ControlLoop
 
 CPR = ODRIVE_DEFAULT_CPR  # 8192

@@ -21,11 +21,11 @@ from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario, scenario_from_dict
 from tests.conftest import scenario_dict
 from tools.fault_campaign import PERIODS_GOAL, cases, format_table, run_campaign
+from wmr_rt import status
 from wmr_rt.config.controller import WheelConfig
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, Cmd, ODriveError06, arbitration_id
 from wmr_rt.drive.wheels import FRAME_OUT_OF_RANGE, FRAME_USED, DriveIO
-from wmr_rt.loop import status
 
 ENC0 = arbitration_id(0, Cmd.GET_ENCODER_ESTIMATES)
 ENC1 = arbitration_id(1, Cmd.GET_ENCODER_ESTIMATES)

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from hil.loopback_io import LoopbackIO
@@ -197,6 +197,8 @@ ROBOT_KEYS = sorted(_leaves(_robot_dict()))
 
 
 @given(st.lists(st.tuples(st.sampled_from(ROBOT_KEYS), EXTREMES), min_size=1, max_size=3))
+@example([(("initial", "phi_deg"), 10**400)])  # found by this test: float() of the heading overflowed, a traceback
+@example([(("initial", "phi"), -(10**30))])
 def test_robot_config_at_the_extremes(edits: list[tuple[tuple[str, ...], Any]]) -> None:
     """Up to three keys of the robot file set to extreme numbers (or the wrong type): either a one-line ConfigError
     naming the file, or a configuration inside every range (check_robot_config passes on what the loader let in)."""

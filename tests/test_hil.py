@@ -136,7 +136,7 @@ def test_a_stalled_loop_stops_on_its_command_gap_before_the_drives_watchdog(tmp_
     tick finds the gap since its last torque command, sends zero torque and stops with ``command_gap`` and the
     gap's length, in the report and in the flight log; the drives were still armed (no watchdog trip) and end
     IDLE."""
-    from wmr_rt.loop import status
+    from wmr_rt import status
 
     lim = limits("tracking")
     h = 0.001

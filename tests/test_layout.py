@@ -1,4 +1,5 @@
-"""The dependency rule: the controller package imports nothing from hil, firmware_model or tools."""
+"""The dependency rule (the controller package imports nothing from hil, firmware_model or tools) and the layout by
+unit (D75)."""
 
 from __future__ import annotations
 
@@ -35,17 +36,29 @@ def test_the_checker_sees_imports(tmp_path: Path) -> None:
 
 
 def test_wmr_rt_is_laid_out_by_unit() -> None:
-    # D75: one folder per unit; at the top only the package's own file and the session (the one wiring of a run).
+    # D75: one folder per unit; at the top only the package's own file, the status codes and the session.
     top = sorted(p.name for p in (ROOT / "wmr_rt").glob("*.py"))
-    assert top == ["__init__.py", "session.py"]
+    assert top == ["__init__.py", "session.py", "status.py"]
     units = sorted(p.parent.name for p in (ROOT / "wmr_rt").glob("*/__init__.py"))
     assert units == ["cli", "config", "doctor", "drive", "flightlog", "law", "loop", "path"]
 
 
-def test_unit_folders_re_export_nothing() -> None:
-    # Every import names the module that defines what it imports: a unit's __init__ imports nothing (doctor's holds
-    # its command, and imports its own checks).
+def _docstring_only(path: Path) -> bool:
+    body = ast.parse(path.read_text(), filename=str(path)).body
+    return len(body) == 1 and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+
+
+def test_unit_folders_hold_nothing_but_their_docstring() -> None:
+    # Every import names the module that defines what it imports: a unit's __init__ is its docstring alone (doctor's
+    # holds its command).
     for init in sorted((ROOT / "wmr_rt").glob("*/__init__.py")):
-        if init.parent.name == "doctor":
-            continue
-        assert _imports(init) == set(), f"{init.relative_to(ROOT)} imports {sorted(_imports(init))}"
+        if init.parent.name != "doctor":
+            assert _docstring_only(init), f"{init.relative_to(ROOT)}: more than a docstring"
+
+
+def test_the_layout_check_sees_code(tmp_path: Path) -> None:
+    p = tmp_path / "__init__.py"
+    p.write_text('"""A unit."""\n')
+    assert _docstring_only(p)
+    p.write_text('"""A unit."""\n\nfrom .wheels import DriveIO\n')
+    assert not _docstring_only(p)

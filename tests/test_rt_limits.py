@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from tests.rt_limits import COMPLETED, STALL_STOP, Limits, Stalls, judge, measure
-from wmr_rt.loop import status
+from wmr_rt import status
 
 H = 0.001
 LIM = Limits(tolerance=0.25, stalls=Stalls(0.002, 0.001, 1.0, "host"), purpose="tracking")

@@ -25,8 +25,8 @@ from tests.rt_limits import judge_report, limits
 from wmr_rt.config.robot import BusConfig
 from wmr_rt.drive.frame_io import RawCanIO
 from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
-from wmr_rt.loop.status import BUS_ERROR, NONFINITE_OUTPUT
 from wmr_rt.session import run_robot
+from wmr_rt.status import BUS_ERROR, NONFINITE_OUTPUT
 
 pytestmark = pytest.mark.socketcan
 ROOT = Path(__file__).resolve().parents[1]

@@ -19,6 +19,7 @@ from hil.faults import parse_fault
 from hil.hil_run import HilResult, run_lockstep
 from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario, load_scenario_data, scenario_from_dict
+from wmr_rt import status
 from wmr_rt.config.controller import EMULATED_WHEELS, VelocityLoopConfig
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive.odrive_can import (
@@ -39,7 +40,6 @@ from wmr_rt.drive.odrive_can import (
 from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.step_record import COLUMNS, TELEMETRY
 from wmr_rt.law.controller import Controller
-from wmr_rt.loop import status
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.path.trajectory import make_trajectory
 

@@ -39,6 +39,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from wmr_rt import status
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.robot import BusConfig, RobotConfig, check_robot_config
 from wmr_rt.drive.bringup import BringupError, Bus, Timeouts, bring_up, shut_down
@@ -48,7 +49,6 @@ from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.recorder import FlightRecorder, RecorderError, run_metadata
 from wmr_rt.flightlog.telemetry import TelemetrySource
 from wmr_rt.law.controller import Controller
-from wmr_rt.loop import status
 from wmr_rt.loop.control_loop import ControlLoop, Hook
 from wmr_rt.loop.rt_setup import RtReport, RtRequest, apply, restore
 from wmr_rt.loop.scheduler import OVERRUN_LIMIT, RESULT_NAMES, STOPPED, FixedRateScheduler

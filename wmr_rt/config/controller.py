@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from wmr_rt.config.loader import ConfigError, build, in_range, quantity, range_text, read_toml
+from wmr_rt.config.loader import ConfigError, build, in_range, quantity, range_text, read_toml, shown
 
 __all__ = [
     "CONTROLLER_KINDS",
@@ -446,10 +446,13 @@ def initial_pose_from_table(table: Any, source: str, name: str = "initial") -> I
     base = build(_PoseNumbers, plain, source, name)
     heading_key = given[0]
     heading = table[heading_key]
-    if isinstance(heading, bool) or not isinstance(heading, int | float) or not math.isfinite(heading):
+    # TOML integers have no size limit: ints are range-checked as they are (abs and <= are exact on ints), never
+    # through float(), which overflows.
+    bad = isinstance(heading, bool) or not isinstance(heading, int | float)
+    if bad or (isinstance(heading, float) and not math.isfinite(heading)):
         raise ConfigError(f"{source}: [{name}] {heading_key}: expected a finite number, got {heading!r}")
     if not abs(heading) <= 1e4:
-        raise ConfigError(f"{source}: [{name}] {heading_key}: must be in [-10000, 10000], got {heading!r}")
+        raise ConfigError(f"{source}: [{name}] {heading_key}: must be in [-10000, 10000], got {shown(heading)}")
     return InitialPose(
         x=base.x,
         y=base.y,

@@ -99,7 +99,7 @@ def _as_float(value: Any, loc: str) -> float:
     try:
         f = float(value)
     except OverflowError:
-        raise ConfigError(f"{loc}: too large for a number, got {_shown(value)}") from None
+        raise ConfigError(f"{loc}: too large for a number, got {shown(value)}") from None
     if not math.isfinite(f):
         raise ConfigError(f"{loc}: must be finite, got {f!r}")
     return f
@@ -156,7 +156,8 @@ def _flat_numbers(value: Any) -> list[float | int]:
     return []
 
 
-def _shown(x: float | int) -> str:
+def shown(x: float | int) -> str:
+    """A number for an error line: as it is, or its first digits and its length when it is very long."""
     text = repr(x)
     return text if len(text) <= 24 else f"{text[:12]}... ({len(text)} digits)"
 
@@ -167,14 +168,14 @@ def _check(value: Any, meta: Mapping[str, Any], loc: str) -> None:
         for x in _flat_numbers(value):
             if not in_range(x, meta):
                 why = f" ({meta['why']})" if meta.get("why") else ""
-                raise ConfigError(f"{loc}: must be in {range_text(meta)}{why}, got {_shown(x)}")
+                raise ConfigError(f"{loc}: must be in {range_text(meta)}{why}, got {shown(x)}")
     if check is None:
         return
     for x in _flat_numbers(value):
         if check == "positive" and not x > 0.0:
-            raise ConfigError(f"{loc}: must be > 0, got {_shown(x)}")
+            raise ConfigError(f"{loc}: must be > 0, got {shown(x)}")
         if check == "nonnegative" and not x >= 0.0:
-            raise ConfigError(f"{loc}: must be >= 0, got {_shown(x)}")
+            raise ConfigError(f"{loc}: must be >= 0, got {shown(x)}")
 
 
 def check_values(obj: Any, source: str, name: str) -> None:

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from wmr_rt import status
 from wmr_rt.drive.frame_io import REMOTE
 from wmr_rt.flightlog import cdr
 from wmr_rt.flightlog.mcap_block import BlockWriter
@@ -37,7 +38,6 @@ from wmr_rt.flightlog.telemetry import (
     BatchTaker,
     TelemetrySource,
 )
-from wmr_rt.loop import status
 
 FRAME_SCHEMA = """std_msgs/Header header
 uint32 id

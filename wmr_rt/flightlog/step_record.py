@@ -10,7 +10,7 @@ Each field has a name (the paper's symbol where it has one), a unit, its ros2msg
 
 Derived from it: :data:`COLUMNS`, the simulator's record and CSV (plant + controller, in this order);
 :data:`TELEMETRY`, the scalar fields of the flight log's ``wmr_rt/msg/Telemetry`` (controller + loop; the per-model
-``cost`` and ``theta_hat`` arrays follow them); and :data:`INDEX`, every field's position in its record, so
+``cost`` and ``theta_hat`` arrays follow them); and :func:`index`, every field's position in its record, so
 writers store by constant index (no allocation per step).
 
 One schema serves every ``[controller] kind``: the torque kinds command ``tau_right``/``tau_left`` and record the
@@ -74,7 +74,7 @@ FIELDS: tuple[Field, ...] = (
     Field("s_v", "m/s", "controller", "PI-filtered error s_v (21)"),
     Field("s_omega", "rad/s", "controller", "PI-filtered error s_omega (21)"),
     Field("j_active", "", "controller", "the active model's identification cost J (55)"),
-    Field("status", "", "controller", "the step's wmr_rt.loop.status code", "int32"),
+    Field("status", "", "controller", "the step's wmr_rt.status code", "int32"),
     Field("step_duration", "s", "loop", "time spent in the control tick"),
     Field("wake_lateness", "s", "loop", "wake time less the deadline"),
     Field("stamp", "s", "loop", "session time of the step (log time less the run's epoch)"),

@@ -194,7 +194,7 @@ class Ring:
     """``capacity`` float rows of ``width``; single producer, single consumer; a full ring keeps the newest rows.
 
     ``rows`` and ``counters`` (written, read, dropped, claimed) are preallocated ``array('d')`` objects by
-    default, or views of a shared-memory segment (:meth:`TelemetrySource.shared`) when the consumer is another
+    default, or views of a shared-memory segment (:attr:`TelemetrySource.shared`) when the consumer is another
     process.
 
     Row ``s`` (the s-th claimed, from 0) lives in slot ``s % capacity``. The producer writes ``claimed`` and

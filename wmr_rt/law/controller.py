@@ -9,7 +9,7 @@ dynamic law runs, and the torques recorded are the ones the drives report, :meth
 
 Lifecycle (after ros2_control's controllers): construct (configure: every buffer allocated once),
 :meth:`Controller.activate` (initial pose and encoder reading), then :meth:`Controller.step` once per
-fixed period. ``step`` raises nothing for expected faults: it returns a :mod:`wmr_rt.loop.status` code, and on a
+fixed period. ``step`` raises nothing for expected faults: it returns a :mod:`wmr_rt.status` code, and on a
 fault commands zero torque and latches until the next ``activate``.
 """
 
@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import math
 
+from wmr_rt import status
 from wmr_rt.config.controller import ControllerConfig, RobotGeometry
 from wmr_rt.law.adaptive import ModelBank
 from wmr_rt.law.kinematic import KinematicController
 from wmr_rt.law.odometry import Odometry
-from wmr_rt.loop import status
 from wmr_rt.path.trajectory import Trajectory
 
 _isfinite = math.isfinite

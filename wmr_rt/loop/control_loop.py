@@ -20,11 +20,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from wmr_rt import status
 from wmr_rt.drive.frame_io import FrameHandler
 from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.telemetry import TelemetrySource
 from wmr_rt.law.controller import Controller
-from wmr_rt.loop import status
 from wmr_rt.loop.scheduler import OVERRUN_LIMIT, FixedRateScheduler
 from wmr_rt.loop.stats import LoopStats
 
@@ -103,7 +103,7 @@ class ControlLoop:
         self.status = status.OK
 
     def tick(self, t: float) -> int:
-        """One period at time t [s]. Returns a :mod:`wmr_rt.loop.status` code (non-zero: stop)."""
+        """One period at time t [s]. Returns a :mod:`wmr_rt.status` code (non-zero: stop)."""
         drive = self.drive
         ctrl = self.controller
         self._t = t
