@@ -532,6 +532,19 @@ def test_a_bad_frame_filter_is_the_only_line(
     )
 
 
+@pytest.mark.parametrize("limit", ["-3", "x", "1.5"])
+def test_a_bad_frame_limit_is_the_only_line(
+    limit: str, tmp_path: Path, flight_log: bytes, capsys: pytest.CaptureFixture[str]
+) -> None:
+    p = tmp_path / "f.mcap"
+    p.write_bytes(flight_log)
+    with pytest.raises(SystemExit) as exc:
+        main(["log", "frames", str(p), "--limit", limit])
+    out, err = capsys.readouterr()
+    assert (exc.value.code, out) == (2, "")
+    assert err.count("\n") == 1 and "argument --limit: " in err and repr(limit) in err
+
+
 DEVICE_CHECK = """
 import resource, sys
 resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))  # a regression fails with MemoryError, not the machine

@@ -55,15 +55,17 @@ def nonnegative_seconds_arg(text: str) -> float:
     return _seconds(text, zero=True)
 
 
-def int_range_arg(lo: int, hi: int, what: str) -> Callable[[str], int]:
-    """An integer in [lo, hi] (decimal or 0x hex)."""
+def int_range_arg(lo: int, hi: int | None, what: str) -> Callable[[str], int]:
+    """An integer in [lo, hi] (decimal or 0x hex; ``hi`` None: no upper bound)."""
 
     def parse(text: str) -> int:
         try:
             value = int(text, 0)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected an integer {what}, got {text!r}") from None
-        if not lo <= value <= hi:
+        if hi is None and value < lo:
+            raise argparse.ArgumentTypeError(f"{what} must be >= {lo}, got {text!r}")
+        if hi is not None and not lo <= value <= hi:
             raise argparse.ArgumentTypeError(f"{what} must be in {lo}..{hi}, got {text!r}")
         return value
 

@@ -3,7 +3,7 @@
 - :class:`PythonCanIO` wraps any python-can bus (virtual, socketcan, slcan, ...). It reuses one
   ``can.Message`` per transmitted id; python-can itself allocates per frame (the virtual bus deep-copies every
   message, ``recv`` builds a new ``Message``) — measured figures are in the closing notes and in
-  ``tools/bench_alloc.py``.
+  ``tools/alloc_probe.py``.
 - :class:`RawCanIO` talks to a raw ``AF_CAN`` socket directly: ``send`` of a preallocated 16-byte
   ``struct can_frame`` and ``recv_into`` preallocated slots, filled by a receiver thread blocked in
   ``recv_into`` (a non-blocking read would raise, and so allocate, whenever the queue is empty). It allocates

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from wmr_rt.cli.args import int_range_arg
 from wmr_rt.cli.outputs import OutputError, check_writable
 from wmr_rt.drive.odrive_can import AxisState, Cmd, ControlMode, InputMode, profile, split_id
 from wmr_rt.flightlog.reader import (
@@ -60,7 +61,9 @@ def register(subparsers: Any) -> None:
     fr.add_argument("--delta", action="store_true", help="timestamps as deltas to the previous frame")
     fr.add_argument("--filter", action="append", default=[], metavar="ID:MASK", help="hex id:mask (repeatable)")
     fr.add_argument("--protocol", choices=("0.5", "0.6"), default="0.6")
-    fr.add_argument("--limit", type=int, default=0, help="at most this many lines (0: all)")
+    fr.add_argument(
+        "--limit", type=int_range_arg(0, None, "line count"), default=0, help="at most this many lines (0: all)"
+    )
     fr.set_defaults(func=cmd_frames)
     ex = sub.add_parser("export", help="the step telemetry as CSV (the simulator's columns)")
     ex.add_argument("file")

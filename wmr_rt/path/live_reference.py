@@ -21,10 +21,12 @@ arrived). Velocity packets drive a reference unicycle whose point P_a (at the ro
 starts where the robot's P_a is at activation; v and ω move toward the command at most at the configured
 accelerations, so ḣ_d is continuous and ḧ_d bounded (the law's v̇_d needs ḧ_d).
 
-A packet that is malformed (size, magic, version, kind), not finite, beyond the limits (speed, acceleration, a pose
-more than ``max_jump`` from where the reference is now) or not newer than the last is refused and counted. A refused
-packet, or no valid packet for ``timeout`` seconds of loop time, brings the reference smoothly to rest: a
-controlled stop at ``max_accel`` (the controller keeps tracking it; the torques are not cut). Valid packets after
+A packet that is malformed (size, magic, version, kind), not finite or not newer than the last is dropped by the
+receiver and counted: the reference goes on from the last valid packet, and a stream of nothing else goes stale.
+A packet beyond the limits (speed, acceleration, a pose more than ``max_jump`` from where the reference is now) is
+refused by the step and counted. A refused packet, or no valid packet for ``timeout`` seconds of loop time, brings
+the reference smoothly to rest: a controlled stop at ``max_accel`` (the controller keeps tracking it; the torques
+are not cut). Valid packets after
 that resume the stream (velocity: from rest, within the accelerations; pose: only within ``max_jump``).
 
 Threads: a receiver thread takes the datagrams (``recv_into`` a preallocated buffer), checks what a packet alone
