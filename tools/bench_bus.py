@@ -4,6 +4,7 @@ lockstep HIL's speed.
     python -m tools.bench_bus [--frames 20000] [--hil-seconds 160]
     python -m tools.bench_bus --demo-ratio    # only: the CLI's demo against its simulator, and the buses' allocations
     python -m tools.bench_bus --tick-breakdown [--hil-seconds 40]   # only: where a lockstep tick's time goes
+    python -m tools.bench_bus --compiled-trial [--repeat 3]  # only: the demo with parts compiled by mypyc (a trial)
 
 - virtual: python-can ``virtual`` bus, one send and one receive per frame (``PythonCanIO`` both ends);
 - slcan: python-can's ``slcan`` interface on a pseudo-terminal against :class:`hil.slcan_server.SlcanPty`, each
@@ -24,7 +25,14 @@ lockstep HIL's speed.
   its frame handler), the harness's record and the plant (the wrappers' own cost, measured on an empty function,
   is subtracted); the rest of the tick is the robot's loop and I/O path (ControlLoop, DriveIO, PythonCanIO, the
   in-process bus, the scheduler, LoopStats). From the parts, the ratio the demo could reach if the harness's
-  side (emulator and record) cost nothing: the bound of what speeding up the harness alone can give.
+  side (emulator and record) cost nothing: the bound of what speeding up the harness alone can give;
+- compiled trial (``--compiled-trial``): what compiling parts with mypyc (it comes with the pinned mypy) would give
+  the demo, for issue 14's decision. In a copy of HEAD (``git archive``), for each set of :data:`COMPILED_TRIALS`,
+  mypyc compiles those modules in place; the demo runs there (``python -m wmr_rt.cli`` from that folder imports
+  the copy's modules, compiled ones first) against ``wmr-rt sim paper-multi`` here, and its printed summary is
+  compared with this tree's line for line but the wall time. A trial only: nothing here is built for use, and the
+  test suite does not run on compiled modules (interpreted subclasses of compiled classes, such as the harness's
+  LoopbackIO of FrameIO, and patched methods fail there).
 """
 
 from __future__ import annotations
@@ -140,16 +148,82 @@ def bus_load() -> tuple[float, float, Counter[tuple[str, int]]]:
     return 100.0 * nominal / (seconds * 1e6), 100.0 * worst / (seconds * 1e6), counts
 
 
-def cli_wall(argv: list[str]) -> float:
-    """Wall time [s] of ``wmr-rt ARGV`` in a fresh process (its start-up included, as a user sees it)."""
+ROOT = Path(__file__).parent.parent
+
+
+def cli_wall(argv: list[str], cwd: Path = ROOT, out: list[str] | None = None) -> float:
+    """Wall time [s] of ``wmr-rt ARGV`` in a fresh process (its start-up included, as a user sees it), run in
+    ``cwd`` (whose packages it imports first); ``out``: the printed lines appended there."""
     t0 = time.perf_counter()
-    subprocess.run(
+    done = subprocess.run(
         [sys.executable, "-m", "wmr_rt.cli", *argv],
         check=True,
-        stdout=subprocess.DEVNULL,
-        cwd=Path(__file__).parent.parent,
+        stdout=subprocess.PIPE if out is not None else subprocess.DEVNULL,
+        text=True,
+        cwd=cwd,
     )
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    if out is not None:
+        out.extend(done.stdout.splitlines())
+    return wall
+
+
+#: The module sets the compiled trial compiles: the robot's own per-tick path (loop, drive I/O, wheels, scheduler;
+#: not the law, which the simulator runs too), the harness's stand-ins for hardware (the firmware model and the
+#: in-process bus; not the plant, which the simulator runs too), and both.
+COMPILED_TRIALS = {
+    "robot path": [
+        "wmr_rt/drive/frame_io.py",
+        "wmr_rt/drive/wheels.py",
+        "wmr_rt/loop/control_loop.py",
+        "wmr_rt/loop/scheduler.py",
+    ],
+    "firmware model + bus": ["firmware_model/odrive_axis.py", "hil/inprocess_bus.py"],
+}
+COMPILED_TRIALS["both"] = COMPILED_TRIALS["robot path"] + COMPILED_TRIALS["firmware model + bus"]
+
+
+def _summary(lines: list[str]) -> list[str]:
+    return [ln for ln in lines if not ln.startswith("wall time")]
+
+
+def compiled_trial(repeat: int = 3) -> list[tuple[str, float, bool]]:
+    """(set, median demo wall [s], summary identical) for Python and each :data:`COMPILED_TRIALS` set, and the
+    simulator's median wall [s] as the set "sim"."""
+    import statistics
+
+    mypyc = Path(sys.executable).parent / "mypyc"
+    demo = ["demo", "--log", "", "--no-progress"]
+    reference: list[str] = []
+    cli_wall(demo, out=reference)
+    rows = [("sim", statistics.median(cli_wall(["sim", "paper-multi", "--no-progress"]) for _ in range(repeat)), True)]
+    rows.append(("python", statistics.median(cli_wall(demo) for _ in range(repeat)), True))
+    for name, modules in COMPILED_TRIALS.items():
+        with tempfile.TemporaryDirectory() as tmp:
+            copy = Path(tmp)
+            archive = subprocess.run(["git", "archive", "HEAD"], cwd=ROOT, check=True, capture_output=True).stdout
+            subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+            # mypyc builds with the venv's setuptools, which may not read the project's pyproject (its license
+            # table needs the pinned build backend); the copy's pyproject is not needed to compile modules.
+            (copy / "pyproject.toml").unlink()
+            subprocess.run([str(mypyc), *modules], cwd=copy, check=True, capture_output=True)
+            lines: list[str] = []
+            cli_wall(demo, copy, lines)
+            walls = [cli_wall(demo, copy) for _ in range(repeat)]
+            rows.append((name, statistics.median(walls), _summary(lines) == _summary(reference)))
+    return rows
+
+
+def print_compiled_trial(repeat: int) -> None:
+    """The compiled trial's table."""
+    rows = compiled_trial(repeat)
+    sim = rows[0][1]
+    print(f"wmr-rt sim paper-multi: {sim:.2f} s (median of {repeat}); wmr-rt demo --log '' with:")
+    print(f"  {'compiled':<24}{'wall [s]':>9}{'sim / demo':>12}  summary as the Python demo's")
+    for name, wall, same in rows[1:]:
+        print(
+            f"  {('nothing' if name == 'python' else name):<24}{wall:9.2f}{sim / wall:12.3f}  {'yes' if same else 'NO'}"
+        )
 
 
 def demo_ratio(repeat: int = 1) -> tuple[float, float, float]:
@@ -358,8 +432,12 @@ def main() -> None:
     ap.add_argument("--demo-ratio", action="store_true", help="only the demo/simulator ratio and the allocations")
     ap.add_argument("--repeat", type=int, default=1, help="--demo-ratio: runs of each (the median counts)")
     ap.add_argument("--tick-breakdown", action="store_true", help="only where a lockstep tick's time goes")
+    ap.add_argument("--compiled-trial", action="store_true", help="only the demo with parts compiled by mypyc")
     ap.add_argument("--alloc-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.compiled_trial:
+        print_compiled_trial(args.repeat if args.repeat > 1 else 3)
+        return
     if args.tick_breakdown:
         print_tick_breakdown(args.hil_seconds if args.hil_seconds != 160.0 else 40.0)
         return
