@@ -49,8 +49,9 @@ Time stepping (per step of h = dt / substeps, torques held; velocity level, ever
    enumeration: both stick, else one contact at +-bound with the other optimal (clamped) given it, checked
    against the bound contact's slip sign (unique solution: A is positive definite).
 4. Backlash: each gear is free (Q = 0: wheel J~_wh, motor u+ = u + h tau / J_motor) or engaged at +-beta/2:
-   motor and wheel one body J_motor + J~_wh with u+ = s+ + g, g = (+-beta/2 - delta) / h, i.e. the gap lands
-   exactly on the stop (a perfectly inelastic impact). The mode is found by trial in the same solve: start
+   motor and wheel one body J_motor + J~_wh with u+ = s+ (a perfectly inelastic impact in the step the free
+   motion would pass the stop; delta is then set on the stop, the motor angle taking up the remainder, at most
+   h |u - s|). The mode is found by trial in the same solve: start
    with the last step's, then free -> engaged if the motor would pass a stop, engaged -> free if the gear
    torque Q = h tau - J_motor (u+ - u) would pull (wrong sign); so a torque reversal first crosses the gap
    with no torque at the wheel (the motor side moves by beta, the wheel does not).
@@ -370,7 +371,7 @@ class RealPlant:
         q_r = tau_right
         q_l = tau_left
         slip_r = slip_l = False
-        um_r = um_l = gr = gl = 0.0
+        um_r = um_l = 0.0
         k = 0
         while k < substeps:  # a while loop: no iterator object per call
             k += 1
@@ -394,11 +395,13 @@ class RealPlant:
                     i_t += b2 * kk
                 if cc_n > 0.0:
                     cy = xc * w
-                    g = cc_n / sqrt(v * v + cy * cy + wv2)
+                    n2 = v * v + cy * cy + wv2
+                    g = cc_n / sqrt(n2)
                     fv -= g * v
                     fw -= g * xc * cy
-                    m_t += g * h
-                    i_t += g * xc * xc * h
+                    g *= h / n2  # the Jacobian's diagonal: c N (1 - u u^T / n^2) / n
+                    m_t += g * (n2 - v * v)
+                    i_t += g * xc * xc * (n2 - cy * cy)
                 if ts > 0.0:
                     t1 = tanh(w * inv_ws)
                     fw -= ts * t1
@@ -488,16 +491,14 @@ class RealPlant:
                             j_r = jwr
                             sf_r = s_r - h * e_r / jwr
                         else:
-                            gr = ((beta2 if mode_r > 0 else -beta2) - d_r) / h
                             j_r = jm + jwr
-                            sf_r = (jm * (u_r - gr) + jwr * s_r + h * (tau_right - e_r)) / j_r
+                            sf_r = (jm * u_r + jwr * s_r + h * (tau_right - e_r)) / j_r
                         if mode_l == 0:
                             j_l = jwl
                             sf_l = s_l - h * e_l / jwl
                         else:
-                            gl = ((beta2 if mode_l > 0 else -beta2) - d_l) / h
                             j_l = jm + jwl
-                            sf_l = (jm * (u_l - gl) + jwl * s_l + h * (tau_left - e_l)) / j_l
+                            sf_l = (jm * u_l + jwl * s_l + h * (tau_left - e_l)) / j_l
                     # 3. Contact impulses: sigma+ = sigma* + A P = 0 (stick), or the box QP (slip).
                     a11 = a_diag + r2 / j_r
                     a22 = a_diag + r2 / j_l
@@ -553,7 +554,7 @@ class RealPlant:
                             mode_r = 1 if dn > 0.0 else -1
                             again = True
                     else:
-                        qq = jm * (um_r - sn_r - gr)  # = h tau - J_motor (u+ - u): the gear's impulse
+                        qq = jm * (um_r - sn_r)  # = h tau - J_motor (u+ - u): the gear's impulse
                         if qq * mode_r < 0.0:
                             mode_r = 0
                             again = True
@@ -563,7 +564,7 @@ class RealPlant:
                             mode_l = 1 if dn > 0.0 else -1
                             again = True
                     else:
-                        qq = jm * (um_l - sn_l - gl)
+                        qq = jm * (um_l - sn_l)
                         if qq * mode_l < 0.0:
                             mode_l = 0
                             again = True
@@ -582,7 +583,7 @@ class RealPlant:
                         d_r += h * (um_r - sn_r)
                         q_r = 0.0
                     else:
-                        u_r = sn_r + gr
+                        u_r = sn_r
                         d_r = beta2 if mode_r > 0 else -beta2
                         q_r = jm * (um_r - u_r) / h  # the gear's torque on the wheel
                     if mode_l == 0:
@@ -590,7 +591,7 @@ class RealPlant:
                         d_l += h * (um_l - sn_l)
                         q_l = 0.0
                     else:
-                        u_l = sn_l + gl
+                        u_l = sn_l
                         d_l = beta2 if mode_l > 0 else -beta2
                         q_l = jm * (um_l - u_l) / h
                 else:
