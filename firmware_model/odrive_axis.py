@@ -36,6 +36,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from firmware_model.motor import MotorConfig, MotorModel
 from wmr_rt.drive.odrive_can import (
     ADC_VOLTAGE_05,
     BUS_VOLTAGE_CURRENT,
@@ -119,6 +120,9 @@ class AxisConfig:
     # exact position and velocity are the estimates); ODrive's default encoder.config.cpr is 8192 (CUI AMT102).
     encoder_cpr: int = 0
     pll_bandwidth: float = DEFAULT_PLL_BANDWIDTH  # [rad/s] encoder.config.bandwidth (the PLL's)
+    # The motor and current loop (firmware_model.motor; a hardware profile's): None for the ideal drive, whose
+    # torque is its setpoint. With one, :meth:`ODriveAxis.drive_cycle` is the torque path, cycle by cycle.
+    motor: MotorConfig | None = None
 
 
 def _next_due(due: float, period: float, now: float) -> float:
@@ -159,6 +163,8 @@ class ODriveAxis:
             )
         # |vel_estimate_counts| below this snaps to 0 (the firmware's "align delta-sigma on zero")
         self._pll_snap = 0.5 * self.pll_ki / cfg.loop_rate
+        #: the motor model (a hardware profile's), or None: the ideal drive
+        self.motor: MotorModel | None = None if cfg.motor is None else MotorModel(cfg.motor, 1.0 / cfg.loop_rate)
         self.reset()
 
     def reset(self) -> None:
@@ -195,6 +201,10 @@ class ODriveAxis:
         self.frames_in = 0
         self.silent = False  # fault injection: stop talking (a dead node)
         self.stuck_error = 0  # fault injection: error bits Clear_Errors cannot clear (a hardware fault)
+        self.torque_setpoint = 0.0  # with a motor model: the controller's setpoint of the last drive_cycle [N m]
+        self.rotor_torque = 0.0  # with a motor model: the torque on the rotor of the last drive_cycle [N m]
+        if self.motor is not None:
+            self.motor.reset()
 
     # --- plant side ---------------------------------------------------------------------------------------
 
@@ -207,6 +217,8 @@ class ODriveAxis:
     def torque(self) -> float:
         """The motor torque being applied [N m]: the torque input in TORQUE_CONTROL, the velocity PI's output in
         VELOCITY_CONTROL, zero unless armed."""
+        if self.motor is not None:  # the firmware's torque estimate: configured Kt times the measured Iq
+            return self.motor.kt * self.motor.iq_measured
         if self.state != _CLOSED_LOOP:
             return 0.0
         mode = self.control_mode
@@ -223,7 +235,121 @@ class ODriveAxis:
     def torque_target(self) -> float:
         """The torque setpoint the controller hands the motor [N m] (0.6 Get_Torques' Torque_Target): the PI's output
         in VELOCITY_CONTROL, the torque input otherwise."""
+        if self.motor is not None:
+            return self.torque_setpoint
         return self.torque_output if self.control_mode == _VELOCITY_CONTROL else self.input_torque
+
+    def drive_cycle(self) -> float:
+        """One control cycle of a drive with a motor model (``AxisConfig.motor``), in the firmware's order
+        (``Axis::control_loop_cb`` of fw-v0.5.6): the encoder (:meth:`encoder_update` on the motor position of the
+        last :meth:`set_feedback`), the controller (``Controller::update``: VELOCITY_CONTROL the velocity PI of
+        :meth:`control_update`; TORQUE_CONTROL the torque input through ``limitVel``, the torque-mode velocity limit,
+        on the PLL's estimate: :meth:`~firmware_model.motor.MotorModel.limit_torque_mode_vel`), then the motor
+        (:meth:`firmware_model.motor.MotorModel.cycle`: current limit, the current loop, the bus voltage against the
+        back-EMF of the true speed, cogging). Returns the rotor torque [N m] until the next cycle (also
+        :attr:`rotor_torque`). The three are inlined here (the same arithmetic: tests/test_motor_model.py runs both)
+        because the emulator runs this for both drives every cycle."""
+        motor = self.motor
+        assert motor is not None
+        cpr = self.cpr
+        if cpr:  # encoder_update, inlined
+            count = math.floor(self.motor_pos * cpr)
+            self.shadow_count = count
+            dt = self.period
+            vel = self.vel_estimate_counts
+            pos = self.pos_estimate_counts + dt * vel
+            delta = count - math.floor(pos)
+            pos += dt * self.pll_kp * delta
+            vel += dt * self.pll_ki * delta
+            if abs(vel) < self._pll_snap:
+                vel = 0.0
+            self.pos_estimate_counts = pos
+            self.vel_estimate_counts = vel
+            self.pos = pos / cpr
+            self.vel = vel / cpr
+        if self.state == _CLOSED_LOOP:
+            mode = self.control_mode
+            if mode == _TORQUE_CONTROL:
+                torque = self.input_torque
+                lim = self.vel_limit
+                mc = motor.cfg
+                if mc.enable_torque_mode_vel_limit and lim < math.inf:  # limitVel
+                    gain = self.vel_gain
+                    v_est = self.vel
+                    t_max = (lim - v_est) * gain
+                    t_min = (-lim - v_est) * gain
+                    if torque > t_max:
+                        torque = t_max
+                        motor.vel_limited += 1.0
+                    elif torque < t_min:
+                        torque = t_min
+                        motor.vel_limited += 1.0
+                tlim = mc.torque_lim
+                if torque > tlim:
+                    torque = tlim
+                elif torque < -tlim:
+                    torque = -tlim
+            elif mode == _VELOCITY_CONTROL:
+                self.control_update()
+                torque = self.torque_output if self.state == _CLOSED_LOOP else 0.0  # overspeed may have disarmed it
+            else:
+                torque = 0.0
+        else:
+            torque = 0.0
+        self.torque_setpoint = torque
+        if self.state == _CLOSED_LOOP:  # MotorModel.cycle, inlined
+            ilim = motor.cfg.current_lim
+            sp = torque / motor.kt
+            if sp > ilim:
+                sp = ilim
+            elif sp < -ilim:
+                sp = -ilim
+            iq = motor.iq_measured
+            iq += motor.alpha * (sp - iq)
+            omega = 6.283185307179586 * self.motor_vel
+            r = motor.r
+            e = 0.6666666666666666 * motor.kt_true * omega
+            wl = omega * motor.l_pp
+            a = r * r + wl * wl
+            disc = r * r * e * e - a * (e * e - motor.v2)
+            if disc > 0.0:
+                root = math.sqrt(disc)
+                hi = (root - r * e) / a
+                lo = (-root - r * e) / a
+            else:
+                hi = lo = 0.0
+            if iq > hi:
+                iq = hi
+                motor.voltage_limited += 1.0
+            elif iq < lo:
+                iq = lo
+                motor.voltage_limited += 1.0
+            motor.iq_setpoint = sp
+            motor.iq_measured = iq
+            tau = motor.kt_true * iq
+        else:
+            motor.iq_setpoint = 0.0
+            motor.iq_measured = 0.0
+            tau = 0.0
+        cog = motor.cog
+        if cog != 0.0:
+            tau -= cog * math.sin(motor.cog_n * self.motor_pos)
+        self.rotor_torque = tau
+        return tau
+
+    def next_due(self) -> float:
+        """The axis's own time [s] of its next cyclic message (encoder estimates, torques, heartbeat): whoever
+        integrates it calls :meth:`advance` at or after it (and at least once a control period, for the
+        watchdog)."""
+        cfg = self.cfg
+        due = math.inf
+        if cfg.encoder_period > 0.0:
+            due = self.next_encoder
+        if cfg.torques_period > 0.0 and self.profile.version is _V0_6 and self.next_torques < due:
+            due = self.next_torques
+        if cfg.heartbeat_period > 0.0 and self.next_heartbeat < due:
+            due = self.next_heartbeat
+        return due
 
     def control_update(self) -> None:
         """One cycle of the firmware's controller in VELOCITY_CONTROL with PASSTHROUGH input (``Controller::update``,

@@ -20,8 +20,9 @@ from typing import Any
 from hil import metrics
 from hil.faults import KINDS, parse_fault
 from hil.hil_run import HilResult, run_lockstep, run_realtime
+from hil.profiles import add_profile_argument, get_profile
 from hil.progress import ProgressBar
-from hil.scenario import load_scenario
+from hil.scenario import load_scenario, with_profile
 from hil.simulator import check_record_size
 from wmr_rt.cli.args import LIVE_HELP, duration_arg, live_arg, log_choice
 from wmr_rt.cli.outputs import check_writable
@@ -50,7 +51,13 @@ def register(subparsers: Any) -> None:
         help="robot time [s] in lockstep, wall-clock time with --realtime (> 0, finite; default: the scenario's, "
         f"{DEMO_REALTIME_DURATION:g} s with --realtime)",
     )
-    p.add_argument("--protocol", choices=("0.5", "0.6"), default="0.6", help="CAN Simple version (default 0.6)")
+    p.add_argument(
+        "--protocol",
+        choices=("0.5", "0.6"),
+        default=None,
+        help="CAN Simple version (default: the hardware profile's firmware; 0.6 on the ideal one)",
+    )
+    add_profile_argument(p)
     p.add_argument("--no-progress", action="store_true", help="never draw the progress line (drawn on a terminal)")
     p.add_argument("--realtime", action="store_true", help="pace by the wall clock instead of lockstep")
     p.add_argument(
@@ -105,9 +112,9 @@ def print_report(res: HilResult, mode: str, live: bool = True) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the demo and print its summary."""
-    sc = load_scenario(args.scenario)
+    sc = with_profile(load_scenario(args.scenario), args.profile)
     faults = (*sc.faults, *(parse_fault(text) for text in args.fault))
-    version = Version(args.protocol)
+    version = Version(args.protocol) if args.protocol is not None else get_profile(sc.profile).firmware
     log = log_choice(args.log, None)  # as wmr-rt run: 'none' or '' is no log
     if log is not None:
         check_writable(log, "flight log")

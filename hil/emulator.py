@@ -33,6 +33,7 @@ from typing import Any
 
 from firmware_model.odrive_axis import ODRIVE3_LOOP_RATE, AxisConfig, ODriveAxis
 from hil.plant import DiffDrivePlant
+from hil.profiles import HardwareProfile, get_profile
 from hil.scenario import Scenario
 from wmr_rt.config.controller import WheelConfig
 from wmr_rt.drive.odrive_can import Version
@@ -76,10 +77,28 @@ class DriveEmulator:
         self.cycle_substeps = max(1, -(-self.substeps // self.cycles))
         ctrl = sc.controller
         vel_limit = ctrl.velocity.vel_limit if ctrl.kind == "velocity" else math.inf
+        #: the hardware profile (hil.profiles): ``ideal`` runs the paths below as they always ran
+        self.profile: HardwareProfile = get_profile(sc.profile)
+        prof = self.profile
+        #: a profile with a motor model: every drive cycle through the firmware's torque path (_advance_profile)
+        self.realistic = not prof.ideal
+        if self.realistic:
+            version = prof.firmware
+            loop_rate = prof.drive_rate
+            cycles = self.h * loop_rate
+            if not (round(cycles) >= 1 and abs(cycles - round(cycles)) <= 1e-6 * cycles):
+                raise ValueError(
+                    f"profile {prof.name}: the drives' loop rate {loop_rate:g} Hz must be a whole multiple of the "
+                    f"control rate {1 / self.h:g} Hz"
+                )
+            self.cycles = round(cycles)
+            self.cycle = self.h / self.cycles
         em = sc.emulator
         #: the axes run the encoder model (``[emulator] encoder_cpr`` > 0): every drive cycle is emulated
         self.encoder_model = em.encoder_cpr > 0
-        self.plant = DiffDrivePlant(sc.theta_true, robot.r, robot.b, robot.a)
+        self.plant: Any = DiffDrivePlant(sc.theta_true, robot.r, robot.b, robot.a)
+        if self.realistic:
+            self.plant = make_plant(sc, prof)
         init = sc.initial
         self.plant.reset(init.x, init.y, init.heading, init.v, init.omega)
         self.wheels: tuple[WheelConfig, WheelConfig] = (sc.wheels.right, sc.wheels.left)
@@ -101,6 +120,11 @@ class DriveEmulator:
                 ),
                 emit,
             )
+            if not self.realistic
+            else ODriveAxis(
+                _profile_axis(prof, w, version, heartbeat_period, watchdog_timeout, torques_period, encoder_period),
+                emit,
+            )
             for w in self.wheels
         ]
         # wheel rad -> motor turns, per wheel (what publish_feedback multiplies by)
@@ -113,6 +137,8 @@ class DriveEmulator:
         self.publish_feedback()
         for axis in self.axes:
             axis.init_encoder()  # the encoder model, if any, starts on the plant's initial state
+        if self.realistic:
+            self._setup_profile_timing()
 
     @property
     def right(self) -> ODriveAxis:
@@ -155,7 +181,9 @@ class DriveEmulator:
             limit = t - 0.5 * h
             if self.now < limit:
                 right, left = self.axes
-                if self.encoder_model:
+                if self.realistic:
+                    self._advance_profile(limit)
+                elif self.encoder_model:
                     self._advance_encoder(limit)
                 elif right.velocity_mode or left.velocity_mode:
                     self._advance_velocity(limit)
@@ -168,10 +196,13 @@ class DriveEmulator:
                         step(tau_r, tau_l, h, substeps)
                         now += h
                         self.now = now
-            self.publish_feedback()
-            right, left = self.axes
-            right.advance(t)
-            left.advance(t)
+            if self.realistic:
+                self._advance_clocks(t)  # the axes on their own clocks; the plant's feedback is theirs already
+            else:
+                self.publish_feedback()
+                right, left = self.axes
+                right.advance(t)
+                left.advance(t)
         finally:
             self._release()
 
@@ -237,6 +268,86 @@ class DriveEmulator:
             now += h
             self.now = now
 
+    # --- hardware profiles (hil.profiles): every drive cycle, the drives on their own clocks --------------------
+
+    def _setup_profile_timing(self) -> None:
+        """The drives' own clocks (phase and drift drawn from the profile's seed) and, with a bus profile, the wire
+        (:class:`hil.wire.CanWire`) between the drives and the robot."""
+        prof = self.profile
+        self.wire: Any = None
+        # axis time = phase + rate * emulator time: each drive's oscillator (rate 1 + drift) and power-on phase
+        self._clock_phase = [0.0, 0.0]
+        self._clock_rate = [1.0, 1.0]
+        if prof.bus is not None:
+            import random
+
+            rng = random.Random(prof.bus.seed)
+            for i in range(2):
+                self._clock_phase[i] = rng.uniform(0.0, self.h)
+                self._clock_rate[i] = 1.0 + rng.uniform(-1.0, 1.0) * prof.bus.drift_ppm * 1e-6
+        self._due = [0.0, 0.0]  # each axis's next cyclic message, in emulator time
+
+    def _local(self, i: int, t: float) -> float:
+        return self._clock_phase[i] + self._clock_rate[i] * t
+
+    def _advance_clocks(self, t: float) -> None:
+        """Each axis's watchdog and cyclic messages at emulator time ``t`` on its own clock; its next due instant."""
+        for i, axis in enumerate(self.axes):
+            axis.advance(self._local(i, t))
+            due = axis.next_due()
+            self._due[i] = (due - self._clock_phase[i]) / self._clock_rate[i] if due < math.inf else math.inf
+
+    def _advance_profile(self, limit: float) -> None:
+        """A hardware profile: control periods until ``limit`` [s], each of :attr:`cycles` drive cycles and one step
+        of the plant (decision D76).
+
+        Each drive cycle is the firmware's (:meth:`ODriveAxis.drive_cycle`: the encoder PLL on the motor's position
+        at the cycle's instant, the torque path, the motor model); whatever cyclic message an axis's own clock has
+        due goes out at its instant. The plant then integrates the period with the rotor torques' mean over its
+        cycles, through the gearbox (ratio, efficiency; backlash is the plant's). Within the period the motors'
+        positions the PLL reads are the period's start state moved on at its speed (the plant's exact state again at
+        the period's end): at the profiles' accelerations that is far below one encoder count."""
+        right, left = self.axes
+        k_right = self.wheels[0].direction * self.wheels[0].gear_ratio * self.profile.gear_efficiency / self.cycles
+        k_left = self.wheels[1].direction * self.wheels[1].gear_ratio * self.profile.gear_efficiency / self.cycles
+        to_right, to_left = self._to_turns
+        p = self.plant
+        step = p.step
+        cycle_right = right.drive_cycle
+        cycle_left = left.drive_cycle
+        due = self._due
+        cycles = self.cycles
+        dt = self.cycle
+        h = self.h
+        now = self.now
+        while now < limit:
+            pos_r = right.motor_pos
+            pos_l = left.motor_pos
+            vel_r = right.motor_vel
+            vel_l = left.motor_vel
+            sum_r = 0.0
+            sum_l = 0.0
+            k = 0
+            t = now
+            while k < cycles:
+                sum_r += cycle_right()
+                sum_l += cycle_left()
+                k += 1
+                t += dt
+                if k < cycles:
+                    tau = k * dt
+                    right.motor_pos = pos_r + vel_r * tau
+                    left.motor_pos = pos_l + vel_l * tau
+                if t >= due[0] or t >= due[1]:
+                    self._advance_clocks(t)
+            step(sum_r * k_right, sum_l * k_left, h)
+            right.motor_pos = to_right * p.theta_right  # set_feedback (with an encoder model), inlined
+            right.motor_vel = to_right * p.w_right
+            left.motor_pos = to_left * p.theta_left
+            left.motor_vel = to_left * p.w_left
+            now += h
+            self.now = now
+
     def on_frame(self, can_id: int, data: bytes | bytearray, is_remote: bool = False) -> None:
         """A frame from the bus, for whichever axis it addresses (``data`` is read during the call only: it may be
         the sender's own buffer, see :meth:`PythonCanPort.direct`)."""
@@ -250,6 +361,49 @@ class DriveEmulator:
                 left.on_frame(can_id, data, is_remote)
         finally:
             self._release()
+
+
+def _profile_axis(
+    prof: HardwareProfile,
+    w: WheelConfig,
+    version: Version,
+    heartbeat_period: float,
+    watchdog_timeout: float,
+    torques_period: float,
+    encoder_period: float | None,
+) -> AxisConfig:
+    """The axis configuration of a hardware profile's drive: its firmware, saved configuration, encoder and motor;
+    the node id, torque limit and watchdog as the robot's configuration has them set."""
+    saved = prof.saved
+    enc = prof.encoder
+    assert saved is not None and enc is not None and prof.motor is not None
+    return AxisConfig(
+        node_id=w.node_id,
+        version=version,
+        torque_limit=w.torque_limit,
+        heartbeat_period=saved.heartbeat_period if heartbeat_period > 0.0 else 0.0,
+        encoder_period=saved.encoder_period if encoder_period is None else encoder_period,
+        torques_period=torques_period,
+        watchdog_timeout=watchdog_timeout,
+        firmware=prof.firmware_version,
+        bus_voltage=prof.motor.vbus_voltage,
+        vel_gain=saved.vel_gain,
+        vel_integrator_gain=saved.vel_integrator_gain,
+        vel_limit=saved.vel_limit,
+        loop_rate=prof.drive_rate,
+        encoder_cpr=enc.cpr,
+        pll_bandwidth=enc.bandwidth,
+        motor=prof.motor,
+    )
+
+
+def make_plant(sc: Scenario, prof: HardwareProfile) -> Any:
+    """The plant of a hardware profile: the rigid body of the scenario's ``[plant]`` with the profile's realism
+    (:class:`hil.plant_real.RealPlant`), stepped one drive cycle at a time (``step(tau_right, tau_left, dt)``)."""
+    from hil.plant_real import PlantRealism, RealPlant
+
+    robot = sc.robot
+    return RealPlant(sc.theta_true, robot.r, robot.b, robot.a, PlantRealism(**prof.plant))
 
 
 class PythonCanPort:

@@ -7,12 +7,13 @@ any other argument is read as a path. Every table is validated; errors name the 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from hil.faults import FaultSpec, faults_from_list
+from hil.profiles import get_profile
 from wmr_rt.config.controller import (
     EMULATED_WHEELS,
     ControllerConfig,
@@ -40,7 +41,13 @@ _TOP_LEVEL = (
     "wheels",
     "faults",
     "emulator",
+    "profile",
+    "robot_config",
 )
+
+#: The tables a scenario takes from its ``robot_config`` (what the robot's controller is configured with) unless
+#: it has them itself.
+_FROM_ROBOT_CONFIG = ("robot", "controller", "trajectory", "initial", "wheels")
 
 
 @dataclass(frozen=True)
@@ -92,6 +99,7 @@ class Scenario:
     wheels: WheelsConfig = EMULATED_WHEELS  # the emulated drives
     faults: tuple[FaultSpec, ...] = ()  # injected in HIL runs (hil.faults); the offline simulator has no bus
     emulator: EmulatorParams = EmulatorParams()  # the emulated drives' encoder model (HIL runs only)
+    profile: str = "ideal"  # the hardware profile's name (hil.profiles): the emulated robot's hardware truth
 
     @property
     def theta_true(self) -> tuple[float, float, float]:
@@ -151,6 +159,14 @@ def scenario_from_dict(data: dict[str, Any], source: str, base_dir: str | Path |
     if not isinstance(emulator_table, dict):
         raise ConfigError(f"{source}: [emulator] must be a table")
     emulator = build(EmulatorParams, emulator_table, source, "emulator")
+    profile = data.get("profile", "ideal")
+    if not isinstance(profile, str):
+        raise ConfigError(f"{source}: profile: expected a hardware profile's name, got {profile!r}")
+    get_profile(profile, f"{source}: profile")
+    if profile != "ideal" and emulator != EmulatorParams():
+        raise ConfigError(
+            f"{source}: [emulator] and profile = {profile!r} both set the drives' encoder: the profile has its own"
+        )
     theta = theta_from_physical(plant, robot.b)
     if not (theta[0] > 0.0 and theta[1] > 0.0):
         raise ConfigError(f"{source}: [plant] gives a non-positive mass or inertia: theta = {theta}")
@@ -167,7 +183,19 @@ def scenario_from_dict(data: dict[str, Any], source: str, base_dir: str | Path |
         wheels=wheels,
         faults=faults_from_list(data.get("faults", []), source),
         emulator=emulator,
+        profile=profile,
     )
+
+
+def with_profile(sc: Scenario, profile: str | None) -> Scenario:
+    """``sc`` on the hardware profile ``profile`` (``--profile``; None: the scenario's own). A ConfigError names
+    an unknown profile, or a scenario whose own ``[emulator]`` encoder model would contradict the profile's."""
+    if profile is None or profile == sc.profile:
+        return sc
+    get_profile(profile, "--profile")
+    if profile != "ideal" and sc.emulator != EmulatorParams():
+        raise ConfigError(f"--profile {profile}: scenario {sc.name} has its own [emulator] encoder model")
+    return replace(sc, profile=profile)
 
 
 def _absolute_trajectory_path(data: dict[str, Any], base_dir: Path) -> dict[str, Any]:
@@ -179,15 +207,34 @@ def _absolute_trajectory_path(data: dict[str, Any], base_dir: Path) -> dict[str,
     return data
 
 
+def _with_robot_config(data: dict[str, Any], path: Path) -> dict[str, Any]:
+    """A scenario with ``robot_config = "FILE"`` (relative to the scenario's folder): the robot configuration's
+    robot, controller, trajectory, initial and wheels tables, where the scenario does not give its own. So a
+    hardware profile's scenario runs its robot's own configuration, one file for both."""
+    ref = data.pop("robot_config", None)
+    if ref is None:
+        return data
+    if not isinstance(ref, str):
+        raise ConfigError(f"{path}: robot_config: expected a file name, got {ref!r}")
+    cfg_path = (path.parent / ref).resolve()
+    if not cfg_path.is_file():
+        raise ConfigError(f"{path}: robot_config: {ref}: no such file")
+    cfg = read_toml(cfg_path)
+    for key in _FROM_ROBOT_CONFIG:
+        if key not in data and key in cfg:
+            data[key] = cfg[key]
+    return data
+
+
 def load_scenario_data(name_or_path: str) -> dict[str, Any]:
     """The parsed, not yet validated tables of a scenario (a fresh copy, to modify and pass to
     :func:`scenario_from_dict`); a waypoint file's path in it is absolute."""
     path = resolve(name_or_path)
-    return _absolute_trajectory_path(read_toml(path), path.parent)
+    return _absolute_trajectory_path(_with_robot_config(read_toml(path), path), path.parent)
 
 
 def load_scenario(name_or_path: str) -> Scenario:
     """Load and validate a scenario by shipped name or path."""
     path = resolve(name_or_path)
     shown = path.name if path.parent == scenario_dir() else str(path)
-    return scenario_from_dict(read_toml(path), shown, base_dir=path.parent)
+    return scenario_from_dict(_with_robot_config(read_toml(path), path), shown, base_dir=path.parent)

@@ -334,7 +334,7 @@ def test_torque_mode_with_the_encoder_runs_every_drive_cycle() -> None:
         dts.add(dt)
         step(tau_right, tau_left, dt, substeps)
 
-    emu.plant.step = counted_step  # type: ignore[method-assign]
+    emu.plant.step = counted_step
     # Disarmed, the encoder runs anyway (as the firmware's does in IDLE), and the plant is integrated cycle by cycle.
     emu.advance_to(0.001)
     assert calls == {"encoder": 16, "step": 8} and dts == {sc.controller.period / 8}

@@ -1,0 +1,64 @@
+"""The lockstep demo on each hardware profile against the same scenario on ``ideal``, in one run (issue 24's
+figure: at most 1.5x), and the profile's tracking and feedback figures.
+
+    python -m tools.bench_profiles [--duration 20] [--repeat 3] [--profiles hoverboard,geared]
+
+For each profile, its own scenario (``hil/scenarios/<name>.toml``) runs ``--repeat`` times on the profile and on
+``--profile ideal``, alternating, without a flight log; the medians of the wall times and their ratio are printed,
+with the RMS and peak of ||h~|| after the first 5 s and the saturated ticks of the last run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from dataclasses import replace
+
+from hil.hil_run import run_lockstep
+from hil.metrics import Metrics, compute
+from hil.profiles import PROFILES, get_profile
+from hil.scenario import load_scenario
+
+
+def _run(name: str, profile: str, duration: float) -> tuple[float, Metrics, float]:
+    sc = replace(load_scenario(get_profile(name).scenario), profile=profile)
+    t0 = time.perf_counter()
+    res = run_lockstep(sc, duration=duration, version=get_profile(name).firmware)
+    wall = time.perf_counter() - t0
+    m = compute(res.sim)
+    return wall, m, res.counters.get("saturated_ticks", 0.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the table."""
+    ap = argparse.ArgumentParser(prog="python -m tools.bench_profiles", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--duration", type=float, default=20.0, help="robot time per run [s] (default 20)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per profile and per ideal (default 3)")
+    ap.add_argument("--profiles", default="hoverboard,geared", help="comma-separated (default hoverboard,geared)")
+    args = ap.parse_args(argv)
+    names = [n for n in args.profiles.split(",") if n]
+    for n in names:
+        get_profile(n)
+    print(f"lockstep, {args.duration:g} s of robot time, median of {args.repeat} (no flight log)")
+    print(f"{'profile':<12} {'wall [s]':>9} {'ideal [s]':>9} {'ratio':>6}  {'RMS h~ 20 s-end':>14} {'sat. ticks':>10}")
+    for name in names:
+        walls: list[float] = []
+        ideals: list[float] = []
+        metrics: Metrics | None = None
+        sat = 0.0
+        for _ in range(args.repeat):
+            w, metrics, sat = _run(name, name, args.duration)
+            walls.append(w)
+            ideals.append(_run(name, "ideal", args.duration)[0])
+        wm = statistics.median(walls)
+        im = statistics.median(ideals)
+        assert metrics is not None
+        rms = metrics.rms_h_20_end
+        print(f"{name:<12} {wm:9.3f} {im:9.3f} {wm / im:6.2f}  {rms:14.4e} {sat:10.0f}")
+    print("profiles known:", ", ".join(PROFILES))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
