@@ -227,10 +227,12 @@ def _run_lockstep_session(
     on_recorder_failure: str = "stop",
     log: Callable[[str], None] | None = None,
     live: str = "",
+    stamp: Callable[[Callable[[], float]], None] | None = None,
 ) -> tuple[RobotSession, _Recorder, float, float]:
     """The robot session in simulated time against ``side``: the emulator advances in the session's sleep (the
     robot's frames delivered, then the plant integrated to the new time and the axes' frames published), so the
-    scheduler's wait for each deadline is the plant's period. The order is the offline simulator's."""
+    scheduler's wait for each deadline is the plant's period. The order is the offline simulator's. ``stamp``: given
+    the simulated clock, makes the emulator's bus stamp its frames with it (the robot's frames' receive times)."""
     h = sc.controller.period
     T = sc.sim.duration if duration is None else duration
     # The simulated clock: one cell, read by a C-level callable (the scheduler and the loop read the clock five
@@ -238,6 +240,8 @@ def _run_lockstep_session(
     # SimulatedClock.sleep advances it.
     now = [0.0]
     clock = cast(Callable[[], float], partial(operator.getitem, now, 0))
+    if stamp is not None:
+        stamp(clock)
     pump = side.pump
     advance_to = side.advance_to
 
@@ -322,7 +326,11 @@ def run_lockstep(
         bus_robot = inj.robot_bus = FaultyBus(bus_robot)
     try:
         side = _LocalEmulator(port, inj or emu, direct)
-        io = PythonCanIO(bus_robot)
+        # The in-process pair stamps the emulator's frames with the simulated clock (or the time the emulator gives,
+        # a wire's arrival time): the robot reads them as session times. Other buses stamp on the wall clock,
+        # which means nothing here: the robot takes the poll's time (FrameIO.set_clock).
+        stamp_with = getattr(bus_emu, "stamp_with", None)
+        io = PythonCanIO(bus_robot, stamps="poll" if stamp_with is None else "session")
         try:
             session, rec, wall, t0 = _run_lockstep_session(
                 sc,
@@ -338,6 +346,7 @@ def run_lockstep(
                 on_recorder_failure,
                 log,
                 live,
+                stamp_with,
             )
         finally:
             io.close()

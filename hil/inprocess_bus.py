@@ -19,8 +19,10 @@ The contract:
   does the same);
 - ``recv(timeout)`` waits for a frame sent from another thread (a condition variable; a send signals it only when
   a receiver is waiting); filters are python-can's software filters (``_recv_internal`` reports them not
-  applied); ``timestamp`` is the wall clock at the send (``time.time()``), ``is_rx`` is true, ``channel`` is the
-  channel's name;
+  applied); ``timestamp`` is the sending bus's clock at the send (``time.time()`` unless :meth:`InProcessBus.stamp_with`
+  gave it another: the lockstep harness's simulated clock), or the time given to :meth:`InProcessBus.send_data`
+  (a frame's simulated arrival time off a wire, :mod:`hil.wire`); ``is_rx`` is true, ``channel`` is the channel's
+  name;
 - several threads may send on one channel (each receive ring has a lock for its writers); each bus has one
   reader at a time, as python-can's buses do;
 - :meth:`deliver_to` (the lockstep harness's emulator, which runs in the sender's thread anyway): the bus's frames
@@ -244,6 +246,7 @@ class InProcessBus(can.BusABC):
         self._peers: tuple[_Ring, ...] = ()
         self._closed = False
         self.data_frames_sent = 0.0  # frames send_data delivered (a float: counting allocates nothing)
+        self._stamp: Any = time.time  # the receive timestamp of the frames this bus sends (stamp_with)
         with _channels_lock:
             buses = _channels.setdefault(self.channel, [])
             for other in buses:
@@ -252,11 +255,16 @@ class InProcessBus(can.BusABC):
             buses.append(self)
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
+    def stamp_with(self, clock: Any) -> None:
+        """Stamp the frames this bus sends with ``clock()`` [s] (default ``time.time``): in lockstep the simulated
+        clock, so that the receiver's ``Message.timestamp`` is the simulated time of the send."""
+        self._stamp = clock
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Deliver ``msg`` to every other bus on the channel (copying its fields; ``msg`` stays the caller's)."""
         if self._closed:
             raise can.CanOperationError("Cannot operate on a closed bus")
-        ts = time.time()
+        ts = self._stamp()
         full = 0
         peers = self._peers
         i = 0
@@ -268,16 +276,17 @@ class InProcessBus(can.BusABC):
         if full:
             raise self._full(full)
 
-    def send_data(self, can_id: int, data: Any) -> None:
+    def send_data(self, can_id: int, data: Any, timestamp: float | None = None) -> None:
         """``send`` of an 11-bit data frame (``can_id``, ``data``: up to 8 bytes) without building a Message: the
         emulator's port sends this way (:class:`hil.emulator.PythonCanPort`); :attr:`data_frames_sent` counts the
-        frames it delivered."""
+        frames it delivered. ``timestamp``: the receivers' ``Message.timestamp`` (default: this bus's clock, see
+        :meth:`stamp_with`), e.g. the simulated time a frame's transmission completed on a wire."""
         if self._closed:
             raise can.CanOperationError("Cannot operate on a closed bus")
         n = len(data)
         if n > 8 or not 0 <= can_id <= 0x7FF:
             raise ValueError(f"an 11-bit data frame of at most 8 bytes expected, got id {can_id:#x}, {n} bytes")
-        ts = time.time()
+        ts = self._stamp() if timestamp is None else timestamp
         full = 0
         peers = self._peers
         i = 0

@@ -25,7 +25,7 @@ from wmr_rt.flightlog.recorder import EVENT_SCHEMA, TELEMETRY_SCHEMA
 from wmr_rt.flightlog.step_record import COLUMNS, write_csv
 from wmr_rt.flightlog.telemetry import SCALARS
 
-FULL_ONLY = ("bus load", "deadline misses", "tracking error")
+FULL_ONLY = ("bus load", "deadline misses", "feedback age", "tracking error")
 
 
 def rewrite(raw: bytes, chunk_size: int, data_crc: bool = False) -> bytes:

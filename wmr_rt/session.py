@@ -241,6 +241,7 @@ class RobotSession:
         else:
             self.io = h.io
         io = self.io
+        io.set_clock(h.clock, h.simulated)  # frames' receive times on the session's clock (the feedback's age)
         if self.source is not None:
             io.tap = self.source.tap  # every frame of the session, from bring-up's first to shutdown's last
         self.drive = DriveIO(

@@ -11,6 +11,22 @@
   where the kernel has no CAN. Its receiver survives receive errors (counted, the last one's text kept, a short
   back-off, then it reads again) and stops within a bounded time on :meth:`RawCanIO.close`.
 
+Receive times: while a frame is handed to the handler, :attr:`FrameIO.rx_time` is the time it was received, on the
+session's clock (:meth:`FrameIO.set_clock`), from the best source the backend has (:attr:`FrameIO.stamps`):
+
+- ``"epoch"`` (:class:`PythonCanIO`'s default): python-can's ``Message.timestamp``, seconds since the epoch on
+  ``time.time()``'s clock: socketcan's kernel receive time (``SO_TIMESTAMP``), the ``virtual`` and in-process buses'
+  send time, slcan's parse time. Mapped to the session's clock by the offset ``clock() - time.time()`` taken at each
+  poll (so a step of the wall clock moves no age by more than a poll's); a frame without a timestamp (0) gets the
+  poll's time;
+- ``"session"``: ``Message.timestamp`` is on the session's clock already (the lockstep harness's in-process bus,
+  stamped with the simulated time, :mod:`hil.inprocess_bus`);
+- ``"receiver"`` (:class:`RawCanIO`): the session's clock read by the receiver thread as its ``recv_into`` returns
+  (kernel stamps would need ``recvmsg``, which builds a list, a tuple and a bytes object per frame): later than
+  the kernel's stamp by the receiver thread's wake-up, which runs SCHED_FIFO above the loop;
+- ``"poll"``: the time of the poll that delivered the frame (no timestamp source; a simulated session over a bus
+  that stamps on the wall clock, whose times mean nothing on the simulated clock).
+
 Received frames reach a handler as ``handler(node_id, cmd_id, data, dlc)``: the CAN Simple split of an
 11-bit id (``node_id = id >> 5``, ``cmd_id = id & 0x1F``). Both halves are small ints, which CPython caches,
 whereas building the full id above 256 would allocate an int per frame. Extended-id, remote and error frames
@@ -23,7 +39,9 @@ import contextlib
 import socket
 import struct
 import threading
+import time
 from abc import ABC, abstractmethod
+from array import array
 from collections.abc import Callable
 from typing import Any
 
@@ -45,6 +63,7 @@ CAN_ERR_FLAG = 0x20000000
 _CAN_FRAME = struct.Struct("=IB3x8s")  # struct can_frame: id, len, pad, res0, len8_dlc, data[8]
 _RX_HEADER = struct.Struct("<BBxBB")  # id bytes 0, 1, flags byte 3 (EFF/RTR/ERR), len
 CAN_FRAME_SIZE = _CAN_FRAME.size  # 16
+_wall = time.time  # the epoch clock python-can's Message.timestamp is on
 
 
 class TxSlot:
@@ -79,6 +98,19 @@ class FrameIO(ABC):
         self.tap: FrameTap | None = None
         self._handler: FrameHandler | None = None
         self._tapped: FrameHandler = self._deliver_tapped  # bound once: no method object per poll
+        #: [s] on the session's clock: when the frame being handed to the handler was received (see the module's
+        #: docstring); valid during the handler's call.
+        self.rx_time = float("nan")
+        #: where :attr:`rx_time` comes from: ``"epoch"``, ``"session"``, ``"receiver"`` or ``"poll"``.
+        self.stamps = "poll"
+        self._clock: Callable[[], float] = time.monotonic  # the session's clock (set_clock)
+
+    def set_clock(self, clock: Callable[[], float], simulated: bool = False) -> None:
+        """Give :attr:`rx_time` on ``clock``, the session's (at its configure, before any frame is read). In
+        ``simulated`` time a backend's wall-clock stamps (``"epoch"``) mean nothing: the poll's time is used."""
+        self._clock = clock
+        if simulated and self.stamps == "epoch":
+            self.stamps = "poll"
 
     @property
     def last_error(self) -> str:
@@ -125,6 +157,8 @@ class FrameIO(ABC):
 
     def poll(self, handler: FrameHandler) -> int:
         """Deliver every frame received since the last call; returns how many were delivered."""
+        if self.stamps == "poll":
+            self.rx_time = self._clock()
         if self.tap is None:
             return self._poll(handler)
         self._handler = handler
@@ -171,8 +205,21 @@ class FrameIO(ABC):
 class PythonCanIO(FrameIO):
     """A python-can bus. ``bus`` is any ``can.BusABC``; this object does not own it unless ``own=True``."""
 
-    def __init__(self, bus: Any, own: bool = False, pending: Callable[[], bool] | None = None, name: str = "") -> None:
+    def __init__(
+        self,
+        bus: Any,
+        own: bool = False,
+        pending: Callable[[], bool] | None = None,
+        name: str = "",
+        stamps: str = "epoch",
+    ) -> None:
+        """``stamps``: what the bus's ``Message.timestamp`` is, ``"epoch"`` (``time.time()``'s clock: python-can's
+        buses), ``"session"`` (the session's clock: the lockstep in-process bus) or ``"poll"`` (nothing usable: the
+        poll's time); see the module's docstring."""
         super().__init__()
+        if stamps not in ("epoch", "session", "poll"):
+            raise ValueError(f"stamps must be 'epoch', 'session' or 'poll', got {stamps!r}")
+        self.stamps = stamps
         self.name = name  # how errors name the interface ("slcan:/dev/ttyACM0"); default: python-can's channel_info
         import can  # imported here so that the raw path needs no python-can
 
@@ -237,6 +284,11 @@ class PythonCanIO(FrameIO):
         n = 0
         recv = self._recv
         pending = self.pending
+        now = self._clock()
+        stamps = self.stamps
+        epoch = stamps == "epoch"
+        session = stamps == "session"
+        offset = now - _wall() if epoch else 0.0  # epoch stamps -> the session's clock
         while True:
             try:
                 # pending() asks the serial port too: a vanished adapter (EIO on a closed pty) fails right there.
@@ -259,6 +311,13 @@ class PythonCanIO(FrameIO):
             self.rx_since_error += 1.0
             node_id = can_id >> 5
             cmd_id = can_id & 0x1F
+            if epoch:
+                ts = msg.timestamp
+                self.rx_time = ts + offset if ts > 0.0 else now
+            elif session:
+                self.rx_time = msg.timestamp
+            else:
+                self.rx_time = now
             if tap is not None:
                 tap(RX, node_id, cmd_id, msg.data, msg.dlc)
             handler(node_id, cmd_id, msg.data, msg.dlc)
@@ -310,7 +369,9 @@ class RawCanIO(FrameIO):
         sock.setsockopt(
             socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("@ll", sec, round((self.RX_TIMEOUT - sec) * 1e6))
         )
+        self.stamps = "receiver"
         self._slots = [bytearray(CAN_FRAME_SIZE) for _ in range(self.RING)]
+        self._times = array("d", bytes(8 * self.RING))  # each slot's receive time on the session's clock
         self._payloads = [memoryview(b)[8:16] for b in self._slots]  # preallocated views of data[8]
         # Bound once: reading ``Struct.unpack_from`` as an attribute builds a new method object each time.
         self._unpack_header = _RX_HEADER.unpack_from
@@ -362,6 +423,7 @@ class RawCanIO(FrameIO):
         slots = self._slots
         mask = self.RING - 1
         recv_into = self.sock.recv_into
+        times = self._times
         backoff = self.BACKOFF_MIN
         while not self._closing:
             w = self._write
@@ -382,6 +444,7 @@ class RawCanIO(FrameIO):
                     self._receive_failed("the socket was shut down")
                     self._wake.wait(self.BACKOFF_MAX)
                 continue
+            times[w] = self._clock()  # the receive time (the clock is read here: set_clock may change it)
             backoff = self.BACKOFF_MIN
             self.rx_since_error += 1.0
             nxt = (w + 1) & mask
@@ -427,12 +490,14 @@ class RawCanIO(FrameIO):
         payloads = self._payloads
         mask = self.RING - 1
         unpack = self._unpack_header
+        times = self._times
         r = self._read
         while r != self._write:
             b0, b1, flags, dlc = unpack(slots[r])
             if flags & 0xE0 or dlc > 8:  # EFF, RTR or ERR flag (bits 31..29), or a malformed length
                 self.ignored += 1.0
             else:
+                self.rx_time = times[r]
                 handler((b0 >> 5) | ((b1 & 0x07) << 3), b0 & 0x1F, payloads[r], dlc)
                 n += 1
             r = (r + 1) & mask

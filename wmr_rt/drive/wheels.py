@@ -34,6 +34,7 @@ from wmr_rt.drive.odrive_can import (
 )
 
 _isfinite = math.isfinite
+_NAN = math.nan
 _unpack_enc = ENCODER_ESTIMATES.unpack_from
 _pack_torque = INPUT_TORQUE.pack_into
 _unpack_torque = INPUT_TORQUE.unpack_from
@@ -81,6 +82,7 @@ class Wheel:
         self.angle = 0.0  # wheel angle [rad]
         self.speed = 0.0  # wheel speed [rad/s]
         self.age = 0.0  # ticks since the last feedback frame (float: allocation-free counting)
+        self.rx_time = _NAN  # [s] the session-clock receive time of the encoder estimate in angle/speed
         self.received = 0.0
         self.motor_torque = 0.0  # the command in the frame [N m at the motor]
         self.prev_motor_torque = 0.0  # the command before it
@@ -190,6 +192,7 @@ class DriveIO:
         k = w.to_wheel
         w.angle = k * pos
         w.speed = k * vel
+        w.rx_time = self.io.rx_time  # when it was received (FrameIO.rx_time: valid during this call)
         w.age = 0.0
         w.received += 1.0
         return FRAME_USED

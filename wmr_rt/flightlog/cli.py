@@ -50,7 +50,9 @@ def register(subparsers: Any) -> None:
     info = sub.add_parser("info", help="duration, channels, rates, drops, bus load, misses, switches, errors")
     info.add_argument("file")
     info.add_argument(
-        "--full", action="store_true", help="read every message: also bus load, deadline misses, tracking error"
+        "--full",
+        action="store_true",
+        help="read every message: also bus load, deadline misses, feedback age (p50/p99/max), tracking error",
     )
     info.add_argument(
         "--no-verify", action="store_true", help="trust the file: skip the CRC check of the chunks not read"
@@ -172,6 +174,8 @@ class _Full:
     t: list[np.ndarray] = field(default_factory=list)
     lateness: list[np.ndarray] = field(default_factory=list)
     duration: list[np.ndarray] = field(default_factory=list)
+    age_right: list[np.ndarray] = field(default_factory=list)  # [us] the feedback's age per step
+    age_left: list[np.ndarray] = field(default_factory=list)
     odo: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # sum of squares, peak, n
     true: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     _ref: list[np.ndarray] = field(default_factory=list)  # x_d, y_d of steps not yet paired with a true pose
@@ -186,6 +190,8 @@ class _Full:
             self.t.append(tel.col("t").copy())
             self.lateness.append(tel.col("wake_lateness").copy())
             self.duration.append(tel.col("step_duration").copy())
+            self.age_right.append(tel.col("feedback_age_right").copy())
+            self.age_left.append(tel.col("feedback_age_left").copy())
             ref = np.stack([tel.col("x_d"), tel.col("y_d")], axis=1)
             _accumulate(self.odo, np.hypot(ref[:, 0] - tel.col("x_odo"), ref[:, 1] - tel.col("y_odo")))
             self._ref.append(ref)
@@ -271,7 +277,9 @@ def _info_from_walk(log: LogFile, full: bool) -> _Info:
         if info.full is not None:
             info.full.add(batch.telemetry, batch.truth, batch.frames)
     check_readable(log, info.counts)
-    info.checked = "" if full else "every chunk read; --full adds bus load, deadline misses, tracking error"
+    info.checked = (
+        "" if full else "every chunk read; --full adds bus load, deadline misses, feedback age, tracking error"
+    )
     return info
 
 
@@ -332,6 +340,22 @@ def _print_full(full: _Full, duration: float) -> None:
             f"deadline misses: {int(gaps[gaps > 0].sum())} skipped periods; wake lateness > 1 period "
             f"{int(np.count_nonzero(late > period))}; step duration median {step_us:.1f} us"
         )
+    print(feedback_age_line(full.age_right, full.age_left))
+
+
+def feedback_age_line(right: list[np.ndarray], left: list[np.ndarray]) -> str:
+    """``info --full``'s line on the age of the encoder estimates the steps used [us]: p50, p99 and max per wheel
+    over the steps that measured it (NaN: no bus, the offline simulator)."""
+    parts = []
+    for side, arrays in (("right", right), ("left", left)):
+        a = np.concatenate(arrays) if arrays else np.zeros(0)
+        a = a[np.isfinite(a)]
+        if a.size:
+            p50, p99 = np.percentile(a, [50.0, 99.0])
+            parts.append(f"{side} p50 {p50:.1f} p99 {p99:.1f} max {float(a.max()):.1f}")
+    if not parts:
+        return "feedback age [us]: not measured (no bus)"
+    return f"feedback age [us] (tick start less the encoder estimate's receive time): {'; '.join(parts)}"
 
 
 #: The texts of a run's ``end`` event that say it completed: the session's, and the offline simulator's (which

@@ -750,10 +750,13 @@ def _check_schema(p: Path, channel: Channel, schemas: dict[int, Schema]) -> Sche
     return schema
 
 
+#: Telemetry fields a log written before them does not have: read as NaN there.
+OPTIONAL_SCALARS = frozenset({"feedback_age_right", "feedback_age_left"})
+
 #: The fields a fast layout of each schema must have (else every message takes the generic decoder).
 _NEEDS = {
     "can_msgs/msg/Frame": ("header.stamp.sec", "header.stamp.nanosec", "id", "is_rtr", "dlc", "data"),
-    "wmr_rt/msg/Telemetry": (*SCALARS, "cost", "theta_hat"),
+    "wmr_rt/msg/Telemetry": (*(n for n in SCALARS if n not in OPTIONAL_SCALARS), "cost", "theta_hat"),
     "wmr_rt/msg/Pose": ("t", "x", "y", "phi"),
 }
 
@@ -891,12 +894,16 @@ class _Decoder:
         cost = np.empty((k, n))
         theta = np.empty((k, 3 * n))
         if recs is not None and recs.size:
+            names = recs.dtype.names or ()
             for i, name in enumerate(SCALARS):
-                scalars[fast, i] = recs[name]
+                scalars[fast, i] = recs[name] if name in names else np.nan
             cost[fast] = recs["cost"]
             theta[fast] = recs["theta_hat"]
         for i, dec in zip(slow.tolist(), decoded, strict=True):
-            row = [float(getattr(dec, name)) for name in SCALARS]
+            row = [
+                float(getattr(dec, name, np.nan) if name in OPTIONAL_SCALARS else getattr(dec, name))
+                for name in SCALARS
+            ]
             if len(dec.cost) != n or len(dec.theta_hat) != 3 * n:
                 raise LogError(f"{self.log.path}: telemetry of different model banks in one file: not one run")
             scalars[i] = row

@@ -77,6 +77,18 @@ FIELDS: tuple[Field, ...] = (
     Field("status", "", "controller", "the step's wmr_rt.status code", "int32"),
     Field("step_duration", "s", "loop", "time spent in the control tick"),
     Field("wake_lateness", "s", "loop", "wake time less the deadline"),
+    Field(
+        "feedback_age_right",
+        "us",
+        "loop",
+        "the tick's start less the receive time of the right wheel's encoder estimate it used (NaN: no bus)",
+    ),
+    Field(
+        "feedback_age_left",
+        "us",
+        "loop",
+        "the tick's start less the receive time of the left wheel's encoder estimate it used (NaN: no bus)",
+    ),
     Field("stamp", "s", "loop", "session time of the step (log time less the run's epoch)"),
 )
 

@@ -45,6 +45,8 @@ _ZEROS = tuple(bytes(n) for n in range(9))
 _FRAME_ROW = struct.Struct("=5d8s")  # the padding after n payload bytes is _ZEROS[8 - n]
 
 
+_NAN = float("nan")
+
 #: Counters per ring: written, read, dropped, claimed.
 N_COUNTERS = 4
 
@@ -486,7 +488,7 @@ class TelemetrySource:
         n = self.n_models
         tail = [f"bank.J[{j}]" for j in range(n)] + [f"bank.th{k}[{j}]" for j in range(n) for k in (1, 2, 3)]
         self._pack_step = step_record.ControllerFields.packer(
-            SCALARS, ("step_duration", "wake_lateness", "stamp"), tail
+            SCALARS, ("step_duration", "wake_lateness", "feedback_age_right", "feedback_age_left", "stamp"), tail
         )
 
     def set_clock(self, clock: Callable[[], float], t0: float) -> None:
@@ -529,8 +531,17 @@ class TelemetrySource:
             os.close(self.fd)
             self.fd = -1
 
-    def record_step(self, t: float, status: int, step_duration: float, wake_lateness: float) -> None:
-        """One control step's telemetry: the claim, the row in one ``pack_into`` (the scalars of
+    def record_step(
+        self,
+        t: float,
+        status: int,
+        step_duration: float,
+        wake_lateness: float,
+        feedback_age_right: float = _NAN,
+        feedback_age_left: float = _NAN,
+    ) -> None:
+        """One control step's telemetry (the feedback's ages [us]: NaN where there is no bus, the offline
+        simulator): the claim, the row in one ``pack_into`` (the scalars of
         :data:`SCALARS`, then J_j of each model, then [m, I, m_c d] of each; compiled for this N from the step
         record's reads, :meth:`~wmr_rt.flightlog.step_record.ControllerFields.packer`), the publish: the ring's P1,
         P2, P3 (:class:`Ring`)."""
@@ -541,7 +552,17 @@ class TelemetrySource:
         i = next(it)
         if i is ring._last:
             it.__setstate__(0)
-        self._pack_step(ring.rows[i], t, self.ctrl, status, step_duration, wake_lateness, self.clock() - self.t0)
+        self._pack_step(
+            ring.rows[i],
+            t,
+            self.ctrl,
+            status,
+            step_duration,
+            wake_lateness,
+            feedback_age_right,
+            feedback_age_left,
+            self.clock() - self.t0,
+        )
         c[0] += 1.0  # P3: publish
 
     def tap(self, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:

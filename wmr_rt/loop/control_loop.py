@@ -29,6 +29,7 @@ from wmr_rt.loop.scheduler import OVERRUN_LIMIT, FixedRateScheduler
 from wmr_rt.loop.stats import LoopStats
 
 Hook = Callable[[float, "ControlLoop"], None]
+_NAN = float("nan")
 
 
 class ControlLoop:
@@ -77,6 +78,11 @@ class ControlLoop:
         self.recorder_failed_at = float("nan")  # loop time [s] the loop first saw the recorder's failure
         self.stats: LoopStats | None = None  # the scheduler's accounting, for the telemetry
         self._t = 0.0
+        # [us] per wheel: the tick's start on the session's clock less the receive time of the encoder estimate the
+        # step used (FrameIO.rx_time; NaN for a tick called by hand, without the scheduler's clock, or before any
+        # estimate). A frame that arrived between the tick's start and its poll gives a small negative age.
+        self.feedback_age_right = _NAN
+        self.feedback_age_left = _NAN
 
     def on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
         """The frame handler the loop gives the I/O layer: the drives' decoder (:meth:`DriveIO.on_frame`)."""
@@ -108,8 +114,10 @@ class ControlLoop:
         ctrl = self.controller
         self._t = t
         clock = self._clock
+        start = _NAN
         if clock is not None:
-            gap = clock() - self._last_command
+            start = clock()
+            gap = start - self._last_command
             if gap > self.max_command_gap:  # noqa: PLR1730 - no max(): it allocates nothing new
                 self.max_command_gap = gap
             if gap > self.command_gap:  # the loop stalled: the drives have had no command for too long
@@ -120,6 +128,8 @@ class ControlLoop:
         self.ticks += 1.0
         right = drive.right
         left = drive.left
+        self.feedback_age_right = (start - right.rx_time) * 1e6
+        self.feedback_age_left = (start - left.rx_time) * 1e6
         stale = self.stale_ticks
         if right.age > stale or left.age > stale:
             return self._stop(status.STALE_FEEDBACK)
@@ -157,17 +167,26 @@ class ControlLoop:
         if tele is not None:  # _record, inlined: every tick of a logged run
             stats = self.stats
             if stats is not None:
-                tele.record_step(t, status.OK, stats.last_duration, stats.last_lateness)
+                tele.record_step(
+                    t,
+                    status.OK,
+                    stats.last_duration,
+                    stats.last_lateness,
+                    self.feedback_age_right,
+                    self.feedback_age_left,
+                )
             else:
-                tele.record_step(t, status.OK, 0.0, 0.0)
+                tele.record_step(t, status.OK, 0.0, 0.0, self.feedback_age_right, self.feedback_age_left)
         return status.OK
 
     def _record(self, tele: TelemetrySource, t: float, code: int) -> None:
         stats = self.stats
         if stats is not None:
-            tele.record_step(t, code, stats.last_duration, stats.last_lateness)
+            tele.record_step(
+                t, code, stats.last_duration, stats.last_lateness, self.feedback_age_right, self.feedback_age_left
+            )
         else:
-            tele.record_step(t, code, 0.0, 0.0)
+            tele.record_step(t, code, 0.0, 0.0, self.feedback_age_right, self.feedback_age_left)
 
     def run(
         self,
