@@ -57,11 +57,18 @@ class DriveEmulator:
         watchdog_timeout: float = 0.1,
         torques_period: float = 0.01,
         loop_rate: float = ODRIVE3_LOOP_RATE,
+        emit_at: Callable[[int, bytes, float], None] | None = None,
     ) -> None:
         """``loop_rate`` [Hz]: the drives' controller rate (a whole multiple of the control rate). With ``[controller]
         kind = "velocity"`` the axes are configured with its ``vel_limit``, as odrivetool would configure the
-        robot's drives; their gains come over the bus (bring-up's Set_Vel_Gains)."""
+        robot's drives; their gains come over the bus (bring-up's Set_Vel_Gains). ``emit_at(can_id, data, t)``: how a
+        frame reaches the robot with its arrival time off the profile's wire (the in-process bus's ``send_data``
+        with a timestamp); without it such frames go out through ``emit``, stamped by the bus."""
         self.scenario = sc
+        self._emit = emit
+        self._emit_at = emit_at
+        self.wire: Any = None  # a hardware profile's bus (hil.wire.CanWire), set up with the axes' clocks
+        self._t_emit = 0.0  # the emulator time an axis's frame is sent at (its own clock's instant, mapped back)
         robot = sc.robot
         self.h = sc.controller.period
         self.substeps = sc.sim.plant_substeps
@@ -123,7 +130,7 @@ class DriveEmulator:
             if not self.realistic
             else ODriveAxis(
                 _profile_axis(prof, w, version, heartbeat_period, watchdog_timeout, torques_period, encoder_period),
-                emit,
+                self._axis_emit,
             )
             for w in self.wheels
         ]
@@ -198,6 +205,7 @@ class DriveEmulator:
                         self.now = now
             if self.realistic:
                 self._advance_clocks(t)  # the axes on their own clocks; the plant's feedback is theirs already
+                self._wire_deliver(t)
             else:
                 self.publish_feedback()
                 right, left = self.axes
@@ -271,31 +279,65 @@ class DriveEmulator:
     # --- hardware profiles (hil.profiles): every drive cycle, the drives on their own clocks --------------------
 
     def _setup_profile_timing(self) -> None:
-        """The drives' own clocks (phase and drift drawn from the profile's seed) and, with a bus profile, the wire
-        (:class:`hil.wire.CanWire`) between the drives and the robot."""
+        """The drives' own clocks (:func:`hil.wire.drive_clocks`: a phase within the control period and a drift, drawn
+        from the profile's seed) and the wire (:class:`hil.wire.CanWire` at the profile's bit rate) between the drives
+        and the robot: every frame either way takes its time on it, by arbitration."""
+        from hil.wire import CanWire, drive_clocks
+
         prof = self.profile
-        self.wire: Any = None
-        # axis time = phase + rate * emulator time: each drive's oscillator (rate 1 + drift) and power-on phase
-        self._clock_phase = [0.0, 0.0]
-        self._clock_rate = [1.0, 1.0]
-        if prof.bus is not None:
-            import random
-
-            rng = random.Random(prof.bus.seed)
-            for i in range(2):
-                self._clock_phase[i] = rng.uniform(0.0, self.h)
-                self._clock_rate[i] = 1.0 + rng.uniform(-1.0, 1.0) * prof.bus.drift_ppm * 1e-6
+        bus = prof.bus
+        assert bus is not None
+        self.clocks = drive_clocks(bus.seed, 2, bus.drift_ppm, period=self.h)
+        self.wire = CanWire(bus.bitrate)
+        self._wire_next = math.inf  # the wire's next event (CanWire.next_event), kept here: one compare a cycle
         self._due = [0.0, 0.0]  # each axis's next cyclic message, in emulator time
+        self._advance_clocks(self.now)
 
-    def _local(self, i: int, t: float) -> float:
-        return self._clock_phase[i] + self._clock_rate[i] * t
-
-    def _advance_clocks(self, t: float) -> None:
-        """Each axis's watchdog and cyclic messages at emulator time ``t`` on its own clock; its next due instant."""
+    def _advance_clocks(self, t: float, every: bool = True) -> None:
+        """The axes' watchdogs and cyclic messages at emulator time ``t``, each on its own clock (``every`` false:
+        only the axes with a message due by ``t``); their next due instants in emulator time. Their frames go onto the
+        wire at ``t``. (:class:`hil.wire.DriveClock`'s ``local`` and ``global_``, inlined: this runs a few times a
+        control period.)"""
+        self._t_emit = t
+        due = self._due
         for i, axis in enumerate(self.axes):
-            axis.advance(self._local(i, t))
-            due = axis.next_due()
-            self._due[i] = (due - self._clock_phase[i]) / self._clock_rate[i] if due < math.inf else math.inf
+            if every or t >= due[i]:
+                clock = self.clocks[i]
+                axis.advance((t - clock.phase) * clock.rate)
+                nxt = axis.next_due()
+                due[i] = clock.phase + nxt / clock.rate if nxt < math.inf else math.inf
+        self._wire_next = self.wire.next_event()
+
+    def _axis_emit(self, can_id: int, data: bytes) -> None:
+        """An axis's frame onto the wire, ready at the instant it is sent (:attr:`_t_emit`)."""
+        wire = self.wire
+        if wire is None:  # during construction: the axes do not send then
+            self._emit(can_id, data)
+            return
+        wire.submit(self._t_emit, can_id, data, True)
+
+    def _to_robot(self, can_id: int, data: bytes, arrival: float) -> None:
+        """A frame off the wire to the robot, stamped with its arrival time where the bus takes one."""
+        if self._emit_at is not None:
+            self._emit_at(can_id, data, arrival)
+        else:
+            self._emit(can_id, data)
+
+    def _to_drives(self, can_id: int, data: bytes, is_remote: bool) -> None:
+        """A frame off the wire to the drives: the axis it addresses takes it now."""
+        right, left = self.axes
+        self._t_emit = self.wire.resolved  # its replies are sent now
+        if (can_id >> 5) & 0x3F == right.node_id:
+            right.on_frame(can_id, data, is_remote)
+        else:
+            left.on_frame(can_id, data, is_remote)
+
+    def _wire_deliver(self, t: float) -> None:
+        """The wire up to emulator time ``t``: every frame whose transmission ended by then reaches its side."""
+        wire = self.wire
+        # The cycles' summed instants may round a hair past the period's end: time never goes back on the wire.
+        wire.deliver(t if t > wire.resolved else wire.resolved, self._to_drives, self._to_robot)
+        self._wire_next = wire.next_event()
 
     def _advance_profile(self, limit: float) -> None:
         """A hardware profile: control periods until ``limit`` [s], each of :attr:`cycles` drive cycles and one step
@@ -338,8 +380,10 @@ class DriveEmulator:
                     tau = k * dt
                     right.motor_pos = pos_r + vel_r * tau
                     left.motor_pos = pos_l + vel_l * tau
+                if t >= self._wire_next:
+                    self._wire_deliver(t)
                 if t >= due[0] or t >= due[1]:
-                    self._advance_clocks(t)
+                    self._advance_clocks(t, False)
             step(sum_r * k_right, sum_l * k_left, h)
             right.motor_pos = to_right * p.theta_right  # set_feedback (with an encoder model), inlined
             right.motor_vel = to_right * p.w_right
@@ -353,6 +397,11 @@ class DriveEmulator:
         the sender's own buffer, see :meth:`PythonCanPort.direct`)."""
         self._acquire()
         try:
+            wire = self.wire
+            if wire is not None:  # a profile's bus: the frame takes its time on the wire first (_to_drives)
+                wire.submit(self.now, can_id, data, False, remote=is_remote)
+                self._wire_next = wire.next_event()
+                return
             right, left = self.axes
             # The first axis the frame addresses takes it (ODriveAxis.on_frame answers False for another node).
             if (can_id >> 5) & 0x3F == right.node_id:

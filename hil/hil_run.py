@@ -494,7 +494,10 @@ def _emulator(
     """The emulated drives and plant on ``bus``; with ``faults``, behind a :class:`~hil.faults.FaultInjector`."""
     port = PythonCanPort(bus)
     if not faults:
-        emu = DriveEmulator(sc, port.emit, version=version, watchdog_timeout=watchdog)
+        # A profile's wire stamps each frame with its arrival (the in-process bus's send_data takes a timestamp).
+        emu = DriveEmulator(
+            sc, port.emit, version=version, watchdog_timeout=watchdog, emit_at=getattr(bus, "send_data", None)
+        )
         port.emulator = emu
         return port, emu, None
     inj = FaultInjector(faults, port.emit)

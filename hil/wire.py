@@ -28,10 +28,11 @@ a phase (the global time of the drive's local 0) and a drift in ppm. ODrive v3.6
 
 from __future__ import annotations
 
-import heapq
+import math
 import random
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from typing import Any
 
 CRC15_POLY = 0x4599
 #: CRC delimiter, ACK slot, ACK delimiter, EOF (7), intermission (3).
@@ -180,9 +181,83 @@ def frame_bits(
 ) -> int:
     """The bits a CAN 2.0 data or remote frame takes on the wire: SOF..CRC with the stuff bits actually inserted for
     these bits, then CRC delimiter, ACK slot and delimiter, EOF and the intermission (see the module's docstring).
-    ``dlc``: a remote frame's DLC (default 0; a data frame's is its payload's length)."""
+    ``dlc``: a remote frame's DLC (default 0; a data frame's is its payload's length). A standard data frame takes
+    :func:`data_frame_bits` (the same number, a byte at a time); the rest :func:`frame_bits_reference`."""
+    if not (extended or remote or dlc is not None) and 0 <= can_id <= 0x7FF and len(data) <= 8:
+        return data_frame_bits(can_id, data)
+    return frame_bits_reference(can_id, data, extended, remote, dlc)
+
+
+def frame_bits_reference(
+    can_id: int,
+    data: bytes | bytearray | memoryview,
+    extended: bool = False,
+    remote: bool = False,
+    dlc: int | None = None,
+) -> int:
+    """:func:`frame_bits` from the whole unstuffed sequence as one integer (the reference the fast path is tested
+    against)."""
     bits, n = unstuffed_sequence(can_id, data, extended, remote, dlc)
     return n + stuff_count(bits, n) + TAIL_BITS
+
+
+#: Per (11-bit id, DLC) of a data frame: the CRC register, the stuffing state and the stuff bits after its 19 header
+#: bits (SOF, id, RTR, IDE, r0, DLC), made on first use.
+_HEADERS: dict[int, tuple[int, int, int]] = {}
+
+
+def _header_state(can_id: int, n: int) -> tuple[int, int, int]:
+    bits = ((can_id << 1) << 2) << 4 | n  # SOF 0, id, RTR 0, IDE 0, r0 0, DLC
+    crc = 0
+    level, count, stuffed = -1, 0, 0
+    for i in range(18, -1, -1):
+        b = (bits >> i) & 1
+        nxt = b ^ (crc >> 14)
+        crc = (crc << 1) & 0x7FFF
+        if nxt:
+            crc ^= CRC15_POLY
+        if b == level:
+            count += 1
+        else:
+            level, count = b, 1
+        if count == 5:
+            stuffed += 1
+            level, count = 1 - level, 1
+    return crc, 2 * (count - 1) + level, stuffed
+
+
+def data_frame_bits(can_id: int, data: bytes | bytearray | memoryview) -> int:
+    """:func:`frame_bits` of a standard (11-bit) data frame: the header's CRC and stuffing state cached per id and
+    length, then the payload a byte at a time through the CRC and stuffing tables, then the CRC's 15 bits."""
+    n = len(data)
+    key = (can_id << 4) | n
+    head = _HEADERS.get(key)
+    if head is None:
+        head = _HEADERS[key] = _header_state(can_id, n)
+    crc, state, stuffed = head
+    crc_table = _CRC_TABLE
+    stuff = _STUFF
+    for byte in data:
+        crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) ^ byte) & 0xFF]
+        state, k = stuff[(state << 8) | byte]
+        stuffed += k
+    # The CRC's 15 bits: its top 8 through the table, the last 7 one at a time.
+    state, k = stuff[(state << 8) | (crc >> 7)]
+    stuffed += k
+    level = state & 1
+    count = (state >> 1) + 1
+    i = 6
+    while i >= 0:
+        b = (crc >> i) & 1
+        if b == level:
+            count += 1
+        else:
+            level, count = b, 1
+        if count == 5:
+            stuffed += 1
+            level, count = 1 - level, 1
+        i -= 1
+    return 19 + 8 * n + 15 + stuffed + TAIL_BITS
 
 
 def stuffed_sequence(bits: int, n: int) -> list[int]:
@@ -232,20 +307,14 @@ def worst_case_bits(dlc: int, extended: bool = False) -> int:
     return 8 * dlc + g + TAIL_BITS + (g + 8 * dlc - 1) // 4
 
 
-@dataclass(order=True)
-class _Frame:
-    key: tuple[float, int] = field(compare=True)  # (ready time, submission number) or (id, submission number)
-    t_ready: float = field(compare=False)
-    can_id: int = field(compare=False)
-    data: bytes = field(compare=False)
-    to_robot: bool = field(compare=False)
-    remote: bool = field(compare=False)
-    duration: float = field(compare=False)
-    bits: int = field(compare=False)
-
-
 class CanWire:
     """One classical CAN bus at ``bitrate`` [bit/s], resolved in simulated time (see the module's docstring).
+
+    **Senders.** Each node transmits its own frames in the order it queued them (the robot's SocketCAN queue is a
+    FIFO, and a node's controller has one frame in arbitration at a time); arbitration picks the lowest identifier
+    among the nodes' first frames. So the robot's Set_Controller_Mode, queued before its Set_Axis_State, reaches the
+    drive first although its identifier is higher. A frame's sender is the robot (``to_robot`` false) or, for a
+    drive's frame, its node id (the identifier's upper six bits), unless ``sender`` says otherwise.
 
     Causality: :meth:`deliver` may only be called with non-decreasing times, and it only starts transmissions whose
     start time is at or before its ``t``; a transmission it starts is final. A frame submitted with a ready time
@@ -258,12 +327,13 @@ class CanWire:
             raise ValueError(f"bitrate must be > 0 bit/s, got {bitrate}")
         self.bitrate = float(bitrate)
         self._bit_time = 1.0 / self.bitrate
-        self._pending: list[_Frame] = []  # by (ready time, submission): not yet ready at the bus's idle time
-        self._ready: list[_Frame] = []  # by (id, submission): ready, waiting for the bus
-        self._on_wire: _Frame | None = None
+        # Each sender's frames not yet on the wire, in its own order: [t_ready, can_id, data, to_robot, remote,
+        # duration, bits] lists (no object per frame beyond the list).
+        self._queues: dict[int, deque[list[Any]]] = {}
+        self._waiting = 0  # frames in the queues
+        self._on_wire: list[Any] | None = None
         self._wire_end = 0.0
         self._idle_from = 0.0  # the bus is idle from here on (the end of the last transmission)
-        self._seq = 0
         self.resolved = 0.0  # the last deliver()'s t
         self.frames = 0  # frames delivered
         self.bits = 0  # their bits on the wire
@@ -280,33 +350,50 @@ class CanWire:
         remote: bool = False,
         dlc: int | None = None,
         extended: bool = False,
+        sender: int | None = None,
     ) -> None:
         """A frame ready to send from ``t_ready`` [s] (a copy of ``data`` is kept); ``to_robot``: from a drive to the
-        robot, else from the robot to the drives. ``remote``: an RTR frame of ``dlc`` (default 0)."""
+        robot, else from the robot to the drives. ``remote``: an RTR frame of ``dlc`` (default 0). ``sender``: the
+        transmitting node's queue (default: see the class docstring)."""
         if t_ready < self.resolved:
             t_ready = self.resolved
             self.late_submissions += 1
-        payload = b"" if remote else bytes(data)
-        bits = frame_bits(can_id, payload, extended, remote, dlc)
-        self._seq += 1
-        f = _Frame((t_ready, self._seq), t_ready, can_id, payload, to_robot, remote, bits * self._bit_time, bits)
-        heapq.heappush(self._pending, f)
+        if remote or extended or dlc is not None:
+            payload = b"" if remote else bytes(data)
+            bits = frame_bits(can_id, payload, extended, remote, dlc)
+        else:  # the common case: a standard data frame (frame_bits' own fast path, without the call between)
+            payload = bytes(data)
+            bits = data_frame_bits(can_id, payload)
+        if sender is None:
+            sender = (can_id >> 5) & 0x3F if to_robot else -1
+        q = self._queues.get(sender)
+        if q is None:
+            q = self._queues[sender] = deque()
+        q.append([t_ready, can_id, payload, to_robot, remote, bits * self._bit_time, bits])
+        self._waiting += 1
 
     @property
     def queued(self) -> int:
         """Frames submitted and not yet delivered (on the wire included)."""
-        return len(self._pending) + len(self._ready) + (self._on_wire is not None)
+        return self._waiting + (self._on_wire is not None)
+
+    def _earliest(self) -> float:
+        """The earliest ready time among the senders' first frames (inf: none)."""
+        t = math.inf
+        for q in self._queues.values():
+            if q and q[0][0] < t:
+                t = q[0][0]
+        return t
 
     def next_event(self) -> float:
         """The next time something happens on the bus: the end of the frame on the wire, or the start of the next
         transmission (inf when nothing is queued)."""
         if self._on_wire is not None:
             return self._wire_end
-        if self._ready:
-            return self._idle_from
-        if self._pending:
-            return max(self._idle_from, self._pending[0].t_ready)
-        return float("inf")
+        if not self._waiting:
+            return math.inf
+        t = self._earliest()
+        return t if t > self._idle_from else self._idle_from
 
     def deliver(
         self,
@@ -319,10 +406,9 @@ class CanWire:
         if t < self.resolved:
             raise ValueError(f"deliver({t!r}) after deliver({self.resolved!r}): time must not go back")
         self.resolved = t
-        pending = self._pending
-        ready = self._ready
+        queues = self._queues
+        f = self._on_wire
         while True:
-            f = self._on_wire
             if f is not None:
                 end = self._wire_end
                 if end > t:
@@ -330,29 +416,38 @@ class CanWire:
                 self._on_wire = None
                 self._idle_from = end
                 self.frames += 1
-                self.bits += f.bits
-                if f.to_robot:
-                    to_robot(f.can_id, f.data, end)
+                self.bits += f[6]
+                if f[3]:
+                    to_robot(f[1], f[2], end)
                 else:
-                    to_drives(f.can_id, f.data, f.remote)
-            if ready:
-                start = self._idle_from
-            elif pending:
-                start = max(self._idle_from, pending[0].t_ready)
-            else:
+                    to_drives(f[1], f[2], f[4])
+            if not self._waiting:
                 return
+            # The first frame to start: the earliest ready among the senders' first frames, not before the bus is
+            # idle; then arbitration among the first frames ready at that start (lowest id).
+            start = math.inf
+            for q in queues.values():
+                if q and q[0][0] < start:
+                    start = q[0][0]
+            idle = self._idle_from
+            start = max(start, idle)
             if start > t:
                 return
-            while pending and pending[0].t_ready <= start:
-                g = heapq.heappop(pending)
-                g.key = (g.can_id, g.key[1])
-                heapq.heappush(ready, g)
-            f = heapq.heappop(ready)
-            wait = start - f.t_ready
+            best: deque[list[Any]] | None = None
+            best_id = 1 << 30
+            for q in queues.values():
+                if q:
+                    head = q[0]
+                    if head[0] <= start and head[1] < best_id:
+                        best, best_id = q, head[1]
+            assert best is not None
+            f = best.popleft()
+            self._waiting -= 1
+            wait = start - f[0]
             self.max_queueing_delay = max(self.max_queueing_delay, wait)
-            self.busy_time += f.duration
+            self.busy_time += f[5]
             self._on_wire = f
-            self._wire_end = start + f.duration
+            self._wire_end = start + f[5]
 
     def load(self, elapsed: float) -> float:
         """The bus load over ``elapsed`` seconds: :attr:`busy_time` / ``elapsed``."""
