@@ -34,16 +34,26 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+from firmware_model import endpoints
 from wmr_rt.drive.odrive_can import (
     ADC_VOLTAGE_05,
+    BROADCAST_NODE_ID,
     BUS_VOLTAGE_CURRENT,
     ENCODER_ESTIMATES,
+    GET_IQ,
+    GET_POWERS_06,
+    GET_TEMPERATURE_06,
     GET_TORQUES_06,
     GET_VERSION_06,
     INPUT_TORQUE,
     INPUT_VEL,
+    REBOOT_ACTION_REBOOT,
+    REBOOT_ACTION_SAVE,
+    SDO_READ,
+    SDO_WRITE,
+    SET_AXIS_NODE_ID_05,
     SET_AXIS_STATE,
     SET_CONTROLLER_MODE,
     SET_LIMITS,
@@ -57,6 +67,10 @@ from wmr_rt.drive.odrive_can import (
     Profile,
     Version,
     arbitration_id,
+    decode_address,
+    decode_sdo,
+    encode_address,
+    encode_sdo,
     profile,
 )
 
@@ -89,6 +103,13 @@ ODRIVE_DEFAULT_CPR = 8192
 #: ODrive's default encoder PLL bandwidth [rad/s] (encoder.config.bandwidth, 0.5.6 encoder.hpp).
 DEFAULT_PLL_BANDWIDTH = 1000.0
 
+#: ODrive's default torque constant [N m/A] (motor.config.torque_constant = 0.04, 0.5.6 motor.hpp; "8.27 / Kv").
+DEFAULT_TORQUE_CONSTANT = 0.04
+
+#: The emulated ODrives' serial numbers when the configuration names none: this base plus the node id (48 bits, as
+#: the Address message carries them; the prefix spells "WMR" in ASCII, so they are not mistaken for real ones).
+DEFAULT_SERIAL_BASE = 0x574D_5200_0000
+
 #: The firmware's anti-windup: while the PI's torque is clamped, ``vel_integrator_torque_ *= 0.99f`` every cycle
 #: (controller.cpp, 0.5.6); 0.99 rounded to f32, as the firmware multiplies by it.
 ANTI_WINDUP_DECAY: float = struct.unpack("<f", struct.pack("<f", 0.99))[0]
@@ -104,7 +125,20 @@ class AxisConfig:
     heartbeat_period: float = 0.1  # [s]; 0 disables
     encoder_period: float = 0.001  # [s]; 0 disables
     torques_period: float = 0.0  # [s] cyclic Get_Torques (0.6: torques_msg_rate_ms); 0 disables
-    watchdog_timeout: float = 0.0  # [s]; 0 disables
+    # [s] axis.config.watchdog_timeout (the vendor's default 0); with enable_watchdog None (the default), the
+    # watchdog is on when this is > 0, so a harness that states a timeout gets it
+    watchdog_timeout: float = 0.0
+    # axis.config.enable_watchdog (the vendor's default False); None: on when watchdog_timeout > 0
+    enable_watchdog: bool | None = None
+    # The saved configuration the drive powers up from (what odrivetool set and save_configuration() kept): a
+    # drive configured for torque control with PASSTHROUGH input, as the vendor's guides set it up. None: no mode
+    # configured (closed loop is then refused, as before a Set_Controller_Mode).
+    control_mode: int | None = int(ControlMode.TORQUE_CONTROL)  # controller.config.control_mode
+    input_mode: int | None = int(InputMode.PASSTHROUGH)  # controller.config.input_mode
+    startup_closed_loop_control: bool = False  # axis.config.startup_closed_loop_control: closed loop at power-up
+    serial_number: int = 0  # 48 bits (the Address message); 0: DEFAULT_SERIAL_BASE + node_id
+    torque_constant: float = DEFAULT_TORQUE_CONSTANT  # [N m/A] Get_Iq's currents = torque / this
+    ambient_temperature: float = 25.0  # [deg C] Get_Temperature's FET and motor readings without a thermal model
     firmware: tuple[int, int, int] = (0, 6, 10)  # reported by Get_Version (0.6)
     bus_voltage: float = 24.0  # [V]
     # Velocity control (the firmware's controller.config; Set_Vel_Gains and Set_Limits change them at run time).
@@ -135,8 +169,12 @@ class ODriveAxis:
     """One emulated axis on a CAN bus."""
 
     def __init__(self, cfg: AxisConfig, emit: Emit) -> None:
+        #: the saved configuration (the drive's flash): what reset() powers up from; Reboot's save action keeps
+        #: the live configuration (:attr:`cfg`, a copy: parameter writes and faults change that one) in it
+        self.saved = cfg
         self.cfg = cfg
         self.node_id = cfg.node_id
+        self.serial_number = cfg.serial_number or (DEFAULT_SERIAL_BASE + cfg.node_id)
         self.stuck_error = 0
         self.profile: Profile = profile(cfg.version)
         self.emit = emit
@@ -162,14 +200,24 @@ class ODriveAxis:
         self.reset()
 
     def reset(self) -> None:
-        """Power-on state: IDLE, no errors, no controller mode configured."""
+        """Power-on state from the saved configuration (:attr:`saved`): IDLE, no errors, the saved controller and
+        input mode, node id and watchdog; then closed loop at once if ``startup_closed_loop_control``."""
+        self._load_saved()
         self.now = 0.0
         self.state = AxisState.IDLE
         self.error = 0
         self.disarm_reason = 0
         self.procedure_result = PROCEDURE_SUCCESS
-        self.control_mode: int | None = None
-        self.input_mode: int | None = None
+        self.control_mode: int | None = self.saved.control_mode
+        self.input_mode: int | None = self.saved.input_mode
+        # Read by Get_Iq, Get_Temperature, Get_Powers and the endpoints; None: derived from the torque (iq, powers)
+        # or the ambient temperature (a motor or thermal model sets them instead).
+        self.iq_setpoint: float | None = None  # [A]
+        self.iq_measured: float | None = None  # [A]
+        self.fet_temperature: float | None = None  # [deg C]
+        self.motor_temperature: float | None = None  # [deg C]
+        self.electrical_power: float | None = None  # [W]
+        self.mechanical_power: float | None = None  # [W]
         self.input_torque = 0.0  # last Set_Input_Torque (or Set_Input_Vel's feedforward), clamped [N m]
         self.input_vel = 0.0  # last Set_Input_Vel [rev/s]
         cfg = self.cfg
@@ -195,6 +243,80 @@ class ODriveAxis:
         self.frames_in = 0
         self.silent = False  # fault injection: stop talking (a dead node)
         self.stuck_error = 0  # fault injection: error bits Clear_Errors cannot clear (a hardware fault)
+        if self.saved.startup_closed_loop_control:
+            self._request_state(AxisState.CLOSED_LOOP_CONTROL)  # axis.config.startup_closed_loop_control
+
+    def _load_saved(self) -> None:
+        """The saved configuration into the live one (a copy, so a parameter write changes the live one only)."""
+        saved = self.saved
+        self.cfg = replace(saved)
+        self.watchdog_setting = saved.watchdog_timeout  # axis.config.watchdog_timeout [s]
+        enabled = saved.enable_watchdog
+        self.watchdog_enabled = saved.watchdog_timeout > 0.0 if enabled is None else enabled
+        self.configure_watchdog()
+        self.set_node_id(saved.node_id)
+
+    def configure_watchdog(self, timeout: float | None = None, enabled: bool | None = None) -> None:
+        """``axis.config.watchdog_timeout`` [s] and ``enable_watchdog``: the watchdog runs (``cfg.watchdog_timeout``,
+        what :meth:`advance` checks) when enabled with a timeout > 0."""
+        if timeout is not None and math.isfinite(timeout) and timeout >= 0.0:
+            self.watchdog_setting = timeout
+        if enabled is not None:
+            self.watchdog_enabled = enabled
+        self.cfg.watchdog_timeout = self.watchdog_setting if self.watchdog_enabled else 0.0
+        self.last_fed = getattr(self, "now", 0.0)
+
+    def set_node_id(self, node_id: int) -> None:
+        """``axis.config.can.node_id``: the axis answers on and sends from this node id from now on (0x3F, 0.6's
+        broadcast id: unaddressed). Out of range: ignored."""
+        if not 0 <= node_id <= BROADCAST_NODE_ID:
+            return
+        self.node_id = node_id
+        self.cfg.node_id = node_id
+        self.ids = {cmd: arbitration_id(node_id, cmd) for cmd in Cmd}
+        self._id_encoder = self.ids[Cmd.GET_ENCODER_ESTIMATES]
+        self._id_torques = self.ids[Cmd.GET_TORQUES]
+
+    # --- the readings a motor model may set (Get_Iq, Get_Temperature, Get_Powers, Get_Bus_Voltage_Current) ------
+
+    def iq(self) -> tuple[float, float]:
+        """(Iq_Setpoint, Iq_Measured) [A]: the attributes a motor model sets, else the torque target and the
+        applied torque over the configured torque constant (zero when disarmed)."""
+        kt = self.cfg.torque_constant
+        sp = self.iq_setpoint
+        meas = self.iq_measured
+        if sp is None:
+            sp = (self.torque_target if self.state == _CLOSED_LOOP else 0.0) / kt
+        if meas is None:
+            meas = self.torque / kt
+        return sp, meas
+
+    def temperatures(self) -> tuple[float, float]:
+        """(FET, motor) temperature [deg C]: the attributes a thermal model sets, else the ambient temperature."""
+        amb = self.cfg.ambient_temperature
+        fet = self.fet_temperature
+        mot = self.motor_temperature
+        return (amb if fet is None else fet), (amb if mot is None else mot)
+
+    def powers(self) -> tuple[float, float]:
+        """(electrical, mechanical) power [W]: the attributes a motor model sets, else the mechanical power
+        torque x speed (``2 pi vel`` rad/s) and a lossless drive's electrical power equal to it."""
+        mech = self.mechanical_power
+        if mech is None:
+            mech = self.torque * self.vel * 2.0 * math.pi
+        elec = self.electrical_power
+        return (mech if elec is None else elec), mech
+
+    @property
+    def bus_voltage(self) -> float:
+        """The DC bus voltage [V] (vbus_voltage)."""
+        return self.cfg.bus_voltage
+
+    @property
+    def bus_current(self) -> float:
+        """The DC bus current [A] (ibus): the electrical power over the bus voltage."""
+        v = self.cfg.bus_voltage
+        return self.powers()[0] / v if v > 0.0 else 0.0
 
     # --- plant side ---------------------------------------------------------------------------------------
 
@@ -370,6 +492,8 @@ class ODriveAxis:
     def on_frame(self, can_id: int, data: bytes | bytearray, is_remote: bool = False) -> bool:
         """Handle a frame from the bus; returns whether it was addressed to this axis."""
         if (can_id >> 5) & 0x3F != self.node_id:
+            if (can_id >> 5) & 0x3F == BROADCAST_NODE_ID:
+                return self._on_broadcast(can_id & 0x1F, data, is_remote)
             return False
         cmd = can_id & 0x1F
         self.frames_in += 1
@@ -410,16 +534,14 @@ class ODriveAxis:
             if request:
                 self._send_encoder()
         elif cmd == Cmd.SET_CONTROLLER_MODE and len(data) >= 8:
-            self.control_mode, self.input_mode = SET_CONTROLLER_MODE.unpack_from(data)
-            if self.control_mode != _VELOCITY_CONTROL:
-                self.vel_integrator_torque = 0.0  # the firmware resets it every cycle below velocity control
+            self.set_controller_mode(*SET_CONTROLLER_MODE.unpack_from(data))
         elif cmd == Cmd.SET_VEL_GAINS and len(data) >= 8:
             self.vel_gain, self.vel_integrator_gain = VEL_GAINS.unpack_from(data)
         elif cmd == Cmd.SET_LIMITS and len(data) >= 8:
             self.vel_limit, self.current_limit = SET_LIMITS.unpack_from(data)
         elif cmd == Cmd.GET_BUS_VOLTAGE_CURRENT:
             if request:
-                self._send(Cmd.GET_BUS_VOLTAGE_CURRENT, BUS_VOLTAGE_CURRENT.pack(self.cfg.bus_voltage, 0.0))
+                self._send(Cmd.GET_BUS_VOLTAGE_CURRENT, BUS_VOLTAGE_CURRENT.pack(self.bus_voltage, self.bus_current))
         elif cmd == Cmd.CLEAR_ERRORS:
             self.error = self.stuck_error
             self.disarm_reason = self.stuck_error
@@ -429,7 +551,131 @@ class ODriveAxis:
                 self._send(Cmd.GET_TORQUES, GET_TORQUES_06.pack(self.torque_target, self.torque))
             else:
                 self._send(Cmd.GET_TORQUES, ADC_VOLTAGE_05.pack(0.0) + bytes(4))
+        else:
+            self._on_other(cmd, data, request)
         return True
+
+    def _on_other(self, cmd: int, data: bytes | bytearray, request: bool) -> None:
+        """The commands no control loop sends (discovery, parameter access, the diagnostic Get_* messages, Reboot):
+        after every other branch of :meth:`on_frame`."""
+        v06 = self.profile.version is _V0_6
+        if cmd == Cmd.GET_IQ:
+            if request:
+                self._send(Cmd.GET_IQ, GET_IQ.pack(*self.iq()))
+        elif cmd == Cmd.RX_SDO:
+            if v06:
+                if len(data) >= 4:
+                    self._on_sdo(data)
+            elif request:  # 0.5: Get_Encoder_Error (no encoder error is emulated)
+                self._send(Cmd.RX_SDO, bytes(8))
+        elif cmd == Cmd.TX_SDO:
+            if not v06 and request:  # 0.5: Get_Sensorless_Error (no sensorless estimator is emulated)
+                self._send(Cmd.TX_SDO, bytes(8))
+        elif cmd == Cmd.ADDRESS:
+            if not v06:  # 0.5: Set_Axis_Node_ID
+                if len(data) >= 4:
+                    self.set_node_id(SET_AXIS_NODE_ID_05.unpack_from(data)[0])
+            else:
+                self._on_address(data, request)
+        elif cmd == Cmd.GET_TEMPERATURE:
+            if v06 and request:  # 0.5: Get_Sensorless_Estimates, not emulated
+                self._send(Cmd.GET_TEMPERATURE, GET_TEMPERATURE_06.pack(*self.temperatures()))
+        elif cmd == Cmd.GET_POWERS:
+            if v06 and request:  # 0.5: Get_Controller_Error, not emulated
+                self._send(Cmd.GET_POWERS, GET_POWERS_06.pack(*self.powers()))
+        elif cmd == Cmd.REBOOT:
+            action = data[0] if v06 and len(data) >= 1 else REBOOT_ACTION_REBOOT
+            self._reboot(action)
+
+    def _on_broadcast(self, cmd: int, data: bytes | bytearray, is_remote: bool) -> bool:
+        """0.6: a frame to the broadcast node id 0x3F (every ODrive takes it): Address (discovery and addressing),
+        Reboot, Clear_Errors (ODrive's can_enumerate.py sends these three to 0x3F)."""
+        if self.profile.version is not _V0_6:
+            return False
+        if cmd == Cmd.ADDRESS:
+            self._on_address(data, is_remote or len(data) == 0)
+        elif cmd == Cmd.REBOOT:
+            self._reboot(data[0] if len(data) >= 1 else REBOOT_ACTION_REBOOT)
+        elif cmd == Cmd.CLEAR_ERRORS:
+            self.error = self.stuck_error
+            self.disarm_reason = self.stuck_error
+            self.procedure_result = PROCEDURE_SUCCESS
+        else:
+            return False
+        return True
+
+    def _on_address(self, data: bytes | bytearray, request: bool) -> None:
+        """0.6 Address: a request (RTR or empty) is answered with this ODrive's node id and serial number; a data
+        frame (node id + serial number) gives the ODrive with that serial number that node id, and an ODrive that
+        has the node id already vacates it (unaddressed, 0x3F), as ODrive's can_enumerate.py describes."""
+        if request:
+            self._send(Cmd.ADDRESS, encode_address(self.node_id, self.serial_number))
+            return
+        try:
+            node_id, serial = decode_address(data)
+        except ValueError:
+            return
+        if serial == self.serial_number:
+            self.set_node_id(node_id)
+        elif node_id == self.node_id and node_id != BROADCAST_NODE_ID:
+            self.set_node_id(BROADCAST_NODE_ID)
+
+    def _on_sdo(self, data: bytes | bytearray) -> None:
+        """0.6 RxSdo: read or write one endpoint of :mod:`firmware_model.endpoints`. A read is answered with TxSdo
+        (the value at byte 4, 4 bytes); a write is applied and, from firmware 0.6.11 on, confirmed with TxSdo
+        carrying the new value (the vendor example: "On firmware 0.6.11 or newer, the ODrive sends a confirmation
+        for write requests"). An unknown endpoint, a bad opcode or a short value gets no answer."""
+        opcode, endpoint_id, raw = decode_sdo(data)
+        ep = endpoints.ENDPOINTS.get(endpoint_id)
+        if ep is None:
+            return
+        if opcode == SDO_WRITE:
+            if not ep.writable:
+                return
+            try:
+                value = ep.unpack(raw)
+            except (ValueError, struct.error):
+                return
+            if isinstance(value, float) and not math.isfinite(value):
+                return
+            endpoints.WRITE[ep.path](self, value)
+            if self.cfg.firmware < (0, 6, 11):
+                return
+        elif opcode != SDO_READ:
+            return
+        value = endpoints.READ[ep.path](self)
+        self._send(Cmd.TX_SDO, encode_sdo(0, endpoint_id, ep.pack(value)))
+
+    def _reboot(self, action: int) -> None:
+        """Reboot (0x16): 0 reboots, 1 saves the live configuration (save_configuration(), which reboots on 0.6),
+        then the drive powers up from the saved configuration at the same instant; 2 (erase) is not emulated."""
+        if action == REBOOT_ACTION_SAVE:
+            wd, on = self.watchdog_setting, self.watchdog_enabled
+            self.saved = replace(self.cfg, watchdog_timeout=wd, enable_watchdog=on)
+            self.saved.control_mode = self.control_mode
+            self.saved.input_mode = self.input_mode
+        elif action != REBOOT_ACTION_REBOOT:
+            return
+        now, frames, silent, stuck = self.now, self.frames_in, self.silent, self.stuck_error
+        self.reset()
+        self.now = self.last_fed = self.next_heartbeat = self.next_encoder = self.next_torques = now
+        self.frames_in, self.silent, self.stuck_error = frames, silent, stuck
+        self.error = self.disarm_reason = stuck
+
+    def set_controller_mode(self, control_mode: int | None, input_mode: int | None) -> None:
+        """Set_Controller_Mode (and the controller.config endpoints)."""
+        self.control_mode, self.input_mode = control_mode, input_mode
+        if self.control_mode != _VELOCITY_CONTROL:
+            self.vel_integrator_torque = 0.0  # the firmware resets it every cycle below velocity control
+
+    def set_input_torque(self, tau: float) -> None:
+        """controller.input_torque (parameter access), clamped as Set_Input_Torque is."""
+        lim = self.cfg.torque_limit
+        self.input_torque = max(-lim, min(lim, tau))
+
+    def request_state(self, requested: int) -> None:
+        """axis0.requested_state (parameter access): as Set_Axis_State."""
+        self._request_state(requested)
 
     def inject_error(self, bits: int) -> None:
         """Fault injection: the axis detects a fault (``bits``, e.g. motor over-temperature) and disarms to IDLE,
@@ -438,7 +684,9 @@ class ODriveAxis:
         self._disarm(bits)
 
     def send_heartbeat(self) -> None:
-        """Send one Heartbeat now."""
+        """Send one Heartbeat now (0.6: none while unaddressed, node id 0x3F, as since firmware 0.6.9)."""
+        if self.node_id == BROADCAST_NODE_ID and self.profile.version is _V0_6:
+            return
         hb = Heartbeat(
             axis_error=self.error,
             axis_state=int(self.state),

@@ -28,14 +28,14 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from firmware_model.odrive_axis import ODRIVE3_LOOP_RATE, AxisConfig, ODriveAxis
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
 from wmr_rt.config.controller import WheelConfig
-from wmr_rt.drive.odrive_can import Version
+from wmr_rt.drive.odrive_can import BROADCAST_NODE_ID, Version
 from wmr_rt.loop.scheduler import FixedRateScheduler
 
 _TWO_PI = 2.0 * math.pi
@@ -53,11 +53,17 @@ class DriveEmulator:
         version: Version = Version.V0_6,
         encoder_period: float | None = None,
         heartbeat_period: float = 0.1,
-        watchdog_timeout: float = 0.1,
+        watchdog_timeout: float = 0.0,
         torques_period: float = 0.01,
         loop_rate: float = ODRIVE3_LOOP_RATE,
+        saved: Mapping[str, Any] | None = None,
     ) -> None:
-        """``loop_rate`` [Hz]: the drives' controller rate (a whole multiple of the control rate). With ``[controller]
+        """``watchdog_timeout`` [s]: the axes' watchdog (0, the vendor's default: off). ``saved``: fields of
+        :class:`~firmware_model.odrive_axis.AxisConfig` that replace the axes' saved configuration (e.g.
+        ``control_mode``, ``startup_closed_loop_control``; default: torque control with PASSTHROUGH input, as
+        odrivetool configures a drive for torque control).
+
+        ``loop_rate`` [Hz]: the drives' controller rate (a whole multiple of the control rate). With ``[controller]
         kind = "velocity"`` the axes are configured with its ``vel_limit``, as odrivetool would configure the
         robot's drives; their gains come over the bus (bring-up's Set_Vel_Gains)."""
         self.scenario = sc
@@ -98,6 +104,7 @@ class DriveEmulator:
                     loop_rate=loop_rate,
                     encoder_cpr=em.encoder_cpr,
                     pll_bandwidth=em.pll_bandwidth,
+                    **(saved or {}),
                 ),
                 emit,
             )
@@ -244,8 +251,12 @@ class DriveEmulator:
         try:
             right, left = self.axes
             # The first axis the frame addresses takes it (ODriveAxis.on_frame answers False for another node).
-            if (can_id >> 5) & 0x3F == right.node_id:
+            node = (can_id >> 5) & 0x3F
+            if node == right.node_id:
                 right.on_frame(can_id, data, is_remote)
+            elif node == BROADCAST_NODE_ID:  # 0.6: every ODrive takes it (discovery, addressing, reboot)
+                right.on_frame(can_id, data, is_remote)
+                left.on_frame(can_id, data, is_remote)
             else:
                 left.on_frame(can_id, data, is_remote)
         finally:

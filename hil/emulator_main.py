@@ -10,6 +10,15 @@ states and errors, frame counts) to ``--summary`` or stdout. With ``--lockstep S
 controller's (see :mod:`hil.lockstep_sync`; the controller side is :func:`hil.hil_run.run_lockstep_remote`): it
 prints ``LOCKSTEP vcan0 vcan1``, serves until the controller's FINISH, and can save the true pose of Pa at every
 period as an (n, 4) array [t, x, y, phi] with ``--truth``.
+
+The emulated drives are ODrives as odrivetool leaves them configured for torque control (their saved
+configuration: TORQUE_CONTROL, PASSTHROUGH input; ``--control-mode``, ``--startup-closed-loop``), with the vendor's
+defaults unless told otherwise: the watchdog off (axis.config.enable_watchdog = False), the heartbeat every
+100 ms (heartbeat_msg_rate_ms). ``--robot ROBOT.toml`` configures them as that robot's configuration states:
+its ``[drive] watchdog_timeout`` and ``protocol``, and encoder estimates at least twice per stale limit
+(``[drive] stale_periods`` control periods). They answer discovery (Address 0x06), parameter access (RxSdo
+0x04 / TxSdo 0x05, the endpoints of firmware_model/endpoints.py), Get_Iq, Get_Temperature, Get_Powers and
+Get_Bus_Voltage_Current besides the control loop's messages (docs/odrive-can.md, "What the emulator answers").
 """
 
 from __future__ import annotations
@@ -35,7 +44,8 @@ from hil.slcan_server import SlcanPty
 from wmr_rt.cli.args import duration_arg, nonnegative_seconds_arg
 from wmr_rt.cli.outputs import OutputError, check_writable
 from wmr_rt.config.loader import ConfigError
-from wmr_rt.drive.odrive_can import Version
+from wmr_rt.config.robot import load_robot_config
+from wmr_rt.drive.odrive_can import ControlMode, Version
 
 
 @contextlib.contextmanager
@@ -71,6 +81,20 @@ def spawned(*args: str, ready: str, new_session: bool = False) -> Iterator[tuple
 
 PROG = "python -m hil.emulator_main"
 
+#: Get_Encoder_Estimates' period over the slcan pty [s] unless told: python-can's slcan parses byte by byte through
+#: pyserial (~70 us per frame here), so 500 frames/s per axis keep its receive cost near 7 % of a 1 ms period, and
+#: a robot with wmr-rt's default stale limit (5 control periods of 1 ms) gets at least two estimates per limit.
+SLCAN_ENCODER_PERIOD = 0.002
+#: The heartbeat period [s]: ODrive's default heartbeat_msg_rate_ms (100).
+HEARTBEAT_PERIOD = 0.1
+#: The cyclic Get_Torques period [s] (0.6 only; torques_msg_rate_ms): the torque the drive applies, for the log.
+TORQUES_PERIOD = 0.01
+CONTROL_MODES = {"torque": int(ControlMode.TORQUE_CONTROL), "velocity": int(ControlMode.VELOCITY_CONTROL)}
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The module's docstring as written, and every option's default in its help."""
+
 
 @dataclass(frozen=True)
 class Prepared:
@@ -80,13 +104,25 @@ class Prepared:
     scenario: Scenario
     faults: tuple[FaultSpec, ...]
     version: Version
+    watchdog: float
+    encoder_period: float | None  # None: the transport's default (see build_parser)
+    saved: dict[str, Any]
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The emulator's argument parser."""
-    ap = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario", default="paper-multi", help="a shipped scenario or a TOML file (paper-multi)")
-    ap.add_argument("--protocol", choices=("0.5", "0.6"), default="0.6")
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=_HelpFormatter)
+    ap.add_argument("--scenario", default="paper-multi", help="a shipped scenario or a TOML file")
+    ap.add_argument(
+        "--protocol", choices=("0.5", "0.6"), default=None, help="CAN Simple version (None: 0.6, or --robot's)"
+    )
+    ap.add_argument(
+        "--robot",
+        metavar="ROBOT.toml",
+        default=None,
+        help="configure the drives as this robot configuration states: its [drive] watchdog_timeout and protocol, "
+        "and an encoder period of at most half its stale limit ([drive] stale_periods x [controller] period)",
+    )
     where = ap.add_mutually_exclusive_group(required=True)
     where.add_argument("--slcan-pty", action="store_true", help="present an slcan adapter on a pseudo-terminal")
     where.add_argument("--socketcan", metavar="CHANNEL", help="join a SocketCAN interface (vcan0)")
@@ -100,15 +136,39 @@ def build_parser() -> argparse.ArgumentParser:
         "kinds: " + ", ".join(KINDS),
     )
     ap.add_argument("--truth", default=None, help="lockstep: save the true pose at every period here (.npy)")
-    ap.add_argument("--summary", default=None, help="write the JSON summary here at exit")
-    ap.add_argument("--watchdog", type=nonnegative_seconds_arg, default=0.1, help="axis watchdog timeout [s] (0: off)")
+    ap.add_argument("--summary", default=None, help="write the JSON summary here at exit (None: stdout)")
+    ap.add_argument(
+        "--watchdog",
+        type=nonnegative_seconds_arg,
+        default=None,
+        help="axis watchdog timeout [s], 0: off (None: off, the vendor's default axis.config.enable_watchdog = "
+        "False, watchdog_timeout 0; or --robot's [drive] watchdog_timeout)",
+    )
     ap.add_argument(
         "--encoder-period",
         type=duration_arg,
         default=None,
-        help="Get_Encoder_Estimates period [s] (default: the control period; 5 ms with --slcan-pty: "
-        "python-can's slcan parses byte by byte through pyserial, ~70 us per frame here, so 400 frames/s keep "
-        "its receive cost near 3 %% of a 1 ms period)",
+        help=f"Get_Encoder_Estimates period [s] (None: the control period; {SLCAN_ENCODER_PERIOD * 1e3:g} ms with "
+        "--slcan-pty: python-can's slcan parses byte by byte through pyserial, ~70 us per frame here; with "
+        "--robot, at most half its stale limit)",
+    )
+    ap.add_argument("--heartbeat-period", type=duration_arg, default=HEARTBEAT_PERIOD, help="Heartbeat period [s]")
+    ap.add_argument(
+        "--torques-period",
+        type=nonnegative_seconds_arg,
+        default=TORQUES_PERIOD,
+        help="cyclic Get_Torques period [s] (0.6), 0: off",
+    )
+    ap.add_argument(
+        "--control-mode",
+        choices=tuple(CONTROL_MODES),
+        default="torque",
+        help="the drives' saved controller.config.control_mode (input mode PASSTHROUGH)",
+    )
+    ap.add_argument(
+        "--startup-closed-loop",
+        action="store_true",
+        help="the drives' saved axis.config.startup_closed_loop_control: closed loop at power-up",
     )
     ap.add_argument(
         "--check", action="store_true", help="validate the arguments, the scenario and the faults, then exit"
@@ -132,7 +192,21 @@ def prepare(argv: Sequence[str] | None = None) -> Prepared:
         check_writable(args.truth if args.truth.endswith(".npy") else f"{args.truth}.npy", "--truth file")
     if args.summary:
         check_writable(args.summary, "--summary file")
-    return Prepared(args, sc, faults, Version(args.protocol))
+    protocol, watchdog, encoder = "0.6", 0.0, args.encoder_period
+    if args.robot:
+        robot = load_robot_config(args.robot)
+        protocol, watchdog = robot.drive.protocol, robot.drive.watchdog_timeout
+        if encoder is None:
+            encoder = max(1, robot.drive.stale_periods // 2) * robot.controller.period
+    if args.protocol is not None:
+        protocol = args.protocol
+    if args.watchdog is not None:
+        watchdog = args.watchdog
+    saved: dict[str, Any] = {
+        "control_mode": CONTROL_MODES[args.control_mode],
+        "startup_closed_loop_control": args.startup_closed_loop,
+    }
+    return Prepared(args, sc, faults, Version(protocol), watchdog, encoder, saved)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -152,8 +226,23 @@ def _open_error(what: str, exc: Exception) -> OutputError:
     return OutputError(f"cannot open {what}: {exc}")
 
 
+def _drives(prep: Prepared, emit: Emit, encoder_period: float | None) -> DriveEmulator:
+    """The plant and the two drives as the command line configures them."""
+    args = prep.args
+    return DriveEmulator(
+        prep.scenario,
+        emit,
+        version=prep.version,
+        watchdog_timeout=prep.watchdog,
+        encoder_period=encoder_period,
+        heartbeat_period=args.heartbeat_period,
+        torques_period=args.torques_period,
+        saved=prep.saved,
+    )
+
+
 def _run(prep: Prepared) -> int:
-    args, sc, faults, version = prep.args, prep.scenario, prep.faults, prep.version
+    args, faults = prep.args, prep.faults
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -162,15 +251,15 @@ def _run(prep: Prepared) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     if args.lockstep:
-        return _lockstep(args, sc, version, faults)
+        return _lockstep(prep)
     if args.slcan_pty:
         try:
             pty = SlcanPty()
         except OSError as exc:
             raise _open_error("a pseudo-terminal", exc) from None
-        enc = 0.005 if args.encoder_period is None else args.encoder_period
+        enc = SLCAN_ENCODER_PERIOD if prep.encoder_period is None else prep.encoder_period
         emit, inj = _faulty(faults, pty.emit)
-        emu = DriveEmulator(sc, emit, version=version, watchdog_timeout=args.watchdog, encoder_period=enc)
+        emu = _drives(prep, emit, enc)
         pty.sink = _attach(inj, emu).on_frame
         pump = pty.pump
         print(f"SLCAN_PTY {pty.path}", flush=True)
@@ -182,9 +271,7 @@ def _run(prep: Prepared) -> int:
         bus = _socketcan(args.socketcan)
         port = PythonCanPort(bus)
         emit, inj = _faulty(faults, port.emit)
-        emu = DriveEmulator(
-            sc, emit, version=version, watchdog_timeout=args.watchdog, encoder_period=args.encoder_period
-        )
+        emu = _drives(prep, emit, prep.encoder_period)
         port.emulator = _attach(inj, emu)  # type: ignore[assignment]
         pump = port.pump
         print(f"SOCKETCAN {args.socketcan}", flush=True)
@@ -250,11 +337,12 @@ def _write_summary(path: str | None, emu: DriveEmulator, counts: dict[str, objec
         print(text, flush=True)
 
 
-def _lockstep(args: argparse.Namespace, sc: Scenario, version: Version, faults: tuple[FaultSpec, ...]) -> int:
+def _lockstep(prep: Prepared) -> int:
     import numpy as np
 
     from hil.lockstep_sync import LockstepError, serve
 
+    args, faults = prep.args, prep.faults
     control = _socketcan(args.socketcan)
     try:
         sync = _socketcan(args.lockstep)
@@ -264,9 +352,7 @@ def _lockstep(args: argparse.Namespace, sc: Scenario, version: Version, faults: 
     try:
         port = PythonCanPort(control)
         emit, inj = _faulty(faults, port.emit)
-        emu = DriveEmulator(
-            sc, emit, version=version, watchdog_timeout=args.watchdog, encoder_period=args.encoder_period
-        )
+        emu = _drives(prep, emit, prep.encoder_period)
         target = _attach(inj, emu)
         port.emulator = target  # type: ignore[assignment]
         print(f"LOCKSTEP {args.socketcan} {args.lockstep}", flush=True)

@@ -98,7 +98,9 @@ class _LocalEmulator:
         self.port.pump()
 
 
-#: The emulated drives' watchdog timeout [s] unless a harness sets its own (hil.emulator's default).
+#: The robot config's ``[drive] watchdog_timeout`` [s] for the harness's own runs, unless a harness sets its own; the
+#: emulated drives are configured to match the robot config they run against (their own default, the vendor's, is
+#: off).
 EMULATOR_WATCHDOG = 0.1
 
 #: The lockstep in-process pair's receive rings, in blocks of 256 frames: 512 slots, so 256 frames may wait. In
@@ -312,7 +314,8 @@ def run_lockstep(
     ``[log] on_failure``; ``log``: the session's lines as they happen (bring-up, the stop, shutdown)."""
     faults = sc.faults if faults is None else faults
     bus_robot, bus_emu = buses or inprocess_buses(blocks=LOCKSTEP_RING_BLOCKS)
-    port, emu, inj = _emulator(sc, bus_emu, emulator_version or version, 0.1, faults)
+    # The drives' watchdog as the session's robot config states it (_config's default, EMULATOR_WATCHDOG).
+    port, emu, inj = _emulator(sc, bus_emu, emulator_version or version, EMULATOR_WATCHDOG, faults)
     # On the in-process pair: the robot's frames reach the emulator at their send (the same order), nothing to pump.
     direct = port.direct()
     if setup is not None:
@@ -408,8 +411,18 @@ def run_realtime(
     real-time set-up (SCHED_FIFO, affinity, mlockall), ``spin``: its busy-wait before each deadline [s];
     ``command_gap``: the loop's limit on the time between two torque commands [s] (default: half the watchdog)."""
     faults = sc.faults if faults is None else faults
+    cfg = _config(
+        sc,
+        duration,
+        version,
+        stale_periods,
+        max_consecutive_overruns,
+        watchdog=watchdog_timeout,
+        command_gap=command_gap,
+    )
     bus_robot, bus_emu = buses or virtual_buses()
-    port, emu, inj = _emulator(sc, bus_emu, version, watchdog_timeout, faults)
+    # The emulated drives configured as the robot config states its drives (their watchdog).
+    port, emu, inj = _emulator(sc, bus_emu, version, cfg.drive.watchdog_timeout, faults)
     if inj is not None and any(f.kind == "bus_off" for f in faults):
         bus_robot = inj.robot_bus = FaultyBus(bus_robot)
     rt_emu = RealtimeEmulator(inj or emu, port.pump)  # type: ignore[arg-type]
@@ -434,15 +447,6 @@ def run_realtime(
         timeouts=timeouts or Timeouts(),
         channel="virtual",
         metadata_files=_scenario_files(sc),
-    )
-    cfg = _config(
-        sc,
-        duration,
-        version,
-        stale_periods,
-        max_consecutive_overruns,
-        watchdog=watchdog_timeout,
-        command_gap=command_gap,
     )
     if rt is not None or spin:
         req = rt or RtRequest()

@@ -134,7 +134,8 @@ def test_requests_and_version(version: Version) -> None:
 
 
 def test_invalid_state_request() -> None:
-    axis, _ = _axis(Version.V0_5)
+    # A drive whose saved configuration has no controller mode (the emulator's default has torque control).
+    axis, _ = _axis(Version.V0_5, control_mode=None, input_mode=None)
     axis.on_frame(arbitration_id(3, Cmd.SET_AXIS_STATE), SET_AXIS_STATE.pack(AxisState.CLOSED_LOOP_CONTROL))
     assert axis.state.name == "IDLE" and axis.error & AxisError05.INVALID_STATE  # no controller mode yet
     axis6, _ = _axis(Version.V0_6)

@@ -37,16 +37,39 @@ class Cmd(IntEnum):
     HEARTBEAT = 0x01
     ESTOP = 0x02
     GET_ERROR = 0x03  # 0.5: Get_Motor_Error
+    RX_SDO = 0x04  # 0.6 only (0.5: Get_Encoder_Error)
+    TX_SDO = 0x05  # 0.6 only (0.5: Get_Sensorless_Error)
+    ADDRESS = 0x06  # 0.6 (0.5: Set_Axis_Node_ID)
     SET_AXIS_STATE = 0x07
     GET_ENCODER_ESTIMATES = 0x09
     SET_CONTROLLER_MODE = 0x0B
     SET_INPUT_VEL = 0x0D
     SET_INPUT_TORQUE = 0x0E
     SET_LIMITS = 0x0F
+    GET_IQ = 0x14
+    GET_TEMPERATURE = 0x15  # 0.6 only (0.5: Get_Sensorless_Estimates)
+    REBOOT = 0x16
     GET_BUS_VOLTAGE_CURRENT = 0x17
     CLEAR_ERRORS = 0x18
     SET_VEL_GAINS = 0x1B
     GET_TORQUES = 0x1C  # 0.5: Get_ADC_Voltage
+    GET_POWERS = 0x1D  # 0.6 only (0.5: Get_Controller_Error)
+
+
+#: The 0.5 names of the command ids whose meaning changed in 0.6 (0.5.6 can_simple.hpp, the 0.5.6 DBC).
+NAMES_05 = {
+    0x03: "Get_Motor_Error",
+    0x04: "Get_Encoder_Error",
+    0x05: "Get_Sensorless_Error",
+    0x06: "Set_Axis_Node_ID",
+    0x15: "Get_Sensorless_Estimates",
+    0x1C: "Get_ADC_Voltage",
+    0x1D: "Get_Controller_Error",
+}
+
+#: 0.6: the node id that addresses every ODrive on the bus, and the node id of an ODrive that has none yet
+#: (unaddressed; ODrive's can_enumerate.py: ``BROADCAST_NODE_ID = 0x3f``, ``MAX_NODE_ID = 0x3e``).
+BROADCAST_NODE_ID = 0x3F
 
 
 class AxisState(IntEnum):
@@ -185,6 +208,60 @@ GET_TORQUES_06 = struct.Struct("<ff")
 ADC_VOLTAGE_05 = struct.Struct("<f")
 #: 0.6 Get_Version (0x00): protocol, hw major/minor/variant, fw major/minor/revision/unreleased (u8 each).
 GET_VERSION_06 = struct.Struct("<8B")
+#: Get_Iq (0x14, both versions): Iq_Setpoint f32 [A], Iq_Measured f32 [A].
+GET_IQ = struct.Struct("<ff")
+#: 0.6 Get_Temperature (0x15): FET_Temperature f32 [deg C], Motor_Temperature f32 [deg C].
+GET_TEMPERATURE_06 = struct.Struct("<ff")
+#: 0.6 Get_Powers (0x1D, 0.6.9+): Electrical_Power f32 [W], Mechanical_Power f32 [W].
+GET_POWERS_06 = struct.Struct("<ff")
+#: 0.6 Reboot (0x16): Action u8 (0 reboot, 1 save_configuration, 2 erase_configuration); 0.5: no payload.
+REBOOT_06 = struct.Struct("<B")
+REBOOT_ACTION_REBOOT = 0
+REBOOT_ACTION_SAVE = 1
+REBOOT_ACTION_ERASE = 2
+#: 0.5 Set_Axis_Node_ID (0x06): Axis_Node_ID u32.
+SET_AXIS_NODE_ID_05 = struct.Struct("<I")
+#: 0.6 RxSdo (0x04, host -> ODrive) header: Opcode u8 (0 read, 1 write), Endpoint_ID u16, reserved u8; the value
+#: (up to 4 bytes, the endpoint's type, little-endian) follows at byte 4. TxSdo (0x05, ODrive -> host) has the
+#: same header with byte 0 reserved, and the value read at byte 4.
+SDO_HEADER = struct.Struct("<BHB")
+SDO_READ = 0
+SDO_WRITE = 1
+#: 0.6 Address (0x06): Node_ID u8, Serial_Number 48-bit little-endian (bytes 1..6), Connection_ID u8 (0.6.11).
+ADDRESS_SERIAL_BYTES = 6
+SERIAL_NUMBER_MAX = (1 << 48) - 1
+
+
+def encode_address(node_id: int, serial_number: int, connection_id: int = 0) -> bytes:
+    """0.6 Address payload (8 bytes): what an ODrive answers to discovery, and what a host sends (to the broadcast
+    node id) to give the ODrive with ``serial_number`` the node id ``node_id``."""
+    if not 0 <= node_id <= BROADCAST_NODE_ID:
+        raise ValueError(f"node id must be in 0..{BROADCAST_NODE_ID}, got {node_id}")
+    if not 0 <= serial_number <= SERIAL_NUMBER_MAX:
+        raise ValueError(f"serial number must fit in 48 bits, got {serial_number:#x}")
+    return bytes((node_id,)) + serial_number.to_bytes(ADDRESS_SERIAL_BYTES, "little") + bytes((connection_id & 0xFF,))
+
+
+def decode_address(data: bytes | bytearray | memoryview) -> tuple[int, int]:
+    """(node_id, serial_number) of a 0.6 Address payload (at least 7 bytes; raises ValueError on fewer)."""
+    if len(data) < 1 + ADDRESS_SERIAL_BYTES:
+        raise ValueError(f"an Address payload has at least 7 bytes, got {len(data)}")
+    return data[0], int.from_bytes(bytes(data[1 : 1 + ADDRESS_SERIAL_BYTES]), "little")
+
+
+def encode_sdo(opcode: int, endpoint_id: int, value: bytes = b"") -> bytes:
+    """RxSdo payload: opcode, endpoint id, reserved 0, then ``value`` (0-4 bytes, the endpoint's type packed
+    little-endian; empty for a read or a function call). TxSdo uses the same layout with ``opcode`` 0 (reserved)."""
+    if len(value) > 4:
+        raise ValueError(f"an SDO value has at most 4 bytes, got {len(value)}")
+    return SDO_HEADER.pack(opcode, endpoint_id, 0) + value
+
+
+def decode_sdo(data: bytes | bytearray | memoryview) -> tuple[int, int, bytes]:
+    """(opcode or reserved byte, endpoint_id, value bytes) of an RxSdo / TxSdo payload (raises struct.error on a
+    payload shorter than its 4-byte header)."""
+    op, endpoint_id, _ = SDO_HEADER.unpack_from(data)
+    return op, endpoint_id, bytes(data[4:8])
 
 
 @dataclass(frozen=True)

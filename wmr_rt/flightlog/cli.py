@@ -26,7 +26,7 @@ import numpy as np
 
 from wmr_rt.cli.args import int_range_arg
 from wmr_rt.cli.outputs import OutputError, check_writable
-from wmr_rt.drive.odrive_can import AxisState, Cmd, ControlMode, InputMode, profile, split_id
+from wmr_rt.drive.odrive_can import NAMES_05, AxisState, Cmd, ControlMode, InputMode, Version, profile, split_id
 from wmr_rt.flightlog.reader import (
     FRAME_TOPICS,
     FlightLog,
@@ -358,6 +358,8 @@ def describe(can_id: int, data: bytes, proto: str) -> str:
     except ValueError:
         return f"node {node} cmd {cmd:#04x}"
     name = "_".join(w.capitalize() for w in c.name.split("_"))
+    if p.version is Version.V0_5 and cmd in NAMES_05:
+        name = NAMES_05[cmd]  # the ids whose meaning changed in 0.6
     try:
         if c is Cmd.SET_INPUT_TORQUE:
             return f"node {node} Set_Input_Torque {struct.unpack_from('<f', data)[0]:.3f} Nm"
