@@ -254,6 +254,8 @@ class DriveEmulator:
             node = (can_id >> 5) & 0x3F
             if node == right.node_id:
                 right.on_frame(can_id, data, is_remote)
+                if node == BROADCAST_NODE_ID:  # the right ODrive is unaddressed: a broadcast is the left's too
+                    left.on_frame(can_id, data, is_remote)
             elif node == BROADCAST_NODE_ID:  # 0.6: every ODrive takes it (discovery, addressing, reboot)
                 right.on_frame(can_id, data, is_remote)
                 left.on_frame(can_id, data, is_remote)
