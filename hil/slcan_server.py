@@ -49,9 +49,13 @@ class SlcanPty:
         with self._wlock:
             self._out += data
             if len(self._out) > 65536:
+                # Keep the first line: it may be the rest of one the pty has taken in part, and cutting it would
+                # glue its start to the next line on the reader's side (a garbled frame, a receive error).
+                head = self._out.find(b"\r") + 1
                 cut = self._out.find(b"\r", len(self._out) - 32768)
-                self.dropped_bytes += cut + 1
-                del self._out[: cut + 1]
+                if cut >= head:
+                    self.dropped_bytes += cut + 1 - head
+                    del self._out[head : cut + 1]
             self._flush()
 
     def _flush(self) -> None:

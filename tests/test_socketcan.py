@@ -342,3 +342,60 @@ def test_raw_receiver_gets_the_real_time_policy() -> None:
         assert os.sched_getscheduler(0) == os.SCHED_OTHER
     finally:
         io.close()
+
+
+# --- the vendor's documented exchanges against the emulator process (tests/vendor_client.py) ------------------
+
+
+def _vendor_emulator(*extra: str) -> Any:
+    return spawned("--scenario", "paper-multi", "--socketcan", "vcan0", *extra, ready="SOCKETCAN ")
+
+
+def test_vendor_discovery_addressing_and_parameter_access_over_vcan() -> None:
+    from firmware_model.odrive_axis import DEFAULT_SERIAL_BASE
+    from tests import vendor_client as vc
+
+    with _vendor_emulator(), _bus() as bus:
+        c = vc.VendorClient(bus, timeout=30.0)
+        assert c.version(0)[4:7] == (0, 6, 10)
+        found: dict[int, int] = {}
+        for _ in range(20):  # can_enumerate.py repeats its request; the answers come as the process runs
+            c.send(vc.BROADCAST, vc.ADDRESS, remote=True)
+            msg = c.await_msg(None, vc.ADDRESS)
+            found[int.from_bytes(bytes(msg.data[1:7]), "little")] = msg.data[0]
+            if len(found) == 2:
+                break
+        assert found == {DEFAULT_SERIAL_BASE: 0, DEFAULT_SERIAL_BASE + 1: 1}
+        c.set_address(DEFAULT_SERIAL_BASE + 1, 5)
+        assert c.read(5, vc.NODE_ID) == 5
+        c.write(5, vc.VEL_INTEGRATOR_LIMIT, 1.234)
+        assert c.read(5, vc.VEL_INTEGRATOR_LIMIT) == pytest.approx(1.234, rel=1e-7)
+        assert c.read(0, vc.VBUS_VOLTAGE) == 24.0
+        assert struct.unpack("<ff", c.request(0, vc.GET_TEMPERATURE)) == (25.0, 25.0)
+        assert c.request(0, vc.GET_IQ) == bytes(8) and c.request(0, vc.GET_POWERS) == bytes(8)
+
+
+def test_vendor_closed_loop_from_saved_config_and_watchdog_fed_at_10_hz_over_vcan() -> None:
+    """can_simple.py and can_watchdog.py against drives saved for velocity control, with their watchdog enabled
+    over SDO: no Set_Controller_Mode, Set_Input_Vel re-sent at 10 Hz. The watchdog's timeout is the functional
+    real-time limit's (a stall of the VM is not a failure); the feeding is at 10 Hz of the wall clock."""
+    from tests import vendor_client as vc
+
+    lim = limits("functional")
+    with _vendor_emulator("--control-mode", "velocity"), _bus() as bus:
+        c = vc.VendorClient(bus, timeout=30.0)
+        assert c.read(0, vc.ENABLE_WATCHDOG) is False  # the vendor's default
+        c.write(0, vc.WATCHDOG_TIMEOUT, lim.watchdog)
+        c.write(0, vc.ENABLE_WATCHDOG, True)
+        assert c.read(0, vc.ENABLE_WATCHDOG) is True
+        c.flush()
+        c.set_state(0, vc.CLOSED_LOOP_CONTROL)
+        assert c.await_state(0, vc.CLOSED_LOOP_CONTROL) == (0, vc.CLOSED_LOOP_CONTROL, 0)
+        for _ in range(20):
+            c.set_velocity(0, 1.0)
+            time.sleep(0.1)
+        error, state, _ = c.await_state(0, vc.CLOSED_LOOP_CONTROL)
+        assert (error, state) == (0, vc.CLOSED_LOOP_CONTROL), lim.describe()
+        assert c.encoder(0)[1] > 0.0
+        c.set_state(0, vc.IDLE)
+        assert c.await_state(0, vc.IDLE)[1] == vc.IDLE
