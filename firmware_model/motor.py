@@ -204,8 +204,9 @@ class MotorModel:
         return torque
 
     @property
-    def electrical_power(self) -> float:
-        """The power the phases take [W]: ``3/2 (vq iq)`` with the winding's copper loss, Id = 0 (approximate)."""
+    def copper_loss(self) -> float:
+        """The winding's loss [W]: ``3/2 R iq^2`` (amplitude-invariant dq, Id = 0); the electrical power is the
+        mechanical power plus it (``3/2 vq iq`` with ``vq = R iq + bemf``)."""
         return 1.5 * self.r * self.iq_measured * self.iq_measured
 
     def mechanical_power(self, vel_rev_s: float) -> float:

@@ -28,7 +28,8 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import replace
 from typing import Any
 
 from firmware_model.odrive_axis import ODRIVE3_LOOP_RATE, AxisConfig, ODriveAxis
@@ -36,7 +37,7 @@ from hil.plant import DiffDrivePlant
 from hil.profiles import HardwareProfile, get_profile
 from hil.scenario import Scenario
 from wmr_rt.config.controller import WheelConfig
-from wmr_rt.drive.odrive_can import Version
+from wmr_rt.drive.odrive_can import BROADCAST_NODE_ID, Version
 from wmr_rt.loop.scheduler import FixedRateScheduler
 
 _TWO_PI = 2.0 * math.pi
@@ -54,12 +55,18 @@ class DriveEmulator:
         version: Version = Version.V0_6,
         encoder_period: float | None = None,
         heartbeat_period: float = 0.1,
-        watchdog_timeout: float = 0.1,
+        watchdog_timeout: float = 0.0,
         torques_period: float = 0.01,
         loop_rate: float = ODRIVE3_LOOP_RATE,
         emit_at: Callable[[int, bytes, float], None] | None = None,
+        saved: Mapping[str, Any] | None = None,
     ) -> None:
-        """``loop_rate`` [Hz]: the drives' controller rate (a whole multiple of the control rate). With ``[controller]
+        """``watchdog_timeout`` [s]: the axes' watchdog (0, the vendor's default: off). ``saved``: fields of
+        :class:`~firmware_model.odrive_axis.AxisConfig` that replace the axes' saved configuration (e.g.
+        ``control_mode``, ``startup_closed_loop_control``; default: torque control with PASSTHROUGH input, as
+        odrivetool configures a drive for torque control).
+
+        ``loop_rate`` [Hz]: the drives' controller rate (a whole multiple of the control rate). With ``[controller]
         kind = "velocity"`` the axes are configured with its ``vel_limit``, as odrivetool would configure the
         robot's drives; their gains come over the bus (bring-up's Set_Vel_Gains). ``emit_at(can_id, data, t)``: how a
         frame reaches the robot with its arrival time off the profile's wire (the in-process bus's ``send_data``
@@ -124,12 +131,16 @@ class DriveEmulator:
                     loop_rate=loop_rate,
                     encoder_cpr=em.encoder_cpr,
                     pll_bandwidth=em.pll_bandwidth,
+                    **(saved or {}),
                 ),
                 emit,
             )
             if not self.realistic
             else ODriveAxis(
-                _profile_axis(prof, w, version, heartbeat_period, watchdog_timeout, torques_period, encoder_period),
+                replace(
+                    _profile_axis(prof, w, version, heartbeat_period, watchdog_timeout, torques_period, encoder_period),
+                    **(saved or {}),
+                ),
                 self._axis_emit,
             )
             for w in self.wheels
@@ -404,8 +415,14 @@ class DriveEmulator:
                 return
             right, left = self.axes
             # The first axis the frame addresses takes it (ODriveAxis.on_frame answers False for another node).
-            if (can_id >> 5) & 0x3F == right.node_id:
+            node = (can_id >> 5) & 0x3F
+            if node == right.node_id:
                 right.on_frame(can_id, data, is_remote)
+                if node == BROADCAST_NODE_ID:  # the right ODrive is unaddressed: a broadcast is the left's too
+                    left.on_frame(can_id, data, is_remote)
+            elif node == BROADCAST_NODE_ID:  # 0.6: every ODrive takes it (discovery, addressing, reboot)
+                right.on_frame(can_id, data, is_remote)
+                left.on_frame(can_id, data, is_remote)
             else:
                 left.on_frame(can_id, data, is_remote)
         finally:
@@ -440,6 +457,7 @@ def _profile_axis(
         vel_integrator_gain=saved.vel_integrator_gain,
         vel_limit=saved.vel_limit,
         loop_rate=prof.drive_rate,
+        torque_constant=prof.motor.torque_constant,
         encoder_cpr=enc.cpr,
         pll_bandwidth=enc.bandwidth,
         motor=prof.motor,
