@@ -39,7 +39,8 @@ from typing import Any
 
 from hil.emulator import DriveEmulator, Emit, PythonCanPort, RealtimeEmulator
 from hil.faults import KINDS, FaultInjector, FaultSpec, parse_fault
-from hil.scenario import Scenario, load_scenario
+from hil.profiles import add_profile_argument, get_profile
+from hil.scenario import Scenario, load_scenario, with_profile
 from hil.slcan_server import SlcanPty
 from wmr_rt.cli.args import duration_arg, nonnegative_seconds_arg
 from wmr_rt.cli.outputs import OutputError, check_writable
@@ -113,8 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
     """The emulator's argument parser."""
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=_HelpFormatter)
     ap.add_argument("--scenario", default="paper-multi", help="a shipped scenario or a TOML file")
+    add_profile_argument(ap)
     ap.add_argument(
-        "--protocol", choices=("0.5", "0.6"), default=None, help="CAN Simple version (None: 0.6, or --robot's)"
+        "--protocol",
+        choices=("0.5", "0.6"),
+        default=None,
+        help="CAN Simple version (None: the profile's firmware, 0.6 on ideal, or --robot's)",
     )
     ap.add_argument(
         "--robot",
@@ -185,14 +190,15 @@ def prepare(argv: Sequence[str] | None = None) -> Prepared:
         ap.error("--lockstep needs --socketcan CHANNEL (the control channel)")
     if args.truth and not args.lockstep:
         ap.error("--truth needs --lockstep (the true pose is saved at every lockstep period)")
-    sc = load_scenario(args.scenario)
+    sc = with_profile(load_scenario(args.scenario), args.profile)
     faults = (*sc.faults, *(parse_fault(text) for text in args.fault))
     if args.truth:
         # np.save appends .npy to a name without it.
         check_writable(args.truth if args.truth.endswith(".npy") else f"{args.truth}.npy", "--truth file")
     if args.summary:
         check_writable(args.summary, "--summary file")
-    protocol, watchdog, encoder = "0.6", 0.0, args.encoder_period
+    # The drives' firmware: the hardware profile's (0.6 on the ideal one), unless --robot or --protocol say otherwise.
+    protocol, watchdog, encoder = get_profile(sc.profile).firmware.value, 0.0, args.encoder_period
     if args.robot:
         robot = load_robot_config(args.robot)
         protocol, watchdog = robot.drive.protocol, robot.drive.watchdog_timeout

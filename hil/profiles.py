@@ -75,7 +75,7 @@ class HardwareProfile:
     loop_rate: float = 8000.0  # [Hz] the drive's control cycle (ODrive 3.x: 8 kHz, board v3 main.h)
     # [Hz] the rate the emulator runs that cycle at (0: loop_rate). Lower only where the profile's bandwidths allow
     # it (PLL and current loop at most a tenth of it): the same firmware arithmetic at a coarser step, for speed;
-    # tests/test_profiles.py measures the difference against loop_rate (decision D76).
+    # tests/test_profiles.py measures the difference against loop_rate (decision D77).
     emulation_rate: float = 0.0
     scenario: str = "paper-multi"  # the matching scenario (hil/scenarios)
     robot_config: str = "configs/robot.toml"  # the matching robot config (the repository's)
@@ -214,7 +214,7 @@ HOVERBOARD = HardwareProfile(
             "gear_efficiency": "direct drive: no gearbox",
             "firmware_version": "the guide's firmware line, fw-v0.5.6",
             "loop_rate": "ODrive 3.x: 8 kHz (168 MHz / (2 * 3500 * 3), board v3 main.h)",
-            "emulation_rate": "decision D76: the PLL and current loop at 100 rad/s leave a 20x margin at 2 kHz",
+            "emulation_rate": "decision D77: the PLL and current loop at 100 rad/s leave a 20x margin at 2 kHz",
         }
     ),
 )
@@ -308,7 +308,7 @@ GEARED = HardwareProfile(
             "firmware_version": "ODrive S1 firmware 0.6.10",
             "loop_rate": "assumption: the S1's control loop at 8 kHz, as ODrive 3.x",
             "emulation_rate": (
-                "decision D76: the PLL's 1000 rad/s at 4 kHz gives pll_kp dt = 0.5 (the firmware refuses >= 1)"
+                "decision D77: the PLL's 1000 rad/s at 4 kHz gives pll_kp dt = 0.5 (the firmware refuses >= 1)"
             ),
         }
     ),

@@ -10,7 +10,8 @@ from typing import Any
 
 from hil import metrics
 from hil.progress import ProgressBar
-from hil.scenario import Scenario, list_scenarios, load_scenario
+from hil.profiles import add_profile_argument, get_profile
+from hil.scenario import Scenario, list_scenarios, load_scenario, with_profile
 from hil.simulator import SimResult, SimulationError, check_record_size, simulate
 from wmr_rt.cli.args import duration_arg, int_range_arg, nonnegative_seconds_arg
 from wmr_rt.cli.outputs import OutputError, check_writable, check_writable_dir
@@ -44,6 +45,7 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--plots", type=Path, default=None, metavar="DIR", help="write the paper's Figs. 3-14 as PNGs")
     p.add_argument("--no-progress", action="store_true", help="never draw the progress bar")
+    add_profile_argument(p)
     p.add_argument(
         "--log",
         type=Path,
@@ -96,6 +98,7 @@ def _run_realtime(sc: Scenario, args: argparse.Namespace, log: Path | None) -> S
     res = run_realtime(
         sc,
         duration=sc.sim.duration if args.duration is None else args.duration,
+        version=get_profile(sc.profile).firmware,  # the profile's firmware (0.6 on the ideal one)
         log_path=log,
         stale_periods=max(1, round(DEMO_STALE / h)),
         watchdog_timeout=DEMO_WATCHDOG,
@@ -120,7 +123,8 @@ def _run_realtime(sc: Scenario, args: argparse.Namespace, log: Path | None) -> S
 def run(args: argparse.Namespace) -> int:
     """Run every scenario, print the metrics table, write the requested outputs. Every input and every output path
     is checked before the first scenario runs; errors are one line (``wmr-rt: error: ...``, exit 2)."""
-    scenarios = [load_scenario(s) for s in args.scenarios]  # validate all before running any
+    # validate all before running any
+    scenarios = [with_profile(load_scenario(s), args.profile) for s in args.scenarios]
     several = len(scenarios) > 1
     for sc in scenarios:
         check_record_size(sc, args.duration)

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import os
 import time
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -106,6 +108,50 @@ def fill_row(row: list[float], t: float, plant: DiffDrivePlant, ctrl: Controller
     row[_PHI] = plant.phi
 
 
+class OfflineDrives:
+    """A hardware profile's drives and plant without a bus (``wmr-rt sim --profile``): the emulator's physics
+    (:class:`hil.emulator.DriveEmulator`: the motor model, the encoder PLL, the plant's realism, at the profile's
+    drive rate), its axes armed in torque mode from the start; the controller's wheel torques go to them as the
+    robot's DriveIO would encode them (through direction and gear, clamped to the wheel's limit), and the estimates
+    come back as the robot's DriveIO would decode them. What the offline run has not: the frames, their f32
+    rounding and the wire's timing (the HIL has them)."""
+
+    def __init__(self, sc: Scenario) -> None:
+        from hil.emulator import DriveEmulator
+        from wmr_rt.drive.odrive_can import AxisState
+
+        self.emu = DriveEmulator(sc, lambda can_id, data: None)
+        self.plant = self.emu.plant
+        wheels = (sc.wheels.right, sc.wheels.left)
+        self._to_motor = tuple(w.direction / w.gear_ratio for w in wheels)  # wheel N m -> motor N m
+        self._to_wheel = tuple(w.direction * 2.0 * math.pi / w.gear_ratio for w in wheels)  # motor turns -> rad
+        self._limits = tuple(w.torque_limit for w in wheels)
+        for axis in self.emu.axes:
+            axis._request_state(AxisState.CLOSED_LOOP_CONTROL)  # the saved configuration: torque, PASSTHROUGH
+
+    def reset(self, x: float, y: float, phi: float, v: float = 0.0, omega: float = 0.0) -> None:
+        """The plant at the start, the encoders on it (as DriveEmulator starts them)."""
+        self.plant.reset(x, y, phi, v, omega)
+        self.emu.publish_feedback()
+        for axis in self.emu.axes:
+            axis.init_encoder()
+
+    def feedback(self) -> tuple[float, float, float, float]:
+        """The wheels' angles [rad] and speeds [rad/s] from the drives' estimates."""
+        right, left = self.emu.axes
+        kr, kl = self._to_wheel
+        return kr * right.pos, kl * left.pos, kr * right.vel, kl * left.vel
+
+    def command(self, tau_right: float, tau_left: float, t_next: float) -> None:
+        """Wheel torques [N m] to the drives, then the emulator's physics up to ``t_next`` [s]."""
+        right, left = self.emu.axes
+        kr, kl = self._to_motor
+        lr, ll = self._limits
+        right.input_torque = max(-lr, min(lr, kr * tau_right))
+        left.input_torque = max(-ll, min(ll, kl * tau_left))
+        self.emu.advance_to(t_next)
+
+
 def simulate(
     scenario: Scenario,
     duration: float | None = None,
@@ -135,7 +181,8 @@ def simulate(
     n = round(T / h) + 1
     robot = sc.robot
     init = sc.initial
-    plant = DiffDrivePlant(sc.theta_true, robot.r, robot.b, robot.a)
+    drives = None if sc.profile == "ideal" else OfflineDrives(sc)
+    plant: Any = DiffDrivePlant(sc.theta_true, robot.r, robot.b, robot.a) if drives is None else drives.plant
     plant.reset(init.x, init.y, init.heading, init.v, init.omega)
     ctrl = Controller(robot, sc.controller, make_trajectory(sc.trajectory))
     ctrl.activate(init.x, init.y, init.heading, plant.theta_right, plant.theta_left)
@@ -170,10 +217,12 @@ def simulate(
     try:
         for k in range(n):
             t = k * h
-            # Encoders: wheel angles and speeds from the plant's state.
-            v_p = plant.v
-            w_p = plant.omega
-            st = step(t, plant.theta_right, plant.theta_left, (v_p + b * w_p) * r_over, (v_p - b * w_p) * r_over)
+            if drives is not None:  # a hardware profile: the drives' encoder estimates, through their PLL
+                st = step(t, *drives.feedback())
+            else:  # Encoders: wheel angles and speeds from the plant's state.
+                v_p = plant.v
+                w_p = plant.omega
+                st = step(t, plant.theta_right, plant.theta_left, (v_p + b * w_p) * r_over, (v_p - b * w_p) * r_over)
             fill_row(row, t, plant, ctrl, st)
             data[k] = row
             if on_step is not None:
@@ -187,7 +236,10 @@ def simulate(
                 recorder.wait_for_space()
             if progress is not None and k % 1000 == 0:
                 progress(k / n)
-            plant_step(ctrl.tau_right, ctrl.tau_left, h, substeps)
+            if drives is not None:
+                drives.command(ctrl.tau_right, ctrl.tau_left, t + h)
+            else:
+                plant_step(ctrl.tau_right, ctrl.tau_left, h, substeps)
     except (ArithmeticError, ValueError) as exc:  # OverflowError, a math domain error (cos of inf)
         t_fail = k * h
         if recorder is not None:

@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 from types import MappingProxyType
 
+import numpy as np
 import pytest
 
 from hil import profiles
@@ -115,3 +116,50 @@ def test_emulation_rate_against_the_firmwares_rate(monkeypatch: pytest.MonkeyPat
 
     assert fast.result == exact.result == "completed"
     assert abs(final_error(fast) - final_error(exact)) < 0.01
+
+
+def test_offline_sim_on_a_profile_runs_the_drives_physics() -> None:
+    """``wmr-rt sim --profile``: the offline loop through the profile's motors and encoders (no bus). The paper's
+    38 kg robot on the hub motors cannot follow its own initial transient: the motors' 5.7 N m bind, and it says so
+    in its tracking; on the ideal drives it tracks."""
+    from hil.simulator import COL, simulate
+
+    sc = load_scenario("paper-multi")
+    hub = simulate(with_profile(sc, "hoverboard"), duration=5.0)
+    ideal = simulate(sc, duration=5.0)
+    tau = hub.col("tau_right")
+    assert abs(tau).max() > 20.0  # the law asks for the paper's tens of N m ...
+    assert ideal.col("tau_right").max() > 20.0
+    err = np.hypot(hub.col("x") - hub.col("x_d"), hub.col("y") - hub.col("y_d"))
+    err_ideal = np.hypot(ideal.col("x") - ideal.col("x_d"), ideal.col("y") - ideal.col("y_d"))
+    assert err[-1] > 5.0 * err_ideal[-1]  # ... which the hub motors cannot give
+    own = simulate(load_scenario("hoverboard"), duration=8.0)  # its own robot tracks
+    assert float(np.hypot(*(own.data[-1, [COL["x"], COL["y"]]] - own.data[-1, [COL["x_d"], COL["y_d"]]]))) < 0.05
+
+
+@pytest.mark.parametrize("argv", [["--profile", "geared"], ["--scenario", "hoverboard"]])
+def test_emulator_process_takes_a_profile(argv: list[str]) -> None:
+    import subprocess
+    import sys
+
+    ok = subprocess.run(
+        [sys.executable, "-m", "hil.emulator_main", "--slcan-pty", "--check", *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert ok.returncode == 0, ok.stderr
+    bad = subprocess.run(
+        [sys.executable, "-m", "hil.emulator_main", "--slcan-pty", "--check", "--profile", "moon"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert bad.returncode == 2 and "invalid choice: 'moon'" in bad.stderr
+    from hil.emulator_main import prepare
+
+    prep = prepare(["--slcan-pty", *argv])
+    assert prep.scenario.profile in REAL
+    assert prep.version is profiles.get_profile(prep.scenario.profile).firmware
