@@ -80,8 +80,9 @@ class LoopConfig:
     cpu: int = field(default=-1, metadata=quantity("CPU number; -1: no pinning", -1, 4095))
     spin: float = field(default=0.0, metadata=quantity("s", 0.0, 0.1, why="and shorter than the period"))
     max_consecutive_overruns: int = field(default=10, metadata=quantity("ticks", 1, 100_000))
-    # The longest time allowed between two torque commands: a stalled loop finds the gap at its next tick,
-    # commands zero torque and stops (command_gap). Well under the drives' watchdog (checked).
+    # The longest time allowed between two consecutive torque commands: a stalled loop finds the gap at the next
+    # tick's start or before its next send, commands zero torque and stops (command_gap). Well under the drives'
+    # watchdog (checked).
     command_gap: float = field(default=0.05, metadata=quantity("s", 0.0, 10.0, lo_open=True))
 
 

@@ -5,9 +5,11 @@ Per tick it (0) checks the time since its last torque command (a stalled loop: z
 ``command_gap``), (1) ages the feedback, (2) delivers every frame received since the last tick to the drive
 decoder, (3) checks that both wheels' feedback is fresh, (4) runs :meth:`Controller.step`, (5) encodes the
 wheel torques into the preallocated command frames, hands the drive-applied torques back to the identification
-filter, and sends the frames. It raises nothing for expected faults and allocates nothing in steady state
-(test: ``tests/test_allocation.py``). A fault (stale feedback, a failed send, a NaN) commands zero torque,
-latches the controller's safe stop and returns its status, which ends the scheduler's loop.
+filter, checks the time since the last send again (a stall inside this tick, after (0): a late command is not
+sent, the stop's zero torque is) and sends the frames, time-stamping the send. So ``command_gap`` is the gap
+between consecutive sends, wherever in the tick they fall. It raises nothing for expected faults and allocates
+nothing in steady state (test: ``tests/test_allocation.py``). A fault (stale feedback, a failed send, a NaN)
+commands zero torque, latches the controller's safe stop and returns its status, which ends the scheduler's loop.
 
 With ``[controller] kind = "velocity"`` (a :class:`~wmr_rt.drive.wheels.DriveIO` in velocity mode) step (5) encodes the
 controller's wheel speed setpoints into Set_Input_Vel frames instead, and records the torques the drives report;
@@ -150,10 +152,19 @@ class ControlLoop:
             if right.saturated or left.saturated:
                 self.saturated_ticks += 1.0
             ctrl.set_applied(right.applied, left.applied)
+        if clock is not None:
+            # The gap between consecutive sends, wherever in the tick they fall: a stall inside this tick (after
+            # the poll, in the step) shows here, before its late command goes out, not only at the next tick.
+            gap = clock() - self._last_command
+            if gap > self.max_command_gap:  # noqa: PLR1730 - as above
+                self.max_command_gap = gap
+            if gap > self.command_gap:
+                self.stop_gap = gap
+                return self._stop(status.COMMAND_GAP)
         if drive.send() != 0:
             return self._stop(status.BUS_ERROR)
         if clock is not None:
-            self._last_command = clock()
+            self._last_command = clock()  # each send time-stamped as it completes
         if tele is not None:  # _record, inlined: every tick of a logged run
             stats = self.stats
             if stats is not None:
