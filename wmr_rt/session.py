@@ -60,7 +60,7 @@ from wmr_rt.path.trajectory import make_trajectory
 EXIT_COMPLETED = 0
 EXIT_ERROR = 1  # an exception in the session (a defect, or an emulator that died under a harness)
 EXIT_REFUSED = 2  # bad input: the configuration, an output that cannot be written, a bus that cannot be opened
-EXIT_SAFE_STOP = 3  # the loop latched a safe stop (its cause in the report)
+EXIT_SAFE_STOP = 3  # the loop latched a safe stop, or the live reference refused a packet (its cause in the report)
 EXIT_BRINGUP = 4  # bring-up refused a drive (missing, in error, on the other protocol version)
 #: Log time of session time 0 in simulated time (lockstep, offline): a fixed epoch, 2025-01-01T00:00:00Z, so
 #: that the logs of the same simulated run carry the same times. In real time: the wall clock at the start.
@@ -200,6 +200,11 @@ class RobotSession:
         if self.recorder is not None:
             self.recorder.event(kind, msg, self.now())
 
+    def note_at(self, msg: str, kind: str, t: float) -> None:
+        """An event in the log at session time ``t`` [s]."""
+        if self.recorder is not None:
+            self.recorder.event(kind, msg, t)
+
     def configure(self) -> None:
         """Build everything; open the flight log (refusing the start if it cannot be written) and the bus."""
         cfg = self.cfg
@@ -302,6 +307,7 @@ class RobotSession:
         init = self.cfg.initial
         if self.reference is not None:  # the live reference starts at rest where the robot's Pa is
             self.reference.start(init.x, init.y, init.heading, self.cfg.robot.a)
+            self.reference.watch(self.controller.odometry)  # a stream starts or resumes where the robot is
         self.loop.activate(init.x, init.y, init.heading)
         self.phase = "active"
 
@@ -348,6 +354,19 @@ class RobotSession:
             self.say(f"safe stop at t = {loop.stop_time:.3f} s: {self.stop_reason}", "fault")
         elif code == OVERRUN_LIMIT:  # pragma: no cover - ControlLoop.run latches it above
             self.result = "safe stop: overrun_limit"
+        ref = self.reference
+        if ref is not None and ref.refused > 0.0:
+            # A packet beyond the limits is a stop of the reference, never a "completed" run: said, logged at the
+            # time of the first refusal, and the report's status and exit code say so.
+            msg = (
+                f"live reference: refused {ref.refused:.0f} packet(s) beyond the limits, the first at t ="
+                f" {ref.first_refused_t:.3f} s: {ref.describe_refusal()}; the reference was brought to rest"
+            )
+            self.echo(msg)
+            self.note_at(msg, "fault", self.loop_start + ref.first_refused_t)
+            if loop.status in (status.OK, status.NOT_ACTIVE) and not self.signal:
+                self.stop_reason = msg
+                self.result = f"controlled stop: {status.name(status.REFERENCE_REFUSED)}"
         if not math.isnan(loop.recorder_failed_at) and recorder is not None:
             self.say(
                 f"flight log failed at t = {loop.recorder_failed_at:.3f} s: {recorder.failure_text()}"
@@ -409,6 +428,8 @@ class RobotSession:
         odo = (ctrl.odometry.x, ctrl.odometry.y, ctrl.odometry.phi) if ctrl is not None else (0.0, 0.0, 0.0)
         err = math.hypot(ctrl.ref[0] - odo[0], ctrl.ref[1] - odo[1]) if ctrl is not None else 0.0
         code = loop.status if loop is not None else status.NOT_ACTIVE
+        if code == status.OK and self.reference is not None and self.reference.refused > 0.0:
+            code = status.REFERENCE_REFUSED  # the loop ran on; the reference stopped (see run())
         stats = self.scheduler.stats if hasattr(self, "scheduler") else None
         return RunReport(
             result=self.result,
@@ -423,7 +444,13 @@ class RobotSession:
             rt_applied=self.rt_report.applied if self.rt_report else [],
             rt_warnings=self.rt_report.warnings if self.rt_report else [],
             stop_reason=self.stop_reason,
-            stop_time=loop.stop_time if loop is not None and self.stop_reason else float("nan"),
+            stop_time=(
+                self.reference.first_refused_t
+                if code == status.REFERENCE_REFUSED and self.reference is not None
+                else loop.stop_time
+                if loop is not None and self.stop_reason
+                else float("nan")
+            ),
             loop_start=self.loop_start,
             counters=self.counters,
             signal=self.signal,
@@ -477,6 +504,8 @@ class RobotSession:
             return 128 + self.signal
         if self.loop.status not in (status.OK, status.NOT_ACTIVE):
             return EXIT_SAFE_STOP
+        if self.reference is not None and self.reference.refused > 0.0:
+            return EXIT_SAFE_STOP  # a refused live-reference packet: a controlled stop, not a completed run
         return EXIT_COMPLETED
 
     @contextlib.contextmanager

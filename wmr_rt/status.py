@@ -16,7 +16,10 @@ BUS_ERROR = 20  # a command frame could not be sent
 OVERRUN_LIMIT = 21  # too many consecutive deadline overruns
 NODE_ERROR = 22  # a drive's heartbeat reports an error or that it left closed loop
 RECORDER_FAILED = 23  # the flight recorder could not write (or died) and the configuration says stop
-COMMAND_GAP = 24  # the time since the last torque command sent exceeded the configured limit (a stalled loop)
+COMMAND_GAP = 24  # the time between two torque commands sent exceeded the configured limit (a stalled loop)
+# Reported by the session, never returned by the step: the live reference refused a packet beyond its limits and
+# brought the reference to rest (a controlled stop; the torques were not cut).
+REFERENCE_REFUSED = 25
 
 NAMES: dict[int, str] = {
     OK: "ok",
@@ -30,6 +33,7 @@ NAMES: dict[int, str] = {
     NODE_ERROR: "node_error",
     RECORDER_FAILED: "recorder_failed",
     COMMAND_GAP: "command_gap",
+    REFERENCE_REFUSED: "reference_refused",
 }
 
 

@@ -24,10 +24,13 @@ accelerations, so ḣ_d is continuous and ḧ_d bounded (the law's v̇_d needs �
 A packet that is malformed (size, magic, version, kind), not finite or not newer than the last is dropped by the
 receiver and counted: the reference goes on from the last valid packet, and a stream of nothing else goes stale.
 A packet beyond the limits (speed, acceleration, a pose more than ``max_jump`` from where the reference is now) is
-refused by the step and counted. A refused packet, or no valid packet for ``timeout`` seconds of loop time, brings
-the reference smoothly to rest: a controlled stop at ``max_accel`` (the controller keeps tracking it; the torques
-are not cut). Valid packets after
-that resume the stream (velocity: from rest, within the accelerations; pose: only within ``max_jump``).
+refused by the step and counted; the first packet too (the reference then rests at the robot's P_a, so a pose far
+from the robot is refused). A pose that starts or resumes the stream (waiting, at rest) must also lie within
+``max_jump`` of the robot's own P_a (its odometry, :meth:`LiveReference.watch`). A refused packet, in any state, or
+no valid packet for ``timeout`` seconds of loop time, brings the reference smoothly to rest from wherever it is: a
+controlled stop at ``max_accel`` (the controller keeps tracking it; the torques are not cut). The session reports a
+run with a refused packet as a stop (status ``reference_refused``, an event at the first refusal). Valid packets
+after that resume the stream (velocity: from rest, within the accelerations; pose: only within ``max_jump``).
 
 Threads: a receiver thread takes the datagrams (``recv_into`` a preallocated buffer), checks what a packet alone
 can show, and publishes it in a seqlock (an ``array('d')``: the sequence counter odd while it writes); the step
@@ -62,6 +65,19 @@ STOPPING = 2  # a controlled stop (stale or refused stream)
 AT_REST = 3  # stopped after a stale or refused stream; valid packets resume
 
 STATE_NAMES = {WAITING: "waiting", FOLLOWING: "following", STOPPING: "stopping", AT_REST: "at rest"}
+
+# Why the step refused a packet (``first_refused_why``).
+REFUSED_SPEED = 1  # velocity: |v| or |omega| beyond max_speed or max_angular_speed; pose: |hdot| beyond max_speed
+REFUSED_ACCEL = 2  # pose: |hddot| beyond max_accel
+REFUSED_JUMP = 3  # pose: more than max_jump from the reference now
+REFUSED_ROBOT = 4  # pose, starting or resuming the stream: more than max_jump from the robot's P_a
+
+REFUSED_NAMES = {
+    REFUSED_SPEED: "a speed beyond the limit",
+    REFUSED_ACCEL: "an acceleration beyond max_accel",
+    REFUSED_JUMP: "a pose beyond max_jump from the reference",
+    REFUSED_ROBOT: "a pose beyond max_jump from the robot's P_a",
+}
 
 
 def pack(kind: int, seq: int, values: tuple[float, ...] | list[float]) -> bytes:
@@ -107,6 +123,11 @@ class LiveReference(Trajectory):
         self.refused = 0.0  # refused by the step (beyond a limit)
         self.stale_stops = 0.0  # controlled stops for a stale stream
         self.refused_stops = 0.0  # controlled stops for a refused packet
+        # The first refusal, for the session's report (set once, in the step: floats and a small int only).
+        self.first_refused_t = math.nan  # loop time [s]
+        self.first_refused_why = 0  # REFUSED_*
+        self.first_refused_value = 0.0  # what was beyond the limit: a speed, an acceleration or a distance
+        self._robot: Any = None  # the robot's odometry (x, y of its P_a), when watched
         self.state = WAITING
         self._t = 0.0  # loop time of the last eval
         self._t_rx = 0.0  # loop time the current packet was taken
@@ -133,6 +154,24 @@ class LiveReference(Trajectory):
         self.v = self.omega = self.v_cmd = self.omega_cmd = 0.0
         self.state = WAITING
         self._t = 0.0
+
+    def watch(self, odometry: Any) -> None:
+        """The robot's odometry (its ``x``, ``y`` are P_a, updated by the step before the reference is read): a
+        pose that starts or resumes the stream is checked against where the robot is, not only the reference."""
+        self._robot = odometry
+
+    def describe_refusal(self) -> str:
+        """The first refused packet in words ("" if none; not for the step)."""
+        why = self.first_refused_why
+        if not why:
+            return ""
+        unit = {REFUSED_SPEED: "m/s or rad/s", REFUSED_ACCEL: "m/s^2"}.get(why, "m")
+        limit = {
+            REFUSED_ACCEL: f"max_accel {self.max_accel:g}",
+            REFUSED_JUMP: f"max_jump {self.max_jump:g}",
+            REFUSED_ROBOT: f"max_jump {self.max_jump:g}",
+        }.get(why, f"max_speed {self.max_speed:g}, max_angular_speed {self.max_angular_speed:g}")
+        return f"{REFUSED_NAMES[why]} ({self.first_refused_value:.3f} {unit}; {limit})"
 
     def listen(self, host: str = "127.0.0.1", port: int = 0) -> int:
         """Bind the UDP socket and start the receiver thread; returns the port bound."""
@@ -225,7 +264,10 @@ class LiveReference(Trajectory):
                 self._t_rx = t
             else:
                 self.refused += 1.0
-                if self.state == FOLLOWING:
+                if self.first_refused_t != self.first_refused_t:  # NaN: the first refusal
+                    self.first_refused_t = t
+                # Waiting too: a first packet beyond the limits is a stop (the reference rests where it is).
+                if self.state == FOLLOWING or self.state == WAITING:  # noqa: PLR1714 - a tuple would be built
                     self.state = STOPPING
                     self.refused_stops += 1.0
         if self.state == FOLLOWING and t - self._t_rx > self.timeout:
@@ -249,22 +291,42 @@ class LiveReference(Trajectory):
         """The new packet within the limits (speed, acceleration; a pose within ``max_jump`` of the reference)."""
         c = self._copy
         if self.kind == VELOCITY:
-            if abs(c[3]) > self.max_speed or abs(c[4]) > self.max_angular_speed:
-                return False
+            if abs(c[3]) > self.max_speed:
+                return self._refuse(REFUSED_SPEED, abs(c[3]))
+            if abs(c[4]) > self.max_angular_speed:
+                return self._refuse(REFUSED_SPEED, abs(c[4]))
             self.v_cmd = c[3]
             self.omega_cmd = c[4]
             return True
-        if math.hypot(c[5], c[6]) > self.max_speed or math.hypot(c[7], c[8]) > self.max_accel:
-            return False
+        d = math.hypot(c[5], c[6])
+        if d > self.max_speed:
+            return self._refuse(REFUSED_SPEED, d)
+        d = math.hypot(c[7], c[8])
+        if d > self.max_accel:
+            return self._refuse(REFUSED_ACCEL, d)
         h = self._h
-        if self.state != WAITING and math.hypot(c[3] - h[0], c[4] - h[1]) > self.max_jump:
-            return False
+        # Every packet, the first included: the reference rests at the robot's P_a until the stream starts.
+        d = math.hypot(c[3] - h[0], c[4] - h[1])
+        if d > self.max_jump:
+            return self._refuse(REFUSED_JUMP, d)
+        robot = self._robot
+        if robot is not None and self.state != FOLLOWING and self.state != STOPPING:  # noqa: PLR1714 - no tuple
+            d = math.hypot(c[3] - robot.x, c[4] - robot.y)
+            if d > self.max_jump:  # starting or resuming: where the robot is, not only the reference
+                return self._refuse(REFUSED_ROBOT, d)
         p = self._p
         i = 0
         while i < 6:
             p[i] = c[3 + i]
             i += 1
         return True
+
+    def _refuse(self, why: int, value: float) -> bool:
+        """Note the first refusal's cause (the step's caller counts it); returns False."""
+        if not self.first_refused_why:
+            self.first_refused_why = why
+            self.first_refused_value = value
+        return False
 
     def _extrapolate(self, tau: float) -> None:
         """Pose mode, following: the packet's h_d carried forward by its ḣ_d and ḧ_d."""
