@@ -24,7 +24,7 @@ from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.robot import RobotConfig, load_robot_config, robot_config_from_dict
 from wmr_rt.flightlog.retention import LogFile, plan, prune
 from wmr_rt.loop.rt_setup import io_priority
-from wmr_rt.session import EXIT_BRINGUP, EXIT_REFUSED, EXIT_SAFE_STOP
+from wmr_rt.session import EXIT_BRINGUP, EXIT_OUTPUT, EXIT_REFUSED, EXIT_SAFE_STOP
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "configs" / "robot.toml"
@@ -94,7 +94,7 @@ def test_the_unit_for_a_robot_with_a_real_time_cpu(tmp_path: Path) -> None:
     assert _one(text, "Service", "CPUAffinity") == "2"
     assert _one(text, "Service", "Restart") == "no"
     prevent = {int(v) for v in _one(text, "Service", "RestartPreventExitStatus").split()}
-    assert prevent == {EXIT_REFUSED, EXIT_SAFE_STOP, EXIT_BRINGUP} == {2, 3, 4}
+    assert prevent == {EXIT_REFUSED, EXIT_SAFE_STOP, EXIT_BRINGUP, EXIT_OUTPUT} == {2, 3, 4, 5}
     assert _one(text, "Service", "SuccessExitStatus").split() == ["130", "143"]  # SIGINT, SIGTERM: stopped as asked
     assert _one(text, "Service", "StandardOutput") == _one(text, "Service", "StandardError") == "journal"
     assert _one(text, "Service", "SyslogIdentifier") == "wmr-rt"
@@ -122,7 +122,7 @@ def test_restart_on_failure_has_a_start_limit_and_still_never_restarts_a_stop(tm
     assert _one(text, "Unit", "StartLimitBurst") == "3"
     assert _one(text, "Unit", "StartLimitIntervalSec") == "300"
     assert _one(text, "Service", "RestartSec") == "5"
-    assert _one(text, "Service", "RestartPreventExitStatus") == "2 3 4"
+    assert _one(text, "Service", "RestartPreventExitStatus") == "2 3 4 5"
     with pytest.raises(ValueError, match="restart"):
         unit_text(load_robot_config(EXAMPLE), _opts(restart="always"))
 

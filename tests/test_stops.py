@@ -5,6 +5,7 @@ a real subprocess that gets the signal, the flight log read back) and waits for 
 from __future__ import annotations
 
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -219,3 +220,211 @@ def test_a_stream_resuming_far_from_the_robot_is_refused_though_near_the_referen
     ref.offer(pack(POSE, 2, (0.0, 0.0, 0.1, 0.0, 0.0, 0.0)))
     ref.eval_into(0.001, out)
     assert ref.refused == 1 and out[2] == 0.1
+
+
+# --- item 2: every way the process can end is a controlled stop ----------------------------------------------------
+
+CONTROLLER_SIGNALS = [
+    "SIGHUP",
+    "SIGQUIT",
+    "SIGUSR1",
+    "SIGUSR2",
+    "SIGALRM",
+    "SIGPIPE",
+    "SIGVTALRM",
+    "SIGPROF",
+    "SIGXCPU",
+    "SIGXFSZ",
+    "SIGABRT",
+    "SIGRTMIN",
+]
+
+
+def _children(pid: int) -> list[tuple[int, str]]:
+    """(pid, command line) of ``pid``'s child processes, from /proc."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            found.append((int(entry.name), cmdline))
+    return found
+
+
+def _writer_of(pid: int) -> int:
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        for child, cmdline in _children(pid):
+            if "wmr_rt.flightlog.writer" in cmdline:
+                return child
+        time.sleep(0.01)
+    raise AssertionError(f"no flight-log writer under process {pid}")
+
+
+def _last_commands(log_path: Path) -> dict[int, list[tuple[int, bytes]]]:
+    """Each node's commands (cmd id, payload) sent after its last Set_Input_Torque that was not zero."""
+    import struct
+
+    log = load(log_path)
+    assert log.finished, f"{log_path}: not finished"
+    out: dict[int, list[tuple[int, bytes]]] = {0: [], 1: []}
+    for f in log.frames:
+        if not f.tx or (f.can_id >> 5) not in out:
+            continue
+        node, cmd = f.can_id >> 5, f.can_id & 0x1F
+        if cmd == 0x0E and struct.unpack_from("<f", f.data)[0] != 0.0:
+            out[node] = []
+        else:
+            out[node].append((cmd, bytes(f.data)))
+    return out
+
+
+def _assert_stopped_under_control(log_path: Path, emulator_summary: Path) -> None:
+    """The log ends, for each node, with zero torque and then IDLE; the emulated drives are IDLE without error."""
+    import json
+    import struct
+
+    for node, cmds in _last_commands(log_path).items():
+        torques = [struct.unpack_from("<f", d)[0] for c, d in cmds if c == 0x0E]
+        states = [struct.unpack_from("<I", d)[0] for c, d in cmds if c == 0x07]
+        assert torques and set(torques) == {0.0}, (node, cmds)
+        assert states and states[-1] == 1, (node, cmds)  # IDLE last
+        last_zero = max(i for i, (c, _) in enumerate(cmds) if c == 0x0E)
+        last_idle = max(i for i, (c, _) in enumerate(cmds) if c == 0x07)
+        assert last_zero < last_idle, (node, cmds)
+    emulator = json.loads(emulator_summary.read_text())
+    assert [(a["state"], a["error"]) for a in emulator["axes"]] == [("IDLE", 0), ("IDLE", 0)], emulator
+
+
+def _start_run(tmp_path: Path, channel: str, stdout: Any = None, stderr: Any = None, duration: str = "0") -> Any:
+    """``wmr-rt run`` (until stopped, by default), in a session of its own (a hang-up reaches its process group)."""
+    import subprocess
+    import sys
+
+    from tests.test_install import _robot_toml
+
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text(_robot_toml(channel))
+    cmd = [sys.executable, "-m", "wmr_rt.cli", "run", "--config", str(cfg), "--duration", duration]
+    cmd += ["--log", str(tmp_path / "run.mcap")]
+    return subprocess.Popen(
+        cmd,
+        cwd=tmp_path,
+        stdout=subprocess.PIPE if stdout is None else stdout,
+        stderr=subprocess.PIPE if stderr is None else stderr,
+        text=True,
+        start_new_session=True,
+    )
+
+
+def _emulator(tmp_path: Path) -> Any:
+    from hil.emulator_main import spawned
+
+    lim = limits("functional")
+    summary = tmp_path / "emulator.json"
+    args = ("--scenario", "paper-multi", "--slcan-pty", "--watchdog", str(lim.watchdog), "--summary", str(summary))
+    return spawned(*args, ready="SLCAN_PTY "), summary
+
+
+def _wait_for(stream: Any, needle: str, count: int = 1) -> list[str]:
+    """Lines of ``stream`` up to the ``count``-th holding ``needle`` (an event, not a time)."""
+    lines: list[str] = []
+    for line in stream:
+        lines.append(line)
+        if sum(needle in x for x in lines) >= count:
+            return lines
+    raise AssertionError("".join(lines))
+
+
+def _wait_for_the_loop(log_path: Path, proc: Any) -> None:
+    """Until the log holds the loop's telemetry (past its first chunk): the loop runs, however late it started."""
+    while proc.poll() is None and not (log_path.exists() and log_path.stat().st_size > 50_000):
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize("name", CONTROLLER_SIGNALS)
+def test_every_signal_that_would_end_the_controller_is_a_controlled_stop(tmp_path: Path, name: str) -> None:
+    """``wmr-rt run`` against the emulator process over an slcan pty; mid-run its process group gets the signal
+    (before: SIGHUP, SIGQUIT, SIGUSR1... killed it with the last torque on the drives and no IDLE). Exit status
+    128 + N, the log finished and ending with zero torque and then IDLE for each node, the drives IDLE."""
+    import signal
+
+    signum = int(getattr(signal, name))
+    spawn, summary = _emulator(tmp_path)
+    with spawn as (_, line):
+        proc = _start_run(tmp_path, line.split()[1])
+        _wait_for(proc.stderr, "CLOSED_LOOP_CONTROL", 2)
+        _wait_for_the_loop(tmp_path / "run.mcap", proc)
+        os.killpg(proc.pid, signum)
+        out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signum, (proc.returncode, out, err[-2000:])
+    assert f"run: stopped by {status.signal_name(signum)}" in out, out
+    assert "Traceback" not in err, err
+    _assert_stopped_under_control(tmp_path / "run.mcap", summary)
+
+
+def test_a_hang_up_during_bring_up_reaching_the_writer_too_leaves_a_finished_log(tmp_path: Path) -> None:
+    """SIGHUP to the flight log's writer and then to the controller while bring-up waits (before: the writer died
+    and left an empty log, the controller died with no IDLE): exit 129, the writer finished the log, and it holds
+    bring-up's frames and the shutdown's zero torque and IDLE for each node."""
+    import signal
+
+    spawn, summary = _emulator(tmp_path)
+    with spawn as (_, line):
+        proc = _start_run(tmp_path, line.split()[1])
+        _wait_for(proc.stderr, "bring-up: waiting")
+        os.kill(_writer_of(proc.pid), signal.SIGHUP)
+        os.killpg(proc.pid, signal.SIGHUP)
+        out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 129, (proc.returncode, out, err[-2000:])
+    assert "Traceback" not in err, err
+    log = load(tmp_path / "run.mcap")
+    assert log.finished and any(t.startswith("end: stopped by SIGHUP") for _, _, t in log.events), log.events
+    cmds = _last_commands(tmp_path / "run.mcap")
+    assert all(cmds[n] and cmds[n][-1] == (0x07, b"\x01\x00\x00\x00") for n in (0, 1)), cmds
+    emulator_axes = __import__("json").loads(summary.read_text())["axes"]
+    assert [a["state"] for a in emulator_axes] == ["IDLE", "IDLE"], emulator_axes
+
+
+def test_a_closed_stderr_pipe_is_a_controlled_stop_with_its_own_exit_status(tmp_path: Path) -> None:
+    """``wmr-rt run 2>&1 | head -1``: the reader of the session's lines goes away after the first (before: exit 0,
+    "completed"). The next line cannot be written: the run stops under control, exit status 5, no traceback; the
+    log ends with zero torque and IDLE for each node."""
+    import subprocess
+
+    spawn, summary = _emulator(tmp_path)
+    with spawn as (_, line):
+        proc = _start_run(tmp_path, line.split()[1], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        assert proc.stdout is not None
+        first = proc.stdout.readline()
+        proc.stdout.close()  # as `head -1` does
+        proc.wait(timeout=120)
+    assert first.startswith("bring-up: waiting"), first
+    assert proc.returncode == 5, proc.returncode
+    log = load(tmp_path / "run.mcap")
+    assert any(t.startswith("stop: cannot write the output: [Errno 32]") for _, _, t in log.events), log.events
+    cmds = _last_commands(tmp_path / "run.mcap")
+    assert all(cmds[n] and cmds[n][-1] == (0x07, b"\x01\x00\x00\x00") for n in (0, 1)), cmds
+    axes = __import__("json").loads(summary.read_text())["axes"]
+    assert [a["state"] for a in axes] == ["IDLE", "IDLE"], axes
+
+
+def test_a_full_stdout_is_exit_status_5_in_one_line(tmp_path: Path) -> None:
+    """``wmr-rt run --duration 1 > /dev/full`` (before: an OSError traceback): the run completes, its summary
+    cannot be written; the robot is at rest already, and the exit status is 5 (never 0, "completed") with one line
+    on stderr naming the error."""
+    spawn, summary = _emulator(tmp_path)
+    with spawn as (_, line), open("/dev/full", "w") as full:
+        proc = _start_run(tmp_path, line.split()[1], stdout=full, duration="1")
+        _, err = proc.communicate(timeout=120)
+    assert "Traceback" not in err, err
+    assert err.strip().splitlines()[-1] == (
+        "wmr-rt: cannot write the output: [Errno 28] No space left on device; the run ended: completed"
+    ), err[-2000:]
+    assert proc.returncode == 5, err[-2000:]
+    _assert_stopped_under_control(tmp_path / "run.mcap", summary)

@@ -15,7 +15,9 @@ The lifecycle, after ros2_control's:
 4. :meth:`RobotSession.deactivate`: zero torque and IDLE to every drive (however the run ended), the run's events,
    the report, the log finished.
 
-:meth:`RobotSession.execute` runs all four with the one cooperative stop path for SIGINT and SIGTERM: during the
+:meth:`RobotSession.execute` runs all four with the one cooperative stop path for every signal that would end the
+process (:data:`wmr_rt.status.STOP_SIGNALS`: SIGINT, SIGTERM, SIGHUP, SIGQUIT, SIGUSR1, ...) and for a line that
+cannot be written to the user (a closed pipe, a full disk: :data:`EXIT_OUTPUT`): during the
 loop a signal asks the scheduler to stop after its tick; during bring-up it ends bring-up; during shutdown it is
 noted and ignored. The report's ``exit_code`` tells how the run ended (:data:`EXIT_CODES`, signals after the shell's
 convention 128 + N).
@@ -62,6 +64,7 @@ EXIT_ERROR = 1  # an exception in the session (a defect, or an emulator that die
 EXIT_REFUSED = 2  # bad input: the configuration, an output that cannot be written, a bus that cannot be opened
 EXIT_SAFE_STOP = 3  # the loop latched a safe stop, or the live reference refused a packet (its cause in the report)
 EXIT_BRINGUP = 4  # bring-up refused a drive (missing, in error, on the other protocol version)
+EXIT_OUTPUT = 5  # the output was lost (stdout or stderr a closed pipe, a full disk): stopped under control
 #: Log time of session time 0 in simulated time (lockstep, offline): a fixed epoch, 2025-01-01T00:00:00Z, so
 #: that the logs of the same simulated run carry the same times. In real time: the wall clock at the start.
 SIMULATED_EPOCH_NS = 1_735_689_600_000_000_000
@@ -72,6 +75,7 @@ EXIT_CODES = {
     EXIT_REFUSED: "refused to start",
     EXIT_SAFE_STOP: "safe stop",
     EXIT_BRINGUP: "bring-up failed",
+    EXIT_OUTPUT: "output lost",
 }
 
 
@@ -81,6 +85,25 @@ class SessionError(RuntimeError):
 
 class _Signalled(BaseException):
     """Raised from the signal handler outside the loop (bring-up): unwinds to the session's shutdown."""
+
+
+class _OutputLost(BaseException):
+    """Raised when a line for the user cannot be written outside the loop (bring-up): unwinds to the shutdown."""
+
+
+def broken_output() -> str:
+    """Which of stdout and stderr is a pipe or socket whose reader has gone ("" if neither): poll() reports
+    POLLERR or POLLHUP on its write end without writing anything."""
+    import select
+
+    try:
+        poller = select.poll()
+        for fd in (1, 2):
+            poller.register(fd, 0)  # no events asked: errors and hang-ups are always reported
+        bad = {fd for fd, ev in poller.poll(0) if ev & (select.POLLERR | select.POLLHUP | select.POLLNVAL)}
+    except (OSError, ValueError):
+        return ""
+    return " and ".join(name for fd, name in ((1, "stdout"), (2, "stderr")) if fd in bad)
 
 
 @dataclass
@@ -97,7 +120,7 @@ class Harness:
     timeouts: Timeouts | None = None  # bring-up's waits (default: the config's [drive] timeouts)
     channel: str | None = None  # the log's name of the bus (default: interface:channel of the config)
     metadata_files: list[str | Path] = field(default_factory=list)  # recorded into the log (default: the config)
-    signals: bool = True  # handle SIGINT and SIGTERM (only where this is the main thread)
+    signals: bool = True  # handle every stop signal (STOP_SIGNALS) (only where this is the main thread)
 
 
 @dataclass
@@ -179,6 +202,7 @@ class RobotSession:
         self.final_time = 0.0
         self.stop_reason = ""
         self.exit_code = EXIT_ERROR
+        self.output_lost = ""  # why a line for the user could not be written ("" while it can)
         self.report: RunReport | None = None
         h = self.harness
         self.t0 = h.clock()  # session time 0
@@ -192,8 +216,27 @@ class RobotSession:
 
     def say(self, msg: str, kind: str = "info") -> None:
         """A line for the user and an event in the log (not for the control step)."""
-        self.echo(msg)
+        self.tell_user(msg)
         self.note(msg, kind)
+
+    def tell_user(self, msg: str) -> None:
+        """A line for the user. A line that cannot be written (a closed pipe, a full disk) is a stop: the loop's
+        next tick ends it, bring-up unwinds to the shutdown; nothing more is written there."""
+        if self.output_lost:
+            return
+        try:
+            self.echo(msg)
+        except OSError as exc:
+            self._lose_output(exc)
+
+    def _lose_output(self, exc: OSError) -> None:
+        why = f"[Errno {exc.errno}] {exc.strerror}" if exc.strerror else str(exc)
+        self.output_lost = f"cannot write the output: {why}"
+        self.note(f"stop: {self.output_lost}", "fault")
+        if self.phase == "loop":
+            self.scheduler.request_stop()
+        elif self.phase in ("configured", "bring-up"):
+            raise _OutputLost
 
     def note(self, msg: str, kind: str) -> None:
         """An event in the log only (what the caller reports itself, e.g. the error it exits with)."""
@@ -230,7 +273,7 @@ class RobotSession:
                 raise SessionError(str(exc)) from None
             self.source = source
             if self.recorder.live_address:
-                self.echo(f"live view: ws://{self.recorder.live_address} (Foxglove: Open connection)")
+                self.tell_user(f"live view: ws://{self.recorder.live_address} (Foxglove: Open connection)")
         elif self.live:
             raise SessionError("the live view serves the flight log's channels: it needs a flight log")
         if self.reference is not None:  # before the bus: a port that cannot be bound refuses the start
@@ -344,7 +387,9 @@ class RobotSession:
         if self.reference is not None:
             self.counters.update(self.reference.counters())
         if self.signal and code == STOPPED:
-            self.result = f"stopped by {signal.Signals(self.signal).name}"
+            self.result = f"stopped by {status.signal_name(self.signal)}"
+        elif self.output_lost and code == STOPPED:
+            self.result = f"stopped: {self.output_lost}"
         else:
             self.result = RESULT_NAMES[code]
         loop = self.loop
@@ -362,7 +407,7 @@ class RobotSession:
                 f"live reference: refused {ref.refused:.0f} packet(s) beyond the limits, the first at t ="
                 f" {ref.first_refused_t:.3f} s: {ref.describe_refusal()}; the reference was brought to rest"
             )
-            self.echo(msg)
+            self.tell_user(msg)
             self.note_at(msg, "fault", self.loop_start + ref.first_refused_t)
             if loop.status in (status.OK, status.NOT_ACTIVE) and not self.signal:
                 self.stop_reason = msg
@@ -385,7 +430,7 @@ class RobotSession:
     def deactivate(self, quiet: bool = False) -> RunReport:
         """Zero torque and IDLE to every drive, however the run ended; the events; the log finished. ``quiet``:
         the events go to the log only (the caller reports the failure that ended the session in one line)."""
-        tell = self.note if quiet else self.say
+        tell = self.note if quiet else self.say  # say() never raises for a lost output (tell_user)
         self.phase = "shutdown"
         io = self.io
         try:
@@ -461,21 +506,28 @@ class RobotSession:
     # --- the whole session ----------------------------------------------------------------------------------
 
     def execute(self) -> RunReport:
-        """configure, activate, run and deactivate, with the one stop path for SIGINT and SIGTERM. Returns the
+        """configure, activate, run and deactivate, with the one stop path for every stop signal. Returns the
         report; re-raises a bring-up failure or an exception after the shutdown (the report is ``self.report``)."""
         with self._signals():
             try:
                 self.configure()
                 if self.signal:
                     raise _Signalled
+                if self.output_lost:
+                    raise _OutputLost
                 self.activate()
                 if self.signal:
                     raise _Signalled
+                if self.output_lost:
+                    raise _OutputLost
                 code = self.run()
                 self.exit_code = self._exit_code(code)
             except _Signalled:
-                self.result = f"stopped by {signal.Signals(self.signal).name} during {self.phase}"
+                self.result = f"stopped by {status.signal_name(self.signal)} during {self.phase}"
                 self.exit_code = 128 + self.signal
+            except _OutputLost:
+                self.result = f"stopped during {self.phase}: {self.output_lost}"
+                self.exit_code = EXIT_OUTPUT
             except (SessionError, ConfigError) as exc:
                 self.result = f"refused: {exc}"
                 self.exit_code = EXIT_REFUSED
@@ -492,7 +544,10 @@ class RobotSession:
                 self.note(f"fault: {self.result}", "fault")
                 self._deactivate_quietly()
                 raise
-            return self.deactivate()
+            rep = self.deactivate()
+            if self.output_lost and self.exit_code == EXIT_COMPLETED:  # lost while the run ended or shut down
+                self.exit_code = rep.exit_code = EXIT_OUTPUT
+            return rep
 
     def _deactivate_quietly(self) -> None:
         """Shutdown on the way out of an exception; its own failure must not hide the first one."""
@@ -502,6 +557,8 @@ class RobotSession:
     def _exit_code(self, code: int) -> int:
         if self.signal:
             return 128 + self.signal
+        if self.output_lost and code == STOPPED:
+            return EXIT_OUTPUT
         if self.loop.status not in (status.OK, status.NOT_ACTIVE):
             return EXIT_SAFE_STOP
         if self.reference is not None and self.reference.refused > 0.0:
@@ -510,12 +567,17 @@ class RobotSession:
 
     @contextlib.contextmanager
     def _signals(self) -> Iterator[None]:
-        """SIGINT and SIGTERM: stop the loop after its tick; end bring-up; noted and ignored during shutdown."""
+        """Every signal that would end the process (:data:`wmr_rt.status.STOP_SIGNALS`: SIGINT, SIGTERM, SIGHUP,
+        SIGQUIT, SIGUSR1, ...): stop the loop after its tick; end bring-up; noted and ignored during shutdown.
+        SIGPIPE from a write to a closed stdout or stderr is the output's loss (the write's error says so), not a
+        signal stop; one sent by ``kill`` is a signal stop like the others."""
         if not self.harness.signals or threading.current_thread() is not threading.main_thread():
             yield
             return
 
         def handler(signum: int, frame: FrameType | None) -> None:
+            if signum == signal.SIGPIPE and broken_output():
+                return  # the failed write itself is reported (tell_user, the summary)
             if self.signal == 0:
                 self.signal = signum
             if self.phase == "loop":
@@ -524,7 +586,10 @@ class RobotSession:
                 raise _Signalled
             # configuring, stopping, shutdown: noted; the session goes on to its end and shutdown as it is
 
-        previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        previous: dict[int, Any] = {}
+        for s in status.STOP_SIGNALS:
+            with contextlib.suppress(OSError, ValueError):  # one the platform reserves (e.g. for its threads)
+                previous[s] = signal.signal(s, handler)
         try:
             yield
         finally:

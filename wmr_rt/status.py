@@ -6,6 +6,8 @@ A non-zero code other than :data:`OK` means the step commanded zero torque. Code
 
 from __future__ import annotations
 
+import signal as _signal
+
 OK = 0
 NOT_ACTIVE = 1  # step() called before activate(): zero torque
 SAFE_STOP = 16  # latched safe stop (generic)
@@ -40,3 +42,43 @@ NAMES: dict[int, str] = {
 def name(code: int) -> str:
     """A readable name for a status code."""
     return NAMES.get(code, f"status_{code}")
+
+
+#: Every signal whose default action would end the process, and that a process can catch: the controller stops
+#: under control on each (zero torque, IDLE, the log finished; exit status 128 + N) and the flight log's writer
+#: ignores them (its parent decides when the log ends). Left out: SIGKILL and SIGSTOP (they cannot be caught), the
+#: signals whose default is to ignore or to suspend (SIGCHLD, SIGCONT, SIGURG, SIGWINCH, SIGTSTP, SIGTTIN, SIGTTOU),
+#: and the hardware faults SIGSEGV, SIGBUS, SIGILL and SIGFPE: a handler that returns from a real one re-runs the
+#: faulting instruction for ever (the drives' watchdog is the protection against a crashed interpreter).
+STOP_SIGNALS: tuple[int, ...] = tuple(
+    int(s)
+    for s in sorted(_signal.valid_signals())
+    if int(s)
+    not in {
+        int(getattr(_signal, n))
+        for n in (
+            "SIGKILL",
+            "SIGSTOP",
+            "SIGCHLD",
+            "SIGCONT",
+            "SIGURG",
+            "SIGWINCH",
+            "SIGTSTP",
+            "SIGTTIN",
+            "SIGTTOU",
+            "SIGSEGV",
+            "SIGBUS",
+            "SIGILL",
+            "SIGFPE",
+        )
+        if hasattr(_signal, n)
+    }
+)
+
+
+def signal_name(signum: int) -> str:
+    """``SIGHUP``, ..., and ``SIGRTMIN+N`` for the real-time signals that have no name of their own."""
+    try:
+        return _signal.Signals(signum).name
+    except ValueError:
+        return f"SIGRTMIN+{signum - int(_signal.SIGRTMIN)}"

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 import time
 from dataclasses import replace
@@ -14,7 +16,7 @@ from wmr_rt.cli.args import LIVE_HELP, live_arg, log_choice, nonnegative_seconds
 from wmr_rt.config.robot import LogConfig, load_robot_config
 from wmr_rt.drive.bringup import BringupError
 from wmr_rt.flightlog.retention import prune
-from wmr_rt.session import EXIT_BRINGUP, EXIT_REFUSED, SessionError, run_robot
+from wmr_rt.session import EXIT_BRINGUP, EXIT_COMPLETED, EXIT_OUTPUT, EXIT_REFUSED, RunReport, SessionError, run_robot
 
 
 def register(subparsers: Any) -> None:
@@ -42,9 +44,12 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Load, run, print the summary. Exit status: 0 completed, 3 safe stop, 2 bad input or a refused start (a
-    flight log that cannot be written, a bus that cannot be opened), 4 bring-up refused a drive, 128 + N stopped by
-    signal N (130 Ctrl-C, 143 SIGTERM), 1 an exception (:data:`wmr_rt.session.EXIT_CODES`)."""
+    """Load, run, print the summary. Exit status: 0 completed, 3 safe stop (or a live-reference packet refused
+    beyond its limits), 2 bad input or a refused start (a flight log that cannot be written, a bus that cannot be
+    opened), 4 bring-up refused a drive, 5 the output was lost (stdout or stderr a closed pipe or a full disk: the
+    robot stopped under control, one line on stderr), 128 + N stopped by signal N (129 SIGHUP, 130 Ctrl-C,
+    131 SIGQUIT, 143 SIGTERM, ...: every signal that would end the process), 1 an exception
+    (:data:`wmr_rt.session.EXIT_CODES`)."""
     cfg = load_robot_config(args.config)
     if args.duration is not None:
         cfg = replace(cfg, loop=replace(cfg.loop, duration=args.duration))
@@ -63,6 +68,31 @@ def run(args: argparse.Namespace) -> int:
     except SessionError as exc:
         print(f"wmr-rt: {exc}", file=sys.stderr)
         return EXIT_REFUSED
+    try:
+        _print_summary(args, rep, log_path)
+        sys.stdout.flush()  # here, where a closed pipe or a full disk can still be reported
+    except OSError as exc:
+        # The drives are at rest already (zero torque, IDLE, the log finished): the lost output is the exit status.
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # the exit's own flush would fail too
+        _stderr_line(f"wmr-rt: cannot write the output: {_why(exc)}; the run ended: {rep.result}")
+        return EXIT_OUTPUT if rep.exit_code == EXIT_COMPLETED else rep.exit_code
+    if rep.exit_code == EXIT_OUTPUT:
+        _stderr_line(f"wmr-rt: {rep.result}")
+    return rep.exit_code
+
+
+def _why(exc: OSError) -> str:
+    return f"[Errno {exc.errno}] {exc.strerror}" if exc.strerror else str(exc)
+
+
+def _stderr_line(line: str) -> None:
+    """One line on stderr, if it can be written at all (it may be what was lost)."""
+    with contextlib.suppress(OSError, ValueError):
+        print(line, file=sys.stderr, flush=True)
+
+
+def _print_summary(args: argparse.Namespace, rep: RunReport, log_path: str | None) -> None:
     summary = {
         "result": rep.result,
         "status": rep.status,
@@ -84,7 +114,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"tracking error (reference - odometry) at the end: {rep.tracking_error:.4e} m")
         if rep.recorder_failure:
             print(f"flight log: {rep.recorder_failure}")
-    return rep.exit_code
 
 
 def _keep_logs_within_budget(log_path: str, log: LogConfig) -> None:

@@ -16,7 +16,8 @@ unit does:
   exception or a crash, at most 3 starts in 5 minutes). A start is always a full bring-up and a new session
   (odometry from ``[initial]``, the trajectory from t = 0), so it never resumes motion as it was; but a robot that
   crashed mid-run is not at ``[initial]``, and only a person can tell whether starting over is safe there. A
-  refused start (2), a safe stop (3) and a bring-up refusal (4) are never restarted (``RestartPreventExitStatus``)
+  refused start (2), a safe stop (3), a bring-up refusal (4) and a lost output (5) are never restarted
+  (``RestartPreventExitStatus``)
   whatever ``Restart=`` says, even in a drop-in; a stop by SIGINT or SIGTERM (130, 143) is a success.
 - **Stopping** sends SIGTERM to the controller alone (``KillMode=mixed``): it zeroes the torque, puts the drives
   in IDLE and waits for its flight-log writer to finish the file, then the unit's other processes are killed.
@@ -44,13 +45,14 @@ from wmr_rt.cli.outputs import OutputError, check_writable
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.robot import RobotConfig, load_robot_config
 from wmr_rt.loop.rt_setup import io_priority
-from wmr_rt.session import EXIT_BRINGUP, EXIT_REFUSED, EXIT_SAFE_STOP
+from wmr_rt.session import EXIT_BRINGUP, EXIT_OUTPUT, EXIT_REFUSED, EXIT_SAFE_STOP
 
 __all__ = ["RESTART_POLICIES", "ServiceOptions", "device_unit", "link_commands", "register", "unit_text"]
 
 RESTART_POLICIES = ("no", "on-failure")
 #: Exit statuses systemd must never restart: a refused start, a safe stop, a bring-up refusal.
-NO_RESTART = (EXIT_REFUSED, EXIT_SAFE_STOP, EXIT_BRINGUP)
+# A lost output (5) stopped the robot mid-run wherever it was, as a safe stop does: not a place to start over.
+NO_RESTART = (EXIT_REFUSED, EXIT_SAFE_STOP, EXIT_BRINGUP, EXIT_OUTPUT)
 #: Stopped by SIGINT or SIGTERM (128 + N): the run ended as asked, with the shutdown sequence.
 STOPPED = (130, 143)
 #: Interfaces that are network devices (``ip link``); slcan is a serial adapter that wmr-rt opens itself.

@@ -366,14 +366,25 @@ class FlightRecorder:
         self._feed: tuple[Any, Any, Callable[[], int]] | None = None
         self._fed = 0  # rows of the feed sent
         self._closing = False
-        self._proc = subprocess.Popen(
-            cmd,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            text=True,
-            pass_fds=(source.fd,),
-            start_new_session=True,
-        )
+        import signal
+
+        from wmr_rt.status import STOP_SIGNALS
+
+        # The writer inherits these blocked and unblocks them once it ignores them: a hang-up or a SIGQUIT sent
+        # while it starts cannot kill it before its first line (and leave an empty log). The parent's own arrive
+        # when unblocked below, to its handlers.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            self._proc = subprocess.Popen(
+                cmd,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                text=True,
+                pass_fds=(source.fd,),
+                start_new_session=True,
+            )
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         assert self._proc.stdin is not None and self._proc.stdout is not None
         self._pipe = self._proc.stdin
         self._out = self._proc.stdout

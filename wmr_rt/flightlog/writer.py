@@ -26,11 +26,30 @@ import numpy as np
 
 from wmr_rt.flightlog.recorder import _Sink
 from wmr_rt.flightlog.telemetry import FAILED_FLAG, STOP_FLAG, blocks_over
+from wmr_rt.status import STOP_SIGNALS
+
+
+def _ignore_stop_signals() -> None:
+    """The parent decides when the log ends: every signal that would end this process is ignored (a hang-up, a
+    SIGQUIT, a file-size limit, which is then an error to report). The parent blocks them around the start
+    (FlightRecorder): the writer inherits them blocked, so one sent while it starts waits, and is ignored once they
+    are unblocked here."""
+    for s in STOP_SIGNALS:
+        try:
+            signal.signal(s, signal.SIG_IGN)
+        except (OSError, ValueError):  # pragma: no cover - a signal the platform keeps for itself
+            continue
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
 
 
 def _say(line: str) -> None:
-    sys.stdout.write(line + "\n")
-    sys.stdout.flush()
+    # The parent reads these; a parent gone (its pipe closed) hears nothing, and the file is finished all the same.
+    try:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+    except (OSError, ValueError):
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 1)  # the interpreter's own flush at exit would fail too
 
 
 def _reason(exc: BaseException) -> str:
@@ -85,10 +104,7 @@ def main() -> int:
     ap.add_argument("--live", default="", help="HOST:PORT: serve the log's channels to Foxglove too")
     ap.add_argument("--avoid-cpu", type=int, default=-1, help="the control loop's CPU: the writer runs elsewhere")
     args = ap.parse_args()
-    # The parent decides when the log ends; a file-size limit must be an error to report, not a kill.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    _ignore_stop_signals()
     _leave_the_loops_policy(args.avoid_cpu)
     _keep_freed_memory()
     metadata = json.loads(sys.stdin.readline() or "{}")
