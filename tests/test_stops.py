@@ -230,7 +230,6 @@ CONTROLLER_SIGNALS = [
     "SIGUSR1",
     "SIGUSR2",
     "SIGALRM",
-    "SIGPIPE",
     "SIGVTALRM",
     "SIGPROF",
     "SIGXCPU",
@@ -366,6 +365,28 @@ def test_every_signal_that_would_end_the_controller_is_a_controlled_stop(tmp_pat
     assert f"run: stopped by {status.signal_name(signum)}" in out, out
     assert "Traceback" not in err, err
     _assert_stopped_under_control(tmp_path / "run.mcap", summary)
+
+
+def test_a_sigpipe_by_kill_changes_nothing_and_the_run_stops_when_asked(tmp_path: Path) -> None:
+    """SIGPIPE stays ignored (a write to a closed pipe fails with EPIPE where it happens): one sent mid-run neither
+    kills nor stops the controller; it drives on (its log grows by another chunk) until SIGTERM stops it (143)."""
+    import signal
+
+    spawn, summary = _emulator(tmp_path)
+    log_path = tmp_path / "run.mcap"
+    with spawn as (_, line):
+        proc = _start_run(tmp_path, line.split()[1])
+        _wait_for(proc.stderr, "CLOSED_LOOP_CONTROL", 2)
+        _wait_for_the_loop(log_path, proc)
+        os.killpg(proc.pid, signal.SIGPIPE)
+        size = log_path.stat().st_size
+        while proc.poll() is None and log_path.stat().st_size <= size + 20_000:  # the next chunk: it runs on
+            time.sleep(0.05)
+        assert proc.poll() is None
+        os.killpg(proc.pid, signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143 and "run: stopped by SIGTERM" in out, (proc.returncode, out, err[-2000:])
+    _assert_stopped_under_control(log_path, summary)
 
 
 def test_a_hang_up_during_bring_up_reaching_the_writer_too_leaves_a_finished_log(tmp_path: Path) -> None:

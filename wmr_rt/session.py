@@ -91,21 +91,6 @@ class _OutputLost(BaseException):
     """Raised when a line for the user cannot be written outside the loop (bring-up): unwinds to the shutdown."""
 
 
-def broken_output() -> str:
-    """Which of stdout and stderr is a pipe or socket whose reader has gone ("" if neither): poll() reports
-    POLLERR or POLLHUP on its write end without writing anything."""
-    import select
-
-    try:
-        poller = select.poll()
-        for fd in (1, 2):
-            poller.register(fd, 0)  # no events asked: errors and hang-ups are always reported
-        bad = {fd for fd, ev in poller.poll(0) if ev & (select.POLLERR | select.POLLHUP | select.POLLNVAL)}
-    except (OSError, ValueError):
-        return ""
-    return " and ".join(name for fd, name in ((1, "stdout"), (2, "stderr")) if fd in bad)
-
-
 @dataclass
 class Harness:
     """What a harness passes in. A robot passes nothing: the configured bus, the system's clock."""
@@ -569,15 +554,12 @@ class RobotSession:
     def _signals(self) -> Iterator[None]:
         """Every signal that would end the process (:data:`wmr_rt.status.STOP_SIGNALS`: SIGINT, SIGTERM, SIGHUP,
         SIGQUIT, SIGUSR1, ...): stop the loop after its tick; end bring-up; noted and ignored during shutdown.
-        SIGPIPE from a write to a closed stdout or stderr is the output's loss (the write's error says so), not a
-        signal stop; one sent by ``kill`` is a signal stop like the others."""
+        SIGPIPE stays ignored: a write to a closed pipe fails with EPIPE where it happens (:meth:`tell_user`)."""
         if not self.harness.signals or threading.current_thread() is not threading.main_thread():
             yield
             return
 
         def handler(signum: int, frame: FrameType | None) -> None:
-            if signum == signal.SIGPIPE and broken_output():
-                return  # the failed write itself is reported (tell_user, the summary)
             if self.signal == 0:
                 self.signal = signum
             if self.phase == "loop":

@@ -49,7 +49,9 @@ def name(code: int) -> str:
 #: ignores them (its parent decides when the log ends). Left out: SIGKILL and SIGSTOP (they cannot be caught), the
 #: signals whose default is to ignore or to suspend (SIGCHLD, SIGCONT, SIGURG, SIGWINCH, SIGTSTP, SIGTTIN, SIGTTOU),
 #: and the hardware faults SIGSEGV, SIGBUS, SIGILL and SIGFPE: a handler that returns from a real one re-runs the
-#: faulting instruction for ever (the drives' watchdog is the protection against a crashed interpreter).
+#: faulting instruction for ever (the drives' watchdog is the protection against a crashed interpreter). And
+#: SIGPIPE: Python ignores it from the start, so a write to a closed pipe fails with EPIPE where it happens (a lost
+#: output, a writer gone), and one sent by ``kill`` changes nothing; a handler could not tell the two apart.
 STOP_SIGNALS: tuple[int, ...] = tuple(
     int(s)
     for s in sorted(_signal.valid_signals())
@@ -67,6 +69,7 @@ STOP_SIGNALS: tuple[int, ...] = tuple(
             "SIGTTIN",
             "SIGTTOU",
             "SIGSEGV",
+            "SIGPIPE",
             "SIGBUS",
             "SIGILL",
             "SIGFPE",
