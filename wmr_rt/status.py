@@ -6,6 +6,8 @@ A non-zero code other than :data:`OK` means the step commanded zero torque. Code
 
 from __future__ import annotations
 
+import signal as _signal
+
 OK = 0
 NOT_ACTIVE = 1  # step() called before activate(): zero torque
 SAFE_STOP = 16  # latched safe stop (generic)
@@ -16,7 +18,10 @@ BUS_ERROR = 20  # a command frame could not be sent
 OVERRUN_LIMIT = 21  # too many consecutive deadline overruns
 NODE_ERROR = 22  # a drive's heartbeat reports an error or that it left closed loop
 RECORDER_FAILED = 23  # the flight recorder could not write (or died) and the configuration says stop
-COMMAND_GAP = 24  # the time since the last torque command sent exceeded the configured limit (a stalled loop)
+COMMAND_GAP = 24  # the time between two torque commands sent exceeded the configured limit (a stalled loop)
+# Reported by the session, never returned by the step: the live reference refused a packet beyond its limits and
+# brought the reference to rest (a controlled stop; the torques were not cut).
+REFERENCE_REFUSED = 25
 
 NAMES: dict[int, str] = {
     OK: "ok",
@@ -30,9 +35,53 @@ NAMES: dict[int, str] = {
     NODE_ERROR: "node_error",
     RECORDER_FAILED: "recorder_failed",
     COMMAND_GAP: "command_gap",
+    REFERENCE_REFUSED: "reference_refused",
 }
 
 
 def name(code: int) -> str:
     """A readable name for a status code."""
     return NAMES.get(code, f"status_{code}")
+
+
+#: Every signal whose default action would end the process, and that a process can catch: the controller stops
+#: under control on each (zero torque, IDLE, the log finished; exit status 128 + N) and the flight log's writer
+#: ignores them (its parent decides when the log ends). Left out: SIGKILL and SIGSTOP (they cannot be caught), the
+#: signals whose default is to ignore or to suspend (SIGCHLD, SIGCONT, SIGURG, SIGWINCH, SIGTSTP, SIGTTIN, SIGTTOU),
+#: and the hardware faults SIGSEGV, SIGBUS, SIGILL and SIGFPE: a handler that returns from a real one re-runs the
+#: faulting instruction for ever (the drives' watchdog is the protection against a crashed interpreter). And
+#: SIGPIPE: Python ignores it from the start, so a write to a closed pipe fails with EPIPE where it happens (a lost
+#: output, a writer gone), and one sent by ``kill`` changes nothing; a handler could not tell the two apart.
+STOP_SIGNALS: tuple[int, ...] = tuple(
+    int(s)
+    for s in sorted(_signal.valid_signals())
+    if int(s)
+    not in {
+        int(getattr(_signal, n))
+        for n in (
+            "SIGKILL",
+            "SIGSTOP",
+            "SIGCHLD",
+            "SIGCONT",
+            "SIGURG",
+            "SIGWINCH",
+            "SIGTSTP",
+            "SIGTTIN",
+            "SIGTTOU",
+            "SIGSEGV",
+            "SIGPIPE",
+            "SIGBUS",
+            "SIGILL",
+            "SIGFPE",
+        )
+        if hasattr(_signal, n)
+    }
+)
+
+
+def signal_name(signum: int) -> str:
+    """``SIGHUP``, ..., and ``SIGRTMIN+N`` for the real-time signals that have no name of their own."""
+    try:
+        return _signal.Signals(signum).name
+    except ValueError:
+        return f"SIGRTMIN+{signum - int(_signal.SIGRTMIN)}"
