@@ -9,8 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from hil import metrics
-from hil.progress import ProgressBar
 from hil.profiles import add_profile_argument, get_profile
+from hil.progress import ProgressBar
 from hil.scenario import Scenario, list_scenarios, load_scenario, with_profile
 from hil.simulator import SimResult, SimulationError, check_record_size, simulate
 from wmr_rt.cli.args import duration_arg, int_range_arg, nonnegative_seconds_arg

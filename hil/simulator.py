@@ -7,9 +7,9 @@ pose comes from its odometry; the true pose of Pa is recorded beside it for eval
 
 from __future__ import annotations
 
+import math
 import os
 import time
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
