@@ -5,15 +5,20 @@ figure: at most 1.5x), and the profile's tracking and feedback figures.
 
 For each profile, its own scenario (``hil/scenarios/<name>.toml``) runs ``--repeat`` times on the profile and on
 ``--profile ideal``, alternating, without a flight log; the medians of the wall times and their ratio are printed,
-with the RMS and peak of ||h~|| after the first 5 s and the saturated ticks of the last run.
+with the RMS and peak of ||h~|| after 20 s and the saturated ticks of the last run, and the percentiles of the age
+of the encoder estimate each tick used (the right wheel, one more run).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import time
 from dataclasses import replace
+from typing import Any
+
+import numpy as np
 
 from hil.hil_run import run_lockstep
 from hil.metrics import Metrics, compute
@@ -21,10 +26,19 @@ from hil.profiles import PROFILES, get_profile
 from hil.scenario import load_scenario
 
 
-def _run(name: str, profile: str, duration: float) -> tuple[float, Metrics, float]:
+def _run(name: str, profile: str, duration: float, ages: list[float] | None = None) -> tuple[float, Metrics, float]:
+    """One lockstep run of profile ``name``'s scenario on ``profile``; with ``ages``, the right wheel's feedback age
+    of every tick [us] is appended to it (through the tick hook: that run's time includes the hook)."""
     sc = replace(load_scenario(get_profile(name).scenario), profile=profile)
+    hook = None
+    if ages is not None:
+        add = ages.append
+
+        def hook(t: float, emu: object, loop: Any) -> None:
+            add(loop.feedback_age_right)
+
     t0 = time.perf_counter()
-    res = run_lockstep(sc, duration=duration, version=get_profile(name).firmware)
+    res = run_lockstep(sc, duration=duration, version=get_profile(name).firmware, on_tick=hook)
     wall = time.perf_counter() - t0
     m = compute(res.sim)
     return wall, m, res.counters.get("saturated_ticks", 0.0)
@@ -41,7 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     for n in names:
         get_profile(n)
     print(f"lockstep, {args.duration:g} s of robot time, median of {args.repeat} (no flight log)")
-    print(f"{'profile':<12} {'wall [s]':>9} {'ideal [s]':>9} {'ratio':>6}  {'RMS h~ 20 s-end':>14} {'sat. ticks':>10}")
+    print(
+        f"{'profile':<12} {'wall [s]':>9} {'ideal [s]':>9} {'ratio':>6}  {'RMS h~ 20 s-end':>14} {'peak':>10} "
+        f"{'sat. ticks':>10}  {'feedback age p50 / p99 [us]':>27}"
+    )
     for name in names:
         walls: list[float] = []
         ideals: list[float] = []
@@ -54,8 +71,16 @@ def main(argv: list[str] | None = None) -> int:
         wm = statistics.median(walls)
         im = statistics.median(ideals)
         assert metrics is not None
+        ages: list[float] = []
+        _run(name, name, args.duration, ages)  # once more, untimed, for the feedback age
+        a = np.array(ages[1:])
+        a = a[np.isfinite(a)]
+        p50, p99 = (np.percentile(a, [50, 99]) if a.size else (math.nan, math.nan))
         rms = metrics.rms_h_20_end
-        print(f"{name:<12} {wm:9.3f} {im:9.3f} {wm / im:6.2f}  {rms:14.4e} {sat:10.0f}")
+        print(
+            f"{name:<12} {wm:9.3f} {im:9.3f} {wm / im:6.2f}  {rms:14.4e} {metrics.peak_h_20_end:10.3e} "
+            f"{sat:10.0f}  {p50:12.0f} / {p99:12.0f}"
+        )
     print("profiles known:", ", ".join(PROFILES))
     return 0
 
