@@ -117,3 +117,43 @@ def test_drive_cycle_torque_mode_goes_through_the_motor() -> None:
     assert axis.torque_setpoint == pytest.approx(0.0, abs=1e-9)
     axis._request_state(AxisState.IDLE)
     assert axis.drive_cycle() == 0.0
+
+
+def test_drive_cycle_inlines_the_same_arithmetic_as_its_parts() -> None:
+    """ODriveAxis.drive_cycle inlines encoder_update, limit_torque_mode_vel and MotorModel.cycle: run the parts on a
+    twin axis and compare every cycle, over a speed ramp that crosses the velocity limit and the voltage bound."""
+    cfg = MotorConfig(**{**HUB.__dict__, "phase_inductance": 3e-4, "cogging_torque": 0.05, "cogging_periods": 270})
+
+    def make() -> ODriveAxis:
+        return ODriveAxis(
+            AxisConfig(
+                node_id=0,
+                torque_limit=5.0,
+                vel_limit=6.0,
+                vel_gain=0.9,
+                loop_rate=2000.0,
+                encoder_cpr=90,
+                pll_bandwidth=100.0,
+                motor=cfg,
+            ),
+            lambda i, d: None,
+        )
+
+    fast, twin = make(), make()
+    for a in (fast, twin):
+        a.control_mode, a.input_mode = int(ControlMode.TORQUE_CONTROL), int(InputMode.PASSTHROUGH)
+        a._request_state(AxisState.CLOSED_LOOP_CONTROL)
+        a.input_torque = 4.0
+    assert twin.motor is not None
+    pos = 0.0
+    for k in range(4000):  # 2 s at 2 kHz, up to 8 turns/s
+        vel = 8.0 * k / 4000
+        pos += vel / 2000.0
+        for a in (fast, twin):
+            a.set_feedback(pos, vel)
+        tau = fast.drive_cycle()
+        twin.encoder_update()
+        sp = twin.motor.limit_torque_mode_vel(twin.input_torque, twin.vel_limit, twin.vel, twin.vel_gain)
+        expected = twin.motor.cycle(sp, True, vel, pos)
+        assert tau == expected and fast.vel == twin.vel, k
+    assert fast.motor is not None and fast.motor.vel_limited > 0 and fast.motor.voltage_limited > 0
