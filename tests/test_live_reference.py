@@ -206,7 +206,7 @@ def _live_scenario(**kw: object) -> object:
     from wmr_rt.config.controller import InitialPose, LiveTrajectoryConfig
 
     sc = load_scenario("paper-multi")
-    traj = LiveTrajectoryConfig(kind="live", port=0, **kw)  # type: ignore[arg-type]
+    traj = LiveTrajectoryConfig(kind="live", port=0, allow_unsigned=True, **kw)  # type: ignore[arg-type]
     return replace(sc, trajectory=traj, initial=InitialPose(x=0.0, y=0.0, phi=0.0))
 
 
@@ -309,7 +309,7 @@ def test_a_live_reference_file_loads_and_the_offline_simulator_refuses_it(tmp_pa
     base = (Path(__file__).resolve().parent.parent / "hil" / "scenarios" / "paper-multi.toml").read_text()
     start = base.index("[trajectory]")
     end = base.index("\n[", start + 1)
-    live = '[trajectory]\nkind = "live"\nport = 47811\nmode = "pose"\nmax_jump = 0.1\n'
+    live = '[trajectory]\nkind = "live"\nallow_unsigned = true\nport = 47811\nmode = "pose"\nmax_jump = 0.1\n'
     path = tmp_path / "live.toml"
     path.write_text(base[:start] + live + base[end:])
     sc = load_scenario(str(path))

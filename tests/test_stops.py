@@ -137,7 +137,7 @@ def _pose_scenario(**kw: object) -> Any:
     from wmr_rt.config.controller import InitialPose, LiveTrajectoryConfig
 
     sc = load_scenario("paper-multi")
-    traj = LiveTrajectoryConfig(kind="live", mode="pose", port=0, **kw)  # type: ignore[arg-type]
+    traj = LiveTrajectoryConfig(kind="live", mode="pose", port=0, allow_unsigned=True, **kw)  # type: ignore[arg-type]
     return replace(sc, trajectory=traj, initial=InitialPose(x=0.0, y=0.0, phi=0.0))
 
 

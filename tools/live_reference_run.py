@@ -33,7 +33,9 @@ def main() -> None:
     T = args.seconds
     quiet_at = 0.6 * T
     sc = load_scenario("paper-multi")
-    traj = LiveTrajectoryConfig(kind="live", port=0, mode=args.mode, timeout=0.2, max_speed=0.6, max_accel=0.5)
+    traj = LiveTrajectoryConfig(
+        kind="live", port=0, allow_unsigned=True, mode=args.mode, timeout=0.2, max_speed=0.6, max_accel=0.5
+    )
     sc = replace(sc, trajectory=traj, initial=InitialPose(x=0.0, y=0.0, phi=0.0))
     seq = [0]
     radius, w = 1.0, 0.3  # pose mode: a circle of P_a through the start, 0.3 m/s

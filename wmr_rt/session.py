@@ -267,7 +267,13 @@ class RobotSession:
                 port = self.reference.listen(tc.host, tc.port)
             except OSError as exc:
                 raise SessionError(f"cannot listen for the live reference on udp {tc.host}:{tc.port}: {exc}") from None
-            self.say(f"live reference: listening on udp {tc.host}:{port} for {tc.mode} packets (docs/live.md)")
+            ref = self.reference
+            how = "signed" if ref.key is not None else "unsigned"
+            if ref.key is not None and ref.allow_unsigned:
+                how = "signed or unsigned"
+            if ref.key is not None:
+                how += f" (key {tc.key_file}, links {list(tc.links) if tc.links else 'any'})"
+            self.say(f"live reference: listening on udp {tc.host}:{port} for {how} {tc.mode} packets (docs/live.md)")
         if h.io is None:
             self.io = open_bus(cfg.bus)
             self._own_io = True
@@ -386,6 +392,9 @@ class RobotSession:
         elif code == OVERRUN_LIMIT:  # pragma: no cover - ControlLoop.run latches it above
             self.result = "safe stop: overrun_limit"
         ref = self.reference
+        if ref is not None:
+            for line in ref.describe_drops():  # each cause of the receiver's drops, with its first sender
+                self.say(line, "warning")
         if ref is not None and ref.refused > 0.0:
             # A packet beyond the limits is a stop of the reference, never a "completed" run: said, logged at the
             # time of the first refusal, and the report's status and exit code say so.

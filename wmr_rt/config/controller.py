@@ -382,10 +382,54 @@ class LiveTrajectoryConfig:
     max_angular_speed: float = field(default=1.5, metadata=quantity("rad/s", 0.0, 20.0, lo_open=True))
     max_angular_accel: float = field(default=3.0, metadata=quantity("rad/s^2", 0.0, 200.0, lo_open=True))
     max_jump: float = field(default=0.05, metadata=quantity("m", 0.0, 10.0))
+    # The shared secret that signs every packet (docs/live.md): 64 hex digits in a file of the running user, mode
+    # 0600 (`wmr-rt live-key FILE` makes one). "": no key.
+    key_file: str = field(default="", metadata={"unit": "file, relative to the configuration file"})
+    # Unsigned packets accepted too: on a loopback host only; needs saying even without a key.
+    allow_unsigned: bool = False
+    # The link ids whose signed packets are taken ([]: any link signed with the key).
+    links: tuple[int, ...] = field(default=(), metadata={**quantity("link ids", 0, 255), "length": None})
+    # The source addresses packets are taken from ([]: any).
+    sources: tuple[str, ...] = field(default=(), metadata={"unit": "IP addresses", "length": None})
 
     def validate(self, where: str) -> None:
+        from wmr_rt.path.live_reference import KeyFileError, is_loopback, load_key
+
         if self.mode not in ("velocity", "pose"):
             raise ConfigError(f'{where} mode: must be "velocity" or "pose", got {self.mode!r}')
+        loopback = is_loopback(self.host)
+        if not self.key_file and not loopback:
+            raise ConfigError(
+                f"{where} host: {self.host} is not a loopback address, so anyone on the network could steer the robot:"
+                " a key_file is required (wmr-rt live-key FILE; docs/live.md)"
+            )
+        if self.allow_unsigned and not loopback:
+            raise ConfigError(
+                f"{where} allow_unsigned: unsigned packets are taken on a loopback host only, not {self.host}"
+            )
+        if not self.key_file and not self.allow_unsigned:
+            raise ConfigError(
+                f"{where} key_file: a live reference needs a key_file (wmr-rt live-key FILE), or allow_unsigned = true"
+                " on a loopback host (any process on the robot may then steer it; docs/live.md)"
+            )
+        for addr in self.sources:
+            if not _is_ip(addr):
+                raise ConfigError(f"{where} sources: {addr!r} is not an IP address")
+        if self.key_file:
+            try:
+                load_key(self.key_file)
+            except KeyFileError as exc:
+                raise ConfigError(f"{where} key_file: {exc}") from None
+
+
+def _is_ip(text: str) -> bool:
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(text)
+    except ValueError:
+        return False
+    return True
 
 
 TrajectoryConfig = FigureEightConfig | CircleConfig | LineConfig | FileTrajectoryConfig | LiveTrajectoryConfig
@@ -408,9 +452,11 @@ def trajectory_from_table(
     kind = table.get("kind")
     if not isinstance(kind, str) or kind not in _TRAJECTORY_KINDS:
         raise ConfigError(f"{source}: [{name}] kind: expected one of {', '.join(_TRAJECTORY_KINDS)}, got {kind!r}")
+    base = Path(source).parent if base_dir is None else Path(base_dir)
     if kind == "file" and isinstance(table.get("path"), str):
-        base = Path(source).parent if base_dir is None else Path(base_dir)
         table = {**table, "path": str((base / table["path"]).absolute())}
+    if kind == "live" and isinstance(table.get("key_file"), str) and table["key_file"]:
+        table = {**table, "key_file": str((base / table["key_file"]).absolute())}
     cfg: TrajectoryConfig = build(_TRAJECTORY_KINDS[kind], table, source, name)
     return cfg
 

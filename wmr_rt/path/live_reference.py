@@ -40,20 +40,139 @@ copies the latest under the seqlock into its own preallocated state. Tests and t
 
 from __future__ import annotations
 
+import hmac
+import ipaddress
 import math
+import os
 import socket
+import stat
 import struct
 import threading
+import time
 from array import array
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from wmr_rt.path.trajectory import Trajectory
 
 PACKET = struct.Struct("<4sBBHII6d")
+#: A signed packet: the 64 bytes of :data:`PACKET` (flags, byte 6, with :data:`FLAG_SIGNED`), then the link id (u8),
+#: the timestamp (u48 as u16 + u32: 10 us units since 2015-01-01T00:00:00Z) and the MAC's first 6 bytes.
+SIGNED_PACKET = struct.Struct("<4sBBBBII6dBHI6s")
+SIGNED_BODY = SIGNED_PACKET.size - 6  # what the MAC covers: every byte before it (71)
 MAGIC = b"WMRR"
 VERSION = 1
 POSE = 1
 VELOCITY = 2
+FLAG_SIGNED = 0x01
+KEY_BYTES = 32
+MAC_BYTES = 6  # the HMAC-SHA256's first 6 bytes, as MAVLink 2 truncates its signature
+EPOCH_2015 = 1420070400.0  # 2015-01-01T00:00:00Z, MAVLink 2's signing epoch [Unix s]
+TICKS_PER_S = 100_000.0  # timestamp units: 10 us
+MAX_SKEW = 60.0  # [s]: a timestamp further than this from the controller's wall clock is dropped
+SEQ_WINDOW = 1 << 16  # a live stream's sequence may jump ahead by at most this much
+_LINKS = 256  # link ids 0..255; index 256: the unsigned stream
+
+# Why the receiver dropped a packet (``drops`` counters, ``first_drop``): the counters' names in the report.
+DROP_MALFORMED = 0  # size, magic, version, kind, flags, not finite, not newer (reference_bad_packets)
+DROP_UNSIGNED = 1  # an unsigned packet where signatures are required
+DROP_BAD_MAC = 2  # a wrong key, or a packet altered on the way
+DROP_FOREIGN = 3  # a link id or a source address not in the allowlist
+DROP_REPLAY = 4  # a timestamp not newer than the last accepted from that link
+DROP_STALE = 5  # a timestamp more than MAX_SKEW older than the wall clock
+DROP_FUTURE = 6  # a timestamp more than MAX_SKEW ahead of the wall clock
+DROP_SEQ_JUMP = 7  # a live stream's sequence jumping ahead by more than SEQ_WINDOW
+DROP_NOT_OWNER = 8  # another sender while the owner's stream is live
+N_DROPS = 9
+DROP_COUNTERS = (
+    "reference_malformed_packets",
+    "reference_unsigned_packets",
+    "reference_bad_signatures",
+    "reference_foreign_senders",
+    "reference_replayed_packets",
+    "reference_stale_timestamps",
+    "reference_future_timestamps",
+    "reference_sequence_jumps",
+    "reference_not_owner_packets",
+)
+DROP_NAMES = (
+    "malformed or not newer",
+    "unsigned (a key is required)",
+    "with a bad signature (a wrong key, or altered)",
+    "from a link id or address not allowed",
+    "replayed (a timestamp not newer than the link's last)",
+    "with a timestamp more than 60 s old",
+    "with a timestamp more than 60 s ahead",
+    "with a sequence number jumping ahead",
+    "from another sender while the owner's stream was live",
+)
+
+
+class KeyFileError(ValueError):
+    """A key file that cannot be used (missing, readable by others, not the user's, not a key); one line naming
+    the file, never quoting its content."""
+
+
+def timestamp_now(wall: float | None = None) -> int:
+    """The signing timestamp of the wall clock now (or of ``wall`` [Unix s]): 10 us units since 2015-01-01."""
+    return int(((time.time() if wall is None else wall) - EPOCH_2015) * TICKS_PER_S)
+
+
+def load_key(path: str | os.PathLike[str]) -> bytes:
+    """The 32-byte key from ``path``: a regular file owned by the running user, neither readable nor writable by
+    group or others (mode 0600 or 0400), holding 64 hexadecimal digits. Raises :class:`KeyFileError`."""
+    name = str(path)
+    try:
+        fd = os.open(name, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise KeyFileError(f"live reference key file {name}: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise KeyFileError(f"live reference key file {name}: not a regular file")
+        if st.st_uid != os.geteuid():
+            raise KeyFileError(
+                f"live reference key file {name}: owned by uid {st.st_uid}, not by the running user (uid"
+                f" {os.geteuid()})"
+            )
+        mode = stat.S_IMODE(st.st_mode)
+        if mode & 0o077:
+            raise KeyFileError(
+                f"live reference key file {name}: mode {mode:04o} lets group or others read or write it; it must be"
+                f" readable by its owner only (chmod 600 {name})"
+            )
+        data = os.read(fd, 256)
+    finally:
+        os.close(fd)
+    text = data.strip()
+    try:
+        key = bytes.fromhex(text.decode("ascii"))
+    except (UnicodeDecodeError, ValueError):
+        key = b""
+    if len(key) != KEY_BYTES or len(text) != 2 * KEY_BYTES:
+        raise KeyFileError(f"live reference key file {name}: must hold {2 * KEY_BYTES} hexadecimal digits (32 bytes)")
+    return key
+
+
+def new_key_file(path: str | os.PathLike[str]) -> None:
+    """Create ``path`` with a fresh random key, mode 0600 (never over an existing file)."""
+    fd = os.open(str(path), os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+    try:
+        os.fchmod(fd, 0o600)  # whatever the umask
+        os.write(fd, os.urandom(KEY_BYTES).hex().encode() + b"\n")
+    finally:
+        os.close(fd)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is a loopback address ("localhost", 127.0.0.0/8, ::1)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
 
 # The published slot: [counter, kind, seq, f0 .. f5]; counter odd while the receiver writes.
 _N_SLOT = 9
@@ -81,9 +200,27 @@ REFUSED_NAMES = {
 
 
 def pack(kind: int, seq: int, values: tuple[float, ...] | list[float]) -> bytes:
-    """One packet (for senders and tests): ``values`` the six floats of its kind (velocity: v, ω and zeros)."""
+    """One unsigned packet (for senders and tests): ``values`` the six floats of its kind (velocity: v, ω and
+    zeros)."""
     vals = list(values) + [0.0] * (6 - len(values))
     return PACKET.pack(MAGIC, VERSION, kind, 0, seq, 0, *vals)
+
+
+def mac(key: bytes, body: Any) -> bytes:
+    """The signature of a signed packet's first :data:`SIGNED_BODY` bytes: HMAC-SHA256 under ``key``, its first
+    :data:`MAC_BYTES` bytes."""
+    return hmac.digest(key, body, "sha256")[:MAC_BYTES]
+
+
+def pack_signed(
+    key: bytes, link: int, timestamp: int, kind: int, seq: int, values: tuple[float, ...] | list[float]
+) -> bytes:
+    """One signed packet: ``link`` the sender's link id (0..255), ``timestamp`` in 10 us units since 2015-01-01
+    (:func:`timestamp_now`), ``seq`` its sequence number; ``values`` as for :func:`pack`."""
+    vals = list(values) + [0.0] * (6 - len(values))
+    ts = timestamp & 0xFFFFFFFFFFFF
+    body = SIGNED_PACKET.pack(MAGIC, VERSION, kind, FLAG_SIGNED, 0, seq, 0, *vals, link, ts & 0xFFFF, ts >> 16, b"")
+    return body[:SIGNED_BODY] + mac(key, body[:SIGNED_BODY])
 
 
 class LiveReference(Trajectory):
@@ -99,9 +236,33 @@ class LiveReference(Trajectory):
         max_angular_speed: float = 2.0,
         max_angular_accel: float = 4.0,
         max_jump: float = 0.05,
+        key: bytes | None = None,
+        allow_unsigned: bool | None = None,
+        links: Sequence[int] = (),
+        sources: Sequence[str] = (),
     ) -> None:
         if mode not in ("pose", "velocity"):
             raise ValueError(f"mode must be 'pose' or 'velocity', got {mode!r}")
+        if key is not None and len(key) != KEY_BYTES:
+            raise ValueError(f"the key must be {KEY_BYTES} bytes, got {len(key)}")
+        # The receiver's policy: signed packets under ``key``; unsigned ones only when allowed (the default: only
+        # without a key); the allowlists (empty: any link id, any source address).
+        self.key = key
+        self.allow_unsigned = key is None if allow_unsigned is None else allow_unsigned
+        self._links_ok = array("b", [1 if not links or i in links else 0 for i in range(_LINKS)])
+        self.sources = frozenset(sources)
+        self.wall: Callable[[], float] = time.time  # the timestamps' clock [Unix s]
+        self.clock: Callable[[], float] = time.monotonic  # the receiver's clock for the owner's stream [s]
+        # Per link (0..255, then 256 for the unsigned stream): the last accepted timestamp, sequence number and
+        # receive time (receiver clock); -1: none yet.
+        self._link_ts = array("d", [-1.0] * (_LINKS + 1))
+        self._link_seq = array("d", [-1.0] * (_LINKS + 1))
+        self._link_rx = array("d", [-math.inf] * (_LINKS + 1))
+        self.owner = -1  # the link whose stream is followed (-1: none yet; 256: the unsigned stream)
+        self._owner_source: Any = None  # the unsigned stream's owner: its source address
+        self.drops = array("d", bytes(8 * N_DROPS))  # dropped by the receiver, by DROP_*
+        # The first drop of each cause, for the report: (wall time [Unix s], source address, link id or -1).
+        self.first_drop: list[tuple[float, Any, int] | None] = [None] * N_DROPS
         self.kind = POSE if mode == "pose" else VELOCITY
         self.timeout = timeout
         self.max_speed = max_speed
@@ -112,7 +273,7 @@ class LiveReference(Trajectory):
         self.a = 0.0  # distance of P_a ahead of the axle [m] (start())
         # The receiver's side.
         self._slot = array("d", bytes(8 * _N_SLOT))
-        self._rx = bytearray(PACKET.size + 1)  # one more: a longer datagram shows as too long
+        self._rx = bytearray(SIGNED_PACKET.size + 1)  # one more: a longer datagram shows as too long
         self._wlock = threading.Lock()  # offer() from the receiver thread and from a harness alike
         self.last_seq = -1.0  # the newest sequence number published
         self.bad_packets = 0.0  # refused by the receiver (size, magic, version, kind, not finite, not newer)
@@ -174,7 +335,10 @@ class LiveReference(Trajectory):
         return f"{REFUSED_NAMES[why]} ({self.first_refused_value:.3f} {unit}; {limit})"
 
     def listen(self, host: str = "127.0.0.1", port: int = 0) -> int:
-        """Bind the UDP socket and start the receiver thread; returns the port bound."""
+        """Bind the UDP socket and start the receiver thread; returns the port bound. Unsigned packets are never
+        taken on an address other than loopback (ValueError)."""
+        if self.allow_unsigned and not is_loopback(host):
+            raise ValueError(f"unsigned live reference packets are accepted on a loopback address only, not {host}")
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind((host, port))
         sock.settimeout(0.1)  # the receiver looks at ``_closing`` this often
@@ -203,26 +367,75 @@ class LiveReference(Trajectory):
         view = memoryview(buf)
         while not self._closing:
             try:
-                n = sock.recv_into(view)
+                n, source = sock.recvfrom_into(view)
             except OSError:  # the receive timeout (TimeoutError), or the socket closed under it: look at _closing
                 continue
-            self.offer(view[:n])
+            self.offer(view[:n], source)
 
     # --- the receiver's check and publication ------------------------------------------------------------------
 
-    def offer(self, data: Any) -> bool:
-        """One datagram's bytes: checked (what a packet alone can show) and published for the step; returns whether
-        it was published."""
-        if len(data) != PACKET.size:
-            self.bad_packets += 1.0
-            return False
-        magic, version, kind, _, seq, _, f0, f1, f2, f3, f4, f5 = PACKET.unpack_from(data)
-        if magic != MAGIC or version != VERSION or kind != self.kind or seq <= self.last_seq:
-            self.bad_packets += 1.0
-            return False
-        if not all(math.isfinite(f) for f in (f0, f1, f2, f3, f4, f5)):
-            self.bad_packets += 1.0
-            return False
+    def offer(self, data: Any, source: Any = None) -> bool:
+        """One datagram's bytes (``source``: the sender's address, as ``recvfrom`` gives it): checked (what a packet
+        alone can show: its form, its signature, its sender, its freshness) and published for the step; returns
+        whether it was published. A dropped packet is counted by its cause and changes nothing else."""
+        n = len(data)
+        if n == PACKET.size:
+            magic, version, kind, flags, seq, _, f0, f1, f2, f3, f4, f5 = PACKET.unpack_from(data)
+            signed = False
+            link = _LINKS
+            ts = 0
+        elif n == SIGNED_PACKET.size:
+            magic, version, kind, flags, _, seq, _, f0, f1, f2, f3, f4, f5, link, ts_lo, ts_hi, sig = (
+                SIGNED_PACKET.unpack_from(data)
+            )
+            signed = True
+            ts = ts_lo | (ts_hi << 16)
+        else:
+            return self._drop(DROP_MALFORMED, source, -1)
+        if magic != MAGIC or version != VERSION or kind != self.kind or (flags & FLAG_SIGNED) != signed:
+            return self._drop(DROP_MALFORMED, source, -1)
+        if self.sources and (source is None or source[0] not in self.sources):
+            return self._drop(DROP_FOREIGN, source, link if signed else -1)
+        if not signed:
+            if not self.allow_unsigned:
+                return self._drop(DROP_UNSIGNED, source, -1)
+        else:
+            key = self.key
+            if key is None or not hmac.compare_digest(hmac.digest(key, data[:SIGNED_BODY], "sha256")[:MAC_BYTES], sig):
+                return self._drop(DROP_BAD_MAC, source, link)
+            if not self._links_ok[link]:
+                return self._drop(DROP_FOREIGN, source, link)
+            now = timestamp_now(self.wall())
+            if ts < now - _SKEW_TICKS:
+                return self._drop(DROP_STALE, source, link)
+            if ts > now + _SKEW_TICKS:
+                return self._drop(DROP_FUTURE, source, link)
+            if ts <= self._link_ts[link]:
+                return self._drop(DROP_REPLAY, source, link)
+        if not (
+            math.isfinite(f0)
+            and math.isfinite(f1)
+            and math.isfinite(f2)
+            and math.isfinite(f3)
+            and math.isfinite(f4)
+            and math.isfinite(f5)
+        ):
+            return self._drop(DROP_MALFORMED, source, link if signed else -1)
+        # The sender: the owner, or one that takes the stream over (none yet, or the owner's stream not live).
+        rx = self.clock()
+        owner = self.owner
+        new_sender = owner != link or (not signed and source != self._owner_source)
+        if new_sender and owner >= 0 and rx - self._link_rx[owner] <= self.timeout:
+            return self._drop(DROP_NOT_OWNER, source, link if signed else -1)
+        if not new_sender:
+            # The owner's own stream. Signed: ordered by its timestamps, so after a pause (not live) a restarted
+            # sender may begin its sequence anew; live, its sequence must not jump. Unsigned: its sequence is its
+            # only order, always checked.
+            last = self._link_seq[link]
+            if seq > last + SEQ_WINDOW and (not signed or rx - self._link_rx[link] <= self.timeout):
+                return self._drop(DROP_SEQ_JUMP, source, link if signed else -1)
+            if not signed and seq <= last:
+                return self._drop(DROP_MALFORMED, source, -1)
         with self._wlock:
             slot = self._slot
             slot[0] += 1.0  # odd: being written
@@ -232,7 +445,40 @@ class LiveReference(Trajectory):
             slot[0] += 1.0  # even: complete
             self.last_seq = float(seq)
             self.packets += 1.0
+        if new_sender:
+            self.owner = link
+            self._owner_source = source
+        self._link_seq[link] = seq
+        self._link_ts[link] = ts
+        self._link_rx[link] = rx
         return True
+
+    def _drop(self, why: int, source: Any, link: int) -> bool:
+        """Count a dropped packet by its cause (the first of each kept for the report); returns False."""
+        self.drops[why] += 1.0
+        if why == DROP_MALFORMED:
+            self.bad_packets += 1.0
+        if self.first_drop[why] is None:
+            self.first_drop[why] = (self.wall(), source, link)
+        return False
+
+    def describe_drops(self) -> list[str]:
+        """One line per cause of the receiver's drops beyond malformed packets (not for the step)."""
+        out = []
+        for why in range(1, N_DROPS):
+            first = self.first_drop[why]
+            if first is None:
+                continue
+            wall, source, link = first
+            who = "an unknown sender" if source is None else f"{source[0]}:{source[1]}"
+            if link >= 0:
+                who += f" (link {link})"
+            when = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(wall))
+            out.append(
+                f"live reference: dropped {self.drops[why]:.0f} packet(s) {DROP_NAMES[why]}; the first from {who}"
+                f" at {when}"
+            )
+        return out
 
     # --- the step (allocation-free) -----------------------------------------------------------------------------
 
@@ -404,7 +650,11 @@ class LiveReference(Trajectory):
             "reference_bad_packets": self.bad_packets + self.refused,
             "reference_stale_stops": self.stale_stops,
             "reference_refused_stops": self.refused_stops,
+            **{name: self.drops[i] for i, name in enumerate(DROP_COUNTERS) if i != DROP_MALFORMED},
         }
+
+
+_SKEW_TICKS = MAX_SKEW * TICKS_PER_S
 
 
 def _toward(x: float, target: float, step: float) -> float:

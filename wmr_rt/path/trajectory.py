@@ -182,8 +182,13 @@ def make_trajectory(cfg: TrajectoryConfig) -> Trajectory:
     if isinstance(cfg, FileTrajectoryConfig):
         return FileTrajectory(spline_of(cfg))
     if isinstance(cfg, LiveTrajectoryConfig):
-        from wmr_rt.path.live_reference import LiveReference  # it subclasses Trajectory: imported here, not at the top
+        from wmr_rt.config.loader import ConfigError
+        from wmr_rt.path.live_reference import KeyFileError, LiveReference, load_key  # a subclass: not at the top
 
+        try:
+            key = load_key(cfg.key_file) if cfg.key_file else None
+        except KeyFileError as exc:  # changed since the configuration was checked
+            raise ConfigError(str(exc)) from None
         return LiveReference(
             cfg.mode,
             timeout=cfg.timeout,
@@ -192,5 +197,9 @@ def make_trajectory(cfg: TrajectoryConfig) -> Trajectory:
             max_angular_speed=cfg.max_angular_speed,
             max_angular_accel=cfg.max_angular_accel,
             max_jump=cfg.max_jump,
+            key=key,
+            allow_unsigned=cfg.allow_unsigned,
+            links=cfg.links,
+            sources=cfg.sources,
         )
     raise TypeError(f"unknown trajectory configuration {cfg!r}")
