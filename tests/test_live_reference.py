@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -43,7 +44,7 @@ def _run(ref: LiveReference, t0: float, n: int, feed: object = None) -> list[lis
     return rows
 
 
-def _velocity_ref(**kw: float) -> LiveReference:
+def _velocity_ref(**kw: Any) -> LiveReference:
     ref = LiveReference("velocity", **kw)
     ref.start(1.0, 2.0, 0.5, A)
     return ref
