@@ -93,12 +93,14 @@ def _send(args: argparse.Namespace) -> int:
     dest = (args.host, args.port)
     seq = args.first_seq
     sent = 0
+    ts = 0
     try:
         for vals in source:
             if key is None:
                 data = pack(kind, seq, vals)
             else:
-                data = pack_signed(key, args.link, timestamp_now(), kind, seq, vals)
+                ts = max(timestamp_now(), ts + 1)  # strictly increasing: two packets within 10 us too
+                data = pack_signed(key, args.link, ts, kind, seq, vals)
             sock.sendto(data, dest)
             seq += 1
             sent += 1
