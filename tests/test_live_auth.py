@@ -379,7 +379,7 @@ def test_a_lockstep_run_counts_each_attack_in_its_report_and_its_flight_log(tmp_
                 ref.offer(owner(1.0, ts=timestamp_now() - 100 * 100_000))  # stale
 
     log_path = tmp_path / "run.mcap"
-    res = run_lockstep(sc, duration=1.5, on_tick=on_tick, log_path=log_path)  # type: ignore[arg-type]
+    res = run_lockstep(sc, duration=1.5, on_tick=on_tick, log_path=log_path)
     assert res.result == "completed", res.result
     c = res.counters
     assert c["reference_packets"] == sent[0] == 50

@@ -19,7 +19,7 @@ from mcap.reader import make_reader
 from tools.live_client import collect
 from wmr_rt.cli.args import live_arg
 from wmr_rt.flightlog import cdr, layout
-from wmr_rt.flightlog.live import LiveError, LiveView, parse_address
+from wmr_rt.flightlog.live import SUBPROTOCOL, LiveError, LiveView, exposure_warning, parse_address
 from wmr_rt.flightlog.recorder import TELEMETRY_SCHEMA, TOPIC_TELEMETRY, TOPIC_TX, log_topics
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -204,3 +204,106 @@ def test_wmr_rt_run_serves_its_log_live(tmp_path: Path) -> None:
     assert len(tel) >= 100, len(tel)
     rows = np.concatenate([_telemetry_layout().decode(data) for _, data in tel])
     assert np.all(np.diff(rows["t"]) > 0.0) and np.all(rows["status"] == 0)
+
+
+# --- issue 25, item 5: the live view not open to the network by accident ------------------------------------------
+
+
+def _listening_hosts(port: int) -> set[str]:
+    """The local addresses a TCP socket listens on at ``port`` (Linux: /proc/net/tcp and tcp6)."""
+    hosts = set()
+    for name, width in (("tcp", 8), ("tcp6", 32)):
+        path = Path("/proc/net") / name
+        if not path.exists():
+            continue
+        for line in path.read_text().splitlines()[1:]:
+            fields = line.split()
+            local, state = fields[1], fields[3]
+            addr, _, hexport = local.partition(":")
+            if state == "0A" and int(hexport, 16) == port and len(addr) == width:  # 0A: LISTEN
+                raw = bytes.fromhex(addr)
+                if width == 8:
+                    hosts.add(socket.inet_ntop(socket.AF_INET, raw[::-1]))
+                else:
+                    words = b"".join(raw[i : i + 4][::-1] for i in range(0, 16, 4))
+                    hosts.add(socket.inet_ntop(socket.AF_INET6, words))
+    return hosts
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads the listening sockets from /proc/net/tcp")
+def test_the_live_view_listens_on_loopback_unless_a_host_is_given() -> None:
+    host, port = parse_address("0")
+    view = LiveView(host, port, log_topics())
+    try:
+        assert view.address == f"127.0.0.1:{view.port}"
+        assert _listening_hosts(view.port) == {"127.0.0.1"}
+    finally:
+        view.close()
+    assert exposure_warning("127.0.0.1:8765") == "" and exposure_warning("[::1]:8765") == ""
+    warning = exposure_warning("0.0.0.0:8765")
+    assert (
+        warning.startswith("warning: the live view listens on 0.0.0.0:8765") and "ssh -L 8765:localhost:8765" in warning
+    )
+
+
+DEMO = [sys.executable, "-m", "wmr_rt.cli", "demo", "--duration", "0.2", "--no-progress"]
+
+
+def test_an_explicit_host_off_loopback_prints_a_warning_line(tmp_path: Path) -> None:
+    r = subprocess.run(
+        [*DEMO, "--log", str(tmp_path / "x.mcap"), "--live", "0.0.0.0:0"],
+        cwd=ROOT,
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    lines = [line for line in (r.stdout + r.stderr).splitlines() if line.startswith("warning: the live view")]
+    assert len(lines) == 1 and "0.0.0.0:" in lines[0] and "ssh -L" in lines[0], r.stdout + r.stderr
+    r = subprocess.run(
+        [*DEMO, "--log", str(tmp_path / "y.mcap"), "--live", "0"],
+        cwd=ROOT,
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0 and "live view: ws://127.0.0.1:" in r.stdout and "warning: the live" not in r.stdout
+
+
+def _handshake(port: int, protocols: str) -> bytes:
+    """A raw WebSocket upgrade request offering ``protocols`` (""): the server's answer up to its first bytes."""
+    with socket.create_connection(("127.0.0.1", port), timeout=10.0) as s:
+        req = (
+            "GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
+        )
+        if protocols:
+            req += f"Sec-WebSocket-Protocol: {protocols}\r\n"
+        s.sendall((req + "\r\n").encode())
+        data = b""
+        while b"\r\n\r\n" not in data or (data.startswith(b"HTTP/1.1 400") and b"header" not in data):
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            data += chunk
+        return data
+
+
+def test_the_subprotocol_is_foxglove_sdk_v1_and_the_older_one_is_refused_in_the_handshake() -> None:
+    """What foxglove-sdk 0.30.3 does (docs/live.md): foxglove.sdk.v1 is accepted and echoed; a client offering only
+    foxglove.websocket.v1, or no subprotocol, gets HTTP 400 with the SDK's body "Missing expected
+    sec-websocket-protocol header" (the SDK has no hook to word it better) and no WebSocket."""
+    view = LiveView("127.0.0.1", 0, log_topics())
+    try:
+        ok = _handshake(view.port, SUBPROTOCOL)
+        assert ok.startswith(b"HTTP/1.1 101 ") and b"sec-websocket-protocol: foxglove.sdk.v1\r\n" in ok.lower()
+        both = _handshake(view.port, "foxglove.websocket.v1, foxglove.sdk.v1")
+        assert both.startswith(b"HTTP/1.1 101 ") and b"foxglove.sdk.v1" in both
+        for offered in ("foxglove.websocket.v1", ""):
+            old = _handshake(view.port, offered)
+            assert old.startswith(b"HTTP/1.1 400 Bad Request\r\n"), old
+            assert old.endswith(b"Missing expected sec-websocket-protocol header"), old
+    finally:
+        view.close()

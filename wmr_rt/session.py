@@ -259,6 +259,11 @@ class RobotSession:
             self.source = source
             if self.recorder.live_address:
                 self.tell_user(f"live view: ws://{self.recorder.live_address} (Foxglove: Open connection)")
+                from wmr_rt.flightlog.live import exposure_warning
+
+                warning = exposure_warning(self.recorder.live_address)
+                if warning:
+                    self.say(warning, "warning")
         elif self.live:
             raise SessionError("the live view serves the flight log's channels: it needs a flight log")
         if self.reference is not None:  # before the bus: a port that cannot be bound refuses the start

@@ -14,8 +14,28 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-DEFAULT_HOST = "127.0.0.1"  # a viewer on another machine: --live 0.0.0.0:8765 (the server has no authentication)
+DEFAULT_HOST = "127.0.0.1"  # another machine's viewer: ssh -L 8765:localhost:8765 ROBOT (no authentication here)
 BACKLOG = 4096  # messages buffered per client before the oldest are dropped (about 0.4 s of a 1 kHz run)
+
+
+#: The WebSocket subprotocol the server (foxglove-sdk 0.30.3) accepts. A client that offers only the older
+#: ``foxglove.websocket.v1`` (or none) is refused in the handshake by the SDK itself: HTTP 400, body "Missing expected
+#: sec-websocket-protocol header" (docs/live.md); the SDK has no hook to say more.
+SUBPROTOCOL = "foxglove.sdk.v1"
+
+
+def exposure_warning(address: str) -> str:
+    """The warning line for a live view bound to ``HOST:PORT`` off loopback ("" on loopback)."""
+    from wmr_rt.path.live_reference import is_loopback
+
+    host = address.rpartition(":")[0].strip("[]")
+    if is_loopback(host):
+        return ""
+    port = address.rpartition(":")[2]
+    return (
+        f"warning: the live view listens on {address}, beyond this machine, with no authentication: anyone who can"
+        f" reach it sees the robot's telemetry (the safe route: loopback, and ssh -L {port}:localhost:{port} ROBOT)"
+    )
 
 
 class LiveError(RuntimeError):
