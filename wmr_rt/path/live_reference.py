@@ -32,6 +32,14 @@ controlled stop at ``max_accel`` (the controller keeps tracking it; the torques 
 run with a refused packet as a stop (status ``reference_refused``, an event at the first refusal). Valid packets
 after that resume the stream (velocity: from rest, within the accelerations; pose: only within ``max_jump``).
 
+Signed packets (77 bytes: the 64 above with flags bit 0 set, then a link id, a 48-bit timestamp in 10 us units since
+2015-01-01 and the first 6 bytes of HMAC-SHA256 under a 32-byte shared key, after MAVLink 2 message signing;
+:func:`pack_signed`) are checked by the receiver for their MAC, their link id and source address (the allowlists),
+their timestamp (within a minute of the wall clock, newer than the link's last) and their sender (one owner per
+stream; another takes over only once the owner's stream has gone quiet for ``timeout``). Unsigned packets are taken
+only when allowed (loopback only). Every drop is counted by its cause (:data:`DROP_COUNTERS`) and changes nothing
+else; docs/live.md has the format, the key file and the threat model.
+
 Threads: a receiver thread takes the datagrams (``recv_into`` a preallocated buffer), checks what a packet alone
 can show, and publishes it in a seqlock (an ``array('d')``: the sequence counter odd while it writes); the step
 copies the latest under the seqlock into its own preallocated state. Tests and the lockstep harness call
