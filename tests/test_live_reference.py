@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -43,7 +44,7 @@ def _run(ref: LiveReference, t0: float, n: int, feed: object = None) -> list[lis
     return rows
 
 
-def _velocity_ref(**kw: float) -> LiveReference:
+def _velocity_ref(**kw: Any) -> LiveReference:
     ref = LiveReference("velocity", **kw)
     ref.start(1.0, 2.0, 0.5, A)
     return ref
@@ -206,7 +207,7 @@ def _live_scenario(**kw: object) -> object:
     from wmr_rt.config.controller import InitialPose, LiveTrajectoryConfig
 
     sc = load_scenario("paper-multi")
-    traj = LiveTrajectoryConfig(kind="live", port=0, **kw)  # type: ignore[arg-type]
+    traj = LiveTrajectoryConfig(kind="live", port=0, allow_unsigned=True, **kw)  # type: ignore[arg-type]
     return replace(sc, trajectory=traj, initial=InitialPose(x=0.0, y=0.0, phi=0.0))
 
 
@@ -309,7 +310,7 @@ def test_a_live_reference_file_loads_and_the_offline_simulator_refuses_it(tmp_pa
     base = (Path(__file__).resolve().parent.parent / "hil" / "scenarios" / "paper-multi.toml").read_text()
     start = base.index("[trajectory]")
     end = base.index("\n[", start + 1)
-    live = '[trajectory]\nkind = "live"\nport = 47811\nmode = "pose"\nmax_jump = 0.1\n'
+    live = '[trajectory]\nkind = "live"\nallow_unsigned = true\nport = 47811\nmode = "pose"\nmax_jump = 0.1\n'
     path = tmp_path / "live.toml"
     path.write_text(base[:start] + live + base[end:])
     sc = load_scenario(str(path))
