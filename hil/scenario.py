@@ -210,7 +210,9 @@ def _absolute_trajectory_path(data: dict[str, Any], base_dir: Path) -> dict[str,
 def _with_robot_config(data: dict[str, Any], path: Path) -> dict[str, Any]:
     """A scenario with ``robot_config = "FILE"`` (relative to the scenario's folder): the robot configuration's
     robot, controller, trajectory, initial and wheels tables, where the scenario does not give its own. So a
-    hardware profile's scenario runs its robot's own configuration, one file for both."""
+    hardware profile's scenario runs its robot's own configuration, one file for both. A scenario's own
+    ``[controller]`` is merged into the config's, sub-table by sub-table (:func:`_merge_controller`): a controller
+    variant of a profile (``hil/scenarios/hoverboard-fixed.toml``) names only the keys it changes."""
     ref = data.pop("robot_config", None)
     if ref is None:
         return data
@@ -223,7 +225,21 @@ def _with_robot_config(data: dict[str, Any], path: Path) -> dict[str, Any]:
     for key in _FROM_ROBOT_CONFIG:
         if key not in data and key in cfg:
             data[key] = cfg[key]
+        elif key == "controller" and isinstance(data.get(key), dict) and isinstance(cfg.get(key), dict):
+            data[key] = _merge_controller(cfg[key], data[key])
     return data
+
+
+def _merge_controller(cfg: dict[str, Any], own: dict[str, Any]) -> dict[str, Any]:
+    """The robot config's ``[controller]`` with a scenario's own ``[controller]`` on top: the scenario's keys win,
+    and each of its sub-tables (``[controller.dynamic]``, ``[controller.bank]``, ...) is merged key by key into the
+    config's, so a controller variant names only what it changes (a key's value, an array such as ``models``,
+    replaces the config's whole)."""
+    out = dict(cfg)
+    for key, value in own.items():
+        old = out.get(key)
+        out[key] = {**old, **value} if isinstance(value, dict) and isinstance(old, dict) else value
+    return out
 
 
 def load_scenario_data(name_or_path: str) -> dict[str, Any]:

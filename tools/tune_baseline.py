@@ -1,6 +1,6 @@
 """Tune every controller that has gains by one procedure; print the step tests, the grid and the pick.
 
-    python -m tools.tune_baseline [--kinds velocity,fixed,adaptive] [--duration 160] [--jobs 1]
+    python -m tools.tune_baseline [--kinds velocity,fixed,adaptive] [--duration 160] [--jobs 1] [--profile NAME]
                                   [--scenario KIND=SCENARIO ...] [--reference SCENARIO ...]
                                   [--step-scale 1] [--step-time 1]
 
@@ -49,7 +49,9 @@ from firmware_model.odrive_axis import ODRIVE3_LOOP_RATE
 from hil import metrics
 from hil.emulator import DriveEmulator
 from hil.hil_run import run_lockstep
-from hil.scenario import Scenario, load_scenario
+from hil.profiles import add_profile_argument, get_profile
+from hil.scenario import Scenario, load_scenario, scenario_dir, with_profile
+from wmr_rt.cli.args import OneLineParser
 from wmr_rt.config.controller import ControllerConfig, VelocityLoopConfig
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive.odrive_can import (
@@ -122,6 +124,22 @@ class StepResponse:
         last = outside[-1]
         return (last + 2) * self.dt if last + 1 < len(self.error) else math.inf
 
+    @property
+    def settling_time_to_final(self) -> float:
+        """[s] after which the error stays within the settling band around its own final value (the mean of the
+        last 10 % of the samples): on a plant with friction a P-only loop settles with an offset (friction / P)
+        that only the integrator removes, so it never settles around zero (decision D79)."""
+        n = len(self.error)
+        if n == 0 or not all(math.isfinite(e) for e in self.error):
+            return math.inf
+        tail = self.error[n - max(1, n // 10) :]
+        final = sum(tail) / len(tail)
+        outside = [i for i, e in enumerate(self.error) if not abs(e - final) < SETTLE_BAND]
+        if not outside:
+            return self.dt
+        last = outside[-1]
+        return (last + 2) * self.dt if last + 1 < n else math.inf
+
 
 @dataclass(frozen=True)
 class Steps:
@@ -144,9 +162,10 @@ DEFAULT_STEPS = Steps()
 
 
 def _velocity_step(sc: Scenario, p: float, i: float, forward: bool, steps: Steps = DEFAULT_STEPS) -> StepResponse:
-    """The emulated drives (firmware model, 8 kHz PI) on the plant at rest: gains (p, i), then a step of the wheel
-    speeds (forward or turning), sampled every drive cycle."""
-    axis_rate = ODRIVE3_LOOP_RATE
+    """The emulated drives (firmware model, 8 kHz PI; a hardware profile's drives at their emulation rate) on the
+    plant at rest: gains (p, i), then a step of the wheel speeds (forward or turning), sampled every drive cycle."""
+    prof = get_profile(sc.profile)
+    axis_rate = ODRIVE3_LOOP_RATE if prof.ideal else prof.drive_rate
     ctrl = replace(
         sc.controller,
         period=1.0 / axis_rate,
@@ -207,6 +226,10 @@ def _dynamic_step(sc: Scenario, p: float, i: float, forward: bool, steps: Steps 
     plant = emu.plant
     h = cfg.period
     emu.advance_to(0.0)  # the drives' first estimates
+    t0 = 0.0
+    while len(estimates) < len(emu.axes) and t0 < 0.1:  # a profile's drives send on their own clocks' phases
+        t0 += h
+        emu.advance_to(t0)
     v_d = steps.v if forward else 0.0
     w_d = 0.0 if forward else steps.w
     wheels = emu.wheels
@@ -229,7 +252,7 @@ def _dynamic_step(sc: Scenario, p: float, i: float, forward: bool, steps: Steps 
         tau_l = 0.5 * robot.r * (tau_v - tw_b)
         emu.on_frame(ids[0], INPUT_TORQUE.pack(to_motor[0] * tau_r))
         emu.on_frame(ids[1], INPUT_TORQUE.pack(to_motor[1] * tau_l))
-        emu.advance_to(k * h)
+        emu.advance_to(t0 + k * h)
         err.append((v_d - plant.v) / steps.v if forward else (w_d - plant.omega) / steps.w)
         if not math.isfinite(err[-1]) or abs(err[-1]) > 1e6:
             break
@@ -256,9 +279,18 @@ class Procedure:
     iterations: int
 
 
+def default_gains(kind: str, sc: Scenario) -> tuple[float, float]:
+    """Where ``kind``'s P starts, and the grid's "default" point: :data:`DEFAULT_GAINS`; for the velocity kind on a
+    hardware profile with a vendor's saved configuration, its gains (the hoverboard guide's 0.02 and 0.1 Kt cpr)."""
+    saved = get_profile(sc.profile).saved
+    if kind == "velocity" and saved is not None:
+        return (saved.vel_gain, saved.vel_integrator_gain)
+    return DEFAULT_GAINS[kind]
+
+
 def procedure(kind: str, sc: Scenario, steps: Steps = DEFAULT_STEPS) -> Procedure:
     """ODrive's tuning guidance on ``kind``'s loop (steps 1-3 of the module's docstring)."""
-    p = DEFAULT_GAINS[kind][0]
+    p = default_gains(kind, sc)[0]
     it = 1
     while not any(r.vibrates for r in step_tests(kind, sc, p, steps=steps)):
         if it >= MAX_ITERATIONS:
@@ -266,7 +298,11 @@ def procedure(kind: str, sc: Scenario, steps: Steps = DEFAULT_STEPS) -> Procedur
         p *= RAISE
         it += 1
     backed = BACK_OFF * p
-    settle = max(r.settling_time for r in step_tests(kind, sc, backed, steps=steps))
+    responses = step_tests(kind, sc, backed, steps=steps)
+    if get_profile(sc.profile).ideal:
+        settle = max(r.settling_time for r in responses)
+    else:  # friction: the P-only response settles with an offset (decision D79)
+        settle = max(r.settling_time_to_final for r in responses)
     bw = 1.0 / settle
     return Procedure(p, backed, settle, bw, 0.5 * bw * backed, it)
 
@@ -302,21 +338,44 @@ class Score:
         return self.rms_20_end if ok else math.inf
 
 
-def score(kind: str, p: float, i: float, label: str, duration: float | None, scenario: str | None = None) -> Score:
-    """Run ``kind``'s scenario (``scenario``, default :data:`SCENARIOS`'s) with gains (p, i) in lockstep and measure
-    it."""
-    sc = with_gains(kind, load_scenario(scenario or SCENARIOS[kind]), p, i)
+def load(name: str, profile: str | None = None) -> Scenario:
+    """Scenario ``name`` (shipped or a path) on hardware profile ``profile`` (None: its own)."""
+    return with_profile(load_scenario(name), profile)
+
+
+def scenario_for(kind: str, profile: str | None = None) -> str:
+    """The scenario ``kind`` is tuned on: with a hardware profile its shipped variant ``PROFILE-KIND`` (e.g.
+    hil/scenarios/hoverboard-velocity.toml) if there is one, else :data:`SCENARIOS`'s."""
+    if profile is not None and (scenario_dir() / f"{profile}-{kind}.toml").is_file():
+        return f"{profile}-{kind}"
+    return SCENARIOS[kind]
+
+
+def score(
+    kind: str,
+    p: float,
+    i: float,
+    label: str,
+    duration: float | None,
+    scenario: str | None = None,
+    profile: str | None = None,
+) -> Score:
+    """Run ``kind``'s scenario (``scenario``, default :data:`SCENARIOS`'s) on ``profile`` with gains (p, i) in
+    lockstep and measure it."""
+    sc = with_gains(kind, load(scenario or SCENARIOS[kind], profile), p, i)
     return _measure(kind, p, i, label, sc, duration)
 
 
-def reference(name: str, duration: float | None) -> Score:
-    """Run scenario ``name`` as it is in lockstep and measure it (a reference row: its own gains)."""
-    return _measure("reference", math.nan, math.nan, name, load_scenario(name), duration)
+def reference(name: str, duration: float | None, profile: str | None = None) -> Score:
+    """Run scenario ``name`` as it is (on ``profile``) in lockstep and measure it (a reference row: its own
+    gains)."""
+    return _measure("reference", math.nan, math.nan, name, load(name, profile), duration)
 
 
 def _measure(kind: str, p: float, i: float, label: str, sc: Scenario, duration: float | None) -> Score:
     try:
-        res = run_lockstep(sc, duration=duration)
+        # The robot speaks the profile's firmware's CAN Simple (the hoverboard's 0.5.6), as `wmr-rt demo` does.
+        res = run_lockstep(sc, duration=duration, version=get_profile(sc.profile).firmware)
     except Exception as exc:  # a refused configuration or a blown-up run: this point loses
         return Score(kind, p, i, label, math.nan, math.nan, f"{type(exc).__name__}: {exc}")
     m = metrics.compute(res.sim)
@@ -326,15 +385,20 @@ def _measure(kind: str, p: float, i: float, label: str, sc: Scenario, duration: 
 def emulator_text(sc: Scenario) -> str:
     """The scenario's emulated encoder, in words."""
     em = sc.emulator
+    prof = get_profile(sc.profile)
+    if prof.encoder is not None:
+        e = prof.encoder
+        return f"profile {prof.name}: {e.kind} encoder {e.cpr} CPR, PLL bandwidth {e.bandwidth:g} rad/s"
     if em.encoder_cpr == 0:
         return "ideal encoder (encoder_cpr = 0: the exact wheel speeds)"
     return f"encoder {em.encoder_cpr} CPR, PLL bandwidth {em.pll_bandwidth:g} rad/s"
 
 
-def grid(kind: str, proc: Procedure) -> list[tuple[float, float, str]]:
-    """The grid points (p, i, label): around the procedure's point, and the default gains."""
+def grid(kind: str, proc: Procedure, sc: Scenario | None = None) -> list[tuple[float, float, str]]:
+    """The grid points (p, i, label): around the procedure's point, and the default gains (:func:`default_gains`
+    of ``sc``)."""
     pts = [(proc.p * a, proc.i * b, f"P x{a:g}, I x{b:g}") for a in P_GRID for b in I_GRID]
-    p0, i0 = DEFAULT_GAINS[kind]
+    p0, i0 = DEFAULT_GAINS[kind] if sc is None else default_gains(kind, sc)
     return [*pts, (p0, i0, "default")]
 
 
@@ -359,26 +423,28 @@ def tune(
     scenarios: Mapping[str, str] | None = None,
     references: Sequence[str] = (),
     steps: Steps = DEFAULT_STEPS,
+    profile: str | None = None,
 ) -> dict[str, Score]:
-    """Run the procedure and the grid for every kind (on ``scenarios[kind]``, default :data:`SCENARIOS`'s), then
-    the ``references`` as they are; print as it goes; return the picks."""
+    """Run the procedure and the grid for every kind (on ``scenarios[kind]``, default :func:`scenario_for`'s), on
+    hardware profile ``profile`` (None: each scenario's own), then the ``references`` as they are; print as it goes;
+    return the picks."""
     picks: dict[str, Score] = {}
-    names = {**SCENARIOS, **(scenarios or {})}
+    names = {**{k: scenario_for(k, profile) for k in KINDS}, **(scenarios or {})}
     if steps != DEFAULT_STEPS:
         out(f"step tests: {steps.text()} (the procedure's: {DEFAULT_STEPS.text()})\n")
     for kind in kinds:
         name = names[kind]
-        sc = load_scenario(name)
+        sc = load(name, profile)
         pu, iu = _units(kind)
         out(f"== {kind} ({name}): P = {pu}, I = {iu}; emulator: {emulator_text(sc)}")
         proc = procedure(kind, sc, steps)
         out(
             f"step 1: vibrates at P = {proc.vibrating_p:.6g} (iteration {proc.iterations}, x{RAISE:g} from "
-            f"{DEFAULT_GAINS[kind][0]:.6g}); step 2: P = {proc.p:.6g}; step 3: settling {proc.settling_time * 1e3:.3f} "
-            f"ms, bandwidth {proc.bandwidth:.4g} Hz, I = {proc.i:.6g}"
+            f"{default_gains(kind, sc)[0]:.6g}); step 2: P = {proc.p:.6g}; step 3: settling "
+            f"{proc.settling_time * 1e3:.3f} ms, bandwidth {proc.bandwidth:.4g} Hz, I = {proc.i:.6g}"
         )
-        points = grid(kind, proc)
-        scores = _parallel(score, [(kind, p, i, label, duration, name) for p, i, label in points], jobs)
+        points = grid(kind, proc, sc)
+        scores = _parallel(score, [(kind, p, i, label, duration, name, profile) for p, i, label in points], jobs)
         out(f"{'point':>16} {'P':>12} {'I':>12} {'RMS 0-5 s [m]':>14} {'RMS 20 s-end [m]':>17}  result")
         for s in scores:
             out(f"{s.label:>16} {s.p:12.6g} {s.i:12.6g} {s.rms_0_5:14.4e} {s.rms_20_end:17.4e}  {s.result}")
@@ -387,22 +453,24 @@ def tune(
             raise RuntimeError(f"{kind}: no grid point completed its run")
         out(f"pick: {best.label}: P = {best.p:.6g}, I = {best.i:.6g} (RMS 20 s-end {best.rms_20_end:.4e} m)\n")
         picks[kind] = best
-    out("picks (lockstep, the paper scenario):")
+    out(f"picks (lockstep, {'profile ' + profile if profile else 'the paper scenario'}):")
     out(f"{'kind':>10} {'P':>12} {'I':>12} {'RMS 0-5 s [m]':>14} {'RMS 20 s-end [m]':>17}")
     for kind, s in picks.items():
         out(f"{kind:>10} {s.p:12.6g} {s.i:12.6g} {s.rms_0_5:14.4e} {s.rms_20_end:17.4e}")
     if references:
         out("\nreferences (lockstep, the scenarios as they are):")
         out(f"{'scenario':>24} {'emulator':>52} {'RMS 0-5 s [m]':>14} {'RMS 20 s-end [m]':>17}  result")
-        for ref in _parallel(reference, [(r, duration) for r in references], jobs):
-            emulator = emulator_text(load_scenario(ref.label))
+        for ref in _parallel(reference, [(r, duration, profile) for r in references], jobs):
+            emulator = emulator_text(load(ref.label, profile))
             out(f"{ref.label:>24} {emulator:>52} {ref.rms_0_5:14.4e} {ref.rms_20_end:17.4e}  {ref.result}")
     return picks
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line."""
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(
+        prog="python -m tools.tune_baseline", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--kinds", default=",".join(KINDS), help=f"comma-separated, of {', '.join(KINDS)}")
     ap.add_argument("--duration", type=float, default=None, help="robot time [s] of each run (default: the scenario's)")
     ap.add_argument("--jobs", type=int, default=1, help="grid runs in parallel processes (default 1)")
@@ -427,6 +495,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help=f"scale both test steps (default 1: {DEFAULT_STEPS.text().rsplit(', ', 1)[0]}); a sensitivity check",
     )
     ap.add_argument("--step-time", type=float, default=STEP_TIME, help=f"[s] of each step test (default {STEP_TIME:g})")
+    add_profile_argument(ap)
     args = ap.parse_args(argv)
     if not (0.0 < args.step_scale <= 1e4 and 0.0 < args.step_time <= 60.0):
         ap.error("--step-scale must be in (0, 10000] and --step-time in (0, 60] s")
@@ -444,11 +513,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             ap.error(f"--scenario: expected KIND=SCENARIO with KIND one of {', '.join(KINDS)}, got {item!r}")
         scenarios[kind.strip()] = name.strip()
     try:
-        for name in [*scenarios.values(), *args.reference]:
-            load_scenario(name)  # refused before any run, in one line
+        for name in [*[scenarios.get(k) or scenario_for(k, args.profile) for k in kinds], *args.reference]:
+            load(name, args.profile)  # refused before any run, in one line
     except ConfigError as exc:
         ap.error(str(exc))
-    tune(kinds, args.duration, max(1, args.jobs), scenarios=scenarios, references=args.reference, steps=steps)
+    tune(
+        kinds,
+        args.duration,
+        max(1, args.jobs),
+        scenarios=scenarios,
+        references=args.reference,
+        steps=steps,
+        profile=args.profile,
+    )
     return 0
 
 

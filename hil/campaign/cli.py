@@ -21,6 +21,7 @@ from hil.campaign import report
 from hil.campaign.engine import EngineError, Executor, make_executor
 from hil.campaign.runner import execute
 from hil.campaign.spec import RUNNERS, CampaignSpec, RunSpec, load_spec, plan
+from hil.profiles import add_profile_argument
 from hil.progress import ProgressBar
 from wmr_rt.cli.args import OneLineParser, duration_arg, int_range_arg
 from wmr_rt.cli.outputs import OutputError, check_writable, check_writable_dir
@@ -63,6 +64,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--csv", type=Path, default=None, metavar="FILE", help="the results table (default: out/campaigns/NAME.csv)"
     )
     p.add_argument("--plots", type=Path, default=None, metavar="DIR", help="distributions per controller as PNGs")
+    add_profile_argument(p)
     p.add_argument("--dry-run", action="store_true", help="list the runs and exit")
     p.add_argument("--no-progress", action="store_true", help="never draw the progress bar")
 
@@ -74,6 +76,7 @@ def _plan_table(spec: CampaignSpec, runs: Sequence[RunSpec]) -> str:
         faults = ", ".join(f.label() for f in r.faults)
         lines.append(
             f"{r.index:5d}  {r.scenario} x {r.controller}  seed {r.seed_index} ({r.seed})  {r.duration:g} s"
+            + (f"  profile {r.data['profile']}" if r.data.get("profile", "ideal") != "ideal" else "")
             + (f"  {drawn}" if drawn else "")
             + (f"  faults: {faults}" if faults else "")
         )
@@ -84,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     """Plan (every run validated first), run, write the table, print the summary. Exit status 1 when a run
     crashed (an exception in the harness; safe stops and blow-ups are results)."""
     spec = load_spec(args.spec)
-    runs = plan(spec, runner=args.runner, duration=args.duration)
+    runs = plan(spec, runner=args.runner, duration=args.duration, profile=args.profile)
     if args.dry_run:
         print(_plan_table(spec, runs))
         return 0

@@ -18,6 +18,14 @@ from hil.campaign.runner import COLUMNS
 
 Row = Mapping[str, Any]
 
+#: The summary's metrics: the record's (:data:`~hil.campaign.metrics.METRICS`), then on a hardware profile what the
+#: drives' motors made (:class:`hil.campaign.runner._DriveTorques`; NaN, and so not shown, on the ideal one).
+SUMMARY_METRICS: tuple[tuple[str, str, str], ...] = (
+    *METRICS,
+    ("energy_drive", "int (tau_R^2+tau_L^2) dt at the drives' motors", "N^2 m^2 s"),
+    ("drive_limit_time", "time at the drives' torque/current limit", "s"),
+)
+
 
 def _cell(value: Any) -> str:
     if isinstance(value, float):
@@ -82,7 +90,7 @@ def summary(rows: Sequence[Row], early: float = 5.0, late: float = 20.0) -> str:
         ended = {c: sum(1 for r in mine if r["controller"] == c and r["result"] == "completed") for c in controllers}
         header = ["metric: median (p90)", *controllers]
         lines = [header, ["runs (completed)", *(f"{n[c]} ({ended[c]})" for c in controllers)]]
-        for key, label, unit in METRICS:
+        for key, label, unit in SUMMARY_METRICS:
             cells = [stats(rows, sc, c, key) for c in controllers]
             if all(k == 0 for _, _, k in cells):
                 continue  # no run of this scenario has it (no step)

@@ -18,6 +18,7 @@ from hil.campaign.metrics import METRIC_KEYS, TorqueLimits, run_metrics
 from hil.campaign.spec import DRAWS, RunSpec
 from hil.faults import FaultSpec
 from hil.plant import DiffDrivePlant
+from hil.profiles import get_profile
 from hil.scenario import Scenario
 from hil.simulator import SimulationError, simulate
 from wmr_rt.config.controller import WheelConfig
@@ -34,6 +35,9 @@ COLUMNS: tuple[str, ...] = (
     "duration",
     *DRAWS,
     *METRIC_KEYS,
+    "profile",
+    "energy_drive",
+    "drive_limit_time",
     "saturated_ticks",
     "switches",
     "t_end",
@@ -101,6 +105,38 @@ class _OfflineDrives:
         ctrl.tau_left = max(-lim_l, min(lim_l, m_l)) / self.to_l
 
 
+class _DriveTorques:
+    """``run_lockstep``'s ``on_tick`` hook on a hardware profile: what the drives' motors make, sampled every
+    control period, whatever the controller's kind (in velocity mode on firmware 0.5 the robot is told no torques):
+    ``energy`` = sum of (tau_R^2 + tau_L^2) h of the wheel torques (rotor torque x gear ratio x efficiency) and
+    ``limited``, the periods in which either drive's Iq setpoint is at its limit (its torque limit or its current
+    limit, whichever binds)."""
+
+    def __init__(self, sc: Scenario, efficiency: float) -> None:
+        self.h = sc.controller.period
+        self.gains = (sc.wheels.right.gear_ratio * efficiency, sc.wheels.left.gear_ratio * efficiency)
+        self.energy = 0.0
+        self.limited = 0
+        self._limits: list[float] | None = None
+
+    def __call__(self, t: float, emu: Any, loop: Any) -> None:
+        axes = emu.axes
+        if self._limits is None:
+            self._limits = [
+                (1.0 - 1e-6) * min(a.cfg.torque_limit, a.motor.cfg.current_lim * a.motor.kt) / a.motor.kt for a in axes
+            ]
+        e = 0.0
+        hit = False
+        for a, g, lim in zip(axes, self.gains, self._limits, strict=True):
+            tau = a.rotor_torque * g
+            e += tau * tau
+            if abs(a.motor.iq_setpoint) >= lim:
+                hit = True
+        self.energy += e * self.h
+        if hit:
+            self.limited += 1
+
+
 def execute(run: RunSpec) -> dict[str, Any]:
     """Run one campaign run and return its row (:data:`COLUMNS`). Never raises for the run's own failures: a
     numerical blow-up or an exception is the row's ``result`` and ``error`` (a campaign reports them)."""
@@ -114,6 +150,9 @@ def execute(run: RunSpec) -> dict[str, Any]:
         "duration": run.duration,
         **{k: run.draws.get(k, math.nan) for k in DRAWS},
         **dict.fromkeys(METRIC_KEYS, math.nan),
+        "profile": str(run.data.get("profile", "ideal")),
+        "energy_drive": math.nan,
+        "drive_limit_time": math.nan,
         "saturated_ticks": math.nan,
         "switches": -1,
         "t_end": math.nan,
@@ -127,8 +166,14 @@ def execute(run: RunSpec) -> dict[str, Any]:
         if run.runner == "lockstep":
             from hil.hil_run import run_lockstep
 
-            hil = run_lockstep(sc, duration=run.duration, faults=run.faults)
+            prof = get_profile(sc.profile)
+            meter = None if prof.ideal else _DriveTorques(sc, prof.gear_efficiency)
+            # The robot speaks the profile's firmware's CAN Simple (the hoverboard's 0.5), as `wmr-rt demo` does.
+            hil = run_lockstep(sc, duration=run.duration, faults=run.faults, version=prof.firmware, on_tick=meter)
             res = hil.sim
+            if meter is not None:
+                row["energy_drive"] = meter.energy
+                row["drive_limit_time"] = meter.limited * sc.controller.period
             row["result"] = hil.result
             row["stop_reason"] = hil.stop_reason
             row["saturated_ticks"] = float(hil.counters.get("saturated_ticks", math.nan))

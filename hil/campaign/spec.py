@@ -8,6 +8,7 @@ A spec (``hil/campaigns/*.toml``)::
     runner = "lockstep"            # or "offline" (the command line's --runner wins)
     duration = 160.0               # robot time of every run [s] (default: each scenario file's [sim] duration)
     base = "paper-multi"           # the scenario file of a controller that names none
+    profile = "hoverboard"         # the hardware profile of every run (hil.profiles; default: each file's own)
 
     [metrics]                      # the windows of the metrics (hil.campaign.metrics)
     early = 5.0                    # |h~| over 0 .. early
@@ -16,6 +17,7 @@ A spec (``hil/campaigns/*.toml``)::
     [[controllers]]                # a controller: a scenario file, and/or overrides of its tables
     name = "paper-multi"
     scenario = "paper-multi"       # a shipped scenario or a TOML file (relative to this spec)
+    profile = "geared"             # this controller's runs on another hardware profile (the spec's wins otherwise)
     [controllers.overrides]        # merged key by key into the scenario file's tables
     controller.switching.T_min = 0.01
 
@@ -37,7 +39,9 @@ A spec (``hil/campaigns/*.toml``)::
 
 ``controllers`` may also be plain names (``controllers = ["paper-single", "paper-multi"]``: each a shipped
 scenario or file). A run is a controller's scenario file with the controller's overrides, then the scenario's;
-a key both set is refused. A ``[trajectory]`` override of another ``kind`` replaces the table whole.
+a key both set is refused. A ``[trajectory]`` override of another ``kind`` replaces the table whole. The hardware
+profile of a run: the command line's ``--profile``, else its controller's ``profile``, else the spec's, else the
+scenario file's own ``profile`` key (a profile with a file whose ``[emulator]`` has its own encoder is refused).
 
 Seeding: every run of scenario S with seed index k draws from ``SeedSequence(seed, spawn_key=(crc32(S), k))``
 whatever the controller, so controllers meet the same payloads and start offsets (a paired comparison), and the
@@ -58,7 +62,8 @@ from typing import Any
 import numpy as np
 
 from hil.faults import SEED_MAX, FaultSpec, fault_from_table
-from hil.scenario import Scenario, resolve, scenario_dir, scenario_from_dict
+from hil.profiles import get_profile
+from hil.scenario import Scenario, load_scenario_data, resolve, scenario_dir, scenario_from_dict, with_profile
 from hil.simulator import check_record_size
 from wmr_rt.config.controller import EMULATED_WHEELS, MAX_MOTOR_TORQUE
 from wmr_rt.config.loader import ConfigError, build, quantity, read_toml
@@ -69,8 +74,20 @@ OFFLINE_FAULTS = ("payload", "saturation")
 #: The tables of a scenario file that overrides may change.
 OVERRIDABLE = ("robot", "plant", "controller", "trajectory", "initial", "sim", "wheels")
 MAX_SEEDS = 100_000
-_TOP = ("name", "description", "seed", "seeds", "runner", "duration", "base", "metrics", "controllers", "scenarios")
-_CONTROLLER_KEYS = ("name", "description", "scenario", "overrides")
+_TOP = (
+    "name",
+    "description",
+    "seed",
+    "seeds",
+    "runner",
+    "duration",
+    "base",
+    "profile",
+    "metrics",
+    "controllers",
+    "scenarios",
+)
+_CONTROLLER_KEYS = ("name", "description", "scenario", "profile", "overrides")
 _SCENARIO_KEYS = (
     "name",
     "description",
@@ -95,8 +112,11 @@ class _Settings:
     runner: str = "lockstep"
     duration: float = field(default=0.0, metadata=quantity("s (0: each scenario file's)", 0.0, 1e5))
     base: str = ""
+    profile: str = ""
 
     def validate(self, where: str) -> None:
+        if self.profile:
+            get_profile(self.profile, f"{where} profile")
         if self.runner not in RUNNERS:
             raise ConfigError(f"{where} runner: expected one of {', '.join(RUNNERS)}, got {self.runner!r}")
 
@@ -148,6 +168,7 @@ class ControllerEntry:
     path: str  # the scenario file (resolved)
     overrides: dict[str, Any] = field(default_factory=dict, hash=False)
     description: str = ""
+    profile: str = ""  # the hardware profile of its runs ("": the spec's, else the scenario file's)
 
 
 @dataclass(frozen=True)
@@ -178,6 +199,7 @@ class CampaignSpec:
     windows: Windows
     controllers: tuple[ControllerEntry, ...]
     scenarios: tuple[ScenarioEntry, ...]
+    profile: str = ""  # the hardware profile of every run ("": each controller's, else its scenario file's)
 
 
 @dataclass(frozen=True)
@@ -280,7 +302,12 @@ def _controller(item: Any, i: int, settings: _Settings, spec_dir: Path, source: 
     if not isinstance(desc, str):
         raise ConfigError(f"{where} description: expected a string, got {desc!r}")
     over = _overrides(table.get("overrides", {}), where)
-    return ControllerEntry(name, _resolve_scenario(scen, spec_dir, where), over, desc)
+    profile = table.get("profile", "")
+    if not isinstance(profile, str):
+        raise ConfigError(f"{where} profile: expected a hardware profile's name, got {profile!r}")
+    if profile:
+        get_profile(profile, f"{where} profile")
+    return ControllerEntry(name, _resolve_scenario(scen, spec_dir, where), over, desc, profile)
 
 
 def _scenario(item: Any, i: int, settings: _Settings, source: str) -> ScenarioEntry:
@@ -376,6 +403,7 @@ def spec_from_dict(data: Mapping[str, Any], source: str) -> CampaignSpec:
         windows=windows,
         controllers=controllers,
         scenarios=scenarios,
+        profile=settings.profile,
     )
 
 
@@ -436,9 +464,14 @@ def _with_torque_limit(data: dict[str, Any], limit: float) -> None:
     data["wheels"] = base
 
 
-def plan(spec: CampaignSpec, runner: str | None = None, duration: float | None = None) -> list[RunSpec]:
+def plan(
+    spec: CampaignSpec, runner: str | None = None, duration: float | None = None, profile: str | None = None
+) -> list[RunSpec]:
     """Every run of the campaign, in order (scenario, then controller, then seed index), each validated: a spec
-    whose run would not load is refused before any runs (one line naming the run and the key)."""
+    whose run would not load is refused before any runs (one line naming the run and the key). ``profile``: the
+    hardware profile of every run (``--profile``; None: the controller's, the spec's or the file's own)."""
+    if profile is not None:
+        get_profile(profile, "--profile")
     runner = runner or spec.runner
     if runner not in RUNNERS:
         raise ConfigError(f"runner: expected one of {', '.join(RUNNERS)}, got {runner!r}")
@@ -455,7 +488,7 @@ def plan(spec: CampaignSpec, runner: str | None = None, duration: float | None =
         seeds = [draw(s.random, seed_sequence(spec.seed, s.name, k)) for k in range(s.seeds)]
         for c in spec.controllers:
             if c.path not in files:
-                files[c.path] = read_toml(c.path)
+                files[c.path] = load_scenario_data(c.path)  # with its robot_config's tables
             where = f"{spec.source}: run {s.name} x {c.name}"
             merged = merge(merge(files[c.path], c.overrides), s.overrides)
             if s.torque_limit > 0.0:
@@ -466,10 +499,12 @@ def plan(spec: CampaignSpec, runner: str | None = None, duration: float | None =
                     apply_draws(data, draws)
                 except (KeyError, TypeError) as exc:
                     raise ConfigError(f"{where}: the scenario file has no table for a random draw ({exc})") from None
+                prof = profile or c.profile or spec.profile or None
                 try:
-                    sc = scenario_from_dict(copy.deepcopy(data), c.path)
+                    sc = with_profile(scenario_from_dict(copy.deepcopy(data), c.path), prof)
                 except ConfigError as exc:
                     raise ConfigError(f"{where} (seed {k}): {exc}") from None
+                data["profile"] = sc.profile
                 T = duration or s.duration or spec.duration or sc.sim.duration
                 if k == 0:
                     check_record_size(sc, T, where)
