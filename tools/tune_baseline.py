@@ -32,6 +32,15 @@ lockstep runs of scenarios as they are (e.g. the paper's own gains: paper-single
 ``--step-scale`` and ``--step-time`` change the step tests' size and length (a sensitivity check of steps 1-3; a step
 below the encoder's velocity resolution, 1 mm/s, dithers and never settles within 2 %, which gives I = 0).
 
+``--profile NAME`` tunes on a hardware profile (hil/profiles.py, decision D79): each kind on the profile's shipped
+variant (hil/scenarios/NAME-velocity.toml, -fixed, -adaptive; another scenario with ``--scenario``, put on the
+profile), the robot speaking the profile's firmware's CAN Simple, the velocity step at the profile's drive rate. Two
+adaptations: the velocity kind starts from (and the grid's default point is) the gains of the vendor's saved
+configuration (the hoverboard guide's 0.02 and 0.1 Kt cpr; firmware 0.6's 0.16, 0.32); and step 3 measures the
+settling time to the P-only response's own final value, since with friction a P loop settles with an offset
+(friction / P) and never within 2 % of the step. With 90-count hall sensors the steps need ``--step-scale 3``: at
+0.1 m/s the PLL's ripple alone is 5 % of the step.
+
 Prints each kind's emulator, step tests, its grid (RMS ||h~|| 0-5 s and 20 s-end, the run's result) and its pick,
 then the picks side by side, and the references.
 """
