@@ -172,9 +172,15 @@ def test_the_shipped_example_specs_plan() -> None:
     specs = sorted(folder.glob("*.toml"))
     assert {p.stem for p in specs} >= {"paper-comparison", "payload-step", "random-payloads", "torque-limits"}
     for path in specs:
-        runs = plan(load_spec(path))
-        # Each compares the paper's law with one and with ten models (the comparison: on the encoder-model drives).
+        spec = load_spec(path)
+        runs = plan(spec)
         controllers = {r.controller.removesuffix("-encoder") for r in runs}
+        if spec.profile:  # a hardware profile's comparison: its own variants of the four controllers (D79)
+            kinds = ("velocity", "fixed", "adaptive", "multi")
+            assert runs and controllers >= {f"{spec.profile}-{k}" for k in kinds}, path
+            assert {r.data["profile"] for r in runs} == {spec.profile}, path
+            continue
+        # Each compares the paper's law with one and with ten models (the comparison: on the encoder-model drives).
         assert runs and controllers >= {"paper-single", "paper-multi"}, path
 
 
