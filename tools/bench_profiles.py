@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         _run(name, name, args.duration, ages)  # once more, untimed, for the feedback age
         a = np.array(ages[1:])
         a = a[np.isfinite(a)]
-        p50, p99 = (np.percentile(a, [50, 99]) if a.size else (math.nan, math.nan))
+        p50, p99 = np.percentile(a, [50, 99]) if a.size else (math.nan, math.nan)
         rms = metrics.rms_h_20_end
         print(
             f"{name:<12} {wm:9.3f} {im:9.3f} {wm / im:6.2f}  {rms:14.4e} {metrics.peak_h_20_end:10.3e} "
