@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import math
 import random
+import struct
+from array import array
 from collections import deque
 from collections.abc import Callable
 from typing import Any
@@ -182,7 +184,7 @@ def frame_bits(
     """The bits a CAN 2.0 data or remote frame takes on the wire: SOF..CRC with the stuff bits actually inserted for
     these bits, then CRC delimiter, ACK slot and delimiter, EOF and the intermission (see the module's docstring).
     ``dlc``: a remote frame's DLC (default 0; a data frame's is its payload's length). A standard data frame takes
-    :func:`data_frame_bits` (the same number, a byte at a time); the rest :func:`frame_bits_reference`."""
+    :func:`data_frame_bits` (the same number, 16 bits at a time); the rest :func:`frame_bits_reference`."""
     if not (extended or remote or dlc is not None) and 0 <= can_id <= 0x7FF and len(data) <= 8:
         return data_frame_bits(can_id, data)
     return frame_bits_reference(can_id, data, extended, remote, dlc)
@@ -226,38 +228,101 @@ def _header_state(can_id: int, n: int) -> tuple[int, int, int]:
     return crc, 2 * (count - 1) + level, stuffed
 
 
+def _crc_table16() -> array[int]:
+    """The CRC-15 register after 16 message bits ``w`` from a zero register, for every ``w``: two steps of the byte
+    table composed. With a register ``crc``, the next 16 bits ``w`` give ``table16[(crc << 1) ^ w]`` (the register's
+    15 bits line up with the first 15 of the 16 shifted in; the CRC is linear)."""
+    table = _CRC_TABLE
+    out = array("H", bytes(2 * 65536))
+    i = 0
+    for hi in range(256):
+        c = table[hi]
+        base = (c << 8) & 0x7FFF
+        top = c >> 7
+        for lo in range(256):
+            out[i] = base ^ table[top ^ lo]
+            i += 1
+    return out
+
+
+def _packed_stuff_rows() -> list[bytes]:
+    """:data:`_STUFF` as one 256-byte row per state 0..10, each entry ``16 * stuffed + next state`` (a byte: at most
+    2 stuff bits in 8 bits, states < 11)."""
+    return [bytes(16 * k + st for st, k in _STUFF[state << 8 : (state + 1) << 8]) for state in range(11)]
+
+
+def _stuff_table16() -> bytes:
+    """For each stuffing state 0..9 (never 10, the empty stream, after the header) and 16 bits ``w``, at ``(state
+    << 16) | w``: ``16 * stuffed + next state`` (at most 4 stuff bits in 16). Two byte-table steps composed: the row
+    of the state after the high byte, its stuff counts raised by the high byte's (``bytes.translate``)."""
+    rows = _packed_stuff_rows()
+    add = [bytes((v + 16 * k) & 0xFF for v in range(256)) for k in range(3)]
+    parts = []
+    for state in range(10):
+        for e in rows[state]:
+            parts.append(rows[e & 15].translate(add[e >> 4]))
+    return b"".join(parts)
+
+
+def _tail_table() -> bytes:
+    """For each stuffing state 0..9 and the CRC's 15 bits ``c``, at ``(state << 15) | c``: the stuff bits inserted
+    in them (the high 8 through the byte table, the low 7 counted here once per state)."""
+    rows = _packed_stuff_rows()
+    tails = []  # per state: the stuff bits in each 7-bit tail
+    for state in range(11):
+        row = bytearray(128)
+        for low in range(128):
+            level, count = (-1, 0) if state == 10 else (state & 1, (state >> 1) + 1)
+            stuffed = 0
+            for k in range(6, -1, -1):
+                b = (low >> k) & 1
+                if b == level:
+                    count += 1
+                else:
+                    level, count = b, 1
+                if count == 5:
+                    stuffed += 1
+                    level, count = 1 - level, 1
+            row[low] = stuffed
+        tails.append(bytes(row))
+    add = [bytes((v + k) & 0xFF for v in range(256)) for k in range(3)]
+    return b"".join(tails[e & 15].translate(add[e >> 4]) for state in range(10) for e in rows[state])
+
+
+# The fast path's tables (built at import, ~30 ms; 1.1 MB): 16 bits per lookup for the CRC and the stuffing, the
+# CRC field's 15 bits in one.
+_CRC16 = _crc_table16()
+_STUFF16 = _stuff_table16()
+_TAIL15 = _tail_table()
+_STUFF8 = b"".join(_packed_stuff_rows())  # ``(state << 8) | byte``: 16 * stuffed + next state
+_WORDS = [struct.Struct(f">{k}H").unpack_from for k in range(5)]  # a payload's whole 16-bit words, big-endian
+
+
 def data_frame_bits(can_id: int, data: bytes | bytearray | memoryview) -> int:
     """:func:`frame_bits` of a standard (11-bit) data frame: the header's CRC and stuffing state cached per id and
-    length, then the payload a byte at a time through the CRC and stuffing tables, then the CRC's 15 bits."""
+    length, then the payload 16 bits at a time through the composed CRC and stuffing tables (an odd last byte
+    through the byte tables), then the CRC's 15 bits through the tail table. Tested against
+    :func:`frame_bits_reference` on random frames."""
     n = len(data)
     key = (can_id << 4) | n
     head = _HEADERS.get(key)
     if head is None:
         head = _HEADERS[key] = _header_state(can_id, n)
     crc, state, stuffed = head
-    crc_table = _CRC_TABLE
-    stuff = _STUFF
-    for byte in data:
-        crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) ^ byte) & 0xFF]
-        state, k = stuff[(state << 8) | byte]
-        stuffed += k
-    # The CRC's 15 bits: its top 8 through the table, the last 7 one at a time.
-    state, k = stuff[(state << 8) | (crc >> 7)]
-    stuffed += k
-    level = state & 1
-    count = (state >> 1) + 1
-    i = 6
-    while i >= 0:
-        b = (crc >> i) & 1
-        if b == level:
-            count += 1
-        else:
-            level, count = b, 1
-        if count == 5:
-            stuffed += 1
-            level, count = 1 - level, 1
-        i -= 1
-    return 19 + 8 * n + 15 + stuffed + TAIL_BITS
+    crc16 = _CRC16
+    stuff16 = _STUFF16
+    for w in _WORDS[n >> 1](data) if n > 1 else ():
+        crc = crc16[(crc << 1) ^ w]
+        e = stuff16[(state << 16) | w]
+        stuffed += e >> 4
+        state = e & 15
+    if n & 1:
+        byte = data[n - 1]
+        crc = ((crc << 8) & 0x7FFF) ^ _CRC_TABLE[((crc >> 7) ^ byte) & 0xFF]
+        e = _STUFF8[(state << 8) | byte]
+        stuffed += e >> 4
+        state = e & 15
+    return 19 + 8 * n + 15 + stuffed + _TAIL15[(state << 15) | crc] + TAIL_BITS
 
 
 def stuffed_sequence(bits: int, n: int) -> list[int]:

@@ -12,9 +12,11 @@ from hil.wire import (
     DriveClock,
     crc15,
     crc15_bitwise,
+    data_frame_bits,
     destuff,
     drive_clocks,
     frame_bits,
+    frame_bits_reference,
     robot_pattern_load,
     stuffed_sequence,
     unstuffed_sequence,
@@ -88,6 +90,25 @@ def test_every_frame_within_the_bounds_and_stuffing_roundtrips() -> None:
         total = frame_bits(can_id, data, extended)
         assert total == len(stuffed) + 13
         assert n + 13 <= total <= worst_case_bits(k, extended)
+
+
+def test_data_frame_bits_equals_the_reference() -> None:
+    # The fast path (16-bit composed tables, an odd last byte, the CRC's 15 bits in one lookup) against the whole
+    # sequence's count: random ids and payloads of every length, with runs of equal bits across the word borders.
+    rng = random.Random(2024)
+    runs = (0x00, 0xFF, 0x0F, 0xF0, 0x1F, 0xF8, 0x7C, 0x3E, 0x83, 0xC1)
+    for _ in range(20000):
+        can_id = rng.getrandbits(11)
+        k = rng.randrange(9)
+        data = bytes(rng.choice(runs) for _ in range(k)) if rng.random() < 0.5 else rng.randbytes(k)
+        assert data_frame_bits(can_id, data) == frame_bits_reference(can_id, data), (can_id, data)
+    for can_id in (0, 0x7FF, 0x00C, 0x02C):
+        for k in range(9):
+            for byte in (0, 255):
+                data = bytes([byte]) * k
+                assert data_frame_bits(can_id, data) == frame_bits_reference(can_id, data)
+                assert data_frame_bits(can_id, bytearray(data)) == frame_bits_reference(can_id, data)
+                assert data_frame_bits(can_id, memoryview(data)) == frame_bits_reference(can_id, data)
 
 
 def test_destuff_refuses_six_equal_bits() -> None:
