@@ -37,10 +37,11 @@ from hil.plant import DiffDrivePlant
 from hil.profiles import HardwareProfile, get_profile
 from hil.scenario import Scenario
 from wmr_rt.config.controller import WheelConfig
-from wmr_rt.drive.odrive_can import BROADCAST_NODE_ID, Version
+from wmr_rt.drive.odrive_can import BROADCAST_NODE_ID, AxisState, Version
 from wmr_rt.loop.scheduler import FixedRateScheduler
 
 _TWO_PI = 2.0 * math.pi
+_CLOSED_LOOP = AxisState.CLOSED_LOOP_CONTROL
 
 Emit = Callable[[int, bytes], None]
 
@@ -75,7 +76,6 @@ class DriveEmulator:
         self._emit = emit
         self._emit_at = emit_at
         self.wire: Any = None  # a hardware profile's bus (hil.wire.CanWire), set up with the axes' clocks
-        self._t_emit = 0.0  # the emulator time an axis's frame is sent at (its own clock's instant, mapped back)
         robot = sc.robot
         self.h = sc.controller.period
         self.substeps = sc.sim.plant_substeps
@@ -292,63 +292,95 @@ class DriveEmulator:
     def _setup_profile_timing(self) -> None:
         """The drives' own clocks (:func:`hil.wire.drive_clocks`: a phase within the control period and a drift, drawn
         from the profile's seed) and the wire (:class:`hil.wire.CanWire` at the profile's bit rate) between the drives
-        and the robot: every frame either way takes its time on it, by arbitration."""
+        and the robot: every frame either way takes its time on it, by arbitration. From here on the axes' frames go
+        straight onto the wire (``emit`` is :meth:`hil.wire.CanWire.send`, ready at its ``t_send``: the instant the
+        emulator sends at, set before every call that may send)."""
         from hil.wire import CanWire, drive_clocks
 
         prof = self.profile
         bus = prof.bus
         assert bus is not None
         self.clocks = drive_clocks(bus.seed, 2, bus.drift_ppm, period=self.h)
-        self.wire = CanWire(bus.bitrate)
-        self._wire_next = math.inf  # the wire's next event (CanWire.next_event), kept here: one compare a cycle
+        self.wire = wire = CanWire(bus.bitrate)
+        for axis in self.axes:
+            axis.emit = wire.send
+        # The wire's sinks: frames to the robot straight to the bus's send_data when it takes a timestamp.
+        self._robot_sink: Callable[[int, bytes, float], None] = (
+            self._emit_at if self._emit_at is not None else self._to_robot
+        )
         self._due = [0.0, 0.0]  # each axis's next cyclic message, in emulator time
         self._advance_clocks(self.now)
 
-    def _advance_clocks(self, t: float, every: bool = True) -> None:
-        """The axes' watchdogs and cyclic messages at emulator time ``t``, each on its own clock (``every`` false:
-        only the axes with a message due by ``t``); their next due instants in emulator time. Their frames go onto the
-        wire at ``t``. (:class:`hil.wire.DriveClock`'s ``local`` and ``global_``, inlined: this runs a few times a
-        control period.)"""
-        self._t_emit = t
+    def _advance_clocks(self, t: float) -> None:
+        """The axes' watchdogs and cyclic messages at emulator time ``t`` (a control period's end), each on its own
+        clock; their next due instants in emulator time. Their frames go onto the wire at ``t``.
+        (:class:`hil.wire.DriveClock`'s ``local`` and ``global_``, inlined.)
+
+        An axis with nothing due by its own clock (no message within :meth:`ODriveAxis.advance`'s 1e-9 s of
+        tolerance, its watchdog not expiring) only takes its time (``axis.now``: what a frame's arrival feeds the
+        watchdog with): :meth:`ODriveAxis.advance` would do nothing else, and the call is most of this method's
+        cost. Otherwise :meth:`ODriveAxis.advance` runs, as it did every period."""
+        self.wire.t_send = t
         due = self._due
-        for i, axis in enumerate(self.axes):
-            if every or t >= due[i]:
-                clock = self.clocks[i]
+        axes = self.axes
+        clocks = self.clocks
+        for i in (0, 1):  # a constant tuple: no range object per call
+            axis = axes[i]
+            clock = clocks[i]
+            local = (t - clock.phase) * clock.rate
+            nxt = axis.next_due()
+            wd = axis.cfg.watchdog_timeout
+            if local >= nxt - 1e-9 or (wd > 0.0 and axis.state == _CLOSED_LOOP and local - axis.last_fed > wd + 1e-12):
+                axis.advance(local)
+                nxt = axis.next_due()
+            else:
+                axis.now = local
+            due[i] = clock.phase + nxt / clock.rate if nxt < math.inf else math.inf
+
+    def _advance_due(self, t: float) -> None:
+        """Within a control period, at a drive cycle's instant ``t``: the axes whose next cyclic message is due by
+        ``t`` (:attr:`_due`) advance to it on their own clocks (:meth:`_advance_clocks` for one axis)."""
+        self.wire.t_send = t
+        due = self._due
+        axes = self.axes
+        clocks = self.clocks
+        for i in (0, 1):  # a constant tuple: no range object per call
+            axis = axes[i]
+            if t >= due[i]:
+                clock = clocks[i]
                 axis.advance((t - clock.phase) * clock.rate)
                 nxt = axis.next_due()
                 due[i] = clock.phase + nxt / clock.rate if nxt < math.inf else math.inf
-        self._wire_next = self.wire.next_event()
 
     def _axis_emit(self, can_id: int, data: bytes) -> None:
-        """An axis's frame onto the wire, ready at the instant it is sent (:attr:`_t_emit`)."""
-        wire = self.wire
-        if wire is None:  # during construction: the axes do not send then
-            self._emit(can_id, data)
-            return
-        wire.submit(self._t_emit, can_id, data, True)
+        """An axis's frame before the wire is set up (during construction: the axes do not send then)."""
+        self._emit(can_id, data)
 
     def _to_robot(self, can_id: int, data: bytes, arrival: float) -> None:
-        """A frame off the wire to the robot, stamped with its arrival time where the bus takes one."""
-        if self._emit_at is not None:
-            self._emit_at(can_id, data, arrival)
-        else:
-            self._emit(can_id, data)
+        """A frame off the wire to the robot, through a bus that stamps it itself (no ``emit_at``)."""
+        self._emit(can_id, data)
 
     def _to_drives(self, can_id: int, data: bytes, is_remote: bool) -> None:
         """A frame off the wire to the drives: the axis it addresses takes it now."""
         right, left = self.axes
-        self._t_emit = self.wire.resolved  # its replies are sent now
+        wire = self.wire
+        wire.t_send = wire.resolved  # its replies are sent now
         if (can_id >> 5) & 0x3F == right.node_id:
             right.on_frame(can_id, data, is_remote)
         else:
             left.on_frame(can_id, data, is_remote)
 
     def _wire_deliver(self, t: float) -> None:
-        """The wire up to emulator time ``t``: every frame whose transmission ended by then reaches its side."""
+        """The wire up to emulator time ``t``: every frame whose transmission ended by then reaches its side. Before
+        the wire's next event nothing ends or starts: only its resolved time moves (what
+        :meth:`hil.wire.CanWire.deliver` would do then)."""
         wire = self.wire
         # The cycles' summed instants may round a hair past the period's end: time never goes back on the wire.
-        wire.deliver(t if t > wire.resolved else wire.resolved, self._to_drives, self._to_robot)
-        self._wire_next = wire.next_event()
+        t = max(t, wire.resolved)
+        if t >= wire.next_due:
+            wire.deliver(t, self._to_drives, self._robot_sink)
+        else:
+            wire.resolved = t
 
     def _advance_profile(self, limit: float) -> None:
         """A hardware profile: control periods until ``limit`` [s], each of :attr:`cycles` drive cycles and one step
@@ -369,6 +401,7 @@ class DriveEmulator:
         cycle_right = right.drive_cycle
         cycle_left = left.drive_cycle
         due = self._due
+        wire = self.wire
         cycles = self.cycles
         dt = self.cycle
         h = self.h
@@ -391,10 +424,10 @@ class DriveEmulator:
                     tau = k * dt
                     right.motor_pos = pos_r + vel_r * tau
                     left.motor_pos = pos_l + vel_l * tau
-                if t >= self._wire_next:
+                if t >= wire.next_due:
                     self._wire_deliver(t)
                 if t >= due[0] or t >= due[1]:
-                    self._advance_clocks(t, False)
+                    self._advance_due(t)
             step(sum_r * k_right, sum_l * k_left, h)
             right.motor_pos = to_right * p.theta_right  # set_feedback (with an encoder model), inlined
             right.motor_vel = to_right * p.w_right
@@ -410,8 +443,10 @@ class DriveEmulator:
         try:
             wire = self.wire
             if wire is not None:  # a profile's bus: the frame takes its time on the wire first (_to_drives)
-                wire.submit(self.now, can_id, data, False, remote=is_remote)
-                self._wire_next = wire.next_event()
+                if is_remote:
+                    wire.submit(self.now, can_id, data, False, True)
+                else:
+                    wire.submit(self.now, can_id, data, False)
                 return
             right, left = self.axes
             # The first axis the frame addresses takes it (ODriveAxis.on_frame answers False for another node).

@@ -392,13 +392,20 @@ class CanWire:
             raise ValueError(f"bitrate must be > 0 bit/s, got {bitrate}")
         self.bitrate = float(bitrate)
         self._bit_time = 1.0 / self.bitrate
-        # Each sender's frames not yet on the wire, in its own order: [t_ready, can_id, data, to_robot, remote,
-        # duration, bits] lists (no object per frame beyond the list).
-        self._queues: dict[int, deque[list[Any]]] = {}
+        # Each sender's frames not yet on the wire, in its own order: (t_ready, can_id, data, to_robot, remote,
+        # duration, bits) tuples (no object per frame beyond the tuple). The same deques in a list, for the
+        # arbitration's scans (no dict view per scan).
+        self._queues: dict[int, deque[tuple[Any, ...]]] = {}
+        self._senders: list[deque[tuple[Any, ...]]] = []
         self._waiting = 0  # frames in the queues
-        self._on_wire: list[Any] | None = None
+        self._on_wire: tuple[Any, ...] | None = None
         self._wire_end = 0.0
         self._idle_from = 0.0  # the bus is idle from here on (the end of the last transmission)
+        #: the next time something happens on the bus (:meth:`next_event`), kept up to date by :meth:`submit`,
+        #: :meth:`send` and :meth:`deliver`: a caller compares with it before calling :meth:`deliver`
+        self.next_due = math.inf
+        #: the ready time of the frames :meth:`send` queues (whoever sends sets it first)
+        self.t_send = 0.0
         self.resolved = 0.0  # the last deliver()'s t
         self.frames = 0  # frames delivered
         self.bits = 0  # their bits on the wire
@@ -431,11 +438,33 @@ class CanWire:
             bits = data_frame_bits(can_id, payload)
         if sender is None:
             sender = (can_id >> 5) & 0x3F if to_robot else -1
+        self._enqueue(sender, (t_ready, can_id, payload, to_robot, remote, bits * self._bit_time, bits))
+
+    def send(self, can_id: int, data: bytes | bytearray | memoryview) -> None:
+        """A drive's standard data frame to the robot, ready at :attr:`t_send`: ``submit(t_send, can_id, data,
+        True)``, without the general case's arguments (the drives' cyclic frames: an axis's ``emit``)."""
+        t_ready = self.t_send
+        if t_ready < self.resolved:
+            t_ready = self.resolved
+            self.late_submissions += 1
+        payload = bytes(data)
+        bits = data_frame_bits(can_id, payload)
+        self._enqueue((can_id >> 5) & 0x3F, (t_ready, can_id, payload, True, False, bits * self._bit_time, bits))
+
+    def _enqueue(self, sender: int, frame: tuple[Any, ...]) -> None:
+        """``frame`` at the end of ``sender``'s queue; :attr:`next_due` moves to its start if that is earlier: with
+        a frame on the wire, its end stays next; else the next start is max(earliest ready, idle), and the new
+        frame's max(ready, idle) may be below the others'."""
         q = self._queues.get(sender)
         if q is None:
             q = self._queues[sender] = deque()
-        q.append([t_ready, can_id, payload, to_robot, remote, bits * self._bit_time, bits])
+            self._senders.append(q)
+        q.append(frame)
         self._waiting += 1
+        if self._on_wire is None:
+            start = frame[0]
+            start = max(start, self._idle_from)
+            self.next_due = min(self.next_due, start)
 
     @property
     def queued(self) -> int:
@@ -445,14 +474,14 @@ class CanWire:
     def _earliest(self) -> float:
         """The earliest ready time among the senders' first frames (inf: none)."""
         t = math.inf
-        for q in self._queues.values():
+        for q in self._senders:
             if q and q[0][0] < t:
                 t = q[0][0]
         return t
 
     def next_event(self) -> float:
         """The next time something happens on the bus: the end of the frame on the wire, or the start of the next
-        transmission (inf when nothing is queued)."""
+        transmission (inf when nothing is queued). The same as :attr:`next_due`, computed from the queues."""
         if self._on_wire is not None:
             return self._wire_end
         if not self._waiting:
@@ -467,16 +496,18 @@ class CanWire:
         to_robot: Callable[[int, bytes, float], None],
     ) -> None:
         """Resolve the bus up to ``t`` [s] and hand every frame whose transmission completed by ``t`` to its sink, in
-        completion order: ``to_drives(can_id, data, is_remote)``, ``to_robot(can_id, data, arrival_time)``."""
+        completion order: ``to_drives(can_id, data, is_remote)``, ``to_robot(can_id, data, arrival_time)``. Before
+        :attr:`next_due` it only moves :attr:`resolved` to ``t``."""
         if t < self.resolved:
             raise ValueError(f"deliver({t!r}) after deliver({self.resolved!r}): time must not go back")
         self.resolved = t
-        queues = self._queues
+        senders = self._senders
         f = self._on_wire
         while True:
             if f is not None:
                 end = self._wire_end
                 if end > t:
+                    self.next_due = end
                     return
                 self._on_wire = None
                 self._idle_from = end
@@ -487,20 +518,23 @@ class CanWire:
                 else:
                     to_drives(f[1], f[2], f[4])
             if not self._waiting:
+                self.next_due = math.inf
                 return
             # The first frame to start: the earliest ready among the senders' first frames, not before the bus is
             # idle; then arbitration among the first frames ready at that start (lowest id).
             start = math.inf
-            for q in queues.values():
-                if q and q[0][0] < start:
-                    start = q[0][0]
+            for q in senders:
+                if q:
+                    ready = q[0][0]
+                    start = min(start, ready)
             idle = self._idle_from
             start = max(start, idle)
             if start > t:
+                self.next_due = start
                 return
-            best: deque[list[Any]] | None = None
+            best: deque[tuple[Any, ...]] | None = None
             best_id = 1 << 30
-            for q in queues.values():
+            for q in senders:
                 if q:
                     head = q[0]
                     if head[0] <= start and head[1] < best_id:
