@@ -111,13 +111,18 @@ class MotorModel:
         "cfg",
         "cog",
         "cog_n",
+        "current_lim",
         "iq_measured",
         "iq_setpoint",
+        "ke",
         "kt",
         "kt_true",
         "l_pp",
         "r",
+        "r2",
+        "torque_lim",
         "v2",
+        "vel_limit_on",
         "vel_limited",
         "voltage_limited",
     )
@@ -133,6 +138,12 @@ class MotorModel:
         self.v2 = cfg.v_max * cfg.v_max
         self.cog = cfg.cogging_torque
         self.cog_n = float(cfg.cogging_periods) * _TWO_PI  # per motor turn
+        # The same numbers as cfg's and the products cycle() forms, once (ODriveAxis.drive_cycle reads these).
+        self.ke = 0.6666666666666666 * self.kt_true  # back-EMF per rad/s: (2/3 kt_true) omega, as cycle() groups it
+        self.r2 = self.r * self.r
+        self.current_lim = cfg.current_lim
+        self.torque_lim = cfg.torque_lim
+        self.vel_limit_on = cfg.enable_torque_mode_vel_limit
         self.reset()
 
     def reset(self) -> None:

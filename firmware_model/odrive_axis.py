@@ -94,6 +94,10 @@ _pack_torques = GET_TORQUES_06.pack
 _unpack_torque = INPUT_TORQUE.unpack_from
 _unpack_vel = INPUT_VEL.unpack_from
 _isfinite = math.isfinite
+_floor = math.floor
+_sqrt = math.sqrt
+_sin = math.sin
+_INF = math.inf
 
 #: The controller's update rate of ODrive 3.x [Hz]: 168 MHz / (2 * 3500 * (2 + 1)) (board v3 main.h, board.h).
 ODRIVE3_LOOP_RATE = 8000.0
@@ -232,6 +236,8 @@ class ODriveAxis:
         self.vel_limit = cfg.vel_limit
         self.current_limit = math.inf
         self.period = 1.0 / cfg.loop_rate  # current_meas_period [s]
+        self._pll_dkp = self.period * self.pll_kp  # the PLL's per-cycle gains (drive_cycle)
+        self._pll_dki = self.period * self.pll_ki
         self.vel_setpoint: float = 0.0  # the velocity PI's state (_reset_controller)
         self.vel_integrator_torque: float = 0.0
         self.torque_output: float = 0.0
@@ -378,33 +384,35 @@ class ODriveAxis:
         back-EMF of the true speed, cogging). Returns the rotor torque [N m] until the next cycle (also
         :attr:`rotor_torque`). The three are inlined here (the same arithmetic: tests/test_motor_model.py runs both)
         because the emulator runs this for both drives every cycle."""
+        # The motor's constants come from its frozen MotorConfig and the PLL's products from the gains (the same
+        # floats: ``dt * kp * delta`` is ``(dt * kp) * delta``), read once each; one read of every state attribute.
         motor = self.motor
         assert motor is not None
         cpr = self.cpr
         if cpr:  # encoder_update, inlined
-            count = math.floor(self.motor_pos * cpr)
+            count = _floor(self.motor_pos * cpr)
             self.shadow_count = count
-            dt = self.period
             vel = self.vel_estimate_counts
-            pos = self.pos_estimate_counts + dt * vel
-            delta = count - math.floor(pos)
-            pos += dt * self.pll_kp * delta
-            vel += dt * self.pll_ki * delta
+            pos = self.pos_estimate_counts + self.period * vel
+            delta = count - _floor(pos)
+            pos += self._pll_dkp * delta
+            vel += self._pll_dki * delta
             if abs(vel) < self._pll_snap:
                 vel = 0.0
             self.pos_estimate_counts = pos
             self.vel_estimate_counts = vel
             self.pos = pos / cpr
-            self.vel = vel / cpr
-        if self.state == _CLOSED_LOOP:
+            v_est = self.vel = vel / cpr
+        else:
+            v_est = self.vel
+        armed = self.state == _CLOSED_LOOP
+        if armed:
             mode = self.control_mode
             if mode == _TORQUE_CONTROL:
                 torque = self.input_torque
                 lim = self.vel_limit
-                mc = motor.cfg
-                if mc.enable_torque_mode_vel_limit and lim < math.inf:  # limitVel
+                if motor.vel_limit_on and lim < _INF:  # limitVel
                     gain = self.vel_gain
-                    v_est = self.vel
                     t_max = (lim - v_est) * gain
                     t_min = (-lim - v_est) * gain
                     if torque > t_max:
@@ -413,21 +421,22 @@ class ODriveAxis:
                     elif torque < t_min:
                         torque = t_min
                         motor.vel_limited += 1.0
-                tlim = mc.torque_lim
+                tlim = motor.torque_lim
                 if torque > tlim:
                     torque = tlim
                 elif torque < -tlim:
                     torque = -tlim
             elif mode == _VELOCITY_CONTROL:
                 self.control_update()
-                torque = self.torque_output if self.state == _CLOSED_LOOP else 0.0  # overspeed may have disarmed it
+                armed = self.state == _CLOSED_LOOP  # overspeed may have disarmed it
+                torque = self.torque_output if armed else 0.0
             else:
                 torque = 0.0
         else:
             torque = 0.0
         self.torque_setpoint = torque
-        if self.state == _CLOSED_LOOP:  # MotorModel.cycle, inlined
-            ilim = motor.cfg.current_lim
+        if armed:  # MotorModel.cycle, inlined
+            ilim = motor.current_lim
             sp = torque / motor.kt
             if sp > ilim:
                 sp = ilim
@@ -437,12 +446,13 @@ class ODriveAxis:
             iq += motor.alpha * (sp - iq)
             omega = 6.283185307179586 * self.motor_vel
             r = motor.r
-            e = 0.6666666666666666 * motor.kt_true * omega
+            r2 = motor.r2
+            e = motor.ke * omega
             wl = omega * motor.l_pp
-            a = r * r + wl * wl
-            disc = r * r * e * e - a * (e * e - motor.v2)
+            a = r2 + wl * wl
+            disc = r2 * e * e - a * (e * e - motor.v2)
             if disc > 0.0:
-                root = math.sqrt(disc)
+                root = _sqrt(disc)
                 hi = (root - r * e) / a
                 lo = (-root - r * e) / a
             else:
@@ -462,7 +472,7 @@ class ODriveAxis:
             tau = 0.0
         cog = motor.cog
         if cog != 0.0:
-            tau -= cog * math.sin(motor.cog_n * self.motor_pos)
+            tau -= cog * _sin(motor.cog_n * self.motor_pos)
         self.rotor_torque = tau
         return tau
 
