@@ -6,6 +6,12 @@ figure: at most 1.5x), and the profile's tracking and feedback figures.
 For each profile, its own scenario (``hil/scenarios/<name>.toml``) runs ``--repeat`` times on the profile and on
 ``--profile ideal``, alternating, without a flight log; the medians of the wall times and their ratio are printed,
 with the RMS and peak of ||h~|| after the first 5 s and the saturated ticks of the last run.
+
+Measured (decision D77 P4): before the emulator's optimisation about 2.4x on both profiles; after it, the same session
+alternating the two trees on a shared 2-CPU machine, median of 3: wall-time ratio hoverboard 2.38 and 2.24 before,
+2.11 and 2.46 after; geared 2.41 and 2.25 before, 2.15 and 2.32 after (CPU time, steadier: hoverboard 2.24 -> 2.07,
+geared 2.62 -> 2.52, the medians of six runs). Issue 24's 1.5x is not reached (D77 P4 says what is left). On a loaded
+machine the wall times of two rounds differ by up to 2x: compare ratios of one run, and several runs.
 """
 
 from __future__ import annotations
