@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import math
 import random
+import struct
+from array import array
 from collections import deque
 from collections.abc import Callable
 from typing import Any
@@ -182,7 +184,7 @@ def frame_bits(
     """The bits a CAN 2.0 data or remote frame takes on the wire: SOF..CRC with the stuff bits actually inserted for
     these bits, then CRC delimiter, ACK slot and delimiter, EOF and the intermission (see the module's docstring).
     ``dlc``: a remote frame's DLC (default 0; a data frame's is its payload's length). A standard data frame takes
-    :func:`data_frame_bits` (the same number, a byte at a time); the rest :func:`frame_bits_reference`."""
+    :func:`data_frame_bits` (the same number, 16 bits at a time); the rest :func:`frame_bits_reference`."""
     if not (extended or remote or dlc is not None) and 0 <= can_id <= 0x7FF and len(data) <= 8:
         return data_frame_bits(can_id, data)
     return frame_bits_reference(can_id, data, extended, remote, dlc)
@@ -226,38 +228,101 @@ def _header_state(can_id: int, n: int) -> tuple[int, int, int]:
     return crc, 2 * (count - 1) + level, stuffed
 
 
+def _crc_table16() -> array[int]:
+    """The CRC-15 register after 16 message bits ``w`` from a zero register, for every ``w``: two steps of the byte
+    table composed. With a register ``crc``, the next 16 bits ``w`` give ``table16[(crc << 1) ^ w]`` (the register's
+    15 bits line up with the first 15 of the 16 shifted in; the CRC is linear)."""
+    table = _CRC_TABLE
+    out = array("H", bytes(2 * 65536))
+    i = 0
+    for hi in range(256):
+        c = table[hi]
+        base = (c << 8) & 0x7FFF
+        top = c >> 7
+        for lo in range(256):
+            out[i] = base ^ table[top ^ lo]
+            i += 1
+    return out
+
+
+def _packed_stuff_rows() -> list[bytes]:
+    """:data:`_STUFF` as one 256-byte row per state 0..10, each entry ``16 * stuffed + next state`` (a byte: at most
+    2 stuff bits in 8 bits, states < 11)."""
+    return [bytes(16 * k + st for st, k in _STUFF[state << 8 : (state + 1) << 8]) for state in range(11)]
+
+
+def _stuff_table16() -> bytes:
+    """For each stuffing state 0..9 (never 10, the empty stream, after the header) and 16 bits ``w``, at ``(state
+    << 16) | w``: ``16 * stuffed + next state`` (at most 4 stuff bits in 16). Two byte-table steps composed: the row
+    of the state after the high byte, its stuff counts raised by the high byte's (``bytes.translate``)."""
+    rows = _packed_stuff_rows()
+    add = [bytes((v + 16 * k) & 0xFF for v in range(256)) for k in range(3)]
+    parts = []
+    for state in range(10):
+        for e in rows[state]:
+            parts.append(rows[e & 15].translate(add[e >> 4]))
+    return b"".join(parts)
+
+
+def _tail_table() -> bytes:
+    """For each stuffing state 0..9 and the CRC's 15 bits ``c``, at ``(state << 15) | c``: the stuff bits inserted
+    in them (the high 8 through the byte table, the low 7 counted here once per state)."""
+    rows = _packed_stuff_rows()
+    tails = []  # per state: the stuff bits in each 7-bit tail
+    for state in range(11):
+        row = bytearray(128)
+        for low in range(128):
+            level, count = (-1, 0) if state == 10 else (state & 1, (state >> 1) + 1)
+            stuffed = 0
+            for k in range(6, -1, -1):
+                b = (low >> k) & 1
+                if b == level:
+                    count += 1
+                else:
+                    level, count = b, 1
+                if count == 5:
+                    stuffed += 1
+                    level, count = 1 - level, 1
+            row[low] = stuffed
+        tails.append(bytes(row))
+    add = [bytes((v + k) & 0xFF for v in range(256)) for k in range(3)]
+    return b"".join(tails[e & 15].translate(add[e >> 4]) for state in range(10) for e in rows[state])
+
+
+# The fast path's tables (built at import, ~30 ms; 1.1 MB): 16 bits per lookup for the CRC and the stuffing, the
+# CRC field's 15 bits in one.
+_CRC16 = _crc_table16()
+_STUFF16 = _stuff_table16()
+_TAIL15 = _tail_table()
+_STUFF8 = b"".join(_packed_stuff_rows())  # ``(state << 8) | byte``: 16 * stuffed + next state
+_WORDS = [struct.Struct(f">{k}H").unpack_from for k in range(5)]  # a payload's whole 16-bit words, big-endian
+
+
 def data_frame_bits(can_id: int, data: bytes | bytearray | memoryview) -> int:
     """:func:`frame_bits` of a standard (11-bit) data frame: the header's CRC and stuffing state cached per id and
-    length, then the payload a byte at a time through the CRC and stuffing tables, then the CRC's 15 bits."""
+    length, then the payload 16 bits at a time through the composed CRC and stuffing tables (an odd last byte
+    through the byte tables), then the CRC's 15 bits through the tail table. Tested against
+    :func:`frame_bits_reference` on random frames."""
     n = len(data)
     key = (can_id << 4) | n
     head = _HEADERS.get(key)
     if head is None:
         head = _HEADERS[key] = _header_state(can_id, n)
     crc, state, stuffed = head
-    crc_table = _CRC_TABLE
-    stuff = _STUFF
-    for byte in data:
-        crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) ^ byte) & 0xFF]
-        state, k = stuff[(state << 8) | byte]
-        stuffed += k
-    # The CRC's 15 bits: its top 8 through the table, the last 7 one at a time.
-    state, k = stuff[(state << 8) | (crc >> 7)]
-    stuffed += k
-    level = state & 1
-    count = (state >> 1) + 1
-    i = 6
-    while i >= 0:
-        b = (crc >> i) & 1
-        if b == level:
-            count += 1
-        else:
-            level, count = b, 1
-        if count == 5:
-            stuffed += 1
-            level, count = 1 - level, 1
-        i -= 1
-    return 19 + 8 * n + 15 + stuffed + TAIL_BITS
+    crc16 = _CRC16
+    stuff16 = _STUFF16
+    for w in _WORDS[n >> 1](data) if n > 1 else ():
+        crc = crc16[(crc << 1) ^ w]
+        e = stuff16[(state << 16) | w]
+        stuffed += e >> 4
+        state = e & 15
+    if n & 1:
+        byte = data[n - 1]
+        crc = ((crc << 8) & 0x7FFF) ^ _CRC_TABLE[((crc >> 7) ^ byte) & 0xFF]
+        e = _STUFF8[(state << 8) | byte]
+        stuffed += e >> 4
+        state = e & 15
+    return 19 + 8 * n + 15 + stuffed + _TAIL15[(state << 15) | crc] + TAIL_BITS
 
 
 def stuffed_sequence(bits: int, n: int) -> list[int]:
@@ -327,13 +392,20 @@ class CanWire:
             raise ValueError(f"bitrate must be > 0 bit/s, got {bitrate}")
         self.bitrate = float(bitrate)
         self._bit_time = 1.0 / self.bitrate
-        # Each sender's frames not yet on the wire, in its own order: [t_ready, can_id, data, to_robot, remote,
-        # duration, bits] lists (no object per frame beyond the list).
-        self._queues: dict[int, deque[list[Any]]] = {}
+        # Each sender's frames not yet on the wire, in its own order: (t_ready, can_id, data, to_robot, remote,
+        # duration, bits) tuples (no object per frame beyond the tuple). The same deques in a list, for the
+        # arbitration's scans (no dict view per scan).
+        self._queues: dict[int, deque[tuple[Any, ...]]] = {}
+        self._senders: list[deque[tuple[Any, ...]]] = []
         self._waiting = 0  # frames in the queues
-        self._on_wire: list[Any] | None = None
+        self._on_wire: tuple[Any, ...] | None = None
         self._wire_end = 0.0
         self._idle_from = 0.0  # the bus is idle from here on (the end of the last transmission)
+        #: the next time something happens on the bus (:meth:`next_event`), kept up to date by :meth:`submit`,
+        #: :meth:`send` and :meth:`deliver`: a caller compares with it before calling :meth:`deliver`
+        self.next_due = math.inf
+        #: the ready time of the frames :meth:`send` queues (whoever sends sets it first)
+        self.t_send = 0.0
         self.resolved = 0.0  # the last deliver()'s t
         self.frames = 0  # frames delivered
         self.bits = 0  # their bits on the wire
@@ -366,11 +438,33 @@ class CanWire:
             bits = data_frame_bits(can_id, payload)
         if sender is None:
             sender = (can_id >> 5) & 0x3F if to_robot else -1
+        self._enqueue(sender, (t_ready, can_id, payload, to_robot, remote, bits * self._bit_time, bits))
+
+    def send(self, can_id: int, data: bytes | bytearray | memoryview) -> None:
+        """A drive's standard data frame to the robot, ready at :attr:`t_send`: ``submit(t_send, can_id, data,
+        True)``, without the general case's arguments (the drives' cyclic frames: an axis's ``emit``)."""
+        t_ready = self.t_send
+        if t_ready < self.resolved:
+            t_ready = self.resolved
+            self.late_submissions += 1
+        payload = bytes(data)
+        bits = data_frame_bits(can_id, payload)
+        self._enqueue((can_id >> 5) & 0x3F, (t_ready, can_id, payload, True, False, bits * self._bit_time, bits))
+
+    def _enqueue(self, sender: int, frame: tuple[Any, ...]) -> None:
+        """``frame`` at the end of ``sender``'s queue; :attr:`next_due` moves to its start if that is earlier: with
+        a frame on the wire, its end stays next; else the next start is max(earliest ready, idle), and the new
+        frame's max(ready, idle) may be below the others'."""
         q = self._queues.get(sender)
         if q is None:
             q = self._queues[sender] = deque()
-        q.append([t_ready, can_id, payload, to_robot, remote, bits * self._bit_time, bits])
+            self._senders.append(q)
+        q.append(frame)
         self._waiting += 1
+        if self._on_wire is None:
+            start = frame[0]
+            start = max(start, self._idle_from)
+            self.next_due = min(self.next_due, start)
 
     @property
     def queued(self) -> int:
@@ -380,14 +474,14 @@ class CanWire:
     def _earliest(self) -> float:
         """The earliest ready time among the senders' first frames (inf: none)."""
         t = math.inf
-        for q in self._queues.values():
+        for q in self._senders:
             if q and q[0][0] < t:
                 t = q[0][0]
         return t
 
     def next_event(self) -> float:
         """The next time something happens on the bus: the end of the frame on the wire, or the start of the next
-        transmission (inf when nothing is queued)."""
+        transmission (inf when nothing is queued). The same as :attr:`next_due`, computed from the queues."""
         if self._on_wire is not None:
             return self._wire_end
         if not self._waiting:
@@ -402,16 +496,18 @@ class CanWire:
         to_robot: Callable[[int, bytes, float], None],
     ) -> None:
         """Resolve the bus up to ``t`` [s] and hand every frame whose transmission completed by ``t`` to its sink, in
-        completion order: ``to_drives(can_id, data, is_remote)``, ``to_robot(can_id, data, arrival_time)``."""
+        completion order: ``to_drives(can_id, data, is_remote)``, ``to_robot(can_id, data, arrival_time)``. Before
+        :attr:`next_due` it only moves :attr:`resolved` to ``t``."""
         if t < self.resolved:
             raise ValueError(f"deliver({t!r}) after deliver({self.resolved!r}): time must not go back")
         self.resolved = t
-        queues = self._queues
+        senders = self._senders
         f = self._on_wire
         while True:
             if f is not None:
                 end = self._wire_end
                 if end > t:
+                    self.next_due = end
                     return
                 self._on_wire = None
                 self._idle_from = end
@@ -422,20 +518,23 @@ class CanWire:
                 else:
                     to_drives(f[1], f[2], f[4])
             if not self._waiting:
+                self.next_due = math.inf
                 return
             # The first frame to start: the earliest ready among the senders' first frames, not before the bus is
             # idle; then arbitration among the first frames ready at that start (lowest id).
             start = math.inf
-            for q in queues.values():
-                if q and q[0][0] < start:
-                    start = q[0][0]
+            for q in senders:
+                if q:
+                    ready = q[0][0]
+                    start = min(start, ready)
             idle = self._idle_from
             start = max(start, idle)
             if start > t:
+                self.next_due = start
                 return
-            best: deque[list[Any]] | None = None
+            best: deque[tuple[Any, ...]] | None = None
             best_id = 1 << 30
-            for q in queues.values():
+            for q in senders:
                 if q:
                     head = q[0]
                     if head[0] <= start and head[1] < best_id:

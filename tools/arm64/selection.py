@@ -61,8 +61,9 @@ HOST_SLOW_FIXTURES: dict[str, dict[str, str]] = {
 RT_MODULE = "tests.rt_limits"
 RT_FUNCTIONS = ("limits", "measure")
 #: What runs the drives' emulation or the loop against the wall clock (hil.emulator's thread, hil.hil_run's and
-#: tests.paced_rig's real-time runs).
-WALL_CLOCK_NAMES = ("RealtimeEmulator", "run_realtime", "simulate_realtime")
+#: tests.paced_rig's real-time runs, and hil.emulator_main.spawned: the emulator as its own process, on the wall clock
+#: unless told --lockstep, which only the socketcan tests do).
+WALL_CLOCK_NAMES = ("RealtimeEmulator", "run_realtime", "simulate_realtime", "spawned")
 _SCRIPT_CALL = re.compile(r"\b(?:" + "|".join(WALL_CLOCK_NAMES) + r")\(|\b" + RT_MODULE.replace(".", r"\.") + r"\b")
 #: Fixtures whose services run on wall-clock timeouts, with the reason (the tests that use them are real time here).
 WALL_CLOCK_FIXTURES: dict[str, str] = {
