@@ -27,6 +27,7 @@ from hil.emulator import DriveEmulator, PythonCanPort, RealtimeEmulator
 from hil.faults import FaultInjector, FaultSpec, FaultyBus
 from hil.inprocess_bus import inprocess_buses
 from hil.lockstep_sync import CountingBus, LockstepClient
+from hil.profiles import get_profile
 from hil.scenario import Scenario, resolve
 from hil.simulator import COLUMNS, POSE, SimResult
 from wmr_rt import status
@@ -300,7 +301,7 @@ def _run_lockstep_session(
 def run_lockstep(
     sc: Scenario,
     duration: float | None = None,
-    version: Version = Version.V0_6,
+    version: Version | None = None,
     buses: tuple[Any, Any] | None = None,
     emulator_version: Version | None = None,
     setup: Callable[[DriveEmulator], None] | None = None,
@@ -315,8 +316,10 @@ def run_lockstep(
     """The scenario in lockstep over a python-can bus (an in-process pair, :mod:`hil.inprocess_bus`, unless
     ``buses`` are given: python-can's ``virtual`` ones, socketcan, ...), with ``faults`` injected (:mod:`hil.faults`;
     loop time 0 is the first tick; default: the scenario's). ``on_recorder_failure``: the robot config's
-    ``[log] on_failure``; ``log``: the session's lines as they happen (bring-up, the stop, shutdown)."""
+    ``[log] on_failure``; ``log``: the session's lines as they happen (bring-up, the stop, shutdown). ``version``:
+    the robot's CAN Simple version (default: the scenario's hardware profile's firmware, 0.6 on ``ideal``)."""
     faults = sc.faults if faults is None else faults
+    version = get_profile(sc.profile).firmware if version is None else version
     bus_robot, bus_emu = buses or inprocess_buses(blocks=LOCKSTEP_RING_BLOCKS)
     # The drives' watchdog as the session's robot config states it (_config's default, EMULATOR_WATCHDOG).
     port, emu, inj = _emulator(sc, bus_emu, emulator_version or version, EMULATOR_WATCHDOG, faults)
@@ -397,7 +400,7 @@ def run_lockstep_remote(
 def run_realtime(
     sc: Scenario,
     duration: float,
-    version: Version = Version.V0_6,
+    version: Version | None = None,
     buses: tuple[Any, Any] | None = None,
     stale_periods: int = 5,
     watchdog_timeout: float = EMULATOR_WATCHDOG,
@@ -418,8 +421,10 @@ def run_realtime(
     emulator runs on for ``linger`` seconds after the shutdown (to see what the drives do on their own, e.g. a
     watchdog). ``timeouts``: bring-up's waits (default :class:`~wmr_rt.drive.bringup.Timeouts`); ``rt``: the loop's
     real-time set-up (SCHED_FIFO, affinity, mlockall), ``spin``: its busy-wait before each deadline [s];
-    ``command_gap``: the loop's limit on the time between two torque commands [s] (default: half the watchdog)."""
+    ``command_gap``: the loop's limit on the time between two torque commands [s] (default: half the watchdog);
+    ``version``: the robot's CAN Simple version (default: the hardware profile's firmware, 0.6 on ``ideal``)."""
     faults = sc.faults if faults is None else faults
+    version = get_profile(sc.profile).firmware if version is None else version
     cfg = _config(
         sc,
         duration,
