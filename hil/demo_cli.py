@@ -33,6 +33,7 @@ from wmr_rt.session import EXIT_REFUSED, SessionError
 
 #: The real-time demo's profile [s]: missing feedback stops it after DEMO_STALE, consecutive overruns after
 #: DEMO_OVERRUN; the emulated drives' watchdog; bring-up's waits for heartbeats and closed loop.
+DEFAULT_LOG = "out/demo.mcap"  # the default --log: its folder is made
 DEMO_STALE = 0.25
 DEMO_OVERRUN = 0.25
 DEMO_WATCHDOG = 0.5
@@ -61,7 +62,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--no-progress", action="store_true", help="never draw the progress line (drawn on a terminal)")
     p.add_argument("--realtime", action="store_true", help="pace by the wall clock instead of lockstep")
     p.add_argument(
-        "--log", default="out/demo.mcap", help="the MCAP flight log (default out/demo.mcap; 'none' or '' for none)"
+        "--log", default=DEFAULT_LOG, help="the MCAP flight log (default out/demo.mcap; 'none' or '' for none)"
     )
     p.add_argument("--live", type=live_arg, default="", metavar="[HOST:]PORT", help=LIVE_HELP)
     p.add_argument(
@@ -117,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     version = Version(args.protocol) if args.protocol is not None else get_profile(sc.profile).firmware
     log = log_choice(args.log, None)  # as wmr-rt run: 'none' or '' is no log
     if log is not None:
-        check_writable(log, "flight log")
+        check_writable(log, "flight log", create_folder=args.log == DEFAULT_LOG)
     duration = args.duration
     if args.realtime and duration is None:
         duration = DEMO_REALTIME_DURATION

@@ -344,6 +344,7 @@ def test_the_command_writes_the_table_the_summary_and_the_plots(tmp_path: Path) 
     parser = argparse.ArgumentParser(prog="wmr-rt")
     register(parser.add_subparsers())
     csv_file = tmp_path / "out" / "c.csv"
+    csv_file.parent.mkdir()  # a given path's folder must exist (issue 25, item 6)
     args = parser.parse_args(
         [
             *("campaign", str(spec), "--workers", "1", "--duration", "1", "--runner", "offline"),

@@ -126,9 +126,9 @@ def _no_run(*args: Any, **kwargs: Any) -> Any:
     ("option", "target", "needle"),
     [
         ("--csv", "{dir}", "is a directory"),
-        ("--csv", "{file}/x.csv", "cannot create its folder"),
+        ("--csv", "{file}/x.csv", "is not a folder"),
         ("--log", "{dir}", "is a directory"),
-        ("--log", "{file}/x.mcap", "cannot create its folder"),
+        ("--log", "{file}/x.mcap", "is not a folder"),
         ("--plots", "{file}", "is a file, not a folder"),
     ],
 )
@@ -146,7 +146,7 @@ def test_sim_csv_on_a_full_disk_is_one_line() -> None:
     assert_one_line_error(code, err, "/dev/full", "No space left on device")
 
 
-@pytest.mark.parametrize(("target", "needle"), [("{dir}", "is a directory"), ("{file}/x.mcap", "cannot create")])
+@pytest.mark.parametrize(("target", "needle"), [("{dir}", "is a directory"), ("{file}/x.mcap", "is not a folder")])
 def test_demo_log_is_checked_before_the_run(
     target: str, needle: str, tmp_path: Path, afile: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

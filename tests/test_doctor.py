@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import gzip
 import json
 import math
@@ -21,6 +22,7 @@ import pytest
 
 from wmr_rt import doctor
 from wmr_rt.cli.main import main
+from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.robot import LoopConfig, RobotConfig, robot_config_from_dict
 from wmr_rt.doctor.can import (
     BUS_LOAD_WARN,
@@ -447,9 +449,12 @@ def test_slcan_device_checks(tmp_path: Path) -> None:
 
 def test_slcan_bitrate_python_can_cannot_open(tmp_path: Path) -> None:
     root = write_tree(tmp_path, {"/dev/ttyACM0": ""})
-    checks = by_name(
-        can_checks(config(with_bus(interface="slcan", channel="/dev/ttyACM0", bitrate=400_000)), env(root))
-    )
+    # A configuration file refuses the rate ([bus] bitrate, wmr_rt.config.robot.SLCAN_BITRATES); one made in code
+    # is still checked by the doctor against python-can's own table.
+    with pytest.raises(ConfigError, match=r"\[bus\] bitrate: 400000 bit/s"):
+        config(with_bus(interface="slcan", channel="/dev/ttyACM0", bitrate=400_000))
+    cfg = config(with_bus(interface="slcan", channel="/dev/ttyACM0"))
+    checks = by_name(can_checks(dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, bitrate=400_000)), env(root)))
     assert checks["can bitrate"].level == FAIL
     assert checks["can bitrate"].fix == ("in robot.toml: [bus] bitrate = 500000",)
 

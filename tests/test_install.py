@@ -199,6 +199,7 @@ def test_the_installed_run_drives_the_emulator_process_over_slcan(installed: Ins
     lim = limits("functional")
     summary_file = installed.work / "emulator.json"
     log = installed.work / "logs" / "run.mcap"
+    log.parent.mkdir(exist_ok=True)  # a given --log's folder must exist (issue 25, item 6)
     args = ("--scenario", "paper-multi", "--slcan-pty", "--watchdog", str(lim.watchdog), "--summary", str(summary_file))
     with spawned(*args, ready="SLCAN_PTY ") as (_, line):
         cfg = installed.work / "robot.toml"

@@ -434,7 +434,7 @@ def test_outputs_are_checked_before_reading(
         (["log", "export", str(sim_log), "--csv", str(tmp_path)], f"CSV {tmp_path}: is a directory"),
         (
             ["log", "export", str(sim_log), "--csv", str(tmp_path / "a-file" / "x.csv")],
-            f"CSV {tmp_path / 'a-file' / 'x.csv'}: cannot create its folder {tmp_path / 'a-file'} (File exists)",
+            f"CSV {tmp_path / 'a-file' / 'x.csv'}: its folder {tmp_path / 'a-file'} is not a folder",
         ),
         (
             ["log", "plot", str(sim_log), "--out", str(tmp_path / "a-file")],

@@ -36,7 +36,8 @@ def _config(**edits: str) -> str:
     """configs/robot.toml with ``key = value`` lines replaced (each key once in the file)."""
     text = EXAMPLE.read_text()
     for key, value in edits.items():
-        text, n = re.subn(rf"^{key} = [^#\n]*", f"{key} = {value} ", text, flags=re.M)
+        line = f"{key} = {value} ".replace("\\", "\\\\")  # a replacement template: backslashes doubled
+        text, n = re.subn(rf"^{key} = [^#\n]*", line, text, flags=re.M)
         assert n == 1, key
     return text
 
@@ -350,3 +351,171 @@ def test_run_prunes_the_log_folder_before_it_opens_its_log(tmp_path: Path) -> No
     assert proc.returncode == EXIT_BRINGUP, proc.stderr
     assert [p.exists() for p in logs] == [False, False, True]
     assert "flight logs: removed the 2 oldest" in proc.stderr and "disk_budget_mb = 0.5" in proc.stderr
+
+
+# --- hostile input: nothing reaches the unit that was not meant (issue 25, item 6) -----------------------------
+
+#: ``[bus] channel`` values a unit must never get (socketcan: a network interface's name by the kernel's rules).
+HOSTILE_IFNAMES = [
+    "can0\nExecStartPre=+/bin/sh -c id",  # a newline: a new setting, run as root
+    "can0\rExecStartPre=+/bin/true",
+    "can 0",
+    "can\t0",
+    "can/0",
+    "can:0",
+    ".",
+    "..",
+    "",
+    "c" * 16,  # IFNAMSIZ is 16 with the NUL: 15 bytes at most
+    "ü" * 8,  # 16 bytes in UTF-8
+    "can0\x00",
+]
+#: slcan channels: a device path (or a pyserial URL), never a line break or a relative path.
+HOSTILE_DEVICES = [
+    "/dev/ttyACM0\nExecStartPre=+/bin/sh -c id",
+    "ttyACM0",
+    "/dev/../etc/shadow",
+    "/dev//ttyACM0",
+    "/dev/tty ACM0",
+    "/dev/ttyACM0@fast",
+    "",
+]
+
+
+@pytest.mark.parametrize("channel", HOSTILE_IFNAMES)
+def test_a_hostile_interface_name_is_refused_by_the_configuration(tmp_path: Path, channel: str) -> None:
+    with pytest.raises(ConfigError, match=r"\[bus\] channel: .*network interface") as err:
+        _load(tmp_path, channel=_toml_string(channel))
+    assert "\n" not in str(err.value) and "\r" not in str(err.value)
+
+
+@pytest.mark.parametrize("channel", HOSTILE_DEVICES)
+def test_a_hostile_slcan_device_is_refused_by_the_configuration(tmp_path: Path, channel: str) -> None:
+    with pytest.raises(ConfigError, match=r"\[bus\] channel: .*serial device") as err:
+        _load(tmp_path, interface='"slcan"', channel=_toml_string(channel), bitrate="500000")
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("channel", ["can0", "vcan1", "can-usb.0", "c" * 15, "ü" * 7])
+def test_the_kernels_interface_names_are_accepted(tmp_path: Path, channel: str) -> None:
+    assert _load(tmp_path, channel=_toml_string(channel)).bus.channel == channel
+
+
+def _toml_string(text: str) -> str:
+    """A TOML basic string of ``text`` (every control character escaped)."""
+    return '"' + "".join(c if c.isprintable() and c not in '"\\' else f"\\u{ord(c):04x}" for c in text) + '"'
+
+
+def test_unit_text_refuses_a_channel_set_in_code_and_a_hostile_config_path(tmp_path: Path) -> None:
+    """A configuration made in code (dataclasses.replace) or an option: each field is checked again when the unit
+    is written."""
+    cfg = load_robot_config(EXAMPLE)
+    evil = replace(cfg, bus=replace(cfg.bus, channel="can0\nExecStartPre=+/bin/sh -c id"))
+    with pytest.raises(ValueError, match="channel"):
+        unit_text(evil, _opts())
+    for path in ("/etc/robot.toml\nExecStartPre=+/bin/sh -c id", "robot.toml", "/etc/r\x7f.toml"):
+        with pytest.raises(ValueError, match="--config"):
+            unit_text(cfg, ServiceOptions(config_path=path, command=(WMR_RT,)))
+    with pytest.raises(ValueError, match="--user"):
+        unit_text(cfg, _opts(user="robot\nExecStartPre=+/bin/sh"))
+    with pytest.raises(ValueError, match="wmr-rt command"):
+        unit_text(cfg, ServiceOptions(config_path=CONFIG, command=(WMR_RT, "-m\nExecStartPre=+/bin/sh")))
+
+
+HOSTILE_USERS = ["root\nExecStartPre=+/bin/sh -c id", "Robot", "-robot", "1robot", "ro bot", "r" * 33, "", "ro/bot"]
+HOSTILE_NAMES = ["../evil", "a/b", "x\nExecStartPre=+/bin/sh", ".hidden", "-x", "x" * 65, "", "x.service.service"]
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "needle"),
+    [*[("--user", u, "--user") for u in HOSTILE_USERS], *[("--name", n, "--name") for n in HOSTILE_NAMES]],
+)
+def test_a_hostile_user_or_unit_name_is_one_line_and_exit_2(tmp_path: Path, flag: str, value: str, needle: str) -> None:
+    code, out, err = _call(["service", "install", "--config", str(EXAMPLE), "--dest", str(tmp_path), flag, value])
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], err
+    assert list(tmp_path.iterdir()) == [] and out == ""
+
+
+def test_a_config_path_with_a_newline_is_refused(tmp_path: Path) -> None:
+    folder = tmp_path / "etc\nExecStartPre=+"
+    folder.mkdir()
+    cfg = folder / "robot.toml"
+    cfg.write_text(EXAMPLE.read_text())
+    dest = tmp_path / "units"
+    dest.mkdir()
+    code, _, err = _call(["service", "install", "--config", str(cfg), "--dest", str(dest)])
+    assert code == 2 and "--config" in err and "U+000A" in err, err
+    assert len(err.strip().splitlines()) == 1
+    assert list(dest.iterdir()) == []
+
+
+def test_name_dot_service_is_the_name(tmp_path: Path) -> None:
+    code, _out, err = _call(
+        ["service", "install", "--config", str(EXAMPLE), "--dest", str(tmp_path), "--name", "x.service"]
+    )
+    assert code == 0, err
+    assert [p.name for p in tmp_path.iterdir()] == ["x.service"]
+    assert _one((tmp_path / "x.service").read_text(), "Service", "StateDirectory") == "x"
+
+
+def _systemd_words(line: str) -> list[str]:
+    """A command line split as systemd does (systemd.syntax "Quoting"; specifiers and variables unescaped)."""
+    words, i, n = [], 0, len(line)
+    while i < n:
+        while i < n and line[i] == " ":
+            i += 1
+        if i >= n:
+            break
+        word = []
+        quote = line[i] if line[i] in "\"'" else ""
+        i += bool(quote)
+        while i < n and (line[i] != quote if quote else line[i] != " "):
+            if line[i] == "\\":
+                i += 1
+            word.append(line[i])
+            i += 1
+        i += bool(quote)
+        words.append("".join(word).replace("%%", "%").replace("$$", "$"))
+    return words
+
+
+#: Config paths that are hostile to a unit's quoting but legal: each must reach ExecStart as one word, unchanged.
+HOSTILE_CONFIG_NAMES = [
+    "my robot.toml",
+    "100%h.toml",
+    "$USER.toml",
+    '"quoted".toml',
+    "it's.toml",
+    "back\\slash.toml",
+    "semi;colon.toml",
+    "${HOME}%%.toml",
+    "trailing\\",
+]
+
+
+@pytest.mark.parametrize("name", HOSTILE_CONFIG_NAMES)
+def test_a_hostile_but_legal_config_path_is_one_word_of_execstart(tmp_path: Path, name: str) -> None:
+    cfg = tmp_path / name
+    cfg.write_text(EXAMPLE.read_text())
+    dest = tmp_path / "units"
+    dest.mkdir()
+    code, _, err = _call(["service", "install", "--config", str(cfg), "--dest", str(dest)])
+    assert code == 0, err
+    unit = dest / "wmr-rt.service"
+    text = unit.read_text()
+    assert _systemd_words(_one(text, "Service", "ExecStart"))[-3:] == ["run", "--config", str(cfg)]
+    assert len(_values(text, "Service", "ExecStartPre")) == 3
+    _verify(unit)
+
+
+def _verify(unit: Path) -> None:
+    """``systemd-analyze verify`` finds nothing to say about ``unit`` (skipped, saying why, without systemd)."""
+    if SYSTEMD_ANALYZE is None:
+        pytest.skip("systemd-analyze is not installed (Debian: apt-get install systemd)")
+    done = subprocess.run(
+        [SYSTEMD_ANALYZE, "verify", str(unit)], capture_output=True, text=True, timeout=60, check=False
+    )
+    complaints = [ln for ln in (done.stdout + done.stderr).splitlines() if unit.name in ln or str(unit) in ln]
+    assert done.returncode == 0 and not complaints, done.stdout + done.stderr

@@ -172,8 +172,8 @@ def _refusal(tmp_path: Path, text: str, **limits: float) -> str:
         ("t,x,y\n0,0,0\n5,1,0\n4,2,1\n", 4, "time must strictly increase"),
         ("t,x,y\n0,0,0\n5,nan,0\n", 3, "column x: must be finite"),
         ("x,y\n0,0\n1,-inf\n", 3, "column y: must be finite"),
-        ("t,x,y\n0,0,0\n5,abc,0\n", 3, "column x: not a number: 'abc'"),
-        ("t,x,y\n0,0,0\n5,,0\n", 3, "column x: not a number: ''"),
+        ("t,x,y\n0,0,0\n5,abc,0\n", 3, "column x: not a number"),
+        ("t,x,y\n0,0,0\n5,,0\n", 3, "column x: empty"),
         ("t,x,y\n0,0,0\n5,1\n", 3, "expected 3 columns (t, x, y), got 2"),
         ("x,y\n0,0\n1,1,1\n", 3, "expected 2 columns (x, y), got 3"),
         ("time,x,y\n0,0,0\n1,1,1\n", 1, "expected the header 't,x,y' (timed waypoints) or 'x,y'"),
@@ -320,3 +320,42 @@ def test_robot_configuration_of_wmr_rt_run_takes_a_waypoint_file(tmp_path: Path)
     (tmp_path / "paths" / "lap.csv").write_text("x,y\n0,0\n1,zz\n")
     with pytest.raises(ConfigError, match=r"robot\.toml: \[trajectory\] path: .*lap\.csv: row 3: column y"):
         load_robot_config(tmp_path / "robot.toml")
+
+
+# --- hostile files: an error never quotes a file's content; rows are an editor's lines (issue 25, items 6, 8) ---
+
+SECRET = "root:$6$S3CR3T-hash-do-not-show$xyz:19000:0:99999:7:::"
+#: Files whose first row is a secret (as /etc/shadow's is): refused, none of it in the message.
+SECRET_FILES = [
+    f"{SECRET}\nx,y\n",
+    f"t,x,y\n0,0,0\n1,{SECRET},0\n",
+    f"t,x,y\n0,0,0\n{SECRET},1,0\n",
+    f"x,y\n{SECRET}\n",
+    f"t,x,y\n0,0,0\n1,1e999{SECRET[:8]},0\n",
+    "t,x,y\n0,0,0\nS3CR3T,1,0\n",
+    "t,x,y\n0,0,0\n1,S3CR3T,0\n",
+    "S3CR3T\n",
+]
+
+
+@pytest.mark.parametrize("text", SECRET_FILES)
+def test_an_error_never_quotes_the_file(tmp_path: Path, text: str) -> None:
+    msg = _refusal(tmp_path, text).split("path.csv: ", 1)[1]  # the paths name the test's user
+    for fragment in ("S3CR3T", "root", "hash", "19000"):
+        assert fragment not in msg, msg
+
+
+#: (file, the row an editor shows the bad waypoint on): characters str.splitlines breaks at, inside a row.
+SHIFTED_ROWS = [
+    ("t,x,y\n0,0,0\n1,1\x0c,0\n2,abc,0\n", 4),
+    ("t,x,y\n0,0,0\n1,1,0\u2028\n2,abc,0\n", 4),
+    ("t,x,y\n0,0,0\n1,1\x1e,0\n2,abc,0\n", 4),
+    ("t,x,y\n0,0,0\n1,1\x85,0\n2,abc,0\n", 4),
+    ("t,x,y\r\n0,0,0\r\n1,1,0\r\n2,abc,0\r\n", 4),
+]
+
+
+@pytest.mark.parametrize(("text", "row"), SHIFTED_ROWS)
+def test_a_bad_waypoint_is_blamed_on_its_own_row(tmp_path: Path, text: str, row: int) -> None:
+    msg = _refusal(tmp_path, text)
+    assert f"path.csv: row {row}: column x: not a number" in msg, msg

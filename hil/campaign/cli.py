@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         print(_plan_table(spec, runs))
         return 0
     csv_path = args.csv if args.csv is not None else Path("out/campaigns") / f"{spec.name}.csv"
-    check_writable(csv_path, "CSV file")
+    check_writable(csv_path, "CSV file", create_folder=args.csv is None)  # out/campaigns/ is made
     if args.plots is not None:
         check_writable_dir(args.plots, "--plots folder")
     executor = make_executor(args.workers, args.dask)

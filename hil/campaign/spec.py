@@ -62,6 +62,7 @@ from hil.scenario import Scenario, resolve, scenario_dir, scenario_from_dict
 from hil.simulator import check_record_size
 from wmr_rt.config.controller import EMULATED_WHEELS, MAX_MOTOR_TORQUE
 from wmr_rt.config.loader import ConfigError, build, quantity, read_toml
+from wmr_rt.config.names import file_name_problem, shown
 
 RUNNERS = ("lockstep", "offline")
 #: The fault kinds the offline runner can emulate (the others act on the bus, which it does not have).
@@ -97,6 +98,9 @@ class _Settings:
     base: str = ""
 
     def validate(self, where: str) -> None:
+        bad = file_name_problem(self.name) if self.name else ""
+        if bad:  # the name is the default CSV's: out/campaigns/NAME.csv
+            raise ConfigError(f"{where} name: {shown(self.name)} {bad} (it names out/campaigns/NAME.csv)")
         if self.runner not in RUNNERS:
             raise ConfigError(f"{where} runner: expected one of {', '.join(RUNNERS)}, got {self.runner!r}")
 

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from wmr_rt.cli.args import LIVE_HELP, live_arg, log_choice, nonnegative_seconds_arg
+from wmr_rt.cli.outputs import OutputError, check_writable
 from wmr_rt.config.robot import LogConfig, load_robot_config
 from wmr_rt.drive.bringup import BringupError
 from wmr_rt.flightlog.retention import prune
@@ -37,7 +38,10 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--log",
         default=None,
-        help="the MCAP flight log (default logs/wmr-rt-YYYYMMDD-HHMMSS.mcap; 'none' or '' for no log)",
+        help=(
+            "the MCAP flight log, in a folder that exists (default logs/wmr-rt-YYYYMMDD-HHMMSS.mcap, a -N suffix when"
+            " taken; 'none' or '' for no log)"
+        ),
     )
     p.add_argument("--live", type=live_arg, default="", metavar="[HOST:]PORT", help=LIVE_HELP)
     p.set_defaults(func=run)
@@ -57,9 +61,15 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, bus=replace(cfg.bus, channel=args.channel))
     if args.rt:
         cfg = replace(cfg, loop=replace(cfg.loop, realtime=True))
-    log_path = log_choice(args.log, time.strftime("logs/wmr-rt-%Y%m%d-%H%M%S.mcap"))
+    log_path = log_choice(args.log, "")
+    reserved: Path | None = None
+    if log_path is not None and log_path != "":
+        check_writable(log_path, "flight log")  # a folder that does not exist is refused, never made
     if log_path is not None and cfg.log.disk_budget_mb > 0.0:
-        _keep_logs_within_budget(log_path, cfg.log)
+        _keep_logs_within_budget(str(Path(log_path or "logs/x").parent), cfg.log)  # before the new log exists
+    if log_path == "":
+        reserved = new_log_name(Path("logs"))  # the default: logs/ is made, the name reserved
+        log_path = str(reserved)
     try:
         rep = run_robot(cfg, log_path=log_path, live=args.live)
     except BringupError as exc:
@@ -68,6 +78,11 @@ def run(args: argparse.Namespace) -> int:
     except SessionError as exc:
         print(f"wmr-rt: {exc}", file=sys.stderr)
         return EXIT_REFUSED
+    finally:
+        if reserved is not None:
+            with contextlib.suppress(OSError):
+                if reserved.stat().st_size == 0:  # reserved, never written (refused before the writer started)
+                    reserved.unlink()
     try:
         _print_summary(args, rep, log_path)
         sys.stdout.flush()  # here, where a closed pipe or a full disk can still be reported
@@ -116,10 +131,32 @@ def _print_summary(args: argparse.Namespace, rep: RunReport, log_path: str | Non
             print(f"flight log: {rep.recorder_failure}")
 
 
-def _keep_logs_within_budget(log_path: str, log: LogConfig) -> None:
+def new_log_name(folder: Path, now: float | None = None) -> Path:
+    """A new default flight log in ``folder`` (made if missing, its parent not): ``wmr-rt-YYYYMMDD-HHMMSS.mcap``,
+    or ``...-HHMMSS-N.mcap`` (N = 1, 2, ...) when that name is taken, reserved by creating it with ``O_EXCL``: two
+    runs started in the same second in one folder never write the same file."""
+    try:
+        folder.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"flight log folder {folder}: cannot be created ({exc.strerror or exc})") from None
+    stamp = time.strftime("wmr-rt-%Y%m%d-%H%M%S", time.localtime(now))
+    for n in range(10_000):
+        path = folder / (f"{stamp}.mcap" if n == 0 else f"{stamp}-{n}.mcap")
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise OutputError(f"flight log {path}: cannot be written ({exc.strerror or exc})") from None
+        os.close(fd)
+        return path
+    raise OutputError(f"flight log folder {folder}: 10000 logs named {stamp}*.mcap already")
+
+
+def _keep_logs_within_budget(log_folder: str, log: LogConfig) -> None:
     """``[log] disk_budget_mb``: delete the oldest default-named logs in the new log's folder until the rest fit,
     before the new one is opened; say so on stderr (the journal, under the service)."""
-    folder = Path(log_path).parent
+    folder = Path(log_folder)
     rep = prune(folder, log.disk_budget_bytes, keep_newest=1)
     if rep.removed:
         names = ", ".join(rep.removed) if len(rep.removed) <= 5 else f"{rep.removed[0]} ... {rep.removed[-1]}"

@@ -43,6 +43,7 @@ from wmr_rt import __version__
 from wmr_rt.cli.args import int_range_arg
 from wmr_rt.cli.outputs import OutputError, check_writable
 from wmr_rt.config.loader import ConfigError
+from wmr_rt.config.names import shown, unit_name_problem, unit_path_problem, user_problem
 from wmr_rt.config.robot import RobotConfig, load_robot_config
 from wmr_rt.loop.rt_setup import io_priority
 from wmr_rt.session import EXIT_BRINGUP, EXIT_OUTPUT, EXIT_REFUSED, EXIT_SAFE_STOP
@@ -60,7 +61,7 @@ NETDEV_INTERFACES = ("socketcan", "raw")
 DEFAULT_DEST = "/etc/systemd/system"
 DEFAULT_TXQUEUELEN = 128
 START_LIMIT = (300, 3)  # with --restart on-failure: at most 3 starts in 300 s, then the unit stays failed
-_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+SUFFIX = ".service"
 
 
 @dataclass(frozen=True)
@@ -77,11 +78,41 @@ class ServiceOptions:
 
 
 def _quote(arg: str) -> str:
-    """One word of a systemd command line: ``%`` and ``$`` escaped (specifiers, variables), quoted when needed."""
+    """One word of a systemd command line (systemd.service, "Command lines"): ``%`` as ``%%`` (specifiers), ``$``
+    as ``$$`` (variables), backslash and double quote escaped, in double quotes when needed. A word with a control
+    character has no quoting: it is refused (:func:`check_unit_fields`)."""
+    bad = unit_path_problem("/" + arg)  # the control characters' check, for any word
+    if bad:
+        raise ValueError(f"a unit's command-line word {shown(arg)} {bad}")
     text = arg.replace("\\", "\\\\").replace('"', '\\"').replace("%", "%%").replace("$", "$$")
     if not text or re.search(r"[\s\"';\\]", arg):
         return f'"{text}"'
     return text
+
+
+def _text(value: str) -> str:
+    """Free text in a setting (``Description=``): specifiers escaped."""
+    return value.replace("%", "%%")
+
+
+def check_unit_fields(cfg: RobotConfig, opts: ServiceOptions) -> None:
+    """Every field that reaches the unit, by its own rules (:class:`ValueError` naming the field): the unit's
+    name, the user, the configuration's path, the programs, ``[bus] channel`` (the configuration checks it too:
+    a network interface's name by the kernel's rules, a device path)."""
+    problems = [
+        ("--name", opts.name, unit_name_problem(opts.name)),
+        ("--user", opts.user, user_problem(opts.user) if opts.user is not None else ""),
+        ("--config", opts.config_path, unit_path_problem(opts.config_path)),
+        ("the iproute2 program", opts.ip, unit_path_problem(opts.ip)),
+        *(
+            ("the wmr-rt command", w, unit_path_problem(w) if i == 0 else unit_path_problem("/" + w))
+            for i, w in enumerate(opts.command)
+        ),
+    ]
+    for what, value, bad in problems:
+        if bad:
+            raise ValueError(f"{what} {shown(value)} {bad}")
+    cfg.bus.validate(f"{cfg.source}: [bus]")
 
 
 def device_unit(interface: str) -> str:
@@ -114,6 +145,7 @@ def unit_text(cfg: RobotConfig, opts: ServiceOptions) -> str:
     """The systemd unit for ``wmr-rt run --config opts.config_path``, from ``cfg`` (that file, loaded)."""
     if opts.restart not in RESTART_POLICIES:
         raise ValueError(f"restart must be one of {RESTART_POLICIES}, got {opts.restart!r}")
+    check_unit_fields(cfg, opts)
     bus = cfg.bus
     netdev = bus.interface in NETDEV_INTERFACES
     device = device_unit(bus.channel)
@@ -121,7 +153,7 @@ def unit_text(cfg: RobotConfig, opts: ServiceOptions) -> str:
         f"# Written by `wmr-rt service install` (wmr-rt {__version__}) from {opts.config_path}:",
         "# its [bus] and [loop] are in here, so install again after changing them.",
         "[Unit]",
-        f"Description=wmr-rt trajectory-tracking controller ({opts.config_path})",
+        f"Description=wmr-rt trajectory-tracking controller ({_text(opts.config_path)})",
     ]
     if netdev:
         unit += [f"Requires={device}", f"After={device}"]
@@ -216,8 +248,15 @@ def _ip() -> str:
 
 def cmd_install(args: argparse.Namespace) -> int:
     """Check everything, then write (or print) the unit. Bad input: one line, exit 2."""
-    if not _NAME.fullmatch(args.name):
-        raise ConfigError(f"--name {args.name!r}: letters, digits, '_', '.', '-' (at most 64), a letter or digit first")
+    name = args.name[: -len(SUFFIX)] if args.name.endswith(SUFFIX) else args.name  # NAME.service is NAME
+    bad = unit_name_problem(name)
+    if bad:
+        raise ConfigError(f"--name {shown(args.name)}: {bad}")
+    if args.user is not None and user_problem(args.user):
+        raise ConfigError(f"--user {shown(args.user)}: {user_problem(args.user)}")
+    bad = unit_path_problem(os.path.abspath(args.config))
+    if bad:
+        raise ConfigError(f"--config {shown(args.config)}: {bad} (it goes into the unit)")
     config_path = os.path.abspath(args.config)
     cfg = load_robot_config(config_path)
     if cfg.bus.interface == "virtual":
@@ -228,21 +267,24 @@ def cmd_install(args: argparse.Namespace) -> int:
         try:
             pwd.getpwnam(args.user)
         except KeyError:
-            raise ConfigError(f"--user {args.user!r}: no such user on this machine") from None
+            raise ConfigError(f"--user {shown(args.user)}: no such user on this machine") from None
     dest = Path(args.dest)
     if not dest.is_dir():
         raise OutputError(f"--dest {dest}: {'not a folder' if dest.exists() else 'no such folder'}")
     opts = ServiceOptions(
         config_path=config_path,
         command=_command(),
-        name=args.name,
+        name=name,
         user=args.user,
         txqueuelen=args.txqueuelen,
         restart=args.restart,
         ip=_ip(),
     )
-    text = unit_text(cfg, opts)
-    path = dest / f"{args.name}.service"
+    try:
+        text = unit_text(cfg, opts)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    path = dest / f"{name}{SUFFIX}"
     if args.dry_run:
         print(f"# {path} (dry run: nothing written)")
         print(text, end="")
@@ -253,5 +295,5 @@ def cmd_install(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise OutputError(f"unit file {path}: cannot be written ({exc.strerror or exc})") from None
     print(f"wrote {path}")
-    print(f"next: systemctl daemon-reload && systemctl enable --now {args.name}.service; journalctl -u {args.name} -f")
+    print(f"next: systemctl daemon-reload && systemctl enable --now {name}{SUFFIX}; journalctl -u {name} -f")
     return 0

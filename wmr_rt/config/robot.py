@@ -24,10 +24,16 @@ from wmr_rt.config.controller import (
     trajectory_from_table,
 )
 from wmr_rt.config.loader import ConfigError, build, check_values, quantity, read_toml
+from wmr_rt.config.names import control_problem, device_problem, ifname_problem, shown
 from wmr_rt.drive.odrive_can import Version
 
 _TABLES = ("robot", "controller", "trajectory", "initial", "wheels", "drive", "bus", "loop", "log")
 INTERFACES = ("virtual", "socketcan", "slcan", "raw")
+#: The bit rates an slcan adapter can be set to (its S0..S8 commands; python-can's slcan opens at these only).
+SLCAN_BITRATES = (10_000, 20_000, 50_000, 100_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
+#: The bit rates a SocketCAN controller is set to (``ip link ... bitrate``): the CiA 301 table and 100 kbit/s, the
+#: rates CAN controllers' clocks divide to exactly and drives (ODrive: 125k, 250k, 500k, 1M) are configured with.
+SOCKETCAN_BITRATES = (10_000, 20_000, 50_000, 100_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
 
 
 @dataclass(frozen=True)
@@ -66,7 +72,26 @@ class BusConfig:
 
     def validate(self, where: str) -> None:
         if self.interface not in INTERFACES:
-            raise ConfigError(f"{where} interface: must be one of {', '.join(INTERFACES)}, got {self.interface!r}")
+            raise ConfigError(f"{where} interface: must be one of {', '.join(INTERFACES)}, got {shown(self.interface)}")
+        if self.interface in ("socketcan", "raw"):
+            bad = ifname_problem(self.channel)
+            what = "a network interface (such as can0)"
+        elif self.interface == "slcan":
+            bad = device_problem(self.channel)
+            what = "a serial device (such as /dev/ttyACM0)"
+        else:
+            bad = control_problem(self.channel) or ("" if self.channel else "is empty")
+            what = "a python-can virtual channel name"
+        if bad:
+            raise ConfigError(f"{where} channel: {shown(self.channel)} {bad} ({self.interface}: {what})")
+        rates = {"slcan": SLCAN_BITRATES, "socketcan": SOCKETCAN_BITRATES, "raw": SOCKETCAN_BITRATES}.get(
+            self.interface
+        )
+        if rates is not None and self.bitrate not in rates:
+            raise ConfigError(
+                f"{where} bitrate: {self.bitrate} bit/s is not a rate a {self.interface} CAN controller is set to;"
+                f" one of {', '.join(str(r) for r in rates)}"
+            )
 
 
 @dataclass(frozen=True)

@@ -109,7 +109,6 @@ class _Sink:
         self.events = events
         self.truth = truth
         self.written = {"telemetry": 0, "frames": 0, "events": 0}
-        path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = path.open("wb")
         # zstd chunks, the data-section CRC (a reader verifies every chunk in one pass over the bytes, D36): the
         # file mcap's Writer writes, a block of messages per call (D73).

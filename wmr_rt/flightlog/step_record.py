@@ -111,7 +111,6 @@ def write_csv(path: Path, rows: Iterable[Sequence[float]]) -> int:
     point, floats exactly (``repr``). The simulator's ``--csv`` and ``wmr-rt log export`` write this one format.
     Returns the number of rows written."""
     ints = {i for i, name in enumerate(COLUMNS) if name in INTEGER_FIELDS}
-    path.parent.mkdir(parents=True, exist_ok=True)
     n = 0
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)

@@ -84,8 +84,15 @@ class PathSpline:
         return np.stack([self.coef_x, self.coef_y], axis=2)
 
 
-def _shown(text: str) -> str:
-    return repr(text) if len(text) <= 40 else repr(text[:40] + "...")
+def _lines(text: str) -> list[str]:
+    """The file's lines as an editor numbers them: split at LF only (CR LF too), never at the other characters
+    ``str.splitlines`` breaks at (a form feed, U+2028, ...), which would shift every row after them."""
+    return [line[:-1] if line.endswith("\r") else line for line in text.split("\n")]
+
+
+def _what(cells: list[str]) -> str:
+    """A row that is not the header, described without quoting it (an error never shows a file's content)."""
+    return f"a row of {len(cells)} cell{'s' if len(cells) != 1 else ''}, not that header"
 
 
 def read_text(path: Path) -> str:
@@ -119,10 +126,9 @@ def parse_waypoints(text: str, source: str) -> tuple[bool, F64, list[int]]:
     that time strictly increases from t >= 0; refusals name ``source`` and the row."""
     header: tuple[str, ...] | None = None
     header_line = 0
-    last_time = ""
     rows: list[list[float]] = []
     lines: list[int] = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
+    for lineno, line in enumerate(_lines(text), start=1):
         stripped = line.strip()
         if not stripped or stripped.startswith("#"):
             continue
@@ -132,7 +138,7 @@ def parse_waypoints(text: str, source: str) -> tuple[bool, F64, list[int]]:
             if key not in _HEADERS:
                 raise ConfigError(
                     f"{source}: row {lineno}: expected the header 't,x,y' (timed waypoints) or 'x,y' (untimed), "
-                    f"got {_shown(stripped)}"
+                    f"got {_what(cells)}"
                 )
             header = key
             header_line = lineno
@@ -148,24 +154,23 @@ def parse_waypoints(text: str, source: str) -> tuple[bool, F64, list[int]]:
             try:
                 v = float(cell)
             except ValueError:
-                raise ConfigError(f"{source}: row {lineno}: column {name}: not a number: {_shown(cell)}") from None
+                why = "empty" if not cell else "not a number"  # never the cell itself: an error quotes no file content
+                raise ConfigError(f"{source}: row {lineno}: column {name}: {why}") from None
             if not math.isfinite(v):
-                raise ConfigError(f"{source}: row {lineno}: column {name}: must be finite, got {_shown(cell)}")
+                raise ConfigError(f"{source}: row {lineno}: column {name}: must be finite, got {v!r}")
             limit = MAX_TIME if name == "t" else MAX_COORDINATE
             lo = 0.0 if name == "t" else -limit
             if not lo <= v <= limit:
                 unit = "s" if name == "t" else "m"
                 raise ConfigError(
-                    f"{source}: row {lineno}: column {name}: must be in [{lo:g}, {limit:g}] {unit}, got {_shown(cell)}"
+                    f"{source}: row {lineno}: column {name}: must be in [{lo:g}, {limit:g}] {unit}, got {v:g}"
                 )
             values.append(v)
-        if header == ("t", "x", "y"):
-            if rows and not values[0] > rows[-1][0]:
-                raise ConfigError(
-                    f"{source}: row {lineno}: time {cells[0]} s is not after {last_time} s (row {lines[-1]}): "
-                    "time must strictly increase"
-                )
-            last_time = cells[0]
+        if header == ("t", "x", "y") and rows and not values[0] > rows[-1][0]:
+            raise ConfigError(
+                f"{source}: row {lineno}: time {values[0]:.15g} s is not after {rows[-1][0]:.15g} s (row {lines[-1]}): "
+                "time must strictly increase"
+            )
         rows.append(values)
         lines.append(lineno)
     if header is None:

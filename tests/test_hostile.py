@@ -1,0 +1,141 @@
+"""Hostile input (issue 25, items 6 to 8): names stay names and paths stay where they belong, no data is lost or
+silently wrong, every input is checked against what it means. Each class's cases are lists in this file (and in
+tests/test_service.py, tests/test_trajectory_file.py); the count of each is what the issue's Figures ask."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import re
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hil.campaign.spec import spec_from_dict
+from wmr_rt.cli.main import main
+from wmr_rt.cli.run import new_log_name
+from wmr_rt.config.loader import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "configs" / "robot.toml"
+
+
+def _call(argv: Sequence[str]) -> tuple[int, str, str]:
+    """``wmr-rt ARGV`` in this process: exit status, stdout, stderr."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code: Any = main(list(argv))
+        except SystemExit as exc:
+            code = exc.code
+    return (0 if code is None else int(code)), out.getvalue(), err.getvalue()
+
+
+def _one_line(err: str, *needles: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in lines[0], lines[0]
+    return lines[0]
+
+
+# --- item 6: names are names, paths stay where they belong --------------------------------------------------------
+
+#: Campaign names that are not one file name in out/campaigns/.
+HOSTILE_CAMPAIGN_NAMES = ["../../escape", "/tmp/abs", "a/b", "..", ".hidden", "x\ny", "-rf", "a" * 101]
+
+
+@pytest.mark.parametrize("name", HOSTILE_CAMPAIGN_NAMES)
+def test_a_campaign_name_is_a_name(tmp_path: Path, name: str) -> None:
+    data = {"name": name, "controllers": ["paper-single"], "scenarios": [{"name": "s"}]}
+    with pytest.raises(ConfigError, match=r"name: .* must be a plain name") as exc:
+        spec_from_dict(data, str(tmp_path / "spec.toml"))
+    assert "\n" not in str(exc.value)
+
+
+def test_the_campaign_command_writes_nothing_outside_its_folder(tmp_path: Path) -> None:
+    spec = tmp_path / "work" / "c.toml"
+    spec.parent.mkdir()
+    spec.write_text('name = "../../escape"\ncontrollers = ["paper-single"]\n[[scenarios]]\nname = "s"\n')
+    proc = subprocess.run(
+        [sys.executable, "-m", "wmr_rt.cli", "campaign", str(spec), "--duration", "0.1", "--no-progress"],
+        capture_output=True,
+        text=True,
+        cwd=spec.parent,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 2, proc.stderr
+    _one_line(proc.stderr, "name: '../../escape'")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["c.toml", "work"]
+
+
+#: ``--log`` paths whose folder does not exist: refused with one line, nothing created.
+MISSING_FOLDERS = ["no-such/x.mcap", "a/b/c/x.mcap", "typo-logs/run.mcap"]
+
+
+@pytest.mark.parametrize("log", MISSING_FOLDERS)
+def test_run_refuses_a_log_in_a_missing_folder_and_creates_nothing(tmp_path: Path, log: str) -> None:
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text(EXAMPLE.read_text().replace('interface = "socketcan"', 'interface = "virtual"'))
+    proc = subprocess.run(
+        [sys.executable, "-m", "wmr_rt.cli", "run", "--config", str(cfg), "--log", log],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 2, proc.stderr
+    _one_line(proc.stderr, "flight log", "does not exist")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["robot.toml"]
+
+
+@pytest.mark.parametrize("log", MISSING_FOLDERS)
+def test_demo_refuses_a_log_in_a_missing_folder(tmp_path: Path, log: str) -> None:
+    code, _, err = _call(["demo", "--duration", "0.1", "--log", str(tmp_path / log)])
+    assert code == 2
+    _one_line(err, "flight log", "does not exist")
+    assert list(tmp_path.iterdir()) == []
+
+
+# --- item 7: no data lost ----------------------------------------------------------------------------------------
+
+
+def test_default_log_names_in_the_same_second_are_unique(tmp_path: Path) -> None:
+    """The default name is reserved with O_EXCL: the same second gives -1, -2, ... (here the same instant, 50
+    times; processes racing for it see the same since the kernel's O_EXCL decides)."""
+    folder = tmp_path / "logs"
+    now = 1_750_000_000.0
+    names = [new_log_name(folder, now) for _ in range(50)]
+    assert len(set(names)) == 50 and all(p.is_file() for p in names)
+    assert re.fullmatch(r"wmr-rt-\d{8}-\d{6}\.mcap", names[0].name)
+    assert [p.name.rsplit("-", 1)[1] for p in names[1:4]] == ["1.mcap", "2.mcap", "3.mcap"]
+    from wmr_rt.flightlog.retention import PATTERN
+
+    assert all(p.match(PATTERN) for p in names)  # the disk budget still finds them
+
+
+def test_two_runs_in_the_same_second_keep_both_logs(tmp_path: Path) -> None:
+    """Two ``wmr-rt run`` started together in one folder (here: both refused at bring-up, nothing answers on
+    the virtual bus, after their writers opened the logs): two logs."""
+    cfg = tmp_path / "robot.toml"
+    text = EXAMPLE.read_text().replace('interface = "socketcan"', 'interface = "virtual"')
+    for key in ("heartbeat_timeout", "version_timeout", "closed_loop_timeout"):
+        text = re.sub(rf"^{key} = [^#\n]*", f"{key} = 0.05 ", text, flags=re.M)
+    cfg.write_text(text)
+    env = {**os.environ, "TZ": "UTC"}
+    cmd = [sys.executable, "-m", "wmr_rt.cli", "run", "--config", str(cfg)]
+    procs = [
+        subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE) for _ in range(3)
+    ]
+    for p in procs:
+        p.communicate(timeout=120)
+        assert p.returncode == 4
+    logs = sorted((tmp_path / "logs").iterdir())
+    assert len(logs) == 3 and all(p.stat().st_size > 0 for p in logs), logs
