@@ -35,4 +35,4 @@ def cmd_plot(args: argparse.Namespace) -> int:
     except OSError as exc:  # a full disk, a quota
         raise OutputError(f"figure folder {args.out}: {exc.strerror or exc}") from None
     print(f"wrote {len(paths)} figures to {args.out}/")
-    return EXIT_DAMAGED if any(r.log.damaged for r in runs) else 0
+    return EXIT_DAMAGED if any(r.log.damaged or r.log.damage_notes for r in runs) else 0

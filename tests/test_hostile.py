@@ -139,3 +139,99 @@ def test_two_runs_in_the_same_second_keep_both_logs(tmp_path: Path) -> None:
         assert p.returncode == 4
     logs = sorted((tmp_path / "logs").iterdir())
     assert len(logs) == 3 and all(p.stat().st_size > 0 for p in logs), logs
+
+
+@pytest.fixture(scope="module")
+def sim_log(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """A simulation's log (a true pose per step), with its data section's CRC, in ~16 kB chunks."""
+    from tests.test_log_tools import rewrite
+
+    path = tmp_path_factory.mktemp("hostile") / "sim.mcap"
+    code, _, err = _call(["sim", "paper-single", "--duration", "3", "--log", str(path), "--no-progress"])
+    assert code == 0, err
+    return rewrite(path.read_bytes(), chunk_size=16 * 1024, data_crc=True)
+
+
+@pytest.fixture(scope="module")
+def sim_log_as_written(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """A simulation's log as the recorder writes it (its channels in blocks of their own: a chunk may hold the
+    true poses of steps whose telemetry is in another)."""
+    path = tmp_path_factory.mktemp("hostile") / "sim.mcap"
+    code, _, err = _call(["sim", "paper-single", "--duration", "20", "--log", str(path), "--no-progress"])
+    assert code == 0, err
+    return path.read_bytes()
+
+
+def _chunks(raw: bytes) -> list[tuple[int, int]]:
+    from mcap.reader import make_reader
+
+    summary = make_reader(io.BytesIO(raw)).get_summary()
+    assert summary is not None
+    return [(ci.chunk_start_offset, ci.chunk_length) for ci in summary.chunk_indexes]
+
+
+def _export(path: Path, tmp_path: Path) -> tuple[int, list[dict[str, str]], str]:
+    import csv
+
+    out = tmp_path / f"{path.stem}.csv"
+    code, _, err = _call(["log", "export", str(path), "--csv", str(out)])
+    with out.open() as fh:
+        return code, list(csv.DictReader(fh)), err
+
+
+#: Damaged copies of a simulation's log: a byte flipped in the k-th chunk's body (k of 8 spread over the file).
+DAMAGED_CHUNKS = list(range(8))
+
+
+@pytest.mark.parametrize("k", DAMAGED_CHUNKS)
+def test_export_of_a_damaged_log_never_gives_the_odometry_as_the_true_pose(
+    sim_log_as_written: bytes, tmp_path: Path, k: int
+) -> None:
+    sim_log = sim_log_as_written
+    clean = tmp_path / "clean.mcap"
+    clean.write_bytes(sim_log)
+    code, rows, _ = _export(clean, tmp_path)
+    assert code == 0
+    truth = {r["t"]: (r["x"], r["y"], r["phi"]) for r in rows}
+    assert sum(r["x"] != r["x_odo"] for r in rows) > len(rows) // 2  # the two differ: the test can tell them
+    chunks = _chunks(sim_log)
+    offset, length = chunks[k * (len(chunks) - 1) // 7]
+    raw = bytearray(sim_log)
+    raw[offset + length // 2] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(raw))
+    code, rows, err = _export(bad, tmp_path)
+    assert code == 3 and "damaged" in err, err
+    assert rows, err
+    for r in rows:
+        pose = (r["x"], r["y"], r["phi"])
+        assert pose == ("nan", "nan", "nan") or pose == truth[r["t"]], r  # the true pose or nothing
+
+
+def _index_damaged(sim_log: bytes, tmp_path: Path) -> Path:
+    """The log with a byte flipped in a message index (in the data section, outside every chunk)."""
+    from mcap.reader import make_reader
+
+    summary = make_reader(io.BytesIO(sim_log)).get_summary()
+    assert summary is not None
+    at = next(iter(summary.chunk_indexes[1].message_index_offsets.values()))
+    raw = bytearray(sim_log)
+    raw[at + 20] ^= 0x01  # a record's time in the index: the chunks all decode
+    bad = tmp_path / "index.mcap"
+    bad.write_bytes(bytes(raw))
+    return bad
+
+
+#: Each log tool on a log whose data section fails its CRC outside the chunks: each says so, exit 3.
+CRC_TOOLS = [["info"], ["info", "--full"], ["export", "--csv", "{tmp}/x.csv"], ["plot", "--out", "{tmp}/figs"]]
+
+
+@pytest.mark.parametrize("tool", CRC_TOOLS)
+def test_every_log_tool_reports_a_data_section_crc_failure(sim_log: bytes, tmp_path: Path, tool: list[str]) -> None:
+    if tool[0] == "plot":
+        pytest.importorskip("matplotlib")
+    bad = _index_damaged(sim_log, tmp_path)
+    argv = ["log", tool[0], str(bad), *(a.format(tmp=tmp_path) for a in tool[1:])]
+    code, _, err = _call(argv)
+    assert code == 3, err
+    assert "failed its CRC" in err, err

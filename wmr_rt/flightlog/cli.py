@@ -14,6 +14,7 @@ one-line error naming it (exit 2), never a traceback; damaged chunks are listed 
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import struct
 import sys
@@ -264,9 +265,11 @@ def _info_from_summary(log: LogFile, verify: bool) -> _Info | None:
     return info
 
 
-def _info_from_walk(log: LogFile, full: bool) -> _Info:
+def _info_from_walk(log: LogFile, full: bool, verify: bool = True) -> _Info:
     """``info`` (and ``info --full``) from every chunk."""
     info = _Info(counts={}, full=_Full() if full else None)
+    if verify and log.has_data_crc:
+        log.verify()  # the data section's CRC: a failure outside the chunks is noted as export notes it
     topics = {TOPIC_TELEMETRY, TOPIC_EVENTS} | ({TOPIC_TRUTH, *FRAME_TOPICS} if full else set())
     for batch in log.batches(topics):
         for k, v in batch.counts.items():
@@ -290,7 +293,7 @@ def cmd_info(args: argparse.Namespace) -> int:
             info = None if args.full or log.summary is None else _info_from_summary(log, not args.no_verify)
         if info is None:
             with LogFile(args.file) as log:
-                info = _info_from_walk(log, args.full)
+                info = _info_from_walk(log, args.full, not args.no_verify)
     except LogError as exc:
         print(f"wmr-rt: error: {exc}", file=sys.stderr)
         return 2
@@ -527,9 +530,13 @@ def cmd_export(args: argparse.Namespace) -> int:
                         counts[k] = counts.get(k, 0) + v
             check_readable(log, counts)
             steps = counts.get(TOPIC_TELEMETRY, 0)
-            use_truth = steps > 0 and counts.get(TOPIC_TRUTH, 0) == steps
+            truths = counts.get(TOPIC_TRUTH, 0)
+            use_truth = steps > 0 and truths == steps
+            # A simulation's log whose true poses and steps no longer pair (damaged chunks): x, y, phi are NaN,
+            # never the odometry under the true pose's header.
+            no_pose = steps > 0 and 0 < truths != steps
             written = True
-            n = write_csv(args.csv, _rows(log, use_truth))
+            n = write_csv(args.csv, _rows(log, use_truth, no_pose))
         except LogError as exc:
             if written and args.csv.is_file():
                 args.csv.unlink()  # no half CSV of a file that turned out not to be a flight log
@@ -538,12 +545,21 @@ def cmd_export(args: argparse.Namespace) -> int:
         except OSError as exc:  # a full disk, /dev/full, a quota
             raise OutputError(f"CSV {args.csv}: {exc.strerror or exc}") from None
         print(f"wrote {n} rows to {args.csv}")
-        return _done(log)
+        if no_pose:
+            print(
+                f"damaged: {log.path}: {truths} true poses for {steps} steps: they cannot be paired, so x, y, phi"
+                " are nan (the odometry is in x_odo, y_odo, phi_odo)",
+                file=sys.stderr,
+            )
+        status = _done(log)
+        return status or (EXIT_DAMAGED if no_pose else 0)
 
 
-def _rows(log: LogFile, use_truth: bool) -> Iterator[tuple[Any, ...]]:
+def _rows(log: LogFile, use_truth: bool, no_pose: bool = False) -> Iterator[tuple[Any, ...]]:
     """The step records (:data:`COLUMNS` order) of every chunk, block by block; each step paired with the true pose
-    of the same index (the truth channel lags the telemetry by a few messages at most)."""
+    of the same index (the truth channel lags the telemetry by a few messages at most). ``no_pose``: x, y, phi
+    are NaN (a simulation's log that lost some of its true poses: the rest can no longer be paired by index, and
+    the odometry is not the true pose; it is in x_odo, y_odo, phi_odo)."""
     topics = {TOPIC_TELEMETRY, TOPIC_TRUTH} if use_truth else {TOPIC_TELEMETRY}
     tel_parts: list[np.ndarray] = []
     pose_parts: list[np.ndarray] = []
@@ -570,6 +586,8 @@ def _rows(log: LogFile, use_truth: bool) -> Iterator[tuple[Any, ...]]:
                 if isinstance(name, tuple):
                     assert pose is not None
                     cols.append(pose[lo:hi, name[1]].tolist())
+                elif no_pose and name in ("x", "y", "phi"):
+                    cols.append([math.nan] * (hi - lo))
                 else:
                     cols.append(tel[lo:hi, _SCALAR[tname]].tolist())
             yield from zip(*cols, strict=True)

@@ -966,6 +966,8 @@ def load(path: str | Path, frames: bool = True) -> FlightLog:
         events: list[tuple[float, str, str]] = []
         truth: list[np.ndarray] = []
         counts: dict[str, int] = {}
+        if log.has_data_crc:
+            log.verify()  # the data section's CRC: a failure outside the chunks is a damage note, as export's
         for b in log.batches(topics):
             for k, v in b.counts.items():
                 counts[k] = counts.get(k, 0) + v
