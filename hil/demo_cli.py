@@ -18,7 +18,7 @@ import sys
 from typing import Any
 
 from hil import metrics
-from hil.faults import KINDS, parse_fault
+from hil.faults import KINDS, check_fault_nodes, parse_fault
 from hil.hil_run import HilResult, run_lockstep, run_realtime
 from hil.profiles import add_profile_argument, get_profile
 from hil.progress import ProgressBar
@@ -115,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the demo and print its summary."""
     sc = with_profile(load_scenario(args.scenario), args.profile)
     faults = (*sc.faults, *(parse_fault(text) for text in args.fault))
+    check_fault_nodes(faults, (sc.wheels.right.node_id, sc.wheels.left.node_id), f"scenario {sc.name}, --fault:")
     version = Version(args.protocol) if args.protocol is not None else get_profile(sc.profile).firmware
     log = log_choice(args.log, None)  # as wmr-rt run: 'none' or '' is no log
     if log is not None:

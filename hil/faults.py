@@ -117,6 +117,14 @@ class FaultSpec:
             raise ConfigError(f"{where} mode: expected one of {', '.join(CORRUPT_MODES)}, got {self.mode!r}")
         if self.rate > 1.0:
             raise ConfigError(f"{where} rate: a probability must be <= 1, got {self.rate!r}")
+        for key in ("start", "duration", "delay", "jitter"):
+            value = getattr(self, key)
+            limit = MAX_FAULT_TIME if key in ("start", "duration") else 10.0
+            if value > limit and not (key == "duration" and value == math.inf):
+                raise ConfigError(
+                    f"{where} {key}: at most {limit:g} s, got {value!r}"
+                    + (" (omit duration: to the end of the run)" if key == "duration" else "")
+                )
         if not -1 <= self.node <= 0x3F:
             raise ConfigError(f"{where} node: a node id 0..63 or -1 (both), got {self.node!r}")
         if not 1 <= self.error <= ERROR_MAX:
@@ -167,6 +175,21 @@ def _check_keys(table: dict[str, Any], where: str) -> None:
         if key not in allowed and key in _FIELD_TYPES:
             raise ConfigError(
                 f"{where} {key}: not a parameter of {kind!r} (its keys: {', '.join(k for k in allowed if k != 'kind')})"
+            )
+
+
+#: The latest a fault may start or last [s]: the longest run ([loop] duration's bound); omit duration for "to the
+#: end".
+MAX_FAULT_TIME = 1e7
+
+
+def check_fault_nodes(faults: Sequence[FaultSpec], nodes: Sequence[int], where: str) -> None:
+    """Refuse a fault on a node that is not one of the drives ``nodes`` (it would never fire), naming both."""
+    for i, f in enumerate(faults):
+        if f.node != -1 and f.node not in nodes:
+            have = ", ".join(str(n) for n in nodes)
+            raise ConfigError(
+                f"{where} faults[{i}] node: no drive has node id {f.node} (the drives are nodes {have}; -1: both)"
             )
 
 

@@ -12,7 +12,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from hil.faults import FaultSpec, faults_from_list
+from hil.faults import FaultSpec, check_fault_nodes, faults_from_list
 from hil.profiles import get_profile
 from wmr_rt.config.controller import (
     EMULATED_WHEELS,
@@ -125,6 +125,10 @@ def resolve(name_or_path: str) -> Path:
     p = Path(name_or_path)
     if p.is_file():
         return p
+    if p.is_dir():
+        raise ConfigError(f"{name_or_path}: is a directory, not a scenario file")
+    if p.exists():  # /dev/zero, a pipe, a socket: it exists, but is no file to read a scenario from
+        raise ConfigError(f"{name_or_path}: not a regular file (a device, a pipe or a socket): not a scenario file")
     raise ConfigError(f"{name_or_path}: no such scenario (shipped: {', '.join(list_scenarios())}) and no such file")
 
 
@@ -170,6 +174,8 @@ def scenario_from_dict(data: dict[str, Any], source: str, base_dir: str | Path |
     theta = theta_from_physical(plant, robot.b)
     if not (theta[0] > 0.0 and theta[1] > 0.0):
         raise ConfigError(f"{source}: [plant] gives a non-positive mass or inertia: theta = {theta}")
+    faults = faults_from_list(data.get("faults", []), source)
+    check_fault_nodes(faults, (wheels.right.node_id, wheels.left.node_id), f"{source}:")
     return Scenario(
         name=str(data.get("name", Path(source).stem)),
         description=str(data.get("description", "")),
@@ -181,7 +187,7 @@ def scenario_from_dict(data: dict[str, Any], source: str, base_dir: str | Path |
         initial=initial,
         sim=sim,
         wheels=wheels,
-        faults=faults_from_list(data.get("faults", []), source),
+        faults=faults,
         emulator=emulator,
         profile=profile,
     )

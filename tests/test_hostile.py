@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from hil.campaign.spec import spec_from_dict
+from hil.campaign.spec import plan, spec_from_dict
 from wmr_rt.cli.main import main
 from wmr_rt.cli.run import new_log_name
 from wmr_rt.config.loader import ConfigError
@@ -235,3 +235,178 @@ def test_every_log_tool_reports_a_data_section_crc_failure(sim_log: bytes, tmp_p
     code, _, err = _call(argv)
     assert code == 3, err
     assert "failed its CRC" in err, err
+
+
+# --- item 8: every input checked against what it means ----------------------------------------------------------
+
+#: Faults on a node no drive has (the emulated drives are nodes 0 and 1): each would never fire.
+GHOST_NODES = [2, 5, 63]
+
+
+@pytest.mark.parametrize("node", GHOST_NODES)
+def test_a_fault_on_a_node_that_does_not_exist_is_refused(tmp_path: Path, node: int) -> None:
+    code, _, err = _call(["demo", "--duration", "0.1", "--log", "none", "--fault", f"silent:node={node}"])
+    assert code == 2
+    _one_line(err, f"node id {node}", "nodes 0, 1")
+
+
+def test_a_scenario_fault_on_a_ghost_node_is_refused(tmp_path: Path) -> None:
+    from hil.scenario import load_scenario, scenario_dir
+
+    sc = tmp_path / "s.toml"
+    sc.write_text((scenario_dir() / "paper-single.toml").read_text() + '\n[[faults]]\nkind = "silent"\nnode = 7\n')
+    with pytest.raises(ConfigError, match=r"faults\[0\] node: no drive has node id 7 \(the drives are nodes 0, 1"):
+        load_scenario(str(sc))
+
+
+#: Fault times no run reaches.
+HUGE_FAULT_TIMES = ["start=1e300", "duration=1e300", "start=1e8", "delay=1e300", "jitter=100"]
+
+
+@pytest.mark.parametrize("spec", HUGE_FAULT_TIMES)
+def test_fault_times_beyond_any_run_are_refused(spec: str) -> None:
+    kind = "latency" if spec.startswith(("delay", "jitter")) else "loss"
+    code, _, err = _call(["demo", "--duration", "0.1", "--log", "none", "--fault", f"{kind}:{spec}"])
+    assert code == 2
+    _one_line(err, spec.split("=", maxsplit=1)[0], "at most")
+
+
+#: (table, key, value): subnormal numbers as limits and gains, refused naming the key.
+DENORMALS = [
+    ("controller", "period", "1e-320"),
+    ("wheels.right", "torque_limit", "4e-310"),
+    ("drive", "watchdog_timeout", "1e-320"),
+    ("loop", "command_gap", "5e-324"),
+]
+
+
+@pytest.mark.parametrize(("table", "key", "value"), DENORMALS)
+def test_a_subnormal_limit_or_gain_is_refused(tmp_path: Path, table: str, key: str, value: str) -> None:
+    import tomllib
+
+    from wmr_rt.config.robot import robot_config_from_dict
+
+    data = tomllib.loads(EXAMPLE.read_text())
+    t = data
+    for part in table.split("."):
+        t = t.setdefault(part, {})
+    t[key] = float(value)
+    with pytest.raises(ConfigError, match=rf"\[{re.escape(table)}\] {key}: .*subnormal"):
+        robot_config_from_dict(data, "robot.toml")
+
+
+#: CPU numbers this machine does not have.
+def _ghost_cpus() -> list[int]:
+    n = os.cpu_count() or 1
+    return [n, n + 1, 4095]
+
+
+@pytest.mark.parametrize("cpu", _ghost_cpus())
+def test_a_cpu_the_machine_does_not_have_is_refused(cpu: int) -> None:
+    import tomllib
+
+    from wmr_rt.config.robot import check_on_this_machine, robot_config_from_dict
+
+    data = tomllib.loads(EXAMPLE.read_text())
+    data["loop"]["cpu"] = cpu
+    cfg = robot_config_from_dict(data, "robot.toml")  # the doctor checks it against another machine's root
+    with pytest.raises(ConfigError, match=rf"\[loop\] cpu: CPU {cpu} does not exist on this machine"):
+        check_on_this_machine(cfg)
+
+
+def test_run_and_service_install_refuse_a_cpu_the_machine_does_not_have(tmp_path: Path) -> None:
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text(EXAMPLE.read_text().replace("cpu = -1", f"cpu = {os.cpu_count() or 1}"))
+    for argv in (
+        ["run", "--config", str(cfg), "--log", "none"],
+        ["service", "install", "--config", str(cfg), "--dry-run"],
+    ):
+        code, _, err = _call(argv)
+        assert code == 2, err
+        _one_line(err, "[loop] cpu", "does not exist on this machine")
+
+
+#: Campaigns too large to plan: (scenarios, controllers, seeds).
+HUGE_CAMPAIGNS = [(4, 3, 100_000), (300, 4, 100), (1, 2, 60_000)]
+
+
+@pytest.mark.parametrize(("n_scen", "n_ctrl", "seeds"), HUGE_CAMPAIGNS)
+def test_a_campaign_beyond_the_run_cap_is_refused_before_planning(
+    tmp_path: Path, n_scen: int, n_ctrl: int, seeds: int
+) -> None:
+    ctrls = ["paper-single", "paper-multi", "paper-adaptive", "paper-fixed"][:n_ctrl]
+    data = {"seeds": seeds, "controllers": ctrls, "scenarios": [{"name": f"s{i}"} for i in range(n_scen)]}
+    with pytest.raises(ConfigError, match=r"seeds: .* runs, at most 100000"):
+        plan(spec_from_dict(data, str(tmp_path / "spec.toml")))
+
+
+#: [bus] values an interface cannot take: (interface, channel, bitrate).
+BAD_BUS = [
+    ("slcan", "/dev/ttyACM0", 400_000),
+    ("slcan", "/dev/ttyACM0", 800_000),
+    ("socketcan", "can0", 123_456),
+    ("raw", "can0", 600_000),
+]
+
+
+@pytest.mark.parametrize(("interface", "channel", "bitrate"), BAD_BUS)
+def test_a_bitrate_the_interface_cannot_do_is_refused(interface: str, channel: str, bitrate: int) -> None:
+    import tomllib
+
+    from wmr_rt.config.robot import robot_config_from_dict
+
+    data = tomllib.loads(EXAMPLE.read_text())
+    data["bus"].update(interface=interface, channel=channel, bitrate=bitrate)
+    with pytest.raises(ConfigError, match=rf"\[bus\] bitrate: {bitrate} bit/s is not a rate"):
+        robot_config_from_dict(data, "robot.toml")
+
+
+def test_the_slcan_rates_are_python_cans() -> None:
+    from can.interfaces.slcan import slcanBus
+
+    from wmr_rt.config.robot import SLCAN_BITRATES
+
+    assert set(SLCAN_BITRATES) == set(slcanBus._BITRATES)
+
+
+#: Paths that exist but are no scenario file: the message says what they are, not "no such file".
+NOT_FILES = ["/dev/zero", "/dev/null", "/"]
+
+
+@pytest.mark.parametrize("path", NOT_FILES)
+def test_demo_names_the_real_problem_of_a_path_that_exists(path: str) -> None:
+    code, _, err = _call(["demo", path, "--duration", "0.1", "--log", "none"])
+    assert code == 2
+    line = _one_line(err)
+    assert "no such file" not in line and ("not a regular file" in line or "is a directory" in line), line
+
+
+def test_a_live_view_port_in_use_is_not_blamed_on_the_flight_log(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "wmr_rt.cli",
+                "demo",
+                "--duration",
+                "1",
+                "--log",
+                str(tmp_path / "x.mcap"),
+                "--live",
+                str(port),
+            ],
+            cwd=ROOT,
+            check=False,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert r.returncode == 2, r.stderr
+    line = _one_line(r.stderr, f"127.0.0.1:{port}")
+    assert "live view" in line and "flight log" not in line, line

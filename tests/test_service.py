@@ -80,7 +80,7 @@ def _opts(**kw: Any) -> ServiceOptions:
 
 
 def test_the_unit_for_a_robot_with_a_real_time_cpu(tmp_path: Path) -> None:
-    cfg = _load(tmp_path, bitrate="500000", realtime="true", priority="70", cpu="2")
+    cfg = _load(tmp_path, bitrate="500000", realtime="true", priority="70", cpu="1")
     text = unit_text(cfg, _opts(user="robot", txqueuelen=256))
     assert _values(text, "Service", "ExecStartPre") == [
         "+/usr/sbin/ip link set can0 down",
@@ -92,7 +92,7 @@ def test_the_unit_for_a_robot_with_a_real_time_cpu(tmp_path: Path) -> None:
     # SCHED_FIFO 70 for the control thread, 71 for its I/O threads (wmr_rt.loop.rt_setup), mlockall.
     assert _one(text, "Service", "LimitRTPRIO") == str(io_priority(70)) == "71"
     assert _one(text, "Service", "LimitMEMLOCK") == "infinity"
-    assert _one(text, "Service", "CPUAffinity") == "2"
+    assert _one(text, "Service", "CPUAffinity") == "1"
     assert _one(text, "Service", "Restart") == "no"
     prevent = {int(v) for v in _one(text, "Service", "RestartPreventExitStatus").split()}
     assert prevent == {EXIT_REFUSED, EXIT_SAFE_STOP, EXIT_BRINGUP, EXIT_OUTPUT} == {2, 3, 4, 5}

@@ -70,6 +70,8 @@ OFFLINE_FAULTS = ("payload", "saturation")
 #: The tables of a scenario file that overrides may change.
 OVERRIDABLE = ("robot", "plant", "controller", "trajectory", "initial", "sim", "wheels")
 MAX_SEEDS = 100_000
+#: The most runs one campaign may plan (scenarios x controllers x seeds): a day of lockstep runs or so.
+MAX_RUNS = 100_000
 _TOP = ("name", "description", "seed", "seeds", "runner", "duration", "base", "metrics", "controllers", "scenarios")
 _CONTROLLER_KEYS = ("name", "description", "scenario", "overrides")
 _SCENARIO_KEYS = (
@@ -358,6 +360,12 @@ def spec_from_dict(data: Mapping[str, Any], source: str) -> CampaignSpec:
         dup = next((n for k, n in enumerate(names) if n in names[:k]), None)
         if dup is not None:
             raise ConfigError(f"{source}: [{what}.{dup}] name: given twice")
+    total = sum(s.seeds for s in scenarios) * len(controllers)
+    if total > MAX_RUNS:
+        raise ConfigError(
+            f"{source}: seeds: {len(scenarios)} scenarios x {len(controllers)} controllers with their seeds make"
+            f" {total} runs, at most {MAX_RUNS} (fewer seeds, or split the campaign)"
+        )
     keys = [_scenario_key(s.name) for s in scenarios]
     if len(set(keys)) != len(keys):  # pragma: no cover - a crc32 collision between two names
         raise ConfigError(f"{source}: scenarios: two names share a seed key (crc32): rename one")

@@ -14,7 +14,7 @@ from typing import Any
 
 from wmr_rt.cli.args import LIVE_HELP, live_arg, log_choice, nonnegative_seconds_arg
 from wmr_rt.cli.outputs import OutputError, check_writable
-from wmr_rt.config.robot import LogConfig, load_robot_config
+from wmr_rt.config.robot import LogConfig, check_on_this_machine, load_robot_config
 from wmr_rt.drive.bringup import BringupError
 from wmr_rt.flightlog.retention import prune
 from wmr_rt.session import EXIT_BRINGUP, EXIT_COMPLETED, EXIT_OUTPUT, EXIT_REFUSED, RunReport, SessionError, run_robot
@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, bus=replace(cfg.bus, channel=args.channel))
     if args.rt:
         cfg = replace(cfg, loop=replace(cfg.loop, realtime=True))
+    check_on_this_machine(cfg)
     log_path = log_choice(args.log, "")
     reserved: Path | None = None
     if log_path is not None and log_path != "":

@@ -44,7 +44,7 @@ from wmr_rt.cli.args import int_range_arg
 from wmr_rt.cli.outputs import OutputError, check_writable
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.names import shown, unit_name_problem, unit_path_problem, user_problem
-from wmr_rt.config.robot import RobotConfig, load_robot_config
+from wmr_rt.config.robot import RobotConfig, check_on_this_machine, load_robot_config
 from wmr_rt.loop.rt_setup import io_priority
 from wmr_rt.session import EXIT_BRINGUP, EXIT_OUTPUT, EXIT_REFUSED, EXIT_SAFE_STOP
 
@@ -259,6 +259,7 @@ def cmd_install(args: argparse.Namespace) -> int:
         raise ConfigError(f"--config {shown(args.config)}: {bad} (it goes into the unit)")
     config_path = os.path.abspath(args.config)
     cfg = load_robot_config(config_path)
+    check_on_this_machine(cfg)  # the unit is installed where it runs: its CPUAffinity is a CPU this one has
     if cfg.bus.interface == "virtual":
         raise ConfigError(
             f'{config_path}: [bus] interface "virtual": a service drives a robot; use socketcan, raw or slcan'

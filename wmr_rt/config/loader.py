@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -163,6 +164,12 @@ def shown(x: float | int) -> str:
 
 
 def _check(value: Any, meta: Mapping[str, Any], loc: str) -> None:
+    for x in _flat_numbers(value):
+        if isinstance(x, float) and x != 0.0 and abs(x) < sys.float_info.min:
+            # 1e-320: no limit, gain or time means it, and arithmetic on it is slow and inexact
+            raise ConfigError(
+                f"{loc}: {shown(x)} is a subnormal number (under {sys.float_info.min:.3g}): use 0 or a real value"
+            )
     check = meta.get("check")
     if "range" in meta:
         for x in _flat_numbers(value):

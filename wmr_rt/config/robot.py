@@ -8,6 +8,7 @@ options). Every key is validated; errors name the file, the table and the key.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,8 +30,9 @@ from wmr_rt.drive.odrive_can import Version
 
 _TABLES = ("robot", "controller", "trajectory", "initial", "wheels", "drive", "bus", "loop", "log")
 INTERFACES = ("virtual", "socketcan", "slcan", "raw")
-#: The bit rates an slcan adapter can be set to (its S0..S8 commands; python-can's slcan opens at these only).
-SLCAN_BITRATES = (10_000, 20_000, 50_000, 100_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
+#: The bit rates an slcan adapter can be set to (its S0..S9 commands: S7 is 750k, S9 83.3k; python-can's slcan opens
+#: at these only).
+SLCAN_BITRATES = (10_000, 20_000, 50_000, 83_300, 100_000, 125_000, 250_000, 500_000, 750_000, 1_000_000)
 #: The bit rates a SocketCAN controller is set to (``ip link ... bitrate``): the CiA 301 table and 100 kbit/s, the
 #: rates CAN controllers' clocks divide to exactly and drives (ODrive: 125k, 250k, 500k, 1M) are configured with.
 SOCKETCAN_BITRATES = (10_000, 20_000, 50_000, 100_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
@@ -172,6 +174,18 @@ class RobotConfig:
             raise ConfigError(
                 f"{src}: [loop] spin: must be shorter than the control period {h:g} s, got {self.loop.spin}"
             )
+
+
+def check_on_this_machine(cfg: RobotConfig) -> None:
+    """What only the machine that runs the configuration can check (a run, a service install; not the doctor,
+    which may check another machine's root): ``[loop] cpu`` is a CPU it has (isolated ones included: isolcpus
+    leaves them present). :class:`ConfigError` naming the key."""
+    present = os.cpu_count() or 1
+    if cfg.loop.cpu >= present:
+        raise ConfigError(
+            f"{cfg.source}: [loop] cpu: CPU {cfg.loop.cpu} does not exist on this machine (CPUs 0..{present - 1};"
+            " -1: no pinning)"
+        )
 
 
 def check_robot_config(cfg: RobotConfig) -> None:

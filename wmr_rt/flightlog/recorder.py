@@ -409,6 +409,8 @@ class FlightRecorder:
             self._proc.kill()
             self._proc.wait()
             source.release_shared()
+            if first.startswith("live-error: "):  # the flight log was fine: the live view could not start
+                raise RecorderError(f"cannot serve the live view on {live}: {first[len('live-error: ') :]}")
             why = first[len("error: ") :] if first.startswith("error: ") else f"the writer did not start ({first!r})"
             raise RecorderError(f"cannot write the flight log {self.path}: {why}")
         self._watcher = threading.Thread(target=self._watch, name="wmr-rt-recorder-watch", daemon=True)

@@ -143,7 +143,7 @@ def main() -> int:
             host, port = parse_address(args.live)
             live = sink.live = LiveView(host, port, log_topics())
         except (LiveError, ValueError) as exc:
-            _say(f"error: {exc}")
+            _say(f"live-error: {exc}")  # the live view's, not the log's: the parent says which
             return 1
     _say("ready" if live is None else f"ready live={live.address}")
     threading.Thread(target=read_stdin, daemon=True).start()
