@@ -318,17 +318,27 @@ def run_lockstep(
     ``[log] on_failure``; ``log``: the session's lines as they happen (bring-up, the stop, shutdown)."""
     faults = sc.faults if faults is None else faults
     bus_robot, bus_emu = buses or inprocess_buses(blocks=LOCKSTEP_RING_BLOCKS)
-    # The drives' watchdog as the session's robot config states it (_config's default, EMULATOR_WATCHDOG).
-    port, emu, inj = _emulator(sc, bus_emu, emulator_version or version, EMULATOR_WATCHDOG, faults)
-    # On the in-process pair: the robot's frames reach the emulator at their send (the same order), nothing to pump.
-    direct = port.direct()
-    if setup is not None:
-        setup(emu)  # fault injection before bring-up (a silent node, a stuck error)
-    hook = None if on_tick is None else (lambda t, loop: on_tick(t, emu, loop))
-    if inj is not None and any(f.kind == "bus_off" for f in faults):
-        bus_robot = inj.robot_bus = FaultyBus(bus_robot)
+    try:  # every path from here shuts both buses down (an unclosed python-can bus warns when it is collected)
+        # The drives' watchdog as the session's robot config states it (_config's default, EMULATOR_WATCHDOG).
+        port, emu, inj = _emulator(sc, bus_emu, emulator_version or version, EMULATOR_WATCHDOG, faults)
+        # On the in-process pair: the robot's frames reach the emulator at their send (the same order), nothing to
+        # pump.
+        direct = port.direct()
+        if setup is not None:
+            setup(emu)  # fault injection before bring-up (a silent node, a stuck error)
+        hook = None if on_tick is None else (lambda t, loop: on_tick(t, emu, loop))
+        if inj is not None and any(f.kind == "bus_off" for f in faults):
+            bus_robot = inj.robot_bus = FaultyBus(bus_robot)
+    except BaseException:
+        bus_robot.shutdown()
+        bus_emu.shutdown()
+        raise
     try:
-        side = _LocalEmulator(port, inj or emu, direct)
+        try:
+            side = _LocalEmulator(port, inj or emu, direct)
+        except BaseException:
+            bus_robot.shutdown()
+            raise
         # The in-process pair stamps the emulator's frames with the simulated clock (or the time the emulator gives,
         # a wire's arrival time): the robot reads them as session times. Other buses stamp on the wall clock,
         # which means nothing here: the robot takes the poll's time (FrameIO.set_clock).
@@ -430,12 +440,17 @@ def run_realtime(
         command_gap=command_gap,
     )
     bus_robot, bus_emu = buses or virtual_buses()
-    # The emulated drives configured as the robot config states its drives (their watchdog).
-    port, emu, inj = _emulator(sc, bus_emu, version, cfg.drive.watchdog_timeout, faults)
-    if inj is not None and any(f.kind == "bus_off" for f in faults):
-        bus_robot = inj.robot_bus = FaultyBus(bus_robot)
-    rt_emu = RealtimeEmulator(inj or emu, port.pump)  # type: ignore[arg-type]
-    rec = _Recorder(round(duration / sc.controller.period) + 1, emu.plant, inj)
+    try:  # every path until the session's own try shuts both buses down (an unclosed one warns when collected)
+        # The emulated drives configured as the robot config states its drives (their watchdog).
+        port, emu, inj = _emulator(sc, bus_emu, version, cfg.drive.watchdog_timeout, faults)
+        if inj is not None and any(f.kind == "bus_off" for f in faults):
+            bus_robot = inj.robot_bus = FaultyBus(bus_robot)
+        rt_emu = RealtimeEmulator(inj or emu, port.pump)  # type: ignore[arg-type]
+        rec = _Recorder(round(duration / sc.controller.period) + 1, emu.plant, inj)
+    except BaseException:
+        bus_robot.shutdown()
+        bus_emu.shutdown()
+        raise
 
     def before(t: float, loop: ControlLoop) -> None:
         if inj is not None:
@@ -461,11 +476,12 @@ def run_realtime(
         req = rt or RtRequest()
         loop = replace(cfg.loop, realtime=req.realtime, priority=req.priority, spin=spin)
         cfg = replace(cfg, loop=replace(loop, cpu=-1 if req.cpu is None else req.cpu))
-    session = RobotSession(cfg, harness, log=log or (lambda m: None), log_path=log_path, live=live)
-    rec.session = session
-    rt_emu.start()
     wall0 = time.perf_counter()
     try:
+        session = RobotSession(cfg, harness, log=log or (lambda m: None), log_path=log_path, live=live)
+        rec.session = session
+        rt_emu.start()
+        wall0 = time.perf_counter()
         try:
             session.execute()
         finally:

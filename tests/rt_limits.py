@@ -20,12 +20,15 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from wmr_rt import status
 from wmr_rt.config.robot import DriveConfig, LoopConfig
 from wmr_rt.drive.bringup import Timeouts
+
+T = TypeVar("T")
 
 # A stall of the measured size can recur at any time during a test: the tolerance is this many times the worst
 # one seen by the probe (5: a probe of a second saw a 20 ms stall; a 10 s test may well see 80 ms).
@@ -214,7 +217,33 @@ def judge(
         raise AssertionError(why)
     if record:  # the session's summary lists the real runs' stops (not the judge's own unit tests)
         _outcomes.append(f"{STALL_STOP} ({reason or name}; {seen})")
+        stalls = sum(o.startswith(STALL_STOP) for o in _outcomes)
+        assert stalls <= SESSION_STALL_STOPS, (
+            f"{stalls} real-time runs of this session stopped by a measured stall, more than {SESSION_STALL_STOPS}:"
+            f" too few of them ran their subject to its end to call the session a pass (this one: {why})"
+        )
     return STALL_STOP
+
+
+#: How many more runs a real-time test makes when a measured stall stopped its run (:func:`until_completed`):
+#: past that the test fails, so a pass means the subject ran to its end.
+STALL_RETRIES = 2
+#: How many runs of a whole session may end in a stall stop (those that skip what a stall cut short, and the
+#: retries): a machine stalling more than this cannot pass the real-time tests.
+SESSION_STALL_STOPS = 8
+
+
+def until_completed(run: Callable[[], T], ended: Callable[[T], str], what: str) -> T:
+    """``run()`` until :func:`judge` (``ended``) says :data:`COMPLETED`, at most 1 + :data:`STALL_RETRIES` times:
+    an AssertionError when each of them was stopped by a stall (or by a defect: ``ended`` raises)."""
+    for _ in range(1 + STALL_RETRIES):
+        result = run()
+        if ended(result) == COMPLETED:
+            return result
+    raise AssertionError(
+        f"{what}: {1 + STALL_RETRIES} runs in a row stopped by a measured stall: the subject never ran to its end"
+        f" ({outcomes()[-1]})"
+    )
 
 
 _outcomes: list[str] = []
@@ -259,3 +288,21 @@ def judge_printed(lim: Limits, out: str, stop_text: str) -> str:
         peer_gap=number(r"emulator thread: longest gap between its ticks ([0-9.]+) ms") * 1e-3,
         step_median=number(r"step duration \[us\]\s+median\s+([0-9.]+)") * 1e-6,
     )
+
+
+# --- /dev/shm: the names this project's processes could leave there ----------------------------------------------
+
+#: What every name the project gives a shared-memory object or semaphore starts with (its memfds are named so too,
+#: though a memfd never appears in /dev/shm). Other processes of the machine create ``sem.mp-*`` and ``psm_*``
+#: there at any time: a test that compared the whole folder tested the machine, not its subject.
+SHM_PREFIX = "wmr-rt"
+
+
+def project_shm() -> set[str]:
+    """The names in /dev/shm that this project's processes could have made (:data:`SHM_PREFIX`, as a POSIX
+    semaphore's ``sem.`` name too)."""
+    try:
+        names = os.listdir("/dev/shm")
+    except FileNotFoundError:
+        return set()
+    return {n for n in names if n.startswith((SHM_PREFIX, f"sem.{SHM_PREFIX}"))}

@@ -3,6 +3,7 @@ a real-time run, and a two-process run over slcan on a pseudo-terminal."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -11,6 +12,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +24,16 @@ from hil.emulator_main import spawned
 from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import load_scenario
 from hil.simulator import SimResult, simulate
-from tests.rt_limits import COMPLETED, STALL_STOP, Limits, judge, judge_report, limits
+from tests.rt_limits import (
+    COMPLETED,
+    STALL_STOP,
+    Limits,
+    judge,
+    judge_report,
+    limits,
+    project_shm,
+    until_completed,
+)
 from wmr_rt.config.robot import BusConfig
 from wmr_rt.drive.bringup import BringupError
 from wmr_rt.drive.odrive_can import ODriveError06, Version
@@ -183,24 +194,26 @@ def test_realtime_hil_tracks_the_figure_eight() -> None:
     coming down over a run that a measured stall stopped (tests/rt_limits.py)."""
     lim = limits("tracking")
     h = 0.001
-    res = run_realtime(
-        load_scenario("paper-multi"),
-        duration=10.0,
-        stale_periods=lim.periods(h),
-        watchdog_timeout=lim.watchdog,
-        max_consecutive_overruns=lim.periods(h),
-        timeouts=lim.timeouts(),
-    )
-    ended = judge_hil(lim, res)
+
+    def attempt() -> HilResult:
+        res = run_realtime(
+            load_scenario("paper-multi"),
+            duration=10.0,
+            stale_periods=lim.periods(h),
+            watchdog_timeout=lim.watchdog,
+            max_consecutive_overruns=lim.periods(h),
+            timeouts=lim.timeouts(),
+        )
+        note = f"{res.result}; {lim.describe()}"
+        assert all("IDLE" in s for s in res.axis_states), (res.axis_states, note)  # every run, stopped or not
+        assert res.frames_to_drives >= 2 * len(res.sim.col("t")), note  # both commands of every tick arrived
+        return res
+
+    # A run a measured stall stopped is run again (at most STALL_RETRIES times): the one judged here completed.
+    res = until_completed(attempt, lambda r: judge_hil(lim, r), "the 10 s figure-eight")
     note = f"{res.result}; {lim.describe()}"
-    assert all("IDLE" in s for s in res.axis_states), (res.axis_states, note)
     t = res.sim.col("t")
-    assert res.frames_to_drives >= 2 * len(t), note  # both torque commands of every recorded tick arrived
     err = _tracking_error(res.sim)
-    if ended == STALL_STOP:
-        if t[-1] > 3.0:  # what ran before the stop tracked: the 1.1 m start error came down
-            assert err[t < 3.0].min() < 0.05 < err[0], note
-        return
     assert t[-1] >= 10.0 - res.loop_summary.gap_max - 1e-9, note  # a stall may skip the last deadlines
     # The record's true pose is the emulator thread's latest, up to a period (or a stall) away from t, and a stall
     # lets the held torque act for its length: the checks use the RMS after the transient and the median of the
@@ -360,7 +373,7 @@ def test_two_processes_over_slcan_on_a_pty(tmp_path: Path) -> None:
     ticks = rep.counters["ticks"]
     assert all(a["frames_in"] >= ticks for a in summary["axes"]), (summary["axes"], ticks, note)
     if ended == STALL_STOP:
-        return
+        return  # bounded: rt_limits.SESSION_STALL_STOPS fails a session whose runs stall more often
     # Feedback every 5 ms over slcan (see hil.emulator_main) and this machine's stalls: centimetre tracking, from
     # 1.1 m.
     assert rep.tracking_error < 0.03, (rep.tracking_error, note)
@@ -375,7 +388,7 @@ def test_sigkill_of_the_whole_group_leaves_a_finished_log_and_nothing_in_dev_shm
     """SIGKILL of the controller's whole process group: the writer runs in its own session, so it outlives the
     group, sees its parent gone and finishes the file with everything the controller lived to hand it; the shared
     rings are an anonymous memfd, so nothing is left in /dev/shm."""
-    shm_before = set(os.listdir("/dev/shm"))
+    shm_before = project_shm()  # the project's names only: the machine's other processes come and go there
     lim = limits("functional")
     proc, log_path = _start_run(tmp_path, lim, new_session=True)
     t_start = time.monotonic()
@@ -389,7 +402,7 @@ def test_sigkill_of_the_whole_group_leaves_a_finished_log_and_nothing_in_dev_shm
     if proc.returncode != 0:
         logged = float(log.telemetry["t"][-1])
         assert logged > ran - 1.0 - lim.tolerance, (logged, ran, lim.describe())
-    assert set(os.listdir("/dev/shm")) <= shm_before
+    assert project_shm() <= shm_before
 
 
 def _wait_finished(path: Path, seconds: float = 20.0) -> Any:
@@ -408,19 +421,33 @@ def _wait_finished(path: Path, seconds: float = 20.0) -> Any:
     return log
 
 
-def _in_process(sc: object, setup: object = None, watchdog: float = 0.5) -> tuple[object, DriveEmulator, object]:
+@contextlib.contextmanager
+def _in_process(
+    sc: object, setup: object = None, watchdog: float = 0.5
+) -> Iterator[tuple[object, DriveEmulator, object]]:
+    """The robot's bus, the emulator and its real-time thread; on leaving, the thread stopped and both virtual
+    buses shut down, on every path (a bus left to the garbage collector logs "VirtualBus was not properly shut
+    down" into whichever test runs when the collector does: under load, any of them)."""
     from hil.emulator import PythonCanPort, RealtimeEmulator
     from hil.hil_run import virtual_buses
 
     robot_bus, emu_bus = virtual_buses()
-    port = PythonCanPort(emu_bus)
-    emu = DriveEmulator(sc, port.emit, watchdog_timeout=watchdog)  # type: ignore[arg-type]
-    port.emulator = emu
-    if setup is not None:
-        setup(emu)  # type: ignore[operator]
-    rt = RealtimeEmulator(emu, port.pump)
-    rt.start()
-    return robot_bus, emu, rt
+    rt = None
+    try:
+        port = PythonCanPort(emu_bus)
+        emu = DriveEmulator(sc, port.emit, watchdog_timeout=watchdog)  # type: ignore[arg-type]
+        port.emulator = emu
+        if setup is not None:
+            setup(emu)  # type: ignore[operator]
+        rt = RealtimeEmulator(emu, port.pump)
+        rt.start()
+        yield robot_bus, emu, rt
+    finally:
+        if rt is not None:
+            with contextlib.suppress(Exception):
+                rt.stop()  # stopped already by the test (stop twice is a no-op) or left running by a failure
+        robot_bus.shutdown()
+        emu_bus.shutdown()
 
 
 def test_run_robot_failure_paths_shut_down_and_finish_the_log(tmp_path: Path) -> None:
@@ -437,10 +464,10 @@ def test_run_robot_failure_paths_shut_down_and_finish_the_log(tmp_path: Path) ->
     def silent_left(emu: DriveEmulator) -> None:
         emu.left.silent = True
 
-    bus, emu, rt = _in_process(sc, silent_left, lim.watchdog)
-    with pytest.raises(BringupError, match="node 1"):
-        run_robot(cfg, io=PythonCanIO(bus), log=lambda m: None, log_path=tmp_path / "bringup.mcap")
-    rt.stop()  # type: ignore[attr-defined]
+    with _in_process(sc, silent_left, lim.watchdog) as (bus, emu, rt):
+        with pytest.raises(BringupError, match="node 1"):
+            run_robot(cfg, io=PythonCanIO(bus), log=lambda m: None, log_path=tmp_path / "bringup.mcap")
+        rt.stop()  # type: ignore[attr-defined]
     assert [a.armed for a in emu.axes] == [False, False]
     log = load(tmp_path / "bringup.mcap")
     assert log.finished and any(k == "fault" and "node 1" in text for _, k, text in log.events)
@@ -449,11 +476,11 @@ def test_run_robot_failure_paths_shut_down_and_finish_the_log(tmp_path: Path) ->
         if loop.ticks >= 200:
             raise RuntimeError("injected failure in the loop")
 
-    bus, emu, rt = _in_process(sc, None, lim.watchdog)
-    with pytest.raises(RuntimeError, match="injected failure"):
-        run_robot(cfg, io=PythonCanIO(bus), log=lambda m: None, log_path=tmp_path / "loop.mcap", on_tick=failing)
-    time.sleep(0.1)
-    rt.stop()  # type: ignore[attr-defined]
+    with _in_process(sc, None, lim.watchdog) as (bus, emu, rt):
+        with pytest.raises(RuntimeError, match="injected failure"):
+            run_robot(cfg, io=PythonCanIO(bus), log=lambda m: None, log_path=tmp_path / "loop.mcap", on_tick=failing)
+        time.sleep(0.1)
+        rt.stop()  # type: ignore[attr-defined]
     assert [a.state.name for a in emu.axes] == ["IDLE", "IDLE"]
     assert [a.input_torque for a in emu.axes] == [0.0, 0.0]
     log = load(tmp_path / "loop.mcap")

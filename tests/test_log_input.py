@@ -261,7 +261,9 @@ def test_plugin_warns_at_a_cut_and_skips_a_damaged_chunk(
     with caplog.at_level(logging.WARNING, logger="can.io.mcap"):
         got = list(can.LogReader(str(p)))
     assert [key(m) for m in got] == [key(m) for m in frames[: sum(n for _, n in ends[:4])]]
-    (warning,) = [r.getMessage() for r in caplog.records]
+    # The reader's own records only: another logger's (python-can's "... was not properly shut down" when a bus of
+    # another test is collected meanwhile) is not this test's subject.
+    (warning,) = [r.getMessage() for r in caplog.records if r.name == "can.io.mcap"]
     found = re.fullmatch(
         rf"{re.escape(str(p))}: cut at byte {(end3 + end4) // 2}, inside the record at byte (\d+) \(a killed run or "
         r"a copy in progress\): read the messages of its complete chunks",
@@ -277,7 +279,7 @@ def test_plugin_warns_at_a_cut_and_skips_a_damaged_chunk(
         got = list(can.LogReader(str(p)))
     before = sum(n for _, n in ends[:4])
     assert [key(m) for m in got] == [key(m) for m in frames[:before] + frames[before + n4 :]]
-    assert any("skipped a damaged chunk" in r.getMessage() for r in caplog.records)
+    assert any("skipped a damaged chunk" in r.getMessage() for r in caplog.records if r.name == "can.io.mcap")
 
 
 def test_can_player_replays_a_cut_file_and_names_a_foreign_one(tmp_path: Path, flight_log: bytes) -> None:

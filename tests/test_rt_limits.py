@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from tests.rt_limits import COMPLETED, STALL_STOP, Limits, Stalls, judge, measure
@@ -15,6 +17,10 @@ def _judge(code: int, loop_gap: float = 0.002, peer_gap: float = 0.002, step: fl
     return judge(
         LIM, code=code, reason="", period=H, loop_gap=loop_gap, peer_gap=peer_gap, step_median=step, record=False
     )
+
+
+def _judge_recorded(code: int, loop_gap: float = 0.002, peer_gap: float = 0.002, step: float = 100e-6) -> str:
+    return judge(LIM, code=code, reason="", period=H, loop_gap=loop_gap, peer_gap=peer_gap, step_median=step)
 
 
 def test_limits_are_times_and_counts_derived_from_them() -> None:
@@ -82,3 +88,59 @@ def test_the_probe_measures_a_stall_it_is_shown() -> None:
     finally:
         t.join()
     assert st.worst >= 0.001, st.describe()
+
+
+def test_a_run_stopped_by_stalls_every_time_fails_past_the_retries() -> None:
+    """until_completed: a stall stop is run again, at most STALL_RETRIES times; past that the test fails."""
+    from tests import rt_limits
+
+    calls = []
+
+    def run() -> int:
+        calls.append(1)
+        return len(calls)
+
+    assert rt_limits.until_completed(run, lambda n: COMPLETED if n == 2 else "stall stop", "x") == 2
+    calls.clear()
+    before = list(rt_limits._outcomes)
+    try:
+        rt_limits._outcomes.append("stall stop (test)")
+        with pytest.raises(AssertionError, match=r"3 runs in a row stopped by a measured stall"):
+            rt_limits.until_completed(run, lambda n: "stall stop", "x")
+    finally:
+        rt_limits._outcomes[:] = before
+    assert len(calls) == 1 + rt_limits.STALL_RETRIES
+
+
+def test_a_session_whose_runs_stall_too_often_fails() -> None:
+    from tests import rt_limits
+
+    before = list(rt_limits._outcomes)
+    try:
+        rt_limits._outcomes[:] = ["stall stop (earlier)"] * rt_limits.SESSION_STALL_STOPS
+        with pytest.raises(AssertionError, match="too few of them ran their subject"):
+            _judge_recorded(status.NODE_ERROR, loop_gap=0.6)
+    finally:
+        rt_limits._outcomes[:] = before
+
+
+def test_only_the_projects_names_in_dev_shm_are_compared() -> None:
+    from tests.rt_limits import project_shm
+
+    if not os.path.isdir("/dev/shm"):
+        pytest.skip("no /dev/shm here")
+    other = "/dev/shm/sem.mp-wmr-test-" + str(os.getpid())  # another program's semaphore, made meanwhile
+    before = project_shm()
+    with open(other, "w"):
+        pass
+    try:
+        assert project_shm() == before
+        mine = f"/dev/shm/wmr-rt-test-{os.getpid()}"
+        with open(mine, "w"):
+            pass
+        try:
+            assert project_shm() == before | {os.path.basename(mine)}
+        finally:
+            os.unlink(mine)
+    finally:
+        os.unlink(other)

@@ -4,7 +4,6 @@ signals during bring-up, the loop and shutdown, and damage detected on read."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -277,9 +276,11 @@ def test_a_flipped_bit_in_one_chunk_is_reported_and_skipped(tmp_path: Path, caps
 
 
 def test_nothing_named_is_left_in_dev_shm(tmp_path: Path) -> None:
-    before = set(os.listdir("/dev/shm"))
+    from tests.rt_limits import project_shm
+
+    before = project_shm()  # the names the run's processes could make, not the machine's other processes'
     run_lockstep(load_scenario("line"), duration=0.5, log_path=tmp_path / "a.mcap")
-    assert set(os.listdir("/dev/shm")) <= before
+    assert project_shm() <= before
     assert EXIT_SAFE_STOP == 3
 
 
