@@ -67,6 +67,7 @@ from hil.scenario import Scenario, load_scenario_data, resolve, scenario_dir, sc
 from hil.simulator import check_record_size
 from wmr_rt.config.controller import EMULATED_WHEELS, MAX_MOTOR_TORQUE
 from wmr_rt.config.loader import ConfigError, build, quantity, read_toml
+from wmr_rt.config.names import file_name_problem, shown
 
 RUNNERS = ("lockstep", "offline")
 #: The fault kinds the offline runner can emulate (the others act on the bus, which it does not have).
@@ -74,6 +75,8 @@ OFFLINE_FAULTS = ("payload", "saturation")
 #: The tables of a scenario file that overrides may change.
 OVERRIDABLE = ("robot", "plant", "controller", "trajectory", "initial", "sim", "wheels")
 MAX_SEEDS = 100_000
+#: The most runs one campaign may plan (scenarios x controllers x seeds): a day of lockstep runs or so.
+MAX_RUNS = 100_000
 _TOP = (
     "name",
     "description",
@@ -117,6 +120,9 @@ class _Settings:
     def validate(self, where: str) -> None:
         if self.profile:
             get_profile(self.profile, f"{where} profile")
+        bad = file_name_problem(self.name) if self.name else ""
+        if bad:  # the name is the default CSV's: out/campaigns/NAME.csv
+            raise ConfigError(f"{where} name: {shown(self.name)} {bad} (it names out/campaigns/NAME.csv)")
         if self.runner not in RUNNERS:
             raise ConfigError(f"{where} runner: expected one of {', '.join(RUNNERS)}, got {self.runner!r}")
 
@@ -381,6 +387,12 @@ def spec_from_dict(data: Mapping[str, Any], source: str) -> CampaignSpec:
         dup = next((n for k, n in enumerate(names) if n in names[:k]), None)
         if dup is not None:
             raise ConfigError(f"{source}: [{what}.{dup}] name: given twice")
+    total = sum(s.seeds for s in scenarios) * len(controllers)
+    if total > MAX_RUNS:
+        raise ConfigError(
+            f"{source}: seeds: {len(scenarios)} scenarios x {len(controllers)} controllers with their seeds make"
+            f" {total} runs, at most {MAX_RUNS} (fewer seeds, or split the campaign)"
+        )
     keys = [_scenario_key(s.name) for s in scenarios]
     if len(set(keys)) != len(keys):  # pragma: no cover - a crc32 collision between two names
         raise ConfigError(f"{source}: scenarios: two names share a seed key (crc32): rename one")

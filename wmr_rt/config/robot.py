@@ -8,6 +8,7 @@ options). Every key is validated; errors name the file, the table and the key.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,10 +25,17 @@ from wmr_rt.config.controller import (
     trajectory_from_table,
 )
 from wmr_rt.config.loader import ConfigError, build, check_values, quantity, read_toml
+from wmr_rt.config.names import control_problem, device_problem, ifname_problem, shown
 from wmr_rt.drive.odrive_can import Version
 
 _TABLES = ("robot", "controller", "trajectory", "initial", "wheels", "drive", "bus", "loop", "log")
 INTERFACES = ("virtual", "socketcan", "slcan", "raw")
+#: The bit rates an slcan adapter can be set to (its S0..S9 commands: S7 is 750k, S9 83.3k; python-can's slcan opens
+#: at these only).
+SLCAN_BITRATES = (10_000, 20_000, 50_000, 83_300, 100_000, 125_000, 250_000, 500_000, 750_000, 1_000_000)
+#: The bit rates a SocketCAN controller is set to (``ip link ... bitrate``): the CiA 301 table and 100 kbit/s, the
+#: rates CAN controllers' clocks divide to exactly and drives (ODrive: 125k, 250k, 500k, 1M) are configured with.
+SOCKETCAN_BITRATES = (10_000, 20_000, 50_000, 100_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
 
 
 @dataclass(frozen=True)
@@ -66,7 +74,26 @@ class BusConfig:
 
     def validate(self, where: str) -> None:
         if self.interface not in INTERFACES:
-            raise ConfigError(f"{where} interface: must be one of {', '.join(INTERFACES)}, got {self.interface!r}")
+            raise ConfigError(f"{where} interface: must be one of {', '.join(INTERFACES)}, got {shown(self.interface)}")
+        if self.interface in ("socketcan", "raw"):
+            bad = ifname_problem(self.channel)
+            what = "a network interface (such as can0)"
+        elif self.interface == "slcan":
+            bad = device_problem(self.channel)
+            what = "a serial device (such as /dev/ttyACM0)"
+        else:
+            bad = control_problem(self.channel) or ("" if self.channel else "is empty")
+            what = "a python-can virtual channel name"
+        if bad:
+            raise ConfigError(f"{where} channel: {shown(self.channel)} {bad} ({self.interface}: {what})")
+        rates = {"slcan": SLCAN_BITRATES, "socketcan": SOCKETCAN_BITRATES, "raw": SOCKETCAN_BITRATES}.get(
+            self.interface
+        )
+        if rates is not None and self.bitrate not in rates:
+            raise ConfigError(
+                f"{where} bitrate: {self.bitrate} bit/s is not a rate a {self.interface} CAN controller is set to;"
+                f" one of {', '.join(str(r) for r in rates)}"
+            )
 
 
 @dataclass(frozen=True)
@@ -147,6 +174,18 @@ class RobotConfig:
             raise ConfigError(
                 f"{src}: [loop] spin: must be shorter than the control period {h:g} s, got {self.loop.spin}"
             )
+
+
+def check_on_this_machine(cfg: RobotConfig) -> None:
+    """What only the machine that runs the configuration can check (a run, a service install; not the doctor,
+    which may check another machine's root): ``[loop] cpu`` is a CPU it has (isolated ones included: isolcpus
+    leaves them present). :class:`ConfigError` naming the key."""
+    present = os.cpu_count() or 1
+    if cfg.loop.cpu >= present:
+        raise ConfigError(
+            f"{cfg.source}: [loop] cpu: CPU {cfg.loop.cpu} does not exist on this machine (CPUs 0..{present - 1};"
+            " -1: no pinning)"
+        )
 
 
 def check_robot_config(cfg: RobotConfig) -> None:

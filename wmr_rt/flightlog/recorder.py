@@ -109,7 +109,6 @@ class _Sink:
         self.events = events
         self.truth = truth
         self.written = {"telemetry": 0, "frames": 0, "events": 0}
-        path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = path.open("wb")
         # zstd chunks, the data-section CRC (a reader verifies every chunk in one pass over the bytes, D36): the
         # file mcap's Writer writes, a block of messages per call (D73).
@@ -410,6 +409,8 @@ class FlightRecorder:
             self._proc.kill()
             self._proc.wait()
             source.release_shared()
+            if first.startswith("live-error: "):  # the flight log was fine: the live view could not start
+                raise RecorderError(f"cannot serve the live view on {live}: {first[len('live-error: ') :]}")
             why = first[len("error: ") :] if first.startswith("error: ") else f"the writer did not start ({first!r})"
             raise RecorderError(f"cannot write the flight log {self.path}: {why}")
         self._watcher = threading.Thread(target=self._watch, name="wmr-rt-recorder-watch", daemon=True)
