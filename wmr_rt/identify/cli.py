@@ -1,0 +1,82 @@
+"""``wmr-rt identify LOG.mcap``: theta = [m, I, m_c d] from the robot's flight log (:mod:`wmr_rt.identify.core`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any
+
+from wmr_rt.flightlog.reader import LogError
+from wmr_rt.identify.core import PARAMS, UNITS, Identification, identify_log
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``identify`` subcommand."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "identify",
+        help="least-squares theta = [m, I, m_c d] from a flight log (the law's filtered regressor)",
+        description="Least squares on the law's filtered regressor Y1 theta = tau_bar_f (36)-(38) over the log's"
+        " usable steps (faults, stale feedback and saturation excluded and counted).",
+    )
+    p.add_argument("log", help="the flight log (.mcap); a truncated or damaged one identifies from what is intact")
+    p.add_argument("--json", action="store_true", help="one JSON object (for scripts, `bank check --from`)")
+    p.add_argument("--alpha", type=float, default=None, help="filter alpha [1/s] (default: the log's configuration)")
+    p.add_argument("--period", type=float, default=None, help="control period [s] (default: the log's configuration)")
+    p.add_argument("--from-t", type=float, default=-math.inf, help="use the steps from this loop time [s]")
+    p.add_argument("--to-t", type=float, default=math.inf, help="use the steps before this loop time [s]")
+    p.add_argument(
+        "--stale-periods", type=float, default=2.0, help="an encoder estimate older than this many periods is stale"
+    )
+    p.set_defaults(func=run)
+
+
+def render(r: Identification) -> list[str]:
+    """The human-readable report."""
+    lines = [f"identify: {r.path}"]
+    if not r.log_finished or r.damaged_chunks or r.log_problem:
+        why = r.log_problem or "not finished"
+        lines.append(
+            f"  log: {'finished' if r.log_finished else 'unfinished (' + why + ')'};"
+            f" {len(r.damaged_chunks)} damaged chunk(s) skipped: identified from what is intact"
+        )
+        for a, b, w in r.damaged_chunks:
+            lines.append(f"    skipped {a:.3f}-{b:.3f} s (log time): {w}")
+    ex = ", ".join(f"{k} {v}" for k, v in r.excluded.items() if v) or "none"
+    lines.append(f"  usable: {r.usable} of {r.steps} steps ({100 * r.usable_fraction:.1f} %); excluded: {ex}")
+    s = r.settings
+    lines.append(f"  filter: alpha {s['alpha']:g} 1/s, period {s['period']:g} s (from {s['from']})")
+    lines.append(f"  torque: {r.torque_source}")
+    if r.poor:
+        lines.extend(f"  {line}" for line in r.excitation_lines())
+        lines.append(f"  regressor condition number {r.condition:.3g} (columns equilibrated)")
+        return lines
+    for name, unit, th, se in zip(PARAMS, UNITS, r.theta, r.stderr, strict=True):
+        lines.append(f"  {name:<6} {th:12.5g} {unit:<7} +- {se:.3g}")
+    lines.append(
+        f"  regressor condition number {r.condition:.3g} (columns equilibrated; {r.condition_raw:.3g} in its units)"
+    )
+    lines.append(f"  residual RMS: tau_v_f {r.residual_rms_v:.3g} N, tau_omega_f {r.residual_rms_omega:.3g} N m")
+    lines.append("  theta for the bank: " + ",".join(f"{x:.6g}" for x in r.theta))
+    return lines
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        r = identify_log(
+            args.log,
+            alpha=args.alpha,
+            period=args.period,
+            stale_periods=args.stale_periods,
+            t_start=args.from_t,
+            t_end=args.to_t,
+        )
+    except (LogError, OSError) as exc:
+        print(f"wmr-rt identify: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(r.to_json(), allow_nan=True))
+    else:
+        print("\n".join(render(r)))
+    return 0 if not r.poor else 1

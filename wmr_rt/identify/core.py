@@ -1,0 +1,379 @@
+"""``wmr-rt identify``: theta = [m, I, m_c d] from a flight log by least squares on the filtered regressor.
+
+The model is the law's identification model (36)-(38): filtering (10) by alpha/(s + alpha),
+
+    tau_bar_f = Y1 theta,   Y1 = [[alpha (v - v_f), 0, (omega^2)_f], [0, alpha (omega - omega_f), -(omega v)_f]]
+
+computed here by the law's own :class:`~wmr_rt.law.adaptive.IdentificationFilter` (same discretisation, same
+zero-order hold of the torque, decision D14) from the logged measured v, omega and the torque applied over each period.
+The torque is the telemetry's ``tau_v``/``tau_omega``: for the torque kinds, what was sent after the drives' limits and
+the f32 rounding of the frame (``Controller.set_applied``); for ``kind = "velocity"``, the torques the drives reported
+(0.6 Get_Torques). Both equations are stacked, the tau_omega one divided by b so both are in newtons.
+
+Excluded (and counted): steps whose status is not ok (faults, stops), steps whose encoder estimate was older than
+``stale_periods`` control periods, and saturated steps (the commanded wheel torque differs from the applied one).
+Each excluded step resets the filter: it restarts exactly at the next usable step (its outputs start at zero with
+v_f at the first v, which is exact), so a stretch never carries a fault's transient into the fit.
+
+Memory is flat in the file's size: the log is read chunk by chunk (:meth:`LogFile.batches`), and the rows are
+compressed as they come (the triangular factor R of [A | b] by QR, 4x4) and per block of ``block`` seconds the normal
+equations (12 numbers) for the standard errors. ``numpy.linalg.lstsq`` solves R theta = Q^T b at the end.
+
+Standard errors: the rows are strongly correlated in time (the filters), so (A^T A)^-1 s^2 would understate them by
+the correlation time; they are the block (cluster) sandwich (A^T A)^-1 (sum_b g_b g_b^T) (A^T A)^-1 with
+g_b = A_b^T e_b over blocks of ``block`` seconds, beside the plain s^2 (A^T A)^-1 figure (reported too).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import tomllib
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wmr_rt import status as st
+from wmr_rt.config.controller import controller_config_from_table, robot_geometry_from_table
+from wmr_rt.flightlog.reader import LogFile, check_readable
+from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY
+from wmr_rt.law.adaptive import IdentificationFilter
+
+PARAMS = ("m", "I", "m_c d")
+UNITS = ("kg", "kg m^2", "kg m")
+#: What each parameter needs from the run, said when the run does not give it.
+ADVICE = {
+    "m": "accelerate and brake more (vary v)",
+    "I": "turn more (vary omega)",
+    "m_c d": "turn while driving (omega^2 and omega v)",
+}
+
+
+@dataclass
+class LawSettings:
+    """What the filter needs: alpha [1/s], the period h [s], the wheel geometry r, b [m]; where they came from."""
+
+    alpha: float
+    period: float
+    r: float | None
+    b: float | None
+    kind: str
+    source: str
+
+
+@dataclass
+class Identification:
+    """The result of :func:`identify_log`."""
+
+    path: str
+    theta: list[float]  # m [kg], I [kg m^2], m_c d [kg m]
+    stderr: list[float]  # block sandwich (time-correlated rows)
+    stderr_iid: list[float]  # s^2 (A^T A)^-1, for comparison
+    condition: float  # of the column-equilibrated regressor
+    condition_raw: float  # of the regressor in its units
+    residual_rms_v: float  # [N]
+    residual_rms_omega: float  # [N m]
+    steps: int
+    usable: int
+    excluded: dict[str, int]
+    torque_source: str
+    settings: dict[str, Any]
+    log_finished: bool
+    log_problem: str
+    damaged_chunks: list[tuple[float, float, str]]
+    poor: list[str] = field(default_factory=list)  # parameters the run does not excite
+    t_range: tuple[float, float] = (math.nan, math.nan)
+
+    @property
+    def usable_fraction(self) -> float:
+        return self.usable / self.steps if self.steps else 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["usable_fraction"] = self.usable_fraction
+        d["params"] = list(PARAMS)
+        d["units"] = list(UNITS)
+        return d
+
+    def excitation_lines(self) -> list[str]:
+        """One line per parameter the run does not excite."""
+        return [f"the run does not excite {p}: {ADVICE[p]}" for p in self.poor]
+
+
+def law_settings(metadata: dict[str, dict[str, str]], alpha: float | None, period: float | None) -> LawSettings:
+    """alpha, h, r, b from the log's recorded configuration (a robot configuration, or a scenario and the robot
+    configuration it names), overridden by ``alpha``/``period`` when given."""
+    found: dict[str, Any] = {}
+    source = "defaults"
+    for name, rec in metadata.items():
+        if not name.startswith("config:") or "contents" not in rec:
+            continue
+        try:
+            table = tomllib.loads(rec["contents"])
+        except tomllib.TOMLDecodeError:
+            continue
+        tables = [(table, name)]
+        robot_ref = table.get("robot_config")
+        if isinstance(robot_ref, str) and "path" in rec:
+            ref = (Path(rec["path"]).parent / robot_ref).resolve()
+            if ref.is_file():
+                with contextlib.suppress(OSError, tomllib.TOMLDecodeError):
+                    tables.append((tomllib.loads(ref.read_text()), str(ref)))
+        for tab, where in tables:
+            try:
+                if "controller" in tab and "alpha" not in found:
+                    cfg = controller_config_from_table(tab["controller"], where)
+                    found.update(alpha=cfg.dynamic.alpha, period=cfg.period, kind=cfg.kind)
+                    source = where
+                if "robot" in tab and "b" not in found:
+                    geo = robot_geometry_from_table(tab["robot"], where)
+                    found.update(r=geo.r, b=geo.b)
+            except ValueError:
+                continue
+    return LawSettings(
+        alpha=alpha if alpha is not None else float(found.get("alpha", 1.0)),
+        period=period if period is not None else float(found.get("period", math.nan)),
+        r=found.get("r"),
+        b=found.get("b"),
+        kind=str(found.get("kind", "adaptive")),
+        source=source,
+    )
+
+
+class _Accumulator:
+    """Rows compressed as they come: R of [A | y] (QR), and per block A_b^T A_b, A_b^T y_b for the sandwich."""
+
+    def __init__(self) -> None:
+        self.R = np.zeros((0, 4))
+        self.n = 0
+        self.blocks: list[tuple[np.ndarray, np.ndarray]] = []
+        # Per equation (0: tau_v rows, 1: tau_omega rows): A^T A, A^T y, y^T y, for its residual RMS.
+        self.eq = [(np.zeros((3, 3)), np.zeros(3), np.zeros(1)) for _ in range(2)]
+
+    def add(self, rows: np.ndarray) -> None:
+        """Rows [a1, a2, a3, y] of one block (any count)."""
+        if rows.shape[0] == 0:
+            return
+        self.n += rows.shape[0]
+        r_factor: np.ndarray = np.linalg.qr(np.vstack([self.R, rows]), mode="r")  # type: ignore[assignment]
+        self.R = r_factor
+        a = rows[:, :3]
+        self.blocks.append((a.T @ a, a.T @ rows[:, 3]))
+        for j in range(2):
+            part = rows[j::2]
+            ata, aty, yy = self.eq[j]
+            ata += part[:, :3].T @ part[:, :3]
+            aty += part[:, :3].T @ part[:, 3]
+            yy += part[:, 3] @ part[:, 3]
+
+    def rms(self, j: int, theta: np.ndarray) -> float:
+        """Residual RMS of equation ``j`` at ``theta``."""
+        ata, aty, yy = self.eq[j]
+        rss = float(yy[0] - 2.0 * aty @ theta + theta @ ata @ theta)
+        return math.sqrt(max(rss, 0.0) / max(self.n // 2, 1))
+
+
+def _rows(f: IdentificationFilter, tel: np.ndarray, usable: np.ndarray, prev: list[float], inv_b: float) -> np.ndarray:
+    """The filter run over a batch's steps (v, omega, tau_v, tau_omega columns of ``tel``); the rows of the usable
+    steps, two per step ([y11, 0, y13 | tau_v_f], [0, y22, y23 | tau_w_f] / b). ``prev`` carries the torque applied
+    over the last period and whether the filter runs, across batches."""
+    n = tel.shape[0]
+    out = np.empty((2 * n, 4))
+    k = 0
+    update = f.update
+    v_col = tel[:, 0].tolist()
+    w_col = tel[:, 1].tolist()
+    tv_col = tel[:, 2].tolist()
+    tw_col = tel[:, 3].tolist()
+    ok_col = usable.tolist()
+    tv_prev, tw_prev, running = prev
+    for i in range(n):
+        if not ok_col[i]:
+            if running:
+                f.reset()
+                running = 0.0
+            tv_prev = tv_col[i]
+            tw_prev = tw_col[i]
+            continue
+        update(v_col[i], w_col[i], tv_prev, tw_prev)
+        if running:  # the first step of a stretch only starts the filter: its rows are zero
+            out[k, 0] = f.y11
+            out[k, 1] = 0.0
+            out[k, 2] = f.y13
+            out[k, 3] = f.tau_v_f
+            out[k + 1, 0] = 0.0
+            out[k + 1, 1] = f.y22 * inv_b
+            out[k + 1, 2] = f.y23 * inv_b
+            out[k + 1, 3] = f.tau_w_f * inv_b
+            k += 2
+        running = 1.0
+        tv_prev = tv_col[i]
+        tw_prev = tw_col[i]
+    prev[0], prev[1], prev[2] = tv_prev, tw_prev, running
+    return out[:k]
+
+
+def _telemetry(log: LogFile) -> Iterator[np.ndarray]:
+    """The telemetry's needed columns, chunk by chunk: t, v, omega, tau_v, tau_omega, tau_right, tau_left, status,
+    feedback ages."""
+    cols = ("t", "v", "omega", "tau_v", "tau_omega", "tau_right", "tau_left", "status")
+    for b in log.batches([TOPIC_TELEMETRY]):
+        if b.telemetry is None or len(b.telemetry) == 0:
+            continue
+        tel = b.telemetry
+        yield np.column_stack(
+            [tel.col(c) for c in cols] + [tel.col("feedback_age_right"), tel.col("feedback_age_left")]
+        )
+
+
+def identify_log(
+    path: str | Path,
+    alpha: float | None = None,
+    period: float | None = None,
+    stale_periods: float = 2.0,
+    block: float = 2.0,
+    t_start: float = -math.inf,
+    t_end: float = math.inf,
+    poor_rel: float = 0.2,
+) -> Identification:
+    """Identify theta from the flight log at ``path`` (the steps with ``t_start <= t < t_end``); see the module."""
+    with LogFile(path) as log:
+        # An unfinished file's metadata is met as it is walked: the settings are read at the first telemetry.
+        s = law_settings(log.metadata, alpha, period)
+        inv_b = 1.0
+        f: IdentificationFilter | None = None
+        acc = _Accumulator()
+        excluded = {"status": 0, "stale_feedback": 0, "saturation": 0, "outside_window": 0, "nonfinite": 0}
+        steps = 0
+        usable_n = 0
+        prev = [0.0, 0.0, 0.0]
+        t_lo, t_hi = math.inf, -math.inf
+        pending: list[np.ndarray] = []
+        block_start = math.nan
+        for tel in _telemetry(log):
+            t = tel[:, 0]
+            if f is None:
+                s = law_settings(log.metadata, alpha, period)
+                inv_b = 1.0 / s.b if s.b else 1.0
+                h = s.period
+                if not math.isfinite(h):
+                    dt = np.diff(t)
+                    h = float(np.median(dt)) if dt.size else 1e-3
+                    s.period = h
+                f = IdentificationFilter(s.alpha, h)
+            steps += t.size
+            ok = np.ones(t.size, bool)
+            bad_status = tel[:, 7] != st.OK
+            excluded["status"] += int(bad_status.sum())
+            ok &= ~bad_status
+            age = np.fmax(tel[:, 8], tel[:, 9])  # NaN (no bus) is not stale
+            stale = ok & (age > stale_periods * s.period * 1e6)
+            excluded["stale_feedback"] += int(stale.sum())
+            ok &= ~stale
+            if s.r is not None and s.b is not None and s.kind != "velocity":
+                half_r = 0.5 * s.r
+                t_r = half_r * (tel[:, 3] + tel[:, 4] / s.b)
+                t_l = half_r * (tel[:, 3] - tel[:, 4] / s.b)
+                tol = 1e-5 * (np.abs(tel[:, 5]) + np.abs(tel[:, 6])) + 1e-6
+                sat = ok & ((np.abs(t_r - tel[:, 5]) > tol) | (np.abs(t_l - tel[:, 6]) > tol))
+                excluded["saturation"] += int(sat.sum())
+                ok &= ~sat
+            fin = np.isfinite(tel[:, 1:5]).all(axis=1)
+            excluded["nonfinite"] += int((ok & ~fin).sum())
+            ok &= fin
+            win = (t >= t_start) & (t < t_end)
+            excluded["outside_window"] += int((ok & ~win).sum())
+            ok &= win
+            usable_n += int(ok.sum())
+            if ok.any():
+                t_lo = min(t_lo, float(t[ok][0]))
+                t_hi = max(t_hi, float(t[ok][-1]))
+            rows = _rows(f, tel[:, 1:5], ok, prev, inv_b)
+            # Blocks of ``block`` seconds of steps for the sandwich (a chunk holds about a second).
+            if not math.isfinite(block_start):
+                block_start = float(t[0])
+            pending.append(rows)
+            if float(t[-1]) - block_start >= block:
+                acc.add(np.vstack(pending))
+                pending = []
+                block_start = float(t[-1])
+        if pending:
+            acc.add(np.vstack(pending))
+        check_readable(log, log.summary_counts() or {TOPIC_TELEMETRY: steps})
+        return _solve(acc, log, s, steps, usable_n, excluded, (t_lo, t_hi), poor_rel, str(path))
+
+
+def _solve(
+    acc: _Accumulator,
+    log: LogFile,
+    s: LawSettings,
+    steps: int,
+    usable: int,
+    excluded: dict[str, int],
+    t_range: tuple[float, float],
+    poor_rel: float,
+    path: str,
+) -> Identification:
+    nan3 = [math.nan] * 3
+    if s.kind == "velocity":
+        source = "the drives' reported torques (Get_Torques Torque_Target, kind = velocity)"
+    else:
+        source = "the torques commanded, as sent after the drives' limits (the log has no applied-torque reports)"
+    base: dict[str, Any] = dict(
+        path=path,
+        steps=steps,
+        usable=usable,
+        excluded=excluded,
+        torque_source=source,
+        settings={"alpha": s.alpha, "period": s.period, "r": s.r, "b": s.b, "kind": s.kind, "from": s.source},
+        log_finished=log.finished,
+        log_problem=log.problem,
+        damaged_chunks=[(float(a), float(b), w) for a, b, w in log.damaged],
+        t_range=t_range,
+    )
+    R = acc.R
+    if acc.n < 8 or R.shape[0] < 4:
+        return Identification(
+            theta=nan3, stderr=nan3, stderr_iid=nan3, condition=math.inf, condition_raw=math.inf,
+            residual_rms_v=math.nan, residual_rms_omega=math.nan, poor=list(PARAMS), **base,
+        )  # fmt: skip
+    Ra = R[:3, :3]
+    rhs = R[:3, 3]
+    theta, _, _, sv = np.linalg.lstsq(Ra, rhs, rcond=None)
+    cond_raw = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    colnorm = np.linalg.norm(Ra, axis=0)
+    colnorm[colnorm == 0] = 1.0
+    sv_eq = np.linalg.svd(Ra / colnorm, compute_uv=False)
+    cond = float(sv_eq[0] / sv_eq[-1]) if sv_eq[-1] > 0 else math.inf
+    AtA = Ra.T @ Ra
+    try:
+        inv = np.linalg.inv(AtA)
+    except np.linalg.LinAlgError:
+        inv = np.full((3, 3), math.inf)
+    rss = float(R[3, 3] ** 2) if R.shape[0] > 3 else 0.0
+    dof = max(acc.n - 3, 1)
+    s2 = rss / dof
+    se_iid = np.sqrt(np.abs(np.diag(inv)) * s2)
+    meat = np.zeros((3, 3))
+    for ata, aty in acc.blocks:
+        g = aty - ata @ theta
+        meat += np.outer(g, g)
+    nb = len(acc.blocks)
+    corr = nb / (nb - 1) if nb > 1 else 1.0  # small-sample factor of the cluster sandwich
+    se = np.sqrt(np.abs(np.diag(inv @ meat @ inv)) * corr)
+    b = s.b or 1.0
+    poor = [p for p, th, e in zip(PARAMS, theta, se, strict=True) if not (abs(e) < poor_rel * abs(th))]
+    return Identification(
+        theta=[float(x) for x in theta],
+        stderr=[float(x) for x in se],
+        stderr_iid=[float(x) for x in se_iid],
+        condition=cond,
+        condition_raw=cond_raw,
+        residual_rms_v=acc.rms(0, theta),
+        residual_rms_omega=acc.rms(1, theta) * b,
+        poor=poor,
+        **base,
+    )
