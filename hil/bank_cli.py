@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from hil import bank_check
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario, resolve, scenario_from_dict
 from hil.simulator import SimulationError, simulate
@@ -81,7 +82,9 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--robot", required=True, metavar="ROBOT.toml", help="the robot as built and its uncertainty")
+    p.add_argument(
+        "--robot", default=None, metavar="ROBOT.toml", help="the robot as built and its uncertainty (required)"
+    )
     p.add_argument(
         "--spread",
         choices=SPREADS,
@@ -136,6 +139,15 @@ def register(subparsers: Any) -> None:
         help="simulations in parallel (default 2 or the CPUs)",
     )
     p.set_defaults(func=run)
+    sub = p.add_subparsers(dest="bank_action", metavar="check", required=False)
+    ck = sub.add_parser(
+        "check",
+        help="whether a theta (or `wmr-rt identify --json`'s) is covered by a bank",
+        description=bank_check.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    bank_check.add_arguments(ck)
+    ck.set_defaults(func=bank_check.run)
 
 
 # --- the output file ----------------------------------------------------------------------------------------------
@@ -428,6 +440,8 @@ def write_check_csv(path: Path, spec: RobotSpec, rows: Sequence[CheckRow], banks
 def run(args: argparse.Namespace) -> int:
     """Build the bank, write it, and with ``--check`` simulate and print the table. Every input and output is
     checked before anything is written or simulated; errors are one line (``wmr-rt: error: ...``, exit 2)."""
+    if args.robot is None:
+        raise ConfigError("wmr-rt bank: --robot ROBOT.toml is required (or `wmr-rt bank check BANK.toml ...`)")
     spec = load_robot_spec(args.robot)
     base_path = resolve(args.base)
     base = read_toml(base_path)

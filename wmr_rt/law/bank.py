@@ -59,10 +59,12 @@ __all__ = [
     "bank_toml",
     "check_points",
     "coverage",
+    "distance_to_set",
     "grid_counts",
     "load_robot_spec",
     "loaded_platform",
     "make_bank",
+    "nearest_model",
     "robot_spec_from_dict",
     "round_models",
     "theta_at",
@@ -309,6 +311,21 @@ def coverage(spec: RobotSpec, models: Sequence[Sequence[float]]) -> float:
     (a dense grid of the box) to its nearest model. 0.1: every robot is within a tenth of the set's span of some
     model, in every component of theta."""
     return float(_distances(np.array(models, dtype=float), _dense(spec), theta_scale(spec)).max())
+
+
+def nearest_model(spec: RobotSpec, models: Sequence[Sequence[float]], theta: Sequence[float]) -> tuple[int, float]:
+    """The model nearest ``theta`` (index from 0) and its distance, in :func:`coverage`'s measure (the normalised
+    L-infinity distance): ``theta`` is covered as the set's robots are when the distance is at most the radius."""
+    m = np.array(models, dtype=float)
+    diff = (np.abs(m - np.asarray(theta, dtype=float)[None, :]) / theta_scale(spec)).max(axis=1)
+    j = int(diff.argmin())
+    return j, float(diff[j])
+
+
+def distance_to_set(spec: RobotSpec, theta: Sequence[float]) -> float:
+    """The distance, in :func:`coverage`'s measure, from ``theta`` to the nearest robot of the set (its dense grid):
+    about 0 inside the set, up to the grid's spacing (a few hundredths)."""
+    return float(_distances(_dense(spec), np.array([theta], dtype=float), theta_scale(spec))[0])
 
 
 def _line(spec: RobotSpec, n: int) -> list[Theta]:

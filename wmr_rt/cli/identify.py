@@ -1,4 +1,4 @@
-"""``wmr-rt identify LOG.mcap``: theta = [m, I, m_c d] from the robot's flight log (:mod:`wmr_rt.identify.core`)."""
+"""``wmr-rt identify LOG.mcap``: theta = [m, I, m_c d] from the robot's flight log (:mod:`wmr_rt.law.identify`)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import sys
 from typing import Any
 
 from wmr_rt.flightlog.reader import LogError
-from wmr_rt.identify.core import PARAMS, UNITS, Identification, identify_log
+from wmr_rt.law.identify import PARAMS, UNITS, Identification, identify_log
 
 
 def register(subparsers: Any) -> None:
@@ -48,7 +48,7 @@ def render(r: Identification) -> list[str]:
     s = r.settings
     lines.append(f"  filter: alpha {s['alpha']:g} 1/s, period {s['period']:g} s (from {s['from']})")
     lines.append(f"  torque: {r.torque_source}")
-    if r.poor:
+    if r.poor or r.unphysical:
         lines.extend(f"  {line}" for line in r.excitation_lines())
         lines.append(f"  regressor condition number {r.condition:.3g} (columns equilibrated)")
         return lines
@@ -79,4 +79,4 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(r.to_json(), allow_nan=True))
     else:
         print("\n".join(render(r)))
-    return 0 if not r.poor else 1
+    return 0 if not (r.poor or r.unphysical) else 1

@@ -85,6 +85,7 @@ class Identification:
     log_problem: str
     damaged_chunks: list[tuple[float, float, str]]
     poor: list[str] = field(default_factory=list)  # parameters the run does not excite
+    unphysical: list[str] = field(default_factory=list)  # m <= 0, I <= 0: the model misses an effect
     t_range: tuple[float, float] = (math.nan, math.nan)
 
     @property
@@ -99,8 +100,14 @@ class Identification:
         return d
 
     def excitation_lines(self) -> list[str]:
-        """One line per parameter the run does not excite."""
-        return [f"the run does not excite {p}: {ADVICE[p]}" for p in self.poor]
+        """One line per parameter the run does not excite, and one if theta is not a robot's."""
+        lines = [f"the run does not excite {p}: {ADVICE[p]}" for p in self.poor]
+        if self.unphysical:
+            lines.append(
+                f"the fit is not a robot ({', '.join(self.unphysical)} <= 0): the run holds an effect the model"
+                " (7)-(11) has not (friction, slip, torque limits): do not build a bank on it"
+            )
+        return lines
 
 
 def law_settings(metadata: dict[str, dict[str, str]], alpha: float | None, period: float | None) -> LawSettings:
@@ -366,7 +373,9 @@ def _solve(
     se = np.sqrt(np.abs(np.diag(inv @ meat @ inv)) * corr)
     b = s.b or 1.0
     poor = [p for p, th, e in zip(PARAMS, theta, se, strict=True) if not (abs(e) < poor_rel * abs(th))]
+    unphysical = [p for p, th in zip(PARAMS[:2], theta[:2], strict=True) if not th > 0.0]
     return Identification(
+        unphysical=unphysical,
         theta=[float(x) for x in theta],
         stderr=[float(x) for x in se],
         stderr_iid=[float(x) for x in se_iid],
