@@ -44,6 +44,9 @@ from wmr_rt.law.adaptive import IdentificationFilter
 
 PARAMS = ("m", "I", "m_c d")
 UNITS = ("kg", "kg m^2", "kg m")
+#: The least RMS of a regressor column for its parameter to count as excited: alpha (v - v_f) [m/s^2],
+#: alpha (omega - omega_f) [rad/s^2], and the larger of (omega^2)_f, (omega v)_f [rad^2/s^2, m rad/s^2].
+MIN_EXCITATION = 1e-3
 #: What each parameter needs from the run, said when the run does not give it.
 ADVICE = {
     "m": "accelerate and brake more (vary v)",
@@ -372,7 +375,14 @@ def _solve(
     corr = nb / (nb - 1) if nb > 1 else 1.0  # small-sample factor of the cluster sandwich
     se = np.sqrt(np.abs(np.diag(inv @ meat @ inv)) * corr)
     b = s.b or 1.0
-    poor = [p for p, th, e in zip(PARAMS, theta, se, strict=True) if not (abs(e) < poor_rel * abs(th))]
+    # Not excited: its standard error above ``poor_rel`` of its value, or its regressor column's RMS below
+    # :data:`MIN_EXCITATION` (a noise-free run would fit an unexcited parameter with a tiny standard error).
+    col_rms = colnorm / math.sqrt(max(acc.n // 2, 1)) * np.array([1.0, b, b])  # in the regressor's own units
+    poor = [
+        p
+        for p, th, e, c in zip(PARAMS, theta, se, col_rms, strict=True)
+        if not (abs(e) < poor_rel * abs(th)) or c < MIN_EXCITATION
+    ]
     unphysical = [p for p, th in zip(PARAMS[:2], theta[:2], strict=True) if not th > 0.0]
     return Identification(
         unphysical=unphysical,

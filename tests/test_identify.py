@@ -1,0 +1,133 @@
+"""``wmr-rt identify`` on the HIL's flight logs, and ``wmr-rt bank check`` (issue 28)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.hil_run import run_lockstep
+from hil.scenario import load_scenario
+from tools.identify_profiles import true_theta
+from wmr_rt.cli.main import main
+from wmr_rt.law.identify import identify_log
+
+
+@pytest.fixture(scope="module")
+def ideal_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, tuple[float, float, float]]:
+    sc = load_scenario("paper-multi")
+    path = tmp_path_factory.mktemp("identify") / "ideal.mcap"
+    run_lockstep(sc, duration=20.0, log_path=path)
+    return path, true_theta(sc)
+
+
+def test_ideal_recovers_the_true_parameters(ideal_log: tuple[Path, tuple[float, float, float]]) -> None:
+    path, truth = ideal_log
+    r = identify_log(path)
+    assert r.log_finished and not r.damaged_chunks
+    assert r.usable == r.steps > 19_000
+    assert not r.poor and not r.unphysical
+    err = np.array(r.theta) - np.array(truth)
+    rel = np.abs(err) / np.array(truth)
+    assert rel[0] < 0.05 and rel[1] < 0.05 and rel[2] < 0.10
+    # The standard errors bound the actual error (the ideal plant's only error is the discretisation's: a few
+    # standard errors at most, and tiny).
+    assert np.all(np.abs(err) <= 6.0 * np.array(r.stderr) + 1e-4 * np.abs(np.array(truth)))
+    assert 1.0 <= r.condition < 10.0
+    assert r.torque_source.startswith("the torques commanded")
+
+
+def test_truncated_log_identifies_from_what_is_intact(
+    ideal_log: tuple[Path, tuple[float, float, float]], tmp_path: Path
+) -> None:
+    path, truth = ideal_log
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    r = identify_log(cut)
+    assert not r.log_finished and r.log_problem
+    assert 0 < r.steps < 20_001
+    assert np.allclose(r.theta, truth, rtol=1e-3)
+    from wmr_rt.cli.identify import render
+
+    assert any("identified from what is intact" in line for line in render(r))
+
+
+def test_a_damaged_chunk_is_skipped_and_said(
+    ideal_log: tuple[Path, tuple[float, float, float]], tmp_path: Path
+) -> None:
+    path, truth = ideal_log
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 3
+    data[mid : mid + 64] = bytes(64)  # inside a chunk: its CRC or decompression fails
+    bad = tmp_path / "damaged.mcap"
+    bad.write_bytes(bytes(data))
+    r = identify_log(bad)
+    assert r.damaged_chunks or r.log_problem
+    assert np.allclose(r.theta, truth, rtol=1e-3)
+
+
+def test_cli_json_and_excluded_window(
+    ideal_log: tuple[Path, tuple[float, float, float]], capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, truth = ideal_log
+    assert main(["identify", str(path), "--json", "--from-t", "5", "--to-t", "15"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["excluded"]["outside_window"] == pytest.approx(10_000, abs=2)
+    assert np.allclose(d["theta"], truth, rtol=1e-3)
+
+
+def test_poor_excitation_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # A straight line at constant speed once the robot is on it (from 8 s): nothing is excited.
+    path = tmp_path / "line.mcap"
+    run_lockstep(load_scenario("line"), duration=12.0, log_path=path)
+    assert main(["identify", str(path), "--from-t", "8"]) == 1
+    out = capsys.readouterr().out
+    assert "the run does not excite I: turn more" in out
+    assert "the run does not excite m_c d" in out
+    assert "+-" not in out  # no numbers for theta
+
+
+BANK = "configs/hoverboard.toml"
+SPEC = "configs/bank-hoverboard.toml"
+
+
+def test_bank_check_inside(capsys: pytest.CaptureFixture[str]) -> None:
+    # The hoverboard scenario's own robot (21 kg chassis, 3 kg payload): inside the set, within the radius.
+    assert main(["bank", "check", BANK, "--theta", "31.5,1.21,1.26", "--robot", SPEC, "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["covered"] and all(d["projection"]["inside"]) and d["distance"] <= d["radius"]
+
+
+def test_bank_check_outside(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    # A 60 kg robot: inside the projection box but far from every model of the hoverboard's bank.
+    spec_out = tmp_path / "spec.toml"
+    args = ["bank", "check", BANK, "--theta", "60,4,6", "--robot", SPEC, "--write-spec", str(spec_out), "--json"]
+    assert main(args) == 1
+    d = json.loads(capsys.readouterr().out)
+    assert not d["covered"] and all(d["projection"]["inside"]) and d["distance"] > d["radius"]
+    # Outside the projection box.
+    assert main(["bank", "check", BANK, "--theta", "200,4,6"]) == 1
+    assert "OUTSIDE" in capsys.readouterr().out
+    # The bank generated around it covers it.
+    bank_out = tmp_path / "bank.toml"
+    assert main(["bank", "--robot", str(spec_out), "--base", BANK, "-o", str(bank_out)]) == 0
+    capsys.readouterr()
+    assert main(["bank", "check", str(bank_out), "--theta", "60,4,6", "--robot", str(spec_out)]) == 0
+    assert "verdict: covered" in capsys.readouterr().out
+
+
+def test_bank_check_from_identify(
+    ideal_log: tuple[Path, tuple[float, float, float]], capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    path, _ = ideal_log
+    assert main(["identify", str(path), "--json"]) == 0
+    out = tmp_path / "id.json"
+    out.write_text(capsys.readouterr().out)
+    # The paper's robot against the paper's bank (projection box of paper-multi).
+    code = main(["bank", "check", "paper-multi", "--from", str(out), "--json"])
+    d = json.loads(capsys.readouterr().out)
+    assert code == (0 if d["covered"] else 1)
+    assert d["stderr"] is not None
