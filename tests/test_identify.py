@@ -131,3 +131,42 @@ def test_bank_check_from_identify(
     d = json.loads(capsys.readouterr().out)
     assert code == (0 if d["covered"] else 1)
     assert d["stderr"] is not None
+
+
+def test_excite_kind_condition_and_limits() -> None:
+    from tools.excite_condition import figure
+    from wmr_rt.config.controller import ExciteConfig
+    from wmr_rt.config.loader import ConfigError
+    from wmr_rt.path.trajectory import Excite
+
+    (eq, weighted), what = figure("excite", 60.0)
+    assert eq < 2.0 and weighted < 3.0  # the stated bounds (docs: README, identification)
+    assert "area 6 m x 4 m" in what
+    cfg = load_scenario("excite").trajectory
+    assert isinstance(cfg, ExciteConfig)
+    v, a = cfg.peaks()
+    assert v <= cfg.max_speed and a <= cfg.max_accel
+    # The closed-form derivatives against finite differences.
+    traj = Excite(cfg)
+    out0, out1, out2 = [0.0] * 6, [0.0] * 6, [0.0] * 6
+    h = 1e-5
+    for t in (0.0, 3.3, 17.9):
+        traj.eval_into(t - h, out0)
+        traj.eval_into(t, out1)
+        traj.eval_into(t + h, out2)
+        for i in range(4):
+            assert (out2[i] - out0[i]) / (2 * h) == pytest.approx(out1[i + 2], abs=1e-5)
+        assert abs(out1[0] - cfg.x_c) <= cfg.half_width and abs(out1[1] - cfg.y_c) <= cfg.half_height
+    fast = dict(kind="excite", x_c=0.0, y_c=0.0, half_width=3.0, half_height=2.0, omega=1.0)
+    with pytest.raises(ConfigError, match="max_speed"):
+        from wmr_rt.config.controller import trajectory_from_table
+
+        trajectory_from_table(fast, "t.toml")
+
+
+def test_excite_run_identifies_the_paper_robot(tmp_path: Path) -> None:
+    sc = load_scenario("excite")
+    path = tmp_path / "excite.mcap"
+    run_lockstep(sc, duration=20.0, log_path=path)
+    r = identify_log(path)
+    assert not r.poor and np.allclose(r.theta, sc.theta_true, rtol=1e-3)

@@ -3,7 +3,8 @@
 ``python -m tools.bench_identify LOG.mcap [--repeat N]``: wall time and peak RSS of ``wmr-rt identify LOG`` as a
 child process, and of a child consuming every message with ``mcap.reader.make_reader(f).iter_messages()`` (no
 decoding: the reference); their ratios. Then the same for the file's first half (cut: an unfinished log), so that
-memory flat in the file's size shows as the same RSS for both (the mcap reader refuses the cut file: n/a). Best of ``--repeat``. Pattern: tools/bench_logtools.py.
+memory flat in the file's size shows as the same RSS for both (the mcap reader refuses the cut file: n/a).
+Best of ``--repeat``. Pattern: tools/bench_logtools.py.
 """
 
 from __future__ import annotations

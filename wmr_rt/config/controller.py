@@ -349,6 +349,58 @@ MAX_REFERENCE_ACCEL = 100.0  # [m/s^2] of the reference point Pa (about 10 g)
 
 
 @dataclass(frozen=True)
+class ExciteConfig:
+    """An identification run (``wmr-rt identify``): a figure-eight of Pa whose speed varies, so that m (accelerating
+    and braking), I (turning both ways at varying rates) and m_c d (turning while driving) are all excited.
+
+        phi(t) = omega t + (k omega / omega_m) sin(omega_m t)        (phi' = omega (1 + k cos(omega_m t)))
+        x = x_c + half_width sin(2 phi),   y = y_c + half_height sin(phi)
+
+    Pa stays inside the stated area [x_c +- half_width] x [y_c +- half_height] (the robot's body reaches beyond it
+    by its own size); its speed and acceleration peaks are checked against ``max_speed`` and ``max_accel``."""
+
+    kind: str
+    x_c: float = field(metadata=_POSITION)
+    y_c: float = field(metadata=_POSITION)
+    half_width: float = field(metadata=quantity("m", 0.0, 1e3, lo_open=True))
+    half_height: float = field(metadata=quantity("m", 0.0, 1e3, lo_open=True))
+    omega: float = field(metadata=quantity("rad/s", 0.0, 10.0, lo_open=True))  # the figure's mean rate
+    speed_variation: float = field(default=0.5, metadata=quantity("", 0.0, 0.9))  # k: phi' within omega (1 +- k)
+    omega_m: float = field(default=0.7, metadata=quantity("rad/s", 0.0, 20.0, lo_open=True))  # rate of the variation
+    max_speed: float = field(default=1.0, metadata=quantity("m/s", 0.0, MAX_REFERENCE_SPEED, lo_open=True))
+    max_accel: float = field(default=2.0, metadata=quantity("m/s^2", 0.0, MAX_REFERENCE_ACCEL, lo_open=True))
+
+    def peaks(self) -> tuple[float, float]:
+        """The largest |h_d'| [m/s] and |h_d''| [m/s^2] over the figure (sampled finely over the common period)."""
+        from wmr_rt.path.trajectory import Excite
+
+        traj = Excite(self)
+        period = 2.0 * math.pi / min(self.omega, self.omega_m)
+        n = 20_000
+        out = [0.0] * 6
+        v_max = a_max = 0.0
+        for i in range(n + 1):
+            traj.eval_into(4.0 * period * i / n, out)
+            v_max = max(v_max, math.hypot(out[2], out[3]))
+            a_max = max(a_max, math.hypot(out[4], out[5]))
+        return v_max, a_max
+
+    def validate(self, where: str) -> None:
+        v_max, a_max = self.peaks()
+        if v_max > self.max_speed:
+            raise ConfigError(
+                f"{where} omega: the figure's peak speed {v_max:.3g} m/s exceeds max_speed = {self.max_speed} m/s"
+                " (lower omega, speed_variation or the area)"
+            )
+        if a_max > self.max_accel:
+            raise ConfigError(
+                f"{where} omega: the figure's peak acceleration {a_max:.3g} m/s^2 exceeds max_accel ="
+                f" {self.max_accel} m/s^2 (lower omega, omega_m, speed_variation or the area)"
+            )
+        _check_speed(where, "omega", v_max)
+
+
+@dataclass(frozen=True)
 class FileTrajectoryConfig:
     """Waypoints from a CSV file (:mod:`wmr_rt.path.trajectory_file`): header ``t,x,y`` (timed, s and m) or ``x,y``
     (untimed, m; time-parametrised within the limits). The curve is a C2 cubic spline from rest to rest; a timed file
@@ -432,13 +484,16 @@ def _is_ip(text: str) -> bool:
     return True
 
 
-TrajectoryConfig = FigureEightConfig | CircleConfig | LineConfig | FileTrajectoryConfig | LiveTrajectoryConfig
+TrajectoryConfig = (
+    FigureEightConfig | CircleConfig | LineConfig | FileTrajectoryConfig | LiveTrajectoryConfig | ExciteConfig
+)
 _TRAJECTORY_KINDS: dict[str, type[Any]] = {
     "figure_eight": FigureEightConfig,
     "circle": CircleConfig,
     "line": LineConfig,
     "file": FileTrajectoryConfig,
     "live": LiveTrajectoryConfig,
+    "excite": ExciteConfig,
 }
 
 

@@ -29,7 +29,7 @@ from __future__ import annotations
 import contextlib
 import math
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,7 @@ from wmr_rt.config.controller import controller_config_from_table, robot_geometr
 from wmr_rt.flightlog.reader import LogFile, check_readable
 from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY
 from wmr_rt.law.adaptive import IdentificationFilter
+from wmr_rt.path.trajectory import Trajectory
 
 PARAMS = ("m", "I", "m_c d")
 UNITS = ("kg", "kg m^2", "kg m")
@@ -396,3 +397,32 @@ def _solve(
         poor=poor,
         **base,
     )
+
+
+def reference_condition(
+    traj: Trajectory, duration: float, alpha: float, period: float, b: float, theta: Sequence[float]
+) -> tuple[float, float]:
+    """Two condition numbers of the filtered regressor a robot tracking ``traj`` perfectly would give over
+    ``duration`` [s] (v = |h_d'|, omega = the tangent's turning rate (x' y'' - y' x'') / |h_d'|^2, through the law's
+    filter): with the columns equilibrated (as :func:`identify_log` reports it: how independent the columns are), and
+    with each column scaled by ``theta``'s entry (Y1 diag(theta): how evenly the parameters share the torque, the
+    figure that says whether a parameter is drowned by the others)."""
+    n = round(duration / period) + 1
+    tel = np.zeros((n, 4))
+    out = [0.0] * 6
+    for i in range(n):
+        traj.eval_into(i * period, out)
+        sp2 = out[2] * out[2] + out[3] * out[3]
+        tel[i, 0] = math.sqrt(sp2)
+        tel[i, 1] = (out[2] * out[5] - out[3] * out[4]) / sp2 if sp2 > 1e-12 else 0.0
+    f = IdentificationFilter(alpha, period)
+    rows = _rows(f, tel, np.ones(n, bool), [0.0, 0.0, 0.0], 1.0 / b)
+    a = rows[:, :3]
+    colnorm = np.linalg.norm(a, axis=0)
+    colnorm[colnorm == 0] = 1.0
+
+    def cond(m: np.ndarray) -> float:
+        sv = np.linalg.svd(m, compute_uv=False)
+        return float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+
+    return cond(a / colnorm), cond(a * np.abs(np.asarray(theta, dtype=float)))

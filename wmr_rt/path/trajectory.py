@@ -13,6 +13,7 @@ from bisect import bisect_right
 
 from wmr_rt.config.controller import (
     CircleConfig,
+    ExciteConfig,
     FigureEightConfig,
     FileTrajectoryConfig,
     LineConfig,
@@ -88,6 +89,40 @@ class Line(Trajectory):
         out[3] = self.vy
         out[4] = 0.0
         out[5] = 0.0
+
+
+class Excite(Trajectory):
+    """``kind = "excite"`` (:class:`~wmr_rt.config.controller.ExciteConfig`): a figure-eight at a varying rate,
+    x = x_c + A sin(2 phi), y = y_c + B sin(phi), phi = omega t + (k omega / omega_m) sin(omega_m t)."""
+
+    def __init__(self, cfg: ExciteConfig) -> None:
+        self.x_c, self.y_c = cfg.x_c, cfg.y_c
+        self.A, self.B = cfg.half_width, cfg.half_height
+        self.w = cfg.omega
+        self.k = cfg.speed_variation
+        self.wm = cfg.omega_m
+
+    def eval_into(self, t: float, out: list[float]) -> None:
+        w = self.w
+        wm = self.wm
+        kw = self.k * w
+        sm = math.sin(wm * t)
+        cm = math.cos(wm * t)
+        phi = w * t + (kw / wm) * sm
+        dphi = w + kw * cm
+        ddphi = -kw * wm * sm
+        A = self.A
+        B = self.B
+        s2 = math.sin(2.0 * phi)
+        c2 = math.cos(2.0 * phi)
+        s1 = math.sin(phi)
+        c1 = math.cos(phi)
+        out[0] = self.x_c + A * s2
+        out[1] = self.y_c + B * s1
+        out[2] = 2.0 * A * c2 * dphi
+        out[3] = B * c1 * dphi
+        out[4] = -4.0 * A * s2 * dphi * dphi + 2.0 * A * c2 * ddphi
+        out[5] = -B * s1 * dphi * dphi + B * c1 * ddphi
 
 
 class FileTrajectory(Trajectory):
@@ -181,6 +216,8 @@ def make_trajectory(cfg: TrajectoryConfig) -> Trajectory:
         return Line(cfg.x0, cfg.y0, cfg.heading, cfg.speed)
     if isinstance(cfg, FileTrajectoryConfig):
         return FileTrajectory(spline_of(cfg))
+    if isinstance(cfg, ExciteConfig):
+        return Excite(cfg)
     if isinstance(cfg, LiveTrajectoryConfig):
         from wmr_rt.config.loader import ConfigError
         from wmr_rt.path.live_reference import KeyFileError, LiveReference, load_key  # a subclass: not at the top
