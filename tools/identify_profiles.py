@@ -18,6 +18,8 @@ from wmr_rt.law.identify import PARAMS, identify_log
 
 #: Each profile's scenario (its own robot, its own truth).
 SCENARIOS = {"ideal": "paper-multi", "hoverboard": "hoverboard", "geared": "geared"}
+#: Each profile's identification run: the same robot on the excitation path.
+EXCITE = {"ideal": "excite", "hoverboard": "hoverboard-excite", "geared": "geared-excite"}
 
 
 def true_theta(sc: Scenario) -> tuple[float, float, float]:
@@ -43,8 +45,10 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--out", default="out/identify")
     ap.add_argument("--profiles", default="ideal,hoverboard,geared")
+    ap.add_argument("--excite", action="store_true", help="each profile's identification run (*-excite scenarios)")
     args = ap.parse_args()
-    results = [run_profile(p, args.duration, Path(args.out)) for p in args.profiles.split(",")]
+    names = EXCITE if args.excite else SCENARIOS
+    results = [run_profile(p, args.duration, Path(args.out), names[p]) for p in args.profiles.split(",")]
     print(f"{'profile':<11}{'param':<7}{'true':>10}{'identified':>12}{'stderr':>10}{'error %':>9}{'err/se':>8}")
     for res in results:
         ident = res["identified"]
