@@ -264,3 +264,120 @@ def test_export_memory_does_not_grow_with_the_log(tmp_path: Path) -> None:
         peaks[steps] = kb / 1024
     assert peaks[48_000] - peaks[6_000] < 15, peaks
     assert peaks[48_000] < 150, peaks
+
+
+# --- info --full's streaming estimators (memory flat in the file's size) ------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_histogram_percentiles_within_the_stated_resolution(seed: int) -> None:
+    from wmr_rt.flightlog.stats import FLOOR, RELATIVE, LogHistogram
+
+    rng = np.random.default_rng(seed)
+    data = np.concatenate(
+        [
+            rng.lognormal(mean=3.0, sigma=1.5, size=20_000),  # step durations, latenesses [us]
+            rng.normal(0.0, 50.0, size=5_000),  # both signs
+            np.zeros(300),
+            [1e12, np.nan, np.inf],  # beyond the ceiling; not finite: left out
+        ]
+    )
+    h = LogHistogram()
+    for part in np.array_split(data, 37):  # batch by batch, as chunks come
+        h.add(part)
+    finite = data[np.isfinite(data)]
+    assert h.n == finite.size and h.max == finite.max() and h.min == finite.min()
+    assert h.mean == pytest.approx(finite.mean(), rel=1e-12)
+    for p in (0.0, 1.0, 50.0, 90.0, 99.0, 99.9, 100.0):
+        exact = float(np.percentile(finite, p, method="lower"))
+        assert abs(h.percentile(p) - exact) <= max(RELATIVE * abs(exact), FLOOR) * (1 + 1e-9), p
+
+
+def test_histogram_reads_a_constant_exactly_and_counts_periods() -> None:
+    from wmr_rt.flightlog.stats import LogHistogram
+
+    h = LogHistogram()
+    h.add(np.full(1000, 250.0))
+    assert h.percentile(50.0) == h.percentile(99.0) == 250.0
+    iv = LogHistogram()
+    iv.add(np.array([1000.0] * 500 + [2000.0, 3010.0, 1003.0, 997.0]))
+    period = iv.percentile(50.0)
+    assert period == pytest.approx(1000.0, rel=0.01)
+    assert iv.steps_over(period) == 1 + 2  # an interval of two periods skips one, of three two
+    late = LogHistogram()
+    late.add(np.array([10.0] * 100 + [1500.0, 5000.0]))
+    assert late.count_above(period) == 2
+
+
+# --- log plot: streamed, memory flat in the file's size -----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sim_logs(tmp_path_factory: pytest.TempPathFactory) -> dict[float, Path]:
+    """Offline simulations' flight logs of 20 s (20,001 steps: under the plot's cap) and 160 s (the paper's run)."""
+    from hil.scenario import load_scenario
+    from hil.simulator import simulate
+
+    out = {}
+    for seconds in (20.0, 160.0):
+        path = tmp_path_factory.mktemp("plotlogs") / f"sim{seconds:.0f}.mcap"
+        simulate(load_scenario("paper-multi"), duration=seconds, log_path=path)
+        out[seconds] = path
+    return out
+
+
+def test_a_short_logs_plot_data_are_every_step(sim_logs: dict[float, Path]) -> None:
+    from hil.log_plot import PLOT_COLUMNS, read_for_plot
+    from wmr_rt.flightlog.cli import LogRun
+    from wmr_rt.flightlog.reader import load
+
+    run = read_for_plot(str(sim_logs[20.0]))
+    whole = LogRun(load(sim_logs[20.0], frames=False))
+    for c in PLOT_COLUMNS:
+        assert np.array_equal(run.col(c), whole.col(c), equal_nan=True), c
+
+
+def test_a_long_logs_plot_data_keep_the_curves(sim_logs: dict[float, Path]) -> None:
+    from hil.log_plot import MAX_ROWS, PLOT_COLUMNS, ZOOM_T, read_for_plot
+    from wmr_rt.flightlog.cli import LogRun
+    from wmr_rt.flightlog.reader import load
+
+    run = read_for_plot(str(sim_logs[160.0]))
+    whole = LogRun(load(sim_logs[160.0], frames=False))
+    t, t_all = run.col("t"), whole.col("t")
+    zoom = int(np.count_nonzero(t_all <= ZOOM_T))
+    assert len(t) <= MAX_ROWS + zoom and len(t) < len(t_all)
+    assert np.all(np.diff(t) > 0) and t[0] == t_all[0] and t[-1] == t_all[-1]
+    rows = np.searchsorted(t_all, t)
+    assert np.array_equal(t_all[rows], t)  # the rows kept are steps of the log, unchanged
+    assert np.array_equal(t[:zoom], t_all[:zoom])  # every step of the zoomed figures' windows
+    for c in PLOT_COLUMNS:
+        assert np.array_equal(run.col(c), whole.col(c)[rows], equal_nan=True), c
+        # the envelope keeps every curve's extremes, so the figures span the same ranges
+        assert np.nanmin(run.col(c)) == np.nanmin(whole.col(c)) and np.nanmax(run.col(c)) == np.nanmax(whole.col(c))
+    switches = np.flatnonzero(np.diff(whole.col("active_model")) != 0)
+    kept_switches = np.flatnonzero(np.diff(run.col("active_model")) != 0)
+    assert len(kept_switches) == len(switches)  # no switch of the active model lost
+
+
+_PLOT_RSS = """
+import resource, sys
+from wmr_rt.cli.main import main
+code = main(["log", "plot", sys.argv[1], "--out", sys.argv[2]])
+print(code, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def test_plot_memory_is_flat_in_the_logs_length(sim_logs: dict[float, Path], tmp_path: Path) -> None:
+    rss = {}
+    for seconds, path in sim_logs.items():
+        out = subprocess.run(
+            [sys.executable, "-c", _PLOT_RSS, str(path), str(tmp_path / f"figs{seconds:.0f}")],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.split()
+        assert out[-2] == "0"
+        rss[seconds] = int(out[-1]) / 1024  # [MB]
+    # Eight times the steps (the whole log in memory took ~150 MB more): within 15 MB of the short log's.
+    assert rss[160.0] < rss[20.0] + 15.0, rss

@@ -3,8 +3,10 @@
 ``info`` answers from the summary (counts, duration, metadata, drops) and the message indexes (the events, the
 first and last steps), with every chunk's CRC checked (by the data section's own CRC when the file has one) and
 nothing decoded beyond those messages; ``info --full`` reads every message for the whole-run statistics (bus load,
-deadline misses, step duration, tracking error). ``frames`` and ``export`` stream chunk by chunk: memory stays
-bounded whatever the file's size, and ``frames --limit N`` stops after N frames.
+deadline misses, step duration, tracking error), also chunk by chunk into streaming estimators
+(:mod:`wmr_rt.flightlog.stats`: the medians and p99s to 1 %, counts, means, maxima and RMS exact). ``frames`` and
+``export`` stream chunk by chunk: memory stays bounded whatever the file's size, and ``frames --limit N`` stops
+after N frames.
 
 All subcommands read unfinished files (a crashed or killed run) as far as they go and say so; a missing, empty,
 truncated or non-MCAP file, an MCAP file that is not a flight log, and an output that cannot be written get a
@@ -40,6 +42,7 @@ from wmr_rt.flightlog.reader import (
     theta_of_active,
 )
 from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_TELEMETRY, TOPIC_TRUTH
+from wmr_rt.flightlog.stats import LogHistogram
 from wmr_rt.flightlog.step_record import COLUMNS, write_csv
 from wmr_rt.flightlog.telemetry import SCALARS
 
@@ -167,16 +170,20 @@ class _Info:
 
 @dataclass
 class _Full:
-    """Whole-run statistics of ``info --full``: accumulated batch by batch (the step times, durations and
-    latenesses are kept, 24 bytes a step, for their medians)."""
+    """Whole-run statistics of ``info --full``, accumulated batch by batch in memory flat in the file's size: the
+    tick intervals, step durations, wake latenesses and feedback ages [us] in :class:`LogHistogram` estimators
+    (percentiles to 1 %, counts, min, max exact), the tracking errors as sums (RMS and peak exact)."""
 
     bits: int = 0
     frames: int = 0
-    t: list[np.ndarray] = field(default_factory=list)
-    lateness: list[np.ndarray] = field(default_factory=list)
-    duration: list[np.ndarray] = field(default_factory=list)
-    age_right: list[np.ndarray] = field(default_factory=list)  # [us] the feedback's age per step
-    age_left: list[np.ndarray] = field(default_factory=list)
+    steps: int = 0
+    t_finite: bool = True
+    t_last: float = math.nan
+    interval: LogHistogram = field(default_factory=LogHistogram)  # [us] t[i] - t[i-1]
+    lateness: LogHistogram = field(default_factory=LogHistogram)  # [us]
+    duration: LogHistogram = field(default_factory=LogHistogram)  # [us]
+    age_right: LogHistogram = field(default_factory=LogHistogram)  # [us] the feedback's age per step
+    age_left: LogHistogram = field(default_factory=LogHistogram)
     odo: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # sum of squares, peak, n
     true: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     _ref: list[np.ndarray] = field(default_factory=list)  # x_d, y_d of steps not yet paired with a true pose
@@ -188,11 +195,18 @@ class _Full:
             self.frames += len(frames)
             self.bits += int(47 * len(frames) + 8 * frames.dlc.astype(np.int64).sum())
         if tel is not None and len(tel):
-            self.t.append(tel.col("t").copy())
-            self.lateness.append(tel.col("wake_lateness").copy())
-            self.duration.append(tel.col("step_duration").copy())
-            self.age_right.append(tel.col("feedback_age_right").copy())
-            self.age_left.append(tel.col("feedback_age_left").copy())
+            t = tel.col("t")
+            self.steps += len(t)
+            self.t_finite = self.t_finite and bool(np.all(np.isfinite(t)))
+            if self.t_finite:
+                self.interval.add(
+                    np.diff(np.concatenate([[self.t_last], t]) if math.isfinite(self.t_last) else t) * 1e6
+                )
+            self.t_last = float(t[-1])
+            self.lateness.add(tel.col("wake_lateness") * 1e6)
+            self.duration.add(tel.col("step_duration") * 1e6)
+            self.age_right.add(tel.col("feedback_age_right"))
+            self.age_left.add(tel.col("feedback_age_left"))
             ref = np.stack([tel.col("x_d"), tel.col("y_d")], axis=1)
             _accumulate(self.odo, np.hypot(ref[:, 0] - tel.col("x_odo"), ref[:, 1] - tel.col("y_odo")))
             self._ref.append(ref)
@@ -310,7 +324,7 @@ def cmd_info(args: argparse.Namespace) -> int:
         _print_full(full, duration)
     switches = [e for e in info.events if e[1] == "switch"]
     print(f"switching events: {len(switches)}")
-    if full is not None and full.t:
+    if full is not None and full.steps:
         acc, which = (full.true, "true pose") if full.truth_rows == info.steps else (full.odo, "odometry")
         if acc[2]:
             print(f"tracking error |h~| ({which}): RMS {np.sqrt(acc[0] / acc[2]):.4e} m, peak {acc[1]:.4e} m")
@@ -333,29 +347,25 @@ def cmd_info(args: argparse.Namespace) -> int:
 def _print_full(full: _Full, duration: float) -> None:
     if full.frames and duration > 0:
         print(f"bus load (logged frames, 1 Mbit/s, no stuffing): {100.0 * full.bits / (duration * 1e6):.1f} %")
-    t = np.concatenate(full.t) if full.t else np.zeros(0)
-    period = float(np.median(np.diff(t))) if t.size > 1 and bool(np.all(np.isfinite(t))) else 0.0
+    # The period: the median tick interval (to 1 %); the skipped periods and late wakes counted against it from
+    # the same bins (exact but for intervals within 1 % of a half-period, latenesses within 2 % of the period).
+    period = full.interval.percentile(50.0) if full.steps > 1 and full.t_finite else 0.0
     if period > 0:
-        gaps = np.round(np.diff(t) / period) - 1
-        late = np.concatenate(full.lateness)
-        step_us = float(np.median(np.concatenate(full.duration))) * 1e6
         print(
-            f"deadline misses: {int(gaps[gaps > 0].sum())} skipped periods; wake lateness > 1 period "
-            f"{int(np.count_nonzero(late > period))}; step duration median {step_us:.1f} us"
+            f"deadline misses: {full.interval.steps_over(period)} skipped periods; wake lateness > 1 period "
+            f"{full.lateness.count_above(period)}; step duration median {full.duration.percentile(50.0):.1f} us"
         )
     print(feedback_age_line(full.age_right, full.age_left))
 
 
-def feedback_age_line(right: list[np.ndarray], left: list[np.ndarray]) -> str:
-    """``info --full``'s line on the age of the encoder estimates the steps used [us]: p50, p99 and max per wheel
-    over the steps that measured it (NaN: no bus, the offline simulator)."""
+def feedback_age_line(right: LogHistogram, left: LogHistogram) -> str:
+    """``info --full``'s line on the age of the encoder estimates the steps used [us]: p50, p99 (to 1 %, see
+    :mod:`wmr_rt.flightlog.stats`) and max (exact) per wheel over the steps that measured it (NaN: no bus, the
+    offline simulator)."""
     parts = []
-    for side, arrays in (("right", right), ("left", left)):
-        a = np.concatenate(arrays) if arrays else np.zeros(0)
-        a = a[np.isfinite(a)]
-        if a.size:
-            p50, p99 = np.percentile(a, [50.0, 99.0])
-            parts.append(f"{side} p50 {p50:.1f} p99 {p99:.1f} max {float(a.max()):.1f}")
+    for side, h in (("right", right), ("left", left)):
+        if h.n:
+            parts.append(f"{side} p50 {h.percentile(50.0):.1f} p99 {h.percentile(99.0):.1f} max {h.max:.1f}")
     if not parts:
         return "feedback age [us]: not measured (no bus)"
     return f"feedback age [us] (tick start less the encoder estimate's receive time): {'; '.join(parts)}"
