@@ -26,7 +26,6 @@ from hil.scenario import load_scenario
 from hil.simulator import SimResult, simulate
 from tests.rt_limits import (
     COMPLETED,
-    STALL_STOP,
     Limits,
     judge,
     judge_report,
@@ -356,24 +355,30 @@ def test_two_processes_over_slcan_on_a_pty(tmp_path: Path) -> None:
     lim = limits("tracking")
     summary_file = tmp_path / "emulator.json"
     args = ("--scenario", "paper-multi", "--slcan-pty", "--watchdog", str(lim.watchdog), "--summary", str(summary_file))
-    with spawned(*args, ready="SLCAN_PTY ") as (_, line):
-        cfg = robot_config_for(
-            load_scenario("paper-multi"),
-            bus=BusConfig(interface="slcan", channel=line.split()[1], bitrate=1_000_000, sleep_after_open=0.0),
-            loop=lim.loop_config(10.0),
-            drive=lim.drive_config(),
-        )
-        rep = run_robot(cfg, log=lambda m: None)
-    summary = json.loads(summary_file.read_text())
-    assert rep.loop is not None
+
+    def attempt() -> tuple[Any, dict[str, Any], str]:
+        """One run and what holds on every run, stopped by a stall or not; how it ended."""
+        with spawned(*args, ready="SLCAN_PTY ") as (_, line):
+            cfg = robot_config_for(
+                load_scenario("paper-multi"),
+                bus=BusConfig(interface="slcan", channel=line.split()[1], bitrate=1_000_000, sleep_after_open=0.0),
+                loop=lim.loop_config(10.0),
+                drive=lim.drive_config(),
+            )
+            rep = run_robot(cfg, log=lambda m: None)
+        summary = json.loads(summary_file.read_text())
+        assert rep.loop is not None
+        note = f"{rep.result}; {lim.describe()}"
+        ended = judge_report(lim, rep, summary["max_gap"])
+        assert [a["state"] for a in summary["axes"]] == ["IDLE", "IDLE"], note
+        assert summary["commands"][:3] == ["C", "S8", "O"]
+        ticks = rep.counters["ticks"]
+        assert all(a["frames_in"] >= ticks for a in summary["axes"]), (summary["axes"], ticks, note)
+        return rep, summary, ended
+
+    # A run a measured stall stopped is run again (at most STALL_RETRIES times): the one judged here completed.
+    rep, summary, _ = until_completed(attempt, lambda r: r[2], "the slcan-pty run")
     note = f"{rep.result}; {lim.describe()}"
-    ended = judge_report(lim, rep, summary["max_gap"])
-    assert [a["state"] for a in summary["axes"]] == ["IDLE", "IDLE"], note
-    assert summary["commands"][:3] == ["C", "S8", "O"]
-    ticks = rep.counters["ticks"]
-    assert all(a["frames_in"] >= ticks for a in summary["axes"]), (summary["axes"], ticks, note)
-    if ended == STALL_STOP:
-        return  # bounded: rt_limits.SESSION_STALL_STOPS fails a session whose runs stall more often
     # Feedback every 5 ms over slcan (see hil.emulator_main) and this machine's stalls: centimetre tracking, from
     # 1.1 m.
     assert rep.tracking_error < 0.03, (rep.tracking_error, note)

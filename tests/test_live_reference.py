@@ -263,38 +263,44 @@ def test_realtime_follows_a_sender_process_and_stops_under_control_when_it_quits
     """In real time against a sender process over UDP (50 Hz for 2 s, a malformed datagram every tenth): the robot
     drives while the stream lasts, then the stale stream brings it to rest; the run itself goes on to its end."""
     from hil.hil_run import run_realtime
-    from tests.rt_limits import STALL_STOP, limits
+    from tests.rt_limits import limits, until_completed
     from tests.test_hil import judge_hil
 
     lim = limits("tracking")
     h = 0.001
-    sender: list[subprocess.Popen[str]] = []
 
-    def log(line: str) -> None:
-        if line.startswith("live reference: listening on udp "):
-            port = line.split("udp ", 1)[1].split(maxsplit=1)[0].rsplit(":", 1)[1]
-            sender.append(
-                subprocess.Popen([sys.executable, "-c", SENDER, port, "2.0"], stdout=subprocess.PIPE, text=True)
-            )
+    def attempt() -> tuple[Any, str]:
+        """One run against a fresh sender and what holds on every run, stopped by a stall or not; how it ended."""
+        sender: list[subprocess.Popen[str]] = []
 
-    res = run_realtime(
-        _live_scenario(timeout=0.3, max_accel=0.5),  # type: ignore[arg-type]
-        duration=5.0,
-        stale_periods=lim.periods(h),
-        watchdog_timeout=lim.watchdog,
-        max_consecutive_overruns=lim.periods(h),
-        timeouts=lim.timeouts(),
-        log=log,
-    )
-    assert sender, "the session never said where it listens"
-    out, _ = sender[0].communicate(timeout=60)
-    sent = int(out)
-    ended = judge_hil(lim, res)
+        def log(line: str) -> None:
+            if line.startswith("live reference: listening on udp "):
+                port = line.split("udp ", 1)[1].split(maxsplit=1)[0].rsplit(":", 1)[1]
+                sender.append(
+                    subprocess.Popen([sys.executable, "-c", SENDER, port, "2.0"], stdout=subprocess.PIPE, text=True)
+                )
+
+        res = run_realtime(
+            _live_scenario(timeout=0.3, max_accel=0.5),  # type: ignore[arg-type]
+            duration=5.0,
+            stale_periods=lim.periods(h),
+            watchdog_timeout=lim.watchdog,
+            max_consecutive_overruns=lim.periods(h),
+            timeouts=lim.timeouts(),
+            log=log,
+        )
+        assert sender, "the session never said where it listens"
+        out, _ = sender[0].communicate(timeout=60)
+        sent = int(out)
+        ended = judge_hil(lim, res)
+        c = res.counters
+        # Everything the sender sent before the loop ended was taken or counted (UDP on loopback loses nothing).
+        assert 0 < c["reference_packets"] <= sent and c["reference_bad_packets"] >= c["reference_packets"] // 10 - 1
+        return res, ended
+
+    # A run a measured stall stopped is run again (at most STALL_RETRIES times): the one judged here completed.
+    res, _ = until_completed(attempt, lambda r: r[1], "the live-reference real-time run")
     c = res.counters
-    # Everything the sender sent before the loop ended was taken or counted (UDP on loopback loses nothing here).
-    assert 0 < c["reference_packets"] <= sent and c["reference_bad_packets"] >= c["reference_packets"] // 10 - 1
-    if ended == STALL_STOP:
-        return  # a measured stall of this machine stopped the loop: nothing more to judge
     t = res.sim.col("t")
     v = res.sim.col("v")
     assert c["reference_stale_stops"] == 1, c
