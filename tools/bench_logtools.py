@@ -1,15 +1,16 @@
-"""Benchmark: ``wmr-rt log`` on one flight log against the mcap package's plain iteration over the same file.
+"""Benchmark: ``wmr-rt log`` on flight logs against the mcap package's plain iteration over the same file.
 
 ``python -m tools.bench_logtools LOG.mcap [LOG2.mcap ...] [--tree DIR] [--repeat N]`` measures, per log: the time of
 ``mcap.reader.make_reader(f).iter_messages()`` consuming every message without decoding (the reference), then
-for ``log info`` (and ``--no-verify``), ``log frames --limit 4``, ``log frames --filter 0x1:0x1f --limit 100000``
-``log info --full``, ``log export --csv`` and ``log plot`` the wall time of the command as a child process, its ratio to the reference and the child's
-peak RSS (``resource.getrusage(RUSAGE_CHILDREN).ru_maxrss``, each command in its own short-lived parent so the figures
-do not mix); ``log --help`` gives the floor, the start of the ``wmr-rt`` command (the imports of every registered
-subcommand). ``--tree DIR`` runs the commands of another checkout (``python -m wmr_rt.cli`` with DIR as the working
-directory, so its ``wmr_rt`` is the one imported): the code before a change, copied aside. The best of
-``--repeat`` runs is kept for each figure. Given two or more logs (say a 20 s and a 160 s demo), it ends with each
-command's peak RSS per log side by side: memory flat in the file's size.
+for ``log info`` (and ``--no-verify``), ``log info --full``, ``log frames --limit 4``, ``log frames --filter
+0x1:0x1f --limit 100000``, ``log export --csv`` and ``log plot`` the wall time of the command as a child process,
+its ratio to the reference and the child's peak RSS (``resource.getrusage(RUSAGE_CHILDREN).ru_maxrss``, each
+command in its own short-lived parent so the figures do not mix); ``log --help`` gives the floor, the start of the
+``wmr-rt`` command (the imports of every registered subcommand). ``--tree DIR`` runs the commands of another
+checkout (``python -m wmr_rt.cli`` with DIR as the working directory, so its ``wmr_rt`` is the one imported): the
+code before a change, copied aside. The best of ``--repeat`` runs is kept for each figure. Given two or more logs
+(say a 20 s and a 160 s demo), it ends with each command's peak RSS per log side by side: memory flat in the
+file's size.
 """
 
 from __future__ import annotations
