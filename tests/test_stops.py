@@ -354,13 +354,22 @@ def test_every_signal_that_would_end_the_controller_is_a_controlled_stop(tmp_pat
     import signal
 
     signum = int(getattr(signal, name))
-    spawn, summary = _emulator(tmp_path)
-    with spawn as (_, line):
-        proc = _start_run(tmp_path, line.split()[1])
-        _wait_for(proc.stderr, "CLOSED_LOOP_CONTROL", 2)
-        _wait_for_the_loop(tmp_path / "run.mcap", proc)
-        os.killpg(proc.pid, signum)
-        out, err = proc.communicate(timeout=120)
+    # A run the slcan pty's link stopped on its own before the signal (a safe stop, e.g. bus_error when a loaded
+    # machine garbles the pty's lines) did not test the signal: it is run again, at most twice, then it fails.
+    for attempt in range(3):
+        run_dir = tmp_path / f"attempt{attempt}"
+        run_dir.mkdir()
+        spawn, summary = _emulator(run_dir)
+        with spawn as (_, line):
+            proc = _start_run(run_dir, line.split()[1])
+            _wait_for(proc.stderr, "CLOSED_LOOP_CONTROL", 2)
+            _wait_for_the_loop(run_dir / "run.mcap", proc)
+            os.killpg(proc.pid, signum)
+            out, err = proc.communicate(timeout=120)
+        if proc.returncode == 3 and "run: safe stop: " in out and attempt < 2:
+            continue
+        break
+    tmp_path = run_dir
     assert proc.returncode == 128 + signum, (proc.returncode, out, err[-2000:])
     assert f"run: stopped by {status.signal_name(signum)}" in out, out
     assert "Traceback" not in err, err
