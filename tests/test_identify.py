@@ -58,15 +58,20 @@ def test_truncated_log_identifies_from_what_is_intact(
 def test_a_damaged_chunk_is_skipped_and_said(
     ideal_log: tuple[Path, tuple[float, float, float]], tmp_path: Path
 ) -> None:
+    # Several places: where a chunk is lost decides how much of a filter transient a fit that ran on across the gap
+    # would take in (CI once hit a place where it was 0.1 % on m); the filter restarts after the gap, so none does.
     path, truth = ideal_log
-    data = bytearray(path.read_bytes())
-    mid = len(data) // 3
-    data[mid : mid + 64] = bytes(64)  # inside a chunk: its CRC or decompression fails
-    bad = tmp_path / "damaged.mcap"
-    bad.write_bytes(bytes(data))
-    r = identify_log(bad)
-    assert r.damaged_chunks or r.log_problem
-    assert np.allclose(r.theta, truth, rtol=1e-3)
+    original = path.read_bytes()
+    for i, frac in enumerate((0.2, 0.33, 0.5, 0.71)):
+        data = bytearray(original)
+        at = int(len(data) * frac)
+        data[at : at + 64] = bytes(64)  # inside a chunk: its CRC or decompression fails
+        bad = tmp_path / f"damaged{i}.mcap"
+        bad.write_bytes(bytes(data))
+        r = identify_log(bad)
+        assert r.damaged_chunks or r.log_problem, frac
+        assert r.steps < 20_001, frac
+        assert np.allclose(r.theta, truth, rtol=1e-3), (frac, r.theta)
 
 
 def test_cli_json_and_excluded_window(

@@ -187,10 +187,18 @@ class _Accumulator:
         return math.sqrt(max(rss, 0.0) / max(self.n // 2, 1))
 
 
-def _rows(f: IdentificationFilter, tel: np.ndarray, usable: np.ndarray, prev: list[float], inv_b: float) -> np.ndarray:
+def _rows(
+    f: IdentificationFilter,
+    tel: np.ndarray,
+    usable: np.ndarray,
+    restart: np.ndarray,
+    prev: list[float],
+    inv_b: float,
+) -> np.ndarray:
     """The filter run over a batch's steps (v, omega, tau_v, tau_omega columns of ``tel``); the rows of the usable
-    steps, two per step ([y11, 0, y13 | tau_v_f], [0, y22, y23 | tau_w_f] / b). ``prev`` carries the torque applied
-    over the last period and whether the filter runs, across batches."""
+    steps, two per step ([y11, 0, y13 | tau_v_f], [0, y22, y23 | tau_w_f] / b). A step with ``restart`` set follows a
+    gap in time (steps missing from the file, a damaged chunk): the filter starts again there, as after an excluded
+    step. ``prev`` carries the torque applied over the last period and whether the filter runs, across batches."""
     n = tel.shape[0]
     out = np.empty((2 * n, 4))
     k = 0
@@ -200,8 +208,12 @@ def _rows(f: IdentificationFilter, tel: np.ndarray, usable: np.ndarray, prev: li
     tv_col = tel[:, 2].tolist()
     tw_col = tel[:, 3].tolist()
     ok_col = usable.tolist()
+    restart_col = restart.tolist()
     tv_prev, tw_prev, running = prev
     for i in range(n):
+        if restart_col[i] and running:
+            f.reset()
+            running = 0.0
         if not ok_col[i]:
             if running:
                 f.reset()
@@ -261,6 +273,7 @@ def identify_log(
         steps = 0
         usable_n = 0
         prev = [0.0, 0.0, 0.0]
+        t_last = math.nan  # the last step's t, across batches: a jump of more than 1.5 periods is a gap
         t_lo, t_hi = math.inf, -math.inf
         pending: list[np.ndarray] = []
         block_start = math.nan
@@ -302,7 +315,9 @@ def identify_log(
             if ok.any():
                 t_lo = min(t_lo, float(t[ok][0]))
                 t_hi = max(t_hi, float(t[ok][-1]))
-            rows = _rows(f, tel[:, 1:5], ok, prev, inv_b)
+            restart = np.diff(t, prepend=t_last if math.isfinite(t_last) else t[0]) > 1.5 * s.period
+            t_last = float(t[-1])
+            rows = _rows(f, tel[:, 1:5], ok, restart, prev, inv_b)
             # Blocks of ``block`` seconds of steps for the sandwich (a chunk holds about a second).
             if not math.isfinite(block_start):
                 block_start = float(t[0])
@@ -416,7 +431,7 @@ def reference_condition(
         tel[i, 0] = math.sqrt(sp2)
         tel[i, 1] = (out[2] * out[5] - out[3] * out[4]) / sp2 if sp2 > 1e-12 else 0.0
     f = IdentificationFilter(alpha, period)
-    rows = _rows(f, tel, np.ones(n, bool), [0.0, 0.0, 0.0], 1.0 / b)
+    rows = _rows(f, tel, np.ones(n, bool), np.zeros(n, bool), [0.0, 0.0, 0.0], 1.0 / b)
     a = rows[:, :3]
     colnorm = np.linalg.norm(a, axis=0)
     colnorm[colnorm == 0] = 1.0
