@@ -175,3 +175,24 @@ def test_excite_run_identifies_the_paper_robot(tmp_path: Path) -> None:
     run_lockstep(sc, duration=20.0, log_path=path)
     r = identify_log(path)
     assert not r.poor and np.allclose(r.theta, sc.theta_true, rtol=1e-3)
+
+
+def test_a_payload_step_gives_the_two_parameter_sets_when_asked_for_the_two_stretches(tmp_path: Path) -> None:
+    """+50 % payload (the plant's m, I, m_c d times 1.5) at t = 20 s of the excitation run: the stretch before gives
+    theta, the stretch after (from 22 s: the filter's transient over) 1.5 theta; the whole run gives neither, and its
+    standard errors say so (they are far larger than either stretch's)."""
+    from hil.faults import FaultSpec
+
+    sc = load_scenario("excite")
+    truth = np.array(true_theta(sc))
+    path = tmp_path / "payload.mcap"
+    run_lockstep(sc, duration=40.0, log_path=path, faults=[FaultSpec(kind="payload", start=20.0, factor=1.5)])
+    before = identify_log(path, t_end=20.0)
+    after = identify_log(path, t_start=22.0)
+    whole = identify_log(path)
+    for r, k in ((before, 1.0), (after, 1.5)):
+        rel = np.abs(np.array(r.theta) / (k * truth) - 1.0)
+        assert rel[0] < 0.05 and rel[1] < 0.05 and rel[2] < 0.10, (k, r.theta)
+        assert not r.poor and not r.unphysical
+    assert np.abs(np.array(whole.theta) / truth - 1.0).max() > 0.05
+    assert min(whole.stderr) > 100.0 * max(before.stderr + after.stderr)
