@@ -71,11 +71,12 @@ def parse_theta(args: argparse.Namespace) -> tuple[list[float], list[float] | No
         return th, None
     try:
         d = json.loads(args.from_json.read_text())
-        th = [float(x) for x in d["theta"]]
-        se = [float(x) for x in d["stderr"]]
+        # m, I, m_c d: the bank's three (a fit with --friction has the friction coefficients after them)
+        th = [float(x) for x in d["theta"][:3]]
+        se = [float(x) for x in d["stderr"][:3]]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ConfigError(f"--from {args.from_json}: not `wmr-rt identify --json` output ({exc})") from None
-    if not all(math.isfinite(x) for x in th) or d.get("poor") or d.get("unphysical"):
+    if len(th) != 3 or not all(math.isfinite(x) for x in th) or d.get("poor") or d.get("unphysical"):
         why = f"not excited: {d.get('poor')}; not physical: {d.get('unphysical')}"
         raise ConfigError(f"--from {args.from_json}: no usable theta ({why})")
     return th, se

@@ -196,3 +196,23 @@ def test_a_payload_step_gives_the_two_parameter_sets_when_asked_for_the_two_stre
         assert not r.poor and not r.unphysical
     assert np.abs(np.array(whole.theta) / truth - 1.0).max() > 0.05
     assert min(whole.stderr) > 100.0 * max(before.stderr + after.stderr)
+
+
+def test_friction_terms_on_a_frictionless_robot_fit_zero_and_leave_theta(
+    ideal_log: tuple[Path, tuple[float, float, float]], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--friction`` on the ideal plant (no friction): the four coefficients fit zero within a few standard errors
+    (and tiny), m, I, m_c d as without them; the report names seven parameters with their units."""
+    path, truth = ideal_log
+    r = identify_log(path, friction=True)
+    assert r.params == ["m", "I", "m_c d", "f_v,R", "f_v,L", "f_c,R", "f_c,L"]
+    assert len(r.theta) == len(r.stderr) == 7 and r.settings["friction"]
+    assert np.allclose(r.theta[:3], truth, rtol=1e-3)
+    fr = np.array(r.theta[3:])
+    assert np.all(np.abs(fr) < 1e-3) and np.all(np.abs(fr) <= 6.0 * np.array(r.stderr[3:]) + 1e-6)
+    assert not r.poor and not r.unphysical
+    assert main(["identify", str(path), "--friction"]) == 0
+    out = capsys.readouterr().out
+    assert "f_c,L" in out and "N m s/rad" in out
+    assert main(["identify", str(path), "--friction", "--coulomb-width", "0"]) == 2
+    assert "coulomb_width" in capsys.readouterr().err

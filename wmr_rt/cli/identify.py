@@ -9,7 +9,7 @@ import sys
 from typing import Any
 
 from wmr_rt.flightlog.reader import LogError
-from wmr_rt.law.identify import PARAMS, UNITS, Identification, identify_log
+from wmr_rt.law.identify import COULOMB_WIDTH, Identification, identify_log
 
 
 def register(subparsers: Any) -> None:
@@ -28,6 +28,17 @@ def register(subparsers: Any) -> None:
     p.add_argument("--to-t", type=float, default=math.inf, help="use the steps before this loop time [s]")
     p.add_argument(
         "--stale-periods", type=float, default=2.0, help="an encoder estimate older than this many periods is stale"
+    )
+    p.add_argument(
+        "--friction",
+        action="store_true",
+        help="per-wheel viscous and Coulomb friction too (theta gains f_v,R f_v,L f_c,R f_c,L; decision D80)",
+    )
+    p.add_argument(
+        "--coulomb-width",
+        type=float,
+        default=COULOMB_WIDTH,
+        help=f"the Coulomb term's tanh width [rad/s of the wheel] (default {COULOMB_WIDTH:g})",
     )
     p.set_defaults(func=run)
 
@@ -52,13 +63,13 @@ def render(r: Identification) -> list[str]:
         lines.extend(f"  {line}" for line in r.excitation_lines())
         lines.append(f"  regressor condition number {r.condition:.3g} (columns equilibrated)")
         return lines
-    for name, unit, th, se in zip(PARAMS, UNITS, r.theta, r.stderr, strict=True):
-        lines.append(f"  {name:<6} {th:12.5g} {unit:<7} +- {se:.3g}")
+    for name, unit, th, se in zip(r.params, r.units, r.theta, r.stderr, strict=True):
+        lines.append(f"  {name:<6} {th:12.5g} {unit:<9} +- {se:.3g}")
     lines.append(
         f"  regressor condition number {r.condition:.3g} (columns equilibrated; {r.condition_raw:.3g} in its units)"
     )
     lines.append(f"  residual RMS: tau_v_f {r.residual_rms_v:.3g} N, tau_omega_f {r.residual_rms_omega:.3g} N m")
-    lines.append("  theta for the bank: " + ",".join(f"{x:.6g}" for x in r.theta))
+    lines.append("  theta for the bank: " + ",".join(f"{x:.6g}" for x in r.theta[:3]))
     return lines
 
 
@@ -71,8 +82,10 @@ def run(args: argparse.Namespace) -> int:
             stale_periods=args.stale_periods,
             t_start=args.from_t,
             t_end=args.to_t,
+            friction=args.friction,
+            coulomb_width=args.coulomb_width,
         )
-    except (LogError, OSError) as exc:
+    except (LogError, OSError, ValueError) as exc:
         print(f"wmr-rt identify: {exc}", file=sys.stderr)
         return 2
     if args.json:

@@ -15,6 +15,16 @@ Excluded (and counted): steps whose status is not ok (faults, stops), steps whos
 Each excluded step resets the filter: it restarts exactly at the next usable step (its outputs start at zero with
 v_f at the first v, which is exact), so a stretch never carries a fault's transient into the fit.
 
+With ``friction=True`` (``--friction``; an extension of the paper's model, decision D80) each wheel i (R, L) also
+carries viscous and smoothed Coulomb friction, linear in four more parameters,
+
+    tau_f,i = f_v,i q'_i + f_c,i tanh(q'_i / w),   q'_R = (v + b omega) / r,   q'_L = (v - b omega) / r,
+
+which enter tau_bar = [tau_v, tau_omega] through tau_v = (tau_R + tau_L) / r and tau_omega = b (tau_R - tau_L) / r,
+filtered as the measured signals are: the tau_v row gains [q'_R, q'_L, s_R, s_L]_f / r and the tau_omega / b row
+[q'_R, -q'_L, s_R, -s_L]_f / r (s_i = tanh(q'_i / w), w = ``coulomb_width`` rad/s). theta is then
+[m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L].
+
 Memory is flat in the file's size: the log is read chunk by chunk (:meth:`LogFile.batches`), and the rows are
 compressed as they come (the triangular factor R of [A | b] by QR, 4x4) and per block of ``block`` seconds the normal
 equations (12 numbers) for the standard errors. ``numpy.linalg.lstsq`` solves R theta = Q^T b at the end.
@@ -38,13 +48,20 @@ import numpy as np
 
 from wmr_rt import status as st
 from wmr_rt.config.controller import controller_config_from_table, robot_geometry_from_table
-from wmr_rt.flightlog.reader import LogFile, check_readable
+from wmr_rt.flightlog.reader import LogError, LogFile, check_readable
 from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY
 from wmr_rt.law.adaptive import IdentificationFilter
 from wmr_rt.path.trajectory import Trajectory
 
 PARAMS = ("m", "I", "m_c d")
 UNITS = ("kg", "kg m^2", "kg m")
+#: With the friction terms (``friction=True``): per-wheel viscous [N m s/rad] and Coulomb [N m] coefficients.
+FRICTION_PARAMS = ("f_v,R", "f_v,L", "f_c,R", "f_c,L")
+FRICTION_UNITS = ("N m s/rad", "N m s/rad", "N m", "N m")
+#: The Coulomb term's tanh width w [rad/s of the wheel] (a modelling choice, D80): below it the term is linear.
+COULOMB_WIDTH = 0.5
+#: A friction coefficient this close to zero [N m or N m s/rad] is zero, whatever its sign (far below any motor's).
+FRICTION_ZERO = 1e-3
 #: The least RMS of a regressor column for its parameter to count as excited: alpha (v - v_f) [m/s^2],
 #: alpha (omega - omega_f) [rad/s^2], and the larger of (omega^2)_f, (omega v)_f [rad^2/s^2, m rad/s^2].
 MIN_EXCITATION = 1e-3
@@ -53,6 +70,10 @@ ADVICE = {
     "m": "accelerate and brake more (vary v)",
     "I": "turn more (vary omega)",
     "m_c d": "turn while driving (omega^2 and omega v)",
+    "f_v,R": "drive at several speeds",
+    "f_v,L": "drive at several speeds",
+    "f_c,R": "drive both ways, slow and fast",
+    "f_c,L": "drive both ways, slow and fast",
 }
 
 
@@ -73,7 +94,7 @@ class Identification:
     """The result of :func:`identify_log`."""
 
     path: str
-    theta: list[float]  # m [kg], I [kg m^2], m_c d [kg m]
+    theta: list[float]  # m [kg], I [kg m^2], m_c d [kg m]; then FRICTION_PARAMS with ``friction``
     stderr: list[float]  # block sandwich (time-correlated rows)
     stderr_iid: list[float]  # s^2 (A^T A)^-1, for comparison
     condition: float  # of the column-equilibrated regressor
@@ -91,6 +112,8 @@ class Identification:
     poor: list[str] = field(default_factory=list)  # parameters the run does not excite
     unphysical: list[str] = field(default_factory=list)  # m <= 0, I <= 0: the model misses an effect
     t_range: tuple[float, float] = (math.nan, math.nan)
+    params: list[str] = field(default_factory=lambda: list(PARAMS))
+    units: list[str] = field(default_factory=lambda: list(UNITS))
 
     @property
     def usable_fraction(self) -> float:
@@ -99,8 +122,6 @@ class Identification:
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d["usable_fraction"] = self.usable_fraction
-        d["params"] = list(PARAMS)
-        d["units"] = list(UNITS)
         return d
 
     def excitation_lines(self) -> list[str]:
@@ -108,8 +129,8 @@ class Identification:
         lines = [f"the run does not excite {p}: {ADVICE[p]}" for p in self.poor]
         if self.unphysical:
             lines.append(
-                f"the fit is not a robot ({', '.join(self.unphysical)} <= 0): the run holds an effect the model"
-                " (7)-(11) has not (friction, slip, torque limits): do not build a bank on it"
+                f"the fit is not a robot ({', '.join(self.unphysical)} < 0): the run holds an effect the model"
+                " has not (friction: try --friction; slip, torque limits): do not build a bank on it"
             )
         return lines
 
@@ -157,34 +178,73 @@ def law_settings(metadata: dict[str, dict[str, str]], alpha: float | None, perio
 class _Accumulator:
     """Rows compressed as they come: R of [A | y] (QR), and per block A_b^T A_b, A_b^T y_b for the sandwich."""
 
-    def __init__(self) -> None:
-        self.R = np.zeros((0, 4))
+    def __init__(self, p: int = 3) -> None:
+        self.p = p
+        self.R = np.zeros((0, p + 1))
         self.n = 0
         self.blocks: list[tuple[np.ndarray, np.ndarray]] = []
         # Per equation (0: tau_v rows, 1: tau_omega rows): A^T A, A^T y, y^T y, for its residual RMS.
-        self.eq = [(np.zeros((3, 3)), np.zeros(3), np.zeros(1)) for _ in range(2)]
+        self.eq = [(np.zeros((p, p)), np.zeros(p), np.zeros(1)) for _ in range(2)]
 
     def add(self, rows: np.ndarray) -> None:
-        """Rows [a1, a2, a3, y] of one block (any count)."""
+        """Rows [a_1 .. a_p, y] of one block (any count)."""
         if rows.shape[0] == 0:
             return
+        p = self.p
         self.n += rows.shape[0]
         r_factor: np.ndarray = np.linalg.qr(np.vstack([self.R, rows]), mode="r")  # type: ignore[assignment]
         self.R = r_factor
-        a = rows[:, :3]
-        self.blocks.append((a.T @ a, a.T @ rows[:, 3]))
+        a = rows[:, :p]
+        self.blocks.append((a.T @ a, a.T @ rows[:, p]))
         for j in range(2):
             part = rows[j::2]
             ata, aty, yy = self.eq[j]
-            ata += part[:, :3].T @ part[:, :3]
-            aty += part[:, :3].T @ part[:, 3]
-            yy += part[:, 3] @ part[:, 3]
+            ata += part[:, :p].T @ part[:, :p]
+            aty += part[:, :p].T @ part[:, p]
+            yy += part[:, p] @ part[:, p]
 
     def rms(self, j: int, theta: np.ndarray) -> float:
         """Residual RMS of equation ``j`` at ``theta``."""
         ata, aty, yy = self.eq[j]
         rss = float(yy[0] - 2.0 * aty @ theta + theta @ ata @ theta)
         return math.sqrt(max(rss, 0.0) / max(self.n // 2, 1))
+
+
+class _FrictionFilter:
+    """The friction basis [q'_R, q'_L, tanh(q'_R / w), tanh(q'_L / w)] through alpha/(s + alpha), discretised as the
+    law's filter treats measured signals (first-order hold, :class:`IdentificationFilter`'s weights), and the rows'
+    friction columns (the module's docstring)."""
+
+    def __init__(self, f: IdentificationFilter, r: float, b: float, width: float) -> None:
+        self.f = f
+        self.r = r
+        self.b = b
+        self.inv_w = 1.0 / width
+        self.x_f = [0.0] * 4
+        self.x_prev = [0.0] * 4
+
+    def update(self, v: float, w: float, started: bool) -> None:
+        """Advance with the measured v, omega (``started``: the law's filter ran before this step)."""
+        qr = (v + self.b * w) / self.r
+        ql = (v - self.b * w) / self.r
+        x = (qr, ql, math.tanh(qr * self.inv_w), math.tanh(ql * self.inv_w))
+        f = self.f
+        for j in range(4):
+            self.x_f[j] = f.beta * self.x_f[j] + f.c_prev * self.x_prev[j] + f.c_now * x[j] if started else 0.0
+            self.x_prev[j] = x[j]
+
+    def write(self, out: np.ndarray, k: int) -> None:
+        """The friction columns of rows k (tau_v) and k + 1 (tau_omega / b), from column 3 on."""
+        inv_r = 1.0 / self.r
+        xf = self.x_f
+        out[k, 3] = xf[0] * inv_r
+        out[k, 4] = xf[1] * inv_r
+        out[k, 5] = xf[2] * inv_r
+        out[k, 6] = xf[3] * inv_r
+        out[k + 1, 3] = xf[0] * inv_r
+        out[k + 1, 4] = -xf[1] * inv_r
+        out[k + 1, 5] = xf[2] * inv_r
+        out[k + 1, 6] = -xf[3] * inv_r
 
 
 def _rows(
@@ -194,13 +254,16 @@ def _rows(
     restart: np.ndarray,
     prev: list[float],
     inv_b: float,
+    fric: _FrictionFilter | None = None,
 ) -> np.ndarray:
     """The filter run over a batch's steps (v, omega, tau_v, tau_omega columns of ``tel``); the rows of the usable
     steps, two per step ([y11, 0, y13 | tau_v_f], [0, y22, y23 | tau_w_f] / b). A step with ``restart`` set follows a
     gap in time (steps missing from the file, a damaged chunk): the filter starts again there, as after an excluded
-    step. ``prev`` carries the torque applied over the last period and whether the filter runs, across batches."""
+    step. ``prev`` carries the torque applied over the last period and whether the filter runs, across batches.
+    With ``fric``, its four friction columns sit between Y1's and the torque's: rows [Y1 | friction | tau_bar_f]."""
     n = tel.shape[0]
-    out = np.empty((2 * n, 4))
+    last = 3 if fric is None else 7  # the torque's column
+    out = np.empty((2 * n, last + 1))
     k = 0
     update = f.update
     v_col = tel[:, 0].tolist()
@@ -222,15 +285,19 @@ def _rows(
             tw_prev = tw_col[i]
             continue
         update(v_col[i], w_col[i], tv_prev, tw_prev)
+        if fric is not None:
+            fric.update(v_col[i], w_col[i], bool(running))
         if running:  # the first step of a stretch only starts the filter: its rows are zero
             out[k, 0] = f.y11
             out[k, 1] = 0.0
             out[k, 2] = f.y13
-            out[k, 3] = f.tau_v_f
+            out[k, last] = f.tau_v_f
             out[k + 1, 0] = 0.0
             out[k + 1, 1] = f.y22 * inv_b
             out[k + 1, 2] = f.y23 * inv_b
-            out[k + 1, 3] = f.tau_w_f * inv_b
+            out[k + 1, last] = f.tau_w_f * inv_b
+            if fric is not None:
+                fric.write(out, k)
             k += 2
         running = 1.0
         tv_prev = tv_col[i]
@@ -261,14 +328,20 @@ def identify_log(
     t_start: float = -math.inf,
     t_end: float = math.inf,
     poor_rel: float = 0.2,
+    friction: bool = False,
+    coulomb_width: float = COULOMB_WIDTH,
 ) -> Identification:
-    """Identify theta from the flight log at ``path`` (the steps with ``t_start <= t < t_end``); see the module."""
+    """Identify theta from the flight log at ``path`` (the steps with ``t_start <= t < t_end``); see the module.
+    ``friction``: the per-wheel friction terms too (needs r and b from the log's configuration)."""
+    if not coulomb_width > 0.0:
+        raise ValueError(f"coulomb_width: must be > 0 rad/s, got {coulomb_width!r}")
     with LogFile(path) as log:
         # An unfinished file's metadata is met as it is walked: the settings are read at the first telemetry.
         s = law_settings(log.metadata, alpha, period)
         inv_b = 1.0
         f: IdentificationFilter | None = None
-        acc = _Accumulator()
+        fric: _FrictionFilter | None = None
+        acc = _Accumulator(7 if friction else 3)
         excluded = {"status": 0, "stale_feedback": 0, "saturation": 0, "outside_window": 0, "nonfinite": 0}
         steps = 0
         usable_n = 0
@@ -288,6 +361,13 @@ def identify_log(
                     h = float(np.median(dt)) if dt.size else 1e-3
                     s.period = h
                 f = IdentificationFilter(s.alpha, h)
+                if friction:
+                    if s.r is None or s.b is None:
+                        raise LogError(
+                            f"{path}: friction terms need the wheel radius r and half-track b, and the log's"
+                            " configuration has no [robot] table"
+                        )
+                    fric = _FrictionFilter(f, s.r, s.b, coulomb_width)
             steps += t.size
             ok = np.ones(t.size, bool)
             bad_status = tel[:, 7] != st.OK
@@ -317,7 +397,7 @@ def identify_log(
                 t_hi = max(t_hi, float(t[ok][-1]))
             restart = np.diff(t, prepend=t_last if math.isfinite(t_last) else t[0]) > 1.5 * s.period
             t_last = float(t[-1])
-            rows = _rows(f, tel[:, 1:5], ok, restart, prev, inv_b)
+            rows = _rows(f, tel[:, 1:5], ok, restart, prev, inv_b, fric)
             # Blocks of ``block`` seconds of steps for the sandwich (a chunk holds about a second).
             if not math.isfinite(block_start):
                 block_start = float(t[0])
@@ -329,7 +409,7 @@ def identify_log(
         if pending:
             acc.add(np.vstack(pending))
         check_readable(log, log.summary_counts() or {TOPIC_TELEMETRY: steps})
-        return _solve(acc, log, s, steps, usable_n, excluded, (t_lo, t_hi), poor_rel, str(path))
+        return _solve(acc, log, s, steps, usable_n, excluded, (t_lo, t_hi), poor_rel, str(path), coulomb_width)
 
 
 def _solve(
@@ -342,8 +422,12 @@ def _solve(
     t_range: tuple[float, float],
     poor_rel: float,
     path: str,
+    coulomb_width: float,
 ) -> Identification:
-    nan3 = [math.nan] * 3
+    p = acc.p
+    params = list(PARAMS) + (list(FRICTION_PARAMS) if p > 3 else [])
+    units = list(UNITS) + (list(FRICTION_UNITS) if p > 3 else [])
+    nan_p = [math.nan] * p
     if s.kind == "velocity":
         source = "the drives' reported torques (Get_Torques Torque_Target, kind = velocity)"
     else:
@@ -354,20 +438,31 @@ def _solve(
         usable=usable,
         excluded=excluded,
         torque_source=source,
-        settings={"alpha": s.alpha, "period": s.period, "r": s.r, "b": s.b, "kind": s.kind, "from": s.source},
+        settings={
+            "alpha": s.alpha,
+            "period": s.period,
+            "r": s.r,
+            "b": s.b,
+            "kind": s.kind,
+            "from": s.source,
+            "friction": p > 3,
+            "coulomb_width": coulomb_width if p > 3 else None,
+        },
         log_finished=log.finished,
         log_problem=log.problem,
         damaged_chunks=[(float(a), float(b), w) for a, b, w in log.damaged],
         t_range=t_range,
+        params=params,
+        units=units,
     )
     R = acc.R
-    if acc.n < 8 or R.shape[0] < 4:
+    if acc.n < 2 * p + 2 or R.shape[0] < p + 1:
         return Identification(
-            theta=nan3, stderr=nan3, stderr_iid=nan3, condition=math.inf, condition_raw=math.inf,
-            residual_rms_v=math.nan, residual_rms_omega=math.nan, poor=list(PARAMS), **base,
+            theta=nan_p, stderr=nan_p, stderr_iid=nan_p, condition=math.inf, condition_raw=math.inf,
+            residual_rms_v=math.nan, residual_rms_omega=math.nan, poor=params, **base,
         )  # fmt: skip
-    Ra = R[:3, :3]
-    rhs = R[:3, 3]
+    Ra = R[:p, :p]
+    rhs = R[:p, p]
     theta, _, _, sv = np.linalg.lstsq(Ra, rhs, rcond=None)
     cond_raw = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
     colnorm = np.linalg.norm(Ra, axis=0)
@@ -378,12 +473,12 @@ def _solve(
     try:
         inv = np.linalg.inv(AtA)
     except np.linalg.LinAlgError:
-        inv = np.full((3, 3), math.inf)
-    rss = float(R[3, 3] ** 2) if R.shape[0] > 3 else 0.0
-    dof = max(acc.n - 3, 1)
+        inv = np.full((p, p), math.inf)
+    rss = float(R[p, p] ** 2) if R.shape[0] > p else 0.0
+    dof = max(acc.n - p, 1)
     s2 = rss / dof
     se_iid = np.sqrt(np.abs(np.diag(inv)) * s2)
-    meat = np.zeros((3, 3))
+    meat = np.zeros((p, p))
     for ata, aty in acc.blocks:
         g = aty - ata @ theta
         meat += np.outer(g, g)
@@ -393,13 +488,21 @@ def _solve(
     b = s.b or 1.0
     # Not excited: its standard error above ``poor_rel`` of its value, or its regressor column's RMS below
     # :data:`MIN_EXCITATION` (a noise-free run would fit an unexcited parameter with a tiny standard error).
-    col_rms = colnorm / math.sqrt(max(acc.n // 2, 1)) * np.array([1.0, b, b])  # in the regressor's own units
+    scale = np.ones(p)
+    scale[1:3] = b
+    col_rms = colnorm / math.sqrt(max(acc.n // 2, 1)) * scale  # in the regressor's own units
+    # A friction coefficient is poorly excited only by its column: a small one (a good bearing) is no failure.
     poor = [
-        p
-        for p, th, e, c in zip(PARAMS, theta, se, col_rms, strict=True)
-        if not (abs(e) < poor_rel * abs(th)) or c < MIN_EXCITATION
+        name
+        for i, (name, th, e, c) in enumerate(zip(params, theta, se, col_rms, strict=True))
+        if (i < 3 and not (abs(e) < poor_rel * abs(th))) or c < MIN_EXCITATION
     ]
-    unphysical = [p for p, th in zip(PARAMS[:2], theta[:2], strict=True) if not th > 0.0]
+    # m and I must be positive, and a friction coefficient must not be negative beyond 3 standard errors (and
+    # beyond FRICTION_ZERO: a noise-free run's standard errors are tiny).
+    unphysical = [name for name, th in zip(params[:2], theta[:2], strict=True) if not th > 0.0]
+    unphysical += [
+        name for name, th, e in zip(params[3:], theta[3:], se[3:], strict=True) if th < -3.0 * e - FRICTION_ZERO
+    ]
     return Identification(
         unphysical=unphysical,
         theta=[float(x) for x in theta],
