@@ -1,0 +1,202 @@
+"""CANopen CiA 402 (drives and motion control) for the robot's hot path: the state machine's words and the PDOs
+(issue 29 item 2, its allocation-free part; bring-up over SDO and NMT is the ``canopen`` package's).
+
+The device profile (CiA 402, IEC 61800-7-201), as the ``canopen`` package's ``State402`` also tables it:
+
+- **statusword** 0x6041 names the state by its low bits (mask, value): not ready to switch on (0x4F, 0x00), switch
+  on disabled (0x4F, 0x40), ready to switch on (0x6F, 0x21), switched on (0x6F, 0x23), operation enabled (0x6F,
+  0x27), quick stop active (0x6F, 0x07), fault reaction active (0x4F, 0x0F), fault (0x4F, 0x08);
+- **controlword** 0x6040 commands a transition: shutdown 0x06 (2, 6, 8), switch on 0x07 (3), enable operation
+  0x0F (4, 16), disable voltage 0x00 (7, 9, 10, 12), quick stop 0x02 (11: bit 2 low), fault reset 0x80 (15: bit 7's
+  rising edge);
+- **modes of operation** 0x6060 (int8): cyclic synchronous torque (CST) 10, velocity (CSV) 9, position (CSP) 8;
+- CST's **target torque** 0x6071 (int16) and **torque actual** 0x6077 are in per mille of the **rated torque**
+  0x6076 (uint32, mN m); CSV's **target velocity** 0x60FF and **velocity actual** 0x606C (int32) and **position
+  actual** 0x6064 (int32) are in the drive's units (increments and increments/s unless the factor group says
+  otherwise: :class:`Units` converts).
+
+PDOs are fixed layouts of mapped objects (:class:`PdoLayout`): packed and unpacked with precompiled structs into
+preallocated buffers, nothing allocated per frame but the floats the caller reads.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from enum import IntEnum
+
+# Object dictionary indices (CiA 402 and CiA 301).
+CONTROLWORD = 0x6040
+STATUSWORD = 0x6041
+QUICK_STOP_OPTION = 0x605A
+MODES_OF_OPERATION = 0x6060
+MODES_DISPLAY = 0x6061
+POSITION_ACTUAL = 0x6064
+VELOCITY_ACTUAL = 0x606C
+TARGET_TORQUE = 0x6071
+RATED_TORQUE = 0x6076
+TORQUE_ACTUAL = 0x6077
+TARGET_VELOCITY = 0x60FF
+ERROR_CODE = 0x603F
+
+# CiA 301 COB-ID bases (the predefined connection set).
+NMT = 0x000
+SYNC = 0x080
+EMCY = 0x080  # + node id
+TPDO1, RPDO1, TPDO2, RPDO2 = 0x180, 0x200, 0x280, 0x300  # + node id
+HEARTBEAT = 0x700  # + node id
+
+
+class State(IntEnum):
+    """The CiA 402 power state machine's states."""
+
+    NOT_READY_TO_SWITCH_ON = 0
+    SWITCH_ON_DISABLED = 1
+    READY_TO_SWITCH_ON = 2
+    SWITCHED_ON = 3
+    OPERATION_ENABLED = 4
+    QUICK_STOP_ACTIVE = 5
+    FAULT_REACTION_ACTIVE = 6
+    FAULT = 7
+    UNKNOWN = 8  # a statusword no state's pattern matches
+
+
+class Mode(IntEnum):
+    """Modes of operation (0x6060) this project drives."""
+
+    CSP = 8
+    CSV = 9
+    CST = 10
+
+
+class Command(IntEnum):
+    """Controlword commands (bits 0-3 and 7)."""
+
+    DISABLE_VOLTAGE = 0x00
+    QUICK_STOP = 0x02
+    SHUTDOWN = 0x06
+    SWITCH_ON = 0x07
+    ENABLE_OPERATION = 0x0F
+    FAULT_RESET = 0x80
+
+
+#: (mask, value) of each state's statusword pattern, tested in this order.
+STATUS_PATTERNS: tuple[tuple[int, int, State], ...] = (
+    (0x4F, 0x00, State.NOT_READY_TO_SWITCH_ON),
+    (0x4F, 0x40, State.SWITCH_ON_DISABLED),
+    (0x6F, 0x21, State.READY_TO_SWITCH_ON),
+    (0x6F, 0x23, State.SWITCHED_ON),
+    (0x6F, 0x27, State.OPERATION_ENABLED),
+    (0x6F, 0x07, State.QUICK_STOP_ACTIVE),
+    (0x4F, 0x0F, State.FAULT_REACTION_ACTIVE),
+    (0x4F, 0x08, State.FAULT),
+)
+
+#: The controlword that takes each state one step toward OPERATION ENABLED (the bring-up path; FAULT first needs
+#: its reset edge: :func:`enable_step` sends 0x00 then 0x80).
+_TOWARD_ENABLED = {
+    State.NOT_READY_TO_SWITCH_ON: Command.DISABLE_VOLTAGE,  # transition 1 is the drive's own
+    State.SWITCH_ON_DISABLED: Command.SHUTDOWN,  # 2
+    State.READY_TO_SWITCH_ON: Command.SWITCH_ON,  # 3
+    State.SWITCHED_ON: Command.ENABLE_OPERATION,  # 4
+    State.OPERATION_ENABLED: Command.ENABLE_OPERATION,  # stay
+    State.QUICK_STOP_ACTIVE: Command.DISABLE_VOLTAGE,  # 12: through SWITCH ON DISABLED, as a fresh start
+    State.FAULT_REACTION_ACTIVE: Command.DISABLE_VOLTAGE,  # 14 is the drive's own
+    State.FAULT: Command.FAULT_RESET,  # 15 (on the rising edge)
+    State.UNKNOWN: Command.DISABLE_VOLTAGE,
+}
+
+
+def decode_state(statusword: int) -> State:
+    """The state a statusword shows (:data:`STATUS_PATTERNS`)."""
+    for mask, value, state in STATUS_PATTERNS:
+        if statusword & mask == value:
+            return state
+    return State.UNKNOWN
+
+
+def enable_step(statusword: int, last_controlword: int) -> int:
+    """The controlword for the next step of bring-up to OPERATION ENABLED from the state ``statusword`` shows.
+    In FAULT, a fault reset is a rising edge of bit 7: after a controlword with bit 7 set, 0x00 comes first."""
+    state = decode_state(statusword)
+    if state is State.FAULT and last_controlword & 0x80:
+        return int(Command.DISABLE_VOLTAGE)
+    return int(_TOWARD_ENABLED[state])
+
+
+#: The struct character of each CANopen basic type a PDO maps.
+TYPE_CHARS = {"int8": "b", "uint8": "B", "int16": "h", "uint16": "H", "int32": "i", "uint32": "I", "real32": "f"}
+
+
+@dataclass(frozen=True)
+class Mapped:
+    """One object mapped into a PDO: its index, sub-index and CANopen type."""
+
+    index: int
+    subindex: int
+    type: str
+
+    def __post_init__(self) -> None:
+        if self.type not in TYPE_CHARS:
+            raise ValueError(f"0x{self.index:04X}sub{self.subindex}: unknown PDO type {self.type!r}")
+
+
+class PdoLayout:
+    """A PDO's mapping (CiA 301 0x1600/0x1A00 entries), little-endian, at most 8 bytes: :meth:`pack_into` a
+    preallocated buffer, :meth:`unpack` a frame's data (no allocation beyond the tuple of numbers)."""
+
+    def __init__(self, entries: list[Mapped]) -> None:
+        self.entries = tuple(entries)
+        self._struct = struct.Struct("<" + "".join(TYPE_CHARS[e.type] for e in entries))
+        if self._struct.size > 8:
+            raise ValueError(f"a PDO carries at most 8 bytes; this mapping needs {self._struct.size}")
+        self.size = self._struct.size
+        self.buf = bytearray(self.size)
+
+    def position(self, index: int, subindex: int = 0) -> int:
+        """Where object ``index``/``subindex`` sits among the values; ValueError if not mapped."""
+        for i, e in enumerate(self.entries):
+            if (e.index, e.subindex) == (index, subindex):
+                return i
+        raise ValueError(f"0x{index:04X}sub{subindex} is not mapped in this PDO")
+
+    def pack_into(self, *values: int | float) -> bytearray:
+        """The values, in mapping order, into :attr:`buf` (returned)."""
+        self._struct.pack_into(self.buf, 0, *values)
+        return self.buf
+
+    def unpack(self, data: bytes | bytearray) -> tuple[int | float, ...]:
+        """The values of a received PDO; struct.error if the frame is shorter than the mapping."""
+        return self._struct.unpack_from(data)
+
+
+@dataclass(frozen=True)
+class Units:
+    """The drive's scale: rated torque [N m] (0x6076 is in mN m), and increments per motor turn for position and
+    velocity (the factor group's result; 1 if the drive reports turns... as configured)."""
+
+    rated_torque: float  # [N m]
+    increments_per_turn: float = 1.0
+
+    def torque_permille(self, torque: float) -> int:
+        """A motor torque [N m] as CST's target torque: per mille of the rated torque, rounded, within int16."""
+        if not math.isfinite(torque):
+            return 0
+        x = round(1000.0 * torque / self.rated_torque)
+        return 32767 if x > 32767 else (-32768 if x < -32768 else x)
+
+    def torque_from_permille(self, permille: int) -> float:
+        """0x6077 (or 0x6071) back to N m."""
+        return permille * self.rated_torque / 1000.0
+
+    def velocity_units(self, vel_turns: float) -> int:
+        """A motor velocity [turn/s] as CSV's target velocity (increments/s), within int32."""
+        if not math.isfinite(vel_turns):
+            return 0
+        x = round(vel_turns * self.increments_per_turn)
+        return 2147483647 if x > 2147483647 else (-2147483648 if x < -2147483648 else x)
+
+    def turns(self, increments: int) -> float:
+        """Position or velocity in increments (per s) to turns (per s)."""
+        return increments / self.increments_per_turn
