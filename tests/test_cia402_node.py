@@ -50,6 +50,8 @@ def pair() -> Iterator[tuple[PatientNode402, Cia402Node, canopen.Network]]:
         assert drive.operational and [c for c, _, _ in drive.rpdos] == [0x205, 0x305]
         mnet.sync.start(0.01)
         master.rpdo[1].start(0.01)
+        # The master's statusword is its last TPDO's (0 until one came): wait for two, so the drive's is in hand.
+        assert master.tpdo[1].wait_for_reception(10.0) and master.tpdo[1].wait_for_reception(10.0)
         yield master, drive, mnet
     finally:
         mnet.sync.stop()
