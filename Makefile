@@ -2,7 +2,7 @@
 #   make demo   - the main job: the controller drives the emulated robot (two ODrive axes + plant) over the
 #                 built-in virtual CAN bus, the paper's figure-eight, and prints a summary
 #   make test   - lint, type-check and the test suite; then the SocketCAN tests inside a VM whose kernel has CAN
-#                 (User-Mode Linux, else QEMU/TCG; set up once by tools.canvm, cached in ~/.cache/wmr-rt/vm)
+#                 (User-Mode Linux, else QEMU/TCG; set up once by ci.canvm, cached in ~/.cache/wmr-rt/vm)
 # Also: make paper (the section-4 simulation, single vs ten models, with CSV and figures in out/), make bench.
 PYTHON ?= python3
 VENV   := .venv
@@ -44,18 +44,18 @@ test: $(STAMP)
 
 # The tests marked socketcan, in a kernel with CAN and vcan0/vcan1 up; there a missing AF_CAN fails, never skips.
 test-socketcan: $(STAMP)
-	$(BIN)/python -m tools.canvm -- $(BIN)/python -m pytest -m socketcan -p no:cacheprovider
+	$(BIN)/python -m ci.canvm -- $(BIN)/python -m pytest -m socketcan -p no:cacheprovider
 
 # aarch64: the unit tests, a 5 s lockstep demo and the allocation probe under Debian bookworm's arm64 CPython in
-# qemu-user, set up without root by tools.arm64 (cached in ~/.cache/wmr-rt/aarch64; no network once cached).
-# Deselected, each group with its reason (tools/arm64/selection.py): SocketCAN, host tooling, slow, real time.
+# qemu-user, set up without root by ci.arm64 (cached in ~/.cache/wmr-rt/aarch64; no network once cached).
+# Deselected, each group with its reason (ci/arm64/selection.py): SocketCAN, host tooling, slow, real time.
 # The demo's summary and the probe's counts must be the host's, line for line (less its wall time / gc counts).
 test-aarch64: $(STAMP)
 	@tests=0; demo=0; alloc=0; \
-	$(BIN)/python -m tools.arm64 --shards 2 -- python -m pytest -p tools.arm64.selection -p no:cacheprovider || tests=$$?; \
-	$(BIN)/python -m tools.arm64 --quiet --same-as-host --ignore '^wall time' \
+	$(BIN)/python -m ci.arm64 --shards 2 -- python -m pytest -p ci.arm64.selection -p no:cacheprovider || tests=$$?; \
+	$(BIN)/python -m ci.arm64 --quiet --same-as-host --ignore '^wall time' \
 		-- python -m wmr_rt.cli demo --duration 5 --log '' || demo=$$?; \
-	$(BIN)/python -m tools.arm64 --quiet --same-as-host --ignore '^  gc collections' \
+	$(BIN)/python -m ci.arm64 --quiet --same-as-host --ignore '^  gc collections' \
 		-- python -m tools.alloc_probe --steps 2000 || alloc=$$?; \
 	word() { if [ "$$1" = 0 ]; then echo passed; else echo "FAILED (exit $$1)"; fi; }; \
 	echo "make test-aarch64: pytest $$(word $$tests); demo as on the host $$(word $$demo);" \

@@ -34,7 +34,7 @@ def paper_runs() -> dict[str, Any]:
 
 # --- SocketCAN --------------------------------------------------------------------------------------------------
 # Tests marked ``socketcan`` need AF_CAN with vcan0 and vcan1 up. Outside a kernel with CAN they skip ("no AF_CAN");
-# ``make test`` runs them inside a VM (tools.canvm), which sets WMR_RT_REQUIRE_SOCKETCAN=1: there a missing vcan is
+# ``make test`` runs them inside a VM (ci.canvm), which sets WMR_RT_REQUIRE_SOCKETCAN=1: there a missing vcan is
 # a failure, never a skip.
 SOCKETCAN_CHANNELS = ("vcan0", "vcan1")
 

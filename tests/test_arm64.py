@@ -1,4 +1,4 @@
-"""The aarch64 route's pure parts (tools/arm64): Debian metadata, dependency closure, cache, wheels, metadata.
+"""The aarch64 route's pure parts (ci/arm64): Debian metadata, dependency closure, cache, wheels, metadata.
 
 No network: archives are made here, downloads are file:// URLs, pip is never run. The route itself (qemu-user,
 the arm64 sysroot) is exercised by ``make test-aarch64``.
@@ -15,8 +15,8 @@ from typing import Any
 
 import pytest
 
-from tools.arm64 import cache, debian, fetch, project, route, wheels
-from tools.arm64.debian import Index, Relation, ResolveError, compare_versions, parse_relations, resolve
+from ci.arm64 import cache, debian, fetch, project, route, wheels
+from ci.arm64.debian import Index, Relation, ResolveError, compare_versions, parse_relations, resolve
 
 # --- versions -----------------------------------------------------------------------------------------------------
 
@@ -798,7 +798,7 @@ def test_an_egg_info_with_other_entry_points_is_reported(tmp_path: Path) -> None
     assert route.stale_egg_info(root, dists) == ["demo_proj.egg-info"]
 
 
-# --- the test selection (tools/arm64/selection.py) ----------------------------------------------------------------
+# --- the test selection (ci/arm64/selection.py) ----------------------------------------------------------------
 
 
 class _Item:
@@ -887,13 +887,13 @@ SAMPLES = _samples()
     ],
 )
 def test_real_time_is_found_through_imports_helpers_nested_functions_and_scripts(name: str, paced: bool) -> None:
-    from tools.arm64.selection import paced_by_the_wall_clock
+    from ci.arm64.selection import paced_by_the_wall_clock
 
     assert paced_by_the_wall_clock(SAMPLES[name]) is paced
 
 
 def test_the_scan_follows_helpers_only_so_deep() -> None:
-    from tools.arm64.selection import paced_by_the_wall_clock
+    from ci.arm64.selection import paced_by_the_wall_clock
 
     # through_a_helper -> helper_takes_limits -> takes_limits_inside: two calls deep.
     assert not paced_by_the_wall_clock(SAMPLES["through_a_helper"], depth=1)
@@ -901,7 +901,7 @@ def test_the_scan_follows_helpers_only_so_deep() -> None:
 
 
 def test_split_puts_each_item_in_the_first_group_that_applies() -> None:
-    from tools.arm64.selection import GROUPS, split
+    from ci.arm64.selection import GROUPS, split
 
     items = [
         _Item("tests/test_socketcan.py::t", SAMPLES["takes_limits_inside"], markers=("socketcan",)),
@@ -929,7 +929,7 @@ def test_split_puts_each_item_in_the_first_group_that_applies() -> None:
 def test_the_hypothesis_profile_is_registered_and_made_the_default(monkeypatch: pytest.MonkeyPatch) -> None:
     from hypothesis import settings
 
-    from tools.arm64 import selection
+    from ci.arm64 import selection
 
     monkeypatch.delenv("HYPOTHESIS_PROFILE", raising=False)
     selection._hypothesis_profile()
@@ -941,11 +941,11 @@ def test_the_hypothesis_profile_is_registered_and_made_the_default(monkeypatch: 
     assert os.environ["HYPOTHESIS_PROFILE"] == "ci"  # a profile named by the caller stays
 
 
-# --- same output on both (tools/arm64/same.py) --------------------------------------------------------------------
+# --- same output on both (ci/arm64/same.py) --------------------------------------------------------------------
 
 
 def test_outputs_compare_less_the_ignored_lines() -> None:
-    from tools.arm64.same import differences, kept
+    from ci.arm64.same import differences, kept
 
     host = "final status 0\nwall time [s] 0.276\nticks 5001\n"
     guest = "final status 0\nwall time [s] 2.954\nticks 5001\n"
@@ -989,7 +989,7 @@ def test_install_scripts_writes_changes_only_and_removes_what_the_pyprojects_dro
 
 
 def test_shard_specs() -> None:
-    from tools.arm64.selection import parse_shard
+    from ci.arm64.selection import parse_shard
 
     assert parse_shard("2/3") == (2, 3)
     for bad in ("0/2", "3/2", "2", "a/b", "1/"):
@@ -998,7 +998,7 @@ def test_shard_specs() -> None:
 
 
 def test_files_are_balanced_longest_first_by_recorded_seconds_else_by_test_counts() -> None:
-    from tools.arm64.selection import assign, file_of, weights
+    from ci.arm64.selection import assign, file_of, weights
 
     assert file_of("tests/test_x.py::test_a[1-2]") == "tests/test_x.py"
     counts = {"a.py": 10, "b.py": 40, "c.py": 5, "new.py": 8}
@@ -1016,7 +1016,7 @@ def test_files_are_balanced_longest_first_by_recorded_seconds_else_by_test_count
 
 
 def test_durations_are_merged_into_the_record(tmp_path: Path) -> None:
-    from tools.arm64.selection import merge_durations, read_durations
+    from ci.arm64.selection import merge_durations, read_durations
 
     path = tmp_path / "d" / "durations.json"
     assert read_durations(path) == {}
@@ -1041,15 +1041,15 @@ def test_pytest_closing_lines_are_read_and_added_up() -> None:
     ("argv", "error"),
     [
         ([], "no command given"),
-        (["--shards", "2", "--", "python", "-m", "pytest"], "needs -p tools.arm64.selection"),
+        (["--shards", "2", "--", "python", "-m", "pytest"], "needs -p ci.arm64.selection"),
         (["--shards", "0", "--", "python"], "1 or more"),
-        (["--shards", "2", "--same-as-host", "--", "python", "-p", "tools.arm64.selection"], "do not go together"),
+        (["--shards", "2", "--same-as-host", "--", "python", "-p", "ci.arm64.selection"], "do not go together"),
     ],
 )
 def test_command_line_errors_come_before_any_set_up(
     argv: list[str], error: str, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from tools.arm64 import __main__ as cli
+    from ci.arm64 import __main__ as cli
 
     monkeypatch.setattr(cli, "prepare", lambda *a, **k: (_ for _ in ()).throw(AssertionError("set up")))
     with pytest.raises(SystemExit) as exit_info:
@@ -1060,7 +1060,7 @@ def test_command_line_errors_come_before_any_set_up(
 def test_a_failed_set_up_is_exit_status_123(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from tools.arm64 import __main__ as cli
+    from ci.arm64 import __main__ as cli
 
     def fail(*args: Any, **kwargs: Any) -> Any:
         raise route.SetupError("no mirror")

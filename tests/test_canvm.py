@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from tools.canvm import __main__ as canvm_main
-from tools.canvm import route, uml
-from tools.canvm.common import NO_STATUS, REQUIRE_ENV, VM_ENV, Job, VmSetupError, guest_env, system_mirror
+from ci.canvm import __main__ as canvm_main
+from ci.canvm import route, uml
+from ci.canvm.common import NO_STATUS, REQUIRE_ENV, VM_ENV, Job, VmSetupError, guest_env, system_mirror
 
 
 def test_job_script_runs_the_command_in_its_folder_and_records_the_status(tmp_path: Path) -> None:
@@ -64,7 +64,7 @@ def test_mirror_comes_from_the_systems_own_sources(tmp_path: Path) -> None:
 
 
 def test_auto_route_falls_back_and_names_both_failures(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    from tools.canvm import qemu
+    from ci.canvm import qemu
 
     def no_uml(cache: Path, log: object) -> object:
         raise VmSetupError("user-mode-linux 6.12um1 is older than 6.13")
@@ -102,7 +102,7 @@ def test_uml_version_gate() -> None:
 def test_apt_steps_retry_a_network_hiccup_then_name_the_failure(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from tools.canvm import common
+    from ci.canvm import common
 
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
@@ -119,7 +119,7 @@ def test_apt_steps_retry_a_network_hiccup_then_name_the_failure(
     )
     fake.chmod(0o755)
     monkeypatch.setenv("PATH", f"{bin_dir}:/usr/bin:/bin")
-    monkeypatch.setattr("tools.canvm.common.time.sleep", lambda s: None)
+    monkeypatch.setattr("ci.canvm.common.time.sleep", lambda s: None)
     said: list[str] = []
     apt = common.AptDownloads(tmp_path / "apt", ("bookworm",), said.append)
     (tmp_path / "apt" / "debs").mkdir(parents=True)
@@ -163,8 +163,8 @@ def test_a_guest_that_writes_no_status_is_a_failure(tmp_path: Path) -> None:
 def test_two_uml_guests_share_no_file(tmp_path: Path) -> None:
     """Everything a guest opens for writing on the host is in its own job folder: the block device UML flocks
     (a shared /dev/null made the second of two concurrent guests panic) and its uml_dir (pid, mconsole socket)."""
-    from tools.canvm.common import Job
-    from tools.canvm.uml import UmlBackend, pick_cpu
+    from ci.canvm.common import Job
+    from ci.canvm.uml import UmlBackend, pick_cpu
 
     (tmp_path / "uml" / "tree" / "usr" / "lib" / "uml" / "modules" / "7.2.7" / "kernel").mkdir(parents=True)
     backend = UmlBackend(tmp_path / "uml")

@@ -7,7 +7,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).parent.parent
-FORBIDDEN = {"hil", "firmware_model", "tools", "tests"}
+FORBIDDEN = {"hil", "firmware_model", "tools", "ci", "tests"}
 
 
 def _imports(path: Path) -> set[str]:

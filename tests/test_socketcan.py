@@ -1,6 +1,6 @@
 """SocketCAN: python-can's ``socketcan`` interface and wmr-rt's raw AF_CAN path on vcan0/vcan1.
 
-These need a kernel with CAN. ``make test`` runs them inside a VM that has one (``python -m tools.canvm``, User-Mode
+These need a kernel with CAN. ``make test`` runs them inside a VM that has one (``python -m ci.canvm``, User-Mode
 Linux or QEMU/TCG), with vcan0 and vcan1 up; elsewhere they skip with "no AF_CAN". Timing means nothing in the VM
 (its sleep tails are tens of milliseconds): these are functional tests, with real-time margins set for that.
 """

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tools.arm64.fetch import sha256_of
+from ci.arm64.fetch import sha256_of
 
 #: The oldest perennial manylinux tag that aarch64 wheels use (manylinux2014 is manylinux_2_17).
 OLDEST_GLIBC_MINOR = 17

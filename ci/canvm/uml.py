@@ -23,7 +23,7 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from tools.canvm.common import (
+from ci.canvm.common import (
     NO_STATUS,
     AptDownloads,
     Job,

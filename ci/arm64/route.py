@@ -1,6 +1,6 @@
 """Set up the aarch64 route (once, cached) and run a command under it.
 
-Three keyed cache folders (``tools.arm64.cache``):
+Three keyed cache folders (``ci.arm64.cache``):
 
 ``system-KEY``
     ``qemu/``: ``qemu-aarch64-static`` from Debian's amd64 ``qemu-user-static``; ``sysroot/``: Debian bookworm's
@@ -9,15 +9,15 @@ Three keyed cache folders (``tools.arm64.cache``):
     LD_PRELOAD library the aarch64 interpreter must load); ``sysroot/usr/local/bin/``: the wrappers ``python``,
     ``python3``, ``python3.11`` (the aarch64 interpreter under qemu-user) and ``gcc``, ``cc`` (the cross compiler).
     Packages come from the Debian mirror named by the system's apt sources, chosen by resolving Depends and
-    Pre-Depends over the suite's Packages index (``tools.arm64.debian``), each .deb checked against the index's
+    Pre-Depends over the suite's Packages index (``ci.arm64.debian``), each .deb checked against the index's
     SHA-256 and the index against the gpgv-verified InRelease; then unpacked with ``dpkg-deb -x``, no root, no
     maintainer script. A smoke run checks the interpreter (aarch64, its own prefix) and the compiler (an AArch64
     ELF) before the stamp is written.
 ``site-KEY``
     The runtime and test dependencies of the checkout's pyprojects as aarch64 manylinux wheels, pinned to the host
-    environment's versions (``tools.arm64.wheels``), unpacked with ``pip install --target``.
+    environment's versions (``ci.arm64.wheels``), unpacked with ``pip install --target``.
 ``meta-KEY``
-    The checkout's own distributions' ``*.dist-info`` (entry points from its pyprojects, ``tools.arm64.project``).
+    The checkout's own distributions' ``*.dist-info`` (entry points from its pyprojects, ``ci.arm64.project``).
 
 A run whose three stamps match uses no network. The command runs on the host with an environment in which
 ``python``/``python3`` are the aarch64 interpreter and PYTHONPATH is meta, site, checkout; every Python process
@@ -43,9 +43,9 @@ from typing import IO, Any
 
 from packaging.utils import canonicalize_name
 
-from tools.arm64 import debian, fetch, project, wheels
-from tools.arm64.cache import Entry, spec_key
-from tools.canvm.common import VmSetupError, locked, spawn_guest, system_mirror, wait_guest
+from ci.arm64 import debian, fetch, project, wheels
+from ci.arm64.cache import Entry, spec_key
+from ci.canvm.common import VmSetupError, locked, spawn_guest, system_mirror, wait_guest
 
 Log = Callable[[str], None]
 
@@ -170,7 +170,7 @@ def _extract(deb: Path, into: Path, members: Sequence[str] = ()) -> None:
 def _write_script(path: Path, lines: Sequence[str]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
-        "#!/bin/sh\n# Written by tools.arm64 (the aarch64 route); rebuilt with its cache folder.\n"
+        "#!/bin/sh\n# Written by ci.arm64 (the aarch64 route); rebuilt with its cache folder.\n"
         + "".join(f"{line}\n" for line in lines)
     )
     path.chmod(0o755)
@@ -473,7 +473,7 @@ class Runtime:
 
 
 def repo_root() -> Path:
-    """The checkout that holds this module (tools/arm64/ -> the repository root)."""
+    """The checkout that holds this module (ci/arm64/ -> the repository root)."""
     return Path(__file__).resolve().parents[2]
 
 
@@ -607,11 +607,11 @@ def combine_counts(shards: Sequence[Mapping[str, int]]) -> dict[str, int]:
 
 
 def run_shards(runtime: Runtime, command: Sequence[str], shards: int, timeout: float, log: Log, durations: Path) -> int:
-    """``command`` (pytest with ``-p tools.arm64.selection``) as ``shards`` concurrent processes, each running its
+    """``command`` (pytest with ``-p ci.arm64.selection``) as ``shards`` concurrent processes, each running its
     share of the test files (the plug-in splits them by recorded seconds) with a /dev/shm and a pytest temporary
     root of its own; their outputs follow one another, then one line adds their counts up. Exit status: the
     first failing shard's, else 0."""
-    from tools.arm64.selection import DURATIONS_ENV, SHARD_ENV
+    from ci.arm64.selection import DURATIONS_ENV, SHARD_ENV
 
     argv = runtime.argv(command)
     if argv[:1] != list(command[:1]):

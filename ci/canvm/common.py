@@ -91,7 +91,7 @@ class Job:
         exports = "".join(f"export {k}={shlex.quote(v)}\n" for k, v in sorted(env.items()))
         self.script.write_text(
             "#!/bin/sh\n"
-            "# Written by tools.canvm; runs inside the guest.\n"
+            "# Written by ci.canvm; runs inside the guest.\n"
             f"{exports}"
             f"cd {shlex.quote(str(cwd))} || {{ echo 'canvm: no such folder in the guest: {cwd}';"
             f" echo 126 > {shlex.quote(str(self.rc_file))}; exit 0; }}\n"

@@ -1,11 +1,11 @@
-"""pytest plug-in for the aarch64 run (``-p tools.arm64.selection``): which tests mean something under qemu-user.
+"""pytest plug-in for the aarch64 run (``-p ci.arm64.selection``): which tests mean something under qemu-user.
 
 Everything runs except the groups below; each group is a rule about what a test needs, not a list of failures,
 and the summary names every deselected test's group and reason (``-v`` shows them all).
 
 - **socketcan** (the ``socketcan`` marker): AF_CAN with vcan0/vcan1 is a kernel feature; qemu-user passes socket
   calls to the host kernel, which has no CAN (``make test-socketcan`` runs them in the CAN VM).
-- **host tooling** (:data:`HOST_TOOL_FILES`): the tests of tools that act on the host itself: tools.canvm boots
+- **host tooling** (:data:`HOST_TOOL_FILES`): the tests of tools that act on the host itself: ci.canvm boots
   kernels of the host's architecture, and the install test builds wheels and venvs with pip and venv, which the
   aarch64 sysroot does not have (its Python is Debian's python3.11 without python3-pip/python3.11-venv).
 - **slow** (the ``slow`` marker, the ``paper_runs`` fixture, and :data:`HOST_SLOW_TESTS` /
@@ -22,7 +22,7 @@ and the summary names every deselected test's group and reason (``-v`` shows the
   emulated loop is ~10x slower than the host's and misses its periods, and its timing says nothing about an
   aarch64 machine's: qemu-user cannot show timing.
 
-With ``WMR_RT_ARM64_SHARD=K/N`` (``python -m tools.arm64 --shards N`` sets it) a process runs only shard K: the
+With ``WMR_RT_ARM64_SHARD=K/N`` (``python -m ci.arm64 --shards N`` sets it) a process runs only shard K: the
 selected test files split over N by their recorded seconds (``WMR_RT_ARM64_DURATIONS``, written after each run),
 longest first onto the least loaded shard; files not yet recorded count by their number of tests.
 
@@ -272,7 +272,7 @@ def pytest_configure(config: pytest.Config) -> None:
 
 
 def pytest_report_header(config: pytest.Config) -> str:
-    return f"aarch64 selection (tools.arm64.selection): platform.machine()={platform.machine()}"
+    return f"aarch64 selection (ci.arm64.selection): platform.machine()={platform.machine()}"
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -315,7 +315,7 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
     if not _DESELECTED:
         return
     reasons = {g.name: g.reason for g in GROUPS}
-    terminalreporter.write_sep("-", "deselected on aarch64 (tools/arm64/selection.py)")
+    terminalreporter.write_sep("-", "deselected on aarch64 (ci/arm64/selection.py)")
     verbose = config.getoption("verbose", 0) > 0
     for name, ids in _DESELECTED.items():
         terminalreporter.write_line(f"{name}: {len(ids)} ({reasons[name]})")

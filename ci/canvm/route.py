@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tools.canvm import uml
-from tools.canvm.common import Backend, Log, VmSetupError
+from ci.canvm import uml
+from ci.canvm.common import Backend, Log, VmSetupError
 
 ROUTES = ("auto", "uml", "qemu")
 
@@ -24,7 +24,7 @@ def prepare(route: str, cache: Path, log: Log) -> Backend:
                 raise
             log(f"User-Mode Linux unavailable ({exc}); falling back to QEMU/TCG")
     try:
-        from tools.canvm import qemu  # written separately; imported only when the fallback is needed
+        from ci.canvm import qemu  # written separately; imported only when the fallback is needed
 
         return qemu.prepare(cache, log)
     except VmSetupError as exc:

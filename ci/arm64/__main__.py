@@ -1,11 +1,11 @@
-"""``python -m tools.arm64 [--prepare] [--offline] [--timeout S] -- COMMAND ...``: run COMMAND on aarch64.
+"""``python -m ci.arm64 [--prepare] [--offline] [--timeout S] -- COMMAND ...``: run COMMAND on aarch64.
 
 COMMAND runs in the current folder with ``python``/``python3`` (and a leading ``python``, ``python3``, or a path to
 one such as ``.venv/bin/python``) meaning Debian bookworm's arm64 CPython under qemu-user, the checkout and
 aarch64 wheels of its dependencies on PYTHONPATH, and ``gcc`` an aarch64 cross compiler. Set up once and cached
 (``$WMR_RT_ARM64_CACHE``, default ``~/.cache/wmr-rt/aarch64``); a run with the cache in place uses no network.
 Before COMMAND a line says what the interpreter reports from inside (platform.machine(), uname, libc).
-``--shards N`` runs a ``pytest -p tools.arm64.selection`` command as N concurrent processes, each with its share
+``--shards N`` runs a ``pytest -p ci.arm64.selection`` command as N concurrent processes, each with its share
 of the test files and a /dev/shm of its own; ``--same-as-host`` also runs COMMAND on the host and compares.
 Exit status: COMMAND's; 124 after --timeout; 123 when the route could not be set up.
 """
@@ -19,9 +19,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from tools.arm64.cache import default_root
-from tools.arm64.route import Runtime, SetupError, prepare, run, run_host, run_shards
-from tools.arm64.same import differences, kept
+from ci.arm64.cache import default_root
+from ci.arm64.route import Runtime, SetupError, prepare, run, run_host, run_shards
+from ci.arm64.same import differences, kept
 
 SETUP_FAILED = 123
 
@@ -31,7 +31,7 @@ def _log(msg: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tools.arm64", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m ci.arm64", description=__doc__.splitlines()[0])
     parser.add_argument(
         "--cache",
         type=Path,
@@ -53,17 +53,17 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=1,
         metavar="N",
-        help="pytest with -p tools.arm64.selection only: N concurrent processes, the test files split between them",
+        help="pytest with -p ci.arm64.selection only: N concurrent processes, the test files split between them",
     )
     parser.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND ARGS...")
     args = parser.parse_args(argv)
     command = args.command[1:] if args.command[:1] == ["--"] else args.command
     if not command and not args.prepare:
-        parser.error("no command given (python -m tools.arm64 -- COMMAND ...)")
+        parser.error("no command given (python -m ci.arm64 -- COMMAND ...)")
     if args.shards < 1:
         parser.error("--shards must be 1 or more")
-    if args.shards > 1 and "tools.arm64.selection" not in command:
-        parser.error("--shards splits a pytest run: the command needs -p tools.arm64.selection")
+    if args.shards > 1 and "ci.arm64.selection" not in command:
+        parser.error("--shards splits a pytest run: the command needs -p ci.arm64.selection")
     if args.shards > 1 and args.same_as_host:
         parser.error("--shards and --same-as-host do not go together")
     # SIGTERM (a cancelled CI job) unwinds like Ctrl-C: the command's process group is killed on the way out.

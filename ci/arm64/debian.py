@@ -1,6 +1,6 @@
 """Debian archive metadata, pure: Release and Packages files, version order, relation fields, dependency closure.
 
-Nothing here touches the network or the disk beyond what it is handed: ``tools.arm64.fetch`` downloads, this
+Nothing here touches the network or the disk beyond what it is handed: ``ci.arm64.fetch`` downloads, this
 module reads. The closure is close to what ``apt-get install --no-install-recommends`` picks on an empty system
 for the same roots, simplified the way a sysroot allows (no package manager state, no maintainer scripts):
 Depends and Pre-Depends only (Recommends and Suggests are not followed), the first alternative of an ``a | b``

@@ -1,6 +1,6 @@
 """Does a command print the same on aarch64 as on the host? The lines that must differ are named, not guessed.
 
-``python -m tools.arm64 --same-as-host --ignore REGEX -- COMMAND`` runs COMMAND with the host interpreter, then
+``python -m ci.arm64 --same-as-host --ignore REGEX -- COMMAND`` runs COMMAND with the host interpreter, then
 under the aarch64 route, and compares their standard output line by line, less the lines that match an
 ``--ignore`` pattern (a wall time, a gc count). The lockstep demo's summary and the allocation probe's counts are
 deterministic, so any other difference is a real cross-architecture difference (floating point, an allocation).

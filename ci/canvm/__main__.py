@@ -1,4 +1,4 @@
-"""``python -m tools.canvm [--route auto|uml|qemu] [--timeout S] -- COMMAND ...``: run COMMAND with vcan0/vcan1.
+"""``python -m ci.canvm [--route auto|uml|qemu] [--timeout S] -- COMMAND ...``: run COMMAND with vcan0/vcan1.
 
 The command runs in the current folder (the host's, seen read-only through the guest with a RAM overlay) with the
 host's PATH/HOME/VIRTUAL_ENV, and ``WMR_RT_REQUIRE_SOCKETCAN=1`` so that SocketCAN tests fail rather than skip.
@@ -13,8 +13,8 @@ import sys
 import time
 from pathlib import Path
 
-from tools.canvm.common import VmSetupError, cache_dir
-from tools.canvm.route import ROUTES, prepare
+from ci.canvm.common import VmSetupError, cache_dir
+from ci.canvm.route import ROUTES, prepare
 
 SETUP_FAILED = 124
 
@@ -24,7 +24,7 @@ def _log(msg: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tools.canvm", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m ci.canvm", description=__doc__.splitlines()[0])
     parser.add_argument("--route", choices=ROUTES, default="auto", help="VM route (default: UML, else QEMU/TCG)")
     parser.add_argument("--timeout", type=float, default=900.0, help="kill the guest after this many seconds")
     parser.add_argument("--cache", type=Path, default=None, help="downloads and unpacked VM files")
@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     command = args.command[1:] if args.command[:1] == ["--"] else args.command
     if not command and not args.prepare:
-        parser.error("no command given (python -m tools.canvm -- COMMAND ...)")
+        parser.error("no command given (python -m ci.canvm -- COMMAND ...)")
     # SIGTERM (a cancelled CI job) unwinds like Ctrl-C: the guest's process group is killed on the way out.
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     started = time.monotonic()

@@ -37,7 +37,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import IO
 
-from tools.canvm.common import (
+from ci.canvm.common import (
     NO_STATUS,
     AptDownloads,
     Job,
@@ -519,8 +519,8 @@ def prepare(cache: Path, log: Log) -> QemuBackend:
 
 
 def _main(argv: Sequence[str]) -> int:
-    """``python -m tools.canvm.qemu [--timeout S] -- cmd args...``: run one command in the guest, print timings."""
-    from tools.canvm.common import cache_dir
+    """``python -m ci.canvm.qemu [--timeout S] -- cmd args...``: run one command in the guest, print timings."""
+    from ci.canvm.common import cache_dir
 
     args = list(argv)
     timeout = 600.0
@@ -530,7 +530,7 @@ def _main(argv: Sequence[str]) -> int:
     if args[:1] == ["--"]:
         args = args[1:]
     if not args:
-        print("usage: python -m tools.canvm.qemu [--timeout S] -- cmd args...", file=sys.stderr)
+        print("usage: python -m ci.canvm.qemu [--timeout S] -- cmd args...", file=sys.stderr)
         return 2
 
     def log(message: str) -> None:
@@ -541,7 +541,7 @@ def _main(argv: Sequence[str]) -> int:
         backend = prepare(cache_dir(), log)
     except VmSetupError as exc:
         log(f"set-up failed: {exc}")
-        return 124  # as python -m tools.canvm: no VM could be set up
+        return 124  # as python -m ci.canvm: no VM could be set up
     log(f"prepared in {time.monotonic() - started:.1f} s ({backend.kernel.name})")
     started = time.monotonic()
     status = backend.run(args, Path.cwd(), {}, timeout, log)

@@ -110,7 +110,7 @@ def dist_info_files(dist: Distribution) -> dict[str, str]:
         requires += f"Provides-Extra: {extra}\n"
         requires += "".join(f"Requires-Dist: {_with_extra(r, extra)}\n" for r in reqs)
     metadata = f"Metadata-Version: 2.1\nName: {dist.name}\nVersion: {dist.version}\n{requires}"
-    files = {"METADATA": metadata, "INSTALLER": "tools.arm64\n"}
+    files = {"METADATA": metadata, "INSTALLER": "ci.arm64\n"}
     if dist.entry_points:
         files["entry_points.txt"] = entry_points_text(dist.entry_points)
     return files

@@ -18,7 +18,7 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
-from tools.arm64.debian import FileEntry, Package, parse_release
+from ci.arm64.debian import FileEntry, Package, parse_release
 
 KEYRING = Path("/usr/share/keyrings/debian-archive-keyring.gpg")
 ATTEMPTS = 3
