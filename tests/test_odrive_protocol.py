@@ -30,13 +30,13 @@ from wmr_rt.drive.odrive_can import (
 )
 
 cantools = pytest.importorskip("cantools")
-DBC = Path(__file__).resolve().parents[2] / "shared" / "ref" / "odrive-cansimple-0.5.6.dbc"
+DBC = Path(__file__).resolve().parent / "data" / "odrive-cansimple-0.5.6.dbc"  # its origin: tests/data/README.md
 
 
 @pytest.fixture(scope="module")
 def db() -> Any:
     if not DBC.is_file():
-        pytest.fail(f"{DBC}: the vendor DBC is missing (shared/ref)")
+        pytest.fail(f"{DBC}: the vendor DBC is missing (tests/data)")
     return cantools.database.load_file(str(DBC))
 
 

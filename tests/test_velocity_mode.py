@@ -43,7 +43,7 @@ from wmr_rt.law.controller import Controller
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.path.trajectory import make_trajectory
 
-DBC = Path(__file__).resolve().parents[2] / "shared" / "ref" / "odrive-cansimple-0.5.6.dbc"
+DBC = Path(__file__).resolve().parent / "data" / "odrive-cansimple-0.5.6.dbc"  # its origin: tests/data/README.md
 F32 = struct.Struct("<f")
 
 
@@ -198,7 +198,7 @@ def test_get_torques_reports_the_pi_output_as_its_target() -> None:
 
 @pytest.fixture(scope="module")
 def db() -> Any:
-    assert DBC.is_file(), f"{DBC}: the vendor DBC is missing (shared/ref)"
+    assert DBC.is_file(), f"{DBC}: the vendor DBC is missing (tests/data)"
     return cantools.database.load_file(str(DBC))
 
 

@@ -263,7 +263,7 @@ def test_0_5_keeps_its_own_ids(rig_factory: Any) -> None:
     """0.5.6 has no Address, RxSdo, Get_Temperature or Get_Powers: its 0x06 is Set_Axis_Node_ID (u32), 0x04/0x05
     the encoder and sensorless errors, 0x15 the sensorless estimates, 0x1D the controller error (the 0.5.6 DBC)."""
     cantools = pytest.importorskip("cantools")
-    db = cantools.database.load_file(str(ROOT.parent / "shared" / "ref" / "odrive-cansimple-0.5.6.dbc"))
+    db = cantools.database.load_file(str(ROOT / "tests" / "data" / "odrive-cansimple-0.5.6.dbc"))
     rig = rig_factory(Version.V0_5)
     c = rig.client
     assert c.discover() == {}
