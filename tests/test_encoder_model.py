@@ -69,28 +69,6 @@ def _arm(axis: ODriveAxis, mode: ControlMode) -> None:
     assert axis.armed
 
 
-def _reference_pll(positions: list[float], cpr: int, bandwidth: float, rate: float) -> list[tuple[float, float]]:
-    """The firmware's encoder and PLL (Encoder::update, fw-v0.5.6 encoder.cpp, incremental mode), stepped by hand
-    from its source: the estimates (pos_estimate_, vel_estimate_) [turns, turns/s] after each sample of the motor's
-    position [turns], from the power-on state (count 0, estimates 0)."""
-    pll_kp = 2.0 * bandwidth  # update_pll_gains
-    pll_ki = 0.25 * (pll_kp * pll_kp)
-    dt = 1.0 / rate  # current_meas_period
-    pos_estimate_counts = 0.0
-    vel_estimate_counts = 0.0
-    out = []
-    for x in positions:
-        shadow_count = math.floor(x * cpr)  # the timer's count: one per edge
-        pos_estimate_counts += dt * vel_estimate_counts
-        delta_pos_counts = shadow_count - math.floor(pos_estimate_counts)  # encoder_model: floor
-        pos_estimate_counts += dt * pll_kp * delta_pos_counts
-        vel_estimate_counts += dt * pll_ki * delta_pos_counts
-        if abs(vel_estimate_counts) < 0.5 * dt * pll_ki:
-            vel_estimate_counts = 0.0
-        out.append((pos_estimate_counts / cpr, vel_estimate_counts / cpr))
-    return out
-
-
 # --- the encoder and its PLL in the firmware model ------------------------------------------------------------------
 
 
@@ -117,9 +95,68 @@ def test_the_count_quantises_the_position() -> None:
     assert (ideal.pos, ideal.vel, ideal.encoder_pos) == (0.123456789, -1.5, 0.123456789)
 
 
-def test_the_pll_matches_the_firmware_stepped_by_hand() -> None:
+# The firmware's PLL (fw-v0.5.6 Firmware/MotorControl/encoder.cpp, Encoder::update, lines 772-801, incremental mode),
+# stepped by hand in counts at the defaults: bandwidth 1000 rad/s, 8 kHz, so dt = 1/8000 s, pll_kp = 2 * 1000 = 2000
+# (update_pll_gains), pll_ki = 0.25 * 2000^2 = 1e6, dt * pll_kp = 0.25, dt * pll_ki = 125 [counts/s per count], the
+# snap-to-zero speed 0.5 * dt * pll_ki = 62.5 counts/s. Each cycle:
+#   pos += dt * vel;  delta = shadow_count - floor(pos);  pos += 0.25 * delta;  vel += 125 * delta;  |vel| < 62.5 -> 0
+# From power-on (count 0, estimates 0), the motor held at 4.5 counts (shadow_count = floor(4.5) = 4):
+#   k=1: pos 0 + 0 = 0,              delta 4 - 0 = 4,  pos 0 + 1 = 1,                vel 0 + 500 = 500
+#   k=2: pos 1 + 500/8000 = 1.0625,  delta 4 - 1 = 3,  pos 1.0625 + 0.75 = 1.8125,   vel 500 + 375 = 875
+#   k=3: pos 1.8125 + 0.109375,      delta 4 - 1 = 3,  pos 1.921875 + 0.75 = 2.671875, vel 1250
+#   k=4: pos 2.671875 + 0.15625,     delta 4 - 2 = 2,  pos 2.828125 + 0.5 = 3.328125,  vel 1500
+#   k=5: pos 3.328125 + 0.1875,      delta 4 - 3 = 1,  pos 3.515625 + 0.25 = 3.765625, vel 1625
+#   k=6: pos 3.765625 + 0.203125,    delta 4 - 3 = 1,  pos 3.96875 + 0.25 = 4.21875,   vel 1750
+#   k=7..9: delta 4 - 4 = 0, pos grows by 1750/8000 = 0.21875 a cycle: 4.4375, 4.65625, 4.875, vel 1750
+#   k=10: pos 4.875 + 0.21875 = 5.09375, delta 4 - 5 = -1, pos 4.84375, vel 1625 (the overshoot comes back)
+#   k=11: pos 4.84375 + 0.203125 = 5.046875, delta -1, pos 4.796875, vel 1500
+#   k=12: pos 4.796875 + 0.1875 = 4.984375, delta 0, vel 1500
+HELD_AT_4_5_COUNTS = [
+    (1.0, 500.0), (1.8125, 875.0), (2.671875, 1250.0), (3.328125, 1500.0), (3.765625, 1625.0), (4.21875, 1750.0),
+    (4.4375, 1750.0), (4.65625, 1750.0), (4.875, 1750.0), (4.84375, 1625.0), (4.796875, 1500.0), (4.984375, 1500.0),
+]  # fmt: skip
+# The motor held at -1.5 counts: shadow_count = floor(-1.5) = -2 (encoder_model is floor, not truncation):
+#   k=1: pos 0,                          delta -2 - 0 = -2,  pos -0.5,      vel -250
+#   k=2: pos -0.5 - 250/8000 = -0.53125, delta -2 - floor(-0.53125) = -2 + 1 = -1 (truncation would give -2),
+#        pos -0.78125, vel -375
+#   k=3: pos -0.78125 - 0.046875 = -0.828125, delta -1, pos -1.078125, vel -500
+#   k=4: pos -1.078125 - 0.0625 = -1.140625, delta -2 - (-2) = 0, vel -500
+HELD_AT_MINUS_1_5_COUNTS = [(-0.5, -250.0), (-0.78125, -375.0), (-1.078125, -500.0), (-1.140625, -500.0)]
+
+
+@pytest.mark.parametrize(
+    ("held_at", "expected"), [(4.5, HELD_AT_4_5_COUNTS), (-1.5, HELD_AT_MINUS_1_5_COUNTS)], ids=["4.5", "-1.5"]
+)
+def test_the_pll_steps_as_the_firmware_stepped_by_hand(held_at: float, expected: list[tuple[float, float]]) -> None:
     axis, _ = _axis()
     assert (axis.pll_kp, axis.pll_ki) == (2000.0, 1e6)  # 2 * 1000 rad/s; 0.25 * pll_kp^2 (critically damped)
+    got = []
+    for _ in expected:
+        axis.set_feedback(held_at / CPR, math.nan)  # the true velocity is not the encoder's business
+        axis.encoder_update()
+        got.append((axis.pos * CPR, axis.vel * CPR))  # [counts], [counts/s]: exact (CPR a power of two)
+    assert got == expected
+
+
+def test_the_pll_snaps_a_speed_under_half_a_quantum_to_zero() -> None:
+    # init_encoder starts the PLL tracking the motor: pos_estimate = the count (0), vel_estimate = the true speed; then
+    # one cycle with the motor at 0 (shadow_count 0), by hand as above:
+    #   30 counts/s: pos 0 + 30/8000 = 0.00375, delta 0 - floor(0.00375) = 0, vel 30 < 62.5 -> snapped to 0
+    #   70 counts/s: pos 0.00875, delta 0, vel 70 >= 62.5 -> kept
+    #  -30 counts/s: pos -0.00375, delta 0 - floor(-0.00375) = 0 - (-1) = 1, pos -0.00375 + 0.25 = 0.24625,
+    #                vel -30 + 125 = 95 -> kept (the estimate just below a count reads as the count below)
+    for speed, pos, vel in ((30.0, 0.00375, 0.0), (70.0, 0.00875, 70.0), (-30.0, 0.24625, 95.0)):
+        axis, _ = _axis()
+        axis.set_feedback(0.0, speed / CPR)
+        axis.init_encoder()
+        assert axis.vel * CPR == speed
+        axis.encoder_update()
+        assert axis.pos * CPR == pytest.approx(pos, abs=1e-15)
+        assert axis.vel * CPR == vel
+
+
+def test_a_creeping_motor_dithers_and_a_stopped_one_snaps_to_zero() -> None:
+    axis, _ = _axis()
     dt = 1.0 / ODRIVE3_LOOP_RATE
     # A motor that speeds up, cruises, reverses through zero, creeps under the PLL's snap-to-zero speed, and stops.
     positions = []
@@ -129,15 +166,17 @@ def test_the_pll_matches_the_firmware_stepped_by_hand() -> None:
         v = 3.0 * math.sin(2.0 * math.pi * 0.8 * t) if t < 1.0 else (0.004 if t < 1.3 else 0.0)
         x += v * dt
         positions.append(x)
-    ref = _reference_pll(positions, CPR, DEFAULT_PLL_BANDWIDTH, ODRIVE3_LOOP_RATE)
     got = []
     for x in positions:
-        axis.set_feedback(x, math.nan)  # the true velocity is not the encoder's business
+        axis.set_feedback(x, math.nan)
         axis.encoder_update()
         got.append((axis.pos, axis.vel))
-    assert got == ref
     vels = [v for _, v in got]
-    assert any(v == 0.0 for v in vels[8000:10400]) and any(v != 0.0 for v in vels[8000:10400])  # creep: dither
+    # creep at 0.004 turns/s = 32.8 counts/s, under the snap speed of 62.5: the estimate dithers between 0 and a quantum
+    quantum = 125.0 / CPR  # [turns/s]
+    creep = vels[8000:10400]
+    assert any(v == 0.0 for v in creep) and any(v != 0.0 for v in creep)
+    assert all(abs(v) <= 2.0 * quantum for v in creep[800:])
     assert all(v == 0.0 for v in vels[-100:])  # stopped: snapped to zero
     assert abs(got[-1][0] - positions[-1]) < 1.0 / CPR  # and the position within a count
 
