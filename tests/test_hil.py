@@ -7,10 +7,12 @@ import contextlib
 import json
 import math
 import os
+import queue
 import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -247,8 +249,17 @@ SIGTERM_SCRIPT = textwrap.dedent(
                         version_timeout=waits, closed_loop_timeout=waits)
     loop = LoopConfig(duration=0.0, max_consecutive_overruns=overruns, command_gap=0.5 * watchdog)
     cfg = robot_config_for(sc, loop=loop, drive=drive)
+    at_tick = int(sys.argv[6])
+    reported = []
+
+    def on_tick(t, loop):  # the event the test waits for: the loop has run at_tick ticks, the last at loop time t
+        if loop.ticks >= at_tick and not reported:
+            reported.append(t)
+            print(f"LOOP AT TICK {loop.ticks} t={t!r}", flush=True)
+
     print("READY", flush=True)
-    rep = run_robot(cfg, io=PythonCanIO(robot_bus), log=lambda m: print(m, flush=True), log_path=log_path)
+    rep = run_robot(cfg, io=PythonCanIO(robot_bus), log=lambda m: print(m, flush=True), log_path=log_path,
+                    on_tick=on_tick)
     rt.stop()
     ls = rep.loop
     print(json.dumps({"result": rep.result, "status": rep.status, "stop_reason": rep.stop_reason,
@@ -259,26 +270,78 @@ SIGTERM_SCRIPT = textwrap.dedent(
 )
 
 
-def _start_run(tmp_path: Path, lim: Limits, new_session: bool = False) -> tuple[subprocess.Popen[str], Path]:
+class _Child:
+    """The child process of :data:`SIGTERM_SCRIPT`, its stdout read line by line on a thread: the test waits for a
+    line (an event the child prints) with a bounded wait, never for a length of time."""
+
+    def __init__(self, proc: subprocess.Popen[str]) -> None:
+        self.proc = proc
+        self.lines: queue.Queue[str | None] = queue.Queue()
+        self.out: list[str] = []
+        self.err: list[str] = []
+        assert proc.stdout is not None and proc.stderr is not None
+        self._readers = [
+            threading.Thread(target=self._read, args=(proc.stdout,), daemon=True),
+            threading.Thread(target=lambda: self.err.append(proc.stderr.read()), daemon=True),  # type: ignore[union-attr]
+        ]
+        for r in self._readers:
+            r.start()
+
+    def _read(self, stream: Any) -> None:
+        for line in stream:
+            self.lines.put(line)
+        self.lines.put(None)
+
+    def wait_for(self, text: str, timeout: float = 120.0) -> str | None:
+        """The first line holding ``text``; None if the child closed its stdout (ended) before printing one."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                pytest.fail(f"the child printed no line with {text!r} in {timeout} s: {''.join(self.out)[-2000:]}")
+            if line is None:
+                self.lines.put(None)  # for finish()
+                return None
+            self.out.append(line)
+            if text in line:
+                return line
+
+    def finish(self, timeout: float = 60.0) -> tuple[str, str]:
+        """Wait for the child to end; everything it printed (stdout, stderr)."""
+        self.proc.wait(timeout=timeout)
+        for r in self._readers:
+            r.join(timeout=timeout)
+        while (line := self.lines.get_nowait() if not self.lines.empty() else None) is not None:
+            self.out.append(line)
+        return "".join(self.out), "".join(self.err)
+
+
+def _start_run(tmp_path: Path, lim: Limits, at_tick: int, new_session: bool = False) -> tuple[_Child, Path]:
     """The deployed program (run_robot, no duration) in a child process against an in-process real-time emulator,
-    with ``lim``'s limits; returns once bring-up has put both drives in closed loop."""
+    with ``lim``'s limits; returns once bring-up has put both drives in closed loop. The child prints ``LOOP AT
+    TICK n t=T`` once its loop has run ``at_tick`` ticks (``on_tick``)."""
     script = tmp_path / "run.py"
     script.write_text(SIGTERM_SCRIPT)
     log = tmp_path / "run.mcap"
     n = str(lim.periods(0.001))
     proc = subprocess.Popen(
-        [sys.executable, str(script), str(log), n, n, str(lim.watchdog), str(lim.heartbeat)],
+        [sys.executable, str(script), str(log), n, n, str(lim.watchdog), str(lim.heartbeat), str(at_tick)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         cwd=ROOT,
         start_new_session=new_session,
     )
-    assert proc.stdout is not None
-    for line in proc.stdout:
-        if "CLOSED_LOOP_CONTROL" in line and "left wheel" in line:
-            break
-    return proc, log
+    child = _Child(proc)
+    while (line := child.wait_for("CLOSED_LOOP_CONTROL")) is not None and "left wheel" not in line:
+        pass
+    return child, log
+
+
+def _loop_time(line: str | None) -> float:
+    """The loop time T of a ``LOOP AT TICK n t=T`` line; NaN for None (the loop ended before it)."""
+    return math.nan if line is None else float(line.split("t=")[1])
 
 
 def _judge_child(lim: Limits, summary: dict[str, Any]) -> str:
@@ -294,17 +357,18 @@ def _judge_child(lim: Limits, summary: dict[str, Any]) -> str:
 
 
 def test_sigterm_ends_the_run_with_the_shutdown_sequence(tmp_path: Path) -> None:
-    """SIGTERM 0.5 s into the loop: the loop ends, zero torque and IDLE go out, the log is finished with them.
-    The limits (stale feedback, overruns: at least 1 s) leave a stall no way to stop the run before the signal;
-    should one still do it, the stop must be one a measured stall explains, and the shutdown must be as complete."""
+    """SIGTERM once the loop has run 500 ticks (the child prints that line): the loop ends, zero torque and IDLE go
+    out, the log is finished with them and holds every tick up to the signal. The limits (stale feedback, overruns:
+    at least 1 s) leave a stall no way to stop the run before the signal; should one still do it, the stop must be
+    one a measured stall explains, and the shutdown must be as complete."""
     lim = limits("functional")
-    proc, log_path = _start_run(tmp_path, lim)
-    time.sleep(0.5)  # the loop is running
-    proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=60)
+    child, log_path = _start_run(tmp_path, lim, at_tick=500)
+    at = _loop_time(child.wait_for("LOOP AT TICK"))  # the loop is running: NaN if it ended before tick 500
+    child.proc.send_signal(signal.SIGTERM)
+    out, err = child.finish(timeout=60)
     summary = json.loads(out.strip().splitlines()[-1])
-    note = f"{summary}; {lim.describe()}"
-    assert proc.returncode == 0, err
+    note = f"{summary}; {lim.describe()}; event at t={at}"
+    assert child.proc.returncode == 0, err
     ended = _judge_child(lim, summary)
     assert summary["axes"] == ["IDLE", "IDLE"] and summary["torques"] == [0.0, 0.0], note
     # The flight log was finished properly, with the end of the run and the shutdown in it.
@@ -315,18 +379,16 @@ def test_sigterm_ends_the_run_with_the_shutdown_sequence(tmp_path: Path) -> None
     assert any(tx.startswith("shutdown: node 1 (left wheel): IDLE") for tx in texts), texts
     if ended == COMPLETED:
         assert summary["result"] == "stopped by SIGTERM", note
-        assert log.telemetry["t"][-1] > 0.25, note
+        assert at >= 0.499 and log.telemetry["t"][-1] >= at, note  # tick 500 at 0.5 s of loop time, and logged
 
 
 def test_sigkill_of_the_controller_still_leaves_a_readable_log(tmp_path: Path) -> None:
     lim = limits("functional")
-    proc, log_path = _start_run(tmp_path, lim)
-    t_start = time.monotonic()
-    time.sleep(3.0)
-    proc.kill()
-    ran = time.monotonic() - t_start
-    out, _ = proc.communicate(timeout=30)
-    if proc.returncode == 0:  # it ended before the kill: only a stall-explained stop may do that
+    child, log_path = _start_run(tmp_path, lim, at_tick=2000)
+    at = _loop_time(child.wait_for("LOOP AT TICK"))  # the loop has run 2000 ticks (2 s); NaN if it ended before
+    child.proc.kill()
+    out, _ = child.finish(timeout=30)
+    if child.proc.returncode == 0:  # it ended before the kill: only a stall-explained stop may do that
         _judge_child(lim, json.loads(out.strip().splitlines()[-1]))
         assert load(log_path).finished
         return
@@ -343,9 +405,9 @@ def test_sigkill_of_the_controller_still_leaves_a_readable_log(tmp_path: Path) -
     log = load(log_path)
     assert log.finished
     logged = float(log.telemetry["t"][-1])
-    # Loop time follows the wall clock (deadlines skip over a stall): the log runs to the kill, less the writer's
-    # polling lag and a stall of the writer process.
-    assert logged > ran - 1.0 - lim.tolerance, (logged, ran, lim.describe())
+    # Every row the controller published before the kill is in the shared ring, and the writer drains it: the log
+    # runs at least to the tick that printed the event (published before its on_tick), at 2 s of loop time or later.
+    assert at >= 1.999 and logged >= at, (logged, at, lim.describe())
 
 
 def test_two_processes_over_slcan_on_a_pty(tmp_path: Path) -> None:
@@ -395,18 +457,16 @@ def test_sigkill_of_the_whole_group_leaves_a_finished_log_and_nothing_in_dev_shm
     rings are an anonymous memfd, so nothing is left in /dev/shm."""
     shm_before = project_shm()  # the project's names only: the machine's other processes come and go there
     lim = limits("functional")
-    proc, log_path = _start_run(tmp_path, lim, new_session=True)
-    t_start = time.monotonic()
-    time.sleep(3.0)
-    os.killpg(proc.pid, signal.SIGKILL)  # the controller's group
-    ran = time.monotonic() - t_start
-    out, _ = proc.communicate(timeout=30)
-    if proc.returncode == 0:  # it ended before the kill: only a stall-explained stop may do that
+    child, log_path = _start_run(tmp_path, lim, at_tick=2000, new_session=True)
+    at = _loop_time(child.wait_for("LOOP AT TICK"))  # the loop has run 2000 ticks (2 s); NaN if it ended before
+    os.killpg(child.proc.pid, signal.SIGKILL)  # the controller's group
+    out, _ = child.finish(timeout=30)
+    if child.proc.returncode == 0:  # it ended before the kill: only a stall-explained stop may do that
         _judge_child(lim, json.loads(out.strip().splitlines()[-1]))
     log = _wait_finished(log_path)
-    if proc.returncode != 0:
+    if child.proc.returncode != 0:
         logged = float(log.telemetry["t"][-1])
-        assert logged > ran - 1.0 - lim.tolerance, (logged, ran, lim.describe())
+        assert at >= 1.999 and logged >= at, (logged, at, lim.describe())  # every tick up to the event
     assert project_shm() <= shm_before
 
 
