@@ -314,9 +314,9 @@ LOCKSTEP_SIGNAL_SCRIPT = textwrap.dedent(
     from hil.hil_run import run_lockstep
     from hil.scenario import load_scenario
 
-    def started(t, emu, loop):
-        if t == 0.0:
-            print("LOOP", flush=True)
+    def started(t, emu, loop):  # the event the test waits for: the loop has run 1 s of simulated time
+        if loop.ticks == 1000:
+            print(f"LOOP {t!r}", flush=True)
 
     res = run_lockstep(load_scenario("paper-multi"), duration=600.0, log_path=sys.argv[1], on_tick=started)
     print("REPORT " + json.dumps({"result": res.result, "exit": res.report.exit_code,
@@ -339,8 +339,8 @@ def test_a_signal_stops_a_lockstep_session_too(tmp_path: Path, signum: int) -> N
         cwd=ROOT,
     )
     assert proc.stdout is not None
-    assert proc.stdout.readline().strip() == "LOOP"
-    time.sleep(1.0)
+    line = proc.stdout.readline().split()  # mid-run: after 1000 ticks (the line), long before its 600 s
+    assert line[0] == "LOOP" and float(line[1]) == pytest.approx(0.999), line
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=120)
     report = json.loads(next(x for x in out.splitlines() if x.startswith("REPORT "))[len("REPORT ") :])
@@ -352,4 +352,4 @@ def test_a_signal_stops_a_lockstep_session_too(tmp_path: Path, signum: int) -> N
     assert f"end: stopped by {name}" in [text for _, _, text in log.events]
     sent = [f for f in log.frames if f.tx]
     assert sent[-1].can_id & 0x1F in (0x07, 0x0E)  # shutdown's frames are the log's last
-    assert 0.0 < log.telemetry["t"][-1] < 600.0
+    assert float(line[1]) <= log.telemetry["t"][-1] < 600.0
