@@ -24,10 +24,15 @@ def test_kinematic_law_eq_17_by_hand() -> None:
     phi = -math.pi / 6
     ref = [2.5, 5.5, 0.6, 0.3, 0.0, 0.0]  # the figure-eight at t = 0
     kin.compute(2.0, 6.5, phi, 0.0, 0.0, ref)
-    ux = 0.6 + math.tanh(10 * 0.5)
-    uy = 0.3 + math.tanh(10 * -1.0)
-    assert kin.v_d == pytest.approx(math.cos(phi) * ux + math.sin(phi) * uy, rel=1e-14)
-    assert kin.w_d == pytest.approx((-math.sin(phi) * ux + math.cos(phi) * uy) / 0.3, rel=1e-14)
+    # (17) by hand: x~ = 2.5 - 2.0 = 0.5, y~ = 5.5 - 6.5 = -1.0; tanh(10 * 0.5) = 0.9999092042625951,
+    # tanh(-10) = -0.9999999958776927; u_x = 0.6 + 0.9999092042625951 = 1.5999092042625951,
+    # u_y = 0.3 - 0.9999999958776927 = -0.6999999958776927; cos(-pi/6) = sqrt(3)/2 = 0.8660254037844386,
+    # sin(-pi/6) = -0.5;
+    # v_d = cos phi u_x + sin phi u_y = 1.3855620146399537 + 0.3499999979388464 = 1.7355620125788 [m/s]
+    # omega_d = (-sin phi u_x + cos phi u_y) / a = (0.7999546021312975 - 0.6062177790790843) / 0.3
+    #         = 0.6457894101740443 [rad/s]
+    assert kin.v_d == pytest.approx(1.7355620125788, rel=1e-13)
+    assert kin.w_d == pytest.approx(0.6457894101740443, rel=1e-13)
     assert kin.x_tilde == pytest.approx(0.5) and kin.y_tilde == pytest.approx(-1.0)
 
 
