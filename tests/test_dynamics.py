@@ -72,9 +72,12 @@ def test_plant_derivative_matches_eq_8() -> None:
     plant.reset(1.0, 2.0, 0.4, v=0.7, omega=-0.3)
     tau_r, tau_l, dt = 2.0, -1.0, 1e-6
     plant.step(tau_r, tau_l, dt)
-    tv, tw = tau_bar_from_wheel_torques(tau_r, tau_l, 0.15, 0.75)
-    vel = np.array([0.7, -0.3])
-    acc = np.linalg.solve(M_bar(np.array(theta)), np.array([tv, tw]) - C_bar(np.array(theta), vel) @ vel)
+    # By hand, theta = (m, I, m_c d) = (38, 19.995, 10.8) (Table 1, D3): tau_v = (tau_r + tau_l) / r = 1 / 0.15
+    # = 6.666667 N, tau_omega = b (tau_r - tau_l) / r = 0.75 * 3 / 0.15 = 15 N m; C_bar as printed (D1),
+    # [[0, m_c d omega], [-m_c d omega, 0]]:
+    #   m v_dot + m_c d omega^2 = tau_v:        v_dot = (6.666667 - 10.8 * 0.09) / 38 = 0.14985964912280703
+    #   I omega_dot - m_c d omega v = tau_omega: omega_dot = (15 - 10.8 * 0.3 * 0.7) / 19.995 = 0.6367591897974493
+    acc = [0.14985964912280703, 0.6367591897974493]
     np.testing.assert_allclose([(plant.v - 0.7) / dt, (plant.omega + 0.3) / dt], acc, rtol=1e-5)
 
 

@@ -56,10 +56,9 @@ def test_voltage_bounds_torque_against_back_emf() -> None:
     no_load = HUB.no_load_speed  # V_max / (2/3 Kt_true) / 2 pi
     assert no_load == pytest.approx(16.628 / (2.0 / 3.0 * 0.55) / (2 * math.pi), rel=1e-4)
     assert no_load == pytest.approx(7.217, abs=1e-3)
-    # at 7 turns/s only (16.628 - 2/3*0.55*2pi*7) / 0.2 = 2.5 A is left: 1.375 N m
-    assert m.cycle(20.0, True, 7.0, 0.0) == pytest.approx(
-        0.55 * (16.628 - 2.0 / 3.0 * 0.55 * 2 * math.pi * 7) / 0.2, rel=1e-3
-    )
+    # at 7 turns/s only (16.628 - 2/3 * 0.55 * 2 pi * 7 = 16.628 - 16.1268 = 0.5012 V) / 0.2 = 2.506 A is left:
+    # 0.55 * 2.506 = 1.3782 N m
+    assert m.cycle(20.0, True, 7.0, 0.0) == pytest.approx(1.3782, rel=1e-3)
     assert m.voltage_limited == 1.0
     # beyond the no-load speed the back-EMF drives current against the command: the motor brakes
     assert m.cycle(20.0, True, 8.0, 0.0) < 0.0
