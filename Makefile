@@ -8,8 +8,10 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# The wheels tests/test_install.py builds and installs the robot wheel from, offline (--no-index): `make wheelhouse`.
+WHEELHOUSE ?= $(if $(WMR_RT_WHEELHOUSE),$(WMR_RT_WHEELHOUSE),$(HOME)/.cache/wmr-rt/wheelhouse)
 
-.PHONY: demo paper test test-socketcan test-aarch64 lint bench clean
+.PHONY: demo paper test test-socketcan test-aarch64 lint bench clean wheelhouse
 
 # The controller (wmr-rt, the robot's distribution) and the harness (harness/: hil, firmware_model, tools, the
 # development tools; editable only), both editable from this checkout.
@@ -18,6 +20,16 @@ $(STAMP): pyproject.toml harness/pyproject.toml harness/hatch_build.py
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e . -e './harness[dev]'
 	touch $(STAMP)
+
+# The root pyproject's build requirements and dependencies as wheels, under the lock the test takes: the one step of
+# the robot-install test that needs an index (pip's configured ones); again only when pyproject.toml changed.
+wheelhouse: $(VENV)/.wheelhouse
+$(VENV)/.wheelhouse: pyproject.toml $(STAMP)
+	mkdir -p $(WHEELHOUSE)
+	flock $(WHEELHOUSE)/.lock $(BIN)/python -m pip download --quiet --only-binary :all: --dest $(WHEELHOUSE) \
+		$$($(BIN)/python -c 'import tomllib; p = tomllib.load(open("pyproject.toml", "rb")); \
+			print(" ".join(p["build-system"]["requires"] + p["project"]["dependencies"]))')
+	touch $@
 
 demo: $(STAMP)
 	$(BIN)/wmr-rt demo
@@ -31,7 +43,7 @@ lint: $(STAMP)
 	$(BIN)/mypy
 
 # Every stage runs whatever the one before it did, and each is reported: the exit status fails if any failed.
-test: $(STAMP)
+test: $(STAMP) $(VENV)/.wheelhouse
 	@lint=0; host=0; vm=0; arm=0; \
 	$(MAKE) --no-print-directory lint || lint=$$?; \
 	$(BIN)/python -m pytest || host=$$?; \

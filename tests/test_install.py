@@ -4,8 +4,9 @@ emulator process (from the checkout) over an slcan adapter on a pseudo-terminal.
 
 The wheel is built from a copy of what the root pyproject packages (pyproject.toml, README.md, wmr_rt/), so the
 checkout gets no build/ or egg-info from the test. The packages come from a wheelhouse, ``~/.cache/wmr-rt/wheelhouse``
-(``WMR_RT_WHEELHOUSE``): builds and installs run with ``--no-index`` against it, and only what it lacks (the first
-time, or after a pin changed) is fetched with ``pip download`` through pip's configured indexes, under a lock.
+(``WMR_RT_WHEELHOUSE``): builds and installs run with ``--no-index`` against it alone, so the test is hermetic (it
+never downloads). ``make wheelhouse`` fills the wheelhouse (``pip download`` of the root pyproject's build
+requirements and dependencies, the one step that needs an index; ``make test`` runs it when pyproject.toml changed).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from tests.rt_limits import limits
 ROOT = Path(__file__).resolve().parents[1]
 #: What a robot must not get with the controller: plotting, test, lint and type-check tools, the harness.
 DEV_ONLY = ("matplotlib", "pytest", "hypothesis", "ruff", "mypy", "cantools", "wmr-rt-harness")
-HARNESS_PACKAGES = ("hil", "tools", "firmware_model", "tests")
+HARNESS_PACKAGES = ("hil", "tools", "ci", "firmware_model", "tests")
 
 
 def wheelhouse() -> Path:
@@ -67,16 +68,14 @@ def _locked(folder: Path) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-def _offline(wh: Path, args: Sequence[str], fill: Sequence[str], cwd: Path) -> subprocess.CompletedProcess[str]:
-    """``pip ARGS`` against the wheelhouse alone; when that fails, ``pip download FILL`` into it and once again."""
-    offline = ["--no-index", "--find-links", str(wh)]
+def _offline(wh: Path, args: Sequence[str], needs: Sequence[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    """``pip ARGS`` against the wheelhouse alone (``--no-index``), under its lock (``make wheelhouse`` takes it)."""
     with _locked(wh):
-        done = _pip(*args, *offline, cwd=cwd)
-        if done.returncode != 0:
-            got = _pip("download", "--only-binary", ":all:", "--dest", str(wh), *fill, cwd=cwd)
-            assert got.returncode == 0, f"pip download {' '.join(fill)} failed:\n{got.stderr[-3000:]}"
-            done = _pip(*args, *offline, cwd=cwd)
-    assert done.returncode == 0, f"pip {' '.join(args)} failed:\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}"
+        done = _pip(*args, "--no-index", "--find-links", str(wh), cwd=cwd)
+    assert done.returncode == 0, (
+        f"pip {' '.join(args)} failed against the wheelhouse {wh} alone (it needs {', '.join(needs)}; "
+        f"`make wheelhouse` fills it):\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}"
+    )
     return done
 
 
