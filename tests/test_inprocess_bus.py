@@ -131,27 +131,33 @@ def test_every_other_bus_on_the_channel_receives(pair: tuple[InProcessBus, InPro
         other.shutdown()
 
 
+def _until_blocked(bus: InProcessBus, th: threading.Thread) -> None:
+    """Wait (bounded) for the event "``th`` is blocked in ``bus.recv``": the receive ring's ``waiting`` flag, which the
+    receiver sets under the ring's condition before it waits."""
+    deadline = time.monotonic() + 60.0
+    while not bus._rx.waiting:
+        assert th.is_alive(), "the receiving thread ended before it blocked"
+        assert time.monotonic() < deadline, "the receive never blocked"
+        time.sleep(0.001)
+
+
 def test_recv_timeouts(pair: tuple[InProcessBus, InProcessBus]) -> None:
     a, b = pair
     t0 = time.monotonic()
     assert b.recv(0.0) is None
     assert b.recv(0.05) is None
-    assert 0.04 <= time.monotonic() - t0 < 2.0
+    assert time.monotonic() - t0 >= 0.05 - 1e-3  # it waited its timeout (a lower bound: load only lengthens it)
 
-    def later() -> None:
-        time.sleep(0.05)
+    for timeout in (5.0, None):  # woken by the send from the other thread; None: no timeout, waits for it
+        got: list[can.Message | None] = []
+        th = threading.Thread(target=lambda t=timeout, out=got: out.append(b.recv(t)))
+        th.start()
+        _until_blocked(b, th)  # blocked in recv: the send below is what wakes it
         a.send(can.Message(arbitration_id=0x009, data=b"late", is_extended_id=False))
-
-    th = threading.Thread(target=later)
-    th.start()
-    m = b.recv(5.0)  # woken by the send from the other thread
-    th.join()
-    assert m is not None and bytes(m.data) == b"late"
-    th = threading.Thread(target=later)
-    th.start()
-    m = b.recv(None)  # no timeout: waits for it
-    th.join()
-    assert m is not None and bytes(m.data) == b"late"
+        th.join(60.0)
+        assert not th.is_alive()
+        (m,) = got
+        assert m is not None and bytes(m.data) == b"late"
 
 
 def test_shutdown(pair: tuple[InProcessBus, InProcessBus]) -> None:
@@ -167,11 +173,10 @@ def test_shutdown(pair: tuple[InProcessBus, InProcessBus]) -> None:
 
     th = threading.Thread(target=blocked)
     th.start()
-    time.sleep(0.05)
-    t0 = time.monotonic()
+    _until_blocked(b, th)
     b.shutdown()
-    th.join(5.0)
-    assert not th.is_alive() and time.monotonic() - t0 < 2.0
+    th.join(60.0)
+    assert not th.is_alive()
     assert len(errors) == 1  # the blocked receive woke up and raised
     with pytest.raises(can.CanOperationError):
         b.send(msg)
