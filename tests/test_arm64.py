@@ -39,6 +39,12 @@ ORDERED = [
     ("1.0009", "1.10"),
     ("0.9", "1.0~beta"),
     ("1.2.13.dfsg-1", "1:1.2.13.dfsg-1"),
+    # A digit against a non-digit run weighs 0 (dpkg's order()): pairs of versions in bookworm's arm64 index, each
+    # checked with dpkg --compare-versions (the comparator once got them backwards: 48 of 200,000 random pairs).
+    ("0.5.1+~cs7.1.5-5", "0.5.ds-5"),
+    ("0.25-3", "0.F-3-9"),
+    ("0.2.3-5", "0.2.dfsg1-9+b4"),
+    ("0.0~20191115+da2db41-1.1", "0.0~git20150311-3"),
 ]
 
 

@@ -19,7 +19,9 @@ from dataclasses import dataclass, field
 
 def _order(ch: str) -> int:
     """dpkg's weight of one character in a non-digit run: ``~`` sorts before everything, even the end of the run;
-    letters before other characters."""
+    letters before other characters; a digit (the other side's run has ended) weighs 0, as the end does."""
+    if ch.isdigit():
+        return 0
     if ch == "~":
         return -1
     if ch.isalpha():
