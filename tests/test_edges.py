@@ -58,6 +58,7 @@ class ScriptedSocket:
         self.timeout = 0.5
         self.sent: list[bytes] = []
         self.recv_calls = 0
+        self.raised: list[tuple[float, float]] = []  # (when a recv_into that raised an OSError began, when it raised)
 
     def setblocking(self, flag: bool) -> None:
         pass
@@ -69,6 +70,7 @@ class ScriptedSocket:
 
     def recv_into(self, buf: Any, n: int) -> int:
         self.recv_calls += 1
+        began = time.monotonic()
         try:
             item = self.script.get(timeout=self.timeout)
         except queue.Empty:
@@ -78,6 +80,7 @@ class ScriptedSocket:
                 raise BlockingIOError(errno.EAGAIN, os.strerror(errno.EAGAIN)) from None
         self.last = item
         if isinstance(item, OSError):
+            self.raised.append((began, time.monotonic()))
             raise item
         buf[: len(item)] = item
         return len(item)
@@ -187,10 +190,14 @@ def test_persistent_receive_error_is_named_by_the_stale_feedback_stop() -> None:
         assert reason.startswith("stale_feedback: node 0 (right wheel): no encoder estimate for 6 periods"), reason
         assert "receive error: [Errno 100] Network is down (" in reason, reason
         assert "receive errors, none received since)" in reason, reason
-        # Backing off: a persistent failure is retried a few times a second, not in a busy loop.
-        n0 = sock.recv_calls
-        time.sleep(0.3)
-        assert 1 <= sock.recv_calls - n0 <= 12
+        # Backing off: a persistent failure is retried after a wait that doubles from BACKOFF_MIN (1 ms) up to
+        # BACKOFF_MAX (0.1 s), not in a busy loop: between the raise of failure i (1-based) and the next attempt, at
+        # least min(0.001 * 2^(i-1), 0.1) s. Waits for the event (8 failures), and load only lengthens the gaps.
+        assert _wait(lambda: len(sock.raised) >= 8, timeout=60.0)
+        raised = list(sock.raised)
+        for i in range(1, len(raised)):
+            gap = raised[i][0] - raised[i - 1][1]
+            assert gap >= min(0.001 * 2 ** (i - 1), 0.1) - 1e-6, (i, gap, raised)
     finally:
         io.close()
     assert loop.counters()["rx_errors"] >= 3.0
