@@ -73,8 +73,10 @@ def test_figure_eight_derivatives_closed_form() -> None:
     f.eval_into(t + eps, hi)
     for i in range(4):
         assert (hi[i] - lo[i]) / (2 * eps) == pytest.approx(out[i + 2], rel=1e-7)
-    assert out[0] == pytest.approx(2.5 + 7.5 * math.sin(0.08 * t))
-    assert out[1] == pytest.approx(5.5 + 7.5 * math.sin(0.04 * t))
+    # (56): x_r = x_g + R sin(2 w_r t), y_r = y_g + R sin(w_r t), with x_g 2.5, y_g 5.5, w_r 0.04, R 7.5 at t = 13.7:
+    # sin(1.096) = 0.8893858507647134, sin(0.548) = 0.5209811356491298
+    assert out[0] == pytest.approx(2.5 + 7.5 * 0.8893858507647134, rel=1e-14)  # 9.17039388073535
+    assert out[1] == pytest.approx(5.5 + 7.5 * 0.5209811356491298, rel=1e-14)  # 9.407358517368474
 
 
 def _lockstep(sc: Scenario, ctrls: list[Any], steps: int) -> list[list[float]]:
