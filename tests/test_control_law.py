@@ -24,10 +24,15 @@ def test_kinematic_law_eq_17_by_hand() -> None:
     phi = -math.pi / 6
     ref = [2.5, 5.5, 0.6, 0.3, 0.0, 0.0]  # the figure-eight at t = 0
     kin.compute(2.0, 6.5, phi, 0.0, 0.0, ref)
-    ux = 0.6 + math.tanh(10 * 0.5)
-    uy = 0.3 + math.tanh(10 * -1.0)
-    assert kin.v_d == pytest.approx(math.cos(phi) * ux + math.sin(phi) * uy, rel=1e-14)
-    assert kin.w_d == pytest.approx((-math.sin(phi) * ux + math.cos(phi) * uy) / 0.3, rel=1e-14)
+    # (17) by hand: x~ = 2.5 - 2.0 = 0.5, y~ = 5.5 - 6.5 = -1.0; tanh(10 * 0.5) = 0.9999092042625951,
+    # tanh(-10) = -0.9999999958776927; u_x = 0.6 + 0.9999092042625951 = 1.5999092042625951,
+    # u_y = 0.3 - 0.9999999958776927 = -0.6999999958776927; cos(-pi/6) = sqrt(3)/2 = 0.8660254037844386,
+    # sin(-pi/6) = -0.5;
+    # v_d = cos phi u_x + sin phi u_y = 1.3855620146399537 + 0.3499999979388464 = 1.7355620125788 [m/s]
+    # omega_d = (-sin phi u_x + cos phi u_y) / a = (0.7999546021312975 - 0.6062177790790843) / 0.3
+    #         = 0.6457894101740443 [rad/s]
+    assert kin.v_d == pytest.approx(1.7355620125788, rel=1e-13)
+    assert kin.w_d == pytest.approx(0.6457894101740443, rel=1e-13)
     assert kin.x_tilde == pytest.approx(0.5) and kin.y_tilde == pytest.approx(-1.0)
 
 
@@ -68,8 +73,10 @@ def test_figure_eight_derivatives_closed_form() -> None:
     f.eval_into(t + eps, hi)
     for i in range(4):
         assert (hi[i] - lo[i]) / (2 * eps) == pytest.approx(out[i + 2], rel=1e-7)
-    assert out[0] == pytest.approx(2.5 + 7.5 * math.sin(0.08 * t))
-    assert out[1] == pytest.approx(5.5 + 7.5 * math.sin(0.04 * t))
+    # (56): x_r = x_g + R sin(2 w_r t), y_r = y_g + R sin(w_r t), with x_g 2.5, y_g 5.5, w_r 0.04, R 7.5 at t = 13.7:
+    # sin(1.096) = 0.8893858507647134, sin(0.548) = 0.5209811356491298
+    assert out[0] == pytest.approx(2.5 + 7.5 * 0.8893858507647134, rel=1e-14)  # 9.17039388073535
+    assert out[1] == pytest.approx(5.5 + 7.5 * 0.5209811356491298, rel=1e-14)  # 9.407358517368474
 
 
 def _lockstep(sc: Scenario, ctrls: list[Any], steps: int) -> list[list[float]]:

@@ -1,6 +1,6 @@
 """Debian archive metadata, pure: Release and Packages files, version order, relation fields, dependency closure.
 
-Nothing here touches the network or the disk beyond what it is handed: ``tools.arm64.fetch`` downloads, this
+Nothing here touches the network or the disk beyond what it is handed: ``ci.arm64.fetch`` downloads, this
 module reads. The closure is close to what ``apt-get install --no-install-recommends`` picks on an empty system
 for the same roots, simplified the way a sysroot allows (no package manager state, no maintainer scripts):
 Depends and Pre-Depends only (Recommends and Suggests are not followed), the first alternative of an ``a | b``
@@ -19,7 +19,9 @@ from dataclasses import dataclass, field
 
 def _order(ch: str) -> int:
     """dpkg's weight of one character in a non-digit run: ``~`` sorts before everything, even the end of the run;
-    letters before other characters."""
+    letters before other characters; a digit (the other side's run has ended) weighs 0, as the end does."""
+    if ch.isdigit():
+        return 0
     if ch == "~":
         return -1
     if ch.isalpha():
