@@ -108,6 +108,9 @@ EMULATOR_WATCHDOG = 0.1
 #: lockstep the robot takes its frames after every sleep (a few a period), and a small ring stays in the CPU's
 #: cache: its slots are rewritten every 0.2 s of robot time instead of every 1.8 s (16 blocks, the bus's default).
 LOCKSTEP_RING_BLOCKS = 2
+#: Simulated time outruns the flight recorder's writer: a lockstep run waits for the recorder's rings to have space
+#: every this many ticks. 64 ticks fill at most 1/100 of the rings; checking each tick costs more.
+PACE_TICKS = 64
 
 
 class _EmulatorSide(Protocol):
@@ -146,7 +149,16 @@ class _Recorder:
     """The harness's side of a run: the record of every tick (as the offline simulator's, with the true plant),
     the truth channel and the injector's events in the flight log."""
 
-    def __init__(self, n: int, plant: Any, inj: FaultInjector | None, clock: Callable[[], float] | None = None) -> None:
+    def __init__(
+        self,
+        n: int,
+        plant: Any,
+        inj: FaultInjector | None,
+        clock: Callable[[], float] | None = None,
+        pace: int = 0,
+    ) -> None:
+        """``pace``: with a flight log, wait for its rings to have space every this many ticks (simulated time:
+        :data:`PACE_TICKS`; 0: never, the writer keeps up with real time)."""
         self.data = np.zeros((n, _NCOL))
         # Each tick's row is packed straight into ``data``'s memory (native doubles: what ``data[i] = row`` of the
         # simulator's fill_row stores, without the row in between).
@@ -162,6 +174,8 @@ class _Recorder:
         self.stamps = np.zeros(n)  # the session time [s] of each tick's row: the truth channel's stamps
         self._stamps: Any = self.stamps.data  # its memoryview: a store through it is cheaper than numpy's setitem
         self._feeding = False  # the session's recorder reads the truth from data and stamps (feed_truth)
+        self.pace = pace
+        self._unpaced = 0  # ticks since the last wait for the recorder
 
     def _count(self) -> int:
         return self.written
@@ -192,14 +206,19 @@ class _Recorder:
                 for t_loop, what in inj.events[self.logged_events :]:
                     session.recorder.event("fault-injection", what, session.loop_start + t_loop)
                 self.logged_events = len(inj.events)
+            if self.pace:
+                self._unpaced += 1
+                if self._unpaced >= self.pace:
+                    self._unpaced = 0
+                    recorder.wait_for_space()
 
 
 def _hil_result(
     session: RobotSession, rec: _Recorder, sc: Scenario, wall: float, t0: float = 0.0, **kw: Any
 ) -> HilResult:
     rep = session.report
-    assert rep is not None
     loop = session.loop
+    assert rep is not None and loop is not None
     return HilResult(
         sim=_sim_result(sc, rec.data[: rec.written], loop.controller, wall),
         result="completed" if rep.result == "completed" else rep.result,
@@ -257,7 +276,7 @@ def _run_lockstep_session(
             now[0] = t
         advance_to(t)
 
-    rec = _Recorder(round(T / h) + 1, side.plant, inj, clock)
+    rec = _Recorder(round(T / h) + 1, side.plant, inj, clock, pace=PACE_TICKS)
 
     def before(t: float, loop: ControlLoop) -> None:  # with a fault injector only
         assert inj is not None

@@ -3,20 +3,25 @@
 ``wmr-rt run``, the demo (lockstep and real time), ``wmr-rt sim --realtime``, the two-process HIL and the fault
 campaign all run a :class:`RobotSession`. A harness differs only in what it passes in (:class:`Harness`): the bus,
 the clock and its sleep (simulated time in lockstep), and hooks that run before and after each tick (advance an
-emulator, inject a fault, record the plant). Nothing replaces a method at run time.
+emulator, inject a fault, record the plant; in simulated time, wait for the flight recorder's writer, which the
+loop outruns). Nothing replaces a method at run time.
 
-The lifecycle, after ros2_control's:
+The lifecycle, after ros2_control's, in the phases of :class:`Phase` (their order: :data:`TRANSITIONS`):
 
 1. :meth:`RobotSession.configure`: the flight recorder first (its writer process confirmed writing, or the start
-   is refused with one line naming the path and the OS error: no frame has reached a drive), then the bus, the
-   drives, the controller, the loop, the scheduler. Nothing is sent.
-2. :meth:`RobotSession.activate`: real-time set-up, bring-up (every frame logged), the controller activated.
+   is refused with one line naming the path and the OS error: no frame has reached a drive), the reference's inputs
+   (:meth:`Trajectory.open <wmr_rt.path.trajectory.Trajectory.open>`: the live reference's socket), then the bus,
+   the drives (:meth:`DriveIO.from_config <wmr_rt.drive.wheels.DriveIO.from_config>`: the protocol version is the
+   drive layer's), the loop, the scheduler. Nothing is sent.
+2. :meth:`RobotSession.activate`: real-time set-up, bring-up (every frame logged), the reference started
+   (:meth:`Trajectory.start <wmr_rt.path.trajectory.Trajectory.start>`), the controller activated.
 3. :meth:`RobotSession.run`: the fixed-rate loop until its duration (time, not ticks), a signal, or a safe stop.
 4. :meth:`RobotSession.deactivate`: zero torque and IDLE to every drive (however the run ended), the run's events,
    the report, the log finished.
 
-:meth:`RobotSession.execute` runs all four with the one cooperative stop path for every signal that would end the
-process (:data:`wmr_rt.status.STOP_SIGNALS`: SIGINT, SIGTERM, SIGHUP, SIGQUIT, SIGUSR1, ...) and for a line that
+A session is a context manager, as python-can's bus is: leaving its ``with`` block however it ends runs the
+deactivation. :meth:`RobotSession.execute` is that block around all four, with the one cooperative stop path for
+every signal that would end the process (:data:`wmr_rt.status.STOP_SIGNALS`: SIGINT, SIGTERM, SIGHUP, SIGQUIT, SIGUSR1, ...) and for a line that
 cannot be written to the user (a closed pipe, a full disk: :data:`EXIT_OUTPUT`): during the
 loop a signal asks the scheduler to stop after its tick; during bring-up it ends bring-up; during shutdown it is
 noted and ignored. The report's ``exit_code`` tells how the run ended (:data:`EXIT_CODES`, signals after the shell's
@@ -37,16 +42,16 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
-from types import FrameType
-from typing import Any
+from types import FrameType, TracebackType
+from typing import Any, Self
 
 from wmr_rt import status
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.robot import BusConfig, RobotConfig, check_robot_config
 from wmr_rt.drive.bringup import BringupError, Bus, Timeouts, bring_up, shut_down
 from wmr_rt.drive.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
-from wmr_rt.drive.odrive_can import Version, profile
 from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.recorder import FlightRecorder, RecorderError, run_metadata
 from wmr_rt.flightlog.telemetry import TelemetrySource
@@ -55,8 +60,7 @@ from wmr_rt.loop.control_loop import ControlLoop, Hook
 from wmr_rt.loop.rt_setup import RtReport, RtRequest, apply, restore
 from wmr_rt.loop.scheduler import OVERRUN_LIMIT, RESULT_NAMES, STOPPED, FixedRateScheduler
 from wmr_rt.loop.stats import LoopSummary
-from wmr_rt.path.live_reference import LiveReference
-from wmr_rt.path.trajectory import make_trajectory
+from wmr_rt.path.trajectory import Trajectory, make_trajectory
 
 #: How a session ended, as a process exit status (a signal: 128 + its number, as a shell reports it).
 EXIT_COMPLETED = 0
@@ -101,7 +105,7 @@ class Harness:
     epoch_ns: int | None = None  # log time of the session's start (default: the wall clock at the start)
     before_tick: Hook | None = None  # before every tick (a fault injector)
     on_tick: Hook | None = None  # after every tick (advance an emulator, record the plant)
-    simulated: bool = False  # simulated time: no RT set-up, the recorder is waited for (the loop outruns it)
+    simulated: bool = False  # simulated time: no RT set-up, frames' wall-clock stamps ignored
     timeouts: Timeouts | None = None  # bring-up's waits (default: the config's [drive] timeouts)
     channel: str | None = None  # the log's name of the bus (default: interface:channel of the config)
     metadata_files: list[str | Path] = field(default_factory=list)  # recorded into the log (default: the config)
@@ -153,8 +157,40 @@ def open_bus(cfg: BusConfig) -> FrameIO:
     return PythonCanIO(bus, own=True, pending=pending, name=f"{cfg.interface}:{cfg.channel}")
 
 
+class Phase(StrEnum):
+    """Where a session is in its lifecycle (the module's docstring); a value is the word its messages use."""
+
+    NEW = "new"  # built; configure() runs in this phase
+    CONFIGURED = "configured"  # everything built, the log and the bus open; nothing sent
+    BRINGUP = "bring-up"  # RT set-up done, bring-up's frames on the bus
+    ACTIVE = "active"  # the drives in closed loop, the controller activated
+    LOOP = "loop"  # the fixed-rate loop
+    STOPPING = "stopping"  # the loop ended: the run's events and counters
+    SHUTDOWN = "shutdown"  # zero torque and IDLE to every drive, the log finished
+    DONE = "done"  # the report made
+
+
+#: The phases each phase may go to. Shutdown is reachable from every phase before the loop (a refused start, a
+#: failed bring-up, a signal) and after it; the loop always ends in STOPPING first.
+TRANSITIONS: dict[Phase, frozenset[Phase]] = {
+    Phase.NEW: frozenset({Phase.CONFIGURED, Phase.SHUTDOWN}),
+    Phase.CONFIGURED: frozenset({Phase.BRINGUP, Phase.SHUTDOWN}),
+    Phase.BRINGUP: frozenset({Phase.ACTIVE, Phase.SHUTDOWN}),
+    Phase.ACTIVE: frozenset({Phase.LOOP, Phase.SHUTDOWN}),
+    Phase.LOOP: frozenset({Phase.STOPPING}),
+    Phase.STOPPING: frozenset({Phase.SHUTDOWN}),
+    Phase.SHUTDOWN: frozenset({Phase.DONE}),
+    Phase.DONE: frozenset(),
+}
+
+
 class RobotSession:
-    """A robot run: configure -> activate -> run -> deactivate (see the module's docstring)."""
+    """A robot run: configure -> activate -> run -> deactivate (see the module's docstring).
+
+    A context manager, as python-can's bus is: ``with RobotSession(cfg) as s: s.configure(); s.activate();
+    s.run()``; leaving the block however it ends (an exception, a signal's stop) runs :meth:`deactivate`: zero
+    torque and IDLE to every drive that may have heard a frame, the log finished. :meth:`execute` is that block
+    with the stop signals handled."""
 
     def __init__(
         self,
@@ -171,13 +207,20 @@ class RobotSession:
         self.harness = harness or Harness()
         self.echo = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self.log_path = None if log_path is None else Path(log_path)
+        self.phase = Phase.NEW
+        # Built by configure(), in this order; None until then (a start refused part-way leaves the rest None).
+        self.trajectory: Trajectory | None = None  # the reference (the live one's receiver: its open hook)
+        self.controller: Controller | None = None
         self.recorder: FlightRecorder | None = None
-        self.reference: LiveReference | None = None  # a [trajectory] kind = "live" (its receiver thread)
         self.source: TelemetrySource | None = None
         self.io: FrameIO | None = None
         self._own_io = False
+        self.drive: DriveIO | None = None
+        self.loop: ControlLoop | None = None
+        self.bus: Bus | None = None  # bring-up's and shutdown's traffic: once it exists, frames may go out
+        self.scheduler: FixedRateScheduler | None = None
         self.rt_report: RtReport | None = None
-        self.phase = "new"
+        # How the run went.
         self.result = "not started"
         self.signal = 0
         self.bringup_log: list[str] = []
@@ -192,6 +235,12 @@ class RobotSession:
         h = self.harness
         self.t0 = h.clock()  # session time 0
         self.epoch_ns = time.time_ns() if h.epoch_ns is None else h.epoch_ns
+
+    def _enter(self, phase: Phase) -> None:
+        """Go to ``phase`` (:data:`TRANSITIONS`); any other order is a defect of the caller."""
+        if phase not in TRANSITIONS[self.phase]:
+            raise RuntimeError(f"the session cannot go from {self.phase} to {phase}")
+        self.phase = phase
 
     # --- the lifecycle --------------------------------------------------------------------------------------
 
@@ -218,9 +267,9 @@ class RobotSession:
         why = f"[Errno {exc.errno}] {exc.strerror}" if exc.strerror else str(exc)
         self.output_lost = f"cannot write the output: {why}"
         self.note(f"stop: {self.output_lost}", "fault")
-        if self.phase == "loop":
+        if self.phase is Phase.LOOP and self.scheduler is not None:
             self.scheduler.request_stop()
-        elif self.phase in ("configured", "bring-up"):
+        elif self.phase in (Phase.CONFIGURED, Phase.BRINGUP):
             raise _OutputLost
 
     def note(self, msg: str, kind: str) -> None:
@@ -234,80 +283,48 @@ class RobotSession:
             self.recorder.event(kind, msg, t)
 
     def configure(self) -> None:
-        """Build everything; open the flight log (refusing the start if it cannot be written) and the bus."""
+        """Build everything; open the flight log (refusing the start if it cannot be written), the reference's
+        inputs (its :meth:`~wmr_rt.path.trajectory.Trajectory.open` hook) and the bus. Nothing is sent."""
         cfg = self.cfg
         h = self.harness
         check_robot_config(cfg)  # however it was made: a file, code, a command line's override
-        self.controller = Controller(cfg.robot, cfg.controller, make_trajectory(cfg.trajectory))
-        self.reference = self.controller.trajectory if isinstance(self.controller.trajectory, LiveReference) else None
+        self.trajectory = trajectory = make_trajectory(cfg.trajectory)
+        self.controller = controller = Controller(cfg.robot, cfg.controller, trajectory)
         if self.log_path is not None:
-            source = TelemetrySource(self.controller, shared=True, clock=h.clock)
-            source.set_clock(h.clock, self.t0)
-            files = h.metadata_files or ([cfg.source] if Path(cfg.source).is_file() else [])
-            try:
-                self.recorder = FlightRecorder(
-                    self.log_path,
-                    source,
-                    channel=h.channel or f"{cfg.bus.interface}:{cfg.bus.channel}",
-                    metadata=lambda: run_metadata(files),  # computed while the writer starts
-                    epoch_ns=self.epoch_ns,
-                    live=self.live,
-                    avoid_cpu=cfg.loop.cpu,  # the CPU the loop pins itself to later (activate), if any
-                )
-            except RecorderError as exc:
-                raise SessionError(str(exc)) from None
-            self.source = source
-            if self.recorder.live_address:
-                self.tell_user(f"live view: ws://{self.recorder.live_address} (Foxglove: Open connection)")
-                from wmr_rt.flightlog.live import exposure_warning
-
-                warning = exposure_warning(self.recorder.live_address)
-                if warning:
-                    self.say(warning, "warning")
+            self._open_log(controller)
         elif self.live:
             raise SessionError("the live view serves the flight log's channels: it needs a flight log")
-        if self.reference is not None:  # before the bus: a port that cannot be bound refuses the start
-            tc: Any = cfg.trajectory
-            try:
-                port = self.reference.listen(tc.host, tc.port)
-            except OSError as exc:
-                raise SessionError(f"cannot listen for the live reference on udp {tc.host}:{tc.port}: {exc}") from None
-            ref = self.reference
-            how = "signed" if ref.key is not None else "unsigned"
-            if ref.key is not None and ref.allow_unsigned:
-                how = "signed or unsigned"
-            if ref.key is not None:
-                how += f" (key {tc.key_file}, links {list(tc.links) if tc.links else 'any'})"
-            self.say(f"live reference: listening on udp {tc.host}:{port} for {how} {tc.mode} packets (docs/live.md)")
+        try:  # before the bus: a port that cannot be bound refuses the start
+            line = trajectory.open()
+        except OSError as exc:
+            raise SessionError(str(exc)) from None
+        if line:
+            self.say(line)
         if h.io is None:
-            self.io = open_bus(cfg.bus)
+            self.io = io = open_bus(cfg.bus)
             self._own_io = True
         else:
-            self.io = h.io
-        io = self.io
+            self.io = io = h.io
         io.set_clock(h.clock, h.simulated)  # frames' receive times on the session's clock (the feedback's age)
         if self.source is not None:
-            io.tap = self.source.tap  # every frame of the session, from bring-up's first to shutdown's last
-        self.drive = DriveIO(
-            io,
-            cfg.wheels.right,
-            cfg.wheels.left,
-            torque_reports=cfg.drive.version is Version.V0_6,
-            velocity=cfg.controller.velocity if cfg.controller.kind == "velocity" else None,  # Set_Input_Vel
-        )
+            io.set_tap(self.source.tap)  # every frame of the session, from bring-up's first to shutdown's last
+        self.drive = drive = DriveIO.from_config(io, cfg)  # the protocol version is the drive layer's
         self.loop = ControlLoop(
-            self.controller, self.drive, stale_ticks=cfg.drive.stale_periods, command_gap=cfg.loop.command_gap
+            controller,
+            drive,
+            stale_ticks=cfg.drive.stale_periods,
+            command_gap=cfg.loop.command_gap,
+            telemetry=self.source,
+            stop_on_recorder_failure=cfg.log.on_failure == "stop",
         )
-        self.loop.telemetry = self.source
-        self.loop.stop_on_recorder_failure = cfg.log.on_failure == "stop"
         d = cfg.drive
         timeouts = h.timeouts or Timeouts(
             heartbeat=d.heartbeat_timeout, version=d.version_timeout, closed_loop=d.closed_loop_timeout
         )
         self.bus = Bus(
             io,
-            profile(d.version),
-            self.drive,
+            drive.protocol,
+            drive,
             clock=h.clock,
             sleep=h.sleep,
             timeouts=timeouts,
@@ -321,97 +338,123 @@ class RobotSession:
             clock=h.clock,
             sleep=h.sleep,
         )
-        self.phase = "configured"
+        self._enter(Phase.CONFIGURED)
+
+    def _open_log(self, controller: Controller) -> None:
+        """The flight recorder, its writer process confirmed writing (else the start is refused, naming the path
+        and the OS error); with ``live``, its Foxglove server."""
+        cfg = self.cfg
+        h = self.harness
+        assert self.log_path is not None
+        source = TelemetrySource(controller, shared=True, clock=h.clock)
+        source.set_clock(h.clock, self.t0)
+        files = h.metadata_files or ([cfg.source] if Path(cfg.source).is_file() else [])
+        try:
+            self.recorder = FlightRecorder(
+                self.log_path,
+                source,
+                channel=h.channel or f"{cfg.bus.interface}:{cfg.bus.channel}",
+                metadata=lambda: run_metadata(files),  # computed while the writer starts
+                epoch_ns=self.epoch_ns,
+                live=self.live,
+                avoid_cpu=cfg.loop.cpu,  # the CPU the loop pins itself to later (activate), if any
+            )
+        except RecorderError as exc:
+            raise SessionError(str(exc)) from None
+        self.source = source
+        if self.recorder.live_address:
+            self.tell_user(f"live view: ws://{self.recorder.live_address} (Foxglove: Open connection)")
+            from wmr_rt.flightlog.live import exposure_warning
+
+            warning = exposure_warning(self.recorder.live_address)
+            if warning:
+                self.say(warning, "warning")
 
     def activate(self) -> None:
-        """Real-time set-up, then bring-up (raises BringupError naming the node), then the controller."""
+        """Real-time set-up, then bring-up (raises BringupError naming the node), then the reference's
+        :meth:`~wmr_rt.path.trajectory.Trajectory.start` hook and the controller."""
+        if self.phase is not Phase.CONFIGURED:
+            raise RuntimeError(f"activate() needs a configured session, not one in phase {self.phase}")
+        assert self.bus is not None and self.loop is not None and self.controller is not None
+        assert self.trajectory is not None
         lp = self.cfg.loop
         if not self.harness.simulated:
             # RT set-up first: it may take a while (gc, mlockall), and once the drives are armed their watchdogs
             # need the loop's commands promptly. The bus's own threads (the raw socket's receiver) start here and
             # get the policy as well (D42).
             threads = self.io.own_threads() if self.io is not None else []
-            if self.reference is not None:
-                threads += self.reference.own_threads()
+            threads += self.trajectory.own_threads()
             self.rt_report = apply(
                 RtRequest(realtime=lp.realtime, priority=lp.priority, cpu=None if lp.cpu < 0 else lp.cpu), threads
             )
             for w in self.rt_report.warnings:
                 self.say(f"warning: {w}", "warning")
-        self.phase = "bring-up"
+        self._enter(Phase.BRINGUP)
         self.result = "bring-up failed"
         nodes = ", ".join(f"{v.node_id} ({v.name})" for v in self.bus.nodes.values())
         self.say(f"bring-up: waiting for the heartbeats of nodes {nodes} on {self.bus.io.description}", "bring-up")
         bring_up(self.bus)
         self.bringup_log = list(self.bus.log)
         init = self.cfg.initial
-        if self.reference is not None:  # the live reference starts at rest where the robot's Pa is
-            self.reference.start(init.x, init.y, init.heading, self.cfg.robot.a)
-            self.reference.watch(self.controller.odometry)  # a stream starts or resumes where the robot is
+        # A live reference starts at rest where the robot's Pa is, and a stream starts or resumes where it is.
+        self.trajectory.start(init.x, init.y, init.heading, self.cfg.robot.a, self.controller.odometry)
         self.loop.activate(init.x, init.y, init.heading)
-        self.phase = "active"
+        self._enter(Phase.ACTIVE)
 
     def run(self) -> int:
-        """The loop until its duration, a stop request, or a safe stop. Returns the scheduler's result."""
+        """The loop until its duration, a stop request, or a safe stop; then the run's events and counters. Sets
+        :attr:`exit_code`; returns the scheduler's result."""
+        if self.phase is not Phase.ACTIVE:
+            raise RuntimeError(f"run() needs an active session, not one in phase {self.phase}")
+        assert self.loop is not None and self.scheduler is not None
         h = self.harness
         lp = self.cfg.loop
-        on_tick = h.on_tick
-        recorder = self.recorder
-        if h.simulated and recorder is not None:  # simulated time outruns the writer: let it keep up
-            inner = on_tick
-            count = 0
-
-            def paced(t: float, loop: ControlLoop) -> None:
-                nonlocal count
-                if inner is not None:
-                    inner(t, loop)
-                count += 1
-                if count >= 64:  # 64 ticks fill at most 1/100 of the rings: checking each tick costs more
-                    count = 0
-                    recorder.wait_for_space()
-
-            on_tick = paced
         self.result = "running"
-        self.phase = "loop"
+        self._enter(Phase.LOOP)
         until = lp.duration if lp.duration > 0 else float("inf")
         self.loop_start = self.now()
         try:
-            code = self.loop.run(self.scheduler, on_tick=on_tick, before_tick=h.before_tick, until=until)
+            code = self.loop.run(self.scheduler, on_tick=h.on_tick, before_tick=h.before_tick, until=until)
         finally:
-            self.phase = "stopping"
+            self._enter(Phase.STOPPING)
             self.final_time = self.loop.last_t
-        self.counters = self.loop.counters()  # before shutdown's frames
-        if self.reference is not None:
-            self.counters.update(self.reference.counters())
+        self._conclude(code)
+        self.exit_code = self._exit_code(code)
+        return code
+
+    def _conclude(self, code: int) -> None:
+        """After the loop: the counters, the result, and the events of how it ended (a safe stop, the reference's
+        refusal or drops, the flight log's failure)."""
+        loop = self.loop
+        trajectory = self.trajectory
+        assert loop is not None and trajectory is not None
+        self.counters = loop.counters()  # before shutdown's frames
+        self.counters.update(trajectory.counters())
         if self.signal and code == STOPPED:
             self.result = f"stopped by {status.signal_name(self.signal)}"
         elif self.output_lost and code == STOPPED:
             self.result = f"stopped: {self.output_lost}"
         else:
             self.result = RESULT_NAMES[code]
-        loop = self.loop
         if loop.status not in (status.OK, status.NOT_ACTIVE):
             self.stop_reason = self._describe_stop()
             self.result = f"safe stop: {status.name(loop.status)}"
             self.say(f"safe stop at t = {loop.stop_time:.3f} s: {self.stop_reason}", "fault")
         elif code == OVERRUN_LIMIT:  # pragma: no cover - ControlLoop.run latches it above
             self.result = "safe stop: overrun_limit"
-        ref = self.reference
-        if ref is not None:
-            for line in ref.describe_drops():  # each cause of the receiver's drops, with its first sender
-                self.say(line, "warning")
-        if ref is not None and ref.refused > 0.0:
-            # A packet beyond the limits is a stop of the reference, never a "completed" run: said, logged at the
+        for line in trajectory.warnings():  # a live reference: each cause of its drops, with its first sender
+            self.say(line, "warning")
+        refusal = trajectory.refusal()
+        if refusal is not None:
+            # Input beyond the limits is a stop of the reference, never a "completed" run: said, logged at the
             # time of the first refusal, and the report's status and exit code say so.
-            msg = (
-                f"live reference: refused {ref.refused:.0f} packet(s) beyond the limits, the first at t ="
-                f" {ref.first_refused_t:.3f} s: {ref.describe_refusal()}; the reference was brought to rest"
-            )
+            t_refused, msg = refusal
             self.tell_user(msg)
-            self.note_at(msg, "fault", self.loop_start + ref.first_refused_t)
+            self.note_at(msg, "fault", self.loop_start + t_refused)
             if loop.status in (status.OK, status.NOT_ACTIVE) and not self.signal:
                 self.stop_reason = msg
                 self.result = f"controlled stop: {status.name(status.REFERENCE_REFUSED)}"
+        recorder = self.recorder
         if not math.isnan(loop.recorder_failed_at) and recorder is not None:
             self.say(
                 f"flight log failed at t = {loop.recorder_failed_at:.3f} s: {recorder.failure_text()}"
@@ -419,10 +462,10 @@ class RobotSession:
                 "fault",
             )
         self.say("counters: " + ", ".join(f"{k} {v:.0f}" for k, v in self.counters.items()), "counters")
-        return code
 
     def _describe_stop(self) -> str:
         loop = self.loop
+        assert loop is not None
         if loop.status == status.RECORDER_FAILED and self.recorder is not None:
             return f"recorder_failed: {self.recorder.failure_text()}"
         return loop.describe_stop()
@@ -431,13 +474,13 @@ class RobotSession:
         """Zero torque and IDLE to every drive, however the run ended; the events; the log finished. ``quiet``:
         the events go to the log only (the caller reports the failure that ended the session in one line)."""
         tell = self.note if quiet else self.say  # say() never raises for a lost output (tell_user)
-        self.phase = "shutdown"
+        self._enter(Phase.SHUTDOWN)
         io = self.io
         try:
-            if io is not None and hasattr(self, "drive"):
+            if io is not None and self.drive is not None:
                 with contextlib.suppress(Exception):
                     self.drive.zero()
-                if self.phase_reached_bus():
+                if self.bus is not None:  # frames may have gone out: zero torque and IDLE
                     try:
                         self.shutdown_log = shut_down(self.bus)
                     except Exception as exc:
@@ -454,33 +497,34 @@ class RobotSession:
                     io.close()
         finally:
             if io is not None:
-                io.tap = None
-            if self.reference is not None:
-                self.reference.close()
+                io.set_tap(None)
+            if self.trajectory is not None:
+                self.trajectory.close()
             if self.recorder is not None:
                 self.recorder.close()  # summary and indexes: signals and faults leave a finished file
-        self.phase = "done"
+        self._enter(Phase.DONE)
         self.report = self._report()
         return self.report
 
     def phase_reached_bus(self) -> bool:
         """Whether frames may have gone out (then shutdown must send zero torque and IDLE)."""
-        return hasattr(self, "bus")
+        return self.bus is not None
 
     def _report(self) -> RunReport:
-        ctrl = self.controller if hasattr(self, "controller") else None
-        loop = self.loop if hasattr(self, "loop") else None
+        ctrl = self.controller
+        loop = self.loop
         odo = (ctrl.odometry.x, ctrl.odometry.y, ctrl.odometry.phi) if ctrl is not None else (0.0, 0.0, 0.0)
         err = math.hypot(ctrl.ref[0] - odo[0], ctrl.ref[1] - odo[1]) if ctrl is not None else 0.0
         code = loop.status if loop is not None else status.NOT_ACTIVE
-        if code == status.OK and self.reference is not None and self.reference.refused > 0.0:
+        refusal = self.trajectory.refusal() if self.trajectory is not None else None
+        if code == status.OK and refusal is not None:
             code = status.REFERENCE_REFUSED  # the loop ran on; the reference stopped (see run())
-        stats = self.scheduler.stats if hasattr(self, "scheduler") else None
+        stats = self.scheduler.stats if self.scheduler is not None else None
         return RunReport(
             result=self.result,
             status=code,
             exit_code=self.exit_code,
-            bringup=list(self.bus.log) if hasattr(self, "bus") else [],
+            bringup=list(self.bus.log) if self.bus is not None else [],
             shutdown=self.shutdown_log,
             loop=stats.summary() if stats is not None and stats.ticks else None,
             final_time=self.final_time,
@@ -490,8 +534,8 @@ class RobotSession:
             rt_warnings=self.rt_report.warnings if self.rt_report else [],
             stop_reason=self.stop_reason,
             stop_time=(
-                self.reference.first_refused_t
-                if code == status.REFERENCE_REFUSED and self.reference is not None
+                refusal[0]
+                if code == status.REFERENCE_REFUSED and refusal is not None
                 else loop.stop_time
                 if loop is not None and self.stop_reason
                 else float("nan")
@@ -505,63 +549,70 @@ class RobotSession:
 
     # --- the whole session ----------------------------------------------------------------------------------
 
-    def execute(self) -> RunReport:
-        """configure, activate, run and deactivate, with the one stop path for every stop signal. Returns the
-        report; re-raises a bring-up failure or an exception after the shutdown (the report is ``self.report``)."""
-        with self._signals():
-            try:
-                self.configure()
-                if self.signal:
-                    raise _Signalled
-                if self.output_lost:
-                    raise _OutputLost
-                self.activate()
-                if self.signal:
-                    raise _Signalled
-                if self.output_lost:
-                    raise _OutputLost
-                code = self.run()
-                self.exit_code = self._exit_code(code)
-            except _Signalled:
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> bool:
+        """The shutdown, however the block ended (:meth:`deactivate`, unless the block did it): a signal's or a
+        lost output's stop ends here (suppressed, the report says how); a refused start, a failed bring-up or any
+        other exception is noted in the log and goes on up after the shutdown (the report is ``self.report``)."""
+        if self.phase is Phase.DONE:
+            return False
+        if exc is None or isinstance(exc, (_Signalled, _OutputLost)):
+            if isinstance(exc, _Signalled):
                 self.result = f"stopped by {status.signal_name(self.signal)} during {self.phase}"
                 self.exit_code = 128 + self.signal
-            except _OutputLost:
+            elif isinstance(exc, _OutputLost):
                 self.result = f"stopped during {self.phase}: {self.output_lost}"
                 self.exit_code = EXIT_OUTPUT
-            except (SessionError, ConfigError) as exc:
-                self.result = f"refused: {exc}"
-                self.exit_code = EXIT_REFUSED
-                self._deactivate_quietly()
-                raise
-            except BringupError as exc:
-                self.exit_code = EXIT_BRINGUP
-                self.note(f"bring-up failed: {exc}", "fault")
-                self._deactivate_quietly()
-                raise
-            except BaseException as exc:
-                self.result = f"{self.result}, then {type(exc).__name__}: {exc}"
-                self.exit_code = EXIT_ERROR
-                self.note(f"fault: {self.result}", "fault")
-                self._deactivate_quietly()
-                raise
             rep = self.deactivate()
             if self.output_lost and self.exit_code == EXIT_COMPLETED:  # lost while the run ended or shut down
                 self.exit_code = rep.exit_code = EXIT_OUTPUT
-            return rep
-
-    def _deactivate_quietly(self) -> None:
-        """Shutdown on the way out of an exception; its own failure must not hide the first one."""
-        with contextlib.suppress(Exception):
+            return exc is not None
+        if isinstance(exc, (SessionError, ConfigError)):
+            self.result = f"refused: {exc}"
+            self.exit_code = EXIT_REFUSED
+        elif isinstance(exc, BringupError):
+            self.exit_code = EXIT_BRINGUP
+            self.note(f"bring-up failed: {exc}", "fault")
+        else:
+            self.result = f"{self.result}, then {type(exc).__name__}: {exc}"
+            self.exit_code = EXIT_ERROR
+            self.note(f"fault: {self.result}", "fault")
+        with contextlib.suppress(Exception):  # its own failure must not hide the first one
             self.deactivate(quiet=True)
+        return False
+
+    def execute(self) -> RunReport:
+        """configure, activate, run and deactivate, with the one stop path for every stop signal. Returns the
+        report; re-raises a bring-up failure or an exception after the shutdown (the report is ``self.report``)."""
+        with self._signals(), self:
+            self.configure()
+            self._stop_if_asked()
+            self.activate()
+            self._stop_if_asked()
+            self.run()
+        assert self.report is not None
+        return self.report
+
+    def _stop_if_asked(self) -> None:
+        """A signal or a lost output between two phases: unwind to the shutdown."""
+        if self.signal:
+            raise _Signalled
+        if self.output_lost:
+            raise _OutputLost
 
     def _exit_code(self, code: int) -> int:
         if self.signal:
             return 128 + self.signal
         if self.output_lost and code == STOPPED:
             return EXIT_OUTPUT
+        assert self.loop is not None
         if self.loop.status not in (status.OK, status.NOT_ACTIVE):
             return EXIT_SAFE_STOP
-        if self.reference is not None and self.reference.refused > 0.0:
+        if self.trajectory is not None and self.trajectory.refusal() is not None:
             return EXIT_SAFE_STOP  # a refused live-reference packet: a controlled stop, not a completed run
         return EXIT_COMPLETED
 
@@ -577,11 +628,11 @@ class RobotSession:
         def handler(signum: int, frame: FrameType | None) -> None:
             if self.signal == 0:
                 self.signal = signum
-            if self.phase == "loop":
+            if self.phase is Phase.LOOP and self.scheduler is not None:
                 self.scheduler.request_stop()
-            elif self.phase in ("configured", "bring-up"):
+            elif self.phase in (Phase.CONFIGURED, Phase.BRINGUP):
                 raise _Signalled
-            # configuring, stopping, shutdown: noted; the session goes on to its end and shutdown as it is
+            # new (configuring), active, stopping, shutdown: noted; the session goes on to its end and shutdown
 
         previous: dict[int, Any] = {}
         for s in status.STOP_SIGNALS:

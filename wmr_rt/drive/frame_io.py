@@ -43,7 +43,7 @@ import time
 from abc import ABC, abstractmethod
 from array import array
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Self
 
 #: ``handler(node_id, cmd_id, data, dlc) -> int``; the return value is ignored by the I/O layer.
 FrameHandler = Callable[[int, int, Any, int], int]
@@ -111,6 +111,11 @@ class FrameIO(ABC):
         self._clock = clock
         if simulated and self.stamps == "epoch":
             self.stamps = "poll"
+
+    def set_tap(self, tap: FrameTap | None) -> None:
+        """Hand every frame sent and every frame delivered from now on to ``tap`` (the flight recorder's, set by the
+        session at its configure: bring-up's first frame to shutdown's last); ``None`` removes it."""
+        self.tap = tap
 
     @property
     def last_error(self) -> str:
@@ -200,6 +205,13 @@ class FrameIO(ABC):
 
     def close(self) -> None:  # noqa: B027 - optional for backends without resources
         """Release the interface."""
+
+    def __enter__(self) -> Self:
+        """``with`` closes the interface however the block ends, as python-can's bus shuts down."""
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class PythonCanIO(FrameIO):

@@ -293,6 +293,7 @@ class Profile:
         self.version = version
         v06 = version is Version.V0_6
         self.has_get_version = v06
+        self.has_torque_reports = v06  # Get_Torques (in 0.5 the same id is Get_ADC_Voltage)
         self.errors: type[IntFlag] = ODriveError06 if v06 else AxisError05
         self.WATCHDOG_TIMER_EXPIRED = int(
             ODriveError06.WATCHDOG_TIMER_EXPIRED if v06 else AxisError05.WATCHDOG_TIMER_EXPIRED

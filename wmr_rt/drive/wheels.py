@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import struct
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from wmr_rt.config.controller import VelocityLoopConfig, WheelConfig
 from wmr_rt.drive.frame_io import FrameIO, TxSlot
@@ -28,10 +28,17 @@ from wmr_rt.drive.odrive_can import (
     GET_TORQUES_06,
     INPUT_TORQUE,
     INPUT_VEL,
+    PROFILES,
     AxisState,
     Cmd,
+    Profile,
+    Version,
     arbitration_id,
+    profile,
 )
+
+if TYPE_CHECKING:
+    from wmr_rt.config.robot import RobotConfig
 
 _isfinite = math.isfinite
 _NAN = math.nan
@@ -110,13 +117,16 @@ class DriveIO:
         left: WheelConfig,
         torque_reports: bool = False,
         velocity: VelocityLoopConfig | None = None,
+        protocol: Profile = PROFILES[Version.V0_6],
     ) -> None:
         """``torque_reports``: decode Get_Torques (0.6 only: in 0.5 the same id is Get_ADC_Voltage). ``velocity``:
         velocity mode (``[controller] kind = "velocity"``): the command frames are Set_Input_Vel, clamped to its
-        ``vel_limit``; bring-up writes its gains."""
+        ``vel_limit``; bring-up writes its gains. ``protocol``: the CAN Simple version's codecs bring-up and
+        shutdown speak (:class:`~wmr_rt.drive.bringup.Bus`). :meth:`from_config` sets all three from a config."""
         if right.node_id == left.node_id:
             raise ValueError(f"right and left wheels share node id {right.node_id}")
         self.io = io
+        self.protocol = protocol
         self.torque_reports = torque_reports
         self.velocity = velocity
         self.velocity_mode = velocity is not None
@@ -127,6 +137,24 @@ class DriveIO:
         self.right = Wheel(right, io.tx_slot(arbitration_id(right.node_id, cmd), size), lim)
         self.left = Wheel(left, io.tx_slot(arbitration_id(left.node_id, cmd), size), lim)
         self.reset_counters()
+
+    @classmethod
+    def from_config(cls, io: FrameIO, cfg: RobotConfig) -> DriveIO:
+        """The drive I/O a robot configuration states, over ``io``: its wheels, the protocol version of ``[drive]
+        protocol`` (its codecs, and Get_Torques decoded where the version has it) and the commands of ``[controller]
+        kind`` (Set_Input_Torque, or Set_Input_Vel for ``"velocity"``). The one place the configuration's drive
+        protocol shapes the drive I/O: every drive is CAN Simple today; a drive family (CiA 402, ODrive ASCII)
+        would be chosen here from ``cfg.drive``."""
+        proto = profile(cfg.drive.version)
+        c = cfg.controller
+        return cls(
+            io,
+            cfg.wheels.right,
+            cfg.wheels.left,
+            torque_reports=proto.has_torque_reports,
+            velocity=c.velocity if c.kind == "velocity" else None,  # Set_Input_Vel
+            protocol=proto,
+        )
 
     def reset_counters(self) -> None:
         """Zero the fault counters (floats: counting allocates nothing; float(0) gives each counter its own

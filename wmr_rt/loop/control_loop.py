@@ -38,8 +38,17 @@ class ControlLoop:
     """The controller and its two drives, driven one tick at a time."""
 
     def __init__(
-        self, controller: Controller, drive: DriveIO, stale_ticks: int = 5, command_gap: float = float("inf")
+        self,
+        controller: Controller,
+        drive: DriveIO,
+        stale_ticks: int = 5,
+        command_gap: float = float("inf"),
+        telemetry: TelemetrySource | None = None,
+        stop_on_recorder_failure: bool = True,
     ) -> None:
+        """``telemetry``: where every step is recorded (the flight recorder's source; None: not recorded).
+        ``stop_on_recorder_failure``: a recorder failure is a safe stop (RECORDER_FAILED), else the loop drives on
+        without a log."""
         if stale_ticks < 1:
             raise ValueError(f"stale_ticks must be >= 1, got {stale_ticks}")
         if not command_gap > 0.0:
@@ -74,9 +83,9 @@ class ControlLoop:
         self.stop_state_right = self.stop_state_left = 0
         self._on_frame: FrameHandler = drive.on_frame  # bound once: no method object per tick
         self.status = status.NOT_ACTIVE
-        self.telemetry: TelemetrySource | None = None  # set to record every step (flight recorder)
+        self.telemetry = telemetry  # records every step (flight recorder)
         # What a recorder failure does: stop (a safe stop, RECORDER_FAILED) or drive on without a log.
-        self.stop_on_recorder_failure = True
+        self.stop_on_recorder_failure = stop_on_recorder_failure
         self.recorder_failed_at = float("nan")  # loop time [s] the loop first saw the recorder's failure
         self.stats: LoopStats | None = None  # the scheduler's accounting, for the telemetry
         self._t = 0.0

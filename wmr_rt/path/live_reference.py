@@ -248,7 +248,12 @@ class LiveReference(Trajectory):
         allow_unsigned: bool | None = None,
         links: Sequence[int] = (),
         sources: Sequence[str] = (),
+        host: str = "127.0.0.1",
+        port: int = 0,
+        key_file: str = "",
     ) -> None:
+        """``host``, ``port``: where :meth:`open` listens (port 0: any free one); ``key_file``: where ``key`` came
+        from (for the lines that name it)."""
         if mode not in ("pose", "velocity"):
             raise ValueError(f"mode must be 'pose' or 'velocity', got {mode!r}")
         if key is not None and len(key) != KEY_BYTES:
@@ -256,6 +261,11 @@ class LiveReference(Trajectory):
         # The receiver's policy: signed packets under ``key``; unsigned ones only when allowed (the default: only
         # without a key); the allowlists (empty: any link id, any source address).
         self.key = key
+        self.mode = mode
+        self.host = host
+        self.port = port
+        self.key_file = key_file
+        self.links = tuple(links)
         self.allow_unsigned = key is None if allow_unsigned is None else allow_unsigned
         self._links_ok = array("b", [1 if not links or i in links else 0 for i in range(_LINKS)])
         self.sources = frozenset(sources)
@@ -313,8 +323,23 @@ class LiveReference(Trajectory):
 
     # --- set-up (not the step) -------------------------------------------------------------------------------
 
-    def start(self, x_a: float, y_a: float, phi: float, a: float) -> None:
-        """At activation: the reference starts at rest at the robot's P_a (x_a, y_a) [m], heading ``phi`` [rad]."""
+    def open(self) -> str:
+        """The session's hook before the bus opens: listen on ``host:port`` (a port that cannot be bound refuses the
+        start: OSError naming it). Returns the line saying where and for what."""
+        try:
+            port = self.listen(self.host, self.port)
+        except OSError as exc:
+            raise OSError(f"cannot listen for the live reference on udp {self.host}:{self.port}: {exc}") from None
+        how = "signed" if self.key is not None else "unsigned"
+        if self.key is not None and self.allow_unsigned:
+            how = "signed or unsigned"
+        if self.key is not None:
+            how += f" (key {self.key_file}, links {list(self.links) if self.links else 'any'})"
+        return f"live reference: listening on udp {self.host}:{port} for {how} {self.mode} packets (docs/live.md)"
+
+    def start(self, x_a: float, y_a: float, phi: float, a: float, odometry: Any = None) -> None:
+        """At activation: the reference starts at rest at the robot's P_a (x_a, y_a) [m], heading ``phi`` [rad];
+        with ``odometry``, a stream starts or resumes where the robot is (:meth:`watch`)."""
         self.a = a
         h = self._h
         h[0], h[1] = x_a, y_a
@@ -323,6 +348,8 @@ class LiveReference(Trajectory):
         self.v = self.omega = self.v_cmd = self.omega_cmd = 0.0
         self.state = WAITING
         self._t = 0.0
+        if odometry is not None:
+            self.watch(odometry)
 
     def watch(self, odometry: Any) -> None:
         """The robot's odometry (its ``x``, ``y`` are P_a, updated by the step before the reference is read): a
@@ -650,6 +677,20 @@ class LiveReference(Trajectory):
         self.omega = w
         if self.state == STOPPING and v == 0.0 and w == 0.0:
             self.state = AT_REST
+
+    def warnings(self) -> list[str]:
+        """After the run: each cause of the receiver's drops, with its first sender (:meth:`describe_drops`)."""
+        return self.describe_drops()
+
+    def refusal(self) -> tuple[float, str] | None:
+        """After the run: a packet beyond the limits is a stop of the reference, never a "completed" run: the
+        first refusal's loop time [s] and the line saying how many, the first when, and why."""
+        if self.refused <= 0.0:
+            return None
+        return self.first_refused_t, (
+            f"live reference: refused {self.refused:.0f} packet(s) beyond the limits, the first at t ="
+            f" {self.first_refused_t:.3f} s: {self.describe_refusal()}; the reference was brought to rest"
+        )
 
     def counters(self) -> dict[str, float]:
         """The stream's counters, for the run's report and log."""

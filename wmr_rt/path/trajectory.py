@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from bisect import bisect_right
+from typing import Any
 
 from wmr_rt.config.controller import (
     CircleConfig,
@@ -31,6 +32,39 @@ class Trajectory(ABC):
     @abstractmethod
     def eval_into(self, t: float, out: list[float]) -> None:
         """Write h_d, h_d_dot, h_d_ddot at time t [s] into ``out[0:6]``."""
+
+    # The session's hooks, in the order it calls them (set-up and reports, never the step). A closed-form or file
+    # reference needs none of them; the live reference (:mod:`wmr_rt.path.live_reference`) takes its stream here.
+
+    def open(self) -> str:
+        """At the session's configure, before the bus opens: take what the reference needs from outside (a
+        socket). Returns a line for the user ("" for none); raises OSError naming what could not be opened (the
+        session refuses the start)."""
+        return ""
+
+    def own_threads(self) -> list[tuple[str, int]]:
+        """(name, native id) of the threads the reference runs, for the real-time set-up."""
+        return []
+
+    def start(self, x_a: float, y_a: float, phi: float, a: float, odometry: Any = None) -> None:  # noqa: B027
+        """At activation, bring-up done: the robot's P_a (x_a, y_a) [m], its heading ``phi`` [rad], ``a`` [m] and
+        its odometry (updated by each step before the reference is read)."""
+
+    def counters(self) -> dict[str, float]:
+        """The reference's own counters, for the run's report and log (none here)."""
+        return {}
+
+    def warnings(self) -> list[str]:
+        """After the run: lines on what the reference dropped (none here)."""
+        return []
+
+    def refusal(self) -> tuple[float, str] | None:
+        """After the run: ``(loop time [s], what)`` of the first input the reference refused, having brought
+        itself to rest (a controlled stop: status REFERENCE_REFUSED); None if it refused nothing."""
+        return None
+
+    def close(self) -> None:  # noqa: B027 - a reference without resources releases nothing
+        """At shutdown, however the run ended: release what :meth:`open` took."""
 
 
 class FigureEight(Trajectory):
@@ -228,6 +262,9 @@ def make_trajectory(cfg: TrajectoryConfig) -> Trajectory:
             raise ConfigError(str(exc)) from None
         return LiveReference(
             cfg.mode,
+            host=cfg.host,
+            port=cfg.port,
+            key_file=cfg.key_file,
             timeout=cfg.timeout,
             max_speed=cfg.max_speed,
             max_accel=cfg.max_accel,
