@@ -65,23 +65,28 @@ def rig() -> Iterator[_Rig]:
         r.emu_bus.shutdown()
 
 
-def test_the_declared_transitions_reach_done_from_every_phase() -> None:
-    """Every phase is reached from NEW and reaches DONE; DONE is the end; the loop always ends in STOPPING."""
-    seen = {Phase.NEW}
-    todo = [Phase.NEW]
+def _reachable(start: Phase) -> set[Phase]:
+    seen = {start}
+    todo = [start]
     while todo:
         for nxt in TRANSITIONS[todo.pop()]:
             if nxt not in seen:
                 seen.add(nxt)
                 todo.append(nxt)
-    assert seen == set(Phase)
+    return seen
+
+
+def test_the_declared_transitions_reach_done_from_every_phase_and_never_go_back() -> None:
+    """Every phase is reached from NEW and reaches DONE; no phase returns to an earlier one; the loop always ends in
+    STOPPING; the values are the words the messages use."""
+    order = list(Phase)
+    assert _reachable(Phase.NEW) == set(Phase)
     for p in Phase:
-        q = p
-        while q is not Phase.DONE:  # the first listed successor, in declaration order, never loops back
-            q = min(TRANSITIONS[q], key=list(Phase).index)
+        assert Phase.DONE in _reachable(p), p
+        assert all(order.index(q) > order.index(p) for q in TRANSITIONS[p]), p
     assert TRANSITIONS[Phase.DONE] == frozenset()
     assert TRANSITIONS[Phase.LOOP] == frozenset({Phase.STOPPING})
-    assert Phase.BRINGUP == "bring-up" and f"{Phase.BRINGUP}" == "bring-up"  # the word the messages use
+    assert str(Phase.BRINGUP) == "bring-up" and f"{Phase.BRINGUP}" == "bring-up"
 
 
 def test_the_lifecycle_goes_through_its_phases_and_refuses_another_order(rig: _Rig) -> None:
@@ -90,7 +95,7 @@ def test_the_lifecycle_goes_through_its_phases_and_refuses_another_order(rig: _R
         s.activate()
     with pytest.raises(RuntimeError, match="run\\(\\) needs an active session, not one in phase new"):
         s.run()
-    assert s.phase is Phase.NEW and s.bus is None and s.drive is None and s.loop is None
+    assert s.phase is Phase.NEW and (s.bus, s.drive, s.loop) == (None, None, None)
     phases: list[Phase] = []
     with s:
         s.configure()

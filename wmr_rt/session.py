@@ -21,11 +21,11 @@ The lifecycle, after ros2_control's, in the phases of :class:`Phase` (their orde
 
 A session is a context manager, as python-can's bus is: leaving its ``with`` block however it ends runs the
 deactivation. :meth:`RobotSession.execute` is that block around all four, with the one cooperative stop path for
-every signal that would end the process (:data:`wmr_rt.status.STOP_SIGNALS`: SIGINT, SIGTERM, SIGHUP, SIGQUIT, SIGUSR1, ...) and for a line that
-cannot be written to the user (a closed pipe, a full disk: :data:`EXIT_OUTPUT`): during the
-loop a signal asks the scheduler to stop after its tick; during bring-up it ends bring-up; during shutdown it is
-noted and ignored. The report's ``exit_code`` tells how the run ended (:data:`EXIT_CODES`, signals after the shell's
-convention 128 + N).
+every signal that would end the process (:data:`wmr_rt.status.STOP_SIGNALS`: SIGINT, SIGTERM, SIGHUP, SIGQUIT,
+SIGUSR1, ...) and for a line that cannot be written to the user (a closed pipe, a full disk: :data:`EXIT_OUTPUT`):
+during the loop a signal asks the scheduler to stop after its tick; during bring-up it ends bring-up; during
+shutdown it is noted and ignored. The report's ``exit_code`` tells how the run ended (:data:`EXIT_CODES`, signals
+after the shell's convention 128 + N).
 
 Every record of the log (frames, telemetry, events, truth) is stamped on the session's clock: the system's real
 time for a real-time run (``epoch_ns`` = the wall clock at the session's start), a start epoch plus robot time in
