@@ -35,8 +35,8 @@ from wmr_rt.config.robot import BusConfig, DriveConfig, LogConfig, LoopConfig, R
 from wmr_rt.drive.bringup import Timeouts
 from wmr_rt.drive.frame_io import FrameIO, PythonCanIO
 from wmr_rt.drive.odrive_can import Version
+from wmr_rt.flightlog.producer.step_record import ControllerFields
 from wmr_rt.flightlog.recorder import TRUTH_BATCH
-from wmr_rt.flightlog.step_record import ControllerFields
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.loop.rt_setup import RtRequest

@@ -22,13 +22,14 @@ from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
 from wmr_rt.config.controller import LiveTrajectoryConfig
 from wmr_rt.config.loader import ConfigError
-from wmr_rt.flightlog import step_record
+from wmr_rt.flightlog.producer import step_record
 from wmr_rt.law.controller import Controller
 from wmr_rt.path.trajectory import make_trajectory
 
 #: Columns of the per-step record (and of ``--csv``). x, y: the TRUE position of Pa; active_model from 1;
 #: theta_hat_*: the active model's estimate after the step's update; x_odo...: the controller's odometry.
-COLUMNS = step_record.COLUMNS  # the step record (wmr_rt.flightlog.step_record): plant truth + the controller's state
+# The step record (wmr_rt.flightlog.producer.step_record): plant truth + the controller's state.
+COLUMNS = step_record.COLUMNS
 COL = step_record.index(COLUMNS)
 _CONTROLLER = step_record.ControllerFields(COLUMNS)
 #: The record's columns of the true pose of Pa (x, y, phi): what the flight log's truth channel takes from it.
@@ -192,8 +193,8 @@ def simulate(
     sim_t = [0.0]
     if log_path is not None:
         from hil.scenario import resolve
+        from wmr_rt.flightlog.producer.telemetry import TelemetrySource
         from wmr_rt.flightlog.recorder import TRUTH_BATCH, FlightRecorder, run_metadata
-        from wmr_rt.flightlog.telemetry import TelemetrySource
         from wmr_rt.session import SIMULATED_EPOCH_NS
 
         tele = TelemetrySource(ctrl)

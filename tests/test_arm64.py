@@ -852,7 +852,7 @@ def runs_a_lockstep_script():
     assert LOCKSTEP_SCRIPT
 
 def stubs_the_realtime_run():
-    stubs = (("hil.demo_cli", "run_realtime"),)  # a name in a string is not a call
+    stubs = (("hil.cli.demo", "run_realtime"),)  # a name in a string is not a call
     assert stubs
 
 def limits(rtprio=0):  # a helper of the test module's own, as tests/test_doctor.py has

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hil import metrics
-from hil.bank_cli import dumps_toml
+from hil.cli.bank import dumps_toml
 from hil.scenario import load_scenario, load_scenario_data
 from hil.simulator import simulate
 from wmr_rt.cli.main import main

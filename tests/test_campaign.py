@@ -24,10 +24,10 @@ from typing import Any
 import pytest
 
 from hil.campaign import report
-from hil.campaign.cli import main, register, run_campaign
 from hil.campaign.engine import EngineError, PoolExecutor, SerialExecutor
 from hil.campaign.runner import execute
 from hil.campaign.spec import RunSpec, load_spec, plan, spec_from_dict
+from hil.cli.campaign import main, register, run_campaign
 from wmr_rt.config.loader import ConfigError
 
 #: 6 runs: random payloads and start offsets with a random frame loss (2 seeds), and a payload step with a drive

@@ -13,8 +13,8 @@ from typing import Any
 
 import pytest
 
-from hil.campaign.cli import main
 from hil.campaign.spec import load_spec, plan, spec_from_dict
+from hil.cli.campaign import main
 from hil.scenario import load_scenario, load_scenario_data, scenario_from_dict
 from tools import tune_baseline
 from wmr_rt.config.loader import ConfigError, read_toml

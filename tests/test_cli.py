@@ -149,7 +149,7 @@ def test_the_demo_shows_bring_up_as_it_happens_and_a_progress_line(
     progress line on a terminal (a fake one here), ended before shutdown's lines."""
     import io
 
-    import hil.demo_cli
+    import hil.cli.demo
     from hil.progress import ProgressBar
 
     term = io.StringIO()
@@ -168,14 +168,14 @@ def test_the_demo_shows_bring_up_as_it_happens_and_a_progress_line(
     def say(line: str) -> None:
         order.append(line.split(":", 1)[0])
 
-    monkeypatch.setattr(hil.demo_cli, "ProgressBar", Terminal)
-    real_say = hil.demo_cli._say
+    monkeypatch.setattr(hil.cli.demo, "ProgressBar", Terminal)
+    real_say = hil.cli.demo._say
 
     def both(line: str) -> None:
         say(line)
         real_say(line)
 
-    monkeypatch.setattr(hil.demo_cli, "_say", both)
+    monkeypatch.setattr(hil.cli.demo, "_say", both)
     assert main(["demo", "--duration", "3", "--log", ""]) == 0
     assert "lockstep [" in term.getvalue() and "100%" in term.getvalue() and term.getvalue().endswith("\n")
     assert order[0] == "bring-up" and "progress" in order and order[-1] == "shutdown"

@@ -20,9 +20,9 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-import hil.demo_cli
+import hil.cli.demo
+import hil.cli.sim
 import hil.hil_run
-import hil.sim_cli
 import hil.simulator
 import wmr_rt.cli.run
 from hil import emulator_main
@@ -135,7 +135,7 @@ def _no_run(*args: Any, **kwargs: Any) -> Any:
 def test_sim_outputs_are_checked_before_the_run(
     option: str, target: str, needle: str, tmp_path: Path, afile: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(hil.sim_cli, "simulate", _no_run)
+    monkeypatch.setattr(hil.cli.sim, "simulate", _no_run)
     path = target.format(dir=tmp_path, file=afile)
     code, err = call(main, ["sim", "line", "--duration", "0.01", "--no-progress", option, path])
     assert_one_line_error(code, err, needle)
@@ -150,7 +150,7 @@ def test_sim_csv_on_a_full_disk_is_one_line() -> None:
 def test_demo_log_is_checked_before_the_run(
     target: str, needle: str, tmp_path: Path, afile: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(hil.demo_cli, "run_lockstep", _no_run)
+    monkeypatch.setattr(hil.cli.demo, "run_lockstep", _no_run)
     code, err = call(main, ["demo", "--duration", "0.01", "--log", target.format(dir=tmp_path, file=afile)])
     assert_one_line_error(code, err, needle)
 
@@ -165,7 +165,7 @@ def test_demo_log_none_writes_no_file(value: str, tmp_path: Path, monkeypatch: p
         seen.update(kwargs)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(hil.demo_cli, "run_lockstep", spy)
+    monkeypatch.setattr(hil.cli.demo, "run_lockstep", spy)
     assert call(main, ["demo", "--duration", "0.05", "--log", value])[0] == 0
     assert seen["log_path"] is None
     assert list(tmp_path.iterdir()) == []
@@ -175,7 +175,7 @@ def test_demo_numerical_blow_up_is_one_line(monkeypatch: pytest.MonkeyPatch) -> 
     def overflow(*args: Any, **kwargs: Any) -> Any:
         raise OverflowError(34, "Numerical result out of range")
 
-    monkeypatch.setattr(hil.demo_cli, "run_lockstep", overflow)
+    monkeypatch.setattr(hil.cli.demo, "run_lockstep", overflow)
     assert_one_line_error(*call(main, ["demo", "--duration", "0.05", "--log", "none"]), "paper-multi", "blew up")
 
 
@@ -200,7 +200,7 @@ def test_sim_blow_up_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
 
         return real(sc, on_step=kick, **kw)
 
-    monkeypatch.setattr(hil.sim_cli, "simulate", kicked)
+    monkeypatch.setattr(hil.cli.sim, "simulate", kicked)
     code, err = call(main, ["sim", "line", "--duration", "0.01", "--no-progress"])
     assert_one_line_error(code, err, "line.toml", "blew up numerically")
 
@@ -351,8 +351,8 @@ def test_fuzz_sim(paths: dict[str, str], data: st.DataObject) -> None:
     argv = data.draw(sim_argv(paths), label="argv")
     with (
         _patched(
-            (hil.sim_cli, "simulate", _capped_simulate),
-            (hil.sim_cli, "_run_realtime", _reached),
+            (hil.cli.sim, "simulate", _capped_simulate),
+            (hil.cli.sim, "_run_realtime", _reached),
         ),
         contextlib.suppress(RunStartedError),
     ):
@@ -375,7 +375,7 @@ def demo_argv(draw: Any, paths: dict[str, str]) -> list[str]:
 @given(data=st.data())
 def test_fuzz_demo(paths: dict[str, str], data: st.DataObject) -> None:
     argv = data.draw(demo_argv(paths), label="argv")
-    stubs = ((hil.demo_cli, "run_lockstep", _reached), (hil.demo_cli, "run_realtime", _reached))
+    stubs = ((hil.cli.demo, "run_lockstep", _reached), (hil.cli.demo, "run_realtime", _reached))
     with _patched(*stubs), contextlib.suppress(RunStartedError):
         _check(*call(main, argv))
 

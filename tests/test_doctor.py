@@ -20,7 +20,7 @@ from typing import Any
 
 import pytest
 
-from wmr_rt import doctor
+from wmr_rt.cli import doctor
 from wmr_rt.cli.main import main
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.robot import LoopConfig, RobotConfig, robot_config_from_dict

@@ -30,7 +30,7 @@ from wmr_rt.config.robot import BusConfig
 from wmr_rt.drive.frame_io import CAN_FRAME_SIZE, RawCanIO
 from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
 from wmr_rt.drive.wheels import DriveIO
-from wmr_rt.flightlog.telemetry import SCALARS, Ring, TelemetrySource, rings_over
+from wmr_rt.flightlog.producer.telemetry import SCALARS, Ring, TelemetrySource, rings_over
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop import rt_setup
 from wmr_rt.loop.control_loop import ControlLoop

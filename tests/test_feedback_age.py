@@ -19,8 +19,8 @@ from wmr_rt.cli.main import main
 from wmr_rt.drive import frame_io
 from wmr_rt.drive.frame_io import CAN_FRAME_SIZE, PythonCanIO, RawCanIO
 from wmr_rt.drive.odrive_can import Cmd
-from wmr_rt.flightlog.reader import load
-from wmr_rt.flightlog.step_record import COLUMNS, TELEMETRY
+from wmr_rt.flightlog.producer.step_record import COLUMNS, TELEMETRY
+from wmr_rt.flightlog.reader.reader import load
 
 AGE = 250e-6  # [s] how old the emulator's encoder estimates are when they arrive, in the test's bus
 

@@ -13,7 +13,7 @@ import pytest
 from hil.hil_run import run_lockstep, virtual_buses
 from hil.scenario import load_scenario
 from wmr_rt.cli.main import main
-from wmr_rt.flightlog.reader import LogError, load
+from wmr_rt.flightlog.reader.reader import LogError, load
 
 TAPPED: dict[tuple[int, bool], int] = {}  # (id, RTR) -> frames an independent tap on the bus saw
 
@@ -196,7 +196,7 @@ def test_info_counts(demo_log: tuple[Path, object], capsys: pytest.CaptureFixtur
 
 
 def test_csv_export_equals_the_simulator_csv(tmp_path: Path) -> None:
-    from hil.sim_cli import write_csv
+    from hil.cli.sim import write_csv
     from hil.simulator import simulate
 
     mcap_path = tmp_path / "run.mcap"
@@ -205,14 +205,14 @@ def test_csv_export_equals_the_simulator_csv(tmp_path: Path) -> None:
     write_csv(res, sim_csv)
     log_csv = tmp_path / "log.csv"
     assert main(["log", "export", str(mcap_path), "--csv", str(log_csv)]) == 0
-    # One step record (wmr_rt.flightlog.step_record): the log reproduces every column of the simulator's CSV,
+    # One step record (wmr_rt.flightlog.producer.step_record): the log reproduces every column of the simulator's CSV,
     # byte for byte.
     assert log_csv.read_text() == sim_csv.read_text()
 
 
 @pytest.mark.parametrize("channel", ["frame", "telemetry N=1", "telemetry N=10", "event", "truth"])
 def test_the_cdr_encoder_writes_the_reference_serializers_bytes(channel: str) -> None:
-    """Every channel's compiled encoder (wmr_rt.flightlog.cdr) against mcap-ros2-support's own writer (its public
+    """Every channel's compiled encoder (wmr_rt.flightlog.writer.cdr) against mcap-ros2-support's own writer (its public
     API), on 200 random messages each: byte for byte."""
     import io
     import random
@@ -220,10 +220,10 @@ def test_the_cdr_encoder_writes_the_reference_serializers_bytes(channel: str) ->
     from mcap.reader import make_reader
     from mcap_ros2.writer import Writer
 
-    from wmr_rt.flightlog.cdr import FixedLayout, encoder
+    from wmr_rt.flightlog.producer.step_record import INTEGER_FIELDS
+    from wmr_rt.flightlog.producer.telemetry import SCALARS
     from wmr_rt.flightlog.recorder import EVENT_SCHEMA, FRAME_SCHEMA, TELEMETRY_SCHEMA, TRUTH_SCHEMA
-    from wmr_rt.flightlog.step_record import INTEGER_FIELDS
-    from wmr_rt.flightlog.telemetry import SCALARS
+    from wmr_rt.flightlog.writer.cdr import FixedLayout, encoder
 
     rng = random.Random(channel)
 
@@ -307,8 +307,8 @@ def test_the_writer_never_keeps_the_loops_cpu_or_policy(tmp_path: Path) -> None:
     import os
 
     from hil.rig import LoopbackRig
+    from wmr_rt.flightlog.producer.telemetry import TelemetrySource
     from wmr_rt.flightlog.recorder import FlightRecorder
-    from wmr_rt.flightlog.telemetry import TelemetrySource
 
     if (os.cpu_count() or 1) < 2:
         pytest.skip("one CPU: nothing to leave")

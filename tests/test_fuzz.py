@@ -25,7 +25,7 @@ from wmr_rt.config.controller import WheelConfig
 from wmr_rt.config.loader import ConfigError, read_toml
 from wmr_rt.drive.odrive_can import profile
 from wmr_rt.drive.wheels import FRAME_BAD_DLC, FRAME_NONFINITE, FRAME_OTHER, FRAME_OUT_OF_RANGE, FRAME_USED, DriveIO
-from wmr_rt.flightlog.reader import LogError, load
+from wmr_rt.flightlog.reader.reader import LogError, load
 
 settings.register_profile("ci", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("long", max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck))

@@ -36,7 +36,7 @@ from tests.rt_limits import (
 from wmr_rt.config.robot import BusConfig
 from wmr_rt.drive.bringup import BringupError
 from wmr_rt.drive.odrive_can import ODriveError06, Version
-from wmr_rt.flightlog.reader import LogError, load
+from wmr_rt.flightlog.reader.reader import LogError, load
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.session import run_robot
 

@@ -49,11 +49,12 @@ def _docstring_only(path: Path) -> bool:
 
 
 def test_unit_folders_hold_nothing_but_their_docstring() -> None:
-    # Every import names the module that defines what it imports: a unit's __init__ is its docstring alone (doctor's
-    # holds its command).
-    for init in sorted((ROOT / "wmr_rt").glob("*/__init__.py")):
-        if init.parent.name != "doctor":
-            assert _docstring_only(init), f"{init.relative_to(ROOT)}: more than a docstring"
+    # Every import names the module that defines what it imports: a unit's __init__ (and a sub-folder's) is its
+    # docstring alone.
+    inits = sorted((ROOT / "wmr_rt").glob("*/**/__init__.py"))
+    assert len(inits) > 8
+    for init in inits:
+        assert _docstring_only(init), f"{init.relative_to(ROOT)}: more than a docstring"
 
 
 def test_the_layout_check_sees_code(tmp_path: Path) -> None:

@@ -353,7 +353,7 @@ def test_a_lockstep_run_counts_each_attack_in_its_report_and_its_flight_log(tmp_
     from hil.hil_run import run_lockstep
     from hil.scenario import load_scenario
     from wmr_rt.config.controller import InitialPose
-    from wmr_rt.flightlog.reader import load
+    from wmr_rt.flightlog.reader.reader import load
 
     key = tmp_path / "live.key"
     new_key_file(key)

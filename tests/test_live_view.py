@@ -1,5 +1,5 @@
-"""The live view (wmr_rt/flightlog/live.py): the flight log's channels served to Foxglove from the writer process,
-checked with a WebSocket client speaking Foxglove's protocol (tools/live_client.py); and the shipped layout."""
+"""The live view (wmr_rt/flightlog/writer/live.py): the flight log's channels served to Foxglove from the writer
+process, checked with a WebSocket client speaking Foxglove's protocol (tools/live_client.py); and the shipped layout."""
 
 from __future__ import annotations
 
@@ -18,9 +18,10 @@ from mcap.reader import make_reader
 
 from tools.live_client import collect
 from wmr_rt.cli.args import live_arg
-from wmr_rt.flightlog import cdr, layout
-from wmr_rt.flightlog.live import SUBPROTOCOL, LiveError, LiveView, exposure_warning, parse_address
+from wmr_rt.flightlog import layout
 from wmr_rt.flightlog.recorder import TELEMETRY_SCHEMA, TOPIC_TELEMETRY, TOPIC_TX, log_topics
+from wmr_rt.flightlog.writer import cdr
+from wmr_rt.flightlog.writer.live import SUBPROTOCOL, LiveError, LiveView, exposure_warning, parse_address
 
 ROOT = Path(__file__).resolve().parent.parent
 N_MODELS = 10  # paper-multi's bank

@@ -31,7 +31,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from hil.hil_run import run_lockstep, virtual_buses
 from hil.scenario import load_scenario
 from wmr_rt.cli.main import main
-from wmr_rt.flightlog.reader import load
+from wmr_rt.flightlog.reader.reader import load
 from wmr_rt.flightlog.recorder import FRAME_SCHEMA, TOPIC_RX, TOPIC_TX
 
 settings.register_profile("ci", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -402,7 +402,7 @@ def sim_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_info_does_not_count_a_completed_run_as_a_fault(
     sim_log: Path, flight_log: bytes, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from wmr_rt.flightlog.cli import is_fault
+    from wmr_rt.cli.log import is_fault
 
     code, out, _ = run_log(["log", "info", str(sim_log)], capsys)  # the offline simulator's end: "offline run of ..."
     assert code == 0 and "faults: 0\n" in out
@@ -425,7 +425,7 @@ def test_info_does_not_count_a_completed_run_as_a_fault(
 def test_outputs_are_checked_before_reading(
     sim_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import wmr_rt.flightlog.cli as log_cli
+    import wmr_rt.cli.log as log_cli
 
     def no_reading(path: str) -> None:
         raise AssertionError("the log was read before its output was checked")
@@ -552,7 +552,7 @@ import resource, sys
 resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))  # a regression fails with MemoryError, not the machine
 import can
 from wmr_rt.cli.main import main
-from wmr_rt.flightlog.mcap_can import McapReaderPlugin
+from wmr_rt.flightlog.plugin.mcap_can import McapReaderPlugin
 code = main(["log", "info", "/dev/zero"])
 try:
     McapReaderPlugin("/dev/zero")
@@ -588,6 +588,6 @@ def test_a_device_is_refused_by_its_first_bytes() -> None:
 )
 def test_frames_are_described_by_their_command(cmd: int, data: bytes, text: str) -> None:
     # What `wmr-rt log frames` prints after the id: both command kinds the loop sends, decoded.
-    from wmr_rt.flightlog.cli import describe
+    from wmr_rt.cli.log import describe
 
     assert describe((1 << 5) | cmd, data, "0.6") == text

@@ -19,11 +19,11 @@ from mcap_ros2.decoder import DecoderFactory
 from hil.hil_run import run_lockstep, virtual_buses
 from hil.scenario import load_scenario
 from wmr_rt.cli.main import main
-from wmr_rt.flightlog import reader as log_reader
-from wmr_rt.flightlog.cdr import FixedLayout, encoder
+from wmr_rt.flightlog.producer.step_record import COLUMNS, write_csv
+from wmr_rt.flightlog.producer.telemetry import SCALARS
+from wmr_rt.flightlog.reader import reader as log_reader
 from wmr_rt.flightlog.recorder import EVENT_SCHEMA, TELEMETRY_SCHEMA
-from wmr_rt.flightlog.step_record import COLUMNS, write_csv
-from wmr_rt.flightlog.telemetry import SCALARS
+from wmr_rt.flightlog.writer.cdr import FixedLayout, encoder
 
 FULL_ONLY = ("bus load", "deadline misses", "feedback age", "tracking error")
 
@@ -271,7 +271,7 @@ def test_export_memory_does_not_grow_with_the_log(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("seed", range(4))
 def test_histogram_percentiles_within_the_stated_resolution(seed: int) -> None:
-    from wmr_rt.flightlog.stats import FLOOR, RELATIVE, LogHistogram
+    from wmr_rt.flightlog.reader.stats import FLOOR, RELATIVE, LogHistogram
 
     rng = np.random.default_rng(seed)
     data = np.concatenate(
@@ -294,7 +294,7 @@ def test_histogram_percentiles_within_the_stated_resolution(seed: int) -> None:
 
 
 def test_histogram_reads_a_constant_exactly_and_counts_periods() -> None:
-    from wmr_rt.flightlog.stats import LogHistogram
+    from wmr_rt.flightlog.reader.stats import LogHistogram
 
     h = LogHistogram()
     h.add(np.full(1000, 250.0))
@@ -327,9 +327,9 @@ def sim_logs(tmp_path_factory: pytest.TempPathFactory) -> dict[float, Path]:
 
 
 def test_a_short_logs_plot_data_are_every_step(sim_logs: dict[float, Path]) -> None:
-    from hil.log_plot import PLOT_COLUMNS, read_for_plot
-    from wmr_rt.flightlog.cli import LogRun
-    from wmr_rt.flightlog.reader import load
+    from hil.cli.log_plot import PLOT_COLUMNS, read_for_plot
+    from wmr_rt.cli.log import LogRun
+    from wmr_rt.flightlog.reader.reader import load
 
     run = read_for_plot(str(sim_logs[20.0]))
     whole = LogRun(load(sim_logs[20.0], frames=False))
@@ -338,9 +338,9 @@ def test_a_short_logs_plot_data_are_every_step(sim_logs: dict[float, Path]) -> N
 
 
 def test_a_long_logs_plot_data_keep_the_curves(sim_logs: dict[float, Path]) -> None:
-    from hil.log_plot import MAX_ROWS, PLOT_COLUMNS, ZOOM_T, read_for_plot
-    from wmr_rt.flightlog.cli import LogRun
-    from wmr_rt.flightlog.reader import load
+    from hil.cli.log_plot import MAX_ROWS, PLOT_COLUMNS, ZOOM_T, read_for_plot
+    from wmr_rt.cli.log import LogRun
+    from wmr_rt.flightlog.reader.reader import load
 
     run = read_for_plot(str(sim_logs[160.0]))
     whole = LogRun(load(sim_logs[160.0], frames=False))

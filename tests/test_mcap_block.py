@@ -1,4 +1,4 @@
-"""The block MCAP writer (wmr_rt.flightlog.mcap_block, D73) writes the file mcap's own writer writes.
+"""The block MCAP writer (wmr_rt.flightlog.writer.mcap_block, D73) writes the file mcap's own writer writes.
 
 The same schemas, channels, metadata and messages go to ``mcap.writer.Writer`` one message per call and to
 :class:`BlockWriter` a block at a time; the two files must be equal byte for byte (chunk boundaries, message
@@ -15,7 +15,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from wmr_rt.flightlog.mcap_block import BlockWriter
+from wmr_rt.flightlog.writer.mcap_block import BlockWriter
 
 LIBRARY = "wmr-rt test"
 

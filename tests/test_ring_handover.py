@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from wmr_rt.flightlog import telemetry
-from wmr_rt.flightlog.telemetry import (
+from wmr_rt.flightlog.producer import telemetry
+from wmr_rt.flightlog.producer.telemetry import (
     MEMBARRIER_GLOBAL,
     MEMBARRIER_GLOBAL_EXPEDITED,
     N_COUNTERS,

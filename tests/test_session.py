@@ -17,7 +17,7 @@ from hil.emulator import DriveEmulator
 from hil.hil_run import run_lockstep
 from hil.scenario import load_scenario
 from wmr_rt.cli.main import main
-from wmr_rt.flightlog.reader import load
+from wmr_rt.flightlog.reader.reader import load
 from wmr_rt.session import EXIT_SAFE_STOP, SessionError
 
 ROOT = Path(__file__).resolve().parents[1]

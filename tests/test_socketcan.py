@@ -185,7 +185,7 @@ def test_run_robot_in_real_time_against_the_emulator_process(interface: str, tmp
     ticks = rep.counters["ticks"]
     assert ticks > 0, note
     assert all(a["frames_in"] >= ticks for a in summary["axes"]), (summary["axes"], ticks, note)
-    from wmr_rt.flightlog.reader import load
+    from wmr_rt.flightlog.reader.reader import load
 
     log = load(tmp_path / "run.mcap")
     assert log.finished and len(log.frames) >= 2 * ticks, note
@@ -228,7 +228,7 @@ def test_interface_down_is_a_bus_error_and_a_safe_stop(interface: str, tmp_path:
         # The receiver thread may see the link go down before the tick's send fails, or after it (a race between
         # two threads): when it did, the stop says so, with the count.
         assert "receive error: [Errno 100] Network is down (1 receive error" in rep.stop_reason, rep.stop_reason
-    from wmr_rt.flightlog.reader import load
+    from wmr_rt.flightlog.reader.reader import load
 
     log = load(tmp_path / "down.mcap")
     assert log.finished

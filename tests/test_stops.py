@@ -16,7 +16,7 @@ from hil.rig import LoopbackRig
 from hil.scenario import load_scenario
 from tests.rt_limits import limits
 from wmr_rt import status
-from wmr_rt.flightlog.reader import load
+from wmr_rt.flightlog.reader.reader import load
 from wmr_rt.loop.control_loop import ControlLoop
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -38,7 +38,7 @@ from wmr_rt.drive.odrive_can import (
     arbitration_id,
 )
 from wmr_rt.drive.wheels import DriveIO
-from wmr_rt.flightlog.step_record import COLUMNS, TELEMETRY
+from wmr_rt.flightlog.producer.step_record import COLUMNS, TELEMETRY
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.path.trajectory import make_trajectory

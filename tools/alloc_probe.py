@@ -205,7 +205,7 @@ def _probe_rig(
     """The whole tick over frames: feedback decode, step, torque encode, plus the plant and drive emulation; with
     ``telemetry``, also every step's record and frames copied into the flight recorder's rings."""
     from hil.rig import LoopbackRig
-    from wmr_rt.flightlog.telemetry import TelemetrySource
+    from wmr_rt.flightlog.producer.telemetry import TelemetrySource
 
     rig = LoopbackRig(_scenario(models, name))
     if telemetry:
@@ -323,7 +323,7 @@ def _probe_rig_velocity(get: Callable[[], int], steps: int, telemetry: bool = Fa
     from hil.loopback_io import LoopbackIO
     from hil.plant import DiffDrivePlant
     from wmr_rt.drive.wheels import DriveIO
-    from wmr_rt.flightlog.telemetry import TelemetrySource
+    from wmr_rt.flightlog.producer.telemetry import TelemetrySource
     from wmr_rt.law.controller import Controller
     from wmr_rt.loop.control_loop import ControlLoop
     from wmr_rt.path.trajectory import make_trajectory

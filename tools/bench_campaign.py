@@ -22,9 +22,9 @@ from pathlib import Path
 from typing import Any
 
 from hil.campaign import report
-from hil.campaign.cli import run_campaign
 from hil.campaign.engine import DaskExecutor, Executor, PoolExecutor, SerialExecutor
 from hil.campaign.spec import RunSpec, plan, spec_from_dict
+from hil.cli.campaign import run_campaign
 
 
 def campaign(runs: int, robot_time: float, runner: str = "lockstep") -> list[RunSpec]:

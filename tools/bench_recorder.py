@@ -25,9 +25,9 @@ from typing import Any
 
 from hil.rig import LoopbackRig
 from hil.scenario import load_scenario
-from wmr_rt.flightlog.cdr import encoder
+from wmr_rt.flightlog.producer.telemetry import SCALARS, TelemetrySource
 from wmr_rt.flightlog.recorder import FRAME_SCHEMA, TELEMETRY_SCHEMA, FlightRecorder
-from wmr_rt.flightlog.telemetry import SCALARS, TelemetrySource
+from wmr_rt.flightlog.writer.cdr import encoder
 from wmr_rt.loop.scheduler import FixedRateScheduler
 
 
@@ -49,7 +49,7 @@ def encode_costs() -> dict[str, float]:
     n = 5000
     import numpy as np
 
-    from wmr_rt.flightlog.cdr import FixedLayout
+    from wmr_rt.flightlog.writer.cdr import FixedLayout
 
     lay = FixedLayout("wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA, lengths={"cost": 10, "theta_hat": 30})
     rows = np.random.default_rng(0).random((4096, len(SCALARS) + 40))

@@ -47,7 +47,7 @@ from wmr_rt.cli.args import int_range_arg
 from wmr_rt.cli.outputs import OutputError, check_writable_dir
 from wmr_rt.config.robot import BusConfig, DriveConfig, LoopConfig
 from wmr_rt.drive.bringup import Timeouts
-from wmr_rt.flightlog.reader import LogError, load
+from wmr_rt.flightlog.reader.reader import LogError, load
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.session import run_robot
 

@@ -48,8 +48,8 @@ from wmr_rt.drive.bringup import BringupError, Bus, Timeouts, bring_up, shut_dow
 from wmr_rt.drive.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
 from wmr_rt.drive.odrive_can import Version, profile
 from wmr_rt.drive.wheels import DriveIO
+from wmr_rt.flightlog.producer.telemetry import TelemetrySource
 from wmr_rt.flightlog.recorder import FlightRecorder, RecorderError, run_metadata
-from wmr_rt.flightlog.telemetry import TelemetrySource
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop.control_loop import ControlLoop, Hook
 from wmr_rt.loop.rt_setup import RtReport, RtRequest, apply, restore
@@ -165,7 +165,7 @@ class RobotSession:
         live: str = "",
     ) -> None:
         """``live``: ``[HOST:]PORT`` to serve the flight log's channels to Foxglove from the writer process
-        (:mod:`wmr_rt.flightlog.live`; needs a ``log_path``)."""
+        (:mod:`wmr_rt.flightlog.writer.live`; needs a ``log_path``)."""
         self.cfg = cfg
         self.live = live
         self.harness = harness or Harness()
@@ -259,7 +259,7 @@ class RobotSession:
             self.source = source
             if self.recorder.live_address:
                 self.tell_user(f"live view: ws://{self.recorder.live_address} (Foxglove: Open connection)")
-                from wmr_rt.flightlog.live import exposure_warning
+                from wmr_rt.flightlog.writer.live import exposure_warning
 
                 warning = exposure_warning(self.recorder.live_address)
                 if warning:
@@ -605,7 +605,7 @@ def run_robot(
     """``wmr-rt run``: a session with nothing passed in (the configured bus, the system clock, the flight log).
     ``io`` overrides the configured bus (tests); ``log_path`` is the MCAP flight log;
     ``on_tick(t, loop)`` is called after every control tick (a harness's hook, e.g. to inject an event); ``live``:
-    ``HOST:PORT`` to serve the log's channels to Foxglove (:mod:`wmr_rt.flightlog.live`)."""
+    ``HOST:PORT`` to serve the log's channels to Foxglove (:mod:`wmr_rt.flightlog.writer.live`)."""
     session = RobotSession(
         cfg,
         Harness(io=io, on_tick=on_tick),

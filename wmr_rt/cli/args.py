@@ -81,7 +81,7 @@ LIVE_HELP = (
 
 def live_arg(text: str) -> str:
     """``--live [HOST:]PORT``, checked here so that a typo is one line before anything starts."""
-    from wmr_rt.flightlog.live import parse_address
+    from wmr_rt.flightlog.writer.live import parse_address
 
     if not text:  # the default (argparse converts a string default too): no live view
         return ""

@@ -8,7 +8,7 @@ import math
 import sys
 from typing import Any
 
-from wmr_rt.flightlog.reader import LogError
+from wmr_rt.flightlog.reader.reader import LogError
 from wmr_rt.law.identify import PARAMS, UNITS, Identification, identify_log
 
 

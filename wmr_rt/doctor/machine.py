@@ -40,7 +40,7 @@ from wmr_rt.doctor.common import (
     under,
 )
 from wmr_rt.drive.frame_io import RawCanIO
-from wmr_rt.flightlog.telemetry import TelemetrySource, shared_size
+from wmr_rt.flightlog.producer.telemetry import TelemetrySource, shared_size
 from wmr_rt.loop.rt_setup import io_priority
 
 CAP_IPC_LOCK = 14

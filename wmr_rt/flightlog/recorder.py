@@ -26,10 +26,8 @@ import numpy as np
 
 from wmr_rt import status
 from wmr_rt.drive.frame_io import REMOTE
-from wmr_rt.flightlog import cdr
-from wmr_rt.flightlog.mcap_block import BlockWriter
-from wmr_rt.flightlog.step_record import BY_NAME
-from wmr_rt.flightlog.telemetry import (
+from wmr_rt.flightlog.producer.step_record import BY_NAME
+from wmr_rt.flightlog.producer.telemetry import (
     FAILED_FLAG,
     FRAME_PAYLOAD,
     N_SCALARS,
@@ -38,6 +36,8 @@ from wmr_rt.flightlog.telemetry import (
     BatchTaker,
     TelemetrySource,
 )
+from wmr_rt.flightlog.writer import cdr
+from wmr_rt.flightlog.writer.mcap_block import BlockWriter
 
 FRAME_SCHEMA = """std_msgs/Header header
 uint32 id
@@ -57,8 +57,9 @@ uint32 nanosec
 """
 
 TELEMETRY_SCHEMA = (
-    "# One control step of wmr-rt: the step record (wmr_rt.flightlog.step_record). SI units; cost: J_j of (55);\n"
-    "# theta_hat: [m, I, m_c d] of each model, flattened; stamp: session time (the log time less the run's epoch).\n"
+    "# One control step of wmr-rt: the step record (wmr_rt.flightlog.producer.step_record).\n"
+    "# SI units; cost: J_j of (55); theta_hat: [m, I, m_c d] of each model, flattened; stamp: session time (the log\n"
+    "# time less the run's epoch).\n"
     + "".join(
         f"# {BY_NAME[name].doc} [{BY_NAME[name].unit or '-'}]\n{BY_NAME[name].ros_type} {name}\n" for name in SCALARS
     )
@@ -135,7 +136,7 @@ class _Sink:
         self._fh.flush()  # and written to the OS: a full disk or /dev/full fails here, before the run starts
         self._last_status = 0
         self._last_active = 0
-        self.live: Any = None  # a LiveView (wmr_rt.flightlog.live): the same messages, served to Foxglove
+        self.live: Any = None  # a LiveView (wmr_rt.flightlog.writer.live): the same messages, served to Foxglove
 
     def run(self, stop: Callable[[], bool], chunk_seconds: float, poll_seconds: float) -> None:
         """Drain until ``stop()``; close a chunk at least every ``chunk_seconds``."""
@@ -163,7 +164,8 @@ class _Sink:
 
     def drain(self, until_empty: bool = True) -> None:
         """What is available, a block of rows at a time: each block encoded at once into its messages' CDR bytes
-        (:class:`~wmr_rt.flightlog.cdr.FixedLayout`) and written as one block of MCAP records (D73). Between polls
+        (:class:`~wmr_rt.flightlog.writer.cdr.FixedLayout`)
+        and written as one block of MCAP records (D73). Between polls
         (``until_empty`` false) a ring is read again only while it gave a full block: a producer faster than the
         writer's poll would otherwise be followed a few rows per block, each block's fixed cost for a few messages."""
         ring_full = len(self.ring.out)
@@ -300,7 +302,7 @@ class FlightRecorder:
     dying, sets the failed flag in the shared buffer, which the control loop reads every tick (its reaction is
     configured: a safe stop, or driving on). When the controller dies, the writer finishes the file by itself.
 
-    Log times: ``epoch_ns`` + the records' session stamps (see :mod:`wmr_rt.flightlog.telemetry`).
+    Log times: ``epoch_ns`` + the records' session stamps (see :mod:`wmr_rt.flightlog.producer.telemetry`).
     """
 
     def __init__(

@@ -26,7 +26,7 @@ norm of the normalised difference); the covering radius of a bank (:func:`covera
 from a robot of the set (a dense grid of the box) to its nearest model. Model 1, the one active at t = 0, is the
 all-low corner in every spread (the paper's bank starts at its model 1, its lightest).
 
-Pure: no simulation here (``wmr-rt bank --check`` in hil/bank_cli.py runs the closed loop).
+Pure: no simulation here (``wmr-rt bank --check`` in hil/cli/bank.py runs the closed loop).
 """
 
 from __future__ import annotations

@@ -38,7 +38,7 @@ import numpy as np
 
 from wmr_rt import status as st
 from wmr_rt.config.controller import controller_config_from_table, robot_geometry_from_table
-from wmr_rt.flightlog.reader import LogFile, check_readable
+from wmr_rt.flightlog.reader.reader import LogFile, check_readable
 from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY
 from wmr_rt.law.adaptive import IdentificationFilter
 from wmr_rt.path.trajectory import Trajectory

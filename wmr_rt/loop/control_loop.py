@@ -25,7 +25,7 @@ from typing import Any
 from wmr_rt import status
 from wmr_rt.drive.frame_io import FrameHandler
 from wmr_rt.drive.wheels import DriveIO
-from wmr_rt.flightlog.telemetry import TelemetrySource
+from wmr_rt.flightlog.producer.telemetry import TelemetrySource
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop.scheduler import OVERRUN_LIMIT, FixedRateScheduler
 from wmr_rt.loop.stats import LoopStats

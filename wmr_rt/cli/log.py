@@ -4,7 +4,7 @@
 first and last steps), with every chunk's CRC checked (by the data section's own CRC when the file has one) and
 nothing decoded beyond those messages; ``info --full`` reads every message for the whole-run statistics (bus load,
 deadline misses, step duration, tracking error), also chunk by chunk into streaming estimators
-(:mod:`wmr_rt.flightlog.stats`: the medians and p99s to 1 %, counts, means, maxima and RMS exact). ``frames`` and
+(:mod:`wmr_rt.flightlog.reader.stats`: the medians and p99s to 1 %, counts, means, maxima and RMS exact). ``frames`` and
 ``export`` stream chunk by chunk: memory stays bounded whatever the file's size, and ``frames --limit N`` stops
 after N frames.
 
@@ -30,7 +30,9 @@ import numpy as np
 from wmr_rt.cli.args import int_range_arg
 from wmr_rt.cli.outputs import OutputError, check_writable
 from wmr_rt.drive.odrive_can import NAMES_05, AxisState, Cmd, ControlMode, InputMode, Version, profile, split_id
-from wmr_rt.flightlog.reader import (
+from wmr_rt.flightlog.producer.step_record import COLUMNS, write_csv
+from wmr_rt.flightlog.producer.telemetry import SCALARS
+from wmr_rt.flightlog.reader.reader import (
     FRAME_TOPICS,
     FlightLog,
     Frame,
@@ -41,10 +43,8 @@ from wmr_rt.flightlog.reader import (
     load,
     theta_of_active,
 )
+from wmr_rt.flightlog.reader.stats import LogHistogram
 from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_TELEMETRY, TOPIC_TRUTH
-from wmr_rt.flightlog.stats import LogHistogram
-from wmr_rt.flightlog.step_record import COLUMNS, write_csv
-from wmr_rt.flightlog.telemetry import SCALARS
 
 
 def register(subparsers: Any) -> None:
@@ -360,7 +360,7 @@ def _print_full(full: _Full, duration: float) -> None:
 
 def feedback_age_line(right: LogHistogram, left: LogHistogram) -> str:
     """``info --full``'s line on the age of the encoder estimates the steps used [us]: p50, p99 (to 1 %, see
-    :mod:`wmr_rt.flightlog.stats`) and max (exact) per wheel over the steps that measured it (NaN: no bus, the
+    :mod:`wmr_rt.flightlog.reader.stats`) and max (exact) per wheel over the steps that measured it (NaN: no bus, the
     offline simulator)."""
     parts = []
     for side, h in (("right", right), ("left", left)):
@@ -485,8 +485,8 @@ class LogRun:
         self.log = log
         tel = log.telemetry
         truth = log.truth["t"].size == tel["t"].size and tel["t"].size > 0
-        # The step record's columns (wmr_rt.flightlog.step_record): the controller's from the telemetry, the plant's
-        # true pose from the truth channel of a simulation's log, else the odometry (a robot has no truth).
+        # The step record's columns (wmr_rt.flightlog.producer.step_record): the controller's from the telemetry, the
+        # plant's true pose from the truth channel of a simulation's log, else the odometry (a robot has no truth).
         self._cols: dict[str, np.ndarray] = {}
         for name in COLUMNS:
             if name in ("x", "y", "phi"):

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from hil import bank_check
+from hil.cli import bank_check
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario, resolve, scenario_from_dict
 from hil.simulator import SimulationError, simulate

@@ -16,7 +16,7 @@ from hil.simulator import SimResult, SimulationError, check_record_size, simulat
 from wmr_rt.cli.args import duration_arg, int_range_arg, nonnegative_seconds_arg
 from wmr_rt.cli.outputs import OutputError, check_writable, check_writable_dir
 from wmr_rt.config.loader import ConfigError
-from wmr_rt.flightlog import step_record
+from wmr_rt.flightlog.producer import step_record
 from wmr_rt.loop.rt_setup import RtRequest
 
 
@@ -90,7 +90,7 @@ def write_csv(res: SimResult, path: Path) -> None:
 def _run_realtime(sc: Scenario, args: argparse.Namespace, log: Path | None) -> SimResult:
     """The scenario in real time through the robot's own session (bring-up, the loop, shutdown over CAN Simple
     frames on the built-in virtual bus, the emulator on its own thread), with the demo's desktop profile."""
-    from hil.demo_cli import DEMO_OVERRUN, DEMO_STALE, DEMO_WAITS, DEMO_WATCHDOG
+    from hil.cli.demo import DEMO_OVERRUN, DEMO_STALE, DEMO_WAITS, DEMO_WATCHDOG
     from hil.hil_run import run_realtime
     from wmr_rt.drive.bringup import Timeouts
 

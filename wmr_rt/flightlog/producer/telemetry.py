@@ -25,13 +25,13 @@ from array import array
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeAlias
 
-from wmr_rt.flightlog import step_record
+from wmr_rt.flightlog.producer import step_record
 
 if TYPE_CHECKING:  # the writer process imports this module: not the controller
     from wmr_rt.law.controller import Controller
 
 #: Scalar telemetry fields, in row order: the step record's controller and loop fields
-#: (:mod:`wmr_rt.flightlog.step_record`).
+#: (:mod:`wmr_rt.flightlog.producer.step_record`).
 SCALARS: tuple[str, ...] = step_record.TELEMETRY
 N_SCALARS = len(SCALARS)
 
@@ -543,7 +543,8 @@ class TelemetrySource:
         """One control step's telemetry (the feedback's ages [us]: NaN where there is no bus, the offline
         simulator): the claim, the row in one ``pack_into`` (the scalars of
         :data:`SCALARS`, then J_j of each model, then [m, I, m_c d] of each; compiled for this N from the step
-        record's reads, :meth:`~wmr_rt.flightlog.step_record.ControllerFields.packer`), the publish: the ring's P1,
+        record's reads, :meth:`~wmr_rt.flightlog.producer.step_record.ControllerFields.packer`),
+        the publish: the ring's P1,
         P2, P3 (:class:`Ring`)."""
         ring = self.ring
         c = ring.c

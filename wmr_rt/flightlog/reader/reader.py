@@ -4,8 +4,8 @@
 and gives its summary, its metadata and, chunk by chunk (:meth:`LogFile.batches`), the decoded messages as numpy
 arrays: each chunk is read, decompressed, checked against its CRC, walked once for the offsets of its records, and
 the fixed-size messages of a channel (telemetry, CAN frames, truth) are decoded all at once as the records of a
-:class:`~wmr_rt.flightlog.cdr.FixedLayout` compiled from the channel's own schema; a message that does not fit the
-layout (another frame_id, another size) and the events are decoded by mcap-ros2-support's generic decoder.
+:class:`~wmr_rt.flightlog.writer.cdr.FixedLayout` compiled from the channel's own schema; a message that does not fit
+the layout (another frame_id, another size) and the events are decoded by mcap-ros2-support's generic decoder.
 :func:`load` collects everything into a :class:`FlightLog` (the whole run in memory, for the figures and tests).
 
 A finished file is read through its summary (checked against the footer's summary CRC) and chunk indexes; one that
@@ -32,9 +32,9 @@ from mcap.records import Channel, Chunk, ChunkIndex, Metadata, Schema
 from mcap.stream_reader import get_chunk_data_stream
 from mcap.summary import Summary
 
-from wmr_rt.flightlog.cdr import FixedLayout
+from wmr_rt.flightlog.producer.telemetry import SCALARS
 from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_RX, TOPIC_TELEMETRY, TOPIC_TRUTH, TOPIC_TX
-from wmr_rt.flightlog.telemetry import SCALARS
+from wmr_rt.flightlog.writer.cdr import FixedLayout
 
 MAGIC = b"\x89MCAP0\r\n"
 

@@ -26,8 +26,8 @@ from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_ros2.decoder import DecoderFactory
 
-from wmr_rt.flightlog.cdr import encoder
 from wmr_rt.flightlog.recorder import FRAME_SCHEMA, TOPIC_RX, TOPIC_TX
+from wmr_rt.flightlog.writer.cdr import encoder
 
 _FRAME = "can_msgs/msg/Frame"
 _CAN_TOPICS = (TOPIC_RX, TOPIC_TX)

@@ -1,5 +1,5 @@
 """``wmr-rt campaign SPEC.toml``: a comparison campaign, scenarios x controllers x seeds (registered as a
-``wmr_rt.commands`` plugin; ``python -m hil.campaign.cli SPEC.toml`` is the same command).
+``wmr_rt.commands`` plugin; ``python -m hil.cli.campaign SPEC.toml`` is the same command).
 
 Runs go to a local process pool by default (``--workers N``, one per CPU; 1: serially in this process) or to a
 Dask cluster (``--dask tcp://host:8786``). Each is a lockstep HIL run unless ``--runner offline``. The results table
@@ -141,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m hil.campaign.cli``: the command on its own (errors one line, exit status 2)."""
+    """``python -m hil.cli.campaign``: the command on its own (errors one line, exit status 2)."""
     parser = OneLineParser(prog="wmr-rt campaign", description=__doc__)
     add_arguments(parser)
     args = parser.parse_args(argv)

@@ -163,7 +163,7 @@ assert set(READS) == {f.name for f in FIELDS if f.source == "controller"}, "ever
 
 def _compile(name: str, source: str, namespace: dict[str, Any]) -> Any:
     """The function ``name`` defined by ``source`` (generated here from :data:`READS`, never from input)."""
-    exec(compile(source, f"<wmr_rt.flightlog.step_record {name}>", "exec"), namespace)
+    exec(compile(source, f"<wmr_rt.flightlog.producer.step_record {name}>", "exec"), namespace)
     return namespace[name]
 
 

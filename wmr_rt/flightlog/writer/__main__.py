@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from wmr_rt.flightlog.producer.telemetry import FAILED_FLAG, STOP_FLAG, blocks_over
 from wmr_rt.flightlog.recorder import _Sink
-from wmr_rt.flightlog.telemetry import FAILED_FLAG, STOP_FLAG, blocks_over
 from wmr_rt.status import STOP_SIGNALS
 
 
@@ -136,8 +136,8 @@ def main() -> int:
         return 1
     live = None
     if args.live:
-        from wmr_rt.flightlog.live import LiveError, LiveView, parse_address
         from wmr_rt.flightlog.recorder import log_topics
+        from wmr_rt.flightlog.writer.live import LiveError, LiveView, parse_address
 
         try:
             host, port = parse_address(args.live)

@@ -187,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     if args.write_spec is not None:
         if spec is None:
             raise ConfigError("--write-spec needs --robot SPEC.toml (the wheels and geometry)")
-        from hil.bank_cli import dumps_toml
+        from hil.cli.bank import dumps_toml
 
         doc = spec_around(spec, theta, se or [0.0, 0.0, 0.0], args.sigmas, args.min_rel)
         text = dumps_toml(doc, [f"Written by wmr-rt bank check from {spec.source} and theta {theta}."])

@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 
+from wmr_rt.cli.log import EXIT_DAMAGED, _notes
 from wmr_rt.cli.outputs import OutputError, check_writable_dir
-from wmr_rt.flightlog.cli import EXIT_DAMAGED, _notes
-from wmr_rt.flightlog.reader import LogError, LogFile, check_readable
+from wmr_rt.flightlog.reader.reader import LogError, LogFile, check_readable
 from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY, TOPIC_TRUTH
 
 #: The columns the figures draw (hil.plots), in this order in the rows kept.

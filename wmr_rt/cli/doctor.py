@@ -1,0 +1,145 @@
+"""``wmr-rt doctor [--config ROBOT.toml] [--json]``: is this machine ready to drive the robot?
+
+Each check prints ``pass``, ``warn`` or ``fail`` with what it found and, under a warning or a failure, the command
+that fixes it. With a configuration: the CAN interface (present, up, bit rate, controller state and error
+counters, transmit queue against the loop's frame rate, bus load), the loop's CPU (isolated, its governor);
+always: permission for SCHED_FIFO and enough locked memory for ``mlockall`` (what :mod:`wmr_rt.loop.rt_setup` does at
+start), ``/dev/cpu_dma_latency``, the CPU governors, the kernel's preemption model and its clock source.
+
+Exit status: 1 when a check fails (the robot cannot run as configured), 0 otherwise (warnings allowed), 2 for bad
+input (an unreadable configuration, a bad key: one line ``wmr-rt: error: ...``).
+
+Every check is a function of files under a root (``/``; a fake tree in the tests) and of injected readers for
+``ip`` and the resource limits (:class:`Env`), returning a :class:`Check`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import json
+from typing import Any
+
+from wmr_rt.config.robot import RobotConfig, load_robot_config
+from wmr_rt.doctor.can import CONFIG_CHECKS, can_checks
+from wmr_rt.doctor.common import FAIL, PASS, WARN, Check, Env
+from wmr_rt.doctor.machine import (
+    check_clocksource,
+    check_cpu_isolation,
+    check_dma_latency,
+    check_governor,
+    check_memlock,
+    check_preemption,
+    check_rt_priority,
+)
+
+__all__ = ["CONFIG_CHECKS", "ENV", "FAIL", "PASS", "WARN", "Check", "Env", "format_text", "register", "run_checks"]
+
+#: the machine the command checks (tests replace it with a fake tree)
+ENV = Env()
+
+#: python-can's module for each interface the run opens (imported before the memory is measured)
+_INTERFACE_MODULES = {
+    "socketcan": "can.interfaces.socketcan",
+    "slcan": "can.interfaces.slcan",
+    "virtual": "can.interfaces.virtual",
+}
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``doctor`` subcommand."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "doctor",
+        help="check this machine before a run (CAN interface, real-time limits, CPU, kernel)",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+    )
+    p.add_argument("--config", default=None, help="the robot's TOML configuration (without it: the machine only)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the lines")
+    p.set_defaults(func=run)
+
+
+def check_realtime_mode(cfg: RobotConfig) -> Check:
+    """Whether the configuration asks for the real-time set-up at all."""
+    lp = cfg.loop
+    if lp.realtime:
+        cpu = f", cpu {lp.cpu}" if lp.cpu >= 0 else ""
+        return Check("realtime", PASS, f"[loop] realtime = true: SCHED_FIFO {lp.priority}{cpu}, mlockall")
+    return Check(
+        "realtime",
+        WARN,
+        "[loop] realtime = false: the loop runs at normal priority, unpinned and unlocked, unless started with --rt",
+        (f"wmr-rt run --rt --config {cfg.source}   # or in {cfg.source}: [loop] realtime = true",),
+    )
+
+
+def run_checks(cfg: RobotConfig | None, env: Env) -> list[Check]:
+    """Every check for ``cfg`` (None: the machine only), in the order they are printed."""
+    checks: list[Check] = []
+    if cfg is not None:
+        checks += can_checks(cfg, env)
+        checks.append(check_realtime_mode(cfg))
+    checks.append(
+        check_rt_priority(cfg.loop if cfg else None, cfg.bus.interface if cfg else None, env.root, env.getrlimit)
+    )
+    checks.append(check_memlock(cfg, env.root, env.getrlimit))
+    checks.append(check_dma_latency(env.root, env.access))
+    if cfg is not None:
+        checks.append(check_cpu_isolation(cfg.loop, cfg.source, env.root))
+    checks.append(check_governor(cfg.loop.cpu if cfg else None, env.root))
+    checks.append(check_preemption(env.root))
+    checks.append(check_clocksource(env.root))
+    return checks
+
+
+def verdict(checks: list[Check]) -> str:
+    """The worst level of ``checks``."""
+    levels = {c.level for c in checks}
+    return FAIL if FAIL in levels else WARN if WARN in levels else PASS
+
+
+def format_text(checks: list[Check], with_config: bool) -> str:
+    """One aligned line per check, ``fix:`` lines under warnings and failures, and a closing line."""
+    width = max((len(c.name) for c in checks), default=0)
+    lines: list[str] = []
+    for c in checks:
+        lines.append(f"{c.level}  {c.name.ljust(width)}  {c.detail}")
+        lines.extend(f"      fix: {f}" for f in c.fix)
+    n = {lvl: sum(c.level == lvl for c in checks) for lvl in (FAIL, WARN, PASS)}
+    counts = f"{n[FAIL]} failed, {n[WARN]} warned, {n[PASS]} passed"
+    worst = verdict(checks)
+    if worst == FAIL:
+        lines.append(f"{counts}: the robot cannot run as it is")
+    else:
+        lines.append(f"{counts}: the robot can run" + (" (see the warnings)" if worst == WARN else ""))
+    if not with_config:
+        lines.append(f"not checked without --config ROBOT.toml: {', '.join(CONFIG_CHECKS)}")
+    return "\n".join(lines)
+
+
+def _load_run_modules(cfg: RobotConfig | None) -> None:
+    """Import what ``wmr-rt run`` imports, so that this process's size is a run's (the locked-memory need)."""
+    importlib.import_module("wmr_rt.session")
+    interface = cfg.bus.interface if cfg is not None else "socketcan"
+    name = _INTERFACE_MODULES.get(interface)
+    if name is not None:
+        with contextlib.suppress(ImportError):
+            importlib.import_module(name)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Check, print, and exit 1 if a check failed."""
+    cfg = load_robot_config(args.config) if args.config is not None else None
+    _load_run_modules(cfg)
+    checks = run_checks(cfg, ENV)
+    if args.json:
+        doc = {
+            "config": args.config,
+            "result": verdict(checks),
+            "checks": [{"name": c.name, "level": c.level, "detail": c.detail, "fix": list(c.fix)} for c in checks],
+            "not_checked": [] if cfg is not None else list(CONFIG_CHECKS),
+        }
+        print(json.dumps(doc))
+    else:
+        print(format_text(checks, cfg is not None))
+    return 1 if verdict(checks) == FAIL else 0

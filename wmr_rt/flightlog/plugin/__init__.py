@@ -1,0 +1,1 @@
+"""The python-can ``.mcap`` reader and writer plugins (``can.Logger``, ``can.LogReader``)."""
