@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil import metrics
+from hil import bank, metrics
 from hil.cli.bank import dumps_toml
 from hil.scenario import load_scenario, load_scenario_data
 from hil.simulator import simulate
@@ -18,7 +18,6 @@ from wmr_rt.cli.main import main
 from wmr_rt.config.controller import ModelBankConfig
 from wmr_rt.config.loader import ConfigError, build, read_toml
 from wmr_rt.config.robot import load_robot_config
-from wmr_rt.law import bank
 
 ROOT = Path(__file__).parent.parent
 PAPER = ROOT / "configs" / "bank-paper.toml"

@@ -39,11 +39,11 @@ from pathlib import Path
 import numpy as np
 
 from hil.campaign.engine import EngineError, Executor, SerialExecutor, make_executor
+from hil.cli.args import add_executor
 from hil.emulator_main import spawned
 from hil.faults import FaultSpec
 from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import Scenario, load_scenario
-from wmr_rt.cli.args import int_range_arg
 from wmr_rt.cli.outputs import OutputError, check_writable_dir
 from wmr_rt.config.robot import BusConfig, DriveConfig, LoopConfig
 from wmr_rt.drive.bringup import Timeouts
@@ -523,15 +523,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--mode", choices=("lockstep", "realtime", "both"), default="both")
     ap.add_argument("--quick", action="store_true", help="the payload step at 8 s instead of 30 s")
     ap.add_argument("--out", type=Path, default=Path("out/faults"), help="folder of the flight logs")
-    where = ap.add_mutually_exclusive_group()
-    where.add_argument(
-        "--workers",
-        type=int_range_arg(1, 1024, "workers"),
-        default=None,
-        help="processes for the lockstep runs (default: one per CPU; 1: serially); real time runs alone",
-    )
-    where.add_argument(
-        "--dask", metavar="ADDRESS", default=None, help="the lockstep runs on a Dask cluster (tcp://host:8786)"
+    add_executor(
+        ap,
+        workers="processes for the lockstep runs (default: one per CPU; 1: serially); real time runs alone",
+        dask="the lockstep runs on a Dask cluster (tcp://host:8786)",
     )
     args = ap.parse_args(argv)
     try:

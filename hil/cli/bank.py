@@ -2,7 +2,7 @@
 
 Reads the robot as built (Table 1's quantities) and what is uncertain about it (ranges of the platform's mass,
 centre of mass and inertia, a payload's mass, offset and inertia; ``configs/bank-*.toml``), spreads N models over
-the set of true thetas (wmr_rt/law/bank.py) and writes them as a complete file: the ``--base`` scenario or robot
+the set of true thetas (hil/bank.py) and writes them as a complete file: the ``--base`` scenario or robot
 configuration (default the shipped ``paper-multi``) with the robot's geometry, the robot as built as ``[plant]``
 (scenarios only) and the new ``[controller.bank]``. ``wmr-rt sim OUT.toml`` or ``wmr-rt run --config OUT.toml``
 takes it as it is. ``--fragment`` writes the ``[controller.bank]`` table alone.
@@ -23,7 +23,6 @@ import dataclasses
 import datetime
 import json
 import math
-import os
 import re
 import sys
 from collections.abc import Sequence
@@ -34,16 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.cli import bank_check
-from hil.plant import DiffDrivePlant
-from hil.scenario import Scenario, resolve, scenario_from_dict
-from hil.simulator import SimulationError, simulate
-from wmr_rt.cli.args import duration_arg, int_range_arg
-from wmr_rt.cli.outputs import OutputError, check_writable
-from wmr_rt.config.controller import MAX_MODELS
-from wmr_rt.config.loader import ConfigError, read_toml
-from wmr_rt.config.robot import robot_config_from_dict
-from wmr_rt.law.bank import (
+from hil.bank import (
     DEFAULT_SPREAD,
     SPREADS,
     RobotSpec,
@@ -56,12 +46,18 @@ from wmr_rt.law.bank import (
     theta_at,
     uncertain_axes,
 )
-from wmr_rt.law.bank import bank_toml as bank_fragment
+from hil.bank import bank_toml as bank_fragment
+from hil.cli import bank_check
+from hil.cli.args import cpus
+from hil.plant import DiffDrivePlant
+from hil.scenario import Scenario, resolve, scenario_from_dict
+from hil.simulator import SimulationError, simulate
+from wmr_rt.cli.args import duration_arg, int_range_arg
+from wmr_rt.cli.outputs import OutputError, check_writable
+from wmr_rt.config.controller import MAX_MODELS
+from wmr_rt.config.loader import ConfigError, read_toml
+from wmr_rt.config.robot import robot_config_from_dict
 from wmr_rt.law.controller import Controller
-
-
-def _cpus() -> int:
-    return os.cpu_count() or 1
 
 
 def _spreads_arg(text: str) -> tuple[str, ...]:
@@ -134,8 +130,8 @@ def register(subparsers: Any) -> None:
     c.add_argument("--csv", type=Path, default=None, metavar="FILE", help="the figures as CSV (implies --check)")
     c.add_argument(
         "--jobs",
-        type=int_range_arg(1, _cpus(), "number of processes"),
-        default=min(2, _cpus()),
+        type=int_range_arg(1, cpus(), "number of processes"),
+        default=min(2, cpus()),
         help="simulations in parallel (default 2 or the CPUs)",
     )
     p.set_defaults(func=run)

@@ -4,7 +4,7 @@ BANK.toml is a scenario or robot configuration with ``[controller.bank]`` (what 
 scenario naming its ``robot_config`` is followed to it. Checked: whether theta lies inside the projection box
 (``[controller.projection]``, when enabled: the compact set the estimates are kept in), and, with ``--robot
 SPEC.toml`` (the bank's input: the robot as built and its uncertainty), whether theta lies in the uncertainty set and
-within the bank's covering radius (:func:`wmr_rt.law.bank.coverage`, the same measure: the normalised L-infinity
+within the bank's covering radius (:func:`hil.bank.coverage`, the same measure: the normalised L-infinity
 distance to the nearest model). With ``--from`` (``wmr-rt identify --json``'s output), theta's box of +-``--sigmas``
 standard errors is checked too (all its corners).
 
@@ -24,10 +24,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hil.bank import RobotSpec, coverage, distance_to_set, load_robot_spec, nearest_model, theta_scale
 from hil.scenario import resolve
 from wmr_rt.config.controller import ControllerConfig, controller_config_from_table
 from wmr_rt.config.loader import ConfigError, read_toml
-from wmr_rt.law.bank import RobotSpec, coverage, distance_to_set, load_robot_spec, nearest_model, theta_scale
 
 NAMES = ("m", "I", "m_c d")
 

@@ -21,9 +21,10 @@ from hil.campaign import report
 from hil.campaign.engine import EngineError, Executor, make_executor
 from hil.campaign.runner import execute
 from hil.campaign.spec import RUNNERS, CampaignSpec, RunSpec, load_spec, plan
+from hil.cli.args import add_executor, add_no_progress
 from hil.profiles import add_profile_argument
 from hil.progress import ProgressBar
-from wmr_rt.cli.args import OneLineParser, duration_arg, int_range_arg
+from wmr_rt.cli.args import OneLineParser, duration_arg
 from wmr_rt.cli.outputs import OutputError, check_writable, check_writable_dir
 from wmr_rt.config.loader import ConfigError
 
@@ -50,14 +51,7 @@ def register(subparsers: Any) -> None:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The command's options (also :func:`main`'s)."""
     p.add_argument("spec", metavar="SPEC", type=Path, help="the campaign spec (TOML; examples in hil/campaigns/)")
-    where = p.add_mutually_exclusive_group()
-    where.add_argument(
-        "--workers",
-        type=int_range_arg(1, 1024, "workers"),
-        default=None,
-        help="processes of the local pool (default: one per CPU; 1: serially in this process)",
-    )
-    where.add_argument("--dask", metavar="ADDRESS", default=None, help="a Dask scheduler, e.g. tcp://host:8786")
+    add_executor(p)
     p.add_argument("--runner", choices=RUNNERS, default=None, help="lockstep HIL (default) or the offline simulator")
     p.add_argument("--duration", type=duration_arg, default=None, help="robot time of every run [s] (for a quick look)")
     p.add_argument(
@@ -66,7 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plots", type=Path, default=None, metavar="DIR", help="distributions per controller as PNGs")
     add_profile_argument(p)
     p.add_argument("--dry-run", action="store_true", help="list the runs and exit")
-    p.add_argument("--no-progress", action="store_true", help="never draw the progress bar")
+    add_no_progress(p)
 
 
 def _plan_table(spec: CampaignSpec, runs: Sequence[RunSpec]) -> str:

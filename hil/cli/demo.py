@@ -18,6 +18,7 @@ import sys
 from typing import Any
 
 from hil import metrics
+from hil.cli.args import add_no_progress
 from hil.faults import KINDS, check_fault_nodes, parse_fault
 from hil.hil_run import HilResult, run_lockstep, run_realtime
 from hil.profiles import add_profile_argument, get_profile
@@ -59,7 +60,7 @@ def register(subparsers: Any) -> None:
         help="CAN Simple version (default: the hardware profile's firmware; 0.6 on the ideal one)",
     )
     add_profile_argument(p)
-    p.add_argument("--no-progress", action="store_true", help="never draw the progress line (drawn on a terminal)")
+    add_no_progress(p, "the progress line (drawn on a terminal)")
     p.add_argument("--realtime", action="store_true", help="pace by the wall clock instead of lockstep")
     p.add_argument(
         "--log", default=DEFAULT_LOG, help="the MCAP flight log (default out/demo.mcap; 'none' or '' for none)"

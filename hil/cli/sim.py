@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
 from hil import metrics
+from hil.cli.args import add_no_progress, cpus
 from hil.profiles import add_profile_argument, get_profile
 from hil.progress import ProgressBar
 from hil.scenario import Scenario, list_scenarios, load_scenario, with_profile
@@ -18,10 +18,6 @@ from wmr_rt.cli.outputs import OutputError, check_writable, check_writable_dir
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.flightlog.producer import step_record
 from wmr_rt.loop.rt_setup import RtRequest
-
-
-def _cpus() -> int:
-    return os.cpu_count() or 1
 
 
 def register(subparsers: Any) -> None:
@@ -44,7 +40,7 @@ def register(subparsers: Any) -> None:
         help="one row per control step; with several scenarios, FILE gets each scenario's name before its suffix",
     )
     p.add_argument("--plots", type=Path, default=None, metavar="DIR", help="write the paper's Figs. 3-14 as PNGs")
-    p.add_argument("--no-progress", action="store_true", help="never draw the progress bar")
+    add_no_progress(p)
     add_profile_argument(p)
     p.add_argument(
         "--log",
@@ -63,7 +59,7 @@ def register(subparsers: Any) -> None:
         help="SCHED_FIFO priority with --rt, 1..99 (default 80)",
     )
     rt.add_argument(
-        "--cpu", type=int_range_arg(0, _cpus() - 1, "CPU"), default=None, help="pin the loop to this CPU with --rt"
+        "--cpu", type=int_range_arg(0, cpus() - 1, "CPU"), default=None, help="pin the loop to this CPU with --rt"
     )
     rt.add_argument(
         "--spin",

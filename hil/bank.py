@@ -26,7 +26,9 @@ norm of the normalised difference); the covering radius of a bank (:func:`covera
 from a robot of the set (a dense grid of the box) to its nearest model. Model 1, the one active at t = 0, is the
 all-low corner in every spread (the paper's bank starts at its model 1, its lightest).
 
-Pure: no simulation here (``wmr-rt bank --check`` in hil/cli/bank.py runs the closed loop).
+Pure: no simulation here (``wmr-rt bank --check`` in hil/cli/bank.py runs the closed loop). A design-time tool: its
+users are the harness's ``wmr-rt bank`` and ``wmr-rt bank check`` (hil/cli/bank.py, hil/cli/bank_check.py), so it
+lives in the harness, not in the robot's control law; its output, ``[controller.bank]``, is what the robot reads.
 """
 
 from __future__ import annotations
