@@ -15,11 +15,11 @@ from hil.loopback_io import LoopbackIO
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
 from wmr_rt.config.controller import WheelConfig
+from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
 from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop.control_loop import ControlLoop
-from wmr_rt.path.trajectory import make_trajectory
 
 _pack_enc = ENCODER_ESTIMATES.pack_into
 _unpack_torque = INPUT_TORQUE.unpack_from

@@ -22,9 +22,9 @@ from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
 from wmr_rt.config.controller import LiveTrajectoryConfig
 from wmr_rt.config.loader import ConfigError
+from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.flightlog.producer import step_record
 from wmr_rt.law.controller import Controller
-from wmr_rt.path.trajectory import make_trajectory
 
 #: Columns of the per-step record (and of ``--csv``). x, y: the TRUE position of Pa; active_model from 1;
 #: theta_hat_*: the active model's estimate after the step's update; x_odo...: the controller's odometry.

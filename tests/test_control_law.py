@@ -14,9 +14,10 @@ from hil.simulator import simulate
 from tests.conftest import variant
 from tools.numpy_reference import NumpyController
 from wmr_rt.config.controller import KinematicGains
+from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.law.controller import Controller
 from wmr_rt.law.kinematic import KinematicController
-from wmr_rt.path.trajectory import FigureEight, make_trajectory
+from wmr_rt.path.trajectory import FigureEight
 
 
 def test_kinematic_law_eq_17_by_hand() -> None:

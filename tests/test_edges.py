@@ -27,6 +27,7 @@ from hil.scenario import load_scenario
 from wmr_rt import status
 from wmr_rt.config.controller import WheelConfig
 from wmr_rt.config.robot import BusConfig
+from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.drive.frame_io import CAN_FRAME_SIZE, RawCanIO
 from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
 from wmr_rt.drive.wheels import DriveIO
@@ -35,7 +36,6 @@ from wmr_rt.law.controller import Controller
 from wmr_rt.loop import rt_setup
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.loop.stats import LoopStats
-from wmr_rt.path.trajectory import make_trajectory
 
 _ENC_ID = arbitration_id(0, Cmd.GET_ENCODER_ESTIMATES)
 

@@ -363,9 +363,9 @@ def test_the_first_cause_of_a_stop_is_latched() -> None:
 
 
 def test_a_later_stop_keeps_the_first_cause() -> None:
+    from wmr_rt.config.trajectory import make_trajectory
     from wmr_rt.law.controller import Controller
     from wmr_rt.loop.control_loop import ControlLoop
-    from wmr_rt.path.trajectory import make_trajectory
 
     sc = load_scenario("paper-single")
     drive = DriveIO(LoopbackIO(), sc.wheels.right, sc.wheels.left)

@@ -12,7 +12,7 @@ from hil.hil_run import run_lockstep
 from hil.scenario import load_scenario
 from tools.identify_profiles import true_theta
 from wmr_rt.cli.main import main
-from wmr_rt.law.identify import identify_log
+from wmr_rt.flightlog.reader.identify import identify_log
 
 
 @pytest.fixture(scope="module")

@@ -63,3 +63,147 @@ def test_the_layout_check_sees_code(tmp_path: Path) -> None:
     assert _docstring_only(p)
     p.write_text('"""A unit."""\n\nfrom .wheels import DriveIO\n')
     assert not _docstring_only(p)
+
+
+# The layers of wmr_rt, bottom first: a module may import from its own layer or from one below, never from one above
+# (a unit is a layer; the most specific prefix names a module's). config.loader (TOML reading, ConfigError) is the
+# foundation every unit's configuration is read with; the trajectories (path) are below the configuration's classes
+# (which check a file's spline fit and an excitation's peaks with path's code); the flight log is above the law
+# whose step it records and below the loop that writes it; the commands are on top.
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("wmr_rt", "wmr_rt.status", "wmr_rt.config.loader"),
+    ("wmr_rt.path",),
+    ("wmr_rt.config",),
+    ("wmr_rt.law",),
+    ("wmr_rt.drive",),
+    ("wmr_rt.flightlog",),
+    ("wmr_rt.loop",),
+    ("wmr_rt.session",),
+    ("wmr_rt.doctor",),
+    ("wmr_rt.cli",),
+)
+
+
+def layer_of(module: str) -> int:
+    best, level = "", -1
+    for i, prefixes in enumerate(LAYERS):
+        for p in prefixes:
+            if (module == p or module.startswith(p + ".")) and len(p) > len(best):
+                best, level = p, i
+    assert level >= 0, f"{module}: in no layer of LAYERS"
+    return level
+
+
+def module_names(root: Path) -> dict[str, Path]:
+    """Every module of the package under ``root`` by its dotted name (a package by its own: ``a.b``, not
+    ``a.b.__init__``)."""
+    out: dict[str, Path] = {}
+    for f in sorted(root.rglob("*.py")):
+        parts = list(f.relative_to(root.parent).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        out[".".join(parts)] = f
+    return out
+
+
+def import_graph(root: Path) -> dict[str, set[str]]:
+    """Module -> the package's modules it imports: every import statement, at the top, in a function or under
+    ``TYPE_CHECKING`` alike; ``from a import b`` is an import of module ``a.b`` when there is one, else of ``a``."""
+    mods = module_names(root)
+    pkg = root.name
+    graph: dict[str, set[str]] = {}
+    for name, f in mods.items():
+        out: set[str] = set()
+        for node in ast.walk(ast.parse(f.read_text(), filename=str(f))):
+            if isinstance(node, ast.Import):
+                out |= {a.name for a in node.names if a.name.split(".")[0] == pkg}
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0 and node.module.startswith(pkg):
+                out |= {
+                    f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in mods else node.module for a in node.names
+                }
+        graph[name] = {m for m in out if m in mods and m != name}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(found)
+
+
+def back_edges(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
+    """The imports that point up the layer order."""
+    return sorted((a, b) for a, outs in graph.items() for b in outs if layer_of(b) > layer_of(a))
+
+
+def test_wmr_rt_has_no_import_cycle() -> None:
+    graph = import_graph(ROOT / "wmr_rt")
+    assert len(graph) > 60 and graph["wmr_rt.session"]  # the graph is the package's, imports seen
+    assert cycles(graph) == []
+
+
+def test_no_import_in_wmr_rt_points_up_the_layers() -> None:
+    graph = import_graph(ROOT / "wmr_rt")
+    assert sum(map(len, graph.values())) > 100
+    assert back_edges(graph) == []
+
+
+def test_the_flight_log_producer_imports_nothing_of_the_other_rooms() -> None:
+    # The producer (the step record, the rings) is the flight log's one room in the control loop: it needs neither
+    # the writer process, nor the reader, nor the plugin, nor the recorder.
+    graph = import_graph(ROOT / "wmr_rt")
+    producer = [m for m in graph if m.startswith("wmr_rt.flightlog.producer.")]
+    assert sorted(producer) == ["wmr_rt.flightlog.producer.step_record", "wmr_rt.flightlog.producer.telemetry"]
+    for m in producer:
+        others = {
+            d for d in graph[m] if d.startswith("wmr_rt.flightlog.") and not d.startswith("wmr_rt.flightlog.producer")
+        }
+        assert not others, f"{m} imports {sorted(others)}"
+
+
+def test_the_graph_checks_see_cycles_and_back_edges(tmp_path: Path) -> None:
+    pkg = tmp_path / "wmr_rt"
+    for sub in ("path", "config", "cli"):
+        (pkg / sub).mkdir(parents=True)
+        (pkg / sub / "__init__.py").write_text('"""A unit."""\n')
+    (pkg / "__init__.py").write_text("")
+    (pkg / "path" / "a.py").write_text("from wmr_rt.config import b\n")  # up: path is below config
+    (pkg / "config" / "b.py").write_text("def f() -> None:\n    from wmr_rt.path.a import X\n")  # in a function
+    (pkg / "cli" / "c.py").write_text("import wmr_rt.config.b\nfrom wmr_rt.path import a\n")  # down: allowed
+    graph = import_graph(pkg)
+    assert graph["wmr_rt.path.a"] == {"wmr_rt.config.b"} and graph["wmr_rt.cli.c"] == {
+        "wmr_rt.config.b",
+        "wmr_rt.path.a",
+    }
+    assert cycles(graph) == [["wmr_rt.config.b", "wmr_rt.path.a"]]
+    assert back_edges(graph) == [("wmr_rt.path.a", "wmr_rt.config.b")]
+    assert layer_of("wmr_rt.config.loader") < layer_of("wmr_rt.path.spline") < layer_of("wmr_rt.config.robot")

@@ -20,7 +20,8 @@ from wmr_rt.cli.main import main
 from wmr_rt.config.controller import FileTrajectoryConfig, trajectory_from_table
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.robot import check_robot_config, load_robot_config
-from wmr_rt.path.trajectory import FileTrajectory, make_trajectory
+from wmr_rt.config.trajectory import make_trajectory
+from wmr_rt.path.trajectory import FileTrajectory
 from wmr_rt.path.trajectory_file import MAX_CSV_BYTES, PathSpline, spline_of
 
 ROOT = Path(__file__).parent.parent

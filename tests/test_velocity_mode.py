@@ -22,6 +22,7 @@ from hil.scenario import load_scenario, load_scenario_data, scenario_from_dict
 from wmr_rt import status
 from wmr_rt.config.controller import EMULATED_WHEELS, VelocityLoopConfig
 from wmr_rt.config.loader import ConfigError
+from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.drive.odrive_can import (
     INPUT_TORQUE,
     INPUT_VEL,
@@ -41,7 +42,6 @@ from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.producer.step_record import COLUMNS, TELEMETRY
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop.control_loop import ControlLoop
-from wmr_rt.path.trajectory import make_trajectory
 
 DBC = Path(__file__).resolve().parents[2] / "shared" / "ref" / "odrive-cansimple-0.5.6.dbc"
 F32 = struct.Struct("<f")

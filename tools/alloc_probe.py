@@ -115,8 +115,8 @@ def _probe_step(get: Callable[[], int], models: int, steps: int, name: str | Non
     """Controller.step alone, replaying feedback recorded from a closed-loop run (of scenario ``name``, by default
     the paper's with ``models`` models)."""
     from hil.plant import DiffDrivePlant
+    from wmr_rt.config.trajectory import make_trajectory
     from wmr_rt.law.controller import Controller
-    from wmr_rt.path.trajectory import make_trajectory
 
     sc = _scenario(models, name)
     r, init, h = sc.robot, sc.initial, sc.controller.period
@@ -147,7 +147,7 @@ def _probe_step(get: Callable[[], int], models: int, steps: int, name: str | Non
 def _probe_trajectory_file(get: Callable[[], int], steps: int, start: float = 20.0) -> int:
     """The waypoint file's ``eval_into`` alone at the control rate from ``start`` [s] on: crossing its knots (the
     segment cursor, past segment 256 where a computed int would be allocated) and into the hold after its end."""
-    from wmr_rt.path.trajectory import make_trajectory
+    from wmr_rt.config.trajectory import make_trajectory
 
     sc = _scenario(10, FILE_SCENARIO)
     traj = make_trajectory(sc.trajectory)
@@ -322,11 +322,11 @@ def _probe_rig_velocity(get: Callable[[], int], steps: int, telemetry: bool = Fa
     plus the plant under an ideal velocity drive; with ``telemetry``, every step's record into the recorder's rings."""
     from hil.loopback_io import LoopbackIO
     from hil.plant import DiffDrivePlant
+    from wmr_rt.config.trajectory import make_trajectory
     from wmr_rt.drive.wheels import DriveIO
     from wmr_rt.flightlog.producer.telemetry import TelemetrySource
     from wmr_rt.law.controller import Controller
     from wmr_rt.loop.control_loop import ControlLoop
-    from wmr_rt.path.trajectory import make_trajectory
 
     sc = _scenario(1, VELOCITY_SCENARIO)
     robot, init, h = sc.robot, sc.initial, sc.controller.period

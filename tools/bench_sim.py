@@ -24,8 +24,8 @@ from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario, load_scenario, load_scenario_data, scenario_from_dict
 from hil.simulator import simulate
 from tools.numpy_reference import NumpyController
+from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.law.controller import Controller
-from wmr_rt.path.trajectory import make_trajectory
 
 
 def bank_of(n: int) -> Scenario:

@@ -2,9 +2,10 @@
 
 For each robot configuration or scenario (default: the shipped ``excite`` example and the paper's figure-eight),
 the condition numbers of the filtered regressor that a robot tracking its ``[trajectory]`` perfectly would give
-over ``--duration`` seconds with its own alpha and period (:func:`wmr_rt.law.identify.reference_condition`):
-columns equilibrated (as ``wmr-rt identify`` reports it) and Y1 diag(theta_true) (how evenly the parameters share
-the torque), with the path's area, speed and acceleration peaks.
+over ``--duration`` seconds with its own alpha and period
+(:func:`wmr_rt.flightlog.reader.identify.reference_condition`): columns
+equilibrated (as ``wmr-rt identify`` reports it) and Y1 diag(theta_true) (how evenly the parameters share the
+torque), with the path's area, speed and acceleration peaks.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ import sys
 
 from hil.scenario import load_scenario
 from wmr_rt.config.controller import ExciteConfig
-from wmr_rt.law.identify import reference_condition
-from wmr_rt.path.trajectory import make_trajectory
+from wmr_rt.config.trajectory import make_trajectory
+from wmr_rt.flightlog.reader.identify import reference_condition
 
 
 def figure(name: str, duration: float) -> tuple[tuple[float, float], str]:

@@ -14,7 +14,7 @@ from hil.hil_run import run_lockstep
 from hil.plant_real import PlantRealism, effective_theta
 from hil.profiles import get_profile
 from hil.scenario import Scenario, load_scenario
-from wmr_rt.law.identify import PARAMS, identify_log
+from wmr_rt.flightlog.reader.identify import PARAMS, identify_log
 
 #: Each profile's scenario (its own robot, its own truth).
 SCENARIOS = {"ideal": "paper-multi", "hoverboard": "hoverboard", "geared": "geared"}

@@ -44,6 +44,7 @@ from typing import Any
 from wmr_rt import status
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.robot import BusConfig, RobotConfig, check_robot_config
+from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.drive.bringup import BringupError, Bus, Timeouts, bring_up, shut_down
 from wmr_rt.drive.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
 from wmr_rt.drive.odrive_can import Version, profile
@@ -56,7 +57,6 @@ from wmr_rt.loop.rt_setup import RtReport, RtRequest, apply, restore
 from wmr_rt.loop.scheduler import OVERRUN_LIMIT, RESULT_NAMES, STOPPED, FixedRateScheduler
 from wmr_rt.loop.stats import LoopSummary
 from wmr_rt.path.live_reference import LiveReference
-from wmr_rt.path.trajectory import make_trajectory
 
 #: How a session ended, as a process exit status (a signal: 128 + its number, as a shell reports it).
 EXIT_COMPLETED = 0
@@ -292,7 +292,7 @@ class RobotSession:
             io,
             cfg.wheels.right,
             cfg.wheels.left,
-            torque_reports=cfg.drive.version is Version.V0_6,
+            torque_reports=Version(cfg.drive.protocol) is Version.V0_6,
             velocity=cfg.controller.velocity if cfg.controller.kind == "velocity" else None,  # Set_Input_Vel
         )
         self.loop = ControlLoop(
@@ -306,7 +306,7 @@ class RobotSession:
         )
         self.bus = Bus(
             io,
-            profile(d.version),
+            profile(Version(d.protocol)),
             self.drive,
             clock=h.clock,
             sleep=h.sleep,

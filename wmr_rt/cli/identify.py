@@ -1,4 +1,5 @@
-"""``wmr-rt identify LOG.mcap``: theta = [m, I, m_c d] from the robot's flight log (:mod:`wmr_rt.law.identify`)."""
+"""``wmr-rt identify LOG.mcap``: theta = [m, I, m_c d] from the robot's flight log
+(:mod:`wmr_rt.flightlog.reader.identify`)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ import math
 import sys
 from typing import Any
 
+from wmr_rt.flightlog.reader.identify import PARAMS, UNITS, Identification, identify_log
 from wmr_rt.flightlog.reader.reader import LogError
-from wmr_rt.law.identify import PARAMS, UNITS, Identification, identify_log
 
 
 def register(subparsers: Any) -> None:

@@ -26,7 +26,6 @@ from wmr_rt.config.controller import (
 )
 from wmr_rt.config.loader import ConfigError, build, check_values, quantity, read_toml
 from wmr_rt.config.names import control_problem, device_problem, ifname_problem, shown
-from wmr_rt.drive.odrive_can import Version
 
 _TABLES = ("robot", "controller", "trajectory", "initial", "wheels", "drive", "bus", "loop", "log")
 INTERFACES = ("virtual", "socketcan", "slcan", "raw")
@@ -52,11 +51,6 @@ class DriveConfig:
     heartbeat_timeout: float = field(default=1.0, metadata=quantity("s", 0.0, 60.0, lo_open=True))
     version_timeout: float = field(default=0.3, metadata=quantity("s", 0.0, 60.0, lo_open=True))
     closed_loop_timeout: float = field(default=1.0, metadata=quantity("s", 0.0, 60.0, lo_open=True))
-
-    @property
-    def version(self) -> Version:
-        """The protocol as a :class:`Version`."""
-        return Version(self.protocol)
 
     def validate(self, where: str) -> None:
         if self.protocol not in ("0.5", "0.6"):

@@ -12,6 +12,7 @@
 - :mod:`~wmr_rt.flightlog.writer.live`: the live view, the log's channels served to Foxglove from the writer process;
 - :mod:`~wmr_rt.flightlog.layout`: the Foxglove layout shipped with the project;
 - :mod:`~wmr_rt.flightlog.reader.reader`: reading a log back, finished or not, damaged chunks reported and skipped;
+- :mod:`~wmr_rt.flightlog.reader.identify`: theta = [m, I, m_c d] from a log by least squares (``wmr-rt identify``);
 - :mod:`~wmr_rt.cli.log`: ``wmr-rt log info|frames|export`` (``plot`` comes from the harness: it draws the
   paper's figures);
 - :mod:`~wmr_rt.flightlog.retention`: logs kept within a disk budget;

@@ -10,17 +10,9 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from bisect import bisect_right
+from typing import Protocol
 
-from wmr_rt.config.controller import (
-    CircleConfig,
-    ExciteConfig,
-    FigureEightConfig,
-    FileTrajectoryConfig,
-    LineConfig,
-    LiveTrajectoryConfig,
-    TrajectoryConfig,
-)
-from wmr_rt.path.trajectory_file import PathSpline, spline_of
+from wmr_rt.path.trajectory_file import PathSpline
 
 X, Y, XD, YD, XDD, YDD = range(6)
 
@@ -91,11 +83,31 @@ class Line(Trajectory):
         out[5] = 0.0
 
 
+class ExciteShape(Protocol):
+    """What :class:`Excite` reads of its figure (:class:`~wmr_rt.config.controller.ExciteConfig` has it): the path
+    unit knows nothing of the configuration's classes (tests/test_layout.py)."""
+
+    @property
+    def x_c(self) -> float: ...
+    @property
+    def y_c(self) -> float: ...
+    @property
+    def half_width(self) -> float: ...
+    @property
+    def half_height(self) -> float: ...
+    @property
+    def omega(self) -> float: ...
+    @property
+    def speed_variation(self) -> float: ...
+    @property
+    def omega_m(self) -> float: ...
+
+
 class Excite(Trajectory):
     """``kind = "excite"`` (:class:`~wmr_rt.config.controller.ExciteConfig`): a figure-eight at a varying rate,
     x = x_c + A sin(2 phi), y = y_c + B sin(phi), phi = omega t + (k omega / omega_m) sin(omega_m t)."""
 
-    def __init__(self, cfg: ExciteConfig) -> None:
+    def __init__(self, cfg: ExciteShape) -> None:
         self.x_c, self.y_c = cfg.x_c, cfg.y_c
         self.A, self.B = cfg.half_width, cfg.half_height
         self.w = cfg.omega
@@ -204,39 +216,3 @@ class FileTrajectory(Trajectory):
         out[3] = self._by + dt * (c2y + dt * self._d3y)
         out[4] = c2x + dt * self._d6x
         out[5] = c2y + dt * self._d6y
-
-
-def make_trajectory(cfg: TrajectoryConfig) -> Trajectory:
-    """The trajectory object for a validated trajectory configuration."""
-    if isinstance(cfg, FigureEightConfig):
-        return FigureEight(cfg.x_g, cfg.y_g, cfg.omega_r, cfg.R)
-    if isinstance(cfg, CircleConfig):
-        return Circle(cfg.x_c, cfg.y_c, cfg.radius, cfg.omega, cfg.phase)
-    if isinstance(cfg, LineConfig):
-        return Line(cfg.x0, cfg.y0, cfg.heading, cfg.speed)
-    if isinstance(cfg, FileTrajectoryConfig):
-        return FileTrajectory(spline_of(cfg))
-    if isinstance(cfg, ExciteConfig):
-        return Excite(cfg)
-    if isinstance(cfg, LiveTrajectoryConfig):
-        from wmr_rt.config.loader import ConfigError
-        from wmr_rt.path.live_reference import KeyFileError, LiveReference, load_key  # a subclass: not at the top
-
-        try:
-            key = load_key(cfg.key_file) if cfg.key_file else None
-        except KeyFileError as exc:  # changed since the configuration was checked
-            raise ConfigError(str(exc)) from None
-        return LiveReference(
-            cfg.mode,
-            timeout=cfg.timeout,
-            max_speed=cfg.max_speed,
-            max_accel=cfg.max_accel,
-            max_angular_speed=cfg.max_angular_speed,
-            max_angular_accel=cfg.max_angular_accel,
-            max_jump=cfg.max_jump,
-            key=key,
-            allow_unsigned=cfg.allow_unsigned,
-            links=cfg.links,
-            sources=cfg.sources,
-        )
-    raise TypeError(f"unknown trajectory configuration {cfg!r}")

@@ -24,11 +24,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from wmr_rt.config.controller import FileTrajectoryConfig
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.path.spline import (
     natural_spline,
@@ -358,10 +358,22 @@ def load_path_file(path: str | Path, max_speed: float, max_accel: float) -> Path
     return fit_untimed(data, lines, max_speed, max_accel, source)
 
 
+class WaypointFile(Protocol):
+    """What :func:`fit_config` reads (:class:`~wmr_rt.config.controller.FileTrajectoryConfig` has it): the path
+    unit knows nothing of the configuration's classes (tests/test_layout.py)."""
+
+    @property
+    def path(self) -> str: ...
+    @property
+    def max_speed(self) -> float: ...
+    @property
+    def max_accel(self) -> float: ...
+
+
 _FITTED = "_fitted_path"  # the attribute of a FileTrajectoryConfig that keeps its fit (not a field: not a key)
 
 
-def fit_config(cfg: FileTrajectoryConfig, where: str) -> PathSpline:
+def fit_config(cfg: WaypointFile, where: str) -> PathSpline:
     """Read and fit ``cfg``'s file once (its ``validate``, at load time); a refusal is one line that starts with
     ``where`` (the configuration file and table) and names the CSV file and row."""
     fitted = cfg.__dict__.get(_FITTED)
@@ -375,6 +387,6 @@ def fit_config(cfg: FileTrajectoryConfig, where: str) -> PathSpline:
     return fitted
 
 
-def spline_of(cfg: FileTrajectoryConfig) -> PathSpline:
+def spline_of(cfg: WaypointFile) -> PathSpline:
     """The fitted path of a configuration (fitted now if it was made in code rather than loaded)."""
     return fit_config(cfg, "[trajectory]")
