@@ -20,12 +20,12 @@ from hil.rig import LoopbackRig
 from hil.scenario import load_scenario
 from wmr_rt.config.controller import CircleConfig, LiveTrajectoryConfig
 from wmr_rt.config.robot import DriveConfig, LoopConfig, RobotConfig
+from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.drive.bringup import Timeouts
 from wmr_rt.drive.frame_io import PythonCanIO
 from wmr_rt.drive.odrive_can import Version
 from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.path.live_reference import LiveReference
-from wmr_rt.path.trajectory import make_trajectory
 from wmr_rt.session import EXIT_ERROR, EXIT_REFUSED, TRANSITIONS, Harness, Phase, RobotSession, SessionError
 
 

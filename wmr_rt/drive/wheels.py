@@ -145,7 +145,7 @@ class DriveIO:
         kind`` (Set_Input_Torque, or Set_Input_Vel for ``"velocity"``). The one place the configuration's drive
         protocol shapes the drive I/O: every drive is CAN Simple today; a drive family (CiA 402, ODrive ASCII)
         would be chosen here from ``cfg.drive``."""
-        proto = profile(cfg.drive.version)
+        proto = profile(Version(cfg.drive.protocol))
         c = cfg.controller
         return cls(
             io,
