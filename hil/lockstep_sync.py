@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hil.emulator import DriveEmulator
+from wmr_rt.errors import WmrRtError
 
 DRAIN_ID = 0x7E0
 ADVANCE_ID = 0x7E1
@@ -39,7 +40,7 @@ _F64 = struct.Struct("<d")
 _ACK = struct.Struct("<II")
 
 
-class LockstepError(RuntimeError):
+class LockstepError(WmrRtError, RuntimeError):
     """The other side did not answer, or answered out of order; the message names the channel and the count."""
 
 

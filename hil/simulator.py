@@ -22,6 +22,7 @@ from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
 from wmr_rt.config.controller import LiveTrajectoryConfig
 from wmr_rt.config.loader import ConfigError
+from wmr_rt.errors import WmrRtError
 from wmr_rt.flightlog import step_record
 from wmr_rt.law.controller import Controller
 from wmr_rt.path.trajectory import make_trajectory
@@ -39,7 +40,7 @@ _X, _Y, _PHI = COL["x"], COL["y"], COL["phi"]
 ProgressFn = Callable[[float], None]
 
 
-class SimulationError(RuntimeError):
+class SimulationError(WmrRtError, RuntimeError):
     """The closed loop blew up numerically (the plant's state overflowed or left the functions' domain): the
     scenario validated, but its values make the run meaningless. The message names the scenario and the time."""
 

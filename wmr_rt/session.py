@@ -48,6 +48,7 @@ from wmr_rt.drive.bringup import BringupError, Bus, Timeouts, bring_up, shut_dow
 from wmr_rt.drive.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
 from wmr_rt.drive.odrive_can import Version, profile
 from wmr_rt.drive.wheels import DriveIO
+from wmr_rt.errors import WmrRtError
 from wmr_rt.flightlog.recorder import FlightRecorder, RecorderError, run_metadata
 from wmr_rt.flightlog.telemetry import TelemetrySource
 from wmr_rt.law.controller import Controller
@@ -79,7 +80,7 @@ EXIT_CODES = {
 }
 
 
-class SessionError(RuntimeError):
+class SessionError(WmrRtError, RuntimeError):
     """The session refused to start (before any frame was sent); the message is one line naming the problem."""
 
 

@@ -32,13 +32,15 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol, TypeVar
 
+from wmr_rt.errors import WmrRtError
+
 T = TypeVar("T")
 R = TypeVar("R")
 
 OnDone = Callable[[int, Any], None]
 
 
-class EngineError(RuntimeError):
+class EngineError(WmrRtError, RuntimeError):
     """The executor could not finish the runs (workers kept dying, the cluster went away)."""
 
 

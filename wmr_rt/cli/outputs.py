@@ -11,10 +11,12 @@ import errno
 import os
 from pathlib import Path
 
+from wmr_rt.errors import WmrRtError
+
 __all__ = ["OutputError", "check_writable", "check_writable_dir"]
 
 
-class OutputError(ValueError):
+class OutputError(WmrRtError, ValueError):
     """An output cannot be written; the message is one line naming the path and the reason."""
 
 

@@ -28,10 +28,12 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
+from wmr_rt.errors import WmrRtError
+
 T = TypeVar("T")
 
 
-class ConfigError(ValueError):
+class ConfigError(WmrRtError, ValueError):
     """A configuration file or table is invalid. The message names the file and the key."""
 
 

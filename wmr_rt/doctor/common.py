@@ -15,6 +15,8 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from wmr_rt.errors import WmrRtError
+
 PASS = "pass"
 WARN = "warn"
 FAIL = "fail"
@@ -45,7 +47,7 @@ class Check:
             raise ValueError(f"level must be one of {LEVELS}, got {self.level!r}")
 
 
-class IpError(RuntimeError):
+class IpError(WmrRtError, RuntimeError):
     """``ip`` is missing, timed out, or refused (its message)."""
 
 

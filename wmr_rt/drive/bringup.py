@@ -48,9 +48,10 @@ from wmr_rt.drive.odrive_can import (
     arbitration_id,
 )
 from wmr_rt.drive.wheels import DriveIO
+from wmr_rt.errors import WmrRtError
 
 
-class BringupError(RuntimeError):
+class BringupError(WmrRtError, RuntimeError):
     """Bring-up could not bring every node to closed loop; the message says which node and why."""
 
 

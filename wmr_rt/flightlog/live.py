@@ -14,6 +14,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from wmr_rt.errors import WmrRtError
+
 DEFAULT_HOST = "127.0.0.1"  # another machine's viewer: ssh -L 8765:localhost:8765 ROBOT (no authentication here)
 BACKLOG = 4096  # messages buffered per client before the oldest are dropped (about 0.4 s of a 1 kHz run)
 
@@ -38,7 +40,7 @@ def exposure_warning(address: str) -> str:
     )
 
 
-class LiveError(RuntimeError):
+class LiveError(WmrRtError, RuntimeError):
     """The live view cannot be served (the port is taken, the SDK is not installed); the message says which."""
 
 

@@ -32,6 +32,7 @@ from mcap.records import Channel, Chunk, ChunkIndex, Metadata, Schema
 from mcap.stream_reader import get_chunk_data_stream
 from mcap.summary import Summary
 
+from wmr_rt.errors import WmrRtError
 from wmr_rt.flightlog.cdr import FixedLayout
 from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_RX, TOPIC_TELEMETRY, TOPIC_TRUTH, TOPIC_TX
 from wmr_rt.flightlog.telemetry import SCALARS
@@ -61,7 +62,7 @@ _DATA_END = struct.Struct("<BQI")
 _READ_BLOCK = 4 << 20  # bytes read at a time when a whole section is checked
 
 
-class LogError(ValueError):
+class LogError(WmrRtError, ValueError):
     """The file cannot be read as a flight log; the message names it."""
 
 

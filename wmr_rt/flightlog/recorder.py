@@ -26,6 +26,7 @@ import numpy as np
 
 from wmr_rt import status
 from wmr_rt.drive.frame_io import REMOTE
+from wmr_rt.errors import WmrRtError
 from wmr_rt.flightlog import cdr
 from wmr_rt.flightlog.mcap_block import BlockWriter
 from wmr_rt.flightlog.step_record import BY_NAME
@@ -285,7 +286,7 @@ class _Sink:
         self._fh.close()
 
 
-class RecorderError(RuntimeError):
+class RecorderError(WmrRtError, RuntimeError):
     """The flight log cannot be written; the message names the path and the operating system's error."""
 
 

@@ -61,6 +61,7 @@ from array import array
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from wmr_rt.errors import WmrRtError
 from wmr_rt.path.trajectory import Trajectory
 
 PACKET = struct.Struct("<4sBBHII6d")
@@ -116,7 +117,7 @@ DROP_NAMES = (
 )
 
 
-class KeyFileError(ValueError):
+class KeyFileError(WmrRtError, ValueError):
     """A key file that cannot be used (missing, readable by others, not the user's, not a key); one line naming
     the file, never quoting its content."""
 
