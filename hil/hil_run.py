@@ -30,7 +30,6 @@ from hil.lockstep_sync import CountingBus, LockstepClient
 from hil.profiles import get_profile
 from hil.scenario import Scenario, resolve
 from hil.simulator import COLUMNS, POSE, SimResult
-from wmr_rt import status
 from wmr_rt.config.robot import BusConfig, DriveConfig, LogConfig, LoopConfig, RobotConfig
 from wmr_rt.drive.bringup import Timeouts
 from wmr_rt.drive.frame_io import FrameIO, PythonCanIO
@@ -41,6 +40,7 @@ from wmr_rt.law.controller import Controller
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.loop.rt_setup import RtRequest
 from wmr_rt.session import SIMULATED_EPOCH_NS, Harness, RobotSession, RunReport
+from wmr_rt.status import Status
 
 _channel_counter = itertools.count()
 
@@ -62,7 +62,7 @@ class HilResult:
     stop_time: float = math.nan  # loop time [s] of the safe stop
     counters: dict[str, float] = field(default_factory=dict)  # the loop's fault counters at the end
     injector: FaultInjector | None = None  # the faults injected, their events and the drives' torques
-    status: int = status.NOT_ACTIVE  # the loop's latched status at the end (a wmr_rt.status code)
+    status: int = Status.NOT_ACTIVE  # the loop's latched status at the end (a wmr_rt.status code)
     emulator_gap: float = math.nan  # real time: the emulator thread's longest gap between its ticks [s]
     report: RunReport | None = None  # the robot session's own report
 

@@ -22,8 +22,9 @@ from hil.scenario import Scenario
 from hil.simulator import COLUMNS, SimResult, fill_row
 from wmr_rt import status
 from wmr_rt.loop import rt_setup
-from wmr_rt.loop.scheduler import OVERRUN_LIMIT, RESULT_NAMES, TICK_STATUS, FixedRateScheduler
+from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult
 from wmr_rt.loop.stats import LoopSummary
+from wmr_rt.status import Status
 
 _END = -1  # tick result that ends the run at its duration
 
@@ -97,8 +98,8 @@ def simulate_realtime(
     finally:
         rt_setup.restore(report)
         rig.drive.zero()
-    if code == OVERRUN_LIMIT:
-        rig.loop.stop(status.OVERRUN_LIMIT)  # the controller's safe-stop path
+    if code == LoopResult.OVERRUN_LIMIT:
+        rig.loop.stop(Status.OVERRUN_LIMIT)  # the controller's safe-stop path
     wall = time.perf_counter() - t0
     if progress is not None:
         progress(1.0)
@@ -113,8 +114,8 @@ def simulate_realtime(
         final_status=ctrl.status,
         wall_time=wall,
     )
-    ended = code == TICK_STATUS and sched.last_status == _END
-    result = "completed" if ended else RESULT_NAMES[code]
-    if code == TICK_STATUS and not ended:
+    ended = code == LoopResult.TICK_STATUS and sched.last_status == _END
+    result = "completed" if ended else LoopResult(code).text
+    if code == LoopResult.TICK_STATUS and not ended:
         result = f"stopped by status {status.name(sched.last_status)}"
     return RealtimeResult(sim=sim, loop=sched.stats.summary(), rt=report, result=result)

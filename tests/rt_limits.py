@@ -27,6 +27,7 @@ from typing import Any, TypeVar
 from wmr_rt import status
 from wmr_rt.config.robot import DriveConfig, LoopConfig
 from wmr_rt.drive.bringup import Timeouts
+from wmr_rt.status import Status
 
 T = TypeVar("T")
 
@@ -194,7 +195,7 @@ def judge(
     - ``command_gap``: the loop itself stalled for about the tolerance (its own gap between ticks shows it) while
       its step is fast (median under half a period).
     """
-    if code in (status.OK, status.NOT_ACTIVE):
+    if code in (Status.OK, Status.NOT_ACTIVE):
         if record:
             _outcomes.append(COMPLETED)
         return COMPLETED
@@ -205,13 +206,13 @@ def judge(
     )
     why = f"safe stop {reason or name!r} not explained by a measured stall ({seen}; {lim.describe()})"
     stale_limit = lim.periods(period) * period
-    if code == status.OVERRUN_LIMIT:
+    if code == Status.OVERRUN_LIMIT:
         assert step_median < 0.5 * period, why
-    elif code == status.STALE_FEEDBACK:
+    elif code == Status.STALE_FEEDBACK:
         assert peer_gap >= stale_limit - 2 * period, why
-    elif code == status.NODE_ERROR:
+    elif code == Status.NODE_ERROR:
         assert max(loop_gap, peer_gap) >= lim.watchdog - 2 * period, why
-    elif code == status.COMMAND_GAP:
+    elif code == Status.COMMAND_GAP:
         assert loop_gap >= lim.tolerance - 2 * period and step_median < 0.5 * period, why
     else:
         raise AssertionError(why)
@@ -278,7 +279,7 @@ def judge_printed(lim: Limits, out: str, stop_text: str) -> str:
         assert found is not None, (pattern, out)
         return float(found.group(1))
 
-    code = next((c for c, n in status.NAMES.items() if f"safe stop: {n}" in stop_text), status.OK)
+    code = next((c for c in Status if f"safe stop: {status.name(c)}" in stop_text), Status.OK)
     return judge(
         lim,
         code=code,

@@ -297,15 +297,15 @@ def test_odometry_tracks_the_true_pose() -> None:
 
 
 def test_nonfinite_measurement_stops_with_zero_torque() -> None:
-    from wmr_rt import status
+    from wmr_rt.status import Status
 
     sc = load_scenario("paper-multi")
     ctrl = Controller(sc.robot, sc.controller, make_trajectory(sc.trajectory))
     ctrl.activate(2.0, 6.5, -math.pi / 6, 0.0, 0.0)
-    assert ctrl.step(0.0, 0.0, 0.0, 0.0, 0.0) == status.OK
+    assert ctrl.step(0.0, 0.0, 0.0, 0.0, 0.0) == Status.OK
     assert ctrl.tau_right != 0.0
-    assert ctrl.step(0.001, 0.0, 0.0, math.nan, 0.0) == status.NONFINITE_INPUT
+    assert ctrl.step(0.001, 0.0, 0.0, math.nan, 0.0) == Status.NONFINITE_INPUT
     assert (ctrl.tau_right, ctrl.tau_left) == (0.0, 0.0)
     # Latched: a good measurement does not restart it.
-    assert ctrl.step(0.002, 0.0, 0.0, 0.0, 0.0) == status.NONFINITE_INPUT
+    assert ctrl.step(0.002, 0.0, 0.0, 0.0, 0.0) == Status.NONFINITE_INPUT
     assert (ctrl.tau_right, ctrl.tau_left) == (0.0, 0.0)

@@ -12,11 +12,11 @@ from hil.loopback_io import LoopbackIO
 from hil.rig import LoopbackRig
 from hil.scenario import load_scenario
 from hil.simulator import simulate
-from wmr_rt import status
 from wmr_rt.config.controller import WheelConfig
 from wmr_rt.drive.odrive_can import Cmd, arbitration_id, split_id
 from wmr_rt.drive.wheels import FRAME_BAD_DLC, FRAME_NONFINITE, FRAME_OTHER, FRAME_USED, DriveIO
 from wmr_rt.loop.control_loop import ControlLoop
+from wmr_rt.status import Status
 
 
 def test_ids() -> None:
@@ -81,7 +81,7 @@ def test_rig_over_frames_matches_the_offline_simulator() -> None:
     x = np.empty(n)
     y = np.empty(n)
     for k in range(n):
-        assert rig.tick(k * sc.controller.period) == status.OK
+        assert rig.tick(k * sc.controller.period) == Status.OK
         x[k], y[k] = rig.plant.x, rig.plant.y
     res = simulate(sc, duration=5.0)
     # Only the f32 encoding of positions, speeds and torques separates the two.
@@ -95,7 +95,7 @@ def test_stale_feedback_zeroes_torque_and_latches() -> None:
     rig = LoopbackRig(sc)
     h = sc.controller.period
     for k in range(100):
-        assert rig.tick(k * h) == status.OK
+        assert rig.tick(k * h) == Status.OK
     assert rig.right.wheel_torque() != 0.0
     # The left drive falls silent: the tick publishes only the right wheel from now on.
     codes = []
@@ -105,21 +105,21 @@ def test_stale_feedback_zeroes_torque_and_latches() -> None:
         rig.right.publish(p.theta_right, p.w_right)
         codes.append(rig.loop.tick(k * h))
     stale = rig.loop.stale_ticks
-    assert codes[: int(stale)] == [status.OK] * int(stale)
-    assert codes[int(stale)] == status.STALE_FEEDBACK
+    assert codes[: int(stale)] == [Status.OK] * int(stale)
+    assert codes[int(stale)] == Status.STALE_FEEDBACK
     assert rig.right.wheel_torque() == 0.0 and rig.left.wheel_torque() == 0.0
-    assert rig.controller.status == status.STALE_FEEDBACK
+    assert rig.controller.status == Status.STALE_FEEDBACK
     # Feedback returns, but the robot does not restart by itself.
-    assert rig.tick(0.2) == status.STALE_FEEDBACK
+    assert rig.tick(0.2) == Status.STALE_FEEDBACK
     assert rig.right.wheel_torque() == 0.0
 
 
 def test_bus_error_stops() -> None:
     rig = LoopbackRig(load_scenario("paper-single"))
-    assert rig.tick(0.0) == status.OK
+    assert rig.tick(0.0) == Status.OK
     rig.io.fail_sends = True
-    assert rig.tick(0.001) == status.BUS_ERROR
-    assert rig.controller.status == status.BUS_ERROR
+    assert rig.tick(0.001) == Status.BUS_ERROR
+    assert rig.controller.status == Status.BUS_ERROR
     assert rig.io.last_error == "loopback: sends disabled"
     assert rig.controller.tau_right == 0.0
 
@@ -128,12 +128,12 @@ def test_other_frames_are_counted_and_ignored() -> None:
     rig = LoopbackRig(load_scenario("paper-single"))
     rig.io.inject(5, Cmd.HEARTBEAT, 8)
     rig.io.inject(0, Cmd.GET_BUS_VOLTAGE_CURRENT, 8)
-    assert rig.tick(0.0) == status.OK
+    assert rig.tick(0.0) == Status.OK
     assert rig.loop.other_frames == 2.0
 
 
 def test_overrun_limit_takes_the_safe_stop_path() -> None:
-    from wmr_rt.loop.scheduler import OVERRUN_LIMIT, FixedRateScheduler, SimulatedClock
+    from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult, SimulatedClock
 
     rig = LoopbackRig(load_scenario("paper-single"))
     clock = SimulatedClock()
@@ -150,14 +150,14 @@ def test_overrun_limit_takes_the_safe_stop_path() -> None:
         return st
 
     rig.loop.tick = slow_tick  # type: ignore[method-assign]
-    assert rig.loop.run(sched) == OVERRUN_LIMIT
+    assert rig.loop.run(sched) == LoopResult.OVERRUN_LIMIT
     assert n[0] == 23
-    assert rig.controller.status == status.OVERRUN_LIMIT
+    assert rig.controller.status == Status.OVERRUN_LIMIT
     assert rig.right.wheel_torque() == 0.0 and rig.left.wheel_torque() == 0.0
 
 
 def test_normal_end_sends_zero_torque() -> None:
-    from wmr_rt.loop.scheduler import COMPLETED, FixedRateScheduler, SimulatedClock
+    from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult, SimulatedClock
 
     rig = LoopbackRig(load_scenario("paper-single"))
     clock = SimulatedClock()
@@ -169,7 +169,7 @@ def test_normal_end_sends_zero_torque() -> None:
         return ControlLoop.tick(rig.loop, t)
 
     rig.loop.tick = tick  # type: ignore[method-assign]
-    assert rig.loop.run(sched, 50) == COMPLETED
+    assert rig.loop.run(sched, 50) == LoopResult.COMPLETED
     assert rig.right.wheel_torque() == 0.0 and rig.left.wheel_torque() == 0.0
 
 
@@ -178,7 +178,7 @@ def test_a_gap_in_the_loops_own_commands_is_a_safe_stop(stall: float, stops: boo
     """A stall inside one tick (simulated: the clock jumps by ``stall`` after its command went out): the next tick
     finds the gap since the last torque command above the 50 ms limit, commands zero torque and stops with the
     gap's length; a 40 ms stall stays under the limit and the loop runs on."""
-    from wmr_rt.loop.scheduler import COMPLETED, TICK_STATUS, FixedRateScheduler, SimulatedClock
+    from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult, SimulatedClock
 
     rig = LoopbackRig(load_scenario("paper-single"))
     clock = SimulatedClock()
@@ -199,11 +199,11 @@ def test_a_gap_in_the_loops_own_commands_is_a_safe_stop(stall: float, stops: boo
     loop.tick = tick  # type: ignore[method-assign]
     result = loop.run(sched, 200)
     if not stops:
-        assert result == COMPLETED and loop.status == status.OK
+        assert result == LoopResult.COMPLETED and loop.status == Status.OK
         assert stall - 1e-9 <= loop.max_command_gap <= stall + rig.h + 1e-9
         return
-    assert result == TICK_STATUS and n[0] == 101  # the tick after the stall
-    assert loop.status == status.COMMAND_GAP == rig.controller.status
+    assert result == LoopResult.TICK_STATUS and n[0] == 101  # the tick after the stall
+    assert loop.status == Status.COMMAND_GAP == rig.controller.status
     assert stall - 1e-9 <= loop.stop_gap <= stall + rig.h + 1e-9  # the stall, plus at most the period's wait
     assert rig.right.wheel_torque() == 0.0 and rig.left.wheel_torque() == 0.0
     assert loop.describe_stop() == (

@@ -24,7 +24,6 @@ import pytest
 from hil.hil_run import robot_config_for
 from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario
-from wmr_rt import status
 from wmr_rt.config.controller import WheelConfig
 from wmr_rt.config.robot import BusConfig
 from wmr_rt.drive.frame_io import CAN_FRAME_SIZE, RawCanIO
@@ -36,6 +35,7 @@ from wmr_rt.loop import rt_setup
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.loop.stats import LoopStats
 from wmr_rt.path.trajectory import make_trajectory
+from wmr_rt.status import Status
 
 _ENC_ID = arbitration_id(0, Cmd.GET_ENCODER_ESTIMATES)
 
@@ -182,7 +182,7 @@ def test_persistent_receive_error_is_named_by_the_stale_feedback_stop() -> None:
         io.poll(loop.on_frame)  # starts the receiver
         assert _wait(lambda: io.rx_errors >= 3.0)
         codes = [loop.tick(k * 0.001) for k in range(7)]
-        assert codes[-1] == status.STALE_FEEDBACK
+        assert codes[-1] == Status.STALE_FEEDBACK
         reason = loop.describe_stop()
         assert reason.startswith("stale_feedback: node 0 (right wheel): no encoder estimate for 6 periods"), reason
         assert "receive error: [Errno 100] Network is down (" in reason, reason
@@ -235,8 +235,8 @@ def test_full_ring_keeps_the_stop_row_and_counts_the_drops() -> None:
     try:
         n_ok = 3 * cap + 5  # the writer stalls: nothing is read while the loop runs on
         for k in range(n_ok):
-            src.record_step(k * 0.001, status.OK, 0.0, 0.0)
-        src.record_step(n_ok * 0.001, status.STALE_FEEDBACK, 0.0, 0.0)  # the safe stop's row
+            src.record_step(k * 0.001, Status.OK, 0.0, 0.0)
+        src.record_step(n_ok * 0.001, Status.STALE_FEEDBACK, 0.0, 0.0)  # the safe stop's row
         written = n_ok + 1
         dropped_before_read = src.ring.dropped  # as the producer's side sees it
         i_status, i_t = SCALARS.index("status"), SCALARS.index("t")
@@ -244,7 +244,7 @@ def test_full_ring_keeps_the_stop_row_and_counts_the_drops() -> None:
         while (row := ring.take()) is not None:
             rows.append(row.tolist())
             ring.release()
-        assert rows and rows[-1][i_status] == status.STALE_FEEDBACK  # the stop row is there
+        assert rows and rows[-1][i_status] == Status.STALE_FEEDBACK  # the stop row is there
         assert len(rows) == cap
         assert src.ring.written == written
         assert dropped_before_read == written - cap

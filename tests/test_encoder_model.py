@@ -24,7 +24,6 @@ from hil.emulator import DriveEmulator
 from hil.hil_run import run_lockstep
 from hil.scenario import Scenario, load_scenario, load_scenario_data, scenario_from_dict
 from tools import tune_baseline
-from wmr_rt import status
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive.odrive_can import (
     ENCODER_ESTIMATES,
@@ -39,6 +38,7 @@ from wmr_rt.drive.odrive_can import (
     arbitration_id,
 )
 from wmr_rt.loop.control_loop import ControlLoop
+from wmr_rt.status import Status
 
 CPR = ODRIVE_DEFAULT_CPR  # 8192
 F32 = struct.Struct("<f")
@@ -371,7 +371,7 @@ def test_the_velocity_baseline_with_the_encoder_tracks_the_figure_eight(
     velocity_encoder_run: tuple[Any, list[tuple[float, float, float]]],
 ) -> None:
     res, seen = velocity_encoder_run
-    assert res.result == "completed" and res.status == status.OK
+    assert res.result == "completed" and res.status == Status.OK
     assert res.sim.scenario.emulator.encoder_cpr == CPR and res.sim.scenario.controller.kind == "velocity"
     m = metrics.compute(res.sim)
     err = metrics.position_error(res.sim)

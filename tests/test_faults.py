@@ -21,11 +21,11 @@ from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario, scenario_from_dict
 from tests.conftest import scenario_dict
 from tools.fault_campaign import PERIODS_GOAL, cases, format_table, run_campaign
-from wmr_rt import status
 from wmr_rt.config.controller import WheelConfig
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, Cmd, ODriveError06, arbitration_id
 from wmr_rt.drive.wheels import FRAME_OUT_OF_RANGE, FRAME_USED, DriveIO
+from wmr_rt.status import Status
 
 ENC0 = arbitration_id(0, Cmd.GET_ENCODER_ESTIMATES)
 ENC1 = arbitration_id(1, Cmd.GET_ENCODER_ESTIMATES)
@@ -355,11 +355,11 @@ def test_the_first_cause_of_a_stop_is_latched() -> None:
     res = run_lockstep(load_scenario("paper-single"), duration=2.0, faults=[parse_fault("silent:node=0,start=1")])
     assert res.result == "safe stop: stale_feedback"
     sim = res.sim
-    assert int(sim.col("status")[-1]) == status.STALE_FEEDBACK
+    assert int(sim.col("status")[-1]) == Status.STALE_FEEDBACK
     # Zero torque from the stopping tick on, in the record of that tick.
     assert (float(sim.col("tau_right")[-1]), float(sim.col("tau_left")[-1])) == (0.0, 0.0)
     assert res.counters["missed_feedback"] == 5  # periods 1 to 5 without node 0's estimate, then stale
-    assert np.all(sim.col("status")[:-1] == status.OK)
+    assert np.all(sim.col("status")[:-1] == Status.OK)
 
 
 def test_a_later_stop_keeps_the_first_cause() -> None:
@@ -374,14 +374,14 @@ def test_a_later_stop_keeps_the_first_cause() -> None:
     loop.activate(sc.initial.x, sc.initial.y, sc.initial.heading)
     for k in range(7):  # no feedback at all: stale after 5 periods
         code = loop.tick(k * 0.001)
-    assert code == status.STALE_FEEDBACK and loop.status == status.STALE_FEEDBACK
+    assert code == Status.STALE_FEEDBACK and loop.status == Status.STALE_FEEDBACK
     first = (loop.stop_time, loop.describe_stop())
-    assert loop.stop(status.SAFE_STOP) == status.SAFE_STOP  # e.g. SIGTERM, or the overrun limit, afterwards
+    assert loop.stop(Status.SAFE_STOP) == Status.SAFE_STOP  # e.g. SIGTERM, or the overrun limit, afterwards
     loop._t = 1.0
-    loop.stop(status.OVERRUN_LIMIT)
-    assert loop.status == ctrl.status == status.STALE_FEEDBACK
+    loop.stop(Status.OVERRUN_LIMIT)
+    assert loop.status == ctrl.status == Status.STALE_FEEDBACK
     assert (loop.stop_time, loop.describe_stop()) == first
-    assert loop.tick(0.01) == status.STALE_FEEDBACK  # and it does not restart by itself
+    assert loop.tick(0.01) == Status.STALE_FEEDBACK  # and it does not restart by itself
 
 
 # --- the reduced campaign (CI) ----------------------------------------------------------------------------

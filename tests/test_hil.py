@@ -146,7 +146,7 @@ def test_a_stalled_loop_stops_on_its_command_gap_before_the_drives_watchdog(tmp_
     tick finds the gap since its last torque command, sends zero torque and stops with ``command_gap`` and the
     gap's length, in the report and in the flight log; the drives were still armed (no watchdog trip) and end
     IDLE."""
-    from wmr_rt import status
+    from wmr_rt.status import Status
 
     lim = limits("tracking")
     h = 0.001
@@ -175,7 +175,7 @@ def test_a_stalled_loop_stops_on_its_command_gap_before_the_drives_watchdog(tmp_
         if stalled[0] == stalled[0]:  # the injected stall happened: this run is the one to judge
             break
     note = f"{res.result}: {res.stop_reason}; {lim.describe()}"
-    assert res.status == status.COMMAND_GAP, note
+    assert res.status == Status.COMMAND_GAP, note
     assert res.stop_time > stalled[0], note  # the tick after the stall
     rep = res.report
     assert rep is not None

@@ -7,7 +7,7 @@ import os
 import pytest
 
 from tests.rt_limits import COMPLETED, STALL_STOP, Limits, Stalls, judge, measure
-from wmr_rt import status
+from wmr_rt.status import Status
 
 H = 0.001
 LIM = Limits(tolerance=0.25, stalls=Stalls(0.002, 0.001, 1.0, "host"), purpose="tracking")
@@ -33,40 +33,40 @@ def test_limits_are_times_and_counts_derived_from_them() -> None:
 
 
 def test_a_run_without_a_stop_is_completed() -> None:
-    assert _judge(status.OK) == COMPLETED
-    assert _judge(status.NOT_ACTIVE) == COMPLETED
+    assert _judge(Status.OK) == COMPLETED
+    assert _judge(Status.NOT_ACTIVE) == COMPLETED
 
 
 def test_stale_feedback_passes_only_with_an_emulator_stall_of_the_limit() -> None:
-    assert _judge(status.STALE_FEEDBACK, peer_gap=0.249) == STALL_STOP
+    assert _judge(Status.STALE_FEEDBACK, peer_gap=0.249) == STALL_STOP
     with pytest.raises(AssertionError, match="not explained by a measured stall"):
-        _judge(status.STALE_FEEDBACK, peer_gap=0.1)
+        _judge(Status.STALE_FEEDBACK, peer_gap=0.1)
     with pytest.raises(AssertionError):  # the controller's own stall skips ticks: it cannot age the feedback
-        _judge(status.STALE_FEEDBACK, loop_gap=1.0, peer_gap=0.01)
+        _judge(Status.STALE_FEEDBACK, loop_gap=1.0, peer_gap=0.01)
 
 
 def test_a_watchdog_trip_needs_a_stall_of_the_watchdog_on_either_side() -> None:
-    assert _judge(status.NODE_ERROR, loop_gap=0.6) == STALL_STOP
-    assert _judge(status.NODE_ERROR, peer_gap=0.6) == STALL_STOP
+    assert _judge(Status.NODE_ERROR, loop_gap=0.6) == STALL_STOP
+    assert _judge(Status.NODE_ERROR, peer_gap=0.6) == STALL_STOP
     with pytest.raises(AssertionError):
-        _judge(status.NODE_ERROR, loop_gap=0.3, peer_gap=0.3)
+        _judge(Status.NODE_ERROR, loop_gap=0.3, peer_gap=0.3)
 
 
 def test_the_overrun_limit_passes_only_with_a_fast_step() -> None:
-    assert _judge(status.OVERRUN_LIMIT, step=200e-6) == STALL_STOP
+    assert _judge(Status.OVERRUN_LIMIT, step=200e-6) == STALL_STOP
     with pytest.raises(AssertionError):  # a step slower than half its period: the code, not the machine
-        _judge(status.OVERRUN_LIMIT, step=800e-6)
+        _judge(Status.OVERRUN_LIMIT, step=800e-6)
 
 
 def test_a_command_gap_needs_the_loops_own_stall_of_the_tolerance_and_a_fast_step() -> None:
-    assert _judge(status.COMMAND_GAP, loop_gap=0.3) == STALL_STOP
+    assert _judge(Status.COMMAND_GAP, loop_gap=0.3) == STALL_STOP
     with pytest.raises(AssertionError):  # the emulator's stall cannot delay the loop's commands
-        _judge(status.COMMAND_GAP, loop_gap=0.01, peer_gap=1.0)
+        _judge(Status.COMMAND_GAP, loop_gap=0.01, peer_gap=1.0)
     with pytest.raises(AssertionError):  # a slow step: the code, not the machine
-        _judge(status.COMMAND_GAP, loop_gap=0.3, step=800e-6)
+        _judge(Status.COMMAND_GAP, loop_gap=0.3, step=800e-6)
 
 
-@pytest.mark.parametrize("code", [status.BUS_ERROR, status.NONFINITE_INPUT, status.NONFINITE_OUTPUT, status.SAFE_STOP])
+@pytest.mark.parametrize("code", [Status.BUS_ERROR, Status.NONFINITE_INPUT, Status.NONFINITE_OUTPUT, Status.SAFE_STOP])
 def test_other_stops_are_never_a_stall(code: int) -> None:
     with pytest.raises(AssertionError):
         _judge(code, loop_gap=10.0, peer_gap=10.0)
@@ -119,7 +119,7 @@ def test_a_session_whose_runs_stall_too_often_fails() -> None:
     try:
         rt_limits._outcomes[:] = ["stall stop (earlier)"] * rt_limits.SESSION_STALL_STOPS
         with pytest.raises(AssertionError, match="too few of them ran their subject"):
-            _judge_recorded(status.NODE_ERROR, loop_gap=0.6)
+            _judge_recorded(Status.NODE_ERROR, loop_gap=0.6)
     finally:
         rt_limits._outcomes[:] = before
 

@@ -6,14 +6,7 @@ import numpy as np
 import pytest
 
 from wmr_rt.loop import rt_setup
-from wmr_rt.loop.scheduler import (
-    COMPLETED,
-    OVERRUN_LIMIT,
-    STOPPED,
-    TICK_STATUS,
-    FixedRateScheduler,
-    SimulatedClock,
-)
+from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult, SimulatedClock
 
 P = 0.001
 
@@ -34,7 +27,7 @@ def test_deadlines_are_absolute_and_do_not_drift() -> None:
         clock.advance(0.0003)  # work inside the tick
         return 0
 
-    assert s.run(tick, 100000) == COMPLETED
+    assert s.run(tick, 100000) == LoopResult.COMPLETED
     assert len(times) == 100000
     # t is k * period exactly; every wake is at t0 + k * period (no accumulation of the work time).
     np.testing.assert_array_equal(np.array(times), np.arange(100000) * P)
@@ -57,7 +50,7 @@ def test_late_tick_runs_once_and_missed_periods_are_skipped() -> None:
             clock.advance(3.5 * P)  # this tick overruns by 2.5 periods
         return 0
 
-    assert s.run(tick, 20) == COMPLETED
+    assert s.run(tick, 20) == LoopResult.COMPLETED
     # Tick 9 (t = 9 ms) ends at 12.5 ms: deadlines 10 and 11 ms are skipped, 12 ms runs once, late, then 13 ms...
     assert times[9] == pytest.approx(9 * P)
     assert times[10] == pytest.approx(12 * P)
@@ -82,7 +75,7 @@ def test_consecutive_overruns_end_the_loop() -> None:
             clock.advance(1.5 * P)
         return 0
 
-    assert s.run(tick) == OVERRUN_LIMIT
+    assert s.run(tick) == LoopResult.OVERRUN_LIMIT
     assert n[0] == 7  # ticks 5, 6, 7 overran
     assert s.stats.overruns == 3.0
 
@@ -98,14 +91,14 @@ def test_isolated_overruns_do_not_accumulate() -> None:
             clock.advance(1.2 * P)
         return 0
 
-    assert s.run(tick, 50) == COMPLETED
+    assert s.run(tick, 50) == LoopResult.COMPLETED
     assert s.stats.overruns == 25.0
 
 
 def test_tick_status_and_stop_request() -> None:
     clock = SimulatedClock()
     s = _sched(clock)
-    assert s.run(lambda t: 17 if t >= 5 * P else 0) == TICK_STATUS
+    assert s.run(lambda t: 17 if t >= 5 * P else 0) == LoopResult.TICK_STATUS
     assert s.last_status == 17
     count = [0]
 
@@ -115,7 +108,7 @@ def test_tick_status_and_stop_request() -> None:
             s.request_stop()
         return 0
 
-    assert s.run(tick) == STOPPED
+    assert s.run(tick) == LoopResult.STOPPED
     assert count[0] == 3
 
 
@@ -178,7 +171,7 @@ def test_ring_wraps_and_keeps_the_latest() -> None:
 def test_real_clock_runs() -> None:
     # On the real clock, with no overrun limit to trip: the point is that it runs its ticks, not their timing.
     s = FixedRateScheduler(P, spin=0.0001, max_consecutive_overruns=1 << 30)
-    assert s.run(lambda t: 0, 200) == COMPLETED
+    assert s.run(lambda t: 0, 200) == LoopResult.COMPLETED
     summary = s.stats.summary()
     assert summary.ticks == 200
     assert summary.gap_max >= P - 1e-4  # ticks start a period apart at least (the spin lets one start early)

@@ -26,7 +26,7 @@ from wmr_rt.config.robot import BusConfig
 from wmr_rt.drive.frame_io import RawCanIO
 from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
 from wmr_rt.session import run_robot
-from wmr_rt.status import BUS_ERROR, NONFINITE_OUTPUT
+from wmr_rt.status import Status
 
 pytestmark = pytest.mark.socketcan
 ROOT = Path(__file__).resolve().parents[1]
@@ -174,7 +174,7 @@ def test_run_robot_in_real_time_against_the_emulator_process(interface: str, tmp
     summary = json.loads(summary_file.read_text())
     assert rep.loop is not None
     note = f"{rep.result}; {lim.describe()}"
-    if SLOW_VM and rep.status == NONFINITE_OUTPUT:
+    if SLOW_VM and rep.status == Status.NONFINITE_OUTPUT:
         # A loop ~10x late runs a different closed loop: it may diverge, and then the NaN/Inf check stops it
         # (seen under QEMU/TCG). That is a controlled end too.
         pass
@@ -220,7 +220,7 @@ def test_interface_down_is_a_bus_error_and_a_safe_stop(interface: str, tmp_path:
     finally:
         subprocess.run(["ip", "link", "set", "vcan1", "up"], check=True)
     assert downed, (rep.result, messages, lim.describe())
-    assert rep.status == BUS_ERROR, (rep.result, messages, lim.describe())
+    assert rep.status == Status.BUS_ERROR, (rep.result, messages, lim.describe())
     assert rep.counters["ticks"] == 201  # the tick after the link went down
     text = "\n".join(messages)
     assert "Network is down" in text, text  # the interface's own message (ENETDOWN)

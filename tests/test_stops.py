@@ -18,6 +18,7 @@ from tests.rt_limits import limits
 from wmr_rt import status
 from wmr_rt.flightlog.reader import load
 from wmr_rt.loop.control_loop import ControlLoop
+from wmr_rt.status import Status
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,7 +32,7 @@ def test_a_stall_after_the_poll_inside_one_tick_is_a_command_gap(stall: float, s
     The gap between that tick's send and the one before is the stall: above the 50 ms limit the late command is
     not sent, zero torque is, and the stop is ``command_gap`` with the stall's length (before: the gap was read at
     the next tick's start, from the late send, and nothing stopped)."""
-    from wmr_rt.loop.scheduler import COMPLETED, TICK_STATUS, FixedRateScheduler, SimulatedClock
+    from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult, SimulatedClock
 
     rig = LoopbackRig(load_scenario("paper-single"))
     clock = SimulatedClock()
@@ -62,11 +63,11 @@ def test_a_stall_after_the_poll_inside_one_tick_is_a_command_gap(stall: float, s
     result = loop.run(sched, 200)
     assert all(r != 0.0 and lw != 0.0 for r, lw in torques[10:99])  # it was driving
     if not stops:
-        assert result == COMPLETED and loop.status == status.OK
+        assert result == LoopResult.COMPLETED and loop.status == Status.OK
         assert stall - 1e-9 <= loop.max_command_gap <= stall + rig.h + 1e-9
         return
-    assert result == TICK_STATUS and n[0] == 100  # the stalled tick itself
-    assert loop.status == status.COMMAND_GAP == rig.controller.status
+    assert result == LoopResult.TICK_STATUS and n[0] == 100  # the stalled tick itself
+    assert loop.status == Status.COMMAND_GAP == rig.controller.status
     assert stall - 1e-9 <= loop.stop_gap <= stall + rig.h + 1e-9
     assert torques[99] == (0.0, 0.0)  # the stalled tick's frames on the bus: zero torque, not the late command
     assert loop.describe_stop() == (
@@ -118,7 +119,7 @@ def test_a_stall_inside_a_real_time_tick_stops_the_robot_before_the_watchdog(tmp
             break
     note = f"{res.result}: {res.stop_reason}; {lim.describe()}"
     assert stalled[0] == stalled[0], note
-    assert res.status == status.COMMAND_GAP, note
+    assert res.status == Status.COMMAND_GAP, note
     rep = res.report
     assert rep is not None
     gap_ms = float(rep.stop_reason.split(": ")[1].split(" ms")[0])
@@ -160,7 +161,7 @@ def test_a_first_pose_packet_far_from_the_robot_is_refused_and_the_robot_stays_a
     rep = res.report
     assert rep is not None
     assert res.result == "controlled stop: reference_refused", res.result
-    assert rep.status == status.REFERENCE_REFUSED and rep.exit_code == 3, rep
+    assert rep.status == Status.REFERENCE_REFUSED and rep.exit_code == 3, rep
     assert rep.stop_time == pytest.approx(0.1, abs=0.002)
     c = res.counters
     assert c["reference_packets"] == 1 and c["reference_bad_packets"] == 1 and c["reference_refused_stops"] == 1
@@ -189,7 +190,7 @@ def test_a_pose_stream_near_the_robot_is_followed_and_its_end_brings_the_robot_t
             loop.controller.trajectory.offer(pack(1, seq[0], (0.1 * t, 0.0, 0.1, 0.0, 0.0, 0.0)))
 
     res = run_lockstep(sc, duration=3.0, on_tick=on_tick)
-    assert res.result == "completed" and res.report is not None and res.report.status == status.OK, res.result
+    assert res.result == "completed" and res.report is not None and res.report.status == Status.OK, res.result
     c = res.counters
     assert c["reference_packets"] == seq[0] == 50 and c["reference_bad_packets"] == 0
     assert c["reference_stale_stops"] == 1

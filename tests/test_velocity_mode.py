@@ -19,7 +19,6 @@ from hil.faults import parse_fault
 from hil.hil_run import HilResult, run_lockstep
 from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario, load_scenario_data, scenario_from_dict
-from wmr_rt import status
 from wmr_rt.config.controller import EMULATED_WHEELS, VelocityLoopConfig
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive.odrive_can import (
@@ -42,6 +41,7 @@ from wmr_rt.flightlog.step_record import COLUMNS, TELEMETRY
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop.control_loop import ControlLoop
 from wmr_rt.path.trajectory import make_trajectory
+from wmr_rt.status import Status
 
 DBC = Path(__file__).resolve().parents[2] / "shared" / "ref" / "odrive-cansimple-0.5.6.dbc"
 F32 = struct.Struct("<f")
@@ -326,7 +326,7 @@ def velocity_run() -> tuple[HilResult, _Wire, DriveEmulator]:
 
 def test_the_velocity_baseline_tracks_the_figure_eight(velocity_run: tuple[HilResult, _Wire, DriveEmulator]) -> None:
     res, _, emu = velocity_run
-    assert res.result == "completed" and res.status == status.OK
+    assert res.result == "completed" and res.status == Status.OK
     m = metrics.compute(res.sim)
     # Settled: about 1e-6 m over 20-30 s with the tuned gains (python -m tools.tune_baseline); 1 mm is the margin.
     assert m.rms_h_20_end < 1e-3 and m.peak_h_20_end < 2e-3
@@ -389,7 +389,7 @@ def test_the_normal_end_sends_zero_velocity_then_idle(velocity_run: tuple[HilRes
 def test_a_safe_stop_sends_zero_velocity_then_idle() -> None:
     # The left drive falls silent at 2 s: stale feedback, a safe stop, then the session's shutdown.
     res, wire, emu = _run("paper-velocity", 4.0, faults=[parse_fault("silent:node=1,start=2")])
-    assert res.status == status.STALE_FEEDBACK and "stale_feedback" in res.result
+    assert res.status == Status.STALE_FEEDBACK and "stale_feedback" in res.result
     stop = res.t0 + res.stop_time
     for axis in emu.axes:
         _check_zero_velocity_then_idle(wire, axis.node_id, stop)

@@ -333,9 +333,9 @@ def test_readme_route_standalone_emulator_and_the_robots_own_config(tmp_path: Pa
     # robot.toml's own limits: a 5 ms stale limit and 10 overruns; judged as the real-time tests judge theirs.
     stop = re.search(r"safe stop: ([a-z_]+)", done.stdout + done.stderr)
     assert done.returncode == 3 and stop is not None, note
-    from wmr_rt import status
+    from wmr_rt.status import Status
 
-    code = next(c for c, n in status.NAMES.items() if n == stop.group(1))
+    code = Status[stop.group(1).upper()]
     gap, median = _loop_figures(done.stdout)
     lim = Limits(tolerance=0.005, stalls=machine_stalls(), purpose="configs/robot.toml")
     judge(

@@ -54,10 +54,11 @@ from wmr_rt.flightlog.telemetry import TelemetrySource
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop.control_loop import ControlLoop, Hook
 from wmr_rt.loop.rt_setup import RtReport, RtRequest, apply, restore
-from wmr_rt.loop.scheduler import OVERRUN_LIMIT, RESULT_NAMES, STOPPED, FixedRateScheduler
+from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult
 from wmr_rt.loop.stats import LoopSummary
 from wmr_rt.path.live_reference import LiveReference
 from wmr_rt.path.trajectory import make_trajectory
+from wmr_rt.status import Status
 
 #: How a session ended, as a process exit status (a signal: 128 + its number, as a shell reports it).
 EXIT_COMPLETED = 0
@@ -384,18 +385,18 @@ class RobotSession:
         self.counters = self.loop.counters()  # before shutdown's frames
         if self.reference is not None:
             self.counters.update(self.reference.counters())
-        if self.signal and code == STOPPED:
+        if self.signal and code == LoopResult.STOPPED:
             self.result = f"stopped by {status.signal_name(self.signal)}"
-        elif self.output_lost and code == STOPPED:
+        elif self.output_lost and code == LoopResult.STOPPED:
             self.result = f"stopped: {self.output_lost}"
         else:
-            self.result = RESULT_NAMES[code]
+            self.result = LoopResult(code).text
         loop = self.loop
-        if loop.status not in (status.OK, status.NOT_ACTIVE):
+        if loop.status not in (Status.OK, Status.NOT_ACTIVE):
             self.stop_reason = self._describe_stop()
             self.result = f"safe stop: {status.name(loop.status)}"
             self.say(f"safe stop at t = {loop.stop_time:.3f} s: {self.stop_reason}", "fault")
-        elif code == OVERRUN_LIMIT:  # pragma: no cover - ControlLoop.run latches it above
+        elif code == LoopResult.OVERRUN_LIMIT:  # pragma: no cover - ControlLoop.run latches it above
             self.result = "safe stop: overrun_limit"
         ref = self.reference
         if ref is not None:
@@ -410,9 +411,9 @@ class RobotSession:
             )
             self.tell_user(msg)
             self.note_at(msg, "fault", self.loop_start + ref.first_refused_t)
-            if loop.status in (status.OK, status.NOT_ACTIVE) and not self.signal:
+            if loop.status in (Status.OK, Status.NOT_ACTIVE) and not self.signal:
                 self.stop_reason = msg
-                self.result = f"controlled stop: {status.name(status.REFERENCE_REFUSED)}"
+                self.result = f"controlled stop: {status.name(Status.REFERENCE_REFUSED)}"
         if not math.isnan(loop.recorder_failed_at) and recorder is not None:
             self.say(
                 f"flight log failed at t = {loop.recorder_failed_at:.3f} s: {recorder.failure_text()}"
@@ -424,7 +425,7 @@ class RobotSession:
 
     def _describe_stop(self) -> str:
         loop = self.loop
-        if loop.status == status.RECORDER_FAILED and self.recorder is not None:
+        if loop.status == Status.RECORDER_FAILED and self.recorder is not None:
             return f"recorder_failed: {self.recorder.failure_text()}"
         return loop.describe_stop()
 
@@ -473,9 +474,9 @@ class RobotSession:
         loop = self.loop if hasattr(self, "loop") else None
         odo = (ctrl.odometry.x, ctrl.odometry.y, ctrl.odometry.phi) if ctrl is not None else (0.0, 0.0, 0.0)
         err = math.hypot(ctrl.ref[0] - odo[0], ctrl.ref[1] - odo[1]) if ctrl is not None else 0.0
-        code = loop.status if loop is not None else status.NOT_ACTIVE
-        if code == status.OK and self.reference is not None and self.reference.refused > 0.0:
-            code = status.REFERENCE_REFUSED  # the loop ran on; the reference stopped (see run())
+        code = loop.status if loop is not None else Status.NOT_ACTIVE
+        if code == Status.OK and self.reference is not None and self.reference.refused > 0.0:
+            code = Status.REFERENCE_REFUSED  # the loop ran on; the reference stopped (see run())
         stats = self.scheduler.stats if hasattr(self, "scheduler") else None
         return RunReport(
             result=self.result,
@@ -492,7 +493,7 @@ class RobotSession:
             stop_reason=self.stop_reason,
             stop_time=(
                 self.reference.first_refused_t
-                if code == status.REFERENCE_REFUSED and self.reference is not None
+                if code == Status.REFERENCE_REFUSED and self.reference is not None
                 else loop.stop_time
                 if loop is not None and self.stop_reason
                 else float("nan")
@@ -558,9 +559,9 @@ class RobotSession:
     def _exit_code(self, code: int) -> int:
         if self.signal:
             return 128 + self.signal
-        if self.output_lost and code == STOPPED:
+        if self.output_lost and code == LoopResult.STOPPED:
             return EXIT_OUTPUT
-        if self.loop.status not in (status.OK, status.NOT_ACTIVE):
+        if self.loop.status not in (Status.OK, Status.NOT_ACTIVE):
             return EXIT_SAFE_STOP
         if self.reference is not None and self.reference.refused > 0.0:
             return EXIT_SAFE_STOP  # a refused live-reference packet: a controlled stop, not a completed run

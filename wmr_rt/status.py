@@ -1,47 +1,43 @@
-"""Status codes returned by the control step (plain ints: the hot path raises nothing and allocates nothing).
+"""Status codes returned by the control step: :class:`Status`, an ``IntEnum`` (its members are ints, compared
+and stored as ints: the hot path raises nothing and allocates nothing).
 
-A non-zero code other than :data:`OK` means the step commanded zero torque. Codes at or above
-:data:`SAFE_STOP` latch: the controller stays stopped until it is activated again.
+A non-zero code other than :attr:`Status.OK` means the step commanded zero torque. Codes at or above
+:attr:`Status.SAFE_STOP` latch: the controller stays stopped until it is activated again. The values are written
+into the flight log's telemetry and must not change (logs written before must still read).
 """
 
 from __future__ import annotations
 
 import signal as _signal
+from enum import IntEnum
 
-OK = 0
-NOT_ACTIVE = 1  # step() called before activate(): zero torque
-SAFE_STOP = 16  # latched safe stop (generic)
-NONFINITE_INPUT = 17  # a measurement was NaN or infinite
-NONFINITE_OUTPUT = 18  # the law produced a NaN or infinite torque
-STALE_FEEDBACK = 19  # a wheel's feedback is older than the configured number of periods
-BUS_ERROR = 20  # a command frame could not be sent
-OVERRUN_LIMIT = 21  # too many consecutive deadline overruns
-NODE_ERROR = 22  # a drive's heartbeat reports an error or that it left closed loop
-RECORDER_FAILED = 23  # the flight recorder could not write (or died) and the configuration says stop
-COMMAND_GAP = 24  # the time between two torque commands sent exceeded the configured limit (a stalled loop)
-# Reported by the session, never returned by the step: the live reference refused a packet beyond its limits and
-# brought the reference to rest (a controlled stop; the torques were not cut).
-REFERENCE_REFUSED = 25
 
-NAMES: dict[int, str] = {
-    OK: "ok",
-    NOT_ACTIVE: "not_active",
-    SAFE_STOP: "safe_stop",
-    NONFINITE_INPUT: "nonfinite_input",
-    NONFINITE_OUTPUT: "nonfinite_output",
-    STALE_FEEDBACK: "stale_feedback",
-    BUS_ERROR: "bus_error",
-    OVERRUN_LIMIT: "overrun_limit",
-    NODE_ERROR: "node_error",
-    RECORDER_FAILED: "recorder_failed",
-    COMMAND_GAP: "command_gap",
-    REFERENCE_REFUSED: "reference_refused",
-}
+class Status(IntEnum):
+    """The control step's status (written into the telemetry's ``status`` column as its integer value)."""
+
+    OK = 0
+    NOT_ACTIVE = 1  # step() called before activate(): zero torque
+    SAFE_STOP = 16  # latched safe stop (generic)
+    NONFINITE_INPUT = 17  # a measurement was NaN or infinite
+    NONFINITE_OUTPUT = 18  # the law produced a NaN or infinite torque
+    STALE_FEEDBACK = 19  # a wheel's feedback is older than the configured number of periods
+    BUS_ERROR = 20  # a command frame could not be sent
+    OVERRUN_LIMIT = 21  # too many consecutive deadline overruns
+    NODE_ERROR = 22  # a drive's heartbeat reports an error or that it left closed loop
+    RECORDER_FAILED = 23  # the flight recorder could not write (or died) and the configuration says stop
+    COMMAND_GAP = 24  # the time between two torque commands sent exceeded the configured limit (a stalled loop)
+    # Reported by the session, never returned by the step: the live reference refused a packet beyond its limits and
+    # brought the reference to rest (a controlled stop; the torques were not cut).
+    REFERENCE_REFUSED = 25
 
 
 def name(code: int) -> str:
-    """A readable name for a status code."""
-    return NAMES.get(code, f"status_{code}")
+    """A readable name for a status code (``stale_feedback``); one not in :class:`Status` (a newer log's):
+    ``status_N``."""
+    try:
+        return Status(code).name.lower()
+    except ValueError:
+        return f"status_{code}"
 
 
 #: Every signal whose default action would end the process, and that a process can catch: the controller stops

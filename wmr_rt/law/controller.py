@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import math
 
-from wmr_rt import status
 from wmr_rt.config.controller import ControllerConfig, RobotGeometry
 from wmr_rt.law.adaptive import ModelBank
 from wmr_rt.law.kinematic import KinematicController
 from wmr_rt.law.odometry import Odometry
 from wmr_rt.path.trajectory import Trajectory
+from wmr_rt.status import Status
 
 _isfinite = math.isfinite
 
@@ -47,7 +47,7 @@ class Controller:
         self.bank = ModelBank(cfg)
         self.velocity_kind = cfg.kind == "velocity"  # wheel speed setpoints for the drives, no dynamic law
         self.ref = [0.0] * 6  # h_d, h_d_dot, h_d_ddot at the current step
-        self.status = status.NOT_ACTIVE
+        self.status: int = Status.NOT_ACTIVE
         self._zero_outputs()
         # Velocity errors (19) [m/s], [rad/s]: v_d - v, omega_d - omega of the last step (a stop keeps them).
         self.e_v = 0.0
@@ -70,14 +70,14 @@ class Controller:
         self._zero_outputs()
         self.e_v = 0.0
         self.e_w = 0.0
-        self.status = status.OK
+        self.status = Status.OK
 
-    def safe_stop(self, code: int = status.SAFE_STOP) -> None:
+    def safe_stop(self, code: int = Status.SAFE_STOP) -> None:
         """Command zero torque and latch ``code`` (a caller-detected fault: stale feedback, bus error...)."""
         self._zero_outputs()
         self.bank.tau_v_applied = 0.0
         self.bank.tau_w_applied = 0.0
-        if self.status in (status.OK, status.NOT_ACTIVE):
+        if self.status in (Status.OK, Status.NOT_ACTIVE):
             self.status = code  # latched: a later stop keeps the first cause
 
     def set_applied(self, tau_right: float, tau_left: float) -> None:
@@ -106,10 +106,10 @@ class Controller:
         Writes ``tau_right``/``tau_left`` [N m] (held by the caller until the next step), or with ``kind =
         "velocity"`` only ``w_right_d``/``w_left_d`` [rad/s], and returns a status.
         """
-        if self.status != status.OK:
+        if self.status != Status.OK:
             return self.status
         if not (_isfinite(theta_right) and _isfinite(theta_left) and _isfinite(w_right) and _isfinite(w_left)):
-            self.safe_stop(status.NONFINITE_INPUT)
+            self.safe_stop(Status.NONFINITE_INPUT)
             return self.status
         odo = self.odometry
         odo.update(theta_right, theta_left)
@@ -133,9 +133,9 @@ class Controller:
             self.e_v = v_d - v
             self.e_w = w_d - w
             if not (_isfinite(w_right_d) and _isfinite(w_left_d)):
-                self.safe_stop(status.NONFINITE_OUTPUT)
+                self.safe_stop(Status.NONFINITE_OUTPUT)
                 return self.status
-            return status.OK
+            return Status.OK
         bank = self.bank
         bank.step(v_d, w_d, kin.v_d_dot, kin.w_d_dot, v, w)
         self.e_v = bank.e_v
@@ -147,7 +147,7 @@ class Controller:
         tau_right = self.half_r * (tau_v + tw_b)
         tau_left = self.half_r * (tau_v - tw_b)
         if not (_isfinite(tau_right) and _isfinite(tau_left)):
-            self.safe_stop(status.NONFINITE_OUTPUT)
+            self.safe_stop(Status.NONFINITE_OUTPUT)
             return self.status
         self.tau_right = tau_right
         self.tau_left = tau_left
@@ -158,4 +158,4 @@ class Controller:
         self.tau_w = tau_w_applied
         bank.tau_v_applied = tau_v_applied
         bank.tau_w_applied = tau_w_applied
-        return status.OK
+        return Status.OK

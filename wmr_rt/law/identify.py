@@ -36,12 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from wmr_rt import status as st
 from wmr_rt.config.controller import controller_config_from_table, robot_geometry_from_table
 from wmr_rt.flightlog.reader import LogFile, check_readable
 from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY
 from wmr_rt.law.adaptive import IdentificationFilter
 from wmr_rt.path.trajectory import Trajectory
+from wmr_rt.status import Status
 
 PARAMS = ("m", "I", "m_c d")
 UNITS = ("kg", "kg m^2", "kg m")
@@ -290,7 +290,7 @@ def identify_log(
                 f = IdentificationFilter(s.alpha, h)
             steps += t.size
             ok = np.ones(t.size, bool)
-            bad_status = tel[:, 7] != st.OK
+            bad_status = tel[:, 7] != Status.OK
             excluded["status"] += int(bad_status.sum())
             ok &= ~bad_status
             age = np.fmax(tel[:, 8], tel[:, 9])  # NaN (no bus) is not stale

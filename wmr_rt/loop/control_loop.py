@@ -27,8 +27,9 @@ from wmr_rt.drive.frame_io import FrameHandler
 from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.telemetry import TelemetrySource
 from wmr_rt.law.controller import Controller
-from wmr_rt.loop.scheduler import OVERRUN_LIMIT, FixedRateScheduler
+from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult
 from wmr_rt.loop.stats import LoopStats
+from wmr_rt.status import Status
 
 Hook = Callable[[float, "ControlLoop"], None]
 _NAN = float("nan")
@@ -73,7 +74,7 @@ class ControlLoop:
         self.stop_error_right = self.stop_error_left = False
         self.stop_state_right = self.stop_state_left = 0
         self._on_frame: FrameHandler = drive.on_frame  # bound once: no method object per tick
-        self.status = status.NOT_ACTIVE
+        self.status: int = Status.NOT_ACTIVE
         self.telemetry: TelemetrySource | None = None  # set to record every step (flight recorder)
         # What a recorder failure does: stop (a safe stop, RECORDER_FAILED) or drive on without a log.
         self.stop_on_recorder_failure = True
@@ -108,7 +109,7 @@ class ControlLoop:
         self.missed_feedback = float(0)
         self.saturated_ticks = float(0)
         self.ticks = float(0)
-        self.status = status.OK
+        self.status = Status.OK
 
     def tick(self, t: float) -> int:
         """One period at time t [s]. Returns a :mod:`wmr_rt.status` code (non-zero: stop)."""
@@ -124,7 +125,7 @@ class ControlLoop:
                 self.max_command_gap = gap
             if gap > self.command_gap:  # the loop stalled: the drives have had no command for too long
                 self.stop_gap = gap
-                return self._stop(status.COMMAND_GAP)
+                return self._stop(Status.COMMAND_GAP)
         drive.age_tick()
         self.frames_in += self.io.poll(self._on_frame)
         self.ticks += 1.0
@@ -134,20 +135,20 @@ class ControlLoop:
         self.feedback_age_left = (start - left.rx_time) * 1e6
         stale = self.stale_ticks
         if right.age > stale or left.age > stale:
-            return self._stop(status.STALE_FEEDBACK)
+            return self._stop(Status.STALE_FEEDBACK)
         if right.age > 0.0:
             self.missed_feedback += 1.0
         if left.age > 0.0:
             self.missed_feedback += 1.0
         if right.fault or left.fault:
-            return self._stop(status.NODE_ERROR)
+            return self._stop(Status.NODE_ERROR)
         tele = self.telemetry
         if tele is not None and tele.failed and self.recorder_failed_at != self.recorder_failed_at:  # NaN: first
             self.recorder_failed_at = t
             if self.stop_on_recorder_failure:
-                return self._stop(status.RECORDER_FAILED)
+                return self._stop(Status.RECORDER_FAILED)
         st = ctrl.step(t, right.angle, left.angle, right.speed, left.speed)
-        if st != status.OK:
+        if st != Status.OK:
             return self._stop(st)
         if self.velocity:
             drive.encode_velocity(ctrl.w_right_d, ctrl.w_left_d)
@@ -170,9 +171,9 @@ class ControlLoop:
                 self.max_command_gap = gap
             if gap > self.command_gap:
                 self.stop_gap = gap
-                return self._stop(status.COMMAND_GAP)
+                return self._stop(Status.COMMAND_GAP)
         if drive.send() != 0:
-            return self._stop(status.BUS_ERROR)
+            return self._stop(Status.BUS_ERROR)
         if clock is not None:
             self._last_command = clock()  # each send time-stamped as it completes
         if tele is not None:  # _record, inlined: every tick of a logged run
@@ -180,15 +181,15 @@ class ControlLoop:
             if stats is not None:
                 tele.record_step(
                     t,
-                    status.OK,
+                    Status.OK,
                     stats.last_duration,
                     stats.last_lateness,
                     self.feedback_age_right,
                     self.feedback_age_left,
                 )
             else:
-                tele.record_step(t, status.OK, 0.0, 0.0, self.feedback_age_right, self.feedback_age_left)
-        return status.OK
+                tele.record_step(t, Status.OK, 0.0, 0.0, self.feedback_age_right, self.feedback_age_left)
+        return Status.OK
 
     def _record(self, tele: TelemetrySource, t: float, code: int) -> None:
         stats = self.stats
@@ -211,7 +212,7 @@ class ControlLoop:
         ``before_tick(t, loop)`` runs before every tick (inject a fault), ``on_tick(t, loop)`` after it (advance an
         emulator, record the plant).
 
-        Returns the scheduler's result (:data:`wmr_rt.loop.scheduler.COMPLETED`, ...). Whatever ends the loop,
+        Returns the scheduler's result (a :class:`wmr_rt.loop.scheduler.LoopResult`). Whatever ends the loop,
         both drives are sent zero torque (velocity mode: zero velocity) before this returns.
         """
         self.stats = scheduler.stats
@@ -236,8 +237,8 @@ class ControlLoop:
         finally:
             self._clock = None
             self.drive.zero()
-        if result == OVERRUN_LIMIT:
-            self._stop(status.OVERRUN_LIMIT)
+        if result == LoopResult.OVERRUN_LIMIT:
+            self._stop(Status.OVERRUN_LIMIT)
         return result
 
     @property
@@ -245,7 +246,7 @@ class ControlLoop:
         """Loop time [s] of the last tick."""
         return self._t
 
-    def stop(self, code: int = status.SAFE_STOP) -> int:
+    def stop(self, code: int = Status.SAFE_STOP) -> int:
         """Safe stop from outside the tick (a signal, the scheduler's overrun limit, a supervisor)."""
         return self._stop(code)
 
@@ -286,7 +287,7 @@ class ControlLoop:
             ),
             (d.left, "left", self.stop_age_left, self.stop_fault_left, self.stop_error_left, self.stop_state_left),
         )
-        if code == status.STALE_FEEDBACK:
+        if code == Status.STALE_FEEDBACK:
             parts = [
                 f"node {w.node_id} ({side} wheel): no encoder estimate for {age:.0f} periods"
                 for w, side, age, _, _, _ in wheels
@@ -294,16 +295,16 @@ class ControlLoop:
             ]
             bus = self.io.last_error
             return f"{name}: {'; '.join(parts)} (limit {self.stale_ticks:.0f})" + (f"; bus: {bus}" if bus else "")
-        if code == status.NODE_ERROR:
+        if code == Status.NODE_ERROR:
             parts = [
                 f"node {w.node_id} ({side} wheel): {'error reported' if err else 'left closed loop'}, axis state {st}"
                 for w, side, _, fault, err, st in wheels
                 if fault
             ]
             return f"{name}: {'; '.join(parts)}"
-        if code == status.BUS_ERROR:
+        if code == Status.BUS_ERROR:
             return f"{name}: {self.io.last_error or 'send failed'}"
-        if code == status.COMMAND_GAP:
+        if code == Status.COMMAND_GAP:
             return (
                 f"{name}: {self.stop_gap * 1e3:.1f} ms since the last torque command"
                 f" (limit {self.command_gap * 1e3:.1f} ms): the loop stalled"
@@ -314,7 +315,7 @@ class ControlLoop:
         """Zero torque (velocity mode: zero velocity) to both drives and latch ``code``."""
         self.controller.safe_stop(code)
         self.drive.zero()
-        if self.status in (status.OK, status.NOT_ACTIVE):
+        if self.status in (Status.OK, Status.NOT_ACTIVE):
             self.stop_time = self._t
             r = self.drive.right
             lw = self.drive.left

@@ -3,8 +3,8 @@
 Deadline k is ``t0 + k * period`` (k a float counter, exact to 2**53), so the loop does not drift however long
 it runs. Each tick sleeps to ``deadline - spin`` and busy-waits the rest. Overrun policy: a tick that starts late
 runs once; deadlines that passed entirely while it was late are skipped and counted (no burst of catch-up steps);
-``max_consecutive_overruns`` overruns in a row end the loop with :data:`OVERRUN_LIMIT`, and the caller runs its
-safe-stop path.
+``max_consecutive_overruns`` overruns in a row end the loop with :attr:`LoopResult.OVERRUN_LIMIT`, and the caller runs
+its safe-stop path.
 
 The clock and the sleep are injected: ``time.monotonic``/``time.sleep`` on the robot, a :class:`SimulatedClock`
 in tests and in lockstep simulation, where the same loop then runs in simulated time. The loop itself allocates
@@ -15,16 +15,24 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from enum import IntEnum
 
 from wmr_rt.loop.stats import RECENT_MAX, LoopStats
 
-#: ``FixedRateScheduler.run`` results.
-COMPLETED = 0  # the requested number of ticks ran
-STOPPED = 1  # request_stop() was called (signal handler, another thread)
-TICK_STATUS = 2  # the tick function returned a non-zero status (see ``last_status``)
-OVERRUN_LIMIT = 3  # too many consecutive overruns
 
-RESULT_NAMES = {COMPLETED: "completed", STOPPED: "stopped", TICK_STATUS: "tick status", OVERRUN_LIMIT: "overrun limit"}
+class LoopResult(IntEnum):
+    """How :meth:`FixedRateScheduler.run` ended (not a :class:`wmr_rt.status.Status`: the loop's own outcome)."""
+
+    COMPLETED = 0  # the requested number of ticks ran
+    STOPPED = 1  # request_stop() was called (signal handler, another thread)
+    TICK_STATUS = 2  # the tick function returned a non-zero status (see ``last_status``)
+    OVERRUN_LIMIT = 3  # too many consecutive overruns
+
+    @property
+    def text(self) -> str:
+        """``completed``, ``stopped``, ``tick status``, ``overrun limit``."""
+        return self.name.lower().replace("_", " ")
+
 
 TickFn = Callable[[float], int]
 
@@ -83,12 +91,12 @@ class FixedRateScheduler:
         """Ask the loop to end after the current tick (safe from a signal handler or another thread)."""
         self._stop = True
 
-    def run(self, tick: TickFn, max_ticks: float = float("inf"), until: float = float("inf")) -> int:
+    def run(self, tick: TickFn, max_ticks: float = float("inf"), until: float = float("inf")) -> LoopResult:
         """Run ticks until ``max_ticks`` ticks ran, the last deadline at or before ``until`` [s, from the first
         tick] has passed, a stop request, a non-zero tick status or the overrun limit. ``until`` is time: deadlines
         skipped after a stall count, so a duration of 5 s is 5 s of the clock however many ticks ran.
 
-        Returns one of :data:`COMPLETED`, :data:`STOPPED`, :data:`TICK_STATUS`, :data:`OVERRUN_LIMIT`.
+        Returns a :class:`LoopResult`.
         """
         last = until + 0.5 * self.period  # the deadline k * period = until is the last one (float rounding)
         clock = self.clock
@@ -106,10 +114,10 @@ class FixedRateScheduler:
         started = t0 - period  # start of the previous tick (the first tick's gap is one period + its lateness)
         while ticks < max_ticks:
             if self._stop:
-                return STOPPED
+                return LoopResult.STOPPED
             t = k * period  # the tick's time from the first deadline
             if t > last:
-                return COMPLETED
+                return LoopResult.COMPLETED
             deadline = t0 + t
             remaining = deadline - clock() - spin
             if remaining > 0.0:
@@ -136,7 +144,7 @@ class FixedRateScheduler:
             started = now
             if status != 0:
                 self.last_status = status
-                return TICK_STATUS
+                return LoopResult.TICK_STATUS
             if consecutive >= limit:
-                return OVERRUN_LIMIT
-        return COMPLETED
+                return LoopResult.OVERRUN_LIMIT
+        return LoopResult.COMPLETED
