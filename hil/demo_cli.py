@@ -29,7 +29,7 @@ from wmr_rt.cli.outputs import check_writable
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive.bringup import Timeouts
 from wmr_rt.drive.odrive_can import Version
-from wmr_rt.session import EXIT_REFUSED, SessionError
+from wmr_rt.session import ExitCode, SessionError
 
 #: The real-time demo's profile [s]: missing feedback stops it after DEMO_STALE, consecutive overruns after
 #: DEMO_OVERRUN; the emulated drives' watchdog; bring-up's waits for heartbeats and closed loop.
@@ -180,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
             mode = "lockstep over the in-process bus"
     except SessionError as exc:
         print(f"wmr-rt: {exc}", file=sys.stderr)
-        return EXIT_REFUSED
+        return ExitCode.REFUSED
     except (ArithmeticError, ValueError) as exc:  # the scenario's values overflow the plant or the controller
         if isinstance(exc, ValueError) and str(exc) != "math domain error":  # (cos of an infinite heading)
             raise
@@ -193,5 +193,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"flight log: {log} (inspect with: wmr-rt log info {log})")
     if res.result != "completed":
         print(f"wmr-rt: demo ended early: {res.result}", file=sys.stderr)
-    # The robot session's own exit status: 0 completed, 3 safe stop, 128 + N a signal (wmr_rt.session.EXIT_CODES).
+    # The robot session's own exit status: 0 completed, 3 safe stop, 128 + N a signal (wmr_rt.session.ExitCode).
     return res.report.exit_code if res.report is not None else 1

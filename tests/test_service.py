@@ -24,7 +24,7 @@ from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.robot import RobotConfig, load_robot_config, robot_config_from_dict
 from wmr_rt.flightlog.retention import LogFile, plan, prune
 from wmr_rt.loop.rt_setup import io_priority
-from wmr_rt.session import EXIT_BRINGUP, EXIT_OUTPUT, EXIT_REFUSED, EXIT_SAFE_STOP
+from wmr_rt.session import ExitCode
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "configs" / "robot.toml"
@@ -95,7 +95,7 @@ def test_the_unit_for_a_robot_with_a_real_time_cpu(tmp_path: Path) -> None:
     assert _one(text, "Service", "CPUAffinity") == "1"
     assert _one(text, "Service", "Restart") == "no"
     prevent = {int(v) for v in _one(text, "Service", "RestartPreventExitStatus").split()}
-    assert prevent == {EXIT_REFUSED, EXIT_SAFE_STOP, EXIT_BRINGUP, EXIT_OUTPUT} == {2, 3, 4, 5}
+    assert prevent == {ExitCode.REFUSED, ExitCode.SAFE_STOP, ExitCode.BRINGUP, ExitCode.OUTPUT} == {2, 3, 4, 5}
     assert _one(text, "Service", "SuccessExitStatus").split() == ["130", "143"]  # SIGINT, SIGTERM: stopped as asked
     assert _one(text, "Service", "StandardOutput") == _one(text, "Service", "StandardError") == "journal"
     assert _one(text, "Service", "SyslogIdentifier") == "wmr-rt"
@@ -348,7 +348,7 @@ def test_run_prunes_the_log_folder_before_it_opens_its_log(tmp_path: Path) -> No
         check=False,
         cwd=tmp_path,
     )
-    assert proc.returncode == EXIT_BRINGUP, proc.stderr
+    assert proc.returncode == ExitCode.BRINGUP, proc.stderr
     assert [p.exists() for p in logs] == [False, False, True]
     assert "flight logs: removed the 2 oldest" in proc.stderr and "disk_budget_mb = 0.5" in proc.stderr
 

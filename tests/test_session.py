@@ -18,7 +18,7 @@ from hil.hil_run import run_lockstep
 from hil.scenario import load_scenario
 from wmr_rt.cli.main import main
 from wmr_rt.flightlog.reader import load
-from wmr_rt.session import EXIT_SAFE_STOP, SessionError
+from wmr_rt.session import ExitCode, SessionError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -129,7 +129,7 @@ SIGNAL_SCRIPT = textwrap.dedent(
     from wmr_rt.drive.bringup import Timeouts
     from wmr_rt.drive.frame_io import PythonCanIO
     from wmr_rt.config.robot import DriveConfig, LoopConfig
-    from wmr_rt.session import Harness, RobotSession
+    from wmr_rt.session import Harness, RobotSession, ExitCode
 
     log_path, phase = sys.argv[1], sys.argv[2]
     sc = load_scenario("paper-single")
@@ -281,7 +281,7 @@ def test_nothing_named_is_left_in_dev_shm(tmp_path: Path) -> None:
     before = project_shm()  # the names the run's processes could make, not the machine's other processes'
     run_lockstep(load_scenario("line"), duration=0.5, log_path=tmp_path / "a.mcap")
     assert project_shm() <= before
-    assert EXIT_SAFE_STOP == 3
+    assert ExitCode.SAFE_STOP.value == 3
 
 
 def test_sigterm_to_the_real_time_demo_finishes_its_log(tmp_path: Path) -> None:
@@ -299,7 +299,7 @@ def test_sigterm_to_the_real_time_demo_finishes_its_log(tmp_path: Path) -> None:
     out, err = proc.communicate(timeout=60)
     log = load(log_path)
     assert log.finished
-    if proc.returncode == EXIT_SAFE_STOP:  # a stall stopped it before the signal: judged on what the demo printed
+    if proc.returncode == ExitCode.SAFE_STOP:  # a stall stopped it before the signal: judged on what the demo printed
         from tests.rt_limits import judge_printed, limits
 
         judge_printed(limits("tracking"), out, err)  # the demo profile's 250 ms is the tracking floor

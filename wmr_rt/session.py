@@ -17,9 +17,9 @@ The lifecycle, after ros2_control's:
 
 :meth:`RobotSession.execute` runs all four with the one cooperative stop path for every signal that would end the
 process (:data:`wmr_rt.status.STOP_SIGNALS`: SIGINT, SIGTERM, SIGHUP, SIGQUIT, SIGUSR1, ...) and for a line that
-cannot be written to the user (a closed pipe, a full disk: :data:`EXIT_OUTPUT`): during the
+cannot be written to the user (a closed pipe, a full disk: :attr:`ExitCode.OUTPUT`): during the
 loop a signal asks the scheduler to stop after its tick; during bring-up it ends bring-up; during shutdown it is
-noted and ignored. The report's ``exit_code`` tells how the run ended (:data:`EXIT_CODES`, signals after the shell's
+noted and ignored. The report's ``exit_code`` tells how the run ended (:class:`ExitCode`, signals after the shell's
 convention 128 + N).
 
 Every record of the log (frames, telemetry, events, truth) is stamped on the session's clock: the system's real
@@ -37,6 +37,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from enum import IntEnum
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -60,25 +61,22 @@ from wmr_rt.path.live_reference import LiveReference
 from wmr_rt.path.trajectory import make_trajectory
 from wmr_rt.status import Status
 
-#: How a session ended, as a process exit status (a signal: 128 + its number, as a shell reports it).
-EXIT_COMPLETED = 0
-EXIT_ERROR = 1  # an exception in the session (a defect, or an emulator that died under a harness)
-EXIT_REFUSED = 2  # bad input: the configuration, an output that cannot be written, a bus that cannot be opened
-EXIT_SAFE_STOP = 3  # the loop latched a safe stop, or the live reference refused a packet (its cause in the report)
-EXIT_BRINGUP = 4  # bring-up refused a drive (missing, in error, on the other protocol version)
-EXIT_OUTPUT = 5  # the output was lost (stdout or stderr a closed pipe, a full disk): stopped under control
+
+class ExitCode(IntEnum):
+    """How a session ended, as a process exit status (a signal: 128 + its number, as a shell reports it, which is
+    no member)."""
+
+    COMPLETED = 0
+    ERROR = 1  # an exception in the session (a defect, or an emulator that died under a harness)
+    REFUSED = 2  # bad input: the configuration, an output that cannot be written, a bus that cannot be opened
+    SAFE_STOP = 3  # the loop latched a safe stop, or the live reference refused a packet (its cause in the report)
+    BRINGUP = 4  # bring-up refused a drive (missing, in error, on the other protocol version)
+    OUTPUT = 5  # the output was lost (stdout or stderr a closed pipe, a full disk): stopped under control
+
+
 #: Log time of session time 0 in simulated time (lockstep, offline): a fixed epoch, 2025-01-01T00:00:00Z, so
 #: that the logs of the same simulated run carry the same times. In real time: the wall clock at the start.
 SIMULATED_EPOCH_NS = 1_735_689_600_000_000_000
-
-EXIT_CODES = {
-    EXIT_COMPLETED: "completed",
-    EXIT_ERROR: "failed with an exception",
-    EXIT_REFUSED: "refused to start",
-    EXIT_SAFE_STOP: "safe stop",
-    EXIT_BRINGUP: "bring-up failed",
-    EXIT_OUTPUT: "output lost",
-}
 
 
 class SessionError(WmrRtError, RuntimeError):
@@ -188,7 +186,7 @@ class RobotSession:
         self.loop_start = float("nan")
         self.final_time = 0.0
         self.stop_reason = ""
-        self.exit_code = EXIT_ERROR
+        self.exit_code: int = ExitCode.ERROR
         self.output_lost = ""  # why a line for the user could not be written ("" while it can)
         self.report: RunReport | None = None
         h = self.harness
@@ -529,26 +527,26 @@ class RobotSession:
                 self.exit_code = 128 + self.signal
             except _OutputLost:
                 self.result = f"stopped during {self.phase}: {self.output_lost}"
-                self.exit_code = EXIT_OUTPUT
+                self.exit_code = ExitCode.OUTPUT
             except (SessionError, ConfigError) as exc:
                 self.result = f"refused: {exc}"
-                self.exit_code = EXIT_REFUSED
+                self.exit_code = ExitCode.REFUSED
                 self._deactivate_quietly()
                 raise
             except BringupError as exc:
-                self.exit_code = EXIT_BRINGUP
+                self.exit_code = ExitCode.BRINGUP
                 self.note(f"bring-up failed: {exc}", "fault")
                 self._deactivate_quietly()
                 raise
             except BaseException as exc:
                 self.result = f"{self.result}, then {type(exc).__name__}: {exc}"
-                self.exit_code = EXIT_ERROR
+                self.exit_code = ExitCode.ERROR
                 self.note(f"fault: {self.result}", "fault")
                 self._deactivate_quietly()
                 raise
             rep = self.deactivate()
-            if self.output_lost and self.exit_code == EXIT_COMPLETED:  # lost while the run ended or shut down
-                self.exit_code = rep.exit_code = EXIT_OUTPUT
+            if self.output_lost and self.exit_code == ExitCode.COMPLETED:  # lost while the run ended or shut down
+                self.exit_code = rep.exit_code = ExitCode.OUTPUT
             return rep
 
     def _deactivate_quietly(self) -> None:
@@ -560,12 +558,12 @@ class RobotSession:
         if self.signal:
             return 128 + self.signal
         if self.output_lost and code == LoopResult.STOPPED:
-            return EXIT_OUTPUT
+            return ExitCode.OUTPUT
         if self.loop.status not in (Status.OK, Status.NOT_ACTIVE):
-            return EXIT_SAFE_STOP
+            return ExitCode.SAFE_STOP
         if self.reference is not None and self.reference.refused > 0.0:
-            return EXIT_SAFE_STOP  # a refused live-reference packet: a controlled stop, not a completed run
-        return EXIT_COMPLETED
+            return ExitCode.SAFE_STOP  # a refused live-reference packet: a controlled stop, not a completed run
+        return ExitCode.COMPLETED
 
     @contextlib.contextmanager
     def _signals(self) -> Iterator[None]:

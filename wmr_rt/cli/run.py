@@ -17,7 +17,7 @@ from wmr_rt.cli.outputs import OutputError, check_writable
 from wmr_rt.config.robot import LogConfig, check_on_this_machine, load_robot_config
 from wmr_rt.drive.bringup import BringupError
 from wmr_rt.flightlog.retention import prune
-from wmr_rt.session import EXIT_BRINGUP, EXIT_COMPLETED, EXIT_OUTPUT, EXIT_REFUSED, RunReport, SessionError, run_robot
+from wmr_rt.session import ExitCode, RunReport, SessionError, run_robot
 
 
 def register(subparsers: Any) -> None:
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     opened), 4 bring-up refused a drive, 5 the output was lost (stdout or stderr a closed pipe or a full disk: the
     robot stopped under control, one line on stderr), 128 + N stopped by signal N (129 SIGHUP, 130 Ctrl-C,
     131 SIGQUIT, 143 SIGTERM, ...: every signal that would end the process), 1 an exception
-    (:data:`wmr_rt.session.EXIT_CODES`)."""
+    (:class:`wmr_rt.session.ExitCode`)."""
     cfg = load_robot_config(args.config)
     if args.duration is not None:
         cfg = replace(cfg, loop=replace(cfg.loop, duration=args.duration))
@@ -75,10 +75,10 @@ def run(args: argparse.Namespace) -> int:
         rep = run_robot(cfg, log_path=log_path, live=args.live)
     except BringupError as exc:
         print(f"wmr-rt: bring-up failed: {exc}", file=sys.stderr)
-        return EXIT_BRINGUP
+        return ExitCode.BRINGUP
     except SessionError as exc:
         print(f"wmr-rt: {exc}", file=sys.stderr)
-        return EXIT_REFUSED
+        return ExitCode.REFUSED
     finally:
         if reserved is not None:
             with contextlib.suppress(OSError):
@@ -92,8 +92,8 @@ def run(args: argparse.Namespace) -> int:
         with contextlib.suppress(OSError):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # the exit's own flush would fail too
         _stderr_line(f"wmr-rt: cannot write the output: {_why(exc)}; the run ended: {rep.result}")
-        return EXIT_OUTPUT if rep.exit_code == EXIT_COMPLETED else rep.exit_code
-    if rep.exit_code == EXIT_OUTPUT:
+        return ExitCode.OUTPUT if rep.exit_code == ExitCode.COMPLETED else rep.exit_code
+    if rep.exit_code == ExitCode.OUTPUT:
         _stderr_line(f"wmr-rt: {rep.result}")
     return rep.exit_code
 

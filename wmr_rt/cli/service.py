@@ -46,14 +46,14 @@ from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.names import shown, unit_name_problem, unit_path_problem, user_problem
 from wmr_rt.config.robot import RobotConfig, check_on_this_machine, load_robot_config
 from wmr_rt.loop.rt_setup import io_priority
-from wmr_rt.session import EXIT_BRINGUP, EXIT_OUTPUT, EXIT_REFUSED, EXIT_SAFE_STOP
+from wmr_rt.session import ExitCode
 
 __all__ = ["RESTART_POLICIES", "ServiceOptions", "device_unit", "link_commands", "register", "unit_text"]
 
 RESTART_POLICIES = ("no", "on-failure")
 #: Exit statuses systemd must never restart: a refused start, a safe stop, a bring-up refusal.
 # A lost output (5) stopped the robot mid-run wherever it was, as a safe stop does: not a place to start over.
-NO_RESTART = (EXIT_REFUSED, EXIT_SAFE_STOP, EXIT_BRINGUP, EXIT_OUTPUT)
+NO_RESTART = (ExitCode.REFUSED, ExitCode.SAFE_STOP, ExitCode.BRINGUP, ExitCode.OUTPUT)
 #: Stopped by SIGINT or SIGTERM (128 + N): the run ended as asked, with the shutdown sequence.
 STOPPED = (130, 143)
 #: Interfaces that are network devices (``ip link``); slcan is a serial adapter that wmr-rt opens itself.
