@@ -267,6 +267,20 @@ class LogFile:
     def _pread(self, offset: int, n: int) -> bytes:
         return os.pread(self._fd, n, offset)
 
+    def _crc32(self, start: int, length: int) -> int:
+        """The CRC-32 of ``length`` bytes from ``start`` (fewer where the file ends first), read a block at a time
+        (:data:`_READ_BLOCK`): the summary's and the data section's checks."""
+        calc = 0
+        self._fh.seek(start)
+        left = length
+        while left > 0:
+            block = self._fh.read(min(left, _READ_BLOCK))
+            if not block:
+                break
+            calc = zlib.crc32(block, calc)
+            left -= len(block)
+        return calc
+
     def _read_summary(self) -> Summary | None:
         """The summary, if the file ends with a footer and its magic and the summary passes the footer's CRC."""
         from mcap.reader import SeekingReader
@@ -281,21 +295,11 @@ class LogFile:
         if not len(MAGIC) < start <= end:
             self.damage_notes.append(f"its footer points outside the file (summary at byte {start}): not used")
             return None
-        if crc:
-            calc = 0
-            self._fh.seek(start)
-            left = end + _FOOTER.size - 4 - start  # up to the footer's summary crc field
-            while left > 0:
-                block = self._fh.read(min(left, _READ_BLOCK))
-                if not block:
-                    break
-                calc = zlib.crc32(block, calc)
-                left -= len(block)
-            if calc != crc:
-                self.damage_notes.append(
-                    "the summary section failed its CRC: not used (every record of the data section read instead)"
-                )
-                return None
+        if crc and self._crc32(start, end + _FOOTER.size - 4 - start) != crc:  # up to the footer's summary crc field
+            self.damage_notes.append(
+                "the summary section failed its CRC: not used (every record of the data section read instead)"
+            )
+            return None
         try:
             self._fh.seek(0)
             summary = SeekingReader(self._fh).get_summary()
@@ -414,18 +418,8 @@ class LogFile:
         checked, by the caller); damaged chunks go to :attr:`damaged`."""
         if self.summary is None:
             return
-        if self._data_crc:
-            calc = 0
-            self._fh.seek(0)
-            left = self._data_end
-            while left > 0:
-                block = self._fh.read(min(left, _READ_BLOCK))
-                if not block:
-                    break
-                calc = zlib.crc32(block, calc)
-                left -= len(block)
-            if calc == self._data_crc:
-                return
+        if self._data_crc and self._crc32(0, self._data_end) == self._data_crc:
+            return
         found = len(self.damaged)
         self._check_chunks([ci for ci in self.chunk_indexes() if skip is None or ci.chunk_start_offset not in skip])
         if self._data_crc and len(self.damaged) == found:
