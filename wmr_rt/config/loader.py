@@ -64,28 +64,42 @@ def in_range(x: float, meta: Mapping[str, Any]) -> bool:
 MAX_TOML_BYTES = 1 << 20  # a configuration is a few kB; a larger file is not one
 
 
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file; a missing file or a syntax error becomes a :class:`ConfigError` naming it."""
+def read_bounded(path: str | Path, what: str, kind: str, limit: int = MAX_TOML_BYTES) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes (``what``: "a configuration", in the message that
+    refuses a larger one; ``kind``: "a TOML file", in the one that refuses a directory), read with one bounded read,
+    so that a file that grows while it is read is refused too: the one reader of the configuration and trajectory
+    files. Every problem is a :class:`ConfigError` naming the file."""
     p = Path(path)
     try:
         if p.exists() and not p.is_dir() and not p.is_file():  # a device or a pipe: never read to its end
             raise ConfigError(f"{p}: not a regular file")
-        if p.is_file() and p.stat().st_size > MAX_TOML_BYTES:
-            raise ConfigError(f"{p}: {p.stat().st_size} bytes, too large for a configuration (at most 1 MiB)")
+        if p.is_file() and p.stat().st_size > limit:
+            raise ConfigError(f"{p}: {p.stat().st_size} bytes, too large for {what} (at most {limit >> 20} MiB)")
         with p.open("rb") as fh:
-            return tomllib.load(fh)
+            raw = fh.read(limit + 1)
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such file") from None
     except IsADirectoryError:
-        raise ConfigError(f"{p}: is a directory, not a TOML file") from None
+        raise ConfigError(f"{p}: is a directory, not {kind}") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot be read ({exc.strerror or exc})") from None
+    if len(raw) > limit:
+        raise ConfigError(f"{p}: too large for {what} (at most {limit >> 20} MiB)")
+    return raw
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file; a missing file or a syntax error becomes a :class:`ConfigError` naming it."""
+    p = Path(path)
+    raw = read_bounded(p, "a configuration", "a TOML file")
+    try:
+        return tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{p}: not UTF-8 text ({exc.reason})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: invalid TOML: {exc}") from None
     except RecursionError:
         raise ConfigError(f"{p}: invalid TOML: arrays or tables nested too deeply") from None
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot be read ({exc.strerror or exc})") from None
 
 
 def _where(source: str, table: str) -> str:

@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmr_rt.config.controller import FileTrajectoryConfig
-from wmr_rt.config.loader import ConfigError
+from wmr_rt.config.loader import ConfigError, read_bounded
 from wmr_rt.path.spline import (
     natural_spline,
     peak_accel_per_segment,
@@ -96,25 +96,13 @@ def _what(cells: list[str]) -> str:
 
 
 def read_text(path: Path) -> str:
-    """The file's text, bounded in size; problems are a :class:`ConfigError` naming it (as ``read_toml``)."""
+    """The file's text, bounded in size (:func:`~wmr_rt.config.loader.read_bounded`, as ``read_toml``); problems
+    are a :class:`ConfigError` naming it."""
+    raw = read_bounded(path, "a trajectory file", "a CSV file", MAX_CSV_BYTES)
     try:
-        if path.exists() and not path.is_dir() and not path.is_file():  # a device or a pipe: never read to its end
-            raise ConfigError(f"{path}: not a regular file")
-        if path.is_file() and path.stat().st_size > MAX_CSV_BYTES:
-            raise ConfigError(f"{path}: {path.stat().st_size} bytes, too large for a trajectory file (at most 1 MiB)")
-        with path.open("rb") as fh:
-            raw = fh.read(MAX_CSV_BYTES + 1)
-        if len(raw) > MAX_CSV_BYTES:
-            raise ConfigError(f"{path}: too large for a trajectory file (at most 1 MiB)")
         return raw.decode("utf-8-sig")  # a spreadsheet's byte-order mark is not a cell
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{path}: is a directory, not a CSV file") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{path}: not UTF-8 text ({exc.reason})") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot be read ({exc.strerror or exc})") from None
 
 
 _HEADERS = {("t", "x", "y"): True, ("x", "y"): False}
