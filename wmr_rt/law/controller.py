@@ -24,6 +24,10 @@ from wmr_rt.law.odometry import Odometry
 from wmr_rt.path.trajectory import Trajectory
 from wmr_rt.status import Status
 
+#: :attr:`Status.OK` as a module global for the per-step path: an IntEnum member looked up on its class costs about
+#: 70 ns on CPython 3.11, a global about 20 (the same member under a private name, not a second code).
+_OK = Status.OK
+
 _isfinite = math.isfinite
 
 
@@ -106,7 +110,7 @@ class Controller:
         Writes ``tau_right``/``tau_left`` [N m] (held by the caller until the next step), or with ``kind =
         "velocity"`` only ``w_right_d``/``w_left_d`` [rad/s], and returns a status.
         """
-        if self.status != Status.OK:
+        if self.status != _OK:
             return self.status
         if not (_isfinite(theta_right) and _isfinite(theta_left) and _isfinite(w_right) and _isfinite(w_left)):
             self.safe_stop(Status.NONFINITE_INPUT)
@@ -135,7 +139,7 @@ class Controller:
             if not (_isfinite(w_right_d) and _isfinite(w_left_d)):
                 self.safe_stop(Status.NONFINITE_OUTPUT)
                 return self.status
-            return Status.OK
+            return _OK
         bank = self.bank
         bank.step(v_d, w_d, kin.v_d_dot, kin.w_d_dot, v, w)
         self.e_v = bank.e_v
@@ -158,4 +162,4 @@ class Controller:
         self.tau_w = tau_w_applied
         bank.tau_v_applied = tau_v_applied
         bank.tau_w_applied = tau_w_applied
-        return Status.OK
+        return _OK

@@ -31,6 +31,10 @@ from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult
 from wmr_rt.loop.stats import LoopStats
 from wmr_rt.status import Status
 
+#: :attr:`Status.OK` as a module global for the per-step path: an IntEnum member looked up on its class costs about
+#: 70 ns on CPython 3.11, a global about 20 (the same member under a private name, not a second code).
+_OK = Status.OK
+
 Hook = Callable[[float, "ControlLoop"], None]
 _NAN = float("nan")
 
@@ -148,7 +152,7 @@ class ControlLoop:
             if self.stop_on_recorder_failure:
                 return self._stop(Status.RECORDER_FAILED)
         st = ctrl.step(t, right.angle, left.angle, right.speed, left.speed)
-        if st != Status.OK:
+        if st != _OK:
             return self._stop(st)
         if self.velocity:
             drive.encode_velocity(ctrl.w_right_d, ctrl.w_left_d)
@@ -181,15 +185,15 @@ class ControlLoop:
             if stats is not None:
                 tele.record_step(
                     t,
-                    Status.OK,
+                    _OK,
                     stats.last_duration,
                     stats.last_lateness,
                     self.feedback_age_right,
                     self.feedback_age_left,
                 )
             else:
-                tele.record_step(t, Status.OK, 0.0, 0.0, self.feedback_age_right, self.feedback_age_left)
-        return Status.OK
+                tele.record_step(t, _OK, 0.0, 0.0, self.feedback_age_right, self.feedback_age_left)
+        return _OK
 
     def _record(self, tele: TelemetrySource, t: float, code: int) -> None:
         stats = self.stats
