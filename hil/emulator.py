@@ -191,8 +191,7 @@ class DriveEmulator:
     def advance_to(self, t: float) -> None:
         """Integrate the plant in control periods up to ``t`` [s] with the torques being applied, then let the
         axes run their watchdogs and cyclic messages at ``t``. With an axis armed in velocity mode, each period is
-        :attr:`cycles` drive cycles (:meth:`_advance_velocity`); with the encoder model, always
-        (:meth:`_advance_encoder`)."""
+        :attr:`cycles` drive cycles (:meth:`_advance_cycles`); with the encoder model, always."""
         self._acquire()
         try:
             h = self.h
@@ -202,9 +201,9 @@ class DriveEmulator:
                 if self.realistic:
                     self._advance_profile(limit)
                 elif self.encoder_model:
-                    self._advance_encoder(limit)
+                    self._advance_cycles(limit, encoder=True)
                 elif right.velocity_mode or left.velocity_mode:
-                    self._advance_velocity(limit)
+                    self._advance_cycles(limit, encoder=False)
                 else:
                     tau_r, tau_l = self.wheel_torques()
                     step = self.plant.step
@@ -225,41 +224,18 @@ class DriveEmulator:
         finally:
             self._release()
 
-    def _advance_velocity(self, limit: float) -> None:
-        """Control periods until ``limit`` [s], each of :attr:`cycles` drive cycles: the plant's wheels to the axes
-        (:meth:`publish_feedback`), each axis's velocity PI (:meth:`ODriveAxis.control_update`: nothing for an axis
-        in torque mode or disarmed), then one cycle of the plant with the torques the axes apply."""
-        right, left = self.axes
-        k_right = self.wheels[0].direction * self.wheels[0].gear_ratio  # motor N m -> wheel N m
-        k_left = self.wheels[1].direction * self.wheels[1].gear_ratio
-        step = self.plant.step
-        publish = self.publish_feedback
-        update_right = right.control_update
-        update_left = left.control_update
-        cycles = self.cycles
-        dt = self.cycle
-        sub = self.cycle_substeps
-        h = self.h
-        now = self.now
-        while now < limit:
-            k = 0
-            while k < cycles:
-                publish()
-                update_right()
-                update_left()
-                step(right.torque * k_right, left.torque * k_left, dt, sub)
-                k += 1
-            now += h
-            self.now = now
+    def _advance_cycles(self, limit: float, encoder: bool) -> None:
+        """Control periods until ``limit`` [s], each of :attr:`cycles` drive cycles: the one loop of the velocity
+        PI and of the encoder model. Each cycle: each axis's velocity PI (:meth:`ODriveAxis.control_update`: nothing
+        for an axis in torque mode or disarmed), one cycle of the plant with the torques the axes apply (torque
+        mode: the held torque inputs), then the plant's wheels to the axes (:meth:`publish_feedback`).
 
-    def _advance_encoder(self, limit: float) -> None:
-        """With the encoder model: control periods until ``limit`` [s], each of :attr:`cycles` drive cycles, each as
-        the firmware's control cycle at its start instant: each axis's velocity PI on its PLL estimate of that instant
-        (nothing in torque mode or disarmed), one cycle of the plant with the torques the axes apply (torque mode:
-        the held torque inputs), then the plant's motors to the axes and their encoder PLL at the cycle's end instant
-        (the next cycle's start). So the estimates at a period's end, which the encoder frames carry, are the PLL's
-        of that instant, and the next period's first PI cycle sees the robot's new command, as the ideal velocity
-        loop does."""
+        Without the encoder model (``encoder`` False: an axis armed in velocity mode) the PI sees the plant's state
+        at the cycle's start: published before the first cycle and at the end of each (the next one's start). With
+        it, each cycle is the firmware's control cycle at its start instant, and at its end the axes' encoder PLL
+        runs too (:meth:`ODriveAxis.encoder_update`): the estimates at a period's end, which the encoder frames carry,
+        are the PLL's of that instant, and the next period's first PI cycle sees the robot's new command, as the
+        ideal velocity loop does."""
         right, left = self.axes
         k_right = self.wheels[0].direction * self.wheels[0].gear_ratio  # motor N m -> wheel N m
         k_left = self.wheels[1].direction * self.wheels[1].gear_ratio
@@ -274,6 +250,8 @@ class DriveEmulator:
         sub = self.cycle_substeps
         h = self.h
         now = self.now
+        if not encoder:
+            publish()
         while now < limit:
             k = 0
             while k < cycles:
@@ -281,8 +259,9 @@ class DriveEmulator:
                 update_left()
                 step(right.torque * k_right, left.torque * k_left, dt, sub)
                 publish()
-                encoder_right()
-                encoder_left()
+                if encoder:
+                    encoder_right()
+                    encoder_left()
                 k += 1
             now += h
             self.now = now
