@@ -20,18 +20,10 @@ import pytest
 from wmr_rt.config.controller import LiveTrajectoryConfig, trajectory_from_table
 from wmr_rt.config.loader import ConfigError, check_values
 from wmr_rt.path.live_reference import (
-    DROP_BAD_MAC,
-    DROP_FOREIGN,
-    DROP_FUTURE,
-    DROP_MALFORMED,
-    DROP_NOT_OWNER,
-    DROP_REPLAY,
-    DROP_SEQ_JUMP,
-    DROP_STALE,
-    DROP_UNSIGNED,
     FOLLOWING,
     SIGNED_PACKET,
     VELOCITY,
+    Drop,
     KeyFileError,
     LiveReference,
     load_key,
@@ -133,7 +125,7 @@ def test_a_second_sender_without_the_key_or_with_a_wrong_key_is_ignored_and_the_
     assert not ref.offer(bytes(data), ("127.0.0.1", 5000))
     _step(ref, 0.001)
     assert ref.v_cmd == 0.2 and ref.owner == 1
-    assert ref.drops[DROP_UNSIGNED] == 1 and ref.drops[DROP_BAD_MAC] == 3
+    assert ref.drops[Drop.UNSIGNED] == 1 and ref.drops[Drop.BAD_MAC] == 3
     assert ref.offer(owner(0.3), ("127.0.0.1", 5000))  # the owner's next packet: taken
     _step(ref, 0.002)
     assert ref.v_cmd == 0.3
@@ -154,7 +146,7 @@ def test_a_replayed_packet_is_dropped_and_counted() -> None:
     # A recorded packet of the owner's, older than the last taken (a new sequence number does not help: signed).
     assert not ref.offer(first)
     _step(ref)
-    assert ref.v_cmd == 0.3 and ref.drops[DROP_REPLAY] == 2 and ref.counters()["reference_replayed_packets"] == 2
+    assert ref.v_cmd == 0.3 and ref.drops[Drop.REPLAY] == 2 and ref.counters()["reference_replayed_packets"] == 2
 
 
 def test_a_stale_or_future_timestamp_is_dropped_and_counted() -> None:
@@ -166,7 +158,7 @@ def test_a_stale_or_future_timestamp_is_dropped_and_counted() -> None:
     assert not ref.offer(owner(0.5, ts=now + 61 * 100_000))  # 61 s ahead: would lock the link out if taken
     _step(ref)
     assert ref.v_cmd == 0.2
-    assert ref.drops[DROP_STALE] == 1 and ref.drops[DROP_FUTURE] == 1
+    assert ref.drops[Drop.STALE] == 1 and ref.drops[Drop.FUTURE] == 1
     assert ref.offer(owner(0.3))  # the owner's stream goes on
     c = ref.counters()
     assert c["reference_stale_timestamps"] == 1 and c["reference_future_timestamps"] == 1
@@ -188,7 +180,7 @@ def test_sequence_ffffffff_from_a_foreign_link_does_not_lock_out_the_owner() -> 
         assert ref.offer(owner(0.2 + 0.01 * k))
     _step(ref)
     assert ref.v_cmd == pytest.approx(0.24) and ref.owner == 1
-    assert ref.drops[DROP_FOREIGN] == 1 and ref.drops[DROP_NOT_OWNER] == 1 and ref.drops[DROP_SEQ_JUMP] == 1
+    assert ref.drops[Drop.FOREIGN] == 1 and ref.drops[Drop.NOT_OWNER] == 1 and ref.drops[Drop.SEQ_JUMP] == 1
     c = ref.counters()
     assert c["reference_foreign_senders"] == 1 and c["reference_not_owner_packets"] == 1
     assert c["reference_sequence_jumps"] == 1
@@ -222,7 +214,7 @@ def test_unsigned_senders_on_loopback_one_owner_by_source_address() -> None:
     assert not ref.offer(pack(VELOCITY, 1, (0.5, 0.0)), me)  # not newer
     assert ref.offer(pack(VELOCITY, 2, (0.3, 0.0)), me)
     _step(ref)
-    assert ref.v_cmd == 0.3 and ref.drops[DROP_NOT_OWNER] == 1 and ref.drops[DROP_MALFORMED] == 1
+    assert ref.v_cmd == 0.3 and ref.drops[Drop.NOT_OWNER] == 1 and ref.drops[Drop.MALFORMED] == 1
 
 
 # --- configuration: the key file, loopback, unsigned ----------------------------------------------------------
@@ -290,13 +282,13 @@ def test_a_non_loopback_bind_needs_a_key_and_unsigned_packets_need_the_flag(tmp_
 
 def test_unsigned_packets_are_taken_only_when_allowed() -> None:
     signed_only, _ = _ref()
-    assert not signed_only.offer(pack(VELOCITY, 1, (0.2, 0.0))) and signed_only.drops[DROP_UNSIGNED] == 1
+    assert not signed_only.offer(pack(VELOCITY, 1, (0.2, 0.0))) and signed_only.drops[Drop.UNSIGNED] == 1
     both, _ = _ref(allow_unsigned=True)
     assert both.offer(pack(VELOCITY, 1, (0.2, 0.0)))
     no_key = LiveReference("velocity", allow_unsigned=False)
     assert not no_key.offer(pack(VELOCITY, 1, (0.2, 0.0)))
     assert not no_key.offer(Sender(1)(0.2))  # signed, but no key to check it against
-    assert no_key.drops[DROP_UNSIGNED] == 1 and no_key.drops[DROP_BAD_MAC] == 1
+    assert no_key.drops[Drop.UNSIGNED] == 1 and no_key.drops[Drop.BAD_MAC] == 1
 
 
 # --- end to end -----------------------------------------------------------------------------------------------
@@ -343,7 +335,7 @@ def test_over_udp_live_send_is_followed_and_an_attacker_socket_is_not(tmp_path: 
             where = f"127.0.0.1:{attacker.getsockname()[1]}"
         _step(ref)
         assert ref.v_cmd == 0.2 and ref.omega_cmd == pytest.approx(0.19) and ref.owner == 3
-        assert ref.drops[DROP_UNSIGNED] == ref.drops[DROP_BAD_MAC] == ref.drops[DROP_FOREIGN] == 1
+        assert ref.drops[Drop.UNSIGNED] == ref.drops[Drop.BAD_MAC] == ref.drops[Drop.FOREIGN] == 1
         assert all(where in line for line in ref.describe_drops()) and len(ref.describe_drops()) == 3
     finally:
         ref.close()

@@ -205,7 +205,7 @@ def test_a_stream_resuming_far_from_the_robot_is_refused_though_near_the_referen
     robot's P_a would have been beyond the reference's max_jump, so nothing moves until the two agree."""
     from types import SimpleNamespace
 
-    from wmr_rt.path.live_reference import AT_REST, POSE, REFUSED_ROBOT, STOPPING, LiveReference, pack
+    from wmr_rt.path.live_reference import AT_REST, POSE, STOPPING, LiveReference, Refusal, pack
 
     ref = LiveReference("pose", max_jump=0.05, timeout=0.2)
     ref.start(0.0, 0.0, 0.0, 0.1)
@@ -215,7 +215,7 @@ def test_a_stream_resuming_far_from_the_robot_is_refused_though_near_the_referen
     ref.offer(pack(POSE, 1, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)))
     ref.eval_into(0.0, out)
     assert ref.state in (STOPPING, AT_REST) and ref.refused == 1 and ref.refused_stops == 1
-    assert ref.first_refused_why == REFUSED_ROBOT and ref.first_refused_value == pytest.approx(0.3)
+    assert ref.first_refused_why == Refusal.ROBOT and ref.first_refused_value == pytest.approx(0.3)
     assert out == [0.0] * 6
     robot.x = 0.01  # the robot back at the reference: a stream resumes
     ref.offer(pack(POSE, 2, (0.0, 0.0, 0.1, 0.0, 0.0, 0.0)))

@@ -59,6 +59,7 @@ import threading
 import time
 from array import array
 from collections.abc import Callable, Sequence
+from enum import IntEnum
 from typing import Any
 
 from wmr_rt.errors import WmrRtError
@@ -82,17 +83,22 @@ MAX_SKEW = 60.0  # [s]: a timestamp further than this from the controller's wall
 SEQ_WINDOW = 1 << 16  # a live stream's sequence may jump ahead by at most this much
 _LINKS = 256  # link ids 0..255; index 256: the unsigned stream
 
-# Why the receiver dropped a packet (``drops`` counters, ``first_drop``): the counters' names in the report.
-DROP_MALFORMED = 0  # size, magic, version, kind, flags, not finite, not newer (reference_bad_packets)
-DROP_UNSIGNED = 1  # an unsigned packet where signatures are required
-DROP_BAD_MAC = 2  # a wrong key, or a packet altered on the way
-DROP_FOREIGN = 3  # a link id or a source address not in the allowlist
-DROP_REPLAY = 4  # a timestamp not newer than the last accepted from that link
-DROP_STALE = 5  # a timestamp more than MAX_SKEW older than the wall clock
-DROP_FUTURE = 6  # a timestamp more than MAX_SKEW ahead of the wall clock
-DROP_SEQ_JUMP = 7  # a live stream's sequence jumping ahead by more than SEQ_WINDOW
-DROP_NOT_OWNER = 8  # another sender while the owner's stream is live
-N_DROPS = 9
+
+class Drop(IntEnum):
+    """Why the receiver dropped a packet: the index of the ``drops`` counters and of ``first_drop``, whose names in
+    the report are :data:`DROP_COUNTERS`."""
+
+    MALFORMED = 0  # size, magic, version, kind, flags, not finite, not newer (reference_bad_packets)
+    UNSIGNED = 1  # an unsigned packet where signatures are required
+    BAD_MAC = 2  # a wrong key, or a packet altered on the way
+    FOREIGN = 3  # a link id or a source address not in the allowlist
+    REPLAY = 4  # a timestamp not newer than the last accepted from that link
+    STALE = 5  # a timestamp more than MAX_SKEW older than the wall clock
+    FUTURE = 6  # a timestamp more than MAX_SKEW ahead of the wall clock
+    SEQ_JUMP = 7  # a live stream's sequence jumping ahead by more than SEQ_WINDOW
+    NOT_OWNER = 8  # another sender while the owner's stream is live
+
+
 DROP_COUNTERS = (
     "reference_malformed_packets",
     "reference_unsigned_packets",
@@ -194,17 +200,21 @@ AT_REST = 3  # stopped after a stale or refused stream; valid packets resume
 
 STATE_NAMES = {WAITING: "waiting", FOLLOWING: "following", STOPPING: "stopping", AT_REST: "at rest"}
 
-# Why the step refused a packet (``first_refused_why``).
-REFUSED_SPEED = 1  # velocity: |v| or |omega| beyond max_speed or max_angular_speed; pose: |hdot| beyond max_speed
-REFUSED_ACCEL = 2  # pose: |hddot| beyond max_accel
-REFUSED_JUMP = 3  # pose: more than max_jump from the reference now
-REFUSED_ROBOT = 4  # pose, starting or resuming the stream: more than max_jump from the robot's P_a
 
-REFUSED_NAMES = {
-    REFUSED_SPEED: "a speed beyond the limit",
-    REFUSED_ACCEL: "an acceleration beyond max_accel",
-    REFUSED_JUMP: "a pose beyond max_jump from the reference",
-    REFUSED_ROBOT: "a pose beyond max_jump from the robot's P_a",
+class Refusal(IntEnum):
+    """Why the step refused a packet (``first_refused_why``; 0 while none was)."""
+
+    SPEED = 1  # velocity: |v| or |omega| beyond max_speed or max_angular_speed; pose: |hdot| beyond max_speed
+    ACCEL = 2  # pose: |hddot| beyond max_accel
+    JUMP = 3  # pose: more than max_jump from the reference now
+    ROBOT = 4  # pose, starting or resuming the stream: more than max_jump from the robot's P_a
+
+
+REFUSED_NAMES: dict[int, str] = {
+    Refusal.SPEED: "a speed beyond the limit",
+    Refusal.ACCEL: "an acceleration beyond max_accel",
+    Refusal.JUMP: "a pose beyond max_jump from the reference",
+    Refusal.ROBOT: "a pose beyond max_jump from the robot's P_a",
 }
 
 
@@ -269,9 +279,9 @@ class LiveReference(Trajectory):
         self._link_rx = array("d", [-math.inf] * (_LINKS + 1))
         self.owner = -1  # the link whose stream is followed (-1: none yet; 256: the unsigned stream)
         self._owner_source: Any = None  # the unsigned stream's owner: its source address
-        self.drops = array("d", bytes(8 * N_DROPS))  # dropped by the receiver, by DROP_*
+        self.drops = array("d", bytes(8 * len(Drop)))  # dropped by the receiver, by Drop
         # The first drop of each cause, for the report: (wall time [Unix s], source address, link id or -1).
-        self.first_drop: list[tuple[float, Any, int] | None] = [None] * N_DROPS
+        self.first_drop: list[tuple[float, Any, int] | None] = [None] * len(Drop)
         self.kind = POSE if mode == "pose" else VELOCITY
         self.timeout = timeout
         self.max_speed = max_speed
@@ -295,7 +305,7 @@ class LiveReference(Trajectory):
         self.refused_stops = 0.0  # controlled stops for a refused packet
         # The first refusal, for the session's report (set once, in the step: floats and a small int only).
         self.first_refused_t = math.nan  # loop time [s]
-        self.first_refused_why = 0  # REFUSED_*
+        self.first_refused_why = 0  # a Refusal (0: none)
         self.first_refused_value = 0.0  # what was beyond the limit: a speed, an acceleration or a distance
         self._robot: Any = None  # the robot's odometry (x, y of its P_a), when watched
         self.state = WAITING
@@ -335,12 +345,14 @@ class LiveReference(Trajectory):
         why = self.first_refused_why
         if not why:
             return ""
-        unit = {REFUSED_SPEED: "m/s or rad/s", REFUSED_ACCEL: "m/s^2"}.get(why, "m")
-        limit = {
-            REFUSED_ACCEL: f"max_accel {self.max_accel:g}",
-            REFUSED_JUMP: f"max_jump {self.max_jump:g}",
-            REFUSED_ROBOT: f"max_jump {self.max_jump:g}",
-        }.get(why, f"max_speed {self.max_speed:g}, max_angular_speed {self.max_angular_speed:g}")
+        units: dict[int, str] = {Refusal.SPEED: "m/s or rad/s", Refusal.ACCEL: "m/s^2"}
+        unit = units.get(why, "m")
+        limits: dict[int, str] = {
+            Refusal.ACCEL: f"max_accel {self.max_accel:g}",
+            Refusal.JUMP: f"max_jump {self.max_jump:g}",
+            Refusal.ROBOT: f"max_jump {self.max_jump:g}",
+        }
+        limit = limits.get(why, f"max_speed {self.max_speed:g}, max_angular_speed {self.max_angular_speed:g}")
         return f"{REFUSED_NAMES[why]} ({self.first_refused_value:.3f} {unit}; {limit})"
 
     def listen(self, host: str = "127.0.0.1", port: int = 0) -> int:
@@ -400,27 +412,27 @@ class LiveReference(Trajectory):
             signed = True
             ts = ts_lo | (ts_hi << 16)
         else:
-            return self._drop(DROP_MALFORMED, source, -1)
+            return self._drop(Drop.MALFORMED, source, -1)
         if magic != MAGIC or version != VERSION or kind != self.kind or (flags & FLAG_SIGNED) != signed:
-            return self._drop(DROP_MALFORMED, source, -1)
+            return self._drop(Drop.MALFORMED, source, -1)
         if self.sources and (source is None or source[0] not in self.sources):
-            return self._drop(DROP_FOREIGN, source, link if signed else -1)
+            return self._drop(Drop.FOREIGN, source, link if signed else -1)
         if not signed:
             if not self.allow_unsigned:
-                return self._drop(DROP_UNSIGNED, source, -1)
+                return self._drop(Drop.UNSIGNED, source, -1)
         else:
             key = self.key
             if key is None or not hmac.compare_digest(hmac.digest(key, data[:SIGNED_BODY], "sha256")[:MAC_BYTES], sig):
-                return self._drop(DROP_BAD_MAC, source, link)
+                return self._drop(Drop.BAD_MAC, source, link)
             if not self._links_ok[link]:
-                return self._drop(DROP_FOREIGN, source, link)
+                return self._drop(Drop.FOREIGN, source, link)
             now = timestamp_now(self.wall())
             if ts < now - _SKEW_TICKS:
-                return self._drop(DROP_STALE, source, link)
+                return self._drop(Drop.STALE, source, link)
             if ts > now + _SKEW_TICKS:
-                return self._drop(DROP_FUTURE, source, link)
+                return self._drop(Drop.FUTURE, source, link)
             if ts <= self._link_ts[link]:
-                return self._drop(DROP_REPLAY, source, link)
+                return self._drop(Drop.REPLAY, source, link)
         if not (
             math.isfinite(f0)
             and math.isfinite(f1)
@@ -429,22 +441,22 @@ class LiveReference(Trajectory):
             and math.isfinite(f4)
             and math.isfinite(f5)
         ):
-            return self._drop(DROP_MALFORMED, source, link if signed else -1)
+            return self._drop(Drop.MALFORMED, source, link if signed else -1)
         # The sender: the owner, or one that takes the stream over (none yet, or the owner's stream not live).
         rx = self.clock()
         owner = self.owner
         new_sender = owner != link or (not signed and source != self._owner_source)
         if new_sender and owner >= 0 and rx - self._link_rx[owner] <= self.timeout:
-            return self._drop(DROP_NOT_OWNER, source, link if signed else -1)
+            return self._drop(Drop.NOT_OWNER, source, link if signed else -1)
         if not new_sender:
             # The owner's own stream. Signed: ordered by its timestamps, so after a pause (not live) a restarted
             # sender may begin its sequence anew; live, its sequence must not jump. Unsigned: its sequence is its
             # only order, always checked.
             last = self._link_seq[link]
             if seq > last + SEQ_WINDOW and (not signed or rx - self._link_rx[link] <= self.timeout):
-                return self._drop(DROP_SEQ_JUMP, source, link if signed else -1)
+                return self._drop(Drop.SEQ_JUMP, source, link if signed else -1)
             if not signed and seq <= last:
-                return self._drop(DROP_MALFORMED, source, -1)
+                return self._drop(Drop.MALFORMED, source, -1)
         with self._wlock:
             slot = self._slot
             slot[0] += 1.0  # odd: being written
@@ -465,7 +477,7 @@ class LiveReference(Trajectory):
     def _drop(self, why: int, source: Any, link: int) -> bool:
         """Count a dropped packet by its cause (the first of each kept for the report); returns False."""
         self.drops[why] += 1.0
-        if why == DROP_MALFORMED:
+        if why == Drop.MALFORMED:
             self.bad_packets += 1.0
         if self.first_drop[why] is None:
             self.first_drop[why] = (self.wall(), source, link)
@@ -474,7 +486,7 @@ class LiveReference(Trajectory):
     def describe_drops(self) -> list[str]:
         """One line per cause of the receiver's drops beyond malformed packets (not for the step)."""
         out = []
-        for why in range(1, N_DROPS):
+        for why in range(1, len(Drop)):
             first = self.first_drop[why]
             if first is None:
                 continue
@@ -547,28 +559,28 @@ class LiveReference(Trajectory):
         c = self._copy
         if self.kind == VELOCITY:
             if abs(c[3]) > self.max_speed:
-                return self._refuse(REFUSED_SPEED, abs(c[3]))
+                return self._refuse(Refusal.SPEED, abs(c[3]))
             if abs(c[4]) > self.max_angular_speed:
-                return self._refuse(REFUSED_SPEED, abs(c[4]))
+                return self._refuse(Refusal.SPEED, abs(c[4]))
             self.v_cmd = c[3]
             self.omega_cmd = c[4]
             return True
         d = math.hypot(c[5], c[6])
         if d > self.max_speed:
-            return self._refuse(REFUSED_SPEED, d)
+            return self._refuse(Refusal.SPEED, d)
         d = math.hypot(c[7], c[8])
         if d > self.max_accel:
-            return self._refuse(REFUSED_ACCEL, d)
+            return self._refuse(Refusal.ACCEL, d)
         h = self._h
         # Every packet, the first included: the reference rests at the robot's P_a until the stream starts.
         d = math.hypot(c[3] - h[0], c[4] - h[1])
         if d > self.max_jump:
-            return self._refuse(REFUSED_JUMP, d)
+            return self._refuse(Refusal.JUMP, d)
         robot = self._robot
         if robot is not None and self.state != FOLLOWING and self.state != STOPPING:  # noqa: PLR1714 - no tuple
             d = math.hypot(c[3] - robot.x, c[4] - robot.y)
             if d > self.max_jump:  # starting or resuming: where the robot is, not only the reference
-                return self._refuse(REFUSED_ROBOT, d)
+                return self._refuse(Refusal.ROBOT, d)
         p = self._p
         i = 0
         while i < 6:
@@ -659,7 +671,7 @@ class LiveReference(Trajectory):
             "reference_bad_packets": self.bad_packets + self.refused,
             "reference_stale_stops": self.stale_stops,
             "reference_refused_stops": self.refused_stops,
-            **{name: self.drops[i] for i, name in enumerate(DROP_COUNTERS) if i != DROP_MALFORMED},
+            **{name: self.drops[i] for i, name in enumerate(DROP_COUNTERS) if i != Drop.MALFORMED},
         }
 
 
