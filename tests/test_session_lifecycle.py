@@ -26,7 +26,7 @@ from wmr_rt.drive.frame_io import PythonCanIO
 from wmr_rt.drive.odrive_can import Version
 from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.path.live_reference import LiveReference
-from wmr_rt.session import EXIT_ERROR, EXIT_REFUSED, TRANSITIONS, Harness, Phase, RobotSession, SessionError
+from wmr_rt.session import TRANSITIONS, ExitCode, Harness, Phase, RobotSession, SessionError
 
 
 class _Rig:
@@ -131,7 +131,7 @@ def test_leaving_the_with_block_on_an_exception_stops_the_drives(rig: _Rig) -> N
     assert [a.state.name for a in rig.emu.axes] == ["IDLE", "IDLE"]
     assert [a.input_torque for a in rig.emu.axes] == [0.0, 0.0]
     rep = s.report
-    assert rep is not None and rep.exit_code == EXIT_ERROR
+    assert rep is not None and rep.exit_code == ExitCode.ERROR
     assert rep.result == "bring-up failed, then ZeroDivisionError: division by zero"
     assert rep.shutdown == ["node 0 (right wheel): IDLE", "node 1 (left wheel): IDLE"]
     assert not any(line.startswith("end: ") for line in rig.lines)  # quiet: the caller reports the exception
@@ -150,7 +150,7 @@ def test_a_refused_start_leaves_the_with_block_without_a_frame(tmp_path: Path) -
         with pytest.raises(SessionError, match=f"cannot listen for the live reference on udp 127.0.0.1:{port}: "), s:
             s.configure()
         assert s.phase is Phase.DONE and s.bus is None
-        assert s.report is not None and s.report.exit_code == EXIT_REFUSED and s.report.shutdown == []
+        assert s.report is not None and s.report.exit_code == ExitCode.REFUSED and s.report.shutdown == []
         assert [a.frames_in for a in r.emu.axes] == [0, 0]
     finally:
         taken.close()

@@ -22,9 +22,9 @@ The lifecycle, after ros2_control's, in the phases of :class:`Phase` (their orde
 A session is a context manager, as python-can's bus is: leaving its ``with`` block however it ends runs the
 deactivation. :meth:`RobotSession.execute` is that block around all four, with the one cooperative stop path for
 every signal that would end the process (:data:`wmr_rt.status.STOP_SIGNALS`: SIGINT, SIGTERM, SIGHUP, SIGQUIT,
-SIGUSR1, ...) and for a line that cannot be written to the user (a closed pipe, a full disk: :data:`EXIT_OUTPUT`):
+SIGUSR1, ...) and for a line that cannot be written to the user (a closed pipe, a full disk: :attr:`ExitCode.OUTPUT`):
 during the loop a signal asks the scheduler to stop after its tick; during bring-up it ends bring-up; during
-shutdown it is noted and ignored. The report's ``exit_code`` tells how the run ended (:data:`EXIT_CODES`, signals
+shutdown it is noted and ignored. The report's ``exit_code`` tells how the run ended (:class:`ExitCode`, signals
 after the shell's convention 128 + N).
 
 Every record of the log (frames, telemetry, events, truth) is stamped on the session's clock: the system's real
@@ -42,7 +42,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from enum import StrEnum
+from enum import IntEnum, StrEnum
 from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any, Self
@@ -54,37 +54,36 @@ from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.drive.bringup import BringupError, Bus, Timeouts, bring_up, shut_down
 from wmr_rt.drive.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
 from wmr_rt.drive.wheels import DriveIO
+from wmr_rt.errors import WmrRtError
 from wmr_rt.flightlog.producer.telemetry import TelemetrySource
 from wmr_rt.flightlog.recorder import FlightRecorder, RecorderError, run_metadata
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop.control_loop import ControlLoop, Hook
 from wmr_rt.loop.rt_setup import RtReport, RtRequest, apply, restore
-from wmr_rt.loop.scheduler import OVERRUN_LIMIT, RESULT_NAMES, STOPPED, FixedRateScheduler
+from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult
 from wmr_rt.loop.stats import LoopSummary
 from wmr_rt.path.trajectory import Trajectory
+from wmr_rt.status import Status
 
-#: How a session ended, as a process exit status (a signal: 128 + its number, as a shell reports it).
-EXIT_COMPLETED = 0
-EXIT_ERROR = 1  # an exception in the session (a defect, or an emulator that died under a harness)
-EXIT_REFUSED = 2  # bad input: the configuration, an output that cannot be written, a bus that cannot be opened
-EXIT_SAFE_STOP = 3  # the loop latched a safe stop, or the live reference refused a packet (its cause in the report)
-EXIT_BRINGUP = 4  # bring-up refused a drive (missing, in error, on the other protocol version)
-EXIT_OUTPUT = 5  # the output was lost (stdout or stderr a closed pipe, a full disk): stopped under control
+
+class ExitCode(IntEnum):
+    """How a session ended, as a process exit status (a signal: 128 + its number, as a shell reports it, which is
+    no member)."""
+
+    COMPLETED = 0
+    ERROR = 1  # an exception in the session (a defect, or an emulator that died under a harness)
+    REFUSED = 2  # bad input: the configuration, an output that cannot be written, a bus that cannot be opened
+    SAFE_STOP = 3  # the loop latched a safe stop, or the live reference refused a packet (its cause in the report)
+    BRINGUP = 4  # bring-up refused a drive (missing, in error, on the other protocol version)
+    OUTPUT = 5  # the output was lost (stdout or stderr a closed pipe, a full disk): stopped under control
+
+
 #: Log time of session time 0 in simulated time (lockstep, offline): a fixed epoch, 2025-01-01T00:00:00Z, so
 #: that the logs of the same simulated run carry the same times. In real time: the wall clock at the start.
 SIMULATED_EPOCH_NS = 1_735_689_600_000_000_000
 
-EXIT_CODES = {
-    EXIT_COMPLETED: "completed",
-    EXIT_ERROR: "failed with an exception",
-    EXIT_REFUSED: "refused to start",
-    EXIT_SAFE_STOP: "safe stop",
-    EXIT_BRINGUP: "bring-up failed",
-    EXIT_OUTPUT: "output lost",
-}
 
-
-class SessionError(RuntimeError):
+class SessionError(WmrRtError, RuntimeError):
     """The session refused to start (before any frame was sent); the message is one line naming the problem."""
 
 
@@ -230,7 +229,7 @@ class RobotSession:
         self.loop_start = float("nan")
         self.final_time = 0.0
         self.stop_reason = ""
-        self.exit_code = EXIT_ERROR
+        self.exit_code: int = ExitCode.ERROR
         self.output_lost = ""  # why a line for the user could not be written ("" while it can)
         self.report: RunReport | None = None
         h = self.harness
@@ -431,17 +430,17 @@ class RobotSession:
         assert loop is not None and trajectory is not None
         self.counters = loop.counters()  # before shutdown's frames
         self.counters.update(trajectory.counters())
-        if self.signal and code == STOPPED:
+        if self.signal and code == LoopResult.STOPPED:
             self.result = f"stopped by {status.signal_name(self.signal)}"
-        elif self.output_lost and code == STOPPED:
+        elif self.output_lost and code == LoopResult.STOPPED:
             self.result = f"stopped: {self.output_lost}"
         else:
-            self.result = RESULT_NAMES[code]
-        if loop.status not in (status.OK, status.NOT_ACTIVE):
+            self.result = LoopResult(code).text
+        if loop.status not in (Status.OK, Status.NOT_ACTIVE):
             self.stop_reason = self._describe_stop()
             self.result = f"safe stop: {status.name(loop.status)}"
             self.say(f"safe stop at t = {loop.stop_time:.3f} s: {self.stop_reason}", "fault")
-        elif code == OVERRUN_LIMIT:  # pragma: no cover - ControlLoop.run latches it above
+        elif code == LoopResult.OVERRUN_LIMIT:  # pragma: no cover - ControlLoop.run latches it above
             self.result = "safe stop: overrun_limit"
         for line in trajectory.warnings():  # a live reference: each cause of its drops, with its first sender
             self.say(line, "warning")
@@ -452,9 +451,9 @@ class RobotSession:
             t_refused, msg = refusal
             self.tell_user(msg)
             self.note_at(msg, "fault", self.loop_start + t_refused)
-            if loop.status in (status.OK, status.NOT_ACTIVE) and not self.signal:
+            if loop.status in (Status.OK, Status.NOT_ACTIVE) and not self.signal:
                 self.stop_reason = msg
-                self.result = f"controlled stop: {status.name(status.REFERENCE_REFUSED)}"
+                self.result = f"controlled stop: {status.name(Status.REFERENCE_REFUSED)}"
         recorder = self.recorder
         if not math.isnan(loop.recorder_failed_at) and recorder is not None:
             self.say(
@@ -467,7 +466,7 @@ class RobotSession:
     def _describe_stop(self) -> str:
         loop = self.loop
         assert loop is not None
-        if loop.status == status.RECORDER_FAILED and self.recorder is not None:
+        if loop.status == Status.RECORDER_FAILED and self.recorder is not None:
             return f"recorder_failed: {self.recorder.failure_text()}"
         return loop.describe_stop()
 
@@ -516,10 +515,10 @@ class RobotSession:
         loop = self.loop
         odo = (ctrl.odometry.x, ctrl.odometry.y, ctrl.odometry.phi) if ctrl is not None else (0.0, 0.0, 0.0)
         err = math.hypot(ctrl.ref[0] - odo[0], ctrl.ref[1] - odo[1]) if ctrl is not None else 0.0
-        code = loop.status if loop is not None else status.NOT_ACTIVE
+        code = loop.status if loop is not None else Status.NOT_ACTIVE
         refusal = self.trajectory.refusal() if self.trajectory is not None else None
-        if code == status.OK and refusal is not None:
-            code = status.REFERENCE_REFUSED  # the loop ran on; the reference stopped (see run())
+        if code == Status.OK and refusal is not None:
+            code = Status.REFERENCE_REFUSED  # the loop ran on; the reference stopped (see run())
         stats = self.scheduler.stats if self.scheduler is not None else None
         return RunReport(
             result=self.result,
@@ -536,7 +535,7 @@ class RobotSession:
             stop_reason=self.stop_reason,
             stop_time=(
                 refusal[0]
-                if code == status.REFERENCE_REFUSED and refusal is not None
+                if code == Status.REFERENCE_REFUSED and refusal is not None
                 else loop.stop_time
                 if loop is not None and self.stop_reason
                 else float("nan")
@@ -567,20 +566,20 @@ class RobotSession:
                 self.exit_code = 128 + self.signal
             elif isinstance(exc, _OutputLost):
                 self.result = f"stopped during {self.phase}: {self.output_lost}"
-                self.exit_code = EXIT_OUTPUT
+                self.exit_code = ExitCode.OUTPUT
             rep = self.deactivate()
-            if self.output_lost and self.exit_code == EXIT_COMPLETED:  # lost while the run ended or shut down
-                self.exit_code = rep.exit_code = EXIT_OUTPUT
+            if self.output_lost and self.exit_code == ExitCode.COMPLETED:  # lost while the run ended or shut down
+                self.exit_code = rep.exit_code = ExitCode.OUTPUT
             return exc is not None
         if isinstance(exc, (SessionError, ConfigError)):
             self.result = f"refused: {exc}"
-            self.exit_code = EXIT_REFUSED
+            self.exit_code = ExitCode.REFUSED
         elif isinstance(exc, BringupError):
-            self.exit_code = EXIT_BRINGUP
+            self.exit_code = ExitCode.BRINGUP
             self.note(f"bring-up failed: {exc}", "fault")
         else:
             self.result = f"{self.result}, then {type(exc).__name__}: {exc}"
-            self.exit_code = EXIT_ERROR
+            self.exit_code = ExitCode.ERROR
             self.note(f"fault: {self.result}", "fault")
         with contextlib.suppress(Exception):  # its own failure must not hide the first one
             self.deactivate(quiet=True)
@@ -608,14 +607,14 @@ class RobotSession:
     def _exit_code(self, code: int) -> int:
         if self.signal:
             return 128 + self.signal
-        if self.output_lost and code == STOPPED:
-            return EXIT_OUTPUT
+        if self.output_lost and code == LoopResult.STOPPED:
+            return ExitCode.OUTPUT
         assert self.loop is not None
-        if self.loop.status not in (status.OK, status.NOT_ACTIVE):
-            return EXIT_SAFE_STOP
+        if self.loop.status not in (Status.OK, Status.NOT_ACTIVE):
+            return ExitCode.SAFE_STOP
         if self.trajectory is not None and self.trajectory.refusal() is not None:
-            return EXIT_SAFE_STOP  # a refused live-reference packet: a controlled stop, not a completed run
-        return EXIT_COMPLETED
+            return ExitCode.SAFE_STOP  # a refused live-reference packet: a controlled stop, not a completed run
+        return ExitCode.COMPLETED
 
     @contextlib.contextmanager
     def _signals(self) -> Iterator[None]:

@@ -26,6 +26,7 @@ import numpy as np
 
 from wmr_rt import status
 from wmr_rt.drive.frame_io import REMOTE
+from wmr_rt.errors import WmrRtError
 from wmr_rt.flightlog.producer.step_record import BY_NAME
 from wmr_rt.flightlog.producer.telemetry import (
     FAILED_FLAG,
@@ -287,7 +288,7 @@ class _Sink:
         self._fh.close()
 
 
-class RecorderError(RuntimeError):
+class RecorderError(WmrRtError, RuntimeError):
     """The flight log cannot be written; the message names the path and the operating system's error."""
 
 
