@@ -27,7 +27,7 @@ from hil.scenario import load_scenario
 from wmr_rt.config.controller import WheelConfig
 from wmr_rt.config.robot import BusConfig
 from wmr_rt.config.trajectory import make_trajectory
-from wmr_rt.drive.frame_io import CAN_FRAME_SIZE, RawCanIO
+from wmr_rt.drive.frame_io import CAN_FRAME_SIZE, PythonCanIO, RawCanIO
 from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
 from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.producer.telemetry import SCALARS, Ring, TelemetrySource, rings_over
@@ -522,3 +522,28 @@ def test_loop_stats_take_odd_values_without_raising() -> None:
 
 def test_raw_frame_size() -> None:
     assert CAN_FRAME_SIZE == 16
+
+
+def test_a_poll_ends_when_input_keeps_coming_as_fast_as_it_is_read() -> None:
+    """slcan under load: the port always has a byte more (``pending()`` true) and each read parses only part of a
+    line (None). The poll must still return, after :data:`POLL_READS` reads, so the tick can send its commands and
+    see a stop request; the frames after the cap are read at the next poll."""
+    from wmr_rt.drive.frame_io import POLL_READS
+
+    class Flood:
+        channel_info = "slcan:/dev/flood"
+
+        def __init__(self) -> None:
+            self.reads = 0
+
+        def recv(self, timeout: float = 0.0) -> Any:
+            self.reads += 1
+            if self.reads > 100 * POLL_READS:
+                raise AssertionError("the poll did not end")  # fail loudly instead of hanging the suite
+            return None
+
+    bus = Flood()
+    io = PythonCanIO(bus, pending=lambda: True, name="slcan:/dev/flood")
+    assert io.poll(lambda *a: 0) == 0
+    assert bus.reads == POLL_READS
+    assert io.poll(lambda *a: 0) == 0 and bus.reads == 2 * POLL_READS

@@ -36,7 +36,11 @@ def _defined_exceptions() -> dict[str, type[BaseException]]:
 def test_every_exception_class_derives_from_wmr_rt_error() -> None:
     found = _defined_exceptions()
     # The walk reached the modules: the classes named in the issue are among what it found.
-    for name in ("wmr_rt.config.loader.ConfigError", "wmr_rt.flightlog.reader.LogError", "wmr_rt.session.SessionError"):
+    for name in (
+        "wmr_rt.config.loader.ConfigError",
+        "wmr_rt.flightlog.reader.reader.LogError",
+        "wmr_rt.session.SessionError",
+    ):
         assert name in found
     outside = sorted(name for name, cls in found.items() if not issubclass(cls, WmrRtError))
     assert outside == sorted(CONTROL_FLOW)
@@ -48,13 +52,13 @@ def test_every_exception_class_derives_from_wmr_rt_error() -> None:
     ("module", "name", "builtin"),
     [
         ("wmr_rt.config.loader", "ConfigError", ValueError),
-        ("wmr_rt.flightlog.reader", "LogError", ValueError),
+        ("wmr_rt.flightlog.reader.reader", "LogError", ValueError),
         ("wmr_rt.cli.outputs", "OutputError", ValueError),
         ("wmr_rt.path.live_reference", "KeyFileError", ValueError),
         ("wmr_rt.session", "SessionError", RuntimeError),
         ("wmr_rt.drive.bringup", "BringupError", RuntimeError),
         ("wmr_rt.flightlog.recorder", "RecorderError", RuntimeError),
-        ("wmr_rt.flightlog.live", "LiveError", RuntimeError),
+        ("wmr_rt.flightlog.writer.live", "LiveError", RuntimeError),
         ("wmr_rt.doctor.common", "IpError", RuntimeError),
     ],
 )

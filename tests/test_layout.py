@@ -36,9 +36,10 @@ def test_the_checker_sees_imports(tmp_path: Path) -> None:
 
 
 def test_wmr_rt_is_laid_out_by_unit() -> None:
-    # D75: one folder per unit; at the top only the package's own file, the status codes and the session.
+    # D75: one folder per unit; at the top only the package's own file, the exception tree, the status codes and
+    # the session.
     top = sorted(p.name for p in (ROOT / "wmr_rt").glob("*.py"))
-    assert top == ["__init__.py", "session.py", "status.py"]
+    assert top == ["__init__.py", "errors.py", "session.py", "status.py"]
     units = sorted(p.parent.name for p in (ROOT / "wmr_rt").glob("*/__init__.py"))
     assert units == ["cli", "config", "doctor", "drive", "flightlog", "law", "loop", "path"]
 
@@ -71,7 +72,7 @@ def test_the_layout_check_sees_code(tmp_path: Path) -> None:
 # (which check a file's spline fit and an excitation's peaks with path's code); the flight log is above the law
 # whose step it records and below the loop that writes it; the commands are on top.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("wmr_rt", "wmr_rt.status", "wmr_rt.config.loader"),
+    ("wmr_rt", "wmr_rt.errors", "wmr_rt.status", "wmr_rt.config.loader"),
     ("wmr_rt.path",),
     ("wmr_rt.config",),
     ("wmr_rt.law",),

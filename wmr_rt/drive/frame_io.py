@@ -57,6 +57,11 @@ REMOTE = 2.0
 SEND_OK = 0
 SEND_FAILED = 1
 
+#: The most reads one :meth:`PythonCanIO.poll` makes (frames and empty reads of a partial slcan line): a tick reads
+#: a handful of frames, a backlog after a stall drains over a few ticks, and input that arrives as fast as a loaded
+#: machine parses it cannot hold the tick (and its stop checks) forever.
+POLL_READS = 256
+
 CAN_EFF_FLAG = 0x80000000
 CAN_RTR_FLAG = 0x40000000
 CAN_ERR_FLAG = 0x20000000
@@ -301,7 +306,11 @@ class PythonCanIO(FrameIO):
         epoch = stamps == "epoch"
         session = stamps == "session"
         offset = now - _wall() if epoch else 0.0  # epoch stamps -> the session's clock
-        while True:
+        # At most POLL_READS reads a poll: input that keeps coming as fast as a loaded machine reads it (slcan: a byte
+        # stream parsed line by line) must not keep the tick from ending; what is left is read at the next poll.
+        reads = 0
+        while reads < POLL_READS:
+            reads += 1
             try:
                 # pending() asks the serial port too: a vanished adapter (EIO on a closed pty) fails right there.
                 if pending is not None and not pending():
@@ -334,6 +343,7 @@ class PythonCanIO(FrameIO):
                 tap(RX, node_id, cmd_id, msg.data, msg.dlc)
             handler(node_id, cmd_id, msg.data, msg.dlc)
             n += 1
+        return n
 
     def close(self) -> None:
         if self.own:
