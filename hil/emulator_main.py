@@ -50,14 +50,17 @@ from wmr_rt.drive.odrive_can import ControlMode, Version
 
 
 @contextlib.contextmanager
-def spawned(*args: str, ready: str, new_session: bool = False) -> Iterator[tuple[subprocess.Popen[str], str]]:
+def spawned(
+    *args: str, ready: str, new_session: bool = False, stderr: Any = subprocess.PIPE
+) -> Iterator[tuple[subprocess.Popen[str], str]]:
     """``python -m hil.emulator_main ARGS`` as a child process, once it has printed its ready line (``SLCAN_PTY
     /dev/pts/N``, ``SOCKETCAN vcan0``, ``LOCKSTEP ...``): yields the process and that line; at exit it is sent
-    SIGTERM (SIGKILL after 10 s) and reaped. ``new_session``: its own process group (to kill it as a whole)."""
+    SIGTERM (SIGKILL after 10 s) and reaped. ``new_session``: its own process group (to kill it as a whole).
+    ``stderr``: where its stderr goes (a file keeps what it said, e.g. a traceback, for a test's message)."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil.emulator_main", *args],
         stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        stderr=stderr,
         text=True,
         start_new_session=new_session,
         cwd=Path(__file__).resolve().parents[1],
@@ -67,7 +70,7 @@ def spawned(*args: str, ready: str, new_session: bool = False) -> Iterator[tuple
         line = proc.stdout.readline().strip()
         if not line.startswith(ready):
             proc.kill()
-            err = proc.communicate(timeout=10)[1]
+            err = proc.communicate(timeout=10)[1] or ""
             raise RuntimeError(f"the emulator process did not start (said {line!r}): {err.strip()[-500:]}")
         yield proc, line
     finally:

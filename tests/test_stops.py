@@ -321,13 +321,15 @@ def _start_run(tmp_path: Path, channel: str, stdout: Any = None, stderr: Any = N
     )
 
 
-def _emulator(tmp_path: Path) -> Any:
+def _emulator(tmp_path: Path, stderr: Any = None) -> Any:
+    import subprocess
+
     from hil.emulator_main import spawned
 
     lim = limits("functional")
     summary = tmp_path / "emulator.json"
     args = ("--scenario", "paper-multi", "--slcan-pty", "--watchdog", str(lim.watchdog), "--summary", str(summary))
-    return spawned(*args, ready="SLCAN_PTY "), summary
+    return spawned(*args, ready="SLCAN_PTY ", stderr=subprocess.PIPE if stderr is None else stderr), summary
 
 
 def _wait_for(stream: Any, needle: str, count: int = 1) -> list[str]:
@@ -346,34 +348,94 @@ def _wait_for_the_loop(log_path: Path, proc: Any) -> None:
         time.sleep(0.05)
 
 
-@pytest.mark.parametrize("name", CONTROLLER_SIGNALS)
-def test_every_signal_that_would_end_the_controller_is_a_controlled_stop(tmp_path: Path, name: str) -> None:
-    """``wmr-rt run`` against the emulator process over an slcan pty; mid-run its process group gets the signal
-    (before: SIGHUP, SIGQUIT, SIGUSR1... killed it with the last torque on the drives and no IDLE). Exit status
-    128 + N, the log finished and ending with zero torque and then IDLE for each node, the drives IDLE."""
-    import signal
-
-    signum = int(getattr(signal, name))
-    # A run the slcan pty's link stopped on its own before the signal (a safe stop, e.g. bus_error when a loaded
-    # machine garbles the pty's lines) did not test the signal: it is run again, at most twice, then it fails.
-    for attempt in range(3):
-        run_dir = tmp_path / f"attempt{attempt}"
-        run_dir.mkdir()
-        spawn, summary = _emulator(run_dir)
+def _signalled_run(run_dir: Path, signum: int) -> tuple[Any, str, str, Path]:
+    """One ``wmr-rt run`` against the emulator process, sent ``signum`` once its loop runs: the process, its
+    stdout and stderr, and the emulator's summary file. ``run_dir/emulator.err`` holds the emulator's stderr."""
+    with open(run_dir / "emulator.err", "w") as emulator_err:
+        spawn, summary = _emulator(run_dir, stderr=emulator_err)
         with spawn as (_, line):
             proc = _start_run(run_dir, line.split()[1])
             _wait_for(proc.stderr, "CLOSED_LOOP_CONTROL", 2)
             _wait_for_the_loop(run_dir / "run.mcap", proc)
             os.killpg(proc.pid, signum)
             out, err = proc.communicate(timeout=120)
-        if proc.returncode == 3 and "run: safe stop: " in out and attempt < 2:
-            continue
-        break
-    tmp_path = run_dir
-    assert proc.returncode == 128 + signum, (proc.returncode, out, err[-2000:])
-    assert f"run: stopped by {status.signal_name(signum)}" in out, out
-    assert "Traceback" not in err, err
-    _assert_stopped_under_control(tmp_path / "run.mcap", summary)
+    return proc, out, err, summary
+
+
+def _run_note(proc: Any, out: str, err: str, run_dir: Path) -> str:
+    """What a failed run said: its exit status, stdout (the stop and its reason, the loop's summary), the end of
+    its stderr, the emulator's stderr and summary, and the limits in force."""
+    emulator = run_dir / "emulator.json"
+    return (
+        f"exit status {proc.returncode}\n--- stdout:\n{out}\n--- stderr (end):\n{err[-3000:]}\n"
+        f"--- emulator stderr:\n{(run_dir / 'emulator.err').read_text()[-3000:]}\n--- emulator summary: "
+        f"{emulator.read_text() if emulator.exists() else 'none (the emulator did not end normally)'}\n"
+        f"{limits('functional').describe()}"
+    )
+
+
+def _judge_early_stop(out: str, summary: Path) -> str:
+    """:func:`tests.rt_limits.judge` of a run that safe-stopped before its signal: :data:`~tests.rt_limits.STALL_STOP`
+    when a stall measured in the run (the loop's longest gap between ticks, the emulator's) explains the stop;
+    otherwise (a bus error, a stop no stall explains) an AssertionError naming it."""
+    import json
+    import re
+
+    from tests.rt_limits import judge
+
+    def number(pattern: str) -> float:
+        found = re.search(pattern, out)
+        assert found is not None, (pattern, out)
+        return float(found.group(1))
+
+    stop = re.search(r"run: safe stop: (\w+)", out)
+    assert stop is not None, out
+    code = next(c for c, n in status.NAMES.items() if n == stop.group(1))
+    peer_gap = json.loads(summary.read_text())["max_gap"] if summary.exists() else 0.0
+    return judge(
+        limits("functional"),
+        code=code,
+        reason=stop.group(0),
+        period=0.001,
+        loop_gap=number(r"longest gap between ticks ([0-9.]+) ms") * 1e-3,
+        peer_gap=peer_gap,
+        step_median=number(r"step duration \[us\]\s+median\s+([0-9.]+)") * 1e-6,
+    )
+
+
+@pytest.mark.parametrize("name", CONTROLLER_SIGNALS)
+def test_every_signal_that_would_end_the_controller_is_a_controlled_stop(tmp_path: Path, name: str) -> None:
+    """``wmr-rt run`` against the emulator process over an slcan pty; mid-run its process group gets the signal
+    (before: SIGHUP, SIGQUIT, SIGUSR1... killed it with the last torque on the drives and no IDLE). Exit status
+    128 + N, the log finished and ending with zero torque and then IDLE for each node, the drives IDLE.
+
+    A run that safe-stopped on its own before the signal did not test it: it runs again (at most
+    :data:`~tests.rt_limits.STALL_RETRIES` times, and it says so) only when a stall measured in that run explains
+    its stop (:func:`_judge_early_stop`); any other stop, a bus error above all, fails at once with what the
+    controller and the emulator said."""
+    import signal
+
+    from tests.rt_limits import STALL_RETRIES, outcomes
+
+    signum = int(getattr(signal, name))
+    for attempt in range(1 + STALL_RETRIES):
+        run_dir = tmp_path / f"run{attempt}"
+        run_dir.mkdir()
+        proc, out, err, summary = _signalled_run(run_dir, signum)
+        note = _run_note(proc, out, err, run_dir)
+        if proc.returncode != 3 or "run: safe stop: " not in out:
+            break
+        try:
+            _judge_early_stop(out, summary)
+        except AssertionError as exc:
+            raise AssertionError(f"the run stopped on its own before {name}: {exc}\n{note}") from None
+        print(f"{name}: run {attempt + 1} stopped before the signal, by a measured machine stall: {outcomes()[-1]}")
+    else:
+        raise AssertionError(f"{name}: {1 + STALL_RETRIES} runs stopped by a measured stall before it\n{note}")
+    assert proc.returncode == 128 + signum, note
+    assert f"run: stopped by {status.signal_name(signum)}" in out, note
+    assert "Traceback" not in err, note
+    _assert_stopped_under_control(run_dir / "run.mcap", summary)
 
 
 def test_a_sigpipe_by_kill_changes_nothing_and_the_run_stops_when_asked(tmp_path: Path) -> None:

@@ -256,7 +256,10 @@ class PythonCanIO(FrameIO):
 
     def _send_failed(self, exc: Exception) -> int:
         self.send_errors += 1.0
-        self.last_error = f"{self.description}: {exc}"
+        # python-can's wrapper hides what failed (slcan: "Could not write to serial device"): its cause says it,
+        # e.g. "write failed: [Errno 5] Input/output error" when the adapter is gone.
+        cause = exc.__cause__
+        self.last_error = f"{self.description}: {exc}" + (f" ({cause})" if cause is not None else "")
         return SEND_FAILED
 
     def _send_frame(self, can_id: int, data: bytes, remote: bool, dlc: int | None) -> int:
