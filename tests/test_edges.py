@@ -216,6 +216,30 @@ def test_python_can_receive_error_is_in_last_error_with_its_count() -> None:
     assert io.last_error.startswith("send 0x00e: failed; receive error: slcan:/dev/fake: adapter gone")
 
 
+def test_python_can_send_error_names_its_cause() -> None:
+    """python-can's slcan wraps every write failure in one text ("Could not write to serial device"): the stop
+    reason names what failed underneath, the adapter gone (EIO) here."""
+    import can
+
+    from wmr_rt.drive.frame_io import SEND_FAILED, PythonCanIO
+
+    class Gone:
+        channel_info = "fake"
+
+        def recv(self, timeout: float) -> None:
+            return None
+
+        def send(self, msg: object, timeout: float | None = None) -> None:
+            try:
+                raise OSError(5, "Input/output error")
+            except OSError as exc:
+                raise can.CanOperationError("Could not write to serial device") from exc
+
+    io = PythonCanIO(Gone(), name="slcan:/dev/fake")
+    assert io.send(io.tx_slot(0x00C, 8)) == SEND_FAILED and io.send_errors == 1.0
+    assert io.last_error == "slcan:/dev/fake: Could not write to serial device ([Errno 5] Input/output error)"
+
+
 # --- 3. a full telemetry ring keeps the newest rows ---------------------------------------------------------------
 
 
