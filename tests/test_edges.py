@@ -238,7 +238,12 @@ def test_a_poll_over_endless_input_returns_after_its_read_budget() -> None:
     bus = Endless()
     io = PythonCanIO(bus, pending=lambda: True, name="slcan:/dev/fake")
     got: list[tuple[int, int]] = []
-    assert io.poll(lambda node, cmd, data, dlc: got.append((node, cmd)) or 0) == PythonCanIO.MAX_READS
+
+    def handler(node: int, cmd: int, data: object, dlc: int) -> int:
+        got.append((node, cmd))
+        return 0
+
+    assert io.poll(handler) == PythonCanIO.MAX_READS
     assert bus.reads == PythonCanIO.MAX_READS and got == [(0, 9)] * PythonCanIO.MAX_READS
 
 
