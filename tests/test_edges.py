@@ -216,37 +216,6 @@ def test_python_can_receive_error_is_in_last_error_with_its_count() -> None:
     assert io.last_error.startswith("send 0x00e: failed; receive error: slcan:/dev/fake: adapter gone")
 
 
-def test_a_poll_over_endless_input_returns_after_its_read_budget() -> None:
-    """Input that arrives as fast as it is read (python-can's slcan parses byte by byte: a loaded machine's
-    controller reads slower than the adapter's line rate) ends the poll after MAX_READS reads, the frames
-    delivered, so the tick goes on to its command (before: poll() read on while input was pending: no command
-    left, the drives' watchdog fired, and a stop signal waited for a tick that never ended)."""
-    import can
-
-    from wmr_rt.drive.frame_io import PythonCanIO
-
-    class Endless:
-        channel_info = "fake"
-        reads = 0
-
-        def recv(self, timeout: float) -> can.Message:
-            self.reads += 1
-            if self.reads > 10 * PythonCanIO.MAX_READS:  # unbounded: end it (a receive error) rather than hang
-                raise can.CanOperationError("the poll did not return")
-            return can.Message(arbitration_id=0x009, data=bytes(8), is_extended_id=False, timestamp=0.0)
-
-    bus = Endless()
-    io = PythonCanIO(bus, pending=lambda: True, name="slcan:/dev/fake")
-    got: list[tuple[int, int]] = []
-
-    def handler(node: int, cmd: int, data: object, dlc: int) -> int:
-        got.append((node, cmd))
-        return 0
-
-    assert io.poll(handler) == PythonCanIO.MAX_READS
-    assert bus.reads == PythonCanIO.MAX_READS and got == [(0, 9)] * PythonCanIO.MAX_READS
-
-
 def test_python_can_send_error_names_its_cause() -> None:
     """python-can's slcan wraps every write failure in one text ("Could not write to serial device"): the stop
     reason names what failed underneath, the adapter gone (EIO) here."""

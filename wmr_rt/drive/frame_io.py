@@ -205,11 +205,6 @@ class FrameIO(ABC):
 class PythonCanIO(FrameIO):
     """A python-can bus. ``bus`` is any ``can.BusABC``; this object does not own it unless ``own=True``."""
 
-    #: The most receive calls one poll makes; the rest waits for the next tick's poll. Unbounded, a poll over slcan
-    #: (python-can parses byte by byte, ~70 us a frame) never returned while input came in as fast as it was read,
-    #: as on a loaded machine: the tick never sent its command. 64 is 32 times the feedback of a 1 ms period.
-    MAX_READS = 64
-
     def __init__(
         self,
         bus: Any,
@@ -297,9 +292,7 @@ class PythonCanIO(FrameIO):
         epoch = stamps == "epoch"
         session = stamps == "session"
         offset = now - _wall() if epoch else 0.0  # epoch stamps -> the session's clock
-        budget = self.MAX_READS  # a small int, counted down: nothing allocated
-        while budget > 0:
-            budget -= 1
+        while True:
             try:
                 # pending() asks the serial port too: a vanished adapter (EIO on a closed pty) fails right there.
                 if pending is not None and not pending():
@@ -332,7 +325,6 @@ class PythonCanIO(FrameIO):
                 tap(RX, node_id, cmd_id, msg.data, msg.dlc)
             handler(node_id, cmd_id, msg.data, msg.dlc)
             n += 1
-        return n
 
     def close(self) -> None:
         if self.own:
