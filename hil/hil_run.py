@@ -534,12 +534,12 @@ def _emulator(
 
 def _sim_result(sc: Scenario, data: np.ndarray, ctrl: Controller, wall: float = 0.0) -> SimResult:
     bank = ctrl.bank
-    a = bank.active
+    th = bank.models[bank.active].theta_hat
     return SimResult(
         scenario=sc,
         data=data,
         switches=bank.switches,
-        theta_hat_final=(bank.th1[a], bank.th2[a], bank.th3[a]),
+        theta_hat_final=(th[0], th[1], th[2]),
         final_status=ctrl.status,
         wall_time=wall,
     )

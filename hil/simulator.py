@@ -257,12 +257,12 @@ def simulate(
         progress(1.0)
     bank = ctrl.bank
     a = bank.active
-    th1, th2, th3 = bank.th1, bank.th2, bank.th3
+    th = bank.models[a].theta_hat
     return SimResult(
         scenario=sc,
         data=data,
         switches=bank.switches,
-        theta_hat_final=(th1[a], th2[a], th3[a]),
+        theta_hat_final=(th[0], th[1], th[2]),
         final_status=ctrl.status,
         wall_time=wall,
     )

@@ -103,13 +103,12 @@ def simulate_realtime(
     if progress is not None:
         progress(1.0)
     last = written[0] + 1
-    bank = ctrl.bank
-    a = bank.active
+    th = ctrl.bank.models[ctrl.bank.active].theta_hat
     sim = SimResult(
         scenario=sc,
         data=data[:last],
-        switches=bank.switches,
-        theta_hat_final=(bank.th1[a], bank.th2[a], bank.th3[a]),
+        switches=ctrl.bank.switches,
+        theta_hat_final=(th[0], th[1], th[2]),
         final_status=ctrl.status,
         wall_time=wall,
     )

@@ -102,7 +102,7 @@ def test_scalar_step_equals_matrix_form(name: str) -> None:
     np.testing.assert_allclose(rows[:, :2], rows[:, 2:], rtol=0, atol=1e-9 * scale)
     assert fast.bank.active == ref.active
     assert fast.bank.switches == ref.switches
-    np.testing.assert_allclose(np.array([fast.bank.th1, fast.bank.th2, fast.bank.th3]).T, ref.theta_hat, rtol=1e-10)
+    np.testing.assert_allclose(np.array([m.theta_hat for m in fast.bank.models]), ref.theta_hat, rtol=1e-10)
 
 
 def test_filtered_identity_holds_along_a_run() -> None:
@@ -220,9 +220,10 @@ def test_switching_only_on_the_sequence_and_only_to_strictly_better() -> None:
 
     def check(k: int, ctrl: Controller, plant: DiffDrivePlant) -> None:
         bank = ctrl.bank
+        J = [m.J for m in bank.models]
         if bank.active != prev[0]:
             assert bank.switched
-            events.append((k, prev[0], bank.active, bank.J[prev[0]], bank.J[bank.active], min(bank.J)))
+            events.append((k, prev[0], bank.active, J[prev[0]], J[bank.active], min(J)))
             prev[0] = bank.active
         else:
             assert not bank.switched
@@ -253,8 +254,9 @@ def test_cost_eq_55_by_direct_integration() -> None:
     J_hist: list[float] = []
 
     def grab(k: int, ctrl: Controller, plant: DiffDrivePlant) -> None:
-        e_hist.append((ctrl.bank.e1[3], ctrl.bank.e2[3]))
-        J_hist.append(ctrl.bank.J[3])
+        model = ctrl.bank.models[3]
+        e_hist.append((model.e_I1, model.e_I2))
+        J_hist.append(model.J)
 
     simulate(sc, duration=2.0, on_step=grab)
     e = np.array(e_hist)

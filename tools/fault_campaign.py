@@ -211,7 +211,7 @@ class _Monitor:
             return frames - 2.0 * loop.ticks
         if detect == "cost_rise":
             bank = loop.controller.bank
-            return float(bank.J[bank.active])
+            return float(bank.models[bank.active].J)
         return float(loop.counters()[detect])
 
     def __call__(self, t: float, loop: ControlLoop) -> None:

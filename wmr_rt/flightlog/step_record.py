@@ -136,9 +136,9 @@ READS: dict[str, str] = {
     "e_v": "ctrl.e_v",
     "e_omega": "ctrl.e_w",
     "active_model": "a + 1",
-    "theta_hat_1": "bank.th1[a]",
-    "theta_hat_2": "bank.th2[a]",
-    "theta_hat_3": "bank.th3[a]",
+    "theta_hat_1": "bank.models[a].theta_hat[0]",
+    "theta_hat_2": "bank.models[a].theta_hat[1]",
+    "theta_hat_3": "bank.models[a].theta_hat[2]",
     "tau_v": "ctrl.tau_v",
     "tau_omega": "ctrl.tau_w",
     "tau_right": "ctrl.tau_right",
@@ -152,7 +152,7 @@ READS: dict[str, str] = {
     "int_e_omega": "bank.int_e_w",
     "s_v": "bank.s_v",
     "s_omega": "bank.s_w",
-    "j_active": "bank.J[a]",
+    "j_active": "bank.models[a].J",
     "status": "status",
 }
 _PROLOGUE = (
@@ -188,7 +188,7 @@ class ControllerFields:
         """A function ``pack(buf, t, ctrl, status, *args)`` that writes one record of native doubles into the bytes
         ``buf`` (from its start) with a few ``struct.pack_into`` calls instead of a store per value: the
         fields ``names`` in order (each a controller field of :data:`READS` or one of ``args``), then the
-        expressions ``tail`` (over the same names, e.g. ``bank.J[0]``). The flight log's telemetry row.
+        expressions ``tail`` (over the same names, e.g. ``bank.models[0].J``). The flight log's telemetry row.
 
         At most :data:`PACK_CHUNK` values per call: CPython 3.11 calls a C function with more arguments than that
         through heap-allocated storage (measured: 6 to 9 allocations per call from 30 arguments on, none at 25)."""

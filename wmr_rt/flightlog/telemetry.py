@@ -486,7 +486,8 @@ class TelemetrySource:
         off = 8 * FRAME_PAYLOAD
         self._payload = [memoryview(r).cast("B")[off : off + 8] for r in self.frames.rows]
         n = self.n_models
-        tail = [f"bank.J[{j}]" for j in range(n)] + [f"bank.th{k}[{j}]" for j in range(n) for k in (1, 2, 3)]
+        tail = [f"bank.models[{j}].J" for j in range(n)]
+        tail += [f"bank.models[{j}].theta_hat[{k}]" for j in range(n) for k in (0, 1, 2)]
         self._pack_step = step_record.ControllerFields.packer(
             SCALARS, ("step_duration", "wake_lateness", "feedback_age_right", "feedback_age_left", "stamp"), tail
         )

@@ -98,53 +98,70 @@ class IdentificationFilter:
         self.y23 = -self.wv_f
 
 
+class IdentModel:
+    """One identification model j of the bank (Section 3.3): its estimate, prediction error and cost.
+
+    theta_hat = [m, I, m_c d] is the estimate updated by (37); e_I1, e_I2 are the entries of the
+    identification error e_Ij (38) [N], [N m]; J is the cost (55) and J_int its forgetting integral.
+    """
+
+    __slots__ = ("J", "J_int", "e_I1", "e_I2", "theta_hat", "theta_hat_0")
+
+    def __init__(self, theta_hat_0: tuple[float, ...]) -> None:
+        self.theta_hat_0 = theta_hat_0  # the initial estimate [m, I, m_c d] (the bank's configuration)
+        self.theta_hat = list(theta_hat_0)  # lists of floats: read and written in place, no temporaries
+        self.e_I1 = 0.0
+        self.e_I2 = 0.0
+        self.J = 0.0
+        self.J_int = 0.0
+
+    def reset(self) -> None:
+        """The initial estimate, zero error and cost."""
+        th = self.theta_hat_0
+        self.theta_hat[0], self.theta_hat[1], self.theta_hat[2] = th
+        self.e_I1 = 0.0
+        self.e_I2 = 0.0
+        self.J = 0.0
+        self.J_int = 0.0
+
+
 class ModelBank:
-    """The N adaptive identification models, their costs, and dwell-time switching. N = 1 is the single model."""
+    """The N adaptive identification models, their costs, and dwell-time switching. N = 1 is the single model.
+
+    :meth:`step` runs one method per equation: the filter (29)/(36), the tracking error (18)-(21), the regressor
+    Y2 (22), the identification error (38), the cost (55), the switching rule (42)-(43), the torque (39) and last
+    the update law (37), so that the torque at t_k uses the active model's theta_hat(t_k). Every quantity lives in
+    a preallocated attribute (the models' in :class:`IdentModel`); the methods only overwrite them.
+    """
 
     def __init__(self, cfg: ControllerConfig) -> None:
         h = cfg.period
         self.h = h
         dyn = cfg.dynamic
-        self.n = len(cfg.bank.models)
-        self.lam_v, self.lam_w = dyn.lam
-        self.Kv_v, self.Kv_w = dyn.K_v
+        self.lam_v, self.lam_w = dyn.lam  # lambda = diag(lam) of (18)
+        self.Kv_v, self.Kv_w = dyn.K_v  # K_v of (39)
         # h*Gamma, precomputed: the update is forward Euler over one period (decision D12).
-        self.hg1 = h * dyn.Gamma[0]
-        self.hg2 = h * dyn.Gamma[1]
-        self.hg3 = h * dyn.Gamma[2]
+        self.hGamma = tuple(h * g for g in dyn.Gamma)
         sw = cfg.switching
-        (self.g1_11, self.g1_12), (_, self.g1_22) = sw.G1
-        (self.g2_11, self.g2_12), (_, self.g2_22) = sw.G2
-        self.same_g = sw.G1 == sw.G2  # then one quadratic form serves both terms of (55)
+        (self.G1_11, self.G1_12), (_, self.G1_22) = sw.G1
+        (self.G2_11, self.G2_12), (_, self.G2_22) = sw.G2
+        self.same_G = sw.G1 == sw.G2  # then one quadratic form serves both terms of (55)
         self.decay = math.exp(-sw.forgetting * h)  # exp(-lambda_J h) of (55)
-        self.switch_every = float(cfg.switch_every)  # float countdown: an int above 256 would allocate
+        self.switch_every = float(cfg.switch_every)  # T_min / h; a float countdown: an int above 256 would allocate
         proj = cfg.projection
         self.project = proj.enabled
-        self.lo = tuple(proj.theta_min) if proj.enabled else (-math.inf,) * 3
-        self.hi = tuple(proj.theta_max) if proj.enabled else (math.inf,) * 3
-        self.initial_models = tuple(tuple(m) for m in cfg.bank.models)
+        self.theta_min = tuple(proj.theta_min) if proj.enabled else (-math.inf,) * 3
+        self.theta_max = tuple(proj.theta_max) if proj.enabled else (math.inf,) * 3
         self.initial_active = cfg.bank.initial_active - 1
         self.filter = IdentificationFilter(dyn.alpha, h)
-        n = self.n
-        # Per-model state, preallocated once (lists of floats: read and written in place, no temporaries).
-        self.th1 = [0.0] * n  # theta_hat_j[0] = m estimate [kg]
-        self.th2 = [0.0] * n  # theta_hat_j[1] = I estimate [kg m^2]
-        self.th3 = [0.0] * n  # theta_hat_j[2] = m_c d estimate [kg m]
-        self.e1 = [0.0] * n  # e_Ij[0]: filtered tau_v prediction error [N]
-        self.e2 = [0.0] * n  # e_Ij[1]: filtered tau_omega prediction error [N m]
-        self.J = [0.0] * n  # cost (55)
-        self.J_int = [0.0] * n  # the forgetting integral of (55)
-        self.th1_now = [0.0] * n  # theta_hat_j(t_k), the estimates this step's torque used
-        self.th2_now = [0.0] * n
-        self.th3_now = [0.0] * n
+        self.models = tuple(IdentModel(tuple(m)) for m in cfg.bank.models)
+        self.n = len(self.models)
         self.reset()
 
     def reset(self) -> None:
         """Restore every estimate to its initial value, zero costs, integrals and filters."""
-        for j, th in enumerate(self.initial_models):
-            self.th1[j], self.th2[j], self.th3[j] = th
-            self.th1_now[j], self.th2_now[j], self.th3_now[j] = th
-            self.e1[j] = self.e2[j] = self.J[j] = self.J_int[j] = 0.0
+        for model in self.models:
+            model.reset()
         self.active = self.initial_active  # index into the bank, from 0
         self.n_switches = 0.0  # float: an int counter above 256 would allocate on every switch
         self.switched = False  # True on a step where the active model changed
@@ -157,11 +174,11 @@ class ModelBank:
         self.int_e_w = 0.0
         self.s_v = 0.0  # PI-filtered error (18)
         self.s_w = 0.0
-        # Y2 entries: [[a_r1, 0, y2_13], [0, a_r2, y2_23]]
+        # Y2 entries: [[a_r1, 0, Y2_13], [0, a_r2, Y2_23]]
         self.a_r1 = 0.0
         self.a_r2 = 0.0
-        self.y2_13 = 0.0
-        self.y2_23 = 0.0
+        self.Y2_13 = 0.0
+        self.Y2_23 = 0.0
         self.tau_v = 0.0  # commanded tau_bar (39) [N], [N m]
         self.tau_w = 0.0
         self.tau_v_applied = 0.0  # torque actually applied over the coming period (set by the caller)
@@ -172,142 +189,188 @@ class ModelBank:
         """Switches since the last reset."""
         return int(self.n_switches)
 
+    @property
+    def active_model(self) -> IdentModel:
+        """The active identification model."""
+        return self.models[self.active]
+
     def step(self, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float, v: float, w: float) -> None:
-        """One control period at t_k: errors, Y2, identification, costs, switching, torque, updates.
+        """One control period at t_k: filter, errors, Y2, identification, costs, switching, torque, updates.
 
         Inputs: desired and measured velocities [m/s, rad/s] and the analytic v_d_dot [m/s^2, rad/s^2].
         Output: ``tau_v``, ``tau_w`` (tau_bar of the active model, (39)/(42)); the caller must set
         ``tau_v_applied``/``tau_w_applied`` to what actually reaches the wheels (after any saturation).
         """
-        f = self.filter
-        f.update(v, w, self.tau_v_applied, self.tau_w_applied)
-        y11 = f.y11
-        y13 = f.y13
-        y22 = f.y22
-        y23 = f.y23
-        tf_v = f.tau_v_f
-        tf_w = f.tau_w_f
+        self.filter.update(v, w, self.tau_v_applied, self.tau_w_applied)
+        self.tracking_error(v_d, w_d, v, w)
+        self.regressor(v_d, w_d, v_d_dot, w_d_dot, w)
+        self.identification_error()
+        self.cost()
+        self.switched = False
+        if self.countdown <= 0.0:  # an instant t = k T_min of the switching sequence
+            self.switching_rule()
+        self.countdown -= 1.0  # steps to the next instant
+        self.torque()
+        self.update_law()
 
-        # (19), (18): trapezoidal integral of e_v (decision D11).
+    def tracking_error(self, v_d: float, w_d: float, v: float, w: float) -> None:
+        r"""(18)-(21): the velocity error, its trapezoidal integral (decision D11) and the PI-filtered error s.
+
+        .. math:: e_v = v_d - v, \quad s = e_v + \lambda \int_0^t e_v \, dt
+        """
         e_v = v_d - v
         e_w = w_d - w
-        h2 = 0.5 * self.h
-        int_v = self.int_e_v + h2 * (e_v + self.e_v) if self._started else 0.0
-        int_w = self.int_e_w + h2 * (e_w + self.e_w) if self._started else 0.0
-        self._started = True
-        lam_v = self.lam_v
-        lam_w = self.lam_w
-        s_v = e_v + lam_v * int_v
-        s_w = e_w + lam_w * int_w
-        # (22): Y2 at (v_d, v_d_dot), C_bar at the measured omega (decision D8).
-        a_r1 = v_d_dot + lam_v * e_v
-        a_r2 = w_d_dot + lam_w * e_w
-        y2_13 = w * (w_d + lam_w * int_w)
-        y2_23 = -w * (v_d + lam_v * int_v)
-
-        # Direct term of (37), common to every model (decision D13): Y2^T s.
-        d1 = a_r1 * s_v
-        d2 = a_r2 * s_w
-        d3 = y2_13 * s_v + y2_23 * s_w
-
-        # One pass over the bank: (38) prediction error, (55) cost, and the (37) update, all at t_k.
-        # The estimates used by this step's torque are kept in th*_now before they are overwritten.
-        th1 = self.th1
-        th2 = self.th2
-        th3 = self.th3
-        now1 = self.th1_now
-        now2 = self.th2_now
-        now3 = self.th3_now
-        E1 = self.e1
-        E2 = self.e2
-        J = self.J
-        J_int = self.J_int
-        decay = self.decay
-        h = self.h
-        g1_11 = self.g1_11
-        g1_12x2 = 2.0 * self.g1_12
-        g1_22 = self.g1_22
-        g2_11 = self.g2_11
-        g2_12x2 = 2.0 * self.g2_12
-        g2_22 = self.g2_22
-        same_g = self.same_g
-        # (37) per model: theta_hat_j += h Gamma (Y1^T e_Ij + Y2^T s); the products of h Gamma with the
-        # entries of Y1 and with the direct term are common to all models, so they are formed once here.
-        hg1 = self.hg1
-        hg2 = self.hg2
-        hg3 = self.hg3
-        k11 = hg1 * y11
-        k22 = hg2 * y22
-        k31 = hg3 * y13
-        k32 = hg3 * y23
-        c1 = hg1 * d1
-        c2 = hg2 * d2
-        c3 = hg3 * d3
-        project = self.project
-        lo1, lo2, lo3 = self.lo
-        hi1, hi2, hi3 = self.hi
-        n = self.n
-        j = 0
-        while j < n:
-            t1 = th1[j]
-            t2 = th2[j]
-            t3 = th3[j]
-            e1 = tf_v - (y11 * t1 + y13 * t3)
-            e2 = tf_w - (y22 * t2 + y23 * t3)
-            E1[j] = e1
-            E2[j] = e2
-            q2 = e1 * (g2_11 * e1 + g2_12x2 * e2) + g2_22 * e2 * e2
-            ji = decay * J_int[j] + h * q2
-            J_int[j] = ji
-            J[j] = (q2 if same_g else e1 * (g1_11 * e1 + g1_12x2 * e2) + g1_22 * e2 * e2) + ji
-            now1[j] = t1
-            now2[j] = t2
-            now3[j] = t3
-            # (37), forward Euler (decision D12).
-            t1 += k11 * e1 + c1
-            t2 += k22 * e2 + c2
-            t3 += k31 * e1 + k32 * e2 + c3
-            if project:
-                # Box projection: with a diagonal Gamma, clipping each entry is the Gamma-weighted projection.
-                t1 = min(max(t1, lo1), hi1)
-                t2 = min(max(t2, lo2), hi2)
-                t3 = min(max(t3, lo3), hi3)
-            th1[j] = t1
-            th2[j] = t2
-            th3[j] = t3
-            j += 1
-
-        # (42)-(43): switch only at t = k T_min, to the lowest cost if strictly lower (decision D9).
-        a = self.active
-        self.switched = False
-        if self.countdown <= 0.0:
-            self.countdown = self.switch_every
-            best = a
-            best_J = J[a]
-            j = 0
-            while j < n:
-                if J[j] < best_J:
-                    best_J = J[j]
-                    best = j
-                j += 1
-            if best != a:
-                a = best
-                self.active = a
-                self.n_switches += 1.0
-                self.switched = True
-        self.countdown -= 1.0
-
-        # (39): the active model's torque, with its estimate at t_k (before this period's update).
-        self.tau_v = a_r1 * now1[a] + y2_13 * now3[a] + self.Kv_v * s_v
-        self.tau_w = a_r2 * now2[a] + y2_23 * now3[a] + self.Kv_w * s_w
-
+        if self._started:
+            h2 = 0.5 * self.h
+            int_v = self.int_e_v + h2 * (e_v + self.e_v)
+            int_w = self.int_e_w + h2 * (e_w + self.e_w)
+        else:
+            int_v = int_w = 0.0
+            self._started = True
         self.e_v = e_v
         self.e_w = e_w
         self.int_e_v = int_v
         self.int_e_w = int_w
-        self.s_v = s_v
-        self.s_w = s_w
-        self.a_r1 = a_r1
-        self.a_r2 = a_r2
-        self.y2_13 = y2_13
-        self.y2_23 = y2_23
+        self.s_v = e_v + self.lam_v * int_v
+        self.s_w = e_w + self.lam_w * int_w
+
+    def regressor(self, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float, w: float) -> None:
+        r"""(22): the entries of Y2 at (v_d, v_d_dot), C_bar at the measured omega (decision D8).
+
+        .. math:: Y_2 = \begin{bmatrix} a_{r1} & 0 & \omega v_{r2} \\ 0 & a_{r2} & -\omega v_{r1}
+            \end{bmatrix}, \quad a_r = \dot v_d + \lambda e_v, \quad v_r = v_d + \lambda \int e_v \, dt
+        """
+        lam_v = self.lam_v
+        lam_w = self.lam_w
+        self.a_r1 = v_d_dot + lam_v * self.e_v
+        self.a_r2 = w_d_dot + lam_w * self.e_w
+        self.Y2_13 = w * (w_d + lam_w * self.int_e_w)
+        self.Y2_23 = -w * (v_d + lam_v * self.int_e_v)
+
+    def identification_error(self) -> None:
+        r"""(38): each model's prediction error of the filtered torque (filter (29), Y1 of (36)).
+
+        .. math:: e_{Ij} = \bar\tau_f - Y_1 \hat\theta_j
+        """
+        f = self.filter
+        Y1_11 = f.y11
+        Y1_13 = f.y13
+        Y1_22 = f.y22
+        Y1_23 = f.y23
+        tau_v_f = f.tau_v_f
+        tau_w_f = f.tau_w_f
+        models = self.models
+        n = self.n
+        j = 0
+        while j < n:  # not a for loop: its iterator would be an allocation per step
+            model = models[j]
+            th = model.theta_hat
+            th_3 = th[2]
+            model.e_I1 = tau_v_f - (Y1_11 * th[0] + Y1_13 * th_3)
+            model.e_I2 = tau_w_f - (Y1_22 * th[1] + Y1_23 * th_3)
+            j += 1
+
+    def cost(self) -> None:
+        r"""(55): each model's cost, the instantaneous term plus the forgetting integral (rectangle rule, D10).
+
+        .. math:: J_j = e_{Ij}^T G_1 e_{Ij} + \int_0^t e^{-\lambda_J (t - \tau)} e_{Ij}^T G_2 e_{Ij} \, d\tau
+        """
+        decay = self.decay
+        h = self.h
+        G1_11 = self.G1_11
+        G1_12x2 = 2.0 * self.G1_12
+        G1_22 = self.G1_22
+        G2_11 = self.G2_11
+        G2_12x2 = 2.0 * self.G2_12
+        G2_22 = self.G2_22
+        same_G = self.same_G
+        models = self.models
+        n = self.n
+        j = 0
+        while j < n:
+            model = models[j]
+            e1 = model.e_I1
+            e2 = model.e_I2
+            q2 = e1 * (G2_11 * e1 + G2_12x2 * e2) + G2_22 * e2 * e2
+            J_int = decay * model.J_int + h * q2
+            model.J_int = J_int
+            model.J = (q2 if same_G else e1 * (G1_11 * e1 + G1_12x2 * e2) + G1_22 * e2 * e2) + J_int
+            j += 1
+
+    def update_law(self) -> None:
+        r"""(37): each model's estimate, forward Euler over one period (D12), with the direct term Y2^T s common to
+        every model (D13); then the box projection (with a diagonal Gamma, clipping each entry is the
+        Gamma-weighted projection). It runs after the torque (39), which uses theta_hat_j(t_k).
+
+        .. math:: \hat\theta_j \leftarrow \hat\theta_j + h \Gamma (Y_1^T e_{Ij} + Y_2^T s)
+        """
+        f = self.filter
+        hG_1, hG_2, hG_3 = self.hGamma
+        s_v = self.s_v
+        s_w = self.s_w
+        # h Gamma Y1^T, entry by entry (the others are structurally zero), and h Gamma Y2^T s: common to all models.
+        hGY1_11 = hG_1 * f.y11
+        hGY1_22 = hG_2 * f.y22
+        hGY1_31 = hG_3 * f.y13
+        hGY1_32 = hG_3 * f.y23
+        hGY2s_1 = hG_1 * (self.a_r1 * s_v)
+        hGY2s_2 = hG_2 * (self.a_r2 * s_w)
+        hGY2s_3 = hG_3 * (self.Y2_13 * s_v + self.Y2_23 * s_w)
+        project = self.project
+        lo_1, lo_2, lo_3 = self.theta_min
+        hi_1, hi_2, hi_3 = self.theta_max
+        models = self.models
+        n = self.n
+        j = 0
+        while j < n:
+            model = models[j]
+            th = model.theta_hat
+            e1 = model.e_I1
+            e2 = model.e_I2
+            th_1 = th[0] + (hGY1_11 * e1 + hGY2s_1)
+            th_2 = th[1] + (hGY1_22 * e2 + hGY2s_2)
+            th_3 = th[2] + (hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3)
+            if project:
+                th_1 = min(max(th_1, lo_1), hi_1)
+                th_2 = min(max(th_2, lo_2), hi_2)
+                th_3 = min(max(th_3, lo_3), hi_3)
+            th[0] = th_1
+            th[1] = th_2
+            th[2] = th_3
+            j += 1
+
+    def switching_rule(self) -> None:
+        r"""(42)-(43): at the instants t = k T_min of the switching sequence only, the lowest-cost model becomes
+        active if its cost is strictly lower than the active one's (decision D9).
+
+        .. math:: a \leftarrow \arg\min_j J_j(k T_{min}) \text{ if } \min_j J_j < J_a
+
+        :meth:`step` calls it at those instants (its countdown at 0); it restarts the countdown to the next one.
+        """
+        self.countdown = self.switch_every
+        models = self.models
+        a = self.active
+        best = a
+        best_J = models[a].J
+        n = self.n
+        j = 0
+        while j < n:
+            J_j = models[j].J
+            if J_j < best_J:
+                best_J = J_j
+                best = j
+            j += 1
+        if best != a:
+            self.active = best
+            self.n_switches += 1.0
+            self.switched = True
+
+    def torque(self) -> None:
+        r"""(39): the active model's torque, with its estimate at t_k (the update (37) of this period comes after).
+
+        .. math:: \bar\tau = Y_2 \hat\theta_a + K_v s
+        """
+        th = self.models[self.active].theta_hat
+        th_3 = th[2]
+        self.tau_v = self.a_r1 * th[0] + self.Y2_13 * th_3 + self.Kv_v * self.s_v
+        self.tau_w = self.a_r2 * th[1] + self.Y2_23 * th_3 + self.Kv_w * self.s_w
