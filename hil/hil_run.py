@@ -77,10 +77,9 @@ def virtual_buses(channel: str | None = None) -> tuple[Any, Any]:
 
 
 _NCOL = len(COLUMNS)
-_ROW_BYTES = 8 * _NCOL
-# pack(buf, t, ctrl, status, x, y, phi): one row of the record (COLUMNS) as native doubles, the plant's pose of Pa
-# in its place: numpy's float64 row, bit for bit.
-_pack_row = ControllerFields.packer(COLUMNS, ("x", "y", "phi"), ())
+# One row of the record (COLUMNS): the controller's fields (the law's reads), then the plant's pose of Pa in its place.
+_store_row = ControllerFields(COLUMNS).write
+_X, _Y, _PHI = COLUMNS.index("x"), COLUMNS.index("y"), COLUMNS.index("phi")
 
 
 class _LocalEmulator:
@@ -148,9 +147,9 @@ class _Recorder:
 
     def __init__(self, n: int, plant: Any, inj: FaultInjector | None, clock: Callable[[], float] | None = None) -> None:
         self.data = np.zeros((n, _NCOL))
-        # Each tick's row is packed straight into ``data``'s memory (native doubles: what ``data[i] = row`` of the
+        # Each tick's row is stored straight into ``data``'s memory (native doubles: what ``data[i] = row`` of the
         # simulator's fill_row stores, without the row in between).
-        self._bytes = self.data.data.cast("B")
+        self._doubles = self.data.data.cast("B").cast("d")
         self.n = n
         self.written = 0
         self.plant = plant
@@ -174,8 +173,12 @@ class _Recorder:
         i = self.written
         if i < self.n:
             p = self.plant
-            o = i * _ROW_BYTES
-            _pack_row(self._bytes[o : o + _ROW_BYTES], t, loop.controller, loop.status, p.x, p.y, p.phi)
+            o = i * _NCOL
+            row = self._doubles[o : o + _NCOL]
+            _store_row(row, t, loop.controller, loop.status)
+            row[_X] = p.x
+            row[_Y] = p.y
+            row[_PHI] = p.phi
             self.written = i + 1
         session = self.session
         if session is not None and session.recorder is not None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -99,7 +100,7 @@ class SimResult:
         return self.scenario.controller.period
 
 
-def fill_row(row: list[float], t: float, plant: DiffDrivePlant, ctrl: Controller, st: int) -> None:
+def fill_row(row: array[float], t: float, plant: DiffDrivePlant, ctrl: Controller, st: int) -> None:
     """Write one step's record (the :data:`COLUMNS`) into ``row``: the plant's true pose and the controller's fields
     (stores only: no allocation)."""
     _CONTROLLER.write(row, t, ctrl, st)
@@ -204,7 +205,7 @@ def simulate(
         )
 
     data = np.empty((n, len(COLUMNS)))
-    row = [0.0] * len(COLUMNS)
+    row = array("d", bytes(8 * len(COLUMNS)))
     done = [0]  # rows of data filled
     if recorder is not None:
         recorder.feed_truth(data[:, COLUMNS.index("t")], data[:, POSE], lambda: done[0])

@@ -12,6 +12,7 @@ controller's own.
 from __future__ import annotations
 
 import time
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,7 +54,7 @@ def simulate_realtime(
     n = round(T / h) + 1
     rig = LoopbackRig(sc)
     data = np.zeros((n, len(COLUMNS)))
-    row = [0.0] * len(COLUMNS)
+    row = array("d", bytes(8 * len(COLUMNS)))
     ncol = len(COLUMNS)
     rows = list(range(n))  # preallocated row indices
     it = iter(rows)

@@ -12,9 +12,9 @@ alike); the figure is the median of the repeats in microseconds of the thread's 
 (``time.thread_time``: the time other processes hold the core is not counted), and the ratio this tree / ``--rev``.
 The replay also checks that both codes give the same torques bit for bit.
 
-The step record's stores are timed the same way for N = 10: the flight log's telemetry row
-(``ControllerFields.packer``) and the simulator's row (``ControllerFields.write``), each code's
-``wmr_rt/flightlog/step_record.py`` over a controller carrying that code's bank.
+The step record's stores are timed the same way for N = 10: the flight log's telemetry row (as ``record_step``
+stores it) and the simulator's row (``ControllerFields.write``), each code's ``wmr_rt/flightlog/step_record.py``
+over a controller carrying that code's bank; the two codes' telemetry rows are compared bit for bit.
 """
 
 from __future__ import annotations
@@ -151,7 +151,7 @@ def bench_record(old_adaptive: ModuleType, old_record: ModuleType, steps: int, r
     buf_old, buf_new = array("d", bytes(8 * width)), array("d", bytes(8 * width))
     write_old = old_record.ControllerFields(old_record.COLUMNS).write
     write_new = step_record.ControllerFields(step_record.COLUMNS).write
-    row_old, row_new = [0.0] * len(step_record.COLUMNS), [0.0] * len(step_record.COLUMNS)
+    row_old, row_new = [0.0] * len(step_record.COLUMNS), array("d", bytes(8 * len(step_record.COLUMNS)))
 
     def time_pack(pack: Any, buf: Any, ctrl: Any) -> float:
         t0 = time.thread_time()
@@ -184,10 +184,34 @@ def bench_record(old_adaptive: ModuleType, old_record: ModuleType, steps: int, r
 
 
 def _new_packer(ctrl: Any) -> Any:
-    """This tree's telemetry packer, as ``TelemetrySource`` builds it for the controller's N."""
-    from wmr_rt.flightlog.telemetry import TelemetrySource
+    """This tree's telemetry row, as ``TelemetrySource.record_step`` stores it: the controller's fields and the
+    per-model arrays (``ControllerFields``), then the loop's five."""
+    from wmr_rt.flightlog import telemetry
 
-    return TelemetrySource(ctrl, capacity=4, shared=False)._pack_step
+    store = step_record_fields(ctrl.bank.n)
+    i_dur, i_late, i_age_r, i_age_l, i_stamp = (
+        telemetry.SCALARS.index(f)
+        for f in ("step_duration", "wake_lateness", "feedback_age_right", "feedback_age_left", "stamp")
+    )
+
+    def pack(
+        buf: Any, t: float, ctrl: Any, status: int, dur: float, late: float, ar: float, al: float, st: float
+    ) -> None:
+        store(buf, t, ctrl, status)
+        buf[i_dur] = dur
+        buf[i_late] = late
+        buf[i_age_r] = ar
+        buf[i_age_l] = al
+        buf[i_stamp] = st
+
+    return pack
+
+
+def step_record_fields(n: int) -> Any:
+    """This tree's store of a telemetry row's controller fields and per-model arrays for N = n."""
+    from wmr_rt.flightlog import step_record
+
+    return step_record.ControllerFields(step_record.TELEMETRY, n_models=n).write
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -11,7 +11,8 @@ Each field has a name (the paper's symbol where it has one), a unit, its ros2msg
 Derived from it: :data:`COLUMNS`, the simulator's record and CSV (plant + controller, in this order);
 :data:`TELEMETRY`, the scalar fields of the flight log's ``wmr_rt/msg/Telemetry`` (controller + loop; the per-model
 ``cost`` and ``theta_hat`` arrays follow them); and :func:`index`, every field's position in its record, so
-writers store by constant index (no allocation per step).
+writers store by constant index (no allocation per step). Where each controller field is read from is the law's
+to say (:mod:`wmr_rt.law.record`); :class:`ControllerFields` stores them.
 
 One schema serves every ``[controller] kind``: the torque kinds command ``tau_right``/``tau_left`` and record the
 wheel speeds (17) asks for in ``w_right_d``/``w_left_d``; ``kind = "velocity"`` commands ``w_right_d``/``w_left_d``
@@ -22,11 +23,12 @@ dynamic law's own fields (``int_e_*``, ``s_*``, ``theta_hat_*``, ``j_active``) s
 from __future__ import annotations
 
 import csv
-import struct
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from wmr_rt.law import record as law_record
 
 if TYPE_CHECKING:
     from wmr_rt.law.controller import Controller
@@ -121,98 +123,44 @@ def write_csv(path: Path, rows: Iterable[Sequence[float]]) -> int:
     return n
 
 
-#: Where each controller field of a step is read from: an expression over the step's ``t`` [s], ``status`` and
-#: controller ``ctrl``, with ``kin``, ``bank``, ``odo``, ``ref`` and ``a`` (the active model's index) bound as in
-#: :data:`_PROLOGUE`. The one place the step record is read off the controller: :class:`ControllerFields` compiles
-#: its stores (and the flight log's packer) from it.
-READS: dict[str, str] = {
-    "t": "t",
-    "x_d": "ref[0]",
-    "y_d": "ref[1]",
-    "v": "ctrl.v",
-    "omega": "ctrl.w",
-    "v_d": "kin.v_d",
-    "omega_d": "kin.w_d",
-    "e_v": "ctrl.e_v",
-    "e_omega": "ctrl.e_w",
-    "active_model": "a + 1",
-    "theta_hat_1": "bank.models[a].theta_hat[0]",
-    "theta_hat_2": "bank.models[a].theta_hat[1]",
-    "theta_hat_3": "bank.models[a].theta_hat[2]",
-    "tau_v": "ctrl.tau_v",
-    "tau_omega": "ctrl.tau_w",
-    "tau_right": "ctrl.tau_right",
-    "tau_left": "ctrl.tau_left",
-    "w_right_d": "ctrl.w_right_d",
-    "w_left_d": "ctrl.w_left_d",
-    "x_odo": "odo.x",
-    "y_odo": "odo.y",
-    "phi_odo": "odo.phi",
-    "int_e_v": "bank.int_e_v",
-    "int_e_omega": "bank.int_e_w",
-    "s_v": "bank.s_v",
-    "s_omega": "bank.s_w",
-    "j_active": "bank.models[a].J",
-    "status": "status",
-}
-_PROLOGUE = (
-    "    kin = ctrl.kinematic\n    bank = ctrl.bank\n    odo = ctrl.odometry\n    ref = ctrl.ref\n    a = bank.active\n"
+#: The step record's controller fields: each is the law's (:data:`wmr_rt.law.record.FIELDS`, stored by
+#: :func:`wmr_rt.law.record.pack`, which the law owns) or the step's own loop time ``t`` or status
+#: (:data:`wmr_rt.law.record.STEP_FIELDS`).
+CONTROLLER_FIELDS: tuple[str, ...] = tuple(f.name for f in FIELDS if f.source == "controller")
+assert set(law_record.FIELDS) | set(law_record.STEP_FIELDS) == set(CONTROLLER_FIELDS), (
+    "every controller field has one read"
 )
-assert set(READS) == {f.name for f in FIELDS if f.source == "controller"}, "every controller field has one read"
-
-
-def _compile(name: str, source: str, namespace: dict[str, Any]) -> Any:
-    """The function ``name`` defined by ``source`` (generated here from :data:`READS`, never from input)."""
-    exec(compile(source, f"<wmr_rt.flightlog.step_record {name}>", "exec"), namespace)
-    return namespace[name]
+assert not set(law_record.FIELDS) & set(law_record.STEP_FIELDS)
 
 
 class ControllerFields:
     """Stores the controller's fields of a step into a row laid out as ``names`` (the simulator's record, the
-    flight log's telemetry). Constant indexes, stores only: no allocation per step. :meth:`write` is compiled
-    once per layout from :data:`READS` (one store per field, as a hand-written function would do it)."""
+    flight log's telemetry), the law's by its :func:`wmr_rt.law.record.pack`; with ``n_models``,
+    the per-model arrays follow from index ``models_at`` (default: just after ``names``): J_j of each model, then
+    [m, I, m_c d] of each (:func:`wmr_rt.law.record.models_into`). Constant indexes, stores only: no allocation
+    per step. A row is a writable buffer of native doubles that takes index stores of floats: an ``array('d')``, a
+    memoryview of doubles."""
 
-    def __init__(self, names: Sequence[str]) -> None:
+    def __init__(self, names: Sequence[str], n_models: int = 0, models_at: int | None = None) -> None:
         at = index(tuple(names))
-        missing = [n for n in READS if n not in at]
+        missing = [n for n in CONTROLLER_FIELDS if n not in at]
         if missing:
             raise ValueError(f"the layout has no place for the controller fields {missing}")
-        body = "".join(f"    row[{at[n]}] = {expr}\n" for n, expr in READS.items())
-        self.write: Callable[[Any, float, Controller, int], None] = _compile(
-            "write", "def write(row, t, ctrl, status):\n" + _PROLOGUE + body, {}
-        )
-        self.write.__doc__ = "The step at loop time ``t`` [s] with status ``status`` into ``row``."
+        first = at[law_record.FIELDS[0]]
+        if [at[n] for n in law_record.FIELDS] != list(range(first, first + len(law_record.FIELDS))):
+            raise ValueError(f"the layout must hold the law's fields {law_record.FIELDS} in this order, together")
+        self._offsets = (8 * first, 8 * (first + law_record.HALF))  # byte offsets of law_record.pack
+        self._t_at = at["t"]
+        self._status_at = at["status"]
+        self.n_models = n_models
+        base = len(names) if models_at is None else models_at
+        self._at_J = tuple(range(base, base + n_models))
+        self._theta_offsets = tuple(8 * (base + n_models + 3 * j) for j in range(n_models))
 
-    @staticmethod
-    def packer(names: Sequence[str], args: Sequence[str], tail: Sequence[str]) -> Callable[..., None]:
-        """A function ``pack(buf, t, ctrl, status, *args)`` that writes one record of native doubles into the bytes
-        ``buf`` (from its start) with a few ``struct.pack_into`` calls instead of a store per value: the
-        fields ``names`` in order (each a controller field of :data:`READS` or one of ``args``), then the
-        expressions ``tail`` (over the same names, e.g. ``bank.models[0].J``). The flight log's telemetry row.
-
-        At most :data:`PACK_CHUNK` values per call: CPython 3.11 calls a C function with more arguments than that
-        through heap-allocated storage (measured: 6 to 9 allocations per call from 30 arguments on, none at 25)."""
-        exprs = []
-        for n in names:
-            if n in args:
-                exprs.append(n)
-            elif n in READS:
-                exprs.append(READS[n])
-            else:
-                raise ValueError(f"{n!r} is neither a controller field nor an argument")
-        values = [*exprs, *tail]
-        namespace: dict[str, Any] = {}
-        calls = []
-        for start in range(0, len(values), PACK_CHUNK):
-            chunk = values[start : start + PACK_CHUNK]
-            name = f"_pack_{start}"
-            namespace[name] = struct.Struct(f"={len(chunk)}d").pack_into
-            # A constant offset: an int computed per call above 256 would be an allocation.
-            calls.append(f"    {name}(buf, {8 * start}, {', '.join(chunk)})\n")
-        params = ", ".join(["buf", "t", "ctrl", "status", *args])
-        fn: Callable[..., None] = _compile("pack", f"def pack({params}):\n{_PROLOGUE}{''.join(calls)}", namespace)
-        return fn
-
-
-#: Values per ``pack_into`` call of :meth:`ControllerFields.packer`.
-PACK_CHUNK = 24
+    def write(self, row: law_record.Row, t: float, ctrl: Controller, status: int) -> None:
+        """The step at loop time ``t`` [s] with status ``status`` into ``row``."""
+        law_record.pack(ctrl, row, self._offsets)
+        row[self._t_at] = t
+        row[self._status_at] = status
+        if self.n_models:
+            law_record.models_into(ctrl.bank, row, self._at_J, self._theta_offsets)

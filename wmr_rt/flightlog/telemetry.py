@@ -34,6 +34,11 @@ if TYPE_CHECKING:  # the writer process imports this module: not the controller
 #: (:mod:`wmr_rt.flightlog.step_record`).
 SCALARS: tuple[str, ...] = step_record.TELEMETRY
 N_SCALARS = len(SCALARS)
+# The loop's fields of a row (the rest of the scalars are the controller's).
+_STEP_DURATION, _WAKE_LATENESS, _FEEDBACK_AGE_RIGHT, _FEEDBACK_AGE_LEFT, _STAMP = (
+    SCALARS.index(name)
+    for name in ("step_duration", "wake_lateness", "feedback_age_right", "feedback_age_left", "stamp")
+)
 
 #: Frame record layout: t, direction (:data:`~wmr_rt.drive.frame_io.RX` 0, ``TX`` 1, + ``REMOTE`` 2 for an RTR frame),
 #: node id, command id, dlc, then the 8 payload bytes as they are, in the last double's 8 bytes (one slice store
@@ -485,12 +490,8 @@ class TelemetrySource:
         # Each frame row's payload double as its 8 bytes (record_frame stores a frame's payload in one slice).
         off = 8 * FRAME_PAYLOAD
         self._payload = [memoryview(r).cast("B")[off : off + 8] for r in self.frames.rows]
-        n = self.n_models
-        tail = [f"bank.models[{j}].J" for j in range(n)]
-        tail += [f"bank.models[{j}].theta_hat[{k}]" for j in range(n) for k in (0, 1, 2)]
-        self._pack_step = step_record.ControllerFields.packer(
-            SCALARS, ("step_duration", "wake_lateness", "feedback_age_right", "feedback_age_left", "stamp"), tail
-        )
+        # The controller's fields of the row and the per-model arrays after the scalars (the law's reads).
+        self._store_step = step_record.ControllerFields(SCALARS, n_models=self.n_models).write
 
     def set_clock(self, clock: Callable[[], float], t0: float) -> None:
         """Stamp records with ``clock() - t0`` (the session's clock and start)."""
@@ -542,10 +543,9 @@ class TelemetrySource:
         feedback_age_left: float = _NAN,
     ) -> None:
         """One control step's telemetry (the feedback's ages [us]: NaN where there is no bus, the offline
-        simulator): the claim, the row in one ``pack_into`` (the scalars of
-        :data:`SCALARS`, then J_j of each model, then [m, I, m_c d] of each; compiled for this N from the step
-        record's reads, :meth:`~wmr_rt.flightlog.step_record.ControllerFields.packer`), the publish: the ring's P1,
-        P2, P3 (:class:`Ring`)."""
+        simulator): the claim, the row (the scalars of :data:`SCALARS`: the controller's by the law's reads,
+        :class:`~wmr_rt.flightlog.step_record.ControllerFields`, then the loop's; then J_j of each model, then
+        [m, I, m_c d] of each), the publish: the ring's P1, P2, P3 (:class:`Ring`)."""
         ring = self.ring
         c = ring.c
         c[3] += 1.0  # P1: claim (Ring.claim, inlined as in tap)
@@ -553,17 +553,13 @@ class TelemetrySource:
         i = next(it)
         if i is ring._last:
             it.__setstate__(0)
-        self._pack_step(
-            ring.rows[i],
-            t,
-            self.ctrl,
-            status,
-            step_duration,
-            wake_lateness,
-            feedback_age_right,
-            feedback_age_left,
-            self.clock() - self.t0,
-        )
+        row = ring.rows[i]
+        self._store_step(row, t, self.ctrl, status)
+        row[_STEP_DURATION] = step_duration
+        row[_WAKE_LATENESS] = wake_lateness
+        row[_FEEDBACK_AGE_RIGHT] = feedback_age_right
+        row[_FEEDBACK_AGE_LEFT] = feedback_age_left
+        row[_STAMP] = self.clock() - self.t0
         c[0] += 1.0  # P3: publish
 
     def tap(self, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:

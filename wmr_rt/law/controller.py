@@ -80,16 +80,19 @@ class Controller:
         if self.status in (status.OK, status.NOT_ACTIVE):
             self.status = code  # latched: a later stop keeps the first cause
 
+    def _tau_bar_of_wheels(self, tau_right: float, tau_left: float) -> None:
+        """B_bar of the wheel torques [N m] into ``tau_v`` [N], ``tau_w`` [N m]: the map (7)-(8) from the wheels to
+        tau_bar, tau_v = (tau_R + tau_L) / r, tau_omega = b (tau_R - tau_L) / r."""
+        self.tau_v = self.inv_r * (tau_right + tau_left)
+        self.tau_w = self.b_over_r * (tau_right - tau_left)
+
     def set_applied(self, tau_right: float, tau_left: float) -> None:
         """The wheel torques [N m] the drives will really apply over the coming period (after their limits and
         the f32 rounding of the frame); the identification filter uses these (decision D14)."""
-        tau_v = self.inv_r * (tau_right + tau_left)
-        tau_w = self.b_over_r * (tau_right - tau_left)
-        self.tau_v = tau_v
-        self.tau_w = tau_w
+        self._tau_bar_of_wheels(tau_right, tau_left)
         bank = self.bank
-        bank.tau_v_applied = tau_v
-        bank.tau_w_applied = tau_w
+        bank.tau_v_applied = self.tau_v
+        bank.tau_w_applied = self.tau_w
 
     def set_drive_torques(self, tau_right: float, tau_left: float) -> None:
         """``kind = "velocity"``: the wheel torques [N m] the drives' velocity loops report applying (0.6
@@ -97,8 +100,7 @@ class Controller:
         torques, as the torque kinds record their commands."""
         self.tau_right = tau_right
         self.tau_left = tau_left
-        self.tau_v = self.inv_r * (tau_right + tau_left)
-        self.tau_w = self.b_over_r * (tau_right - tau_left)
+        self._tau_bar_of_wheels(tau_right, tau_left)
 
     def step(self, t: float, theta_right: float, theta_left: float, w_right: float, w_left: float) -> int:
         """One control period at time t [s] from wheel angles [rad] and wheel speeds [rad/s].
@@ -152,10 +154,5 @@ class Controller:
         self.tau_right = tau_right
         self.tau_left = tau_left
         # The identification filter must see the torque actually applied (decision D14).
-        tau_v_applied = self.inv_r * (tau_right + tau_left)
-        tau_w_applied = self.b_over_r * (tau_right - tau_left)
-        self.tau_v = tau_v_applied
-        self.tau_w = tau_w_applied
-        bank.tau_v_applied = tau_v_applied
-        bank.tau_w_applied = tau_w_applied
+        self.set_applied(tau_right, tau_left)
         return status.OK
