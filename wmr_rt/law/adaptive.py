@@ -201,17 +201,17 @@ class ModelBank:
         Output: ``tau_v``, ``tau_w`` (tau_bar of the active model, (39)/(42)); the caller must set
         ``tau_v_applied``/``tau_w_applied`` to what actually reaches the wheels (after any saturation).
         """
-        self.filter.update(v, w, self.tau_v_applied, self.tau_w_applied)
-        self.tracking_error(v_d, w_d, v, w)
-        self.regressor(v_d, w_d, v_d_dot, w_d_dot, w)
-        self.identification_error()
-        self.cost()
+        self.filter.update(v, w, self.tau_v_applied, self.tau_w_applied)  # (29), (36): Y1, tau_bar_f
+        self.tracking_error(v_d, w_d, v, w)  # (18)-(21): e_v, int e_v, s
+        self.regressor(v_d, w_d, v_d_dot, w_d_dot, w)  # (22): Y2
+        self.identification_error()  # (38): e_Ij
+        self.cost()  # (55): J_j
         self.switched = False
         if self.countdown <= 0.0:  # an instant t = k T_min of the switching sequence
-            self.switching_rule()
+            self.switching_rule()  # (42)-(43)
         self.countdown -= 1.0  # steps to the next instant
-        self.torque()
-        self.update_law()
+        self.torque()  # (39): tau_bar
+        self.update_law()  # (37): theta_hat_j
 
     def tracking_error(self, v_d: float, w_d: float, v: float, w: float) -> None:
         r"""(18)-(21): the velocity error, its trapezoidal integral (decision D11) and the PI-filtered error s.
