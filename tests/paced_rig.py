@@ -12,6 +12,7 @@ controller's own.
 from __future__ import annotations
 
 import time
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,7 +55,7 @@ def simulate_realtime(
     n = round(T / h) + 1
     rig = LoopbackRig(sc)
     data = np.zeros((n, len(COLUMNS)))
-    row = [0.0] * len(COLUMNS)
+    row = array("d", bytes(8 * len(COLUMNS)))
     ncol = len(COLUMNS)
     rows = list(range(n))  # preallocated row indices
     it = iter(rows)
@@ -104,13 +105,12 @@ def simulate_realtime(
     if progress is not None:
         progress(1.0)
     last = written[0] + 1
-    bank = ctrl.bank
-    a = bank.active
+    th = ctrl.bank.models[ctrl.bank.active].theta_hat
     sim = SimResult(
         scenario=sc,
         data=data[:last],
-        switches=bank.switches,
-        theta_hat_final=(bank.th1[a], bank.th2[a], bank.th3[a]),
+        switches=ctrl.bank.switches,
+        theta_hat_final=(th[0], th[1], th[2]),
         final_status=ctrl.status,
         wall_time=wall,
     )

@@ -391,7 +391,7 @@ def _judge_early_stop(out: str, summary: Path) -> str:
 
     stop = re.search(r"run: safe stop: (\w+)", out)
     assert stop is not None, out
-    code = next(c for c, n in status.NAMES.items() if n == stop.group(1))
+    code = int(status.Status[stop.group(1).upper()])
     peer_gap = json.loads(summary.read_text())["max_gap"] if summary.exists() else 0.0
     return judge(
         limits("functional"),
