@@ -12,6 +12,7 @@ from hil.hil_run import run_lockstep
 from hil.scenario import load_scenario
 from tools.identify_profiles import true_theta
 from wmr_rt.cli.main import main
+from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY
 from wmr_rt.law.identify import identify_log
 
 
@@ -58,18 +59,28 @@ def test_truncated_log_identifies_from_what_is_intact(
 def test_a_damaged_chunk_is_skipped_and_said(
     ideal_log: tuple[Path, tuple[float, float, float]], tmp_path: Path
 ) -> None:
-    # Several places: where a chunk is lost decides how much of a filter transient a fit that ran on across the gap
-    # would take in (CI once hit a place where it was 0.1 % on m); the filter restarts after the gap, so none does.
+    # Several telemetry chunks, located by the mcap package's summary (a telemetry chunk is what identify reads):
+    # where a chunk is lost decides how much of a filter transient a fit that ran on across the gap would take in
+    # (CI once hit a place where it was 0.1 % on m); the filter restarts after the gap, so none does.
+    from mcap.reader import make_reader
+
     path, truth = ideal_log
     original = path.read_bytes()
+    with path.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    tel_id = next(c.id for c in summary.channels.values() if c.topic == TOPIC_TELEMETRY)
+    chunks = [ci for ci in summary.chunk_indexes if tel_id in ci.message_index_offsets]
+    assert len(chunks) > 10
     for i, frac in enumerate((0.2, 0.33, 0.5, 0.71)):
+        ci = chunks[int(len(chunks) * frac)]
         data = bytearray(original)
-        at = int(len(data) * frac)
-        data[at : at + 64] = bytes(64)  # inside a chunk: its CRC or decompression fails
+        at = ci.chunk_start_offset + ci.chunk_length // 2  # inside its compressed records
+        data[at : at + 64] = bytes(64)
         bad = tmp_path / f"damaged{i}.mcap"
         bad.write_bytes(bytes(data))
         r = identify_log(bad)
-        assert r.damaged_chunks or r.log_problem, frac
+        assert r.damaged_chunks, frac
         assert r.steps < 20_001, frac
         assert np.allclose(r.theta, truth, rtol=1e-3), (frac, r.theta)
 
