@@ -41,7 +41,7 @@ def test_wmr_rt_is_laid_out_by_unit() -> None:
     top = sorted(p.name for p in (ROOT / "wmr_rt").glob("*.py"))
     assert top == ["__init__.py", "errors.py", "session.py", "status.py"]
     units = sorted(p.parent.name for p in (ROOT / "wmr_rt").glob("*/__init__.py"))
-    assert units == ["cli", "config", "doctor", "drive", "flightlog", "law", "loop", "path"]
+    assert units == ["cli", "config", "doctor", "drive", "flightlog", "ident", "law", "loop", "path"]
 
 
 def _docstring_only(path: Path) -> bool:
@@ -78,6 +78,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("wmr_rt.law",),
     ("wmr_rt.drive",),
     ("wmr_rt.flightlog",),
+    ("wmr_rt.ident",),  # identification reads logs and runs the law's filter
     ("wmr_rt.loop",),
     ("wmr_rt.session",),
     ("wmr_rt.doctor",),

@@ -3,7 +3,7 @@
 For each robot configuration or scenario (default: the shipped ``excite`` example and the paper's figure-eight),
 the condition numbers of the filtered regressor that a robot tracking its ``[trajectory]`` perfectly would give
 over ``--duration`` seconds with its own alpha and period
-(:func:`wmr_rt.flightlog.reader.identify.reference_condition`): columns
+(:func:`wmr_rt.ident.identify.reference_condition`): columns
 equilibrated (as ``wmr-rt identify`` reports it) and Y1 diag(theta_true) (how evenly the parameters share the
 torque), with the path's area, speed and acceleration peaks.
 """
@@ -16,7 +16,7 @@ import sys
 from hil.scenario import load_scenario
 from wmr_rt.config.controller import ExciteConfig
 from wmr_rt.config.trajectory import make_trajectory
-from wmr_rt.flightlog.reader.identify import reference_condition
+from wmr_rt.ident.identify import reference_condition
 
 
 def figure(name: str, duration: float) -> tuple[tuple[float, float], str]:
