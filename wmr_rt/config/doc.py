@@ -50,6 +50,9 @@ Checked together (`RobotConfig.validate`):
 
 
 def _type_name(tp: Any) -> str:
+    args = typing.get_args(tp)
+    if type(None) in args and len(args) == 2:  # ``float | None``: an optional key (its "|" would split the row)
+        return _type_name(next(a for a in args if a is not type(None)))
     if tp is float:
         return "number"
     if tp is int:
@@ -67,6 +70,8 @@ def _type_name(tp: Any) -> str:
 def _default(f: dataclasses.Field[Any]) -> str:
     if f.default is not dataclasses.MISSING:
         v = f.default
+        if v is None:
+            return "(unset)"
         if isinstance(v, str):
             return f'"{v}"'
         if isinstance(v, bool):
