@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from types import MappingProxyType
 
 from firmware_model.motor import MotorConfig
@@ -358,12 +358,54 @@ def add_profile_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+#: Variants registered by :func:`variant` (tests and tools only: a profile with some of its truth changed).
+_VARIANTS: dict[str, HardwareProfile] = {}
+
+
+def variant(
+    base: str,
+    name: str,
+    plant: Mapping[str, float | None] | None = None,
+    motor: Mapping[str, object] | None = None,
+    **changes: object,
+) -> HardwareProfile:
+    """Register and return the profile ``base`` with some of its truth changed, under ``name`` (which
+    :func:`get_profile` then finds: a scenario runs it with ``dataclasses.replace(sc, profile=name)``).
+
+    ``plant``: PlantRealism fields to set (None removes one: its default, i.e. off); ``motor``: MotorConfig fields;
+    ``changes``: HardwareProfile fields (``gear_efficiency``, ``encoder``, ``saved``, ``bus``, ...). For ablation
+    studies (tools/identify_profiles.py --ablate): the variant is nobody's hardware, and is not in :data:`PROFILES`
+    (nor in the documentation's table). Registering a name again replaces the variant; a built-in name is refused.
+    """
+    if name in PROFILES:
+        raise ConfigError(f"variant {name!r}: a built-in profile's name")
+    prof = get_profile(base, "variant base")
+    new_plant = dict(prof.plant)
+    for key, value in (plant or {}).items():
+        if value is None:
+            new_plant.pop(key, None)
+        else:
+            new_plant[key] = value
+    fields_changed: dict[str, object] = dict(changes)
+    if motor:
+        if prof.motor is None:
+            raise ConfigError(f"variant {name!r}: profile {base!r} has no motor model to change")
+        fields_changed["motor"] = replace(prof.motor, **motor)  # type: ignore[arg-type]
+    out = replace(prof, name=name, plant=MappingProxyType(new_plant), **fields_changed)  # type: ignore[arg-type]
+    _VARIANTS[name] = out
+    return out
+
+
 def get_profile(name: str, where: str = "profile") -> HardwareProfile:
-    """The profile called ``name``; a :class:`~wmr_rt.config.loader.ConfigError` naming ``where`` and the choices."""
+    """The profile called ``name`` (or a registered :func:`variant`); a :class:`~wmr_rt.config.loader.ConfigError`
+    naming ``where`` and the choices."""
     try:
         return PROFILES[name]
     except (KeyError, TypeError):
-        raise ConfigError(f"{where}: no such hardware profile {name!r} (one of: {', '.join(PROFILES)})") from None
+        pass
+    if isinstance(name, str) and name in _VARIANTS:
+        return _VARIANTS[name]
+    raise ConfigError(f"{where}: no such hardware profile {name!r} (one of: {', '.join(PROFILES)})") from None
 
 
 if __name__ == "__main__":  # python -m hil.profiles: the table of docs/hardware-profiles.md

@@ -216,3 +216,34 @@ def test_friction_terms_on_a_frictionless_robot_fit_zero_and_leave_theta(
     assert "f_c,L" in out and "N m s/rad" in out
     assert main(["identify", str(path), "--friction", "--coulomb-width", "0"]) == 2
     assert "coulomb_width" in capsys.readouterr().err
+
+
+# --- the hardware profiles (issue 28): an identification run's log on each ------------------------------------
+
+
+def test_variant_registers_a_changed_profile_for_a_run() -> None:
+    from hil.profiles import HOVERBOARD, get_profile, variant
+    from wmr_rt.config.loader import ConfigError
+
+    v = variant("hoverboard", "hoverboard~test", plant={"scrub_torque": None}, motor={"cogging_torque": 0.0})
+    assert get_profile("hoverboard~test") is v
+    assert "scrub_torque" not in v.plant and v.plant["mu"] == HOVERBOARD.plant["mu"]
+    assert v.motor is not None and v.motor.cogging_torque == 0.0
+    assert HOVERBOARD.plant["scrub_torque"] == 0.8  # the built-in profile is untouched
+    with pytest.raises(ConfigError, match="built-in"):
+        variant("geared", "hoverboard")
+    with pytest.raises(ConfigError, match="no such hardware profile"):
+        get_profile("hoverboard~nothing")
+
+
+def test_torque_scale_and_controller_theta() -> None:
+    from hil.profiles import get_profile
+    from tools.identify_profiles import controller_theta, plant_friction, torque_scale
+
+    assert torque_scale(get_profile("ideal")) == 1.0
+    assert torque_scale(get_profile("hoverboard")) == pytest.approx(1.10)  # Kt_true / Kt_cfg
+    assert torque_scale(get_profile("geared")) == pytest.approx(1.05 * 0.9)  # and the gearbox's efficiency
+    sc = load_scenario("geared-excite")
+    assert np.allclose(np.array(controller_theta(sc)) * 1.05 * 0.9, true_theta(sc))
+    fr = plant_friction(sc)
+    assert fr["f_v"] == pytest.approx(0.02 / 0.945) and fr["scrub"] == pytest.approx(1.0 / 0.945)

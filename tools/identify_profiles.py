@@ -1,20 +1,29 @@
-"""Identification error per hardware profile and parameter: each profile's scenario in lockstep with a flight log,
-then ``wmr-rt identify`` on the log against the true theta (the effective theta where the wheels spin: m_eff, I_eff).
+"""Identification error per hardware profile and parameter: each profile's identification run (``*-excite``) in
+lockstep with a flight log, then ``wmr-rt identify`` on the log against the truth the log can reveal
+(:func:`controller_theta`, :func:`plant_friction`).
 
-    python -m tools.identify_profiles [--duration 30] [--out out/identify]
+    python -m tools.identify_profiles [--duration 60] [--friction] [--out out/identify]
+    python -m tools.identify_profiles --ablate --profiles hoverboard [--duration 40]
+
+``--ablate``: the profile's run again with one effect of the plant or the drive turned off at a time
+(:func:`ablations`, a :func:`hil.profiles.variant` each), and the fit's error per effect: what biases it.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from hil.hil_run import run_lockstep
-from hil.plant_real import PlantRealism, effective_theta
-from hil.profiles import get_profile
+from hil.plant_real import GRAVITY, PlantRealism, effective_theta
+from hil.profiles import EncoderConfig, HardwareProfile, get_profile, variant
 from hil.scenario import Scenario, load_scenario
-from wmr_rt.law.identify import PARAMS, identify_log
+from wmr_rt.law.identify import identify_log
 
 #: Each profile's scenario (its own robot, its own truth).
 SCENARIOS = {"ideal": "paper-multi", "hoverboard": "hoverboard", "geared": "geared"}
@@ -28,40 +37,199 @@ def true_theta(sc: Scenario) -> tuple[float, float, float]:
     return effective_theta(sc.theta_true, sc.robot.r, sc.robot.b, PlantRealism(**prof.plant))
 
 
-def run_profile(profile: str, duration: float, out: Path, scenario: str | None = None) -> dict[str, object]:
-    """One profile: run, identify, compare."""
-    sc = load_scenario(scenario or SCENARIOS[profile])
+def torque_scale(prof: HardwareProfile) -> float:
+    """k: the wheel torque the plant receives per unit of wheel torque the controller commands (and logs).
+
+    The drive converts the commanded motor torque to current with the *configured* torque constant Kt_cfg
+    (iq = tau / Kt_cfg, motor.py) and the motor answers with its true one, so the rotor torque is
+    (Kt_true / Kt_cfg) tau; the gearbox passes ``gear_efficiency`` of it to the wheel (the emulator's
+    ratio * efficiency, in either direction). Below the limits, applied = k * commanded, and no log can tell k from
+    a scale of theta: k M theta_dot = ... has the same solutions as M (theta / k) ... So the identifiable truth is
+    theta / k (:func:`controller_theta`), in the controller's own torque units: exactly what its law needs."""
+    if prof.motor is None:
+        return 1.0
+    return prof.motor.torque_constant_true / prof.motor.torque_constant * prof.gear_efficiency
+
+
+def controller_theta(sc: Scenario) -> tuple[float, float, float]:
+    """The theta a flight log can reveal: :func:`true_theta` (wheel spin included) in the controller's torque units,
+    divided by :func:`torque_scale`."""
+    k = torque_scale(get_profile(sc.profile))
+    m, inertia, mcd = true_theta(sc)
+    return (m / k, inertia / k, mcd / k)
+
+
+def plant_friction(sc: Scenario) -> dict[str, float]:
+    """The plant's friction as the identification model's terms, in the controller's torque units (/ k).
+
+    Per wheel, f_v = c (the axle's viscous) and the Coulomb-like sum of what opposes a wheel rolling forward at a
+    steady speed: the axle's T_C, the tyre's rolling resistance r C_rr N_w (N_w = (1 - zeta) m g / 2) and half the
+    caster's rolling drag r C_rr,c N_c / 2 (the caster rolls along the body's velocity: on a path driven forward
+    its drag is a force ~ C_rr,c N_c against v, which the two wheels' Coulomb terms carry in the tau_v row; its
+    lateral part is in ``caster`` below). ``scrub``: T_s, the caster's scrub torque against turning (the identify
+    model's ``scrub`` column). Masses from the rigid body (the loads do not depend on the wheels' spin)."""
+    prof = get_profile(sc.profile)
+    re = PlantRealism(**prof.plant)
+    k = torque_scale(prof)
+    theta = sc.theta_true
+    zeta = re.caster_load_share(theta)
+    weight = theta[0] * GRAVITY
+    n_c = zeta * weight
+    n_w = 0.5 * (weight - n_c)
+    r = sc.robot.r
+    coulomb = re.coulomb_torque + r * re.rolling_resistance * n_w + 0.5 * r * re.caster_rolling_resistance * n_c
+    return {
+        "f_v": re.viscous / k,
+        "f_c": coulomb / k,
+        "scrub": re.scrub_torque / k,
+        "caster_drag": re.caster_rolling_resistance * n_c / k,  # [N]
+        "caster_x": re.caster_x,
+    }
+
+
+def truth_vector(sc: Scenario, params: list[str]) -> list[float]:
+    """The truth of each identified parameter by name (:data:`wmr_rt.law.identify.PARAMS` and the friction ones)."""
+    th = controller_theta(sc)
+    fr = plant_friction(sc)
+    named = {
+        "m": th[0],
+        "I": th[1],
+        "m_c d": th[2],
+        "f_v,R": fr["f_v"],
+        "f_v,L": fr["f_v"],
+        "f_c,R": fr["f_c"],
+        "f_c,L": fr["f_c"],
+        "T_s": fr["scrub"],
+    }
+    return [named.get(p, math.nan) for p in params]
+
+
+def ablations(profile: str) -> dict[str, dict[str, Any]]:
+    """One effect off at a time: label -> :func:`hil.profiles.variant`'s arguments (``plant``, ``motor``, profile
+    fields). ``all off`` removes every one of them at once (the plant and drive as ideal as the profile allows)."""
+    prof = get_profile(profile)
+    if prof.motor is None:
+        return {}
+    plant = prof.plant
+    out: dict[str, dict[str, Any]] = {"baseline": {}}
+    for key in ("coulomb_torque", "viscous", "rolling_resistance", "caster_rolling_resistance", "scrub_torque"):
+        if plant.get(key):
+            out[key] = {"plant": {key: None}}
+    if plant.get("mu"):
+        out["slip (mu)"] = {"plant": {"mu": None}}
+    if plant.get("backlash"):
+        out["backlash"] = {"plant": {"backlash": None, "J_motor": None}}
+    m = prof.motor
+    out["Kt_true = Kt_cfg"] = {"motor": {"torque_constant_true": m.torque_constant}}
+    if prof.gear_efficiency != 1.0:
+        out["gear efficiency 1"] = {"gear_efficiency": 1.0}
+    out["current lag (bandwidth 1e6)"] = {"motor": {"current_control_bandwidth": 1e6}}
+    out["voltage limit (vbus 1e4)"] = {"motor": {"vbus_voltage": 1e4}}
+    if m.cogging_torque:
+        out["cogging"] = {"motor": {"cogging_torque": 0.0}}
+    out["torque-mode vel limit"] = {"motor": {"enable_torque_mode_vel_limit": False}}
+    if prof.encoder is not None:
+        # The PLL's kp dt = 2 bandwidth / drive_rate must stay < 1: an exact-ish optical encoder at a quarter of it.
+        out["encoder: optical 65536, PLL rate/4"] = {
+            "encoder": EncoderConfig(kind="optical", cpr=65536, bandwidth=prof.drive_rate / 4.0)
+        }
+    off_plant: dict[str, float | None] = {k: None for k in plant if k not in ("J_w",)}
+    out["all off (J_w kept)"] = {
+        "plant": off_plant,
+        "motor": {
+            "torque_constant_true": m.torque_constant,
+            "current_control_bandwidth": 1e6,
+            "vbus_voltage": 1e4,
+            "cogging_torque": 0.0,
+            "enable_torque_mode_vel_limit": False,
+        },
+        "gear_efficiency": 1.0,
+        **(
+            {"encoder": EncoderConfig(kind="optical", cpr=65536, bandwidth=prof.drive_rate / 4.0)}
+            if prof.encoder is not None
+            else {}
+        ),
+    }
+    return out
+
+
+def identify_against_truth(log: Path, sc: Scenario, friction: bool, scrub: bool = False) -> dict[str, Any]:
+    """``identify_log`` on ``log`` (from 2 s on: the start from rest), with its error against the truth."""
+    kwargs: dict[str, Any] = {"friction": friction, "t_start": 2.0}
+    if scrub:
+        kwargs["scrub"] = True
+    r = identify_log(log, **kwargs)
+    truth = truth_vector(sc, r.params)
+    err = [(th - tr) / tr if tr else math.nan for th, tr in zip(r.theta, truth, strict=True)]
+    return {"scenario": sc.name, "profile": sc.profile, "truth": truth, "identified": r.to_json(), "rel_error": err}
+
+
+def run_one(
+    profile: str, duration: float, out: Path, scenario: str, label: str = "", changes: dict[str, Any] | None = None,
+    friction: bool = False, scrub: bool = False,
+) -> dict[str, Any]:  # fmt: skip
+    """One run: ``scenario`` on ``profile`` (or on a variant of it with ``changes``), identified against its truth."""
+    sc = load_scenario(scenario)
+    name = profile
+    if changes is not None:
+        name = f"{profile}~{label}"
+        variant(profile, name, **changes)
+        sc = replace(sc, profile=name)
     out.mkdir(parents=True, exist_ok=True)
-    log = out / f"{profile}.mcap"
+    log = out / f"{''.join(c if c.isalnum() else '_' for c in name)}.mcap"
     run_lockstep(sc, duration=duration, log_path=log)
-    r = identify_log(log)
-    truth = true_theta(sc)
-    err = [(th - tr) / tr for th, tr in zip(r.theta, truth, strict=True)]
-    return {"profile": profile, "scenario": sc.name, "truth": truth, "identified": r.to_json(), "rel_error": err}
+    res = identify_against_truth(log, sc, friction, scrub)
+    res["label"] = label or profile
+    return res
+
+
+def print_table(results: list[dict[str, Any]]) -> None:
+    """profile x parameter: true, identified, stderr, error %, error / stderr."""
+    print(f"{'run':<34}{'param':<7}{'true':>10}{'identified':>12}{'stderr':>10}{'error %':>9}{'err/se':>8}")
+    for res in results:
+        ident = res["identified"]
+        for i, p in enumerate(ident["params"]):
+            tr = res["truth"][i]
+            th, se = ident["theta"][i], ident["stderr"][i]
+            e = res["rel_error"][i]
+            z = (th - tr) / se if se > 0 else math.inf
+            print(f"{res['label']:<34}{p:<7}{tr:>10.4g}{th:>12.4g}{se:>10.2g}{100 * e:>9.1f}{z:>8.1f}")
+        print(
+            f"{'':<34}usable {100 * ident['usable_fraction']:.1f} %, excluded "
+            f"{ {k: v for k, v in ident['excluded'].items() if v} }, cond {ident['condition']:.3g}, "
+            f"poor {ident['poor']}, unphysical {ident['unphysical']}"
+        )
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--duration", type=float, default=30.0)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--out", default="out/identify")
     ap.add_argument("--profiles", default="ideal,hoverboard,geared")
-    ap.add_argument("--excite", action="store_true", help="each profile's identification run (*-excite scenarios)")
+    ap.add_argument("--nominal", action="store_true", help="each profile's nominal scenario, not its *-excite run")
+    ap.add_argument("--friction", action="store_true", help="identify with the per-wheel friction terms")
+    ap.add_argument("--scrub", action="store_true", help="and the caster's scrub torque (with --friction)")
+    ap.add_argument("--ablate", action="store_true", help="one effect off at a time (tools only: hil.profiles.variant)")
+    ap.add_argument("--only", default="", help="with --ablate: the labels to run (comma-separated substrings)")
+    ap.add_argument("--jobs", type=int, default=1, help="runs at once (processes)")
     args = ap.parse_args()
-    names = EXCITE if args.excite else SCENARIOS
-    results = [run_profile(p, args.duration, Path(args.out), names[p]) for p in args.profiles.split(",")]
-    print(f"{'profile':<11}{'param':<7}{'true':>10}{'identified':>12}{'stderr':>10}{'error %':>9}{'err/se':>8}")
-    for res in results:
-        ident = res["identified"]
-        assert isinstance(ident, dict)
-        for i, p in enumerate(PARAMS):
-            tr = res["truth"][i]  # type: ignore[index]
-            th, se = ident["theta"][i], ident["stderr"][i]
-            e = res["rel_error"][i]  # type: ignore[index]
-            print(f"{res['profile']:<11}{p:<7}{tr:>10.4g}{th:>12.4g}{se:>10.2g}{100 * e:>9.2f}{(th - tr) / se:>8.1f}")
-        print(
-            f"{'':<11}usable {100 * ident['usable_fraction']:.1f} %, excluded {ident['excluded']}, "
-            f"cond {ident['condition']:.3g}, poor {ident['poor']}"
-        )
+    names = SCENARIOS if args.nominal else EXCITE
+    jobs: list[tuple[Any, ...]] = []
+    for p in args.profiles.split(","):
+        if args.ablate:
+            for label, changes in ablations(p).items():
+                if args.only and not any(s in label for s in args.only.split(",")):
+                    continue
+                jobs.append((p, args.duration, Path(args.out), names[p], label, changes, args.friction, args.scrub))
+        else:
+            jobs.append((p, args.duration, Path(args.out), names[p], "", None, args.friction, args.scrub))
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            results = list(pool.map(run_one, *zip(*jobs, strict=True)))
+    else:
+        results = [run_one(*j) for j in jobs]
+    print_table(results)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
     Path(args.out, "results.json").write_text(json.dumps(results, indent=1, default=str))
 
 

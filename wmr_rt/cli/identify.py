@@ -9,7 +9,7 @@ import sys
 from typing import Any
 
 from wmr_rt.flightlog.reader import LogError
-from wmr_rt.law.identify import COULOMB_WIDTH, Identification, identify_log
+from wmr_rt.law.identify import COULOMB_WIDTH, SCRUB_WIDTH, Identification, identify_log
 
 
 def register(subparsers: Any) -> None:
@@ -39,6 +39,17 @@ def register(subparsers: Any) -> None:
         type=float,
         default=COULOMB_WIDTH,
         help=f"the Coulomb term's tanh width [rad/s of the wheel] (default {COULOMB_WIDTH:g})",
+    )
+    p.add_argument(
+        "--scrub",
+        action="store_true",
+        help="the chassis' scrub torque against turning too, T_s tanh(omega / w_s) (theta gains T_s; decision D80)",
+    )
+    p.add_argument(
+        "--scrub-width",
+        type=float,
+        default=SCRUB_WIDTH,
+        help=f"the scrub term's tanh width [rad/s of the turning rate] (default {SCRUB_WIDTH:g})",
     )
     p.set_defaults(func=run)
 
@@ -84,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
             t_end=args.to_t,
             friction=args.friction,
             coulomb_width=args.coulomb_width,
+            scrub=args.scrub,
+            scrub_width=args.scrub_width,
         )
     except (LogError, OSError, ValueError) as exc:
         print(f"wmr-rt identify: {exc}", file=sys.stderr)

@@ -25,6 +25,17 @@ filtered as the measured signals are: the tau_v row gains [q'_R, q'_L, s_R, s_L]
 [q'_R, -q'_L, s_R, -s_L]_f / r (s_i = tanh(q'_i / w), w = ``coulomb_width`` rad/s). theta is then
 [m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L].
 
+With ``scrub=True`` (``--scrub``; a further extension, decision D80) the chassis carries a scrub torque against
+turning, the caster's swivel and the tyres' contact patches dragged round the vertical axis,
+
+    tau_s = T_s tanh(omega / w_s),   w_s = ``scrub_width`` rad/s,
+
+in the tau_omega row only: its / b row gains the column tanh(omega / w_s)_f / b and theta the last entry T_s [N m].
+Without it a robot driven forward (v > 0) turning both ways sees T_s sgn(omega) ~ T_s sgn(omega v): the fit pins it
+on the Coriolis column -(omega v)_f and m_c d takes it (on the hardware profiles, several times m_c d itself).
+A caster's rolling drag (a force ~ C_rr,c N_c against v when driven forward) is carried by the wheels' Coulomb
+terms in the tau_v row: f_c,R + f_c,L then hold it too.
+
 Memory is flat in the file's size: the log is read chunk by chunk (:meth:`LogFile.batches`), and the rows are
 compressed as they come (the triangular factor R of [A | b] by QR, 4x4) and per block of ``block`` seconds the normal
 equations (12 numbers) for the standard errors. ``numpy.linalg.lstsq`` solves R theta = Q^T b at the end.
@@ -58,6 +69,11 @@ UNITS = ("kg", "kg m^2", "kg m")
 #: With the friction terms (``friction=True``): per-wheel viscous [N m s/rad] and Coulomb [N m] coefficients.
 FRICTION_PARAMS = ("f_v,R", "f_v,L", "f_c,R", "f_c,L")
 FRICTION_UNITS = ("N m s/rad", "N m s/rad", "N m", "N m")
+#: With the scrub term (``scrub=True``): the chassis' scrub torque against turning [N m].
+SCRUB_PARAMS = ("T_s",)
+SCRUB_UNITS = ("N m",)
+#: The scrub term's tanh width w_s [rad/s of the body's turning rate] (a modelling choice, D80).
+SCRUB_WIDTH = 0.05
 #: The Coulomb term's tanh width w [rad/s of the wheel] (a modelling choice, D80): below it the term is linear.
 COULOMB_WIDTH = 0.5
 #: A friction coefficient this close to zero [N m or N m s/rad] is zero, whatever its sign (far below any motor's).
@@ -74,6 +90,7 @@ ADVICE = {
     "f_v,L": "drive at several speeds",
     "f_c,R": "drive both ways, slow and fast",
     "f_c,L": "drive both ways, slow and fast",
+    "T_s": "turn both ways",
 }
 
 
@@ -211,25 +228,49 @@ class _Accumulator:
 
 
 class _FrictionFilter:
-    """The friction basis [q'_R, q'_L, tanh(q'_R / w), tanh(q'_L / w)] through alpha/(s + alpha), discretised as the
-    law's filter treats measured signals (first-order hold, :class:`IdentificationFilter`'s weights), and the rows'
-    friction columns (the module's docstring)."""
+    """The friction basis through alpha/(s + alpha), discretised as the law's filter treats measured signals
+    (first-order hold, :class:`IdentificationFilter`'s weights), and the rows' friction columns (the module's
+    docstring): with ``wheels``, [q'_R, q'_L, tanh(q'_R / w), tanh(q'_L / w)]; with ``scrub_width``, then
+    tanh(omega / w_s)."""
 
-    def __init__(self, f: IdentificationFilter, r: float, b: float, width: float) -> None:
+    def __init__(
+        self,
+        f: IdentificationFilter,
+        r: float,
+        b: float,
+        width: float,
+        wheels: bool = True,
+        scrub_width: float | None = None,
+    ) -> None:
         self.f = f
         self.r = r
         self.b = b
         self.inv_w = 1.0 / width
-        self.x_f = [0.0] * 4
-        self.x_prev = [0.0] * 4
+        self.wheels = wheels
+        self.scrub = scrub_width is not None
+        self.inv_ws = 1.0 / scrub_width if scrub_width is not None else 0.0
+        #: the number of columns it adds
+        self.n = (4 if wheels else 0) + (1 if self.scrub else 0)
+        self.x = [0.0] * self.n
+        self.x_f = [0.0] * self.n
+        self.x_prev = [0.0] * self.n
 
     def update(self, v: float, w: float, started: bool) -> None:
         """Advance with the measured v, omega (``started``: the law's filter ran before this step)."""
-        qr = (v + self.b * w) / self.r
-        ql = (v - self.b * w) / self.r
-        x = (qr, ql, math.tanh(qr * self.inv_w), math.tanh(ql * self.inv_w))
+        x = self.x
+        j = 0
+        if self.wheels:
+            qr = (v + self.b * w) / self.r
+            ql = (v - self.b * w) / self.r
+            x[0] = qr
+            x[1] = ql
+            x[2] = math.tanh(qr * self.inv_w)
+            x[3] = math.tanh(ql * self.inv_w)
+            j = 4
+        if self.scrub:
+            x[j] = math.tanh(w * self.inv_ws)
         f = self.f
-        for j in range(4):
+        for j in range(self.n):
             self.x_f[j] = f.beta * self.x_f[j] + f.c_prev * self.x_prev[j] + f.c_now * x[j] if started else 0.0
             self.x_prev[j] = x[j]
 
@@ -237,14 +278,51 @@ class _FrictionFilter:
         """The friction columns of rows k (tau_v) and k + 1 (tau_omega / b), from column 3 on."""
         inv_r = 1.0 / self.r
         xf = self.x_f
-        out[k, 3] = xf[0] * inv_r
-        out[k, 4] = xf[1] * inv_r
-        out[k, 5] = xf[2] * inv_r
-        out[k, 6] = xf[3] * inv_r
-        out[k + 1, 3] = xf[0] * inv_r
-        out[k + 1, 4] = -xf[1] * inv_r
-        out[k + 1, 5] = xf[2] * inv_r
-        out[k + 1, 6] = -xf[3] * inv_r
+        c = 3
+        if self.wheels:
+            out[k, 3] = xf[0] * inv_r
+            out[k, 4] = xf[1] * inv_r
+            out[k, 5] = xf[2] * inv_r
+            out[k, 6] = xf[3] * inv_r
+            out[k + 1, 3] = xf[0] * inv_r
+            out[k + 1, 4] = -xf[1] * inv_r
+            out[k + 1, 5] = xf[2] * inv_r
+            out[k + 1, 6] = -xf[3] * inv_r
+            c = 7
+        if self.scrub:
+            out[k, c] = 0.0
+            out[k + 1, c] = xf[c - 3] / self.b
+
+
+class _RowLowpass:
+    """The rows' low-pass: ``order`` first-order stages wc/(s + wc) over each column of the rows [Y | tau_bar_f],
+    the same on every column and on the torque (so an exact row stays exact), discretised as z += g (x - z),
+    g = 1 - exp(-wc h); the state starts at zero with each stretch, as the law's filter does."""
+
+    def __init__(self, wc: float, h: float, order: int, cols: int) -> None:
+        self.g = 1.0 - math.exp(-wc * h)
+        self.order = order
+        self.z = [[0.0] * (2 * cols) for _ in range(order)]
+        self.cols = cols
+
+    def reset(self) -> None:
+        for z in self.z:
+            for j in range(len(z)):
+                z[j] = 0.0
+
+    def apply(self, out: np.ndarray, k: int) -> None:
+        """Filter rows k and k + 1 in place."""
+        g = self.g
+        cols = self.cols
+        row0 = out[k].tolist()
+        row1 = out[k + 1].tolist()
+        x = row0 + row1
+        for z in self.z:
+            for j in range(2 * cols):
+                z[j] += g * (x[j] - z[j])
+            x = z
+        out[k, :] = x[:cols]
+        out[k + 1, :] = x[cols:]
 
 
 def _rows(
@@ -255,14 +333,16 @@ def _rows(
     prev: list[float],
     inv_b: float,
     fric: _FrictionFilter | None = None,
+    lowpass: _RowLowpass | None = None,
 ) -> np.ndarray:
     """The filter run over a batch's steps (v, omega, tau_v, tau_omega columns of ``tel``); the rows of the usable
     steps, two per step ([y11, 0, y13 | tau_v_f], [0, y22, y23 | tau_w_f] / b). A step with ``restart`` set follows a
     gap in time (steps missing from the file, a damaged chunk): the filter starts again there, as after an excluded
     step. ``prev`` carries the torque applied over the last period and whether the filter runs, across batches.
-    With ``fric``, its four friction columns sit between Y1's and the torque's: rows [Y1 | friction | tau_bar_f]."""
+    With ``fric``, its friction columns sit between Y1's and the torque's: rows [Y1 | friction | tau_bar_f]; with
+    ``lowpass``, the rows pass through it."""
     n = tel.shape[0]
-    last = 3 if fric is None else 7  # the torque's column
+    last = 3 if fric is None else 3 + fric.n  # the torque's column
     out = np.empty((2 * n, last + 1))
     k = 0
     update = f.update
@@ -298,7 +378,11 @@ def _rows(
             out[k + 1, last] = f.tau_w_f * inv_b
             if fric is not None:
                 fric.write(out, k)
+            if lowpass is not None:
+                lowpass.apply(out, k)
             k += 2
+        elif lowpass is not None:
+            lowpass.reset()
         running = 1.0
         tv_prev = tv_col[i]
         tw_prev = tw_col[i]
@@ -330,19 +414,41 @@ def identify_log(
     poor_rel: float = 0.2,
     friction: bool = False,
     coulomb_width: float = COULOMB_WIDTH,
+    scrub: bool = False,
+    scrub_width: float = SCRUB_WIDTH,
+    lowpass: float = 0.0,
+    lowpass_order: int = 2,
+    min_wheel_speed: float = 0.0,
 ) -> Identification:
     """Identify theta from the flight log at ``path`` (the steps with ``t_start <= t < t_end``); see the module.
-    ``friction``: the per-wheel friction terms too (needs r and b from the log's configuration)."""
-    if not coulomb_width > 0.0:
-        raise ValueError(f"coulomb_width: must be > 0 rad/s, got {coulomb_width!r}")
+    ``friction``: the per-wheel friction terms too; ``scrub``: the chassis' scrub torque T_s (both need r and b
+    from the log's configuration)."""
+    if not (coulomb_width > 0.0 and math.isfinite(coulomb_width)):
+        raise ValueError(f"coulomb_width: must be finite and > 0 rad/s, got {coulomb_width!r}")
+    if not (scrub_width > 0.0 and math.isfinite(scrub_width)):
+        raise ValueError(f"scrub_width: must be finite and > 0 rad/s, got {scrub_width!r}")
+    if not (lowpass >= 0.0 and math.isfinite(lowpass)):
+        raise ValueError(f"lowpass: must be finite and >= 0 rad/s (0: none), got {lowpass!r}")
+    if not (min_wheel_speed >= 0.0 and math.isfinite(min_wheel_speed)):
+        raise ValueError(f"min_wheel_speed: must be finite and >= 0 rad/s (0: none), got {min_wheel_speed!r}")
+    if not (isinstance(lowpass_order, int) and lowpass_order >= 1):
+        raise ValueError(f"lowpass_order: must be an integer >= 1, got {lowpass_order!r}")
     with LogFile(path) as log:
         # An unfinished file's metadata is met as it is walked: the settings are read at the first telemetry.
         s = law_settings(log.metadata, alpha, period)
         inv_b = 1.0
         f: IdentificationFilter | None = None
         fric: _FrictionFilter | None = None
-        acc = _Accumulator(7 if friction else 3)
-        excluded = {"status": 0, "stale_feedback": 0, "saturation": 0, "outside_window": 0, "nonfinite": 0}
+        lp: _RowLowpass | None = None
+        acc = _Accumulator(3 + (4 if friction else 0) + (1 if scrub else 0))
+        excluded = {
+            "status": 0,
+            "stale_feedback": 0,
+            "saturation": 0,
+            "low_wheel_speed": 0,
+            "outside_window": 0,
+            "nonfinite": 0,
+        }
         steps = 0
         usable_n = 0
         prev = [0.0, 0.0, 0.0]
@@ -361,13 +467,15 @@ def identify_log(
                     h = float(np.median(dt)) if dt.size else 1e-3
                     s.period = h
                 f = IdentificationFilter(s.alpha, h)
-                if friction:
+                if friction or scrub:
                     if s.r is None or s.b is None:
                         raise LogError(
                             f"{path}: friction terms need the wheel radius r and half-track b, and the log's"
                             " configuration has no [robot] table"
                         )
-                    fric = _FrictionFilter(f, s.r, s.b, coulomb_width)
+                    fric = _FrictionFilter(f, s.r, s.b, coulomb_width, friction, scrub_width if scrub else None)
+                if lowpass > 0.0:
+                    lp = _RowLowpass(lowpass, h, lowpass_order, acc.p + 1)
             steps += t.size
             ok = np.ones(t.size, bool)
             bad_status = tel[:, 7] != st.OK
@@ -385,6 +493,12 @@ def identify_log(
                 sat = ok & ((np.abs(t_r - tel[:, 5]) > tol) | (np.abs(t_l - tel[:, 6]) > tol))
                 excluded["saturation"] += int(sat.sum())
                 ok &= ~sat
+            if min_wheel_speed > 0.0 and s.r is not None and s.b is not None:
+                q_r = np.abs(tel[:, 1] + s.b * tel[:, 2])
+                q_l = np.abs(tel[:, 1] - s.b * tel[:, 2])
+                slow = ok & (np.fmin(q_r, q_l) < min_wheel_speed * s.r)
+                excluded["low_wheel_speed"] += int(slow.sum())
+                ok &= ~slow
             fin = np.isfinite(tel[:, 1:5]).all(axis=1)
             excluded["nonfinite"] += int((ok & ~fin).sum())
             ok &= fin
@@ -397,7 +511,7 @@ def identify_log(
                 t_hi = max(t_hi, float(t[ok][-1]))
             restart = np.diff(t, prepend=t_last if math.isfinite(t_last) else t[0]) > 1.5 * s.period
             t_last = float(t[-1])
-            rows = _rows(f, tel[:, 1:5], ok, restart, prev, inv_b, fric)
+            rows = _rows(f, tel[:, 1:5], ok, restart, prev, inv_b, fric, lp)
             # Blocks of ``block`` seconds of steps for the sandwich (a chunk holds about a second).
             if not math.isfinite(block_start):
                 block_start = float(t[0])
@@ -409,7 +523,11 @@ def identify_log(
         if pending:
             acc.add(np.vstack(pending))
         check_readable(log, log.summary_counts() or {TOPIC_TELEMETRY: steps})
-        return _solve(acc, log, s, steps, usable_n, excluded, (t_lo, t_hi), poor_rel, str(path), coulomb_width)
+        widths = (coulomb_width if friction else None, scrub_width if scrub else None)
+        res = _solve(acc, log, s, steps, usable_n, excluded, (t_lo, t_hi), poor_rel, str(path), widths)
+        res.settings["lowpass"] = lowpass
+        res.settings["lowpass_order"] = lowpass_order if lowpass > 0.0 else None
+        return res
 
 
 def _solve(
@@ -422,11 +540,15 @@ def _solve(
     t_range: tuple[float, float],
     poor_rel: float,
     path: str,
-    coulomb_width: float,
+    widths: tuple[float | None, float | None],
 ) -> Identification:
     p = acc.p
-    params = list(PARAMS) + (list(FRICTION_PARAMS) if p > 3 else [])
-    units = list(UNITS) + (list(FRICTION_UNITS) if p > 3 else [])
+    coulomb_width, scrub_width = widths
+    params = list(PARAMS) + (list(FRICTION_PARAMS) if coulomb_width is not None else [])
+    units = list(UNITS) + (list(FRICTION_UNITS) if coulomb_width is not None else [])
+    if scrub_width is not None:
+        params += SCRUB_PARAMS
+        units += SCRUB_UNITS
     nan_p = [math.nan] * p
     if s.kind == "velocity":
         source = "the drives' reported torques (Get_Torques Torque_Target, kind = velocity)"
@@ -445,8 +567,10 @@ def _solve(
             "b": s.b,
             "kind": s.kind,
             "from": s.source,
-            "friction": p > 3,
-            "coulomb_width": coulomb_width if p > 3 else None,
+            "friction": coulomb_width is not None,
+            "coulomb_width": coulomb_width,
+            "scrub": scrub_width is not None,
+            "scrub_width": scrub_width,
         },
         log_finished=log.finished,
         log_problem=log.problem,
@@ -490,6 +614,8 @@ def _solve(
     # :data:`MIN_EXCITATION` (a noise-free run would fit an unexcited parameter with a tiny standard error).
     scale = np.ones(p)
     scale[1:3] = b
+    if scrub_width is not None:
+        scale[-1] = b  # tanh(omega / w_s)_f / b
     col_rms = colnorm / math.sqrt(max(acc.n // 2, 1)) * scale  # in the regressor's own units
     # A friction coefficient is poorly excited only by its column: a small one (a good bearing) is no failure.
     poor = [
