@@ -2,8 +2,11 @@
 lockstep with a flight log, then ``wmr-rt identify`` on the log against the truth the log can reveal
 (:func:`controller_theta`, :func:`plant_friction`).
 
-    python -m tools.identify_profiles [--duration 60] [--friction] [--out out/identify]
-    python -m tools.identify_profiles --ablate --profiles hoverboard [--duration 40]
+    python -m tools.identify_profiles [--duration 40] [--plain] [--jobs 2] [--out out/identify]
+    python -m tools.identify_profiles --ablate --profiles hoverboard [--duration 40] [--jobs 2]
+
+Each profile is fitted with :func:`identify_options` (the hardware profiles: ``--friction --scrub --delay`` and,
+on hall sensors, ``--lowpass``); ``--plain``: the paper's model alone.
 
 ``--ablate``: the profile's run again with one effect of the plant or the drive turned off at a time
 (:func:`ablations`, a :func:`hil.profiles.variant` each), and the fit's error per effect: what biases it.
@@ -87,6 +90,28 @@ def plant_friction(sc: Scenario) -> dict[str, float]:
     }
 
 
+def feedback_delay(prof: HardwareProfile) -> float:
+    """The lag [s] of the measured velocities behind the torque the log holds, from the drive's settings the owner
+    knows: the encoder PLL's velocity estimate about 2 / bandwidth late (a critically damped second-order loop, its
+    ramp lag 2 / bandwidth), the current loop's torque 1 / bandwidth late (its first-order closed loop)."""
+    if prof.motor is None or prof.encoder is None:
+        return 0.0
+    return 2.0 / prof.encoder.bandwidth + 1.0 / prof.motor.current_control_bandwidth
+
+
+def identify_options(prof: HardwareProfile) -> dict[str, Any]:
+    """How each profile's identification run is fitted (``wmr-rt identify`` options): the hardware profiles with the
+    friction and scrub terms and the feedback's delay (:func:`feedback_delay`); hall sensors (quantised to 90 counts
+    a turn, a few hertz of noise on v and omega) also with a 2 rad/s low-pass, above the excitation's band (the
+    path's speed varies at up to 0.7 rad/s)."""
+    if prof.motor is None:
+        return {}
+    opts: dict[str, Any] = {"friction": True, "scrub": True, "delay": feedback_delay(prof)}
+    if prof.encoder is not None and prof.encoder.kind == "hall":
+        opts["lowpass"] = 2.0
+    return opts
+
+
 def truth_vector(sc: Scenario, params: list[str]) -> list[float]:
     """The truth of each identified parameter by name (:data:`wmr_rt.law.identify.PARAMS` and the friction ones)."""
     th = controller_theta(sc)
@@ -153,12 +178,10 @@ def ablations(profile: str) -> dict[str, dict[str, Any]]:
     return out
 
 
-def identify_against_truth(log: Path, sc: Scenario, friction: bool, scrub: bool = False) -> dict[str, Any]:
-    """``identify_log`` on ``log`` (from 2 s on: the start from rest), with its error against the truth."""
-    kwargs: dict[str, Any] = {"friction": friction, "t_start": 2.0}
-    if scrub:
-        kwargs["scrub"] = True
-    r = identify_log(log, **kwargs)
+def identify_against_truth(log: Path, sc: Scenario, options: dict[str, Any]) -> dict[str, Any]:
+    """``identify_log`` on ``log`` with ``options`` (from 2 s on: the start from rest), with its error against the
+    truth."""
+    r = identify_log(log, t_start=2.0, **options)
     truth = truth_vector(sc, r.params)
     err = [(th - tr) / tr if tr else math.nan for th, tr in zip(r.theta, truth, strict=True)]
     return {"scenario": sc.name, "profile": sc.profile, "truth": truth, "identified": r.to_json(), "rel_error": err}
@@ -166,9 +189,10 @@ def identify_against_truth(log: Path, sc: Scenario, friction: bool, scrub: bool 
 
 def run_one(
     profile: str, duration: float, out: Path, scenario: str, label: str = "", changes: dict[str, Any] | None = None,
-    friction: bool = False, scrub: bool = False,
+    options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
-    """One run: ``scenario`` on ``profile`` (or on a variant of it with ``changes``), identified against its truth."""
+    """One run: ``scenario`` on ``profile`` (or on a variant of it with ``changes``), identified against its truth
+    with ``options`` (default: :func:`identify_options` of ``profile``)."""
     sc = load_scenario(scenario)
     name = profile
     if changes is not None:
@@ -178,7 +202,9 @@ def run_one(
     out.mkdir(parents=True, exist_ok=True)
     log = out / f"{''.join(c if c.isalnum() else '_' for c in name)}.mcap"
     run_lockstep(sc, duration=duration, log_path=log)
-    res = identify_against_truth(log, sc, friction, scrub)
+    opts = identify_options(get_profile(profile)) if options is None else options
+    res = identify_against_truth(log, sc, opts)
+    res["options"] = opts
     res["label"] = label or profile
     return res
 
@@ -194,6 +220,7 @@ def print_table(results: list[dict[str, Any]]) -> None:
             e = res["rel_error"][i]
             z = (th - tr) / se if se > 0 else math.inf
             print(f"{res['label']:<34}{p:<7}{tr:>10.4g}{th:>12.4g}{se:>10.2g}{100 * e:>9.1f}{z:>8.1f}")
+        print(f"{'':<34}options {res.get('options')}")
         print(
             f"{'':<34}usable {100 * ident['usable_fraction']:.1f} %, excluded "
             f"{ {k: v for k, v in ident['excluded'].items() if v} }, cond {ident['condition']:.3g}, "
@@ -203,12 +230,13 @@ def print_table(results: list[dict[str, Any]]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--duration", type=float, default=40.0)
     ap.add_argument("--out", default="out/identify")
     ap.add_argument("--profiles", default="ideal,hoverboard,geared")
     ap.add_argument("--nominal", action="store_true", help="each profile's nominal scenario, not its *-excite run")
-    ap.add_argument("--friction", action="store_true", help="identify with the per-wheel friction terms")
-    ap.add_argument("--scrub", action="store_true", help="and the caster's scrub torque (with --friction)")
+    ap.add_argument(
+        "--plain", action="store_true", help="the paper's model alone (no --friction, --scrub, --delay, --lowpass)"
+    )
     ap.add_argument("--ablate", action="store_true", help="one effect off at a time (tools only: hil.profiles.variant)")
     ap.add_argument("--only", default="", help="with --ablate: the labels to run (comma-separated substrings)")
     ap.add_argument("--jobs", type=int, default=1, help="runs at once (processes)")
@@ -216,13 +244,14 @@ def main() -> None:
     names = SCENARIOS if args.nominal else EXCITE
     jobs: list[tuple[Any, ...]] = []
     for p in args.profiles.split(","):
+        opts = {} if args.plain else identify_options(get_profile(p))
         if args.ablate:
             for label, changes in ablations(p).items():
                 if args.only and not any(s in label for s in args.only.split(",")):
                     continue
-                jobs.append((p, args.duration, Path(args.out), names[p], label, changes, args.friction, args.scrub))
+                jobs.append((p, args.duration, Path(args.out), names[p], label, changes, opts))
         else:
-            jobs.append((p, args.duration, Path(args.out), names[p], "", None, args.friction, args.scrub))
+            jobs.append((p, args.duration, Path(args.out), names[p], "", None, opts))
     if args.jobs > 1:
         with ProcessPoolExecutor(args.jobs) as pool:
             results = list(pool.map(run_one, *zip(*jobs, strict=True)))

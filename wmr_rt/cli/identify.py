@@ -51,6 +51,18 @@ def register(subparsers: Any) -> None:
         default=SCRUB_WIDTH,
         help=f"the scrub term's tanh width [rad/s of the turning rate] (default {SCRUB_WIDTH:g})",
     )
+    p.add_argument(
+        "--delay",
+        type=float,
+        default=0.0,
+        help="the feedback's lag behind the torque [s]: about 2/encoder bandwidth + 1/current bandwidth (default 0)",
+    )
+    p.add_argument(
+        "--lowpass",
+        type=float,
+        default=0.0,
+        help="low-pass both sides of the fit at this corner [rad/s] against encoder noise (default 0: none)",
+    )
     p.set_defaults(func=run)
 
 
@@ -97,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
             coulomb_width=args.coulomb_width,
             scrub=args.scrub,
             scrub_width=args.scrub_width,
+            delay=args.delay,
+            lowpass=args.lowpass,
         )
     except (LogError, OSError, ValueError) as exc:
         print(f"wmr-rt identify: {exc}", file=sys.stderr)

@@ -36,6 +36,15 @@ on the Coriolis column -(omega v)_f and m_c d takes it (on the hardware profiles
 A caster's rolling drag (a force ~ C_rr,c N_c against v when driven forward) is carried by the wheels' Coulomb
 terms in the tau_v row: f_c,R + f_c,L then hold it too.
 
+Two options for measured velocities that are not the plant's (both opt-in, both exact on an exact log):
+``delay`` [s] (``--delay``) pairs the v, omega measured at step k with the torque of round(delay / h) steps before:
+the drive's encoder PLL reports velocity about 2 / bandwidth late and its current loop applies torque about
+1 / bandwidth late (on the hoverboard's halls, 100 rad/s each: 30 ms), a lag the fit would otherwise take as
+inertia. ``lowpass`` [rad/s] (``--lowpass``) passes every column of the rows and their torque through the same
+``lowpass_order`` first-order stages wc/(s + wc), restarted with each stretch: a linear filter of both sides keeps
+an exact row exact, and cuts the measurement noise (hall quantisation: a few hertz) above the excitation's band,
+which errors in the regressor would otherwise turn into a bias towards zero (least squares with noisy regressors).
+
 Memory is flat in the file's size: the log is read chunk by chunk (:meth:`LogFile.batches`), and the rows are
 compressed as they come (the triangular factor R of [A | b] by QR, 4x4) and per block of ``block`` seconds the normal
 equations (12 numbers) for the standard errors. ``numpy.linalg.lstsq`` solves R theta = Q^T b at the end.
@@ -50,6 +59,7 @@ from __future__ import annotations
 import contextlib
 import math
 import tomllib
+from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -334,13 +344,15 @@ def _rows(
     inv_b: float,
     fric: _FrictionFilter | None = None,
     lowpass: _RowLowpass | None = None,
+    delayed: deque[tuple[float, float]] | None = None,
 ) -> np.ndarray:
     """The filter run over a batch's steps (v, omega, tau_v, tau_omega columns of ``tel``); the rows of the usable
     steps, two per step ([y11, 0, y13 | tau_v_f], [0, y22, y23 | tau_w_f] / b). A step with ``restart`` set follows a
     gap in time (steps missing from the file, a damaged chunk): the filter starts again there, as after an excluded
     step. ``prev`` carries the torque applied over the last period and whether the filter runs, across batches.
     With ``fric``, its friction columns sit between Y1's and the torque's: rows [Y1 | friction | tau_bar_f]; with
-    ``lowpass``, the rows pass through it."""
+    ``lowpass``, the rows pass through it. With ``delayed`` (the torques of the last L + 1 steps, oldest first), the
+    step's measured v, omega are paired with the torque of L steps before (the feedback's delay)."""
     n = tel.shape[0]
     last = 3 if fric is None else 3 + fric.n  # the torque's column
     out = np.empty((2 * n, last + 1))
@@ -354,6 +366,9 @@ def _rows(
     restart_col = restart.tolist()
     tv_prev, tw_prev, running = prev
     for i in range(n):
+        if delayed is not None:
+            tv_prev, tw_prev = delayed[0]
+            delayed.append((tv_col[i], tw_col[i]))
         if restart_col[i] and running:
             f.reset()
             running = 0.0
@@ -418,7 +433,7 @@ def identify_log(
     scrub_width: float = SCRUB_WIDTH,
     lowpass: float = 0.0,
     lowpass_order: int = 2,
-    min_wheel_speed: float = 0.0,
+    delay: float = 0.0,
 ) -> Identification:
     """Identify theta from the flight log at ``path`` (the steps with ``t_start <= t < t_end``); see the module.
     ``friction``: the per-wheel friction terms too; ``scrub``: the chassis' scrub torque T_s (both need r and b
@@ -429,8 +444,8 @@ def identify_log(
         raise ValueError(f"scrub_width: must be finite and > 0 rad/s, got {scrub_width!r}")
     if not (lowpass >= 0.0 and math.isfinite(lowpass)):
         raise ValueError(f"lowpass: must be finite and >= 0 rad/s (0: none), got {lowpass!r}")
-    if not (min_wheel_speed >= 0.0 and math.isfinite(min_wheel_speed)):
-        raise ValueError(f"min_wheel_speed: must be finite and >= 0 rad/s (0: none), got {min_wheel_speed!r}")
+    if not (delay >= 0.0 and math.isfinite(delay)):
+        raise ValueError(f"delay: must be finite and >= 0 s (0: none), got {delay!r}")
     if not (isinstance(lowpass_order, int) and lowpass_order >= 1):
         raise ValueError(f"lowpass_order: must be an integer >= 1, got {lowpass_order!r}")
     with LogFile(path) as log:
@@ -440,12 +455,12 @@ def identify_log(
         f: IdentificationFilter | None = None
         fric: _FrictionFilter | None = None
         lp: _RowLowpass | None = None
+        delayed: deque[tuple[float, float]] | None = None
         acc = _Accumulator(3 + (4 if friction else 0) + (1 if scrub else 0))
         excluded = {
             "status": 0,
             "stale_feedback": 0,
             "saturation": 0,
-            "low_wheel_speed": 0,
             "outside_window": 0,
             "nonfinite": 0,
         }
@@ -476,6 +491,9 @@ def identify_log(
                     fric = _FrictionFilter(f, s.r, s.b, coulomb_width, friction, scrub_width if scrub else None)
                 if lowpass > 0.0:
                     lp = _RowLowpass(lowpass, h, lowpass_order, acc.p + 1)
+                lag = round(delay / h)
+                if lag > 0:
+                    delayed = deque([(0.0, 0.0)] * (lag + 1), maxlen=lag + 1)
             steps += t.size
             ok = np.ones(t.size, bool)
             bad_status = tel[:, 7] != st.OK
@@ -493,12 +511,6 @@ def identify_log(
                 sat = ok & ((np.abs(t_r - tel[:, 5]) > tol) | (np.abs(t_l - tel[:, 6]) > tol))
                 excluded["saturation"] += int(sat.sum())
                 ok &= ~sat
-            if min_wheel_speed > 0.0 and s.r is not None and s.b is not None:
-                q_r = np.abs(tel[:, 1] + s.b * tel[:, 2])
-                q_l = np.abs(tel[:, 1] - s.b * tel[:, 2])
-                slow = ok & (np.fmin(q_r, q_l) < min_wheel_speed * s.r)
-                excluded["low_wheel_speed"] += int(slow.sum())
-                ok &= ~slow
             fin = np.isfinite(tel[:, 1:5]).all(axis=1)
             excluded["nonfinite"] += int((ok & ~fin).sum())
             ok &= fin
@@ -511,7 +523,7 @@ def identify_log(
                 t_hi = max(t_hi, float(t[ok][-1]))
             restart = np.diff(t, prepend=t_last if math.isfinite(t_last) else t[0]) > 1.5 * s.period
             t_last = float(t[-1])
-            rows = _rows(f, tel[:, 1:5], ok, restart, prev, inv_b, fric, lp)
+            rows = _rows(f, tel[:, 1:5], ok, restart, prev, inv_b, fric, lp, delayed)
             # Blocks of ``block`` seconds of steps for the sandwich (a chunk holds about a second).
             if not math.isfinite(block_start):
                 block_start = float(t[0])
@@ -527,6 +539,7 @@ def identify_log(
         res = _solve(acc, log, s, steps, usable_n, excluded, (t_lo, t_hi), poor_rel, str(path), widths)
         res.settings["lowpass"] = lowpass
         res.settings["lowpass_order"] = lowpass_order if lowpass > 0.0 else None
+        res.settings["delay"] = round(delay / s.period) * s.period if math.isfinite(s.period) else delay
         return res
 
 
