@@ -157,7 +157,7 @@ class Identification:
         if self.unphysical:
             lines.append(
                 f"the fit is not a robot ({', '.join(self.unphysical)} < 0): the run holds an effect the model"
-                " has not (friction: try --friction; slip, torque limits): do not build a bank on it"
+                " has not (friction and scrub: try --friction --scrub; slip, torque limits): do not build a bank on it"
             )
         return lines
 
