@@ -10,7 +10,7 @@ import sys
 from typing import Any
 
 from wmr_rt.flightlog.reader.reader import LogError
-from wmr_rt.ident.identify import COULOMB_WIDTH, Identification, identify_log
+from wmr_rt.ident.identify import COULOMB_WIDTH, SCRUB_WIDTH, Identification, identify_log
 
 
 def register(subparsers: Any) -> None:
@@ -40,6 +40,29 @@ def register(subparsers: Any) -> None:
         type=float,
         default=COULOMB_WIDTH,
         help=f"the Coulomb term's tanh width [rad/s of the wheel] (default {COULOMB_WIDTH:g})",
+    )
+    p.add_argument(
+        "--scrub",
+        action="store_true",
+        help="the chassis' scrub torque against turning too, T_s tanh(omega / w_s) (theta gains T_s; decision D80)",
+    )
+    p.add_argument(
+        "--scrub-width",
+        type=float,
+        default=SCRUB_WIDTH,
+        help=f"the scrub term's tanh width [rad/s of the turning rate] (default {SCRUB_WIDTH:g})",
+    )
+    p.add_argument(
+        "--delay",
+        type=float,
+        default=0.0,
+        help="the feedback's lag behind the torque [s]: about 2/encoder bandwidth + 1/current bandwidth (default 0)",
+    )
+    p.add_argument(
+        "--lowpass",
+        type=float,
+        default=0.0,
+        help="low-pass both sides of the fit at this corner [rad/s] against encoder noise (default 0: none)",
     )
     p.set_defaults(func=run)
 
@@ -85,6 +108,10 @@ def run(args: argparse.Namespace) -> int:
             t_end=args.to_t,
             friction=args.friction,
             coulomb_width=args.coulomb_width,
+            scrub=args.scrub,
+            scrub_width=args.scrub_width,
+            delay=args.delay,
+            lowpass=args.lowpass,
         )
     except (LogError, OSError, ValueError) as exc:
         print(f"wmr-rt identify: {exc}", file=sys.stderr)
