@@ -283,27 +283,31 @@ class AsciiBoard:
             return (kind, get(axis), None)
         return (kind, get(axis), lambda text: put(axis, text))
 
-    def _cmd_read(self, cmd: str, use_checksum: bool) -> None:
+    def _lookup(
+        self, cmd: str, use_checksum: bool
+    ) -> tuple[list[str], tuple[str, Any, Callable[[str], bool] | None]] | None:
+        """``r``/``w``'s tokens and property, or None after the firmware's error reply."""
         tokens = cmd.split()
         if len(tokens) < 2:
             self._respond(use_checksum, "invalid command format")
-            return
+            return None
         prop = self._property(tokens[1])
         if prop is None:
             self._respond(use_checksum, "invalid property")
-            return
-        self._respond(use_checksum, _format(prop[0], prop[1]))
+            return None
+        return tokens, prop
+
+    def _cmd_read(self, cmd: str, use_checksum: bool) -> None:
+        found = self._lookup(cmd, use_checksum)
+        if found is not None:
+            kind, value, _ = found[1]
+            self._respond(use_checksum, _format(kind, value))
 
     def _cmd_write(self, cmd: str, use_checksum: bool) -> None:
-        tokens = cmd.split()
-        if len(tokens) < 2:
-            self._respond(use_checksum, "invalid command format")
+        found = self._lookup(cmd, use_checksum)
+        if found is None:
             return
-        prop = self._property(tokens[1])
-        if prop is None:
-            self._respond(use_checksum, "invalid property")
-            return
-        setter = prop[2]
+        tokens, (_, _, setter) = found
         # A read-only property has no setter in fibre's tree: set_string fails ("not implemented"); so does a value
         # that does not scan (or none given: sscanf leaves it unset and the firmware's set_string fails too).
         if setter is None or len(tokens) < 3 or not setter(tokens[2]):

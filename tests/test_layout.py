@@ -6,6 +6,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+from tools import house_report
+
 ROOT = Path(__file__).parent.parent
 FORBIDDEN = {"hil", "firmware_model", "tools", "ci", "tests"}
 
@@ -96,70 +98,15 @@ def layer_of(module: str) -> int:
     return level
 
 
-def module_names(root: Path) -> dict[str, Path]:
-    """Every module of the package under ``root`` by its dotted name (a package by its own: ``a.b``, not
-    ``a.b.__init__``)."""
-    out: dict[str, Path] = {}
-    for f in sorted(root.rglob("*.py")):
-        parts = list(f.relative_to(root.parent).with_suffix("").parts)
-        if parts[-1] == "__init__":
-            parts = parts[:-1]
-        out[".".join(parts)] = f
-    return out
-
-
 def import_graph(root: Path) -> dict[str, set[str]]:
     """Module -> the package's modules it imports: every import statement, at the top, in a function or under
-    ``TYPE_CHECKING`` alike; ``from a import b`` is an import of module ``a.b`` when there is one, else of ``a``."""
-    mods = module_names(root)
-    pkg = root.name
-    graph: dict[str, set[str]] = {}
-    for name, f in mods.items():
-        out: set[str] = set()
-        for node in ast.walk(ast.parse(f.read_text(), filename=str(f))):
-            if isinstance(node, ast.Import):
-                out |= {a.name for a in node.names if a.name.split(".")[0] == pkg}
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0 and node.module.startswith(pkg):
-                out |= {
-                    f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in mods else node.module for a in node.names
-                }
-        graph[name] = {m for m in out if m in mods and m != name}
-    return graph
+    ``TYPE_CHECKING`` alike (tools.house_report's graph, one reading of the imports for both)."""
+    return house_report.import_graph(root.parent, root.name).all_edges
 
 
 def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
-    """The strongly connected components of more than one module (Tarjan), each sorted."""
-    index: dict[str, int] = {}
-    low: dict[str, int] = {}
-    stack: list[str] = []
-    on: set[str] = set()
-    found: list[list[str]] = []
-
-    def visit(v: str) -> None:
-        index[v] = low[v] = len(index)
-        stack.append(v)
-        on.add(v)
-        for w in sorted(graph.get(v, ())):
-            if w not in index:
-                visit(w)
-                low[v] = min(low[v], low[w])
-            elif w in on:
-                low[v] = min(low[v], index[w])
-        if low[v] == index[v]:
-            comp = []
-            while True:
-                w = stack.pop()
-                on.discard(w)
-                comp.append(w)
-                if w == v:
-                    break
-            if len(comp) > 1:
-                found.append(sorted(comp))
-
-    for v in sorted(graph):
-        if v not in index:
-            visit(v)
-    return sorted(found)
+    """The strongly connected components of more than one module, each sorted."""
+    return sorted(house_report.strongly_connected(graph))
 
 
 def back_edges(graph: dict[str, set[str]]) -> list[tuple[str, str]]:

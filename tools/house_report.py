@@ -49,6 +49,8 @@ class ImportGraph:
     edges: dict[str, set[str]] = field(default_factory=dict)
     deferred: int = 0  # imports of the package's modules in a function body
     type_only: int = 0  # ... under ``if TYPE_CHECKING:``
+    #: every import, module-level, in a function or under TYPE_CHECKING alike (what tests/test_layout.py checks)
+    all_edges: dict[str, set[str]] = field(default_factory=dict)
 
 
 def python_files(folder: Path) -> list[Path]:
@@ -167,11 +169,12 @@ def import_graph(root: Path, package: str = "wmr_rt") -> ImportGraph:
     """The import graph of ``package``'s modules, from their source."""
     paths = {module_name(root, p): p for p in python_files(root / package)}
     modules = set(paths)
-    graph = ImportGraph(sorted(modules), {m: set() for m in modules})
+    graph = ImportGraph(sorted(modules), {m: set() for m in modules}, all_edges={m: set() for m in modules})
     for name, path in paths.items():
         is_package = path.name == "__init__.py"
         for node, where in _imports(parse(path).body, True):
             targets = _targets(name, is_package, node, modules) - {name}
+            graph.all_edges[name] |= targets
             if where == "module":
                 graph.edges[name] |= targets
             elif targets and where == "deferred":
