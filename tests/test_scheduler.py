@@ -200,3 +200,19 @@ def test_rt_setup_warns_instead_of_failing() -> None:
     import gc
 
     assert gc.isenabled()
+
+
+def test_a_stop_requested_before_the_run_ends_it_before_its_first_tick_and_is_then_spent() -> None:
+    """A signal between bring-up and the loop (the session's ACTIVE phase) asks the scheduler to stop before its
+    run: the run must honour it (with no duration it would otherwise run forever), and the next run starts clean."""
+    clock = SimulatedClock()
+    s = _sched(clock)
+    ticks = [0]
+
+    def tick(t: float) -> int:
+        ticks[0] += 1
+        return 0
+
+    s.request_stop()
+    assert s.run(tick, max_ticks=3) == LoopResult.STOPPED and ticks[0] == 0  # (bounded: a lost stop fails, not hangs)
+    assert s.run(tick, max_ticks=5) == LoopResult.COMPLETED and ticks[0] == 5

@@ -267,7 +267,7 @@ class RobotSession:
         why = f"[Errno {exc.errno}] {exc.strerror}" if exc.strerror else str(exc)
         self.output_lost = f"cannot write the output: {why}"
         self.note(f"stop: {self.output_lost}", "fault")
-        if self.phase is Phase.LOOP and self.scheduler is not None:
+        if self.phase in (Phase.ACTIVE, Phase.LOOP) and self.scheduler is not None:
             self.scheduler.request_stop()
         elif self.phase in (Phase.CONFIGURED, Phase.BRINGUP):
             raise _OutputLost
@@ -628,11 +628,13 @@ class RobotSession:
         def handler(signum: int, frame: FrameType | None) -> None:
             if self.signal == 0:
                 self.signal = signum
-            if self.phase is Phase.LOOP and self.scheduler is not None:
+            if self.phase in (Phase.ACTIVE, Phase.LOOP) and self.scheduler is not None:
+                # In ACTIVE (brought up, the loop not yet started) the request waits for the loop's first tick:
+                # the scheduler honours a stop asked before its run, so the run ends at once instead of forever.
                 self.scheduler.request_stop()
             elif self.phase in (Phase.CONFIGURED, Phase.BRINGUP):
                 raise _Signalled
-            # new (configuring), active, stopping, shutdown: noted; the session goes on to its end and shutdown
+            # new (configuring), stopping, shutdown: noted; the session goes on to its end and shutdown
 
         previous: dict[int, Any] = {}
         for s in status.STOP_SIGNALS:

@@ -96,8 +96,16 @@ class FixedRateScheduler:
         tick] has passed, a stop request, a non-zero tick status or the overrun limit. ``until`` is time: deadlines
         skipped after a stall count, so a duration of 5 s is 5 s of the clock however many ticks ran.
 
-        Returns a :class:`LoopResult`.
+        A stop requested before the run starts ends it before its first tick (a signal between bring-up and the
+        loop is not lost); the request is spent when the run returns. Returns a :class:`LoopResult`.
         """
+        try:
+            return self._run(tick, max_ticks, until)
+        finally:
+            self._stop = False
+
+    def _run(self, tick: TickFn, max_ticks: float, until: float) -> LoopResult:
+        """:meth:`run`'s loop."""
         last = until + 0.5 * self.period  # the deadline k * period = until is the last one (float rounding)
         clock = self.clock
         sleep = self.sleep
@@ -105,7 +113,6 @@ class FixedRateScheduler:
         spin = self.spin
         record = self.stats.record
         limit = self.max_consecutive_overruns
-        self._stop = False
         self.last_status = 0
         t0 = clock() + self.start_delay
         k = 0.0  # index of the next deadline (float: exact, and allocation-free)
