@@ -571,3 +571,35 @@ def test_a_poll_ends_when_input_keeps_coming_as_fast_as_it_is_read() -> None:
     assert io.poll(lambda *a: 0) == 0
     assert bus.reads == POLL_READS
     assert io.poll(lambda *a: 0) == 0 and bus.reads == 2 * POLL_READS
+
+
+def test_a_signal_during_the_serial_drain_is_no_bus_error() -> None:
+    """slcan's send writes the line, then drains the port (termios.tcdrain, not retried on EINTR): a signal in the
+    drain fails python-can's send after the bytes went out. That is a frame sent (counted), not a bus error; a
+    write that really failed (the adapter gone: EIO) still is one."""
+    import errno as errno_
+    import termios
+
+    import can
+
+    from wmr_rt.drive.frame_io import SEND_FAILED, SEND_OK
+
+    class Bus:
+        channel_info = "slcan:/dev/test"
+
+        def __init__(self, cause: BaseException) -> None:
+            self.cause = cause
+
+        def send(self, msg: Any) -> None:
+            raise can.CanOperationError("Could not write to serial device") from self.cause
+
+        def recv(self, timeout: float = 0.0) -> Any:
+            return None
+
+    io = PythonCanIO(Bus(termios.error(errno_.EINTR, "Interrupted system call")), name="slcan:/dev/test")
+    slot = io.tx_slot(0x0C, 8)
+    assert io.send(slot) == SEND_OK and io.interrupted_drains == 1.0 and io.send_errors == 0.0
+    io = PythonCanIO(Bus(OSError(errno_.EIO, "Input/output error")), name="slcan:/dev/test")
+    slot = io.tx_slot(0x0C, 8)
+    assert io.send(slot) == SEND_FAILED and io.send_errors == 1.0
+    assert "Input/output error" in io.last_error

@@ -36,6 +36,7 @@ are counted and not delivered.
 from __future__ import annotations
 
 import contextlib
+import errno
 import socket
 import struct
 import threading
@@ -44,6 +45,11 @@ from abc import ABC, abstractmethod
 from array import array
 from collections.abc import Callable
 from typing import Any, Self
+
+try:
+    from termios import error as _termios_error
+except ImportError:  # pragma: no cover - not a POSIX system: no serial drain to interrupt
+    _termios_error = None  # type: ignore[assignment,misc]
 
 #: ``handler(node_id, cmd_id, data, dlc) -> int``; the return value is ignored by the I/O layer.
 FrameHandler = Callable[[int, int, Any, int], int]
@@ -95,6 +101,7 @@ class FrameIO(ABC):
     def __init__(self) -> None:
         self._last_error = ""  # the interface's own message for the last send failure (see last_error)
         self.send_errors = 0.0  # float counters: no allocation on the hot path
+        self.interrupted_drains = 0.0  # sends whose serial drain a signal interrupted (sent all the same)
         self.ignored = 0.0  # extended-id, remote and error frames not delivered
         self.dropped = 0.0  # frames lost because a receive buffer was full
         self.rx_errors = 0.0  # receive calls that failed (malformed input, interface errors)
@@ -272,6 +279,13 @@ class PythonCanIO(FrameIO):
         return SEND_OK
 
     def _send_failed(self, exc: Exception) -> int:
+        if _interrupted_drain(exc.__cause__):
+            # slcan writes the line, then drains the port (pyserial's flush: tcdrain, which CPython does not retry
+            # on EINTR, PEP 475 notwithstanding). A signal during the drain fails the send after the bytes were
+            # written: the frame went out, and the session's own stop path handles the signal. Seen in CI as a
+            # bus_error safe stop at the moment SIGVTALRM arrived.
+            self.interrupted_drains += 1.0
+            return SEND_OK
         self.send_errors += 1.0
         # python-can's wrapper hides what failed (slcan: "Could not write to serial device"): its cause says it,
         # e.g. "write failed: [Errno 5] Input/output error" when the adapter is gone.
@@ -351,6 +365,11 @@ class PythonCanIO(FrameIO):
     def close(self) -> None:
         if self.own:
             self.bus.shutdown()
+
+
+def _interrupted_drain(cause: BaseException | None) -> bool:
+    """``cause`` is a serial drain (``termios.tcdrain``) interrupted by a signal: termios.error(EINTR, ...)."""
+    return _termios_error is not None and isinstance(cause, _termios_error) and cause.args[:1] == (errno.EINTR,)
 
 
 def slcan_pending(bus: Any) -> Callable[[], bool]:
