@@ -99,6 +99,11 @@ def test_sdo_writes_reach_the_device_and_reads_come_from_it(
     pair: tuple[PatientNode402, Cia402Node, canopen.Network],
 ) -> None:
     master, drive, _ = pair
+    # 0x6071 is also in RPDO1, which the master sends every 10 ms and the drive applies at each SYNC: as on a real
+    # drive, that cyclic 0 would overwrite the SDO write (CI on 8e3c208 saw it on aarch64). So the cyclic RPDO
+    # stops first, and two TPDOs (each sent after a SYNC has applied what was pending) flush one already in flight.
+    master.rpdo[1].stop()
+    assert master.tpdo[1].wait_for_reception(10.0) and master.tpdo[1].wait_for_reception(10.0)
     master.sdo[0x6060].raw = int(Mode.CSV)
     assert drive.device.mode == Mode.CSV and master.sdo[0x6061].raw == Mode.CSV
     master.sdo[0x6071].raw = -250
