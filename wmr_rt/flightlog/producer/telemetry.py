@@ -207,12 +207,13 @@ class Ring:
     Row ``s`` (the s-th claimed, from 0) lives in slot ``s % capacity``. The producer writes ``claimed`` and
     ``written`` only, and never waits: :meth:`claim` counts the row claimed (P1), then the row is filled (P2,
     overwriting row ``s - capacity`` if the consumer has not read it yet), then :meth:`publish` counts it written
-    (P3). The consumer writes ``read`` and ``dropped`` only. :meth:`take` reads ``written`` (C1), issues a full
-    barrier (F1), skips the rows already overwritten, copies the oldest remaining published row (C2), issues a
-    second barrier (F2) and reads ``claimed`` again (C3), seqlock-style: row ``s``'s slot is overwritten only
-    after row ``s + capacity`` has been claimed, so a copy after which ``claimed`` is still at most
-    ``s + capacity`` is intact; otherwise the copy is discarded and the row counted lost. Every row is thus either
-    delivered exactly once or counted in ``dropped`` exactly once.
+    (P3). The consumer writes ``read`` and ``dropped`` only. Its one read, :meth:`seqlock_read` (behind :meth:`take`
+    and :class:`BatchTaker`), reads ``written`` (C1), issues a full barrier (F1), skips the rows already
+    overwritten, copies the oldest remaining published rows (C2), issues a second barrier (F2) and reads
+    ``claimed`` again (C3), seqlock-style: row ``s``'s slot is overwritten only after row ``s + capacity`` has been
+    claimed, so a copy of row ``s`` after which ``claimed`` is still at most ``s + capacity`` is intact; otherwise
+    that copy is discarded and the row counted lost. Every row is thus either delivered exactly once or counted in
+    ``dropped`` exactly once.
 
     Why no torn or half-written row gets through on weakly ordered memory (aarch64, where the producer's stores
     may become visible in any order and the consumer's loads may be satisfied in any order). The producer issues
@@ -309,34 +310,61 @@ class Ring:
         """Make the claimed row visible to the consumer."""
         self.c[0] += 1.0
 
-    def take(self) -> Any:
-        """A copy of the oldest unread row still intact (valid until the next take), or None. Consumer side: call
-        :meth:`release` after each row taken."""
+    def seqlock_read(self, limit: int, copy: Callable[[int, int, int], object]) -> tuple[int, int]:
+        """The consumer's read of the protocol above (C1, F1, C2, F2, C3), the one implementation of it that
+        :meth:`take` and :class:`BatchTaker` share: up to ``limit`` published rows from the oldest unread one,
+        copied by ``copy(at, slot, n)`` (``n`` rows from slot ``slot`` on into place ``at`` of the consumer's copy:
+        once, or twice where the rows wrap round the ring's end). Rows found overwritten before the copy and rows
+        of the copy that may have been overwritten during it are counted in ``dropped`` and passed (``read``).
+        Returns ``(k, bad)``: places ``bad .. k - 1`` of the copy hold intact rows, in order, which the caller
+        passes when done with them (``read`` += ``k - bad``); ``k`` is 0 when no row below the ``written`` read at
+        C1 is left."""
         c = self.c
         cap = self.capacity
-        copy = self._copy_view
+        s = c[1]
+        w = c[0]  # C1: rows below w are published
+        if s >= w:
+            return 0, 0
         fence = self.consumer_fence()
+        if fence is not None:
+            fence()  # F1: rows below w are visible
+        lost = c[3] - cap - s
+        if lost > 0.0:  # rows s .. claimed - capacity - 1 were overwritten (or are being)
+            c[2] += lost
+            s += lost
+            c[1] = s
+        k = int(min(w - s, limit))  # rows published after C1 are not covered by F1: they wait for the next read
+        if k <= 0:
+            return 0, 0
+        i0 = int(s % cap)
+        first = min(k, cap - i0)
+        copy(0, i0, first)  # C2
+        if k > first:
+            copy(first, 0, k - first)
+        if fence is not None:
+            fence()  # F2: a claim of a later lap whose stores the copy saw is visible
+        bad = int(min(k, max(0.0, c[3] - cap - s)))  # C3: row r's slot is reused once row r + capacity is claimed
+        if bad:
+            c[2] += bad  # overwritten while they were copied: lost
+            c[1] = s + bad
+        return k, bad
+
+    def _copy_row(self, at: int, slot: int, n: int) -> None:
+        """:meth:`seqlock_read`'s copy for :meth:`take`: one row (``at`` 0, ``n`` 1) into the consumer's copy."""
+        self._copy_view[:] = self.rows[slot]
+
+    def take(self) -> Any:
+        """A copy of the oldest unread row still intact (valid until the next take), or None. Consumer side: call
+        :meth:`release` after each row taken. A row of the copy found torn is counted lost, and the next one read
+        (:meth:`seqlock_read`)."""
+        c = self.c
+        copy = self._copy_row
         while True:
-            s = c[1]
-            w = c[0]  # C1: rows below w are published
-            if s >= w:
-                return None
-            if fence is not None:
-                fence()  # F1: rows below w are visible
-            lost = c[3] - cap - s
-            if lost > 0.0:  # rows s .. claimed - capacity - 1 were overwritten (or are being)
-                c[2] += lost
-                s += lost
-                c[1] = s
-                if s >= w:  # the oldest intact row was published after C1: not covered by F1
-                    continue
-            copy[:] = self.rows[int(s % cap)]  # C2
-            if fence is not None:
-                fence()  # F2: a claim of a later lap whose stores the copy saw is visible
-            if c[3] - s <= cap:  # C3: row s + capacity not claimed yet: the copy is intact
+            k, bad = self.seqlock_read(1, copy)
+            if k > bad:
                 return self._copy
-            c[2] += 1.0  # overwritten while it was copied: lost
-            c[1] = s + 1.0
+            if k == 0 and c[1] >= c[0]:  # nothing published unread (rows skipped as lost: read again)
+                return None
 
     def release(self) -> None:
         """Done with the row taken."""
@@ -345,12 +373,12 @@ class Ring:
 
 class BatchTaker:
     """The consumer side of a :class:`Ring` whose rows lie contiguous in ``rows`` (a ``(capacity, width)`` numpy view
-    of the shared buffer), many rows at a time: the writer process's reader. The same protocol as
-    :meth:`Ring.take`, barriers included: ``written`` is read, then a barrier, then rows already overwritten are
-    skipped and counted and the block (of rows below that ``written``) is copied, then a barrier, then ``claimed``
-    is read again and the rows of the copy that may have been overwritten meanwhile are discarded and counted
-    lost. The barrier is the ring's (:meth:`Ring.consumer_fence`, chosen here: a machine where the hand-over
-    cannot be ordered raises RuntimeError now, before anything is logged)."""
+    of the shared buffer), many rows at a time: the writer process's reader. The protocol is the ring's own
+    (:meth:`Ring.seqlock_read`, as for :meth:`Ring.take`), with a block copy: ``written`` is read, then a barrier,
+    then rows already overwritten are skipped and counted and the block (of rows below that ``written``) is copied,
+    then a barrier, then ``claimed`` is read again and the rows of the copy that may have been overwritten meanwhile
+    are discarded and counted lost. The barrier is the ring's (:meth:`Ring.consumer_fence`, chosen here: a machine
+    where the hand-over cannot be ordered raises RuntimeError now, before anything is logged)."""
 
     def __init__(self, ring: Ring, rows: Any, max_rows: int = 4096) -> None:
         import numpy as np
@@ -371,37 +399,16 @@ class BatchTaker:
         """Whether rows are published that have not been taken."""
         return bool(self.c[0] > self.c[1])
 
+    def _copy(self, at: int, slot: int, n: int) -> None:
+        """:meth:`Ring.seqlock_read`'s copy: ``n`` contiguous rows from slot ``slot`` into ``out[at:]``."""
+        self.out[at : at + n] = self.rows[slot : slot + n]
+
     def take(self) -> Any:
         """A view of the next intact rows in order (at most ``max_rows``; empty when none); each is read once."""
-        c = self.c
-        cap = self.cap
-        out = self.out
-        s = c[1]
-        w = c[0]  # C1
-        if s >= w:
-            return out[:0]
-        fence = self.fence
-        if fence is not None:
-            fence()  # F1: rows below w are visible
-        lost = c[3] - cap - s
-        if lost > 0.0:  # rows s .. claimed - capacity - 1 were overwritten (or are being)
-            c[2] += lost
-            s += lost
-            c[1] = s
-        k = int(min(w - s, len(out)))  # rows published after C1 wait for the next take
-        if k <= 0:
-            return out[:0]
-        i0 = int(s % cap)
-        first = min(k, cap - i0)
-        out[:first] = self.rows[i0 : i0 + first]  # C2
-        if k > first:
-            out[first:k] = self.rows[: k - first]
-        if fence is not None:
-            fence()  # F2
-        bad = int(min(k, max(0.0, c[3] - cap - s)))  # C3: row r's slot is reused once row r + capacity is claimed
-        c[2] += bad
-        c[1] = s + k
-        return out[bad:k]
+        k, bad = self._ring.seqlock_read(len(self.out), self._copy)
+        if k > bad:
+            self.c[1] += k - bad
+        return self.out[bad:k]
 
 
 def blocks_over(
