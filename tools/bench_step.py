@@ -145,8 +145,11 @@ def bench_record(old_adaptive: ModuleType, old_record: ModuleType, steps: int, r
     c_new = ctrl_with(None)
     c_old = ctrl_with(old_adaptive.ModelBank(sc.controller))
     old_tail = [f"bank.J[{j}]" for j in range(n)] + [f"bank.th{k}[{j}]" for j in range(n) for k in (1, 2, 3)]
-    pack_old = old_record.ControllerFields.packer(old_record.TELEMETRY, loop_args, old_tail)
-    pack_new = _new_packer(c_new)
+    if hasattr(old_record.ControllerFields, "packer"):  # a revision whose row was compiled from strings (exec)
+        pack_old = old_record.ControllerFields.packer(old_record.TELEMETRY, loop_args, old_tail)
+    else:  # a revision that stores the row as this tree does: its own step record's code
+        pack_old = _row_packer(old_record, n)
+    pack_new = _row_packer(step_record, n)
     width = len(step_record.TELEMETRY) + 4 * n
     buf_old, buf_new = array("d", bytes(8 * width)), array("d", bytes(8 * width))
     write_old = old_record.ControllerFields(old_record.COLUMNS).write
@@ -183,14 +186,13 @@ def bench_record(old_adaptive: ModuleType, old_record: ModuleType, steps: int, r
     return res
 
 
-def _new_packer(ctrl: Any) -> Any:
-    """This tree's telemetry row, as ``TelemetrySource.record_step`` stores it: the controller's fields and the
-    per-model arrays (``ControllerFields``), then the loop's five."""
-    from wmr_rt.flightlog.producer import telemetry
-
-    store = step_record_fields(ctrl.bank.n)
+def _row_packer(record: ModuleType, n: int) -> Any:
+    """A telemetry row as ``TelemetrySource.record_step`` stores it, by the step record module ``record`` (this
+    tree's or another revision's): the controller's fields and the per-model arrays (``ControllerFields``), then
+    the loop's five."""
+    store = record.ControllerFields(record.TELEMETRY, n_models=n).write
     i_dur, i_late, i_age_r, i_age_l, i_stamp = (
-        telemetry.SCALARS.index(f)
+        record.TELEMETRY.index(f)
         for f in ("step_duration", "wake_lateness", "feedback_age_right", "feedback_age_left", "stamp")
     )
 
@@ -205,13 +207,6 @@ def _new_packer(ctrl: Any) -> Any:
         buf[i_stamp] = st
 
     return pack
-
-
-def step_record_fields(n: int) -> Any:
-    """This tree's store of a telemetry row's controller fields and per-model arrays for N = n."""
-    from wmr_rt.flightlog.producer import step_record
-
-    return step_record.ControllerFields(step_record.TELEMETRY, n_models=n).write
 
 
 def main(argv: list[str] | None = None) -> None:
