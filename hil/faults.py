@@ -21,7 +21,7 @@ Kinds (parameters besides start/duration):
                    MOTOR_OVER_TEMP)
 ``bus_off``        the robot's interface goes down: its sends fail ("Network is down"), it receives nothing
 ``emulator_death`` the emulator stops: no more frames, no more plant (a crashed process; in
-                   :mod:`tools.fault_campaign` also a real SIGKILL of the emulator process)
+                   :mod:`hil.campaign.faults` also a real SIGKILL of the emulator process)
 ``payload``        the plant's mass, inertia and m_c d are multiplied by ``factor`` in [0.1, 10] (default 1.5: +50 %
                    payload)
 ``saturation``     the drives' torque limit drops to ``limit`` N m at the motor, below the configured one the controller

@@ -372,8 +372,8 @@ def test_the_command_writes_the_table_the_summary_and_the_plots(tmp_path: Path) 
 
 
 def test_fault_campaign_runs_go_through_the_engine(tmp_path: Path) -> None:
+    from hil.campaign.faults import RealtimeLimits, _execute_item, cases, format_table, judge, run_case
     from hil.scenario import load_scenario
-    from tools.fault_campaign import RealtimeLimits, _execute_item, cases, format_table, judge, run_case
 
     sc = load_scenario("paper-multi")
     chosen = [c for c in cases(quick=True) if c.name in ("baseline", "duplicate 10 %")]

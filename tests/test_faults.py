@@ -15,12 +15,12 @@ from typing import Any
 import numpy as np
 import pytest
 
+from hil.campaign.faults import PERIODS_GOAL, cases, format_table, run_campaign
 from hil.faults import KIND_KEYS, KINDS, FaultInjector, FaultSpec, FaultyBus, parse_fault
 from hil.hil_run import run_lockstep
 from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario, scenario_from_dict
 from tests.conftest import scenario_dict
-from tools.fault_campaign import PERIODS_GOAL, cases, format_table, run_campaign
 from wmr_rt.config.controller import WheelConfig
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, Cmd, ODriveError06, arbitration_id
@@ -395,7 +395,7 @@ def campaign(tmp_path_factory: pytest.TempPathFactory) -> list[Any]:
 
 def test_no_detector_fires_in_the_lockstep_baseline(campaign: list[Any]) -> None:
     """The detectors cannot fire without a fault: in the fault-free run, after every injection time used."""
-    from tools.fault_campaign import DETECTORS
+    from hil.campaign.faults import DETECTORS
 
     baseline = next(r for c, r in campaign if c.fault is None)
     assert baseline.monitor is not None and set(baseline.monitor.detectors) == set(DETECTORS)
@@ -451,8 +451,8 @@ def test_reduced_campaign_in_real_time(tmp_path: Path) -> None:
     detection, its reason, the log, a controlled end. How many periods the zero torque took is a timing figure in
     real time (two threads' clocks, the machine's stalls): the campaign prints it. A run that a stall stopped before
     its injection detected nothing; it passes only if a stall the run measured explains that stop."""
+    from hil.campaign.faults import RealtimeLimits, run_case
     from tests.rt_limits import judge, limits
-    from tools.fault_campaign import RealtimeLimits, run_case
 
     lim = limits("tracking")
     h = 0.001

@@ -1,6 +1,6 @@
 """The fault campaign: every injected fault, in lockstep and in real time, and what the controller did about it.
 
-    python -m tools.fault_campaign [--mode lockstep|realtime|both] [--quick] [--out out/faults]
+    python -m hil.campaign.faults [--mode lockstep|realtime|both] [--quick] [--out out/faults]
                                    [--workers N | --dask tcp://host:8786]
 
 For each case the table gives: whether the fault was detected and how long that took (from the injection), the
