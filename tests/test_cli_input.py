@@ -215,7 +215,7 @@ def test_real_time_options_are_range_checked(option: str, value: str) -> None:
 
 
 def test_fault_campaign_refuses_an_unwritable_out_folder(afile: Path) -> None:
-    from hil.campaign import faults as fault_campaign
+    from tools import fault_campaign
 
     assert_one_line_error(*call(fault_campaign.main, ["--out", str(afile)]), "--out folder")
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.campaign.faults import PERIODS_GOAL, cases, format_table, run_campaign
+from hil.campaign.faults import PERIODS_GOAL, cases, format_table, legend, run_campaign
 from hil.faults import KIND_KEYS, KINDS, FaultInjector, FaultSpec, FaultyBus, parse_fault
 from hil.hil_run import run_lockstep
 from hil.loopback_io import LoopbackIO
@@ -418,6 +418,9 @@ def test_reduced_campaign_in_lockstep_meets_every_goal(campaign: list[Any]) -> N
     table = format_table(campaign)
     failed = [f"{c.name}: {r}" for c, r in campaign if not r.goals_met(c)]
     assert not failed, table
+    said = legend(campaign, True, 25.0, Path("out/faults")).splitlines()  # the command line's text after the table
+    assert said[0].endswith("baseline too): none") and said[-1] == "goals met in every run"
+    assert said[2].startswith(f"{len(campaign)} runs in 25 s; logs in out/faults/; stale after 5 periods")
     for case, row in campaign:
         assert not row.crashed and row.log_ok, (case.name, row.log_note)
         if case.detect:

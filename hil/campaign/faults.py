@@ -1,7 +1,5 @@
-"""The fault campaign: every injected fault, in lockstep and in real time, and what the controller did about it.
-
-    python -m hil.campaign.faults [--mode lockstep|realtime|both] [--quick] [--out out/faults]
-                                   [--workers N | --dask tcp://host:8786]
+"""The fault campaign's engine: every injected fault, in lockstep and in real time, and what the controller did
+about it (its command line: ``python -m tools.fault_campaign``, :mod:`tools.fault_campaign`).
 
 For each case the table gives: whether the fault was detected and how long that took (from the injection), the
 time to zero torque at the drives after the detection (in control periods; "sent" when no drive is left to
@@ -22,29 +20,25 @@ a controller without timestamps.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import math
 import os
 import signal
-import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from hil.campaign.engine import EngineError, Executor, SerialExecutor, make_executor
-from hil.cli.args import add_executor
+from hil.campaign.engine import Executor, SerialExecutor
 from hil.emulator_main import spawned
 from hil.faults import FaultSpec
 from hil.hil_run import HilResult, robot_config_for, run_lockstep, run_realtime
 from hil.scenario import Scenario, load_scenario
-from wmr_rt.cli.outputs import OutputError, check_writable_dir
 from wmr_rt.config.robot import BusConfig, DriveConfig, LoopConfig
 from wmr_rt.drive.bringup import Timeouts
 from wmr_rt.flightlog.reader.reader import LogError, load
@@ -517,48 +511,17 @@ def format_table(rows: list[tuple[Case, Row]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command line (an output folder that cannot be written: one line, exit status 2, before any run)."""
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--mode", choices=("lockstep", "realtime", "both"), default="both")
-    ap.add_argument("--quick", action="store_true", help="the payload step at 8 s instead of 30 s")
-    ap.add_argument("--out", type=Path, default=Path("out/faults"), help="folder of the flight logs")
-    add_executor(
-        ap,
-        workers="processes for the lockstep runs (default: one per CPU; 1: serially); real time runs alone",
-        dask="the lockstep runs on a Dask cluster (tcp://host:8786)",
-    )
-    args = ap.parse_args(argv)
-    try:
-        check_writable_dir(args.out, "--out folder")
-    except OutputError as exc:
-        print(f"fault_campaign: error: {exc}", file=sys.stderr)
-        return 2
-    modes = ("lockstep", "realtime") if args.mode == "both" else (args.mode,)
-    t0 = time.monotonic()
-    executor = make_executor(args.workers, args.dask)
-    try:
-        rows = run_campaign(
-            modes, args.quick, args.out, lambda s: print(f"  ran {s}", file=sys.stderr, flush=True), executor
-        )
-    except EngineError as exc:
-        print(f"fault_campaign: error: {exc}", file=sys.stderr)
-        return 1
-    print(format_table(rows))
+def legend(rows: list[tuple[Case, Row]], quick: bool, seconds: float, out_dir: Path) -> str:
+    """What follows the table: the false alarms, the run's settings and the columns' meaning, the goals' verdict."""
     alarms = [f"{c.name} ({r.mode})" for c, r in rows if r.false_alarm]
-    print(f"false alarms (the case's detector fires in the same mode's baseline too): {', '.join(alarms) or 'none'}")
     failed = [f"{c.name} ({r.mode})" for c, r in rows if not r.goals_met(c)]
-    start = QUICK_START if args.quick else START
-    print(
-        f"\n{len(rows)} runs in {time.monotonic() - t0:.0f} s; logs in {args.out}/; stale after {LOCKSTEP_STALE} "
+    start = QUICK_START if quick else START
+    return (
+        f"false alarms (the case's detector fires in the same mode's baseline too): {', '.join(alarms) or 'none'}\n"
+        f"\n{len(rows)} runs in {seconds:.0f} s; logs in {out_dir}/; stale after {LOCKSTEP_STALE} "
         f"periods (lockstep), {REALTIME_STALE} (real time); injections at t = {start:g} s (payload later); "
         "\nt_detect: from the injection; zero tau: control periods from the detection to zero torque at both "
         "drives ('sent': no drive left to apply it; 'wdog': the drives' own watchdog, the bus being down; "
-        "negative: the drives' own command watchdog had zeroed the torque before the controller stopped)."
+        "negative: the drives' own command watchdog had zeroed the torque before the controller stopped).\n"
+        + ("goals met in every run" if not failed else f"goals NOT met: {', '.join(failed)}")
     )
-    print("goals met in every run" if not failed else f"goals NOT met: {', '.join(failed)}")
-    return 0 if not failed else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())
