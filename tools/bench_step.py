@@ -154,7 +154,7 @@ def bench_record(old_adaptive: ModuleType, old_record: ModuleType, steps: int, r
     buf_old, buf_new = array("d", bytes(8 * width)), array("d", bytes(8 * width))
     write_old = old_record.ControllerFields(old_record.COLUMNS).write
     write_new = step_record.ControllerFields(step_record.COLUMNS).write
-    row_old, row_new = [0.0] * len(step_record.COLUMNS), array("d", bytes(8 * len(step_record.COLUMNS)))
+    row_old, row_new = (array("d", bytes(8 * len(step_record.COLUMNS))) for _ in range(2))
 
     def time_pack(pack: Any, buf: Any, ctrl: Any) -> float:
         t0 = time.thread_time()
