@@ -139,6 +139,15 @@ def test_the_flight_log_producer_imports_nothing_of_the_other_rooms() -> None:
         assert not others, f"{m} imports {sorted(others)}"
 
 
+def test_the_recorder_is_the_controllers_side_and_the_sink_the_writer_processes() -> None:
+    # The recorder runs in the controller's process and starts the writer process; what that process does with the
+    # rings (the sink: CDR, MCAP blocks) lives in the writer room, and the recorder imports none of it.
+    graph = import_graph(ROOT / "wmr_rt")
+    assert "wmr_rt.flightlog.writer.sink" in graph["wmr_rt.flightlog.writer.__main__"]
+    recorder = graph["wmr_rt.flightlog.recorder"]
+    assert recorder and not {d for d in recorder if d.startswith("wmr_rt.flightlog.writer")}, sorted(recorder)
+
+
 def test_the_graph_checks_see_cycles_and_back_edges(tmp_path: Path) -> None:
     pkg = tmp_path / "wmr_rt"
     for sub in ("path", "config", "cli"):

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from wmr_rt.flightlog.producer.telemetry import FAILED_FLAG, STOP_FLAG, blocks_over
-from wmr_rt.flightlog.recorder import _Sink
+from wmr_rt.flightlog.writer.sink import Sink
 from wmr_rt.status import STOP_SIGNALS
 
 
@@ -130,7 +130,7 @@ def main() -> int:
     path = Path(args.path)
     try:
         ring, frames = blocks_over(buf, args.models, args.capacity)  # raises where the hand-over cannot be ordered
-        sink = _Sink(path, ring, frames, args.models, args.channel, metadata, events, truth, args.epoch_ns)
+        sink = Sink(path, ring, frames, args.models, args.channel, metadata, events, truth, args.epoch_ns)
     except Exception as exc:
         _say(f"error: {_reason(exc)}")
         return 1
