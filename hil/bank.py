@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmr_rt.config.controller import MAX_MODELS, THETA_RANGES, RobotGeometry, robot_geometry_from_table
-from wmr_rt.config.loader import ConfigError, build, in_range, quantity, range_text, read_toml
+from wmr_rt.config.loader import ConfigError, build, check_root, in_range, quantity, range_text, read_toml
 from wmr_rt.law.dynamics import PhysicalParams, theta_from_physical
 
 __all__ = [
@@ -535,12 +535,7 @@ def _as_range_table(table: Any, source: str, name: str) -> dict[str, Any]:
 
 def robot_spec_from_dict(data: dict[str, Any], source: str) -> RobotSpec:
     """Validate a parsed robot description. Errors are :class:`ConfigError` naming the file, table and key."""
-    unknown = [k for k in data if k not in _TOP_LEVEL]
-    if unknown:
-        raise ConfigError(f"{source}: unknown key {unknown[0]!r} (expected one of: {', '.join(_TOP_LEVEL)})")
-    for key in ("robot", "plant"):
-        if key not in data:
-            raise ConfigError(f"{source}: missing table [{key}]")
+    check_root(data, source, _TOP_LEVEL, ("robot", "plant"))
     for key in ("name", "description"):
         if key in data and not isinstance(data[key], str):
             raise ConfigError(f"{source}: {key}: expected a string, got {data[key]!r}")

@@ -26,7 +26,7 @@ from wmr_rt.config.controller import (
     robot_geometry_from_table,
     trajectory_from_table,
 )
-from wmr_rt.config.loader import ConfigError, build, quantity, read_toml
+from wmr_rt.config.loader import ConfigError, build, check_root, quantity, read_toml
 from wmr_rt.law.dynamics import PhysicalParams, theta_from_physical
 
 _TOP_LEVEL = (
@@ -135,12 +135,7 @@ def resolve(name_or_path: str) -> Path:
 def scenario_from_dict(data: dict[str, Any], source: str, base_dir: str | Path | None = None) -> Scenario:
     """Validate a parsed scenario table. A relative ``[trajectory] path`` (``kind = "file"``) is relative to
     ``base_dir``, by default the folder of ``source``."""
-    unknown = [k for k in data if k not in _TOP_LEVEL]
-    if unknown:
-        raise ConfigError(f"{source}: unknown key {unknown[0]!r} (expected one of: {', '.join(_TOP_LEVEL)})")
-    for key in ("robot", "plant", "controller", "trajectory", "initial", "sim"):
-        if key not in data:
-            raise ConfigError(f"{source}: missing table [{key}]")
+    check_root(data, source, _TOP_LEVEL, ("robot", "plant", "controller", "trajectory", "initial", "sim"))
     for key in ("name", "description"):
         if key in data and not isinstance(data[key], str):
             raise ConfigError(f"{source}: {key}: expected a string, got {data[key]!r}")

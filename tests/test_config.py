@@ -298,6 +298,24 @@ def test_a_robot_config_must_name_its_wheels_and_drives(tmp_path: Path, table: s
     assert f"missing table [{table}]" in _robot_error(tmp_path, "\n".join(kept) + "\n")
 
 
+def test_the_three_roots_refuse_a_key_of_another_kind_of_file_by_name(tmp_path: Path) -> None:
+    """D86: a robot configuration, a scenario and a bank description are three roots; a file of one kind given
+    where another is read fails on its first foreign key, named, with what each root takes."""
+    from hil.bank import load_robot_spec
+    from hil.scenario import load_scenario
+
+    scenario = (Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "paper-multi.toml").read_text()
+    msg = _robot_error(tmp_path, scenario)  # a scenario run as a robot: its own [plant] is no robot's table
+    assert msg.startswith("unknown key 'name' (expected one of: robot, controller, trajectory, initial, wheels, drive")
+    msg = _robot_error(tmp_path, _robot_toml() + "\n[plant]\nm_c = 36.0\n")
+    assert msg.startswith("unknown key 'plant' (a scenario's or a bank description's table, the harness's: not a")
+    (tmp_path / "robot.toml").write_text(_robot_toml())
+    with pytest.raises(ConfigError, match=r"robot\.toml: unknown key 'drive' \(expected one of: name, description, ro"):
+        load_scenario(str(tmp_path / "robot.toml"))
+    with pytest.raises(ConfigError, match=r"robot\.toml: unknown key 'controller' \(expected one of: name, descrip"):
+        load_robot_spec(tmp_path / "robot.toml")
+
+
 def test_an_override_in_code_is_checked_as_a_file_is() -> None:
     """``dataclasses.replace`` (a command line's --duration, a harness) bypasses the loader: the session checks the
     whole configuration again before it opens anything."""

@@ -24,7 +24,7 @@ import math
 import sys
 import tomllib
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -100,6 +100,26 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{p}: invalid TOML: {exc}") from None
     except RecursionError:
         raise ConfigError(f"{p}: invalid TOML: arrays or tables nested too deeply") from None
+
+
+def check_root(
+    data: Mapping[str, Any],
+    source: str,
+    keys: Sequence[str],
+    required: Sequence[str] = (),
+    why: Mapping[str, str] | None = None,
+) -> None:
+    """The top level of a file of one of the project's TOML kinds (decision D86: a robot configuration, a scenario, a
+    bank generator's robot description; each its own root, the tables they share one schema each): every key one of
+    ``keys``, every table of ``required`` there. Raises :class:`ConfigError` naming the key, with ``why[key]``
+    added where given (what the key is, or why it is needed)."""
+    notes = why or {}
+    for key in data:
+        if key not in keys:
+            raise ConfigError(f"{source}: unknown key {key!r}{notes.get(key, '')} (expected one of: {', '.join(keys)})")
+    for key in required:
+        if key not in data:
+            raise ConfigError(f"{source}: missing table [{key}]{notes.get(key, '')}")
 
 
 def _where(source: str, table: str) -> str:

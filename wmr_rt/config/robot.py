@@ -24,10 +24,19 @@ from wmr_rt.config.controller import (
     robot_geometry_from_table,
     trajectory_from_table,
 )
-from wmr_rt.config.loader import ConfigError, build, check_values, quantity, read_toml
+from wmr_rt.config.loader import ConfigError, build, check_root, check_values, quantity, read_toml
 from wmr_rt.config.names import control_problem, device_problem, ifname_problem, shown
 
 _TABLES = ("robot", "controller", "trajectory", "initial", "wheels", "drive", "bus", "loop", "log")
+_HARNESS = " (a scenario's or a bank description's table, the harness's: not a robot configuration's)"
+#: What a missing table must hold, and what a key of another kind of file is (decision D86).
+_WHY = {
+    "wheels": " (each wheel's node_id, direction and torque_limit: what moves a motor has no default)",
+    "drive": " (at least watchdog_timeout, the drives' axis watchdog)",
+    **dict.fromkeys(
+        ("plant", "sim", "emulator", "faults", "profile", "robot_config", "uncertainty", "payload"), _HARNESS
+    ),
+}
 INTERFACES = ("virtual", "socketcan", "slcan", "raw")
 #: The bit rates an slcan adapter can be set to (its S0..S9 commands: S7 is 750k, S9 83.3k; python-can's slcan opens
 #: at these only).
@@ -192,16 +201,7 @@ def check_robot_config(cfg: RobotConfig) -> None:
 
 def robot_config_from_dict(data: dict[str, Any], source: str) -> RobotConfig:
     """Validate parsed tables."""
-    unknown = [k for k in data if k not in _TABLES]
-    if unknown:
-        raise ConfigError(f"{source}: unknown table [{unknown[0]}] (expected: {', '.join(_TABLES)})")
-    for key in ("robot", "controller", "trajectory", "initial", "wheels", "drive"):
-        if key not in data:
-            why = {
-                "wheels": " (each wheel's node_id, direction and torque_limit: what moves a motor has no default)",
-                "drive": " (at least watchdog_timeout, the drives' axis watchdog)",
-            }.get(key, "")
-            raise ConfigError(f"{source}: missing table [{key}]{why}")
+    check_root(data, source, _TABLES, ("robot", "controller", "trajectory", "initial", "wheels", "drive"), _WHY)
 
     def table(name: str) -> dict[str, Any]:
         t = data.get(name, {})
