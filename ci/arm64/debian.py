@@ -1,5 +1,10 @@
 """Debian archive metadata, pure: Release and Packages files, version order, relation fields, dependency closure.
 
+Debian's own semantics come from python-debian (pinned in the harness's ``ci`` extra): the version order (dpkg's)
+and the relation syntax. The deb822 paragraph reader stays here because it refuses what python-debian passes over
+in silence (a line that is no ``Field: value``, a continuation before any field), and the closure because
+python-debian has none (``apt-get`` would need a package manager state of its own for a foreign architecture).
+
 Nothing here touches the network or the disk beyond what it is handed: ``ci.arm64.fetch`` downloads, this
 module reads. The closure is close to what ``apt-get install --no-install-recommends`` picks on an empty system
 for the same roots, simplified the way a sysroot allows (no package manager state, no maintainer scripts):
@@ -14,68 +19,16 @@ import re
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
-# --- Debian version order (dpkg's verrevcmp) ----------------------------------------------------------------------
+from debian.deb822 import PkgRelation
+from debian.debian_support import version_compare
 
-
-def _order(ch: str) -> int:
-    """dpkg's weight of one character in a non-digit run: ``~`` sorts before everything, even the end of the run;
-    letters before other characters; a digit (the other side's run has ended) weighs 0, as the end does."""
-    if ch.isdigit():
-        return 0
-    if ch == "~":
-        return -1
-    if ch.isalpha():
-        return ord(ch)
-    return ord(ch) + 256
-
-
-def _verrevcmp(a: str, b: str) -> int:
-    """Compare one upstream version or one Debian revision the way dpkg does (non-digit runs, then digit runs)."""
-    i = j = 0
-    while i < len(a) or j < len(b):
-        first_diff = 0
-        while (i < len(a) and not a[i].isdigit()) or (j < len(b) and not b[j].isdigit()):
-            ac = _order(a[i]) if i < len(a) else 0
-            bc = _order(b[j]) if j < len(b) else 0
-            if ac != bc:
-                return ac - bc
-            i += 1
-            j += 1
-        while i < len(a) and a[i] == "0":
-            i += 1
-        while j < len(b) and b[j] == "0":
-            j += 1
-        while i < len(a) and a[i].isdigit() and j < len(b) and b[j].isdigit():
-            if not first_diff:
-                first_diff = ord(a[i]) - ord(b[j])
-            i += 1
-            j += 1
-        if i < len(a) and a[i].isdigit():
-            return 1
-        if j < len(b) and b[j].isdigit():
-            return -1
-        if first_diff:
-            return first_diff
-    return 0
-
-
-def _split_version(version: str) -> tuple[int, str, str]:
-    epoch, colon, rest = version.partition(":")
-    if not colon:
-        epoch, rest = "0", version
-    upstream, dash, revision = rest.rpartition("-")
-    if not dash:
-        upstream, revision = rest, ""
-    return int(epoch or "0"), upstream, revision
+# --- Debian version order: python-debian's, dpkg's algorithm ------------------------------------------------------
 
 
 def compare_versions(a: str, b: str) -> int:
-    """Negative, zero or positive as Debian version ``a`` sorts before, equal to or after ``b``."""
-    ea, ua, ra = _split_version(a)
-    eb, ub, rb = _split_version(b)
-    if ea != eb:
-        return ea - eb
-    return _verrevcmp(ua, ub) or _verrevcmp(ra, rb)
+    """Negative, zero or positive as Debian version ``a`` sorts before, equal to or after ``b`` (python-debian's
+    ``version_compare``, dpkg's verrevcmp; a string that is no Debian version raises ValueError)."""
+    return int(version_compare(a, b))
 
 
 _OPERATORS: dict[str, Callable[[int], bool]] = {
@@ -100,13 +53,7 @@ def version_satisfies(version: str, op: str, wanted: str) -> bool:
 
 # --- relation fields (Depends, Pre-Depends, Provides) -------------------------------------------------------------
 
-_RELATION = re.compile(
-    r"""^\s*(?P<name>[a-z0-9][a-z0-9+.\-]*)(?::(?P<arch>[a-z0-9\-]+))?\s*
-        (?:\(\s*(?P<op><<|<=|>=|>>|=|<|>)\s*(?P<version>[0-9A-Za-z][^\s)]*)\s*\))?\s*
-        (?:\[(?P<archs>[^\]]*)\])?\s*
-        (?:<[^>]*>\s*)*$""",
-    re.VERBOSE,
-)
+_NAME = re.compile(r"[a-z0-9][a-z0-9+.\-]*")  # a package name (Debian policy 5.6.1)
 
 
 @dataclass(frozen=True)
@@ -135,18 +82,19 @@ class Relation:
 
 
 def parse_relations(text: str) -> list[list[Relation]]:
-    """A relation field as groups of alternatives: ``a (>= 1), b | c`` -> ``[[a>=1], [b, c]]``."""
+    """A relation field as groups of alternatives: ``a (>= 1), b | c`` -> ``[[a>=1], [b, c]]``, read by
+    python-debian's ``PkgRelation.parse_relations``. It returns a term it cannot read raw, as a name (``libc6 (>=
+    )``): such a name, no package name, is a ValueError here."""
     groups: list[list[Relation]] = []
-    for group_text in text.split(","):
-        if not group_text.strip():
-            continue
+    text = ",".join(g for g in text.split(",") if g.strip())  # no empty groups: python-debian warns of each
+    for parsed in PkgRelation.parse_relations(text) if text else ():
         group: list[Relation] = []
-        for alt in group_text.split("|"):
-            found = _RELATION.match(alt)
-            if found is None:
-                raise ValueError(f"cannot read the relation {alt.strip()!r} in {text!r}")
-            archs = tuple(found.group("archs").split()) if found.group("archs") else ()
-            group.append(Relation(found.group("name"), found.group("op"), found.group("version"), found["arch"], archs))
+        for alt in parsed:
+            if not _NAME.fullmatch(alt["name"]):
+                raise ValueError(f"cannot read the relation {alt['name'].strip()!r} in {text!r}")
+            op, version = alt["version"] or (None, None)
+            archs = tuple(("" if r.enabled else "!") + r.arch for r in alt["arch"] or ())
+            group.append(Relation(alt["name"], op, version, alt["archqual"], archs))
         groups.append(group)
     return groups
 
