@@ -36,7 +36,7 @@ from firmware_model.odrive_axis import ODRIVE3_LOOP_RATE, AxisConfig, ODriveAxis
 from hil.plant import DiffDrivePlant
 from hil.profiles import HardwareProfile, get_profile
 from hil.scenario import Scenario
-from wmr_rt.config.controller import WheelConfig
+from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, WheelConfig
 from wmr_rt.drive.odrive_can import BROADCAST_NODE_ID, AxisState, Version
 from wmr_rt.loop.scheduler import FixedRateScheduler
 
@@ -90,7 +90,7 @@ class DriveEmulator:
         # over the cycles.
         self.cycle_substeps = max(1, -(-self.substeps // self.cycles))
         ctrl = sc.controller
-        vel_limit = ctrl.velocity.vel_limit if ctrl.kind == "velocity" else math.inf
+        vel_limit = ctrl.velocity.vel_limit if ctrl.kind in VELOCITY_LOOP_KINDS else math.inf
         #: the hardware profile (hil.profiles): ``ideal`` runs the paths below as they always ran
         self.profile: HardwareProfile = get_profile(sc.profile)
         prof = self.profile

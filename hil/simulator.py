@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from hil.plant import DiffDrivePlant
 from hil.scenario import Scenario
-from wmr_rt.config.controller import LiveTrajectoryConfig
+from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, LiveTrajectoryConfig
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.errors import WmrRtError
@@ -174,10 +174,10 @@ def simulate(
             f'{sc.source}: [trajectory] kind = "live" streams from another process to a robot session: '
             "use wmr-rt demo or wmr-rt run (the offline simulator has no stream)"
         )
-    if sc.controller.kind == "velocity":
+    if sc.controller.kind in VELOCITY_LOOP_KINDS:
         raise ConfigError(
-            f'{sc.source}: [controller] kind = "velocity" drives the wheels through the drives\' own velocity loops:'
-            " use wmr-rt demo (the offline simulator has no drives)"
+            f'{sc.source}: [controller] kind = "{sc.controller.kind}" drives the wheels through the drives\' own'
+            " velocity loops: use wmr-rt demo (the offline simulator has no drives)"
         )
     h = sc.controller.period
     T = sc.sim.duration if duration is None else duration

@@ -282,11 +282,14 @@ def _probe_rig_faults(get: Callable[[], int], steps: int) -> int:
 
 #: The shipped scenario of the velocity-mode baseline ([controller] kind = "velocity").
 VELOCITY_SCENARIO = "paper-velocity"
+#: The shipped scenario of the hybrid kind ([controller] kind = "hybrid": Set_Input_Vel with the bank's feed-forward).
+HYBRID_SCENARIO = "paper-hybrid"
 
 
 class _IdealVelocityDrive:
     """A drive in velocity mode for the probe: reports its motor (encoder estimates and a Get_Torques), and turns the
-    last Set_Input_Vel into a motor torque (a P law at the control period). Allocation-free, as the rig's drives."""
+    last Set_Input_Vel into a motor torque (a P law at the control period, plus the frame's torque feedforward).
+    Allocation-free, as the rig's drives."""
 
     def __init__(self, cfg: Any, io: Any, gain: float) -> None:
         import math
@@ -309,17 +312,27 @@ class _IdealVelocityDrive:
     def publish(self, wheel_angle: float, wheel_speed: float) -> None:
         k = self.to_motor_turns
         speed = k * wheel_speed
-        torque = self.gain * (self._unpack_vel(self.cmd_slot.data)[0] - speed)
+        vel, ff = self._unpack_vel(self.cmd_slot.data)
+        torque = ff + self.gain * (vel - speed)
         self.torque = torque
         io = self.io
         self._pack_enc(io.inject(self.node_id, self._enc, 8), 0, k * wheel_angle, speed)
         self._pack_torques(io.inject(self.node_id, self._torques, 8), 0, torque, torque)
 
 
-def _probe_rig_velocity(get: Callable[[], int], steps: int, telemetry: bool = False) -> int:
+def _probe_rig_velocity(
+    get: Callable[[], int],
+    steps: int,
+    telemetry: bool = False,
+    name: str = VELOCITY_SCENARIO,
+    torque_reports: bool = True,
+) -> int:
     """Velocity mode (``[controller] kind = "velocity"``, the paper-velocity scenario): the tick over frames with the
     step's wheel speed setpoints encoded as Set_Input_Vel and the drives' Get_Torques decoded into the step's torques,
-    plus the plant under an ideal velocity drive; with ``telemetry``, every step's record into the recorder's rings."""
+    plus the plant under an ideal velocity drive; with ``telemetry``, every step's record into the recorder's rings.
+    ``name`` = the paper-hybrid scenario: ``kind = "hybrid"``, the bank's feed-forward in the frames and the drives'
+    torques to its identification filter; without ``torque_reports`` (0.5) those torques are the drive I/O's
+    estimate (``DriveIO.estimate_drive_torques``)."""
     from hil.loopback_io import LoopbackIO
     from hil.plant import DiffDrivePlant
     from wmr_rt.config.trajectory import make_trajectory
@@ -328,13 +341,13 @@ def _probe_rig_velocity(get: Callable[[], int], steps: int, telemetry: bool = Fa
     from wmr_rt.law.controller import Controller
     from wmr_rt.loop.control_loop import ControlLoop
 
-    sc = _scenario(1, VELOCITY_SCENARIO)
+    sc = _scenario(1, name)
     robot, init, h = sc.robot, sc.initial, sc.controller.period
     plant = DiffDrivePlant(sc.theta_true, robot.r, robot.b, robot.a)
     plant.reset(init.x, init.y, init.heading)
     io = LoopbackIO()
     ctrl = Controller(robot, sc.controller, make_trajectory(sc.trajectory))
-    drive = DriveIO(io, sc.wheels.right, sc.wheels.left, torque_reports=True, velocity=sc.controller.velocity)
+    drive = DriveIO(io, sc.wheels.right, sc.wheels.left, torque_reports=torque_reports, velocity=sc.controller.velocity)
     loop = ControlLoop(ctrl, drive)
     if telemetry:
         loop.telemetry = TelemetrySource(ctrl, capacity=8 * (3000 + 4 * steps))
@@ -361,6 +374,8 @@ def _probe_rig_velocity(get: Callable[[], int], steps: int, telemetry: bool = Fa
     result = _per_window(get, window, steps)
     if loop.status != 0 or ctrl.tau_right == 0.0 or drive.right.motor_vel == 0.0:
         raise RuntimeError(f"the velocity-mode probe did not run its paths: status {loop.status}, {loop.counters()}")
+    if ctrl.hybrid and (drive.right.motor_ff == 0.0 or ctrl.bank.tau_v_applied == 0.0):
+        raise RuntimeError(f"the hybrid probe did not run its feed-forward: {drive.right.motor_ff}, {ctrl.bank.tau_v}")
     return result
 
 
@@ -473,6 +488,9 @@ def child(steps: int) -> dict[str, Any]:
     out["tick_faulty_input_N10"] = _probe_rig_faults(get, steps)
     out["tick_velocity"] = _probe_rig_velocity(get, steps)
     out["tick_velocity_telemetry"] = _probe_rig_velocity(get, steps, telemetry=True)
+    out["tick_hybrid"] = _probe_rig_velocity(get, steps, name=HYBRID_SCENARIO)
+    out["tick_hybrid_telemetry"] = _probe_rig_velocity(get, steps, telemetry=True, name=HYBRID_SCENARIO)
+    out["tick_hybrid_no_reports"] = _probe_rig_velocity(get, steps, name=HYBRID_SCENARIO, torque_reports=False)
     out["step_file_trajectory"] = _probe_step(get, 10, steps, FILE_SCENARIO)
     out["tick_file_trajectory"] = _probe_rig(get, 10, steps, name=FILE_SCENARIO)
     out["eval_file_trajectory"] = _probe_trajectory_file(get, steps)
@@ -516,6 +534,9 @@ def main() -> None:
         "tick_faulty_input_N10",
         "tick_velocity",
         "tick_velocity_telemetry",
+        "tick_hybrid",
+        "tick_hybrid_telemetry",
+        "tick_hybrid_no_reports",
         "step_file_trajectory",
         "tick_file_trajectory",
         "eval_file_trajectory",

@@ -21,7 +21,7 @@ from hil.plant import DiffDrivePlant
 from hil.profiles import get_profile
 from hil.scenario import Scenario
 from hil.simulator import SimulationError, simulate
-from wmr_rt.config.controller import WheelConfig
+from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, WheelConfig
 from wmr_rt.law.controller import Controller
 
 #: The CSV's columns: the run's coordinates and seed, its draws, its metrics, how it ended.
@@ -190,7 +190,8 @@ def execute(run: RunSpec) -> dict[str, Any]:
         row["switches"] = res.switches
         row["t_end"] = float(res.data[-1, 0]) if res.data.shape[0] else math.nan
         w = run.windows
-        reported = getattr(sc.controller, "kind", "adaptive") == "velocity"  # the record has the drives' torques
+        # the record has the drives' torques (velocity loops: reported, or estimated without reports)
+        reported = getattr(sc.controller, "kind", "adaptive") in VELOCITY_LOOP_KINDS
         row.update(run_metrics(res.data, sc.controller.period, limits, w.early, w.late, run.step_at, reported))
     except Exception as exc:  # a crash is a result of the campaign, reported in its row
         row["result"] = "crashed"

@@ -65,7 +65,7 @@ from hil.faults import SEED_MAX, FaultSpec, fault_from_table
 from hil.profiles import get_profile
 from hil.scenario import Scenario, load_scenario_data, resolve, scenario_dir, scenario_from_dict, with_profile
 from hil.simulator import check_record_size
-from wmr_rt.config.controller import EMULATED_WHEELS, MAX_MOTOR_TORQUE
+from wmr_rt.config.controller import EMULATED_WHEELS, MAX_MOTOR_TORQUE, VELOCITY_LOOP_KINDS
 from wmr_rt.config.loader import ConfigError, build, quantity, read_toml
 from wmr_rt.config.names import file_name_problem, shown
 
@@ -520,9 +520,10 @@ def plan(
                 T = duration or s.duration or spec.duration or sc.sim.duration
                 if k == 0:
                     check_record_size(sc, T, where)
-                    if runner == "offline" and getattr(sc.controller, "kind", "adaptive") == "velocity":
+                    kind = getattr(sc.controller, "kind", "adaptive")
+                    if runner == "offline" and kind in VELOCITY_LOOP_KINDS:
                         raise ConfigError(
-                            f'{where}: [controller] kind = "velocity" commands the drives\' velocity loops, which '
+                            f'{where}: [controller] kind = "{kind}" commands the drives\' velocity loops, which '
                             "the offline simulator does not have: use the lockstep runner"
                         )
                 faults = tuple(f if own else replace(f, seed=run_seed) for f, own in s.faults)

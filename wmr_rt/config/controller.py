@@ -173,16 +173,20 @@ class ProjectionConfig:
 
 
 #: ``[controller] kind``: the paper's law; the same law without adaptation; law (17) in front of the drives' own
-#: velocity loops (the baseline of ros2_control's diff_drive_controller with odrive_ros2_control).
-CONTROLLER_KINDS = ("adaptive", "fixed", "velocity")
+#: velocity loops (the baseline of ros2_control's diff_drive_controller with odrive_ros2_control); the same with the
+#: adaptive model's Y2 theta_hat as the drives' torque feed-forward (decision D84).
+CONTROLLER_KINDS = ("adaptive", "fixed", "velocity", "hybrid")
+
+#: The kinds whose commands are Set_Input_Vel to the drives' own velocity loops ([controller.velocity] required).
+VELOCITY_LOOP_KINDS = ("velocity", "hybrid")
 
 
 @dataclass(frozen=True)
 class VelocityLoopConfig:
-    """``[controller.velocity]``, for ``kind = "velocity"`` only: the drives' velocity PI (ODrive's
+    """``[controller.velocity]``, for ``kind = "velocity"`` and ``"hybrid"`` only: the drives' velocity PI (ODrive's
     ``controller.config``), which bring-up writes with Set_Vel_Gains (0x1B), and the clamp of the wheel commands.
-    0 means not set: ``kind = "velocity"`` refuses a zero ``vel_gain`` or ``vel_limit`` (nothing that moves a motor
-    has a default)."""
+    0 means not set: both kinds refuse a zero ``vel_gain`` or ``vel_limit`` (nothing that moves a motor has a
+    default)."""
 
     # torque = vel_gain * (vel_setpoint - vel_estimate) + integrator, at the motor.
     # The range reaches the 8 kHz loop's own stability limit on a heavy direct-drive robot (2 pi J / dt: about 3e4
@@ -209,7 +213,9 @@ class ControllerConfig:
     # "adaptive": (17) and the adaptive multi-model law (18)-(43), torques to the drives. "fixed": the same law
     # without adaptation (checked: Gamma = 0 and one model, its theta_hat fixed). "velocity": (17), its (v_d, omega_d)
     # as wheel speeds to the drives' velocity loops ([controller.velocity]; the dynamic tables are then unused).
-    kind: str = field(default="adaptive", metadata={"unit": '"adaptive", "fixed" or "velocity"'})
+    # "hybrid": as "velocity", with the adaptive bank's Y2 theta_hat_a as the drives' torque feed-forward (D84: K_v s
+    # is left out, the drives' PI closes the loop; lam, alpha, Gamma, the bank and switching all apply).
+    kind: str = field(default="adaptive", metadata={"unit": '"adaptive", "fixed", "velocity" or "hybrid"'})
     velocity: VelocityLoopConfig = field(default_factory=VelocityLoopConfig)
 
     @property
@@ -226,11 +232,11 @@ class ControllerConfig:
                 f" and a single model in [controller.bank], got Gamma = {list(self.dynamic.Gamma)} and"
                 f" {len(self.bank.models)} models"
             )
-        if self.kind == "velocity":
+        if self.kind in VELOCITY_LOOP_KINDS:
             for key in ("vel_gain", "vel_limit"):
                 if not getattr(self.velocity, key) > 0.0:
                     raise ConfigError(
-                        f'{where} velocity.{key}: kind = "velocity" needs it > 0 (the drives\' velocity loop), got'
+                        f'{where} velocity.{key}: kind = "{self.kind}" needs it > 0 (the drives\' velocity loop), got'
                         f" {getattr(self.velocity, key)!r}"
                     )
         ratio = self.switching.T_min / self.period

@@ -10,7 +10,11 @@ to the wheel) is kept for the identification filter (decision D14).
 With ``[controller] kind = "velocity"`` (:class:`DriveIO` built with a ``velocity`` configuration) the commands are
 Set_Input_Vel instead: a wheel speed [rad/s] becomes the motor speed ``direction * gear_ratio * w / (2 pi)``
 [turns/s], clamped to ``[controller.velocity] vel_limit`` (non-finite: 0), with zero torque feedforward, as
-odrive_ros2_control sends a velocity-only joint command.
+odrive_ros2_control sends a velocity-only joint command. With ``kind = "hybrid"`` the same frame carries a torque
+feedforward: the wheel torque [N m] mapped to the motor as a torque command is (``direction * tau / gear_ratio``),
+clamped to the drive's torque limit (non-finite: 0). Drives without torque reports (0.5) have the torque their
+velocity loops apply estimated from the gains, the commands sent and the encoder estimates
+(:meth:`DriveIO.estimate_drive_torques`).
 
 Everything here is per tick and allocation-free: floats, small-int ids, ``struct.unpack_from``/``pack_into``.
 """
@@ -21,7 +25,7 @@ import math
 import struct
 from typing import TYPE_CHECKING, Any
 
-from wmr_rt.config.controller import VelocityLoopConfig, WheelConfig
+from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, VelocityLoopConfig, WheelConfig
 from wmr_rt.drive.frame_io import FrameIO, TxSlot
 from wmr_rt.drive.odrive_can import (
     ENCODER_ESTIMATES,
@@ -97,6 +101,9 @@ class Wheel:
         self.applied = 0.0  # that command mapped back to the wheel [N m]
         self.motor_vel = 0.0  # velocity mode: the command in the frame [motor turns/s]
         self.applied_vel = 0.0  # that command mapped back to the wheel [rad/s]
+        self.motor_ff = 0.0  # velocity mode: the torque feedforward in the frame [N m at the motor] (hybrid)
+        self.applied_ff = 0.0  # that feedforward mapped back to the wheel [N m]
+        self.est_integrator = 0.0  # estimate_drive_torques: the drive's velocity integrator [N m at the motor]
         self.saturated = False
         self.nonfinite_commands = float(0)  # NaN or infinite torques the encoder replaced by 0 N m
         self.axis_state = 0  # from the last Heartbeat
@@ -142,9 +149,9 @@ class DriveIO:
     def from_config(cls, io: FrameIO, cfg: RobotConfig) -> DriveIO:
         """The drive I/O a robot configuration states, over ``io``: its wheels, the protocol version of ``[drive]
         protocol`` (its codecs, and Get_Torques decoded where the version has it) and the commands of ``[controller]
-        kind`` (Set_Input_Torque, or Set_Input_Vel for ``"velocity"``). The one place the configuration's drive
-        protocol shapes the drive I/O: every drive is CAN Simple today; a drive family (CiA 402, ODrive ASCII)
-        would be chosen here from ``cfg.drive``."""
+        kind`` (Set_Input_Torque, or Set_Input_Vel for ``"velocity"`` and ``"hybrid"``). The one place the
+        configuration's drive protocol shapes the drive I/O: every drive is CAN Simple today; a drive family (CiA
+        402, ODrive ASCII) would be chosen here from ``cfg.drive``."""
         proto = profile(Version(cfg.drive.protocol))
         c = cfg.controller
         return cls(
@@ -152,7 +159,7 @@ class DriveIO:
             cfg.wheels.right,
             cfg.wheels.left,
             torque_reports=proto.has_torque_reports,
-            velocity=c.velocity if c.kind == "velocity" else None,  # Set_Input_Vel
+            velocity=c.velocity if c.kind in VELOCITY_LOOP_KINDS else None,  # Set_Input_Vel
             protocol=proto,
         )
 
@@ -258,22 +265,45 @@ class DriveIO:
         w.motor_torque = m32
         w.applied = m32 / w.to_motor_torque
 
-    def encode_velocity(self, w_right: float, w_left: float) -> None:
+    def encode_velocity(self, w_right: float, w_left: float, ff_right: float = 0.0, ff_left: float = 0.0) -> None:
         """Velocity mode: pack the wheel speeds [rad/s] into the two Set_Input_Vel payloads (motor turns/s, clamped
-        to ``vel_limit``; non-finite: 0; torque feedforward 0)."""
-        self._encode_velocity(self.right, w_right)
-        self._encode_velocity(self.left, w_left)
+        to ``vel_limit``; non-finite: 0) with the wheel torque feedforwards [N m] (``kind = "hybrid"``; 0 for
+        ``"velocity"``) mapped to the motor as :meth:`encode` maps a torque and clamped to the torque limit."""
+        self._encode_velocity(self.right, w_right, ff_right)
+        self._encode_velocity(self.left, w_left, ff_left)
 
     @staticmethod
-    def _encode_velocity(w: Wheel, speed: float) -> None:
+    def _encode_velocity(w: Wheel, speed: float, ff: float) -> None:
         """As :meth:`_encode` for a speed: beyond ``vel_limit``, clamped (``saturated``); NaN or infinite, 0 turns/s
-        (counted in ``nonfinite_commands``)."""
+        (counted in ``nonfinite_commands``); the feedforward likewise against the torque limit (either clamped:
+        ``saturated``)."""
+        f = _bounded(w, ff * w.to_motor_torque, w.limit)
+        ff_sat = w.saturated
         m = _bounded(w, speed * w.to_motor_vel, w.vel_limit)
+        if ff_sat:
+            w.saturated = True
         data = w.slot.data
-        _pack_vel(data, 0, m, 0.0)
-        m32 = _unpack_vel(data)[0]  # what the drive will decode
+        _pack_vel(data, 0, m, f)
+        m32, f32 = _unpack_vel(data)  # what the drive will decode
         w.motor_vel = m32
         w.applied_vel = m32 * w.to_wheel
+        w.motor_ff = f32
+        w.applied_ff = f32 / w.to_motor_torque
+
+    def estimate_drive_torques(self, h: float) -> None:
+        """Drives in velocity mode that do not report their torque (0.5 has no Get_Torques): each wheel's
+        ``torque_target`` [N m at the motor] estimated as its drive computes it, ``ff + vel_gain * v_err +
+        integrator`` with ``v_err`` the last setpoint sent less the latest encoder estimate [motor turns/s],
+        clamped to the torque limit; the integrator advances by ``vel_integrator_gain * h * v_err`` over the
+        period ``h`` [s] and holds while the torque is clamped (the firmware decays it then). Sampled at the
+        control rate, not the drive's: an estimate, for the identification filter of ``kind = "hybrid"``."""
+        vel = self.velocity
+        if vel is None or self.torque_reports:
+            return
+        kp = vel.vel_gain
+        ki_h = vel.vel_integrator_gain * h
+        _estimate_torque(self.right, kp, ki_h)
+        _estimate_torque(self.left, kp, ki_h)
 
     def send(self) -> int:
         """Transmit both commands; returns the number of failed sends (0 normally)."""
@@ -300,3 +330,18 @@ def _bounded(w: Wheel, m: float, lim: float) -> float:
         return lim if m > 0.0 else -lim
     w.nonfinite_commands += 1.0
     return 0.0
+
+
+def _estimate_torque(w: Wheel, kp: float, ki_h: float) -> None:
+    """One wheel of :meth:`DriveIO.estimate_drive_torques` (a function, not a loop: no tuple per tick)."""
+    err = w.motor_vel - w.speed * w.to_motor_vel
+    integ = w.est_integrator
+    tau = w.motor_ff + kp * err + integ
+    lim = w.limit
+    if tau > lim:
+        tau = lim
+    elif tau < -lim:
+        tau = -lim
+    else:
+        w.est_integrator = integ + ki_h * err
+    w.torque_target = tau

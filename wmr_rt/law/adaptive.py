@@ -181,6 +181,8 @@ class ModelBank:
         self.Y2_23 = 0.0
         self.tau_v = 0.0  # commanded tau_bar (39) [N], [N m]
         self.tau_w = 0.0
+        self.ff_v = 0.0  # its model part Y2 theta_hat_a [N], [N m]
+        self.ff_w = 0.0
         self.tau_v_applied = 0.0  # torque actually applied over the coming period (set by the caller)
         self.tau_w_applied = 0.0
 
@@ -372,5 +374,9 @@ class ModelBank:
         """
         th = self.models[self.active].theta_hat
         th_3 = th[2]
-        self.tau_v = self.a_r1 * th[0] + self.Y2_13 * th_3 + self.Kv_v * self.s_v
-        self.tau_w = self.a_r2 * th[1] + self.Y2_23 * th_3 + self.Kv_w * self.s_w
+        ff_v = self.a_r1 * th[0] + self.Y2_13 * th_3  # the model part Y2 theta_hat_a (kind "hybrid"'s feed-forward)
+        ff_w = self.a_r2 * th[1] + self.Y2_23 * th_3
+        self.ff_v = ff_v
+        self.ff_w = ff_w
+        self.tau_v = ff_v + self.Kv_v * self.s_v
+        self.tau_w = ff_w + self.Kv_w * self.s_w

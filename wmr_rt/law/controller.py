@@ -5,7 +5,11 @@ dynamic controller (18)-(43) -> wheel torques through B_bar^{-1}.
 Gamma = 0 and one model: configuration only, checked by the config), ``"velocity"`` (the baseline of ros2_control's
 diff_drive_controller with odrive_ros2_control: the same kinematic law (17), its (v_d, omega_d) turned into wheel
 speed setpoints w_R = (v_d + b omega_d) / r, w_L = (v_d - b omega_d) / r for the drives' own velocity loops; no
-dynamic law runs, and the torques recorded are the ones the drives report, :meth:`Controller.set_drive_torques`).
+dynamic law runs, and the torques recorded are the ones the drives report, :meth:`Controller.set_drive_torques`),
+``"hybrid"`` (the same wheel speed setpoints, with the adaptive multi-model bank running as in ``"adaptive"`` and
+the model part of (39), B_bar^{-1} Y2 theta_hat_a, as the drives' torque feed-forward ``tau_ff_right``/``tau_ff_left``;
+K_v s is left out, the drives' PI closes the loop, decision D84; the identification filter sees the torques the
+drives report, :meth:`Controller.set_drive_torques`).
 
 Lifecycle (after ros2_control's controllers): construct (configure: every buffer allocated once),
 :meth:`Controller.activate` (initial pose and encoder reading), then :meth:`Controller.step` once per
@@ -17,7 +21,7 @@ from __future__ import annotations
 
 import math
 
-from wmr_rt.config.controller import ControllerConfig, RobotGeometry
+from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, ControllerConfig, RobotGeometry
 from wmr_rt.law.adaptive import ModelBank
 from wmr_rt.law.kinematic import KinematicController
 from wmr_rt.law.odometry import Odometry
@@ -49,7 +53,15 @@ class Controller:
         self.odometry = Odometry(robot)
         self.kinematic = KinematicController(cfg.kinematic, robot.a)
         self.bank = ModelBank(cfg)
-        self.velocity_kind = cfg.kind == "velocity"  # wheel speed setpoints for the drives, no dynamic law
+        if cfg.kind == "hybrid":
+            # Decision D84: the drives' velocity PI is the error loop, so the bank runs at lambda = 0: Y2 at the
+            # reference (a_r = v_d_dot, v_r = v_d, the inverse model along it) and s = e_v in the update (37). An
+            # integral of e_v the host's torque never acts on would only wind up ([controller.dynamic] lam unused).
+            self.bank.lam_v = self.bank.lam_w = 0.0
+        # Wheel speed setpoints for the drives' velocity loops ("velocity", "hybrid"); "velocity" runs no dynamic law.
+        self.velocity_kind = cfg.kind in VELOCITY_LOOP_KINDS
+        self.hybrid = cfg.kind == "hybrid"  # the bank's Y2 theta_hat_a as the drives' torque feed-forward (D84)
+        self.baseline = cfg.kind == "velocity"
         self.ref = [0.0] * 6  # h_d, h_d_dot, h_d_ddot at the current step
         self.status: int = Status.NOT_ACTIVE
         self._zero_outputs()
@@ -66,6 +78,9 @@ class Controller:
         self.tau_w = 0.0
         self.w_right_d = 0.0  # wheel speed setpoints from (17)'s v_d, omega_d [rad/s] (sent with kind = "velocity")
         self.w_left_d = 0.0
+        # kind = "hybrid": the torque feed-forward B_bar^{-1} Y2 theta_hat_a [N m] (sent with the speed setpoints)
+        self.tau_ff_right = 0.0
+        self.tau_ff_left = 0.0
 
     def activate(self, x_a: float, y_a: float, phi: float, theta_right: float, theta_left: float) -> None:
         """Reset all state: pose of Pa [m, m, rad] and the current wheel angles [rad]."""
@@ -99,18 +114,25 @@ class Controller:
         bank.tau_w_applied = self.tau_w
 
     def set_drive_torques(self, tau_right: float, tau_left: float) -> None:
-        """``kind = "velocity"``: the wheel torques [N m] the drives' velocity loops report applying (0.6
-        Get_Torques' Torque_Target mapped to the wheel; 0 when the drives report none): recorded as the step's
-        torques, as the torque kinds record their commands."""
+        """``kind = "velocity"`` and ``"hybrid"``: the wheel torques [N m] the drives' velocity loops report applying
+        (0.6 Get_Torques' Torque_Target mapped to the wheel, feed-forward included; without reports, the drive I/O's
+        estimate, :meth:`~wmr_rt.drive.wheels.DriveIO.estimate_drive_torques`): recorded as the step's torques, as
+        the torque kinds record their commands. With ``"hybrid"`` the identification filter (29)/(36) sees them
+        too, as it sees the applied torques of the torque kinds (D14, D84)."""
         self.tau_right = tau_right
         self.tau_left = tau_left
         self._tau_bar_of_wheels(tau_right, tau_left)
+        if self.hybrid:
+            bank = self.bank
+            bank.tau_v_applied = self.tau_v
+            bank.tau_w_applied = self.tau_w
 
     def step(self, t: float, theta_right: float, theta_left: float, w_right: float, w_left: float) -> int:
         """One control period at time t [s] from wheel angles [rad] and wheel speeds [rad/s].
 
         Writes ``tau_right``/``tau_left`` [N m] (held by the caller until the next step), or with ``kind =
-        "velocity"`` only ``w_right_d``/``w_left_d`` [rad/s], and returns a status.
+        "velocity"`` only ``w_right_d``/``w_left_d`` [rad/s], with ``"hybrid"`` those and the feed-forward
+        ``tau_ff_right``/``tau_ff_left`` [N m], and returns a status.
         """
         if self.status != _OK:
             return self.status
@@ -135,7 +157,7 @@ class Controller:
         w_left_d = (v_d - bw_d) * self.inv_r
         self.w_right_d = w_right_d
         self.w_left_d = w_left_d
-        if self.velocity_kind:
+        if self.baseline:
             self.e_v = v_d - v
             self.e_w = w_d - w
             if not (_isfinite(w_right_d) and _isfinite(w_left_d)):
@@ -146,6 +168,18 @@ class Controller:
         bank.step(v_d, w_d, kin.v_d_dot, kin.w_d_dot, v, w)
         self.e_v = bank.e_v
         self.e_w = bank.e_w
+        if self.hybrid:
+            # The model part of (39), Y2 theta_hat_a (decision D84: no K_v s), through B_bar^{-1} as below.
+            ff_v = bank.ff_v
+            ff_w_b = bank.ff_w * self.inv_b
+            ff_right = self.half_r * (ff_v + ff_w_b)
+            ff_left = self.half_r * (ff_v - ff_w_b)
+            if not (_isfinite(w_right_d) and _isfinite(w_left_d) and _isfinite(ff_right) and _isfinite(ff_left)):
+                self.safe_stop(Status.NONFINITE_OUTPUT)
+                return self.status
+            self.tau_ff_right = ff_right
+            self.tau_ff_left = ff_left
+            return _OK
         tau_v = bank.tau_v
         tau_w = bank.tau_w
         # B_bar^{-1}: tau_R = r/2 (tau_v + tau_omega / b), tau_L = r/2 (tau_v - tau_omega / b).

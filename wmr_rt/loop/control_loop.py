@@ -14,7 +14,9 @@ commands zero torque, latches the controller's safe stop and returns its status,
 With ``[controller] kind = "velocity"`` (a :class:`~wmr_rt.drive.wheels.DriveIO` in velocity mode) step (5) encodes the
 controller's wheel speed setpoints into Set_Input_Vel frames instead, and records the torques the drives report;
 every stop path then commands zero velocity (zero torque feedforward) where it commanded zero torque, and the
-session's shutdown follows with IDLE as in torque mode.
+session's shutdown follows with IDLE as in torque mode. ``kind = "hybrid"`` is the same with the controller's torque
+feedforward in those frames (clamped to the drives' torque limits) and the drives' reported torques (estimated
+where the drives report none) handed to the identification filter.
 """
 
 from __future__ import annotations
@@ -67,6 +69,8 @@ class ControlLoop:
         self.controller = controller
         self.drive = drive
         self.velocity = drive.velocity_mode  # Set_Input_Vel commands instead of Set_Input_Torque
+        self.hybrid = controller.hybrid  # kind = "hybrid": the torque feedforward, the drives' torques to the bank
+        self.period = controller.period  # [s] for the drives' torque estimate (estimate_drive_torques)
         self.io = drive.io
         self.stale_ticks = float(stale_ticks)  # feedback older than this many periods is stale
         # [s] on the scheduler's clock: the longest time allowed since the last torque command sent; the time is
@@ -164,7 +168,12 @@ class ControlLoop:
         if st != _OK:
             return self._stop(st)
         if self.velocity:
-            drive.encode_velocity(ctrl.w_right_d, ctrl.w_left_d)
+            if self.hybrid:
+                # The drive I/O's estimate of the torques applied over the last period, where the drives report
+                # none (0.5), for the identification filter; reported (0.6 Get_Torques), it does nothing.
+                drive.estimate_drive_torques(self.period)
+            # The feedforward is 0 but with kind = "hybrid" (B_bar^{-1} Y2 theta_hat_a, decision D84).
+            drive.encode_velocity(ctrl.w_right_d, ctrl.w_left_d, ctrl.tau_ff_right, ctrl.tau_ff_left)
             if right.saturated or left.saturated:
                 self.saturated_ticks += 1.0
             # What the drives' velocity loops last reported applying (0.6 Get_Torques), as the wheel's N m.
