@@ -63,6 +63,14 @@ def test_velocity_mode_tick_allocates_nothing(probe: dict[str, Any], key: str) -
     assert probe[key] == 0
 
 
+@pytest.mark.parametrize("key", ["tick_hybrid", "tick_hybrid_telemetry", "tick_hybrid_no_reports"])
+def test_hybrid_tick_allocates_nothing(probe: dict[str, Any], key: str) -> None:
+    # [controller] kind = "hybrid" (paper-hybrid, ten models): the setpoints with the bank's feed-forward encoded as
+    # Set_Input_Vel, the drives' Get_Torques into the identification filter, or without reports (0.5) the drive
+    # I/O's estimate of their torques (its clamp included); (telemetry) every step's row.
+    assert probe[key] == 0
+
+
 def test_raw_socket_path_allocates_nothing(probe: dict[str, Any]) -> None:
     # RawCanIO send of a preallocated can_frame and recv_into preallocated slots (a datagram socket pair here).
     assert probe["raw_socket_per_frame"] == 0

@@ -374,8 +374,12 @@ def _probe_rig_velocity(
     result = _per_window(get, window, steps)
     if loop.status != 0 or ctrl.tau_right == 0.0 or drive.right.motor_vel == 0.0:
         raise RuntimeError(f"the velocity-mode probe did not run its paths: status {loop.status}, {loop.counters()}")
-    if ctrl.hybrid and (drive.right.motor_ff == 0.0 or ctrl.bank.tau_v_applied == 0.0):
-        raise RuntimeError(f"the hybrid probe did not run its feed-forward: {drive.right.motor_ff}, {ctrl.bank.tau_v}")
+    bank = ctrl.bank
+    if ctrl.hybrid and (drive.right.motor_ff == 0.0 or drive.right.torque_target == 0.0 or bank.tau_w_applied == 0.0):
+        raise RuntimeError(
+            f"the hybrid probe did not run its feed-forward and torques: {drive.right.motor_ff},"
+            f" {drive.right.torque_target}, {bank.tau_w_applied}"
+        )
     return result
 
 

@@ -5,6 +5,7 @@ lockstep HIL's speed.
     python -m tools.bench_bus --demo-ratio    # only: the CLI's demo against its simulator, and the buses' allocations
     python -m tools.bench_bus --tick-breakdown [--hil-seconds 40]   # only: where a lockstep tick's time goes
     python -m tools.bench_bus --compiled-trial [--repeat 3]  # only: the demo with parts compiled by mypyc (a trial)
+    python -m tools.bench_bus --bus-load [SCENARIO ...]  # only: the bus load per controller kind (see below)
 
 - virtual: python-can ``virtual`` bus, one send and one receive per frame (``PythonCanIO`` both ends);
 - slcan: python-can's ``slcan`` interface on a pseudo-terminal against :class:`hil.slcan_server.SlcanPty`, each
@@ -12,6 +13,10 @@ lockstep HIL's speed.
 - bus load: the frames a lockstep run of ``paper-multi`` actually put on the bus in 10 s, in bits at 1 Mbit/s,
   nominal and worst case with bit stuffing (11-bit frame with n data bytes: 47 + 8n bits, plus up to
   floor((34 + 8n - 1) / 4) stuff bits);
+- bus load per kind (``--bus-load``): the same count for each scenario named (default :data:`BUS_LOAD_SCENARIOS`:
+  torque mode, kind "velocity" and kind "hybrid" on the paper's robot and on ``geared``), each frame's bits exact
+  for its payload (:func:`hil.wire.frame_bits`: the stuff bits these bits need) beside the worst case, per command
+  and direction, at each scenario's bit rate (its profile's bus; 1 Mbit/s on ``ideal``);
 - lockstep HIL: ``paper-multi`` over the in-process bus (:mod:`hil.inprocess_bus`, the lockstep default) and over
   python-can's virtual bus (bring-up, ControlLoop, emulator, shutdown) as real-time factors, beside the in-memory
   :class:`hil.rig.LoopbackRig` and the offline simulator;
@@ -146,6 +151,64 @@ def bus_load() -> tuple[float, float, Counter[tuple[str, int]]]:
     nominal = sum(n * frame_bits(dlc)[0] for (_, dlc), n in counts.items())
     worst = sum(n * frame_bits(dlc)[1] for (_, dlc), n in counts.items())
     return 100.0 * nominal / (seconds * 1e6), 100.0 * worst / (seconds * 1e6), counts
+
+
+#: ``--bus-load``'s default: torque mode, the velocity-mode baseline and the hybrid, on the paper's robot and geared.
+BUS_LOAD_SCENARIOS = (
+    "paper-multi",
+    "paper-velocity",
+    "paper-hybrid",
+    "geared-multi",
+    "geared-velocity",
+    "geared-hybrid",
+)
+
+
+def bus_load_of(name: str, seconds: float = 10.0) -> tuple[float, float, float, dict[tuple[str, str, int], int]]:
+    """A ``seconds`` lockstep run of scenario ``name`` over python-can's virtual buses (bring-up and shutdown
+    included): (bit rate [bit/s], load [%] with each frame's exact bits, load [%] at each frame's worst case, frames
+    per (direction, command, dlc))."""
+    from hil.profiles import get_profile
+    from hil.wire import frame_bits as exact_bits
+    from hil.wire import worst_case_bits
+    from wmr_rt.drive.odrive_can import Cmd
+
+    a, b = virtual_buses()
+    counts: Counter[tuple[str, str, int]] = Counter()
+    bits = [0, 0]
+
+    def count(side: str, send: Any) -> Any:
+        def wrapped(msg: can.Message, timeout: float | None = None) -> None:
+            try:
+                cmd = Cmd(msg.arbitration_id & 0x1F).name
+            except ValueError:
+                cmd = f"0x{msg.arbitration_id & 0x1F:02x}"
+            counts[(side, cmd, msg.dlc)] += 1
+            bits[0] += exact_bits(msg.arbitration_id, bytes(msg.data), remote=msg.is_remote_frame, dlc=msg.dlc)
+            bits[1] += worst_case_bits(msg.dlc)
+            send(msg, timeout)
+
+        return wrapped
+
+    a.send = count("controller", a.send)
+    b.send = count("drives", b.send)
+    sc = load_scenario(name)
+    res = run_lockstep(sc, duration=seconds, buses=(a, b))
+    span = float(res.sim.col("t")[-1] - res.sim.col("t")[0])
+    prof = get_profile(sc.profile)
+    rate = 1e6 if prof.bus is None else prof.bus.bitrate
+    return rate, 100.0 * bits[0] / (span * rate), 100.0 * bits[1] / (span * rate), dict(counts)
+
+
+def print_bus_load(names: list[str], seconds: float = 10.0) -> None:
+    print(f"bus load at 1 kHz control from the frames of {seconds:g} s lockstep runs (bring-up and shutdown included):")
+    for name in names:
+        rate, exact, worst, counts = bus_load_of(name, seconds)
+        kind = load_scenario(name).controller.kind
+        print(f"  {name} (kind {kind!r}, {rate / 1e6:g} Mbit/s): {exact:.1f} % exact, {worst:.1f} % worst case")
+        for (side, cmd, dlc), n in sorted(counts.items()):
+            if n >= seconds:  # at least 1 frame/s: the cyclic ones, not bring-up's
+                print(f"    {side:<10} {cmd:<22} dlc {dlc}: {n / seconds:7.1f} frames/s")
 
 
 ROOT = Path(__file__).parent.parent
@@ -434,7 +497,17 @@ def main() -> None:
     ap.add_argument("--tick-breakdown", action="store_true", help="only where a lockstep tick's time goes")
     ap.add_argument("--compiled-trial", action="store_true", help="only the demo with parts compiled by mypyc")
     ap.add_argument("--alloc-child", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--bus-load",
+        nargs="*",
+        metavar="SCENARIO",
+        default=None,
+        help="only the bus load of each scenario (default: torque, velocity and hybrid kinds, paper and geared)",
+    )
     args = ap.parse_args()
+    if args.bus_load is not None:
+        print_bus_load(args.bus_load or list(BUS_LOAD_SCENARIOS))
+        return
     if args.compiled_trial:
         print_compiled_trial(args.repeat if args.repeat > 1 else 3)
         return

@@ -339,7 +339,7 @@ def _estimate_torque(w: Wheel, kp: float, ki_h: float) -> None:
     tau = w.motor_ff + kp * err + integ
     lim = w.limit
     if tau > lim:
-        tau = lim
+        tau = lim * 1.0  # a float of its own: bound to ``lim`` itself, the old one's free would show in the probe
     elif tau < -lim:
         tau = -lim
     else:

@@ -18,6 +18,8 @@ One schema serves every ``[controller] kind``: the torque kinds command ``tau_ri
 wheel speeds (17) asks for in ``w_right_d``/``w_left_d``; ``kind = "velocity"`` commands ``w_right_d``/``w_left_d``
 (Set_Input_Vel) and records the torques its drives report in ``tau_*`` (0.6 Get_Torques; 0 in 0.5), while the
 dynamic law's own fields (``int_e_*``, ``s_*``, ``theta_hat_*``, ``j_active``) stay at their initial values.
+``kind = "hybrid"`` records as ``"velocity"`` (its drives' torques in ``tau_*``: reported, or estimated in 0.5) with
+the dynamic law's fields live; its torque feed-forward is in the frames, not in this schema.
 """
 
 from __future__ import annotations
