@@ -278,3 +278,24 @@ def test_hybrid_beside_velocity_on_the_profiles(pair: tuple[str, HilResult, HilR
         # Hall sensors (90 counts per turn through the PLL): the velocity error is the estimate's quantisation,
         # which no feed-forward removes; the hybrid's stays within 1.2x of the baseline's.
         assert ev["e_v"][1] < 1.2 * ev["e_v"][0] and ev["e_omega"][1] < 1.2 * ev["e_omega"][0]
+
+
+def test_the_hybrid_stays_off_the_torque_limit_on_a_random_payload_and_start() -> None:
+    # geared-comparison's random-payloads seed 3 (payload 0.26, the start 0.46 m and 2.6 deg off the file's): with
+    # the direct term Y2^T s in (37) (no K_v s in the torque to make it converge) theta_hat_2 reached its bound in
+    # 3 s, its feed-forward of omega_d_dot drove the heading into oscillation and the drives sat at their torque
+    # limit 45 s of 60 (RMS |h~| 0.25 m after 20 s). Without it (D84) the run settles as the baseline does.
+    from hil.campaign.spec import load_spec, plan
+
+    root = Path(__file__).resolve().parent.parent
+    runs = plan(load_spec(root / "hil" / "campaigns" / "geared-comparison.toml"))
+    (run,) = [r for r in runs if (r.scenario, r.controller, r.seed_index) == ("random-payloads", "geared-hybrid", 3)]
+    res = run_lockstep(run.scenario_object(), duration=30.0)
+    assert res.result == "completed"
+    s = res.sim
+    late = s.col("t") >= 20.0
+    rms = float(np.sqrt(np.mean(metrics.position_error(s)[late] ** 2)))
+    limit = 0.9 * 10.0  # [N m] at the wheel: the motor's 0.9 through the 10:1 gearbox
+    at_limit = float(np.mean(np.abs(s.col("tau_right")[late]) >= 0.99 * limit))
+    print(f"\ngeared random payload seed 3, hybrid: RMS |h~| 20-30 s {rms * 1e3:.3f} mm, at the limit {at_limit:.1%}")
+    assert rms < 0.01 and at_limit < 0.05

@@ -153,6 +153,7 @@ class ModelBank:
         self.theta_min = tuple(proj.theta_min) if proj.enabled else (-math.inf,) * 3
         self.theta_max = tuple(proj.theta_max) if proj.enabled else (math.inf,) * 3
         self.initial_active = cfg.bank.initial_active - 1
+        self.direct = True  # the direct term Y2^T s of (37); kind "hybrid" runs without it (decision D84)
         self.filter = IdentificationFilter(dyn.alpha, h)
         self.models = tuple(IdentModel(tuple(m)) for m in cfg.bank.models)
         self.n = len(self.models)
@@ -308,8 +309,8 @@ class ModelBank:
         """
         f = self.filter
         hG_1, hG_2, hG_3 = self.hGamma
-        s_v = self.s_v
-        s_w = self.s_w
+        s_v = self.s_v if self.direct else 0.0
+        s_w = self.s_w if self.direct else 0.0
         # h Gamma Y1^T, entry by entry (the others are structurally zero), and h Gamma Y2^T s: common to all models.
         hGY1_11 = hG_1 * f.y11
         hGY1_22 = hG_2 * f.y22

@@ -6,10 +6,10 @@ Gamma = 0 and one model: configuration only, checked by the config), ``"velocity
 diff_drive_controller with odrive_ros2_control: the same kinematic law (17), its (v_d, omega_d) turned into wheel
 speed setpoints w_R = (v_d + b omega_d) / r, w_L = (v_d - b omega_d) / r for the drives' own velocity loops; no
 dynamic law runs, and the torques recorded are the ones the drives report, :meth:`Controller.set_drive_torques`),
-``"hybrid"`` (the same wheel speed setpoints, with the adaptive multi-model bank running as in ``"adaptive"`` and
-the model part of (39), B_bar^{-1} Y2 theta_hat_a, as the drives' torque feed-forward ``tau_ff_right``/``tau_ff_left``;
-K_v s is left out, the drives' PI closes the loop, decision D84; the identification filter sees the torques the
-drives report, :meth:`Controller.set_drive_torques`).
+``"hybrid"`` (the same wheel speed setpoints, with the multi-model bank running as in ``"adaptive"``, its updates
+(37) without the direct term, and the model part of (39), B_bar^{-1} Y2 theta_hat_a at lambda = 0, as the drives'
+torque feed-forward ``tau_ff_right``/``tau_ff_left``; K_v s is left out, the drives' PI closes the loop, decision
+D84; the identification filter sees the torques the drives report, :meth:`Controller.set_drive_torques`).
 
 Lifecycle (after ros2_control's controllers): construct (configure: every buffer allocated once),
 :meth:`Controller.activate` (initial pose and encoder reading), then :meth:`Controller.step` once per
@@ -54,10 +54,13 @@ class Controller:
         self.kinematic = KinematicController(cfg.kinematic, robot.a)
         self.bank = ModelBank(cfg)
         if cfg.kind == "hybrid":
-            # Decision D84: the drives' velocity PI is the error loop, so the bank runs at lambda = 0: Y2 at the
-            # reference (a_r = v_d_dot, v_r = v_d, the inverse model along it) and s = e_v in the update (37). An
-            # integral of e_v the host's torque never acts on would only wind up ([controller.dynamic] lam unused).
+            # Decision D84: the drives' velocity PI is the error loop, so the bank runs at lambda = 0, Y2 at the
+            # reference (a_r = v_d_dot, v_r = v_d: the inverse model along it; an integral of e_v the host's torque
+            # never acts on would only wind up), and its update (37) without the direct term Y2^T s (whose
+            # convergence needs K_v s in the torque): the models identify from the drives' torques alone.
+            # ([controller.dynamic] lam and K_v are unused by the kind.)
             self.bank.lam_v = self.bank.lam_w = 0.0
+            self.bank.direct = False
         # Wheel speed setpoints for the drives' velocity loops ("velocity", "hybrid"); "velocity" runs no dynamic law.
         self.velocity_kind = cfg.kind in VELOCITY_LOOP_KINDS
         self.hybrid = cfg.kind == "hybrid"  # the bank's Y2 theta_hat_a as the drives' torque feed-forward (D84)
