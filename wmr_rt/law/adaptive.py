@@ -153,6 +153,7 @@ class ModelBank:
         self.theta_min = tuple(proj.theta_min) if proj.enabled else (-math.inf,) * 3
         self.theta_max = tuple(proj.theta_max) if proj.enabled else (math.inf,) * 3
         self.initial_active = cfg.bank.initial_active - 1
+        self.direct = True  # the direct term Y2^T s of (37); kind "hybrid" runs without it (decision D84)
         self.filter = IdentificationFilter(dyn.alpha, h)
         self.models = tuple(IdentModel(tuple(m)) for m in cfg.bank.models)
         self.n = len(self.models)
@@ -181,6 +182,8 @@ class ModelBank:
         self.Y2_23 = 0.0
         self.tau_v = 0.0  # commanded tau_bar (39) [N], [N m]
         self.tau_w = 0.0
+        self.ff_v = 0.0  # its model part Y2 theta_hat_a [N], [N m]
+        self.ff_w = 0.0
         self.tau_v_applied = 0.0  # torque actually applied over the coming period (set by the caller)
         self.tau_w_applied = 0.0
 
@@ -306,8 +309,8 @@ class ModelBank:
         """
         f = self.filter
         hG_1, hG_2, hG_3 = self.hGamma
-        s_v = self.s_v
-        s_w = self.s_w
+        s_v = self.s_v if self.direct else 0.0
+        s_w = self.s_w if self.direct else 0.0
         # h Gamma Y1^T, entry by entry (the others are structurally zero), and h Gamma Y2^T s: common to all models.
         hGY1_11 = hG_1 * f.y11
         hGY1_22 = hG_2 * f.y22
@@ -372,5 +375,9 @@ class ModelBank:
         """
         th = self.models[self.active].theta_hat
         th_3 = th[2]
-        self.tau_v = self.a_r1 * th[0] + self.Y2_13 * th_3 + self.Kv_v * self.s_v
-        self.tau_w = self.a_r2 * th[1] + self.Y2_23 * th_3 + self.Kv_w * self.s_w
+        ff_v = self.a_r1 * th[0] + self.Y2_13 * th_3  # the model part Y2 theta_hat_a (kind "hybrid"'s feed-forward)
+        ff_w = self.a_r2 * th[1] + self.Y2_23 * th_3
+        self.ff_v = ff_v
+        self.ff_w = ff_w
+        self.tau_v = ff_v + self.Kv_v * self.s_v
+        self.tau_w = ff_w + self.Kv_w * self.s_w
