@@ -12,8 +12,10 @@ from hil.hil_run import run_lockstep
 from hil.scenario import load_scenario
 from tools.identify_profiles import true_theta
 from wmr_rt.cli.main import main
+from wmr_rt.config.controller import WheelConfig, WheelsConfig
+from wmr_rt.flightlog.reader.reader import Frames
 from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY
-from wmr_rt.ident.identify import Identification, identify_log
+from wmr_rt.ident.identify import Identification, _TorqueReports, identify_log
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +30,9 @@ def test_ideal_recovers_the_true_parameters(ideal_log: tuple[Path, tuple[float, 
     path, truth = ideal_log
     r = identify_log(path)
     assert r.log_finished and not r.damaged_chunks
-    assert r.usable == r.steps > 19_000
+    # Only the steps before the drives' first Get_Torques report (0.6, every 10 ms) have no applied torque.
+    assert 0 < r.excluded["stale_torque"] <= 10
+    assert r.usable == r.steps - r.excluded["stale_torque"] > 19_000
     assert not r.poor and not r.unphysical
     err = np.array(r.theta) - np.array(truth)
     rel = np.abs(err) / np.array(truth)
@@ -37,7 +41,13 @@ def test_ideal_recovers_the_true_parameters(ideal_log: tuple[Path, tuple[float, 
     # standard errors at most, and tiny).
     assert np.all(np.abs(err) <= 6.0 * np.array(r.stderr) + 1e-4 * np.abs(np.array(truth)))
     assert 1.0 <= r.condition < 10.0
-    assert r.torque_source.startswith("the torques commanded")
+    # The drives report (Torque_Target) exactly what was commanded, every report matched to its step's command.
+    assert r.settings["torque"] == "target"
+    assert "Torque_Target: 2000 right, 2000 left; 0 off the command" in r.torque_source, r.torque_source
+    assert r.excluded["drive_clamp"] == 0
+    plain = identify_log(path, torque="commanded")
+    assert plain.usable == plain.steps and plain.settings["torque"] == "commanded"
+    assert plain.torque_source.startswith("the torques commanded, as sent") and "no Get_Torques" in plain.torque_source
 
 
 def test_truncated_log_identifies_from_what_is_intact(
@@ -91,8 +101,10 @@ def test_cli_json_and_excluded_window(
     path, truth = ideal_log
     assert main(["identify", str(path), "--json", "--from-t", "5", "--to-t", "15"]) == 0
     d = json.loads(capsys.readouterr().out)
-    assert d["excluded"]["outside_window"] == pytest.approx(10_000, abs=2)
+    # Outside the window: 10 s of steps, less those already out (before the drives' first torque report).
+    assert d["excluded"]["outside_window"] + d["excluded"]["stale_torque"] == pytest.approx(10_000, abs=2)
     assert np.allclose(d["theta"], truth, rtol=1e-3)
+    assert d["settings"]["torque"] == "target" and "Torque_Target" in d["torque_source"]
 
 
 def test_poor_excitation_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -350,3 +362,68 @@ def test_scrub_and_lowpass_keep_the_ideal_fit_exact(
     assert "lowpass" in capsys.readouterr().err
     assert main(["identify", str(path), "--delay", "nan"]) == 2
     assert "delay" in capsys.readouterr().err
+
+
+def _report_frames(t: np.ndarray, node: int, motor_torque: np.ndarray) -> Frames:
+    """Received Get_Torques frames (0x1C) of ``node`` at log times ``t``: Torque_Target = Torque_Estimate."""
+    k = t.size
+    data = np.zeros((k, 8), np.uint8)
+    data[:] = np.column_stack([motor_torque, motor_torque]).astype("<f4").view(np.uint8).reshape(k, 8)
+    return Frames(
+        t=t,
+        tx=np.zeros(k, bool),
+        can_id=np.full(k, (node << 5) | 0x1C, np.uint32),
+        dlc=np.full(k, 8, np.uint8),
+        data=data,
+        rtr=np.zeros(k, bool),
+        channel=np.full(k, "can", object),
+    )
+
+
+def test_torque_reports_match_their_commands_across_chunks_and_flag_a_clamp() -> None:
+    """The drives' reports (every 10 ms, two steps behind the commands, a chunk's frames running 0.1 s ahead of or
+    behind its telemetry) are matched to the commands they report; where the right drive clamps (reports 0.2 N m at the
+    motor while 0.3 was sent, 1.0-1.1 s) the steps around are flagged, and nowhere else."""
+    h = 1e-3
+    t = 100.0 + np.arange(3000) * h  # log times of the steps
+    cmd = np.column_stack([3.0 + np.sin(t), -2.0 + np.cos(3 * t)])  # wheel N m
+    wheels = WheelsConfig(
+        right=WheelConfig(node_id=3, direction=1, torque_limit=1.0, gear_ratio=10.0),
+        left=WheelConfig(node_id=4, direction=-1, torque_limit=1.0, gear_ratio=10.0),
+    )
+    rep_t = t[5::10] + 1e-4  # reports, each of the command two steps before it
+    j = np.arange(5, 3000, 10) - 2
+    motor_r = cmd[j, 0] / 10.0
+    clamp = (rep_t > 101.0) & (rep_t < 101.1)
+    motor_r[clamp] = np.minimum(motor_r[clamp], 0.2)  # 0.3 sent there: the drive applies 0.2
+    motor_l = -cmd[j, 1] / 10.0
+    rep = _TorqueReports(wheels, 0)
+    chunks = [(0, 1000), (1000, 2000), (2000, 3000)]
+    out_r, off_all = [], []
+    held: tuple[int, int] | None = None
+    # The chunks' frames: the first's run 0.1 s ahead of its telemetry, the second's end 0.1 s behind its own (the
+    # recorder writes frames and telemetry in separate blocks).
+    cuts = [-np.inf, t[999] + 0.1, t[1999] - 0.1, np.inf]
+    for c, (a, b) in enumerate(chunks):
+        sel = (rep_t >= cuts[c]) & (rep_t < cuts[c + 1])
+        fr = Frames.concat([_report_frames(rep_t[sel], 3, motor_r[sel]), _report_frames(rep_t[sel], 4, motor_l[sel])])
+        rep.add(fr, t[a:b], cmd[a:b])
+        if held is not None:  # one chunk late, as identify_log walks them
+            r, _l, stale, off = rep.at(t[held[0] : held[1]], cmd[held[0] : held[1]])
+            out_r.append(r)
+            off_all.append(off)
+            assert not stale[20:].any()
+        held = (a, b)
+    assert held is not None
+    r, _l, _stale, off = rep.at(t[held[0] : held[1]], cmd[held[0] : held[1]])
+    out_r.append(r)
+    off_all.append(off)
+    flagged = np.concatenate(off_all)
+    tt = t[: flagged.size] - 100.0
+    assert rep.lag == [2, 2]  # each report is of the command two steps before the last step before it
+    assert flagged[(tt > 1.01) & (tt < 1.09)].all()
+    assert not flagged[(tt < 0.98) | (tt > 1.12)].any()
+    assert rep.departed == [int(clamp.sum()), 0] and rep.count == [300, 300]
+    # Torque_Target: the command plus the reports' difference, exact away from the clamp.
+    applied = np.concatenate(out_r)
+    assert np.allclose(applied[~flagged][20:], cmd[: flagged.size, 0][~flagged][20:], atol=1e-6)

@@ -10,7 +10,7 @@ import sys
 from typing import Any
 
 from wmr_rt.flightlog.reader.reader import LogError
-from wmr_rt.ident.identify import COULOMB_WIDTH, SCRUB_WIDTH, Identification, identify_log
+from wmr_rt.ident.identify import COULOMB_WIDTH, SCRUB_WIDTH, TORQUE_SOURCES, Identification, identify_log
 
 
 def register(subparsers: Any) -> None:
@@ -64,6 +64,14 @@ def register(subparsers: Any) -> None:
         default=0.0,
         help="low-pass both sides of the fit at this corner [rad/s] against encoder noise (default 0: none)",
     )
+    p.add_argument(
+        "--torque",
+        choices=TORQUE_SOURCES,
+        default="auto",
+        help="the torque of the fit: commanded; target (the commanded, with the steps the drives' 0.6 Get_Torques"
+        " Torque_Target reports clamped left out); estimate (the commanded plus the drives' Torque_Estimate"
+        " departures from it); auto (default): target when the log holds both drives' reports, else commanded",
+    )
     p.set_defaults(func=run)
 
 
@@ -112,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
             scrub_width=args.scrub_width,
             delay=args.delay,
             lowpass=args.lowpass,
+            torque=args.torque,
         )
     except (LogError, OSError, ValueError) as exc:
         print(f"wmr-rt identify: {exc}", file=sys.stderr)

@@ -10,6 +10,15 @@ The torque is the telemetry's ``tau_v``/``tau_omega``: for the torque kinds, wha
 the f32 rounding of the frame (``Controller.set_applied``); for ``kind = "velocity"``, the torques the drives reported
 (0.6 Get_Torques). Both equations are stacked, the tau_omega one divided by b so both are in newtons.
 
+What the drives reported applying (decision D87): an ODrive 0.6 sends Get_Torques (Torque_Target, Torque_Estimate) at
+its ``torques_msg_rate_ms``, and the flight log holds every received frame. ``torque="target"`` (``auto``'s choice when
+both wheels report) checks each report against the command it reports (matched by the lag the reports agree with)
+and leaves out the steps next to a report off the command (``drive_clamp``: the drive applied something else, and
+between reports its torque is not known); ``torque="estimate"`` adds the Torque_Estimate's difference from the
+command, interpolated between reports, to every step's command (the drive's measured current: exact at the control
+rate, at a slower rate its current loop's lag aliases). Steps with no report within :data:`REPORT_GAP` before them
+are ``stale_torque``.
+
 Excluded (and counted): steps whose status is not ok (faults, stops), steps whose encoder estimate was older than
 ``stale_periods`` control periods, and saturated steps (the commanded wheel torque differs from the applied one).
 Each excluded step resets the filter: it restarts exactly at the next usable step (its outputs start at zero with
@@ -60,16 +69,23 @@ import contextlib
 import math
 import tomllib
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from wmr_rt.config.controller import controller_config_from_table, robot_geometry_from_table
-from wmr_rt.flightlog.reader.reader import LogError, LogFile, check_readable
-from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY
+from wmr_rt.config.controller import (
+    EMULATED_WHEELS,
+    WheelsConfig,
+    controller_config_from_table,
+    robot_geometry_from_table,
+)
+from wmr_rt.config.loader import build
+from wmr_rt.drive.odrive_can import GET_TORQUES_06, Cmd
+from wmr_rt.flightlog.reader.reader import Frames, LogError, LogFile, check_readable
+from wmr_rt.flightlog.recorder import TOPIC_RX, TOPIC_TELEMETRY
 from wmr_rt.law.adaptive import IdentificationFilter
 from wmr_rt.path.trajectory import Trajectory
 from wmr_rt.status import Status
@@ -104,9 +120,25 @@ ADVICE = {
 }
 
 
+#: Where the fit's torque comes from (``torque=``, ``--torque``): ``auto`` takes the drives' Torque_Estimate when
+#: the log holds their Get_Torques reports (0.6) from both wheels, else what was commanded.
+TORQUE_SOURCES = ("auto", "commanded", "target", "estimate")
+#: A step whose wheels' last Get_Torques report is older than this [s] has no applied torque (``stale_torque``).
+REPORT_GAP = 0.05
+#: A report departs from the command in effect by more than DEPART_REL of it + DEPART_ABS [N m at the wheel]: the
+#: drive applied something else (its own clamps; f32 rounding is 6e-8 of it).
+DEPART_REL = 0.01
+DEPART_ABS = 1e-3
+#: The reports' lag behind the commands is found per chunk from its reports (at least LAG_REPORTS of them), among
+#: 0 .. MAX_REPORT_LAG steps.
+LAG_REPORTS = 20
+MAX_REPORT_LAG = 5
+
+
 @dataclass
 class LawSettings:
-    """What the filter needs: alpha [1/s], the period h [s], the wheel geometry r, b [m]; where they came from."""
+    """What the filter needs: alpha [1/s], the period h [s], the wheel geometry r, b [m]; where they came from; the
+    wheels' drives (their node ids and motor-to-wheel torque factors, for the drives' torque reports)."""
 
     alpha: float
     period: float
@@ -114,6 +146,7 @@ class LawSettings:
     b: float | None
     kind: str
     source: str
+    wheels: WheelsConfig = EMULATED_WHEELS
 
 
 @dataclass
@@ -190,7 +223,9 @@ def law_settings(metadata: dict[str, dict[str, str]], alpha: float | None, perio
                 if "robot" in tab and "b" not in found:
                     geo = robot_geometry_from_table(tab["robot"], where)
                     found.update(r=geo.r, b=geo.b)
-            except ValueError:
+                if isinstance(tab.get("wheels"), dict) and "wheels" not in found:
+                    found["wheels"] = build(WheelsConfig, tab["wheels"], where, "wheels")
+            except ValueError:  # ConfigError too
                 continue
     return LawSettings(
         alpha=alpha if alpha is not None else float(found.get("alpha", 1.0)),
@@ -199,6 +234,7 @@ def law_settings(metadata: dict[str, dict[str, str]], alpha: float | None, perio
         b=found.get("b"),
         kind=str(found.get("kind", "adaptive")),
         source=source,
+        wheels=found.get("wheels", EMULATED_WHEELS),
     )
 
 
@@ -405,17 +441,164 @@ def _rows(
     return out[:k]
 
 
-def _telemetry(log: LogFile) -> Iterator[np.ndarray]:
+def _telemetry(log: LogFile, frames: bool = False) -> Iterator[tuple[np.ndarray, Frames | None]]:
     """The telemetry's needed columns, chunk by chunk: t, v, omega, tau_v, tau_omega, tau_right, tau_left, status,
-    feedback ages."""
+    feedback ages, log time [s since the epoch]; with ``frames``, the chunk's received CAN frames beside them."""
     cols = ("t", "v", "omega", "tau_v", "tau_omega", "tau_right", "tau_left", "status")
-    for b in log.batches([TOPIC_TELEMETRY]):
+    for b in log.batches([TOPIC_TELEMETRY, TOPIC_RX] if frames else [TOPIC_TELEMETRY]):
         if b.telemetry is None or len(b.telemetry) == 0:
+            if b.frames is not None:
+                yield np.zeros((0, 11)), b.frames
             continue
         tel = b.telemetry
-        yield np.column_stack(
-            [tel.col(c) for c in cols] + [tel.col("feedback_age_right"), tel.col("feedback_age_left")]
+        yield (
+            np.column_stack(
+                [tel.col(c) for c in cols] + [tel.col("feedback_age_right"), tel.col("feedback_age_left"), tel.log_time]
+            ),
+            b.frames,
         )
+
+
+def _with_reports(
+    log: LogFile, torque: str, holder: list[_TorqueReports | None], wheels: Callable[[], WheelsConfig]
+) -> Iterator[np.ndarray]:
+    """The telemetry of :func:`_telemetry`, chunk by chunk; unless ``torque`` is ``commanded``, one chunk late, once
+    the next chunk's frames have gone into the :class:`_TorqueReports` in ``holder`` (made at the first chunk on the
+    ``wheels`` of the log's metadata, which is written before it): so each step has the reports after it, which
+    its own chunk may not hold (the recorder writes frames and telemetry in separate blocks). ``holder[0] = None``
+    stops the reports."""
+    if torque == "commanded":
+        for tel, _ in _telemetry(log):
+            if tel.shape[0]:
+                yield tel
+        return
+    held: np.ndarray | None = None
+    for tel, frames in _telemetry(log, frames=True):
+        if not holder:
+            holder.append(_TorqueReports(wheels(), int(torque == "estimate")))
+        rep = holder[0]
+        if rep is not None:
+            rep.add(frames, tel[:, 10], tel[:, 5:7])
+        if held is not None:
+            yield held
+            held = None
+        if tel.shape[0]:
+            if rep is None:
+                yield tel
+            else:
+                held = tel
+    if held is not None:
+        yield held
+
+
+class _TorqueReports:
+    """The wheels' Get_Torques reports (ODrive 0.6, command 0x1C, received: Torque_Target, Torque_Estimate [N m at
+    the motor]) from the log's CAN frames, as the wheel's N m (times gear_ratio x direction, the inverse of the
+    drive I/O's wheel-to-motor map). ``which``: 0 Torque_Target (the drive's setpoint after its own limits: the
+    torque-mode velocity limit, its torque limit), 1 Torque_Estimate (the drive's configured Kt times its measured
+    Iq: its current loop's lag and voltage limit included).
+
+    The drives report at their own rate (the emulator's 100 Hz, ODrive's ``torques_msg_rate_ms``), often slower than
+    the steps: what is interpolated between reports is each report's difference from the command in effect when it
+    was made (the step before it), added to every step's command: at the control rate that is the report itself,
+    at a slower rate the step-to-step content of the command is kept and the drive's own departures from it
+    (clamps, lag) are followed at the reports' rate. State carried across chunks: the last step and the last
+    chunk's steps and the last three chunks' reports, per wheel."""
+
+    def __init__(self, wheels: WheelsConfig, which: int) -> None:
+        ws = (wheels.right, wheels.left)
+        self.ids = tuple((w.node_id << 5) | int(Cmd.GET_TORQUES) for w in ws)
+        self.factor = tuple(w.gear_ratio * w.direction for w in ws)
+        self.which = which
+        self.t: list[np.ndarray] = [np.zeros(0), np.zeros(0)]  # report log times [s]
+        self.diff: list[np.ndarray] = [np.zeros(0), np.zeros(0)]  # report - command in effect [N m]
+        self.steps = (np.zeros(0), np.zeros((0, 2)))  # the last chunk's steps: log time, commanded wheel torques
+        self.pending = [(np.zeros(0), np.zeros(0)), (np.zeros(0), np.zeros(0))]  # reports after the last step
+        self.count = [0, 0]
+        self.departed = [0, 0]  # reports off the command (DEPART_REL, DEPART_ABS)
+        self.off: list[np.ndarray] = [np.zeros(0, bool), np.zeros(0, bool)]  # each report's: off the command
+        self.lag = [-1, -1]  # steps between a report and the command it reflects (-1: not yet known)
+        self.parts: list[deque[tuple[np.ndarray, np.ndarray, np.ndarray]]] = [deque(maxlen=3), deque(maxlen=3)]
+
+    def add(self, fr: Frames | None, step_t: np.ndarray, cmd: np.ndarray) -> None:
+        """A chunk's received frames, and its steps' log times and commanded wheel torques (k, 2: right, left). A
+        report after the last step known waits for the next chunk's steps (the recorder writes the frames and the
+        telemetry in separate blocks: a chunk's frames may run ahead of its telemetry)."""
+        st = np.concatenate([self.steps[0], step_t])
+        sc = np.concatenate([self.steps[1], cmd])
+        for i in range(2):
+            t_rep, vals = self.pending[i]
+            if fr is not None and len(fr):
+                sel = (fr.can_id == self.ids[i]) & (fr.dlc == GET_TORQUES_06.size) & ~fr.rtr & ~fr.tx
+                got = np.ascontiguousarray(fr.data[sel]).view("<f4").astype(float)  # (k, 2)
+                t_rep = np.concatenate([t_rep, fr.t[sel]])
+                vals = np.concatenate([vals, got[:, self.which] * self.factor[i]])
+            ready = t_rep <= st[-1] if st.size else np.zeros(t_rep.size, bool)
+            j = np.searchsorted(st, t_rep, side="left") - 1  # the last step before each report
+            # The lag the most of the chunk's reports agree with (a chunk holds about a second: the lag may drift
+            # by a step, a report stamped at a step's instant falling either side of it); with too few, the last.
+            if ready.sum() >= LAG_REPORTS:
+                self.lag[i] = self._best_lag(vals[ready], sc[:, i], j[ready])
+            elif self.lag[i] < 0:  # not yet known: wait for more
+                self.pending[i] = (t_rep, vals)
+                continue
+            self.pending[i] = (t_rep[~ready], vals[~ready])
+            t_rep, vals, j = t_rep[ready], vals[ready], j[ready] - self.lag[i]
+            keep = np.isfinite(vals) & (j >= 0)
+            jk, vk = j[keep], vals[keep]
+            d = vk - sc[jk, i]
+            # Off the command: off the commands of the steps either side too (a report at a step's instant).
+            tol = DEPART_REL * np.abs(vk) + DEPART_ABS
+            off = np.abs(d) > tol
+            for side in (-1, 1):
+                off &= np.abs(vk - sc[np.clip(jk + side, 0, st.size - 1), i]) > tol
+            self.count[i] += int(keep.sum())
+            self.departed[i] += int(off.sum())
+            # This chunk's reports and the two chunks' before (the steps are one chunk late, _with_reports).
+            parts = self.parts[i]
+            parts.append((t_rep[keep], d, off))
+            self.t[i] = np.concatenate([p[0] for p in parts])
+            self.diff[i] = np.concatenate([p[1] for p in parts])
+            self.off[i] = np.concatenate([p[2] for p in parts])
+        if step_t.size:  # the reports of the next chunk may reach back into this one's steps
+            self.steps = (step_t, cmd)
+
+    @staticmethod
+    def _best_lag(vals: np.ndarray, cmd: np.ndarray, j: np.ndarray) -> int:
+        """The number of steps (0 .. :data:`MAX_REPORT_LAG`) between a report and the command it reports: the one
+        with the least median difference (the bus's and the drive's latency; in lockstep two steps; the median:
+        reports where the drive clamps do not count)."""
+        err = []
+        for lag in range(MAX_REPORT_LAG + 1):
+            jj = j - lag
+            ok = jj >= 0
+            err.append(float(np.median(np.abs(vals[ok] - cmd[jj[ok]]))) if ok.any() else math.inf)
+        return int(np.argmin(err))
+
+    def seen(self) -> bool:
+        """Reports from both wheels so far."""
+        return self.count[0] > 0 and self.count[1] > 0
+
+    def at(self, t: np.ndarray, cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """At the steps of log times ``t`` with commands ``cmd`` (k, 2): each wheel's applied torque, the command
+        plus the reports' difference (linear between reports, held after the last); the steps without a report
+        within :data:`REPORT_GAP` before them; the steps next to a report off the command (the report before or
+        after them: between two reports the drive's torque is known only at their instants)."""
+        out = []
+        stale = np.zeros(t.size, bool)
+        off = np.zeros(t.size, bool)
+        for i in range(2):
+            ti, di, oi = self.t[i], self.diff[i], self.off[i]
+            if ti.size == 0:
+                out.append(cmd[:, i].copy())
+                stale[:] = True
+                continue
+            j = np.searchsorted(ti, t, side="right") - 1
+            before = np.maximum(j, 0)
+            stale |= (j < 0) | (t - ti[before] > REPORT_GAP)
+            off |= oi[before] | oi[np.minimum(j + 1, ti.size - 1)]
+            out.append(cmd[:, i] + np.interp(t, ti, di))
+        return out[0], out[1], stale, off
 
 
 def identify_log(
@@ -434,10 +617,16 @@ def identify_log(
     lowpass: float = 0.0,
     lowpass_order: int = 2,
     delay: float = 0.0,
+    torque: str = "auto",
 ) -> Identification:
     """Identify theta from the flight log at ``path`` (the steps with ``t_start <= t < t_end``); see the module.
     ``friction``: the per-wheel friction terms too; ``scrub``: the chassis' scrub torque T_s (both need r and b
-    from the log's configuration)."""
+    from the log's configuration). ``torque``: which torque the fit pairs with the motion (:data:`TORQUE_SOURCES`):
+    ``commanded`` (the telemetry's tau_v, tau_omega), ``target``/``estimate`` (the drives' Get_Torques reports in
+    the log's CAN frames, :class:`_TorqueReports`), ``auto`` (``estimate`` if both wheels report, else
+    ``commanded``)."""
+    if torque not in TORQUE_SOURCES:
+        raise ValueError(f"torque: must be one of {', '.join(TORQUE_SOURCES)}, got {torque!r}")
     if not (coulomb_width > 0.0 and math.isfinite(coulomb_width)):
         raise ValueError(f"coulomb_width: must be finite and > 0 rad/s, got {coulomb_width!r}")
     if not (scrub_width > 0.0 and math.isfinite(scrub_width)):
@@ -461,6 +650,8 @@ def identify_log(
             "status": 0,
             "stale_feedback": 0,
             "saturation": 0,
+            "stale_torque": 0,
+            "drive_clamp": 0,
             "outside_window": 0,
             "nonfinite": 0,
         }
@@ -471,7 +662,11 @@ def identify_log(
         t_lo, t_hi = math.inf, -math.inf
         pending: list[np.ndarray] = []
         block_start = math.nan
-        for tel in _telemetry(log):
+        reports: _TorqueReports | None = None
+        used = torque  # the source used, once decided (auto: at the first telemetry)
+        holder: list[_TorqueReports | None] = []
+        for tel in _with_reports(log, torque, holder, lambda: law_settings(log.metadata, alpha, period).wheels):
+            reports = holder[0] if holder else None
             t = tel[:, 0]
             if f is None:
                 s = law_settings(log.metadata, alpha, period)
@@ -494,6 +689,16 @@ def identify_log(
                 lag = round(delay / h)
                 if lag > 0:
                     delayed = deque([(0.0, 0.0)] * (lag + 1), maxlen=lag + 1)
+                if reports is not None:
+                    if torque == "auto":
+                        used = "target" if reports.seen() and s.r is not None and s.b is not None else "commanded"
+                    elif s.r is None or s.b is None:
+                        raise LogError(
+                            f"{path}: the drives' torque reports need the wheel radius r and half-track b, and the"
+                            " log's configuration has no [robot] table"
+                        )
+                    if used == "commanded":
+                        reports = holder[0] = None
             steps += t.size
             ok = np.ones(t.size, bool)
             bad_status = tel[:, 7] != Status.OK
@@ -511,6 +716,19 @@ def identify_log(
                 sat = ok & ((np.abs(t_r - tel[:, 5]) > tol) | (np.abs(t_l - tel[:, 6]) > tol))
                 excluded["saturation"] += int(sat.sum())
                 ok &= ~sat
+            if reports is not None and s.r is not None and s.b is not None:
+                # The drives' reports over each step's period (its middle), in place of the commanded tau_bar.
+                rep_r, rep_l, no_rep, off = reports.at(tel[:, 10], tel[:, 5:7])
+                stale_t = ok & no_rep
+                excluded["stale_torque"] += int(stale_t.sum())
+                ok &= ~stale_t
+                if used == "target":  # the drive clamped: its torque over the step is not known, the step is out
+                    clamp = ok & off
+                    excluded["drive_clamp"] += int(clamp.sum())
+                    ok &= ~clamp
+                else:  # the drive's measured torque, between reports the command plus their difference
+                    tel[:, 3] = (rep_r + rep_l) / s.r
+                    tel[:, 4] = s.b * (rep_r - rep_l) / s.r
             fin = np.isfinite(tel[:, 1:5]).all(axis=1)
             excluded["nonfinite"] += int((ok & ~fin).sum())
             ok &= fin
@@ -537,10 +755,25 @@ def identify_log(
         check_readable(log, log.summary_counts() or {TOPIC_TELEMETRY: steps})
         widths = (coulomb_width if friction else None, scrub_width if scrub else None)
         res = _solve(acc, log, s, steps, usable_n, excluded, (t_lo, t_hi), poor_rel, str(path), widths)
+        res.torque_source = _torque_source(used, s.kind, reports)
+        res.settings["torque"] = used
         res.settings["lowpass"] = lowpass
         res.settings["lowpass_order"] = lowpass_order if lowpass > 0.0 else None
         res.settings["delay"] = round(delay / s.period) * s.period if math.isfinite(s.period) else delay
         return res
+
+
+def _torque_source(used: str, kind: str, reports: _TorqueReports | None) -> str:
+    """What the fit's torque was, in one phrase (``Identification.torque_source``)."""
+    if reports is not None:
+        field_name = "Torque_Target" if used == "target" else "Torque_Estimate"
+        return (
+            f"the torques commanded, corrected by the drives' reports (0.6 Get_Torques {field_name}:"
+            f" {reports.count[0]} right, {reports.count[1]} left; {sum(reports.departed)} off the command)"
+        )
+    if kind == "velocity":
+        return "the drives' reported torques as the loop recorded them (Get_Torques Torque_Target, kind = velocity)"
+    return "the torques commanded, as sent after the drives' limits (the log has no Get_Torques reports)"
 
 
 def _solve(
@@ -563,16 +796,12 @@ def _solve(
         params += SCRUB_PARAMS
         units += SCRUB_UNITS
     nan_p = [math.nan] * p
-    if s.kind == "velocity":
-        source = "the drives' reported torques (Get_Torques Torque_Target, kind = velocity)"
-    else:
-        source = "the torques commanded, as sent after the drives' limits (the log has no applied-torque reports)"
     base: dict[str, Any] = dict(
         path=path,
         steps=steps,
         usable=usable,
         excluded=excluded,
-        torque_source=source,
+        torque_source="",
         settings={
             "alpha": s.alpha,
             "period": s.period,

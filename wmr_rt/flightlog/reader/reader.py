@@ -145,6 +145,7 @@ class Telemetry:
     scalars: np.ndarray  # (k, len(SCALARS))
     cost: np.ndarray  # (k, N)
     theta_hat: np.ndarray  # (k, 3N)
+    log_time: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (k,) [s since the Unix epoch]
 
     def __len__(self) -> int:
         return int(self.scalars.shape[0])
@@ -718,7 +719,9 @@ def _u64_at(buf: np.ndarray, at: np.ndarray) -> np.ndarray:
 
 def _concat(topic: str, parts: list[Any]) -> Any:
     if topic == TOPIC_TELEMETRY:
-        return Telemetry(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("scalars", "cost", "theta_hat")))
+        return Telemetry(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in ("scalars", "cost", "theta_hat", "log_time"))
+        )
     if topic == TOPIC_TRUTH:
         return np.concatenate(parts)
     return [e for p in parts for e in p]
@@ -726,7 +729,7 @@ def _concat(topic: str, parts: list[Any]) -> Any:
 
 def _take(topic: str, value: Any, order: np.ndarray) -> Any:
     if topic == TOPIC_TELEMETRY:
-        return Telemetry(value.scalars[order], value.cost[order], value.theta_hat[order])
+        return Telemetry(value.scalars[order], value.cost[order], value.theta_hat[order], value.log_time[order])
     if topic == TOPIC_TRUTH:
         return value[order]
     return [value[i] for i in order.tolist()]
@@ -871,7 +874,9 @@ class _Decoder:
         ]
         try:
             if self.topic == TOPIC_TELEMETRY:
-                return self._telemetry(fast, recs, slow, decoded)
+                tel = self._telemetry(fast, recs, slow, decoded)
+                tel.log_time = _u64_at(buf, pos + 15).astype(np.int64) * 1e-9  # the record's log_time [ns]
+                return tel
             if self.topic in FRAME_TOPICS:
                 return self._frames(fast, recs, slow, decoded)
             return self._truth(fast, recs, slow, decoded)
