@@ -30,9 +30,13 @@ def test_ideal_recovers_the_true_parameters(ideal_log: tuple[Path, tuple[float, 
     path, truth = ideal_log
     r = identify_log(path)
     assert r.log_finished and not r.damaged_chunks
-    # Only the steps before the drives' first Get_Torques report (0.6, every 10 ms) have no applied torque.
-    assert 0 < r.excluded["stale_torque"] <= 10
-    assert r.usable == r.steps - r.excluded["stale_torque"] > 19_000
+    # Out: the start, where Pa begins off the path and the wheels are far from the kinematic law's setpoints (a
+    # tracking transient the slip flags cannot tell from slip, D87), and the steps before the drives' first
+    # Get_Torques report (0.6, every 10 ms).
+    assert r.excluded["slip"] + r.excluded["stale_torque"] <= 400
+    assert r.usable == r.steps - r.excluded["stale_torque"] - r.excluded["slip"] > 19_000
+    t, flags = _slip_flags_of(path)
+    assert flags.sum() == r.excluded["slip"] and t[flags].max() < 0.5
     assert not r.poor and not r.unphysical
     err = np.array(r.theta) - np.array(truth)
     rel = np.abs(err) / np.array(truth)
@@ -46,8 +50,23 @@ def test_ideal_recovers_the_true_parameters(ideal_log: tuple[Path, tuple[float, 
     assert "Torque_Target: 2000 right, 2000 left; 0 off the command" in r.torque_source, r.torque_source
     assert r.excluded["drive_clamp"] == 0
     plain = identify_log(path, torque="commanded")
-    assert plain.usable == plain.steps and plain.settings["torque"] == "commanded"
+    assert plain.usable == plain.steps - plain.excluded["slip"] and plain.settings["torque"] == "commanded"
     assert plain.torque_source.startswith("the torques commanded, as sent") and "no Get_Torques" in plain.torque_source
+
+
+def _slip_flags_of(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Each step's loop time and slip flag (:func:`wmr_rt.ident.identify.slip_flags`) in the log at ``path``."""
+    from wmr_rt.flightlog.reader.reader import LogFile
+    from wmr_rt.ident.identify import law_settings, slip_flags
+
+    cols = ("t", "v", "omega", "w_right_d", "w_left_d")
+    with LogFile(path) as log:
+        s = law_settings(log.metadata, None, None)
+        tel = np.vstack(
+            [np.column_stack([b.telemetry.col(c) for c in cols]) for b in log.batches([TOPIC_TELEMETRY]) if b.telemetry]
+        )
+    assert s.r is not None and s.b is not None
+    return tel[:, 0], slip_flags(tel[:, 1], tel[:, 2], tel[:, 3], tel[:, 4], s.r, s.b)
 
 
 def test_truncated_log_identifies_from_what_is_intact(
@@ -101,8 +120,9 @@ def test_cli_json_and_excluded_window(
     path, truth = ideal_log
     assert main(["identify", str(path), "--json", "--from-t", "5", "--to-t", "15"]) == 0
     d = json.loads(capsys.readouterr().out)
-    # Outside the window: 10 s of steps, less those already out (before the drives' first torque report).
-    assert d["excluded"]["outside_window"] + d["excluded"]["stale_torque"] == pytest.approx(10_000, abs=2)
+    # Outside the window: 10 s of steps, less those already out (the start: slip flags, no torque report yet).
+    out = d["excluded"]["outside_window"] + d["excluded"]["stale_torque"] + d["excluded"]["slip"]
+    assert out == pytest.approx(10_000, abs=2)
     assert np.allclose(d["theta"], truth, rtol=1e-3)
     assert d["settings"]["torque"] == "target" and "Torque_Target" in d["torque_source"]
 
@@ -318,26 +338,25 @@ def test_geared_identification_run_recovers_theta_and_friction(
     assert fr["scrub"] <= th[7] <= fr["scrub"] + fr["caster_drag"] * fr["caster_x"], (th[7], fr)
 
 
-def test_hoverboard_identification_run_what_the_halls_allow(
+def test_hoverboard_identification_run_recovers_theta_through_its_halls(
     hoverboard_fit: tuple[object, np.ndarray, np.ndarray],
 ) -> None:
-    """The hoverboard profile: its hall sensors (90 counts a turn through a 100 rad/s PLL) make v and omega
-    noisy and late, and least squares with noisy regressors is biased towards zero (the ablation: the same run with an
-    optical encoder, or the fit on the plant's true velocities, gives m, I within 1-5 % and m_c d within 6 %; see
-    tools/identify_profiles.py --ablate). With --delay (30 ms: the PLL's and the current loop's lags) and a 2 rad/s
-    low-pass m and I come within 7 %; m_c d does not: the scrub torque's sign at omega = 0, read through an omega with
-    0.09 rad/s of noise, is blurred, and m_c d (omega v, of the same sign when driving forward) takes the difference.
-    This asserts what is achieved; the issue's 5 % / 10 % is met on this robot only with a better encoder."""
+    """The hoverboard profile: its hall sensors (90 counts a turn through a 100 rad/s PLL) make v and omega noisy
+    (0.09 rad/s, 0.016 m/s) and late. Least squares with noisy regressors is biased towards zero, and the friction
+    and scrub columns' tanh terms are not linear in the noise (the plain fit: m -6 %, I -6 %, m_c d +63 %). With
+    instrumental variables (the kinematic law's v_d, omega_d) and the friction columns from +-50 ms centred
+    averages (decision D87), m and I come within 5 % and m_c d within 10 %, each within 3 standard errors."""
     r, th, tr = hoverboard_fit
     assert isinstance(r, Identification)
-    assert r.usable_fraction > 0.9 and not r.unphysical
+    assert r.settings["iv"] and r.settings["smooth"] == pytest.approx(0.05)
+    assert r.usable_fraction > 0.9 and not r.poor and not r.unphysical
     rel = th / tr - 1.0
-    assert abs(rel[0]) < 0.07 and abs(rel[1]) < 0.07, rel[:3]
-    assert 0.3 < rel[2] < 1.0, rel[2]  # m_c d: +30 to +100 % (the blurred scrub sign), said, not hidden
-    # The standard errors are consistent with the errors of m and I (k = 4) and do not cover m_c d's bias.
-    assert np.all(np.abs(th[:2] - tr[:2]) <= 4.0 * np.array(r.stderr[:2])), (th[:2] - tr[:2]) / r.stderr[:2]
-    # Coulomb within 15 % of the plant's equivalent.
+    assert abs(rel[0]) < 0.05 and abs(rel[1]) < 0.05 and abs(rel[2]) < 0.10, rel[:3]
+    assert np.all(np.abs(th[:3] - tr[:3]) <= 3.0 * np.array(r.stderr[:3])), (th[:3] - tr[:3]) / r.stderr[:3]
+    # Coulomb within 15 % of the plant's equivalent; scrub within [T_s, T_s + F_c x_c] as on the geared robot.
     assert np.all(np.abs(rel[5:7]) < 0.15), rel[5:7]
+    fr = plant_friction_of("hoverboard-excite")
+    assert fr["scrub"] <= th[7] <= fr["scrub"] + fr["caster_drag"] * fr["caster_x"], (th[7], fr)
 
 
 def plant_friction_of(scenario: str) -> dict[str, float]:
@@ -427,3 +446,38 @@ def test_torque_reports_match_their_commands_across_chunks_and_flag_a_clamp() ->
     # Torque_Target: the command plus the reports' difference, exact away from the clamp.
     applied = np.concatenate(out_r)
     assert np.allclose(applied[~flagged][20:], cmd[: flagged.size, 0][~flagged][20:], atol=1e-6)
+
+
+def test_slip_is_flagged_where_the_plant_slips_and_left_out(tmp_path: Path) -> None:
+    """The geared robot on a slippery floor (mu = 0.3: the plant's wheels slip in 5 % of the steps after the start):
+    the slip flags (wheel speeds off the kinematic law's setpoints by more than 0.2 m/s at the tyres) catch 95 % of
+    the steps the plant slips in, and what they flag lies within 0.3 s of a slip (the wheel spinning back); identify
+    leaves them out and counts them. The healthy geared run flags none (test above: its fixture)."""
+    from dataclasses import replace
+
+    from hil.profiles import get_profile, variant
+    from tools.identify_profiles import identify_options, truth_vector
+
+    variant("geared", "geared~mu0.3", plant={"mu": 0.3})
+    sc = replace(load_scenario("geared-excite"), profile="geared~mu0.3")
+    path = tmp_path / "slip.mcap"
+    truth: list[bool] = []
+    run_lockstep(
+        sc,
+        duration=30.0,
+        log_path=path,
+        on_tick=lambda t, emu, loop: truth.append(bool(emu.plant.slipping_right or emu.plant.slipping_left)),
+    )
+    t_all, flags_all = _slip_flags_of(path)
+    n = min(len(truth), t_all.size)
+    slipping = np.array(truth[:n])
+    t, flags = t_all[:n], flags_all[:n]
+    after = t >= 2.0
+    assert (slipping & after).sum() > 500  # the floor does make it slip
+    assert (flags & slipping & after).sum() >= 0.95 * (slipping & after).sum()
+    near = np.convolve(slipping, np.ones(601), mode="same") > 0  # within 0.3 s of a slipping step
+    assert (flags & near & after).sum() >= 0.98 * (flags & after).sum()
+    r = identify_log(path, t_start=2.0, **identify_options(get_profile("geared")))
+    assert r.excluded["slip"] >= (flags & after).sum() - r.excluded["status"]
+    fit = np.array(r.theta[:3]) / np.array(truth_vector(sc, r.params)[:3]) - 1.0
+    assert np.all(np.abs(fit) < [0.05, 0.05, 0.15]), fit

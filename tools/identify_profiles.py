@@ -6,7 +6,7 @@ lockstep with a flight log, then ``wmr-rt identify`` on the log against the trut
     python -m tools.identify_profiles --ablate --profiles hoverboard [--duration 40] [--jobs 2]
 
 Each profile is fitted with :func:`identify_options` (the hardware profiles: ``--friction --scrub --delay`` and,
-on hall sensors, ``--lowpass``); ``--plain``: the paper's model alone.
+on hall sensors, ``--iv --smooth 0.05``); ``--plain``: the paper's model alone.
 
 ``--ablate``: the profile's run again with one effect of the plant or the drive turned off at a time
 (:func:`ablations`, a :func:`hil.profiles.variant` each), and the fit's error per effect: what biases it.
@@ -102,13 +102,17 @@ def feedback_delay(prof: HardwareProfile) -> float:
 def identify_options(prof: HardwareProfile) -> dict[str, Any]:
     """How each profile's identification run is fitted (``wmr-rt identify`` options): the hardware profiles with the
     friction and scrub terms and the feedback's delay (:func:`feedback_delay`); hall sensors (quantised to 90 counts
-    a turn, a few hertz of noise on v and omega) also with a 2 rad/s low-pass, above the excitation's band (the
-    path's speed varies at up to 0.7 rad/s)."""
+    a turn: 0.09 rad/s of noise on omega, 0.016 m/s on v) also with instrumental variables (``--iv``: the kinematic
+    law's v_d, omega_d as instruments, against the noise in the regressor) and the friction and scrub columns from
+    averages of v, omega over +-50 ms centred on each step (``--smooth 0.05``: their tanh terms are not linear in
+    the noise, which no instrument removes). Decision D87."""
     if prof.motor is None:
         return {}
     opts: dict[str, Any] = {"friction": True, "scrub": True, "delay": feedback_delay(prof)}
     if prof.encoder is not None and prof.encoder.kind == "hall":
-        opts["lowpass"] = 2.0
+        opts["iv"] = True
+        opts["smooth"] = 0.05
+        opts["slip_speed"] = 0.6  # their noise and tracking error reach 0.5 m/s: no slip (D87)
     return opts
 
 
@@ -235,7 +239,7 @@ def main() -> None:
     ap.add_argument("--profiles", default="ideal,hoverboard,geared")
     ap.add_argument("--nominal", action="store_true", help="each profile's nominal scenario, not its *-excite run")
     ap.add_argument(
-        "--plain", action="store_true", help="the paper's model alone (no --friction, --scrub, --delay, --lowpass)"
+        "--plain", action="store_true", help="the paper's model alone (no --friction, --scrub, --delay, --iv, --smooth)"
     )
     ap.add_argument("--ablate", action="store_true", help="one effect off at a time (tools only: hil.profiles.variant)")
     ap.add_argument("--only", default="", help="with --ablate: the labels to run (comma-separated substrings)")

@@ -10,7 +10,14 @@ import sys
 from typing import Any
 
 from wmr_rt.flightlog.reader.reader import LogError
-from wmr_rt.ident.identify import COULOMB_WIDTH, SCRUB_WIDTH, TORQUE_SOURCES, Identification, identify_log
+from wmr_rt.ident.identify import (
+    COULOMB_WIDTH,
+    SCRUB_WIDTH,
+    SLIP_SPEED,
+    TORQUE_SOURCES,
+    Identification,
+    identify_log,
+)
 
 
 def register(subparsers: Any) -> None:
@@ -19,7 +26,7 @@ def register(subparsers: Any) -> None:
         "identify",
         help="least-squares theta = [m, I, m_c d] from a flight log (the law's filtered regressor)",
         description="Least squares on the law's filtered regressor Y1 theta = tau_bar_f (36)-(38) over the log's"
-        " usable steps (faults, stale feedback and saturation excluded and counted).",
+        " usable steps (faults, stale feedback, slip, saturation and the drives' own clamps excluded and counted).",
     )
     p.add_argument("log", help="the flight log (.mcap); a truncated or damaged one identifies from what is intact")
     p.add_argument("--json", action="store_true", help="one JSON object (for scripts, `bank check --from`)")
@@ -65,6 +72,26 @@ def register(subparsers: Any) -> None:
         help="low-pass both sides of the fit at this corner [rad/s] against encoder noise (default 0: none)",
     )
     p.add_argument(
+        "--iv",
+        action="store_true",
+        help="instrumental variables: the kinematic law's v_d, omega_d as instruments, against noisy measured"
+        " velocities (hall sensors; decision D87)",
+    )
+    p.add_argument(
+        "--smooth",
+        type=float,
+        default=0.0,
+        help="build the friction and scrub columns from v, omega averaged over this half-width [s] centred on each"
+        " step (hall sensors: 0.05; default 0: none)",
+    )
+    p.add_argument(
+        "--slip-speed",
+        type=float,
+        default=SLIP_SPEED,
+        help="flag a step as slip when its wheels' speeds are off the kinematic law's setpoints by more than this in"
+        f" all, at the tyres [m/s] (default {SLIP_SPEED:g}; hall sensors: 0.6; 0: no slip flags; decision D87)",
+    )
+    p.add_argument(
         "--torque",
         choices=TORQUE_SOURCES,
         default="auto",
@@ -91,6 +118,10 @@ def render(r: Identification) -> list[str]:
     s = r.settings
     lines.append(f"  filter: alpha {s['alpha']:g} 1/s, period {s['period']:g} s (from {s['from']})")
     lines.append(f"  torque: {r.torque_source}")
+    if s.get("iv") or s.get("smooth"):
+        est = "instrumental variables (the kinematic law's v_d, omega_d)" if s.get("iv") else "least squares"
+        smooth = f"; friction columns from +-{s['smooth']:g} s averages of v, omega" if s.get("smooth") else ""
+        lines.append(f"  estimator: {est}{smooth}")
     if r.poor or r.unphysical:
         lines.extend(f"  {line}" for line in r.excitation_lines())
         lines.append(f"  regressor condition number {r.condition:.3g} (columns equilibrated)")
@@ -121,6 +152,9 @@ def run(args: argparse.Namespace) -> int:
             delay=args.delay,
             lowpass=args.lowpass,
             torque=args.torque,
+            iv=args.iv,
+            smooth=args.smooth,
+            slip_speed=args.slip_speed,
         )
     except (LogError, OSError, ValueError) as exc:
         print(f"wmr-rt identify: {exc}", file=sys.stderr)

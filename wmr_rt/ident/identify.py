@@ -120,6 +120,13 @@ ADVICE = {
 }
 
 
+#: A step is flagged as slip (excluded, counted) when its wheels' speeds are off the kinematic law's wheel speed
+#: setpoints w_right_d, w_left_d by more than this in all, at the tyres: r (|q'_R - w_R,d| + |q'_L - w_L,d|) [m/s]
+#: (decision D87: a wheel that slips spins away from the speed the motion asks of it, which no encoder-only robot
+#: sees otherwise. On the HIL's geared robot on a mu = 0.3 floor: 97.5 % of the slipping steps flagged; none on the
+#: healthy geared and ideal runs once on the path. Hall sensors' noise and tracking error reach 0.5 m/s: 0.6 there).
+SLIP_SPEED = 0.2
+
 #: Where the fit's torque comes from (``torque=``, ``--torque``): ``auto`` takes the drives' Torque_Estimate when
 #: the log holds their Get_Torques reports (0.6) from both wheels, else what was commanded.
 TORQUE_SOURCES = ("auto", "commanded", "target", "estimate")
@@ -241,16 +248,21 @@ def law_settings(metadata: dict[str, dict[str, str]], alpha: float | None, perio
 class _Accumulator:
     """Rows compressed as they come: R of [A | y] (QR), and per block A_b^T A_b, A_b^T y_b for the sandwich."""
 
-    def __init__(self, p: int = 3) -> None:
+    def __init__(self, p: int = 3, iv: bool = False) -> None:
         self.p = p
         self.R = np.zeros((0, p + 1))
         self.n = 0
         self.blocks: list[tuple[np.ndarray, np.ndarray]] = []
+        #: instrumental variables (``iv``): Z^T A, Z^T y, Z^T Z, and per block Z_b^T A_b, Z_b^T y_b in ``blocks``
+        self.iv = iv
+        self.za = np.zeros((p, p))
+        self.zy = np.zeros(p)
+        self.zz = np.zeros((p, p))
         # Per equation (0: tau_v rows, 1: tau_omega rows): A^T A, A^T y, y^T y, for its residual RMS.
         self.eq = [(np.zeros((p, p)), np.zeros(p), np.zeros(1)) for _ in range(2)]
 
-    def add(self, rows: np.ndarray) -> None:
-        """Rows [a_1 .. a_p, y] of one block (any count)."""
+    def add(self, rows: np.ndarray, inst: np.ndarray | None = None) -> None:
+        """Rows [a_1 .. a_p, y] of one block (any count); with ``iv``, their instruments ``inst`` [z_1 .. z_p, *]."""
         if rows.shape[0] == 0:
             return
         p = self.p
@@ -258,7 +270,16 @@ class _Accumulator:
         r_factor: np.ndarray = np.linalg.qr(np.vstack([self.R, rows]), mode="r")  # type: ignore[assignment]
         self.R = r_factor
         a = rows[:, :p]
-        self.blocks.append((a.T @ a, a.T @ rows[:, p]))
+        if self.iv:
+            assert inst is not None and inst.shape[0] == rows.shape[0]
+            z = inst[:, :p]
+            za, zy = z.T @ a, z.T @ rows[:, p]
+            self.za += za
+            self.zy += zy
+            self.zz += z.T @ z
+            self.blocks.append((za, zy))
+        else:
+            self.blocks.append((a.T @ a, a.T @ rows[:, p]))
         for j in range(2):
             part = rows[j::2]
             ata, aty, yy = self.eq[j]
@@ -388,7 +409,8 @@ def _rows(
     step. ``prev`` carries the torque applied over the last period and whether the filter runs, across batches.
     With ``fric``, its friction columns sit between Y1's and the torque's: rows [Y1 | friction | tau_bar_f]; with
     ``lowpass``, the rows pass through it. With ``delayed`` (the torques of the last L + 1 steps, oldest first), the
-    step's measured v, omega are paired with the torque of L steps before (the feedback's delay)."""
+    step's measured v, omega are paired with the torque of L steps before (the feedback's delay). With fifth and sixth
+    columns in ``tel``, the friction columns are built from them (``smooth``: centred averages of v, omega) instead."""
     n = tel.shape[0]
     last = 3 if fric is None else 3 + fric.n  # the torque's column
     out = np.empty((2 * n, last + 1))
@@ -398,6 +420,7 @@ def _rows(
     w_col = tel[:, 1].tolist()
     tv_col = tel[:, 2].tolist()
     tw_col = tel[:, 3].tolist()
+    fv_col, fw_col = (tel[:, 4].tolist(), tel[:, 5].tolist()) if tel.shape[1] > 5 else (v_col, w_col)
     ok_col = usable.tolist()
     restart_col = restart.tolist()
     tv_prev, tw_prev, running = prev
@@ -417,7 +440,7 @@ def _rows(
             continue
         update(v_col[i], w_col[i], tv_prev, tw_prev)
         if fric is not None:
-            fric.update(v_col[i], w_col[i], bool(running))
+            fric.update(fv_col[i], fw_col[i], bool(running))
         if running:  # the first step of a stretch only starts the filter: its rows are zero
             out[k, 0] = f.y11
             out[k, 1] = 0.0
@@ -443,20 +466,41 @@ def _rows(
 
 def _telemetry(log: LogFile, frames: bool = False) -> Iterator[tuple[np.ndarray, Frames | None]]:
     """The telemetry's needed columns, chunk by chunk: t, v, omega, tau_v, tau_omega, tau_right, tau_left, status,
-    feedback ages, log time [s since the epoch]; with ``frames``, the chunk's received CAN frames beside them."""
+    feedback ages, log time [s since the epoch], v_d, omega_d (the kinematic law's (17)), the wheel speed setpoints
+    w_right_d, w_left_d; with ``frames``, the chunk's received CAN frames beside them."""
     cols = ("t", "v", "omega", "tau_v", "tau_omega", "tau_right", "tau_left", "status")
     for b in log.batches([TOPIC_TELEMETRY, TOPIC_RX] if frames else [TOPIC_TELEMETRY]):
         if b.telemetry is None or len(b.telemetry) == 0:
             if b.frames is not None:
-                yield np.zeros((0, 11)), b.frames
+                yield np.zeros((0, 15)), b.frames
             continue
         tel = b.telemetry
         yield (
             np.column_stack(
-                [tel.col(c) for c in cols] + [tel.col("feedback_age_right"), tel.col("feedback_age_left"), tel.log_time]
+                [tel.col(c) for c in cols]
+                + [tel.col("feedback_age_right"), tel.col("feedback_age_left"), tel.log_time]
+                + [tel.col("v_d"), tel.col("omega_d"), tel.col("w_right_d"), tel.col("w_left_d")]
             ),
             b.frames,
         )
+
+
+def slip_flags(
+    v: np.ndarray,
+    omega: np.ndarray,
+    w_right_d: np.ndarray,
+    w_left_d: np.ndarray,
+    r: float,
+    b: float,
+    slip_speed: float = SLIP_SPEED,
+) -> np.ndarray:
+    """The steps flagged as slip (:data:`SLIP_SPEED`): the wheels' speeds q'_R = (v + b omega) / r,
+    q'_L = (v - b omega) / r off the kinematic law's setpoints by more than ``slip_speed`` at the tyres,
+    r (|q'_R - w_right_d| + |q'_L - w_left_d|) > slip_speed (a NaN is no flag)."""
+    q_r = (v + b * omega) / r
+    q_l = (v - b * omega) / r
+    off: np.ndarray = r * (np.abs(q_r - w_right_d) + np.abs(q_l - w_left_d)) > slip_speed
+    return off
 
 
 def _with_reports(
@@ -491,6 +535,36 @@ def _with_reports(
         yield held
 
 
+def _smoothed(chunks: Iterator[np.ndarray], half: int) -> Iterator[np.ndarray]:
+    """The chunks with two more columns, v and omega averaged over the ``2 half + 1`` steps centred on each step
+    (fewer at the log's ends): one chunk late, so each step has the ``half`` steps after it (``half`` = 0: as they
+    are, no columns added). A centred average has no lag: the friction columns' sign-like tanh terms see the speeds'
+    noise averaged out without a delay that would shift their zero crossings."""
+    if half <= 0:
+        yield from chunks
+        return
+    kernel = np.ones(2 * half + 1)
+    tail = np.zeros((0, 2))  # the last ``half`` steps' v, omega before the held chunk
+    held: np.ndarray | None = None
+    for tel in chunks:
+        if held is not None:
+            yield _centred(held, tail, tel[:half, 1:3], kernel, half)
+            tail = np.vstack([tail, held[:, 1:3]])[-half:]
+        held = tel
+    if held is not None:
+        yield _centred(held, tail, np.zeros((0, 2)), kernel, half)
+
+
+def _centred(tel: np.ndarray, before: np.ndarray, after: np.ndarray, kernel: np.ndarray, half: int) -> np.ndarray:
+    """``tel`` with the centred averages of its v, omega (columns 1, 2) appended, from ``before`` and ``after``."""
+    x = np.vstack([before, tel[:, 1:3], after])
+    x = np.where(np.isfinite(x), x, 0.0)  # a non-finite step (excluded itself) must not spread to its neighbours
+    n = np.convolve(np.ones(x.shape[0]), kernel, mode="same")
+    a = before.shape[0]
+    cols = [np.convolve(x[:, j], kernel, mode="same")[a : a + tel.shape[0]] / n[a : a + tel.shape[0]] for j in (0, 1)]
+    return np.column_stack([tel, *cols])
+
+
 class _TorqueReports:
     """The wheels' Get_Torques reports (ODrive 0.6, command 0x1C, received: Torque_Target, Torque_Estimate [N m at
     the motor]) from the log's CAN frames, as the wheel's N m (times gear_ratio x direction, the inverse of the
@@ -503,7 +577,7 @@ class _TorqueReports:
     was made (the step before it), added to every step's command: at the control rate that is the report itself,
     at a slower rate the step-to-step content of the command is kept and the drive's own departures from it
     (clamps, lag) are followed at the reports' rate. State carried across chunks: the last step and the last
-    chunk's steps and the last three chunks' reports, per wheel."""
+    chunk's steps and the last four chunks' reports, per wheel."""
 
     def __init__(self, wheels: WheelsConfig, which: int) -> None:
         ws = (wheels.right, wheels.left)
@@ -518,7 +592,7 @@ class _TorqueReports:
         self.departed = [0, 0]  # reports off the command (DEPART_REL, DEPART_ABS)
         self.off: list[np.ndarray] = [np.zeros(0, bool), np.zeros(0, bool)]  # each report's: off the command
         self.lag = [-1, -1]  # steps between a report and the command it reflects (-1: not yet known)
-        self.parts: list[deque[tuple[np.ndarray, np.ndarray, np.ndarray]]] = [deque(maxlen=3), deque(maxlen=3)]
+        self.parts: list[deque[tuple[np.ndarray, np.ndarray, np.ndarray]]] = [deque(maxlen=4), deque(maxlen=4)]
 
     def add(self, fr: Frames | None, step_t: np.ndarray, cmd: np.ndarray) -> None:
         """A chunk's received frames, and its steps' log times and commanded wheel torques (k, 2: right, left). A
@@ -554,7 +628,8 @@ class _TorqueReports:
                 off &= np.abs(vk - sc[np.clip(jk + side, 0, st.size - 1), i]) > tol
             self.count[i] += int(keep.sum())
             self.departed[i] += int(off.sum())
-            # This chunk's reports and the two chunks' before (the steps are one chunk late, _with_reports).
+            # This chunk's reports and the three chunks' before (the steps are one chunk late, _with_reports, and
+            # one more with ``smooth``).
             parts = self.parts[i]
             parts.append((t_rep[keep], d, off))
             self.t[i] = np.concatenate([p[0] for p in parts])
@@ -618,6 +693,9 @@ def identify_log(
     lowpass_order: int = 2,
     delay: float = 0.0,
     torque: str = "auto",
+    iv: bool = False,
+    smooth: float = 0.0,
+    slip_speed: float = SLIP_SPEED,
 ) -> Identification:
     """Identify theta from the flight log at ``path`` (the steps with ``t_start <= t < t_end``); see the module.
     ``friction``: the per-wheel friction terms too; ``scrub``: the chassis' scrub torque T_s (both need r and b
@@ -625,6 +703,10 @@ def identify_log(
     ``commanded`` (the telemetry's tau_v, tau_omega), ``target``/``estimate`` (the drives' Get_Torques reports in
     the log's CAN frames, :class:`_TorqueReports`), ``auto`` (``estimate`` if both wheels report, else
     ``commanded``)."""
+    if not (slip_speed >= 0.0 and math.isfinite(slip_speed)):
+        raise ValueError(f"slip_speed: must be finite and >= 0 m/s (0: no slip flags), got {slip_speed!r}")
+    if not (smooth >= 0.0 and math.isfinite(smooth)):
+        raise ValueError(f"smooth: must be finite and >= 0 s (0: none), got {smooth!r}")
     if torque not in TORQUE_SOURCES:
         raise ValueError(f"torque: must be one of {', '.join(TORQUE_SOURCES)}, got {torque!r}")
     if not (coulomb_width > 0.0 and math.isfinite(coulomb_width)):
@@ -645,10 +727,18 @@ def identify_log(
         fric: _FrictionFilter | None = None
         lp: _RowLowpass | None = None
         delayed: deque[tuple[float, float]] | None = None
-        acc = _Accumulator(3 + (4 if friction else 0) + (1 if scrub else 0))
+        acc = _Accumulator(3 + (4 if friction else 0) + (1 if scrub else 0), iv)
+        # The instruments' own filters (``iv``): the same rows from the kinematic law's v_d, omega_d.
+        fz: IdentificationFilter | None = None
+        fric_z: _FrictionFilter | None = None
+        lp_z: _RowLowpass | None = None
+        delayed_z: deque[tuple[float, float]] | None = None
+        prev_z = [0.0, 0.0, 0.0]
+        pending_z: list[np.ndarray] = []
         excluded = {
             "status": 0,
             "stale_feedback": 0,
+            "slip": 0,
             "saturation": 0,
             "stale_torque": 0,
             "drive_clamp": 0,
@@ -665,7 +755,12 @@ def identify_log(
         reports: _TorqueReports | None = None
         used = torque  # the source used, once decided (auto: at the first telemetry)
         holder: list[_TorqueReports | None] = []
-        for tel in _with_reports(log, torque, holder, lambda: law_settings(log.metadata, alpha, period).wheels):
+        chunks = _with_reports(log, torque, holder, lambda: law_settings(log.metadata, alpha, period).wheels)
+        half = 0
+        if smooth > 0.0:
+            h0 = law_settings(log.metadata, alpha, period).period
+            half = round(smooth / (h0 if math.isfinite(h0) else 1e-3))
+        for tel in _smoothed(chunks, half):
             reports = holder[0] if holder else None
             t = tel[:, 0]
             if f is None:
@@ -689,6 +784,16 @@ def identify_log(
                 lag = round(delay / h)
                 if lag > 0:
                     delayed = deque([(0.0, 0.0)] * (lag + 1), maxlen=lag + 1)
+                if iv:
+                    fz = IdentificationFilter(s.alpha, h)
+                    if fric is not None:
+                        fric_z = _FrictionFilter(
+                            fz, fric.r, fric.b, coulomb_width, friction, scrub_width if scrub else None
+                        )
+                    if lp is not None:
+                        lp_z = _RowLowpass(lowpass, h, lowpass_order, acc.p + 1)
+                    if lag > 0:
+                        delayed_z = deque([(0.0, 0.0)] * (lag + 1), maxlen=lag + 1)
                 if reports is not None:
                     if torque == "auto":
                         used = "target" if reports.seen() and s.r is not None and s.b is not None else "commanded"
@@ -708,6 +813,10 @@ def identify_log(
             stale = ok & (age > stale_periods * s.period * 1e6)
             excluded["stale_feedback"] += int(stale.sum())
             ok &= ~stale
+            if slip_speed > 0.0 and s.r is not None and s.b is not None:
+                slip = ok & slip_flags(tel[:, 1], tel[:, 2], tel[:, 13], tel[:, 14], s.r, s.b, slip_speed)
+                excluded["slip"] += int(slip.sum())
+                ok &= ~slip
             if s.r is not None and s.b is not None and s.kind != "velocity":
                 half_r = 0.5 * s.r
                 t_r = half_r * (tel[:, 3] + tel[:, 4] / s.b)
@@ -741,17 +850,23 @@ def identify_log(
                 t_hi = max(t_hi, float(t[ok][-1]))
             restart = np.diff(t, prepend=t_last if math.isfinite(t_last) else t[0]) > 1.5 * s.period
             t_last = float(t[-1])
-            rows = _rows(f, tel[:, 1:5], ok, restart, prev, inv_b, fric, lp, delayed)
+            cols = tel[:, [1, 2, 3, 4, 15, 16]] if half > 0 else tel[:, 1:5]
+            rows = _rows(f, cols, ok, restart, prev, inv_b, fric, lp, delayed)
+            if fz is not None:  # the instruments: v_d, omega_d in place of the measured v, omega
+                zcols = tel[:, [11, 12, 3, 4]]
+                zcols = np.where(np.isfinite(zcols), zcols, 0.0)
+                pending_z.append(_rows(fz, zcols, ok, restart, prev_z, inv_b, fric_z, lp_z, delayed_z))
             # Blocks of ``block`` seconds of steps for the sandwich (a chunk holds about a second).
             if not math.isfinite(block_start):
                 block_start = float(t[0])
             pending.append(rows)
             if float(t[-1]) - block_start >= block:
-                acc.add(np.vstack(pending))
+                acc.add(np.vstack(pending), np.vstack(pending_z) if iv else None)
                 pending = []
+                pending_z = []
                 block_start = float(t[-1])
         if pending:
-            acc.add(np.vstack(pending))
+            acc.add(np.vstack(pending), np.vstack(pending_z) if iv else None)
         check_readable(log, log.summary_counts() or {TOPIC_TELEMETRY: steps})
         widths = (coulomb_width if friction else None, scrub_width if scrub else None)
         res = _solve(acc, log, s, steps, usable_n, excluded, (t_lo, t_hi), poor_rel, str(path), widths)
@@ -760,6 +875,8 @@ def identify_log(
         res.settings["lowpass"] = lowpass
         res.settings["lowpass_order"] = lowpass_order if lowpass > 0.0 else None
         res.settings["delay"] = round(delay / s.period) * s.period if math.isfinite(s.period) else delay
+        res.settings["iv"] = iv
+        res.settings["smooth"] = half * s.period if half else 0.0
         return res
 
 
@@ -830,27 +947,32 @@ def _solve(
     Ra = R[:p, :p]
     rhs = R[:p, p]
     theta, _, _, sv = np.linalg.lstsq(Ra, rhs, rcond=None)
+    sv = np.linalg.svd(Ra, compute_uv=False)
     cond_raw = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    if acc.iv:  # theta = (Z^T A)^-1 Z^T y (instrumental variables)
+        theta = np.linalg.lstsq(acc.za, acc.zy, rcond=None)[0]
     colnorm = np.linalg.norm(Ra, axis=0)
     colnorm[colnorm == 0] = 1.0
     sv_eq = np.linalg.svd(Ra / colnorm, compute_uv=False)
     cond = float(sv_eq[0] / sv_eq[-1]) if sv_eq[-1] > 0 else math.inf
-    AtA = Ra.T @ Ra
+    AtA = acc.za if acc.iv else Ra.T @ Ra
     try:
         inv = np.linalg.inv(AtA)
     except np.linalg.LinAlgError:
         inv = np.full((p, p), math.inf)
-    rss = float(R[p, p] ** 2) if R.shape[0] > p else 0.0
+    # The residual sum of squares at theta: |[A | y] [theta; -1]|^2 = |R [theta; -1]|^2.
+    rss = float(np.sum((R @ np.append(theta, -1.0)) ** 2))
     dof = max(acc.n - p, 1)
     s2 = rss / dof
-    se_iid = np.sqrt(np.abs(np.diag(inv)) * s2)
+    iid = inv @ acc.zz @ inv.T if acc.iv else inv
+    se_iid = np.sqrt(np.abs(np.diag(iid)) * s2)
     meat = np.zeros((p, p))
     for ata, aty in acc.blocks:
         g = aty - ata @ theta
         meat += np.outer(g, g)
     nb = len(acc.blocks)
     corr = nb / (nb - 1) if nb > 1 else 1.0  # small-sample factor of the cluster sandwich
-    se = np.sqrt(np.abs(np.diag(inv @ meat @ inv)) * corr)
+    se = np.sqrt(np.abs(np.diag(inv @ meat @ inv.T)) * corr)
     b = s.b or 1.0
     # Not excited: its standard error above ``poor_rel`` of its value, or its regressor column's RMS below
     # :data:`MIN_EXCITATION` (a noise-free run would fit an unexcited parameter with a tiny standard error).
