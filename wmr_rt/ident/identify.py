@@ -884,8 +884,9 @@ def _torque_source(used: str, kind: str, reports: _TorqueReports | None) -> str:
     """What the fit's torque was, in one phrase (``Identification.torque_source``)."""
     if reports is not None:
         field_name = "Torque_Target" if used == "target" else "Torque_Estimate"
+        what = "the drives' torques as the loop recorded them" if kind == "velocity" else "the torques commanded"
         return (
-            f"the torques commanded, corrected by the drives' reports (0.6 Get_Torques {field_name}:"
+            f"{what}, corrected by the drives' reports (0.6 Get_Torques {field_name}:"
             f" {reports.count[0]} right, {reports.count[1]} left; {sum(reports.departed)} off the command)"
         )
     if kind == "velocity":
