@@ -204,7 +204,7 @@ def prepare(argv: Sequence[str] | None = None) -> Prepared:
     protocol, watchdog, encoder = get_profile(sc.profile).firmware.value, 0.0, args.encoder_period
     if args.robot:
         robot = load_robot_config(args.robot)
-        protocol, watchdog = robot.drive.protocol, robot.drive.watchdog_timeout
+        protocol, watchdog = robot.drive.can_version, robot.drive.watchdog_timeout
         if encoder is None:
             encoder = max(1, robot.drive.stale_periods // 2) * robot.controller.period
     if args.protocol is not None:

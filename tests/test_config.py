@@ -180,13 +180,68 @@ def test_shipped_robot_config_loads() -> None:
     assert len(cfg.controller.bank.models) == 10
 
 
+def test_drive_protocol_names_the_family_and_its_version(tmp_path: Path) -> None:
+    """``[drive] protocol`` is the family (D88); a CAN Simple version there (the older files) is "cansimple" at that
+    version; "cia402" is refused as not wired; "ascii" needs a serial port, with axes 0 and 1."""
+    from wmr_rt.config.robot import load_robot_config
+
+    text = (Path(__file__).parent.parent / "configs" / "robot.toml").read_text()
+    path = tmp_path / "r.toml"
+    for written, family, version in (
+        ('protocol = "0.6"', "cansimple", "0.6"),
+        ('protocol = "0.5"', "cansimple", "0.5"),
+        ('protocol = "cansimple"\nversion = "0.5"', "cansimple", "0.5"),
+        ('protocol = "cansimple"', "cansimple", "0.6"),
+    ):
+        path.write_text(text.replace('protocol = "0.6"', written))
+        d = load_robot_config(path).drive
+        assert (d.family, d.can_version) == (family, version), written
+    path.write_text(text.replace('protocol = "0.6"', 'protocol = "0.5"\nversion = "0.4"'))
+    with pytest.raises(ConfigError, match=r'r.toml: \[drive\] version: must be "0.5" or "0.6", got \'0.4\''):
+        load_robot_config(path)
+    path.write_text(text.replace('protocol = "0.6"', 'protocol = "0.6"\nversion = "0.5"'))
+    with pytest.raises(ConfigError, match=r"\[drive\] version: '0.5' contradicts protocol '0.6'"):
+        load_robot_config(path)
+    path.write_text(text.replace('protocol = "0.6"', 'protocol = "cia402"'))
+    with pytest.raises(ConfigError, match=r'\[drive\] protocol: "cia402" \(CANopen CiA 402 drives\) is not wired'):
+        load_robot_config(path)
+    path.write_text(text.replace('protocol = "0.6"', 'protocol = "ascii"'))
+    with pytest.raises(ConfigError, match=r"\[bus\] interface: 'socketcan' with \[drive\] protocol 'ascii': the"):
+        load_robot_config(path)
+    serial = text.replace('protocol = "0.6"', 'protocol = "ascii"').replace(
+        'interface = "socketcan"', 'interface = "serial"'
+    )
+    serial = serial.replace('channel = "can0"', 'channel = "/dev/ttyACM0"\nbaud = 921600')
+    path.write_text(serial)
+    cfg = load_robot_config(path)
+    assert (cfg.drive.family, cfg.bus.interface, cfg.bus.channel, cfg.bus.baud) == (
+        "ascii",
+        "serial",
+        "/dev/ttyACM0",
+        921_600,
+    )
+    path.write_text(serial.replace("baud = 921600", "baud = 921000"))
+    with pytest.raises(ConfigError, match=r"\[bus\] baud: 921000 bit/s is not a standard serial rate; one of 9600,"):
+        load_robot_config(path)
+    path.write_text(serial.replace("node_id = 1", "node_id = 2"))
+    with pytest.raises(ConfigError, match=r"\[wheels.left\] node_id: 2 is no axis of an ODrive board on the ASCII"):
+        load_robot_config(path)
+    path.write_text(text.replace('interface = "socketcan"', 'interface = "serial"').replace("can0", "/dev/ttyUSB0"))
+    with pytest.raises(ConfigError, match=r"\[bus\] interface: 'serial' with \[drive\] protocol '0.6'"):
+        load_robot_config(path)
+
+
 def test_robot_config_errors(tmp_path: Path) -> None:
     from wmr_rt.config.robot import load_robot_config
 
     text = (Path(__file__).parent.parent / "configs" / "robot.toml").read_text()
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace('protocol = "0.6"', 'protocol = "0.7"'))
-    with pytest.raises(ConfigError, match=r'bad.toml: \[drive\] protocol: must be "0.5" or "0.6"'):
+    with pytest.raises(
+        ConfigError,
+        match=r'bad.toml: \[drive\] protocol: must be "cansimple", "ascii" or "cia402" \(or a CAN Simple version'
+        r' "0.5" or "0.6"\), got \'0.7\'',
+    ):
         load_robot_config(bad)
     bad.write_text(text.replace('interface = "socketcan"', 'interface = "usb"'))
     with pytest.raises(ConfigError, match=r"bad.toml: \[bus\] interface: must be one of"):

@@ -27,6 +27,7 @@ from hil.scenario import load_scenario
 from wmr_rt.config.controller import WheelConfig
 from wmr_rt.config.robot import BusConfig
 from wmr_rt.config.trajectory import make_trajectory
+from wmr_rt.drive.bringup import Bus
 from wmr_rt.drive.frame_io import CAN_FRAME_SIZE, PythonCanIO, RawCanIO
 from wmr_rt.drive.odrive_can import ENCODER_ESTIMATES, INPUT_TORQUE, Cmd, arbitration_id
 from wmr_rt.drive.wheels import DriveIO
@@ -435,7 +436,7 @@ def test_session_gives_the_raw_receiver_the_rt_policy(monkeypatch: pytest.Monkey
     from wmr_rt.session import Harness, RobotSession
 
     fake = _FakeSched(monkeypatch)
-    monkeypatch.setattr(session_mod, "bring_up", lambda bus: None)
+    monkeypatch.setattr(Bus, "bring_up", lambda bus: [])
     sc = load_scenario("paper-single")
     cfg = robot_config_for(sc, bus=BusConfig(interface="raw", channel="fake"))
     cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, realtime=True, priority=70, cpu=0))

@@ -50,6 +50,7 @@ def test_a_stall_after_the_poll_inside_one_tick_is_a_command_gap(stall: float, s
         return got
 
     rig.io.poll = stalling_poll  # type: ignore[method-assign]
+    loop._poll = lambda: stalling_poll(rig.drive.on_frame)  # the tick's delivery (Drive.poller), over it
 
     def tick(t: float) -> int:
         n[0] += 1
@@ -90,7 +91,7 @@ def test_a_stall_inside_a_real_time_tick_stops_the_robot_before_the_watchdog(tmp
     def on_tick(t: float, loop: ControlLoop) -> None:
         if t >= 0.5 and not armed[0]:
             armed[0] = True
-            inner = loop.drive.on_frame
+            inner = loop.on_frame
 
             def slow(node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
                 if stalled[0] != stalled[0]:
@@ -98,7 +99,7 @@ def test_a_stall_inside_a_real_time_tick_stops_the_robot_before_the_watchdog(tmp
                     time.sleep(stall)  # inside the next tick, after it started and checked its gap
                 return inner(node_id, cmd_id, data, dlc)
 
-            loop._on_frame = slow
+            loop._poll = lambda: loop.io.poll(slow)  # type: ignore[attr-defined] # the tick's delivery, slowed
 
     log_path = tmp_path / "gap.mcap"
     for _attempt in range(3):  # a stall of the machine's own before the injected one says nothing: run again

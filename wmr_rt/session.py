@@ -11,8 +11,8 @@ The lifecycle, after ros2_control's, in the phases of :class:`Phase` (their orde
 1. :meth:`RobotSession.configure`: the flight recorder first (its writer process confirmed writing, or the start
    is refused with one line naming the path and the OS error: no frame has reached a drive), the reference's inputs
    (:meth:`Trajectory.open <wmr_rt.path.trajectory.Trajectory.open>`: the live reference's socket), then the bus,
-   the drives (:meth:`DriveIO.from_config <wmr_rt.drive.wheels.DriveIO.from_config>`: the protocol version is the
-   drive layer's), the loop, the scheduler. Nothing is sent.
+   the drives (:func:`~wmr_rt.drive.family.make_drive`: ``[drive] protocol``'s family, a
+   :class:`~wmr_rt.drive.interface.Drive`), the loop, the scheduler. Nothing is sent.
 2. :meth:`RobotSession.activate`: real-time set-up, bring-up (every frame logged), the reference started
    (:meth:`Trajectory.start <wmr_rt.path.trajectory.Trajectory.start>`), the controller activated.
 3. :meth:`RobotSession.run`: the fixed-rate loop until its duration (time, not ticks), a signal, or a safe stop.
@@ -51,9 +51,10 @@ from wmr_rt import status
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.robot import BusConfig, RobotConfig, check_robot_config
 from wmr_rt.config.trajectory import make_trajectory
-from wmr_rt.drive.bringup import BringupError, Bus, Timeouts, bring_up, shut_down
+from wmr_rt.drive.bringup import BringupError, Timeouts
+from wmr_rt.drive.family import check_drive, make_drive
 from wmr_rt.drive.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
-from wmr_rt.drive.wheels import DriveIO
+from wmr_rt.drive.interface import Bringup, Drive
 from wmr_rt.errors import WmrRtError
 from wmr_rt.flightlog.producer.telemetry import TelemetrySource
 from wmr_rt.flightlog.recorder import FlightRecorder, RecorderError, run_metadata
@@ -215,9 +216,9 @@ class RobotSession:
         self.source: TelemetrySource | None = None
         self.io: FrameIO | None = None
         self._own_io = False
-        self.drive: DriveIO | None = None
+        self.drive: Drive | None = None
         self.loop: ControlLoop | None = None
-        self.bus: Bus | None = None  # bring-up's and shutdown's traffic: once it exists, frames may go out
+        self.bus: Bringup | None = None  # bring-up's and shutdown's traffic: once it exists, frames may go out
         self.scheduler: FixedRateScheduler | None = None
         self.rt_report: RtReport | None = None
         # How the run went.
@@ -288,6 +289,7 @@ class RobotSession:
         cfg = self.cfg
         h = self.harness
         check_robot_config(cfg)  # however it was made: a file, code, a command line's override
+        check_drive(cfg)  # what only the drive layer can check (an ASCII link's line load)
         self.trajectory = trajectory = make_trajectory(cfg.trajectory)
         self.controller = controller = Controller(cfg.robot, cfg.controller, trajectory)
         if self.log_path is not None:
@@ -308,7 +310,7 @@ class RobotSession:
         io.set_clock(h.clock, h.simulated)  # frames' receive times on the session's clock (the feedback's age)
         if self.source is not None:
             io.set_tap(self.source.tap)  # every frame of the session, from bring-up's first to shutdown's last
-        self.drive = drive = DriveIO.from_config(io, cfg)  # the protocol version is the drive layer's
+        self.drive = drive = make_drive(io, cfg)  # [drive] protocol's family
         self.loop = ControlLoop(
             controller,
             drive,
@@ -321,14 +323,8 @@ class RobotSession:
         timeouts = h.timeouts or Timeouts(
             heartbeat=d.heartbeat_timeout, version=d.version_timeout, closed_loop=d.closed_loop_timeout
         )
-        self.bus = Bus(
-            io,
-            drive.protocol,
-            drive,
-            clock=h.clock,
-            sleep=h.sleep,
-            timeouts=timeouts,
-            on_line=lambda line: self.say(f"bring-up: {line}", "bring-up"),
+        self.bus = drive.bringup(
+            h.clock, h.sleep, timeouts, on_line=lambda line: self.say(f"bring-up: {line}", "bring-up")
         )
         lp = cfg.loop
         self.scheduler = FixedRateScheduler(
@@ -391,9 +387,8 @@ class RobotSession:
                 self.say(f"warning: {w}", "warning")
         self._enter(Phase.BRINGUP)
         self.result = "bring-up failed"
-        nodes = ", ".join(f"{v.node_id} ({v.name})" for v in self.bus.nodes.values())
-        self.say(f"bring-up: waiting for the heartbeats of nodes {nodes} on {self.bus.io.description}", "bring-up")
-        bring_up(self.bus)
+        self.say(f"bring-up: {self.bus.waiting()}", "bring-up")
+        self.bus.bring_up()
         self.bringup_log = list(self.bus.log)
         init = self.cfg.initial
         # A live reference starts at rest where the robot's Pa is, and a stream starts or resumes where it is.
@@ -482,7 +477,7 @@ class RobotSession:
                     self.drive.zero()
                 if self.bus is not None:  # frames may have gone out: zero torque and IDLE
                     try:
-                        self.shutdown_log = shut_down(self.bus)
+                        self.shutdown_log = self.bus.shut_down()
                     except Exception as exc:
                         self.shutdown_log = [f"shutdown failed: {exc}"]
             with contextlib.suppress(Exception):

@@ -1,9 +1,10 @@
 """The robot's own configuration file (``wmr-rt run --config ROBOT.toml``).
 
 Tables: ``[robot]`` (geometry), ``[controller]`` (the law), ``[trajectory]``, ``[initial]`` (the start pose of Pa),
-``[wheels.right]`` / ``[wheels.left]`` (node id, direction, gear ratio, torque limit), ``[drive]`` (protocol version
-and timeouts), ``[bus]`` (python-can interface, channel, bitrate) and ``[loop]`` (duration and real-time
-options). Every key is validated; errors name the file, the table and the key.
+``[wheels.right]`` / ``[wheels.left]`` (node id, direction, gear ratio, torque limit), ``[drive]`` (the drive
+family, its protocol version and timeouts), ``[bus]`` (python-can interface, channel, bitrate; or the serial port
+and baud rate of the ASCII family) and ``[loop]`` (duration and real-time options). Every key is validated; errors
+name the file, the table and the key.
 """
 
 from __future__ import annotations
@@ -28,7 +29,14 @@ from wmr_rt.config.loader import ConfigError, build, check_values, quantity, rea
 from wmr_rt.config.names import control_problem, device_problem, ifname_problem, shown
 
 _TABLES = ("robot", "controller", "trajectory", "initial", "wheels", "drive", "bus", "loop", "log")
-INTERFACES = ("virtual", "socketcan", "slcan", "raw")
+INTERFACES = ("virtual", "socketcan", "slcan", "raw", "serial")
+#: ``[drive] protocol``: the drive families (wmr_rt.drive.interface.FAMILIES); "cia402" is refused as not yet wired.
+#: The CAN Simple versions "0.5" and "0.6" are accepted there too, as "cansimple" at that ``version`` (the files
+#: written before the families).
+FAMILIES = ("cansimple", "cia402", "ascii")
+CAN_VERSIONS = ("0.5", "0.6")
+#: The serial family's baud rates (termios's standard rates from 9600 up; ODrive's UART default is 115200).
+BAUD_RATES = (9600, 19200, 38400, 57600, 115_200, 230_400, 460_800, 500_000, 576_000, 921_600, 1_000_000, 2_000_000)
 #: The bit rates an slcan adapter can be set to (its S0..S9 commands: S7 is 750k, S9 83.3k; python-can's slcan opens
 #: at these only).
 SLCAN_BITRATES = (10_000, 20_000, 50_000, 83_300, 100_000, 125_000, 250_000, 500_000, 750_000, 1_000_000)
@@ -44,7 +52,10 @@ class DriveConfig:
     # The axis watchdog the drives are configured with (ODrive: ``axis.config.watchdog_timeout``, set with
     # odrivetool; CAN Simple cannot set it). No default: the loop's own limits are checked against it.
     watchdog_timeout: float = field(metadata=quantity("s", 0.0, 10.0, lo_open=True))
-    protocol: str = "0.6"  # CAN Simple version: "0.6" (ODrive Pro / S1) or "0.5" (ODrive v3.6)
+    # The drive family: "cansimple" (ODrive CAN Simple), "ascii" (ODrive's ASCII protocol on [bus] interface
+    # "serial"), "cia402" (not yet wired). "0.5" / "0.6" mean "cansimple" at that version (older files).
+    protocol: str = "cansimple"
+    version: str = "0.6"  # CAN Simple version: "0.6" (ODrive Pro / S1) or "0.5" (ODrive v3.6)
     # Feedback older than this many control periods stops the robot (its time must be under the watchdog's).
     stale_periods: int = field(default=5, metadata=quantity("control periods", 1, 10_000))
     # Bring-up's waits: bounded, so a missing drive ends bring-up instead of waiting for ever.
@@ -52,9 +63,34 @@ class DriveConfig:
     version_timeout: float = field(default=0.3, metadata=quantity("s", 0.0, 60.0, lo_open=True))
     closed_loop_timeout: float = field(default=1.0, metadata=quantity("s", 0.0, 60.0, lo_open=True))
 
+    @property
+    def family(self) -> str:
+        """The drive family (``protocol``, with a CAN Simple version read as "cansimple")."""
+        return "cansimple" if self.protocol in CAN_VERSIONS else self.protocol
+
+    @property
+    def can_version(self) -> str:
+        """The CAN Simple version: ``protocol`` where it is one (older files), else ``version``."""
+        return self.protocol if self.protocol in CAN_VERSIONS else self.version
+
     def validate(self, where: str) -> None:
-        if self.protocol not in ("0.5", "0.6"):
-            raise ConfigError(f'{where} protocol: must be "0.5" or "0.6", got {self.protocol!r}')
+        if self.protocol not in FAMILIES + CAN_VERSIONS:
+            raise ConfigError(
+                f'{where} protocol: must be "cansimple", "ascii" or "cia402" (or a CAN Simple version "0.5" or'
+                f' "0.6"), got {shown(self.protocol)}'
+            )
+        if self.protocol == "cia402":
+            raise ConfigError(
+                f'{where} protocol: "cia402" (CANopen CiA 402 drives) is not wired to the loop yet (issue 29);'
+                ' "cansimple" and "ascii" are'
+            )
+        if self.version not in CAN_VERSIONS:
+            raise ConfigError(f'{where} version: must be "0.5" or "0.6", got {shown(self.version)}')
+        if self.protocol in CAN_VERSIONS and self.version not in (self.protocol, "0.6"):
+            raise ConfigError(
+                f"{where} version: {self.version!r} contradicts protocol {self.protocol!r} (a CAN Simple version);"
+                ' write protocol = "cansimple" and the version here'
+            )
 
 
 @dataclass(frozen=True)
@@ -65,6 +101,8 @@ class BusConfig:
     channel: str = "can0"
     bitrate: int = field(default=1_000_000, metadata=quantity("bit/s", 10_000, 1_000_000, why="classic CAN"))
     sleep_after_open: float = field(default=2.0, metadata=quantity("s", 0.0, 10.0))  # slcan only
+    # interface "serial" (the ASCII family): the UART's baud rate (8N1), checked against the loop rate
+    baud: int = field(default=115_200, metadata=quantity("bit/s", 9600, 2_000_000))
 
     def validate(self, where: str) -> None:
         if self.interface not in INTERFACES:
@@ -72,7 +110,7 @@ class BusConfig:
         if self.interface in ("socketcan", "raw"):
             bad = ifname_problem(self.channel)
             what = "a network interface (such as can0)"
-        elif self.interface == "slcan":
+        elif self.interface in ("slcan", "serial"):
             bad = device_problem(self.channel)
             what = "a serial device (such as /dev/ttyACM0)"
         else:
@@ -83,6 +121,11 @@ class BusConfig:
         rates = {"slcan": SLCAN_BITRATES, "socketcan": SOCKETCAN_BITRATES, "raw": SOCKETCAN_BITRATES}.get(
             self.interface
         )
+        if self.interface == "serial" and self.baud not in BAUD_RATES:
+            raise ConfigError(
+                f"{where} baud: {self.baud} bit/s is not a standard serial rate; one of"
+                f" {', '.join(str(r) for r in BAUD_RATES)}"
+            )
         if rates is not None and self.bitrate not in rates:
             raise ConfigError(
                 f"{where} bitrate: {self.bitrate} bit/s is not a rate a {self.interface} CAN controller is set to;"
@@ -148,6 +191,20 @@ class RobotConfig:
         """The limits that must agree with each other (``where`` is the file's name)."""
         src = where or self.source
         h = self.controller.period
+        family = self.drive.family
+        if (family == "ascii") != (self.bus.interface == "serial"):
+            raise ConfigError(
+                f"{src}: [bus] interface: {self.bus.interface!r} with [drive] protocol {self.drive.protocol!r}: the"
+                ' "ascii" family runs on interface "serial" (a serial port), and only it does'
+            )
+        if family == "ascii":
+            for side in ("right", "left"):
+                axis = getattr(self.wheels, side).node_id
+                if axis not in (0, 1):
+                    raise ConfigError(
+                        f"{src}: [wheels.{side}] node_id: {axis} is no axis of an ODrive board on the ASCII"
+                        " protocol (0 or 1)"
+                    )
         watchdog = self.drive.watchdog_timeout
         stale = self.drive.stale_periods * h
         if not stale < watchdog:

@@ -29,9 +29,11 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
+from wmr_rt.config.controller import VelocityLoopConfig
 from wmr_rt.drive.frame_io import FrameIO
+from wmr_rt.drive.interface import WheelState
 from wmr_rt.drive.odrive_can import (
     GET_VERSION_06,
     INPUT_TORQUE,
@@ -47,8 +49,28 @@ from wmr_rt.drive.odrive_can import (
     Profile,
     arbitration_id,
 )
-from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.errors import WmrRtError
+
+
+class CanDrive(Protocol):
+    """What bring-up uses of the CAN Simple drives (:class:`~wmr_rt.drive.wheels.DriveIO`, which builds the
+    :class:`Bus`: a protocol here, so that this module does not import that one)."""
+
+    @property
+    def right(self) -> WheelState: ...
+
+    @property
+    def left(self) -> WheelState: ...
+
+    @property
+    def velocity(self) -> VelocityLoopConfig | None: ...
+
+    @property
+    def velocity_mode(self) -> bool: ...
+
+    def on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int: ...
+
+    def reset_heartbeats(self) -> None: ...
 
 
 class BringupError(WmrRtError, RuntimeError):
@@ -85,7 +107,7 @@ class Bus:
         self,
         io: FrameIO,
         profile: Profile,
-        drive: DriveIO,
+        drive: CanDrive,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
         timeouts: Timeouts | None = None,
@@ -103,6 +125,21 @@ class Bus:
             drive.left.node_id: NodeView(drive.left.node_id, "left wheel"),
         }
         self.log: list[str] = []
+
+    # --- the drive interface's Bringup (wmr_rt.drive.interface) ---------------------------------------------
+
+    def waiting(self) -> str:
+        """The line said before bring-up: the nodes it waits for, on which bus."""
+        nodes = ", ".join(f"{v.node_id} ({v.name})" for v in self.nodes.values())
+        return f"waiting for the heartbeats of nodes {nodes} on {self.io.description}"
+
+    def bring_up(self) -> list[str]:
+        """:func:`bring_up` on this bus."""
+        return bring_up(self)
+
+    def shut_down(self) -> list[str]:
+        """:func:`shut_down` on this bus."""
+        return shut_down(self)
 
     def say(self, line: str) -> None:
         """A line of bring-up's log."""
@@ -207,13 +244,13 @@ def bring_up(bus: Bus) -> list[str]:
             if p.has_get_version and view.version is None:
                 raise BringupError(
                     f"node {view.node_id} ({view.name}) does not answer Get_Version: it runs CAN Simple 0.5 "
-                    f"firmware, but the config asks for {p.version.value} (set [drive] protocol = '0.5')"
+                    f"firmware, but the config asks for {p.version.value} (set [drive] version = '0.5')"
                 )
             if not p.has_get_version and view.version is not None:
                 fw = ".".join(map(str, view.version))
                 raise BringupError(
                     f"node {view.node_id} ({view.name}) answers Get_Version (firmware {fw}): it runs CAN Simple "
-                    f"0.6, but the config asks for 0.5 (set [drive] protocol = '0.6')"
+                    f"0.6, but the config asks for 0.5 (set [drive] version = '0.6')"
                 )
             bus.say(f"node {view.node_id} ({view.name}): heartbeat ok, protocol {p.version.value}")
         bus.pump()  # heartbeats already queued predate the requests below

@@ -19,10 +19,14 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 from wmr_rt.config.controller import VelocityLoopConfig, WheelConfig
 from wmr_rt.drive.frame_io import FrameIO, TxSlot
+from wmr_rt.drive.interface import Bringup, Drive, WheelState
+from wmr_rt.drive.interface import bounded as _bounded
 from wmr_rt.drive.odrive_can import (
     ENCODER_ESTIMATES,
     GET_TORQUES_06,
@@ -41,7 +45,6 @@ if TYPE_CHECKING:
     from wmr_rt.config.robot import RobotConfig
 
 _isfinite = math.isfinite
-_NAN = math.nan
 _unpack_enc = ENCODER_ESTIMATES.unpack_from
 _pack_torque = INPUT_TORQUE.pack_into
 _unpack_torque = INPUT_TORQUE.unpack_from
@@ -68,47 +71,24 @@ _CLOSED_LOOP = int(AxisState.CLOSED_LOOP_CONTROL)
 _unpack_hb = struct.Struct("<BBBBB").unpack_from
 
 
-class Wheel:
-    """One wheel's drive: latest feedback in wheel units and the command buffer."""
+class Wheel(WheelState):
+    """One wheel's drive: latest feedback in wheel units (:class:`~wmr_rt.drive.interface.WheelState`) and the
+    command frame's buffer."""
 
     def __init__(self, cfg: WheelConfig, slot: TxSlot, vel_limit: float = 0.0) -> None:
         """``vel_limit`` [motor turns/s]: the clamp of velocity commands (velocity mode only)."""
-        self.cfg = cfg
-        self.node_id = cfg.node_id
-        self.to_wheel = cfg.direction * 2.0 * math.pi / cfg.gear_ratio  # motor turns -> wheel rad
-        self.to_motor_vel = 1.0 / self.to_wheel  # wheel rad/s -> motor turns/s
-        self.to_motor_torque = cfg.direction / cfg.gear_ratio  # wheel N m -> motor N m (ideal gearbox)
-        self.limit = cfg.torque_limit  # [N m at the motor]
-        self.vel_limit = vel_limit  # [motor turns/s]
-        self.speed_limit = cfg.speed_limit  # [motor turns/s]
         self.slot = slot
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the feedback and the command."""
-        self.angle = 0.0  # wheel angle [rad]
-        self.speed = 0.0  # wheel speed [rad/s]
-        self.age = 0.0  # ticks since the last feedback frame (float: allocation-free counting)
-        self.rx_time = _NAN  # [s] the session-clock receive time of the encoder estimate in angle/speed
-        self.received = 0.0
-        self.motor_torque = 0.0  # the command in the frame [N m at the motor]
-        self.prev_motor_torque = 0.0  # the command before it
-        self.torque_target = 0.0  # the drive's own setpoint from its last Get_Torques [N m at the motor]
-        self.applied = 0.0  # that command mapped back to the wheel [N m]
-        self.motor_vel = 0.0  # velocity mode: the command in the frame [motor turns/s]
-        self.applied_vel = 0.0  # that command mapped back to the wheel [rad/s]
-        self.saturated = False
-        self.nonfinite_commands = float(0)  # NaN or infinite torques the encoder replaced by 0 N m
-        self.axis_state = 0  # from the last Heartbeat
-        self.axis_error = False  # the last Heartbeat's error word was non-zero
-        self.heartbeats = 0.0
-        # The drive reports an error, or (after a Heartbeat) is not in closed loop: kept by the Heartbeat's
-        # decoder (an attribute, not a property: the tick reads it for both wheels every period).
-        self.fault = False
+        super().__init__(cfg, vel_limit)
 
 
-class DriveIO:
-    """Both wheels over one :class:`~wmr_rt.drive.frame_io.FrameIO`."""
+class DriveIO(Drive):
+    """Both wheels over one :class:`~wmr_rt.drive.frame_io.FrameIO`: the CAN Simple family of the drive interface
+    (:class:`~wmr_rt.drive.interface.Drive`)."""
+
+    family = "cansimple"
+    right: Wheel
+    left: Wheel
+    io: FrameIO
 
     def __init__(
         self,
@@ -145,7 +125,7 @@ class DriveIO:
         kind`` (Set_Input_Torque, or Set_Input_Vel for ``"velocity"``). The one place the configuration's drive
         protocol shapes the drive I/O: every drive is CAN Simple today; a drive family (CiA 402, ODrive ASCII)
         would be chosen here from ``cfg.drive``."""
-        proto = profile(Version(cfg.drive.protocol))
+        proto = profile(Version(cfg.drive.can_version))
         c = cfg.controller
         return cls(
             io,
@@ -155,16 +135,6 @@ class DriveIO:
             velocity=c.velocity if c.kind == "velocity" else None,  # Set_Input_Vel
             protocol=proto,
         )
-
-    def reset_counters(self) -> None:
-        """Zero the fault counters (floats: counting allocates nothing; float(0) gives each counter its own
-        object, so that even the first increment allocates nothing, see ControlLoop.activate)."""
-        self.bad_dlc = float(0)  # frames of ours with the wrong length
-        self.nonfinite = float(0)  # encoder estimates with NaN or Inf
-        self.out_of_range = float(0)  # encoder estimates beyond the speed or position limit
-        self.extra_feedback = float(0)  # a second encoder estimate for a wheel within one tick (duplicate, burst)
-        self.drive_clamped = float(0)  # Get_Torques setpoints below both recent commands: the drive clamps
-        self.other_frames = float(0)  # frames for other nodes or commands (counted, left alone)
 
     def on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
         """Consume either wheel's encoder estimates and heartbeats; anything else is ``FRAME_OTHER`` (counted in
@@ -233,10 +203,21 @@ class DriveIO:
             w.heartbeats = 0.0
             w.fault = False
 
-    def age_tick(self) -> None:
-        """One more tick since each wheel's last feedback."""
-        self.right.age += 1.0
-        self.left.age += 1.0
+    def poller(self) -> Callable[[], int]:
+        """``FrameIO.poll`` with :meth:`on_frame` bound (a partial: the tick calls the I/O layer directly)."""
+        return partial(self.io.poll, self.on_frame)
+
+    def bringup(
+        self,
+        clock: Callable[[], float],
+        sleep: Callable[[float], None],
+        timeouts: Any,
+        on_line: Callable[[str], None] | None = None,
+    ) -> Bringup:
+        """CAN Simple's bring-up and shutdown (:class:`~wmr_rt.drive.bringup.Bus`) over this drive's bus."""
+        from wmr_rt.drive.bringup import Bus
+
+        return Bus(self.io, self.protocol, self, clock=clock, sleep=sleep, timeouts=timeouts, on_line=on_line)
 
     def encode(self, tau_right: float, tau_left: float) -> None:
         """Pack the wheel torques [N m] into the two command payloads (clamped to each drive's limit; a NaN or
@@ -287,16 +268,3 @@ class DriveIO:
         else:
             self.encode(0.0, 0.0)
         return self.send()
-
-
-def _bounded(w: Wheel, m: float, lim: float) -> float:
-    """A command ``m`` at the motor within +-``lim``: beyond it, clamped (``w.saturated``); NaN or infinite, 0 (counted
-    in ``w.nonfinite_commands``). The one clamp of every command that leaves for a drive (decision D44)."""
-    w.saturated = False
-    if -lim <= m <= lim:  # false beyond the limit, and for NaN whatever it is compared with
-        return m
-    if _isfinite(m):
-        w.saturated = True
-        return lim if m > 0.0 else -lim
-    w.nonfinite_commands += 1.0
-    return 0.0

@@ -11,7 +11,10 @@ between consecutive sends, wherever in the tick they fall. It raises nothing for
 nothing in steady state (test: ``tests/test_allocation.py``). A fault (stale feedback, a failed send, a NaN)
 commands zero torque, latches the controller's safe stop and returns its status, which ends the scheduler's loop.
 
-With ``[controller] kind = "velocity"`` (a :class:`~wmr_rt.drive.wheels.DriveIO` in velocity mode) step (5) encodes the
+The drives are any family of the drive interface (:class:`~wmr_rt.drive.interface.Drive`: CAN Simple's frames,
+ODrive ASCII's lines); step (2) is the family's :meth:`~wmr_rt.drive.interface.Drive.poller`, bound once.
+
+With ``[controller] kind = "velocity"`` (drives in velocity mode) step (5) encodes the
 controller's wheel speed setpoints into Set_Input_Vel frames instead, and records the torques the drives report;
 every stop path then commands zero velocity (zero torque feedforward) where it commanded zero torque, and the
 session's shutdown follows with IDLE as in torque mode.
@@ -23,8 +26,7 @@ from collections.abc import Callable
 from typing import Any
 
 from wmr_rt import status
-from wmr_rt.drive.frame_io import FrameHandler
-from wmr_rt.drive.wheels import DriveIO
+from wmr_rt.drive.interface import Drive
 from wmr_rt.flightlog.producer.telemetry import TelemetrySource
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult
@@ -45,7 +47,7 @@ class ControlLoop:
     def __init__(
         self,
         controller: Controller,
-        drive: DriveIO,
+        drive: Drive,
         stale_ticks: int = 5,
         command_gap: float = float("inf"),
         telemetry: TelemetrySource | None = None,
@@ -86,7 +88,7 @@ class ControlLoop:
         self.stop_fault_right = self.stop_fault_left = False
         self.stop_error_right = self.stop_error_left = False
         self.stop_state_right = self.stop_state_left = 0
-        self._on_frame: FrameHandler = drive.on_frame  # bound once: no method object per tick
+        self._poll: Callable[[], int] = drive.poller()  # bound once: no method object per tick
         self.status: int = Status.NOT_ACTIVE
         self.telemetry = telemetry  # records every step (flight recorder)
         # What a recorder failure does: stop (a safe stop, RECORDER_FAILED) or drive on without a log.
@@ -101,8 +103,10 @@ class ControlLoop:
         self.feedback_age_left = _NAN
 
     def on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
-        """The frame handler the loop gives the I/O layer: the drives' decoder (:meth:`DriveIO.on_frame`)."""
-        return self.drive.on_frame(node_id, cmd_id, data, dlc)
+        """A frame handler for a harness's own poll (CAN Simple): the drives' decoder
+        (:meth:`DriveIO.on_frame <wmr_rt.drive.wheels.DriveIO.on_frame>`)."""
+        on_frame: Callable[[int, int, Any, int], int] = getattr(self.drive, "on_frame")  # noqa: B009 - CAN only
+        return on_frame(node_id, cmd_id, data, dlc)
 
     @property
     def other_frames(self) -> float:
@@ -140,7 +144,7 @@ class ControlLoop:
                 self.stop_gap = gap
                 return self._stop(Status.COMMAND_GAP)
         drive.age_tick()
-        self.frames_in += self.io.poll(self._on_frame)
+        self.frames_in += self._poll()
         self.ticks += 1.0
         right = drive.right
         left = drive.left
