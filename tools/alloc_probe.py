@@ -225,6 +225,42 @@ def _probe_rig(
     return _per_window(get, window, steps)
 
 
+def _probe_ascii(get: Callable[[], int], steps: int) -> int:
+    """The ASCII family's tick over a pty (:class:`hil.ascii_rig.AsciiLoopRig`): reading and parsing the board's
+    replies, the 10-model step, formatting and writing the command and request lines. Only the tick is counted:
+    the emulated board (its line handling and replies are Python strings) runs between ticks, outside the counted
+    span; the span's own cost (the counter's read, its int) is measured around a no-op and taken out."""
+    from hil.ascii_rig import AsciiLoopRig
+
+    rig = AsciiLoopRig(_scenario(10))
+    h = rig.h
+    serve = rig.serve
+    t = [0.0]
+
+    def noop(_t: float) -> int:
+        return 0
+
+    def counted(fn: Callable[[float], int], n: int) -> int:
+        tt = t[0]
+        total = 0
+        for _ in itertools.repeat(None, n):
+            serve(tt)
+            a = get()
+            fn(tt)
+            total += get() - a
+            tt += h
+        t[0] = tt
+        return total
+
+    tick = rig.loop.tick
+    counted(tick, 3000)
+    overhead = counted(noop, steps)
+    counted(tick, 10)  # the replies the no-op ticks left unread
+    allocations = counted(tick, steps) - overhead
+    rig.close()
+    return allocations
+
+
 def _probe_rig_faults(get: Callable[[], int], steps: int) -> int:
     """The tick while its input is faulty: missed, doubled, NaN, out-of-range and wrong-DLC encoder estimates and
     clamping drives' Get_Torques reports, in a repeating pattern that never lets feedback go stale."""
@@ -473,6 +509,7 @@ def child(steps: int) -> dict[str, Any]:
     out["tick_faulty_input_N10"] = _probe_rig_faults(get, steps)
     out["tick_velocity"] = _probe_rig_velocity(get, steps)
     out["tick_velocity_telemetry"] = _probe_rig_velocity(get, steps, telemetry=True)
+    out["tick_ascii_N10"] = _probe_ascii(get, steps)
     out["step_file_trajectory"] = _probe_step(get, 10, steps, FILE_SCENARIO)
     out["tick_file_trajectory"] = _probe_rig(get, 10, steps, name=FILE_SCENARIO)
     out["eval_file_trajectory"] = _probe_trajectory_file(get, steps)
@@ -516,6 +553,7 @@ def main() -> None:
         "tick_faulty_input_N10",
         "tick_velocity",
         "tick_velocity_telemetry",
+        "tick_ascii_N10",
         "step_file_trajectory",
         "tick_file_trajectory",
         "eval_file_trajectory",

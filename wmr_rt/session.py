@@ -51,10 +51,11 @@ from wmr_rt import status
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.robot import BusConfig, RobotConfig, check_robot_config
 from wmr_rt.config.trajectory import make_trajectory
+from wmr_rt.drive.ascii_drive import SerialLink
 from wmr_rt.drive.bringup import BringupError, Timeouts
 from wmr_rt.drive.family import check_drive, make_drive
 from wmr_rt.drive.frame_io import FrameIO, PythonCanIO, RawCanIO, slcan_pending
-from wmr_rt.drive.interface import Bringup, Drive
+from wmr_rt.drive.interface import Bringup, Drive, Transport
 from wmr_rt.errors import WmrRtError
 from wmr_rt.flightlog.producer.telemetry import TelemetrySource
 from wmr_rt.flightlog.recorder import FlightRecorder, RecorderError, run_metadata
@@ -100,7 +101,7 @@ class _OutputLost(BaseException):
 class Harness:
     """What a harness passes in. A robot passes nothing: the configured bus, the system's clock."""
 
-    io: FrameIO | None = None  # the bus (default: the configured one, opened and owned by the session)
+    io: Transport | None = None  # the bus or port (default: the configured one, opened and owned by the session)
     clock: Callable[[], float] = time.monotonic  # [s] the session's clock (a SimulatedClock's in lockstep)
     sleep: Callable[[float], None] = time.sleep  # its sleep (in lockstep: advances the emulator too)
     epoch_ns: int | None = None  # log time of the session's start (default: the wall clock at the start)
@@ -137,9 +138,15 @@ class RunReport:
     log_path: str = ""
 
 
-def open_bus(cfg: BusConfig) -> FrameIO:
-    """The configured interface as a FrameIO; a failure is a :class:`SessionError` naming the interface and
+def open_bus(cfg: BusConfig) -> Transport:
+    """The configured interface as a FrameIO (a SerialLink for ``serial``, the ASCII family's port); a failure is a
+    :class:`SessionError` naming the interface and
     channel (nothing was sent)."""
+    if cfg.interface == "serial":
+        try:
+            return SerialLink.open(cfg.channel, cfg.baud)
+        except (OSError, ValueError) as exc:  # pyserial's SerialException is an OSError
+            raise SessionError(f"cannot open the serial port {cfg.channel} at {cfg.baud} bit/s: {exc}") from None
     if cfg.interface == "raw":
         try:
             return RawCanIO.open(cfg.channel)
@@ -214,7 +221,7 @@ class RobotSession:
         self.controller: Controller | None = None
         self.recorder: FlightRecorder | None = None
         self.source: TelemetrySource | None = None
-        self.io: FrameIO | None = None
+        self.io: Transport | None = None
         self._own_io = False
         self.drive: Drive | None = None
         self.loop: ControlLoop | None = None
@@ -309,7 +316,8 @@ class RobotSession:
             self.io = io = h.io
         io.set_clock(h.clock, h.simulated)  # frames' receive times on the session's clock (the feedback's age)
         if self.source is not None:
-            io.set_tap(self.source.tap)  # every frame of the session, from bring-up's first to shutdown's last
+            # every frame (CAN) or serial line of the session, from bring-up's first to shutdown's last
+            io.set_tap(self.source.serial_tap if isinstance(io, SerialLink) else self.source.tap)
         self.drive = drive = make_drive(io, cfg)  # [drive] protocol's family
         self.loop = ControlLoop(
             controller,

@@ -31,7 +31,7 @@ from wmr_rt.cli.args import int_range_arg
 from wmr_rt.cli.outputs import OutputError, check_writable
 from wmr_rt.drive.odrive_can import NAMES_05, AxisState, Cmd, ControlMode, InputMode, Version, profile, split_id
 from wmr_rt.flightlog.producer.step_record import COLUMNS, write_csv
-from wmr_rt.flightlog.producer.telemetry import SCALARS
+from wmr_rt.flightlog.producer.telemetry import SCALARS, SERIAL_NODE
 from wmr_rt.flightlog.reader.reader import (
     FRAME_TOPICS,
     FlightLog,
@@ -431,6 +431,22 @@ def _filters(specs: list[str]) -> list[tuple[int, int]]:
     return out
 
 
+class _SerialLine:
+    """A serial line of the ASCII family put together from its records (up to 8 bytes each, the telemetry's
+    SERIAL_NODE), then listed as text."""
+
+    def __init__(self, out: list[str]) -> None:
+        self.out = out
+        self.head = ""
+        self.text = b""
+
+    def done(self) -> None:
+        if self.head:
+            self.out.append(f"{self.head} {self.text.decode('ascii', 'backslashreplace')!r}\n")
+        self.head = ""
+        self.text = b""
+
+
 def cmd_frames(args: argparse.Namespace) -> int:
     """candump-like listing, streamed chunk by chunk."""
     try:
@@ -458,14 +474,25 @@ def cmd_frames(args: argparse.Namespace) -> int:
                     fr = fr.take(keep)
                 if args.limit:
                     fr = fr.take(slice(0, args.limit - shown))
-                lines = []
+                lines: list[str] = []
+                serial = _SerialLine(lines)
                 for f in fr.rows():
                     ts = f.t - prev if (args.delta and prev is not None) else (0.0 if args.delta else f.t)
                     prev = f.t
+                    if f.can_id >> 5 == SERIAL_NODE:  # a piece of a serial line (the ASCII family's port)
+                        if f.can_id & 0x1F == 0:
+                            serial.done()
+                            serial.head = f"({ts:12.6f}) {f.channel} {'TX' if f.tx else 'RX'} serial"
+                        serial.text += bytes(f.data[: f.dlc])
+                        if f.dlc < 8:
+                            serial.done()
+                        continue
+                    serial.done()
                     hexdata = " ".join(f"{b:02X}" for b in f.data)
                     arrow = "TX" if f.tx else "RX"
                     text = describe(f.can_id, f.data, args.protocol)
                     lines.append(f"({ts:12.6f}) {f.channel} {arrow} {f.can_id:03X} [{f.dlc}] {hexdata:<23}  {text}\n")
+                serial.done()
                 sys.stdout.write("".join(lines))
                 shown += len(fr)
                 if args.limit and shown >= args.limit:

@@ -318,7 +318,8 @@ class ControlLoop:
                 for w, side, _, fault, err, st in wheels
                 if fault
             ]
-            return f"{name}: {'; '.join(parts)}"
+            link = self.io.last_error  # a family's link fault behind it (a garbled serial reply)
+            return f"{name}: {'; '.join(parts)}" + (f"; link: {link}" if link else "")
         if code == Status.BUS_ERROR:
             return f"{name}: {self.io.last_error or 'send failed'}"
         if code == Status.COMMAND_GAP:

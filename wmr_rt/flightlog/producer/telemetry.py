@@ -456,6 +456,11 @@ def shared_size(n_models: int, capacity: int) -> int:
     return 8 * (2 * N_COUNTERS + cap_t * width + cap_f * FRAME_WIDTH + _CONTROL)
 
 
+#: The node id of a serial line's records in the frames' rings (:meth:`TelemetrySource.serial_tap`): the log's
+#: id is ``SERIAL_NODE << 5 | piece`` (0x800 + the 8-byte piece's index), beyond every 11-bit CAN id.
+SERIAL_NODE = 64
+
+
 class TelemetrySource:
     """Writes one row per control step from the controller's state (hot path: float stores only)."""
 
@@ -581,6 +586,19 @@ class TelemetrySource:
         # struct packs into the row's doubles view as into bytes (a writable buffer is all it needs)
         _FRAME_ROW.pack_into(fr.rows[i], 0, self.clock() - self.t0, direction, node_id, cmd_id, dlc, data)
         c[0] += 1.0  # P3: publish
+
+    def serial_tap(self, direction: float, data: bytes) -> None:
+        """Serial bytes the session's port sent (TX) or received (RX), stamped now: the ASCII family's tap
+        (:class:`~wmr_rt.drive.ascii_drive.SerialLink`). Each line goes into the frames' rings as records of up to
+        8 bytes with node id :data:`SERIAL_NODE` (beyond CAN's 6-bit node ids: the log's id 0x800 + the piece's
+        index), read back as lines by ``wmr-rt log frames``."""
+        t = self.clock() - self.t0
+        for line in data.split(b"\n"):
+            if not line:
+                continue
+            for k in range(0, min(len(line), 256), 8):
+                piece = line[k : k + 8]
+                self.record_frame(t, direction, SERIAL_NODE, k >> 3, piece, len(piece))
 
     def record_frame(self, t: float, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:
         """One CAN frame (received or sent) at session time ``t``."""
