@@ -117,6 +117,12 @@ AXIS_PROPERTIES: dict[str, tuple[str, Getter, Setter | None]] = {
     "controller.input_torque": ("float", lambda a: a.input_torque, _set_float("input_torque")),
     "controller.input_vel": ("float", lambda a: a.input_vel, _set_float("input_vel")),
     "controller.config.vel_limit": ("float", lambda a: a.vel_limit, _set_float("vel_limit")),
+    "controller.config.vel_gain": ("float", lambda a: a.vel_gain, _set_float("vel_gain")),
+    "controller.config.vel_integrator_gain": (
+        "float",
+        lambda a: a.vel_integrator_gain,
+        _set_float("vel_integrator_gain"),
+    ),
     "config.watchdog_timeout": ("float", lambda a: a.watchdog_setting, _set_watchdog_timeout),
     "config.enable_watchdog": ("bool", lambda a: a.watchdog_enabled, _set_watchdog_enabled),
     "encoder.pos_estimate": ("float", lambda a: a.pos, None),

@@ -22,7 +22,7 @@ from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive import odrive_ascii as oa
 from wmr_rt.drive.ascii_drive import AsciiDrive, SerialLink
 from wmr_rt.drive.bringup import BringupError
-from wmr_rt.drive.family import ascii_line_load, check_drive, make_drive
+from wmr_rt.drive.family import ascii_line_load, ascii_worst_tick, check_drive, make_drive
 from wmr_rt.drive.interface import Drive
 from wmr_rt.drive.wheels import DriveIO
 from wmr_rt.flightlog.reader.reader import load
@@ -165,11 +165,12 @@ def test_a_reply_nothing_asked_for_is_garbled(pair: tuple[AsciiDrive, socket.soc
 
 
 def test_line_load_at_1_khz_per_baud_rate() -> None:
-    """The stated figures (README): per tick 52 bytes out (two 18-byte c lines, two 8-byte f requests) and at
-    most 66 in (two 33-byte replies at their longest, with checksums)."""
+    """The stated figures (README): per tick 54 bytes out (two 18-byte c lines and two 8-byte f requests; every
+    25th tick a state or error read instead: 53.12 on average, rounded up) and at most 66 in (two 33-byte replies
+    at their longest, with checksums); the longest tick out is 88 bytes (the state reads, 26 each)."""
     slow = ascii_line_load(1000.0, 115_200)
     fast = ascii_line_load(1000.0, 921_600)
-    assert (slow.tx_bytes, slow.rx_bytes) == (52, 66)
+    assert (slow.tx_bytes, slow.rx_bytes) == (54, 66) and ascii_worst_tick() == 88
     assert slow.rx_load == pytest.approx(66 * 1000 / 11_520) and not slow.fits(0.8)
     assert slow.max_rate == pytest.approx(11_520 / 66)  # 174.5 Hz at 100 %
     assert fast.rx_load == pytest.approx(66_000 / 92_160) and fast.fits(0.8)  # 71.6 %
@@ -177,7 +178,7 @@ def test_line_load_at_1_khz_per_baud_rate() -> None:
     cfg = ascii_config(load_scenario("paper-multi"), "/dev/ttyUSB0", 1.0, baud=115_200)
     with pytest.raises(
         ConfigError,
-        match=r"\[bus\] baud: 115200 bit/s carries the ASCII loop's 52 bytes out and 66"
+        match=r"\[bus\] baud: 115200 bit/s carries the ASCII loop's 54 bytes out and 66"
         r" in per tick at 573% of the link at \[controller\] period 0.001 s \(1000 Hz\); at most 80%:"
         r" 140 Hz at this baud rate",
     ):
@@ -216,6 +217,22 @@ def test_the_paper_scenario_tracks_over_the_pty(tmp_path: Path, capsys: pytest.C
         "RX serial '5*53\\r'",
     ]
     assert out[0].startswith("(1735689600.000000) serial:/dev/pts/")
+
+
+def test_velocity_mode_writes_the_gains_and_tracks_over_the_pty() -> None:
+    """``[controller] kind = "velocity"``: bring-up writes [controller.velocity]'s gains (the emulated board's
+    controller.config.vel_gain / vel_integrator_gain), the loop sends ``v`` lines; 0.6 mm RMS measured."""
+    sc = load_scenario("paper-velocity")
+    vel = sc.controller.velocity
+    run = run_ascii_lockstep(sc, 8.0)
+    rep = run.report
+    assert rep.result == "completed", rep.stop_reason
+    gains = f"velocity mode (vel_gain {vel.vel_gain:g}, vel_integrator_gain {vel.vel_integrator_gain:g}), no errors"
+    assert rep.bringup[1:3] == [
+        f"axis 0 (right wheel): CLOSED_LOOP_CONTROL, {gains}",
+        f"axis 1 (left wheel): CLOSED_LOOP_CONTROL, {gains}",
+    ]
+    assert run.rms_error < 0.005, run.rms_error
 
 
 @pytest.mark.parametrize("name", ["geared-multi", "hoverboard-multi"])

@@ -139,3 +139,14 @@ def test_line_splitter_rejoins_any_chunking_and_drops_an_over_long_reply() -> No
     sp.feed(b"x" * 20, lines)
     sp.feed(b"yy\r\nok\r\n", lines)
     assert lines == [b"ok\r\n"] and sp.dropped == 1
+
+
+def test_the_velocity_gains_are_properties() -> None:
+    """fw-v0.5.6's axisN.controller.config.vel_gain / vel_integrator_gain, read and written as floats (what the
+    ASCII family's bring-up writes in velocity mode)."""
+    b = board()
+    assert say(b, b"w axis1.controller.config.vel_gain 38.5\n") == b""
+    assert say(b, b"w axis1.controller.config.vel_integrator_gain 1193.28\n") == b""
+    assert (b.axes[1].vel_gain, b.axes[1].vel_integrator_gain) == (38.5, 1193.28)
+    assert say(b, b"r axis1.controller.config.vel_gain\n") == b"38.500000\r\n"
+    assert say(b, b"r axis1.controller.config.vel_integrator_gain\n") == b"1193.2800\r\n"  # cut to 9 characters

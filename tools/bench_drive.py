@@ -1,6 +1,6 @@
 """Benchmark: the control tick's µs per drive family, this tree beside another revision in ONE run (issue 29).
 
-    python -m tools.bench_drive [--rev main] [--ticks 3000] [--repeats 7]
+    python -m tools.bench_drive [--rev main] [--ticks 3000] [--repeats 7] [--tracking SECONDS]
 
 CAN Simple: the ``paper-multi`` loopback rig's :meth:`ControlLoop.tick` (encoder frames in, the 10-model step,
 torque frames out), timed alone (``time.thread_time_ns`` around each tick: the time other processes hold the core is
@@ -8,7 +8,10 @@ not counted; the plant and the frames' injection are outside), in child processe
 and ``--rev`` (``git archive REV`` unpacked into a temporary directory), the median of ``--repeats`` children each.
 ASCII (this tree only; the family is new): the same tick over :class:`~wmr_rt.drive.ascii_drive.AsciiDrive` on a
 socketpair whose far end an in-process loop answers with the board's feedback replies (the replies are written
-before the tick: the tick's read, parse, format and write are what is timed).
+before the tick: the tick's read, parse, format and write are what is timed). Then the ASCII family's line load
+per baud rate (at 1 kHz, and the highest rate at 100 % and at the 80 % the configuration allows), and with
+``--tracking`` the paper scenario's tracking on each family in lockstep (CAN Simple over the virtual bus, ASCII
+over the pty): the true plant's RMS and largest error against the reference after 5 s.
 """
 
 from __future__ import annotations
@@ -82,6 +85,42 @@ def _child(family: str, ticks: int) -> None:
     print(json.dumps({"us": us}))
 
 
+def _tracking(seconds: float) -> None:
+    import numpy as np
+
+    from hil.ascii_rig import run_ascii_lockstep
+    from hil.hil_run import run_lockstep
+    from hil.scenario import load_scenario
+
+    print(f"the paper scenario's tracking (paper-multi, {seconds:g} s lockstep; |h_d - h| of the true plant, t > 5 s):")
+    can = run_lockstep(load_scenario("paper-multi"), duration=seconds)
+    sim = can.sim
+    t = sim.col("t")
+    err = np.hypot(sim.col("x_d") - sim.col("x"), sim.col("y_d") - sim.col("y"))[t > 5.0]
+    print(
+        f"  cansimple  {can.result}: RMS {1e3 * float(np.sqrt(np.mean(err**2))):.2f} mm, max {1e3 * err.max():.2f} mm"
+    )
+    run = run_ascii_lockstep(load_scenario("paper-multi"), seconds)
+    print(
+        f"  ascii      {run.report.result}: RMS {1e3 * run.rms_error:.2f} mm, max {1e3 * run.max_error:.2f} mm"
+        f" ({run.bytes_to_board} bytes to the board, {run.bytes_from_board} back, {run.ticks} ticks)"
+    )
+
+
+def _line_loads() -> None:
+    from wmr_rt.drive.family import LINE_MARGIN, ascii_line_load
+
+    print("the ASCII family's line load (8N1; per tick 2 command lines + 2 f requests out, 2 replies in, longest):")
+    for baud in (115_200, 230_400, 460_800, 921_600, 2_000_000):
+        for velocity in (False, True):
+            ld = ascii_line_load(1000.0, baud, velocity)
+            print(
+                f"  {baud:>9} bit/s {'velocity' if velocity else 'torque  '}: {ld.tx_bytes} B out, {ld.rx_bytes} B in;"
+                f" at 1 kHz {ld.tx_load:.0%} out, {ld.rx_load:.0%} in; highest rate {ld.max_rate:.0f} Hz"
+                f" ({LINE_MARGIN * ld.max_rate:.0f} Hz at {LINE_MARGIN:.0%})"
+            )
+
+
 def _run_child(tree: Path, family: str, ticks: int) -> float:
     env = dict(os.environ, PYTHONPATH=str(tree))
     code = f"import tools.bench_drive as b; b._child({family!r}, {ticks})"
@@ -111,6 +150,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--rev", default="main", help="the git revision to compare the CAN Simple tick with")
     p.add_argument("--ticks", type=int, default=3000)
     p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--tracking", type=float, default=0.0, metavar="SECONDS", help="also the tracking (0: not)")
     a = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         _unpack(a.rev, Path(tmp))
@@ -129,6 +169,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     if asc:
         print(f"  ascii      this tree: {statistics.median(asc):.2f}")
+        _line_loads()
+    if a.tracking > 0.0:
+        _tracking(a.tracking)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,8 @@ descriptor (``io.FileIO.readinto`` / ``write``, non-blocking). pyserial opens an
 
 The watchdog: ``c``/``v`` feed it every tick; bring-up feeds it with ``u A`` while it waits and writes the axes'
 ``config.watchdog_timeout`` (the configuration's ``[drive] watchdog_timeout``) and ``config.enable_watchdog``.
-Velocity mode uses the gains saved on the board (the emulated board serves no gain properties).
+In velocity mode bring-up writes ``[controller.velocity]``'s gains (``controller.config.vel_gain``,
+``vel_integrator_gain``) before the mode, as CAN Simple's Set_Vel_Gains.
 """
 
 from __future__ import annotations
@@ -543,8 +544,8 @@ class AsciiBringup:
 
     Bring-up: the firmware version (``r fw_version_*``: a board that does not answer within ``timeouts.heartbeat``
     stops here, named), ``sc`` (clear errors), per axis ``config.watchdog_timeout`` and ``config.enable_watchdog``
-    (``[drive] watchdog_timeout``), the zero command (``c A 0``, or ``v A 0 0``: the control mode), ``w
-    axisA.requested_state 8``; then, feeding the watchdogs (``u A``) while it waits up to
+    (``[drive] watchdog_timeout``), in velocity mode the two gains, the zero command (``c A 0``, or ``v A 0 0``: the
+    control mode), ``w axisA.requested_state 8``; then, feeding the watchdogs (``u A``) while it waits up to
     ``timeouts.closed_loop``, ``r axisA.current_state`` = 8 and ``r axisA.error`` = 0 on both, and an ``f A`` reply.
     Any failure raises :class:`~wmr_rt.drive.bringup.BringupError` naming the axis, after the shutdown. Shutdown:
     the zero command and ``w axisA.requested_state 1`` to both, confirmed by ``r axisA.current_state``."""
@@ -645,7 +646,11 @@ class AsciiBringup:
     def bring_up(self) -> list[str]:
         t = self.timeouts
         d = self.drive
-        mode = "velocity mode (the board's saved gains)" if d.velocity_mode else "torque mode"
+        vel = d.velocity
+        if vel is not None:
+            mode = f"velocity mode (vel_gain {vel.vel_gain:g}, vel_integrator_gain {vel.vel_integrator_gain:g})"
+        else:
+            mode = "torque mode"
         try:
             fw = []
             for part in ("major", "minor", "revision"):
@@ -661,6 +666,11 @@ class AsciiBringup:
             for a, _ in self.axes:
                 self.send(b"w axis%d.config.watchdog_timeout %r" % (a, float(d.watchdog_timeout)))
                 self.send(b"w axis%d.config.enable_watchdog %d" % (a, 1 if d.watchdog_timeout > 0.0 else 0))
+                if vel is not None:  # the gains before the mode: the loop never runs with the previous ones
+                    self.send(b"w axis%d.controller.config.vel_gain %r" % (a, float(vel.vel_gain)))
+                    self.send(
+                        b"w axis%d.controller.config.vel_integrator_gain %r" % (a, float(vel.vel_integrator_gain))
+                    )
             self._zero()
             for a, _ in self.axes:
                 self.send(b"w axis%d.requested_state %d" % (a, _CLOSED_LOOP))

@@ -7,6 +7,7 @@ rate), run by the session before anything is opened.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Any
 
 from wmr_rt.config.loader import ConfigError
@@ -37,27 +38,48 @@ LINE_MARGIN = 0.8
 
 
 def ascii_line_load(rate: float, baud: int, velocity: bool = False) -> LineLoad:
-    """The ASCII family's traffic at ``rate`` [Hz] over ``baud`` (8N1): per tick both axes' fixed-width command
-    lines and feedback requests (with their checksums), and the longest feedback replies (:mod:`ascii_drive`)."""
+    """The ASCII family's traffic at ``rate`` [Hz] over ``baud`` (8N1): out, both axes' fixed-width command lines
+    and requests, on average over the request cycle (``f`` requests, and every
+    :data:`~wmr_rt.drive.ascii_drive.STATE_EVERY` ticks the longer state and error reads); in, the longest
+    feedback replies (:mod:`~wmr_rt.drive.ascii_drive`). The cycle's longest tick out is :func:`ascii_worst_tick`."""
     if not (rate > 0.0 and baud > 0):
         raise ValueError(f"ascii_line_load: rate and baud must be > 0, got {rate!r}, {baud!r}")
-    from wmr_rt.drive.ascii_drive import fixed_line
+    from wmr_rt.drive.ascii_drive import STATE_EVERY, fixed_line
 
-    cmd = b"v 0 +000.0000 +000.0000" if velocity else b"c 0 +000.0000"
-    tx = 2 * (len(fixed_line(cmd)) + len(fixed_line(b"f 0")))
+    cmd = 2 * len(fixed_line(b"v 0 +000.0000 +000.0000" if velocity else b"c 0 +000.0000"))
+    feedback = 2 * len(fixed_line(b"f 0"))
+    state = 2 * len(fixed_line(b"r axis0.current_state"))
+    error = 2 * len(fixed_line(b"r axis0.error"))
+    tx = cmd + math.ceil(((STATE_EVERY - 2) * feedback + state + error) / STATE_EVERY)
     rx = 2 * (oa.MAX_FEEDBACK_REPLY + len(b"*255"))
     per_s = baud / oa.BITS_PER_BYTE
     return LineLoad(rate, baud, tx, rx, tx * rate / per_s, rx * rate / per_s, per_s / max(tx, rx))
 
 
+def ascii_worst_tick(velocity: bool = False) -> int:
+    """The longest tick out [bytes]: both command lines and both state reads (they must leave within a period)."""
+    from wmr_rt.drive.ascii_drive import fixed_line
+
+    cmd = len(fixed_line(b"v 0 +000.0000 +000.0000" if velocity else b"c 0 +000.0000"))
+    return 2 * (cmd + len(fixed_line(b"r axis0.current_state")))
+
+
 def check_drive(cfg: RobotConfig) -> None:
     """The drive layer's checks of a configuration (:class:`ConfigError` naming the key): an ASCII link must
-    carry the loop's lines at its rate with :data:`LINE_MARGIN` to spare. Nothing for CAN Simple (its bus load is
+    carry the loop's lines at its rate with :data:`LINE_MARGIN` to spare (on average over the request cycle), and
+    its longest tick within a period. Nothing for CAN Simple (its bus load is
     the bus's)."""
     if cfg.drive.family != "ascii":
         return
     rate = 1.0 / cfg.controller.period
-    load = ascii_line_load(rate, cfg.bus.baud, cfg.controller.kind == "velocity")
+    velocity = cfg.controller.kind == "velocity"
+    load = ascii_line_load(rate, cfg.bus.baud, velocity)
+    worst = ascii_worst_tick(velocity)
+    if load.fits(LINE_MARGIN) and worst * rate * oa.BITS_PER_BYTE > cfg.bus.baud:
+        raise ConfigError(
+            f"{cfg.source}: [bus] baud: {cfg.bus.baud} bit/s cannot carry the ASCII loop's longest tick ({worst} bytes"
+            f" out: the state reads) within a [controller] period of {cfg.controller.period:g} s"
+        )
     if not load.fits(LINE_MARGIN):
         worse = max(load.tx_load, load.rx_load)
         raise ConfigError(

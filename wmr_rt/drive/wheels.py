@@ -120,11 +120,10 @@ class DriveIO(Drive):
 
     @classmethod
     def from_config(cls, io: FrameIO, cfg: RobotConfig) -> DriveIO:
-        """The drive I/O a robot configuration states, over ``io``: its wheels, the protocol version of ``[drive]
-        protocol`` (its codecs, and Get_Torques decoded where the version has it) and the commands of ``[controller]
-        kind`` (Set_Input_Torque, or Set_Input_Vel for ``"velocity"``). The one place the configuration's drive
-        protocol shapes the drive I/O: every drive is CAN Simple today; a drive family (CiA 402, ODrive ASCII)
-        would be chosen here from ``cfg.drive``."""
+        """The drive I/O a robot configuration states, over ``io``: its wheels, the CAN Simple version (``[drive]
+        version``, or a version in ``protocol``: its codecs, and Get_Torques decoded where the version has it) and
+        the commands of ``[controller] kind`` (Set_Input_Torque, or Set_Input_Vel for ``"velocity"``). The family
+        itself is chosen by :func:`wmr_rt.drive.family.make_drive`."""
         proto = profile(Version(cfg.drive.can_version))
         c = cfg.controller
         return cls(
