@@ -224,7 +224,10 @@ def test_velocity_mode_writes_the_gains_and_tracks_over_the_pty() -> None:
     controller.config.vel_gain / vel_integrator_gain), the loop sends ``v`` lines; 0.6 mm RMS measured."""
     sc = load_scenario("paper-velocity")
     vel = sc.controller.velocity
-    run = run_ascii_lockstep(sc, 8.0)
+    # 74 bytes out per tick at 1 kHz is 80.3 % of 921600 bit/s, over the configuration's 80 %: the next rate
+    with pytest.raises(ConfigError, match=r"921600 bit/s carries the ASCII loop's 74 bytes out"):
+        check_drive(ascii_config(sc, "/dev/ttyUSB0", 1.0))
+    run = run_ascii_lockstep(sc, 8.0, baud=2_000_000)
     rep = run.report
     assert rep.result == "completed", rep.stop_reason
     gains = f"velocity mode (vel_gain {vel.vel_gain:g}, vel_integrator_gain {vel.vel_integrator_gain:g}), no errors"
