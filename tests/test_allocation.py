@@ -63,6 +63,13 @@ def test_velocity_mode_tick_allocates_nothing(probe: dict[str, Any], key: str) -
     assert probe[key] == 0
 
 
+def test_ascii_family_tick_allocates_nothing(probe: dict[str, Any]) -> None:
+    # The ODrive ASCII family over a pty (hil.ascii_rig): the replies read and parsed digit by digit, the 10-model
+    # step, the fixed-width command lines formatted with their checksums and written (the board's own work between
+    # ticks is outside the counted span).
+    assert probe["tick_ascii_N10"] == 0
+
+
 def test_raw_socket_path_allocates_nothing(probe: dict[str, Any]) -> None:
     # RawCanIO send of a preallocated can_frame and recv_into preallocated slots (a datagram socket pair here).
     assert probe["raw_socket_per_frame"] == 0
