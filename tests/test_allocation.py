@@ -69,6 +69,8 @@ def test_hybrid_tick_allocates_nothing(probe: dict[str, Any], key: str) -> None:
     # Set_Input_Vel, the drives' Get_Torques into the identification filter, or without reports (0.5) the drive
     # I/O's estimate of their torques (its clamp included); (telemetry) every step's row.
     assert probe[key] == 0
+
+
 def test_ascii_family_tick_allocates_nothing(probe: dict[str, Any]) -> None:
     # The ODrive ASCII family over a pty (hil.ascii_rig): the replies read and parsed digit by digit, the 10-model
     # step, the fixed-width command lines formatted with their checksums and written (the board's own work between

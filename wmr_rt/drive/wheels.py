@@ -131,8 +131,8 @@ class DriveIO(Drive):
     def from_config(cls, io: FrameIO, cfg: RobotConfig) -> DriveIO:
         """The drive I/O a robot configuration states, over ``io``: its wheels, the CAN Simple version (``[drive]
         version``, or a version in ``protocol``: its codecs, and Get_Torques decoded where the version has it) and
-        the commands of ``[controller] kind`` (Set_Input_Torque, or Set_Input_Vel for ``"velocity"`` and ``"hybrid"``). The family
-        itself is chosen by :func:`wmr_rt.drive.family.make_drive`."""
+        the commands of ``[controller] kind`` (Set_Input_Torque, or Set_Input_Vel for ``"velocity"`` and
+        ``"hybrid"``). The family itself is chosen by :func:`wmr_rt.drive.family.make_drive`."""
         proto = profile(Version(cfg.drive.can_version))
         c = cfg.controller
         return cls(
