@@ -132,13 +132,14 @@ def _config(
     on_recorder_failure: str = "stop",
     watchdog: float = EMULATOR_WATCHDOG,
     command_gap: float | None = None,
+    tick_on: str = "deadline",
 ) -> RobotConfig:
     """The session's configuration against emulated drives whose watchdog is ``watchdog`` [s]; the loop's command
-    gap limit is ``command_gap`` [s] (default: half the watchdog)."""
+    gap limit is ``command_gap`` [s] (default: half the watchdog); ``tick_on``: ``[loop] tick_on`` (D85)."""
     gap = 0.5 * watchdog if command_gap is None else command_gap
     cfg = robot_config_for(
         sc,
-        loop=LoopConfig(duration=duration, max_consecutive_overruns=overruns, command_gap=gap),
+        loop=LoopConfig(duration=duration, max_consecutive_overruns=overruns, command_gap=gap, tick_on=tick_on),
         drive=DriveConfig(watchdog_timeout=watchdog, protocol=version.value, stale_periods=stale_periods),
     )
     return replace(cfg, log=LogConfig(on_failure=on_recorder_failure))
@@ -253,11 +254,21 @@ def _run_lockstep_session(
     log: Callable[[str], None] | None = None,
     live: str = "",
     stamp: Callable[[Callable[[], float]], None] | None = None,
+    tick_on: str = "deadline",
+    emulator_now: Callable[[], float] | None = None,
 ) -> tuple[RobotSession, _Recorder, float, float]:
     """The robot session in simulated time against ``side``: the emulator advances in the session's sleep (the
     robot's frames delivered, then the plant integrated to the new time and the axes' frames published), so the
     scheduler's wait for each deadline is the plant's period. The order is the offline simulator's. ``stamp``: given
-    the simulated clock, makes the emulator's bus stamp its frames with it (the robot's frames' receive times)."""
+    the simulated clock, makes the emulator's bus stamp its frames with it (the robot's frames' receive times).
+
+    ``tick_on = "feedback"`` (D85; ``io`` a :class:`_LockstepFeedbackIO`, ``emulator_now`` the emulator's time): the
+    emulator advances in whole periods of its own grid, up to the first grid instant at or after the robot's clock
+    (the plant is stepped a period at a time, D76: an advance to an instant inside a period would send that period's
+    cyclic frames at the wrong instant), the robot's bus holds each frame until the robot's clock reaches its stamp,
+    and the feedback wait moves the robot's clock to the next frame's stamp (the emulator one period further when it
+    has none): the tick starts at the feedback's arrival in simulated time. The robot's commands reach the emulator
+    at its time, the grid instant at or after their send."""
     h = sc.controller.period
     T = sc.sim.duration if duration is None else duration
     # The simulated clock: one cell, read by a C-level callable (the scheduler and the loop read the clock five
@@ -266,7 +277,8 @@ def _run_lockstep_session(
     now = [0.0]
     clock = cast(Callable[[], float], partial(operator.getitem, now, 0))
     if stamp is not None:
-        stamp(clock)
+        # Feedback-started ticks: the emulator runs ahead of the robot's clock, and its frames carry its own time.
+        stamp(emulator_now if tick_on == "feedback" and emulator_now is not None else clock)
     pump = side.pump
     advance_to = side.advance_to
 
@@ -278,6 +290,26 @@ def _run_lockstep_session(
             t += dt
             now[0] = t
         advance_to(t)
+
+    if tick_on == "feedback":
+        assert isinstance(io, _LockstepFeedbackIO) and emulator_now is not None
+
+        def ahead() -> None:  # the emulator one period further on its own grid
+            if pump is not None:
+                pump()
+            advance_to(emulator_now() + h)
+
+        def sim_sleep(dt: float) -> None:
+            t = now[0]
+            if dt > 0.0:
+                t += dt
+                now[0] = t
+            while emulator_now() < t - 1e-9 * h:
+                ahead()
+            if pump is not None:
+                pump()
+
+        io.simulate(now, ahead, emulator_now)
 
     rec = _Recorder(round(T / h) + 1, side.plant, inj, clock, pace=PACE_TICKS)
 
@@ -309,7 +341,7 @@ def _run_lockstep_session(
         channel=channel,
         metadata_files=_scenario_files(sc),
     )
-    cfg = _config(sc, T, version, stale_periods, on_recorder_failure=on_recorder_failure)
+    cfg = _config(sc, T, version, stale_periods, on_recorder_failure=on_recorder_failure, tick_on=tick_on)
     session = RobotSession(cfg, harness, log=log or (lambda m: None), log_path=log_path, live=live)
     rec.session = session
     wall0 = time.perf_counter()
@@ -318,6 +350,44 @@ def _run_lockstep_session(
     finally:
         side.finish()
     return session, rec, time.perf_counter() - wall0, rec.t_first
+
+
+class _LockstepFeedbackIO(PythonCanIO):
+    """The robot's bus in a lockstep run with ``tick_on = "feedback"`` (:func:`_run_lockstep_session`): session
+    stamps, frames held until the robot's clock reaches them, and a :meth:`wait` in simulated time."""
+
+    def __init__(self, bus: Any) -> None:
+        super().__init__(bus, stamps="session")
+        self.hold_future = True
+        self._now: list[float] = [0.0]
+        self._ahead: Callable[[], None] = lambda: None
+        self._emulator_now: Callable[[], float] = lambda: math.inf
+
+    def simulate(self, now: list[float], ahead: Callable[[], None], emulator_now: Callable[[], float]) -> None:
+        """The simulated clock's cell, the emulator's advance by one period and its time."""
+        self._now = now
+        self._ahead = ahead
+        self._emulator_now = emulator_now
+
+    def wait(self, until: float) -> bool:
+        """Simulated time passes to the next frame's stamp (the emulator a period further if it has sent none
+        yet), or to ``until`` when none comes by then."""
+        now = self._now
+        held = self._held
+        while held is None:
+            held = self._recv(0.0)
+            if held is None:
+                if self._emulator_now() >= until:
+                    now[0] = max(now[0], until)
+                    return False
+                self._ahead()
+        self._held = held
+        ts = held.timestamp
+        if ts > until:
+            now[0] = max(now[0], until)
+            return False
+        now[0] = max(now[0], ts)
+        return True
 
 
 def run_lockstep(
@@ -334,12 +404,15 @@ def run_lockstep(
     on_recorder_failure: str = "stop",
     log: Callable[[str], None] | None = None,
     live: str = "",
+    tick_on: str = "deadline",
 ) -> HilResult:
     """The scenario in lockstep over a python-can bus (an in-process pair, :mod:`hil.inprocess_bus`, unless
     ``buses`` are given: python-can's ``virtual`` ones, socketcan, ...), with ``faults`` injected (:mod:`hil.faults`;
     loop time 0 is the first tick; default: the scenario's). ``on_recorder_failure``: the robot config's
     ``[log] on_failure``; ``log``: the session's lines as they happen (bring-up, the stop, shutdown). ``version``:
-    the robot's CAN Simple version (default: the scenario's hardware profile's firmware, 0.6 on ``ideal``)."""
+    the robot's CAN Simple version (default: the scenario's hardware profile's firmware, 0.6 on ``ideal``).
+    ``tick_on``: the robot's ``[loop] tick_on`` (D85; ``"feedback"`` needs the in-process pair's stamps, see
+    :func:`_run_lockstep_session`)."""
     faults = sc.faults if faults is None else faults
     version = get_profile(sc.profile).firmware if version is None else version
     bus_robot, bus_emu = buses or inprocess_buses(blocks=LOCKSTEP_RING_BLOCKS)
@@ -368,7 +441,16 @@ def run_lockstep(
         # a wire's arrival time): the robot reads them as session times. Other buses stamp on the wall clock,
         # which means nothing here: the robot takes the poll's time (FrameIO.set_clock).
         stamp_with = getattr(bus_emu, "stamp_with", None)
-        io = PythonCanIO(bus_robot, stamps="poll" if stamp_with is None else "session")
+        if tick_on == "feedback":
+            if stamp_with is None:
+                bus_robot.shutdown()
+                raise ValueError(
+                    'tick_on = "feedback" in lockstep needs buses that stamp frames with the simulated time (the '
+                    "in-process pair, hil.inprocess_bus)"
+                )
+            io: PythonCanIO = _LockstepFeedbackIO(bus_robot)
+        else:
+            io = PythonCanIO(bus_robot, stamps="poll" if stamp_with is None else "session")
         try:
             session, rec, wall, t0 = _run_lockstep_session(
                 sc,
@@ -385,6 +467,8 @@ def run_lockstep(
                 log,
                 live,
                 stamp_with,
+                tick_on,
+                lambda: emu.now,
             )
         finally:
             io.close()
@@ -447,6 +531,7 @@ def run_realtime(
     command_gap: float | None = None,
     log: Callable[[str], None] | None = None,
     live: str = "",
+    tick_on: str = "deadline",
 ) -> HilResult:
     """The scenario in real time: the emulator on its own thread and clock, the robot session on the system's
     clock, with ``faults`` injected (loop time 0 is the robot's first tick) and an optional flight log. The
@@ -454,7 +539,8 @@ def run_realtime(
     watchdog). ``timeouts``: bring-up's waits (default :class:`~wmr_rt.drive.bringup.Timeouts`); ``rt``: the loop's
     real-time set-up (SCHED_FIFO, affinity, mlockall), ``spin``: its busy-wait before each deadline [s];
     ``command_gap``: the loop's limit on the time between two torque commands [s] (default: half the watchdog);
-    ``version``: the robot's CAN Simple version (default: the hardware profile's firmware, 0.6 on ``ideal``)."""
+    ``version``: the robot's CAN Simple version (default: the hardware profile's firmware, 0.6 on ``ideal``);
+    ``tick_on``: the robot's ``[loop] tick_on`` (D85)."""
     faults = sc.faults if faults is None else faults
     version = get_profile(sc.profile).firmware if version is None else version
     cfg = _config(
@@ -465,6 +551,7 @@ def run_realtime(
         max_consecutive_overruns,
         watchdog=watchdog_timeout,
         command_gap=command_gap,
+        tick_on=tick_on,
     )
     bus_robot, bus_emu = buses or virtual_buses()
     try:  # every path until the session's own try shuts both buses down (an unclosed one warns when collected)

@@ -382,6 +382,78 @@ def _probe_scheduler(get: Callable[[], int], models: int, steps: int) -> int:
     return _per_window(get, window, steps)
 
 
+def _probe_scheduler_feedback(get: Callable[[], int], models: int, steps: int, phase: float = 0.3) -> int:
+    """``[loop] tick_on = "feedback"`` (decision D85): the scheduler's feedback wait and the tick, through
+    :meth:`ControlLoop.run`, in simulated time. The rig's drives publish their estimates at ``phase`` of each period
+    (from the sleep, as time passes them), so the grid moves onto the feedback and the wait (on a bus that cannot
+    block: a sleep to the fallback, then a poll) completes each cycle."""
+    from hil.rig import LoopbackRig
+    from wmr_rt.loop.scheduler import FixedRateScheduler, SimulatedClock
+
+    rig = LoopbackRig(_scenario(models))
+    h = rig.h
+    clock = SimulatedClock()
+    due = [phase * h]
+    advance_plant = rig.advance_plant
+    publish = rig.publish_feedback
+
+    def sleep(dt: float) -> None:
+        clock.sleep(dt)
+        while clock.now >= due[0]:
+            advance_plant(due[0])
+            publish()
+            due[0] += h
+
+    sched = FixedRateScheduler(
+        h, clock=clock.monotonic, sleep=sleep, stats_capacity=1 << 16, tick_on="feedback", margin=0.25 * h
+    )
+    loop = rig.loop
+    run = loop.run
+
+    def window(n: int) -> None:
+        run(sched, float(n))
+
+    window(3000)
+    result = _per_window(get, window, steps)
+    st = sched.stats
+    if loop.status != 0 or st.fallbacks >= st.ticks / 2 or loop.counters()["missed_feedback"] > st.ticks / 2:
+        raise RuntimeError(f"the feedback-wait probe did not run on feedback: {loop.status}, {st.fallbacks}")
+    return result
+
+
+def _probe_raw_socket_wait(get: Callable[[], int], frames: int) -> int:
+    """RawCanIO's feedback wait (D85) over a datagram socket pair: a wait that times out (the lock's timed acquire),
+    then one woken by the receiver thread's publish of a frame sent meanwhile, and the poll that delivers it."""
+    import time
+
+    from wmr_rt.drive.frame_io import RawCanIO
+
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    io_a, io_b = RawCanIO(a), RawCanIO(b)
+    slot = io_a.tx_slot(0x009, 8)
+    clock = time.monotonic
+    wait = io_b.wait
+    poll = io_b.poll
+
+    def handler(node: int, cmd: int, data: object, dlc: int) -> int:
+        return 0
+
+    def window(n: int) -> None:
+        for _ in itertools.repeat(None, n):
+            wait(clock() + 20e-6)  # nothing comes: the timed acquire expires
+            io_a.send(slot)
+            while not wait(clock() + 0.1):
+                pass
+            while poll(handler) == 0:
+                time.sleep(0)
+
+    window(200)
+    result = _per_window(get, window, frames)
+    io_a.close()
+    io_b.close()
+    return result
+
+
 def _probe_raw_socket(get: Callable[[], int], frames: int, vcan: str | None = None) -> int:
     """RawCanIO over a datagram socket pair, or two AF_CAN sockets on ``vcan``: one send and one delivered
     receive per frame."""
@@ -470,6 +542,7 @@ def child(steps: int) -> dict[str, Any]:
         out[f"tick_N{models}"] = _probe_rig(get, models, steps)
         out[f"tick_telemetry_N{models}"] = _probe_rig(get, models, steps, telemetry=True)
         out[f"scheduler_N{models}"] = _probe_scheduler(get, models, steps)
+        out[f"scheduler_feedback_N{models}"] = _probe_scheduler_feedback(get, models, steps)
     out["tick_faulty_input_N10"] = _probe_rig_faults(get, steps)
     out["tick_velocity"] = _probe_rig_velocity(get, steps)
     out["tick_velocity_telemetry"] = _probe_rig_velocity(get, steps, telemetry=True)
@@ -479,6 +552,7 @@ def child(steps: int) -> dict[str, Any]:
     out["eval_live_reference_velocity"] = _probe_live_reference(get, steps, "velocity")
     out["eval_live_reference_pose"] = _probe_live_reference(get, steps, "pose")
     out["raw_socket_per_frame"] = _probe_raw_socket(get, 2000) / 2000
+    out["raw_socket_wait_per_frame"] = _probe_raw_socket_wait(get, 2000) / 2000
     out["python_can_virtual_per_frame"] = _probe_python_can(get, 2000)
     out["gc_collections"] = [s["collections"] - b for s, b in zip(gc.get_stats(), gc_before, strict=True)]
     return out
@@ -513,6 +587,8 @@ def main() -> None:
         "tick_telemetry_N10",
         "scheduler_N1",
         "scheduler_N10",
+        "scheduler_feedback_N1",
+        "scheduler_feedback_N10",
         "tick_faulty_input_N10",
         "tick_velocity",
         "tick_velocity_telemetry",
@@ -522,6 +598,7 @@ def main() -> None:
     ):
         print(f"  {key:<16}{res[key]:>6}")
     print(f"  raw socket send+recv per frame      {res['raw_socket_per_frame']:.2f}")
+    print(f"  raw socket feedback wait per frame  {res['raw_socket_wait_per_frame']:.2f}")
     pc = res["python_can_virtual_per_frame"]
     print(f"  python-can virtual bus per frame    send {pc['send']:.2f}, recv {pc['recv']:.2f}")
     print(f"  gc collections during the probe     {res['gc_collections']}")

@@ -337,6 +337,8 @@ class RobotSession:
             max_consecutive_overruns=lp.max_consecutive_overruns,
             clock=h.clock,
             sleep=h.sleep,
+            tick_on=lp.tick_on,
+            margin=lp.feedback_margin * cfg.controller.period,
         )
         self._enter(Phase.CONFIGURED)
 

@@ -90,6 +90,10 @@ class BusConfig:
             )
 
 
+#: ``[loop] tick_on``'s values (decision D85).
+TICK_ON = ("deadline", "feedback")
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     """How long and how the loop runs."""
@@ -105,6 +109,17 @@ class LoopConfig:
     # tick's start or before its next send, commands zero torque and stops (command_gap). Well under the drives'
     # watchdog (checked).
     command_gap: float = field(default=0.05, metadata=quantity("s", 0.0, 10.0, lo_open=True))
+    # What starts a tick: "deadline" (the fixed-rate deadline) or "feedback" (both wheels' encoder estimates of the
+    # new cycle have arrived, waited for on the bus from half a period before the deadline; the deadline plus
+    # feedback_margin is the fallback), decision D85.
+    tick_on: str = "deadline"
+    # tick_on = "feedback": how long after its deadline a tick still waits for the feedback, as a fraction of the
+    # control period.
+    feedback_margin: float = field(default=0.25, metadata=quantity("control periods", 0.0, 0.5))
+
+    def validate(self, where: str) -> None:
+        if self.tick_on not in TICK_ON:
+            raise ConfigError(f'{where} tick_on: must be "deadline" or "feedback", got {self.tick_on!r}')
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,13 @@ session's clock (:meth:`FrameIO.set_clock`), from the best source the backend ha
 - ``"poll"``: the time of the poll that delivered the frame (no timestamp source; a simulated session over a bus
   that stamps on the wall clock, whose times mean nothing on the simulated clock).
 
+Waiting for a frame (the control loop's ``[loop] tick_on = "feedback"``, decision D85): :meth:`FrameIO.wait` blocks
+until a frame may be there for :meth:`FrameIO.poll`, or until a time on the session's clock, without spinning.
+:class:`PythonCanIO` blocks in python-can's ``recv`` with a timeout (at most :attr:`PythonCanIO.WAIT_SLICE` at a time,
+so a stop request is seen within that) and holds the frame it returns for the next poll; :class:`RawCanIO` blocks on
+a lock its receiver thread releases when it publishes a frame (and :meth:`FrameIO.wake` releases at once). A backend
+without a way to block (``can_wait`` False) answers at once, and the loop sleeps to its fallback instead.
+
 Received frames reach a handler as ``handler(node_id, cmd_id, data, dlc)``: the CAN Simple split of an
 11-bit id (``node_id = id >> 5``, ``cmd_id = id & 0x1F``). Both halves are small ints, which CPython caches,
 whereas building the full id above 256 would allocate an int per frame. Extended-id, remote and error frames
@@ -92,11 +99,15 @@ class TxSlot:
 class FrameIO(ABC):
     """A CAN bus as the control loop sees it.
 
+    ``can_wait``: :meth:`wait` blocks until a frame arrives (else it returns False at once).
+
     Template methods: :meth:`send`, :meth:`send_frame` and :meth:`poll` are the public calls; a backend implements
     ``_send``, ``_send_frame`` and ``_poll``. The public calls hand every frame sent and every frame delivered to
     ``tap`` when one is set (the flight recorder's: the log holds every frame of the session, bring-up and shutdown
     included), allocation-free on the hot path.
     """
+
+    can_wait = False
 
     def __init__(self) -> None:
         self._last_error = ""  # the interface's own message for the last send failure (see last_error)
@@ -154,6 +165,16 @@ class FrameIO(ABC):
         self.rx_errors += 1.0
         self.rx_error = text
         self.rx_since_error = 0.0
+
+    def wait(self, until: float) -> bool:
+        """Block until a frame may be there for :meth:`poll`, at most until the session's clock reads ``until`` [s]:
+        True when one may be, False when the time is up, on :meth:`wake`, or earlier (a slice of the backend's
+        blocking call; the caller looks at its clock and waits again). Allocation-free; never raises for a failed
+        receive (counted as in :meth:`poll`). This base cannot block: False at once (``can_wait`` False)."""
+        return False
+
+    def wake(self) -> None:  # noqa: B027 - optional: a backend whose wait cannot be cut short
+        """End a :meth:`wait` in progress (a stop request: safe from another thread and from a signal handler)."""
 
     def own_threads(self) -> list[tuple[str, int]]:
         """Start the backend's own threads if it has any (and they are not started yet) and return the name and
@@ -229,6 +250,11 @@ class FrameIO(ABC):
 class PythonCanIO(FrameIO):
     """A python-can bus. ``bus`` is any ``can.BusABC``; this object does not own it unless ``own=True``."""
 
+    can_wait = True
+    #: [s] the longest single blocking receive of :meth:`wait`: a stop request ends a wait within it (python-can's
+    #: ``recv`` cannot be woken)
+    WAIT_SLICE = 0.002
+
     def __init__(
         self,
         bus: Any,
@@ -255,6 +281,33 @@ class PythonCanIO(FrameIO):
         # first empty answer: python-can's slcan answers None both for an adapter's acknowledgement line and
         # for an empty port, and an empty read there blocks for its serial timeout (1 ms).
         self.pending = pending
+        self._held: Any = None  # a frame received by wait() (or not yet due, hold_future), delivered by the next poll
+        #: ``"session"`` stamps only: a frame stamped after the poll's time is held for a later poll (a lockstep
+        #: emulator that runs ahead of the robot's clock, :mod:`hil.hil_run`'s feedback-started ticks, D85)
+        self.hold_future = False
+
+    def wait(self, until: float) -> bool:
+        """:meth:`FrameIO.wait`: python-can's ``recv`` with a timeout (at most :attr:`WAIT_SLICE`); the frame it
+        returns is held for the next :meth:`poll`."""
+        if self._held is not None:
+            return True
+        remaining = until - self._clock()
+        if remaining <= 0.0:
+            return False
+        if remaining > self.WAIT_SLICE:  # noqa: PLR1730 - no min(): an argument tuple per call
+            remaining = self.WAIT_SLICE
+        pending = self.pending
+        try:
+            if pending is not None and pending():
+                return True
+            msg = self._recv(remaining)
+        except (self._can.CanError, ValueError, OSError) as exc:
+            self._receive_failed(f"{self.description}: {exc}")
+            return False
+        if msg is None:
+            return False
+        self._held = msg
+        return True
 
     def tx_slot(self, can_id: int, dlc: int) -> TxSlot:
         msg = self._can.Message(arbitration_id=can_id, data=bytearray(dlc), is_extended_id=False)
@@ -322,26 +375,36 @@ class PythonCanIO(FrameIO):
         stamps = self.stamps
         epoch = stamps == "epoch"
         session = stamps == "session"
+        hold = session and self.hold_future
         offset = now - _wall() if epoch else 0.0  # epoch stamps -> the session's clock
         # At most POLL_READS reads a poll: input that keeps coming as fast as a loaded machine reads it (slcan: a byte
         # stream parsed line by line) must not keep the tick from ending; what is left is read at the next poll.
         reads = 0
         while reads < POLL_READS:
             reads += 1
-            try:
-                # pending() asks the serial port too: a vanished adapter (EIO on a closed pty) fails right there.
-                if pending is not None and not pending():
+            msg = self._held
+            if msg is not None:  # received by wait(), or held until it is due
+                if hold and msg.timestamp > now:
                     return n
-                msg = recv(0.0)
-            except (self._can.CanError, ValueError, OSError) as exc:
-                # A malformed or failed read (e.g. an slcan line python-can cannot parse): counted, reported,
-                # and the tick goes on with what it has; stale feedback is caught by the freshness check.
-                self._receive_failed(f"{self.description}: {exc}")
-                return n
-            if msg is None:
-                if pending is None:
+                self._held = None
+            else:
+                try:
+                    # pending() asks the serial port too: a vanished adapter (EIO on a closed pty) fails right there.
+                    if pending is not None and not pending():
+                        return n
+                    msg = recv(0.0)
+                except (self._can.CanError, ValueError, OSError) as exc:
+                    # A malformed or failed read (e.g. an slcan line python-can cannot parse): counted, reported,
+                    # and the tick goes on with what it has; stale feedback is caught by the freshness check.
+                    self._receive_failed(f"{self.description}: {exc}")
                     return n
-                continue
+                if msg is None:
+                    if pending is None:
+                        return n
+                    continue
+                if hold and msg.timestamp > now:  # not received yet on the session's clock
+                    self._held = msg
+                    return n
             if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.dlc > 8:
                 self.ignored += 1.0
                 continue
@@ -404,6 +467,7 @@ class RawCanIO(FrameIO):
     BACKOFF_MIN = 0.001  # [s] the first wait after a failed receive
     BACKOFF_MAX = 0.1  # [s] the longest (a persistent failure costs at most ~10 attempts a second)
     STACK_SIZE = 256 * 1024  # [bytes] the receiver thread's stack: mlockall locks a thread's whole stack
+    can_wait = True
 
     def __init__(self, sock: socket.socket) -> None:
         super().__init__()
@@ -425,6 +489,12 @@ class RawCanIO(FrameIO):
         self._wake = threading.Event()  # set by close(): ends a back-off wait at once
         self._thread: threading.Thread | None = None
         self._start_lock = threading.Lock()
+        # wait(): blocks acquiring this lock, held (locked) while no frame is signalled; the receiver releases it
+        # when it publishes a frame while a wait is under way (_waiting), wake() at once.
+        self._signal = threading.Lock()
+        self._signal.acquire()
+        self._signal_acquire = self._signal.acquire  # bound once: no method object per wait
+        self._waiting = False
 
     @classmethod
     def open(cls, channel: str) -> RawCanIO:
@@ -496,6 +566,38 @@ class RawCanIO(FrameIO):
                 self.dropped += 1.0
                 continue
             self._write = nxt  # publish (one attribute store: atomic under the GIL)
+            if self._waiting:  # read after the publish: a wait that set it before its last look is woken
+                self._release_signal()
+
+    def _release_signal(self) -> None:
+        """Wake a :meth:`wait` (the lock is released at most once however many frames or wakes come)."""
+        sig = self._signal
+        if sig.locked():
+            try:  # noqa: SIM105 - not contextlib.suppress: an object per call
+                sig.release()
+            except RuntimeError:  # released meanwhile by the other releaser
+                pass
+
+    def wait(self, until: float) -> bool:
+        """:meth:`FrameIO.wait`: blocks on the lock the receiver thread releases when it publishes a frame."""
+        if self._thread is None:
+            self.start()
+        if self._read != self._write:
+            return True
+        remaining = until - self._clock()
+        if remaining <= 0.0:
+            return False
+        self._waiting = True
+        try:
+            if self._read == self._write:  # a last look after announcing the wait: no frame is missed
+                self._signal_acquire(True, remaining)
+        finally:
+            self._waiting = False
+        return self._read != self._write
+
+    def wake(self) -> None:
+        """End a :meth:`wait` in progress at once."""
+        self._release_signal()
 
     def tx_slot(self, can_id: int, dlc: int) -> TxSlot:
         if not 0 <= can_id <= 0x7FF:

@@ -15,6 +15,13 @@ With ``[controller] kind = "velocity"`` (a :class:`~wmr_rt.drive.wheels.DriveIO`
 controller's wheel speed setpoints into Set_Input_Vel frames instead, and records the torques the drives report;
 every stop path then commands zero velocity (zero torque feedforward) where it commanded zero torque, and the
 session's shutdown follows with IDLE as in torque mode.
+
+Under a scheduler with ``tick_on = "feedback"`` (decision D85) the scheduler calls :meth:`ControlLoop.wait_feedback`
+before each tick: it does (1) and (2) itself, from half a period before the deadline, until both wheels have a new
+encoder estimate (one received since the last tick's poll: "the new cycle") or the fallback instant, blocking on the
+bus (:meth:`FrameIO.wait`) between polls; the tick then polls once more and goes on from (3). The scheduler's stop
+request wakes the wait (:meth:`FrameIO.wake`). Either way each tick's feedback age goes to the scheduler's
+:class:`~wmr_rt.loop.stats.LoopStats` (:meth:`~wmr_rt.loop.stats.LoopStats.record_age`) and to the telemetry.
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ _OK = Status.OK
 
 Hook = Callable[[float, "ControlLoop"], None]
 _NAN = float("nan")
+_INF = float("inf")
 
 
 class ControlLoop:
@@ -99,6 +107,9 @@ class ControlLoop:
         # estimate). A frame that arrived between the tick's start and its poll gives a small negative age.
         self.feedback_age_right = _NAN
         self.feedback_age_left = _NAN
+        self._aged = False  # wait_feedback() did this tick's age_tick() already
+        self._scheduler: FixedRateScheduler | None = None  # under run(): whose stop request ends a feedback wait
+        self._sleep: Callable[[float], None] | None = None  # the scheduler's sleep (a wait on a bus that cannot block)
 
     def on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
         """The frame handler the loop gives the I/O layer: the drives' decoder (:meth:`DriveIO.on_frame`)."""
@@ -139,13 +150,21 @@ class ControlLoop:
             if gap > self.command_gap:  # the loop stalled: the drives have had no command for too long
                 self.stop_gap = gap
                 return self._stop(Status.COMMAND_GAP)
-        drive.age_tick()
+        if self._aged:  # wait_feedback() aged the wheels and polled: what came since is this tick's too
+            self._aged = False
+        else:
+            drive.age_tick()
         self.frames_in += self.io.poll(self._on_frame)
         self.ticks += 1.0
         right = drive.right
         left = drive.left
-        self.feedback_age_right = (start - right.rx_time) * 1e6
-        self.feedback_age_left = (start - left.rx_time) * 1e6
+        age_right = start - right.rx_time
+        age_left = start - left.rx_time
+        self.feedback_age_right = age_right * 1e6
+        self.feedback_age_left = age_left * 1e6
+        stats = self.stats
+        if stats is not None and clock is not None:
+            stats.record_age(age_right, age_left)
         stale = self.stale_ticks
         if right.age > stale or left.age > stale:
             return self._stop(Status.STALE_FEEDBACK)
@@ -190,7 +209,6 @@ class ControlLoop:
         if clock is not None:
             self._last_command = clock()  # each send time-stamped as it completes
         if tele is not None:  # _record, inlined: every tick of a logged run
-            stats = self.stats
             if stats is not None:
                 tele.record_step(
                     t,
@@ -203,6 +221,47 @@ class ControlLoop:
             else:
                 tele.record_step(t, _OK, 0.0, 0.0, self.feedback_age_right, self.feedback_age_left)
         return _OK
+
+    def wait_feedback(self, opens: float, fallback: float) -> float:
+        """The scheduler's wait of ``tick_on = "feedback"`` (D85): from ``opens`` [s, the scheduler's clock] until
+        both wheels have an encoder estimate of the new cycle (received since the last tick's poll), polling what
+        arrives and blocking on the bus in between; at ``fallback`` or on a stop request it gives up. Returns the
+        cycle's completion (the later of the two estimates' receive times; +inf when more estimates than one a wheel
+        came, a drive sending faster than the loop or a backlog: no phase for the scheduler to follow) or NaN.
+        Allocation-free."""
+        drive = self.drive
+        clock = self._clock
+        sleep = self._sleep
+        sched = self._scheduler
+        assert clock is not None and sleep is not None and sched is not None
+        drive.age_tick()
+        self._aged = True
+        right = drive.right
+        left = drive.left
+        count = right.received + left.received
+        now = clock()
+        if now < opens:
+            sleep(opens - now)  # frames that come before the window opens are polled below: new all the same
+        io = self.io
+        on_frame = self._on_frame
+        blocks = io.can_wait
+        while True:
+            self.frames_in += io.poll(on_frame)
+            if right.age == 0.0 and left.age == 0.0:
+                if right.received + left.received - count > 2.0:  # more than one a wheel: no phase to follow
+                    return _INF
+                a = right.rx_time
+                b = left.rx_time
+                return a if a > b else b
+            if sched.stop_requested:
+                return _NAN
+            now = clock()
+            if now >= fallback:
+                return _NAN
+            if blocks:
+                io.wait(fallback)
+            else:  # nothing to block on: the fallback's poll is the last look
+                sleep(fallback - now)
 
     def _record(self, tele: TelemetrySource, t: float, code: int) -> None:
         stats = self.stats
@@ -230,6 +289,12 @@ class ControlLoop:
         """
         self.stats = scheduler.stats
         self._clock = scheduler.clock
+        self._sleep = scheduler.sleep
+        self._scheduler = scheduler
+        self._aged = False
+        feedback = scheduler.tick_on == "feedback"
+        if feedback:
+            scheduler.wake = self.io.wake  # a stop request ends the wait on the bus at once
         self.max_command_gap = 0.0
         # The first tick comes one start delay after this: bring-up's zero torque was the last command until then.
         self._last_command = scheduler.clock()
@@ -246,9 +311,11 @@ class ControlLoop:
                 return st
 
         try:
-            result = scheduler.run(tick, max_ticks, until)
+            result = scheduler.run(tick, max_ticks, until, self.wait_feedback if feedback else None)
         finally:
             self._clock = None
+            self._scheduler = None
+            scheduler.wake = None
             self.drive.zero()
         if result == LoopResult.OVERRUN_LIMIT:
             self._stop(Status.OVERRUN_LIMIT)

@@ -9,7 +9,10 @@ which keeps, over every tick of the run:
   above 1 us (and 64 below it), up to 2^27 us (134 s), so a percentile read from it is within 1/128 (0.8 %) of
   the exact order statistic (within 8 ns below 1 us);
 - the exact counts of the summary's coarse lateness histogram (0, 10, 20, 50 ... 10000 us edges);
-- the last ``min(capacity, RECENT_MAX)`` ticks' raw values in small rings, for :meth:`LoopStats.recorded`.
+- the last ``min(capacity, RECENT_MAX)`` ticks' raw values in small rings, for :meth:`LoopStats.recorded`;
+- the feedback's age per wheel (:meth:`LoopStats.record_age`, from the control loop: the step's start less the receive
+  time of the encoder estimate it used) in two more histograms of the same bins, and the ticks that the scheduler's
+  ``tick_on = "feedback"`` wait started at its fallback instead of on the feedback (``fallbacks``, decision D85).
 
 Memory is fixed whatever the run's length: 0.29 MiB measured with tracemalloc (the histograms 29 KiB: 2 x 29 x 64
 bins of 8 bytes; the recent rings of 4096 ticks 96 KiB and their 4096 index objects the rest), where per-tick
@@ -129,6 +132,10 @@ class LoopStats:
         self._dur_hist = _Histogram()
         self._lat_rows = self._lat_hist.rows
         self._dur_rows = self._dur_hist.rows
+        self._age_right = _Histogram()  # the feedback's age, per wheel (record_age)
+        self._age_left = _Histogram()
+        self._add_age_right = self._age_right.add  # bound once: no method object per tick
+        self._add_age_left = self._age_left.add
         self._coarse = array("d", bytes(8 * len(COARSE_EDGES)))
         self.reset()
 
@@ -137,6 +144,8 @@ class LoopStats:
         self._it.__setstate__(0)
         self._lat_hist.reset()
         self._dur_hist.reset()
+        self._age_right.reset()
+        self._age_left.reset()
         self._coarse[:] = array("d", bytes(8 * len(COARSE_EDGES)))
         self.ticks = 0.0  # float counters: an int above 256 would allocate on every increment
         self.missed_total = 0.0
@@ -154,6 +163,10 @@ class LoopStats:
         self.last_lateness = 0.0
         self.last_duration = 0.0
         self.last_missed = 0.0
+        self.fallbacks = 0.0  # tick_on = "feedback": ticks started at the fallback, the feedback not complete (D85)
+        self.ages = 0.0  # ticks whose feedback age was recorded
+        self.max_age_right = self.max_age_left = 0.0
+        self.min_age_right = self.min_age_left = math.inf
 
     def record(self, lateness: float, duration: float, missed: float, overrun: bool, gap: float = 0.0) -> None:
         """Account one tick (hot path: no allocation); ``gap`` is the time since the previous tick started."""
@@ -251,6 +264,24 @@ class LoopStats:
             b = 10
         self._coarse[b] += 1.0
 
+    def record_age(self, right: float, left: float) -> None:
+        """Account one step's feedback age per wheel [s] (hot path: no allocation; NaN, no estimate yet: not
+        counted). A frame received between the tick's start and its poll has a small negative age (counted as 0 in
+        the histograms; the minimum keeps it)."""
+        if right != right or left != left:  # noqa: PLR0124 - NaN (math.isnan: a call per value)
+            return
+        self.ages += 1.0
+        self._add_age_right(right)
+        self._add_age_left(left)
+        if right > self.max_age_right:  # noqa: PLR1730 - no max(): an argument tuple per call
+            self.max_age_right = right
+        if right < self.min_age_right:  # noqa: PLR1730
+            self.min_age_right = right
+        if left > self.max_age_left:  # noqa: PLR1730
+            self.max_age_left = left
+        if left < self.min_age_left:  # noqa: PLR1730
+            self.min_age_left = left
+
     def recorded(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(lateness, duration, missed) of the last ``capacity`` ticks (at most :data:`RECENT_MAX`), oldest
         first. For every tick's figures use :meth:`summary`, or the flight log's telemetry."""
@@ -277,6 +308,10 @@ class LoopStats:
             lat_max, dur_max = self.max_lateness, self.max_duration
             lat_mean, dur_mean = self.sum_lateness / n, self.sum_duration / n
             hist = tuple((e, int(c)) for e, c in zip(COARSE_EDGES, self._coarse, strict=True))
+        age_r = age_l = [nan, nan]
+        if self.ages > 0.0:
+            age_r = self._age_right.percentiles([50, 99], max(self.min_age_right, 0.0), self.max_age_right)
+            age_l = self._age_left.percentiles([50, 99], max(self.min_age_left, 0.0), self.max_age_left)
         return LoopSummary(
             period=self.period,
             ticks=int(n),
@@ -297,6 +332,13 @@ class LoopStats:
             gap_max=self.max_gap,
             lateness_mean=lat_mean,
             duration_mean=dur_mean,
+            fallbacks=int(self.fallbacks),
+            age_right_median=age_r[0],
+            age_right_p99=age_r[1],
+            age_right_max=self.max_age_right if self.ages > 0.0 else nan,
+            age_left_median=age_l[0],
+            age_left_p99=age_l[1],
+            age_left_max=self.max_age_left if self.ages > 0.0 else nan,
         )
 
 
@@ -325,6 +367,15 @@ class LoopSummary:
     gap_max: float = 0.0  # the longest time between two consecutive ticks' starts: the loop's worst stall + 1 period
     lateness_mean: float = float("nan")
     duration_mean: float = float("nan")
+    fallbacks: int = 0  # tick_on = "feedback": ticks started at the fallback (the feedback incomplete), D85
+    # The feedback's age per wheel [s]: the step's start less the receive time of the estimate it used (negative
+    # ages, a frame received during the tick's poll, count as 0 in the percentiles). NaN: not measured.
+    age_right_median: float = float("nan")
+    age_right_p99: float = float("nan")
+    age_right_max: float = float("nan")
+    age_left_median: float = float("nan")
+    age_left_p99: float = float("nan")
+    age_left_max: float = float("nan")
 
     def format(self) -> str:
         """A few human-readable lines."""
@@ -342,6 +393,13 @@ class LoopSummary:
             f"  late ticks: > 100 us {self.over_100us}, > 500 us {self.over_500us}, > 1 period {self.over_period}"
             f"; longest gap between ticks {self.gap_max * 1e3:.1f} ms",
         ]
+        if self.age_right_median == self.age_right_median:  # measured (not NaN)
+            lines.append(
+                f"  feedback age [us]   right median {us(self.age_right_median)}  p99 {us(self.age_right_p99)}  "
+                f"max {us(self.age_right_max)}; left median {us(self.age_left_median)}  p99 {us(self.age_left_p99)}"
+                f"  max {us(self.age_left_max)}"
+                + (f"; {self.fallbacks} ticks at the feedback wait's fallback" if self.fallbacks else "")
+            )
         if self.histogram:
             cells = [f"{edge * 1e6:g}+: {count}" for edge, count in self.histogram if count]
             lines.append("  lateness histogram [us]: " + ", ".join(cells))
