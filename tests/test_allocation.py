@@ -68,6 +68,17 @@ def test_raw_socket_path_allocates_nothing(probe: dict[str, Any]) -> None:
     assert probe["raw_socket_per_frame"] == 0
 
 
+@pytest.mark.parametrize("models", [1, 10])
+def test_feedback_started_ticks_allocate_nothing(probe: dict[str, Any], models: int) -> None:
+    # [loop] tick_on = "feedback" (D85): the scheduler's wait for both wheels' estimates, its grid following them.
+    assert probe[f"scheduler_feedback_N{models}"] == 0
+
+
+def test_raw_socket_feedback_wait_allocates_nothing(probe: dict[str, Any]) -> None:
+    # RawCanIO.wait: a timed-out acquire of the receiver's lock, and one released by the receiver's publish.
+    assert probe["raw_socket_wait_per_frame"] == 0
+
+
 def test_python_can_virtual_bus_cost_is_reported(probe: dict[str, Any]) -> None:
     # python-can allocates per frame (deep copy on the virtual bus, a new Message per recv): reported, not hidden.
     pc = probe["python_can_virtual_per_frame"]
