@@ -84,16 +84,25 @@ def _slcan() -> Bench:
     pty = SlcanPty()
     pty.sink = lambda can_id, data, remote: None
     stop = threading.Event()
+    opened = threading.Event()
 
     def serve() -> None:  # the adapter answers whatever the robot writes, as it comes (select, no polling)
         while not stop.is_set():
             ready, _, _ = select.select([pty.master], [], [], 0.05)
             if ready:
                 pty.pump()
+                if pty.is_open:
+                    opened.set()
 
     server = threading.Thread(target=serve, daemon=True)
     server.start()
     bus = can.Bus(interface="slcan", channel=pty.path, bitrate=1_000_000)
+    # The adapter drops frames until it has handled python-can's open command ('O'): wait for it.
+    if not opened.wait(GUARD):
+        bus.shutdown()
+        stop.set()
+        pty.close()
+        raise RuntimeError("the slcan adapter on the pty was never opened")
 
     def close() -> None:
         bus.shutdown()
