@@ -151,6 +151,16 @@ class SerialLink:
             tap(TX, bytes(buf))
         return 0
 
+    #: No blocking wait on the port (yet): under ``tick_on = "feedback"`` the loop sleeps to its fallback instant.
+    can_wait = False
+
+    def wait(self, until: float) -> bool:
+        """The feedback wait's block (D85): this link cannot block, so it answers at once."""
+        return False
+
+    def wake(self) -> None:
+        """Nothing waits on this link to be woken."""
+
     def close(self) -> None:
         self._file.close()
         if self.owner is not None:

@@ -51,6 +51,11 @@ class Transport(Protocol):
     send_errors: float
     rx_errors: float
     dropped: float
+    can_wait: bool  # wait() blocks until input arrives (tick_on = "feedback", D85); else the loop sleeps instead
+
+    def wait(self, until: float) -> bool: ...
+
+    def wake(self) -> None: ...
 
     @property
     def last_error(self) -> str: ...
