@@ -50,6 +50,14 @@ def test_scheduler_loop_allocates_nothing(probe: dict[str, Any], models: int) ->
     assert probe[f"scheduler_N{models}"] == 0
 
 
+@pytest.mark.parametrize("models", [1, 10])
+@pytest.mark.parametrize("what", ["step", "tick", "tick_telemetry"])
+def test_friction_law_allocates_nothing(probe: dict[str, Any], what: str, models: int) -> None:
+    # [controller.dynamic] friction = true (D83): theta of 7, the friction basis's tanh at the reference and measured
+    # speeds, its filter, the 7-entry update and (the step, on geared-adaptive / geared-multi) the projection box.
+    assert probe[f"{what}_friction_N{models}"] == 0
+
+
 def test_tick_with_faulty_input_allocates_nothing(probe: dict[str, Any]) -> None:
     # Missed, doubled, NaN, out-of-range and wrong-DLC estimates and a clamping drive's Get_Torques: the fault
     # paths count and ignore without allocating (the probe checks each path's counter moved).

@@ -103,11 +103,24 @@ def _per_window(get: Callable[[], int], window: Callable[[int], None], n: int) -
 
 #: The shipped scenario whose reference is a waypoint file ([trajectory] kind = "file", ten models).
 FILE_SCENARIO = "rounded-rectangle"
+#: A scenario name with this suffix runs with the friction terms in its law (D83).
+FRICTION_SUFFIX = "+friction"
+#: The friction probes' scenarios, N = 1 and N = 10. The step's: the geared robot's (their projection box on, so the
+#: 7-entry clip runs too); the tick's: the paper's (the ideal profile: the geared profile's plant and drive emulation
+#: allocate per tick themselves, without friction in the law as with it).
+FRICTION_STEP_SCENARIOS = {1: "geared-adaptive+friction", 10: "geared-multi+friction"}
+FRICTION_TICK_SCENARIOS = {1: "paper-single+friction", 10: "paper-multi+friction"}
 
 
 def _scenario(models: int, name: str | None = None) -> Any:
+    """The paper's scenario with ``models`` models, or ``name``; ``NAME+friction``: that scenario with the friction
+    terms in its law (:func:`tools.friction_hil.with_friction`: theta of 7, the projection box of 7 if it has one)."""
     from hil.scenario import load_scenario
 
+    if name is not None and name.endswith(FRICTION_SUFFIX):
+        from tools.friction_hil import with_friction
+
+        return with_friction(name.removesuffix(FRICTION_SUFFIX))
     return load_scenario(name or ("paper-single" if models == 1 else "paper-multi"))
 
 
@@ -470,6 +483,11 @@ def child(steps: int) -> dict[str, Any]:
         out[f"tick_N{models}"] = _probe_rig(get, models, steps)
         out[f"tick_telemetry_N{models}"] = _probe_rig(get, models, steps, telemetry=True)
         out[f"scheduler_N{models}"] = _probe_scheduler(get, models, steps)
+    for models in (1, 10):  # the friction terms in the law (D83)
+        out[f"step_friction_N{models}"] = _probe_step(get, models, steps, FRICTION_STEP_SCENARIOS[models])
+        tick = FRICTION_TICK_SCENARIOS[models]
+        out[f"tick_friction_N{models}"] = _probe_rig(get, models, steps, name=tick)
+        out[f"tick_telemetry_friction_N{models}"] = _probe_rig(get, models, steps, telemetry=True, name=tick)
     out["tick_faulty_input_N10"] = _probe_rig_faults(get, steps)
     out["tick_velocity"] = _probe_rig_velocity(get, steps)
     out["tick_velocity_telemetry"] = _probe_rig_velocity(get, steps, telemetry=True)
@@ -513,6 +531,12 @@ def main() -> None:
         "tick_telemetry_N10",
         "scheduler_N1",
         "scheduler_N10",
+        "step_friction_N1",
+        "step_friction_N10",
+        "tick_friction_N1",
+        "tick_friction_N10",
+        "tick_telemetry_friction_N1",
+        "tick_telemetry_friction_N10",
         "tick_faulty_input_N10",
         "tick_velocity",
         "tick_velocity_telemetry",
@@ -520,7 +544,7 @@ def main() -> None:
         "tick_file_trajectory",
         "eval_file_trajectory",
     ):
-        print(f"  {key:<16}{res[key]:>6}")
+        print(f"  {key:<28}{res[key]:>6}")
     print(f"  raw socket send+recv per frame      {res['raw_socket_per_frame']:.2f}")
     pc = res["python_can_virtual_per_frame"]
     print(f"  python-can virtual bus per frame    send {pc['send']:.2f}, recv {pc['recv']:.2f}")

@@ -10,7 +10,9 @@ then replayed into a fresh bank of each code: ``wmr_rt/law/adaptive.py`` of this
 replay once for each code, alternating between them every :data:`CHUNK` steps (so load on the machine falls on both
 alike); the figure is the median of the repeats in microseconds of the thread's CPU time per step
 (``time.thread_time``: the time other processes hold the core is not counted), and the ratio this tree / ``--rev``.
-The replay also checks that both codes give the same torques bit for bit.
+The replay also checks that both codes give the same torques bit for bit. Then this tree's bank with the friction
+terms (``[controller.dynamic] friction = true``, D83) beside the same bank without, at N = 1 (``geared-adaptive``) and
+N = 10 (``geared-multi``), their projection boxes on, on the same recorded inputs.
 
 The step record's stores are timed the same way for N = 10: the flight log's telemetry row (as ``record_step``
 stores it) and the simulator's row (``ControllerFields.write``), each code's ``wmr_rt/flightlog/step_record.py``
@@ -119,6 +121,35 @@ def bench_bank(old_mod: ModuleType, scenario: str, steps: int, repeats: int) -> 
     us_old = statistics.median(t_old) / len(feed) * 1e6
     us_new = statistics.median(t_new) / len(feed) * 1e6
     return {"old": us_old, "new": us_new, "ratio": us_new / us_old, "identical": out_new == out_old}
+
+
+def bench_friction(scenario: str, steps: int, repeats: int) -> dict[str, Any]:
+    """us per step of this tree's bank with the friction terms (D83, theta of 7) beside the same tree's bank without,
+    at the same N, on the same inputs (recorded friction-off), alternating in chunks as :func:`bench_bank` does."""
+    from hil.scenario import load_scenario
+    from tools.friction_hil import with_friction
+    from wmr_rt.law import adaptive
+
+    cfg, feed = record_inputs(scenario, steps + 1000)
+    feed = feed[1000:]
+    robot = load_scenario(scenario).robot
+    off = adaptive.ModelBank(cfg)
+    on = adaptive.make_bank(with_friction(scenario).controller, robot.r, robot.b)
+    assert isinstance(on, adaptive.FrictionModelBank)
+    t_off, t_on = [], []
+    for _ in range(repeats):
+        off.reset()
+        on.reset()
+        s_off = s_on = 0.0
+        for lo in range(0, len(feed), CHUNK):
+            part = feed[lo : lo + CHUNK]
+            s_off += replay(off, part, reset=False)
+            s_on += replay(on, part, reset=False)
+        t_off.append(s_off)
+        t_on.append(s_on)
+    us_off = statistics.median(t_off) / len(feed) * 1e6
+    us_on = statistics.median(t_on) / len(feed) * 1e6
+    return {"off": us_off, "on": us_on, "ratio": us_on / us_off}
 
 
 def bench_record(old_adaptive: ModuleType, old_record: ModuleType, steps: int, repeats: int) -> dict[str, Any]:
@@ -230,6 +261,10 @@ def main(argv: list[str] | None = None) -> None:
             f"  {label:5s} {a.rev}: {r['old']:.3f}  this tree: {r['new']:.3f}  ratio {r['ratio']:.3f}"
             f"  torques bit-identical: {r['identical']}"
         )
+    print("ModelBank.step with the friction terms (D83, theta of 7) / without, this tree, us per step")
+    for label, scenario in (("N=1", "geared-adaptive"), ("N=10", "geared-multi")):
+        r = bench_friction(scenario, a.steps, a.repeats)
+        print(f"  {label:5s} friction off: {r['off']:.3f}  on: {r['on']:.3f}  ratio {r['ratio']:.3f}  ({scenario})")
     old_record = None
     for path in ("wmr_rt/flightlog/step_record.py", "wmr_rt/flightlog/producer/step_record.py"):
         old_record = old_record or load_at(a.rev, path, "_bench_old_step_record")

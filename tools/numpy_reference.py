@@ -13,13 +13,15 @@ from numpy.typing import NDArray
 
 from wmr_rt.config.controller import ControllerConfig, RobotGeometry
 from wmr_rt.law.dynamics import B_bar
+from wmr_rt.law.friction import columns_of_basis, friction_columns, wheel_basis
 from wmr_rt.path.trajectory import Trajectory
 
 F = NDArray[np.float64]
 
 
 class NumpyController:
-    """Eqs. (12)-(43) with 2x2 and 2x3 matrices, one model per row of ``theta_hat``."""
+    """Eqs. (12)-(43) with 2x2 and 2x3 matrices, one model per row of ``theta_hat``; with ``[controller.dynamic]
+    friction`` (D83) Y1 and Y2 are 2x7, the friction columns of :mod:`wmr_rt.law.friction` appended."""
 
     def __init__(self, robot: RobotGeometry, cfg: ControllerConfig, trajectory: Trajectory) -> None:
         self.robot = robot
@@ -36,6 +38,8 @@ class NumpyController:
         self.G2 = np.array(cfg.switching.G2)
         self.forgetting = cfg.switching.forgetting
         self.switch_every = cfg.switch_every
+        self.friction = cfg.dynamic.friction
+        self.width = cfg.dynamic.coulomb_width
         self.ref = [0.0] * 6
 
     def activate(self, x_a: float, y_a: float, phi: float, theta_right: float, theta_left: float) -> None:
@@ -126,6 +130,10 @@ class NumpyController:
         wvf = self._filter("wv", np.array([w * v]), held=False)[0]
         tau_f = self._filter("tau", self.tau_bar_applied, held=True)
         Y1 = np.array([[self.alpha * (v - vf[0]), 0.0, wwf], [0.0, self.alpha * (w - vf[1]), -wvf]])
+        if self.friction:  # D83: Y2's friction columns at the wheel speeds of v_r, Y1's the filtered measured basis
+            Y2 = np.hstack([Y2, friction_columns(float(v_r[0]), float(v_r[1]), r, b, self.width)])
+            xf = self._filter("friction", np.array(wheel_basis(v, w, r, b, self.width)), held=False)
+            Y1 = np.hstack([Y1, columns_of_basis(list(xf), r, b)])
         # (38), (55)
         decay = math.exp(-self.forgetting * h)
         self.theta_now = self.theta_hat.copy()

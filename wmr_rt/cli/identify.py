@@ -10,7 +10,8 @@ import sys
 from typing import Any
 
 from wmr_rt.flightlog.reader.reader import LogError
-from wmr_rt.ident.identify import COULOMB_WIDTH, SCRUB_WIDTH, Identification, identify_log
+from wmr_rt.ident.identify import SCRUB_WIDTH, Identification, identify_log
+from wmr_rt.law.friction import COULOMB_WIDTH
 
 
 def register(subparsers: Any) -> None:

@@ -54,6 +54,20 @@ THETA_RANGES = (
     (("kg m^2", "I"), 0.0, 1e4, True),
     (("kg m", "m_c d"), -1e4, 1e4, False),
 )
+#: With ``[controller.dynamic] friction = true`` (D83) theta goes on with theta_f = [f_v,R, f_v,L, f_c,R, f_c,L]
+#: (wmr_rt.law.friction): per-wheel viscous [N m s/rad] and Coulomb [N m] coefficients, never negative.
+FRICTION_RANGES = (
+    (("N m s/rad", "f_v,R"), 0.0, 1e4, False),
+    (("N m s/rad", "f_v,L"), 0.0, 1e4, False),
+    (("N m", "f_c,R"), 0.0, 1e4, False),
+    (("N m", "f_c,L"), 0.0, 1e4, False),
+)
+#: The entries of theta without and with the friction terms.
+N_THETA = 3
+N_THETA_FRICTION = N_THETA + len(FRICTION_RANGES)
+#: The default tanh width of the Coulomb term [rad/s of the wheel]: wmr_rt.law.friction.COULOMB_WIDTH (the law's,
+#: which the configuration, a layer below the law, cannot import; tests/test_friction.py checks they agree).
+DEFAULT_COULOMB_WIDTH = 0.5
 _POSITION = quantity("m", -1e6, 1e6)
 
 
@@ -94,9 +108,28 @@ class DynamicGains:
 
     K_v: tuple[float, ...] = field(metadata={**quantity("", 0.0, 1e4, lo_open=True), "length": 2})  # (26), diag
     lam: tuple[float, ...] = field(metadata={**quantity("1/s", 0.0, 1e4, lo_open=True), "length": 2})  # (18)
-    # Gamma of (28), diag. Zero is allowed: it freezes the estimate (used to test the non-adaptive law).
-    Gamma: tuple[float, ...] = field(metadata={**quantity("", 0.0, 1e4), "length": 3})
+    # Gamma of (28), diag. Zero is allowed: it freezes the estimate (used to test the non-adaptive law). 3 entries,
+    # 7 with ``friction`` (theta's friction entries, D83).
+    Gamma: tuple[float, ...] = field(metadata={**quantity("", 0.0, 1e4), "length": None})
     alpha: float = field(metadata=quantity("1/s", 0.0, 1e4, lo_open=True))  # identification filter alpha/(s+alpha)
+    # Per-wheel viscous and smoothed Coulomb friction in the law's model (an extension of the paper, opt-in, D83):
+    # theta = [m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L], and Gamma, every bank model and the projection box have 7.
+    friction: bool = False
+    # The Coulomb term's tanh width w: tau_f,i = f_v,i q'_i + f_c,i tanh(q'_i / w) (D80, D83).
+    coulomb_width: float = field(
+        default=DEFAULT_COULOMB_WIDTH, metadata=quantity("rad/s of the wheel", 0.0, 1e3, lo_open=True)
+    )
+
+    @property
+    def n_theta(self) -> int:
+        """The entries of theta: 3, or 7 with the friction terms."""
+        return N_THETA_FRICTION if self.friction else N_THETA
+
+    def validate(self, where: str) -> None:
+        n = self.n_theta
+        if len(self.Gamma) != n:
+            with_ = "friction = true: [m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L]" if self.friction else "[m, I, m_c d]"
+            raise ConfigError(f"{where} Gamma: expected {n} entries ({with_}), got {len(self.Gamma)}")
 
 
 @dataclass(frozen=True)
@@ -125,9 +158,10 @@ class SwitchingParams:
 
 @dataclass(frozen=True)
 class ModelBankConfig:
-    """The N identification models (36): the initial estimate theta_hat_j(0) = [m, I, m_c*d] of each."""
+    """The N identification models (36): the initial estimate theta_hat_j(0) = [m, I, m_c*d] of each (with
+    ``[controller.dynamic] friction``, then [f_v,R, f_v,L, f_c,R, f_c,L]: 7 entries, D83)."""
 
-    models: tuple[tuple[float, ...], ...] = field(metadata={"row": {"length": 3}})
+    models: tuple[tuple[float, ...], ...] = field(metadata={"row": {"length": None}})
     initial_active: int = 1  # the model whose torque is applied at t = 0, numbered from 1
 
     def validate(self, where: str) -> None:
@@ -135,10 +169,17 @@ class ModelBankConfig:
             raise ConfigError(f"{where} models: needs at least one model")
         if len(self.models) > MAX_MODELS:
             raise ConfigError(f"{where} models: at most {MAX_MODELS} models, got {len(self.models)}")
+        n = len(self.models[0])
         for j, th in enumerate(self.models, start=1):
+            if len(th) not in (N_THETA, N_THETA_FRICTION) or len(th) != n:
+                raise ConfigError(
+                    f"{where} models[{j - 1}]: expected {N_THETA} entries [m, I, m_c d], or {N_THETA_FRICTION} with"
+                    f" [controller.dynamic] friction = true (then f_v,R, f_v,L, f_c,R, f_c,L), the same in every model;"
+                    f" got {len(th)} (model 1 has {n})"
+                )
             # A model is a robot: positive mass and inertia whether or not the projection is on (a negative
-            # estimate inverts the torque the law asks for).
-            for i, (what, lo, hi, lo_open) in enumerate(THETA_RANGES):
+            # estimate inverts the torque the law asks for); friction coefficients are never negative.
+            for i, (what, lo, hi, lo_open) in enumerate((THETA_RANGES + FRICTION_RANGES)[: len(th)]):
                 meta = quantity(what[0], lo, hi, lo_open=lo_open)
                 if not in_range(th[i], meta):
                     raise ConfigError(
@@ -162,12 +203,18 @@ class ProjectionConfig:
         if not self.enabled:
             return
         for name in ("theta_min", "theta_max"):
-            if len(getattr(self, name)) != 3:
-                raise ConfigError(f"{where} {name}: projection is enabled, so 3 bounds [m, I, m_c*d] are needed")
+            if len(getattr(self, name)) not in (N_THETA, N_THETA_FRICTION):
+                raise ConfigError(
+                    f"{where} {name}: projection is enabled, so {N_THETA} bounds [m, I, m_c*d] are needed, or"
+                    f" {N_THETA_FRICTION} with [controller.dynamic] friction = true (then f_v,R, f_v,L, f_c,R, f_c,L),"
+                    f" got {len(getattr(self, name))}"
+                )
         lo, hi = self.theta_min, self.theta_max
+        if len(lo) != len(hi):
+            raise ConfigError(f"{where} theta_max: {len(hi)} bounds, but theta_min has {len(lo)}")
         if not (lo[0] > 0.0 and lo[1] > 0.0):
             raise ConfigError(f"{where} theta_min: the mass and inertia bounds must be > 0, got {lo}")
-        for i in range(3):
+        for i in range(len(lo)):
             if not lo[i] < hi[i]:
                 raise ConfigError(f"{where} theta_max: entry {i} must exceed theta_min, got {lo[i]} >= {hi[i]}")
 
@@ -238,10 +285,22 @@ class ControllerConfig:
             raise ConfigError(
                 f"{where} switching.T_min: must be a whole multiple of period={self.period}, got {self.switching.T_min}"
             )
+        n = self.dynamic.n_theta
+        friction = "friction = true: [m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L]" if n > N_THETA else "[m, I, m_c d]"
+        if len(self.bank.models[0]) != n:
+            raise ConfigError(
+                f"{where} bank.models: [controller.dynamic] has {friction}, so every model needs {n} entries, got"
+                f" {len(self.bank.models[0])}"
+            )
         if self.projection.enabled:
             lo, hi = self.projection.theta_min, self.projection.theta_max
+            if len(lo) != n:
+                raise ConfigError(
+                    f"{where} projection.theta_min: [controller.dynamic] has {friction}, so {n} bounds are needed, got"
+                    f" {len(lo)}"
+                )
             for j, th in enumerate(self.bank.models, start=1):
-                if not all(lo[i] <= th[i] <= hi[i] for i in range(3)):
+                if not all(lo[i] <= th[i] <= hi[i] for i in range(n)):
                     raise ConfigError(f"{where} bank.models: model {j} {th} lies outside the projection box")
 
 

@@ -71,21 +71,19 @@ from wmr_rt.config.controller import controller_config_from_table, robot_geometr
 from wmr_rt.flightlog.reader.reader import LogError, LogFile, check_readable
 from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY
 from wmr_rt.law.adaptive import IdentificationFilter
+from wmr_rt.law.friction import COULOMB_WIDTH, FRICTION_PARAMS, FRICTION_UNITS, FrictionBasis
 from wmr_rt.path.trajectory import Trajectory
 from wmr_rt.status import Status
 
 PARAMS = ("m", "I", "m_c d")
 UNITS = ("kg", "kg m^2", "kg m")
-#: With the friction terms (``friction=True``): per-wheel viscous [N m s/rad] and Coulomb [N m] coefficients.
-FRICTION_PARAMS = ("f_v,R", "f_v,L", "f_c,R", "f_c,L")
-FRICTION_UNITS = ("N m s/rad", "N m s/rad", "N m", "N m")
+# With the friction terms (``friction=True``): the law's per-wheel basis, FRICTION_PARAMS, FRICTION_UNITS and the
+# Coulomb term's tanh width COULOMB_WIDTH, from wmr_rt.law.friction (one definition for the law and the fit, D83).
 #: With the scrub term (``scrub=True``): the chassis' scrub torque against turning [N m].
 SCRUB_PARAMS = ("T_s",)
 SCRUB_UNITS = ("N m",)
 #: The scrub term's tanh width w_s [rad/s of the body's turning rate] (a modelling choice, D80).
 SCRUB_WIDTH = 0.05
-#: The Coulomb term's tanh width w [rad/s of the wheel] (a modelling choice, D80): below it the term is linear.
-COULOMB_WIDTH = 0.5
 #: A friction coefficient this close to zero [N m or N m s/rad] is zero, whatever its sign (far below any motor's).
 FRICTION_ZERO = 1e-3
 #: The least RMS of a regressor column for its parameter to count as excited: alpha (v - v_f) [m/s^2],
@@ -255,7 +253,7 @@ class _FrictionFilter:
         self.f = f
         self.r = r
         self.b = b
-        self.inv_w = 1.0 / width
+        self.basis = FrictionBasis(r, b, width)  # the law's basis (wmr_rt.law.friction)
         self.wheels = wheels
         self.scrub = scrub_width is not None
         self.inv_ws = 1.0 / scrub_width if scrub_width is not None else 0.0
@@ -270,12 +268,12 @@ class _FrictionFilter:
         x = self.x
         j = 0
         if self.wheels:
-            qr = (v + self.b * w) / self.r
-            ql = (v - self.b * w) / self.r
-            x[0] = qr
-            x[1] = ql
-            x[2] = math.tanh(qr * self.inv_w)
-            x[3] = math.tanh(ql * self.inv_w)
+            fb = self.basis
+            fb.update(v, w)
+            x[0] = fb.q_R
+            x[1] = fb.q_L
+            x[2] = fb.s_R
+            x[3] = fb.s_L
             j = 4
         if self.scrub:
             x[j] = math.tanh(w * self.inv_ws)

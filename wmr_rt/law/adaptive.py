@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 
 from wmr_rt.config.controller import ControllerConfig
+from wmr_rt.law.friction import FrictionBasis
 
 
 class IdentificationFilter:
@@ -101,7 +102,8 @@ class IdentificationFilter:
 class IdentModel:
     """One identification model j of the bank (Section 3.3): its estimate, prediction error and cost.
 
-    theta_hat = [m, I, m_c d] is the estimate updated by (37); e_I1, e_I2 are the entries of the
+    theta_hat = [m, I, m_c d] is the estimate updated by (37) (with the friction terms, D83, then [f_v,R, f_v,L, f_c,R,
+    f_c,L]); e_I1, e_I2 are the entries of the
     identification error e_Ij (38) [N], [N m]; J is the cost (55) and J_int its forgetting integral.
     """
 
@@ -118,7 +120,9 @@ class IdentModel:
     def reset(self) -> None:
         """The initial estimate, zero error and cost."""
         th = self.theta_hat_0
-        self.theta_hat[0], self.theta_hat[1], self.theta_hat[2] = th
+        theta_hat = self.theta_hat
+        for i in range(len(th)):  # 3 entries, 7 with the friction terms (D83)
+            theta_hat[i] = th[i]
         self.e_I1 = 0.0
         self.e_I2 = 0.0
         self.J = 0.0
@@ -374,3 +378,233 @@ class ModelBank:
         th_3 = th[2]
         self.tau_v = self.a_r1 * th[0] + self.Y2_13 * th_3 + self.Kv_v * self.s_v
         self.tau_w = self.a_r2 * th[1] + self.Y2_23 * th_3 + self.Kv_w * self.s_w
+
+
+# --- friction in the law: an extension of the paper (opt-in, decision D83, docs/law-friction.md) ------------------
+
+
+class FrictionIdentificationFilter(IdentificationFilter):
+    """:class:`IdentificationFilter` plus the friction columns of Y1 (36), extended (D83): the basis [q'_R, q'_L,
+    s_R, s_L] of :mod:`wmr_rt.law.friction` at the measured speeds, through alpha/(s + alpha) with the same
+    first-order-hold weights (friction has no derivative: filtering (10) leaves it filtered, not differentiated).
+
+        Y1_f = (1/r) [[x_qR, x_qL, x_sR, x_sL], [b x_qR, -b x_qL, b x_sR, -b x_sL]],   x = the filtered basis
+
+    Like (omega^2)_f and (omega v)_f, the filtered basis starts at zero on the first sample.
+    """
+
+    def __init__(self, alpha: float, h: float, r: float, b: float, width: float) -> None:
+        self.basis = FrictionBasis(r, b, width)
+        super().__init__(alpha, h)
+
+    def reset(self) -> None:
+        """Zero the filter states, the friction columns' too."""
+        IdentificationFilter.reset(self)
+        self.x_qR = 0.0  # filtered q'_R, q'_L [rad/s]
+        self.x_qL = 0.0
+        self.x_sR = 0.0  # filtered tanh(q'_i / w)
+        self.x_sL = 0.0
+        self.qR_prev = 0.0
+        self.qL_prev = 0.0
+        self.sR_prev = 0.0
+        self.sL_prev = 0.0
+
+    def update(self, v: float, w: float, tau_v_applied: float, tau_w_applied: float) -> None:
+        """:meth:`IdentificationFilter.update`, then the filtered friction basis at the measured v, omega."""
+        started = self.started
+        IdentificationFilter.update(self, v, w, tau_v_applied, tau_w_applied)
+        fb = self.basis
+        fb.update(v, w)
+        q_R = fb.q_R
+        q_L = fb.q_L
+        s_R = fb.s_R
+        s_L = fb.s_L
+        if started:
+            beta = self.beta
+            cp = self.c_prev
+            cn = self.c_now
+            self.x_qR = beta * self.x_qR + cp * self.qR_prev + cn * q_R
+            self.x_qL = beta * self.x_qL + cp * self.qL_prev + cn * q_L
+            self.x_sR = beta * self.x_sR + cp * self.sR_prev + cn * s_R
+            self.x_sL = beta * self.x_sL + cp * self.sL_prev + cn * s_L
+        self.qR_prev = q_R
+        self.qL_prev = q_L
+        self.sR_prev = s_R
+        self.sL_prev = s_L
+
+
+class FrictionModelBank(ModelBank):
+    """:class:`ModelBank` with per-wheel viscous and smoothed Coulomb friction in the model (an extension of the
+    paper, opt-in with ``[controller.dynamic] friction = true``; decision D83, derivation in docs/law-friction.md).
+
+    theta = [m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L]; every equation covers the four friction entries:
+
+    - Y2 (22) gains Y_f at the wheel speeds of the reference velocity v_r = v_d + lambda int e_v (D83):
+      q_r,R = (v_r1 + b v_r2) / r, q_r,L = (v_r1 - b v_r2) / r, columns (1/r) [q_r,i, tanh(q_r,i / w)] and
+      +-b times them in the tau_omega row;
+    - Y1 (36) gains the filtered basis at the measured speeds (:class:`FrictionIdentificationFilter`);
+    - the identification error (38), the cost (55) and the switching (42)-(43) through e_Ij;
+    - the torque (39) Y2 theta_hat_a + K_v s, the update law (37) and the box projection over all 7 entries.
+
+    With s_R = (s_v + b s_omega) / r and e_R = (e_I1 + b e_I2) / r (the wheel maps B_bar^T of s and e_Ij), and L
+    with -b, the friction rows of (37) are h Gamma_k (x_k e_i + q_k s_i): x the filtered measured basis, q the
+    reference one, i the column's wheel.
+    """
+
+    def __init__(self, cfg: ControllerConfig, r: float, b: float) -> None:
+        dyn = cfg.dynamic
+        if not dyn.friction:
+            raise ValueError("FrictionModelBank: the configuration's [controller.dynamic] friction is off")
+        self.r = r
+        self.b = b
+        self.inv_r = 1.0 / r
+        self.b_over_r = b / r
+        self.basis_r = FrictionBasis(r, b, dyn.coulomb_width)  # at the reference v_r: Y2's friction columns
+        super().__init__(cfg)
+        self.ffilter = FrictionIdentificationFilter(dyn.alpha, cfg.period, r, b, dyn.coulomb_width)
+        self.filter = self.ffilter
+        if not self.project:
+            self.theta_min = (-math.inf,) * 7
+            self.theta_max = (math.inf,) * 7
+        self.reset()
+
+    def regressor(self, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float, w: float) -> None:
+        r"""(22), extended (D83): :meth:`ModelBank.regressor`'s entries, and the friction basis at the wheel speeds
+        of v_r = v_d + lambda int e_v.
+
+        .. math:: Y_2 = \begin{bmatrix} a_{r1} & 0 & \omega v_{r2} & q_{rR}/r & q_{rL}/r & s_{rR}/r & s_{rL}/r \\
+            0 & a_{r2} & -\omega v_{r1} & b q_{rR}/r & -b q_{rL}/r & b s_{rR}/r & -b s_{rL}/r \end{bmatrix}
+        """
+        lam_v = self.lam_v
+        lam_w = self.lam_w
+        self.a_r1 = v_d_dot + lam_v * self.e_v
+        self.a_r2 = w_d_dot + lam_w * self.e_w
+        v_r1 = v_d + lam_v * self.int_e_v
+        v_r2 = w_d + lam_w * self.int_e_w
+        self.Y2_13 = w * v_r2
+        self.Y2_23 = -w * v_r1
+        self.basis_r.update(v_r1, v_r2)
+
+    def identification_error(self) -> None:
+        r"""(38), extended: e_Ij = tau_bar_f - Y1 theta_hat_j with Y1's friction columns (the filtered basis).
+
+        .. math:: e_{Ij} = \bar\tau_f - Y_1 \hat\theta_j - Y_{1f} \hat\theta_{fj}
+        """
+        f = self.ffilter
+        Y1_11 = f.y11
+        Y1_13 = f.y13
+        Y1_22 = f.y22
+        Y1_23 = f.y23
+        x_qR = f.x_qR
+        x_qL = f.x_qL
+        x_sR = f.x_sR
+        x_sL = f.x_sL
+        inv_r = self.inv_r
+        b_r = self.b_over_r
+        tau_v_f = f.tau_v_f
+        tau_w_f = f.tau_w_f
+        models = self.models
+        n = self.n
+        j = 0
+        while j < n:
+            model = models[j]
+            th = model.theta_hat
+            th_3 = th[2]
+            f_R = x_qR * th[3] + x_sR * th[5]  # the filtered friction torque of each wheel [N m]
+            f_L = x_qL * th[4] + x_sL * th[6]
+            model.e_I1 = tau_v_f - (Y1_11 * th[0] + Y1_13 * th_3 + inv_r * (f_R + f_L))
+            model.e_I2 = tau_w_f - (Y1_22 * th[1] + Y1_23 * th_3 + b_r * (f_R - f_L))
+            j += 1
+
+    def update_law(self) -> None:
+        r"""(37), extended: all 7 entries of each estimate, forward Euler (D12), then the box projection.
+
+        .. math:: \hat\theta_j \leftarrow \hat\theta_j + h \Gamma (Y_1^T e_{Ij} + Y_2^T s)
+        """
+        f = self.ffilter
+        hG_1, hG_2, hG_3, hG_4, hG_5, hG_6, hG_7 = self.hGamma
+        s_v = self.s_v
+        s_w = self.s_w
+        inv_r = self.inv_r
+        b_r = self.b_over_r
+        hGY1_11 = hG_1 * f.y11
+        hGY1_22 = hG_2 * f.y22
+        hGY1_31 = hG_3 * f.y13
+        hGY1_32 = hG_3 * f.y23
+        hGY2s_1 = hG_1 * (self.a_r1 * s_v)
+        hGY2s_2 = hG_2 * (self.a_r2 * s_w)
+        hGY2s_3 = hG_3 * (self.Y2_13 * s_v + self.Y2_23 * s_w)
+        # The friction rows: h Gamma_k x_k times the wheel's identification error (per model), and the direct term
+        # h Gamma_k q_k s_i (common to all models) with s_R, s_L = B_bar^T s.
+        br = self.basis_r
+        sv_r = inv_r * s_v
+        sw_r = b_r * s_w
+        s_R = sv_r + sw_r
+        s_L = sv_r - sw_r
+        hGY2s_4 = hG_4 * (br.q_R * s_R)
+        hGY2s_5 = hG_5 * (br.q_L * s_L)
+        hGY2s_6 = hG_6 * (br.s_R * s_R)
+        hGY2s_7 = hG_7 * (br.s_L * s_L)
+        hGx_4 = hG_4 * f.x_qR
+        hGx_5 = hG_5 * f.x_qL
+        hGx_6 = hG_6 * f.x_sR
+        hGx_7 = hG_7 * f.x_sL
+        project = self.project
+        lo_1, lo_2, lo_3, lo_4, lo_5, lo_6, lo_7 = self.theta_min
+        hi_1, hi_2, hi_3, hi_4, hi_5, hi_6, hi_7 = self.theta_max
+        models = self.models
+        n = self.n
+        j = 0
+        while j < n:
+            model = models[j]
+            th = model.theta_hat
+            e1 = model.e_I1
+            e2 = model.e_I2
+            e1_r = inv_r * e1
+            e2_r = b_r * e2
+            e_R = e1_r + e2_r
+            e_L = e1_r - e2_r
+            th_1 = th[0] + (hGY1_11 * e1 + hGY2s_1)
+            th_2 = th[1] + (hGY1_22 * e2 + hGY2s_2)
+            th_3 = th[2] + (hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3)
+            th_4 = th[3] + (hGx_4 * e_R + hGY2s_4)
+            th_5 = th[4] + (hGx_5 * e_L + hGY2s_5)
+            th_6 = th[5] + (hGx_6 * e_R + hGY2s_6)
+            th_7 = th[6] + (hGx_7 * e_L + hGY2s_7)
+            if project:
+                th_1 = min(max(th_1, lo_1), hi_1)
+                th_2 = min(max(th_2, lo_2), hi_2)
+                th_3 = min(max(th_3, lo_3), hi_3)
+                th_4 = min(max(th_4, lo_4), hi_4)
+                th_5 = min(max(th_5, lo_5), hi_5)
+                th_6 = min(max(th_6, lo_6), hi_6)
+                th_7 = min(max(th_7, lo_7), hi_7)
+            th[0] = th_1
+            th[1] = th_2
+            th[2] = th_3
+            th[3] = th_4
+            th[4] = th_5
+            th[5] = th_6
+            th[6] = th_7
+            j += 1
+
+    def torque(self) -> None:
+        r"""(39), extended: the active model's torque with its friction estimate at the reference wheel speeds.
+
+        .. math:: \bar\tau = Y_2 \hat\theta_a + K_v s
+        """
+        th = self.models[self.active].theta_hat
+        th_3 = th[2]
+        br = self.basis_r
+        t_R = br.q_R * th[3] + br.s_R * th[5]  # each wheel's friction torque the model expects [N m]
+        t_L = br.q_L * th[4] + br.s_L * th[6]
+        self.tau_v = self.a_r1 * th[0] + self.Y2_13 * th_3 + self.inv_r * (t_R + t_L) + self.Kv_v * self.s_v
+        self.tau_w = self.a_r2 * th[1] + self.Y2_23 * th_3 + self.b_over_r * (t_R - t_L) + self.Kv_w * self.s_w
+
+
+def make_bank(cfg: ControllerConfig, r: float, b: float) -> ModelBank:
+    """The bank the configuration asks for: the paper's :class:`ModelBank`, or with ``[controller.dynamic]
+    friction`` the :class:`FrictionModelBank` of the wheel radius ``r`` and half-track ``b`` [m]."""
+    if cfg.dynamic.friction:
+        return FrictionModelBank(cfg, r, b)
+    return ModelBank(cfg)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 
 from wmr_rt.config.controller import ControllerConfig, RobotGeometry
-from wmr_rt.law.adaptive import ModelBank
+from wmr_rt.law.adaptive import make_bank
 from wmr_rt.law.kinematic import KinematicController
 from wmr_rt.law.odometry import Odometry
 from wmr_rt.path.trajectory import Trajectory
@@ -48,7 +48,7 @@ class Controller:
         self.inv_b = 1.0 / robot.b
         self.odometry = Odometry(robot)
         self.kinematic = KinematicController(cfg.kinematic, robot.a)
-        self.bank = ModelBank(cfg)
+        self.bank = make_bank(cfg, robot.r, robot.b)  # with [controller.dynamic] friction: D83
         self.velocity_kind = cfg.kind == "velocity"  # wheel speed setpoints for the drives, no dynamic law
         self.ref = [0.0] * 6  # h_d, h_d_dot, h_d_ddot at the current step
         self.status: int = Status.NOT_ACTIVE

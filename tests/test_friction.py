@@ -1,0 +1,271 @@
+"""Friction in the law (issue 27 item 1, decision D83): the basis, Y2's and Y1's friction columns against literal
+values, the 7-entry law against its matrix form, the configuration's errors, and a closed-loop HIL run on the
+``geared`` profile (friction in its plant) where the friction terms track better and move toward the truth."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.conftest import variant
+from wmr_rt.config.controller import DEFAULT_COULOMB_WIDTH, ConfigError, controller_config_from_table
+from wmr_rt.config.trajectory import make_trajectory
+from wmr_rt.law.adaptive import FrictionIdentificationFilter, FrictionModelBank, ModelBank, make_bank
+from wmr_rt.law.controller import Controller
+from wmr_rt.law.friction import COULOMB_WIDTH, FRICTION_PARAMS, FrictionBasis, friction_columns
+
+
+def _table(friction: bool = True, **dyn: Any) -> dict[str, Any]:
+    n = 7 if friction else 3
+    return {
+        "period": 0.01,
+        "kinematic": {"k_x": 1.0, "k_y": 1.0, "l_x": 1.0, "l_y": 1.0},
+        "dynamic": {
+            "K_v": [3.0, 4.0],
+            "lam": [2.0, 5.0],
+            "Gamma": [1.0, 2.0, 3.0, 0.4, 0.5, 0.6, 0.7][:n],
+            "alpha": 2.0,
+            **({"friction": True, "coulomb_width": 10.0} if friction else {}),  # off: the defaults
+            **dyn,
+        },
+        "switching": {"T_min": 0.01},
+        "bank": {"models": [[30.0, 5.0, 1.0, 0.1, 0.2, 0.3, 0.4][:n]]},
+    }
+
+
+def test_the_law_holds_the_one_width_and_identify_uses_it() -> None:
+    import inspect
+
+    from wmr_rt.ident import identify
+    from wmr_rt.ident.identify import identify_log
+
+    assert COULOMB_WIDTH == DEFAULT_COULOMB_WIDTH == 0.5  # the configuration's default is the law's
+    # identify's default width is the law's object, and its filter evaluates the law's basis
+    assert inspect.signature(identify_log).parameters["coulomb_width"].default is COULOMB_WIDTH
+    assert vars(identify)["FRICTION_PARAMS"] is FRICTION_PARAMS
+    assert vars(identify)["FrictionBasis"] is FrictionBasis
+
+
+def test_friction_basis_and_columns_by_hand() -> None:
+    # r = 0.1, b = 0.2, w = 10 rad/s at v = 0.5 m/s, omega = 1 rad/s: q'_R = (0.5 + 0.2) / 0.1 = 7,
+    # q'_L = (0.5 - 0.2) / 0.1 = 3; s_R = tanh(0.7) = 0.6043677771171636, s_L = tanh(0.3) = 0.2913126124515909.
+    fb = FrictionBasis(0.1, 0.2, 10.0)
+    fb.update(0.5, 1.0)
+    assert fb.q_R == pytest.approx(7.0, rel=1e-15)
+    assert fb.q_L == pytest.approx(3.0, rel=1e-15)
+    assert fb.s_R == pytest.approx(0.6043677771171636, rel=1e-15)
+    assert fb.s_L == pytest.approx(0.2913126124515909, rel=1e-15)
+    # Y_f = (1/r) [[q_R, q_L, s_R, s_L], [b q_R, -b q_L, b s_R, -b s_L]]
+    Yf = friction_columns(0.5, 1.0, 0.1, 0.2, 10.0)
+    expected = [
+        [70.0, 30.0, 6.043677771171636, 2.913126124515909],
+        [14.0, -6.0, 1.2087355542343272, -0.5826252249031818],
+    ]
+    np.testing.assert_allclose(Yf, expected, rtol=1e-14)
+    # Y_f theta_f is B_bar of the wheels' friction torques: f = [0.1, 0.2, 0.3, 0.4] gives tau_f,R = 0.1 * 7 +
+    # 0.3 * 0.6043677771171636 = 0.8813103331351491, tau_f,L = 0.2 * 3 + 0.4 * 0.2913126124515909 = 0.7165250449806364
+    tau_v, tau_w = Yf @ [0.1, 0.2, 0.3, 0.4]
+    assert tau_v == pytest.approx((0.8813103331351491 + 0.7165250449806364) / 0.1, rel=1e-14)
+    assert tau_w == pytest.approx(0.2 * (0.8813103331351491 - 0.7165250449806364) / 0.1, rel=1e-14)
+    with pytest.raises(ValueError, match="coulomb_width: must be finite and > 0"):
+        FrictionBasis(0.1, 0.2, 0.0)
+
+
+def test_y1_friction_columns_by_hand() -> None:
+    # alpha = 2, h = 0.01: beta = exp(-0.02) = 0.9801986733067553, first-order-hold weights c_prev =
+    # (1 - beta - 0.02 beta) / 0.02 = 0.009867661355482046, c_now = 1 - beta - c_prev = 0.009933665337762701.
+    f = FrictionIdentificationFilter(2.0, 0.01, 0.1, 0.2, 10.0)
+    f.update(0.5, 1.0, 0.0, 0.0)  # q = (7, 3): the filtered basis starts at 0, as (omega^2)_f does
+    assert (f.x_qR, f.x_qL, f.x_sR, f.x_sL) == (0.0, 0.0, 0.0, 0.0)
+    f.update(0.2, -1.0, 0.0, 0.0)  # q_R = (0.2 - 0.2) / 0.1 = 0, q_L = (0.2 + 0.2) / 0.1 = 4; s_L = tanh(0.4)
+    # x_qR = c_prev * 7 + c_now * 0 = 0.06907362948837432; x_qL = c_prev * 3 + c_now * 4 = 0.06933764541749694
+    assert f.x_qR == pytest.approx(0.06907362948837432, rel=1e-13)
+    assert f.x_qL == pytest.approx(0.06933764541749694, rel=1e-13)
+    # x_sR = c_prev tanh(0.7) = 0.005963696558757622; x_sL = c_prev tanh(0.3) + c_now tanh(0.4) (= 0.3799489622552249)
+    #      = 0.0028745742082530814 + 0.0037742858364736365 = 0.006648860044726718
+    assert f.x_sR == pytest.approx(0.005963696558757622, rel=1e-13)
+    assert f.x_sL == pytest.approx(0.006648860044726718, rel=1e-13)
+    # the paper's entries are the base filter's, unchanged: y11 = alpha (v - v_f), v_f = beta 0.5 + c_prev 0.5 +
+    # c_now 0.2 = 0.49701990039867117
+    assert f.y11 == pytest.approx(2.0 * (0.2 - 0.49701990039867117), rel=1e-13)
+
+
+def test_y2_friction_columns_and_torque_at_the_reference_by_hand() -> None:
+    cfg = controller_config_from_table(_table(), "t.toml")
+    bank = FrictionModelBank(cfg, 0.1, 0.2)
+    # The first step: int e_v = 0, so v_r = v_d = (0.5, 1.0): the reference wheel speeds 7 and 3 (D83), whatever the
+    # measured v, omega = (0.4, 0.5) are.
+    bank.step(0.5, 1.0, 0.1, 0.2, 0.4, 0.5)
+    br = bank.basis_r
+    assert br.q_R == pytest.approx(7.0, rel=1e-14)
+    assert br.q_L == pytest.approx(3.0, rel=1e-14)
+    # tau_bar (39): e_v = (0.1, 0.5), s = e_v, a_r = (0.1 + 2 * 0.1, 0.2 + 5 * 0.5) = (0.3, 2.7),
+    # Y2_13 = omega v_r2 = 0.5, Y2_23 = -omega v_r1 = -0.25; friction torques of the model [0.1, 0.2, 0.3, 0.4]:
+    # tau_f,R = 0.8813103331351491, tau_f,L = 0.7165250449806364 (as in the basis test).
+    tau_v = 0.3 * 30.0 + 0.5 * 1.0 + (0.8813103331351491 + 0.7165250449806364) / 0.1 + 3.0 * 0.1
+    tau_w = 2.7 * 5.0 - 0.25 * 1.0 + 0.2 * (0.8813103331351491 - 0.7165250449806364) / 0.1 + 4.0 * 0.5
+    assert bank.tau_v == pytest.approx(tau_v, rel=1e-13)  # 25.778353781157854
+    assert bank.tau_w == pytest.approx(tau_w, rel=1e-13)  # 15.579570576309026
+    # (37) on the first step (Y1 = 0): theta_f += h Gamma_f Y_f^T s; s_R = (0.1 + 0.2 * 0.5) / 0.1 = 2,
+    # s_L = (0.1 - 0.2 * 0.5) / 0.1 = 0: f_v,R += 0.01 * 0.4 * 7 * 2, f_c,R += 0.01 * 0.6 * tanh(0.7) * 2, L unchanged
+    th = bank.models[0].theta_hat
+    assert th[3] == pytest.approx(0.1 + 0.056, rel=1e-13)
+    assert th[4] == pytest.approx(0.2, abs=1e-16)
+    assert th[5] == pytest.approx(0.3 + 0.012 * 0.6043677771171636, rel=1e-13)
+    assert th[6] == pytest.approx(0.4, abs=1e-16)
+
+
+def test_friction_bank_with_zero_friction_is_the_paper_bank() -> None:
+    # Friction estimates 0 and Gamma_f = 0: the extended law computes the paper's torques and estimates.
+    cfg7 = controller_config_from_table(
+        {**_table(), "bank": {"models": [[30.0, 5.0, 1.0, 0, 0, 0, 0], [20.0, 3.0, 0.5, 0, 0, 0, 0]]}}, "t.toml"
+    )
+    cfg7 = dataclasses.replace(cfg7, dynamic=dataclasses.replace(cfg7.dynamic, Gamma=(1.0, 2.0, 3.0, 0, 0, 0, 0)))
+    cfg3 = controller_config_from_table(
+        {**_table(False), "bank": {"models": [[30.0, 5.0, 1.0], [20.0, 3.0, 0.5]]}}, "t.toml"
+    )
+    a, b = make_bank(cfg7, 0.1, 0.2), make_bank(cfg3, 0.1, 0.2)
+    assert type(a) is FrictionModelBank and type(b) is ModelBank
+    for k in range(200):
+        t = 0.01 * k
+        args = (0.5 + 0.1 * math.sin(t), math.cos(t), 0.1 * math.cos(t), -math.sin(t), 0.4, 0.3 * math.sin(2 * t))
+        for bank in (a, b):
+            bank.step(*args)
+            bank.tau_v_applied, bank.tau_w_applied = bank.tau_v, bank.tau_w
+        assert a.tau_v == pytest.approx(b.tau_v, rel=1e-12)
+        assert a.tau_w == pytest.approx(b.tau_w, rel=1e-12)
+        assert a.active == b.active
+    for ma, mb in zip(a.models, b.models, strict=True):
+        np.testing.assert_allclose(ma.theta_hat[:3], mb.theta_hat, rtol=1e-12)
+        assert ma.theta_hat[3:] == [0.0, 0.0, 0.0, 0.0]
+        assert pytest.approx(mb.J, rel=1e-10) == ma.J
+
+
+def _paper_with_friction(data: dict[str, Any]) -> None:
+    ctl = data["controller"]
+    ctl["dynamic"]["friction"] = True
+    ctl["dynamic"]["Gamma"] = [*ctl["dynamic"]["Gamma"], 0.5, 0.6, 3.0, 4.0]
+    ctl["bank"]["models"] = [[*m, 0.2, 0.1, 1.0, 2.0] for m in ctl["bank"]["models"]]
+    proj = ctl.setdefault("projection", {})
+    proj.update(
+        enabled=True,
+        theta_min=[1.0, 1.0, -100.0, 0.0, 0.0, 0.0, 0.0],
+        theta_max=[1e3, 1e3, 100.0, 0.3, 0.3, 3.0, 2.5],
+    )
+
+
+@pytest.mark.parametrize("name", ["paper-single", "paper-multi"])
+def test_friction_step_equals_matrix_form(name: str) -> None:
+    # The scalar 7-entry step against the 2x7 matrix equations of tools.numpy_reference: Y2 (22), Y1 (36), e_I
+    # (38), J (55), switching (42)-(43), tau_bar (39), the update (37) and the box projection, over 3000 steps.
+    from tests.test_control_law import _lockstep
+    from tools.numpy_reference import NumpyController
+
+    sc = variant(name, _paper_with_friction)
+    fast = Controller(sc.robot, sc.controller, make_trajectory(sc.trajectory))
+    ref = NumpyController(sc.robot, sc.controller, make_trajectory(sc.trajectory))
+    assert isinstance(fast.bank, FrictionModelBank)
+    rows = np.array(_lockstep(sc, [fast, ref], 3000))
+    scale = np.abs(rows[:, 2:]).max()
+    np.testing.assert_allclose(rows[:, :2], rows[:, 2:], rtol=0, atol=1e-9 * scale)
+    assert fast.bank.active == ref.active and fast.bank.switches == ref.switches
+    theta = np.array([m.theta_hat for m in fast.bank.models])
+    np.testing.assert_allclose(theta, ref.theta_hat, rtol=1e-9, atol=1e-12)
+    assert theta.shape[1] == 7
+    # The friction entries moved, and the box held them (the upper Coulomb bound 2.5 is below model 1's start 2.0 +
+    # what the run adds): the run exercised them.
+    assert np.any(np.abs(theta[:, 3:] - [0.2, 0.1, 1.0, 2.0]) > 1e-3)
+    assert np.all(theta[:, 3:] >= 0.0) and np.all(theta[:, 3:] <= [0.3, 0.3, 3.0, 2.5])
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (
+            {"dynamic": {"Gamma": [1.0, 1.0, 1.0]}},
+            "t.toml: [controller.dynamic] Gamma: expected 7 entries (friction = true: [m, I, m_c d, f_v,R, f_v,L,"
+            " f_c,R, f_c,L]), got 3",
+        ),
+        (
+            {"dynamic": {"friction": False}},
+            "t.toml: [controller.dynamic] Gamma: expected 3 entries ([m, I, m_c d]), got 7",
+        ),
+        (
+            {"bank": {"models": [[30.0, 5.0, 1.0]]}},
+            "t.toml: [controller] bank.models: [controller.dynamic] has friction = true: [m, I, m_c d, f_v,R, f_v,L,"
+            " f_c,R, f_c,L], so every model needs 7 entries, got 3",
+        ),
+        (
+            {"bank": {"models": [[30.0, 5.0, 1.0, 0, 0, 0, 0], [30.0, 5.0, 1.0]]}},
+            "t.toml: [controller.bank] models[1]: expected 3 entries [m, I, m_c d], or 7 with [controller.dynamic]"
+            " friction = true",
+        ),
+        (
+            {"bank": {"models": [[30.0, 5.0, 1.0, 0, -0.1, 0, 0]]}},
+            "t.toml: [controller.bank] models: model 1 entry 4 (f_v,L): must be in [0, 10000] N m s/rad, got -0.1",
+        ),
+        (
+            {"projection": {"enabled": True, "theta_min": [1.0, 1.0, 0.0], "theta_max": [99.0, 99.0, 9.0]}},
+            "t.toml: [controller] projection.theta_min: [controller.dynamic] has friction = true",
+        ),
+        (
+            {"projection": {"enabled": True, "theta_min": [1.0, 1.0, 0.0, 0, 0, 0, 0], "theta_max": [99.0, 99.0]}},
+            "t.toml: [controller.projection] theta_max: projection is enabled, so 3 bounds [m, I, m_c*d] are needed,"
+            " or 7 with [controller.dynamic] friction = true (then f_v,R, f_v,L, f_c,R, f_c,L), got 2",
+        ),
+        (
+            {
+                "projection": {
+                    "enabled": True,
+                    "theta_min": [1.0, 1.0, 0.0, 0, 0, 0, 0],
+                    "theta_max": [99.0, 99.0, 9.0, 1, 1, 1, 0.2],
+                }
+            },
+            "t.toml: [controller] bank.models: model 1 (30.0, 5.0, 1.0, 0.1, 0.2, 0.3, 0.4) lies outside the",
+        ),
+        ({"dynamic": {"coulomb_width": 0.0}}, "t.toml: [controller.dynamic] coulomb_width: must be in (0, 1000]"),
+    ],
+)
+def test_friction_config_errors_name_the_key(edit: dict[str, Any], message: str) -> None:
+    table = _table()
+    for sub, keys in edit.items():
+        table[sub] = {**table.get(sub, {}), **keys}
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        controller_config_from_table(table, "t.toml")
+
+
+def test_friction_config_defaults_off_and_loads_on() -> None:
+    off = controller_config_from_table(_table(False), "t.toml")
+    assert off.dynamic.friction is False and off.dynamic.n_theta == 3 and off.dynamic.coulomb_width == 0.5
+    on = controller_config_from_table(_table(), "t.toml")
+    assert on.dynamic.n_theta == 7 and on.dynamic.coulomb_width == 10.0
+    with pytest.raises(ValueError, match="friction is off"):
+        FrictionModelBank(off, 0.1, 0.2)
+
+
+def test_geared_friction_on_tracks_better_and_estimates_move_toward_the_truth() -> None:
+    # The geared profile's plant has axle Coulomb and viscous friction, rolling and caster drag: the paper's law
+    # can only chase them (its theta_hat runs to the projection's bounds), the friction terms model them.
+    from tools.friction_hil import compare
+
+    r = compare("geared", duration=30.0, settle=10.0)
+    off, on, truth = r["off"], r["on"], r["truth"]
+    print(
+        f"geared 30 s: RMS ||h~|| after 10 s friction off {off['rms_h_late']:.4e} m, on {on['rms_h_late']:.4e} m;"
+        f" f_hat {on['theta_hat'][3:]}, friction torque error {r['friction_torque_error']:.3f}"
+    )
+    assert off["final_status"] == 0 and on["final_status"] == 0
+    # Measured (python -m tools.friction_hil --profile geared --duration 30): off 1.41e-1 m, on 8.9e-3 m after 10 s.
+    # Asserted: at least 3x better, and better over the whole run too.
+    assert on["rms_h_late"] < off["rms_h_late"] / 3.0
+    assert on["rms_h"] < off["rms_h"]
+    # The friction estimates start at 0 (relative error 1 in the friction torque they predict at the wheel speeds
+    # driven after 10 s); measured 0.30 at the end. Asserted: below 0.6, every entry physical (>= 0).
+    assert r["friction_torque_error"] < 0.6
+    assert all(x >= 0.0 for x in on["theta_hat"][3:])
+    assert sum(on["theta_hat"][5:]) > 0.2 * truth["f_c"]  # the Coulomb terms carry a real part of it
