@@ -26,6 +26,12 @@ norm of the normalised difference); the covering radius of a bank (:func:`covera
 from a robot of the set (a dense grid of the box) to its nearest model. Model 1, the one active at t = 0, is the
 all-low corner in every spread (the paper's bank starts at its model 1, its lightest).
 
+With a ``[friction]`` table (or ``wmr-rt bank --viscous LO HI --coulomb LO HI``) the law carries the friction terms
+(``[controller.dynamic] friction = true``, decision D83): theta = [m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L], and the
+per-wheel viscous and Coulomb coefficients are two more uncertain quantities (``friction.viscous`` [N m s/rad],
+``friction.coulomb`` [N m] at the wheel, the same for both wheels): every spread, the covering radius and the checks
+then work in the 7 entries of theta.
+
 Pure: no simulation here (``wmr-rt bank --check`` in hil/cli/bank.py runs the closed loop). A design-time tool: its
 users are the harness's ``wmr-rt bank`` and ``wmr-rt bank check`` (hil/cli/bank.py, hil/cli/bank_check.py), so it
 lives in the harness, not in the robot's control law; its output, ``[controller.bank]``, is what the robot reads.
@@ -44,7 +50,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from wmr_rt.config.controller import MAX_MODELS, THETA_RANGES, RobotGeometry, robot_geometry_from_table
+from wmr_rt.config.controller import (
+    FRICTION_RANGES,
+    MAX_MODELS,
+    N_THETA,
+    N_THETA_FRICTION,
+    THETA_RANGES,
+    RobotGeometry,
+    robot_geometry_from_table,
+)
 from wmr_rt.config.loader import ConfigError, build, in_range, quantity, range_text, read_toml
 from wmr_rt.law.dynamics import PhysicalParams, theta_from_physical
 
@@ -54,6 +68,7 @@ __all__ = [
     "SPREADS",
     "Axis",
     "BankSpec",
+    "FrictionRanges",
     "PayloadRanges",
     "PlatformRanges",
     "RobotSpec",
@@ -74,7 +89,7 @@ __all__ = [
     "uncertain_axes",
 ]
 
-Theta = tuple[float, float, float]
+Theta = tuple[float, ...]  # [m, I, m_c d], with [friction] then [f_v,R, f_v,L, f_c,R, f_c,L]
 FloatArray = NDArray[np.float64]
 
 SPREADS = ("line", "grid", "cover")
@@ -84,7 +99,7 @@ DEFAULT_SPREAD = "line"
 #: Candidate robots of the dense grid (cover's candidates, coverage's test set): at most about this many.
 DENSE_POINTS = 4096
 
-_TOP_LEVEL = ("name", "description", "robot", "plant", "uncertainty", "payload", "bank")
+_TOP_LEVEL = ("name", "description", "robot", "plant", "uncertainty", "payload", "friction", "bank")
 
 
 def _range_field(unit: str, lo: float, hi: float, default: tuple[float, ...] | None = None) -> Any:
@@ -129,23 +144,62 @@ class PayloadRanges:
 
 
 @dataclass(frozen=True)
+class FrictionRanges:
+    """``[friction]``: each wheel's viscous and smoothed Coulomb friction, tau_f = f_v q' + f_c tanh(q' / w) (D83), as
+    ranges [lo, hi] (or a number: known) the bank's models cover; the same for both wheels. With it the bank's models
+    have 7 entries and the written configuration turns ``[controller.dynamic] friction`` on (Gamma's friction entries
+    ``gamma``, the projection box's friction bounds [0, ``max``] when the box is on)."""
+
+    viscous: tuple[float, ...] = _range_field("N m s/rad at the wheel", 0.0, 1e4)
+    coulomb: tuple[float, ...] = _range_field("N m at the wheel", 0.0, 1e4)
+    # The Coulomb term's tanh width w [rad/s of the wheel], written to [controller.dynamic] coulomb_width.
+    coulomb_width: float = field(default=0.5, metadata=quantity("rad/s of the wheel", 0.0, 1e3, lo_open=True))
+    # Gamma's friction entries [viscous, Coulomb] (each for both wheels), written to [controller.dynamic] Gamma.
+    gamma: tuple[float, ...] = field(default=(0.05, 2.0), metadata={**quantity("", 0.0, 1e4), "length": 2})
+    # The projection box's upper bounds [viscous, Coulomb] (0: twice the range's high end, 1 if that is 0).
+    max: tuple[float, ...] = field(default=(0.0, 0.0), metadata={**quantity("", 0.0, 1e4), "length": 2})
+
+    def validate(self, where: str) -> None:
+        _check_order(self, where, ("viscous", "coulomb"))
+        for i, name in enumerate(("viscous", "coulomb")):
+            top = getattr(self, name)[1]
+            if self.max[i] and self.max[i] < top:
+                raise ConfigError(f"{where} max: entry {i} ({name}) {self.max[i]!r} is below the range's {top!r}")
+
+    def box_max(self) -> tuple[float, float]:
+        """The projection box's upper friction bounds [viscous, Coulomb]: ``max``, else twice the range's high end
+        (1 for a range [0, 0]: the box needs room above its lower bound 0)."""
+        v_hi, c_hi = self.viscous[1], self.coulomb[1]
+        return (self.max[0] or (2.0 * v_hi if v_hi > 0.0 else 1.0), self.max[1] or (2.0 * c_hi if c_hi > 0.0 else 1.0))
+
+    def nominal(self) -> tuple[float, float]:
+        """The middle of each range [viscous, Coulomb]."""
+        return (0.5 * (self.viscous[0] + self.viscous[1]), 0.5 * (self.coulomb[0] + self.coulomb[1]))
+
+
+@dataclass(frozen=True)
 class BankSpec:
     """``[bank]``: how many models, and the single-model controller's initial estimate for the comparison."""
 
     models: int = field(default=10, metadata=quantity("", 1, MAX_MODELS))
-    # theta_hat(0) of the single model [m, I, m_c d]; empty: the robot as built (``[plant]``).
+    # theta_hat(0) of the single model [m, I, m_c d] (with [friction], 7 entries); empty: the robot as built
+    # (``[plant]``, and the middle of the friction ranges).
     single: tuple[float, ...] = ()
 
     def validate(self, where: str) -> None:
         if not self.single:
             return
-        if len(self.single) != 3:
-            raise ConfigError(f"{where} single: expected 3 entries [m, I, m_c d], got {len(self.single)}")
+        if len(self.single) not in (N_THETA, N_THETA_FRICTION):
+            raise ConfigError(
+                f"{where} single: expected 3 entries [m, I, m_c d] (7 with [friction]: then f_v,R, f_v,L, f_c,R,"
+                " f_c,L),"
+                f" got {len(self.single)}"
+            )
         _check_theta(self.single, f"{where} single")
 
 
 def _check_theta(th: Sequence[float], loc: str) -> None:
-    for i, (what, lo, hi, lo_open) in enumerate(THETA_RANGES):
+    for i, (what, lo, hi, lo_open) in enumerate((THETA_RANGES + FRICTION_RANGES)[: len(th)]):
         meta = quantity(what[0], lo, hi, lo_open=lo_open)
         if not in_range(th[i], meta):
             raise ConfigError(f"{loc}: entry {i} ({what[1]}): must be in {range_text(meta)}, got {th[i]!r}")
@@ -163,17 +217,34 @@ class RobotSpec:
     uncertainty: PlatformRanges
     payload: PayloadRanges | None
     bank: BankSpec
+    friction: FrictionRanges | None = None
+
+    @property
+    def n_theta(self) -> int:
+        """Entries of theta: 3, 7 with ``[friction]``."""
+        return N_THETA if self.friction is None else N_THETA_FRICTION
 
     @property
     def theta_nominal(self) -> Theta:
-        """theta of the robot as built (``[plant]``, no payload)."""
-        return theta_from_physical(self.plant, self.robot.b)
+        """theta of the robot as built (``[plant]``, no payload; with ``[friction]``, the middle of its ranges)."""
+        th = theta_from_physical(self.plant, self.robot.b)
+        if self.friction is None:
+            return th
+        f_v, f_c = self.friction.nominal()
+        return (*th, f_v, f_v, f_c, f_c)
 
     @property
     def single(self) -> Theta:
         """The single-model controller's theta_hat(0): ``[bank] single``, else the robot as built."""
         s = self.bank.single
-        return (s[0], s[1], s[2]) if s else self.theta_nominal
+        if not s:
+            return self.theta_nominal
+        if len(s) != self.n_theta:
+            raise ConfigError(
+                f"{self.source}: [bank] single: {len(s)} entries, but the bank's models have {self.n_theta}"
+                + (" ([friction] is given)" if self.friction is not None else " (no [friction] table)")
+            )
+        return tuple(s)
 
 
 class Axis:
@@ -212,13 +283,24 @@ QUANTITIES = (
     ("payload", "offset", "m"),
     ("payload", "inertia", "kg m^2"),
 )
+#: With ``[friction]``, then these (each wheel's coefficient, both wheels alike).
+FRICTION_QUANTITIES = (
+    ("friction", "viscous", "N m s/rad"),
+    ("friction", "coulomb", "N m"),
+)
 
 
 def axes(spec: RobotSpec) -> list[Axis]:
-    """Every quantity of :data:`QUANTITIES` with its range (a known one: lo = hi)."""
+    """Every quantity of :data:`QUANTITIES` (and with ``[friction]`` :data:`FRICTION_QUANTITIES`) with its range (a
+    known one: lo = hi)."""
     out = []
-    for table, key, unit in QUANTITIES:
-        if table == "uncertainty":
+    quantities = QUANTITIES if spec.friction is None else QUANTITIES + FRICTION_QUANTITIES
+    for table, key, unit in quantities:
+        if table == "friction":
+            assert spec.friction is not None
+            r = getattr(spec.friction, key)
+            lo, hi = r[0], r[1]
+        elif table == "uncertainty":
             r = getattr(spec.uncertainty, key)
             lo, hi = (r[0], r[1]) if r else (getattr(spec.plant, key),) * 2
         else:
@@ -254,8 +336,14 @@ def loaded_platform(spec: RobotSpec, values: Mapping[str, float]) -> PhysicalPar
 
 
 def theta_at(spec: RobotSpec, values: Mapping[str, float]) -> Theta:
-    """theta = [m, I, m_c d] (11) of the loaded robot with these quantities (:func:`loaded_platform`)."""
-    return theta_from_physical(loaded_platform(spec, values), spec.robot.b)
+    """theta = [m, I, m_c d] (11) of the loaded robot with these quantities (:func:`loaded_platform`); with
+    ``[friction]``, then [f_v, f_v, f_c, f_c] (``viscous``, ``coulomb``; absent: the range's low end)."""
+    th = theta_from_physical(loaded_platform(spec, values), spec.robot.b)
+    if spec.friction is None:
+        return th
+    f_v = values.get("viscous", spec.friction.viscous[0])
+    f_c = values.get("coulomb", spec.friction.coulomb[0])
+    return (*th, f_v, f_v, f_c, f_c)
 
 
 def _values(ax: Sequence[Axis], fractions: Sequence[float]) -> dict[str, float]:
@@ -335,11 +423,11 @@ def _line(spec: RobotSpec, n: int) -> list[Theta]:
     hi = np.array(_corner(spec, 1.0))
     if n == 1:
         mid = 0.5 * (lo + hi)
-        return [(float(mid[0]), float(mid[1]), float(mid[2]))]
-    out = []
+        return [tuple(float(x) for x in mid)]
+    out: list[Theta] = []
     for j in range(n):
         th = lo + (j / (n - 1)) * (hi - lo)
-        out.append((float(th[0]), float(th[1]), float(th[2])))
+        out.append(tuple(float(x) for x in th))
     return out
 
 
@@ -429,8 +517,8 @@ def _cover(spec: RobotSpec, n: int) -> list[Theta]:
                 moved = True
         if not moved:
             break
-    rest = sorted(chosen[1:], key=lambda j: (cand[j, 0], cand[j, 1], cand[j, 2]))
-    return [(float(cand[j, 0]), float(cand[j, 1]), float(cand[j, 2])) for j in [chosen[0], *rest]]
+    rest = sorted(chosen[1:], key=lambda j: tuple(cand[j]))
+    return [tuple(float(x) for x in cand[j]) for j in [chosen[0], *rest]]
 
 
 def make_bank(spec: RobotSpec, spread: str, n: int | None = None, digits: int = 3) -> list[Theta]:
@@ -461,7 +549,7 @@ def make_bank(spec: RobotSpec, spread: str, n: int | None = None, digits: int = 
 
 def round_models(models: Sequence[Sequence[float]], digits: int) -> list[Theta]:
     """Each entry rounded to ``digits`` decimals (-0.0 written as 0.0)."""
-    return [(round(th[0], digits) + 0.0, round(th[1], digits) + 0.0, round(th[2], digits) + 0.0) for th in models]
+    return [tuple(round(x, digits) + 0.0 for x in th) for th in models]
 
 
 def check_points(spec: RobotSpec, n: int = 5, random: int = 0, seed: int = 1) -> list[tuple[str, dict[str, float]]]:
@@ -513,7 +601,7 @@ def bank_toml(models: Sequence[Sequence[float]], initial_active: int = 1, commen
     lines = [f"# {c}" if c else "#" for c in comments]
     lines.append("[controller.bank]")
     lines.append("models = [")
-    lines.extend(f"  [{_num(th[0])}, {_num(th[1])}, {_num(th[2])}]," for th in models)
+    lines.extend("  [" + ", ".join(_num(x) for x in th) + "]," for th in models)
     lines.append("]")
     lines.append(f"initial_active = {initial_active}")
     return "\n".join(lines) + "\n"
@@ -566,6 +654,13 @@ def robot_spec_from_dict(data: dict[str, Any], source: str) -> RobotSpec:
     if not isinstance(bank_table, dict):
         raise ConfigError(f"{source}: [bank] must be a table")
     bank = build(BankSpec, bank_table, source, "bank")
+    friction = None
+    if "friction" in data:
+        table = _as_range_table(data["friction"], source, "friction")
+        for key in ("coulomb_width",):  # a number, not a range
+            if isinstance(table.get(key), list) and len(table[key]) == 2 and table[key][0] == table[key][1]:
+                table[key] = table[key][0]
+        friction = build(FrictionRanges, table, source, "friction")
     spec = RobotSpec(
         name=str(data.get("name", Path(source).stem)),
         description=str(data.get("description", "")),
@@ -575,6 +670,7 @@ def robot_spec_from_dict(data: dict[str, Any], source: str) -> RobotSpec:
         uncertainty=unc,
         payload=payload,
         bank=bank,
+        friction=friction,
     )
     th = spec.theta_nominal
     if not (th[0] > 0.0 and th[1] > 0.0):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -269,3 +270,109 @@ def test_geared_friction_on_tracks_better_and_estimates_move_toward_the_truth() 
     assert r["friction_torque_error"] < 0.6
     assert all(x >= 0.0 for x in on["theta_hat"][3:])
     assert sum(on["theta_hat"][5:]) > 0.2 * truth["f_c"]  # the Coulomb terms carry a real part of it
+
+
+# --- banks from the robot's parameters with friction ranges (hil/bank.py, wmr-rt bank) -----------------------------
+
+GEARED_SPEC = "configs/bank-geared.toml"
+
+
+def _geared_spec_data(**friction: Any) -> dict[str, Any]:
+    from wmr_rt.config.loader import read_toml
+
+    data = read_toml(GEARED_SPEC)
+    data["friction"] = {"viscous": [0.0, 0.05], "coulomb": [0.1, 0.8], **friction}
+    data["bank"] = {"models": 4}
+    return data
+
+
+def test_bank_line_covers_the_stated_friction_ranges() -> None:
+    from hil import bank
+
+    spec = bank.robot_spec_from_dict(_geared_spec_data(), "fr.toml")
+    models = bank.make_bank(spec, "line", 4)
+    # The paper's line from the all-low to the all-high corner, the friction entries with it: f_v 0 -> 0.05,
+    # f_c 0.1 -> 0.8 in thirds (the first three entries are the bank without friction's).
+    assert [m[3:] for m in models] == [
+        (0.0, 0.0, 0.1, 0.1),
+        (0.017, 0.017, 0.333, 0.333),
+        (0.033, 0.033, 0.567, 0.567),
+        (0.05, 0.05, 0.8, 0.8),
+    ]
+    plain = bank.robot_spec_from_dict({k: v for k, v in _geared_spec_data().items() if k != "friction"}, "p.toml")
+    assert [m[:3] for m in models] == bank.make_bank(plain, "line", 4)
+    assert spec.n_theta == 7 and spec.theta_nominal[3:] == (0.025, 0.025, 0.45, 0.45)
+    # cover spreads in all 7 entries: the covering radius is measured there, and the corners' friction is reached
+    cover = bank.make_bank(spec, "cover", 6)
+    assert all(len(m) == 7 for m in cover)
+    assert bank.coverage(spec, cover) < bank.coverage(spec, [cover[0]])
+    grid = bank.make_bank(spec, "grid", 32)  # 2 nodes on each of the 5 uncertain quantities
+    assert bank.grid_counts(spec, 32) == [2, 2, 2, 2, 2]
+    assert sorted({m[5] for m in grid}) == [0.275, 0.625]  # the Coulomb nodes at 1/4 and 3/4 of [0.1, 0.8]
+
+
+def test_bank_output_turns_the_friction_law_on_and_validates(tmp_path: Path) -> None:
+    from hil import bank
+    from hil.cli.bank import apply_friction_options, output_doc, validate_doc
+    from wmr_rt.config.loader import read_toml
+
+    spec = bank.robot_spec_from_dict({k: v for k, v in _geared_spec_data().items() if k != "friction"}, "p.toml")
+    spec = apply_friction_options(spec, [0.0, 0.02], [0.2, 0.6])  # the options --viscous 0 0.02 --coulomb 0.2 0.6
+    assert spec.friction is not None and spec.friction.coulomb == (0.2, 0.6)
+    models = bank.make_bank(spec, "line", 3)
+    doc = output_doc(read_toml("configs/geared.toml"), spec, models, "line")
+    dyn = doc["controller"]["dynamic"]
+    assert dyn["friction"] is True and dyn["coulomb_width"] == 0.5
+    assert dyn["Gamma"] == [2.0, 2.0, 2.0, 0.05, 0.05, 2.0, 2.0]
+    proj = doc["controller"]["projection"]
+    assert proj["theta_min"][3:] == [0.0] * 4 and proj["theta_max"][3:] == [0.04, 0.04, 1.2, 1.2]
+    validate_doc(doc, "out.toml")  # loads as wmr-rt run would: friction = true with 7-entry models, Gamma, box
+
+
+def test_bank_main_writes_a_friction_bank(tmp_path: Path) -> None:
+    import tomllib
+
+    from wmr_rt.cli.main import main
+
+    out = tmp_path / "out.toml"
+    rc = main(
+        [
+            *("bank", "--robot", GEARED_SPEC, "--base", "configs/geared.toml", "--models", "3", "-o", str(out)),
+            *("--viscous", "0", "0.04", "--coulomb", "0.1", "0.5"),
+        ]
+    )
+    assert rc == 0
+    doc = tomllib.loads(out.read_text())
+    assert doc["controller"]["bank"]["models"][2][3:] == [0.04, 0.04, 0.5, 0.5]
+    assert "friction.coulomb in [0.1, 0.5] N m" in out.read_text()
+
+
+@pytest.mark.parametrize(
+    ("friction", "message"),
+    [
+        ({"coulomb": [0.8, 0.1]}, "fr.toml: [friction] coulomb: the range [lo, hi] needs lo <= hi, got [0.8, 0.1]"),
+        ({"viscous": [-0.1, 0.1]}, "fr.toml: [friction] viscous: must be in [0, 10000] N m s/rad at the wheel"),
+        ({"max": [0.01, 2.0]}, "fr.toml: [friction] max: entry 0 (viscous) 0.01 is below the range's 0.05"),
+        ({"gamma": [1.0]}, "fr.toml: [friction] gamma: expected 2 entries, got 1"),
+        ({"coulomb_width": 0.0}, "fr.toml: [friction] coulomb_width: must be in (0, 1000]"),
+        ({"stiction": 1.0}, "fr.toml: [friction] unknown key 'stiction'"),
+    ],
+)
+def test_bank_friction_errors_name_the_key(friction: dict[str, Any], message: str) -> None:
+    from hil import bank
+
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        bank.robot_spec_from_dict(_geared_spec_data(**friction), "fr.toml")
+
+
+def test_bank_single_must_match_the_friction_terms() -> None:
+    from hil import bank
+
+    data = _geared_spec_data()
+    data["bank"] = {"models": 4, "single": [29.0, 1.1, 1.0]}
+    spec = bank.robot_spec_from_dict(data, "fr.toml")
+    with pytest.raises(ConfigError, match=re.escape("fr.toml: [bank] single: 3 entries, but the bank's models have 7")):
+        _ = spec.single
+    data["bank"] = {"models": 4, "single": [29.0, 1.1, 1.0, 0.0, 0.0, -1.0, 0.0]}
+    with pytest.raises(ConfigError, match=re.escape("single: entry 5 (f_c,R): must be in [0, 10000] N m")):
+        bank.robot_spec_from_dict(data, "fr.toml")

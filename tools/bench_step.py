@@ -12,7 +12,8 @@ alike); the figure is the median of the repeats in microseconds of the thread's 
 (``time.thread_time``: the time other processes hold the core is not counted), and the ratio this tree / ``--rev``.
 The replay also checks that both codes give the same torques bit for bit. Then this tree's bank with the friction
 terms (``[controller.dynamic] friction = true``, D83) beside the same bank without, at N = 1 (``geared-adaptive``) and
-N = 10 (``geared-multi``), their projection boxes on, on the same recorded inputs.
+N = 10 (``geared-multi``), their projection boxes on, and the paper's (``paper-single``, ``paper-multi``: no
+projection), on the same recorded inputs.
 
 The step record's stores are timed the same way for N = 10: the flight log's telemetry row (as ``record_step``
 stores it) and the simulator's row (``ControllerFields.write``), each code's ``wmr_rt/flightlog/step_record.py``
@@ -36,6 +37,14 @@ from typing import Any
 ROOT = Path(__file__).parent.parent
 #: Steps per alternation between the two codes.
 CHUNK = 200
+#: The friction rows: the geared robot's scenarios (projection box on, as every shipped robot configuration) and the
+#: paper's (projection off), N = 1 and N = 10.
+FRICTION_ROWS = (
+    ("N=1", "geared-adaptive"),
+    ("N=10", "geared-multi"),
+    ("N=1", "paper-single"),
+    ("N=10", "paper-multi"),
+)
 
 
 def load_at(rev: str, path: str, name: str) -> ModuleType | None:
@@ -262,7 +271,7 @@ def main(argv: list[str] | None = None) -> None:
             f"  torques bit-identical: {r['identical']}"
         )
     print("ModelBank.step with the friction terms (D83, theta of 7) / without, this tree, us per step")
-    for label, scenario in (("N=1", "geared-adaptive"), ("N=10", "geared-multi")):
+    for label, scenario in FRICTION_ROWS:
         r = bench_friction(scenario, a.steps, a.repeats)
         print(f"  {label:5s} friction off: {r['off']:.3f}  on: {r['on']:.3f}  ratio {r['ratio']:.3f}  ({scenario})")
     old_record = None

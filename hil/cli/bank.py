@@ -36,6 +36,7 @@ import numpy as np
 from hil.bank import (
     DEFAULT_SPREAD,
     SPREADS,
+    FrictionRanges,
     RobotSpec,
     Theta,
     check_points,
@@ -55,7 +56,7 @@ from hil.simulator import SimulationError, simulate
 from wmr_rt.cli.args import duration_arg, int_range_arg
 from wmr_rt.cli.outputs import OutputError, check_writable
 from wmr_rt.config.controller import MAX_MODELS
-from wmr_rt.config.loader import ConfigError, read_toml
+from wmr_rt.config.loader import ConfigError, build, read_toml
 from wmr_rt.config.robot import robot_config_from_dict
 from wmr_rt.law.controller import Controller
 
@@ -102,6 +103,23 @@ def register(subparsers: Any) -> None:
         metavar="FILE",
         help="the scenario (shipped name or file) or robot configuration the output keeps the other tables of "
         "(default paper-multi)",
+    )
+    fr = p.add_argument_group("friction", "the friction terms in the law (D83): theta of 7, the ranges covered")
+    fr.add_argument(
+        "--viscous",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LO", "HI"),
+        help="each wheel's viscous coefficient f_v [N m s/rad] (sets [friction] viscous)",
+    )
+    fr.add_argument(
+        "--coulomb",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LO", "HI"),
+        help="each wheel's Coulomb coefficient f_c [N m] (sets [friction] coulomb)",
     )
     p.add_argument("-o", "--output", type=Path, default=None, metavar="OUT.toml", help="write here (default stdout)")
     p.add_argument("--fragment", action="store_true", help="write only the [controller.bank] table")
@@ -166,7 +184,46 @@ def output_doc(base: dict[str, Any], spec: RobotSpec, models: Sequence[Sequence[
         doc["description"] = f"{spec.description or spec.name}: {len(models)} models, spread {spread} (wmr-rt bank)"
         doc["plant"] = dataclasses.asdict(spec.plant)
     doc["controller"]["bank"] = {"models": [list(th) for th in models], "initial_active": 1}
+    if spec.friction is not None:
+        with_friction_law(doc["controller"], spec.friction)
     return doc
+
+
+def with_friction_law(ctl: dict[str, Any], fr: FrictionRanges) -> None:
+    """``[controller]`` with the friction terms in the law (D83): ``[controller.dynamic] friction = true``, its
+    ``coulomb_width``, Gamma's friction entries [gamma_v, gamma_v, gamma_c, gamma_c], and an enabled projection box
+    extended with [0, max] per friction entry (a base whose Gamma or box has 7 entries already keeps its own)."""
+    dyn = ctl.setdefault("dynamic", {})
+    dyn["friction"] = True
+    dyn["coulomb_width"] = fr.coulomb_width
+    g_v, g_c = fr.gamma
+    if isinstance(dyn.get("Gamma"), list) and len(dyn["Gamma"]) == 3:
+        dyn["Gamma"] = [*dyn["Gamma"], g_v, g_v, g_c, g_c]
+    proj = ctl.get("projection")
+    if isinstance(proj, dict) and proj.get("enabled") and len(proj.get("theta_min", ())) == 3:
+        f_v, f_c = fr.box_max()
+        proj["theta_min"] = [*proj["theta_min"], 0.0, 0.0, 0.0, 0.0]
+        proj["theta_max"] = [*proj.get("theta_max", ()), f_v, f_v, f_c, f_c]
+
+
+def apply_friction_options(
+    spec: RobotSpec, viscous: Sequence[float] | None, coulomb: Sequence[float] | None
+) -> RobotSpec:
+    """``--viscous LO HI`` and ``--coulomb LO HI``: the robot's ``[friction]`` ranges, set or replaced (the other
+    keys of its table kept; a range not given: [0, 0], none). Checked as the table is."""
+    if viscous is None and coulomb is None:
+        return spec
+    table: dict[str, Any] = {}
+    if spec.friction is not None:
+        table = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(spec.friction).items()}
+    table.setdefault("viscous", [0.0, 0.0])
+    table.setdefault("coulomb", [0.0, 0.0])
+    if viscous is not None:
+        table["viscous"] = list(viscous)
+    if coulomb is not None:
+        table["coulomb"] = list(coulomb)
+    fr = build(FrictionRanges, table, "--viscous/--coulomb", "friction")
+    return dataclasses.replace(spec, friction=fr)
 
 
 def validate_doc(doc: dict[str, Any], source: str) -> None:
@@ -246,7 +303,10 @@ def _header(spec: RobotSpec, spread: str, models: Sequence[Sequence[float]], bas
     rest = f"; other tables from {base}" if base is not None else ""
     lines = [
         f"Written by wmr-rt bank from {spec.source}: {len(models)} models, spread {spread}{rest}.",
-        "theta = [m, I, m_c d] of (11) per model, from the robot as built and these ranges:",
+        "theta = [m, I, m_c d] of (11) per model, from the robot as built and these ranges:"
+        if spec.friction is None
+        else "theta = [m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L] per model ((11) and the friction terms, D83), from the"
+        " robot as built and these ranges:",
     ]
     for a in uncertain_axes(spec):
         lines.append(f"  {a.label} in [{a.lo:g}, {a.hi:g}] {a.unit}")
@@ -266,7 +326,7 @@ class Case:
 
     scenario: Scenario
     duration: float
-    theta_after: Theta | None  # the truth from ``step_at`` on (None: no step)
+    theta_after: tuple[float, float, float] | None  # the plant's [m, I, m_c d] from ``step_at`` on (None: no step)
     step_at: float
     window: tuple[float, float]  # [s]: the RMS and peak of ||h~|| over this span
 
@@ -344,7 +404,8 @@ def check(
     cases: list[Case] = []
     for label, vals in robots:
         plant = dataclasses.asdict(loaded_platform(spec, vals))
-        theta = theta_at(spec, vals)
+        full = theta_at(spec, vals)
+        theta = (full[0], full[1], full[2])  # the plant's: friction, if any, is the base's plant's own
         for name, models in banks.items():
             src = f"{spec.name} {label} {name}"
             cases.append(Case(_scenario(doc, plant, models, src), initial, None, 0.0, (0.0, initial)))
@@ -438,7 +499,7 @@ def run(args: argparse.Namespace) -> int:
     checked before anything is written or simulated; errors are one line (``wmr-rt: error: ...``, exit 2)."""
     if args.robot is None:
         raise ConfigError("wmr-rt bank: --robot ROBOT.toml is required (or `wmr-rt bank check BANK.toml ...`)")
-    spec = load_robot_spec(args.robot)
+    spec = apply_friction_options(load_robot_spec(args.robot), args.viscous, args.coulomb)
     base_path = resolve(args.base)
     base = read_toml(base_path)
     models = make_bank(spec, args.spread, args.models, args.digits)

@@ -571,14 +571,35 @@ class FrictionModelBank(ModelBank):
             th_5 = th[4] + (hGx_5 * e_L + hGY2s_5)
             th_6 = th[5] + (hGx_6 * e_R + hGY2s_6)
             th_7 = th[6] + (hGx_7 * e_L + hGY2s_7)
-            if project:
-                th_1 = min(max(th_1, lo_1), hi_1)
-                th_2 = min(max(th_2, lo_2), hi_2)
-                th_3 = min(max(th_3, lo_3), hi_3)
-                th_4 = min(max(th_4, lo_4), hi_4)
-                th_5 = min(max(th_5, lo_5), hi_5)
-                th_6 = min(max(th_6, lo_6), hi_6)
-                th_7 = min(max(th_7, lo_7), hi_7)
+            if project:  # the clip min(max(x, lo), hi) as comparisons: builtin calls cost more (same values)
+                if th_1 < lo_1:
+                    th_1 = lo_1
+                elif th_1 > hi_1:
+                    th_1 = hi_1
+                if th_2 < lo_2:
+                    th_2 = lo_2
+                elif th_2 > hi_2:
+                    th_2 = hi_2
+                if th_3 < lo_3:
+                    th_3 = lo_3
+                elif th_3 > hi_3:
+                    th_3 = hi_3
+                if th_4 < lo_4:
+                    th_4 = lo_4
+                elif th_4 > hi_4:
+                    th_4 = hi_4
+                if th_5 < lo_5:
+                    th_5 = lo_5
+                elif th_5 > hi_5:
+                    th_5 = hi_5
+                if th_6 < lo_6:
+                    th_6 = lo_6
+                elif th_6 > hi_6:
+                    th_6 = hi_6
+                if th_7 < lo_7:
+                    th_7 = lo_7
+                elif th_7 > hi_7:
+                    th_7 = hi_7
             th[0] = th_1
             th[1] = th_2
             th[2] = th_3

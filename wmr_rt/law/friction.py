@@ -40,6 +40,8 @@ COLUMN_SIGN = (1.0, -1.0, 1.0, -1.0)
 #: The Coulomb term's tanh width w [rad/s of the wheel] (a modelling choice, D80): below it the term is linear.
 COULOMB_WIDTH = 0.5
 
+_tanh = math.tanh  # a module global: cheaper per step than the attribute of math
+
 
 def check_width(width: float) -> float:
     """``width`` if it is a usable tanh width (finite, > 0 rad/s); else ValueError naming it."""
@@ -77,8 +79,8 @@ class FrictionBasis:
         inv_w = self.inv_w
         self.q_R = q_R
         self.q_L = q_L
-        self.s_R = math.tanh(q_R * inv_w)
-        self.s_L = math.tanh(q_L * inv_w)
+        self.s_R = _tanh(q_R * inv_w)
+        self.s_L = _tanh(q_L * inv_w)
 
 
 def wheel_basis(v: float, w: float, r: float, b: float, width: float = COULOMB_WIDTH) -> tuple[float, ...]:
