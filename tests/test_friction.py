@@ -376,3 +376,44 @@ def test_bank_single_must_match_the_friction_terms() -> None:
     data["bank"] = {"models": 4, "single": [29.0, 1.1, 1.0, 0.0, 0.0, -1.0, 0.0]}
     with pytest.raises(ConfigError, match=re.escape("single: entry 5 (f_c,R): must be in [0, 10000] N m")):
         bank.robot_spec_from_dict(data, "fr.toml")
+
+
+# --- the flight log: theta_hat of 7 recorded, old logs still read ---------------------------------------------------
+
+
+def test_flight_log_records_the_friction_estimates(tmp_path: Path) -> None:
+    from hil.simulator import simulate
+    from wmr_rt.flightlog.reader.reader import active_theta, load
+
+    sc = variant("paper-multi", _paper_with_friction)
+    path = tmp_path / "fr.mcap"
+    finals: list[list[list[float]]] = []
+
+    def keep(k: int, ctrl: Controller, plant: Any) -> None:
+        finals[:] = [[[*m.theta_hat] for m in ctrl.bank.models]]
+
+    res = simulate(sc, duration=2.0, log_path=path, on_step=keep)
+    log = load(path)
+    n = len(sc.controller.bank.models)
+    assert log.finished and log.telemetry["t"].size == len(res.data)
+    assert log.theta_hat.shape == (len(res.data), 7 * n)
+    assert log.metadata["wmr_rt.models"] == {"n_models": str(n), "n_theta": "7"}
+    # the last row holds every model's 7 estimates as the bank held them after the last step, bit for bit
+    np.testing.assert_array_equal(log.theta_hat[-1].reshape(n, 7), np.array(finals[0]))
+    assert np.any(log.theta_hat[-1].reshape(n, 7)[:, 3:] != [0.2, 0.1, 1.0, 2.0])  # the friction entries moved
+    th = active_theta(log)
+    assert th.shape == (len(res.data), 7)
+    np.testing.assert_array_equal(th[:, :3], np.column_stack([res.col(f"theta_hat_{i}") for i in (1, 2, 3)]))
+
+
+def test_flight_log_without_friction_keeps_three_per_model(tmp_path: Path) -> None:
+    from hil.scenario import load_scenario
+    from hil.simulator import simulate
+    from wmr_rt.flightlog.reader.reader import active_theta, load
+
+    path = tmp_path / "plain.mcap"
+    res = simulate(load_scenario("paper-multi"), duration=1.0, log_path=path)
+    log = load(path)
+    assert log.theta_hat.shape == (len(res.data), 30)
+    assert log.metadata["wmr_rt.models"] == {"n_models": "10"}  # as before the extension: no n_theta key
+    assert active_theta(log).shape == (len(res.data), 3)

@@ -135,7 +135,8 @@ def memlock_need(cfg: RobotConfig | None, root: Path, getrlimit: RlimitReader) -
     telemetry = 0
     if cfg is not None:
         capacity = inspect.signature(TelemetrySource).parameters["capacity"].default
-        telemetry = shared_size(len(cfg.controller.bank.models), int(capacity))
+        models = cfg.controller.bank.models
+        telemetry = shared_size(len(models), int(capacity), len(models[0]))  # theta of 3, 7 with friction
     total = int((base + sum(threads) + telemetry) * MEMLOCK_HEADROOM)
     how = (
         f"this process with the run's modules {mib(base)}, {len(threads)} thread(s) with stack and malloc arena"

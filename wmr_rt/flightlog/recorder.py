@@ -102,11 +102,13 @@ class _Sink:
         events: Any,
         truth: Any,
         epoch_ns: int = 0,
+        n_theta: int = 3,
     ) -> None:
         self.epoch_ns = epoch_ns  # log time of session time 0
         self.ring = ring
         self.frames = frames
         self.n = n_models
+        self.n_theta = n_theta  # entries of each model's theta_hat: 3, 7 with the friction terms (D83)
         self.channel = channel
         self.events = events
         self.truth = truth
@@ -124,7 +126,7 @@ class _Sink:
             self._enc[topic] = cdr.encoder(name, text)
         # The fixed-size channels, encoded a block of rows at a time (the events stay one message at a time).
         self._tel_layout = cdr.FixedLayout(
-            "wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA, lengths={"cost": n_models, "theta_hat": 3 * n_models}
+            "wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA, lengths={"cost": n_models, "theta_hat": n_theta * n_models}
         )
         self._tel_columns = [(name, i) for i, name in enumerate(SCALARS)]
         self._i_stamp = SCALARS.index("stamp")
@@ -132,7 +134,10 @@ class _Sink:
         self._truth_layout = cdr.FixedLayout("wmr_rt/msg/Pose", TRUTH_SCHEMA)
         for name, data in metadata.items():
             self._w.add_metadata(name, dict(data))
-        self._w.add_metadata("wmr_rt.models", {"n_models": str(n_models)})
+        # n_theta only when it is not the paper's 3 (a log without friction is byte for byte as before; readers take
+        # the length from the messages themselves).
+        models_meta = {"n_models": str(n_models)} | ({"n_theta": str(n_theta)} if n_theta != 3 else {})
+        self._w.add_metadata("wmr_rt.models", models_meta)
         self._w.flush()  # header, schemas, channels, metadata on disk now
         self._fh.flush()  # and written to the OS: a full disk or /dev/full fails here, before the run starts
         self._last_status = 0
@@ -217,7 +222,7 @@ class _Sink:
             rec[name] = rows[:, col]
         n = self.n
         rec["cost"] = rows[:, N_SCALARS : N_SCALARS + n]
-        rec["theta_hat"] = rows[:, N_SCALARS + n : N_SCALARS + 4 * n]
+        rec["theta_hat"] = rows[:, N_SCALARS + n : N_SCALARS + (1 + self.n_theta) * n]
         data = rec.tobytes()
         stamps = rows[:, self._i_stamp]
         times = self._log_times(stamps)
@@ -341,6 +346,8 @@ class FlightRecorder:
             str(source.size),
             "--models",
             str(source.n_models),
+            "--theta",
+            str(source.n_theta),
             "--capacity",
             str(source.capacity),
             "--path",

@@ -160,6 +160,7 @@ class ModelBank:
         self.filter = IdentificationFilter(dyn.alpha, h)
         self.models = tuple(IdentModel(tuple(m)) for m in cfg.bank.models)
         self.n = len(self.models)
+        self.n_theta = len(cfg.bank.models[0])  # entries of each theta_hat_j: 3, 7 with the friction terms (D83)
         self.reset()
 
     def reset(self) -> None:

@@ -7,7 +7,8 @@ The law owns these reads: plain code over the :class:`~wmr_rt.law.controller.Con
 - :func:`pack`: the controller's state for each ``controller`` field of the step record (:data:`FIELDS`), except
   ``t`` and ``status`` (the step's own time and result, which the step record stores itself, :data:`STEP_FIELDS`);
 - :func:`models_into`: the per-model arrays of the flight log's telemetry, the cost J_j (55) of every model and its
-  theta_hat_j = [m, I, m_c d].
+  theta_hat_j = [m, I, m_c d] (with the friction terms, D83, then [f_v,R, f_v,L, f_c,R, f_c,L]: ``bank.n_theta``
+  entries per model).
 
 Every value stored is a float (or a small int) the law already holds: no allocation when a row is stored.
 """
@@ -118,15 +119,24 @@ def pack(ctrl: Controller, buf: Row, offsets: tuple[int, int]) -> None:
 
 
 _PACK_THETA = struct.Struct("=3d").pack_into
+_PACK_THETA_FRICTION = struct.Struct("=7d").pack_into
 
 
 def models_into(bank: ModelBank, row: Row, at_J: tuple[int, ...], theta_offsets: tuple[int, ...]) -> None:
-    """Store J_j (55) of every model j at ``row[at_J[j]]`` and its theta_hat_j = [m, I, m_c d] as native doubles at
-    byte ``theta_offsets[j]`` of ``row`` (a writable buffer). The positions are precomputed: an int computed per step
-    above 256 would be an allocation."""
+    """Store J_j (55) of every model j at ``row[at_J[j]]`` and its theta_hat_j = [m, I, m_c d] (with the friction
+    terms, D83, its 7 entries) as native doubles at byte ``theta_offsets[j]`` of ``row`` (a writable buffer). The
+    positions are precomputed: an int computed per step above 256 would be an allocation."""
     models = bank.models
     n = bank.n
     j = 0
+    if bank.n_theta == 7:
+        while j < n:
+            model = models[j]
+            th = model.theta_hat
+            row[at_J[j]] = model.J
+            _PACK_THETA_FRICTION(row, theta_offsets[j], th[0], th[1], th[2], th[3], th[4], th[5], th[6])
+            j += 1
+        return
     while j < n:  # not a for loop: its iterator would be an allocation per row
         model = models[j]
         theta_hat = model.theta_hat

@@ -137,11 +137,12 @@ class ControllerFields:
     """Stores the controller's fields of a step into a row laid out as ``names`` (the simulator's record, the
     flight log's telemetry), the law's by its :func:`wmr_rt.law.record.pack`; with ``n_models``,
     the per-model arrays follow from index ``models_at`` (default: just after ``names``): J_j of each model, then
-    [m, I, m_c d] of each (:func:`wmr_rt.law.record.models_into`). Constant indexes, stores only: no allocation
+    theta_hat_j of each, ``n_theta`` entries ([m, I, m_c d]; 7 with the friction terms, D83:
+    :func:`wmr_rt.law.record.models_into`). Constant indexes, stores only: no allocation
     per step. A row is a writable buffer of native doubles that takes index stores of floats: an ``array('d')``, a
     memoryview of doubles."""
 
-    def __init__(self, names: Sequence[str], n_models: int = 0, models_at: int | None = None) -> None:
+    def __init__(self, names: Sequence[str], n_models: int = 0, models_at: int | None = None, n_theta: int = 3) -> None:
         at = index(tuple(names))
         missing = [n for n in CONTROLLER_FIELDS if n not in at]
         if missing:
@@ -155,7 +156,7 @@ class ControllerFields:
         self.n_models = n_models
         base = len(names) if models_at is None else models_at
         self._at_J = tuple(range(base, base + n_models))
-        self._theta_offsets = tuple(8 * (base + n_models + 3 * j) for j in range(n_models))
+        self._theta_offsets = tuple(8 * (base + n_models + n_theta * j) for j in range(n_models))
 
     def write(self, row: law_record.Row, t: float, ctrl: Controller, status: int) -> None:
         """The step at loop time ``t`` [s] with status ``status`` into ``row``."""

@@ -405,13 +405,13 @@ class BatchTaker:
 
 
 def blocks_over(
-    buf: memoryview, n_models: int, capacity: int, fence: FenceSpec = "auto"
+    buf: memoryview, n_models: int, capacity: int, fence: FenceSpec = "auto", n_theta: int = 3
 ) -> tuple[BatchTaker, BatchTaker]:
     """Batch consumers of the two rings of :func:`rings_over` (the writer process's side). Raises RuntimeError
     where the hand-over cannot be ordered (:func:`choose_fence`)."""
     import numpy as np
 
-    width, cap_t, cap_f = ring_layout(n_models, capacity)
+    width, cap_t, cap_f = ring_layout(n_models, capacity, n_theta)
     # The rings' counters only: the consumer reads the rows through numpy, not through a view per row (rings_over
     # makes ~40,000 of them, 26 ms of the writer's start).
     counters = buf.cast("d")
@@ -425,14 +425,17 @@ def blocks_over(
     return BatchTaker(ring, tel), BatchTaker(frames, fr, max_rows=4 * 4096)
 
 
-def ring_layout(n_models: int, capacity: int) -> tuple[int, int, int]:
-    """(telemetry width, telemetry capacity, frame capacity) of a source."""
-    return N_SCALARS + 4 * n_models, capacity, 4 * capacity
+def ring_layout(n_models: int, capacity: int, n_theta: int = 3) -> tuple[int, int, int]:
+    """(telemetry width, telemetry capacity, frame capacity) of a source: a row holds the scalars, J_j of each model
+    and its theta_hat_j of ``n_theta`` entries (7 with the friction terms, D83)."""
+    return N_SCALARS + (1 + n_theta) * n_models, capacity, 4 * capacity
 
 
-def rings_over(buf: memoryview, n_models: int, capacity: int, fence: FenceSpec = "auto") -> tuple[Ring, Ring]:
+def rings_over(
+    buf: memoryview, n_models: int, capacity: int, fence: FenceSpec = "auto", n_theta: int = 3
+) -> tuple[Ring, Ring]:
     """The two rings laid over a shared buffer: 2 x 4 counters, then the telemetry rows, then the frame rows."""
-    width, cap_t, cap_f = ring_layout(n_models, capacity)
+    width, cap_t, cap_f = ring_layout(n_models, capacity, n_theta)
     d = buf.cast("d")
     n = 2 * N_COUNTERS
     tel_rows = [d[n + i * width : n + (i + 1) * width] for i in range(cap_t)]
@@ -450,9 +453,9 @@ FAILED_FLAG = -2  # the writer failed or died (set by the writer, or by the pare
 _CONTROL = 2
 
 
-def shared_size(n_models: int, capacity: int) -> int:
+def shared_size(n_models: int, capacity: int, n_theta: int = 3) -> int:
     """Bytes of the shared buffer for :func:`rings_over` (+ the control doubles at its end)."""
-    width, cap_t, cap_f = ring_layout(n_models, capacity)
+    width, cap_t, cap_f = ring_layout(n_models, capacity, n_theta)
     return 8 * (2 * N_COUNTERS + cap_t * width + cap_f * FRAME_WIDTH + _CONTROL)
 
 
@@ -468,19 +471,20 @@ class TelemetrySource:
     ) -> None:
         self.ctrl = ctrl
         self.n_models = ctrl.bank.n
+        self.n_theta = ctrl.bank.n_theta  # 3, 7 with the friction terms (D83)
         self.capacity = capacity
-        self.width = N_SCALARS + 4 * self.n_models  # + J_j (N) + theta_hat_j (3N)
+        self.width = ring_layout(self.n_models, capacity, self.n_theta)[0]  # + J_j (N) + theta_hat_j (n_theta N)
         self.clock = clock
         self.t0 = clock()  # the session's start: stamps are clock() - t0
         self.fd = -1  # the memfd of the shared buffer (-1: rings in this process only)
-        self.size = shared_size(self.n_models, capacity)
+        self.size = shared_size(self.n_models, capacity, self.n_theta)
         self._mm: Any = None
         if shared:
             self.fd = os.memfd_create("wmr-rt-telemetry", os.MFD_CLOEXEC)
             os.ftruncate(self.fd, self.size)
             self._mm = mmap.mmap(self.fd, self.size)
             self._buf = memoryview(self._mm)
-            self.ring, self.frames = rings_over(self._buf, self.n_models, capacity)
+            self.ring, self.frames = rings_over(self._buf, self.n_models, capacity, n_theta=self.n_theta)
             self.control: Any = self._buf.cast("d")
         else:
             self.ring = Ring(self.width, capacity)
@@ -491,7 +495,7 @@ class TelemetrySource:
         off = 8 * FRAME_PAYLOAD
         self._payload = [memoryview(r).cast("B")[off : off + 8] for r in self.frames.rows]
         # The controller's fields of the row and the per-model arrays after the scalars (the law's reads).
-        self._store_step = step_record.ControllerFields(SCALARS, n_models=self.n_models).write
+        self._store_step = step_record.ControllerFields(SCALARS, n_models=self.n_models, n_theta=self.n_theta).write
 
     def set_clock(self, clock: Callable[[], float], t0: float) -> None:
         """Stamp records with ``clock() - t0`` (the session's clock and start)."""

@@ -144,7 +144,7 @@ class Telemetry:
 
     scalars: np.ndarray  # (k, len(SCALARS))
     cost: np.ndarray  # (k, N)
-    theta_hat: np.ndarray  # (k, 3N)
+    theta_hat: np.ndarray  # (k, n_theta N): n_theta = 3, 7 with the friction terms (D83)
 
     def __len__(self) -> int:
         return int(self.scalars.shape[0])
@@ -177,7 +177,7 @@ class FlightLog:
     finished: bool
     telemetry: dict[str, np.ndarray]
     cost: np.ndarray  # (steps, N)
-    theta_hat: np.ndarray  # (steps, 3N)
+    theta_hat: np.ndarray  # (steps, n_theta N): n_theta = 3, 7 with the friction terms (D83)
     frames: list[Frame]
     events: list[tuple[float, str, str]]
     truth: dict[str, np.ndarray]
@@ -770,6 +770,7 @@ class _Decoder:
         self._constants: list[str] = []
         self._generic: Callable[[bytes], Any] | None = None
         self.n_models: int | None = None
+        self.theta_len: int | None = None  # theta_hat's entries per message: 3 per model, 7 with friction (D83)
         self.probed = False  # a message decoded
 
     @staticmethod
@@ -795,8 +796,13 @@ class _Decoder:
                 probe = FixedLayout(name, text, lengths={"cost": 0, "theta_hat": 0})
                 at = probe.dtype.fields["cost._len"][1]  # type: ignore[index]
                 (n,) = struct.unpack_from("<I", first, at)
-                layout = FixedLayout(name, text, lengths={"cost": n, "theta_hat": 3 * n})
+                # theta_hat's length from the message too: 3 per model, 7 with the friction terms (D83)
+                probe = FixedLayout(name, text, lengths={"cost": n, "theta_hat": 0})
+                at = probe.dtype.fields["theta_hat._len"][1]  # type: ignore[index]
+                (m,) = struct.unpack_from("<I", first, at)
+                layout = FixedLayout(name, text, lengths={"cost": n, "theta_hat": m})
                 self.n_models = n
+                self.theta_len = m
             elif name == "wmr_rt/msg/Pose":
                 layout = FixedLayout(name, text)
             else:
@@ -887,7 +893,10 @@ class _Decoder:
             n = self.n_models = len(decoded[0].cost) if decoded else 0
         scalars = np.empty((k, len(SCALARS)))
         cost = np.empty((k, n))
-        theta = np.empty((k, 3 * n))
+        m = self.theta_len
+        if m is None:  # no layout: the first message's
+            m = self.theta_len = len(decoded[0].theta_hat) if decoded else 3 * n
+        theta = np.empty((k, m))
         if recs is not None and recs.size:
             names = recs.dtype.names or ()
             for i, name in enumerate(SCALARS):
@@ -899,7 +908,7 @@ class _Decoder:
                 float(getattr(dec, name, np.nan) if name in OPTIONAL_SCALARS else getattr(dec, name))
                 for name in SCALARS
             ]
-            if len(dec.cost) != n or len(dec.theta_hat) != 3 * n:
+            if len(dec.cost) != n or len(dec.theta_hat) != m:
                 raise LogError(f"{self.log.path}: telemetry of different model banks in one file: not one run")
             scalars[i] = row
             cost[i] = list(dec.cost)
@@ -1001,18 +1010,20 @@ def load(path: str | Path, frames: bool = True) -> FlightLog:
 
 
 def active_theta(log: FlightLog) -> np.ndarray:
-    """The active model's theta_hat per step, shape (steps, 3)."""
+    """The active model's theta_hat per step, shape (steps, 3), or (steps, 7) with the friction terms (D83)."""
     return theta_of_active(log.telemetry["active_model"], log.theta_hat, log.n_models)
 
 
 def theta_of_active(active_model: np.ndarray, theta_hat: np.ndarray, n: int) -> np.ndarray:
-    """The active model's theta_hat per step from the active models (1..n) and every model's estimates."""
+    """The active model's theta_hat per step from the active models (1..n) and every model's estimates (3 entries
+    per model, or 7 with the friction terms: read from ``theta_hat``'s width)."""
     if n == 0:
         return np.zeros((0, 3))
     idx = active_model.astype(int) - 1
-    if theta_hat.shape != (len(idx), 3 * n) or (idx.size and (idx.min() < 0 or idx.max() >= n)):
+    k = theta_hat.shape[1] // n if theta_hat.ndim == 2 else 0
+    if k not in (3, 7) or theta_hat.shape != (len(idx), k * n) or (idx.size and (idx.min() < 0 or idx.max() >= n)):
         return np.zeros((0, 3))  # not one bank's estimates per step (a foreign file)
-    th = theta_hat.reshape(len(idx), n, 3)
+    th = theta_hat.reshape(len(idx), n, k)
     out: np.ndarray = th[np.arange(len(idx)), idx]
     return out
 

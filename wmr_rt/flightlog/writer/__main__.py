@@ -94,6 +94,7 @@ def main() -> int:
     ap.add_argument("--fd", type=int, required=True)
     ap.add_argument("--size", type=int, required=True)
     ap.add_argument("--models", type=int, required=True)
+    ap.add_argument("--theta", type=int, default=3, help="entries of each model's theta_hat (7 with friction, D83)")
     ap.add_argument("--capacity", type=int, required=True)
     ap.add_argument("--path", required=True)
     ap.add_argument("--channel", default="can")
@@ -129,8 +130,9 @@ def main() -> int:
     ctl = buf.cast("d")
     path = Path(args.path)
     try:
-        ring, frames = blocks_over(buf, args.models, args.capacity)  # raises where the hand-over cannot be ordered
-        sink = _Sink(path, ring, frames, args.models, args.channel, metadata, events, truth, args.epoch_ns)
+        # raises where the hand-over cannot be ordered
+        ring, frames = blocks_over(buf, args.models, args.capacity, n_theta=args.theta)
+        sink = _Sink(path, ring, frames, args.models, args.channel, metadata, events, truth, args.epoch_ns, args.theta)
     except Exception as exc:
         _say(f"error: {_reason(exc)}")
         return 1
