@@ -509,12 +509,11 @@ class FrictionModelBank(ModelBank):
         j = 0
         while j < n:
             model = models[j]
-            th = model.theta_hat
-            th_3 = th[2]
-            f_R = x_qR * th[3] + x_sR * th[5]  # the filtered friction torque of each wheel [N m]
-            f_L = x_qL * th[4] + x_sL * th[6]
-            model.e_I1 = tau_v_f - (Y1_11 * th[0] + Y1_13 * th_3 + inv_r * (f_R + f_L))
-            model.e_I2 = tau_w_f - (Y1_22 * th[1] + Y1_23 * th_3 + b_r * (f_R - f_L))
+            th_1, th_2, th_3, th_4, th_5, th_6, th_7 = model.theta_hat  # one unpack: cheaper than 7 subscripts
+            f_R = x_qR * th_4 + x_sR * th_6  # the filtered friction torque of each wheel [N m]
+            f_L = x_qL * th_5 + x_sL * th_7
+            model.e_I1 = tau_v_f - (Y1_11 * th_1 + Y1_13 * th_3 + inv_r * (f_R + f_L))
+            model.e_I2 = tau_w_f - (Y1_22 * th_2 + Y1_23 * th_3 + b_r * (f_R - f_L))
             j += 1
 
     def update_law(self) -> None:
@@ -565,13 +564,14 @@ class FrictionModelBank(ModelBank):
             e2_r = b_r * e2
             e_R = e1_r + e2_r
             e_L = e1_r - e2_r
-            th_1 = th[0] + (hGY1_11 * e1 + hGY2s_1)
-            th_2 = th[1] + (hGY1_22 * e2 + hGY2s_2)
-            th_3 = th[2] + (hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3)
-            th_4 = th[3] + (hGx_4 * e_R + hGY2s_4)
-            th_5 = th[4] + (hGx_5 * e_L + hGY2s_5)
-            th_6 = th[5] + (hGx_6 * e_R + hGY2s_6)
-            th_7 = th[6] + (hGx_7 * e_L + hGY2s_7)
+            th_1, th_2, th_3, th_4, th_5, th_6, th_7 = th
+            th_1 += hGY1_11 * e1 + hGY2s_1
+            th_2 += hGY1_22 * e2 + hGY2s_2
+            th_3 += hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3
+            th_4 += hGx_4 * e_R + hGY2s_4
+            th_5 += hGx_5 * e_L + hGY2s_5
+            th_6 += hGx_6 * e_R + hGY2s_6
+            th_7 += hGx_7 * e_L + hGY2s_7
             if project:  # the clip min(max(x, lo), hi) as comparisons: builtin calls cost more (same values)
                 if th_1 < lo_1:
                     th_1 = lo_1
