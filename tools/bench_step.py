@@ -13,7 +13,8 @@ alike); the figure is the median of the repeats in microseconds of the thread's 
 The replay also checks that both codes give the same torques bit for bit. Then this tree's bank with the friction
 terms (``[controller.dynamic] friction = true``, D83) beside the same bank without, at N = 1 (``geared-adaptive``) and
 N = 10 (``geared-multi``), their projection boxes on, and the paper's (``paper-single``, ``paper-multi``: no
-projection), on the same recorded inputs.
+projection), on the same recorded inputs; and the whole control step (``Controller.step``: odometry, (17), the bank,
+the torque map) with and without the terms, replaying the same recorded wheel feedback.
 
 The step record's stores are timed the same way for N = 10: the flight log's telemetry row (as ``record_step``
 stores it) and the simulator's row (``ControllerFields.write``), each code's ``wmr_rt/flightlog/step_record.py``
@@ -161,6 +162,55 @@ def bench_friction(scenario: str, steps: int, repeats: int) -> dict[str, Any]:
     return {"off": us_off, "on": us_on, "ratio": us_on / us_off}
 
 
+def bench_friction_control_step(scenario: str, steps: int, repeats: int) -> dict[str, Any]:
+    """us per ``Controller.step`` (the whole control step: odometry, the kinematic law (17), the bank, the torque map)
+    with and without the friction terms, replaying the same wheel feedback recorded from a closed-loop run of
+    ``scenario`` friction-off, alternating in chunks."""
+    from hil.plant import DiffDrivePlant
+    from hil.scenario import load_scenario
+    from tools.friction_hil import with_friction
+    from wmr_rt.config.trajectory import make_trajectory
+    from wmr_rt.law.controller import Controller
+
+    sc = load_scenario(scenario)
+    r, init, h = sc.robot, sc.initial, sc.controller.period
+    plant = DiffDrivePlant(sc.theta_true, r.r, r.b, r.a)
+    plant.reset(init.x, init.y, init.heading)
+    rec = Controller(r, sc.controller, make_trajectory(sc.trajectory))
+    rec.activate(init.x, init.y, init.heading, 0.0, 0.0)
+    feed = []
+    for k in range(1000 + steps):
+        row = (k * h, plant.theta_right, plant.theta_left, plant.w_right, plant.w_left)
+        feed.append(row)
+        rec.step(*row)
+        plant.step(rec.tau_right, rec.tau_left, h)
+    feed = feed[1000:]
+    fric = with_friction(scenario)
+    ctrls = [Controller(r, c.controller, make_trajectory(c.trajectory)) for c in (sc, fric)]
+
+    def run(ctrl: Any, part: list[tuple[float, float, float, float, float]]) -> float:
+        step = ctrl.step
+        t0 = time.thread_time()
+        for t, a1, a2, w1, w2 in part:
+            step(t, a1, a2, w1, w2)
+        return time.thread_time() - t0
+
+    t_off, t_on = [], []
+    for _ in range(repeats):
+        for c in ctrls:
+            c.activate(init.x, init.y, init.heading, feed[0][1], feed[0][2])
+        s_off = s_on = 0.0
+        for lo in range(0, len(feed), CHUNK):
+            part = feed[lo : lo + CHUNK]
+            s_off += run(ctrls[0], part)
+            s_on += run(ctrls[1], part)
+        t_off.append(s_off)
+        t_on.append(s_on)
+    us_off = statistics.median(t_off) / len(feed) * 1e6
+    us_on = statistics.median(t_on) / len(feed) * 1e6
+    return {"off": us_off, "on": us_on, "ratio": us_on / us_off}
+
+
 def bench_record(old_adaptive: ModuleType, old_record: ModuleType, steps: int, repeats: int) -> dict[str, Any]:
     """us per telemetry row (packer) and per simulator row (write), N = 10, each code over its own bank."""
     from hil.scenario import load_scenario
@@ -273,6 +323,10 @@ def main(argv: list[str] | None = None) -> None:
     print("ModelBank.step with the friction terms (D83, theta of 7) / without, this tree, us per step")
     for label, scenario in FRICTION_ROWS:
         r = bench_friction(scenario, a.steps, a.repeats)
+        print(f"  {label:5s} friction off: {r['off']:.3f}  on: {r['on']:.3f}  ratio {r['ratio']:.3f}  ({scenario})")
+    print("Controller.step (the whole control step) with the friction terms / without, this tree, us per step")
+    for label, scenario in FRICTION_ROWS:
+        r = bench_friction_control_step(scenario, a.steps, a.repeats)
         print(f"  {label:5s} friction off: {r['off']:.3f}  on: {r['on']:.3f}  ratio {r['ratio']:.3f}  ({scenario})")
     old_record = None
     for path in ("wmr_rt/flightlog/step_record.py", "wmr_rt/flightlog/producer/step_record.py"):
