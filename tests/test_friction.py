@@ -240,6 +240,20 @@ def test_friction_config_errors_name_the_key(edit: dict[str, Any], message: str)
         controller_config_from_table(table, "t.toml")
 
 
+def test_fixed_kind_with_friction_needs_seven_zeros() -> None:
+    table = {**_table(), "kind": "fixed"}
+    with pytest.raises(
+        ConfigError,
+        match=re.escape(
+            't.toml: [controller] kind: "fixed" is the law without adaptation:'
+            " it needs [controller.dynamic] Gamma = [0, 0, 0, 0, 0, 0, 0]"
+        ),
+    ):
+        controller_config_from_table(table, "t.toml")
+    table["dynamic"] = {**table["dynamic"], "Gamma": [0.0] * 7}
+    assert controller_config_from_table(table, "t.toml").kind == "fixed"
+
+
 def test_friction_config_defaults_off_and_loads_on() -> None:
     off = controller_config_from_table(_table(False), "t.toml")
     assert off.dynamic.friction is False and off.dynamic.n_theta == 3 and off.dynamic.coulomb_width == 0.5

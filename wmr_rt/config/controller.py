@@ -269,7 +269,8 @@ class ControllerConfig:
             raise ConfigError(f"{where} kind: must be one of {', '.join(CONTROLLER_KINDS)}, got {self.kind!r}")
         if self.kind == "fixed" and (any(g != 0.0 for g in self.dynamic.Gamma) or len(self.bank.models) != 1):
             raise ConfigError(
-                f'{where} kind: "fixed" is the law without adaptation: it needs [controller.dynamic] Gamma = [0, 0, 0]'
+                f'{where} kind: "fixed" is the law without adaptation: it needs [controller.dynamic] Gamma ='
+                f" [{', '.join(['0'] * self.dynamic.n_theta)}]"
                 f" and a single model in [controller.bank], got Gamma = {list(self.dynamic.Gamma)} and"
                 f" {len(self.bank.models)} models"
             )
