@@ -10,6 +10,7 @@ Validation errors are :class:`wmr_rt.config.loader.ConfigError` naming the file,
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -614,6 +615,12 @@ def initial_pose_from_table(table: Any, source: str, name: str = "initial") -> I
         raise ConfigError(f"{source}: [{name}] {heading_key}: expected a finite number, got {heading!r}")
     if not abs(heading) <= 1e4:
         raise ConfigError(f"{source}: [{name}] {heading_key}: must be in [-10000, 10000], got {shown(heading)}")
+    if isinstance(heading, float) and heading != 0.0 and abs(heading) < sys.float_info.min:
+        # as the loader refuses one in every other key (check_values would refuse this one after loading)
+        raise ConfigError(
+            f"{source}: [{name}] {heading_key}: {shown(heading)} is a subnormal number (under"
+            f" {sys.float_info.min:.3g}): use 0 or a real value"
+        )
     return InitialPose(
         x=base.x,
         y=base.y,
