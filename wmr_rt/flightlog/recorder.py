@@ -129,6 +129,8 @@ class FlightRecorder:
             str(source.size),
             "--models",
             str(source.n_models),
+            "--theta",
+            str(source.n_theta),
             "--capacity",
             str(source.capacity),
             "--path",

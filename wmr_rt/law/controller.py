@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 
 from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, ControllerConfig, RobotGeometry
-from wmr_rt.law.adaptive import ModelBank
+from wmr_rt.law.adaptive import make_bank
 from wmr_rt.law.kinematic import KinematicController
 from wmr_rt.law.odometry import Odometry
 from wmr_rt.path.trajectory import Trajectory
@@ -52,7 +52,7 @@ class Controller:
         self.inv_b = 1.0 / robot.b
         self.odometry = Odometry(robot)
         self.kinematic = KinematicController(cfg.kinematic, robot.a)
-        self.bank = ModelBank(cfg)
+        self.bank = make_bank(cfg, robot.r, robot.b)  # with [controller.dynamic] friction: D83
         if cfg.kind == "hybrid":
             # Decision D84: the drives' velocity PI is the error loop, so the bank runs at lambda = 0, Y2 at the
             # reference (a_r = v_d_dot, v_r = v_d: the inverse model along it; an integral of e_v the host's torque
