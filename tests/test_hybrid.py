@@ -299,3 +299,50 @@ def test_the_hybrid_stays_off_the_torque_limit_on_a_random_payload_and_start() -
     at_limit = float(np.mean(np.abs(s.col("tau_right")[late]) >= 0.99 * limit))
     print(f"\ngeared random payload seed 3, hybrid: RMS |h~| 20-30 s {rms * 1e3:.3f} mm, at the limit {at_limit:.1%}")
     assert rms < 0.01 and at_limit < 0.05
+
+
+def test_with_friction_the_feed_forward_carries_the_friction_estimate(db: Any) -> None:
+    # kind = "hybrid" with [controller.dynamic] friction (D83, D84): the feed-forward is Y2 theta_hat_a with Y2's
+    # friction columns at the reference wheel speeds (lambda = 0: v_r = v_d), so B_bar^{-1} maps each wheel's
+    # expected friction torque f_v q_r + f_c tanh(q_r / w) straight onto that wheel's feed-forward.
+    from tests.conftest import variant
+
+    def with_friction(data: dict[str, Any]) -> None:
+        dyn = data["controller"]["dynamic"]
+        dyn["friction"] = True
+        dyn["coulomb_width"] = 0.5
+        dyn["Gamma"] = [*dyn["Gamma"], 0.0, 0.0, 0.0, 0.0]
+        data["controller"]["bank"]["models"] = [[*m, 0.2, 0.1, 1.5, 0.5] for m in data["controller"]["bank"]["models"]]
+        data["controller"].pop("projection", None)
+
+    sc = variant("paper-hybrid", with_friction)
+    io = LoopbackIO()
+    ctrl = Controller(sc.robot, sc.controller, make_trajectory(sc.trajectory))
+    drive = DriveIO(io, sc.wheels.right, sc.wheels.left, torque_reports=True, velocity=sc.controller.velocity)
+    loop = ControlLoop(ctrl, drive)
+    _feedback(io, 0.0, 0.0)
+    io.poll(loop.on_frame)
+    loop.activate(sc.initial.x, sc.initial.y, sc.initial.heading)
+    _feedback(io, 1.0, 0.8)
+    assert loop.tick(0.0) == Status.OK
+    kin = ctrl.kinematic
+    w = 0.1 * 0.2  # omega = r/(2b) (w_R - w_L)
+    th = ctrl.bank.models[ctrl.bank.active].theta_hat
+    assert list(th[3:]) == [0.2, 0.1, 1.5, 0.5]  # Gamma_f = 0: the friction estimates stay as configured
+    tau_v = th[0] * kin.v_d_dot + th[2] * w * kin.w_d
+    tau_w = th[1] * kin.w_d_dot - th[2] * w * kin.v_d
+    q_r = (kin.v_d + 0.75 * kin.w_d) / 0.15  # the reference wheel speeds [rad/s]
+    q_l = (kin.v_d - 0.75 * kin.w_d) / 0.15
+    f_r = 0.2 * q_r + 1.5 * math.tanh(q_r / 0.5)  # each wheel's expected friction torque [N m]
+    f_l = 0.1 * q_l + 0.5 * math.tanh(q_l / 0.5)
+    tau_r = 0.075 * (tau_v + tau_w / 0.75) + f_r  # B_bar^{-1} of (tau_v + (f_R + f_L) / r, ...) adds f_i to wheel i
+    tau_l = 0.075 * (tau_v - tau_w / 0.75) + f_l
+    assert abs(f_r) > 0.5 and abs(f_r - f_l) > 0.3  # the friction part is large enough to be seen
+    right, left = (
+        db.get_message_by_name(f"Axis{n}_Set_Input_Vel").decode(
+            bytes(io.sent(arbitration_id(n, Cmd.SET_INPUT_VEL)).data)
+        )
+        for n in (0, 1)
+    )
+    assert right["Input_Torque_FF"] == pytest.approx(f32(tau_r), rel=1e-6)
+    assert left["Input_Torque_FF"] == pytest.approx(f32(-tau_l), rel=1e-6)  # the left motor is mirrored
