@@ -351,14 +351,6 @@ class AsciiDrive(Drive):
         self._pending += 2
         return failed + io.write(req)
 
-    def zero(self) -> int:
-        """The safe command: ``c A 0`` (velocity mode: ``v A 0 0``) to both axes."""
-        if self.velocity_mode:
-            self.encode_velocity(0.0, 0.0)
-        else:
-            self.encode(0.0, 0.0)
-        return self.send()
-
     # --- replies ----------------------------------------------------------------------------------------------
 
     def poller(self) -> Callable[[], int]:

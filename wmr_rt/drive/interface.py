@@ -173,9 +173,14 @@ class Drive(ABC):
     def send(self) -> int:
         """Transmit both commands (and the family's feedback requests); returns the number of failed sends."""
 
-    @abstractmethod
     def zero(self) -> int:
-        """Encode and send the safe command: zero torque (velocity mode: zero velocity and feed-forward)."""
+        """Encode and send the safe command: zero torque (velocity mode: zero velocity and feed-forward); returns
+        the number of failed sends. The same for every family: the family's own encoders and send."""
+        if self.velocity_mode:
+            self.encode_velocity(0.0, 0.0)
+        else:
+            self.encode(0.0, 0.0)
+        return self.send()
 
     @abstractmethod
     def bringup(

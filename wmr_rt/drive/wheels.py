@@ -292,14 +292,6 @@ class DriveIO(Drive):
         io = self.io
         return io.send(self.right.slot) + io.send(self.left.slot)
 
-    def zero(self) -> int:
-        """Encode and send zero torque (velocity mode: zero velocity, zero feedforward) to both wheels."""
-        if self.velocity_mode:
-            self.encode_velocity(0.0, 0.0)
-        else:
-            self.encode(0.0, 0.0)
-        return self.send()
-
 
 def _estimate_torque(w: Wheel, kp: float, ki_h: float) -> None:
     """One wheel of :meth:`DriveIO.estimate_drive_torques` (a function, not a loop: no tuple per tick)."""
