@@ -701,22 +701,7 @@ def identify_log(
     ``commanded`` (the telemetry's tau_v, tau_omega), ``target``/``estimate`` (the drives' Get_Torques reports in
     the log's CAN frames, :class:`_TorqueReports`), ``auto`` (``estimate`` if both wheels report, else
     ``commanded``)."""
-    if not (slip_speed >= 0.0 and math.isfinite(slip_speed)):
-        raise ValueError(f"slip_speed: must be finite and >= 0 m/s (0: no slip flags), got {slip_speed!r}")
-    if not (smooth >= 0.0 and math.isfinite(smooth)):
-        raise ValueError(f"smooth: must be finite and >= 0 s (0: none), got {smooth!r}")
-    if torque not in TORQUE_SOURCES:
-        raise ValueError(f"torque: must be one of {', '.join(TORQUE_SOURCES)}, got {torque!r}")
-    if not (coulomb_width > 0.0 and math.isfinite(coulomb_width)):
-        raise ValueError(f"coulomb_width: must be finite and > 0 rad/s, got {coulomb_width!r}")
-    if not (scrub_width > 0.0 and math.isfinite(scrub_width)):
-        raise ValueError(f"scrub_width: must be finite and > 0 rad/s, got {scrub_width!r}")
-    if not (lowpass >= 0.0 and math.isfinite(lowpass)):
-        raise ValueError(f"lowpass: must be finite and >= 0 rad/s (0: none), got {lowpass!r}")
-    if not (delay >= 0.0 and math.isfinite(delay)):
-        raise ValueError(f"delay: must be finite and >= 0 s (0: none), got {delay!r}")
-    if not (isinstance(lowpass_order, int) and lowpass_order >= 1):
-        raise ValueError(f"lowpass_order: must be an integer >= 1, got {lowpass_order!r}")
+    _check_options(slip_speed, smooth, torque, coulomb_width, scrub_width, lowpass, delay, lowpass_order)
     with LogFile(path) as log:
         # An unfinished file's metadata is met as it is walked: the settings are read at the first telemetry.
         s = law_settings(log.metadata, alpha, period)
@@ -803,45 +788,7 @@ def identify_log(
                     if used == "commanded":
                         reports = holder[0] = None
             steps += t.size
-            ok = np.ones(t.size, bool)
-            bad_status = tel[:, 7] != Status.OK
-            excluded["status"] += int(bad_status.sum())
-            ok &= ~bad_status
-            age = np.fmax(tel[:, 8], tel[:, 9])  # NaN (no bus) is not stale
-            stale = ok & (age > stale_periods * s.period * 1e6)
-            excluded["stale_feedback"] += int(stale.sum())
-            ok &= ~stale
-            if slip_speed > 0.0 and s.r is not None and s.b is not None:
-                slip = ok & slip_flags(tel[:, 1], tel[:, 2], tel[:, 13], tel[:, 14], s.r, s.b, slip_speed)
-                excluded["slip"] += int(slip.sum())
-                ok &= ~slip
-            if s.r is not None and s.b is not None and s.kind != "velocity":
-                half_r = 0.5 * s.r
-                t_r = half_r * (tel[:, 3] + tel[:, 4] / s.b)
-                t_l = half_r * (tel[:, 3] - tel[:, 4] / s.b)
-                tol = 1e-5 * (np.abs(tel[:, 5]) + np.abs(tel[:, 6])) + 1e-6
-                sat = ok & ((np.abs(t_r - tel[:, 5]) > tol) | (np.abs(t_l - tel[:, 6]) > tol))
-                excluded["saturation"] += int(sat.sum())
-                ok &= ~sat
-            if reports is not None and s.r is not None and s.b is not None:
-                # The drives' reports over each step's period (its middle), in place of the commanded tau_bar.
-                rep_r, rep_l, no_rep, off = reports.at(tel[:, 10], tel[:, 5:7])
-                stale_t = ok & no_rep
-                excluded["stale_torque"] += int(stale_t.sum())
-                ok &= ~stale_t
-                if used == "target":  # the drive clamped: its torque over the step is not known, the step is out
-                    clamp = ok & off
-                    excluded["drive_clamp"] += int(clamp.sum())
-                    ok &= ~clamp
-                else:  # the drive's measured torque, between reports the command plus their difference
-                    tel[:, 3] = (rep_r + rep_l) / s.r
-                    tel[:, 4] = s.b * (rep_r - rep_l) / s.r
-            fin = np.isfinite(tel[:, 1:5]).all(axis=1)
-            excluded["nonfinite"] += int((ok & ~fin).sum())
-            ok &= fin
-            win = (t >= t_start) & (t < t_end)
-            excluded["outside_window"] += int((ok & ~win).sum())
-            ok &= win
+            ok = _usable(tel, s, excluded, stale_periods, slip_speed, reports, used, (t_start, t_end))
             usable_n += int(ok.sum())
             if ok.any():
                 t_lo = min(t_lo, float(t[ok][0]))
@@ -876,6 +823,92 @@ def identify_log(
         res.settings["iv"] = iv
         res.settings["smooth"] = half * s.period if half else 0.0
         return res
+
+
+def _check_options(
+    slip_speed: float,
+    smooth: float,
+    torque: str,
+    coulomb_width: float,
+    scrub_width: float,
+    lowpass: float,
+    delay: float,
+    lowpass_order: int,
+) -> None:
+    """:func:`identify_log`'s options, each refused with its name and range."""
+    if not (slip_speed >= 0.0 and math.isfinite(slip_speed)):
+        raise ValueError(f"slip_speed: must be finite and >= 0 m/s (0: no slip flags), got {slip_speed!r}")
+    if not (smooth >= 0.0 and math.isfinite(smooth)):
+        raise ValueError(f"smooth: must be finite and >= 0 s (0: none), got {smooth!r}")
+    if torque not in TORQUE_SOURCES:
+        raise ValueError(f"torque: must be one of {', '.join(TORQUE_SOURCES)}, got {torque!r}")
+    if not (coulomb_width > 0.0 and math.isfinite(coulomb_width)):
+        raise ValueError(f"coulomb_width: must be finite and > 0 rad/s, got {coulomb_width!r}")
+    if not (scrub_width > 0.0 and math.isfinite(scrub_width)):
+        raise ValueError(f"scrub_width: must be finite and > 0 rad/s, got {scrub_width!r}")
+    if not (lowpass >= 0.0 and math.isfinite(lowpass)):
+        raise ValueError(f"lowpass: must be finite and >= 0 rad/s (0: none), got {lowpass!r}")
+    if not (delay >= 0.0 and math.isfinite(delay)):
+        raise ValueError(f"delay: must be finite and >= 0 s (0: none), got {delay!r}")
+    if not (isinstance(lowpass_order, int) and lowpass_order >= 1):
+        raise ValueError(f"lowpass_order: must be an integer >= 1, got {lowpass_order!r}")
+
+
+def _usable(
+    tel: np.ndarray,
+    s: LawSettings,
+    excluded: dict[str, int],
+    stale_periods: float,
+    slip_speed: float,
+    reports: _TorqueReports | None,
+    used: str,
+    window: tuple[float, float],
+) -> np.ndarray:
+    """Which steps of a telemetry chunk the fit may use, each exclusion counted in ``excluded`` by its cause: a
+    non-ok status, stale feedback, slip flags, saturated commands, a missing or clamped torque report, non-finite
+    values, outside the ``window`` [s]. With the drives' estimates (``used == "estimate"``) their torque replaces
+    the commanded tau_bar in ``tel`` in place."""
+    t = tel[:, 0]
+    ok = np.ones(t.size, bool)
+    bad_status = tel[:, 7] != Status.OK
+    excluded["status"] += int(bad_status.sum())
+    ok &= ~bad_status
+    age = np.fmax(tel[:, 8], tel[:, 9])  # NaN (no bus) is not stale
+    stale = ok & (age > stale_periods * s.period * 1e6)
+    excluded["stale_feedback"] += int(stale.sum())
+    ok &= ~stale
+    if slip_speed > 0.0 and s.r is not None and s.b is not None:
+        slip = ok & slip_flags(tel[:, 1], tel[:, 2], tel[:, 13], tel[:, 14], s.r, s.b, slip_speed)
+        excluded["slip"] += int(slip.sum())
+        ok &= ~slip
+    if s.r is not None and s.b is not None and s.kind != "velocity":
+        half_r = 0.5 * s.r
+        t_r = half_r * (tel[:, 3] + tel[:, 4] / s.b)
+        t_l = half_r * (tel[:, 3] - tel[:, 4] / s.b)
+        tol = 1e-5 * (np.abs(tel[:, 5]) + np.abs(tel[:, 6])) + 1e-6
+        sat = ok & ((np.abs(t_r - tel[:, 5]) > tol) | (np.abs(t_l - tel[:, 6]) > tol))
+        excluded["saturation"] += int(sat.sum())
+        ok &= ~sat
+    if reports is not None and s.r is not None and s.b is not None:
+        # The drives' reports over each step's period (its middle), in place of the commanded tau_bar.
+        rep_r, rep_l, no_rep, off = reports.at(tel[:, 10], tel[:, 5:7])
+        stale_t = ok & no_rep
+        excluded["stale_torque"] += int(stale_t.sum())
+        ok &= ~stale_t
+        if used == "target":  # the drive clamped: its torque over the step is not known, the step is out
+            clamp = ok & off
+            excluded["drive_clamp"] += int(clamp.sum())
+            ok &= ~clamp
+        else:  # the drive's measured torque, between reports the command plus their difference
+            tel[:, 3] = (rep_r + rep_l) / s.r
+            tel[:, 4] = s.b * (rep_r - rep_l) / s.r
+    fin = np.isfinite(tel[:, 1:5]).all(axis=1)
+    excluded["nonfinite"] += int((ok & ~fin).sum())
+    ok &= fin
+    win = (t >= window[0]) & (t < window[1])
+    excluded["outside_window"] += int((ok & ~win).sum())
+    ok &= win
+    return ok
 
 
 def _torque_source(used: str, kind: str, reports: _TorqueReports | None) -> str:
