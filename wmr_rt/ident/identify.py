@@ -754,29 +754,16 @@ def identify_log(
                     dt = np.diff(t)
                     h = float(np.median(dt)) if dt.size else 1e-3
                     s.period = h
-                f = IdentificationFilter(s.alpha, h)
-                if friction or scrub:
-                    if s.r is None or s.b is None:
-                        raise LogError(
-                            f"{path}: friction terms need the wheel radius r and half-track b, and the log's"
-                            " configuration has no [robot] table"
-                        )
-                    fric = _FrictionFilter(f, s.r, s.b, coulomb_width, friction, scrub_width if scrub else None)
-                if lowpass > 0.0:
-                    lp = _RowLowpass(lowpass, h, lowpass_order, acc.p + 1)
-                lag = round(delay / h)
-                if lag > 0:
-                    delayed = deque([(0.0, 0.0)] * (lag + 1), maxlen=lag + 1)
-                if iv:
-                    fz = IdentificationFilter(s.alpha, h)
-                    if fric is not None:
-                        fric_z = _FrictionFilter(
-                            fz, fric.r, fric.b, coulomb_width, friction, scrub_width if scrub else None
-                        )
-                    if lp is not None:
-                        lp_z = _RowLowpass(lowpass, h, lowpass_order, acc.p + 1)
-                    if lag > 0:
-                        delayed_z = deque([(0.0, 0.0)] * (lag + 1), maxlen=lag + 1)
+                if (friction or scrub) and (s.r is None or s.b is None):
+                    raise LogError(
+                        f"{path}: friction terms need the wheel radius r and half-track b, and the log's"
+                        " configuration has no [robot] table"
+                    )
+                widths = (coulomb_width if friction else None, scrub_width if scrub else None)
+                stages = (lowpass, lowpass_order, round(delay / h))
+                f, fric, lp, delayed = _pipeline(s, h, acc.p + 1, widths, stages)
+                if iv:  # the instruments' rows go through the same stages
+                    fz, fric_z, lp_z, delayed_z = _pipeline(s, h, acc.p + 1, widths, stages)
                 if reports is not None:
                     if torque == "auto":
                         used = "target" if reports.seen() and s.r is not None and s.b is not None else "commanded"
@@ -823,6 +810,31 @@ def identify_log(
         res.settings["iv"] = iv
         res.settings["smooth"] = half * s.period if half else 0.0
         return res
+
+
+def _pipeline(
+    s: LawSettings,
+    h: float,
+    columns: int,
+    widths: tuple[float | None, float | None],
+    stages: tuple[float, int, int],
+) -> tuple[IdentificationFilter, _FrictionFilter | None, _RowLowpass | None, deque[tuple[float, float]] | None]:
+    """The stages one set of rows goes through (:func:`_rows`): the law's filter at period ``h`` [s]; the friction
+    columns' filter where ``widths`` (Coulomb, scrub tanh widths [rad/s], None: that term off) asks for one; the
+    ``stages`` (low-pass corner [rad/s] (0: none), its order, the torque's lag [steps]) as the low-pass over the
+    ``columns`` of a row and the delay line of the torque."""
+    coulomb, scrub = widths
+    lowpass, order, lag = stages
+    f = IdentificationFilter(s.alpha, h)
+    fric = None
+    if coulomb is not None or scrub is not None:
+        assert s.r is not None and s.b is not None  # checked by the caller, with the log's name
+        fric = _FrictionFilter(
+            f, s.r, s.b, coulomb if coulomb is not None else COULOMB_WIDTH, coulomb is not None, scrub
+        )
+    lp = _RowLowpass(lowpass, h, order, columns) if lowpass > 0.0 else None
+    delayed = deque([(0.0, 0.0)] * (lag + 1), maxlen=lag + 1) if lag > 0 else None
+    return f, fric, lp, delayed
 
 
 def _check_options(
