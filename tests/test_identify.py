@@ -481,3 +481,19 @@ def test_slip_is_flagged_where_the_plant_slips_and_left_out(tmp_path: Path) -> N
     assert r.excluded["slip"] >= (flags & after).sum() - r.excluded["status"]
     fit = np.array(r.theta[:3]) / np.array(truth_vector(sc, r.params)[:3]) - 1.0
     assert np.all(np.abs(fit) < [0.05, 0.05, 0.15]), fit
+
+
+def test_a_hybrid_log_identifies_from_the_drives_torques(tmp_path: Path) -> None:
+    # kind = "hybrid" (D84) records the torques its drives report, as kind "velocity" does: the line says so (it
+    # called them "the torques commanded" before identify knew the kind), none of the steps is taken for a
+    # saturated command, and theta comes out of the drives' torques.
+    sc = load_scenario("paper-hybrid")
+    path = tmp_path / "hybrid.mcap"
+    run_lockstep(sc, duration=4.0, log_path=path)
+    res = identify_log(path)
+    assert res.excluded["saturation"] == 0
+    assert res.usable > 0.8 * res.steps
+    assert res.torque_source.startswith("the drives' torques as the loop recorded them")
+    theta = np.array(res.theta[:3])
+    truth = np.array(true_theta(sc))
+    assert np.all(np.abs(theta / truth - 1.0) < 0.1), (theta, truth)

@@ -7,8 +7,8 @@ The model is the law's identification model (36)-(38): filtering (10) by alpha/(
 computed here by the law's own :class:`~wmr_rt.law.adaptive.IdentificationFilter` (same discretisation, same
 zero-order hold of the torque, decision D14) from the logged measured v, omega and the torque applied over each period.
 The torque is the telemetry's ``tau_v``/``tau_omega``: for the torque kinds, what was sent after the drives' limits and
-the f32 rounding of the frame (``Controller.set_applied``); for ``kind = "velocity"``, the torques the drives reported
-(0.6 Get_Torques). Both equations are stacked, the tau_omega one divided by b so both are in newtons.
+the f32 rounding of the frame (``Controller.set_applied``); for ``kind = "velocity"`` and ``"hybrid"``, the torques the
+drives reported (0.6 Get_Torques). Both equations are stacked, the tau_omega one divided by b so both are in newtons.
 
 What the drives reported applying (decision D87): an ODrive 0.6 sends Get_Torques (Torque_Target, Torque_Estimate) at
 its ``torques_msg_rate_ms``, and the flight log holds every received frame. ``torque="target"`` (``auto``'s choice when
@@ -78,6 +78,7 @@ import numpy as np
 
 from wmr_rt.config.controller import (
     EMULATED_WHEELS,
+    VELOCITY_LOOP_KINDS,
     WheelsConfig,
     controller_config_from_table,
     robot_geometry_from_table,
@@ -893,7 +894,7 @@ def _usable(
         slip = ok & slip_flags(tel[:, 1], tel[:, 2], tel[:, 13], tel[:, 14], s.r, s.b, slip_speed)
         excluded["slip"] += int(slip.sum())
         ok &= ~slip
-    if s.r is not None and s.b is not None and s.kind != "velocity":
+    if s.r is not None and s.b is not None and s.kind not in VELOCITY_LOOP_KINDS:
         half_r = 0.5 * s.r
         t_r = half_r * (tel[:, 3] + tel[:, 4] / s.b)
         t_l = half_r * (tel[:, 3] - tel[:, 4] / s.b)
@@ -927,13 +928,14 @@ def _torque_source(used: str, kind: str, reports: _TorqueReports | None) -> str:
     """What the fit's torque was, in one phrase (``Identification.torque_source``)."""
     if reports is not None:
         field_name = "Torque_Target" if used == "target" else "Torque_Estimate"
-        what = "the drives' torques as the loop recorded them" if kind == "velocity" else "the torques commanded"
+        velocity = kind in VELOCITY_LOOP_KINDS
+        what = "the drives' torques as the loop recorded them" if velocity else "the torques commanded"
         return (
             f"{what}, corrected by the drives' reports (0.6 Get_Torques {field_name}:"
             f" {reports.count[0]} right, {reports.count[1]} left; {sum(reports.departed)} off the command)"
         )
-    if kind == "velocity":
-        return "the drives' reported torques as the loop recorded them (Get_Torques Torque_Target, kind = velocity)"
+    if kind in VELOCITY_LOOP_KINDS:  # the drives' own velocity loops: the record holds what they report
+        return f"the drives' reported torques as the loop recorded them (Get_Torques Torque_Target, kind = {kind})"
     return "the torques commanded, as sent after the drives' limits (the log has no Get_Torques reports)"
 
 
