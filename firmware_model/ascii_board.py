@@ -256,10 +256,9 @@ class AsciiBoard:
         vel = float(tokens[2])
         if math.isfinite(vel):
             axis.input_vel = vel
-        if len(tokens) >= 4:
-            ff = _f(tokens[3])
-            if ff is not None and math.isfinite(ff):
-                axis.set_input_torque(ff)
+        # sscanf("v %u %f %f"): a line without (or with an unreadable) feed-forward sets it to 0, as fw-v0.5.6
+        ff = _f(tokens[3]) if len(tokens) >= 4 else None
+        axis.set_input_torque(ff if ff is not None and math.isfinite(ff) else 0.0)
         self._feed(axis)
 
     def _cmd_feedback(self, cmd: str, use_checksum: bool) -> None:

@@ -28,6 +28,7 @@ from firmware_model.ascii_board import AsciiBoard, closed_loop
 from hil.emulator import DriveEmulator
 from hil.hil_run import EMULATOR_WATCHDOG, robot_config_for
 from hil.scenario import Scenario
+from wmr_rt.config.controller import VELOCITY_LOOP_KINDS
 from wmr_rt.config.robot import BusConfig, DriveConfig, LoopConfig, RobotConfig
 from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.drive.ascii_drive import AsciiDrive, SerialLink
@@ -211,10 +212,13 @@ class AsciiLoopRig:
         self.board = PtyBoard(sc)
         self.link = self.board.link()
         self.controller = Controller(sc.robot, sc.controller, make_trajectory(sc.trajectory))
-        vel = sc.controller.velocity if sc.controller.kind == "velocity" else None
+        vel = sc.controller.velocity if sc.controller.kind in VELOCITY_LOOP_KINDS else None
         self.drive = AsciiDrive(self.link, sc.wheels.right, sc.wheels.left, velocity=vel)
         self.loop = ControlLoop(self.controller, self.drive)
         for axis in self.board.emulator.axes:
+            if vel is not None:  # what bring-up writes before the mode (controller.config.vel_gain, ...)
+                axis.vel_gain = vel.vel_gain
+                axis.vel_integrator_gain = vel.vel_integrator_gain
             closed_loop(axis)
         init = sc.initial
         self.drive.zero()  # the first requests

@@ -86,6 +86,13 @@ def test_ascii_family_tick_allocates_nothing(probe: dict[str, Any]) -> None:
     assert probe["tick_ascii_N10"] == 0
 
 
+def test_ascii_family_hybrid_tick_allocates_nothing(probe: dict[str, Any]) -> None:
+    # kind = "hybrid" on the ASCII family (paper-hybrid): both numbers of each v line (speed and the bank's
+    # feed-forward) formatted with the checksum of both, and the drives' torques estimated from their PI (the board
+    # reports none); the probe checks the feed-forward and the estimate were non-zero.
+    assert probe["tick_ascii_hybrid"] == 0
+
+
 def test_raw_socket_path_allocates_nothing(probe: dict[str, Any]) -> None:
     # RawCanIO send of a preallocated can_frame and recv_into preallocated slots (a datagram socket pair here).
     assert probe["raw_socket_per_frame"] == 0

@@ -9,11 +9,13 @@ import socket
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 
+from firmware_model.ascii_board import AsciiBoard
 from hil.ascii_rig import ascii_config, run_ascii_lockstep
-from hil.hil_run import robot_config_for
+from hil.hil_run import robot_config_for, run_lockstep
 from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario
 from wmr_rt.cli.main import main
@@ -98,6 +100,65 @@ def test_velocity_lines_carry_a_zero_feed_forward() -> None:
         body = b"v 0 +001.0000 +000.0000"
         assert board.recv(4096).startswith(b"%s*%03d\n" % (body, oa.checksum(body)))
         assert drive.right.motor_vel == 1.0 and drive.right.applied_vel == pytest.approx(2.0 * math.pi)
+    finally:
+        robot.close()
+        board.close()
+
+
+def test_hybrid_v_lines_carry_the_feed_forward_mapped_and_clamped_as_cansimple() -> None:
+    """``kind = "hybrid"``: the ``v`` line's second number is the wheel torque feed-forward at the motor
+    (``direction * tau / gear_ratio``), bounded by the torque limit (clamped: ``saturated``; non-finite: 0,
+    counted), fixed-width with the checksum of both numbers; the same figures as CAN Simple's Set_Input_Vel."""
+    robot, board = socket.socketpair()
+    vel = load_scenario("paper-hybrid").controller.velocity
+    drive = AsciiDrive(SerialLink(robot.fileno(), "serial:h"), RIGHT, LEFT, velocity=vel)
+    can = DriveIO(LoopbackIO(), RIGHT, LEFT, velocity=vel)
+    try:
+        # right 1 turn/s with 0.25 N m; left (direction -1) -0.5 turn/s... at the motor +0.5, 3 N m -> -2 (clamped)
+        for d in (drive, can):
+            d.encode_velocity(2.0 * math.pi, -math.pi, 0.25, 3.0)
+        assert drive.send() == 0
+        assert board.recv(4096) == b"v 0 +001.0000 +000.2500*096\nv 1 +000.5000 -002.0000*102\nf 0*118\nf 1*119\n"
+        for a, c in ((drive.right, can.right), (drive.left, can.left)):
+            assert (a.motor_vel, a.motor_ff, a.applied_ff, a.saturated) == (
+                c.motor_vel,
+                c.motor_ff,
+                c.applied_ff,
+                c.saturated,
+            )
+        assert (drive.right.saturated, drive.left.saturated, drive.left.applied_ff) == (False, True, 2.0)
+        drive.encode_velocity(0.0, 0.0, math.nan, -0.123456)  # NaN: 0 N m, counted; left: +0.1235 (1e-4)
+        drive.send()
+        assert board.recv(4096).startswith(b"v 0 +000.0000 +000.0000*102\nv 1 +000.0000 +000.1235*098\n")
+        assert (drive.right.nonfinite_commands, drive.left.motor_ff, drive.left.applied_ff) == (1.0, 0.1235, -0.1235)
+    finally:
+        robot.close()
+        board.close()
+
+
+def test_the_drives_torques_are_estimated_as_cansimple_0_5_estimates_them() -> None:
+    """The board reports no torque in velocity mode: ``estimate_drive_torques`` is DriveIO's PI model (D88), the
+    feed-forward plus ``vel_gain`` times the speed error plus the integrator, clamped to the torque limit."""
+    robot, board = socket.socketpair()
+    vel = load_scenario("paper-hybrid").controller.velocity
+    drive = AsciiDrive(SerialLink(robot.fileno(), "serial:e"), RIGHT, LEFT, velocity=vel)
+    can = DriveIO(LoopbackIO(), RIGHT, LEFT, velocity=vel)  # 0.6 profile, no torque_reports: the estimate
+    try:
+        for d in (drive, can):
+            d.encode_velocity(2.0 * math.pi, 0.0, 0.25, 0.0)  # right: 1 turn/s, 0.25 N m
+            d.right.speed = 0.99 * 2.0 * math.pi  # 0.01 turn/s behind
+            d.estimate_drive_torques(0.001)
+            d.estimate_drive_torques(0.001)
+        want = 0.25 + vel.vel_gain * 0.01 + vel.vel_integrator_gain * 0.001 * 0.01  # one integrator step in
+        assert drive.right.torque_target == pytest.approx(want) and drive.left.torque_target == 0.0
+        assert (drive.right.torque_target, drive.right.est_integrator) == (
+            can.right.torque_target,
+            can.right.est_integrator,
+        )
+        drive.right.speed = 0.0  # 1 turn/s behind: vel_gain alone is beyond the 2 N m limit, the integrator holds
+        held = drive.right.est_integrator
+        drive.estimate_drive_torques(0.001)
+        assert (drive.right.torque_target, drive.right.est_integrator) == (2.0, held)
     finally:
         robot.close()
         board.close()
@@ -236,6 +297,51 @@ def test_velocity_mode_writes_the_gains_and_tracks_over_the_pty() -> None:
         f"axis 1 (left wheel): CLOSED_LOOP_CONTROL, {gains}",
     ]
     assert run.rms_error < 0.005, run.rms_error
+
+
+def test_the_hybrid_kind_is_accepted_and_tracks_over_the_pty(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``[controller] kind = "hybrid"`` on the ASCII family: the configuration accepts it, its line load counts the
+    ``v`` lines (74 bytes out at 1 kHz, as "velocity"), the board's axes take the bank's feed-forward from the
+    lines, and the true plant tracks within 1 mm RMS of CAN Simple's run (measured 0.62 mm over ASCII, the
+    family's floor as in velocity mode, against 0.008 mm over CAN Simple 0.6)."""
+    sc = load_scenario("paper-hybrid")
+    cfg = ascii_config(sc, "/dev/ttyUSB0", 1.0)
+    assert cfg.controller.kind == "hybrid" and cfg.drive.family == "ascii"
+    with pytest.raises(ConfigError, match=r"921600 bit/s carries the ASCII loop's 74 bytes out"):
+        check_drive(cfg)
+    check_drive(replace(cfg, bus=replace(cfg.bus, baud=2_000_000)))
+    robot, other = socket.socketpair()
+    try:
+        drive = make_drive(SerialLink(robot.fileno(), "serial:x"), cfg)
+        assert isinstance(drive, AsciiDrive) and drive.velocity_mode
+    finally:
+        robot.close()
+        other.close()
+    seen: list[tuple[float, float]] = []  # each v line's feed-forward and what the board's axis took
+    handler = AsciiBoard._COMMANDS["v"]
+
+    def spy(board: AsciiBoard, cmd: str, use_checksum: bool) -> None:
+        handler(board, cmd, use_checksum)
+        tokens = cmd.split()
+        seen.append((float(tokens[3]), board.axes[int(tokens[1])].input_torque))
+
+    monkeypatch.setitem(AsciiBoard._COMMANDS, "v", spy)
+    run = run_ascii_lockstep(sc, 8.0, baud=2_000_000)
+    assert run.report.result == "completed", run.report.stop_reason
+    assert len(seen) > 15_000 and all(sent == took for sent, took in seen)
+    assert max(abs(sent) for sent, _ in seen) > 1.0  # the bank's feed-forward, not 0
+    sq = [0.0, 0.0]
+
+    def on_tick(t: float, emulator: Any, loop: Any) -> None:  # the rig's metric: the true plant after 5 s
+        if t >= 5.0:
+            ref, plant = loop.controller.ref, emulator.plant
+            e = math.hypot(ref[0] - plant.x, ref[1] - plant.y)
+            sq[0] += e * e
+            sq[1] += 1.0
+
+    run_lockstep(sc, duration=8.0, on_tick=on_tick)
+    can_rms = math.sqrt(sq[0] / sq[1])
+    assert can_rms < 1e-4 and run.rms_error < can_rms + 0.001, (run.rms_error, can_rms)
 
 
 @pytest.mark.parametrize("name", ["geared-multi", "hoverboard-multi"])

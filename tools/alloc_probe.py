@@ -238,14 +238,15 @@ def _probe_rig(
     return _per_window(get, window, steps)
 
 
-def _probe_ascii(get: Callable[[], int], steps: int) -> int:
+def _probe_ascii(get: Callable[[], int], steps: int, name: str | None = None) -> int:
     """The ASCII family's tick over a pty (:class:`hil.ascii_rig.AsciiLoopRig`): reading and parsing the board's
-    replies, the 10-model step, formatting and writing the command and request lines. Only the tick is counted:
+    replies, the 10-model step, formatting and writing the command and request lines (``name`` = the paper-hybrid
+    scenario: ``v`` lines with the bank's feed-forward and the drives' torque estimate). Only the tick is counted:
     the emulated board (its line handling and replies are Python strings) runs between ticks, outside the counted
     span; the span's own cost (the counter's read, its int) is measured around a no-op and taken out."""
     from hil.ascii_rig import AsciiLoopRig
 
-    rig = AsciiLoopRig(_scenario(10))
+    rig = AsciiLoopRig(_scenario(10, name))
     h = rig.h
     serve = rig.serve
     t = [0.0]
@@ -270,6 +271,14 @@ def _probe_ascii(get: Callable[[], int], steps: int) -> int:
     overhead = counted(noop, steps)
     counted(tick, 10)  # the replies the no-op ticks left unread
     allocations = counted(tick, steps) - overhead
+    drive = rig.drive
+    if rig.loop.status != 0 or (
+        rig.controller.hybrid and (drive.right.motor_ff == 0.0 or drive.right.torque_target == 0.0)
+    ):
+        raise RuntimeError(
+            f"the ASCII probe did not run its paths: status {rig.loop.status}, feed-forward {drive.right.motor_ff},"
+            f" torque estimate {drive.right.torque_target}"
+        )
     rig.close()
     return allocations
 
@@ -623,6 +632,7 @@ def child(steps: int) -> dict[str, Any]:
     out["tick_hybrid_telemetry"] = _probe_rig_velocity(get, steps, telemetry=True, name=HYBRID_SCENARIO)
     out["tick_hybrid_no_reports"] = _probe_rig_velocity(get, steps, name=HYBRID_SCENARIO, torque_reports=False)
     out["tick_ascii_N10"] = _probe_ascii(get, steps)
+    out["tick_ascii_hybrid"] = _probe_ascii(get, steps, name=HYBRID_SCENARIO)
     out["step_file_trajectory"] = _probe_step(get, 10, steps, FILE_SCENARIO)
     out["tick_file_trajectory"] = _probe_rig(get, 10, steps, name=FILE_SCENARIO)
     out["eval_file_trajectory"] = _probe_trajectory_file(get, steps)
@@ -679,6 +689,7 @@ def main() -> None:
         "tick_hybrid_telemetry",
         "tick_hybrid_no_reports",
         "tick_ascii_N10",
+        "tick_ascii_hybrid",
         "step_file_trajectory",
         "tick_file_trajectory",
         "eval_file_trajectory",

@@ -222,12 +222,6 @@ class RobotConfig:
                 ' "ascii" family runs on interface "serial" (a serial port), and only it does'
             )
         if family == "ascii":
-            if self.controller.kind == "hybrid":
-                raise ConfigError(
-                    f'{src}: [controller] kind: "hybrid" needs the torque feed-forward of the velocity command,'
-                    ' which the "ascii" family does not send yet (its v lines carry 0): use "velocity", or the'
-                    ' "cansimple" family'
-                )
             for side in ("right", "left"):
                 axis = getattr(self.wheels, side).node_id
                 if axis not in (0, 1):

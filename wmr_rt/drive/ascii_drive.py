@@ -5,7 +5,8 @@ One ODrive board, its two axes the two wheels (``[wheels.*] node_id`` is the axi
 (:mod:`wmr_rt.drive.odrive_ascii`).
 
 Per tick the loop writes both axes' commands, each a fixed-width line with its GCode checksum (``c A +ddd.dddd*CCC``
-torque [N m at the motor], or ``v A +ddd.dddd +000.0000*CCC`` velocity [turn/s] with a zero torque feed-forward),
+torque [N m at the motor], or ``v A +ddd.dddd +fff.ffff*CCC`` velocity [turn/s] and torque feed-forward [N m at the
+motor], 0 but with ``[controller] kind = "hybrid"``),
 then, when the previous tick's requests are all answered, the requests of this tick: ``f A`` for both axes (the
 replies are ``POS VEL`` [turn, turn/s]); every :data:`STATE_EVERY` ticks ``r axisA.current_state`` instead, and
 half-way between those ``r axisA.error``: the axes' state and error word, what CAN Simple's heartbeat reports.
@@ -28,6 +29,10 @@ The watchdog: ``c``/``v`` feed it every tick; bring-up feeds it with ``u A`` whi
 ``config.watchdog_timeout`` (the configuration's ``[drive] watchdog_timeout``) and ``config.enable_watchdog``.
 In velocity mode bring-up writes ``[controller.velocity]``'s gains (``controller.config.vel_gain``,
 ``vel_integrator_gain``) before the mode, as CAN Simple's Set_Vel_Gains.
+
+The board reports no torque in velocity mode: :meth:`AsciiDrive.estimate_drive_torques` estimates it as CAN Simple
+0.5's :meth:`~wmr_rt.drive.wheels.DriveIO.estimate_drive_torques` does (the same PI model; D88), for kind "hybrid"'s
+identification filter.
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-from wmr_rt.config.controller import VelocityLoopConfig, WheelConfig
+from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, VelocityLoopConfig, WheelConfig
 from wmr_rt.drive import odrive_ascii as oa
 from wmr_rt.drive.bringup import BringupError, Timeouts
 from wmr_rt.drive.frame_io import RX, TX
@@ -173,11 +178,23 @@ class SerialLink:
         self.close()
 
 
+class AsciiWheel(WheelState):
+    """One axis of the board: :class:`~wmr_rt.drive.interface.WheelState` and the drive-torque estimate's
+    integrator (:meth:`AsciiDrive.estimate_drive_torques`)."""
+
+    def reset(self) -> None:
+        """Forget the feedback and the command, and the estimate's integrator."""
+        super().reset()
+        self.est_integrator = 0.0  # the drive's velocity integrator as estimated [N m at the motor]
+
+
 class AsciiDrive(Drive):
     """Both wheels on one ODrive board over :class:`SerialLink` (module docstring)."""
 
     family = "ascii"
     io: SerialLink
+    right: AsciiWheel
+    left: AsciiWheel
 
     def __init__(
         self,
@@ -199,8 +216,8 @@ class AsciiDrive(Drive):
         lim = velocity.vel_limit if velocity is not None else 0.0
         if lim > NUMBER_LIMIT:
             raise ValueError(f"vel_limit {lim} turn/s beyond the line's {NUMBER_LIMIT}")
-        self.right = WheelState(right, lim)
-        self.left = WheelState(left, lim)
+        self.right = AsciiWheel(right, lim)
+        self.left = AsciiWheel(left, lim)
         ar, al = right.node_id, left.node_id
         if velocity is not None:
             lines = (b"v %d +000.0000 +000.0000" % ar, b"v %d +000.0000 +000.0000" % al)
@@ -209,9 +226,12 @@ class AsciiDrive(Drive):
         first = fixed_line(lines[0])
         self._cmd = first + fixed_line(lines[1])
         self._num = (4, len(first) + 4)  # where each axis's number starts
+        ff = 5 + NUMBER_WIDTH  # the v line's second number, the feed-forward: after the first and a space
+        self._ff_num = (ff, len(first) + ff)
         self._star = (len(lines[0]), len(first) + len(lines[1]))  # where each line's '*' is
-        # the XOR of each line's bytes but its number: the checksum is that ^ the number's
-        self._fixed_xor = tuple(oa.checksum(b[:4] + b[4 + NUMBER_WIDTH :]) for b in lines)
+        # the XOR of each line's bytes but its numbers: the checksum is that ^ the numbers'
+        end = ff + NUMBER_WIDTH if velocity is not None else ff  # c lines: no second number
+        self._fixed_xor = tuple(oa.checksum(b[:4] + b[4 + NUMBER_WIDTH : ff] + b[end:]) for b in lines)
         self._req_feedback = fixed_line(b"f %d" % ar) + fixed_line(b"f %d" % al)
         self._req_state = fixed_line(b"r axis%d.current_state" % ar) + fixed_line(b"r axis%d.current_state" % al)
         self._req_error = fixed_line(b"r axis%d.error" % ar) + fixed_line(b"r axis%d.error" % al)
@@ -240,7 +260,7 @@ class AsciiDrive(Drive):
             link,
             cfg.wheels.right,
             cfg.wheels.left,
-            velocity=c.velocity if c.kind == "velocity" else None,
+            velocity=c.velocity if c.kind in VELOCITY_LOOP_KINDS else None,  # v lines
             watchdog_timeout=cfg.drive.watchdog_timeout,
         )
 
@@ -303,6 +323,24 @@ class AsciiDrive(Drive):
         self._put_checksum(buf, self._star[i], self._fixed_xor[i] ^ self._x)
         return value
 
+    def _velocity(self, w: AsciiWheel, i: int, speed: float, ff: float) -> None:
+        """One axis of :meth:`encode_velocity`: as CAN Simple's ``DriveIO._encode_velocity``, the feed-forward
+        mapped as a torque command and bounded by the torque limit, the speed by ``vel_limit`` (either clamped:
+        ``saturated``; non-finite: 0, counted), both written into the line and its checksum updated."""
+        f = bounded(w, ff * w.to_motor_torque, w.limit)
+        ff_sat = w.saturated
+        buf = self._cmd
+        f = self._put(buf, self._ff_num[i], f)
+        x = self._x
+        m = self._put(buf, self._num[i], bounded(w, speed * w.to_motor_vel, w.vel_limit))
+        if ff_sat:
+            w.saturated = True
+        self._put_checksum(buf, self._star[i], self._fixed_xor[i] ^ x ^ self._x)
+        w.motor_vel = m
+        w.applied_vel = m * w.to_wheel
+        w.motor_ff = f
+        w.applied_ff = f / w.to_motor_torque
+
     def encode(self, tau_right: float, tau_left: float) -> None:
         """``c`` lines: the wheel torques [N m] at the motor (clamped to its limit; non-finite: 0), as
         DriveIO.encode; ``applied`` is what the line carries (rounded to 1e-4 N m) mapped back to the wheel."""
@@ -318,16 +356,26 @@ class AsciiDrive(Drive):
         w.applied = m / w.to_motor_torque
 
     def encode_velocity(self, w_right: float, w_left: float, ff_right: float = 0.0, ff_left: float = 0.0) -> None:
-        """``v`` lines: the wheel speeds [rad/s] at the motor [turn/s] (clamped to vel_limit; non-finite: 0), zero
-        torque feed-forward (the config refuses kind "hybrid" on this family, so ``ff_*`` are 0)."""
-        w = self.right
-        m = self._command(w, 0, bounded(w, w_right * w.to_motor_vel, w.vel_limit))
-        w.motor_vel = m
-        w.applied_vel = m * w.to_wheel
-        w = self.left
-        m = self._command(w, 1, bounded(w, w_left * w.to_motor_vel, w.vel_limit))
-        w.motor_vel = m
-        w.applied_vel = m * w.to_wheel
+        """``v`` lines: the wheel speeds [rad/s] at the motor [turn/s] (clamped to vel_limit; non-finite: 0) and the
+        wheel torque feed-forwards [N m] (``kind = "hybrid"``; 0 for ``"velocity"``) at the motor [N m] (clamped to
+        the torque limit; non-finite: 0), as DriveIO.encode_velocity; ``applied_vel``/``applied_ff`` are what the
+        line carries (rounded to 1e-4) mapped back to the wheel."""
+        self._velocity(self.right, 0, w_right, ff_right)
+        self._velocity(self.left, 1, w_left, ff_left)
+
+    def estimate_drive_torques(self, h: float) -> None:
+        """The board reports no torque in velocity mode: each wheel's ``torque_target`` [N m at the motor] estimated
+        as its velocity loop computes it, ``ff + vel_gain * v_err + integrator`` (``v_err``: the last setpoint
+        sent less the latest ``f`` reply's speed [turn/s]), clamped to the torque limit, the integrator advancing
+        by ``vel_integrator_gain * h * v_err`` and holding while clamped: the model of CAN Simple 0.5's
+        :meth:`~wmr_rt.drive.wheels.DriveIO.estimate_drive_torques` (D88), for kind "hybrid"'s identification."""
+        vel = self.velocity
+        if vel is None:
+            return
+        kp = vel.vel_gain
+        ki_h = vel.vel_integrator_gain * h
+        _estimate_torque(self.right, kp, ki_h)
+        _estimate_torque(self.left, kp, ki_h)
 
     def send(self) -> int:
         """Both command lines, then this tick's requests if the last ones are answered; failed writes."""
@@ -535,6 +583,21 @@ class AsciiDrive(Drive):
         on_line: Callable[[str], None] | None = None,
     ) -> Bringup:
         return AsciiBringup(self, clock, sleep, timeouts, on_line)
+
+
+def _estimate_torque(w: AsciiWheel, kp: float, ki_h: float) -> None:
+    """One wheel of :meth:`AsciiDrive.estimate_drive_torques` (``wheels._estimate_torque``'s model)."""
+    err = w.motor_vel - w.speed * w.to_motor_vel
+    integ = w.est_integrator
+    tau = w.motor_ff + kp * err + integ
+    lim = w.limit
+    if tau > lim:
+        tau = lim * 1.0  # a float of its own (as wheels._estimate_torque: the probe would see ``lim``'s free)
+    elif tau < -lim:
+        tau = -lim
+    else:
+        w.est_integrator = integ + ki_h * err
+    w.torque_target = tau
 
 
 _STATE_NAMES = {int(s): s.name for s in AxisState}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+from wmr_rt.config.controller import VELOCITY_LOOP_KINDS
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive import odrive_ascii as oa
 from wmr_rt.drive.interface import Drive
@@ -72,7 +73,7 @@ def check_drive(cfg: RobotConfig) -> None:
     if cfg.drive.family != "ascii":
         return
     rate = 1.0 / cfg.controller.period
-    velocity = cfg.controller.kind == "velocity"
+    velocity = cfg.controller.kind in VELOCITY_LOOP_KINDS  # v lines: "hybrid"'s carry its feed-forward
     load = ascii_line_load(rate, cfg.bus.baud, velocity)
     worst = ascii_worst_tick(velocity)
     if load.fits(LINE_MARGIN) and worst * rate * oa.BITS_PER_BYTE > cfg.bus.baud:
