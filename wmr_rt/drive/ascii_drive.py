@@ -48,7 +48,7 @@ from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, VelocityLoopConfig, Wh
 from wmr_rt.drive import odrive_ascii as oa
 from wmr_rt.drive.bringup import BringupError, Timeouts
 from wmr_rt.drive.frame_io import RX, TX
-from wmr_rt.drive.interface import Bringup, Drive, WheelState, bounded
+from wmr_rt.drive.interface import Bringup, Drive, WheelState, bounded, estimate_velocity_loop_torque
 from wmr_rt.drive.odrive_can import AxisState
 
 if TYPE_CHECKING:
@@ -178,23 +178,13 @@ class SerialLink:
         self.close()
 
 
-class AsciiWheel(WheelState):
-    """One axis of the board: :class:`~wmr_rt.drive.interface.WheelState` and the drive-torque estimate's
-    integrator (:meth:`AsciiDrive.estimate_drive_torques`)."""
-
-    def reset(self) -> None:
-        """Forget the feedback and the command, and the estimate's integrator."""
-        super().reset()
-        self.est_integrator = 0.0  # the drive's velocity integrator as estimated [N m at the motor]
-
-
 class AsciiDrive(Drive):
     """Both wheels on one ODrive board over :class:`SerialLink` (module docstring)."""
 
     family = "ascii"
     io: SerialLink
-    right: AsciiWheel
-    left: AsciiWheel
+    right: WheelState
+    left: WheelState
 
     def __init__(
         self,
@@ -216,8 +206,8 @@ class AsciiDrive(Drive):
         lim = velocity.vel_limit if velocity is not None else 0.0
         if lim > NUMBER_LIMIT:
             raise ValueError(f"vel_limit {lim} turn/s beyond the line's {NUMBER_LIMIT}")
-        self.right = AsciiWheel(right, lim)
-        self.left = AsciiWheel(left, lim)
+        self.right = WheelState(right, lim)
+        self.left = WheelState(left, lim)
         ar, al = right.node_id, left.node_id
         if velocity is not None:
             lines = (b"v %d +000.0000 +000.0000" % ar, b"v %d +000.0000 +000.0000" % al)
@@ -323,7 +313,7 @@ class AsciiDrive(Drive):
         self._put_checksum(buf, self._star[i], self._fixed_xor[i] ^ self._x)
         return value
 
-    def _velocity(self, w: AsciiWheel, i: int, speed: float, ff: float) -> None:
+    def _velocity(self, w: WheelState, i: int, speed: float, ff: float) -> None:
         """One axis of :meth:`encode_velocity`: as CAN Simple's ``DriveIO._encode_velocity``, the feed-forward
         mapped as a torque command and bounded by the torque limit, the speed by ``vel_limit`` (either clamped:
         ``saturated``; non-finite: 0, counted), both written into the line and its checksum updated."""
@@ -374,8 +364,8 @@ class AsciiDrive(Drive):
             return
         kp = vel.vel_gain
         ki_h = vel.vel_integrator_gain * h
-        _estimate_torque(self.right, kp, ki_h)
-        _estimate_torque(self.left, kp, ki_h)
+        estimate_velocity_loop_torque(self.right, kp, ki_h)
+        estimate_velocity_loop_torque(self.left, kp, ki_h)
 
     def send(self) -> int:
         """Both command lines, then this tick's requests if the last ones are answered; failed writes."""
@@ -583,21 +573,6 @@ class AsciiDrive(Drive):
         on_line: Callable[[str], None] | None = None,
     ) -> Bringup:
         return AsciiBringup(self, clock, sleep, timeouts, on_line)
-
-
-def _estimate_torque(w: AsciiWheel, kp: float, ki_h: float) -> None:
-    """One wheel of :meth:`AsciiDrive.estimate_drive_torques` (``wheels._estimate_torque``'s model)."""
-    err = w.motor_vel - w.speed * w.to_motor_vel
-    integ = w.est_integrator
-    tau = w.motor_ff + kp * err + integ
-    lim = w.limit
-    if tau > lim:
-        tau = lim * 1.0  # a float of its own (as wheels._estimate_torque: the probe would see ``lim``'s free)
-    elif tau < -lim:
-        tau = -lim
-    else:
-        w.est_integrator = integ + ki_h * err
-    w.torque_target = tau
 
 
 _STATE_NAMES = {int(s): s.name for s in AxisState}

@@ -117,6 +117,7 @@ class WheelState:
         self.applied_vel = 0.0  # that command mapped back to the wheel [rad/s]
         self.motor_ff = 0.0  # velocity mode: the torque feed-forward sent [N m at the motor] (kind "hybrid")
         self.applied_ff = 0.0  # that feed-forward mapped back to the wheel [N m]
+        self.est_integrator = 0.0  # estimate_velocity_loop_torque: the drive's velocity integrator [N m at the motor]
         self.saturated = False
         self.nonfinite_commands = float(0)  # NaN or infinite commands replaced by 0
         self.axis_state = 0  # the drive's last reported state (ODrive: AxisState)
@@ -205,3 +206,22 @@ def bounded(w: WheelState, m: float, lim: float) -> float:
         return lim if m > 0.0 else -lim
     w.nonfinite_commands += 1.0
     return 0.0
+
+
+def estimate_velocity_loop_torque(w: WheelState, kp: float, ki_h: float) -> None:
+    """One wheel of a family's ``estimate_drive_torques`` (drives in velocity mode that report no torque): the
+    torque its velocity loop computes, ``ff + kp * v_err + integrator`` at the motor (``v_err`` the setpoint sent
+    less the latest speed [motor turns/s]), clamped to the torque limit, into ``w.torque_target``; the integrator
+    advances by ``ki_h * v_err`` (``ki_h`` = vel_integrator_gain * period) and holds while clamped. A function,
+    not a loop over the wheels: no tuple per tick."""
+    err = w.motor_vel - w.speed * w.to_motor_vel
+    integ = w.est_integrator
+    tau = w.motor_ff + kp * err + integ
+    lim = w.limit
+    if tau > lim:
+        tau = lim * 1.0  # a float of its own: bound to ``lim`` itself, the old one's free would show in the probe
+    elif tau < -lim:
+        tau = -lim
+    else:
+        w.est_integrator = integ + ki_h * err
+    w.torque_target = tau

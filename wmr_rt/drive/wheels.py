@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, VelocityLoopConfig, WheelConfig
 from wmr_rt.drive.frame_io import FrameIO, TxSlot
-from wmr_rt.drive.interface import Bringup, Drive, WheelState
+from wmr_rt.drive.interface import Bringup, Drive, WheelState, estimate_velocity_loop_torque
 from wmr_rt.drive.interface import bounded as _bounded
 from wmr_rt.drive.odrive_can import (
     ENCODER_ESTIMATES,
@@ -83,11 +83,6 @@ class Wheel(WheelState):
         """``vel_limit`` [motor turns/s]: the clamp of velocity commands (velocity mode only)."""
         self.slot = slot
         super().__init__(cfg, vel_limit)
-
-    def reset(self) -> None:
-        """Forget the feedback and the command, and the drive-torque estimate's integrator."""
-        super().reset()
-        self.est_integrator = 0.0  # estimate_drive_torques: the drive's velocity integrator [N m at the motor]
 
 
 class DriveIO(Drive):
@@ -284,25 +279,10 @@ class DriveIO(Drive):
             return
         kp = vel.vel_gain
         ki_h = vel.vel_integrator_gain * h
-        _estimate_torque(self.right, kp, ki_h)
-        _estimate_torque(self.left, kp, ki_h)
+        estimate_velocity_loop_torque(self.right, kp, ki_h)
+        estimate_velocity_loop_torque(self.left, kp, ki_h)
 
     def send(self) -> int:
         """Transmit both commands; returns the number of failed sends (0 normally)."""
         io = self.io
         return io.send(self.right.slot) + io.send(self.left.slot)
-
-
-def _estimate_torque(w: Wheel, kp: float, ki_h: float) -> None:
-    """One wheel of :meth:`DriveIO.estimate_drive_torques` (a function, not a loop: no tuple per tick)."""
-    err = w.motor_vel - w.speed * w.to_motor_vel
-    integ = w.est_integrator
-    tau = w.motor_ff + kp * err + integ
-    lim = w.limit
-    if tau > lim:
-        tau = lim * 1.0  # a float of its own: bound to ``lim`` itself, the old one's free would show in the probe
-    elif tau < -lim:
-        tau = -lim
-    else:
-        w.est_integrator = integ + ki_h * err
-    w.torque_target = tau
