@@ -48,7 +48,7 @@ from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, VelocityLoopConfig, Wh
 from wmr_rt.drive import odrive_ascii as oa
 from wmr_rt.drive.bringup import BringupError, Timeouts
 from wmr_rt.drive.frame_io import RX, TX
-from wmr_rt.drive.interface import Bringup, Drive, WheelState, bounded, estimate_velocity_loop_torque
+from wmr_rt.drive.interface import Bringup, Drive, WheelState, bounded
 from wmr_rt.drive.odrive_can import AxisState
 
 if TYPE_CHECKING:
@@ -352,20 +352,6 @@ class AsciiDrive(Drive):
         line carries (rounded to 1e-4) mapped back to the wheel."""
         self._velocity(self.right, 0, w_right, ff_right)
         self._velocity(self.left, 1, w_left, ff_left)
-
-    def estimate_drive_torques(self, h: float) -> None:
-        """The board reports no torque in velocity mode: each wheel's ``torque_target`` [N m at the motor] estimated
-        as its velocity loop computes it, ``ff + vel_gain * v_err + integrator`` (``v_err``: the last setpoint
-        sent less the latest ``f`` reply's speed [turn/s]), clamped to the torque limit, the integrator advancing
-        by ``vel_integrator_gain * h * v_err`` and holding while clamped: the model of CAN Simple 0.5's
-        :meth:`~wmr_rt.drive.wheels.DriveIO.estimate_drive_torques` (D88), for kind "hybrid"'s identification."""
-        vel = self.velocity
-        if vel is None:
-            return
-        kp = vel.vel_gain
-        ki_h = vel.vel_integrator_gain * h
-        estimate_velocity_loop_torque(self.right, kp, ki_h)
-        estimate_velocity_loop_torque(self.left, kp, ki_h)
 
     def send(self) -> int:
         """Both command lines, then this tick's requests if the last ones are answered; failed writes."""

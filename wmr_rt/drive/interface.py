@@ -35,7 +35,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from typing import Any, ClassVar, Protocol
 
-from wmr_rt.config.controller import WheelConfig
+from wmr_rt.config.controller import VelocityLoopConfig, WheelConfig
 
 _NAN = math.nan
 _isfinite = math.isfinite
@@ -135,6 +135,8 @@ class Drive(ABC):
     right: WheelState
     left: WheelState
     velocity_mode: bool  # velocity commands (``[controller] kind = "velocity"``) instead of torque
+    velocity: VelocityLoopConfig | None  # the drives' velocity loop (velocity mode), else None
+    torque_reports: bool = False  # the drives report the torque they apply (CAN Simple 0.6's Get_Torques)
     io: Transport
 
     def reset_counters(self) -> None:
@@ -166,9 +168,18 @@ class Drive(ABC):
         """Velocity mode: the wheel speeds [rad/s] and the wheel torque feed-forwards [N m] (``kind = "hybrid"``;
         0 otherwise) into the command buffers (clamped; non-finite: 0)."""
 
-    def estimate_drive_torques(self, period: float) -> None:  # noqa: B027 - a family whose drives report torques
-        """Velocity mode: where the drives report no torque, the family's estimate of what they applied over the
-        last ``period`` [s] into each wheel's ``torque_target`` (kind "hybrid"'s identification); by default none."""
+    def estimate_drive_torques(self, period: float) -> None:
+        """Velocity mode, where the drives report no torque (``torque_reports`` False: CAN Simple 0.5, ASCII): each
+        wheel's ``torque_target`` [N m at the motor] estimated as its drive's velocity loop computes it over the
+        last ``period`` [s] (:func:`estimate_velocity_loop_torque`, sampled at the control rate: an estimate, for
+        the identification filter of ``kind = "hybrid"``). Nothing in torque mode or where the drives report."""
+        vel = self.velocity
+        if vel is None or self.torque_reports:
+            return
+        kp = vel.vel_gain
+        ki_h = vel.vel_integrator_gain * period
+        estimate_velocity_loop_torque(self.right, kp, ki_h)
+        estimate_velocity_loop_torque(self.left, kp, ki_h)
 
     @abstractmethod
     def send(self) -> int:

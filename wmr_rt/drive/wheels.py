@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, VelocityLoopConfig, WheelConfig
 from wmr_rt.drive.frame_io import FrameIO, TxSlot
-from wmr_rt.drive.interface import Bringup, Drive, WheelState, estimate_velocity_loop_torque
+from wmr_rt.drive.interface import Bringup, Drive, WheelState
 from wmr_rt.drive.interface import bounded as _bounded
 from wmr_rt.drive.odrive_can import (
     ENCODER_ESTIMATES,
@@ -266,21 +266,6 @@ class DriveIO(Drive):
         w.applied_vel = m32 * w.to_wheel
         w.motor_ff = f32
         w.applied_ff = f32 / w.to_motor_torque
-
-    def estimate_drive_torques(self, h: float) -> None:
-        """Drives in velocity mode that do not report their torque (0.5 has no Get_Torques): each wheel's
-        ``torque_target`` [N m at the motor] estimated as its drive computes it, ``ff + vel_gain * v_err +
-        integrator`` with ``v_err`` the last setpoint sent less the latest encoder estimate [motor turns/s],
-        clamped to the torque limit; the integrator advances by ``vel_integrator_gain * h * v_err`` over the
-        period ``h`` [s] and holds while the torque is clamped (the firmware decays it then). Sampled at the
-        control rate, not the drive's: an estimate, for the identification filter of ``kind = "hybrid"``."""
-        vel = self.velocity
-        if vel is None or self.torque_reports:
-            return
-        kp = vel.vel_gain
-        ki_h = vel.vel_integrator_gain * h
-        estimate_velocity_loop_torque(self.right, kp, ki_h)
-        estimate_velocity_loop_torque(self.left, kp, ki_h)
 
     def send(self) -> int:
         """Transmit both commands; returns the number of failed sends (0 normally)."""
