@@ -24,6 +24,9 @@ Kinds (parameters besides start/duration):
                    :mod:`hil.campaign.faults` also a real SIGKILL of the emulator process)
 ``payload``        the plant's mass, inertia and m_c d are multiplied by ``factor`` in [0.1, 10] (default 1.5: +50 %
                    payload)
+``floor``          a floor change: the plant's friction (:meth:`hil.plant_real.RealPlant.set_friction_factor`: axle
+                   Coulomb and viscous, the wheels' and caster's rolling resistance, the scrub torque) is multiplied
+                   by ``factor`` in [0.1, 10] (``factor = 2``: friction doubles); the emulator's realistic plant only
 ``saturation``     the drives' torque limit drops to ``limit`` N m at the motor, below the configured one the controller
                    clamps to (a derating): the drive clamps silently; its Get_Torques setpoint shows it
 =================  ===================================================================================================
@@ -59,6 +62,7 @@ KINDS = (
     "bus_off",
     "emulator_death",
     "payload",
+    "floor",
     "saturation",
 )
 DIRECTIONS = ("to_robot", "to_drives", "both")
@@ -75,12 +79,15 @@ KIND_KEYS: dict[str, tuple[str, ...]] = {
     "bus_off": (),
     "emulator_death": (),
     "payload": ("factor",),
+    "floor": ("factor",),
     "saturation": ("node", "limit"),
 }
 _COMMON_KEYS = ("kind", "start", "duration", "seed")
 ERROR_MAX = 0xFFFFFFFF  # the error bits travel as a uint32 (Heartbeat, Get_Error)
 SEED_MAX = 2**64 - 1
-FACTOR_RANGE = (0.1, 10.0)  # payload: a tenth to ten times the plant's mass and inertia
+FACTOR_RANGE = (0.1, 10.0)  # payload / floor: a tenth to ten times the plant's mass and inertia / friction
+#: What ``factor`` multiplies, per kind (for its error message).
+_FACTOR_OF = {"floor": "the plant's friction"}
 # Kinds that act on frames as they pass (the others change a state at start, and back at the end).
 FRAME_KINDS = ("loss", "latency", "reorder", "duplicate", "corrupt")
 
@@ -133,9 +140,8 @@ class FaultSpec:
             raise ConfigError(f"{where} seed: must be in 0 .. 2**64 - 1, got {self.seed!r}")
         lo, hi = FACTOR_RANGE
         if not lo <= self.factor <= hi:
-            raise ConfigError(
-                f"{where} factor: must be in [{lo:g}, {hi:g}] (times the plant's mass), got {self.factor!r}"
-            )
+            what = _FACTOR_OF.get(self.kind, "the plant's mass")
+            raise ConfigError(f"{where} factor: must be in [{lo:g}, {hi:g}] (times {what}), got {self.factor!r}")
 
     @property
     def end(self) -> float:
@@ -459,6 +465,8 @@ class FaultInjector:
             assert self._theta0 is not None
             k = f.factor if on else 1.0
             self.emulator.plant.set_theta(tuple(k * x for x in self._theta0))
+        elif f.kind == "floor":
+            self.emulator.plant.set_friction_factor(f.factor if on else 1.0)
         elif f.kind == "saturation":
             for a, lim0 in zip(self.emulator.axes, self._limits0, strict=True):
                 if f.node in (-1, a.node_id):

@@ -73,7 +73,7 @@ dynamics, gyroscopic wheel torques (carried by the normal forces), compliance of
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 GRAVITY = 9.81  # [m/s^2]
@@ -206,8 +206,28 @@ class RealPlant:
         self.r = r
         self.b = b
         self.a = a
+        self._realism0 = self.realism  # as built: set_friction_factor scales from it
+        self.friction_factor = 1.0
         self.set_theta(theta)
         self.reset(0.0, 0.0, 0.0)
+
+    def set_friction_factor(self, factor: float) -> None:
+        """Multiply the plant's friction as built by ``factor`` (a floor change; 1: as built): the axle's Coulomb
+        torque T_C and viscous c, the wheels' and the caster's rolling resistance C_rr and C_rr,c, and the scrub
+        torque T_s. The smoothing widths, the traction limit mu and the inertias are unchanged."""
+        if not (factor > 0.0 and math.isfinite(factor)):
+            raise ValueError(f"friction factor must be finite and > 0, got {factor}")
+        re0 = self._realism0
+        self.realism = replace(
+            re0,
+            coulomb_torque=factor * re0.coulomb_torque,
+            viscous=factor * re0.viscous,
+            rolling_resistance=factor * re0.rolling_resistance,
+            caster_rolling_resistance=factor * re0.caster_rolling_resistance,
+            scrub_torque=factor * re0.scrub_torque,
+        )
+        self.friction_factor = factor
+        self._kh = math.nan  # the step's constants are computed again
 
     def set_theta(self, theta: tuple[float, float, float]) -> None:
         """Change the true rigid-body parameters (a payload step); the normal loads follow."""

@@ -100,6 +100,14 @@ def _with(**changes: Any) -> dict[str, Any]:
             "faults[1]: overlaps faults[0] of the same kind (payload)",
         ),
         (
+            {"s0_faults": [{"kind": "floor", "start": 1.0, "factor": 2.0}, {"kind": "floor", "start": 1.5}]},
+            "faults[1]: overlaps faults[0] of the same kind (floor)",
+        ),
+        (
+            {"s0_faults": [{"kind": "floor", "factor": 20.0}]},
+            "factor: must be in [0.1, 10] (times the plant's friction)",
+        ),
+        (
             {
                 "s0_overrides": {"controller": {"period": 0.002}},
                 "controllers": [
@@ -121,6 +129,15 @@ def test_bad_specs_are_one_line_errors_naming_the_key(changes: dict[str, Any], n
 def test_the_offline_runner_refuses_bus_faults(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"faults\[0\] kind: 'loss' acts on the bus"):
         _runs(SMALL, tmp_path, runner="offline")
+
+
+def test_a_floor_change_opens_the_step_window_and_needs_the_lockstep_runner(tmp_path: Path) -> None:
+    data = _with(s0_faults=[{"kind": "floor", "start": 1.25, "factor": 2.0}])
+    runs = _runs(data, tmp_path)
+    assert {r.step_at for r in runs if r.scenario == "random"} == {1.25}  # "after the floor change"
+    plant = r"kind: 'floor' changes the emulator's realistic plant"
+    with pytest.raises(ConfigError, match=rf"faults\[0\] {plant}: the offline runner emulates only payload"):
+        _runs(data, tmp_path, runner="offline")
 
 
 def test_a_controller_is_a_scenario_file_or_overrides_of_the_base(tmp_path: Path) -> None:

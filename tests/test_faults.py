@@ -286,6 +286,79 @@ def test_state_faults_switch_on_and_back_off_at_their_window() -> None:
     assert [what for _, what in inj.events][-1] == "ended: silent(start=0.002, duration=0.003, node=1)"
 
 
+def _drag_torque(plant: Any, v0: float, h: float = 1e-5) -> float:
+    """The friction's total drag, as the torque per wheel [N m] that would cause the deceleration: the plant
+    reset to a straight run at ``v0`` [m/s], one step of ``h`` [s] with no torque; m_eff a r / 2 with m_eff from
+    the plant's effective mass (rigid body plus the wheels' spin inertia, both wheels)."""
+    from hil.plant_real import effective_theta
+
+    plant.reset(0.0, 0.0, 0.0, v0, 0.0)
+    plant.step(0.0, 0.0, h)
+    m_eff = effective_theta(plant.theta, plant.r, plant.b, plant.realism)[0]
+    return float(m_eff * (v0 - plant.v) / h * plant.r / 2.0)
+
+
+def test_floor_change_multiplies_the_plants_friction_from_its_start() -> None:
+    # "Friction doubles at t = 30 s" on the geared profile's realistic plant (axle Coulomb and viscous, the
+    # wheels' and caster's rolling resistance, scrub): the drag torque of a straight coast doubles at 30 s,
+    # whatever the speed, and is back to the plant's own when the window ends.
+    from hil.plant_real import PlantRealism, RealPlant
+    from hil.profiles import get_profile
+
+    inj, _, emu = _injector(FaultSpec("floor", start=30.0, duration=10.0, factor=2.0))
+    plant = RealPlant((30.0, 1.05, 1.5), 0.08, 0.22, 0.15, PlantRealism(**get_profile("geared").plant))
+    emu.plant = plant  # type: ignore[assignment]
+    built = plant.realism
+    before = {v: _drag_torque(plant, v) for v in (0.2, 0.6)}
+    assert before[0.2] > 0.1  # the profile has friction to double (about 0.7 N m per wheel at 0.2 m/s)
+    inj.advance_to(29.999)
+    assert plant.friction_factor == 1.0
+    assert _drag_torque(plant, 0.2) == pytest.approx(before[0.2], rel=1e-12)
+    inj.advance_to(30.0)
+    assert plant.friction_factor == 2.0
+    for v, tau in before.items():
+        assert _drag_torque(plant, v) == pytest.approx(2.0 * tau, rel=2e-3)
+    assert plant.realism.coulomb_torque == 2.0 * built.coulomb_torque
+    assert plant.realism.scrub_torque == 2.0 * built.scrub_torque
+    assert plant.realism.mu == built.mu and plant.theta == (30.0, 1.05, 1.5)  # traction and the body unchanged
+    assert [what for _, what in inj.events] == ["injected: floor(start=30, duration=10, factor=2)"]
+    inj.advance_to(40.0)
+    assert plant.realism == built
+    assert _drag_torque(plant, 0.6) == pytest.approx(before[0.6], rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("floor:factor=20", r"factor: must be in \[0\.1, 10\] \(times the plant's friction\), got 20\.0"),
+        ("floor:factor=0", r"factor: must be > 0"),
+        ("floor:limit=1", r"limit: not a parameter of 'floor' \(its keys: start, duration, seed, factor\)"),
+    ],
+)
+def test_bad_floor_change_names_the_key(text: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        parse_fault(text)
+
+
+def test_floor_change_in_a_scenario_file_names_the_file_and_key() -> None:
+    data = scenario_dict("paper-multi")
+    data["faults"] = [{"kind": "floor", "start": 30.0, "factor": 2.0}]
+    assert scenario_from_dict(data, "floor.toml").faults == (FaultSpec("floor", start=30.0, factor=2.0),)
+    data["faults"] = [{"kind": "floor", "factor": 11.0}]
+    with pytest.raises(ConfigError, match=r"floor\.toml: \[faults\[0\]\] factor: must be in \[0\.1, 10\]"):
+        scenario_from_dict(data, "floor.toml")
+
+
+def test_plant_friction_factor_is_validated() -> None:
+    from hil.plant_real import PlantRealism, RealPlant
+
+    plant = RealPlant((30.0, 1.05, 1.5), 0.08, 0.22, 0.15, PlantRealism(coulomb_torque=0.5))
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="friction factor must be finite and > 0"):
+            plant.set_friction_factor(bad)
+    assert plant.realism.coulomb_torque == 0.5
+
+
 def test_emulator_death_ends_all_traffic_and_the_torque_record() -> None:
     inj, sent, emu = _injector(FaultSpec("emulator_death", start=0.003))
     _periods(inj, 6)
@@ -410,7 +483,9 @@ def test_campaign_covers_every_fault_kind() -> None:
     from hil.faults import KINDS
 
     kinds = {c.fault.kind for c in cases(quick=True) if c.fault is not None}
-    assert kinds == set(KINDS)
+    # "floor" scales the realistic plant's friction: the fault campaign's ideal plant has none (a no-op there); the
+    # hardware profiles' comparison campaigns run it (hil/campaigns/*-comparison.toml, scenario floor-change).
+    assert kinds == set(KINDS) - {"floor"}
     assert any(c.process_kill for c in cases(quick=True))
 
 

@@ -26,7 +26,7 @@ A spec (``hil/campaigns/*.toml``)::
     seeds = 1                      # runs per controller (default: the spec's)
     duration = 80.0
     torque_limit = 10.0            # both drives' limit [N m at the motor], the robot's and the drives' own
-    step_at = 30.0                 # the "after the step" window (default: the first payload fault's start)
+    step_at = 30.0                 # the "after the step" window (default: the first payload or floor fault's start)
     overrides = { trajectory = { kind = "circle", x_c = 0.0, y_c = 0.0, radius = 2.0, omega = 0.2 } }
     [[scenarios.faults]]           # hil.faults kinds; a fault without its own seed takes the run's
     kind = "payload"
@@ -163,7 +163,9 @@ class _ScenarioScalars:
     torque_limit: float = field(
         default=0.0, metadata=quantity("N m at the motor (0: the file's)", 0.0, MAX_MOTOR_TORQUE)
     )
-    step_at: float = field(default=-1.0, metadata=quantity("s (-1: the first payload fault's start)", -1.0, 1e5))
+    step_at: float = field(
+        default=-1.0, metadata=quantity("s (-1: the first payload or floor fault's start)", -1.0, 1e5)
+    )
 
 
 @dataclass(frozen=True)
@@ -340,7 +342,7 @@ def _scenario(item: Any, i: int, settings: _Settings, source: str) -> ScenarioEn
     rnd = build(RandomRanges, _table(table.get("random", {}), f"{where} random"), source, f"{label}.random")
     step = scalars.step_at
     if step < 0.0:
-        starts = [f.start for f, _ in faults if f.kind == "payload" and f.start > 0.0]
+        starts = [f.start for f, _ in faults if f.kind in ("payload", "floor") and f.start > 0.0]
         step = min(starts) if starts else math.nan
     return ScenarioEntry(
         name=name,
@@ -356,15 +358,15 @@ def _scenario(item: Any, i: int, settings: _Settings, source: str) -> ScenarioEn
 
 
 def _check_overlaps(faults: Sequence[FaultSpec], where: str) -> None:
-    """Refuse two payload (or two saturation) faults on the same drives at once: the emulator restores the
-    original value when the first ends, which is not what such a spec means (and not what the offline runner
-    would do)."""
+    """Refuse two payload (or two floor, or two saturation) faults on the same drives at once: the emulator
+    restores the original value when the first ends, which is not what such a spec means (and not what the
+    offline runner would do)."""
     for i, a in enumerate(faults):
         for j in range(i):
             b = faults[j]
-            if a.kind != b.kind or a.kind not in OFFLINE_FAULTS:
+            if a.kind != b.kind or a.kind not in (*OFFLINE_FAULTS, "floor"):
                 continue
-            nodes_meet = a.kind == "payload" or -1 in (a.node, b.node) or a.node == b.node
+            nodes_meet = a.kind in ("payload", "floor") or -1 in (a.node, b.node) or a.node == b.node
             if nodes_meet and a.start < b.end and b.start < a.end:
                 raise ConfigError(f"{where} faults[{i}]: overlaps faults[{j}] of the same kind ({a.kind}) in time")
 
@@ -493,8 +495,9 @@ def plan(
         if runner == "offline":
             for k, (f, _) in enumerate(s.faults):
                 if f.kind not in OFFLINE_FAULTS:
+                    acts = "changes the emulator's realistic plant" if f.kind == "floor" else "acts on the bus"
                     raise ConfigError(
-                        f"{spec.source}: [scenarios.{s.name}] faults[{k}] kind: {f.kind!r} acts on the bus: the "
+                        f"{spec.source}: [scenarios.{s.name}] faults[{k}] kind: {f.kind!r} {acts}: the "
                         f"offline runner emulates only {', '.join(OFFLINE_FAULTS)} (use the lockstep runner)"
                     )
         seeds = [draw(s.random, seed_sequence(spec.seed, s.name, k)) for k in range(s.seeds)]
