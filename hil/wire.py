@@ -92,22 +92,25 @@ def _stuff_table() -> tuple[tuple[int, int], ...]:
     """For each stuffing state and input byte: (the state after it, the stuff bits inserted in it). A state is
     ``2 * (count - 1) + level`` for the last transmitted level (0/1) and how many equal bits end the stream (1..5,
     stuff bits included); state 10 is the empty stream (before SOF)."""
-    out = []
-    for state in range(11):
-        for byte in range(256):
-            level, count = (-1, 0) if state == 10 else (state & 1, (state >> 1) + 1)
-            stuffed = 0
-            for k in range(7, -1, -1):
-                b = (byte >> k) & 1
-                if b == level:
-                    count += 1
-                else:
-                    level, count = b, 1
-                if count == 5:
-                    stuffed += 1
-                    level, count = 1 - level, 1
-            out.append((2 * (count - 1) + level, stuffed))
-    return tuple(out)
+    return tuple(_stuff_run(state, byte, 8) for state in range(11) for byte in range(256))
+
+
+def _stuff_run(state: int, bits: int, n: int) -> tuple[int, int]:
+    """The ``n`` bits of ``bits`` (most significant first) sent from stuffing ``state`` (as :func:`_stuff_table`
+    numbers them): the state after them and the stuff bits inserted among them (ISO 11898-1: after five equal bits,
+    one of the other level, which counts towards the next run)."""
+    level, count = (-1, 0) if state == 10 else (state & 1, (state >> 1) + 1)
+    stuffed = 0
+    for k in range(n - 1, -1, -1):
+        b = (bits >> k) & 1
+        if b == level:
+            count += 1
+        else:
+            level, count = b, 1
+        if count == 5:
+            stuffed += 1
+            level, count = 1 - level, 1
+    return 2 * (count - 1) + level, stuffed
 
 
 _STUFF = _stuff_table()
@@ -270,21 +273,7 @@ def _tail_table() -> bytes:
     rows = _packed_stuff_rows()
     tails = []  # per state: the stuff bits in each 7-bit tail
     for state in range(11):
-        row = bytearray(128)
-        for low in range(128):
-            level, count = (-1, 0) if state == 10 else (state & 1, (state >> 1) + 1)
-            stuffed = 0
-            for k in range(6, -1, -1):
-                b = (low >> k) & 1
-                if b == level:
-                    count += 1
-                else:
-                    level, count = b, 1
-                if count == 5:
-                    stuffed += 1
-                    level, count = 1 - level, 1
-            row[low] = stuffed
-        tails.append(bytes(row))
+        tails.append(bytes(_stuff_run(state, low, 7)[1] for low in range(128)))
     add = [bytes((v + k) & 0xFF for v in range(256)) for k in range(3)]
     return b"".join(tails[e & 15].translate(add[e >> 4]) for state in range(10) for e in rows[state])
 
