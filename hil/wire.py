@@ -110,7 +110,7 @@ def _stuff_run(state: int, bits: int, n: int) -> tuple[int, int]:
         if count == 5:
             stuffed += 1
             level, count = 1 - level, 1
-    return 2 * (count - 1) + level, stuffed
+    return (10 if level < 0 else 2 * (count - 1) + level), stuffed
 
 
 _STUFF = _stuff_table()
@@ -119,20 +119,8 @@ _STUFF = _stuff_table()
 def stuff_count(bits: int, n: int) -> int:
     """How many stuff bits a transmitter inserts in the ``n``-bit sequence ``bits`` (most significant bit first):
     the leading bits beyond whole bytes one at a time, then a byte at a time through a state table."""
-    level, count, stuffed = -1, 0, 0
     lead = n & 7
-    i = n - 1
-    while i >= n - lead:
-        b = (bits >> i) & 1
-        if b == level:
-            count += 1
-        else:
-            level, count = b, 1
-        if count == 5:
-            stuffed += 1
-            level, count = 1 - level, 1
-        i -= 1
-    state = 10 if level < 0 else 2 * (count - 1) + level
+    state, stuffed = _stuff_run(10, bits >> (n - lead), lead)
     shift = n - lead - 8
     table = _STUFF
     while shift >= 0:
