@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import can
 import canopen
 from canopen.nmt import NmtError
 from canopen.profiles.p402 import BaseNode402
@@ -60,13 +61,33 @@ class Link:
     server: Cia402Server | None
 
 
+def socketcan_bus(channel: str) -> Any:
+    """python-can's SocketCAN bus with its periodic sends (canopen's SYNC producer, the RPDOs) in a thread, as
+    python-can does on other interfaces: the CAN VM's User-Mode Linux kernel has no CAN_BCM, which python-can's
+    SocketCAN backend would use for them."""
+    from can.interfaces.socketcan import SocketcanBus
+
+    class ThreadCyclicSocketcanBus(SocketcanBus):
+        def _send_periodic_internal(self, *args: Any, **kwargs: Any) -> Any:
+            return can.BusABC._send_periodic_internal(self, *args, **kwargs)
+
+    return ThreadCyclicSocketcanBus(channel=channel)
+
+
 @contextlib.contextmanager
-def master_link(connect: dict[str, Any], nodes: Sequence[int], server: Cia402Server | None = None) -> Iterator[Link]:
-    """canopen's master on the bus ``connect`` names (``Network.connect``'s arguments): each node seen booted (its
+def master_link(
+    connect: dict[str, Any] | Any, nodes: Sequence[int], server: Cia402Server | None = None
+) -> Iterator[Link]:
+    """canopen's master on the bus ``connect`` names (``Network.connect``'s arguments) or is (a python-can bus):
+    each node seen booted (its
     heartbeat says PRE-OPERATIONAL), its consumer set to watch the master (``MASTER_ID``, ``CONSUMER_MS``), its PDOs
     read over SDO, NMT start, SYNC at 100 Hz and RPDO1 (controlword, target torque) every 10 ms, two TPDOs in."""
-    mnet = canopen.Network()
-    mnet.connect(**connect)
+    if isinstance(connect, dict):
+        mnet = canopen.Network()
+        mnet.connect(**connect)
+    else:
+        mnet = canopen.Network(connect)
+        mnet.connect()
     try:
         masters = {}
         for n in nodes:
