@@ -360,3 +360,28 @@ def test_second_process_exits_0_on_sigint() -> None:
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["profile"] == "ideal" and [n["node_id"] for n in summary["nodes"]] == [4]
     assert summary["nodes"][0]["nmt"] == "PRE-OPERATIONAL"
+
+
+def test_csv_the_drives_velocity_loop_brings_the_motor_to_the_target_velocity() -> None:
+    server, lo, clock = _lockstep("geared")
+    axis = server.axis(1)
+    mode: Any = axis.drive.node.sdo[0x6060]
+    mode.raw = 9  # CSV (as a master's SDO write at bring-up: 0x6060 is in no PDO here)
+    _start(server, lo, clock)
+    target = round(3.0 * axis.increments)  # 3 motor turns/s
+    for cw in (0x06, 0x07, 0x0F):  # RPDO2: controlword, target velocity
+        lo.inbox.append((0x301, struct.pack("<Hi", cw, target)))
+        _run(server, clock, 0.01, sync_every=10)
+    _run(server, clock, 5.0, sync_every=10)
+    lo.inbox.append((0x080, b""))
+    server.poll()
+    sw, tq, vel = struct.unpack("<Hhi", lo.sent(0x181)[-1])
+    assert sw & 0x6F == 0x27 and tq > 0  # enabled, driving against the plant's friction
+    assert abs(vel - target) < 0.03 * target, (vel, target)
+
+
+def test_the_benchmark_serves_two_enabled_nodes_and_reports_per_tick() -> None:
+    from tools.bench_cia402_server import run
+
+    ((name, plain, synced, share),) = run(["hoverboard"], repeats=1)
+    assert name == "hoverboard" and plain > 0.0 and synced > 0.0 and share > 0.0
