@@ -39,7 +39,12 @@ zero speed), else nothing (the bridge off). The first node drives the right whee
 the left wheel is unpowered). 0x6064 and 0x606C are the motor's true position and speed in increments (the
 profile's encoder cpr per motor turn, 8192 on ``ideal``), 0x6077 the torque the drive believes it applies
 (configured torque constant times Iq) in per mille of 0x6076. The ``ideal`` profile has no motor model: the torque
-asked is the torque applied, within the wheel's torque limit.
+asked is the torque applied, within the wheel's torque limit (0x6076's default there).
+
+A frame a node's handler cannot take (a short NMT command, ...) is counted (``frame_errors`` in the summary) and
+the nodes serve on. Not modelled: an encoder and its velocity estimate (0x606C is the true speed, quantised), CSP
+(held at zero torque), a velocity or torque limit of the drive's own beyond the motor's current limit, the torque
+offset 0x60B2, a dual-axis node (two nodes are two single-axis drives).
 """
 
 from __future__ import annotations
@@ -486,6 +491,8 @@ class Cia402Server:
         self.t_plant = 0.0
         self.skipped = 0.0  # [s] plant time jumped over after stalls beyond MAX_CATCH_UP
         self.frames_in = 0
+        self.frame_errors = 0  # frames a node's handler could not take (counted, the node serves on)
+        self.first_frame_error: str | None = None
         self.syncs = 0
         self.max_gap = 0.0  # the longest time between two ticks [s]
         self._lock = threading.RLock()
@@ -544,7 +551,12 @@ class Cia402Server:
         if can_id == SYNC:
             self.syncs += 1
             self._advance(t)  # the TPDOs carry the state at the SYNC
-        self.network.notify(can_id, bytearray(data), t)
+        try:
+            self.network.notify(can_id, bytearray(data), t)
+        except Exception as exc:  # a frame the nodes cannot parse (a short NMT command, ...): a node lives on
+            self.frame_errors += 1
+            if self.first_frame_error is None:
+                self.first_frame_error = f"0x{can_id:03X} {data.hex()}: {exc!r}"
 
     def _tick(self, t: float) -> None:
         self.now = t
@@ -694,6 +706,8 @@ class Cia402Server:
                 "frames_in": self.frames_in,
                 "frames_out": sum(self.sender.sent.values()),
                 "send_errors": self.sender.errors,
+                "frame_errors": self.frame_errors,
+                "first_frame_error": self.first_frame_error,
                 "syncs": self.syncs,
                 "nodes": [
                     {

@@ -385,3 +385,17 @@ def test_the_benchmark_serves_two_enabled_nodes_and_reports_per_tick() -> None:
 
     ((name, plain, synced, share),) = run(["hoverboard"], repeats=1)
     assert name == "hoverboard" and plain > 0.0 and synced > 0.0 and share > 0.0
+
+
+def test_an_nmt_reset_boots_the_node_again_and_a_garbled_frame_is_counted_not_fatal() -> None:
+    server, lo, clock = _lockstep()
+    _start(server, lo, clock)
+    _run(server, clock, 0.25)
+    assert lo.sent(0x701)[-1] == b"\x05"  # OPERATIONAL
+    lo.inbox.append((0x000, b"\x81"))  # an NMT command one byte short
+    lo.inbox.append((0x000, bytes([0x81, 1])))  # reset node 1
+    lo.out.clear()
+    _run(server, clock, 0.25)
+    assert lo.sent(0x701) == [b"\x00", b"\x7f", b"\x7f"]  # boot-up, then PRE-OPERATIONAL heartbeats
+    assert server.frame_errors == 1 and "0x000 81" in str(server.first_frame_error)
+    assert not server.axis(1).drive.operational
