@@ -399,3 +399,15 @@ def test_an_nmt_reset_boots_the_node_again_and_a_garbled_frame_is_counted_not_fa
     assert lo.sent(0x701) == [b"\x00", b"\x7f", b"\x7f"]  # boot-up, then PRE-OPERATIONAL heartbeats
     assert server.frame_errors == 1 and "0x000 81" in str(server.first_frame_error)
     assert not server.axis(1).drive.operational
+
+
+def test_a_masters_sdo_write_of_0x1017_sets_the_heartbeat_period_and_0_stops_it() -> None:
+    server, lo, clock = _lockstep()
+    lo.out.clear()
+    lo.inbox.append((0x601, bytes([0x2B, 0x17, 0x10, 0x00, 50, 0, 0, 0])))  # expedited download, 2 bytes: 50 ms
+    _run(server, clock, 0.975)  # the write taken at the first tick (node time 0): beats at 50, 100, ... 950 ms
+    assert lo.sent(0x581) == [bytes([0x60, 0x17, 0x10, 0x00, 0, 0, 0, 0])]  # the download confirmed
+    assert len(lo.sent(0x701)) == 19
+    lo.inbox.append((0x601, bytes([0x2B, 0x17, 0x10, 0x00, 0, 0, 0, 0])))
+    _run(server, clock, 1.0)
+    assert len(lo.sent(0x701)) == 19 and server.axis(1).heartbeat_period == 0.0
