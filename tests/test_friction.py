@@ -102,9 +102,10 @@ def test_y2_friction_columns_and_torque_at_the_reference_by_hand() -> None:
     # The first step: int e_v = 0, so v_r = v_d = (0.5, 1.0): the reference wheel speeds 7 and 3 (D83), whatever the
     # measured v, omega = (0.4, 0.5) are.
     bank.step(0.5, 1.0, 0.1, 0.2, 0.4, 0.5)
-    br = bank.basis_r
-    assert br.q_R == pytest.approx(7.0, rel=1e-14)
-    assert br.q_L == pytest.approx(3.0, rel=1e-14)
+    assert bank.q_rR == pytest.approx(7.0, rel=1e-14)
+    assert bank.q_rL == pytest.approx(3.0, rel=1e-14)
+    assert bank.s_rR == pytest.approx(math.tanh(0.7), rel=1e-14)  # w = 10 rad/s
+    assert bank.s_rL == pytest.approx(math.tanh(0.3), rel=1e-14)
     # tau_bar (39): e_v = (0.1, 0.5), s = e_v, a_r = (0.1 + 2 * 0.1, 0.2 + 5 * 0.5) = (0.3, 2.7),
     # Y2_13 = omega v_r2 = 0.5, Y2_23 = -omega v_r1 = -0.25; friction torques of the model [0.1, 0.2, 0.3, 0.4]:
     # tau_f,R = 0.8813103331351491, tau_f,L = 0.7165250449806364 (as in the basis test).
@@ -160,14 +161,22 @@ def _paper_with_friction(data: dict[str, Any]) -> None:
     )
 
 
+def _paper_with_friction_no_box(data: dict[str, Any]) -> None:
+    _paper_with_friction(data)
+    data["controller"]["projection"] = {"enabled": False}
+
+
+@pytest.mark.parametrize("box", [True, False])
 @pytest.mark.parametrize("name", ["paper-single", "paper-multi"])
-def test_friction_step_equals_matrix_form(name: str) -> None:
+def test_friction_step_equals_matrix_form(name: str, box: bool) -> None:
     # The scalar 7-entry step against the 2x7 matrix equations of tools.numpy_reference: Y2 (22), Y1 (36), e_I
-    # (38), J (55), switching (42)-(43), tau_bar (39), the update (37) and the box projection, over 3000 steps.
+    # (38), J (55), switching (42)-(43), tau_bar (39), the update (37) and the box projection (or none, as the
+    # paper's scenarios run), over 3000 steps.
     from tests.test_control_law import _lockstep
     from tools.numpy_reference import NumpyController
 
-    sc = variant(name, _paper_with_friction)
+    sc = variant(name, _paper_with_friction if box else _paper_with_friction_no_box)
+    assert sc.controller.projection.enabled is box
     fast = Controller(sc.robot, sc.controller, make_trajectory(sc.trajectory))
     ref = NumpyController(sc.robot, sc.controller, make_trajectory(sc.trajectory))
     assert isinstance(fast.bank, FrictionModelBank)
@@ -181,7 +190,131 @@ def test_friction_step_equals_matrix_form(name: str) -> None:
     # The friction entries moved, and the box held them (the upper Coulomb bound 2.5 is below model 1's start 2.0 +
     # what the run adds): the run exercised them.
     assert np.any(np.abs(theta[:, 3:] - [0.2, 0.1, 1.0, 2.0]) > 1e-3)
-    assert np.all(theta[:, 3:] >= 0.0) and np.all(theta[:, 3:] <= [0.3, 0.3, 3.0, 2.5])
+    if box:
+        assert np.all(theta[:, 3:] >= 0.0) and np.all(theta[:, 3:] <= [0.3, 0.3, 3.0, 2.5])
+    else:  # no box: an estimate leaves where the box would have held it
+        assert np.any(theta[:, 3:] < 0.0) or np.any(theta[:, 3:] > [0.3, 0.3, 3.0, 2.5])
+    if name == "paper-multi":
+        assert fast.bank.switches > 0  # the switching instants' path ran with a switch
+
+
+def _bank_state(bank: ModelBank) -> list[Any]:
+    """Everything a step of the bank writes: its torques, errors, Y2, switching state, every model's theta_hat,
+    e_Ij and cost, and the identification filter's outputs."""
+    f = bank.filter
+    return [
+        *(bank.tau_v, bank.tau_w, bank.ff_v, bank.ff_w, bank.e_v, bank.e_w, bank.int_e_v, bank.int_e_w),
+        *(bank.s_v, bank.s_w, bank.a_r1, bank.a_r2, bank.Y2_13, bank.Y2_23, bank.active, bank.n_switches),
+        *(bank.switched, bank.countdown, f.y11, f.y13, f.y22, f.y23, f.tau_v_f, f.tau_w_f),
+        *[(m.e_I1, m.e_I2, m.J, m.J_int, *m.theta_hat) for m in bank.models],
+    ]
+
+
+@pytest.mark.parametrize("kind", ["adaptive", "hybrid"])
+@pytest.mark.parametrize("box", [True, False])
+@pytest.mark.parametrize("name", ["paper-single", "paper-multi"])
+def test_friction_step_is_its_per_equation_methods_bit_for_bit(name: str, box: bool, kind: str) -> None:
+    # FrictionModelBank.step computes (18)-(22) in its own body and (38), (55), (42)-(43), (39), (37) in one pass
+    # over the models (issue 27: the friction step's cost); ModelBank.step on the same bank calls the methods one
+    # per equation. The two agree to the last bit at every step of a 3000-step closed-loop run, the switching
+    # instants (every 5th step) and their switches included, with and without the box, and in the hybrid kind's
+    # setting (lambda = 0, no direct term, D84).
+    from tools.bench_step import record_inputs
+
+    sc = variant(name, _paper_with_friction if box else _paper_with_friction_no_box)
+    _, feed = record_inputs(name, 3000)  # the bank's inputs from the paper scenario's closed loop
+    fused, per_eq = (make_bank(sc.controller, sc.robot.r, sc.robot.b) for _ in range(2))
+    assert isinstance(fused, FrictionModelBank) and isinstance(per_eq, FrictionModelBank)
+    for bank in (fused, per_eq):
+        if kind == "hybrid":
+            bank.lam_v = bank.lam_w = 0.0
+            bank.direct = False
+    switched_steps = 0
+    for v_d, w_d, v_d_dot, w_d_dot, v, w, tva, twa in feed:
+        for bank in (fused, per_eq):
+            bank.tau_v_applied = tva
+            bank.tau_w_applied = twa
+        fused.step(v_d, w_d, v_d_dot, w_d_dot, v, w)
+        ModelBank.step(per_eq, v_d, w_d, v_d_dot, w_d_dot, v, w)
+        assert _bank_state(fused) == _bank_state(per_eq)
+        switched_steps += fused.switched
+    assert fused.switches == switched_steps
+    if name == "paper-multi" and kind == "adaptive":
+        assert switched_steps > 0  # a switch happened at an instant, through the one pass's choice
+    # the friction estimates moved: the friction rows ran
+    assert any(m.theta_hat[3:] != [0.2, 0.1, 1.0, 2.0] for m in fused.models)
+
+
+def test_switching_choice_of_the_one_pass_is_the_rule() -> None:
+    # (42)-(43) in the one pass at an instant: the first model with the lowest cost, if strictly lower than the
+    # active one's; ties and a NaN cost as ModelBank.switching_rule has them. Costs are set through each model's
+    # forgetting integral with Y1 = 0 (e_I = tau_bar_f = 0 on the first step): J_j = decay * J_int_j.
+    cfg = controller_config_from_table(
+        {**_table(), "bank": {"models": [[30.0, 5.0, 1.0, 0.1, 0.2, 0.3, 0.4]] * 4}}, "t.toml"
+    )
+    for J_ints, active, expected in [
+        ([5.0, 2.0, 2.0, 3.0], 0, 1),  # the first of two equal lowest costs
+        ([5.0, 2.0, 2.0, 3.0], 2, 2),  # the lowest equals the active one's: no switch
+        ([1.0, 2.0, math.nan, 0.5], 1, 3),  # a NaN cost is never chosen
+        ([1.0, 2.0, 0.5, 0.7], 3, 2),
+        ([3.0, 1.0, 2.0, 2.0], 1, 1),  # the active model has the lowest cost
+        ([3.0, 1.0, 2.0, 2.0], 2, 1),
+        ([1.0, 0.5, 0.7, 0.9], 0, 1),  # the lowest after the active
+        ([math.inf, math.inf, math.inf, math.inf], 2, 2),
+    ]:
+        fused, per_eq = FrictionModelBank(cfg, 0.1, 0.2), FrictionModelBank(cfg, 0.1, 0.2)
+        for bank in (fused, per_eq):
+            bank.active = active
+            for m, J_int in zip(bank.models, J_ints, strict=True):
+                m.J_int = J_int
+        fused.step(0.5, 1.0, 0.1, 0.2, 0.4, 0.5)
+        ModelBank.step(per_eq, 0.5, 1.0, 0.1, 0.2, 0.4, 0.5)
+        assert fused.active == per_eq.active == expected, (J_ints, active)
+        assert fused.switched is per_eq.switched is (expected != active)
+        assert (fused.tau_v, fused.tau_w) == (per_eq.tau_v, per_eq.tau_w)
+        assert [m.theta_hat for m in fused.models] == [m.theta_hat for m in per_eq.models]
+
+
+def test_inlined_friction_basis_is_friction_basis_bit_for_bit() -> None:
+    # The filter (36) and the regressor (22) evaluate the basis of wmr_rt.law.friction in their own bodies (a call
+    # per step less): the same values, to the last bit, as FrictionBasis.update and the first-order-hold filter of
+    # IdentificationFilter's weights over it.
+    from wmr_rt.law.adaptive import IdentificationFilter
+
+    r, b, width, alpha, h = 0.0825, 0.1725, 0.5, 2.0, 0.001
+    filt, base, fb = (
+        FrictionIdentificationFilter(alpha, h, r, b, width),
+        IdentificationFilter(alpha, h),
+        FrictionBasis(r, b, width),
+    )
+    cfg = controller_config_from_table(
+        {**_table(), "period": h, "dynamic": {**_table()["dynamic"], "coulomb_width": width}}, "t.toml"
+    )
+    bank = FrictionModelBank(cfg, r, b)
+    rng = np.random.default_rng(27)
+    x = [0.0] * 4
+    prev: tuple[float, ...] | None = None
+    for _ in range(2000):
+        v, w, tv, tw, v_d, w_d = (float(z) for z in rng.normal(0.0, [0.5, 1.5, 3.0, 1.0, 0.5, 1.5]))
+        filt.update(v, w, tv, tw)
+        base.update(v, w, tv, tw)
+        fb.update(v, w)
+        now = (fb.q_R, fb.q_L, fb.s_R, fb.s_L)
+        if prev is not None:
+            x = [base.beta * x[i] + base.c_prev * prev[i] + base.c_now * now[i] for i in range(4)]
+        prev = now
+        assert (filt.x_qR, filt.x_qL, filt.x_sR, filt.x_sL) == tuple(x)
+        assert (filt.y11, filt.y13, filt.y22, filt.y23, filt.tau_v_f, filt.tau_w_f) == (
+            base.y11,
+            base.y13,
+            base.y22,
+            base.y23,
+            base.tau_v_f,
+            base.tau_w_f,
+        )
+        bank.step(v_d, w_d, 0.1, -0.2, v, w)
+        fb.update(v_d + bank.lam_v * bank.int_e_v, w_d + bank.lam_w * bank.int_e_w)  # v_r of (22)
+        assert (bank.q_rR, bank.q_rL, bank.s_rR, bank.s_rL) == (fb.q_R, fb.q_L, fb.s_R, fb.s_L)
 
 
 @pytest.mark.parametrize(

@@ -25,11 +25,14 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+import timeit
+import types
 from array import array
 from pathlib import Path
 from types import ModuleType
@@ -46,6 +49,8 @@ FRICTION_ROWS = (
     ("N=1", "paper-single"),
     ("N=10", "paper-multi"),
 )
+#: The per-part breakdown's scenarios: the paper's, no projection box.
+PARTS_ROWS = (("N=1", "paper-single"), ("N=10", "paper-multi"))
 
 
 def load_at(rev: str, path: str, name: str) -> ModuleType | None:
@@ -133,60 +138,104 @@ def bench_bank(old_mod: ModuleType, scenario: str, steps: int, repeats: int) -> 
     return {"old": us_old, "new": us_new, "ratio": us_new / us_old, "identical": out_new == out_old}
 
 
-def bench_friction(scenario: str, steps: int, repeats: int) -> dict[str, Any]:
-    """us per step of this tree's bank with the friction terms (D83, theta of 7) beside the same tree's bank without,
-    at the same N, on the same inputs (recorded friction-off), alternating in chunks as :func:`bench_bank` does."""
-    from hil.scenario import load_scenario
-    from tools.friction_hil import with_friction
-    from wmr_rt.law import adaptive
+def fresh_law(tag: str) -> tuple[ModuleType, ModuleType]:
+    """A private copy of this tree's ``wmr_rt/law/adaptive.py`` and of ``wmr_rt/law/controller.py`` bound to it
+    (imported under names with ``tag``): each configuration timed by the friction table runs its own code objects.
 
-    cfg, feed = record_inputs(scenario, steps + 1000)
-    feed = feed[1000:]
-    robot = load_scenario(scenario).robot
-    off = adaptive.ModelBank(cfg)
-    on = adaptive.make_bank(with_friction(scenario).controller, robot.r, robot.b)
-    assert isinstance(on, adaptive.FrictionModelBank)
-    t_off, t_on = [], []
+    CPython 3.11 specialises each code object for the types it meets; a method shared by the friction bank and the
+    paper's bank (``ModelBank.tracking_error``, ``cost``, ``Controller.step``'s calls on its bank), alternated every
+    :data:`CHUNK` steps, would keep missing its caches, which no running controller does (one bank per process).
+    """
+    law = ROOT / "wmr_rt" / "law"
+    adaptive = _import_file(law / "adaptive.py", f"_bench_adaptive_{tag}")
+    controller = _import_file(law / "controller.py", f"_bench_controller_{tag}")
+    controller.make_bank = adaptive.make_bank  # type: ignore[attr-defined]
+    return adaptive, controller
+
+
+def _import_file(path: Path, name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _alternate(runs: list[Any], feed: list[Any], repeats: int, start: Any) -> list[float]:
+    """Median seconds per step of each ``run(part)`` over ``repeats`` replays of ``feed``, alternating between them
+    every :data:`CHUNK` steps (``start()`` before each replay resets them)."""
+    times: list[list[float]] = [[] for _ in runs]
     for _ in range(repeats):
-        off.reset()
-        on.reset()
-        s_off = s_on = 0.0
+        start()
+        sums = [0.0] * len(runs)
         for lo in range(0, len(feed), CHUNK):
             part = feed[lo : lo + CHUNK]
-            s_off += replay(off, part, reset=False)
-            s_on += replay(on, part, reset=False)
-        t_off.append(s_off)
-        t_on.append(s_on)
-    us_off = statistics.median(t_off) / len(feed) * 1e6
-    us_on = statistics.median(t_on) / len(feed) * 1e6
-    return {"off": us_off, "on": us_on, "ratio": us_on / us_off}
+            for i, run in enumerate(runs):
+                sums[i] += run(part)
+        for i in range(len(runs)):
+            times[i].append(sums[i])
+    return [statistics.median(t) / len(feed) for t in times]
 
 
-def bench_friction_control_step(scenario: str, steps: int, repeats: int) -> dict[str, Any]:
-    """us per ``Controller.step`` (the whole control step: odometry, the kinematic law (17), the bank, the torque map)
-    with and without the friction terms, replaying the same wheel feedback recorded from a closed-loop run of
-    ``scenario`` friction-off, alternating in chunks."""
+def bench_friction(scenario: str, steps: int, repeats: int) -> dict[str, Any]:
+    """us per step, friction off -> on (D83, theta of 7), of this tree's bank (``ModelBank.step``) and of the whole
+    control step (``Controller.step``: odometry, (17), the bank, the torque map), at the scenario's N, its projection
+    box as it has one. The bank replays the inputs of ``ModelBank.step`` recorded from a closed-loop run of
+    ``scenario`` friction-off, the controllers the wheel feedback of the same run; each configuration in its own
+    copy of the law (:func:`fresh_law`); also whether the friction bank's step equals its per-equation methods
+    (``ModelBank.step`` on it) bit for bit on these inputs."""
     from hil.plant import DiffDrivePlant
     from hil.scenario import load_scenario
     from tools.friction_hil import with_friction
     from wmr_rt.config.trajectory import make_trajectory
-    from wmr_rt.law.controller import Controller
 
     sc = load_scenario(scenario)
+    fric = with_friction(scenario)
     r, init, h = sc.robot, sc.initial, sc.controller.period
+    law_off, ctl_off = fresh_law(f"off_{scenario.replace('-', '_')}")
+    law_on, ctl_on = fresh_law(f"on_{scenario.replace('-', '_')}")
+    # one closed-loop run, friction off: the bank's inputs and the wheel feedback, after 1000 steps of warm-up
     plant = DiffDrivePlant(sc.theta_true, r.r, r.b, r.a)
     plant.reset(init.x, init.y, init.heading)
-    rec = Controller(r, sc.controller, make_trajectory(sc.trajectory))
+    rec = ctl_off.Controller(r, sc.controller, make_trajectory(sc.trajectory))
     rec.activate(init.x, init.y, init.heading, 0.0, 0.0)
-    feed = []
+    bank_feed: list[tuple[float, ...]] = []
+    wheel_feed: list[tuple[float, float, float, float, float]] = []
     for k in range(1000 + steps):
+        applied = (rec.bank.tau_v_applied, rec.bank.tau_w_applied)
         row = (k * h, plant.theta_right, plant.theta_left, plant.w_right, plant.w_left)
-        feed.append(row)
         rec.step(*row)
+        kin = rec.kinematic
+        if k >= 1000:
+            wheel_feed.append(row)
+            bank_feed.append((kin.v_d, kin.w_d, kin.v_d_dot, kin.w_d_dot, rec.v, rec.w, *applied))
         plant.step(rec.tau_right, rec.tau_left, h)
-    feed = feed[1000:]
-    fric = with_friction(scenario)
-    ctrls = [Controller(r, c.controller, make_trajectory(c.trajectory)) for c in (sc, fric)]
+    off = law_off.ModelBank(sc.controller)
+    on = law_on.make_bank(fric.controller, r.r, r.b)
+    assert isinstance(on, law_on.FrictionModelBank)
+    per_equation = law_on.make_bank(fric.controller, r.r, r.b)
+    out_on: list[float] = []
+    out_eq: list[float] = []
+    replay(on, bank_feed, out_on)
+    per_equation.step = types.MethodType(law_on.ModelBank.step, per_equation)  # the methods, one per equation
+    replay(per_equation, bank_feed, out_eq)
+    same = out_on == out_eq and [m.theta_hat for m in on.models] == [m.theta_hat for m in per_equation.models]
+
+    def start_banks() -> None:
+        off.reset()
+        on.reset()
+
+    bank_us = _alternate(
+        [lambda part: replay(off, part, reset=False), lambda part: replay(on, part, reset=False)],
+        bank_feed,
+        repeats,
+        start_banks,
+    )
+    ctrls = [
+        ctl_off.Controller(r, sc.controller, make_trajectory(sc.trajectory)),
+        ctl_on.Controller(r, fric.controller, make_trajectory(fric.trajectory)),
+    ]
 
     def run(ctrl: Any, part: list[tuple[float, float, float, float, float]]) -> float:
         step = ctrl.step
@@ -195,20 +244,61 @@ def bench_friction_control_step(scenario: str, steps: int, repeats: int) -> dict
             step(t, a1, a2, w1, w2)
         return time.thread_time() - t0
 
-    t_off, t_on = [], []
-    for _ in range(repeats):
+    def start_ctrls() -> None:
         for c in ctrls:
-            c.activate(init.x, init.y, init.heading, feed[0][1], feed[0][2])
-        s_off = s_on = 0.0
-        for lo in range(0, len(feed), CHUNK):
-            part = feed[lo : lo + CHUNK]
-            s_off += run(ctrls[0], part)
-            s_on += run(ctrls[1], part)
-        t_off.append(s_off)
-        t_on.append(s_on)
-    us_off = statistics.median(t_off) / len(feed) * 1e6
-    us_on = statistics.median(t_on) / len(feed) * 1e6
-    return {"off": us_off, "on": us_on, "ratio": us_on / us_off}
+            c.activate(init.x, init.y, init.heading, wheel_feed[0][1], wheel_feed[0][2])
+
+    step_us = _alternate(
+        [lambda part: run(ctrls[0], part), lambda part: run(ctrls[1], part)], wheel_feed, repeats, start_ctrls
+    )
+    return {
+        "bank": [x * 1e6 for x in bank_us],
+        "step": [x * 1e6 for x in step_us],
+        "box": sc.controller.projection.enabled,
+        "identical": same,
+    }
+
+
+def bench_parts(scenario: str, repeats: int, number: int = 2000) -> dict[str, tuple[float, float]]:
+    """The bank's step in parts, us per call, friction off and on (each in its own copy of the law), on the state
+    the recorded run reaches after 1503 steps: each per-equation method called ``number`` times in a row (the
+    median of ``repeats``), and the friction bank's one pass over the models (:meth:`identify_and_update`)."""
+    from hil.scenario import load_scenario
+    from tools.friction_hil import with_friction
+
+    cfg, feed = record_inputs(scenario, 1504)
+    robot = load_scenario(scenario).robot
+    law_off, _ = fresh_law(f"parts_off_{scenario.replace('-', '_')}")
+    law_on, _ = fresh_law(f"parts_on_{scenario.replace('-', '_')}")
+    banks = (law_off.ModelBank(cfg), law_on.make_bank(with_friction(scenario).controller, robot.r, robot.b))
+    v_d, w_d, v_d_dot, w_d_dot, v, w, tva, twa = feed[-1]
+    table: list[dict[str, Any]] = []
+    for bank in banks:
+        replay(bank, feed[:-1])
+        f = bank.filter
+        calls: dict[str, Any] = {
+            "filter (29), (36)": lambda f=f: f.update(v, w, tva, twa),
+            "tracking error (18)-(21)": lambda b=bank: b.tracking_error(v_d, w_d, v, w),
+            "regressor Y2 (22)": lambda b=bank: b.regressor(v_d, w_d, v_d_dot, w_d_dot, w),
+            "identification error (38)": bank.identification_error,
+            "cost (55)": bank.cost,
+            "switching rule (42)-(43)": bank.switching_rule,
+            "torque (39)": bank.torque,
+            "update law (37)": bank.update_law,
+        }
+        if hasattr(bank, "identify_and_update"):
+            calls["(38) + (55) + (37), one pass"] = bank.identify_and_update
+        table.append(calls)
+    times: dict[str, tuple[list[float], list[float]]] = {label: ([], []) for label in table[1]}
+    for _ in range(repeats):  # off and on alternate, part by part, as the replays do
+        for label, (t_off, t_on) in times.items():
+            if label in table[0]:
+                t_off.append(timeit.timeit(table[0][label], number=number, timer=time.thread_time))
+            t_on.append(timeit.timeit(table[1][label], number=number, timer=time.thread_time))
+    return {
+        label: (statistics.median(t_off) / number * 1e6 if t_off else math.nan, statistics.median(t_on) / number * 1e6)
+        for label, (t_off, t_on) in times.items()
+    }
 
 
 def bench_record(old_adaptive: ModuleType, old_record: ModuleType, steps: int, repeats: int) -> dict[str, Any]:
@@ -315,14 +405,27 @@ def main(argv: list[str] | None = None) -> None:
             f"  {label:5s} {a.rev}: {r['old']:.3f}  this tree: {r['new']:.3f}  ratio {r['ratio']:.3f}"
             f"  torques bit-identical: {r['identical']}"
         )
-    print("ModelBank.step with the friction terms (D83, theta of 7) / without, this tree, us per step")
+    print(
+        "Friction terms (D83, theta of 7) off -> on, this tree, us per step (median of"
+        f" {a.repeats} replays of {a.steps} steps, each configuration in its own copy of the law)"
+    )
+    print(
+        f"  {'':5s} {'box':6s} {'ModelBank.step':>28s}   {'Controller.step (whole step)':>28s}   scenario"
+        "  (step = its per-equation methods, bit for bit)"
+    )
     for label, scenario in FRICTION_ROWS:
         r = bench_friction(scenario, a.steps, a.repeats)
-        print(f"  {label:5s} friction off: {r['off']:.3f}  on: {r['on']:.3f}  ratio {r['ratio']:.3f}  ({scenario})")
-    print("Controller.step (the whole control step) with the friction terms / without, this tree, us per step")
-    for label, scenario in FRICTION_ROWS:
-        r = bench_friction_control_step(scenario, a.steps, a.repeats)
-        print(f"  {label:5s} friction off: {r['off']:.3f}  on: {r['on']:.3f}  ratio {r['ratio']:.3f}  ({scenario})")
+        (b_off, b_on), (s_off, s_on) = r["bank"], r["step"]
+        print(
+            f"  {label:5s} {'on' if r['box'] else 'none':6s} {b_off:7.3f} -> {b_on:7.3f}  {b_on / b_off:5.3f}x"
+            f"   {s_off:7.3f} -> {s_on:7.3f}  {s_on / s_off:5.3f}x   {scenario}  ({r['identical']})"
+        )
+    for label, scenario in PARTS_ROWS:
+        parts = bench_parts(scenario, a.repeats)
+        print(f"The bank's step in parts, {label} ({scenario}), us per call, friction off -> on")
+        for part, (p_off, p_on) in parts.items():
+            off_txt = "   -   " if math.isnan(p_off) else f"{p_off:7.3f}"
+            print(f"  {part:30s} {off_txt} -> {p_on:7.3f}")
     old_record = None
     for path in ("wmr_rt/flightlog/step_record.py", "wmr_rt/flightlog/producer/step_record.py"):
         old_record = old_record or load_at(a.rev, path, "_bench_old_step_record")

@@ -33,6 +33,9 @@ import math
 from wmr_rt.config.controller import ControllerConfig
 from wmr_rt.law.friction import FrictionBasis
 
+_tanh = math.tanh  # module globals: cheaper per step than the attributes of math
+_INF = math.inf
+
 
 class IdentificationFilter:
     """First-order filters alpha/(s + alpha) giving Y1 and tau_bar_f (eqs. (29), (36)-(38)).
@@ -402,7 +405,10 @@ class FrictionIdentificationFilter(IdentificationFilter):
     """
 
     def __init__(self, alpha: float, h: float, r: float, b: float, width: float) -> None:
-        self.basis = FrictionBasis(r, b, width)
+        self.basis = FrictionBasis(r, b, width)  # its constants, read once per step in :meth:`update`
+        self.fb_b = self.basis.b
+        self.fb_inv_r = self.basis.inv_r
+        self.fb_inv_w = self.basis.inv_w
         super().__init__(alpha, h)
 
     def reset(self) -> None:
@@ -418,27 +424,51 @@ class FrictionIdentificationFilter(IdentificationFilter):
         self.sL_prev = 0.0
 
     def update(self, v: float, w: float, tau_v_applied: float, tau_w_applied: float) -> None:
-        """:meth:`IdentificationFilter.update`, then the filtered friction basis at the measured v, omega."""
-        started = self.started
-        IdentificationFilter.update(self, v, w, tau_v_applied, tau_w_applied)
-        fb = self.basis
-        fb.update(v, w)
-        q_R = fb.q_R
-        q_L = fb.q_L
-        s_R = fb.s_R
-        s_L = fb.s_L
-        if started:
+        """:meth:`IdentificationFilter.update`, and the filtered friction basis at the measured v, omega.
+
+        Written out in one body, the base filter's expressions and :meth:`FrictionBasis.update`'s in their order (the
+        same values to the last bit, ``tests/test_friction.py``): two calls and the basis's stores cost more here
+        than the arithmetic they would hold.
+        """
+        bw = self.fb_b * w  # FrictionBasis.update at (v, omega)
+        inv_r = self.fb_inv_r
+        q_R = (v + bw) * inv_r
+        q_L = (v - bw) * inv_r
+        inv_w = self.fb_inv_w
+        s_R = _tanh(q_R * inv_w)
+        s_L = _tanh(q_L * inv_w)
+        if not self.started:
+            self.started = True
+            self.v_f = v
+            self.w_f = w
+        else:
             beta = self.beta
             cp = self.c_prev
             cn = self.c_now
+            vp = self.v_prev
+            wp = self.w_prev
+            self.v_f = beta * self.v_f + cp * vp + cn * v
+            self.w_f = beta * self.w_f + cp * wp + cn * w
+            self.ww_f = beta * self.ww_f + cp * (wp * wp) + cn * (w * w)
+            self.wv_f = beta * self.wv_f + cp * (wp * vp) + cn * (w * v)
+            cz = self.c_zoh
+            self.tau_v_f = beta * self.tau_v_f + cz * tau_v_applied
+            self.tau_w_f = beta * self.tau_w_f + cz * tau_w_applied
             self.x_qR = beta * self.x_qR + cp * self.qR_prev + cn * q_R
             self.x_qL = beta * self.x_qL + cp * self.qL_prev + cn * q_L
             self.x_sR = beta * self.x_sR + cp * self.sR_prev + cn * s_R
             self.x_sL = beta * self.x_sL + cp * self.sL_prev + cn * s_L
+        self.v_prev = v
+        self.w_prev = w
         self.qR_prev = q_R
         self.qL_prev = q_L
         self.sR_prev = s_R
         self.sL_prev = s_L
+        a = self.alpha
+        self.y11 = a * (v - self.v_f)
+        self.y13 = self.ww_f
+        self.y22 = a * (w - self.w_f)
+        self.y23 = -self.wv_f
 
 
 class FrictionModelBank(ModelBank):
@@ -467,7 +497,9 @@ class FrictionModelBank(ModelBank):
         self.b = b
         self.inv_r = 1.0 / r
         self.b_over_r = b / r
-        self.basis_r = FrictionBasis(r, b, dyn.coulomb_width)  # at the reference v_r: Y2's friction columns
+        self.inv_w = FrictionBasis(r, b, dyn.coulomb_width).inv_w  # 1 / w, the width checked by the basis
+        self._theta_a = [0.0] * 7  # scratch of identify_and_update at an instant of the switching sequence
+        self._theta_low = [0.0] * 7
         super().__init__(cfg)
         self.ffilter = FrictionIdentificationFilter(dyn.alpha, cfg.period, r, b, dyn.coulomb_width)
         self.filter = self.ffilter
@@ -475,6 +507,74 @@ class FrictionModelBank(ModelBank):
             self.theta_min = (-math.inf,) * 7
             self.theta_max = (math.inf,) * 7
         self.reset()
+
+    def reset(self) -> None:
+        """:meth:`ModelBank.reset`, and Y2's friction basis at zero."""
+        ModelBank.reset(self)
+        # Y2's friction basis at the reference wheel speeds (:meth:`regressor`): q_r,R, q_r,L [rad/s], tanh(q_r,i / w)
+        self.q_rR = 0.0
+        self.q_rL = 0.0
+        self.s_rR = 0.0
+        self.s_rL = 0.0
+
+    def step(self, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float, v: float, w: float) -> None:
+        """:meth:`ModelBank.step`'s equations with the same arithmetic (the same values to the last bit,
+        ``tests/test_friction.py``), in fewer calls and one pass over the models: the filter (29)/(36), then the
+        tracking error (18)-(21) and Y2 (22) of :meth:`ModelBank.tracking_error` and :meth:`regressor` written out
+        here, then :meth:`identify_and_update` for (38), (55) and (37), the torque (39) before it between the
+        instants of the switching sequence (the active model is fixed there) and inside it at an instant, after
+        the rule (42)-(43). One model: the rule can choose no other, it only restarts the countdown.
+        """
+        self.filter.update(v, w, self.tau_v_applied, self.tau_w_applied)  # (29), (36): Y1, tau_bar_f
+        e_v = v_d - v
+        e_w = w_d - w
+        if self._started:
+            h2 = 0.5 * self.h
+            int_v = self.int_e_v + h2 * (e_v + self.e_v)
+            int_w = self.int_e_w + h2 * (e_w + self.e_w)
+        else:
+            int_v = int_w = 0.0
+            self._started = True
+        self.e_v = e_v
+        self.e_w = e_w
+        self.int_e_v = int_v
+        self.int_e_w = int_w
+        lam_v = self.lam_v
+        lam_w = self.lam_w
+        s_v = e_v + lam_v * int_v
+        s_w = e_w + lam_w * int_w
+        self.s_v = s_v
+        self.s_w = s_w
+        a_r1 = v_d_dot + lam_v * e_v
+        a_r2 = w_d_dot + lam_w * e_w
+        self.a_r1 = a_r1
+        self.a_r2 = a_r2
+        v_r1 = v_d + lam_v * int_v
+        v_r2 = w_d + lam_w * int_w
+        Y2_13 = w * v_r2
+        Y2_23 = -w * v_r1
+        self.Y2_13 = Y2_13
+        self.Y2_23 = Y2_23
+        bw = self.b * v_r2
+        inv_r = self.inv_r
+        q_R = (v_r1 + bw) * inv_r
+        q_L = (v_r1 - bw) * inv_r
+        inv_w = self.inv_w
+        s_R = _tanh(q_R * inv_w)
+        s_L = _tanh(q_L * inv_w)
+        self.q_rR = q_R
+        self.q_rL = q_L
+        self.s_rR = s_R
+        self.s_rL = s_L
+        self.switched = False
+        if self.countdown <= 0.0 and self.n > 1:  # an instant t = k T_min of the switching sequence
+            self.identify_and_update(True)  # (38), (55), (42)-(43), (39) and (37)
+        else:
+            if self.countdown <= 0.0:
+                self.countdown = self.switch_every  # (42)-(43) with one model: there is nothing to choose
+            self.torque_of(self.models[self.active].theta_hat)  # (39): tau_bar with theta_hat_a(t_k)
+            self.identify_and_update(False)  # (38), (55), (37)
+        self.countdown -= 1.0
 
     def regressor(self, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float, w: float) -> None:
         r"""(22), extended (D83): :meth:`ModelBank.regressor`'s entries, and the friction basis at the wheel speeds
@@ -491,7 +591,16 @@ class FrictionModelBank(ModelBank):
         v_r2 = w_d + lam_w * self.int_e_w
         self.Y2_13 = w * v_r2
         self.Y2_23 = -w * v_r1
-        self.basis_r.update(v_r1, v_r2)
+        # FrictionBasis.update at (v_r1, v_r2), written out (its expressions in its order: the same values)
+        bw = self.b * v_r2
+        inv_r = self.inv_r
+        q_R = (v_r1 + bw) * inv_r
+        q_L = (v_r1 - bw) * inv_r
+        inv_w = self.inv_w
+        self.q_rR = q_R
+        self.q_rL = q_L
+        self.s_rR = _tanh(q_R * inv_w)
+        self.s_rL = _tanh(q_L * inv_w)
 
     def identification_error(self) -> None:
         r"""(38), extended: e_Ij = tau_bar_f - Y1 theta_hat_j with Y1's friction columns (the filtered basis).
@@ -543,15 +652,14 @@ class FrictionModelBank(ModelBank):
         hGY2s_3 = hG_3 * (self.Y2_13 * s_v + self.Y2_23 * s_w)
         # The friction rows: h Gamma_k x_k times the wheel's identification error (per model), and the direct term
         # h Gamma_k q_k s_i (common to all models) with s_R, s_L = B_bar^T s.
-        br = self.basis_r
         sv_r = inv_r * s_v
         sw_r = b_r * s_w
         s_R = sv_r + sw_r
         s_L = sv_r - sw_r
-        hGY2s_4 = hG_4 * (br.q_R * s_R)
-        hGY2s_5 = hG_5 * (br.q_L * s_L)
-        hGY2s_6 = hG_6 * (br.s_R * s_R)
-        hGY2s_7 = hG_7 * (br.s_L * s_L)
+        hGY2s_4 = hG_4 * (self.q_rR * s_R)
+        hGY2s_5 = hG_5 * (self.q_rL * s_L)
+        hGY2s_6 = hG_6 * (self.s_rR * s_R)
+        hGY2s_7 = hG_7 * (self.s_rL * s_L)
         hGx_4 = hG_4 * f.x_qR
         hGx_5 = hG_5 * f.x_qL
         hGx_6 = hG_6 * f.x_sR
@@ -617,16 +725,187 @@ class FrictionModelBank(ModelBank):
             th[6] = th_7
             j += 1
 
+    def identify_and_update(self, choose: bool = False) -> None:
+        r"""(38), (55) and (37) in one pass over the models: each model's e_Ij and J_j as
+        :meth:`identification_error` and :meth:`ModelBank.cost` compute them, then its estimate as :meth:`update_law`
+        does, the same expressions in the same order (the same values to the last bit: ``tests/test_friction.py``
+        checks it against the per-equation step).
+
+        Between the instants of the switching sequence the caller has computed the torque (39) first. At an instant
+        (``choose``) the rule (42)-(43) needs every cost before the torque, and the torque the chosen model's
+        theta_hat(t_k): the pass keeps the lowest cost so far (the first model to reach it), and the estimates
+        before their update of the active model and of that model, then applies the rule and :meth:`torque_of`. The
+        same choice as :meth:`ModelBank.switching_rule`: its scan from the active model's cost picks the first
+        model with the lowest cost if that cost is strictly lower than the active one's.
+
+        .. math:: e_{Ij} = \bar\tau_f - Y_1 \hat\theta_j, \quad J_j = e_{Ij}^T G_1 e_{Ij} + \int_0^t e^{-\lambda_J
+            (t - \tau)} e_{Ij}^T G_2 e_{Ij} \, d\tau, \quad \hat\theta_j \leftarrow \hat\theta_j + h \Gamma (Y_1^T
+            e_{Ij} + Y_2^T s)
+        """
+        f = self.ffilter
+        Y1_11 = f.y11
+        Y1_13 = f.y13
+        Y1_22 = f.y22
+        Y1_23 = f.y23
+        x_qR = f.x_qR
+        x_qL = f.x_qL
+        x_sR = f.x_sR
+        x_sL = f.x_sL
+        tau_v_f = f.tau_v_f
+        tau_w_f = f.tau_w_f
+        inv_r = self.inv_r
+        b_r = self.b_over_r
+        # (55)'s weights, as ModelBank.cost takes them
+        decay = self.decay
+        h = self.h
+        G1_11 = self.G1_11
+        G1_12x2 = 2.0 * self.G1_12
+        G1_22 = self.G1_22
+        G2_11 = self.G2_11
+        G2_12x2 = 2.0 * self.G2_12
+        G2_22 = self.G2_22
+        same_G = self.same_G
+        # (37)'s terms common to every model, as update_law forms them
+        hG_1, hG_2, hG_3, hG_4, hG_5, hG_6, hG_7 = self.hGamma
+        s_v = self.s_v if self.direct else 0.0  # kind "hybrid": no direct term (D84)
+        s_w = self.s_w if self.direct else 0.0
+        hGY1_11 = hG_1 * Y1_11
+        hGY1_22 = hG_2 * Y1_22
+        hGY1_31 = hG_3 * Y1_13
+        hGY1_32 = hG_3 * Y1_23
+        hGY2s_1 = hG_1 * (self.a_r1 * s_v)
+        hGY2s_2 = hG_2 * (self.a_r2 * s_w)
+        hGY2s_3 = hG_3 * (self.Y2_13 * s_v + self.Y2_23 * s_w)
+        sv_r = inv_r * s_v
+        sw_r = b_r * s_w
+        s_R = sv_r + sw_r
+        s_L = sv_r - sw_r
+        hGY2s_4 = hG_4 * (self.q_rR * s_R)
+        hGY2s_5 = hG_5 * (self.q_rL * s_L)
+        hGY2s_6 = hG_6 * (self.s_rR * s_R)
+        hGY2s_7 = hG_7 * (self.s_rL * s_L)
+        hGx_4 = hG_4 * x_qR
+        hGx_5 = hG_5 * x_qL
+        hGx_6 = hG_6 * x_sR
+        hGx_7 = hG_7 * x_sL
+        project = self.project
+        lo_1, lo_2, lo_3, lo_4, lo_5, lo_6, lo_7 = self.theta_min
+        hi_1, hi_2, hi_3, hi_4, hi_5, hi_6, hi_7 = self.theta_max
+        models = self.models
+        n = self.n
+        active = self.active
+        theta_a = self._theta_a  # at an instant: theta_hat_a(t_k), and that of the lowest cost so far
+        theta_low = self._theta_low
+        J_low = _INF
+        low = active
+        j = 0
+        while j < n:  # not a for loop: its iterator would be an allocation per step
+            model = models[j]
+            th = model.theta_hat
+            th_1, th_2, th_3, th_4, th_5, th_6, th_7 = th
+            # (38)
+            f_R = x_qR * th_4 + x_sR * th_6
+            f_L = x_qL * th_5 + x_sL * th_7
+            e1 = tau_v_f - (Y1_11 * th_1 + Y1_13 * th_3 + inv_r * (f_R + f_L))
+            e2 = tau_w_f - (Y1_22 * th_2 + Y1_23 * th_3 + b_r * (f_R - f_L))
+            model.e_I1 = e1
+            model.e_I2 = e2
+            # (55)
+            q2 = e1 * (G2_11 * e1 + G2_12x2 * e2) + G2_22 * e2 * e2
+            J_int = decay * model.J_int + h * q2
+            model.J_int = J_int
+            J = (q2 if same_G else e1 * (G1_11 * e1 + G1_12x2 * e2) + G1_22 * e2 * e2) + J_int
+            model.J = J
+            if choose:  # (42)-(43) after the pass: keep what its torque may need
+                if j == active:
+                    theta_a[0] = th_1
+                    theta_a[1] = th_2
+                    theta_a[2] = th_3
+                    theta_a[3] = th_4
+                    theta_a[4] = th_5
+                    theta_a[5] = th_6
+                    theta_a[6] = th_7
+                if J < J_low:
+                    J_low = J
+                    low = j
+                    theta_low[0] = th_1
+                    theta_low[1] = th_2
+                    theta_low[2] = th_3
+                    theta_low[3] = th_4
+                    theta_low[4] = th_5
+                    theta_low[5] = th_6
+                    theta_low[6] = th_7
+            # (37)
+            e1_r = inv_r * e1
+            e2_r = b_r * e2
+            e_R = e1_r + e2_r
+            e_L = e1_r - e2_r
+            th_1 += hGY1_11 * e1 + hGY2s_1
+            th_2 += hGY1_22 * e2 + hGY2s_2
+            th_3 += hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3
+            th_4 += hGx_4 * e_R + hGY2s_4
+            th_5 += hGx_5 * e_L + hGY2s_5
+            th_6 += hGx_6 * e_R + hGY2s_6
+            th_7 += hGx_7 * e_L + hGY2s_7
+            if project:  # the box, as update_law clips it
+                if th_1 < lo_1:
+                    th_1 = lo_1
+                elif th_1 > hi_1:
+                    th_1 = hi_1
+                if th_2 < lo_2:
+                    th_2 = lo_2
+                elif th_2 > hi_2:
+                    th_2 = hi_2
+                if th_3 < lo_3:
+                    th_3 = lo_3
+                elif th_3 > hi_3:
+                    th_3 = hi_3
+                if th_4 < lo_4:
+                    th_4 = lo_4
+                elif th_4 > hi_4:
+                    th_4 = hi_4
+                if th_5 < lo_5:
+                    th_5 = lo_5
+                elif th_5 > hi_5:
+                    th_5 = hi_5
+                if th_6 < lo_6:
+                    th_6 = lo_6
+                elif th_6 > hi_6:
+                    th_6 = hi_6
+                if th_7 < lo_7:
+                    th_7 = lo_7
+                elif th_7 > hi_7:
+                    th_7 = hi_7
+            th[0] = th_1
+            th[1] = th_2
+            th[2] = th_3
+            th[3] = th_4
+            th[4] = th_5
+            th[5] = th_6
+            th[6] = th_7
+            j += 1
+        if choose:
+            self.countdown = self.switch_every  # the next instant of the sequence
+            if J_low < models[active].J:  # (43): strictly lower than the active model's cost
+                self.active = low
+                self.n_switches += 1.0
+                self.switched = True
+                self.torque_of(theta_low)  # (39) with the chosen model's theta_hat(t_k)
+            else:
+                self.torque_of(theta_a)
+
     def torque(self) -> None:
         r"""(39), extended: the active model's torque with its friction estimate at the reference wheel speeds.
 
         .. math:: \bar\tau = Y_2 \hat\theta_a + K_v s
         """
-        th = self.models[self.active].theta_hat
+        self.torque_of(self.models[self.active].theta_hat)
+
+    def torque_of(self, th: list[float]) -> None:
+        """(39) of :meth:`torque` with the estimate ``th`` (the active model's theta_hat(t_k))."""
         th_3 = th[2]
-        br = self.basis_r
-        t_R = br.q_R * th[3] + br.s_R * th[5]  # each wheel's friction torque the model expects [N m]
-        t_L = br.q_L * th[4] + br.s_L * th[6]
+        t_R = self.q_rR * th[3] + self.s_rR * th[5]  # each wheel's friction torque the model expects [N m]
+        t_L = self.q_rL * th[4] + self.s_rL * th[6]
         ff_v = self.a_r1 * th[0] + self.Y2_13 * th_3 + self.inv_r * (t_R + t_L)  # Y2 theta_hat_a (hybrid's ff)
         ff_w = self.a_r2 * th[1] + self.Y2_23 * th_3 + self.b_over_r * (t_R - t_L)
         self.ff_v = ff_v
