@@ -814,8 +814,8 @@ class FrictionModelBank(ModelBank):
             q2 = e1 * (G2_11 * e1 + G2_12x2 * e2) + G2_22 * e2 * e2
             J_int = decay * model.J_int + h * q2
             model.J_int = J_int
-            J = (q2 if same_G else e1 * (G1_11 * e1 + G1_12x2 * e2) + G1_22 * e2 * e2) + J_int
-            model.J = J
+            J_j = (q2 if same_G else e1 * (G1_11 * e1 + G1_12x2 * e2) + G1_22 * e2 * e2) + J_int
+            model.J = J_j
             if choose:  # (42)-(43) after the pass: keep what its torque may need
                 if j == active:
                     theta_a[0] = th_1
@@ -825,8 +825,8 @@ class FrictionModelBank(ModelBank):
                     theta_a[4] = th_5
                     theta_a[5] = th_6
                     theta_a[6] = th_7
-                if J < J_low:
-                    J_low = J
+                if J_j < J_low:
+                    J_low = J_j
                     low = j
                     theta_low[0] = th_1
                     theta_low[1] = th_2
