@@ -58,6 +58,13 @@ def test_friction_law_allocates_nothing(probe: dict[str, Any], what: str, models
     assert probe[f"{what}_friction_N{models}"] == 0
 
 
+@pytest.mark.parametrize("models", [1, 10])
+def test_friction_step_without_a_box_allocates_nothing(probe: dict[str, Any], models: int) -> None:
+    # The paper's scenarios with the friction terms (no projection box): FrictionModelBank.step's one pass over the
+    # models without the clip, its switching choice at the instants of the sequence included.
+    assert probe[f"step_friction_nobox_N{models}"] == 0
+
+
 def test_tick_with_faulty_input_allocates_nothing(probe: dict[str, Any]) -> None:
     # Missed, doubled, NaN, out-of-range and wrong-DLC estimates and a clamping drive's Get_Torques: the fault
     # paths count and ignore without allocating (the probe checks each path's counter moved).

@@ -109,6 +109,8 @@ FRICTION_SUFFIX = "+friction"
 #: 7-entry clip runs too); the tick's: the paper's (the ideal profile: the geared profile's plant and drive emulation
 #: allocate per tick themselves, without friction in the law as with it).
 FRICTION_STEP_SCENARIOS = {1: "geared-adaptive+friction", 10: "geared-multi+friction"}
+#: The step's without a projection box (the paper's scenarios): FrictionModelBank's one pass without the clip.
+FRICTION_STEP_NOBOX_SCENARIOS = {1: "paper-single+friction", 10: "paper-multi+friction"}
 FRICTION_TICK_SCENARIOS = {1: "paper-single+friction", 10: "paper-multi+friction"}
 
 
@@ -622,6 +624,7 @@ def child(steps: int) -> dict[str, Any]:
         out[f"scheduler_feedback_N{models}"] = _probe_scheduler_feedback(get, models, steps)
     for models in (1, 10):  # the friction terms in the law (D83)
         out[f"step_friction_N{models}"] = _probe_step(get, models, steps, FRICTION_STEP_SCENARIOS[models])
+        out[f"step_friction_nobox_N{models}"] = _probe_step(get, models, steps, FRICTION_STEP_NOBOX_SCENARIOS[models])
         tick = FRICTION_TICK_SCENARIOS[models]
         out[f"tick_friction_N{models}"] = _probe_rig(get, models, steps, name=tick)
         out[f"tick_telemetry_friction_N{models}"] = _probe_rig(get, models, steps, telemetry=True, name=tick)
@@ -678,6 +681,8 @@ def main() -> None:
         "scheduler_feedback_N10",
         "step_friction_N1",
         "step_friction_N10",
+        "step_friction_nobox_N1",
+        "step_friction_nobox_N10",
         "tick_friction_N1",
         "tick_friction_N10",
         "tick_telemetry_friction_N1",
