@@ -10,11 +10,17 @@ then replayed into a fresh bank of each code: ``wmr_rt/law/adaptive.py`` of this
 replay once for each code, alternating between them every :data:`CHUNK` steps (so load on the machine falls on both
 alike); the figure is the median of the repeats in microseconds of the thread's CPU time per step
 (``time.thread_time``: the time other processes hold the core is not counted), and the ratio this tree / ``--rev``.
-The replay also checks that both codes give the same torques bit for bit. Then this tree's bank with the friction
-terms (``[controller.dynamic] friction = true``, D83) beside the same bank without, at N = 1 (``geared-adaptive``) and
-N = 10 (``geared-multi``), their projection boxes on, and the paper's (``paper-single``, ``paper-multi``: no
-projection), on the same recorded inputs; and the whole control step (``Controller.step``: odometry, (17), the bank,
-the torque map) with and without the terms, replaying the same recorded wheel feedback.
+The replay also checks that both codes give the same torques bit for bit.
+
+Then the friction table: this tree's law with the friction terms (``[controller.dynamic] friction = true``, D83)
+beside the same law without, at N = 1 (``geared-adaptive``, ``paper-single``) and N = 10 (``geared-multi``,
+``paper-multi``), with the geared scenarios' projection boxes and without a box (the paper's), in one run: the bank
+step (``ModelBank.step``, on the inputs recorded from a closed-loop run friction-off) and the whole control step
+(``Controller.step``: odometry, (17), the bank, the torque map, replaying the same run's wheel feedback), each the
+median of the repeats, friction off -> on and the ratio, and whether the friction bank's step equals its
+per-equation methods bit for bit on those inputs. Each configuration runs its own copy of the law's modules
+(:func:`fresh_law`), as one controller per process does. Last, the bank's step in parts (each per-equation method
+alone, off -> on, N = 1 and N = 10 without a box): where the friction terms' cost lies.
 
 The step record's stores are timed the same way for N = 10: the flight log's telemetry row (as ``record_step``
 stores it) and the simulator's row (``ControllerFields.write``), each code's ``wmr_rt/flightlog/step_record.py``
@@ -162,64 +168,76 @@ def _import_file(path: Path, name: str) -> ModuleType:
     return mod
 
 
-def _alternate(runs: list[Any], feed: list[Any], repeats: int, start: Any) -> list[float]:
-    """Median seconds per step of each ``run(part)`` over ``repeats`` replays of ``feed``, alternating between them
-    every :data:`CHUNK` steps (``start()`` before each replay resets them)."""
+def _alternate(runs: list[Any], feeds: list[list[Any]], repeats: int, start: Any) -> list[float]:
+    """Median seconds per step of each ``run(part)`` over ``repeats`` replays of its feed (``feeds``, as long as
+    each other), alternating between them every :data:`CHUNK` steps (``start()`` before each replay resets them)."""
     times: list[list[float]] = [[] for _ in runs]
+    n = len(feeds[0])
     for _ in range(repeats):
         start()
         sums = [0.0] * len(runs)
-        for lo in range(0, len(feed), CHUNK):
-            part = feed[lo : lo + CHUNK]
+        for lo in range(0, n, CHUNK):
             for i, run in enumerate(runs):
-                sums[i] += run(part)
+                sums[i] += run(feeds[i][lo : lo + CHUNK])
         for i in range(len(runs)):
             times[i].append(sums[i])
-    return [statistics.median(t) / len(feed) for t in times]
+    return [statistics.median(t) / n for t in times]
+
+
+def closed_loop(ctl: ModuleType, sc: Any, steps: int) -> tuple[list[Any], list[Any]]:
+    """The first ``steps`` steps of a closed-loop run of scenario ``sc`` against the plant with the controller of
+    module ``ctl``: the inputs of its ``ModelBank.step`` (v_d, w_d, v_d_dot, w_d_dot, v, w, tau_v_applied,
+    tau_w_applied) and its wheel feedback (t, the wheel angles and speeds). Replayed from the bank's reset or the
+    controller's activation, either repeats the run exactly."""
+    from hil.plant import DiffDrivePlant
+    from wmr_rt.config.trajectory import make_trajectory
+
+    r, init, h = sc.robot, sc.initial, sc.controller.period
+    plant = DiffDrivePlant(sc.theta_true, r.r, r.b, r.a)
+    plant.reset(init.x, init.y, init.heading)
+    rec = ctl.Controller(r, sc.controller, make_trajectory(sc.trajectory))
+    rec.activate(init.x, init.y, init.heading, 0.0, 0.0)
+    bank_feed: list[tuple[float, ...]] = []
+    wheel_feed: list[tuple[float, float, float, float, float]] = []
+    for k in range(steps):
+        applied = (rec.bank.tau_v_applied, rec.bank.tau_w_applied)
+        row = (k * h, plant.theta_right, plant.theta_left, plant.w_right, plant.w_left)
+        rec.step(*row)
+        kin = rec.kinematic
+        wheel_feed.append(row)
+        bank_feed.append((kin.v_d, kin.w_d, kin.v_d_dot, kin.w_d_dot, rec.v, rec.w, *applied))
+        plant.step(rec.tau_right, rec.tau_left, h)
+    return bank_feed, wheel_feed
 
 
 def bench_friction(scenario: str, steps: int, repeats: int) -> dict[str, Any]:
     """us per step, friction off -> on (D83, theta of 7), of this tree's bank (``ModelBank.step``) and of the whole
     control step (``Controller.step``: odometry, (17), the bank, the torque map), at the scenario's N, its projection
-    box as it has one. The bank replays the inputs of ``ModelBank.step`` recorded from a closed-loop run of
-    ``scenario`` friction-off, the controllers the wheel feedback of the same run; each configuration in its own
-    copy of the law (:func:`fresh_law`); also whether the friction bank's step equals its per-equation methods
-    (``ModelBank.step`` on it) bit for bit on these inputs."""
-    from hil.plant import DiffDrivePlant
+    box as it has one. Each configuration runs in its own copy of the law (:func:`fresh_law`) and replays what it
+    met in its own closed-loop run of ``scenario`` (:func:`closed_loop`: a replay of another law's feedback would
+    not answer its torques, and without a box its estimates would run away); also whether the friction bank's step
+    equals its per-equation methods (``ModelBank.step`` on it) bit for bit on its inputs."""
     from hil.scenario import load_scenario
     from tools.friction_hil import with_friction
     from wmr_rt.config.trajectory import make_trajectory
 
     sc = load_scenario(scenario)
     fric = with_friction(scenario)
-    r, init, h = sc.robot, sc.initial, sc.controller.period
-    law_off, ctl_off = fresh_law(f"off_{scenario.replace('-', '_')}")
-    law_on, ctl_on = fresh_law(f"on_{scenario.replace('-', '_')}")
-    # one closed-loop run, friction off: the bank's inputs and the wheel feedback, after 1000 steps of warm-up
-    plant = DiffDrivePlant(sc.theta_true, r.r, r.b, r.a)
-    plant.reset(init.x, init.y, init.heading)
-    rec = ctl_off.Controller(r, sc.controller, make_trajectory(sc.trajectory))
-    rec.activate(init.x, init.y, init.heading, 0.0, 0.0)
-    bank_feed: list[tuple[float, ...]] = []
-    wheel_feed: list[tuple[float, float, float, float, float]] = []
-    for k in range(1000 + steps):
-        applied = (rec.bank.tau_v_applied, rec.bank.tau_w_applied)
-        row = (k * h, plant.theta_right, plant.theta_left, plant.w_right, plant.w_left)
-        rec.step(*row)
-        kin = rec.kinematic
-        if k >= 1000:
-            wheel_feed.append(row)
-            bank_feed.append((kin.v_d, kin.w_d, kin.v_d_dot, kin.w_d_dot, rec.v, rec.w, *applied))
-        plant.step(rec.tau_right, rec.tau_left, h)
+    r, init = sc.robot, sc.initial
+    tag = scenario.replace("-", "_")
+    law_off, ctl_off = fresh_law(f"off_{tag}")
+    law_on, ctl_on = fresh_law(f"on_{tag}")
+    bank_off, wheel_off = closed_loop(ctl_off, sc, steps)
+    bank_on, wheel_on = closed_loop(ctl_on, fric, steps)
     off = law_off.ModelBank(sc.controller)
     on = law_on.make_bank(fric.controller, r.r, r.b)
     assert isinstance(on, law_on.FrictionModelBank)
     per_equation = law_on.make_bank(fric.controller, r.r, r.b)
     out_on: list[float] = []
     out_eq: list[float] = []
-    replay(on, bank_feed, out_on)
+    replay(on, bank_on, out_on)
     per_equation.step = types.MethodType(law_on.ModelBank.step, per_equation)  # the methods, one per equation
-    replay(per_equation, bank_feed, out_eq)
+    replay(per_equation, bank_on, out_eq)
     same = out_on == out_eq and [m.theta_hat for m in on.models] == [m.theta_hat for m in per_equation.models]
 
     def start_banks() -> None:
@@ -228,7 +246,7 @@ def bench_friction(scenario: str, steps: int, repeats: int) -> dict[str, Any]:
 
     bank_us = _alternate(
         [lambda part: replay(off, part, reset=False), lambda part: replay(on, part, reset=False)],
-        bank_feed,
+        [bank_off, bank_on],
         repeats,
         start_banks,
     )
@@ -246,10 +264,13 @@ def bench_friction(scenario: str, steps: int, repeats: int) -> dict[str, Any]:
 
     def start_ctrls() -> None:
         for c in ctrls:
-            c.activate(init.x, init.y, init.heading, wheel_feed[0][1], wheel_feed[0][2])
+            c.activate(init.x, init.y, init.heading, 0.0, 0.0)  # as closed_loop's run
 
     step_us = _alternate(
-        [lambda part: run(ctrls[0], part), lambda part: run(ctrls[1], part)], wheel_feed, repeats, start_ctrls
+        [lambda part: run(ctrls[0], part), lambda part: run(ctrls[1], part)],
+        [wheel_off, wheel_on],
+        repeats,
+        start_ctrls,
     )
     return {
         "bank": [x * 1e6 for x in bank_us],
@@ -261,34 +282,23 @@ def bench_friction(scenario: str, steps: int, repeats: int) -> dict[str, Any]:
 
 def bench_parts(scenario: str, repeats: int, number: int = 2000) -> dict[str, tuple[float, float]]:
     """The bank's step in parts, us per call, friction off and on (each in its own copy of the law), on the state
-    the recorded run reaches after 1503 steps: each per-equation method called ``number`` times in a row (the
-    median of ``repeats``), and the friction bank's one pass over the models (:meth:`identify_and_update`)."""
+    its own closed-loop run (:func:`closed_loop`) reaches after 1503 steps: each per-equation method called
+    ``number`` times in a row (the median of ``repeats``), and the bank's whole step (its switching instants every
+    ``T_min / h``-th call, as in a run; the friction bank's step does (38), (55) and (37) in one pass over the
+    models)."""
     from hil.scenario import load_scenario
     from tools.friction_hil import with_friction
 
-    cfg, feed = record_inputs(scenario, 1504)
-    robot = load_scenario(scenario).robot
-    law_off, _ = fresh_law(f"parts_off_{scenario.replace('-', '_')}")
-    law_on, _ = fresh_law(f"parts_on_{scenario.replace('-', '_')}")
-    banks = (law_off.ModelBank(cfg), law_on.make_bank(with_friction(scenario).controller, robot.r, robot.b))
-    v_d, w_d, v_d_dot, w_d_dot, v, w, tva, twa = feed[-1]
+    sc = load_scenario(scenario)
+    fric = with_friction(scenario)
+    tag = scenario.replace("-", "_")
+    (law_off, ctl_off), (law_on, ctl_on) = fresh_law(f"parts_off_{tag}"), fresh_law(f"parts_on_{tag}")
+    banks = (law_off.ModelBank(sc.controller), law_on.make_bank(fric.controller, sc.robot.r, sc.robot.b))
+    feeds = (closed_loop(ctl_off, sc, 1504)[0], closed_loop(ctl_on, fric, 1504)[0])
     table: list[dict[str, Any]] = []
-    for bank in banks:
+    for bank, feed in zip(banks, feeds, strict=True):
         replay(bank, feed[:-1])
-        f = bank.filter
-        calls: dict[str, Any] = {
-            "filter (29), (36)": lambda f=f: f.update(v, w, tva, twa),
-            "tracking error (18)-(21)": lambda b=bank: b.tracking_error(v_d, w_d, v, w),
-            "regressor Y2 (22)": lambda b=bank: b.regressor(v_d, w_d, v_d_dot, w_d_dot, w),
-            "identification error (38)": bank.identification_error,
-            "cost (55)": bank.cost,
-            "switching rule (42)-(43)": bank.switching_rule,
-            "torque (39)": bank.torque,
-            "update law (37)": bank.update_law,
-        }
-        if hasattr(bank, "identify_and_update"):
-            calls["(38) + (55) + (37), one pass"] = bank.identify_and_update
-        table.append(calls)
+        table.append(_part_calls(bank, feed[-1]))
     times: dict[str, tuple[list[float], list[float]]] = {label: ([], []) for label in table[1]}
     for _ in range(repeats):  # off and on alternate, part by part, as the replays do
         for label, (t_off, t_on) in times.items():
@@ -298,6 +308,23 @@ def bench_parts(scenario: str, repeats: int, number: int = 2000) -> dict[str, tu
     return {
         label: (statistics.median(t_off) / number * 1e6 if t_off else math.nan, statistics.median(t_on) / number * 1e6)
         for label, (t_off, t_on) in times.items()
+    }
+
+
+def _part_calls(bank: Any, inputs: tuple[float, ...]) -> dict[str, Any]:
+    """The calls :func:`bench_parts` times on ``bank``, at the step inputs ``inputs``."""
+    v_d, w_d, v_d_dot, w_d_dot, v, w, tva, twa = inputs
+    f = bank.filter
+    return {
+        "filter (29), (36)": lambda: f.update(v, w, tva, twa),
+        "tracking error (18)-(21)": lambda: bank.tracking_error(v_d, w_d, v, w),
+        "regressor Y2 (22)": lambda: bank.regressor(v_d, w_d, v_d_dot, w_d_dot, w),
+        "identification error (38)": bank.identification_error,
+        "cost (55)": bank.cost,
+        "switching rule (42)-(43)": bank.switching_rule,
+        "torque (39)": bank.torque,
+        "update law (37)": bank.update_law,
+        "the whole ModelBank.step": lambda: bank.step(v_d, w_d, v_d_dot, w_d_dot, v, w),
     }
 
 

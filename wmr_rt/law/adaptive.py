@@ -498,7 +498,7 @@ class FrictionModelBank(ModelBank):
         self.inv_r = 1.0 / r
         self.b_over_r = b / r
         self.inv_w = FrictionBasis(r, b, dyn.coulomb_width).inv_w  # 1 / w, the width checked by the basis
-        self._theta_a = [0.0] * 7  # scratch of identify_and_update at an instant of the switching sequence
+        self._theta_a = [0.0] * 7  # scratch of step at an instant of the switching sequence
         self._theta_low = [0.0] * 7
         super().__init__(cfg)
         self.ffilter = FrictionIdentificationFilter(dyn.alpha, cfg.period, r, b, dyn.coulomb_width)
@@ -506,6 +506,14 @@ class FrictionModelBank(ModelBank):
         if not self.project:
             self.theta_min = (-math.inf,) * 7
             self.theta_max = (math.inf,) * 7
+        # The configuration's constants of (55) and (37) as step reads them, fixed at construction: one tuple to
+        # unpack per step instead of 31 attribute loads (2 G_12 as ModelBank.cost forms it).
+        hG, lo, hi = self.hGamma, self.theta_min, self.theta_max
+        self.step_constants = (
+            self.decay, self.h, self.G1_11, 2.0 * self.G1_12, self.G1_22, self.G2_11, 2.0 * self.G2_12, self.G2_22,
+            self.same_G, hG[0], hG[1], hG[2], hG[3], hG[4], hG[5], hG[6], self.project,
+            lo[0], lo[1], lo[2], lo[3], lo[4], lo[5], lo[6], hi[0], hi[1], hi[2], hi[3], hi[4], hi[5], hi[6],
+        )  # fmt: skip
         self.reset()
 
     def reset(self) -> None:
@@ -518,14 +526,28 @@ class FrictionModelBank(ModelBank):
         self.s_rL = 0.0
 
     def step(self, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float, v: float, w: float) -> None:
-        """:meth:`ModelBank.step`'s equations with the same arithmetic (the same values to the last bit,
-        ``tests/test_friction.py``), in fewer calls and one pass over the models: the filter (29)/(36), then the
-        tracking error (18)-(21) and Y2 (22) of :meth:`ModelBank.tracking_error` and :meth:`regressor` written out
-        here, then :meth:`identify_and_update` for (38), (55) and (37), the torque (39) before it between the
-        instants of the switching sequence (the active model is fixed there) and inside it at an instant, after
-        the rule (42)-(43). One model: the rule can choose no other, it only restarts the countdown.
+        r""":meth:`ModelBank.step`'s equations with the same arithmetic (the same values to the last bit,
+        ``tests/test_friction.py``), in fewer calls and one pass over the models. The filter (29)/(36) is
+        :meth:`FrictionIdentificationFilter.update`; the rest is written out here, the expressions of the
+        per-equation methods in their order: the tracking error (18)-(21) (:meth:`ModelBank.tracking_error`), Y2
+        (22) (:meth:`regressor`), then per model (38) (:meth:`identification_error`), (55) (:meth:`ModelBank.cost`)
+        and (37) (:meth:`update_law`) in one pass.
+
+        The torque (39) uses the active model's theta_hat(t_k). Between the instants of the switching sequence the
+        active model is fixed, so the torque comes before the pass. At an instant the rule (42)-(43) needs every
+        cost first: the pass keeps the lowest cost so far (the first model to reach it) and the estimates before
+        their update of the active model and of that model; after it the rule and :meth:`torque_of` run. The same
+        choice as :meth:`ModelBank.switching_rule`, whose scan from the active model's cost picks the first model
+        with the lowest cost if that cost is strictly lower than the active one's. One model: the rule can choose
+        no other, it only restarts the countdown.
+
+        .. math:: e_{Ij} = \bar\tau_f - Y_1 \hat\theta_j, \quad J_j = e_{Ij}^T G_1 e_{Ij} + \int_0^t e^{-\lambda_J
+            (t - \tau)} e_{Ij}^T G_2 e_{Ij} \, d\tau, \quad \hat\theta_j \leftarrow \hat\theta_j + h \Gamma (Y_1^T
+            e_{Ij} + Y_2^T s)
         """
-        self.filter.update(v, w, self.tau_v_applied, self.tau_w_applied)  # (29), (36): Y1, tau_bar_f
+        f = self.ffilter
+        f.update(v, w, self.tau_v_applied, self.tau_w_applied)  # (29), (36): Y1, tau_bar_f
+        # (18)-(21), as ModelBank.tracking_error
         e_v = v_d - v
         e_w = w_d - w
         if self._started:
@@ -545,6 +567,7 @@ class FrictionModelBank(ModelBank):
         s_w = e_w + lam_w * int_w
         self.s_v = s_v
         self.s_w = s_w
+        # (22), as regressor: Y2's entries and the friction basis at the reference wheel speeds
         a_r1 = v_d_dot + lam_v * e_v
         a_r2 = w_d_dot + lam_w * e_w
         self.a_r1 = a_r1
@@ -557,23 +580,174 @@ class FrictionModelBank(ModelBank):
         self.Y2_23 = Y2_23
         bw = self.b * v_r2
         inv_r = self.inv_r
-        q_R = (v_r1 + bw) * inv_r
-        q_L = (v_r1 - bw) * inv_r
+        b_r = self.b_over_r
+        q_rR = (v_r1 + bw) * inv_r
+        q_rL = (v_r1 - bw) * inv_r
         inv_w = self.inv_w
-        s_R = _tanh(q_R * inv_w)
-        s_L = _tanh(q_L * inv_w)
-        self.q_rR = q_R
-        self.q_rL = q_L
-        self.s_rR = s_R
-        self.s_rL = s_L
+        s_rR = _tanh(q_rR * inv_w)
+        s_rL = _tanh(q_rL * inv_w)
+        self.q_rR = q_rR
+        self.q_rL = q_rL
+        self.s_rR = s_rR
+        self.s_rL = s_rL
         self.switched = False
-        if self.countdown <= 0.0 and self.n > 1:  # an instant t = k T_min of the switching sequence
-            self.identify_and_update(True)  # (38), (55), (42)-(43), (39) and (37)
-        else:
-            if self.countdown <= 0.0:
+        n = self.n
+        choose = False  # an instant t = k T_min of the switching sequence with models to choose from
+        if self.countdown <= 0.0:
+            if n > 1:
+                choose = True
+            else:
                 self.countdown = self.switch_every  # (42)-(43) with one model: there is nothing to choose
-            self.torque_of(self.models[self.active].theta_hat)  # (39): tau_bar with theta_hat_a(t_k)
-            self.identify_and_update(False)  # (38), (55), (37)
+        active = self.active
+        models = self.models
+        if not choose:  # (39), as torque_of, with theta_hat_a(t_k)
+            th = models[active].theta_hat
+            th_3 = th[2]
+            t_R = q_rR * th[3] + s_rR * th[5]
+            t_L = q_rL * th[4] + s_rL * th[6]
+            ff_v = a_r1 * th[0] + Y2_13 * th_3 + inv_r * (t_R + t_L)
+            ff_w = a_r2 * th[1] + Y2_23 * th_3 + b_r * (t_R - t_L)
+            self.ff_v = ff_v
+            self.ff_w = ff_w
+            self.tau_v = ff_v + self.Kv_v * s_v
+            self.tau_w = ff_w + self.Kv_w * s_w
+        # The pass's per-step quantities: Y1 and tau_bar_f (36), the configuration's constants, and (37)'s terms
+        # common to every model as update_law forms them.
+        Y1_11 = f.y11
+        Y1_13 = f.y13
+        Y1_22 = f.y22
+        Y1_23 = f.y23
+        x_qR = f.x_qR
+        x_qL = f.x_qL
+        x_sR = f.x_sR
+        x_sL = f.x_sL
+        tau_v_f = f.tau_v_f
+        tau_w_f = f.tau_w_f
+        (
+            decay, h, G1_11, G1_12x2, G1_22, G2_11, G2_12x2, G2_22,
+            same_G, hG_1, hG_2, hG_3, hG_4, hG_5, hG_6, hG_7, project,
+            lo_1, lo_2, lo_3, lo_4, lo_5, lo_6, lo_7, hi_1, hi_2, hi_3, hi_4, hi_5, hi_6, hi_7,
+        ) = self.step_constants  # fmt: skip
+        if not self.direct:  # kind "hybrid": no direct term (D84)
+            s_v = s_w = 0.0
+        hGY1_11 = hG_1 * Y1_11
+        hGY1_22 = hG_2 * Y1_22
+        hGY1_31 = hG_3 * Y1_13
+        hGY1_32 = hG_3 * Y1_23
+        hGY2s_1 = hG_1 * (a_r1 * s_v)
+        hGY2s_2 = hG_2 * (a_r2 * s_w)
+        hGY2s_3 = hG_3 * (Y2_13 * s_v + Y2_23 * s_w)
+        sv_r = inv_r * s_v
+        sw_r = b_r * s_w
+        s_R = sv_r + sw_r
+        s_L = sv_r - sw_r
+        hGY2s_4 = hG_4 * (q_rR * s_R)
+        hGY2s_5 = hG_5 * (q_rL * s_L)
+        hGY2s_6 = hG_6 * (s_rR * s_R)
+        hGY2s_7 = hG_7 * (s_rL * s_L)
+        hGx_4 = hG_4 * x_qR
+        hGx_5 = hG_5 * x_qL
+        hGx_6 = hG_6 * x_sR
+        hGx_7 = hG_7 * x_sL
+        theta_a = self._theta_a  # at an instant: theta_hat_a(t_k), and that of the lowest cost so far
+        theta_low = self._theta_low
+        J_low = _INF
+        low = active
+        j = 0
+        while j < n:  # not a for loop: its iterator would be an allocation per step
+            model = models[j]
+            th = model.theta_hat
+            th_1, th_2, th_3, th_4, th_5, th_6, th_7 = th
+            # (38)
+            f_R = x_qR * th_4 + x_sR * th_6
+            f_L = x_qL * th_5 + x_sL * th_7
+            e1 = tau_v_f - (Y1_11 * th_1 + Y1_13 * th_3 + inv_r * (f_R + f_L))
+            e2 = tau_w_f - (Y1_22 * th_2 + Y1_23 * th_3 + b_r * (f_R - f_L))
+            model.e_I1 = e1
+            model.e_I2 = e2
+            # (55)
+            q2 = e1 * (G2_11 * e1 + G2_12x2 * e2) + G2_22 * e2 * e2
+            J_int = decay * model.J_int + h * q2
+            model.J_int = J_int
+            J_j = (q2 if same_G else e1 * (G1_11 * e1 + G1_12x2 * e2) + G1_22 * e2 * e2) + J_int
+            model.J = J_j
+            if choose:  # (42)-(43) after the pass: keep what its torque may need
+                if j == active:
+                    theta_a[0] = th_1
+                    theta_a[1] = th_2
+                    theta_a[2] = th_3
+                    theta_a[3] = th_4
+                    theta_a[4] = th_5
+                    theta_a[5] = th_6
+                    theta_a[6] = th_7
+                if J_j < J_low:
+                    J_low = J_j
+                    low = j
+                    theta_low[0] = th_1
+                    theta_low[1] = th_2
+                    theta_low[2] = th_3
+                    theta_low[3] = th_4
+                    theta_low[4] = th_5
+                    theta_low[5] = th_6
+                    theta_low[6] = th_7
+            # (37)
+            e1_r = inv_r * e1
+            e2_r = b_r * e2
+            e_R = e1_r + e2_r
+            e_L = e1_r - e2_r
+            th_1 += hGY1_11 * e1 + hGY2s_1
+            th_2 += hGY1_22 * e2 + hGY2s_2
+            th_3 += hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3
+            th_4 += hGx_4 * e_R + hGY2s_4
+            th_5 += hGx_5 * e_L + hGY2s_5
+            th_6 += hGx_6 * e_R + hGY2s_6
+            th_7 += hGx_7 * e_L + hGY2s_7
+            if project:  # the box, as update_law clips it
+                if th_1 < lo_1:
+                    th_1 = lo_1
+                elif th_1 > hi_1:
+                    th_1 = hi_1
+                if th_2 < lo_2:
+                    th_2 = lo_2
+                elif th_2 > hi_2:
+                    th_2 = hi_2
+                if th_3 < lo_3:
+                    th_3 = lo_3
+                elif th_3 > hi_3:
+                    th_3 = hi_3
+                if th_4 < lo_4:
+                    th_4 = lo_4
+                elif th_4 > hi_4:
+                    th_4 = hi_4
+                if th_5 < lo_5:
+                    th_5 = lo_5
+                elif th_5 > hi_5:
+                    th_5 = hi_5
+                if th_6 < lo_6:
+                    th_6 = lo_6
+                elif th_6 > hi_6:
+                    th_6 = hi_6
+                if th_7 < lo_7:
+                    th_7 = lo_7
+                elif th_7 > hi_7:
+                    th_7 = hi_7
+            th[0] = th_1
+            th[1] = th_2
+            th[2] = th_3
+            th[3] = th_4
+            th[4] = th_5
+            th[5] = th_6
+            th[6] = th_7
+            j += 1
+        if choose:  # (42)-(43), then (39)
+            self.countdown = self.switch_every  # the next instant of the sequence
+            if J_low < models[active].J:  # (43): strictly lower than the active model's cost
+                self.active = low
+                self.n_switches += 1.0
+                self.switched = True
+                self.torque_of(theta_low)  # (39) with the chosen model's theta_hat(t_k)
+            else:
+                self.torque_of(theta_a)
         self.countdown -= 1.0
 
     def regressor(self, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float, w: float) -> None:
@@ -724,175 +898,6 @@ class FrictionModelBank(ModelBank):
             th[5] = th_6
             th[6] = th_7
             j += 1
-
-    def identify_and_update(self, choose: bool = False) -> None:
-        r"""(38), (55) and (37) in one pass over the models: each model's e_Ij and J_j as
-        :meth:`identification_error` and :meth:`ModelBank.cost` compute them, then its estimate as :meth:`update_law`
-        does, the same expressions in the same order (the same values to the last bit: ``tests/test_friction.py``
-        checks it against the per-equation step).
-
-        Between the instants of the switching sequence the caller has computed the torque (39) first. At an instant
-        (``choose``) the rule (42)-(43) needs every cost before the torque, and the torque the chosen model's
-        theta_hat(t_k): the pass keeps the lowest cost so far (the first model to reach it), and the estimates
-        before their update of the active model and of that model, then applies the rule and :meth:`torque_of`. The
-        same choice as :meth:`ModelBank.switching_rule`: its scan from the active model's cost picks the first
-        model with the lowest cost if that cost is strictly lower than the active one's.
-
-        .. math:: e_{Ij} = \bar\tau_f - Y_1 \hat\theta_j, \quad J_j = e_{Ij}^T G_1 e_{Ij} + \int_0^t e^{-\lambda_J
-            (t - \tau)} e_{Ij}^T G_2 e_{Ij} \, d\tau, \quad \hat\theta_j \leftarrow \hat\theta_j + h \Gamma (Y_1^T
-            e_{Ij} + Y_2^T s)
-        """
-        f = self.ffilter
-        Y1_11 = f.y11
-        Y1_13 = f.y13
-        Y1_22 = f.y22
-        Y1_23 = f.y23
-        x_qR = f.x_qR
-        x_qL = f.x_qL
-        x_sR = f.x_sR
-        x_sL = f.x_sL
-        tau_v_f = f.tau_v_f
-        tau_w_f = f.tau_w_f
-        inv_r = self.inv_r
-        b_r = self.b_over_r
-        # (55)'s weights, as ModelBank.cost takes them
-        decay = self.decay
-        h = self.h
-        G1_11 = self.G1_11
-        G1_12x2 = 2.0 * self.G1_12
-        G1_22 = self.G1_22
-        G2_11 = self.G2_11
-        G2_12x2 = 2.0 * self.G2_12
-        G2_22 = self.G2_22
-        same_G = self.same_G
-        # (37)'s terms common to every model, as update_law forms them
-        hG_1, hG_2, hG_3, hG_4, hG_5, hG_6, hG_7 = self.hGamma
-        s_v = self.s_v if self.direct else 0.0  # kind "hybrid": no direct term (D84)
-        s_w = self.s_w if self.direct else 0.0
-        hGY1_11 = hG_1 * Y1_11
-        hGY1_22 = hG_2 * Y1_22
-        hGY1_31 = hG_3 * Y1_13
-        hGY1_32 = hG_3 * Y1_23
-        hGY2s_1 = hG_1 * (self.a_r1 * s_v)
-        hGY2s_2 = hG_2 * (self.a_r2 * s_w)
-        hGY2s_3 = hG_3 * (self.Y2_13 * s_v + self.Y2_23 * s_w)
-        sv_r = inv_r * s_v
-        sw_r = b_r * s_w
-        s_R = sv_r + sw_r
-        s_L = sv_r - sw_r
-        hGY2s_4 = hG_4 * (self.q_rR * s_R)
-        hGY2s_5 = hG_5 * (self.q_rL * s_L)
-        hGY2s_6 = hG_6 * (self.s_rR * s_R)
-        hGY2s_7 = hG_7 * (self.s_rL * s_L)
-        hGx_4 = hG_4 * x_qR
-        hGx_5 = hG_5 * x_qL
-        hGx_6 = hG_6 * x_sR
-        hGx_7 = hG_7 * x_sL
-        project = self.project
-        lo_1, lo_2, lo_3, lo_4, lo_5, lo_6, lo_7 = self.theta_min
-        hi_1, hi_2, hi_3, hi_4, hi_5, hi_6, hi_7 = self.theta_max
-        models = self.models
-        n = self.n
-        active = self.active
-        theta_a = self._theta_a  # at an instant: theta_hat_a(t_k), and that of the lowest cost so far
-        theta_low = self._theta_low
-        J_low = _INF
-        low = active
-        j = 0
-        while j < n:  # not a for loop: its iterator would be an allocation per step
-            model = models[j]
-            th = model.theta_hat
-            th_1, th_2, th_3, th_4, th_5, th_6, th_7 = th
-            # (38)
-            f_R = x_qR * th_4 + x_sR * th_6
-            f_L = x_qL * th_5 + x_sL * th_7
-            e1 = tau_v_f - (Y1_11 * th_1 + Y1_13 * th_3 + inv_r * (f_R + f_L))
-            e2 = tau_w_f - (Y1_22 * th_2 + Y1_23 * th_3 + b_r * (f_R - f_L))
-            model.e_I1 = e1
-            model.e_I2 = e2
-            # (55)
-            q2 = e1 * (G2_11 * e1 + G2_12x2 * e2) + G2_22 * e2 * e2
-            J_int = decay * model.J_int + h * q2
-            model.J_int = J_int
-            J_j = (q2 if same_G else e1 * (G1_11 * e1 + G1_12x2 * e2) + G1_22 * e2 * e2) + J_int
-            model.J = J_j
-            if choose:  # (42)-(43) after the pass: keep what its torque may need
-                if j == active:
-                    theta_a[0] = th_1
-                    theta_a[1] = th_2
-                    theta_a[2] = th_3
-                    theta_a[3] = th_4
-                    theta_a[4] = th_5
-                    theta_a[5] = th_6
-                    theta_a[6] = th_7
-                if J_j < J_low:
-                    J_low = J_j
-                    low = j
-                    theta_low[0] = th_1
-                    theta_low[1] = th_2
-                    theta_low[2] = th_3
-                    theta_low[3] = th_4
-                    theta_low[4] = th_5
-                    theta_low[5] = th_6
-                    theta_low[6] = th_7
-            # (37)
-            e1_r = inv_r * e1
-            e2_r = b_r * e2
-            e_R = e1_r + e2_r
-            e_L = e1_r - e2_r
-            th_1 += hGY1_11 * e1 + hGY2s_1
-            th_2 += hGY1_22 * e2 + hGY2s_2
-            th_3 += hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3
-            th_4 += hGx_4 * e_R + hGY2s_4
-            th_5 += hGx_5 * e_L + hGY2s_5
-            th_6 += hGx_6 * e_R + hGY2s_6
-            th_7 += hGx_7 * e_L + hGY2s_7
-            if project:  # the box, as update_law clips it
-                if th_1 < lo_1:
-                    th_1 = lo_1
-                elif th_1 > hi_1:
-                    th_1 = hi_1
-                if th_2 < lo_2:
-                    th_2 = lo_2
-                elif th_2 > hi_2:
-                    th_2 = hi_2
-                if th_3 < lo_3:
-                    th_3 = lo_3
-                elif th_3 > hi_3:
-                    th_3 = hi_3
-                if th_4 < lo_4:
-                    th_4 = lo_4
-                elif th_4 > hi_4:
-                    th_4 = hi_4
-                if th_5 < lo_5:
-                    th_5 = lo_5
-                elif th_5 > hi_5:
-                    th_5 = hi_5
-                if th_6 < lo_6:
-                    th_6 = lo_6
-                elif th_6 > hi_6:
-                    th_6 = hi_6
-                if th_7 < lo_7:
-                    th_7 = lo_7
-                elif th_7 > hi_7:
-                    th_7 = hi_7
-            th[0] = th_1
-            th[1] = th_2
-            th[2] = th_3
-            th[3] = th_4
-            th[4] = th_5
-            th[5] = th_6
-            th[6] = th_7
-            j += 1
-        if choose:
-            self.countdown = self.switch_every  # the next instant of the sequence
-            if J_low < models[active].J:  # (43): strictly lower than the active model's cost
-                self.active = low
-                self.n_switches += 1.0
-                self.switched = True
-                self.torque_of(theta_low)  # (39) with the chosen model's theta_hat(t_k)
-            else:
-                self.torque_of(theta_a)
 
     def torque(self) -> None:
         r"""(39), extended: the active model's torque with its friction estimate at the reference wheel speeds.
