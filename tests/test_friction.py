@@ -219,10 +219,11 @@ def test_friction_step_is_its_per_equation_methods_bit_for_bit(name: str, box: b
     # per equation. The two agree to the last bit at every step of a 3000-step closed-loop run, the switching
     # instants (every 5th step) and their switches included, with and without the box, and in the hybrid kind's
     # setting (lambda = 0, no direct term, D84).
-    from tools.bench_step import record_inputs
+    from tools.bench_step import closed_loop
+    from wmr_rt.law import controller
 
     sc = variant(name, _paper_with_friction if box else _paper_with_friction_no_box)
-    _, feed = record_inputs(name, 3000)  # the bank's inputs from the paper scenario's closed loop
+    feed, _ = closed_loop(controller, sc, 3000)  # the bank's inputs from the friction law's own closed loop
     fused, per_eq = (make_bank(sc.controller, sc.robot.r, sc.robot.b) for _ in range(2))
     assert isinstance(fused, FrictionModelBank) and isinstance(per_eq, FrictionModelBank)
     for bank in (fused, per_eq):
