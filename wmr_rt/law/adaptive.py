@@ -405,10 +405,10 @@ class FrictionIdentificationFilter(IdentificationFilter):
     """
 
     def __init__(self, alpha: float, h: float, r: float, b: float, width: float) -> None:
-        self.basis = FrictionBasis(r, b, width)  # its constants, read once per step in :meth:`update`
-        self.fb_b = self.basis.b
-        self.fb_inv_r = self.basis.inv_r
-        self.fb_inv_w = self.basis.inv_w
+        basis = FrictionBasis(r, b, width)  # checks the width; its constants for :meth:`update`
+        self.fb_b = basis.b
+        self.fb_inv_r = basis.inv_r
+        self.fb_inv_w = basis.inv_w
         super().__init__(alpha, h)
 
     def reset(self) -> None:
@@ -487,6 +487,10 @@ class FrictionModelBank(ModelBank):
     With s_R = (s_v + b s_omega) / r and e_R = (e_I1 + b e_I2) / r (the wheel maps B_bar^T of s and e_Ij), and L
     with -b, the friction rows of (37) are h Gamma_k (x_k e_i + q_k s_i): x the filtered measured basis, q the
     reference one, i the column's wheel.
+
+    :meth:`step` computes all of it in one body with one pass over the models (the friction step's cost, issue 27);
+    the per-equation methods below are what :meth:`ModelBank.step` calls on this class, the reference the step is
+    checked against to the last bit.
     """
 
     def __init__(self, cfg: ControllerConfig, r: float, b: float) -> None:
