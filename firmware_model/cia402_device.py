@@ -55,6 +55,7 @@ class Cia402Device:
         self.mode = 0  # modes of operation 0x6060 (the display 0x6061 follows it at once here)
         self.target_torque = 0  # 0x6071 [per mille of rated]
         self.target_velocity = 0  # 0x60FF [increments/s]
+        self.torque_offset = 0  # 0x60B2 [per mille of rated]: CSV's torque feed-forward
         self.error_code = 0  # 0x603F: the last fault's EMCY error code
         self.fault_stuck = False  # a fault that a reset cannot clear (the hardware still faulty)
         self.stopped = False  # quick stop: the axis has come to rest (the plant says so)

@@ -38,6 +38,7 @@ TARGET_TORQUE = 0x6071
 RATED_TORQUE = 0x6076
 TORQUE_ACTUAL = 0x6077
 TARGET_VELOCITY = 0x60FF
+TORQUE_OFFSET = 0x60B2  # CSV's torque feed-forward [per mille of rated]
 ERROR_CODE = 0x603F
 
 # CiA 301 COB-ID bases (the predefined connection set).
