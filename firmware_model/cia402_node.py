@@ -196,8 +196,19 @@ class Cia402Node:
         return out
 
     def _on_nmt(self, can_id: int, data: bytes | bytearray, timestamp: float) -> None:
-        if self.operational and not self.rpdos and not self.tpdos:
+        """After the LocalNode's NMT slave took the command: a start (1) loads the PDO mappings as they are now (a
+        master may have remapped them over SDO); a reset (129, 130) boots the node again into PRE-OPERATIONAL, as a
+        real node does (canopen's slave stays in INITIALISING)."""
+        if len(data) < 2 or data[1] not in (0, self.id):
+            return
+        if data[0] == 1 and self.operational:
             self._load_pdos()
+        elif data[0] in (129, 130):
+            for cob, _, _ in self.rpdos:
+                self.network.unsubscribe(cob, self._on_rpdo)
+            self.rpdos, self.tpdos = [], []
+            self._pending.clear()
+            self.boot()
 
     def start(self) -> None:
         """NMT start from the node's side (as a master's NMT "start" does): OPERATIONAL with the PDOs loaded."""
