@@ -182,7 +182,8 @@ def test_shipped_robot_config_loads() -> None:
 
 def test_drive_protocol_names_the_family_and_its_version(tmp_path: Path) -> None:
     """``[drive] protocol`` is the family (D88); a CAN Simple version there (the older files) is "cansimple" at that
-    version; "cia402" is refused as not wired; "ascii" needs a serial port, with axes 0 and 1."""
+    version; "cia402" needs its [drive.cia402] nodes (tests/test_cia402_drive.py: the rest); "ascii" needs a serial
+    port, with axes 0 and 1."""
     from wmr_rt.config.robot import load_robot_config
 
     text = (Path(__file__).parent.parent / "configs" / "robot.toml").read_text()
@@ -203,7 +204,7 @@ def test_drive_protocol_names_the_family_and_its_version(tmp_path: Path) -> None
     with pytest.raises(ConfigError, match=r"\[drive\] version: '0.5' contradicts protocol '0.6'"):
         load_robot_config(path)
     path.write_text(text.replace('protocol = "0.6"', 'protocol = "cia402"'))
-    with pytest.raises(ConfigError, match=r'\[drive\] protocol: "cia402" \(CANopen CiA 402 drives\) is not wired'):
+    with pytest.raises(ConfigError, match=r'\[drive.cia402\] nodes: protocol "cia402" needs the drives. node ids'):
         load_robot_config(path)
     path.write_text(text.replace('protocol = "0.6"', 'protocol = "ascii"'))
     with pytest.raises(ConfigError, match=r"\[bus\] interface: 'socketcan' with \[drive\] protocol 'ascii': the"):

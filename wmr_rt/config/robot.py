@@ -39,9 +39,9 @@ _WHY = {
     ),
 }
 INTERFACES = ("virtual", "socketcan", "slcan", "raw", "serial")
-#: ``[drive] protocol``: the drive families (wmr_rt.drive.interface.FAMILIES); "cia402" is refused as not yet wired.
-#: The CAN Simple versions "0.5" and "0.6" are accepted there too, as "cansimple" at that ``version`` (the files
-#: written before the families).
+#: ``[drive] protocol``: the drive families (the one table; wmr_rt.drive.interface re-exports it). The CAN Simple
+#: versions "0.5" and "0.6" are accepted there too, as "cansimple" at that ``version`` (the files written before the
+#: families).
 FAMILIES = ("cansimple", "cia402", "ascii")
 CAN_VERSIONS = ("0.5", "0.6")
 #: The serial family's baud rates (termios's standard rates from 9600 up; ODrive's UART default is 115200).
@@ -55,6 +55,75 @@ SOCKETCAN_BITRATES = (10_000, 20_000, 50_000, 100_000, 125_000, 250_000, 500_000
 
 
 @dataclass(frozen=True)
+class Cia402Config:
+    """``[drive.cia402]``: CANopen CiA 402 drives (``[drive] protocol = "cia402"``, issue 29 item 2). Either two
+    single-axis drives, one node per wheel (``nodes = [right, left]``, the ``[wheels.*] node_id``), or one dual-axis
+    drive (``node = n`` with ``axes = 2``; ``[wheels.*] node_id`` are its axes 0 and 1, the second axis's objects
+    at the CiA 402 multi-axis offset +0x800)."""
+
+    nodes: tuple[int, ...] = ()  # two single-axis drives: the right and the left wheel's node ids
+    node: int = field(default=0, metadata=quantity("node id; 0: nodes instead", 0, 127))  # one dual-axis drive
+    axes: int = field(default=1, metadata=quantity("axes per node", 1, 2))
+    # The robot's own node id: its heartbeat producer (0x700 + master_id), what the drives' consumer 0x1016 watches.
+    master_id: int = field(default=127, metadata=quantity("node id", 1, 127))
+    # The heartbeat period of the master and of the drives (their producer 0x1017, written at bring-up).
+    heartbeat_ms: int = field(default=100, metadata=quantity("ms", 1, 65535))
+    # The robot's consumer time of the drives' heartbeats: a node silent longer stops the robot (stale feedback);
+    # 0: three heartbeat periods.
+    consumer_ms: int = field(default=0, metadata=quantity("ms; 0: 3 heartbeat_ms", 0, 65535))
+    # The drive's EDS (the user's own drive's, or the harness's firmware_model/data/wmr_rt_cia402.eds); a relative
+    # path is the configuration file's folder's.
+    eds: str = ""
+    # The motor's rated torque [N m] (0x6076's scale of the torques in per mille); 0: read 0x6076 at bring-up.
+    rated_torque: float = field(default=0.0, metadata=quantity("N m; 0: read 0x6076", 0.0, 1e4))
+    # The drive's position and velocity units per motor turn (increments; per s for the velocity).
+    increments_per_turn: float = field(default=65536.0, metadata=quantity("increments per turn", 1.0, 1e9))
+
+    @property
+    def dual_axis(self) -> bool:
+        return self.axes == 2
+
+    @property
+    def consumer_time(self) -> float:
+        """[s] the robot's consumer time of the drives' heartbeats."""
+        return (self.consumer_ms or 3 * self.heartbeat_ms) / 1000.0
+
+    def node_ids(self) -> tuple[int, int]:
+        """The right and the left wheel's node ids (a dual-axis drive's one node twice)."""
+        if self.dual_axis:
+            return (self.node, self.node)
+        return (self.nodes[0], self.nodes[1])
+
+    def validate(self, where: str) -> None:
+        if self.axes == 2:
+            if self.nodes:
+                raise ConfigError(f"{where} nodes: a dual-axis drive (axes = 2) is one node: give node = n, not nodes")
+            if self.node == 0:
+                raise ConfigError(f"{where} node: a dual-axis drive (axes = 2) needs its node id (1-127)")
+        else:
+            if self.node != 0:
+                raise ConfigError(
+                    f"{where} node: one node drives both wheels only as a dual-axis drive: add axes = 2, or give"
+                    " nodes = [right, left] for two single-axis drives"
+                )
+            if self.nodes and len(self.nodes) != 2:
+                raise ConfigError(f"{where} nodes: [right, left], two node ids, got {len(self.nodes)}")
+            for n in self.nodes:
+                if not 1 <= n <= 127:
+                    raise ConfigError(f"{where} nodes: node ids are 1-127, got {n}")
+            if self.nodes and self.nodes[0] == self.nodes[1]:
+                raise ConfigError(
+                    f"{where} nodes: both wheels on node {self.nodes[0]}: a dual-axis drive is node = n with axes = 2"
+                )
+        if self.master_id in self.nodes or self.master_id == self.node:
+            raise ConfigError(f"{where} master_id: {self.master_id} is a drive's node id too")
+        if self.consumer_ms and self.consumer_ms <= self.heartbeat_ms:
+            raise ConfigError(
+                f"{where} consumer_ms: {self.consumer_ms} ms must be longer than heartbeat_ms {self.heartbeat_ms} ms"
+            )
+
+
+@dataclass(frozen=True)
 class DriveConfig:
     """How the drives are talked to."""
 
@@ -62,7 +131,8 @@ class DriveConfig:
     # odrivetool; CAN Simple cannot set it). No default: the loop's own limits are checked against it.
     watchdog_timeout: float = field(metadata=quantity("s", 0.0, 10.0, lo_open=True))
     # The drive family: "cansimple" (ODrive CAN Simple), "ascii" (ODrive's ASCII protocol on [bus] interface
-    # "serial"), "cia402" (not yet wired). "0.5" / "0.6" mean "cansimple" at that version (older files).
+    # "serial"), "cia402" (CANopen CiA 402 drives, [drive.cia402]). "0.5" / "0.6" mean "cansimple" at that version
+    # (older files).
     protocol: str = "cansimple"
     version: str = "0.6"  # CAN Simple version: "0.6" (ODrive Pro / S1) or "0.5" (ODrive v3.6)
     # Feedback older than this many control periods stops the robot (its time must be under the watchdog's).
@@ -71,6 +141,7 @@ class DriveConfig:
     heartbeat_timeout: float = field(default=1.0, metadata=quantity("s", 0.0, 60.0, lo_open=True))
     version_timeout: float = field(default=0.3, metadata=quantity("s", 0.0, 60.0, lo_open=True))
     closed_loop_timeout: float = field(default=1.0, metadata=quantity("s", 0.0, 60.0, lo_open=True))
+    cia402: Cia402Config = Cia402Config()  # [drive.cia402], protocol "cia402" only
 
     @property
     def family(self) -> str:
@@ -89,10 +160,25 @@ class DriveConfig:
                 f' "0.6"), got {shown(self.protocol)}'
             )
         if self.protocol == "cia402":
-            raise ConfigError(
-                f'{where} protocol: "cia402" (CANopen CiA 402 drives) is not wired to the loop yet (issue 29);'
-                ' "cansimple" and "ascii" are'
-            )
+            c = self.cia402
+            if not c.nodes and not c.node:
+                raise ConfigError(
+                    f'{where[:-1]}.cia402] nodes: protocol "cia402" needs the drives\' node ids: nodes = [right, left]'
+                    " (two single-axis drives) or node = n with axes = 2 (one dual-axis drive)"
+                )
+            if not c.eds:
+                raise ConfigError(
+                    f"{where[:-1]}.cia402] eds: protocol \"cia402\" needs the drive's EDS file (bring-up's object"
+                    " dictionary)"
+                )
+            hb = c.heartbeat_ms / 1000.0
+            if not hb < self.watchdog_timeout:
+                raise ConfigError(
+                    f"{where[:-1]}.cia402] heartbeat_ms: {c.heartbeat_ms} ms must be under watchdog_timeout"
+                    f" {self.watchdog_timeout:g} s (the drives' heartbeat consumer time of the robot)"
+                )
+        elif self.cia402 != Cia402Config():
+            raise ConfigError(f'{where[:-1]}.cia402]: only for protocol = "cia402", not {self.protocol!r}')
         if self.version not in CAN_VERSIONS:
             raise ConfigError(f'{where} version: must be "0.5" or "0.6", got {shown(self.version)}')
         if self.protocol in CAN_VERSIONS and self.version not in (self.protocol, "0.6"):
@@ -221,6 +307,21 @@ class RobotConfig:
                 f"{src}: [bus] interface: {self.bus.interface!r} with [drive] protocol {self.drive.protocol!r}: the"
                 ' "ascii" family runs on interface "serial" (a serial port), and only it does'
             )
+        if family == "cia402":
+            c = self.drive.cia402
+            expect = (0, 1) if c.dual_axis else c.node_ids()
+            what = f"axis {{}} of the dual-axis node {c.node}" if c.dual_axis else "node {} ([drive.cia402] nodes)"
+            for side, want in zip(("right", "left"), expect, strict=True):
+                got = getattr(self.wheels, side).node_id
+                if got != want:
+                    raise ConfigError(
+                        f"{src}: [wheels.{side}] node_id: {got}, but the {side} wheel's drive is {what.format(want)}"
+                    )
+            if self.controller.period * 1000.0 > c.heartbeat_ms:
+                raise ConfigError(
+                    f"{src}: [drive.cia402] heartbeat_ms: {c.heartbeat_ms} ms is shorter than the control period"
+                    f" {h:g} s (the master's heartbeat goes out with a tick)"
+                )
         if family == "ascii":
             for side in ("right", "left"):
                 axis = getattr(self.wheels, side).node_id

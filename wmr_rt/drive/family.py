@@ -8,6 +8,7 @@ rate), run by the session before anything is opened.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from wmr_rt.config.controller import VELOCITY_LOOP_KINDS
@@ -31,7 +32,11 @@ def make_drive(io: Any, cfg: RobotConfig) -> Drive:
         from wmr_rt.drive.ascii_drive import AsciiDrive
 
         return AsciiDrive.from_config(io, cfg)
-    raise ConfigError(f"{cfg.source}: [drive] protocol: {cfg.drive.protocol!r} is not wired to the loop yet")
+    if family == "cia402":
+        from wmr_rt.drive.cia402_drive import Cia402Drive
+
+        return Cia402Drive.from_config(io, cfg)
+    raise ConfigError(f"{cfg.source}: [drive] protocol: {cfg.drive.protocol!r} is no drive family")
 
 
 #: The share of the serial link a loop may use each way (room for jitter and bring-up's reads).
@@ -70,6 +75,9 @@ def check_drive(cfg: RobotConfig) -> None:
     carry the loop's lines at its rate with :data:`LINE_MARGIN` to spare (on average over the request cycle), and
     its longest tick within a period. Nothing for CAN Simple (its bus load is
     the bus's)."""
+    if cfg.drive.family == "cia402":
+        check_cia402(cfg)
+        return
     if cfg.drive.family != "ascii":
         return
     rate = 1.0 / cfg.controller.period
@@ -89,3 +97,54 @@ def check_drive(cfg: RobotConfig) -> None:
             f" s ({rate:g} Hz); at most {LINE_MARGIN:.0%}: {LINE_MARGIN * load.max_rate:.0f} Hz at this baud rate"
             " (a faster baud rate or a longer period)"
         )
+
+
+def cia402_eds(cfg: RobotConfig) -> Path:
+    """``[drive.cia402] eds`` as a path (relative: the configuration file's folder's)."""
+    eds = Path(cfg.drive.cia402.eds)
+    return eds if eds.is_absolute() else Path(cfg.source).parent / eds
+
+
+def check_cia402(cfg: RobotConfig) -> None:
+    """The CiA 402 family's checks (:class:`ConfigError` naming the key): the EDS is there and readable, holds the
+    objects the configured mode maps (per axis: the controlword, statusword, position and velocity actual, torque
+    actual, error code, and CST's target torque or CSV's target velocity), a dual-axis drive's at +0x800, and for
+    ``kind = "hybrid"`` the torque offset 0x60B2 as a PDO-mappable object (the feed-forward)."""
+    from wmr_rt.drive import cia402 as co
+
+    where = f"{cfg.source}: [drive.cia402] eds"
+    eds = cia402_eds(cfg)
+    if not eds.is_file():
+        raise ConfigError(f"{where}: no such file {eds}")
+    try:
+        import canopen
+    except ImportError:  # pragma: no cover - installed with the harness and with wmr_rt[cia402]
+        raise ConfigError(
+            f'{where}: protocol "cia402" needs the canopen package: pip install "wmr_rt[cia402]"'
+        ) from None
+    try:
+        od = canopen.import_od(str(eds), cfg.drive.cia402.node_ids()[0])
+    except Exception as exc:  # canopen raises what configparser and its own parser raise
+        raise ConfigError(f"{where}: {eds} is not a readable EDS: {exc}") from None
+    kind = cfg.controller.kind
+    target = co.TARGET_VELOCITY if kind in VELOCITY_LOOP_KINDS else co.TARGET_TORQUE
+    need = [co.CONTROLWORD, co.STATUSWORD, co.POSITION_ACTUAL, co.VELOCITY_ACTUAL, co.TORQUE_ACTUAL, co.ERROR_CODE]
+    need.append(target)
+    axes = 2 if cfg.drive.cia402.dual_axis else 1
+    for axis in range(axes):
+        o = axis * 0x800
+        for index in need:
+            if index + o not in od:
+                raise ConfigError(
+                    f"{where}: {eds.name} has no object 0x{index + o:04X}"
+                    + (" (the second axis's, at +0x800)" if o else "")
+                    + f", which [controller] kind {kind!r} maps"
+                )
+        if kind == "hybrid":
+            offset = od.get(co.TORQUE_OFFSET + o) if hasattr(od, "get") else None
+            if offset is None or not getattr(offset, "pdo_mappable", False):
+                raise ConfigError(
+                    f'{cfg.source}: [controller] kind: "hybrid" sends its torque feed-forward as the torque offset'
+                    f' 0x{co.TORQUE_OFFSET + o:04X}, which {eds.name} does not map to a PDO; kind "velocity" needs'
+                    " no feed-forward"
+                )

@@ -2,7 +2,8 @@
 
 A *drive family* is one way of talking to the two wheels' motor controllers: ODrive's CAN Simple
 (:class:`~wmr_rt.drive.wheels.DriveIO`), ODrive's ASCII protocol over a serial line
-(:class:`~wmr_rt.drive.ascii_drive.AsciiDrive`), CiA 402 over CANopen (not wired yet). ``[drive] protocol``
+(:class:`~wmr_rt.drive.ascii_drive.AsciiDrive`), CiA 402 over CANopen
+(:class:`~wmr_rt.drive.cia402_drive.Cia402Drive`). ``[drive] protocol``
 chooses it (:func:`wmr_rt.drive.family.make_drive`). Every family gives the loop the same things:
 
 - **feedback**, per wheel (:class:`WheelState`): position ``angle`` [rad] and speed ``speed`` [rad/s] at the wheel,
@@ -36,12 +37,12 @@ from collections.abc import Callable
 from typing import Any, ClassVar, Protocol
 
 from wmr_rt.config.controller import VelocityLoopConfig, WheelConfig
+from wmr_rt.config.robot import FAMILIES  # the values of ``[drive] protocol``: one table (re-exported)
+
+__all__ = ["FAMILIES", "Bringup", "Drive", "Transport", "WheelState", "bounded", "estimate_velocity_loop_torque"]
 
 _NAN = math.nan
 _isfinite = math.isfinite
-
-#: The values of ``[drive] protocol`` (the drive families); ``"cia402"`` is refused as not yet wired.
-FAMILIES = ("cansimple", "cia402", "ascii")
 
 
 class Transport(Protocol):
@@ -193,6 +194,11 @@ class Drive(ABC):
         else:
             self.encode(0.0, 0.0)
         return self.send()
+
+    def fault_text(self) -> str:
+        """What the drives reported of a fault or a silence, in words, for the stop's reason (not for the hot
+        path); "" where the family has nothing to add to the wheels' state (CAN Simple, ASCII)."""
+        return ""
 
     @abstractmethod
     def bringup(

@@ -387,7 +387,12 @@ class ControlLoop:
                 if age > self.stale_ticks
             ]
             bus = self.io.last_error
-            return f"{name}: {'; '.join(parts)} (limit {self.stale_ticks:.0f})" + (f"; bus: {bus}" if bus else "")
+            said = d.fault_text()  # a family's own words (a CiA 402 node's silent heartbeat)
+            return (
+                f"{name}: {'; '.join(parts)} (limit {self.stale_ticks:.0f})"
+                + (f"; drive: {said}" if said else "")
+                + (f"; bus: {bus}" if bus else "")
+            )
         if code == Status.NODE_ERROR:
             parts = [
                 f"node {w.node_id} ({side} wheel): {'error reported' if err else 'left closed loop'}, axis state {st}"
@@ -395,7 +400,12 @@ class ControlLoop:
                 if fault
             ]
             link = self.io.last_error  # a family's link fault behind it (a garbled serial reply)
-            return f"{name}: {'; '.join(parts)}" + (f"; link: {link}" if link else "")
+            said = d.fault_text()  # a family's own words (a CiA 402 node's state, its EMCY)
+            return (
+                f"{name}: {'; '.join(parts)}"
+                + (f"; drive: {said}" if said else "")
+                + (f"; link: {link}" if link else "")
+            )
         if code == Status.BUS_ERROR:
             return f"{name}: {self.io.last_error or 'send failed'}"
         if code == Status.COMMAND_GAP:
