@@ -388,7 +388,8 @@ class Cia402LoopRig:
     def __init__(self, sc: Scenario, dual: bool = True) -> None:
         self.scenario = sc
         self.h = sc.controller.period
-        self.bus_robot, self.bus_emu = inprocess_buses()
+        # one block of ring slots: every (slot, frame length) pair the tick uses is met within the warm-up
+        self.bus_robot, self.bus_emu = inprocess_buses(blocks=1)
         self.drives = Cia402Drives(sc, self.bus_emu, dual)
         self.io = PythonCanIO(self.bus_robot, stamps="poll")
         self.controller = Controller(sc.robot, sc.controller, make_trajectory(sc.trajectory))

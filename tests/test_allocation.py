@@ -126,3 +126,12 @@ def test_waypoint_file_trajectory_allocates_nothing(probe: dict[str, Any], key: 
 def test_the_live_reference_allocates_nothing_in_the_step(probe: dict[str, Any], key: str) -> None:
     # [trajectory] kind = "live": packets taken from the seqlock, followed, gone stale, the controlled stop, resumed.
     assert probe[key] == 0
+
+
+@pytest.mark.parametrize("key", ["tick_cia402_N10", "tick_cia402_single_N10", "tick_cia402_hybrid"])
+def test_cia402_family_tick_allocates_nothing(probe: dict[str, Any], key: str) -> None:
+    # The CiA 402 family over the in-process pair (hil.cia402_rig): the TPDOs decoded byte by byte with float
+    # arithmetic, the 10-model step, the RPDOs packed the same way, the SYNC and the master's heartbeat sent; one
+    # dual-axis node, two single-axis nodes, and CSV with the torque offset (paper-hybrid; the probe checks the
+    # feed-forward and the torque actual were non-zero). The emulated nodes run between ticks, outside the span.
+    assert probe[key] == 0

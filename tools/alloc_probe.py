@@ -283,6 +283,53 @@ def _probe_ascii(get: Callable[[], int], steps: int, name: str | None = None) ->
     return allocations
 
 
+def _probe_cia402(get: Callable[[], int], steps: int, name: str | None = None, dual: bool = True) -> int:
+    """The CiA 402 family's tick over the in-process pair (:class:`hil.cia402_rig.Cia402LoopRig`): the TPDOs decoded
+    byte by byte, the 10-model step, the RPDOs packed, the SYNC and every ``heartbeat_ms`` the master's heartbeat
+    sent (``dual``: one dual-axis node, else two single-axis nodes; ``name`` = paper-hybrid: CSV with the torque
+    offset). The emulated nodes (canopen's LocalNode) run between ticks, outside the counted span; the span's own
+    cost is measured around a no-op and taken out."""
+    from hil.cia402_rig import Cia402LoopRig
+
+    rig = Cia402LoopRig(_scenario(10, name), dual=dual)
+    h = rig.h
+    serve = rig.serve
+    t = [0.0]
+
+    def noop(_t: float) -> int:
+        return 0
+
+    def counted(fn: Callable[[float], int], n: int) -> int:
+        tt = t[0]
+        total = 0
+        for _ in itertools.repeat(None, n):
+            serve(tt)
+            a = get()
+            fn(tt)
+            total += get() - a
+            tt += h
+        t[0] = tt
+        return total
+
+    tick = rig.loop.tick
+    # The warm-up meets every (ring slot, frame length) pair of the in-process pair's 256 slots: the frames' lengths
+    # repeat every 20 ticks (the heartbeats), 61 to 82 frames, which walk all slots within 5120 ticks.
+    counted(tick, 6000)
+    overhead = counted(noop, steps)
+    counted(tick, 10)  # the TPDOs the no-op ticks left unread
+    allocations = counted(tick, steps) - overhead
+    drive = rig.drive
+    if rig.loop.status != 0 or drive.right.received < steps or (
+        rig.controller.hybrid and (drive.right.motor_ff == 0.0 or drive.right.torque_target == 0.0)
+    ):
+        raise RuntimeError(
+            f"the CiA 402 probe did not run its paths: status {rig.loop.status}, feedback {drive.right.received},"
+            f" feed-forward {drive.right.motor_ff}, torque actual {drive.right.torque_target}"
+        )
+    rig.close()
+    return allocations
+
+
 def _probe_rig_faults(get: Callable[[], int], steps: int) -> int:
     """The tick while its input is faulty: missed, doubled, NaN, out-of-range and wrong-DLC encoder estimates and
     clamping drives' Get_Torques reports, in a repeating pattern that never lets feedback go stale."""
@@ -633,6 +680,9 @@ def child(steps: int) -> dict[str, Any]:
     out["tick_hybrid_no_reports"] = _probe_rig_velocity(get, steps, name=HYBRID_SCENARIO, torque_reports=False)
     out["tick_ascii_N10"] = _probe_ascii(get, steps)
     out["tick_ascii_hybrid"] = _probe_ascii(get, steps, name=HYBRID_SCENARIO)
+    out["tick_cia402_N10"] = _probe_cia402(get, steps)
+    out["tick_cia402_single_N10"] = _probe_cia402(get, steps, dual=False)
+    out["tick_cia402_hybrid"] = _probe_cia402(get, steps, name=HYBRID_SCENARIO)
     out["step_file_trajectory"] = _probe_step(get, 10, steps, FILE_SCENARIO)
     out["tick_file_trajectory"] = _probe_rig(get, 10, steps, name=FILE_SCENARIO)
     out["eval_file_trajectory"] = _probe_trajectory_file(get, steps)
@@ -690,6 +740,9 @@ def main() -> None:
         "tick_hybrid_no_reports",
         "tick_ascii_N10",
         "tick_ascii_hybrid",
+        "tick_cia402_N10",
+        "tick_cia402_single_N10",
+        "tick_cia402_hybrid",
         "step_file_trajectory",
         "tick_file_trajectory",
         "eval_file_trajectory",
