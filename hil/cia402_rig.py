@@ -276,6 +276,7 @@ class Cia402Run:
     rms_error: float  # [m] its RMS after 5 s (NaN: a run shorter than that)
     states: list[str]  # each axis's CiA 402 state at the end
     frames: list[tuple[float, int, bytes]]  # the robot's frames (time, id, data) as the nodes received them
+    wire_bits: float = 0.0  # with count_bits: every frame of the run both ways, in exact bits (hil.wire.frame_bits)
 
 
 def run_cia402_lockstep(
@@ -289,10 +290,22 @@ def run_cia402_lockstep(
     fault_at_bringup: bool = False,
     record_frames: bool = False,
     cfg: RobotConfig | None = None,
+    count_bits: bool = False,
 ) -> Cia402Run:
     """The session over the emulated node(s) in simulated time (module docstring); the faults hit the right
     wheel's node."""
     bus_robot, bus_emu = inprocess_buses()
+    bits = [0.0]
+    if count_bits:
+        from hil.wire import frame_bits
+
+        for bus in (bus_robot, bus_emu):
+
+            def counting(msg: Any, timeout: float | None = None, _send: Any = bus.send) -> None:
+                bits[0] += frame_bits(msg.arbitration_id, msg.data)
+                _send(msg, timeout)
+
+            bus.send = counting  # type: ignore[method-assign]
     now = [0.0]
     clock = cast(Callable[[], float], partial(operator.getitem, now, 0))
     bus_emu.stamp_with(clock)
@@ -377,6 +390,7 @@ def run_cia402_lockstep(
         rms,
         drives.states(),
         frames,
+        bits[0],
     )
 
 

@@ -319,8 +319,10 @@ def _probe_cia402(get: Callable[[], int], steps: int, name: str | None = None, d
     counted(tick, 10)  # the TPDOs the no-op ticks left unread
     allocations = counted(tick, steps) - overhead
     drive = rig.drive
-    if rig.loop.status != 0 or drive.right.received < steps or (
-        rig.controller.hybrid and (drive.right.motor_ff == 0.0 or drive.right.torque_target == 0.0)
+    if (
+        rig.loop.status != 0
+        or drive.right.received < steps
+        or (rig.controller.hybrid and (drive.right.motor_ff == 0.0 or drive.right.torque_target == 0.0))
     ):
         raise RuntimeError(
             f"the CiA 402 probe did not run its paths: status {rig.loop.status}, feedback {drive.right.received},"

@@ -12,13 +12,19 @@ before the tick: the tick's read, parse, format and write are what is timed). Th
 per baud rate (at 1 kHz, and the highest rate at 100 % and at the 80 % the configuration allows), and with
 ``--tracking`` the paper scenario's tracking on each family in lockstep (CAN Simple over the virtual bus, ASCII
 over the pty): the true plant's RMS and largest error against the reference after 5 s.
+CiA 402 (this tree only): the tick over :class:`~hil.cia402_rig.Cia402LoopRig` (the emulated nodes answer the SYNC
+between ticks), one dual-axis node and two single-axis nodes; the family's bus load at 1 kHz in exact bits
+(:func:`hil.wire.frame_bits`); what canopen's own PDO objects would cost per frame in the loop (µs and allocations,
+under the allocation counter) beside the family's codec; with ``--tracking`` both layouts in lockstep.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import itertools
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -80,9 +86,187 @@ def _ascii_tick(ticks: int) -> float:
     return total / ticks / 1e3
 
 
+def _cia402_tick(ticks: int, dual: bool = True) -> float:
+    """µs per CiA 402 tick (mean over ``ticks`` after a warm-up): the TPDOs decoded, the step, the RPDOs, the SYNC."""
+    from hil.scenario import load_scenario
+
+    cia402_rig: Any = importlib.import_module("hil.cia402_rig")  # this tree's only
+    rig = cia402_rig.Cia402LoopRig(load_scenario("paper-multi"), dual=dual)
+    h = rig.h
+    tick = rig.loop.tick
+    clock = time.thread_time_ns
+    total = 0
+    t = 0.0
+    try:
+        for i in range(ticks + 500):
+            t += h
+            rig.serve(t)
+            a = clock()
+            tick(t)
+            b = clock()
+            if i >= 500:
+                total += b - a
+    finally:
+        rig.close()
+    return total / ticks / 1e3
+
+
 def _child(family: str, ticks: int) -> None:
-    us = _can_tick(ticks) if family == "cansimple" else _ascii_tick(ticks)
+    if family == "cansimple":
+        us = _can_tick(ticks)
+    elif family == "ascii":
+        us = _ascii_tick(ticks)
+    else:
+        us = _cia402_tick(ticks, dual=family == "cia402")
     print(json.dumps({"us": us}))
+
+
+class _NullBus:
+    """A python-can bus that takes every frame and keeps none (canopen's cost without a bus's)."""
+
+    channel_info = "null"
+
+    def send(self, msg: Any, timeout: float | None = None) -> None:
+        return None
+
+
+def canopen_per_frame(frames: int = 20000, count: Any = None) -> dict[str, float]:
+    """What one RPDO and one TPDO cost through canopen's own objects, beside the family's own codec: µs per frame
+    (thread time) and, with ``count`` (the allocation counter's reader), heap allocations per frame. canopen, per
+    RPDO: ``rpdo[1]["Controlword"].raw = cw; rpdo[1]["Target torque"].raw = x; rpdo[1].transmit()`` (a can.Message
+    built by Network.send_message, to a bus that drops it); per TPDO: ``tpdo[1].on_message(...)`` and the two
+    ``.raw`` reads. The family's own: :meth:`Cia402Drive.encode` of both wheels (two RPDOs) and
+    :meth:`Cia402Drive.on_frame` of one feedback TPDO, no bus either."""
+    import canopen
+
+    from firmware_model.cia402_node import EDS
+    from wmr_rt.config.controller import EMULATED_WHEELS
+    from wmr_rt.drive.cia402_drive import Cia402Drive
+
+    net = canopen.Network(_NullBus())  # type: ignore[arg-type]
+    node = canopen.RemoteNode(1, str(EDS))
+    net.add_node(node)
+    rpdo = node.rpdo[1]
+    rpdo.clear()
+    rpdo.add_variable(0x6040)
+    rpdo.add_variable(0x6071)
+    rpdo.cob_id = 0x201
+    rpdo.trans_type = 1
+    rpdo.enabled = True
+    cw_var = rpdo["Controlword"]
+    tq_var = rpdo["Target torque"]
+    tpdo = node.tpdo[1]
+    tpdo.clear()
+    tpdo.add_variable(0x6064)
+    tpdo.add_variable(0x606C)
+    tpdo.cob_id = 0x181
+    tpdo.trans_type = 1
+    tpdo.enabled = True
+    pos_var = tpdo["Position actual value"]
+    vel_var = tpdo["Velocity actual value"]
+    payload = bytes(bytearray([1, 2, 3, 0, 200, 1, 0, 0]))
+
+    class _Slots:
+        def tx_slot(self, can_id: int, dlc: int) -> Any:
+            from wmr_rt.drive.frame_io import TxSlot
+
+            return TxSlot(can_id, bytearray(dlc), None)
+
+        def poll(self, handler: Any) -> int:
+            return 0
+
+        rx_time = 0.0
+
+    drive = Cia402Drive(_Slots(), EMULATED_WHEELS.right, EMULATED_WHEELS.left, (1, 1), rated_torque=3.0)  # type: ignore[arg-type]
+    on_frame = drive.on_frame
+
+    def canopen_tx(n: int) -> None:
+        x = 0
+        for _ in itertools.repeat(None, n):
+            cw_var.raw = 0x0F
+            tq_var.raw = x
+            rpdo.transmit()
+            x = 200 - x  # small ints: the loop itself allocates nothing
+
+    def canopen_rx(n: int) -> None:
+        on_message = tpdo.on_message
+        for _ in itertools.repeat(None, n):
+            on_message(0x181, payload, 0.0)
+            pos_var.raw  # noqa: B018 - the read is the cost
+            vel_var.raw  # noqa: B018
+
+    def own_tx(n: int) -> None:
+        x = 0.0
+        for _ in itertools.repeat(None, n):
+            drive.encode(x, -x)
+            x = 0.7 - x
+
+    def own_rx(n: int) -> None:
+        for _ in itertools.repeat(None, n):
+            drive.right.age = 1.0
+            on_frame(6, 1, payload, 8)  # 0x181: node 1's feedback TPDO
+
+    out: dict[str, float] = {}
+    clock = time.thread_time_ns
+    for name, fn, per in (
+        ("canopen_rpdo", canopen_tx, 1),
+        ("canopen_tpdo", canopen_rx, 1),
+        ("own_rpdo", own_tx, 2),
+        ("own_tpdo", own_rx, 1),
+    ):
+        fn(500)
+        a = clock()
+        fn(frames)
+        out[f"{name}_us"] = (clock() - a) / 1e3 / (frames * per)
+        if count is not None:
+            fn(500)
+            c0 = count()
+            fn(frames)
+            c1 = count()
+            fn(2 * frames)
+            c2 = count()
+            out[f"{name}_allocs"] = ((c2 - c1) - (c1 - c0)) / (frames * per)
+    return out
+
+
+def _canopen_child() -> None:
+    from tools.alloc_probe import _counter
+
+    print(json.dumps(canopen_per_frame(count=_counter())))
+
+
+def _print_canopen() -> None:
+    try:
+        from tools.alloc_probe import counted_child
+
+        res = counted_child("tools.bench_drive", ["--canopen-child"])
+    except (RuntimeError, OSError) as exc:  # no compiler: the times alone
+        print(f"  (no allocation counts: {exc})")
+        res = canopen_per_frame()
+    print("a CiA 402 PDO per frame, canopen's objects (to a bus that drops it) against the family's own codec:")
+    for what, key in (("RPDO out", "rpdo"), ("TPDO in ", "tpdo")):
+        own_a = res.get(f"own_{key}_allocs", math.nan)
+        co_a = res.get(f"canopen_{key}_allocs", math.nan)
+        print(
+            f"  {what}: canopen {res[f'canopen_{key}_us']:.2f} µs, {co_a:.1f} allocations;"
+            f" wmr_rt.drive.cia402_drive {res[f'own_{key}_us']:.2f} µs, {own_a:.1f} allocations"
+        )
+
+
+def _cia402_bus_load(seconds: float = 5.0) -> None:
+    """The CiA 402 family's bus load at 1 kHz: every frame of lockstep runs both ways (bring-up and shutdown
+    included), in exact bits (:func:`hil.wire.frame_bits`, stuffing included), as ``tools.bench_bus --bus-load``
+    counts CAN Simple's; the harness's heartbeats every 20 ms each way."""
+    from hil.cia402_rig import run_cia402_lockstep
+    from hil.scenario import load_scenario
+
+    print(f"the CiA 402 family's bus load at 1 kHz ({seconds:g} s lockstep runs, exact bits at 1 Mbit/s):")
+    for name in ("paper-multi", "paper-velocity", "paper-hybrid"):
+        for dual in (True, False):
+            run = run_cia402_lockstep(load_scenario(name), seconds, dual=dual, count_bits=True)
+            rate = run.wire_bits / seconds
+            layout = "one dual-axis node" if dual else "two single-axis nodes"
+            print(f"  {name:<15} {layout:<22}: {rate / 1e3:.0f} kbit/s, {rate / 1e6:.1%} of 1 Mbit/s")
 
 
 def _tracking(seconds: float) -> None:
@@ -105,6 +289,15 @@ def _tracking(seconds: float) -> None:
         f"  ascii      {run.report.result}: RMS {1e3 * run.rms_error:.2f} mm, max {1e3 * run.max_error:.2f} mm"
         f" ({run.bytes_to_board} bytes to the board, {run.bytes_from_board} back, {run.ticks} ticks)"
     )
+    from hil.cia402_rig import run_cia402_lockstep
+
+    for dual in (True, False):
+        cr = run_cia402_lockstep(load_scenario("paper-multi"), seconds, dual=dual)
+        print(
+            f"  cia402     {cr.report.result}: RMS {1e3 * cr.rms_error:.2f} mm, max {1e3 * cr.max_error:.2f} mm"
+            f" ({'one dual-axis node' if dual else 'two single-axis nodes'}, {cr.frames_to_drives} frames to the"
+            f" drives, {cr.ticks} ticks)"
+        )
 
 
 def _line_loads() -> None:
@@ -151,16 +344,22 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--ticks", type=int, default=3000)
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--tracking", type=float, default=0.0, metavar="SECONDS", help="also the tracking (0: not)")
+    p.add_argument("--canopen-child", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    if a.canopen_child:
+        _canopen_child()
+        return
     with tempfile.TemporaryDirectory() as tmp:
         _unpack(a.rev, Path(tmp))
         old_tree = Path(tmp) / "tree"
-        new, old, asc = [], [], []
+        new, old, asc, cia, cia1 = [], [], [], [], []
         for _ in range(a.repeats):  # alternating: a load that comes and goes falls on both
             old.append(_run_child(old_tree, "cansimple", a.ticks))
             new.append(_run_child(ROOT, "cansimple", a.ticks))
             if (ROOT / "hil" / "ascii_rig.py").exists():
                 asc.append(_run_child(ROOT, "ascii", a.ticks))
+            cia.append(_run_child(ROOT, "cia402", a.ticks))
+            cia1.append(_run_child(ROOT, "cia402-single", a.ticks))
     out: dict[str, Any] = {"cansimple_rev": statistics.median(old), "cansimple": statistics.median(new)}
     print(f"the tick's µs (paper-multi, N=10; median of {a.repeats} children x {a.ticks} ticks, thread time):")
     print(
@@ -169,7 +368,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     if asc:
         print(f"  ascii      this tree: {statistics.median(asc):.2f}")
+    print(
+        f"  cia402     this tree: {statistics.median(cia):.2f} (one dual-axis node),"
+        f" {statistics.median(cia1):.2f} (two single-axis nodes)"
+    )
+    if asc:
         _line_loads()
+    _cia402_bus_load()
+    _print_canopen()
     if a.tracking > 0.0:
         _tracking(a.tracking)
 

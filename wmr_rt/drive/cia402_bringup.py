@@ -130,6 +130,7 @@ class Cia402Bringup:
         self.network: Any = None
         self.remote: dict[int, Any] = {}
         self.heard: dict[int, int] = {}  # node -> the NMT state of its last heartbeat
+        self.booted: set[int] = set()  # nodes whose boot-up message came since their reset
         self.emcy: dict[int, int] = {}  # node -> its last EMCY's error code
         self._hb_next = -1.0
         self.wheels: tuple[tuple[Cia402Wheel, str], ...] = ((drive.right, "right wheel"), (drive.left, "left wheel"))
@@ -158,6 +159,8 @@ class Cia402Bringup:
         payload = bytes(data[:dlc])
         if 0x701 <= can_id <= 0x77F and dlc >= 1:
             self.heard[can_id - 0x700] = payload[0] & 0x7F
+            if payload[0] == 0:
+                self.booted.add(can_id - 0x700)
         elif 0x081 <= can_id <= 0x0FF and dlc >= 2:
             code = payload[0] | (payload[1] << 8)
             if code:
@@ -236,9 +239,9 @@ class Cia402Bringup:
 
     def _boot(self, node: int) -> None:
         t = self.timeouts
-        self.heard.pop(node, None)
+        self.booted.discard(node)
         self.nmt(NMT_RESET_COMM, node)
-        if not self.wait(lambda: self.heard.get(node) == 0, t.heartbeat):
+        if not self.wait(lambda: node in self.booted, t.heartbeat):
             raise BringupError(
                 f"{self._name(node)}: no boot-up message within {t.heartbeat:g} s of NMT reset communication"
                 f" (heard {self._heard(node)}): is it powered, on this bus, at this bit rate, at this node id?"
