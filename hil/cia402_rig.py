@@ -125,11 +125,10 @@ class Cia402Drives:
         vel = sc.controller.velocity
         gains = (vel.vel_gain, vel.vel_integrator_gain) if vel.vel_gain > 0.0 else None
         for motor in self.emulator.axes:
-            if gains is not None:  # the drive's own velocity loop tuning (CSV and the quick stop ramp)
+            # The drive's own velocity loop tuning (CSV and the quick stop ramp): the scenario's velocity gains where
+            # it has them, else the firmware's defaults (which torque mode's velocity limit also uses).
+            if gains is not None:
                 motor.vel_gain, motor.vel_integrator_gain = gains
-            else:
-                motor.vel_gain = 0.05 * motor.cfg.torque_limit  # a gentle ramp: the limit at 20 turn/s of error
-                motor.vel_integrator_gain = 0.0
             closed_loop(motor)  # the motor's power stage on; the device's state says what it gets
         self.now = 0.0
         self.next_heartbeat = 0.0

@@ -117,6 +117,7 @@ class Cia402Wheel(WheelState):
         self.to_permille = math.nan  # motor N m -> per mille
         self.from_permille = math.nan  # per mille -> motor N m
         super().__init__(cfg, vel_limit)
+        self.node_id = node  # the CANopen node (the wheel's node_id is a dual-axis drive's axis): the stop names it
 
     def reset(self) -> None:
         super().reset()
