@@ -67,7 +67,7 @@ class Cia402Config:
     # The robot's own node id: its heartbeat producer (0x700 + master_id), what the drives' consumer 0x1016 watches.
     master_id: int = field(default=127, metadata=quantity("node id", 1, 127))
     # The heartbeat period of the master and of the drives (their producer 0x1017, written at bring-up).
-    heartbeat_ms: int = field(default=100, metadata=quantity("ms", 1, 65535))
+    heartbeat_ms: int = field(default=20, metadata=quantity("ms", 1, 65535))
     # The robot's consumer time of the drives' heartbeats: a node silent longer stops the robot (stale feedback);
     # 0: three heartbeat periods.
     consumer_ms: int = field(default=0, metadata=quantity("ms; 0: 3 heartbeat_ms", 0, 65535))

@@ -486,7 +486,7 @@ class Cia402Drive(Drive):
             bits = []
             if w.emcy_code:
                 bits.append(f"EMCY error code 0x{w.emcy_code:04X}")
-            if w.fault and w.axis_state != _ENABLED:
+            if w.fault and w.axis_state != _ENABLED and w.heartbeats > 0.0:  # a state TPDO came
                 sw = w.status_lo | (w.status_hi << 8)
                 bits.append(f"statusword 0x{sw:04X}: {w.state.name.replace('_', ' ')}")
                 err = w.error_lo | (w.error_hi << 8)
