@@ -136,8 +136,10 @@ class Cia402Drives:
         self.deaf_to_sync: set[int] = set()  # node ids that stopped answering SYNC
         self.frames_in = 0
         self.frames_out = 0
-        self._count_out = bus.send
         self.booted = False
+        # [s, the session's clock] since when no axis has been in OPERATION ENABLED (NaN: one is): the safe stop's
+        # effect at the drives (the fault campaign's "zero")
+        self.off_since = math.nan
 
     def boot(self) -> None:
         """Power-on: every node's boot-up message, PRE-OPERATIONAL."""
@@ -189,6 +191,10 @@ class Cia402Drives:
         self._publish_actual()
         self.bus.drain_frames(self._deliver)
         self._apply_targets()
+        if any(node.devices[axis].enabled for node, axis in self.wheel_axes):
+            self.off_since = math.nan
+        elif math.isnan(self.off_since):
+            self.off_since = self.now
 
     def advance_to(self, t: float) -> None:
         """The plant and motors to ``t`` [s]; the devices' automatic transitions; heartbeats and their consumers."""
@@ -290,9 +296,12 @@ def run_cia402_lockstep(
     record_frames: bool = False,
     cfg: RobotConfig | None = None,
     count_bits: bool = False,
+    fault_node: int = 0,
+    on_tick_hook: Callable[[float, ControlLoop, Cia402Drives], None] | None = None,
 ) -> Cia402Run:
-    """The session over the emulated node(s) in simulated time (module docstring); the faults hit the right
-    wheel's node."""
+    """The session over the emulated node(s) in simulated time (module docstring); the faults hit ``fault_node``
+    (0: the right wheel's node; a fault's EMCY on its first axis). ``on_tick_hook(t, loop, drives)`` after every
+    tick (the fault campaign's)."""
     bus_robot, bus_emu = inprocess_buses()
     bits = [0.0]
     if count_bits:
@@ -309,7 +318,7 @@ def run_cia402_lockstep(
     clock = cast(Callable[[], float], partial(operator.getitem, now, 0))
     bus_emu.stamp_with(clock)
     drives = Cia402Drives(sc, bus_emu, dual)
-    target = drives.nodes[0].id
+    target = fault_node or drives.nodes[0].id
     frames: list[tuple[float, int, bytes]] = []
     if record_frames:
         inner = drives._deliver
@@ -355,6 +364,8 @@ def run_cia402_lockstep(
             sq[0] += err * err
             sq[1] += 1.0
             worst[0] = max(worst[0], err)
+        if on_tick_hook is not None:
+            on_tick_hook(t, loop, drives)
 
     cfg = cfg or cia402_config(sc, duration, dual)
     io = PythonCanIO(bus_robot, stamps="session")

@@ -31,6 +31,7 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -55,6 +56,7 @@ REALTIME_WATCHDOG = 0.5  # [s] the drives' watchdog in real time (0.1 s trips on
 START = 10.0  # [s] loop time of the injections (past the initial transient: |h~| < 0.3 mm there)
 QUICK_START = 2.0  # [s] the same in the quick campaign (CI)
 PERIODS_GOAL = 3  # zero torque within this many periods of detecting stale feedback
+CIA402 = ("lockstep",)  # the CiA 402 family's cases run in lockstep (hil.cia402_rig)
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,11 @@ class Case:
     modes: tuple[str, ...] = ("lockstep", "realtime")
     duration: float = 13.0
     process_kill: bool = False  # the emulator process is SIGKILLed (real time, slcan on a pty)
+    # The drive family: "cansimple" (the ODrive emulator, hil.faults' injector) or "cia402" (two emulated CiA 402
+    # nodes, hil.cia402_rig, lockstep only): its fault is "silent" (node ``node`` stops its heartbeat),
+    # "node_error" (the node faults: EMCY 0x2310) or "loss" to the drives (the node stops answering SYNC), and
+    # its safe stop is the quick stop: "zero" is from when no axis is left in OPERATION ENABLED.
+    family: str = "cansimple"
 
 
 def cases(quick: bool = False) -> list[Case]:
@@ -104,6 +111,17 @@ def cases(quick: bool = False) -> list[Case]:
         # The drives derate to 0.05 N m, under what tracking asks (~0.1 N m at 10 s, ~2 N m at 2 s); their
         # Get_Torques setpoints show the clamp.
         Case("drive clamps 0.05 N m", FaultSpec("saturation", start=s, limit=0.05), "drive_clamped", False),
+        # CiA 402 drives (two single-axis nodes 1 and 2, [drive] protocol = "cia402"): each a safe stop.
+        Case("CiA 402 heartbeat lost", FaultSpec("silent", start=s, node=1), "stop", True, CIA402, family="cia402"),
+        Case("CiA 402 EMCY", FaultSpec("node_error", start=s, node=1), "stop", True, CIA402, family="cia402"),
+        Case(
+            "CiA 402 SYNC lost",
+            FaultSpec("loss", start=s, node=1, direction="to_drives"),
+            "stop",
+            True,
+            CIA402,
+            family="cia402",
+        ),
     ]
     if quick:
         out = [replace(c, duration=s + 1.0) if not c.name.startswith("payload") else c for c in out]
@@ -289,6 +307,8 @@ def execute_case(
     try:
         if case.process_kill:
             return _run_process_kill(case, row, log_path, sc, start_default, rt)
+        if case.family == "cia402":
+            return _run_cia402(case, row, log_path, sc)
         f = case.fault
         start = f.start if f is not None else start_default
         realtime = mode == "realtime"
@@ -338,6 +358,52 @@ def execute_case(
         row.crashed = f"{type(exc).__name__}: {exc}"
         row.log_ok, row.log_note = _check_log(log_path, case.expect_stop) if log_path.exists() else (False, "none")
         traceback.print_exc()
+    return row
+
+
+def _run_cia402(case: Case, row: Row, log_path: Path, sc: Scenario) -> Row:
+    """A CiA 402 case in lockstep (:func:`hil.cia402_rig.run_cia402_lockstep`, two single-axis nodes): its fault
+    (:class:`Case`), the stop, when no axis was left in OPERATION ENABLED (the quick stop's effect: ``zero_at``),
+    the peak |h~| from the injection on, the log."""
+    from hil.cia402_rig import run_cia402_lockstep
+
+    f = case.fault
+    assert f is not None
+    inf = math.inf
+    at = {"silent": (f.start, inf, inf), "node_error": (inf, f.start, inf), "loss": (inf, inf, f.start)}[f.kind]
+    mon = _Monitor((), False)
+    row.monitor = mon
+    peak = [0.0]
+
+    def hook(t: float, loop: ControlLoop, drives: Any) -> None:
+        mon(t, loop)
+        if t >= f.start - 1e-9:
+            ref = loop.controller.ref
+            plant = drives.emulator.plant
+            peak[0] = max(peak[0], math.hypot(ref[0] - plant.x, ref[1] - plant.y))
+
+    run = run_cia402_lockstep(
+        sc,
+        case.duration,
+        dual=False,
+        log_path=log_path,
+        silent_at=at[0],
+        emcy_at=at[1],
+        sync_lost_at=at[2],
+        fault_node=f.node,
+        on_tick_hook=hook,
+    )
+    rep = run.report
+    row.final = rep.result + " | " + ", ".join(s.split(": ", 1)[1] for s in run.states)
+    row.stop_reason = rep.stop_reason
+    row.counters = rep.counters
+    row.status = rep.status
+    row.stop_time = rep.stop_time
+    row.t_fired = rep.stop_time
+    # the session's clock to loop time; NaN (an axis still enabled at the end) stays NaN: "never"
+    row.zero_at = max(run.drives.off_since - rep.loop_start, f.start)
+    row.peak_error = peak[0]
+    row.log_ok, row.log_note = _check_log(log_path, case.expect_stop)
     return row
 
 
