@@ -23,7 +23,8 @@ chooses it (:func:`wmr_rt.drive.family.make_drive`). Every family gives the loop
   ends with both axes enabled and commanded zero (or raises :class:`~wmr_rt.drive.bringup.BringupError` naming
   the axis), and whose ``shut_down`` sends the safe command and disables them (IDLE), reporting each axis;
 - the family's **watchdog**: a family feeds its drives' watchdog with every command (CAN Simple's
-  Set_Input_Torque, ASCII's ``c``/``v``) and during bring-up's waits (``u`` on ASCII); the loop's
+  Set_Input_Torque, ASCII's ``c``/``v``; CiA 402's master heartbeat every ``heartbeat_ms``, which the drives'
+  heartbeat consumer watches) and during bring-up's waits (``u`` on ASCII); the loop's
   ``command_gap`` and ``stale_periods`` are checked against ``[drive] watchdog_timeout`` at configuration time.
 
 Everything a tick touches is an attribute (no property): the loop reads both wheels every period.
