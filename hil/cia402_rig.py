@@ -455,7 +455,7 @@ class Cia402LoopRig:
 
     def _remap(self) -> None:
         """The robot's PDO layouts written into the nodes' dictionaries (bring-up's SDO work, done locally)."""
-        from wmr_rt.drive.cia402_drive import feedback_layout, pdo_cobs, state_layout
+        from wmr_rt.drive.cia402 import feedback_layout, pdo_cobs, state_layout
 
         for node in self.drives.nodes:
             ln = node.node

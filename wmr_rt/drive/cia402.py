@@ -201,3 +201,50 @@ class Units:
     def turns(self, increments: int) -> float:
         """Position or velocity in increments (per s) to turns (per s)."""
         return increments / self.increments_per_turn
+
+
+# --- the CiA 402 family's PDO layouts (wmr_rt.drive.cia402_drive's hot path, cia402_bringup's mapping) --------
+
+#: The CiA 402 multi-axis offset: axis n's objects at 0x6000 + n * 0x800.
+AXIS_OFFSET = 0x800
+#: NMT state codes of a heartbeat (CiA 301).
+NMT_STATES = {0: "BOOT-UP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}
+
+
+def rpdo_layout(kind: str, axis: int) -> PdoLayout:
+    """The RPDO of one axis for ``[controller] kind`` (torque kinds: CST; "velocity", "hybrid": CSV)."""
+    o = axis * AXIS_OFFSET
+    entries = [Mapped(CONTROLWORD + o, 0, "uint16")]
+    if kind == "hybrid":
+        entries += [Mapped(TARGET_VELOCITY + o, 0, "int32"), Mapped(TORQUE_OFFSET + o, 0, "int16")]
+    elif kind == "velocity":
+        entries.append(Mapped(TARGET_VELOCITY + o, 0, "int32"))
+    else:
+        entries.append(Mapped(TARGET_TORQUE + o, 0, "int16"))
+    return PdoLayout(entries)
+
+
+def feedback_layout(axis: int) -> PdoLayout:
+    """The feedback TPDO of one axis: position actual, velocity actual."""
+    o = axis * AXIS_OFFSET
+    return PdoLayout([Mapped(POSITION_ACTUAL + o, 0, "int32"), Mapped(VELOCITY_ACTUAL + o, 0, "int32")])
+
+
+def state_layout(axis: int) -> PdoLayout:
+    """The state TPDO of one axis: statusword, torque actual, error code."""
+    o = axis * AXIS_OFFSET
+    return PdoLayout(
+        [
+            Mapped(STATUSWORD + o, 0, "uint16"),
+            Mapped(TORQUE_ACTUAL + o, 0, "int16"),
+            Mapped(ERROR_CODE + o, 0, "uint16"),
+        ]
+    )
+
+
+def pdo_cobs(node: int, axis: int) -> tuple[int, int, int]:
+    """(RPDO, feedback TPDO, state TPDO) COB-IDs of an axis: axis 0 on RPDO1, TPDO1 and TPDO2 (0x200, 0x180, 0x280 +
+    node), axis 1 of a dual-axis drive on RPDO2, TPDO3 and TPDO4 (0x300, 0x380, 0x480 + node)."""
+    if axis == 0:
+        return (RPDO1 + node, TPDO1 + node, TPDO2 + node)
+    return (RPDO2 + node, 0x380 + node, 0x480 + node)

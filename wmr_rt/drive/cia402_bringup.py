@@ -36,14 +36,20 @@ from __future__ import annotations
 import queue
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from wmr_rt.drive import cia402 as co
 from wmr_rt.drive.bringup import BringupError, Timeouts
-from wmr_rt.drive.cia402 import Command, State, decode_state, enable_step
-
-if TYPE_CHECKING:
-    from wmr_rt.drive.cia402_drive import Cia402Drive, Cia402Wheel
+from wmr_rt.drive.cia402 import (
+    NMT_STATES,
+    Command,
+    State,
+    decode_state,
+    enable_step,
+    feedback_layout,
+    pdo_cobs,
+    state_layout,
+)
 
 #: NMT commands (CiA 301).
 NMT_START, NMT_STOP, NMT_PREOP, NMT_RESET_COMM = 0x01, 0x02, 0x80, 0x82
@@ -113,7 +119,7 @@ class Cia402Bringup:
 
     def __init__(
         self,
-        drive: Cia402Drive,
+        drive: Any,  # a Cia402Drive (wmr_rt.drive.cia402_drive builds this one: not imported here, no cycle)
         clock: Callable[[], float],
         sleep: Callable[[float], None],
         timeouts: Timeouts | None,
@@ -133,7 +139,7 @@ class Cia402Bringup:
         self.booted: set[int] = set()  # nodes whose boot-up message came since their reset
         self.emcy: dict[int, int] = {}  # node -> its last EMCY's error code
         self._hb_next = -1.0
-        self.wheels: tuple[tuple[Cia402Wheel, str], ...] = ((drive.right, "right wheel"), (drive.left, "left wheel"))
+        self.wheels: tuple[tuple[Any, str], ...] = ((drive.right, "right wheel"), (drive.left, "left wheel"))
 
     def say(self, line: str) -> None:
         self.log.append(line)
@@ -167,7 +173,7 @@ class Cia402Bringup:
                 self.emcy[can_id - 0x080] = code
         if self.network is not None:
             self.network.notify(can_id, payload, self.io.rx_time)
-        return self.drive.on_frame(node_id, cmd_id, data, dlc)
+        return int(self.drive.on_frame(node_id, cmd_id, data, dlc))
 
     def pump(self) -> None:
         """What arrived, to canopen and to the drive's decoder; the master's heartbeat when it is due."""
@@ -249,8 +255,6 @@ class Cia402Bringup:
         self.nmt(NMT_PREOP, node)
 
     def _heard(self, node: int) -> str:
-        from wmr_rt.drive.cia402_drive import NMT_STATES
-
         state = self.heard.get(node)
         return "nothing" if state is None else f"NMT {NMT_STATES.get(state, str(state))}"
 
@@ -285,8 +289,6 @@ class Cia402Bringup:
         self._map_pdos(node)
 
     def _map_pdos(self, node: int) -> None:
-        from wmr_rt.drive.cia402_drive import feedback_layout, pdo_cobs, state_layout
-
         remote = self.remote[node]
         od = remote.object_dictionary
         want_rx: dict[int, tuple[int, Any]] = {}
@@ -337,7 +339,7 @@ class Cia402Bringup:
                 f"{self._name(node)}: not OPERATIONAL within {t.heartbeat:g} s of NMT start (heard {self._heard(node)})"
             )
 
-    def _enable(self, w: Cia402Wheel, side: str) -> None:
+    def _enable(self, w: Any, side: str) -> None:
         t = self.timeouts
         node, o = w.node, w.offset
         end = self.clock() + t.closed_loop

@@ -39,17 +39,13 @@ from typing import TYPE_CHECKING, Any
 
 from wmr_rt.config.controller import VelocityLoopConfig, WheelConfig
 from wmr_rt.drive import cia402 as co
-from wmr_rt.drive.cia402 import Mapped, PdoLayout, State
+from wmr_rt.drive.cia402 import AXIS_OFFSET, NMT_STATES, PdoLayout, State, pdo_cobs, rpdo_layout
 from wmr_rt.drive.interface import Bringup, Drive, WheelState, bounded
 
 if TYPE_CHECKING:
     from wmr_rt.config.robot import RobotConfig
     from wmr_rt.drive.frame_io import FrameIO, TxSlot
 
-#: The CiA 402 multi-axis offset: axis n's objects at 0x6000 + n * 0x800.
-AXIS_OFFSET = 0x800
-#: NMT state codes of a heartbeat (CiA 301).
-NMT_STATES = {0: "BOOT-UP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}
 _OPERATIONAL = 5
 #: |position| above this many motor turns is implausible (as wheels.POSITION_LIMIT).
 POSITION_LIMIT = 8388608.0
@@ -59,45 +55,6 @@ _TWO32 = 4294967296.0
 _fmod = math.fmod
 # on_frame's routes (small ints): what a received id is
 _OTHER, _FB_R, _FB_L, _ST_R, _ST_L, _EMCY_0, _EMCY_1, _HB_0, _HB_1 = range(9)
-
-
-def rpdo_layout(kind: str, axis: int) -> PdoLayout:
-    """The RPDO of one axis for ``[controller] kind`` (torque kinds: CST; "velocity", "hybrid": CSV)."""
-    o = axis * AXIS_OFFSET
-    entries = [Mapped(co.CONTROLWORD + o, 0, "uint16")]
-    if kind == "hybrid":
-        entries += [Mapped(co.TARGET_VELOCITY + o, 0, "int32"), Mapped(co.TORQUE_OFFSET + o, 0, "int16")]
-    elif kind == "velocity":
-        entries.append(Mapped(co.TARGET_VELOCITY + o, 0, "int32"))
-    else:
-        entries.append(Mapped(co.TARGET_TORQUE + o, 0, "int16"))
-    return PdoLayout(entries)
-
-
-def feedback_layout(axis: int) -> PdoLayout:
-    """The feedback TPDO of one axis: position actual, velocity actual."""
-    o = axis * AXIS_OFFSET
-    return PdoLayout([Mapped(co.POSITION_ACTUAL + o, 0, "int32"), Mapped(co.VELOCITY_ACTUAL + o, 0, "int32")])
-
-
-def state_layout(axis: int) -> PdoLayout:
-    """The state TPDO of one axis: statusword, torque actual, error code."""
-    o = axis * AXIS_OFFSET
-    return PdoLayout(
-        [
-            Mapped(co.STATUSWORD + o, 0, "uint16"),
-            Mapped(co.TORQUE_ACTUAL + o, 0, "int16"),
-            Mapped(co.ERROR_CODE + o, 0, "uint16"),
-        ]
-    )
-
-
-def pdo_cobs(node: int, axis: int) -> tuple[int, int, int]:
-    """(RPDO, feedback TPDO, state TPDO) COB-IDs of an axis: axis 0 on RPDO1, TPDO1 and TPDO2 (0x200, 0x180, 0x280 +
-    node), axis 1 of a dual-axis drive on RPDO2, TPDO3 and TPDO4 (0x300, 0x380, 0x480 + node)."""
-    if axis == 0:
-        return (co.RPDO1 + node, co.TPDO1 + node, co.TPDO2 + node)
-    return (co.RPDO2 + node, 0x380 + node, 0x480 + node)
 
 
 class Cia402Wheel(WheelState):
@@ -114,8 +71,8 @@ class Cia402Wheel(WheelState):
         self.slot = slot
         self.data = slot.data
         self.rated = math.nan  # [N m] 0x6076 (bring-up's, or [drive.cia402] rated_torque)
-        self.to_permille = math.nan  # motor N m -> per mille
-        self.from_permille = math.nan  # per mille -> motor N m
+        self.to_permille = 0.0  # motor N m -> per mille (0 until the rated torque is known: zero targets)
+        self.from_permille = 0.0  # per mille -> motor N m
         super().__init__(cfg, vel_limit)
         self.node_id = node  # the CANopen node (the wheel's node_id is a dual-axis drive's axis): the stop names it
 
