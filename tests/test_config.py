@@ -310,7 +310,8 @@ def _replace_key(text: str, table: str, key: str, value: str | None) -> str:
         ("loop", "command_gap", "0", "[loop] command_gap: must be in (0, 10] s, got 0.0"),
         ("loop", "priority", "100", "[loop] priority: must be in [1, 99] SCHED_FIFO priority, got 100"),
         ("bus", "bitrate", "5000000", "[bus] bitrate: must be in [10000, 1e+06] bit/s (classic CAN), got 5000000"),
-        ("wheels.right", "node_id", "64", "[wheels.right] node_id: must be in [0, 63], got 64"),
+        ("wheels.right", "node_id", "64", "[wheels.right] node_id: 64 is over 63, CAN Simple's largest node id"),
+        ("wheels.right", "node_id", "128", "[wheels.right] node_id: must be in [0, 127], got 128"),
         ("wheels.right", "gear_ratio", "0", "[wheels.right] gear_ratio: must be in [0.01, 1000] motor turns per wheel"),
         # Nothing that moves a motor has a default.
         ("wheels.right", "torque_limit", None, "[wheels.right] missing key 'torque_limit'"),

@@ -330,7 +330,9 @@ def controller_config_from_table(table: Any, source: str, name: str = "controlle
 class WheelConfig:
     """One driven wheel's motor controller: CAN node, mounting and limits."""
 
-    node_id: int = field(metadata=quantity("", 0, 63))  # ODrive axis node id (CAN Simple: 6 bits)
+    # The drive's address: a CAN Simple axis (6 bits, 0-63), an ASCII board's axis (0, 1) or a CANopen node
+    # (1-127); the family's own range is checked with [drive] (RobotConfig.validate).
+    node_id: int = field(metadata=quantity("", 0, 127))
     # +1, or -1 for the mirrored motor: wheel forward = direction * motor positive. No default: a wrong sign
     # drives the robot in circles.
     direction: int

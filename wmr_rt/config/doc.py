@@ -25,7 +25,7 @@ from wmr_rt.config.controller import (
     WheelConfig,
 )
 from wmr_rt.config.loader import range_text
-from wmr_rt.config.robot import BusConfig, DriveConfig, LogConfig, LoopConfig
+from wmr_rt.config.robot import BusConfig, Cia402Config, DriveConfig, LogConfig, LoopConfig
 
 _HEADER = """# The robot configuration: every key, its range and its default
 
@@ -123,6 +123,7 @@ def render() -> str:
         ("initial", InitialPose),
         ("wheels.right, wheels.left", WheelConfig),
         ("drive", DriveConfig),
+        ('drive.cia402 (protocol = "cia402")', Cia402Config),
         ("bus", BusConfig),
         ("loop", LoopConfig),
         ("log", LogConfig),
@@ -137,6 +138,14 @@ def render() -> str:
                 for what, lo, hi, lo_open in THETA_RANGES
             )
             parts.append(f"\nEach model `[m, I, m_c d]`: {ranges}; 1 to {MAX_MODELS} models.")
+        if cls is Cia402Config:
+            parts.append(
+                "\nTwo single-axis drives: `nodes = [right, left]` (node ids 1-127), each equal to its wheel's"
+                " `[wheels.*] node_id`. One dual-axis drive: `node = n` with `axes = 2`; `[wheels.right] node_id = 0`"
+                " and `[wheels.left] node_id = 1` are its axes (the second axis's objects at +0x800). `master_id` is"
+                " none of the drives' ids. `eds` is required: the bring-up (canopen, the `wmr_rt[cia402]` extra) checks"
+                " it has every object the loop maps (0x60B2 for kind \"hybrid\")."
+            )
         if cls is InitialPose:
             parts.append("\nGive exactly one of `phi` [rad] and `phi_deg` [deg].")
         if cls is FileTrajectoryConfig:

@@ -322,6 +322,13 @@ class RobotConfig:
                     f"{src}: [drive.cia402] heartbeat_ms: {c.heartbeat_ms} ms is shorter than the control period"
                     f" {h:g} s (the master's heartbeat goes out with a tick)"
                 )
+        if family == "cansimple":
+            for side in ("right", "left"):
+                node = getattr(self.wheels, side).node_id
+                if node > 63:
+                    raise ConfigError(
+                        f"{src}: [wheels.{side}] node_id: {node} is over 63, CAN Simple's largest node id (6 bits)"
+                    )
         if family == "ascii":
             for side in ("right", "left"):
                 axis = getattr(self.wheels, side).node_id
