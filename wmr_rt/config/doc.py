@@ -144,7 +144,7 @@ def render() -> str:
                 " `[wheels.*] node_id`. One dual-axis drive: `node = n` with `axes = 2`; `[wheels.right] node_id = 0`"
                 " and `[wheels.left] node_id = 1` are its axes (the second axis's objects at +0x800). `master_id` is"
                 " none of the drives' ids. `eds` is required: the bring-up (canopen, the `wmr_rt[cia402]` extra) checks"
-                " it has every object the loop maps (0x60B2 for kind \"hybrid\")."
+                ' it has every object the loop maps (0x60B2 for kind "hybrid").'
             )
         if cls is InitialPose:
             parts.append("\nGive exactly one of `phi` [rad] and `phi_deg` [deg].")
