@@ -58,6 +58,13 @@ def test_friction_law_allocates_nothing(probe: dict[str, Any], what: str, models
     assert probe[f"{what}_friction_N{models}"] == 0
 
 
+@pytest.mark.parametrize("key", ["tick_aligned_N10", "scheduler_aligned_tick_N10"])
+def test_aligned_odometry_tick_allocates_nothing(probe: dict[str, Any], key: str) -> None:
+    # [controller.odometry] align = true (D90): each wheel's angle extrapolated by its speed times its age to the
+    # later receive time (the rig's poll stamps) or, under the scheduler, to the tick's start, bounded.
+    assert probe[key] == 0
+
+
 def test_tick_with_faulty_input_allocates_nothing(probe: dict[str, Any]) -> None:
     # Missed, doubled, NaN, out-of-range and wrong-DLC estimates and a clamping drive's Get_Torques: the fault
     # paths count and ignore without allocating (the probe checks each path's counter moved).

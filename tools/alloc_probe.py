@@ -110,13 +110,21 @@ FRICTION_SUFFIX = "+friction"
 #: allocate per tick themselves, without friction in the law as with it).
 FRICTION_STEP_SCENARIOS = {1: "geared-adaptive+friction", 10: "geared-multi+friction"}
 FRICTION_TICK_SCENARIOS = {1: "paper-single+friction", 10: "paper-multi+friction"}
+#: A scenario name with this suffix runs with time-aligned odometry ([controller.odometry] align = true, D90), to the
+#: later receive time; ``+aligned-tick``: to the tick's start (instant = "tick").
+ALIGNED_SUFFIX = "+aligned"
 
 
 def _scenario(models: int, name: str | None = None) -> Any:
     """The paper's scenario with ``models`` models, or ``name``; ``NAME+friction``: that scenario with the friction
     terms in its law (:func:`tools.friction_hil.with_friction`: theta of 7, the projection box of 7 if it has one)."""
-    from hil.scenario import load_scenario
+    from hil.scenario import load_scenario, load_scenario_data, scenario_from_dict
 
+    if name is not None and ALIGNED_SUFFIX in name:
+        base, _, rest = name.partition(ALIGNED_SUFFIX)
+        data = load_scenario_data(base)
+        data["controller"]["odometry"] = {"align": True, "instant": "tick" if rest == "-tick" else "feedback"}
+        return scenario_from_dict(data, f"{name}.toml")
     if name is not None and name.endswith(FRICTION_SUFFIX):
         from tools.friction_hil import with_friction
 
@@ -441,12 +449,12 @@ def _probe_rig_velocity(
     return result
 
 
-def _probe_scheduler(get: Callable[[], int], models: int, steps: int) -> int:
+def _probe_scheduler(get: Callable[[], int], models: int, steps: int, name: str | None = None) -> int:
     """The fixed-rate scheduler (simulated clock) running the rig: loop, accounting and tick together."""
     from hil.rig import LoopbackRig
     from wmr_rt.loop.scheduler import FixedRateScheduler, SimulatedClock
 
-    rig = LoopbackRig(_scenario(models))
+    rig = LoopbackRig(_scenario(models, name))
     clock = SimulatedClock()
     sched = FixedRateScheduler(rig.h, clock=clock.monotonic, sleep=clock.sleep, stats_capacity=1 << 16)
     tick = rig.tick
@@ -625,6 +633,9 @@ def child(steps: int) -> dict[str, Any]:
         tick = FRICTION_TICK_SCENARIOS[models]
         out[f"tick_friction_N{models}"] = _probe_rig(get, models, steps, name=tick)
         out[f"tick_telemetry_friction_N{models}"] = _probe_rig(get, models, steps, telemetry=True, name=tick)
+    # Time-aligned odometry (D90): both wheels' angles extrapolated to the later receive time, or the tick's start.
+    out["tick_aligned_N10"] = _probe_rig(get, 10, steps, name="paper-multi+aligned")
+    out["scheduler_aligned_tick_N10"] = _probe_scheduler(get, 10, steps, name="paper-multi+aligned-tick")
     out["tick_faulty_input_N10"] = _probe_rig_faults(get, steps)
     out["tick_velocity"] = _probe_rig_velocity(get, steps)
     out["tick_velocity_telemetry"] = _probe_rig_velocity(get, steps, telemetry=True)
@@ -682,6 +693,8 @@ def main() -> None:
         "tick_friction_N10",
         "tick_telemetry_friction_N1",
         "tick_telemetry_friction_N10",
+        "tick_aligned_N10",
+        "scheduler_aligned_tick_N10",
         "tick_faulty_input_N10",
         "tick_velocity",
         "tick_velocity_telemetry",

@@ -9,6 +9,10 @@ P0 moves along a circular arc of length ds (exact for constant curvature within 
     chord = ds * sin(dphi/2) / (dphi/2),   x0 += chord cos(phi + dphi/2),   y0 += chord sin(phi + dphi/2)
 
 and Pa = P0 + a [cos phi, sin phi]. Units: m, rad.
+
+Time-aligned odometry (``[controller.odometry] align``, decision D90, an extension of the paper): each drive samples
+its wheel on its own clock, so the two angles of one tick are of different instants and the heading r (theta_R -
+theta_L) / 2b combines them. :func:`wheel_angle_at` brings each to one instant first.
 """
 
 from __future__ import annotations
@@ -16,6 +20,27 @@ from __future__ import annotations
 import math
 
 from wmr_rt.config.controller import RobotGeometry
+
+_isfinite = math.isfinite
+
+
+def wheel_angle_at(theta: float, omega: float, t_rx: float, t_ref: float, max_age: float) -> float:
+    """A wheel's angle [rad] brought from its feedback's receive time ``t_rx`` to the instant ``t_ref`` [s, the same
+    clock] with its speed estimate ``omega`` [rad/s] (decision D90):
+
+        theta(t_ref) = theta + omega * clip(t_ref - t_rx, -max_age, +max_age)
+
+    ``max_age`` [s] bounds the extrapolation (an age beyond it extrapolates by ``max_age``: a wheel whose feedback is
+    older than that is a stale one, which the loop stops on). A NaN ``t_rx`` or ``t_ref`` (no receive time, no
+    clock) gives ``theta`` unchanged. Allocation-free (floats only)."""
+    age = t_ref - t_rx
+    if not _isfinite(age):
+        return theta
+    if age > max_age:
+        age = max_age
+    elif age < -max_age:
+        age = -max_age
+    return theta + omega * age
 
 
 class Odometry:

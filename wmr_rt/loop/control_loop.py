@@ -14,6 +14,10 @@ commands zero torque, latches the controller's safe stop and returns its status,
 The drives are any family of the drive interface (:class:`~wmr_rt.drive.interface.Drive`: CAN Simple's frames,
 ODrive ASCII's lines); step (2) is the family's :meth:`~wmr_rt.drive.interface.Drive.poller`, bound once.
 
+With ``[controller.odometry] align`` (decision D90) step (4) hands the controller each wheel's angle brought to one
+instant, the later of the two feedback receive times (or the tick's start, ``instant = "tick"``), by
+:func:`~wmr_rt.law.odometry.wheel_angle_at`: the drives sample their wheels on their own clocks.
+
 With ``[controller] kind = "velocity"`` (drives in velocity mode) step (5) encodes the
 controller's wheel speed setpoints into Set_Input_Vel frames instead, and records the torques the drives report;
 every stop path then commands zero velocity (zero torque feedforward) where it commanded zero torque, and the
@@ -38,6 +42,7 @@ from wmr_rt import status
 from wmr_rt.drive.interface import Drive
 from wmr_rt.flightlog.producer.telemetry import TelemetrySource
 from wmr_rt.law.controller import Controller
+from wmr_rt.law.odometry import wheel_angle_at
 from wmr_rt.loop.scheduler import FixedRateScheduler, LoopResult
 from wmr_rt.loop.stats import LoopStats
 from wmr_rt.status import Status
@@ -101,6 +106,12 @@ class ControlLoop:
         self.stop_error_right = self.stop_error_left = False
         self.stop_state_right = self.stop_state_left = 0
         self._poll: Callable[[], int] = drive.poller()  # bound once: no method object per tick
+        # [controller.odometry] (D90): each wheel's angle brought to one instant (the later of the two receive times,
+        # or the tick's start) before the odometry integrates it, by at most max_age periods.
+        odo = controller.cfg.odometry
+        self.align_odometry = odo.align
+        self.align_to_tick = odo.instant == "tick"
+        self.align_max_age = odo.max_age * controller.period  # [s]
         self.status: int = Status.NOT_ACTIVE
         self.telemetry = telemetry  # records every step (flight recorder)
         # What a recorder failure does: stop (a safe stop, RECORDER_FAILED) or drive on without a log.
@@ -187,7 +198,22 @@ class ControlLoop:
             self.recorder_failed_at = t
             if self.stop_on_recorder_failure:
                 return self._stop(Status.RECORDER_FAILED)
-        st = ctrl.step(t, right.angle, left.angle, right.speed, left.speed)
+        if self.align_odometry:
+            # D90: both wheels' angles at one instant before the odometry integrates them (wheel_angle_at).
+            # The later receive time (NaN if either is: then neither angle is moved), or the tick's start.
+            rx_r = right.rx_time
+            rx_l = left.rx_time
+            t_ref = start if self.align_to_tick else (rx_r if rx_r > rx_l else rx_l)
+            max_age = self.align_max_age
+            st = ctrl.step(
+                t,
+                wheel_angle_at(right.angle, right.speed, rx_r, t_ref, max_age),
+                wheel_angle_at(left.angle, left.speed, rx_l, t_ref, max_age),
+                right.speed,
+                left.speed,
+            )
+        else:
+            st = ctrl.step(t, right.angle, left.angle, right.speed, left.speed)
         if st != _OK:
             return self._stop(st)
         if self.velocity:
