@@ -176,3 +176,21 @@ def test_geared_aligned_odometry_drifts_less() -> None:
     on = _drift(True)
     assert off > 2e-3  # the drift the alignment is for is there
     assert on < 0.7 * off
+
+
+def test_bench_report_ratios() -> None:
+    from tools.bench_odometry import Row, report
+
+    rows = [
+        Row("geared", "velocity", False, 2.0e-3, 2.0e-3, 100.0, "completed"),
+        Row("geared", "velocity", True, 1.0e-3, 1.0e-3, 100.0, "completed"),
+        Row("geared", "hybrid", False, 2.2e-3, 2.2e-3, 80.0, "completed"),
+        Row("geared", "hybrid", True, 0.8e-3, 0.8e-3, 90.0, "completed"),
+        Row("geared", "fixed", True, math.nan, math.nan, math.nan, "ValueError: refused"),
+    ]
+    text = report(rows, ["geared"], ["velocity", "hybrid", "fixed"], [False, True])
+    # baseline unaligned 2.0 mm / best aligned (hybrid 0.8 mm) = 2.5x at 0.9x its energy; aligned baseline: 1.25x.
+    assert "baseline unaligned / best project controller aligned:   2.50x (hybrid, energy 0.90x" in text
+    assert "baseline aligned   / best project controller aligned:   1.25x (hybrid, energy 0.90x" in text
+    assert "baseline unaligned / best project controller unaligned: 0.91x (hybrid, energy 0.80x" in text
+    assert "ValueError: refused" in text
