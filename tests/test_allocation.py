@@ -67,7 +67,7 @@ def test_friction_step_without_a_box_allocates_nothing(probe: dict[str, Any], mo
 
 @pytest.mark.parametrize("key", ["tick_aligned_N10", "scheduler_aligned_tick_N10"])
 def test_aligned_odometry_tick_allocates_nothing(probe: dict[str, Any], key: str) -> None:
-    # [controller.odometry] align = true (D90): each wheel's angle extrapolated by its speed times its age to the
+    # [controller.odometry] align = true (D91): each wheel's angle extrapolated by its speed times its age to the
     # later receive time (the rig's poll stamps) or, under the scheduler, to the tick's start, bounded.
     assert probe[key] == 0
 

@@ -1,4 +1,4 @@
-"""Time-aligned odometry (``[controller.odometry] align``, decision D90): each wheel's angle brought to one instant,
+"""Time-aligned odometry (``[controller.odometry] align``, decision D91): each wheel's angle brought to one instant,
 theta + omega (t_ref - t_rx) bounded to max_age, before the odometry integrates it; off, the angles as they arrived.
 The correction's numbers by hand, the loop's use of it (which instant, which bound, NaN receive times), the config's
 errors, and a lockstep run on ``geared`` (the drives on their own drifting clocks) whose odometry drifts less."""

@@ -112,7 +112,7 @@ FRICTION_STEP_SCENARIOS = {1: "geared-adaptive+friction", 10: "geared-multi+fric
 #: The step's without a projection box (the paper's scenarios): FrictionModelBank's one pass without the clip.
 FRICTION_STEP_NOBOX_SCENARIOS = {1: "paper-single+friction", 10: "paper-multi+friction"}
 FRICTION_TICK_SCENARIOS = {1: "paper-single+friction", 10: "paper-multi+friction"}
-#: A scenario name with this suffix runs with time-aligned odometry ([controller.odometry] align = true, D90), to the
+#: A scenario name with this suffix runs with time-aligned odometry ([controller.odometry] align = true, D91), to the
 #: later receive time; ``+aligned-tick``: to the tick's start (instant = "tick").
 ALIGNED_SUFFIX = "+aligned"
 
@@ -685,7 +685,7 @@ def child(steps: int) -> dict[str, Any]:
         tick = FRICTION_TICK_SCENARIOS[models]
         out[f"tick_friction_N{models}"] = _probe_rig(get, models, steps, name=tick)
         out[f"tick_telemetry_friction_N{models}"] = _probe_rig(get, models, steps, telemetry=True, name=tick)
-    # Time-aligned odometry (D90): both wheels' angles extrapolated to the later receive time, or the tick's start.
+    # Time-aligned odometry (D91): both wheels' angles extrapolated to the later receive time, or the tick's start.
     out["tick_aligned_N10"] = _probe_rig(get, 10, steps, name="paper-multi+aligned")
     out["scheduler_aligned_tick_N10"] = _probe_scheduler(get, 10, steps, name="paper-multi+aligned-tick")
     out["tick_faulty_input_N10"] = _probe_rig_faults(get, steps)

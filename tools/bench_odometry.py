@@ -1,4 +1,4 @@
-"""Time-aligned odometry (``[controller.odometry] align``, decision D90) measured: tracking and odometry drift with and
+"""Time-aligned odometry (``[controller.odometry] align``, decision D91) measured: tracking and odometry drift with and
 without it, per hardware profile and controller, in lockstep.
 
     python -m tools.bench_odometry [--profiles geared,hoverboard] [--kinds velocity,hybrid,fixed,multi]

@@ -248,14 +248,14 @@ class VelocityLoopConfig:
     vel_limit: float = field(default=0.0, metadata=quantity("motor turns/s", 0.0, MAX_MOTOR_SPEED))
 
 
-#: ``[controller.odometry] instant``: the instant both wheels' angles are brought to (D90): the later of the two
+#: ``[controller.odometry] instant``: the instant both wheels' angles are brought to (D91): the later of the two
 #: feedback receive times, or the tick's start.
 ODOMETRY_INSTANTS = ("feedback", "tick")
 
 
 @dataclass(frozen=True)
 class OdometryConfig:
-    """``[controller.odometry]``: time-aligned odometry (D90, opt-in; off, the odometry integrates the wheel angles as
+    """``[controller.odometry]``: time-aligned odometry (D91, opt-in; off, the odometry integrates the wheel angles as
     they arrived, the paper's). With ``align``, each wheel's angle is brought to one instant before it is integrated,
     theta + omega (t_ref - t_rx) with its own speed estimate and receive time (the drives sample their wheels on
     their own clocks), the extrapolation bounded to ``max_age`` control periods either way."""
@@ -287,7 +287,7 @@ class ControllerConfig:
     # is left out, the drives' PI closes the loop; lam, alpha, Gamma, the bank and switching all apply).
     kind: str = field(default="adaptive", metadata={"unit": '"adaptive", "fixed", "velocity" or "hybrid"'})
     velocity: VelocityLoopConfig = field(default_factory=VelocityLoopConfig)
-    # Time-aligned odometry (D90): off by default, the odometry integrates the wheel angles as they arrived.
+    # Time-aligned odometry (D91): off by default, the odometry integrates the wheel angles as they arrived.
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
 
     @property

@@ -10,7 +10,7 @@ P0 moves along a circular arc of length ds (exact for constant curvature within 
 
 and Pa = P0 + a [cos phi, sin phi]. Units: m, rad.
 
-Time-aligned odometry (``[controller.odometry] align``, decision D90, an extension of the paper): each drive samples
+Time-aligned odometry (``[controller.odometry] align``, decision D91, an extension of the paper): each drive samples
 its wheel on its own clock, so the two angles of one tick are of different instants and the heading r (theta_R -
 theta_L) / 2b combines them. :func:`wheel_angle_at` brings each to one instant first.
 """
@@ -26,7 +26,7 @@ _isfinite = math.isfinite
 
 def wheel_angle_at(theta: float, omega: float, t_rx: float, t_ref: float, max_age: float) -> float:
     """A wheel's angle [rad] brought from its feedback's receive time ``t_rx`` to the instant ``t_ref`` [s, the same
-    clock] with its speed estimate ``omega`` [rad/s] (decision D90):
+    clock] with its speed estimate ``omega`` [rad/s] (decision D91):
 
         theta(t_ref) = theta + omega * clip(t_ref - t_rx, -max_age, +max_age)
 

@@ -14,7 +14,7 @@ commands zero torque, latches the controller's safe stop and returns its status,
 The drives are any family of the drive interface (:class:`~wmr_rt.drive.interface.Drive`: CAN Simple's frames,
 ODrive ASCII's lines); step (2) is the family's :meth:`~wmr_rt.drive.interface.Drive.poller`, bound once.
 
-With ``[controller.odometry] align`` (decision D90) step (4) hands the controller each wheel's angle brought to one
+With ``[controller.odometry] align`` (decision D91) step (4) hands the controller each wheel's angle brought to one
 instant, the later of the two feedback receive times (or the tick's start, ``instant = "tick"``), by
 :func:`~wmr_rt.law.odometry.wheel_angle_at`: the drives sample their wheels on their own clocks.
 
@@ -106,7 +106,7 @@ class ControlLoop:
         self.stop_error_right = self.stop_error_left = False
         self.stop_state_right = self.stop_state_left = 0
         self._poll: Callable[[], int] = drive.poller()  # bound once: no method object per tick
-        # [controller.odometry] (D90): each wheel's angle brought to one instant (the later of the two receive times,
+        # [controller.odometry] (D91): each wheel's angle brought to one instant (the later of the two receive times,
         # or the tick's start) before the odometry integrates it, by at most max_age periods.
         odo = controller.cfg.odometry
         self.align_odometry = odo.align
@@ -199,7 +199,7 @@ class ControlLoop:
             if self.stop_on_recorder_failure:
                 return self._stop(Status.RECORDER_FAILED)
         if self.align_odometry:
-            # D90: both wheels' angles at one instant before the odometry integrates them (wheel_angle_at).
+            # D91: both wheels' angles at one instant before the odometry integrates them (wheel_angle_at).
             # The later receive time (NaN if either is: then neither angle is moved), or the tick's start.
             rx_r = right.rx_time
             rx_l = left.rx_time
