@@ -163,6 +163,21 @@ def test_tpdos_become_the_wheels_feedback_state_and_torque() -> None:
     assert not (d.right.fault or d.left.fault) and d.right.axis_state == 4 and d.fault_text() == ""
 
 
+def test_the_feedback_is_stamped_with_the_sync_it_answers() -> None:
+    # Both axes sample at the SYNC: their feedback's time is the SYNC's (on the session clock), not each TPDO's
+    # arrival, so the two wheels' angles are of one instant (D91's alignment moves neither).
+    io = RecordingIO()
+    t = [10.0]
+    io.set_clock(lambda: t[0])
+    d = dual(io)
+    d.encode(0.0, 0.0)
+    d.send()
+    t[0] = 10.0007
+    io.inbox += [(0x185, struct.pack("<ii", 0, 0)), (0x385, struct.pack("<ii", 0, 0))]
+    d.poll()
+    assert d.right.rx_time == d.left.rx_time == 10.0
+
+
 def test_a_statusword_out_of_operation_enabled_is_a_fault_naming_node_axis_and_state() -> None:
     io = RecordingIO()
     d = dual(io)

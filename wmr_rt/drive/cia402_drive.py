@@ -200,6 +200,8 @@ class Cia402Drive(Drive):
             wheels.append(w)
         self.right, self.left = wheels
         self._sync = io.tx_slot(co.SYNC, 0)
+        # When the last SYNC went out [s, session clock]: both axes sample at it, so it is their feedback's time.
+        self.sync_time = math.nan
         self._hb = io.tx_slot(co.HEARTBEAT + master_id, 1)
         self._hb.data[0] = _OPERATIONAL
         self._hb_every = float(heartbeat_every)
@@ -311,6 +313,7 @@ class Cia402Drive(Drive):
         """Both RPDOs, the SYNC, and every ``heartbeat_every`` ticks the master's heartbeat; failed sends."""
         io = self.io
         failed = io.send(self.right.slot) + io.send(self.left.slot) + io.send(self._sync)
+        self.sync_time = io.now()
         self._sends += 1.0
         if self._sends >= self._hb_due:
             self._hb_due = self._sends + self._hb_every
@@ -379,7 +382,10 @@ class Cia402Drive(Drive):
             k = w.to_wheel
             w.angle = k * pos
             w.speed = k * vel
-            w.rx_time = self.io.rx_time
+            # The sampling instant is the SYNC the TPDO answers (both wheels at one instant, so time-aligned odometry,
+            # D91, moves neither); before the loop's first SYNC, the receive time.
+            t = self.sync_time
+            w.rx_time = t if t == t else self.io.rx_time
             w.age = 0.0
             w.received += 1.0
             return 1

@@ -135,6 +135,11 @@ class FrameIO(ABC):
         if simulated and self.stamps == "epoch":
             self.stamps = "poll"
 
+    def now(self) -> float:
+        """The session's clock now (:meth:`set_clock`): for a family that stamps its feedback with the instant it
+        asked for it (CiA 402's SYNC) rather than the instant it arrived."""
+        return self._clock()
+
     def set_tap(self, tap: FrameTap | None) -> None:
         """Hand every frame sent and every frame delivered from now on to ``tap`` (the flight recorder's, set by the
         session at its configure: bring-up's first frame to shutdown's last); ``None`` removes it."""
