@@ -385,7 +385,7 @@ class Cia402Drive(Drive):
             # The sampling instant is the SYNC the TPDO answers (both wheels at one instant, so time-aligned odometry,
             # D91, moves neither); before the loop's first SYNC, the receive time.
             t = self.sync_time
-            w.rx_time = t if t == t else self.io.rx_time
+            w.rx_time = self.io.rx_time if math.isnan(t) else t
             w.age = 0.0
             w.received += 1.0
             return 1
