@@ -174,3 +174,39 @@ def test_units_per_mille_of_rated_torque() -> None:
     assert u.torque_permille(1e6) == 32767 and u.torque_permille(float("nan")) == 0
     assert u.torque_from_permille(-500) == -1.5
     assert u.velocity_units(2.5) == 10240 and u.turns(10240) == 2.5
+
+
+def test_a_frame_in_words_by_its_cob_id() -> None:
+    # wmr-rt log frames of a CiA 402 robot: each of the family's frames named and its fields read from the bytes.
+    from wmr_rt.drive.cia402 import describe_frame
+
+    cases = [
+        (0x000, bytes([0x01, 0]), "NMT start node all"),
+        (0x000, bytes([0x81, 5]), "NMT reset node node 5"),
+        (0x080, b"", "SYNC"),
+        (0x085, struct.pack("<HB5x", 0x8130, 0x11), "node 5 EMCY 0x8130 register 0x11"),
+        (0x705, bytes([0x05]), "node 5 heartbeat OPERATIONAL"),
+        (0x77F, bytes([0x7F]), "node 127 heartbeat PRE-OPERATIONAL"),
+        (0x185, struct.pack("<ii", 196608, -32768), "node 5 axis 0 TPDO position 196608 inc velocity -32768 inc/s"),
+        (0x385, struct.pack("<ii", 1, 2), "node 5 axis 1 TPDO position 1 inc velocity 2 inc/s"),
+        (
+            0x285,
+            struct.pack("<HhH", 0x0237, -250, 0x2310),
+            "node 5 axis 0 TPDO OPERATION_ENABLED (0x0237) torque -250 permille error 0x2310",
+        ),
+        (0x205, struct.pack("<Hh", 0x0F, 125), "node 5 axis 0 RPDO controlword 0x000f target torque 125 permille"),
+        (0x305, struct.pack("<Hi", 0x02, -7), "node 5 axis 1 RPDO controlword 0x0002 target velocity -7 inc/s"),
+        (
+            0x205,
+            struct.pack("<Hih", 0x0F, 4096, -30),
+            "node 5 axis 0 RPDO controlword 0x000f target velocity 4096 inc/s torque offset -30 permille",
+        ),
+        (0x605, bytes([0x2B, 0x40, 0x60, 0, 0x06, 0, 0, 0]), "node 5 SDO request download 0x6040:0"),
+        (0x585, bytes([0x43, 0x76, 0x60, 0, 0, 0, 0, 0]), "node 5 SDO response upload 0x6076:0"),
+        (0x585, bytes([0x00] * 8), "node 5 SDO response upload segment"),
+        (0x285, b"\x37", "COB-ID 0x285 (malformed)"),
+        (0x7E5, b"\x00", "COB-ID 0x7e5"),  # LSS, not a heartbeat (those are 0x701-0x77F)
+        (0x765, b"\x00", "node 101 heartbeat BOOT-UP"),
+    ]
+    for can_id, data, text in cases:
+        assert describe_frame(can_id, data) == text, (hex(can_id), data)

@@ -248,3 +248,70 @@ def pdo_cobs(node: int, axis: int) -> tuple[int, int, int]:
     if axis == 0:
         return (RPDO1 + node, TPDO1 + node, TPDO2 + node)
     return (RPDO2 + node, 0x380 + node, 0x480 + node)
+
+
+# --- a frame in words (``wmr-rt log frames`` of a CiA 402 robot's log) ---------------------------------------------
+
+#: NMT commands (CiA 301, COB-ID 0x000: command, node id; 0 = all nodes).
+NMT_COMMANDS = {0x01: "start", 0x02: "stop", 0x80: "enter pre-operational", 0x81: "reset node", 0x82: "reset comm"}
+#: SDO command specifiers (bits 5-7 of byte 0): a client's request (0x600 + node) and the server's response (0x580).
+_SDO_REQUEST = {0: "download segment", 1: "download", 2: "upload", 3: "upload segment", 4: "abort"}
+_SDO_RESPONSE = {0: "upload segment", 1: "download segment", 2: "upload", 3: "download", 4: "abort"}
+
+
+def _words(data: bytes, fmt: str) -> tuple[int, ...]:
+    return struct.unpack_from("<" + fmt, data)
+
+
+def _state_text(statusword: int) -> str:
+    return f"{decode_state(statusword).name} ({statusword:#06x})"
+
+
+def describe_frame(can_id: int, data: bytes) -> str:
+    """A frame of this family's traffic in words, by its COB-ID (CiA 301's predefined connection set) and the PDO
+    layouts above (:func:`rpdo_layout` by its length, :func:`feedback_layout`, :func:`state_layout`). Values are the
+    drive's units (increments, increments/s, per mille of the rated torque): the scales are the robot's config."""
+    fn, node = can_id & 0x780, can_id & 0x7F
+    try:
+        if can_id == NMT:
+            cmd, target = _words(data, "BB")
+            return f"NMT {NMT_COMMANDS.get(cmd, f'{cmd:#04x}')} node {target or 'all'}"
+        if can_id == SYNC:
+            return "SYNC"
+        if fn == EMCY:
+            code, register = _words(data, "HB")
+            return f"node {node} EMCY {code:#06x} register {register:#04x}" + (" (reset)" if code == 0 else "")
+        if fn == HEARTBEAT:
+            state = data[0] & 0x7F
+            return f"node {node} heartbeat {NMT_STATES.get(state, f'state {state}')}"
+        if fn in (TPDO1, 0x380):  # an axis's feedback: position actual, velocity actual
+            pos, vel = _words(data, "ii")
+            return f"node {node} axis {int(fn == 0x380)} TPDO position {pos} inc velocity {vel} inc/s"
+        if fn in (TPDO2, 0x480):  # an axis's state: statusword, torque actual, error code
+            sw, torque, err = _words(data, "HhH")
+            axis = int(fn == 0x480)
+            return f"node {node} axis {axis} TPDO {_state_text(sw)} torque {torque} permille error {err:#06x}"
+        if fn in (RPDO1, RPDO2):  # an axis's command: controlword and the target of its mode (by the length)
+            axis = int(fn == RPDO2)
+            cw = _words(data, "H")[0]
+            head = f"node {node} axis {axis} RPDO controlword {cw:#06x}"
+            if len(data) == 4:
+                return f"{head} target torque {_words(data[2:], 'h')[0]} permille"
+            if len(data) == 6:
+                return f"{head} target velocity {_words(data[2:], 'i')[0]} inc/s"
+            if len(data) == 8:
+                vel, offset = _words(data[2:], "ih")
+                return f"{head} target velocity {vel} inc/s torque offset {offset} permille"
+            return f"{head} ({len(data)} bytes)"
+        if fn in (0x580, 0x600):
+            spec = data[0] >> 5
+            names = _SDO_RESPONSE if fn == 0x580 else _SDO_REQUEST
+            what = names.get(spec, f"specifier {spec}")
+            side = "response" if fn == 0x580 else "request"
+            if spec in ((0, 1) if fn == 0x580 else (0, 3)):  # segments carry data, no index
+                return f"node {node} SDO {side} {what}"
+            index, sub = _words(data[1:], "HB")
+            return f"node {node} SDO {side} {what} {index:#06x}:{sub}"
+    except (struct.error, IndexError):
+        return f"COB-ID {can_id:#05x} (malformed)"
+    return f"COB-ID {can_id:#05x}"
