@@ -31,6 +31,7 @@ from wmr_rt.doctor.can import (
     check_bus_load,
     check_can_tx_queue,
     frames_per_tick,
+    loop_frames,
     read_link,
 )
 from wmr_rt.doctor.common import FAIL, PASS, WARN, Check, Env, IpError, format_cpulist, parse_cpulist
@@ -245,7 +246,8 @@ def test_can_all_pass_on_a_good_interface(tmp_path: Path) -> None:
     assert checks["can bitrate"].detail.startswith("1000000 bit/s")
     assert checks["can state"].detail == "error-active (tx 0, rx 0)"
     assert "txqueuelen 1000 holds 500.0 ms" in checks["can tx queue"].detail
-    assert "54% of 1000000 bit/s" in checks["can bus load"].detail  # 4 frames x 135 bits per 1 ms
+    # 2 Set_Input_Torque (4 bytes: 95 bits at worst) + 2 encoder estimates (8 bytes: 135) per 1 ms
+    assert "460 bits at worst: 46% of 1000000 bit/s" in checks["can bus load"].detail
     assert all(not c.fix for c in checks.values())
 
 
@@ -375,18 +377,39 @@ def test_can_tx_queue_need_follows_the_config(tmp_path: Path) -> None:
 
 def test_bus_load_levels() -> None:
     assert check_bus_load(config()).level == PASS
-    slow = check_bus_load(config(with_bus(bitrate=500_000)))  # 540 bits per ms at 500 kbit/s: 108 %
-    assert slow.level == FAIL and "108%" in slow.detail
+    slow = check_bus_load(config(with_bus(bitrate=250_000)))  # 460 bits per ms at 250 kbit/s: 184 %
+    assert slow.level == FAIL and "184%" in slow.detail
     assert slow.fix[0].startswith("in robot.toml: [bus] bitrate = 1000000")
 
     def fast(d: dict[str, Any]) -> None:
-        d["controller"]["period"] = 0.0006
-        d["controller"]["switching"]["T_min"] = 0.006
+        d["controller"]["period"] = 0.0005
+        d["controller"]["switching"]["T_min"] = 0.005
 
-    tight = check_bus_load(config(fast))  # 540 bits per 0.6 ms at 1 Mbit/s: 90 %
-    assert tight.level == WARN and "90%" in tight.detail
+    tight = check_bus_load(config(fast))  # 460 bits per 0.5 ms at 1 Mbit/s: 92 %
+    assert tight.level == WARN and "92%" in tight.detail
     period = float(tight.fix[0].split("=")[-1])
-    assert 540 / period / 1e6 <= BUS_LOAD_WARN
+    assert 460 / period / 1e6 <= BUS_LOAD_WARN
+
+
+def test_bus_load_counts_the_configured_familys_frames() -> None:
+    # CiA 402, one dual-axis node: an RPDO per axis (controlword + target torque, 4 bytes: 95 bits at worst) and the
+    # SYNC (0 bytes: 55) out; per axis a feedback TPDO (8 bytes: 135) and a state TPDO (6 bytes: 115) back.
+    def cia402(d: dict[str, Any]) -> None:
+        d["drive"]["protocol"] = "cia402"
+        d["drive"]["cia402"] = {"node": 5, "axes": 2, "eds": "drive.eds"}
+        d["wheels"]["right"]["node_id"] = 0
+        d["wheels"]["left"]["node_id"] = 1
+
+    cfg = config(cia402)
+    assert loop_frames(cfg) == ([4, 4, 0], (8, 6, 8, 6))
+    check = check_bus_load(cfg)
+    assert "3 frames out + 4 feedback frames" in check.detail and "745 bits at worst: 74%" in check.detail
+
+    def velocity(d: dict[str, Any]) -> None:  # CAN Simple's Set_Input_Vel carries 8 bytes
+        d["controller"]["kind"] = "velocity"
+        d["controller"]["velocity"] = {"vel_gain": 0.5, "vel_integrator_gain": 1.0, "vel_limit": 10.0}
+
+    assert loop_frames(config(velocity))[0] == [8, 8]
 
 
 def test_can_without_ip_falls_back_to_sys(tmp_path: Path) -> None:

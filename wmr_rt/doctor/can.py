@@ -19,8 +19,8 @@ from typing import Any
 
 from wmr_rt.config.robot import BusConfig, RobotConfig
 from wmr_rt.doctor.common import FAIL, PASS, WARN, AccessCheck, Check, Env, IpError, IpRunner, read_text, under
+from wmr_rt.drive.family import make_drive
 from wmr_rt.drive.frame_io import SEND_OK, FrameHandler, FrameIO, TxSlot
-from wmr_rt.drive.wheels import DriveIO
 
 ARPHRD_CAN = 280  # /sys/class/net/IFACE/type of a CAN interface
 IFF_UP = 0x1
@@ -123,35 +123,47 @@ def can_interfaces(root: Path) -> list[str]:
 
 
 class _CountingIO(FrameIO):
-    """A bus that counts what is sent (to count the loop's frames per tick from the code that sends them)."""
+    """A bus that keeps the data length of each frame sent (to count the loop's frames from the code that sends
+    them)."""
 
     def __init__(self) -> None:
         super().__init__()
-        self.sent = 0
+        self.sent: list[int] = []
 
     def tx_slot(self, can_id: int, dlc: int) -> TxSlot:
         return TxSlot(can_id, bytearray(dlc), None)
 
     def _send(self, slot: TxSlot) -> int:
-        self.sent += 1
+        self.sent.append(len(slot.data))
         return SEND_OK
 
     def _send_frame(self, can_id: int, data: bytes, remote: bool, dlc: int | None) -> int:
-        self.sent += 1
+        self.sent.append(len(data) if dlc is None else dlc)
         return SEND_OK
 
     def _poll(self, handler: FrameHandler) -> int:
         return 0
 
 
-def frames_per_tick(cfg: RobotConfig) -> tuple[int, int]:
-    """(sent, received) CAN frames per control period: what :meth:`DriveIO.send` transmits each tick (a
-    Set_Input_Torque per wheel), and one Get_Encoder_Estimates per wheel, which the loop expects every period
-    (an older one counts as missed, ``stale_periods`` of them stop the robot)."""
+def loop_frames(cfg: RobotConfig) -> tuple[list[int], tuple[int, ...]]:
+    """The data lengths of the CAN frames the loop sends and expects each control period, from the configured
+    family's own code (:func:`~wmr_rt.drive.family.make_drive`): what its ``send`` transmits in a steady tick
+    (CAN Simple: a Set_Input_Torque or Set_Input_Vel per wheel; CiA 402: an RPDO per axis and the SYNC), and what
+    it expects back (:meth:`~wmr_rt.drive.interface.Drive.feedback_frames`: CAN Simple's encoder estimates, CiA
+    402's two TPDOs per axis); an older one counts as missed, ``stale_periods`` of them stop the robot. Heartbeats
+    are not counted."""
     io = _CountingIO()
-    drive = DriveIO(io, cfg.wheels.right, cfg.wheels.left)
+    drive = make_drive(io, cfg)
+    drive.send()  # bring-up's first tick may carry a heartbeat: the steady tick is the next
+    io.sent.clear()
     drive.send()
-    return io.sent, len((drive.right, drive.left))
+    return io.sent, drive.feedback_frames()
+
+
+def frames_per_tick(cfg: RobotConfig) -> tuple[int, int]:
+    """(sent, received) CAN frames per control period (:func:`loop_frames`)."""
+    sent, received = loop_frames(cfg)
+    return len(sent), len(received)
 
 
 def can_frame_bits(dlc: int = 8) -> int:
@@ -320,13 +332,13 @@ def check_can_tx_queue(cfg: RobotConfig, link: Link) -> Check:
 
 def check_bus_load(cfg: RobotConfig) -> Check:
     """The loop's own frames (commands out, encoder estimates in) against the configured bit rate."""
-    sent, received = frames_per_tick(cfg)
+    out, back = loop_frames(cfg)
     h = cfg.controller.period
     rate = cfg.bus.bitrate
-    bits = (sent + received) * can_frame_bits(8)
+    bits = sum(can_frame_bits(n) for n in out) + sum(can_frame_bits(n) for n in back)
     load = bits / h / rate
     what = (
-        f"{sent} commands + {received} encoder estimates per {h * 1e3:g} ms period, {bits} bits at worst:"
+        f"{len(out)} frames out + {len(back)} feedback frames per {h * 1e3:g} ms period, {bits} bits at worst:"
         f" {load:.0%} of {rate} bit/s, before heartbeats"
     )
     if load < BUS_LOAD_WARN:

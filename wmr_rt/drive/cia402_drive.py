@@ -334,6 +334,11 @@ class Cia402Drive(Drive):
 
     # --- received ---------------------------------------------------------------------------------------------
 
+    def feedback_frames(self) -> tuple[int, ...]:
+        """Each axis's two TPDOs per SYNC: the feedback (position, velocity) and the state (statusword, torque,
+        error code)."""
+        return (co.feedback_layout(0).size, co.state_layout(0).size) * 2
+
     def poller(self) -> Callable[[], int]:
         return self._poll_bound
 

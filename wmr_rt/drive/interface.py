@@ -196,6 +196,11 @@ class Drive(ABC):
             self.encode(0.0, 0.0)
         return self.send()
 
+    def feedback_frames(self) -> tuple[int, ...]:
+        """The data length of each CAN frame the loop expects from the drives every period (the doctor's bus load);
+        () for a family not on CAN."""
+        return ()
+
     def fault_text(self) -> str:
         """What the drives reported of a fault or a silence, in words, for the stop's reason (not for the hot
         path); "" where the family has nothing to add to the wheels' state (CAN Simple, ASCII)."""

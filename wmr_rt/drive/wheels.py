@@ -206,6 +206,10 @@ class DriveIO(Drive):
             w.heartbeats = 0.0
             w.fault = False
 
+    def feedback_frames(self) -> tuple[int, ...]:
+        """One Get_Encoder_Estimates (8 bytes) per wheel each period."""
+        return (8, 8)
+
     def poller(self) -> Callable[[], int]:
         """``FrameIO.poll`` with :meth:`on_frame` bound (a partial: the tick calls the I/O layer directly)."""
         return partial(self.io.poll, self.on_frame)
