@@ -24,6 +24,7 @@ harness injects: ``emcy_at`` (a node's over-current fault and its EMCY), ``silen
 
 from __future__ import annotations
 
+import itertools
 import math
 import operator
 import struct
@@ -60,6 +61,8 @@ HEARTBEAT_MS = 20
 #: Single-axis nodes' ids (right, left); the dual-axis node's id.
 SINGLE_NODES = (1, 2)
 DUAL_NODE = 1
+#: The real-time runs' virtual-bus channels (one per run: a channel is process-wide).
+_CHANNELS = itertools.count()
 #: EMCY error code of the injected fault: over-current (CiA 402).
 EMCY_OVERCURRENT = 0x2310
 
@@ -487,3 +490,82 @@ class Cia402LoopRig:
         self.io.close()
         self.bus_robot.shutdown()
         self.bus_emu.shutdown()
+
+
+@dataclass
+class Cia402RealtimeRun:
+    """A real-time run of :func:`run_cia402_realtime`: the report, the server (its plant, its longest gap) and the
+    tracking over the run: RMS and worst ||h_d - h|| after 5 s, h the plant's (the server thread's latest)."""
+
+    report: RunReport
+    server: Any  # hil.cia402_server.Cia402Server
+    ticks: int
+    rms: float
+    worst: float
+
+
+def run_cia402_realtime(
+    sc: Scenario,
+    duration: float,
+    stale_periods: int = 5,
+    watchdog_timeout: float = EMULATOR_WATCHDOG,
+    consumer_ms: int = 0,
+    max_consecutive_overruns: int = 50,
+    timeouts: Timeouts | None = None,
+    log_path: str | Path | None = None,
+) -> Cia402RealtimeRun:
+    """The scenario's robot on ``[drive] protocol = "cia402"`` (two single-axis nodes) in REAL TIME against
+    :class:`~hil.cia402_server.Cia402Server` in its own thread, on its own clock, over python-can's virtual bus: the
+    robot's bring-up (NMT, SDO, PDO mapping, the 402 state machine), its PDOs and SYNC per tick on the system's
+    clock, the nodes' heartbeats and the master's heartbeat consumed both ways. ``watchdog_timeout``: the drives'
+    consumer of the master's heartbeat; ``consumer_ms``: the robot's of the drives' (0: three heartbeats)."""
+    import can
+
+    from hil.cia402_server import CanBusTransport, Cia402Server
+
+    channel = f"cia402-rt-{next(_CHANNELS)}"
+    bus_emu = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    bus_robot = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    try:
+        server = Cia402Server(CanBusTransport(bus_emu), nodes=SINGLE_NODES, scenario=sc, increments_per_turn=INCREMENTS)
+    except BaseException:
+        bus_emu.shutdown()
+        bus_robot.shutdown()
+        raise
+    cfg = cia402_config(sc, duration, dual=False, stale_periods=stale_periods)
+    cfg = replace(
+        cfg,
+        drive=replace(
+            cfg.drive, watchdog_timeout=watchdog_timeout, cia402=replace(cfg.drive.cia402, consumer_ms=consumer_ms)
+        ),
+        loop=replace(cfg.loop, max_consecutive_overruns=max_consecutive_overruns, command_gap=0.5 * watchdog_timeout),
+    )
+    sq = [0.0, 0.0, 0.0]  # sum of squares, count, worst
+    ticks = [0]
+    plant = server.plant
+
+    def on_tick(t: float, loop: ControlLoop) -> None:
+        ticks[0] += 1
+        if t >= 5.0:
+            ref = loop.controller.ref
+            err = math.hypot(ref[0] - plant.x, ref[1] - plant.y)
+            sq[0] += err * err
+            sq[1] += 1.0
+            sq[2] = max(sq[2], err)
+
+    io = PythonCanIO(bus_robot)
+    harness = Harness(io=io, on_tick=on_tick, timeouts=timeouts or Timeouts(), channel="virtual")
+    session = RobotSession(cfg, harness, log=lambda m: None, log_path=log_path)
+    try:
+        server.start()
+        try:
+            session.execute()
+        finally:
+            server.stop()  # re-raises what the server thread died of, after the session's shutdown
+    finally:
+        io.close()
+        bus_robot.shutdown()
+        bus_emu.shutdown()
+    assert session.report is not None
+    rms = math.sqrt(sq[0] / sq[1]) if sq[1] else math.nan
+    return Cia402RealtimeRun(session.report, server, ticks[0], rms, sq[2])
