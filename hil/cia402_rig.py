@@ -25,6 +25,7 @@ harness injects: ``emcy_at`` (a node's over-current fault and its EMCY), ``silen
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import operator
 import struct
@@ -48,7 +49,7 @@ from wmr_rt.config.trajectory import make_trajectory
 from wmr_rt.drive.bringup import Timeouts
 from wmr_rt.drive.cia402 import Mode, State
 from wmr_rt.drive.cia402_drive import Cia402Drive
-from wmr_rt.drive.frame_io import PythonCanIO
+from wmr_rt.drive.frame_io import FrameIO, PythonCanIO, RawCanIO
 from wmr_rt.drive.odrive_can import ControlMode
 from wmr_rt.law.controller import Controller
 from wmr_rt.loop.control_loop import ControlLoop
@@ -494,11 +495,13 @@ class Cia402LoopRig:
 
 @dataclass
 class Cia402RealtimeRun:
-    """A real-time run of :func:`run_cia402_realtime`: the report, the server (its plant, its longest gap) and the
-    tracking over the run: RMS and worst ||h_d - h|| after 5 s, h the plant's (the server thread's latest)."""
+    """A real-time run of :func:`run_cia402_realtime`: the report, the server's summary
+    (:meth:`~hil.cia402_server.Cia402Server.summary`: its longest gap, SYNCs, each node's state) and, with the server
+    in-process, the tracking over the run: RMS and worst ||h_d - h|| after 5 s, h the plant's (the server thread's
+    latest); NaN with the server in its own process."""
 
     report: RunReport
-    server: Any  # hil.cia402_server.Cia402Server
+    summary: dict[str, Any]
     ticks: int
     rms: float
     worst: float
@@ -513,25 +516,22 @@ def run_cia402_realtime(
     max_consecutive_overruns: int = 50,
     timeouts: Timeouts | None = None,
     log_path: str | Path | None = None,
+    interface: str = "virtual",
 ) -> Cia402RealtimeRun:
     """The scenario's robot on ``[drive] protocol = "cia402"`` (two single-axis nodes) in REAL TIME against
-    :class:`~hil.cia402_server.Cia402Server` in its own thread, on its own clock, over python-can's virtual bus: the
-    robot's bring-up (NMT, SDO, PDO mapping, the 402 state machine), its PDOs and SYNC per tick on the system's
-    clock, the nodes' heartbeats and the master's heartbeat consumed both ways. ``watchdog_timeout``: the drives'
-    consumer of the master's heartbeat; ``consumer_ms``: the robot's of the drives' (0: three heartbeats)."""
+    :class:`~hil.cia402_server.Cia402Server` on its own clock: the robot's bring-up (NMT, SDO, PDO mapping, the 402
+    state machine), its PDOs and SYNC per tick on the system's clock, the nodes' heartbeats and the master's heartbeat
+    consumed both ways. ``watchdog_timeout``: the drives' consumer of the master's heartbeat; ``consumer_ms``: the
+    robot's of the drives' (0: three heartbeats). ``interface``: ``"virtual"`` (python-can's in-process bus, the
+    server in a thread), ``"socketcan"`` or ``"raw"`` (vcan0, the server in its own process as on a bench, so that
+    it does not share the robot's interpreter; the robot through python-can's socketcan, or through its own raw
+    AF_CAN socket, what it uses on a robot)."""
+    import signal
+
     import can
 
-    from hil.cia402_server import CanBusTransport, Cia402Server
+    from hil.cia402_server import CanBusTransport, Cia402Server, spawned
 
-    channel = f"cia402-rt-{next(_CHANNELS)}"
-    bus_emu = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    bus_robot = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    try:
-        server = Cia402Server(CanBusTransport(bus_emu), nodes=SINGLE_NODES, scenario=sc, increments_per_turn=INCREMENTS)
-    except BaseException:
-        bus_emu.shutdown()
-        bus_robot.shutdown()
-        raise
     cfg = cia402_config(sc, duration, dual=False, stale_periods=stale_periods)
     cfg = replace(
         cfg,
@@ -542,30 +542,58 @@ def run_cia402_realtime(
     )
     sq = [0.0, 0.0, 0.0]  # sum of squares, count, worst
     ticks = [0]
-    plant = server.plant
 
-    def on_tick(t: float, loop: ControlLoop) -> None:
-        ticks[0] += 1
-        if t >= 5.0:
-            ref = loop.controller.ref
-            err = math.hypot(ref[0] - plant.x, ref[1] - plant.y)
-            sq[0] += err * err
-            sq[1] += 1.0
-            sq[2] = max(sq[2], err)
+    def session_over(io: FrameIO, plant: Any) -> RobotSession:
+        def on_tick(t: float, loop: ControlLoop) -> None:
+            ticks[0] += 1
+            if t >= 5.0 and plant is not None:
+                ref = loop.controller.ref
+                err = math.hypot(ref[0] - plant.x, ref[1] - plant.y)
+                sq[0] += err * err
+                sq[1] += 1.0
+                sq[2] = max(sq[2], err)
 
-    io = PythonCanIO(bus_robot)
-    harness = Harness(io=io, on_tick=on_tick, timeouts=timeouts or Timeouts(), channel="virtual")
-    session = RobotSession(cfg, harness, log=lambda m: None, log_path=log_path)
-    try:
-        server.start()
+        harness = Harness(io=io, on_tick=on_tick, timeouts=timeouts or Timeouts(), channel=interface)
+        return RobotSession(cfg, harness, log=lambda m: None, log_path=log_path)
+
+    if interface == "virtual":
+        channel = f"cia402-rt-{next(_CHANNELS)}"
+        bus_emu = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        bus_robot = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        io: FrameIO = PythonCanIO(bus_robot)
         try:
-            session.execute()
+            server = Cia402Server(
+                CanBusTransport(bus_emu), nodes=SINGLE_NODES, scenario=sc, increments_per_turn=INCREMENTS
+            )
+            session = session_over(io, server.plant)
+            server.start()
+            try:
+                session.execute()
+            finally:
+                server.stop()  # re-raises what the server thread died of, after the session's shutdown
+            summary = server.summary()
         finally:
-            server.stop()  # re-raises what the server thread died of, after the session's shutdown
-    finally:
-        io.close()
-        bus_robot.shutdown()
-        bus_emu.shutdown()
+            io.close()
+            bus_robot.shutdown()
+            bus_emu.shutdown()
+    else:
+        args = ["--scenario", sc.name, "--interface", "socketcan", "--channel", "vcan0"]
+        args += ["--nodes", *(str(n) for n in SINGLE_NODES), "--increments-per-turn", str(INCREMENTS)]
+        with spawned(*args, ready="CIA402 socketcan vcan0") as (proc, _line):
+            bus = can.Bus(interface="socketcan", channel="vcan0") if interface == "socketcan" else None
+            io = PythonCanIO(bus) if bus is not None else RawCanIO.open("vcan0")
+            try:
+                session = session_over(io, None)
+                session.execute()
+            finally:
+                io.close()
+                if bus is not None:
+                    bus.shutdown()
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=30)
+        if proc.returncode != 0:
+            raise RuntimeError(f"the CiA 402 server process exited {proc.returncode}: {err.strip()[-500:]}")
+        summary = json.loads(out.strip().splitlines()[-1])
     assert session.report is not None
     rms = math.sqrt(sq[0] / sq[1]) if sq[1] else math.nan
-    return Cia402RealtimeRun(session.report, server, ticks[0], rms, sq[2])
+    return Cia402RealtimeRun(session.report, summary, ticks[0], rms, sq[2])

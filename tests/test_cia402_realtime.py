@@ -8,10 +8,13 @@ from __future__ import annotations
 from hil.cia402_rig import Cia402RealtimeRun, run_cia402_realtime
 from hil.scenario import load_scenario
 from tests.rt_limits import Limits, judge_report, limits, until_completed
-from wmr_rt.drive.cia402 import State
 
 
+# Not run in the CAN VM: its one guest CPU, a share of a loaded host's, cannot carry the robot at 1 kHz and the
+# server's plant beside it (every run there was a stall stop); run_cia402_realtime's "socketcan"/"raw" modes are for
+# a bench or a quiet VM. The CANopen exchanges themselves run on vcan0 in tests/test_cia402_vcan.py.
 def test_the_robot_tracks_in_real_time_on_cia402_drives_and_leaves_them_disabled() -> None:
+    interface = "virtual"
     lim = limits("tracking")
     h = 0.001
 
@@ -24,18 +27,24 @@ def test_the_robot_tracks_in_real_time_on_cia402_drives_and_leaves_them_disabled
             consumer_ms=max(60, round(1e3 * lim.tolerance)),
             max_consecutive_overruns=lim.periods(h),
             timeouts=lim.timeouts(),
+            interface=interface,
         )
         note = f"{run.report.result}: {run.report.stop_reason}; {lim.describe()}"
-        # Every run, stopped or not: bring-up reached OPERATION ENABLED on both nodes, shutdown disabled them.
+        # Every run, stopped or not: bring-up reached OPERATION ENABLED on both nodes, and no node is left enabled
+        # or with torque (a stalled server may still be in its quick stop, or in FAULT 0x8130 once the robot's
+        # heartbeat has been gone for its consumer time: what a drive does when its master has left).
         assert sum("OPERATION ENABLED, CST" in line for line in run.report.bringup) == 2, (run.report.bringup, note)
-        for axis in run.server.axes:
-            assert axis.drive.devices[0].state is not State.OPERATION_ENABLED, note
-        assert run.server.syncs >= run.ticks - 1, (run.server.syncs, run.ticks, note)  # one SYNC a tick
+        for node in run.summary["nodes"]:
+            assert node["state"] != "OPERATION_ENABLED" and node["torque"] == 0.0, (node, note)
         return run
 
     def ended(run: Cia402RealtimeRun, lim: Limits = lim) -> str:
-        return judge_report(lim, run.report, run.server.max_gap)
+        return judge_report(lim, run.report, run.summary["max_gap"])
 
-    run = until_completed(attempt, ended, "the 8 s paper-multi run on CiA 402 drives")
+    run = until_completed(attempt, ended, f"the 8 s paper-multi run on CiA 402 drives ({interface})")
     note = f"{run.report.result}; {lim.describe()}"
-    assert run.rms < 0.03, (run.rms, note)  # the true plant against the reference after 5 s
+    assert sum("voltage disabled, SWITCH ON DISABLED" in line for line in run.report.shutdown) == 2, note
+    assert run.summary["syncs"] >= run.ticks - 1, (run.summary["syncs"], run.ticks, note)  # a SYNC a tick reached it
+    assert run.report.tracking_error < 0.01, (run.report.tracking_error, note)  # the robot's own (odometry) error
+    if interface == "virtual":  # the server in this process: its plant, the true pose, against the reference
+        assert run.rms < 0.03, (run.rms, note)
