@@ -93,6 +93,13 @@ def test_ascii_family_hybrid_tick_allocates_nothing(probe: dict[str, Any]) -> No
     assert probe["tick_ascii_hybrid"] == 0
 
 
+def test_ascii_family_tick_with_the_flight_log_allocates_nothing(probe: dict[str, Any]) -> None:
+    # The ASCII tick with the flight log on: the step's telemetry row and every serial line, the writes of commands
+    # and requests and each reply line, copied by the link's tap into the serial ring (one pack_into a record; the
+    # probe checks the ring took them).
+    assert probe["tick_ascii_N10_telemetry"] == 0
+
+
 def test_raw_socket_path_allocates_nothing(probe: dict[str, Any]) -> None:
     # RawCanIO send of a preallocated can_frame and recv_into preallocated slots (a datagram socket pair here).
     assert probe["raw_socket_per_frame"] == 0

@@ -266,10 +266,16 @@ def test_the_paper_scenario_tracks_over_the_pty(tmp_path: Path, capsys: pytest.C
     # each tick's two replies, but the state and error ticks' (2 of every 50): 96 % feedback
     assert c["feedback_frames"] >= 0.95 * 2 * c["ticks"] and c["ticks"] == 10_001
     assert c["bad_dlc"] == c["out_of_range"] == c["send_errors"] == 0.0
-    frames = load(log_path).frames
-    serial = [f for f in frames if f.can_id >> 5 == 64]
-    assert len(serial) > 6 * c["ticks"]  # every line (4 out, 2 in a tick), in pieces of up to 8 bytes
-    assert main(["log", "frames", str(log_path), "--limit", "8"]) == 0  # records: 3 + 1 + 3 + 1 pieces
+    log = load(log_path)
+    assert log.frames == []  # the lines have a channel of their own (/serial/lines), not CAN frames' ids 0x800+
+    tx = [s.data for s in log.serial if s.tx]
+    rx = [s.data for s in log.serial if not s.tx]
+    assert len(tx) > 4 * c["ticks"] and len(rx) >= c["feedback_frames"]  # 2 commands, 2 requests, 2 replies a tick
+    # every byte each way, line by line with its newline: what the board read and what it wrote, exactly
+    assert sum(len(d) + 1 for d in tx) == run.bytes_to_board
+    assert sum(len(d) + 1 for d in rx) == run.bytes_from_board
+    assert all(d.endswith(b"\r") for d in rx) and not any(b"\n" in d for d in tx + rx)
+    assert main(["log", "frames", str(log_path), "--limit", "4"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert [line.split(" ", 2)[2] for line in out] == [
         "TX serial 'r fw_version_major*66'",

@@ -238,15 +238,22 @@ def _probe_rig(
     return _per_window(get, window, steps)
 
 
-def _probe_ascii(get: Callable[[], int], steps: int, name: str | None = None) -> int:
+def _probe_ascii(get: Callable[[], int], steps: int, name: str | None = None, telemetry: bool = False) -> int:
     """The ASCII family's tick over a pty (:class:`hil.ascii_rig.AsciiLoopRig`): reading and parsing the board's
     replies, the 10-model step, formatting and writing the command and request lines (``name`` = the paper-hybrid
-    scenario: ``v`` lines with the bank's feed-forward and the drives' torque estimate). Only the tick is counted:
-    the emulated board (its line handling and replies are Python strings) runs between ticks, outside the counted
-    span; the span's own cost (the counter's read, its int) is measured around a no-op and taken out."""
+    scenario: ``v`` lines with the bank's feed-forward and the drives' torque estimate); with ``telemetry``, also
+    every step's record and every serial line (the link's tap) copied into the flight recorder's rings. Only the
+    tick is counted: the emulated board (its line handling and replies are Python strings) runs between ticks,
+    outside the counted span; the span's own cost (the counter's read, its int) is measured around a no-op and
+    taken out."""
     from hil.ascii_rig import AsciiLoopRig
+    from wmr_rt.flightlog.producer.telemetry import TelemetrySource
 
     rig = AsciiLoopRig(_scenario(10, name))
+    if telemetry:
+        src = TelemetrySource(rig.controller, capacity=8 * (3000 + 4 * steps))
+        rig.loop.telemetry = src
+        rig.link.set_tap(src.serial_tap)
     h = rig.h
     serve = rig.serve
     t = [0.0]
@@ -272,6 +279,8 @@ def _probe_ascii(get: Callable[[], int], steps: int, name: str | None = None) ->
     counted(tick, 10)  # the replies the no-op ticks left unread
     allocations = counted(tick, steps) - overhead
     drive = rig.drive
+    if telemetry and src.serial.written < 3 * steps:  # each tick: its write of commands and requests, two replies
+        raise RuntimeError(f"the ASCII probe's tap took {src.serial.written:g} serial records in {steps} ticks")
     if rig.loop.status != 0 or (
         rig.controller.hybrid and (drive.right.motor_ff == 0.0 or drive.right.torque_target == 0.0)
     ):
@@ -633,6 +642,7 @@ def child(steps: int) -> dict[str, Any]:
     out["tick_hybrid_no_reports"] = _probe_rig_velocity(get, steps, name=HYBRID_SCENARIO, torque_reports=False)
     out["tick_ascii_N10"] = _probe_ascii(get, steps)
     out["tick_ascii_hybrid"] = _probe_ascii(get, steps, name=HYBRID_SCENARIO)
+    out["tick_ascii_N10_telemetry"] = _probe_ascii(get, steps, telemetry=True)
     out["step_file_trajectory"] = _probe_step(get, 10, steps, FILE_SCENARIO)
     out["tick_file_trajectory"] = _probe_rig(get, 10, steps, name=FILE_SCENARIO)
     out["eval_file_trajectory"] = _probe_trajectory_file(get, steps)
@@ -690,6 +700,7 @@ def main() -> None:
         "tick_hybrid_no_reports",
         "tick_ascii_N10",
         "tick_ascii_hybrid",
+        "tick_ascii_N10_telemetry",
         "step_file_trajectory",
         "tick_file_trajectory",
         "eval_file_trajectory",

@@ -16,7 +16,9 @@ one-line error naming it (exit 2), never a traceback; damaged chunks are listed 
 from __future__ import annotations
 
 import argparse
+import heapq
 import math
+import operator
 import re
 import struct
 import sys
@@ -44,7 +46,7 @@ from wmr_rt.flightlog.reader.reader import (
     theta_of_active,
 )
 from wmr_rt.flightlog.reader.stats import LogHistogram
-from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_TELEMETRY, TOPIC_TRUTH
+from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_SERIAL, TOPIC_TELEMETRY, TOPIC_TRUTH
 
 
 def register(subparsers: Any) -> None:
@@ -62,10 +64,14 @@ def register(subparsers: Any) -> None:
         "--no-verify", action="store_true", help="trust the file: skip the CRC check of the chunks not read"
     )
     info.set_defaults(func=cmd_info)
-    fr = sub.add_parser("frames", help="a candump-like listing, decoded by the ODrive profile")
+    fr = sub.add_parser(
+        "frames", help="a candump-like listing, decoded by the ODrive profile, with the serial port's lines (ASCII)"
+    )
     fr.add_argument("file")
     fr.add_argument("--delta", action="store_true", help="timestamps as deltas to the previous frame")
-    fr.add_argument("--filter", action="append", default=[], metavar="ID:MASK", help="hex id:mask (repeatable)")
+    fr.add_argument(
+        "--filter", action="append", default=[], metavar="ID:MASK", help="hex CAN id:mask (repeatable; no serial lines)"
+    )
     fr.add_argument("--protocol", choices=("0.5", "0.6"), default="0.6")
     fr.add_argument(
         "--limit", type=int_range_arg(0, None, "line count"), default=0, help="at most this many lines (0: all)"
@@ -432,23 +438,32 @@ def _filters(specs: list[str]) -> list[tuple[int, int]]:
 
 
 class _SerialLine:
-    """A serial line of the ASCII family put together from its records (up to 8 bytes each, the telemetry's
-    SERIAL_NODE), then listed as text."""
+    """A serial line of a log written before the serial channel, put together from its pieces in the CAN frame
+    channels (up to 8 bytes each, ids 0x800 + the piece's index: the telemetry's SERIAL_NODE), then listed as
+    text."""
 
-    def __init__(self, out: list[str]) -> None:
+    def __init__(self, out: list[tuple[float, str]]) -> None:
         self.out = out
+        self.t = 0.0
         self.head = ""
         self.text = b""
 
     def done(self) -> None:
         if self.head:
-            self.out.append(f"{self.head} {self.text.decode('ascii', 'backslashreplace')!r}\n")
+            self.out.append((self.t, f"{self.head} {self.text.decode('ascii', 'backslashreplace')!r}\n"))
         self.head = ""
         self.text = b""
 
 
+def serial_text(line: bytes) -> str:
+    """A serial line as ``log frames`` shows it: its bytes as a Python literal (a reply's ``\\r`` shown)."""
+    return repr(line.decode("ascii", "backslashreplace"))
+
+
 def cmd_frames(args: argparse.Namespace) -> int:
-    """candump-like listing, streamed chunk by chunk."""
+    """candump-like listing, streamed chunk by chunk: the CAN frames and the serial port's lines (``/serial/lines``;
+    in logs written before it, the frame channels' 0x800 pieces) in time order. A ``--filter`` selects CAN ids:
+    serial lines, which have none, are then left out (the old logs' pieces go by their 0x800 ids)."""
     try:
         flt = _filters(args.filter)  # before reading: a bad filter is the only line
         log = LogFile(args.file)
@@ -461,40 +476,48 @@ def cmd_frames(args: argparse.Namespace) -> int:
             counts: dict[str, int] = {}
             prev: float | None = None
             shown = 0
-            for batch in log.batches(FRAME_TOPICS):
+            for batch in log.batches((*FRAME_TOPICS, TOPIC_SERIAL)):
                 for k, v in batch.counts.items():
                     counts[k] = counts.get(k, 0) + v
                 fr = batch.frames
-                if fr is None or not len(fr):
-                    continue
-                if flt:
-                    keep = np.zeros(len(fr), bool)
-                    for i, m in flt:
-                        keep |= (fr.can_id & m) == (i & m)
-                    fr = fr.take(keep)
-                if args.limit:
-                    fr = fr.take(slice(0, args.limit - shown))
-                lines: list[str] = []
-                serial = _SerialLine(lines)
-                for f in fr.rows():
-                    ts = f.t - prev if (args.delta and prev is not None) else (0.0 if args.delta else f.t)
-                    prev = f.t
-                    if f.can_id >> 5 == SERIAL_NODE:  # a piece of a serial line (the ASCII family's port)
-                        if f.can_id & 0x1F == 0:
-                            serial.done()
-                            serial.head = f"({ts:12.6f}) {f.channel} {'TX' if f.tx else 'RX'} serial"
-                        serial.text += bytes(f.data[: f.dlc])
-                        if f.dlc < 8:
-                            serial.done()
-                        continue
+                entries: list[tuple[float, str]] = []  # (log time, its line)
+                if fr is not None and len(fr):
+                    if flt:
+                        keep = np.zeros(len(fr), bool)
+                        for i, m in flt:
+                            keep |= (fr.can_id & m) == (i & m)
+                        fr = fr.take(keep)
+                    serial = _SerialLine(entries)
+                    for f in fr.rows():
+                        if f.can_id >> 5 == SERIAL_NODE:  # a piece of a serial line (an old log's ASCII port)
+                            if f.can_id & 0x1F == 0:
+                                serial.done()
+                                serial.t = f.t
+                                serial.head = f"{f.channel} {'TX' if f.tx else 'RX'} serial"
+                            serial.text += bytes(f.data[: f.dlc])
+                            if f.dlc < 8:
+                                serial.done()
+                            continue
+                        serial.done()
+                        hexdata = " ".join(f"{b:02X}" for b in f.data)
+                        arrow = "TX" if f.tx else "RX"
+                        text = describe(f.can_id, f.data, args.protocol)
+                        entries.append((f.t, f"{f.channel} {arrow} {f.can_id:03X} [{f.dlc}] {hexdata:<23}  {text}\n"))
                     serial.done()
-                    hexdata = " ".join(f"{b:02X}" for b in f.data)
-                    arrow = "TX" if f.tx else "RX"
-                    text = describe(f.can_id, f.data, args.protocol)
-                    lines.append(f"({ts:12.6f}) {f.channel} {arrow} {f.can_id:03X} [{f.dlc}] {hexdata:<23}  {text}\n")
-                serial.done()
-                sys.stdout.write("".join(lines))
-                shown += len(fr)
+                if batch.serial and not flt:
+                    lines = [
+                        (s.t, f"{s.port} {'TX' if s.tx else 'RX'} serial {serial_text(s.data)}\n") for s in batch.serial
+                    ]
+                    entries = list(heapq.merge(entries, lines, key=operator.itemgetter(0))) if entries else lines
+                if args.limit:
+                    entries = entries[: args.limit - shown]
+                out: list[str] = []
+                for t, text in entries:
+                    ts = t - prev if (args.delta and prev is not None) else (0.0 if args.delta else t)
+                    prev = t
+                    out.append(f"({ts:12.6f}) {text}")
+                sys.stdout.write("".join(out))
+                shown += len(entries)
                 if args.limit and shown >= args.limit:
                     counts = counts or {"": 1}  # stopped early: what was read had frames
                     break

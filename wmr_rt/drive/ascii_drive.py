@@ -81,7 +81,8 @@ def fixed_line(body: bytes) -> bytearray:
 class SerialLink:
     """A serial port as the ASCII family's transport: non-blocking reads and writes on its file descriptor; the
     counters and the error text the loop reports (:class:`~wmr_rt.drive.interface.Transport`); the flight log's tap
-    told every line each way (``tap(direction, bytes)``, direction FrameIO's TX or RX)."""
+    told every write and every line read (``tap(direction, buffer, n)``: the first ``n`` bytes of ``buffer``, the
+    caller's own, copied before the call returns; direction FrameIO's TX or RX)."""
 
     def __init__(self, fd: int, name: str, owner: Any = None) -> None:
         """``fd``: the port's descriptor (set non-blocking here); ``owner``: what holds it open (a pyserial
@@ -98,7 +99,7 @@ class SerialLink:
         self.dropped = float(0)
         self.last_error = ""
         self.clock: Callable[[], float] = time.monotonic
-        self.tap: Callable[[float, bytes], None] | None = None
+        self.tap: Callable[[float, Any, int], None] | None = None
         self.bytes_out = float(0)
         self.bytes_in = float(0)
 
@@ -118,8 +119,10 @@ class SerialLink:
         """The session's clock: the receive time of every reply."""
         self.clock = clock
 
-    def set_tap(self, tap: Callable[[float, bytes], None] | None) -> None:
-        """Told every line sent (TX) and received (RX) (the flight log's serial records); None: none."""
+    def set_tap(self, tap: Callable[[float, Any, int], None] | None) -> None:
+        """Told every write (TX: its lines, each with its ``\\n``) and every line received (RX: without its
+        ``\\n``), as ``tap(direction, buffer, n)`` (the flight log's serial records,
+        :meth:`~wmr_rt.flightlog.producer.telemetry.TelemetrySource.serial_tap`); None: none."""
         self.tap = tap
 
     def own_threads(self) -> list[tuple[str, int]]:
@@ -153,7 +156,7 @@ class SerialLink:
         self.bytes_out += n
         tap = self.tap
         if tap is not None:
-            tap(TX, bytes(buf))
+            tap(TX, buf, n)
         return 0
 
     #: No blocking wait on the port (yet): under ``tick_on = "feedback"`` the loop sleeps to its fallback instant.
@@ -456,7 +459,7 @@ class AsciiDrive(Drive):
         """One reply line (without its ``\\n``): its checksum, then what the oldest request asked for."""
         tap = self.io.tap
         if tap is not None:
-            tap(RX, bytes(line[:ln]))
+            tap(RX, line, ln)
         end = ln
         if end > 0 and line[end - 1] == _CR:
             end -= 1
@@ -607,8 +610,16 @@ class AsciiBringup:
 
     # --- one line at a time -----------------------------------------------------------------------------------
 
+    def _tap_line(self, nl: int) -> None:
+        """The line at the start of what has arrived (``nl`` its ``\\n``) to the flight log's tap, then dropped."""
+        tap = self.io.tap
+        if tap is not None:
+            tap(RX, self._rx, nl)
+        del self._rx[: nl + 1]
+
     def _drain(self) -> None:
-        """Drop what has arrived; the loop's requests still unanswered are owed replies that come first."""
+        """Drop what has arrived (each line told to the tap); the loop's requests still unanswered are owed replies
+        that come first."""
         self._skip += self.drive._pending
         self.drive.forget_replies()
         while True:
@@ -616,9 +627,11 @@ class AsciiBringup:
             if n == 0:
                 break
             self._rx += self._buf[:n]
-        lines = self._rx.count(b"\n")
-        self._skip = max(0, self._skip - lines)
-        del self._rx[: self._rx.rfind(b"\n") + 1]
+        nl = self._rx.find(b"\n")
+        while nl >= 0:
+            self._tap_line(nl)
+            self._skip = max(0, self._skip - 1)
+            nl = self._rx.find(b"\n")
 
     def send(self, body: bytes) -> None:
         """One command line (checksummed); a failed write is a BringupError."""
@@ -636,15 +649,12 @@ class AsciiBringup:
                 self._rx += self._buf[:n]
                 nl = self._rx.find(b"\n")
                 while nl >= 0 and self._skip > 0:  # a reply to the loop's last requests
-                    del self._rx[: nl + 1]
+                    self._tap_line(nl)
                     self._skip -= 1
                     nl = self._rx.find(b"\n")
                 if nl >= 0:
                     reply = bytes(self._rx[: nl + 1])
-                    del self._rx[: nl + 1]
-                    tap = self.io.tap
-                    if tap is not None:
-                        tap(RX, reply.rstrip(b"\n"))
+                    self._tap_line(nl)
                     text, had, ok = oa.split_reply(reply)
                     if not (had and ok):
                         raise BringupError(f"a garbled reply to {body.decode()!r}: {reply!r}")

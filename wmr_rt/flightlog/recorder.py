@@ -4,6 +4,8 @@
 Channels (all ``ros2msg`` schemas with ``cdr`` encoding, so ROS 2 tools and Foxglove read them natively):
 
 - ``/can/rx``, ``/can/tx``: ``can_msgs/msg/Frame`` (header.frame_id = interface/channel);
+- ``/serial/lines``: ``wmr_rt/msg/SerialLine``, every line the ASCII family writes or reads on its serial port
+  (header.frame_id = the port; ``tx``; the line's bytes without its ``\\n``);
 - ``/wmr_rt/telemetry``: ``wmr_rt/msg/Telemetry``, one message per control step (field by field plottable);
 - ``/wmr_rt/events``: ``wmr_rt/msg/Event`` (bring-up, switches, faults, safe stop, shutdown).
 
@@ -55,11 +57,28 @@ TELEMETRY_SCHEMA = (
     + "float64[] cost\nfloat64[] theta_hat\n"
 )
 EVENT_SCHEMA = "float64 t\nstring kind\nstring text\n"
+SERIAL_SCHEMA = """# One line on the serial port of ODrive's ASCII protocol (wmr-rt's ascii drive family).
+# header.stamp: when it was written or read; header.frame_id: the port (serial:PATH@BAUD or the session's channel)
+std_msgs/Header header
+# true: written by the robot (a command or a request); false: read from the board (a reply)
+bool tx
+# the line's bytes without its ending newline (a reply's carriage return stays)
+uint8[] data
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
 
 TOPIC_RX = "/can/rx"
 TOPIC_TX = "/can/tx"
 TOPIC_TELEMETRY = "/wmr_rt/telemetry"
 TOPIC_EVENTS = "/wmr_rt/events"
+TOPIC_SERIAL = "/serial/lines"
 TOPIC_TRUTH = "/hil/truth"  # written by simulations only: the plant's true pose of Pa
 TRUTH_BATCH = 500  # true poses per line to the writer (at least: FlightRecorder.feed_truth)
 TRUTH_SCHEMA = "float64 t\nfloat64 x\nfloat64 y\nfloat64 phi\n"
@@ -73,6 +92,7 @@ def log_topics() -> list[tuple[str, str, str]]:
         (TOPIC_TELEMETRY, "wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA),
         (TOPIC_EVENTS, "wmr_rt/msg/Event", EVENT_SCHEMA),
         (TOPIC_TRUTH, "wmr_rt/msg/Pose", TRUTH_SCHEMA),
+        (TOPIC_SERIAL, "wmr_rt/msg/SerialLine", SERIAL_SCHEMA),
     ]
 
 
@@ -295,6 +315,7 @@ class FlightRecorder:
         while (
             src.ring.written - src.ring.read > fraction * src.ring.capacity
             or src.frames.written - src.frames.read > fraction * src.frames.capacity
+            or src.serial.written - src.serial.read > fraction * src.serial.capacity
         ) and self.alive():
             time.sleep(0.0005)
 

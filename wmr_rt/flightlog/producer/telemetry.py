@@ -49,6 +49,16 @@ _ZEROS = tuple(bytes(n) for n in range(9))
 # A frame row as bytes: time, direction, node id, command id, dlc (doubles), the payload's 8 bytes (zero-padded).
 _FRAME_ROW = struct.Struct("=5d8s")  # the padding after n payload bytes is _ZEROS[8 - n]
 
+#: Serial record layout (:meth:`TelemetrySource.serial_tap`): t, direction (RX 0, TX 1), the payload's byte count,
+#: ``more`` (1: the bytes go on in the next record), then up to :data:`SERIAL_BYTES` bytes as they are, in the last
+#: eight doubles. A record is one write (TX: one or more lines, each ended by ``\n``) or one line read (RX: without
+#: its ``\n``); longer ones take several records, all but the last with ``more`` set.
+SERIAL_BYTES = 64
+SERIAL_PAYLOAD = 4  # the first double holding the payload bytes
+SERIAL_WIDTH = SERIAL_PAYLOAD + SERIAL_BYTES // 8
+_SERIAL_ROW = struct.Struct(f"=4d{SERIAL_BYTES}s")  # struct copies the first SERIAL_BYTES (zero-pads fewer)
+_SERIAL_HEAD = struct.Struct("=4d")
+
 
 _NAN = float("nan")
 
@@ -432,16 +442,38 @@ def blocks_over(
     return BatchTaker(ring, tel), BatchTaker(frames, fr, max_rows=4 * 4096)
 
 
+def serial_blocks_over(
+    buf: memoryview, n_models: int, capacity: int, fence: FenceSpec = "auto", n_theta: int = 3
+) -> BatchTaker:
+    """The batch consumer of :func:`serial_ring_over`'s ring (the writer process's side)."""
+    import numpy as np
+
+    at, cap_s = serial_layout(n_models, capacity, n_theta)
+    counters = buf.cast("d")
+    ring = Ring(SERIAL_WIDTH, cap_s, [], counters[at : at + N_COUNTERS], fence)
+    d = np.frombuffer(buf, dtype=np.float64)
+    base = at + N_COUNTERS
+    return BatchTaker(ring, d[base : base + cap_s * SERIAL_WIDTH].reshape(cap_s, SERIAL_WIDTH), max_rows=4096)
+
+
 def ring_layout(n_models: int, capacity: int, n_theta: int = 3) -> tuple[int, int, int]:
     """(telemetry width, telemetry capacity, frame capacity) of a source: a row holds the scalars, J_j of each model
     and its theta_hat_j of ``n_theta`` entries (7 with the friction terms, D83)."""
     return N_SCALARS + (1 + n_theta) * n_models, capacity, 4 * capacity
 
 
+def serial_layout(n_models: int, capacity: int, n_theta: int = 3) -> tuple[int, int]:
+    """(the serial ring's first double, its capacity): after the frame rows, its counters then its rows; two rows
+    per telemetry row (a tick of the ASCII family writes two chunks and reads two lines)."""
+    width, cap_t, cap_f = ring_layout(n_models, capacity, n_theta)
+    return 2 * N_COUNTERS + cap_t * width + cap_f * FRAME_WIDTH, 2 * capacity
+
+
 def rings_over(
     buf: memoryview, n_models: int, capacity: int, fence: FenceSpec = "auto", n_theta: int = 3
 ) -> tuple[Ring, Ring]:
-    """The two rings laid over a shared buffer: 2 x 4 counters, then the telemetry rows, then the frame rows."""
+    """The two rings laid over a shared buffer: 2 x 4 counters, then the telemetry rows, then the frame rows (then
+    the serial ring, :func:`serial_ring_over`)."""
     width, cap_t, cap_f = ring_layout(n_models, capacity, n_theta)
     d = buf.cast("d")
     n = 2 * N_COUNTERS
@@ -454,6 +486,17 @@ def rings_over(
     )
 
 
+def serial_ring_over(
+    buf: memoryview, n_models: int, capacity: int, fence: FenceSpec = "auto", n_theta: int = 3
+) -> Ring:
+    """The serial lines' ring over a shared buffer, after the frame rows: its 4 counters, then its rows."""
+    at, cap_s = serial_layout(n_models, capacity, n_theta)
+    d = buf.cast("d")
+    base = at + N_COUNTERS
+    rows = [d[base + i * SERIAL_WIDTH : base + (i + 1) * SERIAL_WIDTH] for i in range(cap_s)]
+    return Ring(SERIAL_WIDTH, cap_s, rows, d[at:base], fence)
+
+
 #: The last doubles of the shared buffer (indexes from its end): set by the recorder, read by both sides.
 STOP_FLAG = -1  # the parent asks the writer to finish
 FAILED_FLAG = -2  # the writer failed or died (set by the writer, or by the parent's watcher)
@@ -461,13 +504,15 @@ _CONTROL = 2
 
 
 def shared_size(n_models: int, capacity: int, n_theta: int = 3) -> int:
-    """Bytes of the shared buffer for :func:`rings_over` (+ the control doubles at its end)."""
-    width, cap_t, cap_f = ring_layout(n_models, capacity, n_theta)
-    return 8 * (2 * N_COUNTERS + cap_t * width + cap_f * FRAME_WIDTH + _CONTROL)
+    """Bytes of the shared buffer for :func:`rings_over` and :func:`serial_ring_over` (+ the control doubles at its
+    end)."""
+    at, cap_s = serial_layout(n_models, capacity, n_theta)
+    return 8 * (at + N_COUNTERS + cap_s * SERIAL_WIDTH + _CONTROL)
 
 
-#: The node id of a serial line's records in the frames' rings (:meth:`TelemetrySource.serial_tap`): the log's
-#: id is ``SERIAL_NODE << 5 | piece`` (0x800 + the 8-byte piece's index), beyond every 11-bit CAN id.
+#: The node id of a serial line's pieces in the frame channels of logs written before the serial channel: the
+#: log's id was ``SERIAL_NODE << 5 | piece`` (0x800 + the 8-byte piece's index), beyond every 11-bit CAN id
+#: (``wmr-rt log frames`` still reads them). New logs have the serial ring and ``/serial/lines``.
 SERIAL_NODE = 64
 
 
@@ -497,15 +542,19 @@ class TelemetrySource:
             self._mm = mmap.mmap(self.fd, self.size)
             self._buf = memoryview(self._mm)
             self.ring, self.frames = rings_over(self._buf, self.n_models, capacity, n_theta=self.n_theta)
+            self.serial = serial_ring_over(self._buf, self.n_models, capacity, n_theta=self.n_theta)
             self.control: Any = self._buf.cast("d")
         else:
             self.ring = Ring(self.width, capacity)
             self.frames = Ring(FRAME_WIDTH, 4 * capacity)
+            self.serial = Ring(SERIAL_WIDTH, serial_layout(self.n_models, capacity, self.n_theta)[1])
             self.control = array("d", bytes(8 * _CONTROL))
         self._failed = len(self.control) + FAILED_FLAG  # index of the failed flag
         # Each frame row's payload double as its 8 bytes (record_frame stores a frame's payload in one slice).
         off = 8 * FRAME_PAYLOAD
         self._payload = [memoryview(r).cast("B")[off : off + 8] for r in self.frames.rows]
+        off = 8 * SERIAL_PAYLOAD  # each serial row's payload doubles as bytes (a long line's records)
+        self._serial_bytes = [memoryview(r).cast("B")[off : off + SERIAL_BYTES] for r in self.serial.rows]
         # The controller's fields of the row and the per-model arrays after the scalars (the law's reads).
         self._store_step = step_record.ControllerFields(SCALARS, n_models=self.n_models, n_theta=self.n_theta).write
 
@@ -528,9 +577,12 @@ class TelemetrySource:
         if self._mm is not None:
             self.ring.rows = []
             self.frames.rows = []
+            self.serial.rows = []
             self._payload = []
+            self._serial_bytes = []
             self.ring.c = array("d", self.ring.c.tolist())  # the raw counters (dropped is derived from them)
             self.frames.c = array("d", self.frames.c.tolist())
+            self.serial.c = array("d", self.serial.c.tolist())
             self.control = array("d", self.control.tolist())
             try:  # the views are gone with their lists (no cycles hold them): no collection needed, as a rule
                 self._buf.release()
@@ -598,18 +650,34 @@ class TelemetrySource:
         _FRAME_ROW.pack_into(fr.rows[i], 0, self.clock() - self.t0, direction, node_id, cmd_id, dlc, data)
         c[0] += 1.0  # P3: publish
 
-    def serial_tap(self, direction: float, data: bytes) -> None:
-        """Serial bytes the session's port sent (TX) or received (RX), stamped now: the ASCII family's tap
-        (:class:`~wmr_rt.drive.ascii_drive.SerialLink`). Each line goes into the frames' rings as records of up to
-        8 bytes with node id :data:`SERIAL_NODE` (beyond CAN's 6-bit node ids: the log's id 0x800 + the piece's
-        index), read back as lines by ``wmr-rt log frames``."""
+    def serial_tap(self, direction: float, data: Any, n: int) -> None:
+        """The first ``n`` bytes of ``data`` (a bytearray or bytes) the session's port sent (TX: a write, its lines
+        each ended by ``\\n``) or received (RX: one line without its ``\\n``), stamped now: the ASCII family's
+        tap (:class:`~wmr_rt.drive.ascii_drive.SerialLink`), the serial channel's records (:data:`SERIAL_WIDTH`).
+        Up to :data:`SERIAL_BYTES` bytes (every line of a tick) is one record and one ``pack_into``, the claim
+        and the publish around it: allocation-free, as :meth:`tap`. Longer ones (bring-up's, a garbled line) take
+        a record per :data:`SERIAL_BYTES`, ``more`` set on all but the last."""
+        sr = self.serial
+        c = sr.c
         t = self.clock() - self.t0
-        for line in data.split(b"\n"):
-            if not line:
-                continue
-            for k in range(0, min(len(line), 256), 8):
-                piece = line[k : k + 8]
-                self.record_frame(t, direction, SERIAL_NODE, k >> 3, piece, len(piece))
+        if n <= SERIAL_BYTES:
+            c[3] += 1.0  # P1: claim
+            it = sr._wit
+            i = next(it)
+            if i is sr._last:
+                it.__setstate__(0)
+            _SERIAL_ROW.pack_into(sr.rows[i], 0, t, direction, n, 0.0, data)  # bytes past n: not read
+            c[0] += 1.0  # P3: publish
+            return
+        view = memoryview(data)
+        k = 0
+        while k < n:
+            m = min(SERIAL_BYTES, n - k)
+            row = sr.claim()
+            _SERIAL_HEAD.pack_into(row, 0, t, direction, m, 1.0 if k + m < n else 0.0)
+            self._serial_bytes[sr.at][0:m] = view[k : k + m]
+            sr.publish()
+            k += m
 
     def record_frame(self, t: float, direction: float, node_id: int, cmd_id: int, data: Any, dlc: int) -> None:
         """One CAN frame (received or sent) at session time ``t``."""

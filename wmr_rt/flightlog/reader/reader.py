@@ -34,7 +34,7 @@ from mcap.summary import Summary
 
 from wmr_rt.errors import WmrRtError
 from wmr_rt.flightlog.producer.telemetry import SCALARS
-from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_RX, TOPIC_TELEMETRY, TOPIC_TRUTH, TOPIC_TX
+from wmr_rt.flightlog.recorder import TOPIC_EVENTS, TOPIC_RX, TOPIC_SERIAL, TOPIC_TELEMETRY, TOPIC_TRUTH, TOPIC_TX
 from wmr_rt.flightlog.writer.cdr import FixedLayout
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -46,6 +46,7 @@ SCHEMAS = {
     TOPIC_TELEMETRY: "wmr_rt/msg/Telemetry",
     TOPIC_EVENTS: "wmr_rt/msg/Event",
     TOPIC_TRUTH: "wmr_rt/msg/Pose",
+    TOPIC_SERIAL: "wmr_rt/msg/SerialLine",
 }
 FRAME_TOPICS = (TOPIC_RX, TOPIC_TX)
 ALL_TOPICS = frozenset(SCHEMAS)
@@ -126,6 +127,16 @@ class Frames:
 _FRAME_FIELDS = ("t", "tx", "can_id", "dlc", "data", "rtr", "channel")
 
 
+@dataclass
+class SerialLine:
+    """One logged line of the serial port (``/serial/lines``, the ASCII family)."""
+
+    t: float  # header stamp [s since the Unix epoch]
+    tx: bool  # written by the robot (else read from the board)
+    data: bytes  # the line without its ending ``\\n``
+    port: str  # header.frame_id
+
+
 def _no_frames() -> Frames:
     return Frames(
         np.zeros(0),
@@ -168,6 +179,7 @@ class Batch:
     frames: Frames | None = None
     events: list[tuple[float, str, str]] = field(default_factory=list)
     truth: np.ndarray | None = None  # (k, 4): t, x, y, phi
+    serial: list[SerialLine] = field(default_factory=list)  # in file order
 
 
 @dataclass
@@ -189,6 +201,7 @@ class FlightLog:
     damaged: list[tuple[float, float, str]] = field(default_factory=list)
     # Damage outside the chunks (the summary section failed its CRC...), one line each.
     damage_notes: list[str] = field(default_factory=list)
+    serial: list[SerialLine] = field(default_factory=list)  # the serial port's lines (ASCII family), in file order
 
     @property
     def n_models(self) -> int:
@@ -659,6 +672,8 @@ class LogFile:
                 batch.truth = value
             elif topic == TOPIC_EVENTS:
                 batch.events = value
+            elif topic == TOPIC_SERIAL:
+                batch.serial = value
         fr = parts.get(TOPIC_RX, []) + parts.get(TOPIC_TX, [])
         if fr:
             frames = Frames.concat([v for _, v in fr])
@@ -843,6 +858,11 @@ class _Decoder:
         """The messages whose records are at ``pos`` (their lengths ``lengths``) in the chunk's records ``data``."""
         sizes = lengths - (_MESSAGE_DATA - 9)
         self.probed = True
+        if self.topic == TOPIC_SERIAL:
+            return [
+                self._serial(data[p + _MESSAGE_DATA : p + _MESSAGE_DATA + s])
+                for p, s in zip(pos.tolist(), sizes.tolist(), strict=True)
+            ]
         if self.topic == TOPIC_EVENTS:
             out = []
             for p, s in zip(pos.tolist(), sizes.tolist(), strict=True):
@@ -889,6 +909,29 @@ class _Decoder:
         except LogError:
             raise
         except Exception as exc:  # a generic decode without the fields we need
+            raise self._error(exc) from None
+
+    def _serial(self, msg: bytes) -> SerialLine:
+        """One ``wmr_rt/msg/SerialLine`` as the writer encodes it (``sink.encode_serial_line``: read here with struct),
+        or by the generic decoder when it is not laid out so."""
+        try:
+            if msg[:4] == b"\x00\x01\x00\x00":
+                sec, nsec, n = struct.unpack_from("<iII", msg, 4)
+                at = 16 + n
+                if n >= 1 and msg[at - 1] == 0 and msg[at] in (0, 1):
+                    port = msg[16 : at - 1].decode()
+                    tx = msg[at] == 1
+                    at += 1 + (-(at - 3) % 4)  # the sequence's length: aligned to 4 from the payload's start
+                    (k,) = struct.unpack_from("<I", msg, at)
+                    if at + 4 + k == len(msg):
+                        return SerialLine(sec + nsec * 1e-9, tx, msg[at + 4 :], port)
+        except (struct.error, UnicodeDecodeError, IndexError):
+            pass
+        dec = self.generic(msg)
+        try:
+            stamp = dec.header.stamp
+            return SerialLine(stamp.sec + stamp.nanosec * 1e-9, bool(dec.tx), bytes(dec.data), str(dec.header.frame_id))
+        except Exception as exc:
             raise self._error(exc) from None
 
     def _telemetry(self, fast: np.ndarray, recs: Any, slow: np.ndarray, decoded: list[Any]) -> Telemetry:
@@ -967,13 +1010,14 @@ def check_readable(log: LogFile, counts: dict[str, int]) -> None:
 
 
 def load(path: str | Path, frames: bool = True) -> FlightLog:
-    """Read a whole flight log into memory (``frames=False``: without its CAN frames)."""
+    """Read a whole flight log into memory (``frames=False``: without its CAN frames and serial lines)."""
     with LogFile(path) as log:
-        topics = ALL_TOPICS if frames else ALL_TOPICS - set(FRAME_TOPICS)
+        topics = ALL_TOPICS if frames else ALL_TOPICS - {*FRAME_TOPICS, TOPIC_SERIAL}
         tel: list[Telemetry] = []
         fr: list[Frames] = []
         events: list[tuple[float, str, str]] = []
         truth: list[np.ndarray] = []
+        serial: list[SerialLine] = []
         counts: dict[str, int] = {}
         if log.has_data_crc:
             log.verify()  # the data section's CRC: a failure outside the chunks is a damage note, as export's
@@ -987,6 +1031,7 @@ def load(path: str | Path, frames: bool = True) -> FlightLog:
             events.extend(b.events)
             if b.truth is not None:
                 truth.append(b.truth)
+            serial.extend(b.serial)
         check_readable(log, counts)
         widths = {t.cost.shape[1] for t in tel}
         if len(widths) > 1:  # banks of different sizes: two runs in one file
@@ -1011,6 +1056,7 @@ def load(path: str | Path, frames: bool = True) -> FlightLog:
             problem=log.problem,
             damaged=log.damaged,
             damage_notes=log.damage_notes,
+            serial=serial,
         )
 
 

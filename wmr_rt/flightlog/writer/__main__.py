@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from wmr_rt.flightlog.producer.telemetry import FAILED_FLAG, STOP_FLAG, blocks_over
+from wmr_rt.flightlog.producer.telemetry import FAILED_FLAG, STOP_FLAG, blocks_over, serial_blocks_over
 from wmr_rt.flightlog.writer.sink import Sink
 from wmr_rt.status import STOP_SIGNALS
 
@@ -132,7 +132,10 @@ def main() -> int:
     try:
         # raises where the hand-over cannot be ordered
         ring, frames = blocks_over(buf, args.models, args.capacity, n_theta=args.theta)
-        sink = Sink(path, ring, frames, args.models, args.channel, metadata, events, truth, args.epoch_ns, args.theta)
+        serial = serial_blocks_over(buf, args.models, args.capacity, n_theta=args.theta)
+        sink = Sink(
+            path, ring, frames, args.models, args.channel, metadata, events, truth, args.epoch_ns, args.theta, serial
+        )
     except Exception as exc:
         _say(f"error: {_reason(exc)}")
         return 1

@@ -8,6 +8,7 @@ BatchTaker`) and of the event and truth queues into it, a block of messages at a
 from __future__ import annotations
 
 import queue
+import struct
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -17,12 +18,13 @@ import numpy as np
 
 from wmr_rt import status
 from wmr_rt.drive.frame_io import REMOTE
-from wmr_rt.flightlog.producer.telemetry import FRAME_PAYLOAD, N_SCALARS, SCALARS, BatchTaker
+from wmr_rt.flightlog.producer.telemetry import FRAME_PAYLOAD, N_SCALARS, SCALARS, SERIAL_PAYLOAD, BatchTaker
 from wmr_rt.flightlog.recorder import (
     FRAME_SCHEMA,
     TELEMETRY_SCHEMA,
     TOPIC_EVENTS,
     TOPIC_RX,
+    TOPIC_SERIAL,
     TOPIC_TELEMETRY,
     TOPIC_TRUTH,
     TOPIC_TX,
@@ -48,16 +50,19 @@ class Sink:
         truth: Any,
         epoch_ns: int = 0,
         n_theta: int = 3,
+        serial: BatchTaker | None = None,
     ) -> None:
         self.epoch_ns = epoch_ns  # log time of session time 0
         self.ring = ring
         self.frames = frames
+        self.serial = serial  # the serial lines' ring (None: a writer without one)
+        self._serial_part = b""  # a record's bytes so far, while its rows have ``more`` set
         self.n = n_models
         self.n_theta = n_theta  # entries of each model's theta_hat: 3, 7 with the friction terms (D83)
         self.channel = channel
         self.events = events
         self.truth = truth
-        self.written = {"telemetry": 0, "frames": 0, "events": 0}
+        self.written = {"telemetry": 0, "frames": 0, "events": 0, "serial": 0}
         self._fh = path.open("wb")
         # zstd chunks, the data-section CRC (a reader verifies every chunk in one pass over the bytes, D36): the
         # file mcap's Writer writes, a block of messages per call (D73).
@@ -125,6 +130,10 @@ class Sink:
             pass
         while self._frame_block() >= frames_full or (until_empty and self.frames.pending()):
             pass
+        serial = self.serial
+        if serial is not None:
+            while self._serial_block() >= len(serial.out) or (until_empty and serial.pending()):
+                pass
         while True:
             try:
                 t, kind, text = self.events.get_nowait()
@@ -225,14 +234,86 @@ class Sink:
         self.written["frames"] += k
         return k
 
+    def _serial_block(self) -> int:
+        """The serial ring's rows (:meth:`~wmr_rt.flightlog.producer.telemetry.TelemetrySource.serial_tap`) as
+        ``/serial/lines`` messages, one per line: a TX record's lines split at their ``\\n``, an RX record is one
+        line; a record's rows with ``more`` set are joined to the next (across blocks too)."""
+        assert self.serial is not None
+        rows = self.serial.take()
+        k = len(rows)
+        if k == 0:
+            return 0
+        payload = np.ascontiguousarray(rows[:, SERIAL_PAYLOAD:]).view(np.uint8).tobytes()
+        width = len(payload) // k
+        ch = self._ch[TOPIC_SERIAL]
+        live = self.live
+        port = self.channel.encode()
+        head = _serial_head(port)
+        n_lines = 0
+        for i, (t, direction, n, more) in enumerate(rows[:, :SERIAL_PAYLOAD].tolist()):
+            data = self._serial_part + payload[i * width : i * width + int(n)]
+            if more:
+                self._serial_part = data
+                continue
+            self._serial_part = b""
+            tx = direction != 0.0
+            ns = self._ns(t)
+            if tx:
+                lines = data.split(b"\n")
+                if lines[-1] == b"":
+                    lines.pop()  # the last line's ending
+            else:
+                lines = [data]
+            for line in lines:
+                msg = encode_serial_line(head, ns, tx, line)
+                self._w.add_message(ch, log_time=ns, publish_time=ns, data=msg, sequence=0)
+                if live is not None:
+                    live.log(TOPIC_SERIAL, msg, ns)
+                n_lines += 1
+        self.written["serial"] += n_lines
+        return k
+
     def _event(self, t: float, kind: str, text: str) -> None:
         self._write(TOPIC_EVENTS, t, {"t": t, "kind": kind, "text": text})
         self.written["events"] += 1
 
     def finish(self) -> None:
         """Drop counts, summary, indexes; close the file."""
-        self._w.add_metadata(
-            "wmr_rt.dropped", {"telemetry": str(int(self.ring.dropped)), "frames": str(int(self.frames.dropped))}
-        )
+        dropped = {"telemetry": str(int(self.ring.dropped)), "frames": str(int(self.frames.dropped))}
+        if self.serial is not None and self.serial.c[0] > 0.0:  # a session with a serial port (CAN's: as before)
+            dropped["serial"] = str(int(self.serial.dropped))
+        self._w.add_metadata("wmr_rt.dropped", dropped)
         self._w.finish()
         self._fh.close()
+
+
+_CDR_LE = b"\x00\x01\x00\x00"  # the CDR little-endian encapsulation header
+_STAMP = struct.Struct("<iI")
+_U32 = struct.Struct("<I")
+
+
+def _serial_head(frame_id: bytes) -> tuple[bytes, int]:
+    """What every ``/serial/lines`` message of a port shares after its stamp: header.frame_id as CDR (its length with
+    the NUL, its bytes, the NUL), and where ``tx`` falls (the offset from the payload's start, after the 4-byte
+    encapsulation header)."""
+    fid = _U32.pack(len(frame_id) + 1) + frame_id + b"\x00"
+    return fid, 8 + len(fid)
+
+
+def encode_serial_line(head: tuple[bytes, int], ns: int, tx: bool, line: bytes) -> bytes:
+    """One ``wmr_rt/msg/SerialLine`` (:data:`~wmr_rt.flightlog.recorder.SERIAL_SCHEMA`) in CDR, as
+    :func:`~wmr_rt.flightlog.writer.cdr.encoder` writes it (a test compares them): the stamp of log time ``ns``,
+    header.frame_id, ``tx``, then ``data`` (a uint8 sequence: aligned to 4, its length, its bytes)."""
+    fid, at = head
+    pad = -(at + 1) % 4  # the sequence's length is aligned to 4 from the payload's start
+    return b"".join(
+        (
+            _CDR_LE,
+            _STAMP.pack(ns // 1_000_000_000, ns % 1_000_000_000),
+            fid,
+            b"\x01" if tx else b"\x00",
+            bytes(pad),
+            _U32.pack(len(line)),
+            line,
+        )
+    )
