@@ -540,6 +540,39 @@ def _probe_raw_socket_wait(get: Callable[[], int], frames: int) -> int:
     return result
 
 
+def _probe_serial_wait(get: Callable[[], int], replies: int) -> int:
+    """SerialLink's feedback wait (D85) over a raw pty: a wait that times out (poll(2) answers an empty list), then
+    one woken by a reply written meanwhile (poll's one-entry list), and the read that takes it."""
+    import time
+    import tty
+
+    from wmr_rt.drive.ascii_drive import SerialLink
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    link = SerialLink(slave, "serial:probe")
+    reply = b"1.000000 2.000000*51\r\n"
+    buf = bytearray(256)
+    clock = time.monotonic
+    wait = link.wait
+    read = link.read
+
+    def window(n: int) -> None:
+        for _ in itertools.repeat(None, n):
+            wait(clock() + 20e-6)  # nothing comes: poll's timeout expires
+            os.write(master, reply)
+            while not wait(clock() + 0.1):
+                pass
+            read(buf)
+
+    window(200)
+    result = _per_window(get, window, replies)
+    link.close()
+    os.close(slave)
+    os.close(master)
+    return result
+
+
 def _probe_raw_socket(get: Callable[[], int], frames: int, vcan: str | None = None) -> int:
     """RawCanIO over a datagram socket pair, or two AF_CAN sockets on ``vcan``: one send and one delivered
     receive per frame."""
@@ -650,6 +683,7 @@ def child(steps: int) -> dict[str, Any]:
     out["eval_live_reference_pose"] = _probe_live_reference(get, steps, "pose")
     out["raw_socket_per_frame"] = _probe_raw_socket(get, 2000) / 2000
     out["raw_socket_wait_per_frame"] = _probe_raw_socket_wait(get, 2000) / 2000
+    out["serial_wait_per_reply"] = _probe_serial_wait(get, 2000) / 2000
     out["python_can_virtual_per_frame"] = _probe_python_can(get, 2000)
     out["gc_collections"] = [s["collections"] - b for s, b in zip(gc.get_stats(), gc_before, strict=True)]
     return out
@@ -708,6 +742,7 @@ def main() -> None:
         print(f"  {key:<28}{res[key]:>6}")
     print(f"  raw socket send+recv per frame      {res['raw_socket_per_frame']:.2f}")
     print(f"  raw socket feedback wait per frame  {res['raw_socket_wait_per_frame']:.2f}")
+    print(f"  serial feedback wait per reply      {res['serial_wait_per_reply']:.2f}  (select's one-entry list)")
     pc = res["python_can_virtual_per_frame"]
     print(f"  python-can virtual bus per frame    send {pc['send']:.2f}, recv {pc['recv']:.2f}")
     print(f"  gc collections during the probe     {res['gc_collections']}")

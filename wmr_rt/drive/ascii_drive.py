@@ -37,9 +37,11 @@ identification filter.
 
 from __future__ import annotations
 
+import contextlib
 import io as _io
 import math
 import os
+import select
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -102,6 +104,15 @@ class SerialLink:
         self.tap: Callable[[float, Any, int], None] | None = None
         self.bytes_out = float(0)
         self.bytes_in = float(0)
+        # The feedback wait (wait/wake): select(2) on the port and on a wake-up pipe; the lists made once.
+        r, w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
+        self._wake_file = _io.FileIO(r, "rb", closefd=True)
+        self._wake_w = w
+        self._wake_buf = bytearray(64)
+        self._watch = [fd, r]  # the port and the wake-up pipe; the pipe alone once the port is gone
+        self._wake_only = [r]
+        self._none: list[int] = []
+        self._select = select.select
 
     @classmethod
     def open(cls, channel: str, baud: int) -> SerialLink:
@@ -133,10 +144,12 @@ class SerialLink:
         try:
             n = self._readinto(buf)
         except OSError as exc:
-            self.rx_errors += 1.0
-            self.last_error = f"{self.name}: read failed: {exc}"
+            self._port_gone(f"read failed: {exc}")
             return 0
         if n is None:
+            return 0
+        if n == 0:  # the end of the file: the device is gone (a non-blocking port with nothing to read says EAGAIN)
+            self._port_gone("the port hung up (end of file: the device is gone)")
             return 0
         self.bytes_in += n
         return n
@@ -159,18 +172,59 @@ class SerialLink:
             tap(TX, buf, n)
         return 0
 
-    #: No blocking wait on the port (yet): under ``tick_on = "feedback"`` the loop sleeps to its fallback instant.
-    can_wait = False
+    #: :meth:`wait` blocks until bytes arrive (``[loop] tick_on = "feedback"``, D85).
+    can_wait = True
 
     def wait(self, until: float) -> bool:
-        """The feedback wait's block (D85): this link cannot block, so it answers at once."""
-        return False
+        """The feedback wait's block (D85, as :meth:`~wmr_rt.drive.frame_io.FrameIO.wait`): ``select(2)`` on the
+        port and the wake-up pipe (a timeout to the microsecond: ``poll``'s milliseconds would overshoot a
+        fallback by up to one) until bytes may be there for a read, at most until the session's clock reads
+        ``until`` [s]. True: the port has input; False: the time is up, or :meth:`wake` (a stop request). No
+        spinning: a port whose read fails or ends (a USB adapter pulled, a pty's other side closed) is left out
+        from then on (:meth:`read`), and the wait blocks on the wake-up pipe alone to ``until`` (the loop's
+        stale-feedback stop follows). Allocation-free but for the one-entry list ``select`` returns when it has
+        something (its item array: one small allocation; an empty answer allocates nothing), measured by
+        ``python -m tools.alloc_probe``."""
+        remaining = until - self.clock()
+        if remaining <= 0.0:
+            return False
+        ready = self._select(self._watch, self._none, self._none, remaining)[0]
+        if not ready:
+            return False
+        port = False
+        n = len(ready)
+        i = 0
+        while i < n:  # not a for loop: no iterator object
+            if ready[i] == self.fd:
+                port = True
+            else:
+                self._drain_wake()  # woken (a stop request: the loop looks at it next)
+            i += 1
+        return port
+
+    def _drain_wake(self) -> None:
+        """Empty the wake-up pipe (one wake-up ends one wait; several while none waited: one)."""
+        with contextlib.suppress(OSError):
+            while self._wake_file.readinto(self._wake_buf):
+                pass
+
+    def _port_gone(self, why: str) -> None:
+        """The port failed or ended: counted, said, and left out of the wait (no wait returns at once on it)."""
+        self.rx_errors += 1.0
+        self.last_error = f"{self.name}: {why}"
+        self._watch = self._wake_only
 
     def wake(self) -> None:
-        """Nothing waits on this link to be woken."""
+        """End a :meth:`wait` in progress at once (a stop request: safe from another thread and from a signal
+        handler): a byte into the wake-up pipe (a full pipe holds a wake-up already)."""
+        with contextlib.suppress(OSError):
+            os.write(self._wake_w, b"w")
 
     def close(self) -> None:
         self._file.close()
+        self._wake_file.close()
+        with contextlib.suppress(OSError):
+            os.close(self._wake_w)
         if self.owner is not None:
             self.owner.close()
 
