@@ -2,7 +2,9 @@
 
 Each check prints ``pass``, ``warn`` or ``fail`` with what it found and, under a warning or a failure, the command
 that fixes it. With a configuration: the CAN interface (present, up, bit rate, controller state and error
-counters, transmit queue against the loop's frame rate, bus load), the loop's CPU (isolated, its governor);
+counters, transmit queue against the loop's frame rate, bus load), or for ``[drive] protocol = "ascii"`` the serial
+port (a terminal, this user's access or the group to join, no other process holding it, the baud rate; ``--probe``
+asks the board ``r vbus_voltage``), the loop's CPU (isolated, its governor);
 always: permission for SCHED_FIFO and enough locked memory for ``mlockall`` (what :mod:`wmr_rt.loop.rt_setup` does at
 start), ``/dev/cpu_dma_latency``, the CPU governors, the kernel's preemption model and its clock source.
 
@@ -33,6 +35,7 @@ from wmr_rt.doctor.machine import (
     check_preemption,
     check_rt_priority,
 )
+from wmr_rt.doctor.serial import serial_checks
 
 __all__ = ["CONFIG_CHECKS", "ENV", "FAIL", "PASS", "WARN", "Check", "Env", "format_text", "register", "run_checks"]
 
@@ -56,6 +59,11 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--config", default=None, help="the robot's TOML configuration (without it: the machine only)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the lines")
+    p.add_argument(
+        "--probe",
+        action="store_true",
+        help='[drive] protocol = "ascii": ask the board on the serial port for its bus voltage (r vbus_voltage)',
+    )
     p.set_defaults(func=run)
 
 
@@ -73,11 +81,12 @@ def check_realtime_mode(cfg: RobotConfig) -> Check:
     )
 
 
-def run_checks(cfg: RobotConfig | None, env: Env) -> list[Check]:
-    """Every check for ``cfg`` (None: the machine only), in the order they are printed."""
+def run_checks(cfg: RobotConfig | None, env: Env, probe: bool = False) -> list[Check]:
+    """Every check for ``cfg`` (None: the machine only), in the order they are printed; ``probe``: on a serial
+    port (the ASCII family), ask the board too."""
     checks: list[Check] = []
     if cfg is not None:
-        checks += can_checks(cfg, env)
+        checks += serial_checks(cfg, env, probe) if cfg.drive.family == "ascii" else can_checks(cfg, env)
         checks.append(check_realtime_mode(cfg))
     checks.append(
         check_rt_priority(cfg.loop if cfg else None, cfg.bus.interface if cfg else None, env.root, env.getrlimit)
@@ -131,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     """Check, print, and exit 1 if a check failed."""
     cfg = load_robot_config(args.config) if args.config is not None else None
     _load_run_modules(cfg)
-    checks = run_checks(cfg, ENV)
+    checks = run_checks(cfg, ENV, probe=getattr(args, "probe", False))
     if args.json:
         doc = {
             "config": args.config,
