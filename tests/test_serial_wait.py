@@ -174,18 +174,31 @@ def test_the_serial_wait_returns_on_bytes_and_on_wake(port: Port) -> None:
     assert link.rx_errors == 0.0
 
 
-def test_a_port_that_hangs_up_is_left_out_of_the_wait() -> None:
+@pytest.mark.parametrize("vmin", [0, 1])
+def test_a_port_that_hangs_up_is_left_out_of_the_wait(vmin: int) -> None:
+    """A hung-up terminal reads as ready for ever and its reads answer nothing: the second ready answer with no byte
+    read since is taken as the hang-up (with VMIN = 0, pyserial's ``timeout=0``, an empty port's read answers 0
+    too, so a read's 0 alone is no end of file)."""
+    import termios
+
     master, slave = os.openpty()
     tty.setraw(slave)
+    attrs = termios.tcgetattr(slave)
+    attrs[6][termios.VMIN] = vmin
+    attrs[6][termios.VTIME] = 0
+    termios.tcsetattr(slave, termios.TCSANOW, attrs)
     link = SerialLink(slave, "serial:pty")
+    buf = bytearray(64)
     try:
-        os.close(master)  # the other side gone: the slave reads as ready for ever, and its read ends (EOF)
-        assert link.wait(link.clock() + 500.0) is True
-        assert link.read(bytearray(64)) == 0
-        assert (
-            link.rx_errors == 1.0
-            and link.last_error == "serial:pty: the port hung up (end of file: the device is gone)"
-        )
+        assert link.read(buf) == 0 and link.rx_errors == 0.0  # empty: nothing, and no error
+        os.write(master, b"1*49\r\n")
+        assert link.wait(link.clock() + 500.0) is True and link.read(buf) == 6
+        os.close(master)  # the other side gone: the slave reads as ready for ever, with nothing to read
+        assert link.wait(link.clock() + 500.0) is True  # ready (the loop then reads) ...
+        assert link.read(buf) == 0
+        assert link.wait(link.clock() + 500.0) is False  # ... ready again with nothing read: hung up
+        assert link.rx_errors == 1.0
+        assert link.last_error == "serial:pty: the port hung up (ready with nothing to read: the device is gone)"
         out: list[bool] = []
         th = threading.Thread(target=lambda: out.append(link.wait(link.clock() + 500.0)))
         th.start()

@@ -113,6 +113,7 @@ class SerialLink:
         self._wake_only = [r]
         self._none: list[int] = []
         self._select = select.select
+        self._bytes_at_ready = -1.0  # bytes_in when the port was last found ready (a float: no int per wait)
 
     @classmethod
     def open(cls, channel: str, baud: int) -> SerialLink:
@@ -146,10 +147,7 @@ class SerialLink:
         except OSError as exc:
             self._port_gone(f"read failed: {exc}")
             return 0
-        if n is None:
-            return 0
-        if n == 0:  # the end of the file: the device is gone (a non-blocking port with nothing to read says EAGAIN)
-            self._port_gone("the port hung up (end of file: the device is gone)")
+        if n is None:  # EAGAIN; a port with nothing to read and VMIN = 0 (pyserial's timeout=0) answers 0 instead
             return 0
         self.bytes_in += n
         return n
@@ -180,11 +178,11 @@ class SerialLink:
         port and the wake-up pipe (a timeout to the microsecond: ``poll``'s milliseconds would overshoot a
         fallback by up to one) until bytes may be there for a read, at most until the session's clock reads
         ``until`` [s]. True: the port has input; False: the time is up, or :meth:`wake` (a stop request). No
-        spinning: a port whose read fails or ends (a USB adapter pulled, a pty's other side closed) is left out
-        from then on (:meth:`read`), and the wait blocks on the wake-up pipe alone to ``until`` (the loop's
-        stale-feedback stop follows). Allocation-free but for the one-entry list ``select`` returns when it has
-        something (its item array: one small allocation; an empty answer allocates nothing), measured by
-        ``python -m tools.alloc_probe``."""
+        spinning: a port whose read fails, or that is found ready twice with nothing read in between (a hung-up
+        terminal: a USB adapter pulled, a pty's other side closed), is left out from then on, and the wait blocks
+        on the wake-up pipe alone to ``until`` (the loop's stale-feedback stop follows). Allocation-free but for
+        the one-entry list ``select`` returns when it has something (its item array: one small allocation; an
+        empty answer allocates nothing), measured by ``python -m tools.alloc_probe``."""
         remaining = until - self.clock()
         if remaining <= 0.0:
             return False
@@ -200,6 +198,13 @@ class SerialLink:
             else:
                 self._drain_wake()  # woken (a stop request: the loop looks at it next)
             i += 1
+        if port:
+            # Ready twice with no byte read between (the caller reads after each True): a hung-up terminal, whose
+            # reads answer 0 (as an empty one does with VMIN = 0) while select says ready for ever.
+            if self.bytes_in == self._bytes_at_ready:
+                self._port_gone("the port hung up (ready with nothing to read: the device is gone)")
+                return False
+            self._bytes_at_ready = self.bytes_in
         return port
 
     def _drain_wake(self) -> None:
