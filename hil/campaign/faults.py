@@ -68,6 +68,14 @@ class Case:
     modes: tuple[str, ...] = ("lockstep", "realtime")
     duration: float = 13.0
     process_kill: bool = False  # the emulator process is SIGKILLed (real time, slcan on a pty)
+    # The ODrive ASCII family over a pty (hil.ascii_rig), its board's fault at ``start``: "garble" (a reply's digit
+    # becomes x), "silent" (the board answers nothing), "reset" (axis 0's watchdog trips: IDLE); "" for CAN's cases.
+    serial_fault: str = ""
+    start: float = math.nan  # the serial fault's loop time [s]
+
+
+#: The ASCII cases' families of stop: the status each is judged by (the safe stop must name it).
+SERIAL_STATUS = {"garble": "node_error", "silent": "stale_feedback", "reset": "node_error"}
 
 
 def cases(quick: bool = False) -> list[Case]:
@@ -104,6 +112,10 @@ def cases(quick: bool = False) -> list[Case]:
         # The drives derate to 0.05 N m, under what tracking asks (~0.1 N m at 10 s, ~2 N m at 2 s); their
         # Get_Torques setpoints show the clamp.
         Case("drive clamps 0.05 N m", FaultSpec("saturation", start=s, limit=0.05), "drive_clamped", False),
+        # The ODrive ASCII family (issue 29): each a safe stop, the zero command then IDLE, its status named.
+        Case("ascii garbled line", None, "stop", True, serial_fault="garble", start=s),
+        Case("ascii board silent", None, "stop", True, serial_fault="silent", start=s),
+        Case("ascii board resets", None, "stop", True, serial_fault="reset", start=s),
     ]
     if quick:
         out = [replace(c, duration=s + 1.0) if not c.name.startswith("payload") else c for c in out]
@@ -289,6 +301,8 @@ def execute_case(
     try:
         if case.process_kill:
             return _run_process_kill(case, row, log_path, sc, start_default, rt)
+        if case.serial_fault:
+            return _run_serial(case, row, mode, log_path, sc, rt)
         f = case.fault
         start = f.start if f is not None else start_default
         realtime = mode == "realtime"
@@ -349,7 +363,7 @@ def judge(case: Case, row: Row, sc: Scenario, start_default: float = START, base
         return row
     row.judged = True
     f = case.fault
-    start = f.start if f is not None else start_default
+    start = f.start if f is not None else case.start if case.serial_fault else start_default
     realtime = row.mode == "realtime"
     t_det = row.t_fired
     if case.detect != "stop" and baseline is not None and not math.isnan(baseline.first_fired(case.detect, start)):
@@ -362,7 +376,9 @@ def judge(case: Case, row: Row, sc: Scenario, start_default: float = START, base
     if row.detected and row.t_detect < -(CLOCK_SKEW if realtime else 1e-9):
         row.detected = False
         row.final = f"stopped before the injection ({row.stop_reason}) | " + row.final
-    if row.detected and not math.isnan(row.stop_time) and f is not None:
+    if row.detected and case.serial_fault and not row.stop_reason.startswith(SERIAL_STATUS[case.serial_fault]):
+        row.detected = False  # stopped, but not for its fault's reason
+    if row.detected and not math.isnan(row.stop_time) and (f is not None or case.serial_fault):
         h = sc.controller.period
         if math.isnan(row.zero_at):
             row.zero_note = "sent" if row.emulator_dead else "never"
@@ -370,6 +386,59 @@ def judge(case: Case, row: Row, sc: Scenario, start_default: float = START, base
             row.zero_periods = round((row.zero_at - row.stop_time) / h)
             if row.zero_periods > PERIODS_GOAL and "bus_error" in row.stop_reason:
                 row.zero_note = "drive watchdog"
+            if row.zero_periods > PERIODS_GOAL and case.serial_fault == "silent":
+                row.zero_note = "sent"  # no board takes it: the board's own watchdog zeroes the torque
+    return row
+
+
+def _run_serial(case: Case, row: Row, mode: str, log_path: Path, sc: Scenario, rt: RealtimeLimits) -> Row:
+    """An ASCII-family case (:func:`hil.ascii_rig.run_ascii_lockstep` or ``run_ascii_realtime``): its fault at
+    ``case.start`` (loop time); what the board's axes applied (both at zero torque from ``zero_at`` on, their
+    final state) and the safe stop's reason."""
+    from hil.ascii_rig import AsciiRun, run_ascii_lockstep, run_ascii_realtime
+
+    at = {k: case.start if case.serial_fault == k else math.inf for k in ("garble", "silent", "reset")}
+    run: AsciiRun
+    if mode == "realtime":
+        rt_run = run_ascii_realtime(
+            sc,
+            case.duration,
+            log_path=log_path,
+            garble_at=at["garble"],
+            silent_at=at["silent"],
+            reset_at=at["reset"],
+            stale_periods=rt.stale_periods,
+            watchdog_timeout=rt.watchdog,
+            max_consecutive_overruns=rt.overruns,
+            timeouts=Timeouts(heartbeat=rt.waits, version=rt.waits, closed_loop=rt.waits),
+            linger=rt.watchdog + 0.1,
+        )
+        loop = rt_run.report.loop
+        row.loop_gap = loop.gap_max if loop is not None else math.nan
+        row.emulator_gap = rt_run.board_gap
+        run = rt_run
+    else:
+        run = run_ascii_lockstep(
+            sc,
+            case.duration,
+            log_path=log_path,
+            garble_at=at["garble"],
+            silent_at=at["silent"],
+            reset_at=at["reset"],
+            loop_times=True,
+        )
+    rep = run.report
+    row.final = rep.result + " | " + ", ".join(f"{state}, torque {tq:g}" for state, tq in run.axes)
+    row.stop_reason = rep.stop_reason
+    row.counters = rep.counters
+    row.status = rep.status
+    row.stop_time = rep.stop_time
+    row.t_fired = rep.stop_time
+    row.zero_at = run.zero_at
+    row.log_ok, row.log_note = _check_log(log_path, case.expect_stop)
+    if row.log_ok and not all(state == "IDLE" for state, _ in run.axes):
+        row.final += " (an axis not IDLE)"
+        row.log_note += "; an axis not IDLE at the end"
     return row
 
 
