@@ -8,7 +8,8 @@ not counted; the plant and the frames' injection are outside), in child processe
 and ``--rev`` (``git archive REV`` unpacked into a temporary directory), the median of ``--repeats`` children each.
 ASCII (this tree only; the family is new): the same tick over :class:`~wmr_rt.drive.ascii_drive.AsciiDrive` on a
 socketpair whose far end an in-process loop answers with the board's feedback replies (the replies are written
-before the tick: the tick's read, parse, format and write are what is timed). Then the ASCII family's line load
+before the tick: the tick's read, parse, format and write are what is timed), with the flight log off and on (the
+step's row and every serial line into the recorder's rings). Then the ASCII family's line load
 per baud rate (at 1 kHz, and the highest rate at 100 % and at the 80 % the configuration allows), and with
 ``--tracking`` the paper scenario's tracking on each family in lockstep (CAN Simple over the virtual bus, ASCII
 over the pty): the true plant's RMS and largest error against the reference after 5 s.
@@ -55,12 +56,19 @@ def _can_tick(ticks: int) -> float:
     return total / ticks / 1e3
 
 
-def _ascii_tick(ticks: int) -> float:
-    """µs per ASCII tick (mean over ``ticks`` after a warm-up)."""
+def _ascii_tick(ticks: int, log: bool = False) -> float:
+    """µs per ASCII tick (mean over ``ticks`` after a warm-up); ``log``: with the flight log's side of the tick on
+    (the step's telemetry row and every serial line copied into the recorder's rings by the link's tap)."""
     from hil.scenario import load_scenario
 
     ascii_rig: Any = importlib.import_module("hil.ascii_rig")  # this tree's only
     rig = ascii_rig.AsciiLoopRig(load_scenario("paper-multi"))
+    if log:
+        from wmr_rt.flightlog.producer.telemetry import TelemetrySource
+
+        src = TelemetrySource(rig.controller, capacity=8192)
+        rig.loop.telemetry = src
+        rig.link.set_tap(src.serial_tap)
     h = rig.h
     tick = rig.loop.tick
     clock = time.thread_time_ns
@@ -81,7 +89,7 @@ def _ascii_tick(ticks: int) -> float:
 
 
 def _child(family: str, ticks: int) -> None:
-    us = _can_tick(ticks) if family == "cansimple" else _ascii_tick(ticks)
+    us = _can_tick(ticks) if family == "cansimple" else _ascii_tick(ticks, log=family == "ascii_log")
     print(json.dumps({"us": us}))
 
 
@@ -155,12 +163,13 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         _unpack(a.rev, Path(tmp))
         old_tree = Path(tmp) / "tree"
-        new, old, asc = [], [], []
+        new, old, asc, asc_log = [], [], [], []
         for _ in range(a.repeats):  # alternating: a load that comes and goes falls on both
             old.append(_run_child(old_tree, "cansimple", a.ticks))
             new.append(_run_child(ROOT, "cansimple", a.ticks))
             if (ROOT / "hil" / "ascii_rig.py").exists():
                 asc.append(_run_child(ROOT, "ascii", a.ticks))
+                asc_log.append(_run_child(ROOT, "ascii_log", a.ticks))
     out: dict[str, Any] = {"cansimple_rev": statistics.median(old), "cansimple": statistics.median(new)}
     print(f"the tick's µs (paper-multi, N=10; median of {a.repeats} children x {a.ticks} ticks, thread time):")
     print(
@@ -169,6 +178,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     if asc:
         print(f"  ascii      this tree: {statistics.median(asc):.2f}")
+        print(f"  ascii      this tree, flight log on (rings and serial tap): {statistics.median(asc_log):.2f}")
         _line_loads()
     if a.tracking > 0.0:
         _tracking(a.tracking)

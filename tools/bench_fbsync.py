@@ -2,7 +2,7 @@
 both ways, on every hardware profile, in one run.
 
     python -m tools.bench_fbsync [--duration 5] [--lockstep-duration 5] [--profiles ideal,hoverboard,geared]
-                                 [--fifo 20] [--repeat 1] [--stale-periods 20]
+                                 [--fifo 20] [--repeat 1] [--stale-periods 20] [--ascii 6] [--ascii-only]
 
 For each profile (its own scenario, ``hil/scenarios/<name>.toml``; ``ideal``: paper-multi) it runs the scenario in
 lockstep (the in-process bus and simulated clock) and in real time (hil's real-time emulator on its own thread, the
@@ -16,6 +16,12 @@ at priority P where permitted, so that the rest of a shared machine does not dec
 process's threads block between ticks: it takes no more CPU than without). ``--stale-periods``: the robot config's
 ``[drive] stale_periods`` for the real-time runs (the harness's default 5 ends a run at a 5 ms stall of a loaded
 machine; 20 periods stay under the emulated drives' 0.1 s watchdog).
+
+``--ascii SECONDS``: the ODrive ASCII family too (paper-multi), in real time only (hil.ascii_rig's board in its own
+process, the UART's byte times at the baud rate), at 921,600 and 2,000,000 baud, both ways: the loop's own
+feedback age (the tick's start less the receive time, which the ASCII family stamps at the poll that read the reply:
+near 0 on the deadline, whose tick reads what waited), the true age (the tick's start less the instant the last
+``f`` reply left the wire, the board's record), the fallbacks, the ticks without a reply, RMS ||h~|| after 5 s.
 
 In lockstep the emulator steps its plant a period at a time and takes the robot's commands at its own period instants
 (D76, D85), so the tick's start moves the ages, not the plant: the tracking is the deadline's. The real-time runs show
@@ -80,6 +86,35 @@ def line(profile: str, kind: str, mode: str, f: dict[str, Any]) -> str:
     )
 
 
+def ascii_rows(duration: float, stale: int) -> None:
+    """The ASCII family's rows (``--ascii``): per baud rate and tick_on, one real-time run over the pty."""
+    from hil.ascii_rig import run_ascii_realtime
+
+    sc = load_scenario("paper-multi")
+    print(
+        f"ODrive ASCII, paper-multi, real time {duration:g} s (the board in its own process, 8N1 byte times):\n"
+        f"{'baud':>9} {'tick_on':<9}{'loop age R [us]':>16}{'true age [us]':>15}{'fallb/ticks':>14}"
+        f"{'no reply':>9}{'late [us]':>14}{'RMS|h~| m':>11}  result"
+    )
+    print(f"{'':<19}{'med':>8}{'p99':>8}{'med':>8}{'p99':>7}{'':>23}{'med':>7}{'p99':>7}")
+    for baud in (921_600, 2_000_000):
+        for mode in MODES:
+            r = run_ascii_realtime(
+                sc, duration, baud=baud, tick_on=mode, stale_periods=stale, max_consecutive_overruns=100_000
+            )
+            s = r.report.loop
+            assert s is not None
+            age = r.feedback_age[~np.isnan(r.feedback_age)] * 1e6
+            true = (float(np.median(age)), float(np.percentile(age, 99))) if age.size else (np.nan, np.nan)
+            c = r.report.counters
+            print(
+                f"{baud:>9} {mode:<9}{s.age_right_median * 1e6:8.0f}{s.age_right_p99 * 1e6:8.0f}{true[0]:8.0f}"
+                f"{true[1]:7.0f}{s.fallbacks:7d}/{s.ticks:<6d}{c.get('missed_feedback', 0.0):9.0f}"
+                f"{s.lateness_median * 1e6:7.1f}{s.lateness_p99 * 1e6:7.1f}{r.rms_error:11.4f}  {r.report.result}",
+                flush=True,
+            )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print the table."""
     ap = argparse.ArgumentParser(prog="python -m tools.bench_fbsync", description=__doc__.split("\n\n")[0])
@@ -90,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=1, help="real-time runs per profile and mode (default 1)")
     ap.add_argument("--stale-periods", type=int, default=20, help="real-time runs' [drive] stale_periods (20)")
     ap.add_argument("--no-realtime", action="store_true", help="lockstep only")
+    ap.add_argument("--ascii", type=float, default=0.0, metavar="SECONDS", help="the ASCII family's rows too (0: no)")
+    ap.add_argument("--ascii-only", action="store_true", help="only the ASCII family's rows")
     args = ap.parse_args(argv)
     names = [n for n in args.profiles.split(",") if n]
     for n in names:
@@ -102,6 +139,9 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, AttributeError) as exc:
             policy = f"none (SCHED_FIFO refused: {exc})"
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; real-time policy: {policy}")
+    if args.ascii_only:
+        ascii_rows(args.ascii or args.duration, args.stale_periods)
+        return 0
     print(
         f"{'profile':<11}{'run':<9}{'tick_on':<9}{'age R [us]':>14}{'age L [us]':>14}{'fallb/ticks':>13}"
         f"{'late [us]':>14}{'overr':>6}{'RMS|h~| m':>10}{'t>=2s':>10}"
@@ -116,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
             for mode in MODES:
                 f = run(name, mode, "realtime", args.duration, args.stale_periods)
                 print(line(name, "realtime", mode, f), flush=True)
+    if args.ascii > 0.0:
+        ascii_rows(args.ascii, args.stale_periods)
     return 0
 
 
