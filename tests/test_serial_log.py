@@ -110,6 +110,10 @@ def test_every_serial_line_reads_back_with_its_time_and_direction(
     ]
     assert main(["log", "frames", str(path), "--filter", "00E:01F"]) == 0  # CAN ids only: no serial line
     assert capsys.readouterr().out == ""
+    assert main(["log", "info", str(path)]) == 0
+    info = capsys.readouterr().out.splitlines()
+    assert "dropped records: telemetry 0, frames 0, serial lines 0" in info
+    assert any(line.split()[:2] == [TOPIC_SERIAL, "9"] for line in info), info
 
 
 def test_a_log_from_before_the_serial_channel_still_lists_its_lines(

@@ -324,7 +324,8 @@ def cmd_info(args: argparse.Namespace) -> int:
         rate = f"{n / duration:9.1f} /s" if duration > 0 else ""
         print(f"  {topic:<20} {n:8d} messages {rate}")
     dropped = log.metadata.get("wmr_rt.dropped", {})
-    print(f"dropped records: telemetry {dropped.get('telemetry', '?')}, frames {dropped.get('frames', '?')}")
+    serial = f", serial lines {dropped['serial']}" if "serial" in dropped else ""  # a session with a serial port
+    print(f"dropped records: telemetry {dropped.get('telemetry', '?')}, frames {dropped.get('frames', '?')}{serial}")
     full = info.full
     if full is not None:
         _print_full(full, duration)
