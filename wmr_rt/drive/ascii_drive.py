@@ -25,6 +25,12 @@ float arithmetic, digit by digit (small ints are cached), and the port is read a
 descriptor (``io.FileIO.readinto`` / ``write``, non-blocking). pyserial opens and configures the port
 (:meth:`SerialLink.open`).
 
+Ticks on the feedback (``[loop] tick_on = "feedback"``, D85): :meth:`SerialLink.wait` blocks in ``select`` on the port
+and a wake-up pipe, so a tick starts once both axes' ``f`` replies are in; the state and error ticks (2 of every
+:data:`STATE_EVERY`), which ask for no ``f``, start at the fallback (deadline + margin). A reply's receive time is
+the poll that read it (no kernel stamps on a tty): on the deadline the tick's own poll, so its feedback age reads
+near 0 however long the reply waited (``tools.bench_fbsync --ascii`` prints the true age beside it).
+
 The watchdog: ``c``/``v`` feed it every tick; bring-up feeds it with ``u A`` while it waits and writes the axes'
 ``config.watchdog_timeout`` (the configuration's ``[drive] watchdog_timeout``) and ``config.enable_watchdog``.
 In velocity mode bring-up writes ``[controller.velocity]``'s gains (``controller.config.vel_gain``,
