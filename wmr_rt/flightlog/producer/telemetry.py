@@ -553,8 +553,6 @@ class TelemetrySource:
         # Each frame row's payload double as its 8 bytes (record_frame stores a frame's payload in one slice).
         off = 8 * FRAME_PAYLOAD
         self._payload = [memoryview(r).cast("B")[off : off + 8] for r in self.frames.rows]
-        off = 8 * SERIAL_PAYLOAD  # each serial row's payload doubles as bytes (a long line's records)
-        self._serial_bytes = [memoryview(r).cast("B")[off : off + SERIAL_BYTES] for r in self.serial.rows]
         # The controller's fields of the row and the per-model arrays after the scalars (the law's reads).
         self._store_step = step_record.ControllerFields(SCALARS, n_models=self.n_models, n_theta=self.n_theta).write
 
@@ -579,7 +577,6 @@ class TelemetrySource:
             self.frames.rows = []
             self.serial.rows = []
             self._payload = []
-            self._serial_bytes = []
             self.ring.c = array("d", self.ring.c.tolist())  # the raw counters (dropped is derived from them)
             self.frames.c = array("d", self.frames.c.tolist())
             self.serial.c = array("d", self.serial.c.tolist())
@@ -670,12 +667,13 @@ class TelemetrySource:
             c[0] += 1.0  # P3: publish
             return
         view = memoryview(data)
+        off = 8 * SERIAL_PAYLOAD
         k = 0
-        while k < n:
+        while k < n:  # not the tick's lines: a view per record is fine here
             m = min(SERIAL_BYTES, n - k)
             row = sr.claim()
             _SERIAL_HEAD.pack_into(row, 0, t, direction, m, 1.0 if k + m < n else 0.0)
-            self._serial_bytes[sr.at][0:m] = view[k : k + m]
+            memoryview(row).cast("B")[off : off + m] = view[k : k + m]
             sr.publish()
             k += m
 
