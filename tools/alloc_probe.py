@@ -248,15 +248,22 @@ def _probe_rig(
     return _per_window(get, window, steps)
 
 
-def _probe_ascii(get: Callable[[], int], steps: int, name: str | None = None) -> int:
+def _probe_ascii(get: Callable[[], int], steps: int, name: str | None = None, telemetry: bool = False) -> int:
     """The ASCII family's tick over a pty (:class:`hil.ascii_rig.AsciiLoopRig`): reading and parsing the board's
     replies, the 10-model step, formatting and writing the command and request lines (``name`` = the paper-hybrid
-    scenario: ``v`` lines with the bank's feed-forward and the drives' torque estimate). Only the tick is counted:
-    the emulated board (its line handling and replies are Python strings) runs between ticks, outside the counted
-    span; the span's own cost (the counter's read, its int) is measured around a no-op and taken out."""
+    scenario: ``v`` lines with the bank's feed-forward and the drives' torque estimate); with ``telemetry``, also
+    every step's record and every serial line (the link's tap) copied into the flight recorder's rings. Only the
+    tick is counted: the emulated board (its line handling and replies are Python strings) runs between ticks,
+    outside the counted span; the span's own cost (the counter's read, its int) is measured around a no-op and
+    taken out."""
     from hil.ascii_rig import AsciiLoopRig
+    from wmr_rt.flightlog.producer.telemetry import TelemetrySource
 
     rig = AsciiLoopRig(_scenario(10, name))
+    if telemetry:
+        src = TelemetrySource(rig.controller, capacity=8 * (3000 + 4 * steps))
+        rig.loop.telemetry = src
+        rig.link.set_tap(src.serial_tap)
     h = rig.h
     serve = rig.serve
     t = [0.0]
@@ -282,6 +289,8 @@ def _probe_ascii(get: Callable[[], int], steps: int, name: str | None = None) ->
     counted(tick, 10)  # the replies the no-op ticks left unread
     allocations = counted(tick, steps) - overhead
     drive = rig.drive
+    if telemetry and src.serial.written < 3 * steps:  # each tick: its write of commands and requests, two replies
+        raise RuntimeError(f"the ASCII probe's tap took {src.serial.written:g} serial records in {steps} ticks")
     if rig.loop.status != 0 or (
         rig.controller.hybrid and (drive.right.motor_ff == 0.0 or drive.right.torque_target == 0.0)
     ):
@@ -590,6 +599,39 @@ def _probe_raw_socket_wait(get: Callable[[], int], frames: int) -> int:
     return result
 
 
+def _probe_serial_wait(get: Callable[[], int], replies: int) -> int:
+    """SerialLink's feedback wait (D85) over a raw pty: a wait that times out (poll(2) answers an empty list), then
+    one woken by a reply written meanwhile (poll's one-entry list), and the read that takes it."""
+    import time
+    import tty
+
+    from wmr_rt.drive.ascii_drive import SerialLink
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    link = SerialLink(slave, "serial:probe")
+    reply = b"1.000000 2.000000*51\r\n"
+    buf = bytearray(256)
+    clock = time.monotonic
+    wait = link.wait
+    read = link.read
+
+    def window(n: int) -> None:
+        for _ in itertools.repeat(None, n):
+            wait(clock() + 20e-6)  # nothing comes: poll's timeout expires
+            os.write(master, reply)
+            while not wait(clock() + 0.1):
+                pass
+            read(buf)
+
+    window(200)
+    result = _per_window(get, window, replies)
+    link.close()
+    os.close(slave)
+    os.close(master)
+    return result
+
+
 def _probe_raw_socket(get: Callable[[], int], frames: int, vcan: str | None = None) -> int:
     """RawCanIO over a datagram socket pair, or two AF_CAN sockets on ``vcan``: one send and one delivered
     receive per frame."""
@@ -699,6 +741,7 @@ def child(steps: int) -> dict[str, Any]:
     out["tick_cia402_N10"] = _probe_cia402(get, steps)
     out["tick_cia402_single_N10"] = _probe_cia402(get, steps, dual=False)
     out["tick_cia402_hybrid"] = _probe_cia402(get, steps, name=HYBRID_SCENARIO)
+    out["tick_ascii_N10_telemetry"] = _probe_ascii(get, steps, telemetry=True)
     out["step_file_trajectory"] = _probe_step(get, 10, steps, FILE_SCENARIO)
     out["tick_file_trajectory"] = _probe_rig(get, 10, steps, name=FILE_SCENARIO)
     out["eval_file_trajectory"] = _probe_trajectory_file(get, steps)
@@ -706,6 +749,7 @@ def child(steps: int) -> dict[str, Any]:
     out["eval_live_reference_pose"] = _probe_live_reference(get, steps, "pose")
     out["raw_socket_per_frame"] = _probe_raw_socket(get, 2000) / 2000
     out["raw_socket_wait_per_frame"] = _probe_raw_socket_wait(get, 2000) / 2000
+    out["serial_wait_per_reply"] = _probe_serial_wait(get, 2000) / 2000
     out["python_can_virtual_per_frame"] = _probe_python_can(get, 2000)
     out["gc_collections"] = [s["collections"] - b for s, b in zip(gc.get_stats(), gc_before, strict=True)]
     return out
@@ -763,6 +807,7 @@ def main() -> None:
         "tick_cia402_N10",
         "tick_cia402_single_N10",
         "tick_cia402_hybrid",
+        "tick_ascii_N10_telemetry",
         "step_file_trajectory",
         "tick_file_trajectory",
         "eval_file_trajectory",
@@ -770,6 +815,7 @@ def main() -> None:
         print(f"  {key:<28}{res[key]:>6}")
     print(f"  raw socket send+recv per frame      {res['raw_socket_per_frame']:.2f}")
     print(f"  raw socket feedback wait per frame  {res['raw_socket_wait_per_frame']:.2f}")
+    print(f"  serial feedback wait per reply      {res['serial_wait_per_reply']:.2f}  (select's one-entry list)")
     pc = res["python_can_virtual_per_frame"]
     print(f"  python-can virtual bus per frame    send {pc['send']:.2f}, recv {pc['recv']:.2f}")
     print(f"  gc collections during the probe     {res['gc_collections']}")

@@ -25,6 +25,12 @@ float arithmetic, digit by digit (small ints are cached), and the port is read a
 descriptor (``io.FileIO.readinto`` / ``write``, non-blocking). pyserial opens and configures the port
 (:meth:`SerialLink.open`).
 
+Ticks on the feedback (``[loop] tick_on = "feedback"``, D85): :meth:`SerialLink.wait` blocks in ``select`` on the port
+and a wake-up pipe, so a tick starts once both axes' ``f`` replies are in; the state and error ticks (2 of every
+:data:`STATE_EVERY`), which ask for no ``f``, start at the fallback (deadline + margin). A reply's receive time is
+the poll that read it (no kernel stamps on a tty): on the deadline the tick's own poll, so its feedback age reads
+near 0 however long the reply waited (``tools.bench_fbsync --ascii`` prints the true age beside it).
+
 The watchdog: ``c``/``v`` feed it every tick; bring-up feeds it with ``u A`` while it waits and writes the axes'
 ``config.watchdog_timeout`` (the configuration's ``[drive] watchdog_timeout``) and ``config.enable_watchdog``.
 In velocity mode bring-up writes ``[controller.velocity]``'s gains (``controller.config.vel_gain``,
@@ -37,9 +43,11 @@ identification filter.
 
 from __future__ import annotations
 
+import contextlib
 import io as _io
 import math
 import os
+import select
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -81,7 +89,8 @@ def fixed_line(body: bytes) -> bytearray:
 class SerialLink:
     """A serial port as the ASCII family's transport: non-blocking reads and writes on its file descriptor; the
     counters and the error text the loop reports (:class:`~wmr_rt.drive.interface.Transport`); the flight log's tap
-    told every line each way (``tap(direction, bytes)``, direction FrameIO's TX or RX)."""
+    told every write and every line read (``tap(direction, buffer, n)``: the first ``n`` bytes of ``buffer``, the
+    caller's own, copied before the call returns; direction FrameIO's TX or RX)."""
 
     def __init__(self, fd: int, name: str, owner: Any = None) -> None:
         """``fd``: the port's descriptor (set non-blocking here); ``owner``: what holds it open (a pyserial
@@ -98,9 +107,19 @@ class SerialLink:
         self.dropped = float(0)
         self.last_error = ""
         self.clock: Callable[[], float] = time.monotonic
-        self.tap: Callable[[float, bytes], None] | None = None
+        self.tap: Callable[[float, Any, int], None] | None = None
         self.bytes_out = float(0)
         self.bytes_in = float(0)
+        # The feedback wait (wait/wake): select(2) on the port and on a wake-up pipe; the lists made once.
+        r, w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
+        self._wake_file = _io.FileIO(r, "rb", closefd=True)
+        self._wake_w = w
+        self._wake_buf = bytearray(64)
+        self._watch = [fd, r]  # the port and the wake-up pipe; the pipe alone once the port is gone
+        self._wake_only = [r]
+        self._none: list[int] = []
+        self._select = select.select
+        self._bytes_at_ready = -1.0  # bytes_in when the port was last found ready (a float: no int per wait)
 
     @classmethod
     def open(cls, channel: str, baud: int) -> SerialLink:
@@ -118,8 +137,10 @@ class SerialLink:
         """The session's clock: the receive time of every reply."""
         self.clock = clock
 
-    def set_tap(self, tap: Callable[[float, bytes], None] | None) -> None:
-        """Told every line sent (TX) and received (RX) (the flight log's serial records); None: none."""
+    def set_tap(self, tap: Callable[[float, Any, int], None] | None) -> None:
+        """Told every write (TX: its lines, each with its ``\\n``) and every line received (RX: without its
+        ``\\n``), as ``tap(direction, buffer, n)`` (the flight log's serial records,
+        :meth:`~wmr_rt.flightlog.producer.telemetry.TelemetrySource.serial_tap`); None: none."""
         self.tap = tap
 
     def own_threads(self) -> list[tuple[str, int]]:
@@ -130,10 +151,9 @@ class SerialLink:
         try:
             n = self._readinto(buf)
         except OSError as exc:
-            self.rx_errors += 1.0
-            self.last_error = f"{self.name}: read failed: {exc}"
+            self._port_gone(f"read failed: {exc}")
             return 0
-        if n is None:
+        if n is None:  # EAGAIN; a port with nothing to read and VMIN = 0 (pyserial's timeout=0) answers 0 instead
             return 0
         self.bytes_in += n
         return n
@@ -153,21 +173,69 @@ class SerialLink:
         self.bytes_out += n
         tap = self.tap
         if tap is not None:
-            tap(TX, bytes(buf))
+            tap(TX, buf, n)
         return 0
 
-    #: No blocking wait on the port (yet): under ``tick_on = "feedback"`` the loop sleeps to its fallback instant.
-    can_wait = False
+    #: :meth:`wait` blocks until bytes arrive (``[loop] tick_on = "feedback"``, D85).
+    can_wait = True
 
     def wait(self, until: float) -> bool:
-        """The feedback wait's block (D85): this link cannot block, so it answers at once."""
-        return False
+        """The feedback wait's block (D85, as :meth:`~wmr_rt.drive.frame_io.FrameIO.wait`): ``select(2)`` on the
+        port and the wake-up pipe (a timeout to the microsecond: ``poll``'s milliseconds would overshoot a
+        fallback by up to one) until bytes may be there for a read, at most until the session's clock reads
+        ``until`` [s]. True: the port has input; False: the time is up, or :meth:`wake` (a stop request). No
+        spinning: a port whose read fails, or that is found ready twice with nothing read in between (a hung-up
+        terminal: a USB adapter pulled, a pty's other side closed), is left out from then on, and the wait blocks
+        on the wake-up pipe alone to ``until`` (the loop's stale-feedback stop follows). Allocation-free but for
+        the one-entry list ``select`` returns when it has something (its item array: one small allocation; an
+        empty answer allocates nothing), measured by ``python -m tools.alloc_probe``."""
+        remaining = until - self.clock()
+        if remaining <= 0.0:
+            return False
+        ready = self._select(self._watch, self._none, self._none, remaining)[0]
+        if not ready:
+            return False
+        port = False
+        n = len(ready)
+        i = 0
+        while i < n:  # not a for loop: no iterator object
+            if ready[i] == self.fd:
+                port = True
+            else:
+                self._drain_wake()  # woken (a stop request: the loop looks at it next)
+            i += 1
+        if port:
+            # Ready twice with no byte read between (the caller reads after each True): a hung-up terminal, whose
+            # reads answer 0 (as an empty one does with VMIN = 0) while select says ready for ever.
+            if self.bytes_in == self._bytes_at_ready:
+                self._port_gone("the port hung up (ready with nothing to read: the device is gone)")
+                return False
+            self._bytes_at_ready = self.bytes_in
+        return port
+
+    def _drain_wake(self) -> None:
+        """Empty the wake-up pipe (one wake-up ends one wait; several while none waited: one)."""
+        with contextlib.suppress(OSError):
+            while self._wake_file.readinto(self._wake_buf):
+                pass
+
+    def _port_gone(self, why: str) -> None:
+        """The port failed or ended: counted, said, and left out of the wait (no wait returns at once on it)."""
+        self.rx_errors += 1.0
+        self.last_error = f"{self.name}: {why}"
+        self._watch = self._wake_only
 
     def wake(self) -> None:
-        """Nothing waits on this link to be woken."""
+        """End a :meth:`wait` in progress at once (a stop request: safe from another thread and from a signal
+        handler): a byte into the wake-up pipe (a full pipe holds a wake-up already)."""
+        with contextlib.suppress(OSError):
+            os.write(self._wake_w, b"w")
 
     def close(self) -> None:
         self._file.close()
+        self._wake_file.close()
+        with contextlib.suppress(OSError):
+            os.close(self._wake_w)
         if self.owner is not None:
             self.owner.close()
 
@@ -456,7 +524,7 @@ class AsciiDrive(Drive):
         """One reply line (without its ``\\n``): its checksum, then what the oldest request asked for."""
         tap = self.io.tap
         if tap is not None:
-            tap(RX, bytes(line[:ln]))
+            tap(RX, line, ln)
         end = ln
         if end > 0 and line[end - 1] == _CR:
             end -= 1
@@ -607,8 +675,16 @@ class AsciiBringup:
 
     # --- one line at a time -----------------------------------------------------------------------------------
 
+    def _tap_line(self, nl: int) -> None:
+        """The line at the start of what has arrived (``nl`` its ``\\n``) to the flight log's tap, then dropped."""
+        tap = self.io.tap
+        if tap is not None:
+            tap(RX, self._rx, nl)
+        del self._rx[: nl + 1]
+
     def _drain(self) -> None:
-        """Drop what has arrived; the loop's requests still unanswered are owed replies that come first."""
+        """Drop what has arrived (each line told to the tap); the loop's requests still unanswered are owed replies
+        that come first."""
         self._skip += self.drive._pending
         self.drive.forget_replies()
         while True:
@@ -616,9 +692,11 @@ class AsciiBringup:
             if n == 0:
                 break
             self._rx += self._buf[:n]
-        lines = self._rx.count(b"\n")
-        self._skip = max(0, self._skip - lines)
-        del self._rx[: self._rx.rfind(b"\n") + 1]
+        nl = self._rx.find(b"\n")
+        while nl >= 0:
+            self._tap_line(nl)
+            self._skip = max(0, self._skip - 1)
+            nl = self._rx.find(b"\n")
 
     def send(self, body: bytes) -> None:
         """One command line (checksummed); a failed write is a BringupError."""
@@ -636,15 +714,12 @@ class AsciiBringup:
                 self._rx += self._buf[:n]
                 nl = self._rx.find(b"\n")
                 while nl >= 0 and self._skip > 0:  # a reply to the loop's last requests
-                    del self._rx[: nl + 1]
+                    self._tap_line(nl)
                     self._skip -= 1
                     nl = self._rx.find(b"\n")
                 if nl >= 0:
                     reply = bytes(self._rx[: nl + 1])
-                    del self._rx[: nl + 1]
-                    tap = self.io.tap
-                    if tap is not None:
-                        tap(RX, reply.rstrip(b"\n"))
+                    self._tap_line(nl)
                     text, had, ok = oa.split_reply(reply)
                     if not (had and ok):
                         raise BringupError(f"a garbled reply to {body.decode()!r}: {reply!r}")
