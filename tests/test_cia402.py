@@ -181,8 +181,8 @@ def test_a_frame_in_words_by_its_cob_id() -> None:
     from wmr_rt.drive.cia402 import describe_frame
 
     cases = [
-        (0x000, bytes([0x01, 0]), "NMT start node all"),
-        (0x000, bytes([0x81, 5]), "NMT reset node node 5"),
+        (0x000, bytes([0x01, 0]), "NMT start (node all)"),
+        (0x000, bytes([0x81, 5]), "NMT reset node (node 5)"),
         (0x080, b"", "SYNC"),
         (0x085, struct.pack("<HB5x", 0x8130, 0x11), "node 5 EMCY 0x8130 register 0x11"),
         (0x705, bytes([0x05]), "node 5 heartbeat OPERATIONAL"),

@@ -447,3 +447,54 @@ def test_families_is_one_table() -> None:
     from wmr_rt.drive import interface
 
     assert interface.FAMILIES is robot.FAMILIES == ("cansimple", "cia402", "ascii")
+
+
+def test_the_flight_log_records_every_canopen_frame_and_log_frames_names_them(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Issue 29 item 5: bring-up's NMT and SDO, the loop's RPDOs, SYNCs and TPDOs, the heartbeats both ways, in the
+    # log, read back by `wmr-rt log frames` and named by COB-ID; the protocol from the recorded configuration.
+    from wmr_rt.cli.log import recorded_protocol
+    from wmr_rt.cli.main import main
+    from wmr_rt.flightlog.reader.reader import LogFile
+
+    log_path = tmp_path / "cia402.mcap"
+    run = run_cia402_lockstep(load_scenario("paper-multi"), 0.5, dual=False, log_path=log_path)
+    assert run.report.exit_code == 0, run.report.result
+    assert main(["log", "frames", str(log_path), "--protocol", "cia402"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    text = "\n".join(lines)
+    for expected in (
+        "NMT reset comm (node 1)",
+        "NMT start (node 2)",
+        "node 1 heartbeat BOOT-UP",
+        "node 1 SDO request download 0x6060:0",  # the mode of operation
+        "node 2 SDO response upload 0x6076:0",  # the rated torque read
+        "node 1 SDO request download 0x1016:1",  # the drives' consumer of the robot's heartbeat
+        "node 127 heartbeat OPERATIONAL",  # the robot's own heartbeat
+        "node 1 axis 0 TPDO OPERATION_ENABLED (0x0237)",
+        "node 2 heartbeat OPERATIONAL",
+    ):
+        assert expected in text, expected
+    rpdo = [ln for ln in lines if " TX 201 [4] " in ln]
+    syncs = [ln for ln in lines if " TX 080 [0] " in ln and ln.endswith("SYNC")]
+    assert len(rpdo) >= 400 and len(syncs) >= len(rpdo)  # a tick's RPDO and SYNC, 0.5 s at 1 kHz
+    assert all("RPDO controlword 0x000f target torque" in ln for ln in rpdo[:-5])
+    assert any("controlword 0x0002" in ln for ln in rpdo[-5:])  # the quick stop at the end
+    assert any(" RX 181 [8] " in ln and "TPDO position" in ln for ln in lines)
+    with LogFile(log_path) as log:
+        assert recorded_protocol(log) == "0.6"  # this harness run recorded no robot configuration
+
+
+def test_log_frames_takes_the_protocol_from_the_recorded_configuration() -> None:
+    from wmr_rt.cli.log import recorded_protocol
+
+    class Log:
+        def __init__(self, contents: str) -> None:
+            self.metadata = {"wmr_rt.versions": {"python": "3.11"}, "config:robot.toml": {"contents": contents}}
+
+    assert recorded_protocol(Log('[drive]\nprotocol = "cia402"\n')) == "cia402"  # type: ignore[arg-type]
+    assert recorded_protocol(Log('[drive]\nprotocol = "cansimple"\nversion = "0.5"\n')) == "0.5"  # type: ignore[arg-type]
+    assert recorded_protocol(Log('[drive]\nprotocol = "0.5"\n')) == "0.5"  # type: ignore[arg-type]
+    assert recorded_protocol(Log("not toml [")) == "0.6"  # type: ignore[arg-type]
+    assert recorded_protocol(Log("[robot]\n")) == "0.6"  # type: ignore[arg-type]

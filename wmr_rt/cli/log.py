@@ -31,6 +31,7 @@ import numpy as np
 
 from wmr_rt.cli.args import int_range_arg
 from wmr_rt.cli.outputs import OutputError, check_writable
+from wmr_rt.drive.cia402 import describe_frame as describe_cia402
 from wmr_rt.drive.odrive_can import NAMES_05, AxisState, Cmd, ControlMode, InputMode, Version, profile, split_id
 from wmr_rt.flightlog.producer.step_record import COLUMNS, write_csv
 from wmr_rt.flightlog.producer.telemetry import SCALARS, SERIAL_NODE
@@ -72,7 +73,13 @@ def register(subparsers: Any) -> None:
     fr.add_argument(
         "--filter", action="append", default=[], metavar="ID:MASK", help="hex CAN id:mask (repeatable; no serial lines)"
     )
-    fr.add_argument("--protocol", choices=("0.5", "0.6"), default="0.6")
+    fr.add_argument(
+        "--protocol",
+        choices=("0.5", "0.6", "cia402"),
+        default=None,
+        help="how to name the frames: CAN Simple 0.5 or 0.6, or CANopen CiA 402 (default: the [drive] of the robot"
+        " configuration the log recorded; 0.6 when it recorded none)",
+    )
     fr.add_argument(
         "--limit", type=int_range_arg(0, None, "line count"), default=0, help="at most this many lines (0: all)"
     )
@@ -427,6 +434,30 @@ def describe(can_id: int, data: bytes, proto: str) -> str:
     return f"node {node} {name}"
 
 
+def recorded_protocol(log: LogFile) -> str:
+    """How the log's frames are named (``log frames``): the ``[drive]`` of the robot configuration the session
+    recorded in the log's metadata (``config:NAME``): ``"cia402"``, or the CAN Simple version (``"0.5"``,
+    ``"0.6"``); ``"0.6"`` when none is recorded or it cannot be read."""
+    import tomllib
+
+    for name, meta in log.metadata.items():
+        if not name.startswith("config:"):
+            continue
+        try:
+            drive = tomllib.loads(meta.get("contents", "")).get("drive", {})
+        except tomllib.TOMLDecodeError:
+            continue
+        if not isinstance(drive, dict) or not ("protocol" in drive or "version" in drive):
+            continue
+        proto = str(drive.get("protocol", "cansimple"))
+        if proto == "cia402":
+            return "cia402"
+        if proto in ("0.5", "0.6"):
+            return proto
+        return str(drive.get("version", "0.6")) if str(drive.get("version", "0.6")) in ("0.5", "0.6") else "0.6"
+    return "0.6"
+
+
 def _filters(specs: list[str]) -> list[tuple[int, int]]:
     out = []
     for s in specs:
@@ -474,6 +505,7 @@ def cmd_frames(args: argparse.Namespace) -> int:
     with log:
         try:
             log.check_foreign()
+            protocol = args.protocol or recorded_protocol(log)
             counts: dict[str, int] = {}
             prev: float | None = None
             shown = 0
@@ -502,7 +534,12 @@ def cmd_frames(args: argparse.Namespace) -> int:
                         serial.done()
                         hexdata = " ".join(f"{b:02X}" for b in f.data)
                         arrow = "TX" if f.tx else "RX"
-                        text = describe(f.can_id, f.data, args.protocol)
+                        data = bytes(f.data[: f.dlc])
+                        text = (
+                            describe_cia402(f.can_id, data)
+                            if protocol == "cia402"
+                            else describe(f.can_id, data, protocol)
+                        )
                         entries.append((f.t, f"{f.channel} {arrow} {f.can_id:03X} [{f.dlc}] {hexdata:<23}  {text}\n"))
                     serial.done()
                 if batch.serial and not flt:

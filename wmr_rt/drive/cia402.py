@@ -275,7 +275,7 @@ def describe_frame(can_id: int, data: bytes) -> str:
     try:
         if can_id == NMT:
             cmd, target = _words(data, "BB")
-            return f"NMT {NMT_COMMANDS.get(cmd, f'{cmd:#04x}')} node {target or 'all'}"
+            return f"NMT {NMT_COMMANDS.get(cmd, f'{cmd:#04x}')} (node {target or 'all'})"
         if can_id == SYNC:
             return "SYNC"
         if fn == EMCY:
