@@ -1,6 +1,7 @@
 """Tune every controller that has gains by one procedure; print the step tests, the grid and the pick.
 
     python -m tools.tune_baseline [--kinds velocity,fixed,adaptive] [--duration 160] [--jobs 1] [--profile NAME]
+                                  [--second] [--tie 0.01]
                                   [--scenario KIND=SCENARIO ...] [--reference SCENARIO ...]
                                   [--step-scale 1] [--step-time 1]
 
@@ -41,8 +42,27 @@ settling time to the P-only response's own final value, since with friction a P 
 (friction / P) and never within 2 % of the step. With 90-count hall sensors the steps need ``--step-scale 3``: at
 0.1 m/s the PLL's ripple alone is 5 % of the step.
 
-Prints each kind's emulator, step tests, its grid (RMS ||h~|| 0-5 s and 20 s-end, the run's result) and its pick,
-then the picks side by side, and the references.
+**The kinds of issue 27** (``--profile``'s variants only: hil/scenarios/NAME-KIND.toml): ``multi`` (ten models),
+``hybrid`` (law (17), the drives' velocity PI and the bank's torque feed-forward, D84), ``adaptive-friction``,
+``multi-friction`` and ``hybrid-friction`` (the friction terms in the law, D83). Their (P, I) are their loop's
+(:data:`LOOPS`): the drives' velocity PI for the hybrids (the step test of the ``velocity`` kind: the PI alone, the
+feed-forward is the model's, not a gain of the loop), K_v and K_v lambda of the dynamic law for the others.
+
+``--second``: every kind gets a second grid after its (P, I) pick, of one more gain (:func:`second_gain`), five
+scales around the value of its scenario file (:data:`SECOND_GRIDS`; x1 is the (P, I) pick's run, not run again),
+so every kind costs the same 10 + 4 lockstep runs:
+
+- the kinds that adapt: Gamma (all its entries) x1/16, x1/4, x1, x4, x16; with the friction terms Gamma_f (the four
+  friction entries of Gamma; the rigid-body entries stay) instead (hil/campaigns/tuning/friction-gains.toml's grid);
+- the kinds that do not (``velocity``, ``fixed``): law (17)'s k_x = k_y x1/4, x1/2, x1, x2, x4
+  (hil/campaigns/tuning/kinematic-gains.toml's grid).
+
+The pick of every grid: the lowest RMS ||h~|| 20 s-end; of the points within ``--tie`` (1 %) of it, the one with
+the lowest torque energy int (tau_R^2 + tau_L^2) dt at the drives' motors (NaN on ``ideal``: there the lowest
+RMS alone, as before). On the nominal scenario only.
+
+Prints each kind's emulator, step tests, its grid (RMS ||h~|| 0-5 s and 20 s-end, the energy, the run's result) and
+its pick (and with ``--second`` the second grid and its pick), then the picks side by side, and the references.
 """
 
 from __future__ import annotations
@@ -56,12 +76,13 @@ from dataclasses import dataclass, replace
 
 from firmware_model.odrive_axis import ODRIVE3_LOOP_RATE
 from hil import metrics
+from hil.campaign.runner import _DriveTorques
 from hil.emulator import DriveEmulator
 from hil.hil_run import run_lockstep
 from hil.profiles import add_profile_argument, get_profile
 from hil.scenario import Scenario, load_scenario, scenario_dir, with_profile
 from wmr_rt.cli.args import OneLineParser
-from wmr_rt.config.controller import ControllerConfig, VelocityLoopConfig
+from wmr_rt.config.controller import N_THETA, ControllerConfig, VelocityLoopConfig
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.drive.odrive_can import (
     ENCODER_ESTIMATES,
@@ -76,13 +97,31 @@ from wmr_rt.drive.odrive_can import (
     InputMode,
     arbitration_id,
 )
-from wmr_rt.law.adaptive import ModelBank
+from wmr_rt.law.adaptive import make_bank
 
 KINDS = ("velocity", "fixed", "adaptive")
+#: Every kind the tool tunes, and the loop its (P, I) are of: the drives' velocity PI or the dynamic law's K_v,
+#: K_v lambda. The kinds after KINDS are issue 27's, tuned on a hardware profile's variants (PROFILE-KIND.toml).
+LOOPS = {
+    "velocity": "velocity",
+    "fixed": "dynamic",
+    "adaptive": "dynamic",
+    "multi": "dynamic",
+    "hybrid": "velocity",
+    "adaptive-friction": "dynamic",
+    "multi-friction": "dynamic",
+    "hybrid-friction": "velocity",
+}
+ALL_KINDS = tuple(LOOPS)
+#: The second grid's scales (``--second``): of Gamma (or Gamma_f) for the kinds that adapt, of law (17)'s k_x = k_y
+#: for the others. Five points each; x1 is the first grid's pick.
+SECOND_GRIDS = {"gamma": (0.0625, 0.25, 1.0, 4.0, 16.0), "kinematic": (0.25, 0.5, 1.0, 2.0, 4.0)}
+TIE = 0.01  # of the lowest RMS: points within it are a tie, broken by the lower torque energy
 #: The scenario each kind is tuned on: the paper's figure-eight with one model (hil/scenarios/paper-*.toml).
 SCENARIOS = {"velocity": "paper-velocity", "fixed": "paper-fixed", "adaptive": "paper-adaptive"}
 #: Where the P gain starts: ODrive's default vel_gain (0.5.x controller.hpp); the paper's K_v.
 DEFAULT_GAINS = {"velocity": (1.0 / 6.0, 2.0 / 6.0), "fixed": (10.0, 100.0), "adaptive": (10.0, 100.0)}
+DEFAULT_GAINS.update({k: DEFAULT_GAINS["velocity" if loop == "velocity" else "adaptive"] for k, loop in LOOPS.items()})
 RAISE = 1.3  # P per iteration of step 1
 BACK_OFF = 0.5  # step 2
 P_GRID = (0.25, 0.5, 1.0)
@@ -215,10 +254,16 @@ def _dynamic_step(sc: Scenario, p: float, i: float, forward: bool, steps: Steps 
     emulated drives in torque mode (the scenario's ``[emulator]``: with an encoder model the law sees the drives'
     PLL estimates) and the plant at rest, then a step of (v_d, omega_d), sampled every control period. The law reads
     the wheel speeds from the drives' Get_Encoder_Estimates frames and sends its torques as Set_Input_Torque frames,
-    as the robot's session does."""
+    as the robot's session does. With the friction terms (D83) the friction entries of Gamma are 0 in the step tests
+    (the model's initial friction estimate, held): with them adapting, the P-only response drifts while the estimate
+    integrates the friction, and never settles within 2 % in a 1 s step (I would come out 0); the second grid
+    (``--second``) tunes Gamma_f."""
     cfg = sc.controller
-    ctrl = replace(cfg, dynamic=replace(cfg.dynamic, K_v=(p, p), lam=(i / p, i / p)))
-    bank = ModelBank(ctrl)
+    dyn = replace(cfg.dynamic, K_v=(p, p), lam=(i / p, i / p))
+    if dyn.friction:  # Gamma_f = 0: a friction estimate that adapts integrates the offset, and never settles in 1 s
+        dyn = replace(dyn, Gamma=(*dyn.Gamma[:N_THETA], *(0.0 for _ in dyn.Gamma[N_THETA:])))
+    ctrl = replace(cfg, dynamic=dyn)
+    bank = make_bank(ctrl, sc.robot.r, sc.robot.b)  # with [controller.dynamic] friction its friction columns (D83)
     robot = sc.robot
     estimates: dict[int, tuple[float, float]] = {}
 
@@ -271,8 +316,8 @@ def _dynamic_step(sc: Scenario, p: float, i: float, forward: bool, steps: Steps 
 def step_tests(
     kind: str, sc: Scenario, p: float, i: float = 0.0, steps: Steps = DEFAULT_STEPS
 ) -> tuple[StepResponse, StepResponse]:
-    """The forward and the turning step response of ``kind`` with gains (p, i)."""
-    test = _velocity_step if kind == "velocity" else _dynamic_step
+    """The forward and the turning step response of ``kind`` with gains (p, i) (of its loop, :data:`LOOPS`)."""
+    test = _velocity_step if LOOPS[kind] == "velocity" else _dynamic_step
     return test(sc, p, i, True, steps), test(sc, p, i, False, steps)
 
 
@@ -292,7 +337,7 @@ def default_gains(kind: str, sc: Scenario) -> tuple[float, float]:
     """Where ``kind``'s P starts, and the grid's "default" point: :data:`DEFAULT_GAINS`; for the velocity kind on a
     hardware profile with a vendor's saved configuration, its gains (the hoverboard guide's 0.02 and 0.1 Kt cpr)."""
     saved = get_profile(sc.profile).saved
-    if kind == "velocity" and saved is not None:
+    if LOOPS[kind] == "velocity" and saved is not None:
         return (saved.vel_gain, saved.vel_integrator_gain)
     return DEFAULT_GAINS[kind]
 
@@ -322,10 +367,49 @@ def procedure(kind: str, sc: Scenario, steps: Steps = DEFAULT_STEPS) -> Procedur
 def with_gains(kind: str, sc: Scenario, p: float, i: float) -> Scenario:
     """``sc`` with ``kind``'s gains (p, i)."""
     c: ControllerConfig = sc.controller
-    if kind == "velocity":
+    if LOOPS[kind] == "velocity":
         vel: VelocityLoopConfig = replace(c.velocity, vel_gain=p, vel_integrator_gain=i)
         return replace(sc, controller=replace(c, velocity=vel))
     return replace(sc, controller=replace(c, dynamic=replace(c.dynamic, K_v=(p, p), lam=(i / p, i / p))))
+
+
+def second_gain(kind: str) -> str:
+    """What ``--second`` scales for ``kind``: ``"gamma_f"`` (Gamma's friction entries) for the kinds with friction
+    terms, ``"gamma"`` (all of Gamma) for the other kinds that adapt, ``"kinematic"`` (law (17)'s k_x = k_y) for the
+    two that do not (``velocity``, ``fixed``)."""
+    if kind in ("velocity", "fixed"):
+        return "kinematic"
+    return "gamma_f" if kind.endswith("-friction") else "gamma"
+
+
+def with_second(kind: str, sc: Scenario, scale: float) -> Scenario:
+    """``sc`` with :func:`second_gain` of ``kind`` scaled by ``scale`` (1: ``sc`` itself)."""
+    if scale == 1.0:
+        return sc
+    c: ControllerConfig = sc.controller
+    what = second_gain(kind)
+    if what == "kinematic":
+        kin = replace(c.kinematic, k_x=c.kinematic.k_x * scale, k_y=c.kinematic.k_y * scale)
+        return replace(sc, controller=replace(c, kinematic=kin))
+    g = c.dynamic.Gamma
+    n = 0 if what == "gamma" else N_THETA  # the friction entries follow theta's rigid-body three (D83)
+    if what == "gamma_f" and len(g) <= N_THETA:
+        raise ValueError(
+            f"{kind}: Gamma has no friction entries ({len(g)} entries): is [controller.dynamic] friction on?"
+        )
+    gamma = (*g[:n], *(x * scale for x in g[n:]))
+    return replace(sc, controller=replace(c, dynamic=replace(c.dynamic, Gamma=gamma)))
+
+
+def second_value(kind: str, sc: Scenario) -> str:
+    """The scenario's value of :func:`second_gain`, in words."""
+    c = sc.controller
+    what = second_gain(kind)
+    if what == "kinematic":
+        return f"k_x = {c.kinematic.k_x:g}, k_y = {c.kinematic.k_y:g} 1/s"
+    g = c.dynamic.Gamma
+    shown = g if what == "gamma" else g[N_THETA:]
+    return f"{'Gamma' if what == 'gamma' else 'Gamma_f'} = [{', '.join(f'{x:g}' for x in shown)}]"
 
 
 @dataclass(frozen=True)
@@ -339,12 +423,25 @@ class Score:
     rms_0_5: float
     rms_20_end: float
     result: str
+    energy: float = math.nan  # [N^2 m^2 s] int (tau_R^2 + tau_L^2) dt at the drives' motors (NaN on ideal)
+    second: float = 1.0  # the scale of :func:`second_gain` (1: the scenario's)
 
     @property
     def score(self) -> float:
         """RMS ||h~|| 20 s-end; infinity for a run that did not complete."""
         ok = self.result == "completed" and math.isfinite(self.rms_20_end)
         return self.rms_20_end if ok else math.inf
+
+
+def pick(scores: Sequence[Score], tie: float = TIE) -> Score:
+    """The grid's pick: the lowest :attr:`Score.score`; of the points within ``tie`` (a fraction) of it, the one with
+    the lowest finite energy (none finite, as on ``ideal``: the lowest score). The first in ``scores`` wins an exact
+    tie. A ValueError if no point completed its run."""
+    best = min(scores, key=lambda s: s.score)
+    if not math.isfinite(best.score):
+        raise ValueError("no grid point completed its run")
+    close = [s for s in scores if s.score <= best.score * (1.0 + tie) and math.isfinite(s.energy)]
+    return min(close, key=lambda s: s.energy) if close else best
 
 
 def load(name: str, profile: str | None = None) -> Scenario:
@@ -357,6 +454,11 @@ def scenario_for(kind: str, profile: str | None = None) -> str:
     hil/scenarios/hoverboard-velocity.toml) if there is one, else :data:`SCENARIOS`'s."""
     if profile is not None and (scenario_dir() / f"{profile}-{kind}.toml").is_file():
         return f"{profile}-{kind}"
+    if kind not in SCENARIOS:
+        where = f"profile {profile}" if profile else "no --profile"
+        raise ConfigError(
+            f"kind {kind!r}: no scenario to tune it on ({where}): give --profile or --scenario {kind}=..."
+        )
     return SCENARIOS[kind]
 
 
@@ -368,11 +470,12 @@ def score(
     duration: float | None,
     scenario: str | None = None,
     profile: str | None = None,
+    second: float = 1.0,
 ) -> Score:
-    """Run ``kind``'s scenario (``scenario``, default :data:`SCENARIOS`'s) on ``profile`` with gains (p, i) in
-    lockstep and measure it."""
-    sc = with_gains(kind, load(scenario or SCENARIOS[kind], profile), p, i)
-    return _measure(kind, p, i, label, sc, duration)
+    """Run ``kind``'s scenario (``scenario``, default :data:`SCENARIOS`'s) on ``profile`` with gains (p, i) and
+    :func:`second_gain` scaled by ``second`` in lockstep and measure it."""
+    sc = with_second(kind, with_gains(kind, load(scenario or SCENARIOS[kind], profile), p, i), second)
+    return replace(_measure(kind, p, i, label, sc, duration), second=second)
 
 
 def reference(name: str, duration: float | None, profile: str | None = None) -> Score:
@@ -382,13 +485,16 @@ def reference(name: str, duration: float | None, profile: str | None = None) -> 
 
 
 def _measure(kind: str, p: float, i: float, label: str, sc: Scenario, duration: float | None) -> Score:
+    prof = get_profile(sc.profile)
+    meter = None if prof.ideal else _DriveTorques(sc, prof.gear_efficiency)  # the campaign's energy_drive
     try:
         # The robot speaks the profile's firmware's CAN Simple (the hoverboard's 0.5.6), as `wmr-rt demo` does.
-        res = run_lockstep(sc, duration=duration, version=get_profile(sc.profile).firmware)
+        res = run_lockstep(sc, duration=duration, version=prof.firmware, on_tick=meter)
     except Exception as exc:  # a refused configuration or a blown-up run: this point loses
         return Score(kind, p, i, label, math.nan, math.nan, f"{type(exc).__name__}: {exc}")
     m = metrics.compute(res.sim)
-    return Score(kind, p, i, label, m.rms_h_0_5, m.rms_h_20_end, res.result)
+    energy = meter.energy if meter is not None else math.nan
+    return Score(kind, p, i, label, m.rms_h_0_5, m.rms_h_20_end, res.result, energy)
 
 
 def emulator_text(sc: Scenario) -> str:
@@ -412,7 +518,7 @@ def grid(kind: str, proc: Procedure, sc: Scenario | None = None) -> list[tuple[f
 
 
 def _units(kind: str) -> tuple[str, str]:
-    if kind == "velocity":
+    if LOOPS[kind] == "velocity":
         return "vel_gain [N m/(turn/s)]", "vel_integrator_gain [N m/turn]"
     return "K_v [-]", "K_v lambda [1/s]"
 
@@ -433,16 +539,20 @@ def tune(
     references: Sequence[str] = (),
     steps: Steps = DEFAULT_STEPS,
     profile: str | None = None,
+    second: bool = False,
+    tie: float = TIE,
+    record: dict[str, list[Score]] | None = None,
 ) -> dict[str, Score]:
     """Run the procedure and the grid for every kind (on ``scenarios[kind]``, default :func:`scenario_for`'s), on
-    hardware profile ``profile`` (None: each scenario's own), then the ``references`` as they are; print as it goes;
-    return the picks."""
+    hardware profile ``profile`` (None: each scenario's own), with ``second`` the second grid (:func:`second_gain`)
+    around the first's pick, then the ``references`` as they are; print as it goes; return the picks (each grid's
+    points, in order, into ``record[kind]`` if given)."""
     picks: dict[str, Score] = {}
-    names = {**{k: scenario_for(k, profile) for k in KINDS}, **(scenarios or {})}
+    names = dict(scenarios or {})
     if steps != DEFAULT_STEPS:
         out(f"step tests: {steps.text()} (the procedure's: {DEFAULT_STEPS.text()})\n")
     for kind in kinds:
-        name = names[kind]
+        name = names.get(kind) or scenario_for(kind, profile)
         sc = load(name, profile)
         pu, iu = _units(kind)
         out(f"== {kind} ({name}): P = {pu}, I = {iu}; emulator: {emulator_text(sc)}")
@@ -454,18 +564,36 @@ def tune(
         )
         points = grid(kind, proc, sc)
         scores = _parallel(score, [(kind, p, i, label, duration, name, profile) for p, i, label in points], jobs)
-        out(f"{'point':>16} {'P':>12} {'I':>12} {'RMS 0-5 s [m]':>14} {'RMS 20 s-end [m]':>17}  result")
-        for s in scores:
-            out(f"{s.label:>16} {s.p:12.6g} {s.i:12.6g} {s.rms_0_5:14.4e} {s.rms_20_end:17.4e}  {s.result}")
-        best = min(scores, key=lambda s: s.score)
-        if not math.isfinite(best.score):
-            raise RuntimeError(f"{kind}: no grid point completed its run")
+        _print_grid(out, scores)
+        try:
+            best = pick(scores, tie)
+        except ValueError:
+            raise RuntimeError(f"{kind}: no grid point completed its run") from None
         out(f"pick: {best.label}: P = {best.p:.6g}, I = {best.i:.6g} (RMS 20 s-end {best.rms_20_end:.4e} m)\n")
+        if record is not None:
+            record[kind] = list(scores)
+        if second:
+            what = second_gain(kind)
+            grid2 = SECOND_GRIDS["kinematic" if what == "kinematic" else "gamma"]
+            out(f"second grid: {what} around {second_value(kind, sc)}, at the pick's P and I")
+            args: list[tuple[object, ...]] = [
+                (kind, best.p, best.i, f"{what} x{a:g}", duration, name, profile, a) for a in grid2 if a != 1.0
+            ]
+            runs = iter(_parallel(score, args, jobs))
+            scores2 = [replace(best, label=f"{what} x1") if a == 1.0 else next(runs) for a in grid2]
+            _print_grid(out, scores2)
+            best = pick(scores2, tie)
+            out(f"pick: {best.label} (RMS 20 s-end {best.rms_20_end:.4e} m, energy {best.energy:.4g} N^2 m^2 s)\n")
+            if record is not None:
+                record[kind] += scores2
         picks[kind] = best
     out(f"picks (lockstep, {'profile ' + profile if profile else 'the paper scenario'}):")
-    out(f"{'kind':>10} {'P':>12} {'I':>12} {'RMS 0-5 s [m]':>14} {'RMS 20 s-end [m]':>17}")
+    out(f"{'kind':>17} {'P':>12} {'I':>12} {'second':>7} {'RMS 0-5 s [m]':>14} {'RMS 20 s-end [m]':>17} {'energy':>10}")
     for kind, s in picks.items():
-        out(f"{kind:>10} {s.p:12.6g} {s.i:12.6g} {s.rms_0_5:14.4e} {s.rms_20_end:17.4e}")
+        out(
+            f"{kind:>17} {s.p:12.6g} {s.i:12.6g} {'x' + format(s.second, 'g'):>7} {s.rms_0_5:14.4e} "
+            f"{s.rms_20_end:17.4e} {s.energy:10.4g}"
+        )
     if references:
         out("\nreferences (lockstep, the scenarios as they are):")
         out(f"{'scenario':>24} {'emulator':>52} {'RMS 0-5 s [m]':>14} {'RMS 20 s-end [m]':>17}  result")
@@ -475,12 +603,20 @@ def tune(
     return picks
 
 
+def _print_grid(out: Callable[[str], None], scores: Sequence[Score]) -> None:
+    out(f"{'point':>16} {'P':>12} {'I':>12} {'RMS 0-5 s [m]':>14} {'RMS 20 s-end [m]':>17} {'energy':>10}  result")
+    for s in scores:
+        out(
+            f"{s.label:>16} {s.p:12.6g} {s.i:12.6g} {s.rms_0_5:14.4e} {s.rms_20_end:17.4e} {s.energy:10.4g}  {s.result}"
+        )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line."""
     ap = OneLineParser(
         prog="python -m tools.tune_baseline", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--kinds", default=",".join(KINDS), help=f"comma-separated, of {', '.join(KINDS)}")
+    ap.add_argument("--kinds", default=",".join(KINDS), help=f"comma-separated, of {', '.join(ALL_KINDS)}")
     ap.add_argument("--duration", type=float, default=None, help="robot time [s] of each run (default: the scenario's)")
     ap.add_argument("--jobs", type=int, default=1, help="grid runs in parallel processes (default 1)")
     ap.add_argument(
@@ -504,22 +640,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         help=f"scale both test steps (default 1: {DEFAULT_STEPS.text().rsplit(', ', 1)[0]}); a sensitivity check",
     )
     ap.add_argument("--step-time", type=float, default=STEP_TIME, help=f"[s] of each step test (default {STEP_TIME:g})")
+    ap.add_argument("--second", action="store_true", help="after the (P, I) pick, the grid of Gamma (Gamma_f) or k")
+    ap.add_argument("--tie", type=float, default=TIE, help=f"picks within this fraction are a tie (default {TIE:g})")
     add_profile_argument(ap)
     args = ap.parse_args(argv)
     if not (0.0 < args.step_scale <= 1e4 and 0.0 < args.step_time <= 60.0):
         ap.error("--step-scale must be in (0, 10000] and --step-time in (0, 60] s")
     steps = Steps(STEP_V * args.step_scale, STEP_W * args.step_scale, args.step_time)
     kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
-    bad = [k for k in kinds if k not in KINDS]
+    bad = [k for k in kinds if k not in ALL_KINDS]
     if bad or not kinds:
-        ap.error(f"--kinds: expected some of {', '.join(KINDS)}, got {args.kinds!r}")
+        ap.error(f"--kinds: expected some of {', '.join(ALL_KINDS)}, got {args.kinds!r}")
+    if not 0.0 <= args.tie < 1.0:
+        ap.error(f"--tie: expected a fraction in [0, 1), got {args.tie:g}")
     if args.duration is not None and not args.duration > 20.0:
         ap.error("--duration: the score is RMS ||h~|| after 20 s: give more than 20 s")
     scenarios: dict[str, str] = {}
     for item in args.scenario:
         kind, sep, name = item.partition("=")
-        if not sep or kind.strip() not in KINDS or not name.strip():
-            ap.error(f"--scenario: expected KIND=SCENARIO with KIND one of {', '.join(KINDS)}, got {item!r}")
+        if not sep or kind.strip() not in ALL_KINDS or not name.strip():
+            ap.error(f"--scenario: expected KIND=SCENARIO with KIND one of {', '.join(ALL_KINDS)}, got {item!r}")
         scenarios[kind.strip()] = name.strip()
     try:
         for name in [*[scenarios.get(k) or scenario_for(k, args.profile) for k in kinds], *args.reference]:
@@ -534,6 +674,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         references=args.reference,
         steps=steps,
         profile=args.profile,
+        second=args.second,
+        tie=args.tie,
     )
     return 0
 
