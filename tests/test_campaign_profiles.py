@@ -51,10 +51,16 @@ def test_the_variants_load_and_reference_their_profile(profile: str, variant: st
         assert len(c.bank.models) == (1 if single else len(cfg.controller.bank.models))
         # One model: the ten-model bank's initial one, the estimate the multi-model law starts from.
         assert c.bank.models[0] == cfg.controller.bank.models[cfg.controller.bank.initial_active - 1]
-        assert c.dynamic.Gamma == ((0.0, 0.0, 0.0) if variant == "fixed" else cfg.controller.dynamic.Gamma)
-    # The single and the multi-model law share the adaptive kind's pick.
+        if variant == "fixed":
+            assert c.dynamic.Gamma == (0.0, 0.0, 0.0)
+        else:  # Gamma is the kind's pick of tools.tune_baseline --second (issue 27): the config's, scaled
+            (scale,) = {g / g0 for g, g0 in zip(c.dynamic.Gamma, cfg.controller.dynamic.Gamma, strict=True)}
+            assert scale in (1.0 / 16.0, 0.25, 1.0, 4.0, 16.0)
+    # The multi-model law's K_v and lambda: the adaptive kind's pick (D79; issue 27's retuning came out the same on
+    # geared and was not applied on hoverboard).
     if variant == "multi":
-        assert c.dynamic == load_scenario(f"{profile}-adaptive").controller.dynamic
+        dyn, single = c.dynamic, load_scenario(f"{profile}-adaptive").controller.dynamic
+        assert (dyn.K_v, dyn.lam) == (single.K_v, single.lam)
 
 
 def test_a_scenarios_controller_merges_into_its_robot_configs_by_sub_table(tmp_path: Path) -> None:
