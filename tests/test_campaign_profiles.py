@@ -59,8 +59,8 @@ def test_the_variants_load_and_reference_their_profile(profile: str, variant: st
     # The multi-model law's K_v and lambda: the adaptive kind's pick (D79; issue 27's retuning came out the same on
     # geared and was not applied on hoverboard).
     if variant == "multi":
-        dyn, single = c.dynamic, load_scenario(f"{profile}-adaptive").controller.dynamic
-        assert (dyn.K_v, dyn.lam) == (single.K_v, single.lam)
+        dyn, one = c.dynamic, load_scenario(f"{profile}-adaptive").controller.dynamic
+        assert (dyn.K_v, dyn.lam) == (one.K_v, one.lam)
 
 
 def test_a_scenarios_controller_merges_into_its_robot_configs_by_sub_table(tmp_path: Path) -> None:
