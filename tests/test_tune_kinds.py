@@ -106,6 +106,6 @@ def test_tune_the_hybrid_and_the_friction_law_on_geared(monkeypatch: pytest.Monk
             assert any(f"{s.rms_20_end:17.4e}" in line and s.label in line for line in lines)
     # the hybrid's P is the drives' vel_gain (the velocity step test), the friction law's K_v (the dynamic one)
     assert picks["hybrid"].p < 5.0 < picks["adaptive-friction"].p
-    assert any(
-        line.startswith("second grid: gamma_f around Gamma_f = [0.003125, 0.003125, 0.125, 0.125]") for line in lines
-    )
+    gamma_f = tb.load("geared-adaptive-friction").controller.dynamic.Gamma[3:]
+    expected = f"second grid: gamma_f around Gamma_f = [{', '.join(f'{g:g}' for g in gamma_f)}]"
+    assert any(line.startswith(expected) for line in lines), expected
