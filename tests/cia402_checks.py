@@ -31,6 +31,8 @@ CONSUMER_MS = 1500
 #: The bound of every wait [s].
 WAIT = 30.0
 SYNC_PERIOD = 0.01  # 100 Hz
+#: canopen's SDO client's wait for each reply [s] (its default 0.3 s).
+SDO_TIMEOUT = 5.0
 
 
 class PatientNode402(BaseNode402):
@@ -92,6 +94,9 @@ def master_link(
         masters = {}
         for n in nodes:
             m = PatientNode402(n, str(EDS))
+            # canopen's SDO client waits 0.3 s for each reply (its RESPONSE_TIMEOUT); on a loaded machine the
+            # server's thread can miss that (an SdoCommunicationError in set-up at load 9).
+            m.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT
             mnet.add_node(m)
             masters[n] = m
         for m in masters.values():
