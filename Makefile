@@ -11,7 +11,7 @@ STAMP  := $(VENV)/.installed
 # The wheels tests/test_install.py builds and installs the robot wheel from, offline (--no-index): `make wheelhouse`.
 WHEELHOUSE ?= $(if $(WMR_RT_WHEELHOUSE),$(WMR_RT_WHEELHOUSE),$(HOME)/.cache/wmr-rt/wheelhouse)
 
-.PHONY: demo paper test test-socketcan test-aarch64 lint bench clean wheelhouse
+.PHONY: demo paper test test-socketcan test-aarch64 arm64-heavy lint bench clean wheelhouse
 
 # The controller (wmr-rt, the robot's distribution) and the harness (harness/: hil, firmware_model, tools, the
 # development tools; editable only), both editable from this checkout.
@@ -73,6 +73,11 @@ test-aarch64: $(STAMP)
 	echo "make test-aarch64: pytest $$(word $$tests); demo as on the host $$(word $$demo);" \
 		"allocation counts as on the host $$(word $$alloc)"; \
 	[ $$tests = 0 ] && [ $$demo = 0 ] && [ $$alloc = 0 ]
+
+# Which tests of the aarch64 selection took the host >= 5 s (ci/arm64/heavy.json, read by the selection's slow
+# group): the whole selection run on the host, measured. Rerun on a quiet machine when tests change much.
+arm64-heavy: $(STAMP)
+	$(BIN)/python -m ci.arm64.heavy --keep $(HOME)/.cache/wmr-rt/aarch64/measured.json
 
 bench: $(STAMP)
 	$(BIN)/python -m tools.bench_sim

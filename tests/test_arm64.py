@@ -932,6 +932,71 @@ def test_split_puts_each_item_in_the_first_group_that_applies() -> None:
     assert [len(dropped[g.name]) for g in GROUPS] == [1, 2, 3, 2]
 
 
+def test_the_heavy_list_comes_from_call_times_and_the_module_fixtures_a_heavy_set_up_built() -> None:
+    from ci.arm64.selection import heavy_from_measure
+
+    measured = {
+        "tests": {
+            "tests/test_a.py::long_call": {"setup": 0.1, "call": 3.0, "teardown": 0.0, "built": []},
+            "tests/test_a.py::quick": {"setup": 0.0, "call": 0.3, "teardown": 0.0, "built": []},
+            "tests/test_b.py::first_user": {"setup": 9.0, "call": 0.2, "teardown": 0.0, "built": ["run"]},
+            "tests/test_b.py::second_user": {"setup": 0.0, "call": 0.2, "teardown": 0.0, "built": []},
+            "tests/test_c.py::own_setup": {"setup": 2.0, "call": 1.0, "teardown": 0.0, "built": []},
+            "tests/test_c.py::cheap_module_fixture": {"setup": 1.0, "call": 0.1, "teardown": 0.0, "built": ["x"]},
+        }
+    }
+    listed = heavy_from_measure(measured, threshold=2.5)
+    assert listed["tests"] == {"tests/test_a.py::long_call": 3.1, "tests/test_c.py::own_setup": 3.0}
+    assert listed["fixtures"] == {"test_b.py": {"run": 9.0}}  # both users of the module fixture go with it
+    assert listed["threshold_s"] == 2.5
+
+
+def test_a_listed_heavy_test_or_fixture_is_slow(monkeypatch: pytest.MonkeyPatch) -> None:
+    from ci.arm64 import selection
+
+    monkeypatch.setattr(
+        selection, "_HEAVY", [selection.Heavy({"tests/test_a.py::long_call": 3.1}, {"test_b.py": {"run": 9.0}})]
+    )
+    items = [
+        _Item("tests/test_a.py::long_call", SAMPLES["plain"]),
+        _Item("tests/test_a.py::quick", SAMPLES["plain"]),
+        _Item("tests/test_b.py::second_user", SAMPLES["plain"], fixtures=("run", "tmp_path")),
+        _Item("tests/test_c.py::run_named_elsewhere", SAMPLES["plain"], fixtures=("run",)),
+    ]
+    keep, dropped = selection.split(items)
+    assert [i.nodeid for i in keep] == ["tests/test_a.py::quick", "tests/test_c.py::run_named_elsewhere"]
+    assert [i.nodeid for i in dropped["slow"]] == ["tests/test_a.py::long_call", "tests/test_b.py::second_user"]
+
+
+def test_every_name_in_the_heavy_list_is_a_test_or_fixture_of_its_file() -> None:
+    from ci.arm64.selection import HEAVY_FILE, read_heavy
+
+    found = read_heavy()
+    assert found.tests, f"{HEAVY_FILE} lists no test"
+    root = Path(__file__).resolve().parent.parent
+    for nodeid in found.tests:
+        path, _, name = nodeid.partition("::")
+        source = (root / path).read_text()
+        assert f"def {name.split('[')[0]}(" in source, f"{HEAVY_FILE}: {nodeid} is not a test of {path}"
+    for file, fixtures in found.fixtures.items():
+        source = (root / "tests" / file).read_text() + (root / "tests" / "conftest.py").read_text()
+        for name in fixtures:
+            assert f"def {name}(" in source, f"{HEAVY_FILE}: fixture {name} is not defined in tests/{file}"
+
+
+def test_a_malformed_heavy_list_is_an_error_naming_the_file(tmp_path: Path) -> None:
+    from ci.arm64.selection import Heavy, read_heavy
+
+    assert read_heavy(tmp_path / "none.json") == Heavy({}, {})
+    bad = tmp_path / "heavy.json"
+    bad.write_text('{"tests": []}')
+    with pytest.raises(pytest.UsageError, match=r"heavy\.json: expected"):
+        read_heavy(bad)
+    bad.write_text("{")
+    with pytest.raises(pytest.UsageError, match="not a heavy-test list"):
+        read_heavy(bad)
+
+
 def test_the_hypothesis_profile_is_registered_and_made_the_default(monkeypatch: pytest.MonkeyPatch) -> None:
     from hypothesis import settings
 

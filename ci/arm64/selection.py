@@ -8,12 +8,14 @@ and the summary names every deselected test's group and reason (``-v`` shows the
 - **host tooling** (:data:`HOST_TOOL_FILES`): the tests of tools that act on the host itself: ci.canvm boots
   kernels of the host's architecture, and the install test builds wheels and venvs with pip and venv, which the
   aarch64 sysroot does not have (its Python is Debian's python3.11 without python3-pip/python3.11-venv).
-- **slow** (the ``slow`` marker, the ``paper_runs`` fixture, and :data:`HOST_SLOW_TESTS` /
-  :data:`HOST_SLOW_FIXTURES`): the two full 160 s paper simulations, and the two tests that take the host 10 s or
-  more (the reduced fault campaign, a recorder failure run that continues): 10-20x that under emulation, half of
-  the stage's budget for four tests. The same controller, simulator, fault and recorder code runs in the shorter
-  lockstep tests that do run (fault injection in test_faults' other tests and test_inprocess_bus, the recorder
-  failure's ``stop`` twin).
+- **slow** (the ``slow`` marker, the ``paper_runs`` fixture, :data:`HOST_SLOW_FIXTURES`, and the tests and module
+  fixtures in :data:`HEAVY_FILE`): the two full 160 s paper simulations, the reduced fault campaign, and every test
+  or module fixture that took the host :data:`HEAVY_SECONDS` or more in a measured run of this selection
+  (``make arm64-heavy`` writes the file: the closed-loop tuning, identification, friction and hybrid runs, the
+  flight-log memory checks): 10-20x that under emulation; measured at load 6-8 on 2 cores, 59 tests (4 %) with
+  41 % of the selection's host time.
+  The same controller, simulator, drive, identification and log code runs on aarch64 in the shorter tests that do
+  run, and the 5 s lockstep demo's summary is compared with the host's line for line.
 - **real time** (tests that take their limits from this machine, i.e. call ``tests.rt_limits.limits`` or
   ``measure``, or run the drives or the loop against the wall clock: ``RealtimeEmulator``, ``run_realtime``,
   ``simulate_realtime``; directly, through a helper or fixture of their module, or in a script they start; or use a
@@ -49,14 +51,17 @@ import pytest
 HOST_TOOL_FILES = ("test_canvm.py", "test_install.py")
 #: Tests and module fixtures that take the host itself 10 s or more (an order of magnitude above every other test
 #: that runs here: the next is ~4 s), with their host time; under emulation each costs 100-180 s of CI's budget.
-HOST_SLOW_TESTS: dict[str, str] = {
-    "tests/test_session.py::test_a_recorder_failure_mid_run_gets_the_configured_reaction[continue]": (
-        "~20 s on the host (its [stop] twin, 1 s, runs here): an 8 s lockstep run that goes on after the log failed"
-    ),
-}
 HOST_SLOW_FIXTURES: dict[str, dict[str, str]] = {
     "test_faults.py": {"campaign": "~14 s on the host: the reduced fault campaign, 20 lockstep runs"},
 }
+#: The tests and module fixtures that took the host HEAVY_SECONDS or more in a measured run of this selection
+#: (``{"tests": {nodeid: s}, "fixtures": {file: {fixture: s}}}``), written by ``make arm64-heavy``
+#: (:data:`MEASURE_ENV`); a name no longer collected is harmless here and caught by tests/test_arm64.py.
+HEAVY_FILE = Path(__file__).with_name("heavy.json")
+HEAVY_SECONDS = 5.0
+#: With this set to a JSON path, a host run of this selection (heavy tests included) records each test's seconds and
+#: the module fixtures its set-up built, to that path, for :func:`heavy_from_measure`.
+MEASURE_ENV = "WMR_RT_ARM64_MEASURE"
 #: The module whose functions a real-time test uses to take its limits from this machine.
 RT_MODULE = "tests.rt_limits"
 RT_FUNCTIONS = ("limits", "measure")
@@ -94,13 +99,74 @@ def _in_files(names: Sequence[str]) -> Callable[[Any], bool]:
     return lambda item: item.path.name in names
 
 
+@dataclass(frozen=True)
+class Heavy:
+    """The measured heavy tests (node ids) and module fixtures (per test file name) with their host seconds."""
+
+    tests: Mapping[str, float]
+    fixtures: Mapping[str, Mapping[str, float]]
+
+
+def read_heavy(path: Path = HEAVY_FILE) -> Heavy:
+    """:data:`HEAVY_FILE`'s lists; a missing file is none, a malformed one an error naming the file."""
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        return Heavy({}, {})
+    except (OSError, ValueError) as exc:
+        raise pytest.UsageError(f"{path}: not a heavy-test list ({exc})") from exc
+    if (
+        not isinstance(data, dict)
+        or not isinstance(data.get("tests"), dict)
+        or not isinstance(data.get("fixtures"), dict)
+    ):
+        raise pytest.UsageError(f'{path}: expected {{"tests": {{...}}, "fixtures": {{...}}}}')
+    return Heavy(
+        {str(k): float(v) for k, v in data["tests"].items()},
+        {str(f): {str(k): float(v) for k, v in d.items()} for f, d in data["fixtures"].items()},
+    )
+
+
+_HEAVY: list[Heavy] = []
+
+
+def heavy() -> Heavy:
+    if not _HEAVY:
+        _HEAVY.append(Heavy({}, {}) if os.environ.get(MEASURE_ENV) else read_heavy())
+    return _HEAVY[0]
+
+
 def _slow(item: Any) -> bool:
-    if item.get_closest_marker("slow") is not None or "paper_runs" in getattr(item, "fixturenames", ()):
+    names = getattr(item, "fixturenames", ())
+    if item.get_closest_marker("slow") is not None or "paper_runs" in names:
         return True
-    if item.nodeid in HOST_SLOW_TESTS:
+    found = heavy()
+    if item.nodeid in found.tests:
         return True
-    fixtures = HOST_SLOW_FIXTURES.get(item.path.name, {})
-    return any(name in fixtures for name in getattr(item, "fixturenames", ()))
+    fixtures = {**HOST_SLOW_FIXTURES.get(item.path.name, {}), **found.fixtures.get(item.path.name, {})}
+    return any(name in fixtures for name in names)
+
+
+def heavy_from_measure(measured: Mapping[str, Any], threshold: float = HEAVY_SECONDS) -> dict[str, Any]:
+    """The heavy list from a measured run (``{"tests": {nodeid: {"setup": s, "call": s, "teardown": s, "built":
+    [fixture, ...]}}}``): a test whose call and teardown took ``threshold`` or more, and the module fixtures built in
+    a set-up that took ``threshold`` or more (a test whose set-up alone was heavy but built none is listed itself)."""
+    tests: dict[str, float] = {}
+    fixtures: dict[str, dict[str, float]] = {}
+    for nodeid, m in measured["tests"].items():
+        setup, rest = float(m.get("setup", 0.0)), float(m.get("call", 0.0)) + float(m.get("teardown", 0.0))
+        built = list(m.get("built", ()))
+        if setup >= threshold and built:
+            for name in built:
+                fixtures.setdefault(Path(file_of(nodeid)).name, {})[name] = round(setup, 1)
+            setup = 0.0
+        if setup + rest >= threshold:
+            tests[nodeid] = round(setup + rest, 1)
+    return {
+        "threshold_s": threshold,
+        "tests": dict(sorted(tests.items())),
+        "fixtures": {f: dict(sorted(d.items())) for f, d in sorted(fixtures.items())},
+    }
 
 
 def paced_by_the_wall_clock(func: Any, depth: int = DEPTH, seen: set[int] | None = None) -> bool:
@@ -167,7 +233,11 @@ GROUPS: tuple[Group, ...] = (
         "tests a tool that acts on the host (CAN VM kernels, pip/venv installs)",
         _in_files(HOST_TOOL_FILES),
     ),
-    Group("slow", "the 160 s paper runs and the tests that take the host >= 10 s (10-20x that here)", _slow),
+    Group(
+        "slow",
+        "the 160 s paper runs and the tests and fixtures that took the host >= 5 s (ci/arm64/heavy.json; 10-20x here)",
+        _slow,
+    ),
     Group(
         "real time",
         "paced by the wall clock (rt_limits, RealtimeEmulator, run_realtime, Dask): qemu-user cannot show timing",
@@ -298,12 +368,41 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     items[:] = keep
 
 
+_PER_TEST: dict[str, dict[str, Any]] = {}
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_setup(item: pytest.Item) -> Any:
+    if not os.environ.get(MEASURE_ENV):
+        yield
+        return
+    info = getattr(item, "_fixtureinfo", None)
+    defs = [d for ds in (getattr(info, "name2fixturedefs", None) or {}).values() for d in ds]
+    # The tests' own module (or wider) fixtures not yet built: those this set-up builds, and so pays for (pytest's
+    # own, such as tmp_path_factory, stay out: every test that takes a tmp_path would go with them).
+    unbuilt = [
+        d.argname
+        for d in defs
+        if d.scope != "function"
+        and getattr(d, "cached_result", None) is None
+        and str(getattr(getattr(d, "func", None), "__module__", "")).startswith("tests")
+    ]
+    yield
+    built = [d.argname for d in defs if d.argname in unbuilt and getattr(d, "cached_result", None) is not None]
+    _PER_TEST.setdefault(item.nodeid, {})["built"] = sorted(set(built))
+
+
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:
     name = file_of(report.nodeid)
     _MEASURED[name] = _MEASURED.get(name, 0.0) + report.duration
+    if os.environ.get(MEASURE_ENV):
+        _PER_TEST.setdefault(report.nodeid, {})[report.when] = round(report.duration, 3)
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    measure = os.environ.get(MEASURE_ENV)
+    if measure and _PER_TEST:
+        Path(measure).write_text(json.dumps({"tests": _PER_TEST}, indent=1, sort_keys=True) + "\n")
     target = os.environ.get(DURATIONS_ENV)
     if target and _MEASURED and exitstatus in (0, 1):  # a run that went to its end (1: some tests failed)
         merge_durations(Path(target), _MEASURED)
