@@ -442,6 +442,49 @@ def test_a_cia402_config_loads_and_its_eds_is_the_config_folders(tmp_path: Path)
         load_robot_config(tmp_path / "c.toml")
 
 
+def test_every_familys_bringup_logs_and_tells_each_line_on_the_sessions_clock_and_default_timeouts() -> None:
+    """What the three families' bring-ups share (wmr_rt.drive.bringup.BringupSession): the drive and its link, the
+    session's clock and sleep, Timeouts() when given none, each line said kept in the log and told to on_line."""
+    import socket
+
+    from hil.loopback_io import LoopbackIO
+    from wmr_rt.drive.ascii_drive import AsciiDrive, SerialLink
+    from wmr_rt.drive.bringup import Timeouts
+    from wmr_rt.drive.wheels import DriveIO
+
+    robot, board = socket.socketpair()
+    try:
+        drives = [
+            DriveIO(LoopbackIO(), RIGHT, LEFT),
+            AsciiDrive(SerialLink(robot.fileno(), "serial:test"), RIGHT, LEFT),
+            dual(RecordingIO()),
+        ]
+        for drive in drives:
+            heard: list[str] = []
+
+            def clock() -> float:
+                return 7.25
+
+            def sleep(dt: float) -> None:
+                raise AssertionError("no wait here")
+
+            b: Any = drive.bringup(clock, sleep, None, heard.append)
+            assert b.drive is drive and b.io is drive.io, drive.family
+            assert b.clock is clock and b.sleep is sleep, drive.family
+            assert b.timeouts == Timeouts() and b.timeouts.heartbeat == 1.0, drive.family
+            assert b.log == [] and heard == [], drive.family
+            b.say("first line")
+            b.say("second line")
+            assert b.log == heard == ["first line", "second line"], drive.family
+            quiet: Any = drive.bringup(clock, sleep, Timeouts(heartbeat=0.25), None)
+            quiet.say("only logged")
+            assert quiet.log == ["only logged"] and quiet.timeouts.heartbeat == 0.25, drive.family
+            assert heard == ["first line", "second line"], drive.family
+    finally:
+        robot.close()
+        board.close()
+
+
 def test_families_is_one_table() -> None:
     from wmr_rt.config import robot
     from wmr_rt.drive import interface

@@ -54,7 +54,7 @@ from typing import TYPE_CHECKING, Any
 
 from wmr_rt.config.controller import VELOCITY_LOOP_KINDS, VelocityLoopConfig, WheelConfig
 from wmr_rt.drive import odrive_ascii as oa
-from wmr_rt.drive.bringup import BringupError, Timeouts
+from wmr_rt.drive.bringup import BringupError, BringupSession, Timeouts
 from wmr_rt.drive.frame_io import RX, TX
 from wmr_rt.drive.interface import Bringup, Drive, WheelState, bounded
 from wmr_rt.drive.odrive_can import AxisState
@@ -632,7 +632,7 @@ class AsciiDrive(Drive):
 _STATE_NAMES = {int(s): s.name for s in AxisState}
 
 
-class AsciiBringup:
+class AsciiBringup(BringupSession[AsciiDrive, SerialLink]):
     """Bring-up and shutdown of the board (the drive interface's :class:`~wmr_rt.drive.interface.Bringup`):
     request and reply, one line at a time, with the session's clock and sleep.
 
@@ -652,22 +652,11 @@ class AsciiBringup:
         timeouts: Timeouts | None,
         on_line: Callable[[str], None] | None,
     ) -> None:
-        self.drive = drive
-        self.io = drive.io
-        self.clock = clock
-        self.sleep = sleep
-        self.timeouts = timeouts or Timeouts()
-        self.on_line = on_line
-        self.log: list[str] = []
+        super().__init__(drive, drive.io, clock, sleep, timeouts, on_line)
         self.axes = ((drive.right.node_id, "right wheel"), (drive.left.node_id, "left wheel"))
         self._buf = bytearray(CHUNK)
         self._rx = bytearray()
         self._skip = 0  # replies still owed to the loop's last requests: not this one's
-
-    def say(self, line: str) -> None:
-        self.log.append(line)
-        if self.on_line is not None:
-            self.on_line(line)
 
     def waiting(self) -> str:
         axes = ", ".join(f"{a} ({name})" for a, name in self.axes)

@@ -29,7 +29,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Generic, Protocol, TypeVar
 
 from wmr_rt.config.controller import VelocityLoopConfig
 from wmr_rt.drive.frame_io import FrameIO
@@ -89,6 +89,41 @@ class Timeouts:
     feed_interval: float = 0.01  # zero-torque (zero-velocity) frames while waiting for closed loop
 
 
+D = TypeVar("D")
+L = TypeVar("L")
+
+
+class BringupSession(Generic[D, L]):
+    """What every family's bring-up and shutdown holds (CAN Simple's :class:`Bus`, ASCII's
+    :class:`~wmr_rt.drive.ascii_drive.AsciiBringup`, CiA 402's :class:`~wmr_rt.drive.cia402_bringup.Cia402Bringup`):
+    the drive and its link ``io``, the session's ``clock`` and ``sleep`` (simulated in lockstep), the ``timeouts``
+    (:class:`Timeouts` when given none), and the log of what it said (:meth:`say`: each line also told to
+    ``on_line``, which the session prints and logs)."""
+
+    def __init__(
+        self,
+        drive: D,
+        io: L,
+        clock: Callable[[], float],
+        sleep: Callable[[float], None],
+        timeouts: Timeouts | None,
+        on_line: Callable[[str], None] | None,
+    ) -> None:
+        self.drive = drive
+        self.io = io
+        self.clock = clock
+        self.sleep = sleep
+        self.timeouts = timeouts or Timeouts()
+        self.on_line = on_line
+        self.log: list[str] = []
+
+    def say(self, line: str) -> None:
+        """A line of bring-up's log."""
+        self.log.append(line)
+        if self.on_line is not None:
+            self.on_line(line)
+
+
 @dataclass
 class NodeView:
     """What bring-up has heard from one node."""
@@ -100,7 +135,7 @@ class NodeView:
     encoders: int = 0
 
 
-class Bus:
+class Bus(BringupSession[CanDrive, FrameIO]):
     """The frame traffic of bring-up and shutdown: listen, send, wait (not for the control loop)."""
 
     def __init__(
@@ -113,18 +148,12 @@ class Bus:
         timeouts: Timeouts | None = None,
         on_line: Callable[[str], None] | None = None,
     ) -> None:
-        self.io = io
-        self.on_line = on_line  # told each bring-up line as it happens (the session prints and logs them)
+        super().__init__(drive, io, clock, sleep, timeouts, on_line)
         self.profile = profile
-        self.drive = drive
-        self.clock = clock
-        self.sleep = sleep
-        self.timeouts = timeouts or Timeouts()
         self.nodes = {
             drive.right.node_id: NodeView(drive.right.node_id, "right wheel"),
             drive.left.node_id: NodeView(drive.left.node_id, "left wheel"),
         }
-        self.log: list[str] = []
 
     # --- the drive interface's Bringup (wmr_rt.drive.interface) ---------------------------------------------
 
@@ -140,12 +169,6 @@ class Bus:
     def shut_down(self) -> list[str]:
         """:func:`shut_down` on this bus."""
         return shut_down(self)
-
-    def say(self, line: str) -> None:
-        """A line of bring-up's log."""
-        self.log.append(line)
-        if self.on_line is not None:
-            self.on_line(line)
 
     def _on_frame(self, node_id: int, cmd_id: int, data: Any, dlc: int) -> int:
         self.drive.on_frame(node_id, cmd_id, data, dlc)  # keeps the wheels' feedback current

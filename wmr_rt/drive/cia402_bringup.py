@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from wmr_rt.drive import cia402 as co
-from wmr_rt.drive.bringup import BringupError, Timeouts
+from wmr_rt.drive.bringup import BringupError, BringupSession, Timeouts
 from wmr_rt.drive.cia402 import (
     NMT_STATES,
     Command,
@@ -113,7 +113,7 @@ class PumpedQueue:
             self.sleep(self.interval)
 
 
-class Cia402Bringup:
+class Cia402Bringup(BringupSession[Any, Any]):
     """Bring-up and shutdown of the CiA 402 drives (the drive interface's :class:`~wmr_rt.drive.interface.Bringup`;
     module docstring)."""
 
@@ -125,13 +125,7 @@ class Cia402Bringup:
         timeouts: Timeouts | None,
         on_line: Callable[[str], None] | None,
     ) -> None:
-        self.drive = drive
-        self.io = drive.io
-        self.clock = clock
-        self.sleep = sleep
-        self.timeouts = timeouts or Timeouts()
-        self.on_line = on_line
-        self.log: list[str] = []
+        super().__init__(drive, drive.io, clock, sleep, timeouts, on_line)
         self.canopen: Any = None
         self.network: Any = None
         self.remote: dict[int, Any] = {}
@@ -140,11 +134,6 @@ class Cia402Bringup:
         self.emcy: dict[int, int] = {}  # node -> its last EMCY's error code
         self._hb_next = -1.0
         self.wheels: tuple[tuple[Any, str], ...] = ((drive.right, "right wheel"), (drive.left, "left wheel"))
-
-    def say(self, line: str) -> None:
-        self.log.append(line)
-        if self.on_line is not None:
-            self.on_line(line)
 
     def waiting(self) -> str:
         d = self.drive
