@@ -60,7 +60,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
@@ -71,6 +71,7 @@ import canopen
 
 from firmware_model.cia402_node import EDS, Cia402Node
 from firmware_model.motor import MotorModel
+from hil.child import spawned_module
 from hil.emulator import make_plant
 from hil.plant import DiffDrivePlant
 from hil.profiles import HardwareProfile, add_profile_argument, get_profile
@@ -732,34 +733,11 @@ class Cia402Server:
 # --- a second process ---------------------------------------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def spawned(*args: str, ready: str = "") -> Iterator[tuple[subprocess.Popen[str], str]]:
-    """``python -m hil.cia402_server ARGS`` as a child process, once it has printed its ready line (``CIA402 ...``
-    or ``SLCAN_PTY /dev/pts/N``; ``ready``: its expected start): yields the process and that line; at exit it is
-    sent SIGTERM (SIGKILL after 10 s) and reaped."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.cia402_server", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=Path(__file__).resolve().parents[1],
-    )
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline().strip()
-        if not line.startswith(ready) or not line:
-            proc.kill()
-            err = proc.communicate(timeout=10)[1] or ""
-            raise RuntimeError(f"the CiA 402 server did not start (said {line!r}): {err.strip()[-500:]}")
-        yield proc, line
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-        try:
-            proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.communicate(timeout=10)
+def spawned(*args: str, ready: str = "") -> contextlib.AbstractContextManager[tuple[subprocess.Popen[str], str]]:
+    """``python -m hil.cia402_server ARGS`` as a child process (:func:`hil.child.spawned_module`), once it has printed
+    its ready line (``CIA402 ...`` or ``SLCAN_PTY /dev/pts/N``; ``ready``: its expected start): yields the process
+    and that line; at exit it is sent SIGTERM (SIGKILL after 10 s) and reaped."""
+    return spawned_module("hil.cia402_server", *args, ready=ready, what="the CiA 402 server")
 
 
 class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):

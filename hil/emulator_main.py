@@ -31,12 +31,12 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from hil.child import spawned_module
 from hil.emulator import DriveEmulator, Emit, PythonCanPort, RealtimeEmulator
 from hil.faults import KINDS, FaultInjector, FaultSpec, parse_fault
 from hil.profiles import add_profile_argument, get_profile
@@ -49,38 +49,17 @@ from wmr_rt.config.robot import load_robot_config
 from wmr_rt.drive.odrive_can import ControlMode, Version
 
 
-@contextlib.contextmanager
 def spawned(
     *args: str, ready: str, new_session: bool = False, stderr: Any = subprocess.PIPE
-) -> Iterator[tuple[subprocess.Popen[str], str]]:
-    """``python -m hil.emulator_main ARGS`` as a child process, once it has printed its ready line (``SLCAN_PTY
-    /dev/pts/N``, ``SOCKETCAN vcan0``, ``LOCKSTEP ...``): yields the process and that line; at exit it is sent
-    SIGTERM (SIGKILL after 10 s) and reaped. ``new_session``: its own process group (to kill it as a whole).
-    ``stderr``: where its stderr goes (a file keeps what it said, e.g. a traceback, for a test's message)."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.emulator_main", *args],
-        stdout=subprocess.PIPE,
-        stderr=stderr,
-        text=True,
-        start_new_session=new_session,
-        cwd=Path(__file__).resolve().parents[1],
+) -> contextlib.AbstractContextManager[tuple[subprocess.Popen[str], str]]:
+    """``python -m hil.emulator_main ARGS`` as a child process (:func:`hil.child.spawned_module`), once it has printed
+    its ready line (``SLCAN_PTY /dev/pts/N``, ``SOCKETCAN vcan0``, ``LOCKSTEP ...``): yields the process and that
+    line; at exit it is sent SIGTERM (SIGKILL after 10 s) and reaped. ``new_session``: its own process group (to kill
+    it as a whole). ``stderr``: where its stderr goes (a file keeps what it said, e.g. a traceback, for a test's
+    message)."""
+    return spawned_module(
+        "hil.emulator_main", *args, ready=ready, what="the emulator process", new_session=new_session, stderr=stderr
     )
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline().strip()
-        if not line.startswith(ready):
-            proc.kill()
-            err = proc.communicate(timeout=10)[1] or ""
-            raise RuntimeError(f"the emulator process did not start (said {line!r}): {err.strip()[-500:]}")
-        yield proc, line
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-        try:
-            proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.communicate(timeout=10)
 
 
 PROG = "python -m hil.emulator_main"

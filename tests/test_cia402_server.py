@@ -362,6 +362,28 @@ def test_second_process_exits_0_on_sigint() -> None:
     assert summary["nodes"][0]["nmt"] == "PRE-OPERATIONAL"
 
 
+def test_both_second_process_helpers_name_a_process_that_did_not_start_and_reap_one_that_did() -> None:
+    """hil.cia402_server.spawned and hil.emulator_main.spawned (one helper, hil.child): a process whose first line is
+    not its ready line is an error naming it, with what it said and its stderr's end; one that started is sent
+    SIGTERM at the block's end and reaped."""
+    from hil import emulator_main
+
+    server = ("--profile", "ideal", "--interface", "slcan-pty", "--nodes", "4")
+    emulator = ("--scenario", "paper-multi", "--slcan-pty")
+    for helper, what, ready, args in (
+        (spawned, "the CiA 402 server", "SLCAN_PTY", server),
+        (emulator_main.spawned, "the emulator process", "SLCAN_PTY ", emulator),
+    ):
+        with pytest.raises(RuntimeError) as err, helper(*args, "--no-such-option", ready=ready):
+            raise AssertionError(f"{what} started with --no-such-option")
+        text = str(err.value)
+        assert text.startswith(f"{what} did not start (said '')"), text
+        assert "unrecognized arguments: --no-such-option" in text, text
+        with helper(*args, ready=ready) as (proc, line):
+            assert line.startswith(ready) and proc.poll() is None, line
+        assert proc.returncode == 0, what  # SIGTERM: a clean exit (its summary written), and reaped
+
+
 def test_csv_the_drives_velocity_loop_brings_the_motor_to_the_target_velocity() -> None:
     server, lo, clock = _lockstep("geared")
     axis = server.axis(1)
