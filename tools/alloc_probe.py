@@ -248,22 +248,12 @@ def _probe_rig(
     return _per_window(get, window, steps)
 
 
-def _probe_ascii(get: Callable[[], int], steps: int, name: str | None = None, telemetry: bool = False) -> int:
-    """The ASCII family's tick over a pty (:class:`hil.ascii_rig.AsciiLoopRig`): reading and parsing the board's
-    replies, the 10-model step, formatting and writing the command and request lines (``name`` = the paper-hybrid
-    scenario: ``v`` lines with the bank's feed-forward and the drives' torque estimate); with ``telemetry``, also
-    every step's record and every serial line (the link's tap) copied into the flight recorder's rings. Only the
-    tick is counted: the emulated board (its line handling and replies are Python strings) runs between ticks,
-    outside the counted span; the span's own cost (the counter's read, its int) is measured around a no-op and
-    taken out."""
-    from hil.ascii_rig import AsciiLoopRig
-    from wmr_rt.flightlog.producer.telemetry import TelemetrySource
-
-    rig = AsciiLoopRig(_scenario(10, name))
-    if telemetry:
-        src = TelemetrySource(rig.controller, capacity=8 * (3000 + 4 * steps))
-        rig.loop.telemetry = src
-        rig.link.set_tap(src.serial_tap)
+def _served_ticks(get: Callable[[], int], rig: Any, steps: int, warmup: int) -> int:
+    """The allocations of ``steps`` ticks of a rig whose emulated drives answer between ticks (``rig.serve(t)``:
+    :class:`hil.ascii_rig.AsciiLoopRig`, :class:`hil.cia402_rig.Cia402LoopRig`): only ``rig.loop.tick`` is counted,
+    the drives' emulation runs outside the counted span; the span's own cost (the counter's read, its int) is
+    measured around a no-op and taken out. ``warmup`` ticks first; 10 ticks after the no-op ones take what those left
+    unread."""
     h = rig.h
     serve = rig.serve
     t = [0.0]
@@ -284,10 +274,29 @@ def _probe_ascii(get: Callable[[], int], steps: int, name: str | None = None, te
         return total
 
     tick = rig.loop.tick
-    counted(tick, 3000)
+    counted(tick, warmup)
     overhead = counted(noop, steps)
-    counted(tick, 10)  # the replies the no-op ticks left unread
-    allocations = counted(tick, steps) - overhead
+    counted(tick, 10)  # the replies (TPDOs) the no-op ticks left unread
+    return counted(tick, steps) - overhead
+
+
+def _probe_ascii(get: Callable[[], int], steps: int, name: str | None = None, telemetry: bool = False) -> int:
+    """The ASCII family's tick over a pty (:class:`hil.ascii_rig.AsciiLoopRig`): reading and parsing the board's
+    replies, the 10-model step, formatting and writing the command and request lines (``name`` = the paper-hybrid
+    scenario: ``v`` lines with the bank's feed-forward and the drives' torque estimate); with ``telemetry``, also
+    every step's record and every serial line (the link's tap) copied into the flight recorder's rings. Only the
+    tick is counted: the emulated board (its line handling and replies are Python strings) runs between ticks,
+    outside the counted span; the span's own cost (the counter's read, its int) is measured around a no-op and
+    taken out."""
+    from hil.ascii_rig import AsciiLoopRig
+    from wmr_rt.flightlog.producer.telemetry import TelemetrySource
+
+    rig = AsciiLoopRig(_scenario(10, name))
+    if telemetry:
+        src = TelemetrySource(rig.controller, capacity=8 * (3000 + 4 * steps))
+        rig.loop.telemetry = src
+        rig.link.set_tap(src.serial_tap)
+    allocations = _served_ticks(get, rig, steps, warmup=3000)
     drive = rig.drive
     if telemetry and src.serial.written < 3 * steps:  # each tick: its write of commands and requests, two replies
         raise RuntimeError(f"the ASCII probe's tap took {src.serial.written:g} serial records in {steps} ticks")
@@ -311,32 +320,9 @@ def _probe_cia402(get: Callable[[], int], steps: int, name: str | None = None, d
     from hil.cia402_rig import Cia402LoopRig
 
     rig = Cia402LoopRig(_scenario(10, name), dual=dual)
-    h = rig.h
-    serve = rig.serve
-    t = [0.0]
-
-    def noop(_t: float) -> int:
-        return 0
-
-    def counted(fn: Callable[[float], int], n: int) -> int:
-        tt = t[0]
-        total = 0
-        for _ in itertools.repeat(None, n):
-            serve(tt)
-            a = get()
-            fn(tt)
-            total += get() - a
-            tt += h
-        t[0] = tt
-        return total
-
-    tick = rig.loop.tick
     # The warm-up meets every (ring slot, frame length) pair of the in-process pair's 256 slots: the frames' lengths
     # repeat every 20 ticks (the heartbeats), 61 to 82 frames, which walk all slots within 5120 ticks.
-    counted(tick, 6000)
-    overhead = counted(noop, steps)
-    counted(tick, 10)  # the TPDOs the no-op ticks left unread
-    allocations = counted(tick, steps) - overhead
+    allocations = _served_ticks(get, rig, steps, warmup=6000)
     drive = rig.drive
     if (
         rig.loop.status != 0
