@@ -75,23 +75,7 @@ def _ascii_tick(ticks: int, log: bool = False) -> float:
         src = TelemetrySource(rig.controller, capacity=8192)
         rig.loop.telemetry = src
         rig.link.set_tap(src.serial_tap)
-    h = rig.h
-    tick = rig.loop.tick
-    clock = time.thread_time_ns
-    total = 0
-    t = 0.0
-    try:
-        for i in range(ticks + 500):
-            t += h
-            rig.serve(t)
-            a = clock()
-            tick(t)
-            b = clock()
-            if i >= 500:
-                total += b - a
-    finally:
-        rig.close()
-    return total / ticks / 1e3
+    return _served_tick_us(rig, ticks)
 
 
 def _cia402_tick(ticks: int, dual: bool = True) -> float:
@@ -100,6 +84,12 @@ def _cia402_tick(ticks: int, dual: bool = True) -> float:
 
     cia402_rig: Any = importlib.import_module("hil.cia402_rig")  # this tree's only
     rig = cia402_rig.Cia402LoopRig(load_scenario("paper-multi"), dual=dual)
+    return _served_tick_us(rig, ticks)
+
+
+def _served_tick_us(rig: Any, ticks: int) -> float:
+    """µs per tick (mean over ``ticks`` after 500) of a rig whose emulated drives answer between ticks
+    (``rig.serve(t)``: the ASCII and CiA 402 rigs): only ``rig.loop.tick`` timed, in thread time; the rig closed."""
     h = rig.h
     tick = rig.loop.tick
     clock = time.thread_time_ns
