@@ -14,7 +14,6 @@ from tests.rt_limits import Limits, judge_report, limits, until_completed
 # server's plant beside it (every run there was a stall stop); run_cia402_realtime's "socketcan"/"raw" modes are for
 # a bench or a quiet VM. The CANopen exchanges themselves run on vcan0 in tests/test_cia402_vcan.py.
 def test_the_robot_tracks_in_real_time_on_cia402_drives_and_leaves_them_disabled() -> None:
-    interface = "virtual"
     lim = limits("tracking")
     h = 0.001
 
@@ -27,7 +26,7 @@ def test_the_robot_tracks_in_real_time_on_cia402_drives_and_leaves_them_disabled
             consumer_ms=max(60, round(1e3 * lim.tolerance)),
             max_consecutive_overruns=lim.periods(h),
             timeouts=lim.timeouts(),
-            interface=interface,
+            interface="virtual",
         )
         note = f"{run.report.result}: {run.report.stop_reason}; {lim.describe()}"
         # Every run, stopped or not: bring-up reached OPERATION ENABLED on both nodes, and no node is left enabled
@@ -41,10 +40,10 @@ def test_the_robot_tracks_in_real_time_on_cia402_drives_and_leaves_them_disabled
     def ended(run: Cia402RealtimeRun, lim: Limits = lim) -> str:
         return judge_report(lim, run.report, run.summary["max_gap"])
 
-    run = until_completed(attempt, ended, f"the 8 s paper-multi run on CiA 402 drives ({interface})")
+    run = until_completed(attempt, ended, "the 8 s paper-multi run on CiA 402 drives (virtual)")
     note = f"{run.report.result}; {lim.describe()}"
     assert sum("voltage disabled, SWITCH ON DISABLED" in line for line in run.report.shutdown) == 2, note
     assert run.summary["syncs"] >= run.ticks - 1, (run.summary["syncs"], run.ticks, note)  # a SYNC a tick reached it
     assert run.report.tracking_error < 0.01, (run.report.tracking_error, note)  # the robot's own (odometry) error
-    if interface == "virtual":  # the server in this process: its plant, the true pose, against the reference
-        assert run.rms < 0.03, (run.rms, note)
+    # The server in this process: its plant, the true pose, against the reference.
+    assert run.rms < 0.03, (run.rms, note)
