@@ -60,3 +60,9 @@ def test_the_served_tick_timer_serves_before_each_tick_times_the_ticks_after_500
 def test_the_ascii_and_cia402_timers_run_their_rigs_ticks(timer: Any, kw: dict[str, Any]) -> None:
     us = timer(20, **kw)
     assert math.isfinite(us) and us > 0.0
+
+
+def test_canopens_pdo_cost_runs_on_both_pdos_as_mapped_beside_the_familys_codec() -> None:
+    res = bench_drive.canopen_per_frame(frames=20)
+    keys = {f"{who}_{pdo}_us" for who in ("canopen", "own") for pdo in ("rpdo", "tpdo")}
+    assert set(res) == keys and all(math.isfinite(v) and v >= 0.0 for v in res.values()), res

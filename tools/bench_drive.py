@@ -128,6 +128,17 @@ class _NullBus:
         return None
 
 
+def _synchronous_pdo(pdo: Any, cob_id: int, *indices: int) -> Any:
+    """canopen's PDO ``pdo`` mapped to the objects ``indices`` (sub 0) on ``cob_id``, sent on every SYNC."""
+    pdo.clear()
+    for index in indices:
+        pdo.add_variable(index)
+    pdo.cob_id = cob_id
+    pdo.trans_type = 1
+    pdo.enabled = True
+    return pdo
+
+
 def canopen_per_frame(frames: int = 20000, count: Any = None) -> dict[str, float]:
     """What one RPDO and one TPDO cost through canopen's own objects, beside the family's own codec: µs per frame
     (thread time) and, with ``count`` (the allocation counter's reader), heap allocations per frame. canopen, per
@@ -144,22 +155,10 @@ def canopen_per_frame(frames: int = 20000, count: Any = None) -> dict[str, float
     net = canopen.Network(_NullBus())  # type: ignore[arg-type]
     node = canopen.RemoteNode(1, str(EDS))
     net.add_node(node)
-    rpdo = node.rpdo[1]
-    rpdo.clear()
-    rpdo.add_variable(0x6040)
-    rpdo.add_variable(0x6071)
-    rpdo.cob_id = 0x201
-    rpdo.trans_type = 1
-    rpdo.enabled = True
+    rpdo = _synchronous_pdo(node.rpdo[1], 0x201, 0x6040, 0x6071)
     cw_var = rpdo["Controlword"]
     tq_var = rpdo["Target torque"]
-    tpdo = node.tpdo[1]
-    tpdo.clear()
-    tpdo.add_variable(0x6064)
-    tpdo.add_variable(0x606C)
-    tpdo.cob_id = 0x181
-    tpdo.trans_type = 1
-    tpdo.enabled = True
+    tpdo = _synchronous_pdo(node.tpdo[1], 0x181, 0x6064, 0x606C)
     pos_var = tpdo["Position actual value"]
     vel_var = tpdo["Velocity actual value"]
     payload = bytes(bytearray([1, 2, 3, 0, 200, 1, 0, 0]))
