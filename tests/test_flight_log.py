@@ -210,6 +210,60 @@ def test_csv_export_equals_the_simulator_csv(tmp_path: Path) -> None:
     assert log_csv.read_text() == sim_csv.read_text()
 
 
+def test_a_log_from_before_the_feed_forward_field_still_reads(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A log whose telemetry schema has no ``tau_ff_right``/``tau_ff_left`` (written before the hybrid's feed-forward
+    was recorded): a run's telemetry rewritten, message for message, under the schema without those two fields (the
+    reference serializer, mcap-ros2-support's). Every other field reads as before, the two as NaN; ``log info --full``
+    says it was not recorded and ``log export`` writes the same CSV."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from mcap_ros2.writer import Writer
+
+    from hil.simulator import simulate
+    from wmr_rt.flightlog.recorder import TELEMETRY_SCHEMA
+
+    new_path = tmp_path / "new.mcap"
+    simulate(load_scenario("paper-multi"), duration=0.3, log_path=new_path)
+    gone = ("tau_ff_right", "tau_ff_left")
+    lines = TELEMETRY_SCHEMA.splitlines(keepends=True)
+    # each field's line and the comment line before it
+    drop = {i for i, ln in enumerate(lines) if ln.split()[-1:] in ([g] for g in gone)}
+    old_schema = "".join(ln for i, ln in enumerate(lines) if i not in drop and i + 1 not in drop)
+    assert old_schema.count("\n") == TELEMETRY_SCHEMA.count("\n") - 4 and "tau_ff" not in old_schema
+    old_path = tmp_path / "old.mcap"
+    with new_path.open("rb") as fh, old_path.open("wb") as out:
+        w = Writer(out)
+        schemas: dict[int, Any] = {}
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        n = 0
+        for sch, ch, msg, dec in reader.iter_decoded_messages():  # every channel: the truth and events too
+            assert sch is not None
+            if sch.id not in schemas:
+                text = old_schema if ch.topic == "/wmr_rt/telemetry" else sch.data.decode()
+                schemas[sch.id] = w.register_msgdef(sch.name, text)
+            fields = {name: getattr(dec, name) for name in dec.__slots__ if name not in gone}
+            w.write_message(ch.topic, schemas[sch.id], fields, log_time=msg.log_time, publish_time=msg.log_time)
+            n += ch.topic == "/wmr_rt/telemetry"
+        w.finish()  # type: ignore[no-untyped-call]
+    assert n == 301
+    new, old = load(new_path), load(old_path)
+    for name, col in new.telemetry.items():
+        if name in gone:
+            assert np.all(np.isnan(old.telemetry[name])) and col.size == n, name
+        else:
+            np.testing.assert_array_equal(old.telemetry[name], col, err_msg=name)
+    np.testing.assert_array_equal(old.theta_hat, new.theta_hat)
+    capsys.readouterr()
+    assert main(["log", "info", "--full", str(old_path)]) == 0
+    info = capsys.readouterr().out.splitlines()
+    assert "torque feed-forward [N m]: not recorded (no drive, or a log from before the field)" in info
+    assert main(["log", "export", str(old_path), "--csv", str(tmp_path / "old.csv")]) == 0
+    assert main(["log", "export", str(new_path), "--csv", str(tmp_path / "new.csv")]) == 0
+    assert (tmp_path / "old.csv").read_text() == (tmp_path / "new.csv").read_text()
+
+
 @pytest.mark.parametrize("channel", ["frame", "telemetry N=1", "telemetry N=10", "event", "truth"])
 def test_the_cdr_encoder_writes_the_reference_serializers_bytes(channel: str) -> None:
     """Every channel's compiled encoder (wmr_rt.flightlog.writer.cdr) against mcap-ros2-support's own writer (its public

@@ -21,6 +21,7 @@ from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario, load_scenario_data, scenario_from_dict
 from hil.simulator import simulate
 from tests.test_velocity_mode import _check_zero_velocity_then_idle, _run, _stop_sequence, _Wire
+from wmr_rt.cli.main import main
 from wmr_rt.config.controller import VelocityLoopConfig, WheelConfig
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.trajectory import make_trajectory
@@ -229,6 +230,59 @@ def test_a_safe_stop_sends_zero_velocity_and_zero_feed_forward_then_idle() -> No
         assert seq[0][0] == Cmd.SET_INPUT_VEL and INPUT_VEL.unpack(seq[0][1]) == (0.0, 0.0)
         _check_zero_velocity_then_idle(wire, axis.node_id, stop)
         assert axis.state == AxisState.IDLE and axis.torque == 0.0
+
+
+def test_the_flight_log_records_the_feed_forward_each_drive_received(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A lockstep hybrid run's flight log read back: each step's ``tau_ff_right``/``tau_ff_left`` is the
+    Input_Torque_FF of the Set_Input_Vel frame that step sent its wheel's drive (the first one on /can/tx at the
+    step's log time), mapped back to the wheel (right direct, left mirrored: -1); and those frames are, payload
+    for payload, the ones the emulated drives received."""
+    from wmr_rt.flightlog.reader.reader import LogFile
+    from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY, TOPIC_TX
+
+    path = tmp_path / "hybrid.mcap"
+    wire = _Wire()
+    res = run_lockstep(load_scenario("paper-hybrid"), duration=1.0, setup=wire.tap, log_path=path)
+    assert res.result == "completed"
+    times: list[float] = []
+    ff: dict[int, list[float]] = {0: [], 1: []}
+    sent: dict[int, list[tuple[float, bytes]]] = {0: [], 1: []}
+    with LogFile(path) as log:
+        for b in log.batches({TOPIC_TELEMETRY, TOPIC_TX}):
+            if b.telemetry is not None and len(b.telemetry):
+                times.extend(b.telemetry.log_time.tolist())
+                ff[0].extend(b.telemetry.col("tau_ff_right").tolist())
+                ff[1].extend(b.telemetry.col("tau_ff_left").tolist())
+            if b.frames is not None:
+                for fr in b.frames.rows():
+                    node, cmd = fr.can_id >> 5, fr.can_id & 0x1F
+                    if fr.tx and cmd == Cmd.SET_INPUT_VEL and node in sent:
+                        sent[node].append((fr.t, fr.data))
+    assert len(times) == len(ff[0]) >= 1000
+    peak: dict[int, float] = {}
+    for node, sign in ((0, 1.0), (1, -1.0)):
+        # The emulated drive's input: the same Set_Input_Vel payloads, in the same order, as the log's /can/tx.
+        received = [d for _, c, d in wire.frames[node] if c == Cmd.SET_INPUT_VEL]
+        assert received == [d for _, d in sent[node]]
+        frame_t = np.array([t for t, _ in sent[node]])
+        frame_ff = np.array([INPUT_VEL.unpack(d)[1] for _, d in sent[node]])
+        # The step's own frame: the first at its log time (the stop's zero frames follow the last step at the same
+        # instant); log times are floats of epoch seconds (0.24 us apart), so "at" is within 10 us (a period: 1 ms).
+        t = np.array(times)
+        at = np.searchsorted(frame_t, t - 1e-5, side="left")
+        assert np.all(at < frame_t.size) and np.all(np.abs(frame_t[at] - t) < 1e-5)
+        logged = np.array(ff[node])
+        np.testing.assert_array_equal(logged, frame_ff[at] / sign)
+        assert np.count_nonzero(logged) > 0.9 * logged.size and np.max(np.abs(logged)) > 0.1  # it could fail
+        assert np.unique(at).size == at.size  # one frame per step: no step paired with another's frame
+        peak[node] = float(np.max(np.abs(logged)))
+    # log info --full says what the feed-forward was, per wheel.
+    capsys.readouterr()
+    assert main(["log", "info", "--full", str(path)]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("torque feed-forward"))
+    assert "right RMS" in line and f"peak {peak[0]:.4f}" in line and f"peak {peak[1]:.4f}" in line
 
 
 # --- closed loop on the hardware profiles, beside kind "velocity" ------------------------------------------------

@@ -25,7 +25,7 @@ from wmr_rt.flightlog.reader import reader as log_reader
 from wmr_rt.flightlog.recorder import EVENT_SCHEMA, TELEMETRY_SCHEMA
 from wmr_rt.flightlog.writer.cdr import FixedLayout, encoder
 
-FULL_ONLY = ("bus load", "deadline misses", "feedback age", "tracking error")
+FULL_ONLY = ("bus load", "deadline misses", "feedback age", "torque feed-forward", "tracking error")
 
 
 def rewrite(raw: bytes, chunk_size: int, data_crc: bool = False) -> bytes:

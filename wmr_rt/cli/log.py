@@ -59,7 +59,8 @@ def register(subparsers: Any) -> None:
     info.add_argument(
         "--full",
         action="store_true",
-        help="read every message: also bus load, deadline misses, feedback age (p50/p99/max), tracking error",
+        help="read every message: also bus load, deadline misses, feedback age (p50/p99/max), torque feed-forward,"
+        " tracking error",
     )
     info.add_argument(
         "--no-verify", action="store_true", help="trust the file: skip the CRC check of the chunks not read"
@@ -197,6 +198,9 @@ class _Full:
     duration: LogHistogram = field(default_factory=LogHistogram)  # [us]
     age_right: LogHistogram = field(default_factory=LogHistogram)  # [us] the feedback's age per step
     age_left: LogHistogram = field(default_factory=LogHistogram)
+    # [N m] the torque feed-forward the drives received (kind "hybrid"): sum of squares, peak |.|, n per wheel
+    ff_right: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    ff_left: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     odo: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # sum of squares, peak, n
     true: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     _ref: list[np.ndarray] = field(default_factory=list)  # x_d, y_d of steps not yet paired with a true pose
@@ -220,6 +224,9 @@ class _Full:
             self.duration.add(tel.col("step_duration") * 1e6)
             self.age_right.add(tel.col("feedback_age_right"))
             self.age_left.add(tel.col("feedback_age_left"))
+            for acc, name in ((self.ff_right, "tau_ff_right"), (self.ff_left, "tau_ff_left")):
+                ff = tel.col(name)
+                _accumulate(acc, np.abs(ff[np.isfinite(ff)]))
             ref = np.stack([tel.col("x_d"), tel.col("y_d")], axis=1)
             _accumulate(self.odo, np.hypot(ref[:, 0] - tel.col("x_odo"), ref[:, 1] - tel.col("y_odo")))
             self._ref.append(ref)
@@ -308,7 +315,10 @@ def _info_from_walk(log: LogFile, full: bool, verify: bool = True) -> _Info:
             info.full.add(batch.telemetry, batch.truth, batch.frames)
     check_readable(log, info.counts)
     info.checked = (
-        "" if full else "every chunk read; --full adds bus load, deadline misses, feedback age, tracking error"
+        ""
+        if full
+        else "every chunk read; --full adds bus load, deadline misses, feedback age, torque feed-forward, tracking"
+        " error"
     )
     return info
 
@@ -370,6 +380,7 @@ def _print_full(full: _Full, duration: float) -> None:
             f"{full.lateness.count_above(period)}; step duration median {full.duration.percentile(50.0):.1f} us"
         )
     print(feedback_age_line(full.age_right, full.age_left))
+    print(feed_forward_line(full.ff_right, full.ff_left))
 
 
 def feedback_age_line(right: LogHistogram, left: LogHistogram) -> str:
@@ -383,6 +394,22 @@ def feedback_age_line(right: LogHistogram, left: LogHistogram) -> str:
     if not parts:
         return "feedback age [us]: not measured (no bus)"
     return f"feedback age [us] (tick start less the encoder estimate's receive time): {'; '.join(parts)}"
+
+
+def feed_forward_line(right: list[float], left: list[float]) -> str:
+    """``info --full``'s line on the torque feed-forward the drives received [N m at the wheel] (kind "hybrid",
+    ``tau_ff_right``/``tau_ff_left``): RMS and peak |.| per wheel, from (sum of squares, peak, count) over the steps
+    that recorded it (NaN: no drive; a log from before the field has none)."""
+    if not right[2] and not left[2]:
+        return "torque feed-forward [N m]: not recorded (no drive, or a log from before the field)"
+    if right[1] == 0.0 and left[1] == 0.0:
+        return "torque feed-forward [N m]: 0 on every step (not kind hybrid)"
+    parts = [
+        f"{side} RMS {math.sqrt(acc[0] / acc[2]):.4f} peak {acc[1]:.4f}"
+        for side, acc in (("right", right), ("left", left))
+        if acc[2]
+    ]
+    return f"torque feed-forward [N m] (the drives received, at the wheel): {'; '.join(parts)}"
 
 
 #: The texts of a run's ``end`` event that say it completed: the session's, and the offline simulator's (which

@@ -6,8 +6,8 @@ or on a live view (``--live``) alike, since both carry the same topics and schem
 Panels, after the paper's section 4: the path of P_a against the reference (Fig. 3), the tracking error ‖h̃‖
 (Fig. 4; from odometry on the robot, from the plant's true pose in a simulation: a user script computes both), the
 velocities v, ω against v_d, ω_d (Fig. 5), θ̂ of the active model and of every model (Fig. 6-8), the active model
-and each model's cost J (Figs. 9-10), the wheel torques, and the loop's timing. Built with ``foxglove.layouts``
-(part of the foxglove-sdk package, the ``live`` extra).
+and each model's cost J (Figs. 9-10), the wheel torques (with kind "hybrid"'s feed-forward), and the loop's
+timing. Built with ``foxglove.layouts`` (part of the foxglove-sdk package, the ``live`` extra).
 """
 
 from __future__ import annotations
@@ -87,6 +87,8 @@ PLOTS: tuple[tuple[str, tuple[tuple[str, str], ...], str | None], ...] = (
         (
             (f"{TOPIC_TELEMETRY}.tau_right", "right"),
             (f"{TOPIC_TELEMETRY}.tau_left", "left"),
+            (f"{TOPIC_TELEMETRY}.tau_ff_right", "right feed-forward (hybrid)"),
+            (f"{TOPIC_TELEMETRY}.tau_ff_left", "left feed-forward (hybrid)"),
         ),
         None,
     ),

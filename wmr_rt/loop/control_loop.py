@@ -248,6 +248,7 @@ class ControlLoop:
         if clock is not None:
             self._last_command = clock()  # each send time-stamped as it completes
         if tele is not None:  # _record, inlined: every tick of a logged run
+            # The torque feed-forward each drive received (kind "hybrid"; 0 in the others), at the wheel.
             if stats is not None:
                 tele.record_step(
                     t,
@@ -256,9 +257,13 @@ class ControlLoop:
                     stats.last_lateness,
                     self.feedback_age_right,
                     self.feedback_age_left,
+                    right.applied_ff,
+                    left.applied_ff,
                 )
             else:
-                tele.record_step(t, _OK, 0.0, 0.0, self.feedback_age_right, self.feedback_age_left)
+                tele.record_step(
+                    t, _OK, 0.0, 0.0, self.feedback_age_right, self.feedback_age_left, right.applied_ff, left.applied_ff
+                )
         return _OK
 
     def wait_feedback(self, opens: float, fallback: float) -> float:
@@ -304,12 +309,21 @@ class ControlLoop:
 
     def _record(self, tele: TelemetrySource, t: float, code: int) -> None:
         stats = self.stats
+        ff_right = self.drive.right.applied_ff  # the feed-forward last encoded: the stop's 0 after drive.zero()
+        ff_left = self.drive.left.applied_ff
         if stats is not None:
             tele.record_step(
-                t, code, stats.last_duration, stats.last_lateness, self.feedback_age_right, self.feedback_age_left
+                t,
+                code,
+                stats.last_duration,
+                stats.last_lateness,
+                self.feedback_age_right,
+                self.feedback_age_left,
+                ff_right,
+                ff_left,
             )
         else:
-            tele.record_step(t, code, 0.0, 0.0, self.feedback_age_right, self.feedback_age_left)
+            tele.record_step(t, code, 0.0, 0.0, self.feedback_age_right, self.feedback_age_left, ff_right, ff_left)
 
     def run(
         self,

@@ -5,7 +5,8 @@ Each field has a name (the paper's symbol where it has one), a unit, its ros2msg
 - ``controller``: the control step's own state (odometry of Pa, references, errors of (18)-(20), the PI-filtered
   errors s of (21), the torques of (26)-(28), the wheel speed setpoints, the active model and its theta_hat and J of
   (55), the status);
-- ``loop``: the fixed-rate loop's accounting and the session's time stamp (on the robot, in the flight log);
+- ``loop``: the fixed-rate loop's accounting, what its drive I/O sent beyond the controller's fields (the torque
+  feed-forward) and the session's time stamp (on the robot and in lockstep, in the flight log);
 - ``plant``: the true pose of Pa (simulations only: a robot has no truth).
 
 Derived from it: :data:`COLUMNS`, the simulator's record and CSV (plant + controller, in this order);
@@ -19,7 +20,9 @@ wheel speeds (17) asks for in ``w_right_d``/``w_left_d``; ``kind = "velocity"`` 
 (Set_Input_Vel) and records the torques its drives report in ``tau_*`` (0.6 Get_Torques; 0 in 0.5), while the
 dynamic law's own fields (``int_e_*``, ``s_*``, ``theta_hat_*``, ``j_active``) stay at their initial values.
 ``kind = "hybrid"`` records as ``"velocity"`` (its drives' torques in ``tau_*``: reported, or estimated in 0.5) with
-the dynamic law's fields live; its torque feed-forward is in the frames, not in this schema.
+the dynamic law's fields live; its torque feed-forward (Set_Input_Vel's Input_Torque_FF, CiA 402's 0x60B2, the ASCII
+``v`` line's second number) as each drive received it, clamped and rounded as encoded and mapped back to the wheel,
+is the loop's ``tau_ff_right``/``tau_ff_left`` (0 in the other kinds; telemetry only: the simulator has no drives).
 """
 
 from __future__ import annotations
@@ -92,6 +95,20 @@ FIELDS: tuple[Field, ...] = (
         "us",
         "loop",
         "the tick's start less the receive time of the left wheel's encoder estimate it used (NaN: no bus)",
+    ),
+    Field(
+        "tau_ff_right",
+        "N m",
+        "loop",
+        "right wheel torque feed-forward its drive received (kind hybrid, D84: B_bar^-1 Y2 theta_hat_a as sent, mapped"
+        " back to the wheel; 0 in the other kinds; NaN: no drive)",
+    ),
+    Field(
+        "tau_ff_left",
+        "N m",
+        "loop",
+        "left wheel torque feed-forward its drive received (kind hybrid, D84: B_bar^-1 Y2 theta_hat_a as sent, mapped"
+        " back to the wheel; 0 in the other kinds; NaN: no drive)",
     ),
     Field("stamp", "s", "loop", "session time of the step (log time less the run's epoch)"),
 )

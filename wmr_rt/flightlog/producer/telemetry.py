@@ -35,9 +35,17 @@ if TYPE_CHECKING:  # the writer process imports this module: not the controller
 SCALARS: tuple[str, ...] = step_record.TELEMETRY
 N_SCALARS = len(SCALARS)
 # The loop's fields of a row (the rest of the scalars are the controller's).
-_STEP_DURATION, _WAKE_LATENESS, _FEEDBACK_AGE_RIGHT, _FEEDBACK_AGE_LEFT, _STAMP = (
+_STEP_DURATION, _WAKE_LATENESS, _FEEDBACK_AGE_RIGHT, _FEEDBACK_AGE_LEFT, _TAU_FF_RIGHT, _TAU_FF_LEFT, _STAMP = (
     SCALARS.index(name)
-    for name in ("step_duration", "wake_lateness", "feedback_age_right", "feedback_age_left", "stamp")
+    for name in (
+        "step_duration",
+        "wake_lateness",
+        "feedback_age_right",
+        "feedback_age_left",
+        "tau_ff_right",
+        "tau_ff_left",
+        "stamp",
+    )
 )
 
 #: Frame record layout: t, direction (:data:`~wmr_rt.drive.frame_io.RX` 0, ``TX`` 1, + ``REMOTE`` 2 for an RTR frame),
@@ -606,9 +614,12 @@ class TelemetrySource:
         wake_lateness: float,
         feedback_age_right: float = _NAN,
         feedback_age_left: float = _NAN,
+        tau_ff_right: float = _NAN,
+        tau_ff_left: float = _NAN,
     ) -> None:
-        """One control step's telemetry (the feedback's ages [us]: NaN where there is no bus, the offline
-        simulator): the claim, the row (the scalars of :data:`SCALARS`: the controller's by the law's reads,
+        """One control step's telemetry (the feedback's ages [us] and the torque feed-forwards the drives received
+        [N m at the wheel]: NaN where there is no bus, the offline simulator): the claim, the row (the scalars of
+        :data:`SCALARS`: the controller's by the law's reads,
         :class:`~wmr_rt.flightlog.producer.step_record.ControllerFields`, then the loop's; then J_j of each model, then
         [m, I, m_c d] of each), the publish: the ring's P1, P2, P3 (:class:`Ring`)."""
         ring = self.ring
@@ -624,6 +635,8 @@ class TelemetrySource:
         row[_WAKE_LATENESS] = wake_lateness
         row[_FEEDBACK_AGE_RIGHT] = feedback_age_right
         row[_FEEDBACK_AGE_LEFT] = feedback_age_left
+        row[_TAU_FF_RIGHT] = tau_ff_right
+        row[_TAU_FF_LEFT] = tau_ff_left
         row[_STAMP] = self.clock() - self.t0
         c[0] += 1.0  # P3: publish
 

@@ -764,7 +764,7 @@ def _check_schema(p: Path, channel: Channel, schemas: dict[int, Schema]) -> Sche
 
 
 #: Telemetry fields a log written before them does not have: read as NaN there.
-OPTIONAL_SCALARS = frozenset({"feedback_age_right", "feedback_age_left"})
+OPTIONAL_SCALARS = frozenset({"feedback_age_right", "feedback_age_left", "tau_ff_right", "tau_ff_left"})
 
 #: The fields a fast layout of each schema must have (else every message takes the generic decoder).
 _NEEDS = {
