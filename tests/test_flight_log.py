@@ -264,6 +264,51 @@ def test_a_log_from_before_the_feed_forward_field_still_reads(
     assert (tmp_path / "old.csv").read_text() == (tmp_path / "new.csv").read_text()
 
 
+def test_theta_hat_is_labelled_by_the_laws_parameter_names(tmp_path: Path) -> None:
+    """The telemetry's theta_hat label comes from the law's names of theta (wmr_rt.law.dynamics.theta_names): the
+    paper's 3 of (11), the friction extension's 7 (D83); in the log's schema (per run), the live view's topics and
+    the Foxglove layout; and the configuration's and identification's names are the same ones."""
+    from hil.simulator import simulate
+    from tests.conftest import variant
+    from tests.test_friction import _paper_with_friction
+    from wmr_rt.config.controller import FRICTION_RANGES, THETA_RANGES
+    from wmr_rt.flightlog import layout
+    from wmr_rt.flightlog.reader.reader import LogFile
+    from wmr_rt.flightlog.recorder import TELEMETRY_SCHEMA, TOPIC_TELEMETRY, log_topics, telemetry_schema
+    from wmr_rt.ident import identify
+    from wmr_rt.law.dynamics import THETA_PARAMS, theta_names
+
+    paper = ("m", "I", "m_c d")
+    friction = (*paper, "f_v,R", "f_v,L", "f_c,R", "f_c,L")
+    assert theta_names(3) == THETA_PARAMS == paper and theta_names(7) == friction
+    with pytest.raises(ValueError, match=r"theta has 3 or 7 entries \(D83\), not 5"):
+        theta_names(5)
+    assert tuple(name for (_, name), *_ in THETA_RANGES + FRICTION_RANGES) == friction
+    assert identify.PARAMS is THETA_PARAMS
+    plain_line = "# theta_hat: [m, I, m_c d] of each model, flattened.\n"
+    friction_line = "# theta_hat: [m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L] of each model, flattened.\n"
+    assert plain_line in TELEMETRY_SCHEMA and friction_line not in TELEMETRY_SCHEMA
+    assert friction_line in telemetry_schema(7)
+    # Only the comment differs: the same fields in the same order.
+    assert [ln for ln in telemetry_schema(7).splitlines() if not ln.startswith("#")] == [
+        ln for ln in TELEMETRY_SCHEMA.splitlines() if not ln.startswith("#")
+    ]
+    assert dict((t, s) for t, _, s in log_topics(7))[TOPIC_TELEMETRY] == telemetry_schema(7)
+    # Each run's log names its own entries.
+    for sc, line in (
+        (load_scenario("paper-multi"), plain_line),
+        (variant("paper-multi", _paper_with_friction), friction_line),
+    ):
+        path = tmp_path / f"{len(line)}.mcap"
+        simulate(sc, duration=0.05, log_path=path)
+        with LogFile(path) as log:
+            (schema,) = [s for s in log.schemas.values() if s.name == "wmr_rt/msg/Telemetry"]
+        assert line in schema.data.decode()
+    # The layout's panel of every model's theta_hat names both.
+    (label,) = [title for title, path in layout.ARRAYS if path.endswith(".theta_hat")]
+    assert "[m, I, m_c d] per model" in label and "[m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L]" in label
+
+
 @pytest.mark.parametrize("channel", ["frame", "telemetry N=1", "telemetry N=10", "event", "truth"])
 def test_the_cdr_encoder_writes_the_reference_serializers_bytes(channel: str) -> None:
     """Every channel's compiled encoder (wmr_rt.flightlog.writer.cdr) against mcap-ros2-support's own writer (its public

@@ -28,8 +28,9 @@ from hil.bank import RobotSpec, coverage, distance_to_set, load_robot_spec, near
 from hil.scenario import resolve
 from wmr_rt.config.controller import ControllerConfig, controller_config_from_table
 from wmr_rt.config.loader import ConfigError, read_toml
+from wmr_rt.law.dynamics import THETA_PARAMS
 
-NAMES = ("m", "I", "m_c d")
+NAMES = THETA_PARAMS  # the law's names of theta (11)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

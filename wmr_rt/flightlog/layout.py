@@ -15,7 +15,8 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY, TOPIC_TRUTH
+from wmr_rt.config.controller import N_THETA, N_THETA_FRICTION
+from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY, TOPIC_TRUTH, theta_label
 
 ERROR_TOPIC = "/wmr_rt/tracking_error"  # the user script's output (seen in Foxglove only)
 
@@ -105,7 +106,10 @@ PLOTS: tuple[tuple[str, tuple[tuple[str, str], ...], str | None], ...] = (
 # Every model's cost and theta_hat: arrays, one series per element.
 ARRAYS: tuple[tuple[str, str], ...] = (
     ("cost J of every model (55)", f"{TOPIC_TELEMETRY}.cost"),
-    ("theta_hat of every model, [m, I, m_c d] per model", f"{TOPIC_TELEMETRY}.theta_hat"),
+    (
+        f"theta_hat of every model, {theta_label(N_THETA)} per model (friction, D83: {theta_label(N_THETA_FRICTION)})",
+        f"{TOPIC_TELEMETRY}.theta_hat",
+    ),
 )
 
 

@@ -29,6 +29,7 @@ import numpy as np
 from wmr_rt.errors import WmrRtError
 from wmr_rt.flightlog.producer.step_record import BY_NAME
 from wmr_rt.flightlog.producer.telemetry import FAILED_FLAG, SCALARS, STOP_FLAG, TelemetrySource
+from wmr_rt.law.dynamics import theta_names
 
 FRAME_SCHEMA = """std_msgs/Header header
 uint32 id
@@ -47,15 +48,30 @@ int32 sec
 uint32 nanosec
 """
 
-TELEMETRY_SCHEMA = (
-    "# One control step of wmr-rt: the step record (wmr_rt.flightlog.producer.step_record).\n"
-    "# SI units; cost: J_j of (55); theta_hat: [m, I, m_c d] of each model, flattened; stamp: session time (the log\n"
-    "# time less the run's epoch).\n"
-    + "".join(
-        f"# {BY_NAME[name].doc} [{BY_NAME[name].unit or '-'}]\n{BY_NAME[name].ros_type} {name}\n" for name in SCALARS
+
+def theta_label(n_theta: int) -> str:
+    """What each model's ``theta_hat`` holds, by the law's names of theta's entries
+    (:func:`wmr_rt.law.dynamics.theta_names`): ``[m, I, m_c d]``, 7 names with the friction terms (D83)."""
+    return f"[{', '.join(theta_names(n_theta))}]"
+
+
+def telemetry_schema(n_theta: int = 3) -> str:
+    """The ``wmr_rt/msg/Telemetry`` schema of a run whose models have ``n_theta`` entries each (3, or 7 with the
+    friction terms): the fields and their order are the same for both, the comment names theta_hat's entries."""
+    return (
+        "# One control step of wmr-rt: the step record (wmr_rt.flightlog.producer.step_record).\n"
+        "# SI units; cost: J_j of (55); stamp: session time (the log time less the run's epoch).\n"
+        f"# theta_hat: {theta_label(n_theta)} of each model, flattened.\n"
+        + "".join(
+            f"# {BY_NAME[name].doc} [{BY_NAME[name].unit or '-'}]\n{BY_NAME[name].ros_type} {name}\n"
+            for name in SCALARS
+        )
+        + "float64[] cost\nfloat64[] theta_hat\n"
     )
-    + "float64[] cost\nfloat64[] theta_hat\n"
-)
+
+
+#: The telemetry schema of the paper's law (3 entries of theta per model).
+TELEMETRY_SCHEMA = telemetry_schema(3)
 EVENT_SCHEMA = "float64 t\nstring kind\nstring text\n"
 SERIAL_SCHEMA = """# One line on the serial port of ODrive's ASCII protocol (wmr-rt's ascii drive family).
 # header.stamp: when it was written or read; header.frame_id: the port (serial:PATH@BAUD or the session's channel)
@@ -84,12 +100,13 @@ TRUTH_BATCH = 500  # true poses per line to the writer (at least: FlightRecorder
 TRUTH_SCHEMA = "float64 t\nfloat64 x\nfloat64 y\nfloat64 phi\n"
 
 
-def log_topics() -> list[tuple[str, str, str]]:
-    """(topic, schema name, ``ros2msg`` text) of every channel of the log: what a live view serves."""
+def log_topics(n_theta: int = 3) -> list[tuple[str, str, str]]:
+    """(topic, schema name, ``ros2msg`` text) of every channel of the log of a run with ``n_theta`` entries of theta
+    per model: what a live view serves."""
     return [
         (TOPIC_RX, "can_msgs/msg/Frame", FRAME_SCHEMA),
         (TOPIC_TX, "can_msgs/msg/Frame", FRAME_SCHEMA),
-        (TOPIC_TELEMETRY, "wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA),
+        (TOPIC_TELEMETRY, "wmr_rt/msg/Telemetry", telemetry_schema(n_theta)),
         (TOPIC_EVENTS, "wmr_rt/msg/Event", EVENT_SCHEMA),
         (TOPIC_TRUTH, "wmr_rt/msg/Pose", TRUTH_SCHEMA),
         (TOPIC_SERIAL, "wmr_rt/msg/SerialLine", SERIAL_SCHEMA),

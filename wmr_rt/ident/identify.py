@@ -88,12 +88,13 @@ from wmr_rt.drive.odrive_can import GET_TORQUES_06, Cmd
 from wmr_rt.flightlog.reader.reader import Frames, LogError, LogFile, check_readable
 from wmr_rt.flightlog.recorder import TOPIC_RX, TOPIC_TELEMETRY
 from wmr_rt.law.adaptive import IdentificationFilter
+from wmr_rt.law.dynamics import THETA_PARAMS, THETA_UNITS
 from wmr_rt.law.friction import COULOMB_WIDTH, FRICTION_PARAMS, FRICTION_UNITS, FrictionBasis
 from wmr_rt.path.trajectory import Trajectory
 from wmr_rt.status import Status
 
-PARAMS = ("m", "I", "m_c d")
-UNITS = ("kg", "kg m^2", "kg m")
+PARAMS = THETA_PARAMS  # the law's names of theta (11) and their units
+UNITS = THETA_UNITS
 # With the friction terms (``friction=True``): the law's per-wheel basis, FRICTION_PARAMS, FRICTION_UNITS and the
 # Coulomb term's tanh width COULOMB_WIDTH, from wmr_rt.law.friction (one definition for the law and the fit, D83).
 #: With the scrub term (``scrub=True``): the chassis' scrub torque against turning [N m].

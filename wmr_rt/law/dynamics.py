@@ -30,8 +30,24 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmr_rt.config.loader import quantity
+from wmr_rt.law.friction import FRICTION_PARAMS
 
 FloatArray = NDArray[np.float64]
+
+#: The names of theta's entries in (11), in order: what a log, a label or a report calls them (the friction
+#: extension's follow them, :data:`wmr_rt.law.friction.FRICTION_PARAMS`; all of them: :func:`theta_names`).
+THETA_PARAMS = ("m", "I", "m_c d")
+#: Their units.
+THETA_UNITS = ("kg", "kg m^2", "kg m")
+
+
+def theta_names(n_theta: int) -> tuple[str, ...]:
+    """The names of the ``n_theta`` entries of each model's theta: the paper's 3 of (11), or with the friction terms
+    (D83) those and [f_v,R, f_v,L, f_c,R, f_c,L]; ValueError for any other count."""
+    names = {len(THETA_PARAMS): THETA_PARAMS, len(THETA_PARAMS) + len(FRICTION_PARAMS): THETA_PARAMS + FRICTION_PARAMS}
+    if n_theta not in names:
+        raise ValueError(f"theta has {' or '.join(map(str, names))} entries (D83), not {n_theta}")
+    return names[n_theta]
 
 
 @dataclass(frozen=True)

@@ -115,7 +115,8 @@ FIELDS: tuple[Field, ...] = (
 
 #: The simulator's record and its CSV columns.
 COLUMNS: tuple[str, ...] = tuple(f.name for f in FIELDS if f.source in ("plant", "controller"))
-#: The flight log's telemetry scalars (then ``cost[N]`` and ``theta_hat[3N]``).
+#: The flight log's telemetry scalars (then ``cost[N]`` and ``theta_hat[n_theta N]``: 3 or, with the friction terms,
+#: 7 per model, named by :func:`wmr_rt.law.dynamics.theta_names`).
 TELEMETRY: tuple[str, ...] = tuple(f.name for f in FIELDS if f.source in ("controller", "loop"))
 #: Fields stored as integers (the CSV writes them without a decimal point).
 INTEGER_FIELDS: frozenset[str] = frozenset(f.name for f in FIELDS if f.ros_type != "float64")

@@ -621,7 +621,8 @@ class TelemetrySource:
         [N m at the wheel]: NaN where there is no bus, the offline simulator): the claim, the row (the scalars of
         :data:`SCALARS`: the controller's by the law's reads,
         :class:`~wmr_rt.flightlog.producer.step_record.ControllerFields`, then the loop's; then J_j of each model, then
-        [m, I, m_c d] of each), the publish: the ring's P1, P2, P3 (:class:`Ring`)."""
+        theta_hat of each, ``n_theta`` entries: :func:`wmr_rt.law.dynamics.theta_names`), the publish: the ring's P1,
+        P2, P3 (:class:`Ring`)."""
         ring = self.ring
         c = ring.c
         c[3] += 1.0  # P1: claim (Ring.claim, inlined as in tap)

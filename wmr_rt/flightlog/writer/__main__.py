@@ -146,7 +146,7 @@ def main() -> int:
 
         try:
             host, port = parse_address(args.live)
-            live = sink.live = LiveView(host, port, log_topics())
+            live = sink.live = LiveView(host, port, log_topics(args.theta))
         except (LiveError, ValueError) as exc:
             _say(f"live-error: {exc}")  # the live view's, not the log's: the parent says which
             return 1

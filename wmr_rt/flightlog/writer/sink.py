@@ -21,7 +21,6 @@ from wmr_rt.drive.frame_io import REMOTE
 from wmr_rt.flightlog.producer.telemetry import FRAME_PAYLOAD, N_SCALARS, SCALARS, SERIAL_PAYLOAD, BatchTaker
 from wmr_rt.flightlog.recorder import (
     FRAME_SCHEMA,
-    TELEMETRY_SCHEMA,
     TOPIC_EVENTS,
     TOPIC_RX,
     TOPIC_SERIAL,
@@ -30,6 +29,7 @@ from wmr_rt.flightlog.recorder import (
     TOPIC_TX,
     TRUTH_SCHEMA,
     log_topics,
+    telemetry_schema,
 )
 from wmr_rt.flightlog.writer import cdr
 from wmr_rt.flightlog.writer.mcap_block import BlockWriter
@@ -70,13 +70,15 @@ class Sink:
         self._w.start(profile="ros2", library="wmr-rt flight recorder")
         self._enc: dict[str, Any] = {}
         self._ch: dict[str, int] = {}
-        for topic, name, text in log_topics():
+        for topic, name, text in log_topics(n_theta):  # the telemetry's comment names theta_hat's entries
             schema_id = self._w.register_schema(name, "ros2msg", text.encode())
             self._ch[topic] = self._w.register_channel(topic, "cdr", schema_id)
             self._enc[topic] = cdr.encoder(name, text)
         # The fixed-size channels, encoded a block of rows at a time (the events stay one message at a time).
         self._tel_layout = cdr.FixedLayout(
-            "wmr_rt/msg/Telemetry", TELEMETRY_SCHEMA, lengths={"cost": n_models, "theta_hat": n_theta * n_models}
+            "wmr_rt/msg/Telemetry",
+            telemetry_schema(n_theta),
+            lengths={"cost": n_models, "theta_hat": n_theta * n_models},
         )
         self._tel_columns = [(name, i) for i, name in enumerate(SCALARS)]
         self._i_stamp = SCALARS.index("stamp")
