@@ -786,11 +786,57 @@ def test_cli_without_config_checks_the_machine_only(machine: Path, capsys: pytes
     names = [line[6:].split("  ")[0].strip() for line in out if line[:4] in ("pass", "warn", "fail")]
     assert names == ["rt priority", "locked memory", "cpu_dma_latency", "cpu governor", "preemption", "clock source"]
     assert out[-1] == (
-        "not checked without --config ROBOT.toml: can interface, can bitrate, can state, can tx queue, can bus load,"
-        " cpu isolation"
+        'not checked without --config ROBOT.toml: protocol "cansimple" or "cia402": can interface, can bitrate,'
+        ' can state, can tx queue, can bus load; protocol "ascii": serial port, serial access, serial holders,'
+        " serial baud, serial probe (with --probe); every protocol: cpu isolation, realtime"
     )
     assert main(["doctor", "--json"]) == 0
-    assert "cpu isolation" in json.loads(capsys.readouterr().out)["not_checked"]
+    doc = json.loads(capsys.readouterr().out)
+    assert "cpu isolation" in doc["not_checked"] and "serial port" in doc["not_checked"]
+    can = ["can interface", "can bitrate", "can state", "can tx queue", "can bus load", "cpu isolation", "realtime"]
+    assert doc["not_checked_by_family"] == {
+        "cansimple": can,
+        "cia402": can,
+        "ascii": ["serial port", "serial access", "serial holders", "serial baud", "serial probe", *can[-2:]],
+    }
+
+
+def test_what_is_not_checked_without_a_config_is_what_a_can_config_checks(machine: Path, tmp_path: Path) -> None:
+    """The list is derived from the checks themselves (@needs_config): on a CAN family's configuration, every check
+    the run adds to the machine's is listed for that family without one, and nothing else (the socketcan path runs
+    all the CAN checks); CiA 402 takes the same path (it is on CAN)."""
+    from wmr_rt.config.robot import load_robot_config
+    from wmr_rt.doctor.common import not_checked
+
+    cfg = load_robot_config(write_config(tmp_path / "robot.toml", rt_config))
+    assert cfg.drive.family == "cansimple"
+    e = env(machine)
+    machine_only = {c.name for c in doctor.run_checks(None, e)}
+    added = [c.name for c in doctor.run_checks(cfg, e) if c.name not in machine_only]
+    listed = [c.name for c in not_checked(None)["cansimple"]]
+    assert sorted(added) == sorted(listed) and len(added) == 7
+    assert not_checked(None)["cia402"] == not_checked(None)["cansimple"]
+    assert not_checked("cansimple") == {} and not_checked("cia402", ()) == {}  # nothing a CAN run leaves out
+
+
+def test_a_check_must_report_the_name_it_is_listed_under() -> None:
+    from wmr_rt.doctor.common import CONFIG_CHECKS, needs_config
+
+    before = list(CONFIG_CHECKS)
+    try:
+
+        @needs_config("test widget", ("ascii",))
+        def check_widget(name: str) -> Check:
+            return Check(name, PASS, "fine")
+
+        assert CONFIG_CHECKS[-1].name == "test widget" and CONFIG_CHECKS[-1].families == ("ascii",)
+        assert check_widget("test widget").level == PASS
+        with pytest.raises(RuntimeError, match="check_widget returned the check 'test gadget', registered as"):
+            check_widget("test gadget")
+        with pytest.raises(ValueError, match=r"no drive family \['odrive'\]"):
+            needs_config("x", ("odrive",))
+    finally:
+        CONFIG_CHECKS[:] = before
 
 
 def test_cli_no_rt_permission_fails(

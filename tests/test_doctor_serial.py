@@ -5,6 +5,7 @@ fix."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import threading
@@ -19,7 +20,7 @@ from wmr_rt.cli.doctor import run_checks
 from wmr_rt.cli.main import main
 from wmr_rt.config.robot import BusConfig, RobotConfig, load_robot_config
 from wmr_rt.doctor import serial as doctor_serial
-from wmr_rt.doctor.common import FAIL, PASS, Env
+from wmr_rt.doctor.common import FAIL, PASS, Env, not_checked
 from wmr_rt.doctor.serial import check_serial_access, check_serial_port, holders, serial_checks
 from wmr_rt.drive import odrive_ascii as oa
 
@@ -98,6 +99,21 @@ def test_a_free_pty_passes_and_the_probe_reads_the_voltage(pty: tuple[int, str, 
     assert checks["serial probe"].detail == f"the board on {name} answers: vbus_voltage 24.125 V"
     without = [c.name for c in serial_checks(cfg, Env())]
     assert "serial probe" not in without  # only when asked
+    # What doctor without --config lists for the ASCII family is what this run added to the machine's checks.
+    machine_only = {c.name for c in run_checks(None, Env())}
+    added = [n for n in checks if n not in machine_only]
+    assert sorted(added) == sorted(c.name for c in not_checked(None)["ascii"]) and len(added) == 7
+
+
+def test_without_probe_the_doctor_says_the_probe_was_not_run(
+    pty: tuple[int, str, RobotConfig], capsys: pytest.CaptureFixture[str]
+) -> None:
+    _, _, cfg = pty
+    main(["doctor", "--config", cfg.source])
+    assert capsys.readouterr().out.splitlines()[-1] == "not checked without --probe: serial probe"
+    main(["doctor", "--config", cfg.source, "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["not_checked"] == ["serial probe"] and doc["not_checked_by_family"] == {"ascii": ["serial probe"]}
 
 
 def test_a_silent_or_foreign_board_fails_the_probe(pty: tuple[int, str, RobotConfig]) -> None:

@@ -24,8 +24,18 @@ import json
 from typing import Any
 
 from wmr_rt.config.robot import RobotConfig, load_robot_config
-from wmr_rt.doctor.can import CONFIG_CHECKS, can_checks
-from wmr_rt.doctor.common import FAIL, PASS, WARN, Check, Env
+from wmr_rt.doctor.can import can_checks
+from wmr_rt.doctor.common import (
+    CONFIG_CHECKS,
+    FAIL,
+    PASS,
+    WARN,
+    Check,
+    ConfigCheck,
+    Env,
+    needs_config,
+    not_checked,
+)
 from wmr_rt.doctor.machine import (
     check_clocksource,
     check_cpu_isolation,
@@ -35,9 +45,21 @@ from wmr_rt.doctor.machine import (
     check_preemption,
     check_rt_priority,
 )
-from wmr_rt.doctor.serial import serial_checks
+from wmr_rt.doctor.serial import SERIAL_FAMILIES, serial_checks
 
-__all__ = ["CONFIG_CHECKS", "ENV", "FAIL", "PASS", "WARN", "Check", "Env", "format_text", "register", "run_checks"]
+__all__ = [
+    "CONFIG_CHECKS",
+    "ENV",
+    "FAIL",
+    "PASS",
+    "WARN",
+    "Check",
+    "Env",
+    "format_text",
+    "not_checked",
+    "register",
+    "run_checks",
+]
 
 #: the machine the command checks (tests replace it with a fake tree)
 ENV = Env()
@@ -67,6 +89,7 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
+@needs_config("realtime")
 def check_realtime_mode(cfg: RobotConfig) -> Check:
     """Whether the configuration asks for the real-time set-up at all."""
     lp = cfg.loop
@@ -86,7 +109,7 @@ def run_checks(cfg: RobotConfig | None, env: Env, probe: bool = False) -> list[C
     port (the ASCII family), ask the board too."""
     checks: list[Check] = []
     if cfg is not None:
-        checks += serial_checks(cfg, env, probe) if cfg.drive.family == "ascii" else can_checks(cfg, env)
+        checks += serial_checks(cfg, env, probe) if cfg.drive.family in SERIAL_FAMILIES else can_checks(cfg, env)
         checks.append(check_realtime_mode(cfg))
     checks.append(
         check_rt_priority(cfg.loop if cfg else None, cfg.bus.interface if cfg else None, env.root, env.getrlimit)
@@ -107,8 +130,44 @@ def verdict(checks: list[Check]) -> str:
     return FAIL if FAIL in levels else WARN if WARN in levels else PASS
 
 
-def format_text(checks: list[Check], with_config: bool) -> str:
-    """One aligned line per check, ``fix:`` lines under warnings and failures, and a closing line."""
+def skipped(cfg: RobotConfig | None, probe: bool) -> dict[str, list[ConfigCheck]]:
+    """What this run of the doctor did not look at, per drive family (:func:`~wmr_rt.doctor.common.not_checked`):
+    without a configuration every family's configuration checks, with one its family's checks that need an option
+    not given (``--probe``)."""
+    return not_checked(None if cfg is None else cfg.drive.family, ("--probe",) if probe else ())
+
+
+def skipped_line(skip: dict[str, list[ConfigCheck]], with_config: bool) -> str:
+    """The closing line on what was not checked ("" if nothing): the checks of every family once, the families with
+    the same checks together."""
+    if not skip:
+        return ""
+    if with_config:  # one family: its checks that need an option not given
+        by_option: dict[str, list[str]] = {}
+        for c in next(iter(skip.values())):
+            by_option.setdefault(c.option, []).append(c.name)
+        return "; ".join(f"not checked without {option}: {', '.join(names)}" for option, names in by_option.items())
+
+    def named(c: ConfigCheck) -> str:
+        return f"{c.name} (with {c.option})" if c.option else c.name
+
+    every = [c for c in next(iter(skip.values())) if all(c in checks for checks in skip.values())]
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for family, checks in skip.items():
+        groups.setdefault(tuple(named(c) for c in checks if c not in every), []).append(family)
+    parts = [
+        "protocol " + " or ".join(f'"{f}"' for f in families) + ": " + ", ".join(names)
+        for names, families in groups.items()
+        if names
+    ]
+    if every:
+        parts.append(f"every protocol: {', '.join(named(c) for c in every)}")
+    return f"not checked without --config ROBOT.toml: {'; '.join(parts)}"
+
+
+def format_text(checks: list[Check], with_config: bool, skip: dict[str, list[ConfigCheck]] | None = None) -> str:
+    """One aligned line per check, ``fix:`` lines under warnings and failures, and a closing line; then what was not
+    checked (``skip``, :func:`skipped`; default: every configuration check without a configuration, else nothing)."""
     width = max((len(c.name) for c in checks), default=0)
     lines: list[str] = []
     for c in checks:
@@ -121,8 +180,9 @@ def format_text(checks: list[Check], with_config: bool) -> str:
         lines.append(f"{counts}: the robot cannot run as it is")
     else:
         lines.append(f"{counts}: the robot can run" + (" (see the warnings)" if worst == WARN else ""))
-    if not with_config:
-        lines.append(f"not checked without --config ROBOT.toml: {', '.join(CONFIG_CHECKS)}")
+    line = skipped_line(not_checked(None) if skip is None and not with_config else skip or {}, with_config)
+    if line:
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -140,15 +200,19 @@ def run(args: argparse.Namespace) -> int:
     """Check, print, and exit 1 if a check failed."""
     cfg = load_robot_config(args.config) if args.config is not None else None
     _load_run_modules(cfg)
-    checks = run_checks(cfg, ENV, probe=getattr(args, "probe", False))
+    probe = getattr(args, "probe", False)
+    checks = run_checks(cfg, ENV, probe=probe)
+    skip = skipped(cfg, probe)
     if args.json:
         doc = {
             "config": args.config,
             "result": verdict(checks),
             "checks": [{"name": c.name, "level": c.level, "detail": c.detail, "fix": list(c.fix)} for c in checks],
-            "not_checked": [] if cfg is not None else list(CONFIG_CHECKS),
+            # every check not looked at (each once), and per drive family ([drive] protocol)
+            "not_checked": list(dict.fromkeys(c.name for checks in skip.values() for c in checks)),
+            "not_checked_by_family": {family: [c.name for c in checks] for family, checks in skip.items()},
         }
         print(json.dumps(doc))
     else:
-        print(format_text(checks, cfg is not None))
+        print(format_text(checks, cfg is not None, skip))
     return 1 if verdict(checks) == FAIL else 0

@@ -18,9 +18,24 @@ from pathlib import Path
 from typing import Any
 
 from wmr_rt.config.robot import BusConfig, RobotConfig
-from wmr_rt.doctor.common import FAIL, PASS, WARN, AccessCheck, Check, Env, IpError, IpRunner, read_text, under
+from wmr_rt.doctor.common import (
+    FAIL,
+    PASS,
+    WARN,
+    AccessCheck,
+    Check,
+    Env,
+    IpError,
+    IpRunner,
+    needs_config,
+    read_text,
+    under,
+)
 from wmr_rt.drive.family import make_drive
 from wmr_rt.drive.frame_io import SEND_OK, FrameHandler, FrameIO, TxSlot
+
+#: The drive families on a CAN bus (``[drive] protocol``): these checks are theirs.
+CAN_FAMILIES = ("cansimple", "cia402")
 
 ARPHRD_CAN = 280  # /sys/class/net/IFACE/type of a CAN interface
 IFF_UP = 0x1
@@ -183,6 +198,7 @@ def _up_command(link: Link, bus: BusConfig) -> str:
     return f"sudo ip link set {link.name} up type can bitrate {bus.bitrate}"
 
 
+@needs_config("can interface", CAN_FAMILIES)
 def check_can_interface(bus: BusConfig, link: Link, source: str, root: Path) -> Check:
     """The SocketCAN interface exists, is a CAN interface, and is up."""
     what = f"{bus.interface}:{bus.channel}"
@@ -213,6 +229,7 @@ def _ip_fix(link: Link) -> tuple[str, ...]:
     return ("sudo apt install iproute2",) if "not found" in link.ip_error else ()
 
 
+@needs_config("can bitrate", CAN_FAMILIES)
 def check_can_bitrate(bus: BusConfig, link: Link) -> Check:
     """The controller's bit rate is the config's ``[bus] bitrate`` (vcan has none: a note)."""
     if _is_vcan(link):
@@ -249,6 +266,7 @@ CAN_STATES = {
 }
 
 
+@needs_config("can state", CAN_FAMILIES)
 def check_can_state(link: Link) -> Check:
     """The controller's state (error-active, error-warning, error-passive, bus-off) and its error counters."""
     if _is_vcan(link):
@@ -294,6 +312,7 @@ def check_can_state(link: Link) -> Check:
     return Check("can state", level, f"{words}{counts}{since}", (watch,) if level != PASS else ())
 
 
+@needs_config("can tx queue", CAN_FAMILIES)
 def check_can_tx_queue(cfg: RobotConfig, link: Link) -> Check:
     """The transmit queue against the loop's frame rate: it must hold one period's frames (fail) and should hold
     a transmit stall as long as the drives' watchdog (warn): a full queue fails the send (ENOBUFS) and the loop
@@ -330,6 +349,7 @@ def check_can_tx_queue(cfg: RobotConfig, link: Link) -> Check:
     )
 
 
+@needs_config("can bus load", CAN_FAMILIES)
 def check_bus_load(cfg: RobotConfig) -> Check:
     """The loop's own frames (commands out, encoder estimates in) against the configured bit rate."""
     out, back = loop_frames(cfg)
@@ -353,6 +373,7 @@ def check_bus_load(cfg: RobotConfig) -> Check:
     return Check("can bus load", level, what + tail, tuple(fixes))
 
 
+@needs_config("can interface", CAN_FAMILIES)
 def check_serial_device(bus: BusConfig, root: Path, access: AccessCheck = os.access) -> Check:
     """An slcan channel: the serial device exists and this user may read and write it."""
     channel = bus.channel.split("@", 1)[0]  # python-can's slcan takes DEVICE@BAUD
@@ -387,6 +408,7 @@ def _group_of(path: Path) -> str | None:
         return None
 
 
+@needs_config("can bitrate", CAN_FAMILIES)
 def check_slcan_bitrate(bus: BusConfig, source: str) -> Check:
     """python-can's slcan opens only at the bit rates of the adapter's S commands."""
     from can.interfaces.slcan import slcanBus
@@ -403,10 +425,6 @@ def check_slcan_bitrate(bus: BusConfig, source: str) -> Check:
         f"[bus] bitrate {bus.bitrate}: python-can's slcan cannot open at it (it knows {rates})",
         (f"in {source}: [bus] bitrate = {min(table, key=lambda r: abs(r - bus.bitrate))}",),
     )
-
-
-#: the checks that need a configuration (printed as such without --config)
-CONFIG_CHECKS = ("can interface", "can bitrate", "can state", "can tx queue", "can bus load", "cpu isolation")
 
 
 def can_checks(cfg: RobotConfig, env: Env) -> list[Check]:

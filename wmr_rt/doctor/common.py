@@ -7,6 +7,7 @@ resource limits through the functions of an :class:`Env`, so that each can be ru
 
 from __future__ import annotations
 
+import functools
 import os
 import resource
 import shutil
@@ -14,7 +15,9 @@ import subprocess
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, TypeVar, cast
 
+from wmr_rt.config.robot import FAMILIES
 from wmr_rt.errors import WmrRtError
 
 PASS = "pass"
@@ -45,6 +48,67 @@ class Check:
     def __post_init__(self) -> None:
         if self.level not in LEVELS:
             raise ValueError(f"level must be one of {LEVELS}, got {self.level!r}")
+
+
+#: A check function: whatever it reads -> its :class:`Check`.
+CheckFn = TypeVar("CheckFn", bound=Callable[..., Check])
+
+
+@dataclass(frozen=True)
+class ConfigCheck:
+    """A check that needs the robot's configuration (``--config``): its name, the drive families it runs for
+    (``[drive] protocol``, :data:`wmr_rt.config.robot.FAMILIES`), and the option it also needs (``--probe``), if
+    any."""
+
+    name: str
+    families: tuple[str, ...]
+    option: str = ""
+
+
+#: Every check that needs a configuration, in definition order: filled by :func:`needs_config` as the checks'
+#: modules are imported (``wmr_rt.cli.doctor`` imports them all). What ``doctor`` did not look at is derived from it.
+CONFIG_CHECKS: list[ConfigCheck] = []
+
+
+def needs_config(name: str, families: Sequence[str] = FAMILIES, option: str = "") -> Callable[[CheckFn], CheckFn]:
+    """Mark a check function as one that needs the configuration, for ``families`` (and ``option``): it is listed
+    in :data:`CONFIG_CHECKS` under ``name``, and every :class:`Check` it returns must carry that name (a
+    :class:`RuntimeError` otherwise: the list and the checks cannot drift apart)."""
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        raise ValueError(f"no drive family {unknown} (the families: {', '.join(FAMILIES)})")
+    entry = ConfigCheck(name, tuple(f for f in FAMILIES if f in families), option)
+    if entry not in CONFIG_CHECKS:
+        CONFIG_CHECKS.append(entry)
+
+    def mark(fn: CheckFn) -> CheckFn:
+        @functools.wraps(fn)
+        def named(*args: Any, **kwargs: Any) -> Check:
+            check = fn(*args, **kwargs)
+            if check.name != name:
+                raise RuntimeError(f"{fn.__qualname__} returned the check {check.name!r}, registered as {name!r}")
+            return check
+
+        return cast(CheckFn, named)
+
+    return mark
+
+
+def not_checked(family: str | None, options: Iterable[str] = ()) -> dict[str, list[ConfigCheck]]:
+    """What the doctor did not look at, from :data:`CONFIG_CHECKS`, per drive family: without a configuration
+    (``family`` None) every family's configuration checks; with one, that family's checks that need an option not
+    given (``options``). Each name once per family, the family's own checks (for fewer families) first, else in
+    definition order."""
+    given = set(options)
+    out: dict[str, list[ConfigCheck]] = {}
+    for fam in FAMILIES if family is None else (family,):
+        picked: dict[str, ConfigCheck] = {}
+        for c in CONFIG_CHECKS:
+            if fam in c.families and c.name not in picked and (family is None or (c.option and c.option not in given)):
+                picked[c.name] = c
+        if picked:
+            out[fam] = sorted(picked.values(), key=lambda c: len(c.families))  # stable: definition order kept
+    return out
 
 
 class IpError(WmrRtError, RuntimeError):

@@ -33,6 +33,7 @@ from wmr_rt.doctor.common import (
     kernel_cmdline,
     kernel_param_fix,
     mib,
+    needs_config,
     online_cpus,
     parse_cpulist,
     proc_status,
@@ -182,6 +183,7 @@ def check_memlock(cfg: RobotConfig | None, root: Path, getrlimit: RlimitReader =
     return Check("locked memory", FAIL if asked else WARN, detail, fix)
 
 
+@needs_config("cpu isolation")
 def check_cpu_isolation(loop: LoopConfig, source: str, root: Path) -> Check:
     """Whether the loop's CPU (``[loop] cpu``) is kept free of other tasks (isolcpus, nohz_full)."""
     online = online_cpus(root)

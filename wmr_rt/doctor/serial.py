@@ -17,11 +17,11 @@ import time
 from pathlib import Path
 
 from wmr_rt.config.robot import BusConfig, RobotConfig
-from wmr_rt.doctor.common import FAIL, PASS, WARN, AccessCheck, Check, Env, read_text, under
+from wmr_rt.doctor.common import FAIL, PASS, WARN, AccessCheck, Check, Env, needs_config, read_text, under
 from wmr_rt.drive import odrive_ascii as oa
 
-#: The checks' names (what ``doctor`` without ``--config`` did not look at, with CONFIG_CHECKS).
-SERIAL_CHECKS = ("serial port", "serial access", "serial holders", "serial baud")
+#: The drive families on a serial port (``[drive] protocol``): these checks are theirs.
+SERIAL_FAMILIES = ("ascii",)
 #: [s] how long the probe waits for the board's reply to ``r vbus_voltage``.
 PROBE_TIMEOUT = 0.5
 #: Services that open serial ports they find (a fix names the command that stops each).
@@ -37,6 +37,7 @@ def _path(bus: BusConfig, root: Path) -> Path:
     return under(root, bus.channel) if bus.channel.startswith("/") else Path(bus.channel)
 
 
+@needs_config("serial port", SERIAL_FAMILIES)
 def check_serial_port(bus: BusConfig, root: Path) -> Check:
     """The port exists and is a character device (a terminal: tty, USB CDC, a pty)."""
     path = _path(bus, root)
@@ -77,6 +78,7 @@ def _major_name(rdev: int, root: Path) -> str:
     return f"major {major}"
 
 
+@needs_config("serial access", SERIAL_FAMILIES)
 def check_serial_access(bus: BusConfig, root: Path, access: AccessCheck = os.access) -> Check:
     """This user may open the port for reading and writing; if not, the group that may (dialout on Debian)."""
     path = _path(bus, root)
@@ -166,6 +168,7 @@ def holders(device: Path, root: Path, me: int | None = None) -> tuple[list[tuple
     return sorted(found), hidden
 
 
+@needs_config("serial holders", SERIAL_FAMILIES)
 def check_serial_holders(bus: BusConfig, root: Path, me: int | None = None) -> Check:
     """No other process holds the port open (it would read the board's replies, or write to it)."""
     path = _path(bus, root)
@@ -188,6 +191,7 @@ def check_serial_holders(bus: BusConfig, root: Path, me: int | None = None) -> C
     return Check("serial holders", PASS, f"{bus.channel}: open in no other process")
 
 
+@needs_config("serial baud", SERIAL_FAMILIES)
 def check_serial_baud(bus: BusConfig) -> Check:
     """The port opens with pyserial at ``[bus] baud`` 8N1, raw (what the run does), and the rate reads back."""
     try:
@@ -212,6 +216,7 @@ def check_serial_baud(bus: BusConfig) -> Check:
     return Check("serial baud", PASS, f"{bus.channel}: opens at {bus.baud} baud 8N1, raw")
 
 
+@needs_config("serial probe", SERIAL_FAMILIES, option="--probe")
 def check_serial_probe(bus: BusConfig, timeout: float = PROBE_TIMEOUT) -> Check:
     """Ask the board ``r vbus_voltage`` (checksummed) and wait up to ``timeout`` [s] for its reply."""
     import serial
