@@ -400,3 +400,66 @@ def test_with_friction_the_feed_forward_carries_the_friction_estimate(db: Any) -
     )
     assert right["Input_Torque_FF"] == pytest.approx(f32(tau_r), rel=1e-6)
     assert left["Input_Torque_FF"] == pytest.approx(f32(-tau_l), rel=1e-6)  # the left motor is mirrored
+
+
+def test_the_ascii_familys_flight_log_records_the_feed_forward_of_its_v_lines(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """On ODrive's ASCII protocol the hybrid's feed-forward is each ``v`` line's second number: the flight log's
+    per-step ``tau_ff_right``/``tau_ff_left`` are, step by step, the numbers of the lines the emulated board took
+    (axis 0 right, axis 1 left and mirrored: -1)."""
+    from firmware_model.ascii_board import AsciiBoard
+    from hil.ascii_rig import run_ascii_lockstep
+    from wmr_rt.flightlog.reader.reader import load
+
+    taken: dict[int, list[float]] = {0: [], 1: []}  # each v line's feed-forward, as the board's axis took it
+    handler = AsciiBoard._COMMANDS["v"]
+
+    def spy(board: AsciiBoard, cmd: str, use_checksum: bool) -> None:
+        handler(board, cmd, use_checksum)
+        axis = int(cmd.split()[1])
+        assert board.axes[axis].input_torque == float(cmd.split()[3])
+        taken[axis].append(board.axes[axis].input_torque)
+
+    monkeypatch.setitem(AsciiBoard._COMMANDS, "v", spy)
+    path = tmp_path / "ascii-hybrid.mcap"
+    run = run_ascii_lockstep(load_scenario("paper-hybrid"), 0.5, log_path=path, baud=2_000_000)
+    assert run.report.result == "completed", run.report.stop_reason
+    log = load(path)
+    n = log.telemetry["t"].size
+    assert n == 501
+    for axis, name, sign in ((0, "tau_ff_right", 1.0), (1, "tau_ff_left", -1.0)):
+        logged = log.telemetry[name]
+        lines = np.array(taken[axis])
+        # The loop's lines start at the first feed-forward that is not bring-up's 0, one a step, in the steps' order;
+        # the end's stop lines (0) follow the last step.
+        first = int(np.flatnonzero(lines != 0.0)[0])
+        np.testing.assert_array_equal(logged, lines[first : first + n] / sign)
+        assert np.all(lines[first + n :] == 0.0) and lines.size > first + n
+        assert np.count_nonzero(logged) > 0.9 * n and np.max(np.abs(logged)) > 0.1
+
+
+def test_the_cia402_familys_flight_log_records_the_torque_offset_its_nodes_received(tmp_path: Path) -> None:
+    """On CiA 402 drives the hybrid's feed-forward is the torque offset 0x60B2 in the RPDO (per mille of the rated
+    torque): the flight log's per-step ``tau_ff_right``/``tau_ff_left`` are, step by step, the offsets the emulated
+    node's two axes take from that step's RPDO (right axis 0, left axis 1 and mirrored: -1), in N m. A synchronous
+    RPDO takes effect at the next SYNC, so the axes hold step k's offset after step k + 1."""
+    from hil.cia402_rig import run_cia402_lockstep
+    from wmr_rt.flightlog.reader.reader import load
+
+    held: list[tuple[float, float]] = []
+
+    def hook(t: float, loop: ControlLoop, drives: Any) -> None:
+        scale = drives.rated / 1e6  # per mille of the rated torque [mN m] -> N m, as the emulated drive applies it
+        right, left = (node.devices[axis].torque_offset * scale for node, axis in drives.wheel_axes)
+        held.append((right, left))
+
+    path = tmp_path / "cia402-hybrid.mcap"
+    run = run_cia402_lockstep(load_scenario("paper-hybrid"), 0.3, log_path=path, on_tick_hook=hook)
+    assert run.report.result == "completed", run.report.stop_reason
+    log = load(path)
+    got = np.column_stack([log.telemetry["tau_ff_right"], log.telemetry["tau_ff_left"]])
+    want = np.array(held) * [1.0, -1.0]
+    assert got.shape == want.shape == (301, 2)
+    np.testing.assert_allclose(got[:-1], want[1:], rtol=1e-12, atol=0.0)
+    assert np.count_nonzero(got[:, 0]) > 0.9 * len(got) and np.max(np.abs(got)) > 0.1
