@@ -262,6 +262,14 @@ def test_a_log_from_before_the_feed_forward_field_still_reads(
     assert main(["log", "export", str(old_path), "--csv", str(tmp_path / "old.csv")]) == 0
     assert main(["log", "export", str(new_path), "--csv", str(tmp_path / "new.csv")]) == 0
     assert (tmp_path / "old.csv").read_text() == (tmp_path / "new.csv").read_text()
+    # and --telemetry writes every field the log's schema has, those it lacks as nan
+    assert main(["log", "export", str(old_path), "--csv", str(tmp_path / "tel.csv"), "--telemetry"]) == 0
+    header, *rows = (tmp_path / "tel.csv").read_text().splitlines()
+    names = header.split(",")
+    assert names == list(new.telemetry) and len(rows) == n
+    at = names.index("tau_ff_right")
+    assert all(r.split(",")[at] == "nan" for r in rows)
+    assert [float(r.split(",")[names.index("e_v")]) for r in rows] == new.telemetry["e_v"].tolist()
 
 
 def test_theta_hat_is_labelled_by_the_laws_parameter_names(tmp_path: Path) -> None:

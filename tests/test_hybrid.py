@@ -5,6 +5,7 @@ stop paths, and closed-loop lockstep runs on the ``geared`` and ``hoverboard`` p
 
 from __future__ import annotations
 
+import csv
 import math
 import struct
 from pathlib import Path
@@ -283,6 +284,13 @@ def test_the_flight_log_records_the_feed_forward_each_drive_received(
     assert main(["log", "info", "--full", str(path)]) == 0
     line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("torque feed-forward"))
     assert "right RMS" in line and f"peak {peak[0]:.4f}" in line and f"peak {peak[1]:.4f}" in line
+    # log export --telemetry writes them, every step, exactly.
+    out = tmp_path / "tel.csv"
+    assert main(["log", "export", str(path), "--csv", str(out), "--telemetry"]) == 0
+    with out.open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == len(times)
+    assert [float(r["tau_ff_right"]) for r in rows] == ff[0] and [float(r["tau_ff_left"]) for r in rows] == ff[1]
 
 
 # --- closed loop on the hardware profiles, beside kind "velocity" ------------------------------------------------

@@ -85,9 +85,17 @@ def register(subparsers: Any) -> None:
         "--limit", type=int_range_arg(0, None, "line count"), default=0, help="at most this many lines (0: all)"
     )
     fr.set_defaults(func=cmd_frames)
-    ex = sub.add_parser("export", help="the step telemetry as CSV (the simulator's columns)")
+    ex = sub.add_parser(
+        "export", help="the step telemetry as CSV (the simulator's columns; --telemetry: every telemetry field)"
+    )
     ex.add_argument("file")
     ex.add_argument("--csv", type=Path, required=True, metavar="OUT")
+    ex.add_argument(
+        "--telemetry",
+        action="store_true",
+        help="every telemetry field as the log holds it (the step record's controller and loop fields: the loop's"
+        " timing, the feedback ages, the drives' torque feed-forward) instead of the simulator's columns",
+    )
     ex.set_defaults(func=cmd_export)
     # Subcommands that live outside the controller package (``plot``: the paper's figures, in hil) register through
     # this entry-point group, so that wmr_rt imports nothing of theirs.
@@ -654,6 +662,11 @@ def cmd_export(args: argparse.Namespace) -> int:
                     for k, v in batch.counts.items():
                         counts[k] = counts.get(k, 0) + v
             check_readable(log, counts)
+            if args.telemetry:  # the telemetry's own fields, step by step: no true pose to pair
+                written = True
+                n = write_csv(args.csv, _telemetry_rows(log), SCALARS)
+                print(f"wrote {n} rows to {args.csv}")
+                return _done(log)
             steps = counts.get(TOPIC_TELEMETRY, 0)
             truths = counts.get(TOPIC_TRUTH, 0)
             use_truth = steps > 0 and truths == steps
@@ -678,6 +691,14 @@ def cmd_export(args: argparse.Namespace) -> int:
             )
         status = _done(log)
         return status or (EXIT_DAMAGED if no_pose else 0)
+
+
+def _telemetry_rows(log: LogFile) -> Iterator[list[float]]:
+    """Every step's telemetry scalars (:data:`SCALARS` order; a field a log from before it lacks: NaN), chunk by
+    chunk."""
+    for batch in log.batches({TOPIC_TELEMETRY}):
+        if batch.telemetry is not None and len(batch.telemetry):
+            yield from batch.telemetry.scalars.tolist()
 
 
 def _rows(log: LogFile, use_truth: bool, no_pose: bool = False) -> Iterator[tuple[Any, ...]]:

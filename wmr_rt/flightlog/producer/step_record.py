@@ -128,15 +128,15 @@ def index(names: tuple[str, ...]) -> dict[str, int]:
     return {name: i for i, name in enumerate(names)}
 
 
-def write_csv(path: Path, rows: Iterable[Sequence[float]]) -> int:
-    """The step records ``rows`` (each in :data:`COLUMNS` order) as CSV with a header; integers without a decimal
-    point, floats exactly (``repr``). The simulator's ``--csv`` and ``wmr-rt log export`` write this one format.
-    Returns the number of rows written."""
-    ints = {i for i, name in enumerate(COLUMNS) if name in INTEGER_FIELDS}
+def write_csv(path: Path, rows: Iterable[Sequence[float]], columns: Sequence[str] = COLUMNS) -> int:
+    """The step records ``rows`` (each in ``columns`` order: default :data:`COLUMNS`, or :data:`TELEMETRY`) as CSV
+    with a header; integers without a decimal point, floats exactly (``repr``). The simulator's ``--csv`` and
+    ``wmr-rt log export`` write this one format. Returns the number of rows written."""
+    ints = {i for i, name in enumerate(columns) if name in INTEGER_FIELDS}
     n = 0
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(COLUMNS)
+        w.writerow(columns)
         for row in rows:
             w.writerow([int(x) if i in ints else repr(float(x)) for i, x in enumerate(row)])
             n += 1
