@@ -210,6 +210,113 @@ def test_csv_export_equals_the_simulator_csv(tmp_path: Path) -> None:
     assert log_csv.read_text() == sim_csv.read_text()
 
 
+def test_a_log_from_before_the_feed_forward_field_still_reads(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A log whose telemetry schema has no ``tau_ff_right``/``tau_ff_left`` (written before the hybrid's feed-forward
+    was recorded): a run's telemetry rewritten, message for message, under the schema without those two fields (the
+    reference serializer, mcap-ros2-support's). Every other field reads as before, the two as NaN; ``log info --full``
+    says it was not recorded and ``log export`` writes the same CSV."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from mcap_ros2.writer import Writer
+
+    from hil.simulator import simulate
+    from wmr_rt.flightlog.recorder import TELEMETRY_SCHEMA
+
+    new_path = tmp_path / "new.mcap"
+    simulate(load_scenario("paper-multi"), duration=0.3, log_path=new_path)
+    gone = ("tau_ff_right", "tau_ff_left")
+    lines = TELEMETRY_SCHEMA.splitlines(keepends=True)
+    # each field's line and the comment line before it
+    drop = {i for i, ln in enumerate(lines) if ln.split()[-1:] in ([g] for g in gone)}
+    old_schema = "".join(ln for i, ln in enumerate(lines) if i not in drop and i + 1 not in drop)
+    assert old_schema.count("\n") == TELEMETRY_SCHEMA.count("\n") - 4 and "tau_ff" not in old_schema
+    old_path = tmp_path / "old.mcap"
+    with new_path.open("rb") as fh, old_path.open("wb") as out:
+        w = Writer(out)
+        schemas: dict[int, Any] = {}
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        n = 0
+        for sch, ch, msg, dec in reader.iter_decoded_messages():  # every channel: the truth and events too
+            assert sch is not None
+            if sch.id not in schemas:
+                text = old_schema if ch.topic == "/wmr_rt/telemetry" else sch.data.decode()
+                schemas[sch.id] = w.register_msgdef(sch.name, text)
+            fields = {name: getattr(dec, name) for name in dec.__slots__ if name not in gone}
+            w.write_message(ch.topic, schemas[sch.id], fields, log_time=msg.log_time, publish_time=msg.log_time)
+            n += ch.topic == "/wmr_rt/telemetry"
+        w.finish()  # type: ignore[no-untyped-call]
+    assert n == 301
+    new, old = load(new_path), load(old_path)
+    for name, col in new.telemetry.items():
+        if name in gone:
+            assert np.all(np.isnan(old.telemetry[name])) and col.size == n, name
+        else:
+            np.testing.assert_array_equal(old.telemetry[name], col, err_msg=name)
+    np.testing.assert_array_equal(old.theta_hat, new.theta_hat)
+    capsys.readouterr()
+    assert main(["log", "info", "--full", str(old_path)]) == 0
+    info = capsys.readouterr().out.splitlines()
+    assert "torque feed-forward [N m]: not recorded (no drive, or a log from before the field)" in info
+    assert main(["log", "export", str(old_path), "--csv", str(tmp_path / "old.csv")]) == 0
+    assert main(["log", "export", str(new_path), "--csv", str(tmp_path / "new.csv")]) == 0
+    assert (tmp_path / "old.csv").read_text() == (tmp_path / "new.csv").read_text()
+    # and --telemetry writes every field the log's schema has, those it lacks as nan
+    assert main(["log", "export", str(old_path), "--csv", str(tmp_path / "tel.csv"), "--telemetry"]) == 0
+    header, *rows = (tmp_path / "tel.csv").read_text().splitlines()
+    names = header.split(",")
+    assert names == list(new.telemetry) and len(rows) == n
+    at = names.index("tau_ff_right")
+    assert all(r.split(",")[at] == "nan" for r in rows)
+    assert [float(r.split(",")[names.index("e_v")]) for r in rows] == new.telemetry["e_v"].tolist()
+
+
+def test_theta_hat_is_labelled_by_the_laws_parameter_names(tmp_path: Path) -> None:
+    """The telemetry's theta_hat label comes from the law's names of theta (wmr_rt.law.dynamics.theta_names): the
+    paper's 3 of (11), the friction extension's 7 (D83); in the log's schema (per run), the live view's topics and
+    the Foxglove layout; and the configuration's and identification's names are the same ones."""
+    from hil.simulator import simulate
+    from tests.conftest import variant
+    from tests.test_friction import _paper_with_friction
+    from wmr_rt.config.controller import FRICTION_RANGES, THETA_RANGES
+    from wmr_rt.flightlog import layout
+    from wmr_rt.flightlog.reader.reader import LogFile
+    from wmr_rt.flightlog.recorder import TELEMETRY_SCHEMA, TOPIC_TELEMETRY, log_topics, telemetry_schema
+    from wmr_rt.ident import identify
+    from wmr_rt.law.dynamics import THETA_PARAMS, theta_names
+
+    paper = ("m", "I", "m_c d")
+    friction = (*paper, "f_v,R", "f_v,L", "f_c,R", "f_c,L")
+    assert theta_names(3) == THETA_PARAMS == paper and theta_names(7) == friction
+    with pytest.raises(ValueError, match=r"theta has 3 or 7 entries \(D83\), not 5"):
+        theta_names(5)
+    assert tuple(name for (_, name), *_ in THETA_RANGES + FRICTION_RANGES) == friction
+    assert identify.PARAMS is THETA_PARAMS
+    plain_line = "# theta_hat: [m, I, m_c d] of each model, flattened.\n"
+    friction_line = "# theta_hat: [m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L] of each model, flattened.\n"
+    assert plain_line in TELEMETRY_SCHEMA and friction_line not in TELEMETRY_SCHEMA
+    assert friction_line in telemetry_schema(7)
+    # Only the comment differs: the same fields in the same order.
+    assert [ln for ln in telemetry_schema(7).splitlines() if not ln.startswith("#")] == [
+        ln for ln in TELEMETRY_SCHEMA.splitlines() if not ln.startswith("#")
+    ]
+    assert dict((t, s) for t, _, s in log_topics(7))[TOPIC_TELEMETRY] == telemetry_schema(7)
+    # Each run's log names its own entries.
+    for sc, line in (
+        (load_scenario("paper-multi"), plain_line),
+        (variant("paper-multi", _paper_with_friction), friction_line),
+    ):
+        path = tmp_path / f"{len(line)}.mcap"
+        simulate(sc, duration=0.05, log_path=path)
+        with LogFile(path) as log:
+            (schema,) = [s for s in log.schemas.values() if s.name == "wmr_rt/msg/Telemetry"]
+        assert line in schema.data.decode()
+    # The layout's panel of every model's theta_hat names both.
+    (label,) = [title for title, path in layout.ARRAYS if path.endswith(".theta_hat")]
+    assert "[m, I, m_c d] per model" in label and "[m, I, m_c d, f_v,R, f_v,L, f_c,R, f_c,L]" in label
+
+
 @pytest.mark.parametrize("channel", ["frame", "telemetry N=1", "telemetry N=10", "event", "truth"])
 def test_the_cdr_encoder_writes_the_reference_serializers_bytes(channel: str) -> None:
     """Every channel's compiled encoder (wmr_rt.flightlog.writer.cdr) against mcap-ros2-support's own writer (its public

@@ -5,6 +5,7 @@ stop paths, and closed-loop lockstep runs on the ``geared`` and ``hoverboard`` p
 
 from __future__ import annotations
 
+import csv
 import math
 import struct
 from pathlib import Path
@@ -21,6 +22,7 @@ from hil.loopback_io import LoopbackIO
 from hil.scenario import load_scenario, load_scenario_data, scenario_from_dict
 from hil.simulator import simulate
 from tests.test_velocity_mode import _check_zero_velocity_then_idle, _run, _stop_sequence, _Wire
+from wmr_rt.cli.main import main
 from wmr_rt.config.controller import VelocityLoopConfig, WheelConfig
 from wmr_rt.config.loader import ConfigError
 from wmr_rt.config.trajectory import make_trajectory
@@ -231,6 +233,66 @@ def test_a_safe_stop_sends_zero_velocity_and_zero_feed_forward_then_idle() -> No
         assert axis.state == AxisState.IDLE and axis.torque == 0.0
 
 
+def test_the_flight_log_records_the_feed_forward_each_drive_received(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A lockstep hybrid run's flight log read back: each step's ``tau_ff_right``/``tau_ff_left`` is the
+    Input_Torque_FF of the Set_Input_Vel frame that step sent its wheel's drive (the first one on /can/tx at the
+    step's log time), mapped back to the wheel (right direct, left mirrored: -1); and those frames are, payload
+    for payload, the ones the emulated drives received."""
+    from wmr_rt.flightlog.reader.reader import LogFile
+    from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY, TOPIC_TX
+
+    path = tmp_path / "hybrid.mcap"
+    wire = _Wire()
+    res = run_lockstep(load_scenario("paper-hybrid"), duration=1.0, setup=wire.tap, log_path=path)
+    assert res.result == "completed"
+    times: list[float] = []
+    ff: dict[int, list[float]] = {0: [], 1: []}
+    sent: dict[int, list[tuple[float, bytes]]] = {0: [], 1: []}
+    with LogFile(path) as log:
+        for b in log.batches({TOPIC_TELEMETRY, TOPIC_TX}):
+            if b.telemetry is not None and len(b.telemetry):
+                times.extend(b.telemetry.log_time.tolist())
+                ff[0].extend(b.telemetry.col("tau_ff_right").tolist())
+                ff[1].extend(b.telemetry.col("tau_ff_left").tolist())
+            if b.frames is not None:
+                for fr in b.frames.rows():
+                    node, cmd = fr.can_id >> 5, fr.can_id & 0x1F
+                    if fr.tx and cmd == Cmd.SET_INPUT_VEL and node in sent:
+                        sent[node].append((fr.t, fr.data))
+    assert len(times) == len(ff[0]) >= 1000
+    peak: dict[int, float] = {}
+    for node, sign in ((0, 1.0), (1, -1.0)):
+        # The emulated drive's input: the same Set_Input_Vel payloads, in the same order, as the log's /can/tx.
+        received = [d for _, c, d in wire.frames[node] if c == Cmd.SET_INPUT_VEL]
+        assert received == [d for _, d in sent[node]]
+        frame_t = np.array([t for t, _ in sent[node]])
+        frame_ff = np.array([INPUT_VEL.unpack(d)[1] for _, d in sent[node]])
+        # The step's own frame: the first at its log time (the stop's zero frames follow the last step at the same
+        # instant); log times are floats of epoch seconds (0.24 us apart), so "at" is within 10 us (a period: 1 ms).
+        t = np.array(times)
+        at = np.searchsorted(frame_t, t - 1e-5, side="left")
+        assert np.all(at < frame_t.size) and np.all(np.abs(frame_t[at] - t) < 1e-5)
+        logged = np.array(ff[node])
+        np.testing.assert_array_equal(logged, frame_ff[at] / sign)
+        assert np.count_nonzero(logged) > 0.9 * logged.size and np.max(np.abs(logged)) > 0.1  # it could fail
+        assert np.unique(at).size == at.size  # one frame per step: no step paired with another's frame
+        peak[node] = float(np.max(np.abs(logged)))
+    # log info --full says what the feed-forward was, per wheel.
+    capsys.readouterr()
+    assert main(["log", "info", "--full", str(path)]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("torque feed-forward"))
+    assert "right RMS" in line and f"peak {peak[0]:.4f}" in line and f"peak {peak[1]:.4f}" in line
+    # log export --telemetry writes them, every step, exactly.
+    out = tmp_path / "tel.csv"
+    assert main(["log", "export", str(path), "--csv", str(out), "--telemetry"]) == 0
+    with out.open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == len(times)
+    assert [float(r["tau_ff_right"]) for r in rows] == ff[0] and [float(r["tau_ff_left"]) for r in rows] == ff[1]
+
+
 # --- closed loop on the hardware profiles, beside kind "velocity" ------------------------------------------------
 
 COMPARE_DURATION = 20.0  # [s]; the RMS over the second half (the start's transient is the kinematic law's)
@@ -346,3 +408,66 @@ def test_with_friction_the_feed_forward_carries_the_friction_estimate(db: Any) -
     )
     assert right["Input_Torque_FF"] == pytest.approx(f32(tau_r), rel=1e-6)
     assert left["Input_Torque_FF"] == pytest.approx(f32(-tau_l), rel=1e-6)  # the left motor is mirrored
+
+
+def test_the_ascii_familys_flight_log_records_the_feed_forward_of_its_v_lines(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """On ODrive's ASCII protocol the hybrid's feed-forward is each ``v`` line's second number: the flight log's
+    per-step ``tau_ff_right``/``tau_ff_left`` are, step by step, the numbers of the lines the emulated board took
+    (axis 0 right, axis 1 left and mirrored: -1)."""
+    from firmware_model.ascii_board import AsciiBoard
+    from hil.ascii_rig import run_ascii_lockstep
+    from wmr_rt.flightlog.reader.reader import load
+
+    taken: dict[int, list[float]] = {0: [], 1: []}  # each v line's feed-forward, as the board's axis took it
+    handler = AsciiBoard._COMMANDS["v"]
+
+    def spy(board: AsciiBoard, cmd: str, use_checksum: bool) -> None:
+        handler(board, cmd, use_checksum)
+        axis = int(cmd.split()[1])
+        assert board.axes[axis].input_torque == float(cmd.split()[3])
+        taken[axis].append(board.axes[axis].input_torque)
+
+    monkeypatch.setitem(AsciiBoard._COMMANDS, "v", spy)
+    path = tmp_path / "ascii-hybrid.mcap"
+    run = run_ascii_lockstep(load_scenario("paper-hybrid"), 0.5, log_path=path, baud=2_000_000)
+    assert run.report.result == "completed", run.report.stop_reason
+    log = load(path)
+    n = log.telemetry["t"].size
+    assert n == 501
+    for axis, name, sign in ((0, "tau_ff_right", 1.0), (1, "tau_ff_left", -1.0)):
+        logged = log.telemetry[name]
+        lines = np.array(taken[axis])
+        # The loop's lines start at the first feed-forward that is not bring-up's 0, one a step, in the steps' order;
+        # the end's stop lines (0) follow the last step.
+        first = int(np.flatnonzero(lines != 0.0)[0])
+        np.testing.assert_array_equal(logged, lines[first : first + n] / sign)
+        assert np.all(lines[first + n :] == 0.0) and lines.size > first + n
+        assert np.count_nonzero(logged) > 0.9 * n and np.max(np.abs(logged)) > 0.1
+
+
+def test_the_cia402_familys_flight_log_records_the_torque_offset_its_nodes_received(tmp_path: Path) -> None:
+    """On CiA 402 drives the hybrid's feed-forward is the torque offset 0x60B2 in the RPDO (per mille of the rated
+    torque): the flight log's per-step ``tau_ff_right``/``tau_ff_left`` are, step by step, the offsets the emulated
+    node's two axes take from that step's RPDO (right axis 0, left axis 1 and mirrored: -1), in N m. A synchronous
+    RPDO takes effect at the next SYNC, so the axes hold step k's offset after step k + 1."""
+    from hil.cia402_rig import run_cia402_lockstep
+    from wmr_rt.flightlog.reader.reader import load
+
+    held: list[tuple[float, float]] = []
+
+    def hook(t: float, loop: ControlLoop, drives: Any) -> None:
+        scale = drives.rated / 1e6  # per mille of the rated torque [mN m] -> N m, as the emulated drive applies it
+        right, left = (node.devices[axis].torque_offset * scale for node, axis in drives.wheel_axes)
+        held.append((right, left))
+
+    path = tmp_path / "cia402-hybrid.mcap"
+    run = run_cia402_lockstep(load_scenario("paper-hybrid"), 0.3, log_path=path, on_tick_hook=hook)
+    assert run.report.result == "completed", run.report.stop_reason
+    log = load(path)
+    got = np.column_stack([log.telemetry["tau_ff_right"], log.telemetry["tau_ff_left"]])
+    want = np.array(held) * [1.0, -1.0]
+    assert got.shape == want.shape == (301, 2)
+    np.testing.assert_allclose(got[:-1], want[1:], rtol=1e-12, atol=0.0)
+    assert np.count_nonzero(got[:, 0]) > 0.9 * len(got) and np.max(np.abs(got)) > 0.1

@@ -6,8 +6,8 @@ or on a live view (``--live``) alike, since both carry the same topics and schem
 Panels, after the paper's section 4: the path of P_a against the reference (Fig. 3), the tracking error ‖h̃‖
 (Fig. 4; from odometry on the robot, from the plant's true pose in a simulation: a user script computes both), the
 velocities v, ω against v_d, ω_d (Fig. 5), θ̂ of the active model and of every model (Fig. 6-8), the active model
-and each model's cost J (Figs. 9-10), the wheel torques, and the loop's timing. Built with ``foxglove.layouts``
-(part of the foxglove-sdk package, the ``live`` extra).
+and each model's cost J (Figs. 9-10), the wheel torques (with kind "hybrid"'s feed-forward), and the loop's
+timing. Built with ``foxglove.layouts`` (part of the foxglove-sdk package, the ``live`` extra).
 """
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY, TOPIC_TRUTH
+from wmr_rt.config.controller import N_THETA, N_THETA_FRICTION
+from wmr_rt.flightlog.recorder import TOPIC_TELEMETRY, TOPIC_TRUTH, theta_label
 
 ERROR_TOPIC = "/wmr_rt/tracking_error"  # the user script's output (seen in Foxglove only)
 
@@ -87,6 +88,8 @@ PLOTS: tuple[tuple[str, tuple[tuple[str, str], ...], str | None], ...] = (
         (
             (f"{TOPIC_TELEMETRY}.tau_right", "right"),
             (f"{TOPIC_TELEMETRY}.tau_left", "left"),
+            (f"{TOPIC_TELEMETRY}.tau_ff_right", "right feed-forward (hybrid)"),
+            (f"{TOPIC_TELEMETRY}.tau_ff_left", "left feed-forward (hybrid)"),
         ),
         None,
     ),
@@ -103,7 +106,10 @@ PLOTS: tuple[tuple[str, tuple[tuple[str, str], ...], str | None], ...] = (
 # Every model's cost and theta_hat: arrays, one series per element.
 ARRAYS: tuple[tuple[str, str], ...] = (
     ("cost J of every model (55)", f"{TOPIC_TELEMETRY}.cost"),
-    ("theta_hat of every model, [m, I, m_c d] per model", f"{TOPIC_TELEMETRY}.theta_hat"),
+    (
+        f"theta_hat of every model, {theta_label(N_THETA)} per model (friction, D83: {theta_label(N_THETA_FRICTION)})",
+        f"{TOPIC_TELEMETRY}.theta_hat",
+    ),
 )
 
 
