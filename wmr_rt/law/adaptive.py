@@ -502,20 +502,24 @@ class FrictionModelBank(ModelBank):
         self.inv_r = 1.0 / r
         self.b_over_r = b / r
         self.inv_w = FrictionBasis(r, b, dyn.coulomb_width).inv_w  # 1 / w, the width checked by the basis
-        self._theta_a = [0.0] * 7  # scratch of step at an instant of the switching sequence
-        self._theta_low = [0.0] * 7
         super().__init__(cfg)
         self.ffilter = FrictionIdentificationFilter(dyn.alpha, cfg.period, r, b, dyn.coulomb_width)
         self.filter = self.ffilter
         if not self.project:
             self.theta_min = (-math.inf,) * 7
             self.theta_max = (math.inf,) * 7
-        # The configuration's constants of (55) and (37) as step reads them, fixed at construction: one tuple to
-        # unpack per step instead of 31 attribute loads (2 G_12 as ModelBank.cost forms it).
-        hG, lo, hi = self.hGamma, self.theta_min, self.theta_max
+        # The constants step reads, fixed at construction: one tuple to unpack per step instead of an attribute load
+        # each (the filter, its constants and the basis's; those of (18)-(22), (39), (42)-(43); of (55), 2 G_12 as
+        # ModelBank.cost forms it; of (37)); (55)'s G1 and the box in their own, unpacked by the passes that use them.
+        f, hG, lo, hi = self.ffilter, self.hGamma, self.theta_min, self.theta_max
         self.step_constants = (
-            self.decay, self.h, self.G1_11, 2.0 * self.G1_12, self.G1_22, self.G2_11, 2.0 * self.G2_12, self.G2_22,
-            self.same_G, hG[0], hG[1], hG[2], hG[3], hG[4], hG[5], hG[6], self.project,
+            f, self.b, self.inv_r, self.b_over_r, self.inv_w, f.alpha, f.beta, f.c_prev, f.c_now, f.c_zoh,
+            self.h, self.Kv_v, self.Kv_w, self.models, self.n, self.switch_every,
+            self.decay, self.G2_11, 2.0 * self.G2_12, self.G2_22, self.same_G,
+            hG[0], hG[1], hG[2], hG[3], hG[4], hG[5], hG[6], self.project,
+        )  # fmt: skip
+        self.G1_constants = (self.G1_11, 2.0 * self.G1_12, self.G1_22)
+        self.box_constants = (
             lo[0], lo[1], lo[2], lo[3], lo[4], lo[5], lo[6], hi[0], hi[1], hi[2], hi[3], hi[4], hi[5], hi[6],
         )  # fmt: skip
         self.reset()
@@ -531,31 +535,93 @@ class FrictionModelBank(ModelBank):
 
     def step(self, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float, v: float, w: float) -> None:
         r""":meth:`ModelBank.step`'s equations with the same arithmetic (the same values to the last bit,
-        ``tests/test_friction.py``), in fewer calls and one pass over the models. The filter (29)/(36) is
-        :meth:`FrictionIdentificationFilter.update`; the rest is written out here, the expressions of the
-        per-equation methods in their order: the tracking error (18)-(21) (:meth:`ModelBank.tracking_error`), Y2
-        (22) (:meth:`regressor`), then per model (38) (:meth:`identification_error`), (55) (:meth:`ModelBank.cost`)
-        and (37) (:meth:`update_law`) in one pass.
+        ``tests/test_friction.py``), in one body and one pass over the models: the filter (29)/(36)
+        (:meth:`FrictionIdentificationFilter.update`), the tracking error (18)-(21) (:meth:`ModelBank.tracking_error`),
+        Y2 (22) (:meth:`regressor`), then per model (38) (:meth:`identification_error`), (55) (:meth:`ModelBank.cost`)
+        and (37) (:meth:`update_law`), the expressions of the per-equation methods in their order. The filter's state
+        and outputs are still stored on ``self.filter``, every quantity of the step on ``self`` and the models.
 
         The torque (39) uses the active model's theta_hat(t_k). Between the instants of the switching sequence the
-        active model is fixed, so the torque comes before the pass. At an instant the rule (42)-(43) needs every
-        cost first: the pass keeps the lowest cost so far (the first model to reach it) and the estimates before
-        their update of the active model and of that model; after it the rule and :meth:`torque_of` run. The same
-        choice as :meth:`ModelBank.switching_rule`, whose scan from the active model's cost picks the first model
-        with the lowest cost if that cost is strictly lower than the active one's. One model: the rule can choose
-        no other, it only restarts the countdown.
+        active model is fixed, so the torque comes before the pass, and the pass is the lean loop. At an instant the
+        rule (42)-(43) needs every cost first: that pass keeps the lowest cost so far (the first model to reach it)
+        and the estimates before their update of the active model and of that model; after it the rule and the
+        torque run. The same choice as :meth:`ModelBank.switching_rule`, whose scan from the active model's cost
+        picks the first model with the lowest cost if that cost is strictly lower than the active one's. One model:
+        the rule can choose no other, it only restarts the countdown.
+
+        The configuration's constants come from one tuple (:attr:`step_constants`, fixed at construction): one
+        unpack instead of an attribute load each (this bank holds more attributes than CPython shares keys for,
+        so each of its attribute loads is a dictionary lookup). ``lam`` and ``direct`` are read from ``self``
+        each step (kind "hybrid" sets them after construction, D84).
 
         .. math:: e_{Ij} = \bar\tau_f - Y_1 \hat\theta_j, \quad J_j = e_{Ij}^T G_1 e_{Ij} + \int_0^t e^{-\lambda_J
             (t - \tau)} e_{Ij}^T G_2 e_{Ij} \, d\tau, \quad \hat\theta_j \leftarrow \hat\theta_j + h \Gamma (Y_1^T
             e_{Ij} + Y_2^T s)
         """
-        f = self.ffilter
-        f.update(v, w, self.tau_v_applied, self.tau_w_applied)  # (29), (36): Y1, tau_bar_f
+        (
+            f, b, inv_r, b_r, inv_w, alpha, beta, cp, cn, cz, h, Kv_v, Kv_w, models, n, switch_every,
+            decay, G2_11, G2_12x2, G2_22, same_G, hG_1, hG_2, hG_3, hG_4, hG_5, hG_6, hG_7, project,
+        ) = self.step_constants  # fmt: skip
+        # (29), (36), as FrictionIdentificationFilter.update: the basis at the measured speeds, then the filters
+        bw = b * w  # FrictionBasis.update at (v, omega)
+        qm_R = (v + bw) * inv_r
+        qm_L = (v - bw) * inv_r
+        sm_R = _tanh(qm_R * inv_w)
+        sm_L = _tanh(qm_L * inv_w)
+        if f.started:
+            vp = f.v_prev
+            wp = f.w_prev
+            v_f = beta * f.v_f + cp * vp + cn * v
+            w_f = beta * f.w_f + cp * wp + cn * w
+            ww_f = beta * f.ww_f + cp * (wp * wp) + cn * (w * w)
+            wv_f = beta * f.wv_f + cp * (wp * vp) + cn * (w * v)
+            tau_v_f = beta * f.tau_v_f + cz * self.tau_v_applied
+            tau_w_f = beta * f.tau_w_f + cz * self.tau_w_applied
+            x_qR = beta * f.x_qR + cp * f.qR_prev + cn * qm_R
+            x_qL = beta * f.x_qL + cp * f.qL_prev + cn * qm_L
+            x_sR = beta * f.x_sR + cp * f.sR_prev + cn * sm_R
+            x_sL = beta * f.x_sL + cp * f.sL_prev + cn * sm_L
+            f.v_f = v_f
+            f.w_f = w_f
+            f.ww_f = ww_f
+            f.wv_f = wv_f
+            f.tau_v_f = tau_v_f
+            f.tau_w_f = tau_w_f
+            f.x_qR = x_qR
+            f.x_qL = x_qL
+            f.x_sR = x_sR
+            f.x_sL = x_sL
+        else:
+            f.started = True
+            f.v_f = v_f = v
+            f.w_f = w_f = w
+            ww_f = f.ww_f
+            wv_f = f.wv_f
+            tau_v_f = f.tau_v_f
+            tau_w_f = f.tau_w_f
+            x_qR = f.x_qR
+            x_qL = f.x_qL
+            x_sR = f.x_sR
+            x_sL = f.x_sL
+        f.v_prev = v
+        f.w_prev = w
+        f.qR_prev = qm_R
+        f.qL_prev = qm_L
+        f.sR_prev = sm_R
+        f.sL_prev = sm_L
+        Y1_11 = alpha * (v - v_f)
+        Y1_13 = ww_f
+        Y1_22 = alpha * (w - w_f)
+        Y1_23 = -wv_f
+        f.y11 = Y1_11
+        f.y13 = Y1_13
+        f.y22 = Y1_22
+        f.y23 = Y1_23
         # (18)-(21), as ModelBank.tracking_error
         e_v = v_d - v
         e_w = w_d - w
         if self._started:
-            h2 = 0.5 * self.h
+            h2 = 0.5 * h
             int_v = self.int_e_v + h2 * (e_v + self.e_v)
             int_w = self.int_e_w + h2 * (e_w + self.e_w)
         else:
@@ -582,12 +648,9 @@ class FrictionModelBank(ModelBank):
         Y2_23 = -w * v_r1
         self.Y2_13 = Y2_13
         self.Y2_23 = Y2_23
-        bw = self.b * v_r2
-        inv_r = self.inv_r
-        b_r = self.b_over_r
+        bw = b * v_r2
         q_rR = (v_r1 + bw) * inv_r
         q_rL = (v_r1 - bw) * inv_r
-        inv_w = self.inv_w
         s_rR = _tanh(q_rR * inv_w)
         s_rL = _tanh(q_rL * inv_w)
         self.q_rR = q_rR
@@ -595,54 +658,22 @@ class FrictionModelBank(ModelBank):
         self.s_rR = s_rR
         self.s_rL = s_rL
         self.switched = False
-        n = self.n
-        choose = False  # an instant t = k T_min of the switching sequence with models to choose from
-        if self.countdown <= 0.0:
-            if n > 1:
-                choose = True
-            else:
-                self.countdown = self.switch_every  # (42)-(43) with one model: there is nothing to choose
         active = self.active
-        models = self.models
-        if not choose:  # (39), as torque_of, with theta_hat_a(t_k)
-            th = models[active].theta_hat
-            th_3 = th[2]
-            t_R = q_rR * th[3] + s_rR * th[5]
-            t_L = q_rL * th[4] + s_rL * th[6]
-            ff_v = a_r1 * th[0] + Y2_13 * th_3 + inv_r * (t_R + t_L)
-            ff_w = a_r2 * th[1] + Y2_23 * th_3 + b_r * (t_R - t_L)
-            self.ff_v = ff_v
-            self.ff_w = ff_w
-            self.tau_v = ff_v + self.Kv_v * s_v
-            self.tau_w = ff_w + self.Kv_w * s_w
-        # The pass's per-step quantities: Y1 and tau_bar_f (36), the configuration's constants, and (37)'s terms
-        # common to every model as update_law forms them.
-        Y1_11 = f.y11
-        Y1_13 = f.y13
-        Y1_22 = f.y22
-        Y1_23 = f.y23
-        x_qR = f.x_qR
-        x_qL = f.x_qL
-        x_sR = f.x_sR
-        x_sL = f.x_sL
-        tau_v_f = f.tau_v_f
-        tau_w_f = f.tau_w_f
-        (
-            decay, h, G1_11, G1_12x2, G1_22, G2_11, G2_12x2, G2_22,
-            same_G, hG_1, hG_2, hG_3, hG_4, hG_5, hG_6, hG_7, project,
-            lo_1, lo_2, lo_3, lo_4, lo_5, lo_6, lo_7, hi_1, hi_2, hi_3, hi_4, hi_5, hi_6, hi_7,
-        ) = self.step_constants  # fmt: skip
-        if not self.direct:  # kind "hybrid": no direct term (D84)
-            s_v = s_w = 0.0
+        # (37)'s terms common to every model, as update_law forms them (s_v, s_w as the torque has them first)
+        if self.direct:
+            sd_v = s_v
+            sd_w = s_w
+        else:  # kind "hybrid": no direct term (D84)
+            sd_v = sd_w = 0.0
         hGY1_11 = hG_1 * Y1_11
         hGY1_22 = hG_2 * Y1_22
         hGY1_31 = hG_3 * Y1_13
         hGY1_32 = hG_3 * Y1_23
-        hGY2s_1 = hG_1 * (a_r1 * s_v)
-        hGY2s_2 = hG_2 * (a_r2 * s_w)
-        hGY2s_3 = hG_3 * (Y2_13 * s_v + Y2_23 * s_w)
-        sv_r = inv_r * s_v
-        sw_r = b_r * s_w
+        hGY2s_1 = hG_1 * (a_r1 * sd_v)
+        hGY2s_2 = hG_2 * (a_r2 * sd_w)
+        hGY2s_3 = hG_3 * (Y2_13 * sd_v + Y2_23 * sd_w)
+        sv_r = inv_r * sd_v
+        sw_r = b_r * sd_w
         s_R = sv_r + sw_r
         s_L = sv_r - sw_r
         hGY2s_4 = hG_4 * (q_rR * s_R)
@@ -653,60 +684,93 @@ class FrictionModelBank(ModelBank):
         hGx_5 = hG_5 * x_qL
         hGx_6 = hG_6 * x_sR
         hGx_7 = hG_7 * x_sL
-        theta_a = self._theta_a  # at an instant: theta_hat_a(t_k), and that of the lowest cost so far
-        theta_low = self._theta_low
-        J_low = _INF
-        low = active
-        j = 0
-        while j < n:  # not a for loop: its iterator would be an allocation per step
-            model = models[j]
-            th = model.theta_hat
-            th_1, th_2, th_3, th_4, th_5, th_6, th_7 = th
-            # (38)
-            f_R = x_qR * th_4 + x_sR * th_6
-            f_L = x_qL * th_5 + x_sL * th_7
-            e1 = tau_v_f - (Y1_11 * th_1 + Y1_13 * th_3 + inv_r * (f_R + f_L))
-            e2 = tau_w_f - (Y1_22 * th_2 + Y1_23 * th_3 + b_r * (f_R - f_L))
-            model.e_I1 = e1
-            model.e_I2 = e2
-            # (55)
-            q2 = e1 * (G2_11 * e1 + G2_12x2 * e2) + G2_22 * e2 * e2
-            J_int = decay * model.J_int + h * q2
-            model.J_int = J_int
-            J_j = (q2 if same_G else e1 * (G1_11 * e1 + G1_12x2 * e2) + G1_22 * e2 * e2) + J_int
-            model.J = J_j
-            if choose:  # (42)-(43) after the pass: keep what its torque may need
-                if j == active:
-                    theta_a[0] = th_1
-                    theta_a[1] = th_2
-                    theta_a[2] = th_3
-                    theta_a[3] = th_4
-                    theta_a[4] = th_5
-                    theta_a[5] = th_6
-                    theta_a[6] = th_7
-                if J_j < J_low:
-                    J_low = J_j
-                    low = j
-                    theta_low[0] = th_1
-                    theta_low[1] = th_2
-                    theta_low[2] = th_3
-                    theta_low[3] = th_4
-                    theta_low[4] = th_5
-                    theta_low[5] = th_6
-                    theta_low[6] = th_7
-            # (37)
-            e1_r = inv_r * e1
-            e2_r = b_r * e2
-            e_R = e1_r + e2_r
-            e_L = e1_r - e2_r
-            th_1 += hGY1_11 * e1 + hGY2s_1
-            th_2 += hGY1_22 * e2 + hGY2s_2
-            th_3 += hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3
-            th_4 += hGx_4 * e_R + hGY2s_4
-            th_5 += hGx_5 * e_L + hGY2s_5
-            th_6 += hGx_6 * e_R + hGY2s_6
-            th_7 += hGx_7 * e_L + hGY2s_7
-            if project:  # the box, as update_law clips it
+        if self.countdown > 0.0 or n == 1:
+            if self.countdown <= 0.0:  # (42)-(43) with one model: there is nothing to choose
+                self.countdown = switch_every
+            # (39), as torque_of, with theta_hat_a(t_k)
+            th_1, th_2, th_3, th_4, th_5, th_6, th_7 = models[active].theta_hat
+            t_R = q_rR * th_4 + s_rR * th_6
+            t_L = q_rL * th_5 + s_rL * th_7
+            ff_v = a_r1 * th_1 + Y2_13 * th_3 + inv_r * (t_R + t_L)
+            ff_w = a_r2 * th_2 + Y2_23 * th_3 + b_r * (t_R - t_L)
+            self.ff_v = ff_v
+            self.ff_w = ff_w
+            self.tau_v = ff_v + Kv_v * s_v
+            self.tau_w = ff_w + Kv_w * s_w
+            self.countdown -= 1.0
+            j = 0
+            if not project:
+                # The pass, (38), (55) and (37), each new estimate stored as it is formed (th_k + its step is the
+                # th_k += of update_law). J_j with G1 = G2; otherwise it is completed after the pass.
+                while j < n:  # not a for loop: its iterator would be an allocation per step
+                    model = models[j]
+                    th = model.theta_hat
+                    th_1, th_2, th_3, th_4, th_5, th_6, th_7 = th
+                    # (38)
+                    f_R = x_qR * th_4 + x_sR * th_6
+                    f_L = x_qL * th_5 + x_sL * th_7
+                    e1 = tau_v_f - (Y1_11 * th_1 + Y1_13 * th_3 + inv_r * (f_R + f_L))
+                    e2 = tau_w_f - (Y1_22 * th_2 + Y1_23 * th_3 + b_r * (f_R - f_L))
+                    model.e_I1 = e1
+                    model.e_I2 = e2
+                    # (55)
+                    q2 = e1 * (G2_11 * e1 + G2_12x2 * e2) + G2_22 * e2 * e2
+                    J_int = decay * model.J_int + h * q2
+                    model.J_int = J_int
+                    model.J = q2 + J_int
+                    # (37)
+                    e1_r = inv_r * e1
+                    e2_r = b_r * e2
+                    e_R = e1_r + e2_r
+                    e_L = e1_r - e2_r
+                    th[0] = th_1 + (hGY1_11 * e1 + hGY2s_1)
+                    th[1] = th_2 + (hGY1_22 * e2 + hGY2s_2)
+                    th[2] = th_3 + (hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3)
+                    th[3] = th_4 + (hGx_4 * e_R + hGY2s_4)
+                    th[4] = th_5 + (hGx_5 * e_L + hGY2s_5)
+                    th[5] = th_6 + (hGx_6 * e_R + hGY2s_6)
+                    th[6] = th_7 + (hGx_7 * e_L + hGY2s_7)
+                    j += 1
+                if not same_G:  # (55)'s first term with its own G1, as ModelBank.cost has it
+                    G1_11, G1_12x2, G1_22 = self.G1_constants
+                    j = 0
+                    while j < n:
+                        model = models[j]
+                        e1 = model.e_I1
+                        e2 = model.e_I2
+                        model.J = e1 * (G1_11 * e1 + G1_12x2 * e2) + G1_22 * e2 * e2 + model.J_int
+                        j += 1
+                return
+            G1_11, G1_12x2, G1_22 = self.G1_constants
+            lo_1, lo_2, lo_3, lo_4, lo_5, lo_6, lo_7, hi_1, hi_2, hi_3, hi_4, hi_5, hi_6, hi_7 = self.box_constants
+            while j < n:  # the pass with the box
+                model = models[j]
+                th = model.theta_hat
+                th_1, th_2, th_3, th_4, th_5, th_6, th_7 = th
+                # (38)
+                f_R = x_qR * th_4 + x_sR * th_6
+                f_L = x_qL * th_5 + x_sL * th_7
+                e1 = tau_v_f - (Y1_11 * th_1 + Y1_13 * th_3 + inv_r * (f_R + f_L))
+                e2 = tau_w_f - (Y1_22 * th_2 + Y1_23 * th_3 + b_r * (f_R - f_L))
+                model.e_I1 = e1
+                model.e_I2 = e2
+                # (55)
+                q2 = e1 * (G2_11 * e1 + G2_12x2 * e2) + G2_22 * e2 * e2
+                J_int = decay * model.J_int + h * q2
+                model.J_int = J_int
+                model.J = (q2 if same_G else e1 * (G1_11 * e1 + G1_12x2 * e2) + G1_22 * e2 * e2) + J_int
+                # (37), then the box as update_law clips it
+                e1_r = inv_r * e1
+                e2_r = b_r * e2
+                e_R = e1_r + e2_r
+                e_L = e1_r - e2_r
+                th_1 += hGY1_11 * e1 + hGY2s_1
+                th_2 += hGY1_22 * e2 + hGY2s_2
+                th_3 += hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3
+                th_4 += hGx_4 * e_R + hGY2s_4
+                th_5 += hGx_5 * e_L + hGY2s_5
+                th_6 += hGx_6 * e_R + hGY2s_6
+                th_7 += hGx_7 * e_L + hGY2s_7
                 if th_1 < lo_1:
                     th_1 = lo_1
                 elif th_1 > hi_1:
@@ -735,24 +799,145 @@ class FrictionModelBank(ModelBank):
                     th_7 = lo_7
                 elif th_7 > hi_7:
                     th_7 = hi_7
-            th[0] = th_1
-            th[1] = th_2
-            th[2] = th_3
-            th[3] = th_4
-            th[4] = th_5
-            th[5] = th_6
-            th[6] = th_7
-            j += 1
-        if choose:  # (42)-(43), then (39)
-            self.countdown = self.switch_every  # the next instant of the sequence
-            if J_low < models[active].J:  # (43): strictly lower than the active model's cost
-                self.active = low
-                self.n_switches += 1.0
-                self.switched = True
-                self.torque_of(theta_low)  # (39) with the chosen model's theta_hat(t_k)
-            else:
-                self.torque_of(theta_a)
-        self.countdown -= 1.0
+                th[0] = th_1
+                th[1] = th_2
+                th[2] = th_3
+                th[3] = th_4
+                th[4] = th_5
+                th[5] = th_6
+                th[6] = th_7
+                j += 1
+            return
+        # An instant t = k T_min of the switching sequence with models to choose from: the pass keeps the active
+        # model's theta_hat(t_k) (unpacked before it) and the lowest cost so far with its model's theta_hat(t_k) (a
+        # tuple: a float tuple of the interpreter's free list, no allocation), for (42)-(43) and (39) after it.
+        a_1, a_2, a_3, a_4, a_5, a_6, a_7 = models[active].theta_hat
+        theta_low = (a_1, a_2, a_3, a_4, a_5, a_6, a_7)
+        J_low = _INF
+        low = active
+        G1_11, G1_12x2, G1_22 = self.G1_constants
+        j = 0
+        if not project:
+            while j < n:
+                model = models[j]
+                th = model.theta_hat
+                th_1, th_2, th_3, th_4, th_5, th_6, th_7 = th
+                # (38)
+                f_R = x_qR * th_4 + x_sR * th_6
+                f_L = x_qL * th_5 + x_sL * th_7
+                e1 = tau_v_f - (Y1_11 * th_1 + Y1_13 * th_3 + inv_r * (f_R + f_L))
+                e2 = tau_w_f - (Y1_22 * th_2 + Y1_23 * th_3 + b_r * (f_R - f_L))
+                model.e_I1 = e1
+                model.e_I2 = e2
+                # (55)
+                q2 = e1 * (G2_11 * e1 + G2_12x2 * e2) + G2_22 * e2 * e2
+                J_int = decay * model.J_int + h * q2
+                model.J_int = J_int
+                J_j = (q2 if same_G else e1 * (G1_11 * e1 + G1_12x2 * e2) + G1_22 * e2 * e2) + J_int
+                model.J = J_j
+                if J_j < J_low:  # (42): the first model with the lowest cost so far
+                    J_low = J_j
+                    low = j
+                    theta_low = (th_1, th_2, th_3, th_4, th_5, th_6, th_7)
+                # (37), each new estimate stored as it is formed (th_k + its step: update_law's th_k +=)
+                e1_r = inv_r * e1
+                e2_r = b_r * e2
+                e_R = e1_r + e2_r
+                e_L = e1_r - e2_r
+                th[0] = th_1 + (hGY1_11 * e1 + hGY2s_1)
+                th[1] = th_2 + (hGY1_22 * e2 + hGY2s_2)
+                th[2] = th_3 + (hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3)
+                th[3] = th_4 + (hGx_4 * e_R + hGY2s_4)
+                th[4] = th_5 + (hGx_5 * e_L + hGY2s_5)
+                th[5] = th_6 + (hGx_6 * e_R + hGY2s_6)
+                th[6] = th_7 + (hGx_7 * e_L + hGY2s_7)
+                j += 1
+        else:
+            lo_1, lo_2, lo_3, lo_4, lo_5, lo_6, lo_7, hi_1, hi_2, hi_3, hi_4, hi_5, hi_6, hi_7 = self.box_constants
+            while j < n:
+                model = models[j]
+                th = model.theta_hat
+                th_1, th_2, th_3, th_4, th_5, th_6, th_7 = th
+                # (38)
+                f_R = x_qR * th_4 + x_sR * th_6
+                f_L = x_qL * th_5 + x_sL * th_7
+                e1 = tau_v_f - (Y1_11 * th_1 + Y1_13 * th_3 + inv_r * (f_R + f_L))
+                e2 = tau_w_f - (Y1_22 * th_2 + Y1_23 * th_3 + b_r * (f_R - f_L))
+                model.e_I1 = e1
+                model.e_I2 = e2
+                # (55)
+                q2 = e1 * (G2_11 * e1 + G2_12x2 * e2) + G2_22 * e2 * e2
+                J_int = decay * model.J_int + h * q2
+                model.J_int = J_int
+                J_j = (q2 if same_G else e1 * (G1_11 * e1 + G1_12x2 * e2) + G1_22 * e2 * e2) + J_int
+                model.J = J_j
+                if J_j < J_low:  # (42): the first model with the lowest cost so far
+                    J_low = J_j
+                    low = j
+                    theta_low = (th_1, th_2, th_3, th_4, th_5, th_6, th_7)
+                # (37)
+                e1_r = inv_r * e1
+                e2_r = b_r * e2
+                e_R = e1_r + e2_r
+                e_L = e1_r - e2_r
+                th_1 += hGY1_11 * e1 + hGY2s_1
+                th_2 += hGY1_22 * e2 + hGY2s_2
+                th_3 += hGY1_31 * e1 + hGY1_32 * e2 + hGY2s_3
+                th_4 += hGx_4 * e_R + hGY2s_4
+                th_5 += hGx_5 * e_L + hGY2s_5
+                th_6 += hGx_6 * e_R + hGY2s_6
+                th_7 += hGx_7 * e_L + hGY2s_7
+                if th_1 < lo_1:
+                    th_1 = lo_1
+                elif th_1 > hi_1:
+                    th_1 = hi_1
+                if th_2 < lo_2:
+                    th_2 = lo_2
+                elif th_2 > hi_2:
+                    th_2 = hi_2
+                if th_3 < lo_3:
+                    th_3 = lo_3
+                elif th_3 > hi_3:
+                    th_3 = hi_3
+                if th_4 < lo_4:
+                    th_4 = lo_4
+                elif th_4 > hi_4:
+                    th_4 = hi_4
+                if th_5 < lo_5:
+                    th_5 = lo_5
+                elif th_5 > hi_5:
+                    th_5 = hi_5
+                if th_6 < lo_6:
+                    th_6 = lo_6
+                elif th_6 > hi_6:
+                    th_6 = hi_6
+                if th_7 < lo_7:
+                    th_7 = lo_7
+                elif th_7 > hi_7:
+                    th_7 = hi_7
+                th[0] = th_1
+                th[1] = th_2
+                th[2] = th_3
+                th[3] = th_4
+                th[4] = th_5
+                th[5] = th_6
+                th[6] = th_7
+                j += 1
+        # (42)-(43), then (39) as torque_of with the chosen model's theta_hat(t_k)
+        self.countdown = switch_every - 1.0  # the next instant of the sequence, less this step
+        if J_low < models[active].J:  # (43): strictly lower than the active model's cost
+            self.active = low
+            self.n_switches += 1.0
+            self.switched = True
+            a_1, a_2, a_3, a_4, a_5, a_6, a_7 = theta_low
+        t_R = q_rR * a_4 + s_rR * a_6
+        t_L = q_rL * a_5 + s_rL * a_7
+        ff_v = a_r1 * a_1 + Y2_13 * a_3 + inv_r * (t_R + t_L)
+        ff_w = a_r2 * a_2 + Y2_23 * a_3 + b_r * (t_R - t_L)
+        self.ff_v = ff_v
+        self.ff_w = ff_w
+        self.tau_v = ff_v + Kv_v * s_v
+        self.tau_w = ff_w + Kv_w * s_w
 
     def regressor(self, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float, w: float) -> None:
         r"""(22), extended (D83): :meth:`ModelBank.regressor`'s entries, and the friction basis at the wheel speeds
