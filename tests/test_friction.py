@@ -246,6 +246,40 @@ def test_friction_step_is_its_per_equation_methods_bit_for_bit(name: str, box: b
     assert any(m.theta_hat[3:] != [0.2, 0.1, 1.0, 2.0] for m in fused.models)
 
 
+@pytest.mark.parametrize("box", [True, False])
+def test_friction_step_with_its_own_G1_is_its_per_equation_methods_bit_for_bit(box: bool) -> None:
+    # With G1 != G2 the cost (55)'s first term has its own form: the pass without a box completes J_j after the
+    # pass (between the switching instants), the other passes in it. Both, bit for bit, over a closed-loop run of
+    # paper-multi (N = 10, switching instants every 5th step) with and without the box.
+    from tools.bench_step import closed_loop
+    from wmr_rt.law import controller
+
+    def own_G1(data: dict[str, Any]) -> None:
+        (_paper_with_friction if box else _paper_with_friction_no_box)(data)
+        data["controller"]["switching"]["G1"] = [[2.0, 0.3], [0.3, 0.5]]
+
+    sc = variant("paper-multi", own_G1)
+    assert sc.controller.switching.G1 != sc.controller.switching.G2
+    feed, _ = closed_loop(controller, sc, 1500)
+    fused, per_eq = (make_bank(sc.controller, sc.robot.r, sc.robot.b) for _ in range(2))
+    assert isinstance(fused, FrictionModelBank) and not fused.same_G and fused.project is box
+    switched_steps = 0
+    for v_d, w_d, v_d_dot, w_d_dot, v, w, tva, twa in feed:
+        for bank in (fused, per_eq):
+            bank.tau_v_applied = tva
+            bank.tau_w_applied = twa
+        fused.step(v_d, w_d, v_d_dot, w_d_dot, v, w)
+        ModelBank.step(per_eq, v_d, w_d, v_d_dot, w_d_dot, v, w)
+        assert _bank_state(fused) == _bank_state(per_eq)
+        switched_steps += fused.switched
+    assert switched_steps > 0
+    # J_j is G1's form of e_Ij plus the integral of G2's (G2 = I): (55) with its own G1, not G2's form twice
+    for m in fused.models:
+        e1, e2 = m.e_I1, m.e_I2
+        assert e1 * (2.0 * e1 + 2.0 * 0.3 * e2) + 0.5 * e2 * e2 + m.J_int == m.J
+        assert e1 * e1 + e2 * e2 + m.J_int != m.J
+
+
 def test_switching_choice_of_the_one_pass_is_the_rule() -> None:
     # (42)-(43) in the one pass at an instant: the first model with the lowest cost, if strictly lower than the
     # active one's; ties and a NaN cost as ModelBank.switching_rule has them. Costs are set through each model's

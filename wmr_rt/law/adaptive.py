@@ -542,17 +542,21 @@ class FrictionModelBank(ModelBank):
         and outputs are still stored on ``self.filter``, every quantity of the step on ``self`` and the models.
 
         The torque (39) uses the active model's theta_hat(t_k). Between the instants of the switching sequence the
-        active model is fixed, so the torque comes before the pass, and the pass is the lean loop. At an instant the
-        rule (42)-(43) needs every cost first: that pass keeps the lowest cost so far (the first model to reach it)
-        and the estimates before their update of the active model and of that model; after it the rule and the
-        torque run. The same choice as :meth:`ModelBank.switching_rule`, whose scan from the active model's cost
-        picks the first model with the lowest cost if that cost is strictly lower than the active one's. One model:
-        the rule can choose no other, it only restarts the countdown.
+        active model is fixed, so the torque comes before the pass. At an instant the rule (42)-(43) needs every cost
+        first: the pass keeps the lowest cost so far (the first model to reach it) and its model's estimate before
+        the update (a tuple of floats: the interpreter's free list, no allocation), the active model's estimate
+        unpacked before the pass; after it the rule and the torque run. The same choice as
+        :meth:`ModelBank.switching_rule`, whose scan from the active model's cost picks the first model with the
+        lowest cost if that cost is strictly lower than the active one's. One model: the rule can choose no other, it
+        only restarts the countdown.
 
-        The configuration's constants come from one tuple (:attr:`step_constants`, fixed at construction): one
-        unpack instead of an attribute load each (this bank holds more attributes than CPython shares keys for,
-        so each of its attribute loads is a dictionary lookup). ``lam`` and ``direct`` are read from ``self``
-        each step (kind "hybrid" sets them after construction, D84).
+        The pass is written four times, for speed (issue 27's 1.3x at N = 10): between instants or at one, with or
+        without the box. Without the box each new estimate is stored as it is formed, ``th[k] = th_k + (step)``, the
+        value of update_law's ``th_k += step``; between instants without the box J_j is q_G2 + J_int of (55) and,
+        with G1 != G2, completed with G1's term after the pass. The constants come from tuples fixed at construction
+        (:attr:`step_constants`; G1's and the box's unpacked only by the passes that use them): one unpack instead
+        of an attribute load each. ``lam`` and ``direct`` are read from ``self`` each step (kind "hybrid" sets them
+        after construction, D84).
 
         .. math:: e_{Ij} = \bar\tau_f - Y_1 \hat\theta_j, \quad J_j = e_{Ij}^T G_1 e_{Ij} + \int_0^t e^{-\lambda_J
             (t - \tau)} e_{Ij}^T G_2 e_{Ij} \, d\tau, \quad \hat\theta_j \leftarrow \hat\theta_j + h \Gamma (Y_1^T
