@@ -326,9 +326,17 @@ class FaultInjector:
     call :meth:`advance_to` instead of the emulator's. Faults act only once :meth:`arm` has set loop time 0."""
 
     def __init__(
-        self, faults: Iterable[FaultSpec], emit: Callable[[int, bytes], None], seed: int = 0, auto_arm: bool = False
+        self,
+        faults: Iterable[FaultSpec],
+        emit: Callable[[int, bytes], None],
+        seed: int = 0,
+        auto_arm: bool = False,
+        emit_at: Callable[[int, bytes, float], None] | None = None,
     ) -> None:
+        """``emit_at(can_id, data, arrival)``: the bus's stamped send (the in-process bus's ``send_data``), for
+        :meth:`to_robot_at`: a frame no fault touches keeps the wire's arrival stamp, as without an injector."""
         self.faults = tuple(faults)
+        self._emit_at = emit_at
         self.auto_arm = auto_arm  # arm when the loop's commands start (an emulator in its own process)
         self._last_command: dict[int, float] = {}
         seeds = [f.seed for f in self.faults] or [0]
@@ -381,12 +389,24 @@ class FaultInjector:
 
     def to_robot(self, can_id: int, data: bytes) -> None:
         """An axis's frame on its way to the robot."""
+        self._up(can_id, data, None)
+
+    def to_robot_at(self, can_id: int, data: bytes, arrival: float) -> None:
+        """An axis's frame off a profile's wire (the emulator's ``emit_at``), ``arrival`` its simulated arrival time:
+        passed on with that stamp when no fault acts on it; a frame a fault delays, drops, reorders or corrupts goes
+        through the fault's pipe and is stamped by the bus when the pipe lets it out."""
+        self._up(can_id, data, arrival)
+
+    def _up(self, can_id: int, data: bytes, arrival: float | None) -> None:
         if self.dead:
             return
         t = self.loop_time()
         active = [f for f in self._active(t, FRAME_KINDS) if f.direction in ("to_robot", "both")]
         if not active and not self.up.held:  # (a frame held for reordering goes out after the next one)
-            self._emit(can_id, data)
+            if arrival is not None and self._emit_at is not None:
+                self._emit_at(can_id, data, arrival)
+            else:
+                self._emit(can_id, data)
             return
         self.up.push(self.emulator.now, can_id, data, active)
 

@@ -627,15 +627,22 @@ def _emulator(
 ) -> tuple[PythonCanPort, DriveEmulator, FaultInjector | None]:
     """The emulated drives and plant on ``bus``; with ``faults``, behind a :class:`~hil.faults.FaultInjector`."""
     port = PythonCanPort(bus)
+    # A profile's wire stamps each frame with its arrival (the in-process bus's send_data takes a timestamp), with
+    # faults too: time-aligned odometry (D91) corrects by those stamps, after a payload step or a floor change as
+    # before it.
+    emit_at = getattr(bus, "send_data", None)
     if not faults:
-        # A profile's wire stamps each frame with its arrival (the in-process bus's send_data takes a timestamp).
-        emu = DriveEmulator(
-            sc, port.emit, version=version, watchdog_timeout=watchdog, emit_at=getattr(bus, "send_data", None)
-        )
+        emu = DriveEmulator(sc, port.emit, version=version, watchdog_timeout=watchdog, emit_at=emit_at)
         port.emulator = emu
         return port, emu, None
-    inj = FaultInjector(faults, port.emit)
-    emu = DriveEmulator(sc, inj.to_robot, version=version, watchdog_timeout=watchdog)
+    inj = FaultInjector(faults, port.emit, emit_at=emit_at)
+    emu = DriveEmulator(
+        sc,
+        inj.to_robot,
+        version=version,
+        watchdog_timeout=watchdog,
+        emit_at=inj.to_robot_at if emit_at is not None else None,
+    )
     inj.attach(emu)
     port.emulator = inj  # type: ignore[assignment]
     return port, emu, inj

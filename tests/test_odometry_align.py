@@ -156,12 +156,15 @@ def test_config_errors(odometry: dict[str, Any], expected: str) -> None:
     assert expected in str(info.value)
 
 
-def _drift(align: bool) -> float:
-    """RMS ||h_odo - h|| [m] from 5 s to the end of a 20 s lockstep run of geared-velocity."""
+def _geared_velocity(align: bool) -> Any:
     data = scenario_dict("geared-velocity")
     data["controller"]["odometry"] = {"align": align}
-    sc = scenario_from_dict(data, "geared-velocity.toml")
-    res = run_lockstep(sc, duration=20.0)
+    return scenario_from_dict(data, "geared-velocity.toml")
+
+
+def _drift(align: bool) -> float:
+    """RMS ||h_odo - h|| [m] from 5 s to the end of a 20 s lockstep run of geared-velocity."""
+    res = run_lockstep(_geared_velocity(align), duration=20.0)
     assert res.result == "completed"
     d = res.sim.data
     late = d[:, COL["t"]] >= 5.0
@@ -194,3 +197,17 @@ def test_bench_report_ratios() -> None:
     assert "baseline aligned   / best project controller aligned:   1.25x (hybrid, energy 0.90x" in text
     assert "baseline unaligned / best project controller unaligned: 0.91x (hybrid, energy 0.80x" in text
     assert "ValueError: refused" in text
+
+
+def test_a_plant_fault_keeps_the_wires_arrival_stamps_so_alignment_is_the_same_until_it() -> None:
+    # A payload step (or a floor change) puts the drives behind hil.faults.FaultInjector; frames no fault touches
+    # must keep the wire's arrival stamps, which the alignment corrects by. Until the step at 3 s the faulted run
+    # is the nominal run, bit for bit (with the injector stamping on emission it was not: 4.8 against 0.7 mm RMS
+    # on hoverboard over 20-29 s, before any step).
+    from hil.faults import FaultSpec
+
+    sc = _geared_velocity(True)
+    nominal = run_lockstep(sc, duration=2.9)
+    faulted = run_lockstep(sc, duration=2.9, faults=[FaultSpec("payload", start=3.0, factor=1.5)])
+    assert nominal.result == faulted.result == "completed"
+    np.testing.assert_array_equal(faulted.sim.data, nominal.sim.data)
