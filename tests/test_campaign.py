@@ -162,6 +162,37 @@ def test_a_controller_is_a_scenario_file_or_overrides_of_the_base(tmp_path: Path
     assert runs[1].data["trajectory"] == circle  # another kind replaces the table whole
 
 
+def test_the_spec_s_overrides_reach_every_run_under_its_controller_s_and_scenario_s(tmp_path: Path) -> None:
+    """A top-level ``overrides`` is every run's (one line for "every controller with time-aligned odometry"); a
+    controller's or a scenario's override of the same key wins (the unaligned baseline in the same spec)."""
+    align = {"controller": {"odometry": {"align": True, "max_age": 3.0}}}
+    unaligned = {"align": False}
+    data: dict[str, Any] = {
+        "overrides": align,
+        "controllers": [
+            "paper-single",
+            {"name": "unaligned", "scenario": "paper-multi", "overrides": {"controller": {"odometry": unaligned}}},
+        ],
+        "scenarios": [{"name": "a"}, {"name": "b", "overrides": {"controller": {"odometry": {"max_age": 1.5}}}}],
+    }
+    got = {(r.scenario, r.controller): r.scenario_object().controller.odometry for r in _runs(data, tmp_path)}
+    assert {k: (o.align, o.max_age) for k, o in got.items()} == {
+        ("a", "paper-single"): (True, 3.0),
+        ("a", "unaligned"): (False, 3.0),
+        ("b", "paper-single"): (True, 1.5),
+        ("b", "unaligned"): (False, 1.5),
+    }
+    assert not any(o.align for o in (r.scenario_object().controller.odometry for r in _runs(SMALL, tmp_path)))
+    for bad, needle in (
+        ({"faults": {}}, "spec.toml: overrides: unknown table 'faults'"),
+        ({"controller": 1}, "spec.toml: overrides.controller: expected a table"),
+        ({"controller": {"odometry": {"align": "yes"}}}, "align"),
+    ):
+        with pytest.raises(ConfigError) as exc:
+            _runs({**data, "overrides": bad}, tmp_path)
+        assert needle in str(exc.value) and "\n" not in str(exc.value), str(exc.value)
+
+
 def test_the_offline_runner_refuses_velocity_mode(tmp_path: Path) -> None:
     from hil.scenario import list_scenarios
 

@@ -9,6 +9,7 @@ A spec (``hil/campaigns/*.toml``)::
     duration = 160.0               # robot time of every run [s] (default: each scenario file's [sim] duration)
     base = "paper-multi"           # the scenario file of a controller that names none
     profile = "hoverboard"         # the hardware profile of every run (hil.profiles; default: each file's own)
+    overrides = { controller = { odometry = { align = true } } }   # every run's (under the two below)
 
     [metrics]                      # the windows of the metrics (hil.campaign.metrics)
     early = 5.0                    # |h~| over 0 .. early
@@ -38,10 +39,13 @@ A spec (``hil/campaigns/*.toml``)::
     start_heading_deg = [-20.0, 20.0]
 
 ``controllers`` may also be plain names (``controllers = ["paper-single", "paper-multi"]``: each a shipped
-scenario or file). A run is a controller's scenario file with the controller's overrides, then the scenario's;
-a key both set is refused. A ``[trajectory]`` override of another ``kind`` replaces the table whole. The hardware
-profile of a run: the command line's ``--profile``, else its controller's ``profile``, else the spec's, else the
-scenario file's own ``profile`` key (a profile with a file whose ``[emulator]`` has its own encoder is refused).
+scenario or file). A run is a controller's scenario file with the spec's top-level ``overrides`` (every run's: one
+line for "every controller with time-aligned odometry"), then the controller's, then the scenario's; a key the
+controller and the scenario both set is refused, a key of the top-level ``overrides`` either sets wins (e.g. one
+controller ``align = false`` for the unaligned baseline). A ``[trajectory]`` override of another ``kind`` replaces
+the table whole. The hardware profile of a run: the command line's ``--profile``, else its controller's
+``profile``, else the spec's, else the scenario file's own ``profile`` key (a profile with a file whose
+``[emulator]`` has its own encoder is refused).
 
 Seeding: every run of scenario S with seed index k draws from ``SeedSequence(seed, spawn_key=(crc32(S), k))``
 whatever the controller, so controllers meet the same payloads and start offsets (a paired comparison), and the
@@ -87,6 +91,7 @@ _TOP = (
     "base",
     "profile",
     "metrics",
+    "overrides",
     "controllers",
     "scenarios",
 )
@@ -208,6 +213,7 @@ class CampaignSpec:
     controllers: tuple[ControllerEntry, ...]
     scenarios: tuple[ScenarioEntry, ...]
     profile: str = ""  # the hardware profile of every run ("": each controller's, else its scenario file's)
+    overrides: dict[str, Any] = field(default_factory=dict, hash=False)  # every run's (a controller's, scenario's win)
 
 
 @dataclass(frozen=True)
@@ -377,6 +383,7 @@ def spec_from_dict(data: Mapping[str, Any], source: str) -> CampaignSpec:
     settings = build(_Settings, {k: v for k, v in data.items() if k in _Settings.__dataclass_fields__}, source, "")
     windows = build(Windows, _table(data.get("metrics", {}), f"{source}: [metrics]"), source, "metrics")
     spec_dir = Path(source).parent
+    over = _overrides(data.get("overrides", {}), f"{source}:")
     ctrl_items = data.get("controllers")
     if not isinstance(ctrl_items, list) or not ctrl_items:
         raise ConfigError(f"{source}: controllers: expected a non-empty array ([[controllers]] or a list of names)")
@@ -418,6 +425,7 @@ def spec_from_dict(data: Mapping[str, Any], source: str) -> CampaignSpec:
         controllers=controllers,
         scenarios=scenarios,
         profile=settings.profile,
+        overrides=over,
     )
 
 
@@ -505,7 +513,7 @@ def plan(
             if c.path not in files:
                 files[c.path] = load_scenario_data(c.path)  # with its robot_config's tables
             where = f"{spec.source}: run {s.name} x {c.name}"
-            merged = merge(merge(files[c.path], c.overrides), s.overrides)
+            merged = merge(merge(merge(files[c.path], spec.overrides), c.overrides), s.overrides)
             if s.torque_limit > 0.0:
                 _with_torque_limit(merged, s.torque_limit)
             for k, (draws, run_seed) in enumerate(seeds):

@@ -5,6 +5,11 @@ Runs go to a local process pool by default (``--workers N``, one per CPU; 1: ser
 Dask cluster (``--dask tcp://host:8786``). Each is a lockstep HIL run unless ``--runner offline``. The results table
 (CSV, one row per run) and the summary (per scenario x controller: median and p90 of every metric) are the same
 whatever ran them: every run is seeded from the campaign seed and its coordinates.
+
+A spec's top-level ``overrides`` table is merged into every run's scenario tables, under the controller's and the
+scenario's own overrides (which win): ``overrides = { controller = { odometry = { align = true } } }`` runs every
+controller with time-aligned odometry (D91), and a controller with ``overrides.controller.odometry.align = false``
+keeps one unaligned (hil/campaigns/*-comparison-aligned.toml; the spec's keys: hil/campaign/spec.py).
 """
 
 from __future__ import annotations
