@@ -38,6 +38,8 @@ def test_the_goal_is_the_baseline_over_the_best_project_controller_with_its_ener
     no_fixed = [r for r in _rows() if r["controller"] != "g-fixed"]
     assert goal_table(no_fixed, "g").splitlines()[-1].endswith("| no |")  # the hybrid's 2.5x costs 1.2x the energy
     assert goal_table(no_fixed, "g").splitlines()[-2].endswith("| no |")  # 4 / 1.5 after the steps, 1.5x the energy
+    unaligned = goal_table(_rows(), "g", aligned=False).splitlines()
+    assert len(unaligned) == 3 and unaligned[2].startswith("| `g`, velocity mode, every controller unaligned | 2.50x")
 
 
 def test_a_cell_without_runs_is_a_dash_and_the_row_s_lowest_is_bold() -> None:

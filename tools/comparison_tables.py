@@ -166,13 +166,21 @@ def goal_met(rows: Rows, profile: str, baseline: str, scenario: str, key: str) -
     )
 
 
-def goal_table(rows: Rows, profile: str) -> str:
-    head = "| profile: baseline / best project controller (aligned) | " + " | ".join(g[2] for g in GOAL) + " | met? |"
+def goal_table(rows: Rows, profile: str, aligned: bool = True) -> str:
+    """The goal's rows: with ``aligned`` (the aligned campaign's rows) against velocity mode unaligned and aligned;
+    else (the complete campaign's) one row, every controller unaligned."""
+    who = "best project controller (aligned)" if aligned else "best project controller (all unaligned)"
+    head = f"| profile: baseline / {who} | " + " | ".join(g[2] for g in GOAL) + " | met? |"
     lines = [head, "|---|" + "---|" * (len(GOAL) + 1)]
-    for baseline, what in (
-        (f"{profile}-velocity-unaligned", "velocity mode as run today (unaligned)"),
-        (f"{profile}-velocity", "velocity mode aligned too"),
-    ):
+    rows_of = (
+        (
+            (f"{profile}-velocity-unaligned", "velocity mode as run today (unaligned)"),
+            (f"{profile}-velocity", "velocity mode aligned too"),
+        )
+        if aligned
+        else ((f"{profile}-velocity", "velocity mode, every controller unaligned"),)
+    )
+    for baseline, what in rows_of:
         cells = goal_cells(rows, profile, baseline)
         met = all(goal_met(rows, profile, baseline, scenario, key) for scenario, key, _ in GOAL)
         text = " | ".join(f"{r:.2f}x ({name}, {e:.2f}x the energy)" for r, e, name in cells)
@@ -188,7 +196,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.full is not None:
         print(f"**`{args.profile}`** ({args.full.name}):\n")
-        print(table(read(args.full), args.profile, FULL_ROWS) + "\n")
+        rows = read(args.full)
+        print(table(rows, args.profile, FULL_ROWS) + "\n")
+        print(goal_table(rows, args.profile, aligned=False) + "\n")
     if args.aligned is not None:
         rows = read(args.aligned)
         print(f"**`{args.profile}`, every controller aligned** ({args.aligned.name}):\n")
