@@ -230,6 +230,17 @@ def test_friction_step_is_its_per_equation_methods_bit_for_bit(name: str, box: b
         if kind == "hybrid":
             bank.lam_v = bank.lam_w = 0.0
             bank.direct = False
+    switched_steps = _replay_bit_for_bit(feed, fused, per_eq)
+    assert fused.switches == switched_steps
+    if name == "paper-multi" and kind == "adaptive":
+        assert switched_steps > 0  # a switch happened at an instant, through the one pass's choice
+    # the friction estimates moved: the friction rows ran
+    assert any(m.theta_hat[3:] != [0.2, 0.1, 1.0, 2.0] for m in fused.models)
+
+
+def _replay_bit_for_bit(feed: Any, fused: FrictionModelBank, per_eq: ModelBank) -> int:
+    """Feed both banks the closed loop's inputs, the fused step and the per-equation methods, their states equal
+    after every step; the number of steps that switched."""
     switched_steps = 0
     for v_d, w_d, v_d_dot, w_d_dot, v, w, tva, twa in feed:
         for bank in (fused, per_eq):
@@ -239,11 +250,7 @@ def test_friction_step_is_its_per_equation_methods_bit_for_bit(name: str, box: b
         ModelBank.step(per_eq, v_d, w_d, v_d_dot, w_d_dot, v, w)
         assert _bank_state(fused) == _bank_state(per_eq)
         switched_steps += fused.switched
-    assert fused.switches == switched_steps
-    if name == "paper-multi" and kind == "adaptive":
-        assert switched_steps > 0  # a switch happened at an instant, through the one pass's choice
-    # the friction estimates moved: the friction rows ran
-    assert any(m.theta_hat[3:] != [0.2, 0.1, 1.0, 2.0] for m in fused.models)
+    return switched_steps
 
 
 @pytest.mark.parametrize("box", [True, False])
@@ -263,15 +270,7 @@ def test_friction_step_with_its_own_G1_is_its_per_equation_methods_bit_for_bit(b
     feed, _ = closed_loop(controller, sc, 1500)
     fused, per_eq = (make_bank(sc.controller, sc.robot.r, sc.robot.b) for _ in range(2))
     assert isinstance(fused, FrictionModelBank) and not fused.same_G and fused.project is box
-    switched_steps = 0
-    for v_d, w_d, v_d_dot, w_d_dot, v, w, tva, twa in feed:
-        for bank in (fused, per_eq):
-            bank.tau_v_applied = tva
-            bank.tau_w_applied = twa
-        fused.step(v_d, w_d, v_d_dot, w_d_dot, v, w)
-        ModelBank.step(per_eq, v_d, w_d, v_d_dot, w_d_dot, v, w)
-        assert _bank_state(fused) == _bank_state(per_eq)
-        switched_steps += fused.switched
+    switched_steps = _replay_bit_for_bit(feed, fused, per_eq)
     assert switched_steps > 0
     # J_j is G1's form of e_Ij plus the integral of G2's (G2 = I): (55) with its own G1, not G2's form twice
     for m in fused.models:
