@@ -74,7 +74,7 @@ test-aarch64: $(STAMP)
 		"allocation counts as on the host $$(word $$alloc)"; \
 	[ $$tests = 0 ] && [ $$demo = 0 ] && [ $$alloc = 0 ]
 
-# Which tests of the aarch64 selection took the host >= 5 s (ci/arm64/heavy.json, read by the selection's slow
+# Which tests of the aarch64 selection took the host >= 3 s (ci/arm64/heavy.json, read by the selection's slow
 # group): the whole selection run on the host, measured. Rerun on a quiet machine when tests change much.
 arm64-heavy: $(STAMP)
 	$(BIN)/python -m ci.arm64.heavy --keep $(HOME)/.cache/wmr-rt/aarch64/measured.json

@@ -1,6 +1,6 @@
 """Measure which tests of the aarch64 selection are heavy, and write :data:`ci.arm64.selection.HEAVY_FILE`.
 
-    python -m ci.arm64.heavy [--threshold 5] [--from MEASURED.json] [--keep MEASURED.json] [-- extra pytest arguments]
+    python -m ci.arm64.heavy [--threshold S] [--from MEASURED.json] [--keep MEASURED.json] [-- extra pytest arguments]
 
 Runs the aarch64 selection on the host (``-p ci.arm64.selection -m "not socketcan"``, the heavy list itself not
 applied) with :data:`~ci.arm64.selection.MEASURE_ENV` set, so each test's set-up, call and teardown seconds and the

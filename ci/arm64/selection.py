@@ -12,8 +12,8 @@ and the summary names every deselected test's group and reason (``-v`` shows the
   fixtures in :data:`HEAVY_FILE`): the two full 160 s paper simulations, the reduced fault campaign, and every test
   or module fixture that took the host :data:`HEAVY_SECONDS` or more in a measured run of this selection
   (``make arm64-heavy`` writes the file: the closed-loop tuning, identification, friction and hybrid runs, the
-  flight-log memory checks): 10-20x that under emulation; measured at load 6-8 on 2 cores, 59 tests (4 %) with
-  41 % of the selection's host time.
+  flight-log memory checks): 10-20x that under emulation; measured at load 6-8 on 2 cores, 89 tests (6 %) with
+  58 % of the selection's host time.
   The same controller, simulator, drive, identification and log code runs on aarch64 in the shorter tests that do
   run, and the 5 s lockstep demo's summary is compared with the host's line for line.
 - **real time** (tests that take their limits from this machine, i.e. call ``tests.rt_limits.limits`` or
@@ -58,7 +58,7 @@ HOST_SLOW_FIXTURES: dict[str, dict[str, str]] = {
 #: (``{"tests": {nodeid: s}, "fixtures": {file: {fixture: s}}}``), written by ``make arm64-heavy``
 #: (:data:`MEASURE_ENV`); a name no longer collected is harmless here and caught by tests/test_arm64.py.
 HEAVY_FILE = Path(__file__).with_name("heavy.json")
-HEAVY_SECONDS = 5.0
+HEAVY_SECONDS = 3.0
 #: With this set to a JSON path, a host run of this selection (heavy tests included) records each test's seconds and
 #: the module fixtures its set-up built, to that path, for :func:`heavy_from_measure`.
 MEASURE_ENV = "WMR_RT_ARM64_MEASURE"
@@ -235,7 +235,8 @@ GROUPS: tuple[Group, ...] = (
     ),
     Group(
         "slow",
-        "the 160 s paper runs and the tests and fixtures that took the host >= 5 s (ci/arm64/heavy.json; 10-20x here)",
+        f"the 160 s paper runs and the tests and fixtures that took the host >= {HEAVY_SECONDS:g} s"
+        " (ci/arm64/heavy.json; 10-20x here)",
         _slow,
     ),
     Group(
